@@ -1,0 +1,225 @@
+//! Command-line definitions: the only module that knows clap. Parses flags into a
+//! validated [`Config`] (or the other subcommands' arguments) and nothing more.
+
+use clap::{Args, Parser, Subcommand, ValueEnum};
+use pointsieve::config::{self, Config, Method, Mode, Output, Params, ShiftKind, Smoother};
+use std::path::PathBuf;
+
+/// Removes noise and outliers from large point clouds (LAS/LAZ), with bounded memory.
+#[derive(Debug, Parser)]
+#[command(name = "pointsieve", version, about)]
+pub struct Cli {
+    /// What to do.
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+/// Subcommands.
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Denoise one or more tiles, treated as one cloud.
+    Denoise(DenoiseArgs),
+    /// Generate a test cloud with ground truth (noise has class 7).
+    Synth(SynthArgs),
+    /// Show what a file holds.
+    Info(InfoArgs),
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+pub enum MethodArg {
+    Shift,
+    Sor,
+    Radius,
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+pub enum ShiftArg {
+    Normal,
+    Full,
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+pub enum SmootherArg {
+    Taubin,
+    Laplacian,
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+pub enum ModeArg {
+    Remove,
+    Classify,
+    Withheld,
+    Score,
+    Smooth,
+}
+
+/// `pointsieve denoise`.
+#[derive(Debug, Args)]
+pub struct DenoiseArgs {
+    /// Input LAS/LAZ files (several tiles form one cloud).
+    #[arg(required = true)]
+    pub inputs: Vec<PathBuf>,
+    /// Output file (one input) or existing folder (several inputs). Must end in .las.
+    #[arg(short, long)]
+    pub output: PathBuf,
+    /// Detector: the paper's shift method, statistical (sor) or radius outlier removal.
+    #[arg(long, value_enum, default_value = "shift")]
+    pub method: MethodArg,
+    /// Neighbours per point (1..=1000).
+    #[arg(long, default_value_t = 10)]
+    pub k: usize,
+    /// λ of the λ/μ smoother (0 < λ < 1).
+    #[arg(long, default_value_t = 0.5)]
+    pub lambda: f64,
+    /// μ of the λ/μ smoother (-1 < μ < -λ).
+    #[arg(long, default_value_t = -0.53, allow_negative_numbers = true)]
+    pub mu: f64,
+    /// Smoothing iterations N.
+    #[arg(long, default_value_t = 10)]
+    pub iterations: usize,
+    /// Threshold coefficient c: remove scores above m + c·σ (> 0).
+    #[arg(long, default_value_t = 2.0)]
+    pub sigma: f64,
+    /// Maximum passes; stops early when a pass removes nothing.
+    #[arg(long, default_value_t = 3)]
+    pub passes: usize,
+    /// Shift measure: along the PCA normal, or the full displacement.
+    #[arg(long, value_enum, default_value = "normal")]
+    pub shift: ShiftArg,
+    /// Low-pass smoother.
+    #[arg(long, value_enum, default_value = "taubin")]
+    pub smoother: SmootherArg,
+    /// Radius R of --method radius.
+    #[arg(long, default_value_t = 1.0)]
+    pub radius: f64,
+    /// Minimum neighbours M within R for --method radius.
+    #[arg(long, default_value_t = 2)]
+    pub min_neighbours: usize,
+    /// Classes that take no part, e.g. 2,7,18.
+    #[arg(long, value_delimiter = ',')]
+    pub ignore_class: Vec<u8>,
+    /// Let points flagged withheld take part.
+    #[arg(long)]
+    pub include_withheld: bool,
+    /// Output mode.
+    #[arg(long, value_enum, default_value = "remove")]
+    pub mode: ModeArg,
+    /// Class for removed points in classify mode (7 low noise; 18 high noise needs formats 6-10).
+    #[arg(long, default_value_t = 7)]
+    pub class: u8,
+    /// Classes that label true noise: prints precision, recall and F1 of the removed points.
+    #[arg(long, value_delimiter = ',')]
+    pub truth_class: Vec<u8>,
+    /// Worker threads (0: all cores).
+    #[arg(long, default_value_t = 0)]
+    pub threads: usize,
+    /// Memory budget for the heap, e.g. 512MiB, 2GiB [default: a quarter of RAM, at most 4GiB].
+    #[arg(long, value_parser = config::parse_size)]
+    pub memory: Option<u64>,
+    /// Core points per chunk (overrides what --memory implies).
+    #[arg(long)]
+    pub chunk_points: Option<usize>,
+    /// Write a JSON report.
+    #[arg(long)]
+    pub report: Option<PathBuf>,
+    /// No progress or summary on stderr.
+    #[arg(long, short)]
+    pub quiet: bool,
+}
+
+/// `pointsieve synth`.
+#[derive(Debug, Args)]
+pub struct SynthArgs {
+    /// plane, cylinder, sphere or scene.
+    pub kind: String,
+    /// Output .las file.
+    #[arg(short, long)]
+    pub output: PathBuf,
+    /// Number of points (noise included).
+    #[arg(long, default_value_t = 200_000)]
+    pub points: usize,
+    /// Random seed.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+}
+
+/// `pointsieve info`.
+#[derive(Debug, Args)]
+pub struct InfoArgs {
+    /// Input LAS/LAZ files.
+    #[arg(required = true)]
+    pub inputs: Vec<PathBuf>,
+}
+
+/// Default budget: a quarter of physical memory, at most 4 GiB, at least 256 MiB.
+pub fn default_memory() -> u64 {
+    let total = std::fs::read_to_string("/proc/meminfo")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("MemTotal:"))
+                .and_then(|l| l.split_whitespace().nth(1).and_then(|v| v.parse::<u64>().ok()))
+        })
+        .map(|kb| kb * 1024)
+        .unwrap_or(4 << 30);
+    (total / 4).clamp(256 << 20, 4 << 30)
+}
+
+impl DenoiseArgs {
+    /// Converts the flags into a validated configuration (no I/O).
+    pub fn into_config(self) -> Result<Config, pointsieve::Error> {
+        let params = Params {
+            method: match self.method {
+                MethodArg::Shift => Method::Shift,
+                MethodArg::Sor => Method::Sor,
+                MethodArg::Radius => Method::Radius,
+            },
+            k: self.k,
+            lambda: self.lambda,
+            mu: self.mu,
+            iterations: self.iterations,
+            sigma: self.sigma,
+            passes: self.passes,
+            shift: match self.shift {
+                ShiftArg::Normal => ShiftKind::Normal,
+                ShiftArg::Full => ShiftKind::Full,
+            },
+            smoother: match self.smoother {
+                SmootherArg::Taubin => Smoother::Taubin,
+                SmootherArg::Laplacian => Smoother::Laplacian,
+            },
+            radius: self.radius,
+            min_neighbours: self.min_neighbours,
+        };
+        let mode = match self.mode {
+            ModeArg::Remove => Mode::Remove,
+            ModeArg::Classify => Mode::Classify,
+            ModeArg::Withheld => Mode::Withheld,
+            ModeArg::Score => {
+                return Err(pointsieve::Error::Config(
+                    "--mode score is not implemented yet (see the README)".into(),
+                ));
+            }
+            ModeArg::Smooth => Mode::Smooth,
+        };
+        let cfg = Config {
+            inputs: self.inputs,
+            output: Output {
+                path: self.output,
+                mode,
+                class: self.class,
+            },
+            params,
+            ignore_classes: self.ignore_class,
+            include_withheld: self.include_withheld,
+            truth_classes: self.truth_class,
+            threads: self.threads,
+            memory: self.memory.unwrap_or_else(default_memory),
+            chunk_points: self.chunk_points,
+            report: self.report,
+            quiet: self.quiet,
+        };
+        cfg.validate()?;
+        Ok(cfg)
+    }
+}

@@ -1,0 +1,63 @@
+//! Typed errors. Every variant that concerns a file carries its path, and where it
+//! applies the record or byte offset, so a batch log says exactly what broke.
+
+use std::path::PathBuf;
+
+/// Everything that can go wrong in a run.
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    /// A parameter is out of range (caught before any I/O).
+    #[error("{0}")]
+    Config(String),
+    /// The input file is malformed or unsupported.
+    #[error("{}: {msg}", path.display())]
+    BadInput {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong, with the record or offset where it applies.
+        msg: String,
+    },
+    /// An I/O failure on a file (reading, writing, disk full).
+    #[error("{}: {source}", path.display())]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// The operating system's error.
+        source: std::io::Error,
+    },
+    /// The run was interrupted (SIGINT/SIGTERM); temporary files were removed.
+    #[error("interrupted")]
+    Interrupted,
+    /// A broken invariant inside pointsieve (a bug: please report it).
+    #[error("internal error: {0}")]
+    Internal(String),
+}
+
+impl Error {
+    /// Exit code per SPEC §4: 2 for bad usage or bad input, 1 for runtime failures.
+    pub fn exit_code(&self) -> i32 {
+        match self {
+            Error::Config(_) | Error::BadInput { .. } => 2,
+            Error::Io { .. } | Error::Interrupted | Error::Internal(_) => 1,
+        }
+    }
+
+    /// Shorthand for [`Error::BadInput`].
+    pub fn bad(path: impl Into<PathBuf>, msg: impl Into<String>) -> Error {
+        Error::BadInput {
+            path: path.into(),
+            msg: msg.into(),
+        }
+    }
+
+    /// Shorthand for [`Error::Io`].
+    pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Error {
+        Error::Io {
+            path: path.into(),
+            source,
+        }
+    }
+}
+
+/// Result alias.
+pub type Result<T> = std::result::Result<T, Error>;

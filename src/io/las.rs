@@ -1,0 +1,608 @@
+//! LAS and LAZ: the header, VLRs and EVLRs as raw bytes under a small typed layer,
+//! records streamed in blocks, and a writer that copies records byte for byte and
+//! patches only the header fields that must change (counts, bounds, offsets).
+//!
+//! LAS is read through a memory map; LAZ through the laz crate's parallel chunk
+//! decompressor into a bounded block buffer. Nothing here holds a whole cloud.
+
+use crate::error::{Error, Result};
+use crate::io::mmap::map_file;
+use memmap2::Mmap;
+use std::fs::File;
+use std::io::{BufReader, BufWriter, Seek, SeekFrom, Write};
+use std::path::{Path, PathBuf};
+
+/// Minimum record length of each point format 0–10.
+pub const FORMAT_SIZES: [u16; 11] = [20, 28, 26, 34, 57, 63, 30, 36, 38, 59, 67];
+
+/// Records per streamed block (bounded buffer for LAZ; slice length for LAS).
+pub const BLOCK_RECORDS: usize = 50_000;
+
+const LASZIP_USER: &[u8] = b"laszip encoded";
+const LASZIP_RECORD: u16 = 22204;
+
+fn u16_at(b: &[u8], o: usize) -> u16 {
+    u16::from_le_bytes([b[o], b[o + 1]])
+}
+fn u32_at(b: &[u8], o: usize) -> u32 {
+    u32::from_le_bytes(b[o..o + 4].try_into().unwrap())
+}
+fn u64_at(b: &[u8], o: usize) -> u64 {
+    u64::from_le_bytes(b[o..o + 8].try_into().unwrap())
+}
+fn f64_at(b: &[u8], o: usize) -> f64 {
+    f64::from_le_bytes(b[o..o + 8].try_into().unwrap())
+}
+
+/// Field access on raw point records of one point format.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Format(pub u8);
+
+impl Format {
+    /// True for the LAS 1.4 formats 6–10.
+    #[inline]
+    pub fn extended(self) -> bool {
+        self.0 >= 6
+    }
+    /// Raw integer X, Y, Z.
+    #[inline]
+    pub fn xyz(self, r: &[u8]) -> [i32; 3] {
+        [
+            i32::from_le_bytes(r[0..4].try_into().unwrap()),
+            i32::from_le_bytes(r[4..8].try_into().unwrap()),
+            i32::from_le_bytes(r[8..12].try_into().unwrap()),
+        ]
+    }
+    /// Return number.
+    #[inline]
+    pub fn return_number(self, r: &[u8]) -> u8 {
+        if self.extended() { r[14] & 0x0F } else { r[14] & 0x07 }
+    }
+    /// Classification.
+    #[inline]
+    pub fn class(self, r: &[u8]) -> u8 {
+        if self.extended() { r[16] } else { r[15] & 0x1F }
+    }
+    /// Withheld flag.
+    #[inline]
+    pub fn withheld(self, r: &[u8]) -> bool {
+        if self.extended() { r[15] & 0x04 != 0 } else { r[15] & 0x80 != 0 }
+    }
+    /// Sets the classification (formats 0–5 keep their synthetic/keypoint/withheld bits).
+    #[inline]
+    pub fn set_class(self, r: &mut [u8], c: u8) {
+        if self.extended() {
+            r[16] = c;
+        } else {
+            r[15] = (r[15] & 0xE0) | (c & 0x1F);
+        }
+    }
+    /// Sets the withheld flag.
+    #[inline]
+    pub fn set_withheld(self, r: &mut [u8]) {
+        if self.extended() {
+            r[15] |= 0x04;
+        } else {
+            r[15] |= 0x80;
+        }
+    }
+    /// Writes raw integer X, Y, Z.
+    #[inline]
+    pub fn set_xyz(self, r: &mut [u8], v: [i32; 3]) {
+        r[0..4].copy_from_slice(&v[0].to_le_bytes());
+        r[4..8].copy_from_slice(&v[1].to_le_bytes());
+        r[8..12].copy_from_slice(&v[2].to_le_bytes());
+    }
+}
+
+/// A variable-length record, kept as its raw bytes (header + payload).
+#[derive(Debug, Clone)]
+pub struct Vlr {
+    /// Header and payload exactly as in the file.
+    pub raw: Vec<u8>,
+    /// User id (trailing NULs removed).
+    pub user_id: String,
+    /// Record id.
+    pub record_id: u16,
+    /// Description (trailing NULs removed).
+    pub description: String,
+    /// Offset of the payload within `raw` (54 for VLRs, 60 for EVLRs).
+    pub payload_at: usize,
+}
+
+impl Vlr {
+    fn parse(raw: Vec<u8>, extended: bool) -> Vlr {
+        let text = |b: &[u8]| {
+            String::from_utf8_lossy(b)
+                .trim_end_matches('\0')
+                .trim()
+                .to_string()
+        };
+        let (desc_at, payload_at) = if extended { (28, 60) } else { (22, 54) };
+        Vlr {
+            user_id: text(&raw[2..18]),
+            record_id: u16_at(&raw, 18),
+            description: text(&raw[desc_at..desc_at + 32]),
+            payload_at,
+            raw,
+        }
+    }
+    /// The payload bytes.
+    pub fn payload(&self) -> &[u8] {
+        &self.raw[self.payload_at..]
+    }
+    fn is_laszip(&self) -> bool {
+        self.raw[2..18].starts_with(LASZIP_USER) && self.record_id == LASZIP_RECORD
+    }
+}
+
+/// The parsed public header block (raw bytes kept for a faithful copy).
+#[derive(Debug, Clone)]
+pub struct Header {
+    /// The header bytes exactly as read (header_size bytes).
+    pub raw: Vec<u8>,
+    /// (major, minor) version.
+    pub version: (u8, u8),
+    /// Offset to point data.
+    pub offset_to_points: u32,
+    /// Point format 0–10 (compression bits removed).
+    pub format: Format,
+    /// True for LAZ.
+    pub compressed: bool,
+    /// Bytes per record (incl. extra bytes).
+    pub record_len: u16,
+    /// Number of point records.
+    pub count: u64,
+    /// Scale factors.
+    pub scale: [f64; 3],
+    /// Offsets.
+    pub offset: [f64; 3],
+    /// Bounds from the header (min, max), not trusted for anything but `info`.
+    pub bounds: ([f64; 3], [f64; 3]),
+    /// Start of the first EVLR (LAS 1.4), 0 if none.
+    pub evlr_start: u64,
+    /// Number of EVLRs.
+    pub num_evlrs: u32,
+    /// Legacy counts by return (5) or LAS 1.4 counts by return (15).
+    pub by_return: Vec<u64>,
+}
+
+impl Header {
+    /// Bytes of extra data per record beyond the point format's own fields.
+    pub fn extra_bytes(&self) -> u16 {
+        self.record_len - FORMAT_SIZES[self.format.0 as usize]
+    }
+}
+
+/// An opened LAS or LAZ file.
+pub struct LasInput {
+    /// Path as given.
+    pub path: PathBuf,
+    /// Header.
+    pub header: Header,
+    /// VLRs in file order (the laszip VLR included, for LAZ).
+    pub vlrs: Vec<Vlr>,
+    /// EVLRs in file order.
+    pub evlrs: Vec<Vlr>,
+    /// File length.
+    pub file_len: u64,
+    map: Option<Mmap>,
+}
+
+impl LasInput {
+    /// Opens and validates a LAS/LAZ file: every size and offset is checked against the
+    /// file length before anything is allocated from it.
+    pub fn open(path: &Path) -> Result<LasInput> {
+        let file = File::open(path).map_err(|e| Error::io(path, e))?;
+        let map = map_file(path, &file)?;
+        let bytes: &[u8] = map.as_deref().unwrap_or(&[]);
+        let file_len = bytes.len() as u64;
+        let bad = |m: String| Error::bad(path, m);
+        if bytes.len() < 4 || &bytes[0..4] != b"LASF" {
+            return Err(bad(if bytes.is_empty() {
+                "empty file, not a LAS file".into()
+            } else {
+                "not a LAS/LAZ file (signature is not LASF)".into()
+            }));
+        }
+        if bytes.len() < 227 {
+            return Err(bad(format!("truncated header: file has {} bytes, a LAS header needs at least 227", bytes.len())));
+        }
+        let version = (bytes[24], bytes[25]);
+        if version.0 != 1 || version.1 > 4 {
+            return Err(bad(format!("unsupported LAS version {}.{}", version.0, version.1)));
+        }
+        let header_size = u16_at(bytes, 94) as usize;
+        let min_header = match version.1 {
+            0..=2 => 227,
+            3 => 235,
+            _ => 375,
+        };
+        if header_size < min_header || header_size > bytes.len() {
+            return Err(bad(format!(
+                "header size {header_size} is invalid for LAS {}.{} (file has {} bytes)",
+                version.0,
+                version.1,
+                bytes.len()
+            )));
+        }
+        let raw = bytes[..header_size].to_vec();
+        let offset_to_points = u32_at(bytes, 96);
+        let num_vlrs = u32_at(bytes, 100);
+        let fmt_byte = bytes[104];
+        let compressed = fmt_byte & 0xC0 != 0;
+        let format = fmt_byte & 0x3F;
+        if format > 10 {
+            return Err(bad(format!("unsupported point format {format}")));
+        }
+        let record_len = u16_at(bytes, 105);
+        if record_len < FORMAT_SIZES[format as usize] {
+            return Err(bad(format!(
+                "record length {record_len} is shorter than point format {format} needs ({})",
+                FORMAT_SIZES[format as usize]
+            )));
+        }
+        let legacy = u32_at(bytes, 107) as u64;
+        let mut count = legacy;
+        let (mut evlr_start, mut num_evlrs) = (0u64, 0u32);
+        let mut by_return: Vec<u64> = (0..5).map(|i| u32_at(bytes, 111 + 4 * i) as u64).collect();
+        if version.1 >= 4 {
+            evlr_start = u64_at(bytes, 235);
+            num_evlrs = u32_at(bytes, 243);
+            let c64 = u64_at(bytes, 247);
+            if c64 != 0 || legacy == 0 {
+                count = c64;
+            }
+            by_return = (0..15).map(|i| u64_at(bytes, 255 + 8 * i)).collect();
+        }
+        let f3 = |o: usize| [f64_at(bytes, o), f64_at(bytes, o + 8), f64_at(bytes, o + 16)];
+        let scale = f3(131);
+        let offset = f3(155);
+        let bounds = (
+            [f64_at(bytes, 187), f64_at(bytes, 203), f64_at(bytes, 219)],
+            [f64_at(bytes, 179), f64_at(bytes, 195), f64_at(bytes, 211)],
+        );
+        if scale.iter().any(|s| !s.is_finite() || *s == 0.0) || offset.iter().any(|o| !o.is_finite()) {
+            return Err(bad(format!("invalid scale {scale:?} or offset {offset:?}")));
+        }
+        if (offset_to_points as usize) < header_size || offset_to_points as u64 > file_len {
+            return Err(bad(format!(
+                "offset to point data {offset_to_points} lies outside the file ({file_len} bytes, header {header_size})"
+            )));
+        }
+        // VLRs between the header and the point data.
+        let mut vlrs = Vec::new();
+        let mut at = header_size;
+        for v in 0..num_vlrs {
+            if at + 54 > offset_to_points as usize {
+                return Err(bad(format!(
+                    "VLR {v} of {num_vlrs} at byte {at} runs past the start of point data ({offset_to_points})"
+                )));
+            }
+            let len = u16_at(bytes, at + 20) as usize;
+            if at + 54 + len > offset_to_points as usize {
+                return Err(bad(format!(
+                    "VLR {v} at byte {at} ({len} bytes) runs past the start of point data ({offset_to_points})"
+                )));
+            }
+            vlrs.push(Vlr::parse(bytes[at..at + 54 + len].to_vec(), false));
+            at += 54 + len;
+        }
+        // Uncompressed point data must fit.
+        let data_end = if evlr_start > 0 { evlr_start.min(file_len) } else { file_len };
+        if !compressed {
+            let need = count.checked_mul(record_len as u64).unwrap_or(u64::MAX);
+            let have = data_end.saturating_sub(offset_to_points as u64);
+            if need > have {
+                return Err(bad(format!(
+                    "header says {count} points of {record_len} bytes ({need} bytes) but the file holds {have} bytes of point data ({} complete records): truncated or wrong header",
+                    have / record_len as u64
+                )));
+            }
+        } else if !vlrs.iter().any(Vlr::is_laszip) {
+            return Err(bad("compressed point format but no laszip VLR: not a valid LAZ file".into()));
+        }
+        let mut evlrs = Vec::new();
+        if num_evlrs > 0 && evlr_start > 0 {
+            let mut at = evlr_start;
+            for v in 0..num_evlrs {
+                if at + 60 > file_len {
+                    return Err(bad(format!("EVLR {v} of {num_evlrs} at byte {at} lies beyond the end of the file ({file_len})")));
+                }
+                let len = u64_at(bytes, at as usize + 20);
+                let end = at.checked_add(60).and_then(|a| a.checked_add(len));
+                match end {
+                    Some(e) if e <= file_len => {
+                        evlrs.push(Vlr::parse(bytes[at as usize..e as usize].to_vec(), true));
+                        at = e;
+                    }
+                    _ => {
+                        return Err(bad(format!("EVLR {v} at byte {at} ({len} bytes) runs past the end of the file ({file_len})")));
+                    }
+                }
+            }
+        }
+        Ok(LasInput {
+            path: path.to_path_buf(),
+            header: Header {
+                raw,
+                version,
+                offset_to_points,
+                format: Format(format),
+                compressed,
+                record_len,
+                count,
+                scale,
+                offset,
+                bounds,
+                evlr_start,
+                num_evlrs,
+                by_return,
+            },
+            vlrs,
+            evlrs,
+            file_len,
+            map,
+        })
+    }
+
+    /// Streams the point records in order, in blocks of at most [`BLOCK_RECORDS`]:
+    /// `f(first_record_number, records)` with `records.len()` a multiple of record_len.
+    pub fn for_each_block(&self, mut f: impl FnMut(u64, &[u8]) -> Result<()>) -> Result<()> {
+        let h = &self.header;
+        let rl = h.record_len as usize;
+        if h.count == 0 {
+            return Ok(());
+        }
+        if !h.compressed {
+            let bytes = self.map.as_deref().unwrap_or(&[]);
+            let start = h.offset_to_points as usize;
+            let data = &bytes[start..start + h.count as usize * rl];
+            for (b, block) in data.chunks(BLOCK_RECORDS * rl).enumerate() {
+                f((b * BLOCK_RECORDS) as u64, block)?;
+            }
+            return Ok(());
+        }
+        let vlr = self.vlrs.iter().find(|v| v.is_laszip()).expect("checked in open");
+        let laz_vlr = laz::LazVlr::read_from(vlr.payload())
+            .map_err(|e| Error::bad(&self.path, format!("invalid laszip VLR: {e}")))?;
+        if laz_vlr.items_size() != rl as u64 {
+            return Err(Error::bad(
+                &self.path,
+                format!("laszip items are {} bytes per point but the header says {rl}", laz_vlr.items_size()),
+            ));
+        }
+        let file = File::open(&self.path).map_err(|e| Error::io(&self.path, e))?;
+        let mut src = BufReader::new(file);
+        src.seek(SeekFrom::Start(h.offset_to_points as u64))
+            .map_err(|e| Error::io(&self.path, e))?;
+        let path = self.path.clone();
+        let laz_err = move |first: u64, e: String| Error::bad(&path, format!("corrupt LAZ data near record {first}: {e}"));
+        let mut dec = guard(|| laz::ParLasZipDecompressor::new(src, laz_vlr))
+            .and_then(|r| r.map_err(|e| e.to_string()))
+            .map_err(|e| laz_err(0, e))?;
+        let mut buf = vec![0u8; BLOCK_RECORDS.min(h.count as usize) * rl];
+        let mut first = 0u64;
+        while first < h.count {
+            let n = (h.count - first).min(BLOCK_RECORDS as u64) as usize;
+            let out = &mut buf[..n * rl];
+            guard(|| dec.decompress_many(out))
+                .and_then(|r| r.map_err(|e| e.to_string()))
+                .map_err(|e| laz_err(first, e))?;
+            f(first, out)?;
+            first += n as u64;
+        }
+        Ok(())
+    }
+}
+
+/// Runs third-party decoding code, turning a panic on corrupt data into an error.
+fn guard<T>(f: impl FnOnce() -> T) -> std::result::Result<T, String> {
+    std::panic::catch_unwind(std::panic::AssertUnwindSafe(f)).map_err(|p| {
+        p.downcast_ref::<String>()
+            .cloned()
+            .or_else(|| p.downcast_ref::<&str>().map(|s| s.to_string()))
+            .unwrap_or_else(|| "decoder panicked".into())
+    })
+}
+
+/// Writes a LAS file: header copied from the input and patched at the end, VLRs copied
+/// (minus the laszip VLR), records appended as given, EVLRs copied after them. The file
+/// is written under a temporary name in the target folder and renamed by [`finish`];
+/// dropping an unfinished writer removes the temporary file.
+///
+/// [`finish`]: LasWriter::finish
+pub struct LasWriter {
+    path: PathBuf,
+    tmp: PathBuf,
+    out: Option<BufWriter<File>>,
+    header: Header,
+    evlrs: Vec<Vlr>,
+    offset_to_points: u32,
+    num_vlrs: u32,
+    count: u64,
+    by_return: [u64; 15],
+    min: [i32; 3],
+    max: [i32; 3],
+}
+
+/// The temporary path used while writing `path`.
+pub fn temp_path(path: &Path) -> PathBuf {
+    let name = path.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default();
+    path.with_file_name(format!(".{name}.pointsieve-{}.tmp", std::process::id()))
+}
+
+impl LasWriter {
+    /// Starts writing `path` with the header and VLRs of `input`.
+    pub fn create(path: &Path, input: &LasInput) -> Result<LasWriter> {
+        LasWriter::with_header(path, &input.header, &input.vlrs, &input.evlrs)
+    }
+
+    /// Starts writing `path` with a given header template, VLRs and EVLRs.
+    pub fn with_header(path: &Path, h: &Header, vlrs: &[Vlr], evlrs: &[Vlr]) -> Result<LasWriter> {
+        let tmp = temp_path(path);
+        let file = std::fs::OpenOptions::new()
+            .write(true)
+            .create_new(true)
+            .open(&tmp)
+            .map_err(|e| Error::io(&tmp, e))?;
+        crate::io::register_temp(&tmp);
+        let mut out = BufWriter::with_capacity(1 << 20, file);
+        let vlrs: Vec<&Vlr> = vlrs.iter().filter(|v| !v.is_laszip()).collect();
+        let vlr_bytes: usize = vlrs.iter().map(|v| v.raw.len()).sum();
+        // Bytes between the last VLR and the points belong to no record; the output
+        // points straight after the last VLR.
+        let offset_to_points = (h.raw.len() + vlr_bytes) as u32;
+        let w = |e| Error::io(&tmp, e);
+        out.write_all(&h.raw).map_err(w)?;
+        for v in &vlrs {
+            out.write_all(&v.raw).map_err(w)?;
+        }
+        Ok(LasWriter {
+            path: path.to_path_buf(),
+            tmp: tmp.clone(),
+            out: Some(out),
+            header: h.clone(),
+            evlrs: evlrs.to_vec(),
+            offset_to_points,
+            num_vlrs: vlrs.len() as u32,
+            count: 0,
+            by_return: [0; 15],
+            min: [i32::MAX; 3],
+            max: [i32::MIN; 3],
+        })
+    }
+
+    /// Appends one raw record (already in the output point format).
+    #[inline]
+    pub fn write(&mut self, rec: &[u8]) -> Result<()> {
+        let f = self.header.format;
+        let xyz = f.xyz(rec);
+        for a in 0..3 {
+            self.min[a] = self.min[a].min(xyz[a]);
+            self.max[a] = self.max[a].max(xyz[a]);
+        }
+        let rn = f.return_number(rec) as usize;
+        if (1..=15).contains(&rn) {
+            self.by_return[rn - 1] += 1;
+        }
+        self.count += 1;
+        let tmp = &self.tmp;
+        self.out
+            .as_mut()
+            .expect("writer used after finish")
+            .write_all(rec)
+            .map_err(|e| Error::io(tmp, e))
+    }
+
+    /// Points written so far.
+    pub fn count(&self) -> u64 {
+        self.count
+    }
+
+    /// Writes the EVLRs, patches the header, syncs and renames into place.
+    pub fn finish(mut self) -> Result<()> {
+        let mut out = self.out.take().expect("finish twice");
+        let tmp = self.tmp.clone();
+        let w = |e| Error::io(&tmp, e);
+        let points_end = self.offset_to_points as u64 + self.count * self.header.record_len as u64;
+        for e in &self.evlrs {
+            out.write_all(&e.raw).map_err(w)?;
+        }
+        let mut file = out.into_inner().map_err(|e| Error::io(&tmp, e.into_error()))?;
+        let hdr = self.patched_header(points_end);
+        file.seek(SeekFrom::Start(0)).map_err(w)?;
+        file.write_all(&hdr).map_err(w)?;
+        file.sync_all().map_err(w)?;
+        drop(file);
+        std::fs::rename(&self.tmp, &self.path).map_err(|e| Error::io(&self.path, e))?;
+        crate::io::unregister_temp(&self.tmp);
+        Ok(())
+    }
+
+    fn patched_header(&self, points_end: u64) -> Vec<u8> {
+        let h = &self.header;
+        let mut r = h.raw.clone();
+        let put32 = |r: &mut Vec<u8>, o: usize, v: u32| r[o..o + 4].copy_from_slice(&v.to_le_bytes());
+        let put64 = |r: &mut Vec<u8>, o: usize, v: u64| r[o..o + 8].copy_from_slice(&v.to_le_bytes());
+        let putf = |r: &mut Vec<u8>, o: usize, v: f64| r[o..o + 8].copy_from_slice(&v.to_le_bytes());
+        put32(&mut r, 96, self.offset_to_points);
+        put32(&mut r, 100, self.num_vlrs);
+        r[104] = h.format.0; // uncompressed output: clear the LAZ bits
+        let legacy_ok = self.count <= u32::MAX as u64 && (h.version.1 < 4 || !h.format.extended());
+        let legacy = |v: u64| if legacy_ok { v as u32 } else { 0 };
+        put32(&mut r, 107, legacy(self.count));
+        for i in 0..5 {
+            put32(&mut r, 111 + 4 * i, legacy(self.by_return[i]));
+        }
+        let (min, max) = if self.count == 0 {
+            ([0.0; 3], [0.0; 3])
+        } else {
+            let g = |a: usize, v: i32| v as f64 * h.scale[a] + h.offset[a];
+            (
+                [g(0, self.min[0]), g(1, self.min[1]), g(2, self.min[2])],
+                [g(0, self.max[0]), g(1, self.max[1]), g(2, self.max[2])],
+            )
+        };
+        for a in 0..3 {
+            putf(&mut r, 179 + 16 * a, max[a]);
+            putf(&mut r, 187 + 16 * a, min[a]);
+        }
+        if h.version.1 >= 4 {
+            put64(&mut r, 235, if self.evlrs.is_empty() { 0 } else { points_end });
+            put32(&mut r, 243, self.evlrs.len() as u32);
+            put64(&mut r, 247, self.count);
+            for i in 0..15 {
+                put64(&mut r, 255 + 8 * i, self.by_return[i]);
+            }
+        }
+        r
+    }
+}
+
+impl Drop for LasWriter {
+    fn drop(&mut self) {
+        if self.out.is_some() {
+            self.out = None;
+            let _ = std::fs::remove_file(&self.tmp);
+            crate::io::unregister_temp(&self.tmp);
+        }
+    }
+}
+
+/// A fresh LAS 1.2 header (no VLRs) for generated clouds: point format `format`
+/// (0–5), the given scale and offset; counts and bounds are patched by the writer.
+pub fn new_header(format: u8, scale: [f64; 3], offset: [f64; 3]) -> Header {
+    let mut r = vec![0u8; 227];
+    r[0..4].copy_from_slice(b"LASF");
+    r[24] = 1;
+    r[25] = 2;
+    let sys = b"pointsieve synth";
+    r[26..26 + sys.len()].copy_from_slice(sys);
+    let sw = format!("pointsieve {}", env!("CARGO_PKG_VERSION"));
+    r[58..58 + sw.len().min(31)].copy_from_slice(&sw.as_bytes()[..sw.len().min(31)]);
+    r[94..96].copy_from_slice(&227u16.to_le_bytes());
+    r[96..100].copy_from_slice(&227u32.to_le_bytes());
+    r[104] = format;
+    let rl = FORMAT_SIZES[format as usize];
+    r[105..107].copy_from_slice(&rl.to_le_bytes());
+    for a in 0..3 {
+        r[131 + 8 * a..139 + 8 * a].copy_from_slice(&scale[a].to_le_bytes());
+        r[155 + 8 * a..163 + 8 * a].copy_from_slice(&offset[a].to_le_bytes());
+    }
+    Header {
+        raw: r,
+        version: (1, 2),
+        offset_to_points: 227,
+        format: Format(format),
+        compressed: false,
+        record_len: rl,
+        count: 0,
+        scale,
+        offset,
+        bounds: ([0.0; 3], [0.0; 3]),
+        evlr_start: 0,
+        num_evlrs: 0,
+        by_return: vec![0; 5],
+    }
+}

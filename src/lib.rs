@@ -1,0 +1,57 @@
+//! # pointsieve
+//!
+//! Removes noise and outliers from large point clouds (LAS/LAZ) with bounded memory,
+//! by the method of *Denoising point cloud* (2011): smooth a copy of the cloud with a
+//! low-pass filter (λ/μ), measure how far each point moved along its normal, fit a
+//! Gaussian to those shifts and remove the points beyond m + c·σ; repeat.
+//!
+//! Data flow, one module per step:
+//!
+//! - [`io`]: LAS/LAZ in (streamed), LAS out (records copied byte for byte).
+//! - [`store`]: the participating points binned by grid cell, heap or scratch file.
+//! - [`chunk`]: a loaded chunk (core + halo) and the region it certainly covers.
+//! - [`neighbours`]: k-NN with the (distance, id) tie-break; the only user of kiddo.
+//! - [`smooth`], [`normal`]: the λ/μ and Laplacian smoothers; PCA normals.
+//! - [`method`]: shift, SOR and radius scores on one chunk.
+//! - [`stats`]: exact, order-independent merging of ε, m and σ.
+//! - [`pipeline`]: passes over chunks, certification, masks, output.
+//! - [`report`]: summary, JSON report, truth scores. [`synth`]: test clouds with truth.
+//!
+//! The result is identical for any chunk size and thread count, and equal to the
+//! in-core result (one chunk holding the whole cloud).
+#![deny(missing_docs)]
+
+pub mod chunk;
+pub mod config;
+pub mod error;
+pub mod io;
+pub mod method;
+pub mod neighbours;
+pub mod normal;
+pub mod pipeline;
+pub mod report;
+pub mod smooth;
+pub mod stats;
+pub mod store;
+pub mod synth;
+
+pub use config::Config;
+pub use error::{Error, Result};
+
+use std::sync::atomic::{AtomicBool, Ordering};
+
+static INTERRUPTED: AtomicBool = AtomicBool::new(false);
+
+/// Asks a running job to stop at the next chunk or block (from a signal handler).
+pub fn request_interrupt() {
+    INTERRUPTED.store(true, Ordering::SeqCst);
+}
+
+/// Fails with [`Error::Interrupted`] once an interrupt was requested.
+pub fn check_interrupt() -> Result<()> {
+    if INTERRUPTED.load(Ordering::Relaxed) {
+        Err(Error::Interrupted)
+    } else {
+        Ok(())
+    }
+}

@@ -1,0 +1,94 @@
+//! The `pointsieve` binary: parse, call the library, report, exit with a code.
+
+mod cli;
+
+use clap::Parser;
+use cli::{Cli, Command};
+use std::process::ExitCode;
+
+fn main() -> ExitCode {
+    let cli = match Cli::try_parse() {
+        Ok(c) => c,
+        Err(e) => {
+            let code = if e.use_stderr() { 2 } else { 0 };
+            let _ = e.print();
+            return ExitCode::from(code);
+        }
+    };
+    match run(cli) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("pointsieve: error: {e}");
+            ExitCode::from(e.exit_code() as u8)
+        }
+    }
+}
+
+fn run(cli: Cli) -> Result<(), pointsieve::Error> {
+    match cli.command {
+        Command::Denoise(args) => {
+            let cfg = args.into_config()?;
+            let report = pointsieve::pipeline::run(&cfg)?;
+            for w in &report.warnings {
+                eprintln!("pointsieve: warning: {w}");
+            }
+            if let Some(path) = &cfg.report {
+                let json = serde_json::to_string_pretty(&report).expect("report serialises");
+                std::fs::write(path, json).map_err(|e| pointsieve::Error::io(path, e))?;
+            }
+            if !cfg.quiet {
+                for p in &report.passes {
+                    eprintln!(
+                        "pass {}: {} points, eps {:.4}, m {:.5}, sigma {:.5}, T {:.5}, removed {} ({:.2}s)",
+                        p.pass, p.alive, p.eps, p.mean, p.std_dev, p.threshold, p.removed, p.seconds
+                    );
+                }
+                if let Some(t) = &report.truth {
+                    eprintln!(
+                        "truth: {} labelled; precision {:.3}, recall {:.3}, F1 {:.3}",
+                        t.labelled, t.overall.precision, t.overall.recall, t.overall.f1
+                    );
+                }
+                eprintln!("{}", report.summary());
+            }
+            Ok(())
+        }
+        Command::Synth(a) => {
+            let kind = pointsieve::synth::SynthKind::parse(&a.kind).ok_or_else(|| {
+                pointsieve::Error::Config(format!(
+                    "unknown synth kind {:?}: use plane, cylinder, sphere or scene",
+                    a.kind
+                ))
+            })?;
+            let n = pointsieve::io::write_synth_las(kind, a.points, a.seed, &a.output, 50_000_000)?;
+            eprintln!("wrote {n} points to {} (noise has class 7)", a.output.display());
+            Ok(())
+        }
+        Command::Info(a) => {
+            for p in &a.inputs {
+                let f = pointsieve::io::las::LasInput::open(p)?;
+                let h = &f.header;
+                println!("{}", p.display());
+                println!(
+                    "  {} {}.{}, point format {}, {} bytes per record ({} extra)",
+                    if h.compressed { "LAZ" } else { "LAS" },
+                    h.version.0,
+                    h.version.1,
+                    h.format.0,
+                    h.record_len,
+                    h.extra_bytes()
+                );
+                println!("  points: {}", h.count);
+                println!("  scale {:?}, offset {:?}", h.scale, h.offset);
+                println!("  bounds min {:?} max {:?}", h.bounds.0, h.bounds.1);
+                for v in &f.vlrs {
+                    println!("  VLR {} {} ({} bytes) {}", v.user_id, v.record_id, v.payload().len(), v.description);
+                }
+                for v in &f.evlrs {
+                    println!("  EVLR {} {} ({} bytes) {}", v.user_id, v.record_id, v.payload().len(), v.description);
+                }
+            }
+            Ok(())
+        }
+    }
+}

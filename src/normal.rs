@@ -1,0 +1,194 @@
+//! PCA normals: a robust 3×3 symmetric eigen-solver (cyclic Jacobi rotations).
+//!
+//! Jacobi is slower than a closed-form cubic solve but it is unconditionally stable:
+//! repeated eigenvalues (planes seen edge-on, collinear points, all-identical points)
+//! give an orthonormal basis instead of NaN, and the result is a deterministic
+//! function of the nine input numbers.
+
+/// A symmetric 3×3 matrix stored as its upper triangle `[xx, xy, xz, yy, yz, zz]`.
+pub type Sym3 = [f64; 6];
+
+/// Eigen-decomposition of a symmetric 3×3 matrix.
+///
+/// Returns the eigenvalues in ascending order and the matching unit eigenvectors
+/// (`vectors[i]` belongs to `values[i]`).
+pub fn eigen_sym3(m: &Sym3) -> ([f64; 3], [[f64; 3]; 3]) {
+    let mut a = [[m[0], m[1], m[2]], [m[1], m[3], m[4]], [m[2], m[4], m[5]]];
+    let mut v = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
+    for _sweep in 0..50 {
+        let off = a[0][1].abs() + a[0][2].abs() + a[1][2].abs();
+        let diag = a[0][0].abs() + a[1][1].abs() + a[2][2].abs();
+        if off == 0.0 || off <= diag * 1e-300 || off <= f64::EPSILON * 1e-3 * diag {
+            break;
+        }
+        for (p, q) in [(0usize, 1usize), (0, 2), (1, 2)] {
+            let apq = a[p][q];
+            if apq == 0.0 {
+                continue;
+            }
+            let theta = (a[q][q] - a[p][p]) / (2.0 * apq);
+            let t = theta.signum() / (theta.abs() + (theta * theta + 1.0).sqrt());
+            let t = if theta == 0.0 { 1.0 } else { t };
+            let c = 1.0 / (t * t + 1.0).sqrt();
+            let s = t * c;
+            // A' = Jᵀ A J with the rotation J in the (p, q) plane.
+            for r in 0..3 {
+                let arp = a[r][p];
+                let arq = a[r][q];
+                a[r][p] = c * arp - s * arq;
+                a[r][q] = s * arp + c * arq;
+            }
+            for r in 0..3 {
+                let apr = a[p][r];
+                let aqr = a[q][r];
+                a[p][r] = c * apr - s * aqr;
+                a[q][r] = s * apr + c * aqr;
+            }
+            for row in v.iter_mut() {
+                let vp = row[p];
+                let vq = row[q];
+                row[p] = c * vp - s * vq;
+                row[q] = s * vp + c * vq;
+            }
+        }
+    }
+    let vals = [a[0][0], a[1][1], a[2][2]];
+    let mut order = [0usize, 1, 2];
+    // Stable order: ascending value, ties by column index, so the result is deterministic.
+    order.sort_by(|&i, &j| vals[i].total_cmp(&vals[j]).then(i.cmp(&j)));
+    let mut values = [0.0; 3];
+    let mut vectors = [[0.0; 3]; 3];
+    for (slot, &col) in order.iter().enumerate() {
+        values[slot] = vals[col];
+        let mut e = [v[0][col], v[1][col], v[2][col]];
+        let n = (e[0] * e[0] + e[1] * e[1] + e[2] * e[2]).sqrt();
+        if n > 0.0 {
+            e = [e[0] / n, e[1] / n, e[2] / n];
+        }
+        vectors[slot] = e;
+    }
+    (values, vectors)
+}
+
+/// The unit normal of a set of positions: the eigenvector of the smallest eigenvalue
+/// of their covariance about their mean. `None` for fewer than three points.
+///
+/// `pos(i)` yields the i-th position for `i in 0..count`; the summation order is the
+/// index order, so the result does not depend on who calls it.
+pub fn pca_normal(count: usize, pos: impl Fn(usize) -> [f64; 3]) -> Option<[f64; 3]> {
+    if count < 3 {
+        return None;
+    }
+    let mut mean = [0.0; 3];
+    for i in 0..count {
+        let p = pos(i);
+        mean[0] += p[0];
+        mean[1] += p[1];
+        mean[2] += p[2];
+    }
+    let inv = 1.0 / count as f64;
+    mean = [mean[0] * inv, mean[1] * inv, mean[2] * inv];
+    let mut c = [0.0; 6];
+    for i in 0..count {
+        let p = pos(i);
+        let d = [p[0] - mean[0], p[1] - mean[1], p[2] - mean[2]];
+        c[0] += d[0] * d[0];
+        c[1] += d[0] * d[1];
+        c[2] += d[0] * d[2];
+        c[3] += d[1] * d[1];
+        c[4] += d[1] * d[2];
+        c[5] += d[2] * d[2];
+    }
+    let (_, vecs) = eigen_sym3(&c);
+    Some(vecs[0])
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn rot(axis: [f64; 3], ang: f64) -> [[f64; 3]; 3] {
+        let n = (axis[0] * axis[0] + axis[1] * axis[1] + axis[2] * axis[2]).sqrt();
+        let (x, y, z) = (axis[0] / n, axis[1] / n, axis[2] / n);
+        let (s, c) = ang.sin_cos();
+        let t = 1.0 - c;
+        [
+            [t * x * x + c, t * x * y - s * z, t * x * z + s * y],
+            [t * x * y + s * z, t * y * y + c, t * y * z - s * x],
+            [t * x * z - s * y, t * y * z + s * x, t * z * z + c],
+        ]
+    }
+
+    /// M = R diag(l) Rᵀ: the columns of R are the eigenvectors.
+    fn build(r: &[[f64; 3]; 3], l: [f64; 3]) -> Sym3 {
+        let mut m = [[0.0; 3]; 3];
+        for i in 0..3 {
+            for j in 0..3 {
+                m[i][j] = (0..3).map(|k| r[i][k] * l[k] * r[j][k]).sum();
+            }
+        }
+        [m[0][0], m[0][1], m[0][2], m[1][1], m[1][2], m[2][2]]
+    }
+
+    fn check(m: &Sym3, l: [f64; 3]) {
+        let (vals, vecs) = eigen_sym3(m);
+        let mut sorted = l;
+        sorted.sort_by(f64::total_cmp);
+        let scale = l.iter().fold(1.0f64, |a, b| a.max(b.abs()));
+        for i in 0..3 {
+            assert!((vals[i] - sorted[i]).abs() < 1e-12 * scale, "{vals:?} vs {sorted:?}");
+            // A v = λ v
+            let v = vecs[i];
+            let full = [[m[0], m[1], m[2]], [m[1], m[3], m[4]], [m[2], m[4], m[5]]];
+            for (r, row) in full.iter().enumerate() {
+                let av: f64 = (0..3).map(|c| row[c] * v[c]).sum();
+                assert!((av - vals[i] * v[r]).abs() < 1e-10 * scale);
+            }
+            let n: f64 = v.iter().map(|a| a * a).sum();
+            assert!((n - 1.0).abs() < 1e-12);
+        }
+        // Orthogonality, also for repeated eigenvalues.
+        for i in 0..3 {
+            for j in (i + 1)..3 {
+                let d: f64 = (0..3).map(|c| vecs[i][c] * vecs[j][c]).sum();
+                assert!(d.abs() < 1e-10, "not orthogonal: {d}");
+            }
+        }
+    }
+
+    #[test]
+    fn known_eigenvectors() {
+        let r = rot([1.0, 2.0, 3.0], 0.7);
+        let m = build(&r, [0.5, 2.0, 7.0]);
+        check(&m, [0.5, 2.0, 7.0]);
+        let (_, vecs) = eigen_sym3(&m);
+        // Smallest eigenvector is the first column of R, up to sign.
+        let dot: f64 = (0..3).map(|i| vecs[0][i] * r[i][0]).sum();
+        assert!((dot.abs() - 1.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn repeated_and_degenerate_eigenvalues() {
+        let r = rot([0.3, -1.0, 0.2], 1.3);
+        check(&build(&r, [1.0, 1.0, 5.0]), [1.0, 1.0, 5.0]);
+        check(&build(&r, [0.0, 3.0, 3.0]), [0.0, 3.0, 3.0]);
+        check(&build(&r, [2.0, 2.0, 2.0]), [2.0, 2.0, 2.0]);
+        check(&build(&r, [0.0, 0.0, 1.0]), [0.0, 0.0, 1.0]);
+        check(&[0.0; 6], [0.0, 0.0, 0.0]);
+        check(&build(&r, [1e-12, 1.0, 1e6]), [1e-12, 1.0, 1e6]);
+    }
+
+    #[test]
+    fn plane_normal() {
+        let pts = [
+            [0.0, 0.0, 0.0],
+            [1.0, 0.0, 0.0],
+            [0.0, 1.0, 0.0],
+            [1.0, 1.0, 0.0],
+            [0.5, 0.2, 0.0],
+        ];
+        let n = pca_normal(pts.len(), |i| pts[i]).unwrap();
+        assert!((n[2].abs() - 1.0).abs() < 1e-12);
+        assert!(pca_normal(2, |i| pts[i]).is_none());
+    }
+}

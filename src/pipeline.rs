@@ -1,0 +1,591 @@
+//! The out-of-core engine: ingest → bin → passes of (sweep, merge, judge) → write.
+//!
+//! ```text
+//!  inputs ──stream──▶ ingest (coords per id, state) ──▶ Store (binned by cell)
+//!                                                        │ plan: k-d split of cells
+//!  per pass:  loader thread ──bounded(1)──▶ method on chunk (rayon) ──▶ scores by id
+//!             sweep ε (halo ~2ε) → merge exactly → sweep shifts (halo (S+2)ε)
+//!             → merge m, σ exactly → T → mask
+//!  outputs ◀──stream records again, copy byte for byte / patch per mode
+//! ```
+//!
+//! This module knows chunks and merging but none of the method's arithmetic; the
+//! method (see [`crate::method`]) knows nothing of files or other chunks. A core point
+//! whose result a chunk could not certify is recomputed from a wider load, so the
+//! output does not depend on the chunk plan or the thread count.
+
+use crate::chunk::Chunk;
+use crate::config::{Config, Method, Mode, Params};
+use crate::error::{Error, Result};
+use crate::io::las::{LasInput, LasWriter};
+use crate::io::mmap::ScratchVec;
+use crate::method::{self, Scores};
+use crate::neighbours::Index;
+use crate::report::{PassReport, RunReport, Truth};
+use crate::stats::{FixedPoint, Moments};
+use crate::store::{ALIVE, CellBox, Grid, IGNORED, Scratch, Store, plan_chunks};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// Bytes a loaded chunk needs per point for a method (arrays, index, k-NN, smoothing).
+fn bytes_per_point(p: &Params) -> usize {
+    match p.method {
+        Method::Shift => 220 + 28 * p.k,
+        Method::Sor => 120 + 12 * p.k,
+        Method::Radius => 120,
+    }
+}
+
+/// Resolves where each input's output goes, refusing to overwrite an input.
+pub fn output_paths(cfg: &Config) -> Result<Vec<PathBuf>> {
+    let out = &cfg.output.path;
+    let paths: Vec<PathBuf> = if cfg.inputs.len() == 1 && !out.is_dir() {
+        vec![out.clone()]
+    } else {
+        if !out.is_dir() {
+            return Err(Error::Config(format!(
+                "{}: with several inputs, -o must be an existing folder",
+                out.display()
+            )));
+        }
+        cfg.inputs
+            .iter()
+            .map(|i| out.join(i.file_name().unwrap_or_default()))
+            .collect()
+    };
+    for p in &paths {
+        let ext = p.extension().map(|e| e.to_string_lossy().to_ascii_lowercase());
+        if ext.as_deref() != Some("las") {
+            return Err(Error::Config(format!(
+                "{}: output format must be .las (LAZ and PLY output are not implemented yet)",
+                p.display()
+            )));
+        }
+        let parent = match p.parent() {
+            Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
+            _ => PathBuf::from("."),
+        };
+        if !parent.is_dir() {
+            return Err(Error::Config(format!("{}: output folder does not exist", parent.display())));
+        }
+        for i in &cfg.inputs {
+            if same_file(i, p) {
+                return Err(Error::Config(format!(
+                    "{}: refusing to overwrite the input {}",
+                    p.display(),
+                    i.display()
+                )));
+            }
+        }
+    }
+    Ok(paths)
+}
+
+fn same_file(a: &Path, b: &Path) -> bool {
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::MetadataExt;
+        if let (Ok(x), Ok(y)) = (std::fs::metadata(a), std::fs::metadata(b)) {
+            return x.dev() == y.dev() && x.ino() == y.ino();
+        }
+    }
+    match (a.canonicalize(), b.canonicalize()) {
+        (Ok(x), Ok(y)) => x == y,
+        _ => false,
+    }
+}
+
+/// Scratch folder beside the output, removed on drop.
+struct ScratchDir(PathBuf);
+
+impl ScratchDir {
+    fn new(beside: &Path) -> Result<ScratchDir> {
+        let parent = match beside.parent() {
+            Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
+            _ => PathBuf::from("."),
+        };
+        let dir = parent.join(format!(".pointsieve-scratch-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
+        crate::io::register_temp(&dir);
+        Ok(ScratchDir(dir))
+    }
+}
+
+impl Drop for ScratchDir {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+        crate::io::unregister_temp(&self.0);
+    }
+}
+
+/// Everything the passes need, indexed by global id where per point.
+struct Engine<'a> {
+    params: &'a Params,
+    store: Store,
+    state: ScratchVec<u8>,
+    score: ScratchVec<f64>,
+    smoothed: Option<[ScratchVec<f64>; 3]>,
+    plan: Vec<CellBox>,
+    fp: FixedPoint,
+    threads: usize,
+    resolved: u64,
+}
+
+/// Runs a whole denoise as configured. The configuration must be validated.
+pub fn run(cfg: &Config) -> Result<RunReport> {
+    let threads = if cfg.threads == 0 {
+        std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)
+    } else {
+        cfg.threads
+    };
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .map_err(|e| Error::Internal(format!("thread pool: {e}")))?;
+    pool.install(|| run_in_pool(cfg, threads))
+}
+
+fn run_in_pool(cfg: &Config, threads: usize) -> Result<RunReport> {
+    let t0 = Instant::now();
+    let outputs = output_paths(cfg)?;
+    let inputs: Vec<LasInput> = cfg.inputs.iter().map(|p| LasInput::open(p)).collect::<Result<_>>()?;
+    if cfg.output.mode == Mode::Classify && cfg.output.class > 31 {
+        for i in &inputs {
+            if !i.header.format.extended() {
+                return Err(Error::bad(
+                    &i.path,
+                    format!(
+                        "--class {} needs point formats 6-10 (this file is format {}, classes 0-31)",
+                        cfg.output.class, i.header.format.0
+                    ),
+                ));
+            }
+        }
+    }
+    let mut report = RunReport::new(cfg, &inputs, threads);
+    let total: u64 = inputs.iter().map(|i| i.header.count).sum();
+    let n = usize::try_from(total).map_err(|_| Error::Internal("too many points".into()))?;
+    let scratch_dir = ScratchDir::new(&outputs[0])?;
+    let scratch = Scratch {
+        dir: Some(&scratch_dir.0),
+        threshold: (cfg.memory / 8) as usize,
+    };
+
+    // Ingest: absolute coordinates per id, who takes part, and the truth labels.
+    let t = Instant::now();
+    let mut ax = scratch.alloc::<f64>(n, "raw-x.bin")?;
+    let mut ay = scratch.alloc::<f64>(n, "raw-y.bin")?;
+    let mut az = scratch.alloc::<f64>(n, "raw-z.bin")?;
+    let mut state = scratch.alloc::<u8>(n, "state.bin")?;
+    let mut truth = if cfg.truth_classes.is_empty() {
+        None
+    } else {
+        Some(scratch.alloc::<u8>(n, "truth.bin")?)
+    };
+    let mut lo = [f64::INFINITY; 3];
+    let mut hi = [f64::NEG_INFINITY; 3];
+    let mut base = 0usize;
+    let mut ignored = 0u64;
+    for inp in &inputs {
+        let h = &inp.header;
+        let f = h.format;
+        let rl = h.record_len as usize;
+        let (xs, ys, zs, st) = (ax.as_mut_slice(), ay.as_mut_slice(), az.as_mut_slice(), state.as_mut_slice());
+        let mut tr = truth.as_mut().map(|t| t.as_mut_slice());
+        inp.for_each_block(|first, block| {
+            for (r, rec) in block.chunks_exact(rl).enumerate() {
+                let g = base + first as usize + r;
+                let xyz = f.xyz(rec);
+                let p = [0, 1, 2].map(|a| xyz[a] as f64 * h.scale[a] + h.offset[a]);
+                if p.iter().any(|v| !v.is_finite()) {
+                    return Err(Error::bad(&inp.path, format!("record {}: coordinate is not finite", first as usize + r)));
+                }
+                xs[g] = p[0];
+                ys[g] = p[1];
+                zs[g] = p[2];
+                let class = f.class(rec);
+                let skip = cfg.ignore_classes.contains(&class) || (!cfg.include_withheld && f.withheld(rec));
+                if let Some(t) = tr.as_mut() {
+                    t[g] = cfg.truth_classes.contains(&class) as u8;
+                }
+                if skip {
+                    st[g] = IGNORED;
+                    ignored += 1;
+                } else {
+                    for a in 0..3 {
+                        lo[a] = lo[a].min(p[a]);
+                        hi[a] = hi[a].max(p[a]);
+                    }
+                }
+            }
+            Ok(())
+        })?;
+        base += h.count as usize;
+    }
+    report.stage("ingest", t);
+    let participating = total - ignored;
+    report.participating = participating;
+    if participating == 0 {
+        lo = [0.0; 3];
+        hi = [0.0; 3];
+    }
+    report.origin = lo;
+
+    // Bin into the store, in global coordinates about the minimum corner.
+    let t = Instant::now();
+    let extent = [0, 1, 2].map(|a| hi[a] - lo[a]);
+    let max_cells = ((cfg.memory / 64) as usize).clamp(1, 1 << 21);
+    let grid = Grid::new(extent, (participating as usize / 32).clamp(1, max_cells));
+    let (xs, ys, zs) = (ax.as_slice(), ay.as_slice(), az.as_slice());
+    let store = Store::build(grid, n, |g| [xs[g] - lo[0], ys[g] - lo[1], zs[g] - lo[2]], state.as_slice(), &scratch)?;
+    drop((ax, ay, az));
+    let per_chunk = (cfg.memory as usize / 8) / bytes_per_point(&cfg.params);
+    let target = cfg.chunk_points.unwrap_or(per_chunk.max(1000)) as u64;
+    let plan = plan_chunks(&store, target);
+    report.chunk_target = target;
+    report.chunks = plan.len();
+    report.grid_cells = store.grid.cells();
+    report.stage("bin", t);
+
+    let diag = (extent[0] * extent[0] + extent[1] * extent[1] + extent[2] * extent[2]).sqrt();
+    let want_smooth = cfg.output.mode == Mode::Smooth;
+    let mut eng = Engine {
+        params: &cfg.params,
+        score: scratch.alloc::<f64>(n, "score.bin")?,
+        smoothed: if want_smooth {
+            Some([
+                scratch.alloc::<f64>(n, "smooth-x.bin")?,
+                scratch.alloc::<f64>(n, "smooth-y.bin")?,
+                scratch.alloc::<f64>(n, "smooth-z.bin")?,
+            ])
+        } else {
+            None
+        },
+        store,
+        state,
+        plan,
+        fp: FixedPoint::for_extent(diag),
+        threads,
+        resolved: 0,
+    };
+
+    let t = Instant::now();
+    let passes = if want_smooth { 1 } else { cfg.params.passes };
+    for pass in 1..=passes {
+        let tp = Instant::now();
+        let (mut pr, stop) = eng.pass(pass as u8, want_smooth, &mut report.warnings)?;
+        pr.seconds = tp.elapsed().as_secs_f64();
+        report.passes.push(pr);
+        if stop {
+            break;
+        }
+    }
+    report.resolved = eng.resolved;
+    report.stage("passes", t);
+
+    if let Some(tr) = &truth {
+        report.truth = Some(Truth::score(tr.as_slice(), eng.state.as_slice(), report.passes.len()));
+    }
+
+    // Write the outputs, streaming the inputs again.
+    let t = Instant::now();
+    let mut base = 0usize;
+    let st = eng.state.as_slice();
+    for (inp, out) in inputs.iter().zip(&outputs) {
+        let h = &inp.header;
+        let f = h.format;
+        let rl = h.record_len as usize;
+        let mut w = LasWriter::create(out, inp)?;
+        let mut rec_buf = vec![0u8; rl];
+        inp.for_each_block(|first, block| {
+            crate::check_interrupt()?;
+            for (r, rec) in block.chunks_exact(rl).enumerate() {
+                let g = base + first as usize + r;
+                let s = st[g];
+                let removed = s != ALIVE && s != IGNORED;
+                match cfg.output.mode {
+                    Mode::Remove => {
+                        if !removed {
+                            w.write(rec)?;
+                        }
+                    }
+                    Mode::Classify | Mode::Withheld if removed => {
+                        rec_buf.copy_from_slice(rec);
+                        if cfg.output.mode == Mode::Classify {
+                            f.set_class(&mut rec_buf, cfg.output.class);
+                        } else {
+                            f.set_withheld(&mut rec_buf);
+                        }
+                        w.write(&rec_buf)?;
+                    }
+                    Mode::Smooth if s != IGNORED => {
+                        let sm = eng.smoothed.as_ref().expect("smooth arrays");
+                        rec_buf.copy_from_slice(rec);
+                        let v = [0, 1, 2].map(|a| {
+                            let abs = sm[a].as_slice()[g] + lo[a];
+                            let q = ((abs - h.offset[a]) / h.scale[a]).round();
+                            q.clamp(i32::MIN as f64, i32::MAX as f64) as i32
+                        });
+                        f.set_xyz(&mut rec_buf, v);
+                        w.write(&rec_buf)?;
+                    }
+                    _ => w.write(rec)?,
+                }
+            }
+            Ok(())
+        })?;
+        report.outputs.push((out.clone(), w.count()));
+        w.finish()?;
+        base += h.count as usize;
+    }
+    report.stage("write", t);
+    report.removed = st.iter().filter(|&&s| s != ALIVE && s != IGNORED).count() as u64;
+    report.seconds = t0.elapsed().as_secs_f64();
+    report.peak_rss_bytes = crate::report::peak_rss();
+    Ok(report)
+}
+
+impl Engine<'_> {
+    fn alive(&self) -> u64 {
+        self.state.as_slice().iter().filter(|&&s| s == ALIVE).count() as u64
+    }
+
+    /// One pass; returns its report and whether to stop iterating.
+    fn pass(&mut self, pass: u8, want_smooth: bool, warnings: &mut Vec<String>) -> Result<(PassReport, bool)> {
+        let p = self.params;
+        let alive = self.alive();
+        let mut pr = PassReport {
+            pass: pass as usize,
+            alive,
+            chunks: self.plan.len(),
+            ..PassReport::default()
+        };
+        let k = p.k as u64;
+        if p.method != Method::Radius && alive <= k {
+            warnings.push(format!(
+                "pass {pass}: only {alive} points take part, fewer than k + 1 = {}: nothing could be judged",
+                k + 1
+            ));
+            return Ok((pr, true));
+        }
+        match p.method {
+            Method::Radius => {
+                let r = p.radius;
+                let halo = r * (1.0 + 1e-6) + 1e-9 * self.fp.unit;
+                pr.halo = halo;
+                let (_, bad) = self.sweep(halo, |c, idx| method::radius_scores(c, idx, r))?;
+                for (gid, pos) in bad {
+                    let lo = pos.map(|v| v - 2.0 * r);
+                    let hi = pos.map(|v| v + 2.0 * r);
+                    let c = self.store.load_box(lo, hi, self.state.as_slice(), (gid, pos));
+                    let idx = Index::build(&c);
+                    let s = method::radius_scores(&c, &idx, r);
+                    let i = c.id.iter().position(|&g| g == gid).unwrap();
+                    self.score.as_mut_slice()[gid as usize] = s.value[i];
+                    self.resolved += 1;
+                }
+                pr.threshold = p.min_neighbours as f64;
+                let removed = self.apply(pass, |s| s < p.min_neighbours as f64);
+                pr.removed = removed;
+                return Ok((pr, removed == 0));
+            }
+            Method::Sor | Method::Shift => {}
+        }
+        // Sweep 1: k-th distances (ε), or SOR's mean distances.
+        let halo1 = self.knn_halo();
+        let sor = p.method == Method::Sor;
+        let (m1, bad) = self.sweep(halo1, |c, idx| {
+            let (kth, knn) = method::kth_distance(c, idx, p.k);
+            if sor { method::sor_scores(c, &knn) } else { kth }
+        })?;
+        let mut m1 = m1;
+        for (gid, pos) in bad {
+            let nn = self.store.knn_exact(pos, gid, p.k, self.state.as_slice());
+            let v = if sor {
+                nn.iter().map(|c| c.0.sqrt()).sum::<f64>() / nn.len().max(1) as f64
+            } else {
+                nn.last().map(|c| c.0.sqrt()).unwrap_or(0.0)
+            };
+            self.score.as_mut_slice()[gid as usize] = v;
+            m1.push(self.fp.quantise(v));
+            self.resolved += 1;
+        }
+        pr.halo = halo1;
+        if sor {
+            pr.mean = m1.mean(&self.fp);
+            pr.std_dev = m1.std_dev(&self.fp);
+            pr.threshold = pr.mean + p.sigma * pr.std_dev;
+            let t = pr.threshold;
+            pr.removed = self.apply(pass, |s| s > t);
+            let stop = pr.removed == 0;
+            return Ok((pr, stop));
+        }
+        let eps = m1.mean(&self.fp);
+        pr.eps = eps;
+        if eps <= 0.0 {
+            warnings.push(format!(
+                "pass {pass}: ε = 0 (every point has k duplicates): nothing could be judged"
+            ));
+            return Ok((pr, true));
+        }
+        // Sweep 2: shifts, with a halo covering every dependency of a core point.
+        let reach = (p.steps() + 2) as f64 * eps;
+        let halo2 = reach * (1.0 + 1e-6);
+        pr.halo = halo2;
+        let keep = want_smooth;
+        let (m2, bad) = self.sweep_shift(halo2, eps, keep)?;
+        let mut m2 = m2;
+        for (gid, pos) in bad {
+            let v = self.resolve_shift(gid, pos, eps, reach, keep)?;
+            m2.push(self.fp.quantise(v));
+        }
+        pr.mean = m2.mean(&self.fp);
+        pr.std_dev = m2.std_dev(&self.fp);
+        pr.threshold = pr.mean + p.sigma * pr.std_dev;
+        if want_smooth {
+            return Ok((pr, true));
+        }
+        let t = pr.threshold;
+        pr.removed = self.apply(pass, |s| s > t);
+        let stop = pr.removed == 0;
+        Ok((pr, stop))
+    }
+
+    /// Halo for k-NN sweeps: about twice the typical k-NN radius, estimated from the
+    /// previous ε or from the grid density. Only speed depends on it: uncertified
+    /// points are resolved exactly.
+    fn knn_halo(&self) -> f64 {
+        let g = &self.store.grid;
+        let nonempty = (0..g.cells()).filter(|&c| self.store.cell_count(c) > 0).count().max(1);
+        let per_cell = self.store.len() as f64 / nonempty as f64;
+        let est = g.cell * (self.params.k as f64 / (std::f64::consts::PI * per_cell.max(1.0))).sqrt();
+        (2.0 * est).max(g.cell / 20.0)
+    }
+
+    /// Loads every chunk (on a loader thread, one chunk ahead) and runs `f` on it; stores
+    /// valid core scores by id and merges them. Returns the moments and the core points
+    /// that could not be certified.
+    fn sweep(
+        &mut self,
+        halo: f64,
+        f: impl Fn(&Chunk, &Index) -> Scores + Sync,
+    ) -> Result<(Moments, Vec<(u64, [f64; 3])>)> {
+        self.sweep_with(halo, |c| {
+            let idx = Index::build(c);
+            f(c, &idx)
+        })
+    }
+
+    fn sweep_shift(&mut self, halo: f64, eps: f64, keep: bool) -> Result<(Moments, Vec<(u64, [f64; 3])>)> {
+        let p = self.params;
+        self.sweep_with(halo, |c| {
+            let idx = Index::build(c);
+            method::shift_scores(c, &idx, eps, p, keep)
+        })
+    }
+
+    fn sweep_with(
+        &mut self,
+        halo: f64,
+        f: impl Fn(&Chunk) -> Scores + Sync,
+    ) -> Result<(Moments, Vec<(u64, [f64; 3])>)> {
+        let (tx, rx) = crossbeam_channel::bounded::<Chunk>(1);
+        let store = &self.store;
+        let state = self.state.as_slice();
+        let plan = &self.plan;
+        let score = self.score.as_mut_slice();
+        let fp = self.fp;
+        let mut smoothed = self.smoothed.as_mut().map(|s| {
+            let [a, b, c] = s;
+            [a.as_mut_slice(), b.as_mut_slice(), c.as_mut_slice()]
+        });
+        let mut moments = Moments::default();
+        let mut bad = Vec::new();
+        std::thread::scope(|sc| -> Result<()> {
+            sc.spawn(move || {
+                for b in plan {
+                    let c = store.load(*b, halo, state);
+                    if tx.send(c).is_err() {
+                        break;
+                    }
+                }
+            });
+            for c in rx.iter() {
+                crate::check_interrupt()?;
+                if c.is_empty() {
+                    continue;
+                }
+                let s = f(&c);
+                for i in 0..c.len() {
+                    if !c.core[i] {
+                        continue;
+                    }
+                    let gid = c.id[i];
+                    if s.valid[i] {
+                        score[gid as usize] = s.value[i];
+                        moments.push(fp.quantise(s.value[i]));
+                        if let (Some(sm), Some(pos)) = (smoothed.as_mut(), s.smoothed.as_ref()) {
+                            sm[0][gid as usize] = pos.x[i];
+                            sm[1][gid as usize] = pos.y[i];
+                            sm[2][gid as usize] = pos.z[i];
+                        }
+                    } else {
+                        bad.push((gid, c.pos(i)));
+                    }
+                }
+            }
+            Ok(())
+        })?;
+        let _ = self.threads;
+        Ok((moments, bad))
+    }
+
+    /// Recomputes one core point's shift from a load around its exact neighbours,
+    /// widening the load until the result is certified.
+    fn resolve_shift(&mut self, gid: u64, pos: [f64; 3], eps: f64, reach: f64, keep: bool) -> Result<f64> {
+        let p = self.params;
+        let nn = self.store.knn_exact(pos, gid, p.k, self.state.as_slice());
+        let mut lo = pos;
+        let mut hi = pos;
+        for c in &nn {
+            for a in 0..3 {
+                lo[a] = lo[a].min(c.2[a]);
+                hi[a] = hi[a].max(c.2[a]);
+            }
+        }
+        let mut margin = reach * (1.0 + 1e-6);
+        self.resolved += 1;
+        for _attempt in 0..64 {
+            let blo = lo.map(|v| v - margin);
+            let bhi = hi.map(|v| v + margin);
+            let c = self.store.load_box(blo, bhi, self.state.as_slice(), (gid, pos));
+            let idx = Index::build(&c);
+            let s = method::shift_scores(&c, &idx, eps, p, keep);
+            let i = c.id.iter().position(|&g| g == gid).expect("target loaded");
+            if s.valid[i] || c.region.is_everything() {
+                self.score.as_mut_slice()[gid as usize] = s.value[i];
+                if let (Some(sm), Some(sp)) = (self.smoothed.as_mut(), s.smoothed.as_ref()) {
+                    sm[0].as_mut_slice()[gid as usize] = sp.x[i];
+                    sm[1].as_mut_slice()[gid as usize] = sp.y[i];
+                    sm[2].as_mut_slice()[gid as usize] = sp.z[i];
+                }
+                return Ok(s.value[i]);
+            }
+            margin *= 2.0;
+        }
+        Err(Error::Internal(format!("could not certify the result of point {gid}")))
+    }
+
+    /// Marks alive points whose score satisfies `remove` as removed in `pass`.
+    fn apply(&mut self, pass: u8, remove: impl Fn(f64) -> bool) -> u64 {
+        let score = self.score.as_slice();
+        let mut n = 0;
+        for (g, s) in self.state.as_mut_slice().iter_mut().enumerate() {
+            if *s == ALIVE && remove(score[g]) {
+                *s = pass;
+                n += 1;
+            }
+        }
+        n
+    }
+}

@@ -1,0 +1,245 @@
+//! What a run reports: per-pass statistics, timings, memory, truth scores, and the
+//! JSON report (`--report`). The schema is versioned; keys are stable.
+
+use crate::config::{Config, Method, Mode, ShiftKind, Smoother};
+use crate::io::las::LasInput;
+use crate::store::{ALIVE, IGNORED};
+use serde::Serialize;
+use std::path::PathBuf;
+use std::time::Instant;
+
+/// Version of the JSON report schema.
+pub const SCHEMA_VERSION: u32 = 1;
+
+/// Statistics of one pass.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct PassReport {
+    /// Pass number, from 1.
+    pub pass: usize,
+    /// Points taking part at the start of the pass.
+    pub alive: u64,
+    /// ε (mean k-th neighbour distance); 0 for sor and radius.
+    pub eps: f64,
+    /// Mean m of the scores.
+    pub mean: f64,
+    /// Population standard deviation σ of the scores.
+    pub std_dev: f64,
+    /// Threshold T = m + c·σ (for radius: the minimum neighbour count).
+    pub threshold: f64,
+    /// Points removed in this pass.
+    pub removed: u64,
+    /// Chunks processed.
+    pub chunks: usize,
+    /// Halo width of the last sweep.
+    pub halo: f64,
+    /// Wall time of the pass.
+    pub seconds: f64,
+}
+
+/// Precision, recall and F1 of removed points against labelled noise.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct Score {
+    /// Removed and labelled noise.
+    pub true_positives: u64,
+    /// Removed but not labelled noise.
+    pub false_positives: u64,
+    /// Labelled noise that was kept.
+    pub false_negatives: u64,
+    /// TP / (TP + FP).
+    pub precision: f64,
+    /// TP / (TP + FN).
+    pub recall: f64,
+    /// Harmonic mean of precision and recall.
+    pub f1: f64,
+}
+
+impl Score {
+    fn from_counts(tp: u64, fp: u64, fn_: u64) -> Score {
+        let p = if tp + fp == 0 { 0.0 } else { tp as f64 / (tp + fp) as f64 };
+        let r = if tp + fn_ == 0 { 0.0 } else { tp as f64 / (tp + fn_) as f64 };
+        Score {
+            true_positives: tp,
+            false_positives: fp,
+            false_negatives: fn_,
+            precision: p,
+            recall: r,
+            f1: if p + r == 0.0 { 0.0 } else { 2.0 * p * r / (p + r) },
+        }
+    }
+}
+
+/// Truth scores, overall and cumulative after each pass.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct Truth {
+    /// Points labelled as noise.
+    pub labelled: u64,
+    /// Over all passes.
+    pub overall: Score,
+    /// Cumulative after pass 1, 2, …
+    pub after_pass: Vec<Score>,
+}
+
+impl Truth {
+    /// Scores a state array (pass number per removed point) against labels.
+    pub fn score(truth: &[u8], state: &[u8], passes: usize) -> Truth {
+        let labelled = truth.iter().filter(|&&t| t != 0).count() as u64;
+        let mut after_pass = Vec::new();
+        for p in 1..=passes.max(1) {
+            let (mut tp, mut fp) = (0, 0);
+            for (t, s) in truth.iter().zip(state) {
+                if *s != ALIVE && *s != IGNORED && (*s as usize) <= p {
+                    if *t != 0 {
+                        tp += 1;
+                    } else {
+                        fp += 1;
+                    }
+                }
+            }
+            after_pass.push(Score::from_counts(tp, fp, labelled - tp));
+        }
+        Truth {
+            labelled,
+            overall: after_pass.last().cloned().unwrap_or_default(),
+            after_pass,
+        }
+    }
+}
+
+/// One input file as reported.
+#[derive(Debug, Clone, Serialize)]
+pub struct InputReport {
+    /// Path.
+    pub path: PathBuf,
+    /// Records.
+    pub points: u64,
+    /// "LAS 1.4 format 8" and similar.
+    pub format: String,
+}
+
+/// The whole run, as written to `--report`.
+#[derive(Debug, Clone, Serialize)]
+pub struct RunReport {
+    /// Report schema version.
+    pub schema_version: u32,
+    /// pointsieve version.
+    pub tool_version: String,
+    /// Inputs.
+    pub inputs: Vec<InputReport>,
+    /// Parameters as used.
+    pub parameters: serde_json::Value,
+    /// Worker threads.
+    pub threads: usize,
+    /// Memory budget in bytes.
+    pub memory_budget_bytes: u64,
+    /// Records in all inputs.
+    pub points: u64,
+    /// Points that took part (not ignored class, not withheld).
+    pub participating: u64,
+    /// Points removed (flagged) over all passes.
+    pub removed: u64,
+    /// Global origin (minimum corner) the arithmetic is done about.
+    pub origin: [f64; 3],
+    /// Per-pass statistics.
+    pub passes: Vec<PassReport>,
+    /// Core points per chunk the plan aimed at.
+    pub chunk_target: u64,
+    /// Chunks in the plan.
+    pub chunks: usize,
+    /// Cells of the binning grid.
+    pub grid_cells: usize,
+    /// Core points recomputed from a wider load because a chunk could not certify them.
+    pub resolved: u64,
+    /// Seconds per stage (ingest, bin, passes, write).
+    pub stage_seconds: Vec<(String, f64)>,
+    /// Wall time.
+    pub seconds: f64,
+    /// Peak resident set (VmHWM) in bytes, if known.
+    pub peak_rss_bytes: Option<u64>,
+    /// Outputs (path, points written).
+    pub outputs: Vec<(PathBuf, u64)>,
+    /// Truth scores when `--truth-class` was given.
+    pub truth: Option<Truth>,
+    /// Warnings (degenerate input and the like).
+    pub warnings: Vec<String>,
+}
+
+impl RunReport {
+    /// An empty report for a run about to start.
+    pub fn new(cfg: &Config, inputs: &[LasInput], threads: usize) -> RunReport {
+        let p = &cfg.params;
+        let parameters = serde_json::json!({
+            "method": match p.method { Method::Shift => "shift", Method::Sor => "sor", Method::Radius => "radius" },
+            "k": p.k, "lambda": p.lambda, "mu": p.mu, "iterations": p.iterations,
+            "sigma": p.sigma, "passes": p.passes,
+            "shift": match p.shift { ShiftKind::Normal => "normal", ShiftKind::Full => "full" },
+            "smoother": match p.smoother { Smoother::Taubin => "taubin", Smoother::Laplacian => "laplacian" },
+            "radius": p.radius, "min_neighbours": p.min_neighbours,
+            "mode": match cfg.output.mode { Mode::Remove => "remove", Mode::Classify => "classify", Mode::Withheld => "withheld", Mode::Score => "score", Mode::Smooth => "smooth" },
+            "class": cfg.output.class,
+            "ignore_classes": cfg.ignore_classes, "include_withheld": cfg.include_withheld,
+            "truth_classes": cfg.truth_classes,
+        });
+        RunReport {
+            schema_version: SCHEMA_VERSION,
+            tool_version: env!("CARGO_PKG_VERSION").to_string(),
+            inputs: inputs
+                .iter()
+                .map(|i| InputReport {
+                    path: i.path.clone(),
+                    points: i.header.count,
+                    format: format!(
+                        "{} {}.{} format {}",
+                        if i.header.compressed { "LAZ" } else { "LAS" },
+                        i.header.version.0,
+                        i.header.version.1,
+                        i.header.format.0
+                    ),
+                })
+                .collect(),
+            parameters,
+            threads,
+            memory_budget_bytes: cfg.memory,
+            points: inputs.iter().map(|i| i.header.count).sum(),
+            participating: 0,
+            removed: 0,
+            origin: [0.0; 3],
+            passes: Vec::new(),
+            chunk_target: 0,
+            chunks: 0,
+            grid_cells: 0,
+            resolved: 0,
+            stage_seconds: Vec::new(),
+            seconds: 0.0,
+            peak_rss_bytes: None,
+            outputs: Vec::new(),
+            truth: None,
+            warnings: Vec::new(),
+        }
+    }
+
+    /// Records the time of a stage that started at `t`.
+    pub fn stage(&mut self, name: &str, t: Instant) {
+        self.stage_seconds.push((name.to_string(), t.elapsed().as_secs_f64()));
+    }
+
+    /// The one-line summary printed at the end of a run.
+    pub fn summary(&self) -> String {
+        let pct = if self.points == 0 { 0.0 } else { 100.0 * self.removed as f64 / self.points as f64 };
+        format!(
+            "removed {} of {} points ({pct:.2}%) in {} pass{}, {:.2}s",
+            self.removed,
+            self.points,
+            self.passes.len(),
+            if self.passes.len() == 1 { "" } else { "es" },
+            self.seconds
+        )
+    }
+}
+
+/// Peak resident set size of this process (VmHWM), Linux only.
+pub fn peak_rss() -> Option<u64> {
+    let s = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = s.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb * 1024)
+}

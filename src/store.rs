@@ -1,0 +1,434 @@
+//! The binned point store: every participating point once, in grid-cell order.
+//!
+//! After ingest, coordinates are kept as f64 about one global origin (the cloud's
+//! minimum corner) together with their global ids, sorted by cell of a uniform grid.
+//! A chunk (core cells plus a halo box) is then a set of contiguous runs of the
+//! store, and an exact k-NN for a single point is a ring search over cells. The
+//! arrays live on the heap for small clouds and in memory-mapped scratch files for
+//! large ones, so their size does not count against the heap budget.
+
+use crate::chunk::{Chunk, Region, dist2};
+use crate::error::Result;
+use crate::io::mmap::ScratchVec;
+use std::path::Path;
+
+/// State byte of a point that is alive (not removed, taking part).
+pub const ALIVE: u8 = 0;
+/// State byte of a point that takes no part (ignored class, withheld).
+pub const IGNORED: u8 = 255;
+
+/// A uniform grid of cubic cells over the cloud's bounds (global coordinates).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Grid {
+    /// Upper corner of the bounds in global coordinates (the lower corner is 0).
+    pub extent: [f64; 3],
+    /// Cell edge length.
+    pub cell: f64,
+    /// Cells per axis.
+    pub dims: [usize; 3],
+}
+
+impl Grid {
+    /// About `target` cells over `extent`; flat axes get one cell.
+    pub fn new(extent: [f64; 3], target: usize) -> Grid {
+        let target = target.max(1) as f64;
+        let mut live: Vec<usize> = (0..3).filter(|&a| extent[a] > 0.0).collect();
+        let mut cell = 1.0;
+        loop {
+            if live.is_empty() {
+                break;
+            }
+            let prod: f64 = live.iter().map(|&a| extent[a]).product();
+            cell = (prod / target).powf(1.0 / live.len() as f64);
+            let before = live.len();
+            live.retain(|&a| extent[a] >= cell);
+            if live.len() == before {
+                break;
+            }
+        }
+        if !(cell.is_finite() && cell > 0.0) {
+            cell = 1.0;
+        }
+        let dims = [0, 1, 2].map(|a| ((extent[a] / cell).floor() as usize + 1).clamp(1, 1 << 20));
+        Grid { extent, cell, dims }
+    }
+
+    /// Total number of cells.
+    pub fn cells(&self) -> usize {
+        self.dims[0] * self.dims[1] * self.dims[2]
+    }
+
+    /// Cell coordinate of a value on axis `a` (clamped into the grid).
+    #[inline]
+    pub fn coord(&self, a: usize, v: f64) -> usize {
+        let c = (v / self.cell).floor();
+        if c <= 0.0 { 0 } else { (c as usize).min(self.dims[a] - 1) }
+    }
+
+    /// Linear index of a cell (x fastest, so x-runs are contiguous in the store).
+    #[inline]
+    pub fn index(&self, c: [usize; 3]) -> usize {
+        (c[2] * self.dims[1] + c[1]) * self.dims[0] + c[0]
+    }
+
+    /// Linear cell index of a point.
+    #[inline]
+    pub fn cell_of(&self, p: [f64; 3]) -> usize {
+        self.index([self.coord(0, p[0]), self.coord(1, p[1]), self.coord(2, p[2])])
+    }
+}
+
+/// Where scratch arrays go (None: heap) and above which size.
+pub struct Scratch<'a> {
+    /// Folder for scratch files.
+    pub dir: Option<&'a Path>,
+    /// Arrays larger than this many bytes are file-backed.
+    pub threshold: usize,
+}
+
+impl Scratch<'_> {
+    /// A new array of `len` zeros, heap or file by size.
+    pub fn alloc<T: crate::io::mmap::Pod>(&self, len: usize, name: &str) -> Result<ScratchVec<T>> {
+        match self.dir {
+            Some(d) if len * std::mem::size_of::<T>() > self.threshold => ScratchVec::file(len, d.join(name)),
+            _ => Ok(ScratchVec::heap(len)),
+        }
+    }
+}
+
+/// The participating points binned by cell.
+pub struct Store {
+    /// The grid.
+    pub grid: Grid,
+    /// `start[c]..start[c+1]`: the store slots of cell c.
+    pub start: Vec<u64>,
+    x: ScratchVec<f64>,
+    y: ScratchVec<f64>,
+    z: ScratchVec<f64>,
+    id: ScratchVec<u64>,
+}
+
+/// An axis-aligned block of cells, half-open `[lo, hi)`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct CellBox {
+    /// First cell per axis.
+    pub lo: [usize; 3],
+    /// One past the last cell per axis.
+    pub hi: [usize; 3],
+}
+
+impl Store {
+    /// Bins the points `pos(gid)` for which `state[gid] != IGNORED`.
+    pub fn build(
+        grid: Grid,
+        n: usize,
+        pos: impl Fn(usize) -> [f64; 3],
+        state: &[u8],
+        scratch: &Scratch,
+    ) -> Result<Store> {
+        let cells = grid.cells();
+        let mut start = vec![0u64; cells + 1];
+        for g in 0..n {
+            if state[g] != IGNORED {
+                start[grid.cell_of(pos(g)) + 1] += 1;
+            }
+        }
+        for c in 0..cells {
+            start[c + 1] += start[c];
+        }
+        let m = start[cells] as usize;
+        let mut x = scratch.alloc::<f64>(m, "store-x.bin")?;
+        let mut y = scratch.alloc::<f64>(m, "store-y.bin")?;
+        let mut z = scratch.alloc::<f64>(m, "store-z.bin")?;
+        let mut id = scratch.alloc::<u64>(m, "store-id.bin")?;
+        let mut cursor: Vec<u64> = start[..cells].to_vec();
+        {
+            let (xs, ys, zs, ids) = (x.as_mut_slice(), y.as_mut_slice(), z.as_mut_slice(), id.as_mut_slice());
+            for g in 0..n {
+                if state[g] != IGNORED {
+                    let p = pos(g);
+                    let c = grid.cell_of(p);
+                    let s = cursor[c] as usize;
+                    cursor[c] += 1;
+                    xs[s] = p[0];
+                    ys[s] = p[1];
+                    zs[s] = p[2];
+                    ids[s] = g as u64;
+                }
+            }
+        }
+        Ok(Store { grid, start, x, y, z, id })
+    }
+
+    /// Number of stored points.
+    pub fn len(&self) -> usize {
+        self.x.len()
+    }
+
+    /// True if no point takes part.
+    pub fn is_empty(&self) -> bool {
+        self.x.is_empty()
+    }
+
+    /// Points in cell c.
+    pub fn cell_count(&self, c: usize) -> u64 {
+        self.start[c + 1] - self.start[c]
+    }
+
+    /// Heap bytes held.
+    pub fn heap_bytes(&self) -> usize {
+        self.start.capacity() * 8
+            + self.x.heap_bytes()
+            + self.y.heap_bytes()
+            + self.z.heap_bytes()
+            + self.id.heap_bytes()
+    }
+
+    /// Calls `f(slot)` for every store slot in cells overlapping `[lo, hi]`.
+    fn for_slots_in_box(&self, lo: [f64; 3], hi: [f64; 3], mut f: impl FnMut(usize, [usize; 3])) {
+        let g = &self.grid;
+        let c0 = [0, 1, 2].map(|a| g.coord(a, lo[a]));
+        let c1 = [0, 1, 2].map(|a| g.coord(a, hi[a]));
+        for cz in c0[2]..=c1[2] {
+            for cy in c0[1]..=c1[1] {
+                let a = self.start[g.index([c0[0], cy, cz])] as usize;
+                let b = self.start[g.index([c1[0], cy, cz]) + 1] as usize;
+                for s in a..b {
+                    f(s, [0, cy, cz]);
+                }
+            }
+        }
+    }
+
+    /// Loads the alive points of the core cells plus every alive point within `halo`
+    /// of the core box. Core membership is by cell, so each point is core exactly once.
+    pub fn load(&self, core: CellBox, halo: f64, state: &[u8]) -> Chunk {
+        let g = &self.grid;
+        let lo = [0, 1, 2].map(|a| core.lo[a] as f64 * g.cell - halo);
+        let hi = [0, 1, 2].map(|a| core.hi[a] as f64 * g.cell + halo);
+        let mut chunk = Chunk::with_region(Region::new(lo, hi, [0.0; 3], g.extent));
+        let (xs, ys, zs, ids) = (self.x.as_slice(), self.y.as_slice(), self.z.as_slice(), self.id.as_slice());
+        self.for_slots_in_box(lo, hi, |s, _| {
+            let gid = ids[s];
+            if state[gid as usize] != ALIVE {
+                return;
+            }
+            let p = [xs[s], ys[s], zs[s]];
+            if chunk.region.contains(p) {
+                let c = [g.coord(0, p[0]), g.coord(1, p[1]), g.coord(2, p[2])];
+                let is_core = (0..3).all(|a| c[a] >= core.lo[a] && c[a] < core.hi[a]);
+                chunk.push(p, gid, is_core);
+            }
+        });
+        chunk
+    }
+
+    /// Loads the alive points inside `[lo, hi]`; the point `target` is made core and
+    /// pinned (its exact k-NN is known to lie inside the box), and added if outside.
+    pub fn load_box(&self, lo: [f64; 3], hi: [f64; 3], state: &[u8], target: (u64, [f64; 3])) -> Chunk {
+        let g = &self.grid;
+        let mut chunk = Chunk::with_region(Region::new(lo, hi, [0.0; 3], g.extent));
+        let (xs, ys, zs, ids) = (self.x.as_slice(), self.y.as_slice(), self.z.as_slice(), self.id.as_slice());
+        let mut found = false;
+        self.for_slots_in_box(lo, hi, |s, _| {
+            let gid = ids[s];
+            if state[gid as usize] != ALIVE {
+                return;
+            }
+            let p = [xs[s], ys[s], zs[s]];
+            if chunk.region.contains(p) {
+                let me = gid == target.0;
+                found |= me;
+                chunk.push(p, gid, me);
+                if me {
+                    *chunk.pinned.last_mut().unwrap() = true;
+                }
+            }
+        });
+        if !found {
+            chunk.push(target.1, target.0, true);
+            *chunk.pinned.last_mut().unwrap() = true;
+        }
+        chunk
+    }
+
+    /// Exact k-NN of the point `gid` at `p` over all alive points: a ring search over
+    /// grid cells, ordered by (distance, id). Returns (squared distance, id, position).
+    pub fn knn_exact(&self, p: [f64; 3], gid: u64, k: usize, state: &[u8]) -> Vec<(f64, u64, [f64; 3])> {
+        let g = &self.grid;
+        let c = [g.coord(0, p[0]), g.coord(1, p[1]), g.coord(2, p[2])];
+        let (xs, ys, zs, ids) = (self.x.as_slice(), self.y.as_slice(), self.z.as_slice(), self.id.as_slice());
+        let mut best: Vec<(f64, u64, [f64; 3])> = Vec::with_capacity(k + 1);
+        let max_r = g.dims.iter().copied().max().unwrap_or(1);
+        for r in 0..=max_r {
+            // Cells at Chebyshev distance exactly r from c.
+            let lo = [0, 1, 2].map(|a| c[a].saturating_sub(r));
+            let hi = [0, 1, 2].map(|a| (c[a] + r).min(g.dims[a] - 1));
+            for cz in lo[2]..=hi[2] {
+                for cy in lo[1]..=hi[1] {
+                    for cx in lo[0]..=hi[0] {
+                        let ring = [cx, cy, cz]
+                            .iter()
+                            .zip(&c)
+                            .map(|(&q, &o)| q.abs_diff(o))
+                            .max()
+                            .unwrap();
+                        if ring != r {
+                            continue;
+                        }
+                        let ci = g.index([cx, cy, cz]);
+                        for s in self.start[ci] as usize..self.start[ci + 1] as usize {
+                            let id = ids[s];
+                            if id == gid || state[id as usize] != ALIVE {
+                                continue;
+                            }
+                            let q = [xs[s], ys[s], zs[s]];
+                            let cand = (dist2(p, q), id, q);
+                            if best.len() == k {
+                                let w = best[k - 1];
+                                if (cand.0, cand.1) >= (w.0, w.1) {
+                                    continue;
+                                }
+                                best.pop();
+                            }
+                            let at = best.partition_point(|b| (b.0, b.1) < (cand.0, cand.1));
+                            best.insert(at, cand);
+                        }
+                    }
+                }
+            }
+            if best.len() == k {
+                // Every unvisited cell is at least this far from p.
+                let mut reach = f64::INFINITY;
+                for a in 0..3 {
+                    if c[a] >= r + 1 {
+                        reach = reach.min(p[a] - (c[a] - r) as f64 * g.cell);
+                    }
+                    if c[a] + r + 1 < g.dims[a] {
+                        reach = reach.min((c[a] + r + 1) as f64 * g.cell - p[a]);
+                    }
+                }
+                if reach.is_infinite() || best[k - 1].0.sqrt() < reach * (1.0 - 1e-9) {
+                    break;
+                }
+            }
+        }
+        best
+    }
+}
+
+/// Splits the grid into blocks of at most `target` points (a k-d split on cell counts,
+/// along the longest axis at the count median). Single cells are never split.
+pub fn plan_chunks(store: &Store, target: u64) -> Vec<CellBox> {
+    let g = &store.grid;
+    let mut out = Vec::new();
+    let mut stack = vec![CellBox { lo: [0; 3], hi: g.dims }];
+    let count = |b: &CellBox, axis: usize, v: usize| -> u64 {
+        // Points in the slab axis == v of box b.
+        let mut lo = b.lo;
+        let mut hi = b.hi;
+        lo[axis] = v;
+        hi[axis] = v + 1;
+        let mut s = 0;
+        for cz in lo[2]..hi[2] {
+            for cy in lo[1]..hi[1] {
+                let a = store.start[g.index([lo[0], cy, cz])];
+                let b2 = store.start[g.index([hi[0] - 1, cy, cz]) + 1];
+                s += b2 - a;
+            }
+        }
+        s
+    };
+    while let Some(b) = stack.pop() {
+        let axis = (0..3).max_by_key(|&a| (b.hi[a] - b.lo[a], 3 - a)).unwrap();
+        let slabs: Vec<u64> = (b.lo[axis]..b.hi[axis]).map(|v| count(&b, axis, v)).collect();
+        let total: u64 = slabs.iter().sum();
+        if total == 0 {
+            continue;
+        }
+        if total <= target || b.hi.iter().zip(&b.lo).all(|(h, l)| h - l == 1) {
+            out.push(b);
+            continue;
+        }
+        if b.hi[axis] - b.lo[axis] == 1 {
+            // Longest axis is one cell wide: all are; handled above.
+            out.push(b);
+            continue;
+        }
+        let mut acc = 0;
+        let mut cut = b.lo[axis] + 1;
+        for (i, &s) in slabs.iter().enumerate() {
+            acc += s;
+            if acc * 2 >= total {
+                cut = (b.lo[axis] + i + 1).clamp(b.lo[axis] + 1, b.hi[axis] - 1);
+                break;
+            }
+        }
+        let mut left = b;
+        let mut right = b;
+        left.hi[axis] = cut;
+        right.lo[axis] = cut;
+        // Push right first so chunks come out in ascending order (deterministic plan).
+        stack.push(right);
+        stack.push(left);
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn cloud(n: usize) -> Vec<[f64; 3]> {
+        let mut s = 12345u64;
+        let mut r = || {
+            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (s >> 11) as f64 / (1u64 << 53) as f64
+        };
+        (0..n).map(|_| [r() * 100.0, r() * 50.0, r() * 3.0]).collect()
+    }
+
+    #[test]
+    fn exact_knn_matches_brute_force() {
+        let pts = cloud(3000);
+        let mut state = vec![ALIVE; pts.len()];
+        state[7] = 3; // removed points are skipped
+        let ext = [100.0, 50.0, 3.0];
+        let grid = Grid::new(ext, 200);
+        let store = Store::build(grid, pts.len(), |g| pts[g], &state, &Scratch { dir: None, threshold: 0 }).unwrap();
+        for q in [0usize, 10, 2999] {
+            let got = store.knn_exact(pts[q], q as u64, 12, &state);
+            let mut want: Vec<(f64, u64)> = (0..pts.len())
+                .filter(|&j| j != q && state[j] == ALIVE)
+                .map(|j| (dist2(pts[q], pts[j]), j as u64))
+                .collect();
+            want.sort_by(|a, b| a.partial_cmp(b).unwrap());
+            want.truncate(12);
+            assert_eq!(got.iter().map(|g| g.1).collect::<Vec<_>>(), want.iter().map(|w| w.1).collect::<Vec<_>>());
+        }
+        // A far point outside the data's bulk still finds its neighbours.
+        let got = store.knn_exact([99.9, 49.9, 2.9], u64::MAX, 5, &state);
+        assert_eq!(got.len(), 5);
+    }
+
+    #[test]
+    fn plan_covers_every_point_once() {
+        let pts = cloud(5000);
+        let state = vec![ALIVE; pts.len()];
+        let store = Store::build(Grid::new([100.0, 50.0, 3.0], 500), pts.len(), |g| pts[g], &state, &Scratch { dir: None, threshold: 0 }).unwrap();
+        let plan = plan_chunks(&store, 700);
+        assert!(plan.len() >= 8);
+        let mut seen = vec![0u8; pts.len()];
+        for b in &plan {
+            let c = store.load(*b, 2.0, &state);
+            let cores = c.core.iter().filter(|&&x| x).count();
+            assert!(cores <= 700 || b.hi.iter().zip(&b.lo).all(|(h, l)| h - l == 1));
+            for i in 0..c.len() {
+                if c.core[i] {
+                    seen[c.id[i] as usize] += 1;
+                }
+            }
+        }
+        assert!(seen.iter().all(|&s| s == 1));
+    }
+}
