@@ -101,26 +101,41 @@ impl Params {
             return bad("k", format!("must be in 1..=1000, got {}", self.k));
         }
         if !(self.lambda > 0.0 && self.lambda < 1.0) {
-            return bad("lambda", format!("must satisfy 0 < λ < 1, got {}", self.lambda));
+            return bad(
+                "lambda",
+                format!("must satisfy 0 < λ < 1, got {}", self.lambda),
+            );
         }
         if self.smoother == Smoother::Taubin && !(self.mu < -self.lambda && self.mu > -1.0) {
             return bad(
                 "mu",
-                format!("must satisfy -1 < μ < -λ = {}, got {}", -self.lambda, self.mu),
+                format!(
+                    "must satisfy -1 < μ < -λ = {}, got {}",
+                    -self.lambda, self.mu
+                ),
             );
         }
         if self.iterations < 1 || self.iterations > 10_000 {
-            return bad("iterations", format!("must be in 1..=10000, got {}", self.iterations));
+            return bad(
+                "iterations",
+                format!("must be in 1..=10000, got {}", self.iterations),
+            );
         }
         if !(self.sigma > 0.0 && self.sigma.is_finite()) {
-            return bad("sigma", format!("must be a finite number > 0, got {}", self.sigma));
+            return bad(
+                "sigma",
+                format!("must be a finite number > 0, got {}", self.sigma),
+            );
         }
         if self.passes < 1 || self.passes > 100 {
             return bad("passes", format!("must be in 1..=100, got {}", self.passes));
         }
         if self.method == Method::Radius {
             if !(self.radius > 0.0 && self.radius.is_finite()) {
-                return bad("radius", format!("must be a finite number > 0, got {}", self.radius));
+                return bad(
+                    "radius",
+                    format!("must be a finite number > 0, got {}", self.radius),
+                );
             }
             if self.min_neighbours < 1 {
                 return bad("min-neighbours", "must be at least 1".into());
@@ -202,7 +217,9 @@ impl Config {
         if let Some(c) = self.chunk_points
             && c < 64
         {
-            return Err(Error::Config(format!("--chunk-points: must be at least 64, got {c}")));
+            return Err(Error::Config(format!(
+                "--chunk-points: must be at least 64, got {c}"
+            )));
         }
         if self.output.mode == Mode::Smooth && self.params.method != Method::Shift {
             return Err(Error::Config("--mode smooth needs --method shift".into()));
@@ -214,9 +231,13 @@ impl Config {
 /// Parses a size such as `2GiB`, `512MiB`, `64MB` or `1000000`.
 pub fn parse_size(s: &str) -> Result<u64, String> {
     let t = s.trim();
-    let split = t.find(|c: char| !(c.is_ascii_digit() || c == '.')).unwrap_or(t.len());
+    let split = t
+        .find(|c: char| !(c.is_ascii_digit() || c == '.'))
+        .unwrap_or(t.len());
     let (num, unit) = t.split_at(split);
-    let v: f64 = num.parse().map_err(|_| format!("not a size: {s:?} (e.g. 2GiB, 512MiB)"))?;
+    let v: f64 = num
+        .parse()
+        .map_err(|_| format!("not a size: {s:?} (e.g. 2GiB, 512MiB)"))?;
     let mult: f64 = match unit.trim().to_ascii_lowercase().as_str() {
         "" | "b" => 1.0,
         "k" | "kb" => 1e3,
@@ -242,11 +263,41 @@ mod tests {
         assert!(ok.validate().is_ok());
         for (p, flag) in [
             (Params { k: 0, ..ok.clone() }, "--k"),
-            (Params { lambda: 1.0, ..ok.clone() }, "--lambda"),
-            (Params { mu: -0.4, ..ok.clone() }, "--mu"),
-            (Params { sigma: 0.0, ..ok.clone() }, "--sigma"),
-            (Params { passes: 0, ..ok.clone() }, "--passes"),
-            (Params { iterations: 0, ..ok.clone() }, "--iterations"),
+            (
+                Params {
+                    lambda: 1.0,
+                    ..ok.clone()
+                },
+                "--lambda",
+            ),
+            (
+                Params {
+                    mu: -0.4,
+                    ..ok.clone()
+                },
+                "--mu",
+            ),
+            (
+                Params {
+                    sigma: 0.0,
+                    ..ok.clone()
+                },
+                "--sigma",
+            ),
+            (
+                Params {
+                    passes: 0,
+                    ..ok.clone()
+                },
+                "--passes",
+            ),
+            (
+                Params {
+                    iterations: 0,
+                    ..ok.clone()
+                },
+                "--iterations",
+            ),
         ] {
             let e = p.validate().unwrap_err().to_string();
             assert!(e.contains(flag), "{e}");

@@ -40,7 +40,14 @@ fn run(cli: Cli) -> Result<(), pointsieve::Error> {
                 for p in &report.passes {
                     eprintln!(
                         "pass {}: {} points, eps {:.4}, m {:.5}, sigma {:.5}, T {:.5}, removed {} ({:.2}s)",
-                        p.pass, p.alive, p.eps, p.mean, p.std_dev, p.threshold, p.removed, p.seconds
+                        p.pass,
+                        p.alive,
+                        p.eps,
+                        p.mean,
+                        p.std_dev,
+                        p.threshold,
+                        p.removed,
+                        p.seconds
                     );
                 }
                 if let Some(t) = &report.truth {
@@ -61,7 +68,10 @@ fn run(cli: Cli) -> Result<(), pointsieve::Error> {
                 ))
             })?;
             let n = pointsieve::io::write_synth_las(kind, a.points, a.seed, &a.output, 50_000_000)?;
-            eprintln!("wrote {n} points to {} (noise has class 7)", a.output.display());
+            eprintln!(
+                "wrote {n} points to {} (noise has class 7)",
+                a.output.display()
+            );
             Ok(())
         }
         Command::Info(a) => {
@@ -82,10 +92,22 @@ fn run(cli: Cli) -> Result<(), pointsieve::Error> {
                 println!("  scale {:?}, offset {:?}", h.scale, h.offset);
                 println!("  bounds min {:?} max {:?}", h.bounds.0, h.bounds.1);
                 for v in &f.vlrs {
-                    println!("  VLR {} {} ({} bytes) {}", v.user_id, v.record_id, v.payload().len(), v.description);
+                    println!(
+                        "  VLR {} {} ({} bytes) {}",
+                        v.user_id,
+                        v.record_id,
+                        v.payload().len(),
+                        v.description
+                    );
                 }
                 for v in &f.evlrs {
-                    println!("  EVLR {} {} ({} bytes) {}", v.user_id, v.record_id, v.payload().len(), v.description);
+                    println!(
+                        "  EVLR {} {} ({} bytes) {}",
+                        v.user_id,
+                        v.record_id,
+                        v.payload().len(),
+                        v.description
+                    );
                 }
             }
             Ok(())

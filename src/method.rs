@@ -124,7 +124,13 @@ pub fn neighbourhoods(chunk: &Chunk, knn: &Knn, eps: f64) -> (Weights, Vec<bool>
 /// The paper's shift score of every core point (SPEC §1 steps 1–7).
 ///
 /// `keep_smoothed` returns the smoothed positions too (for `--mode smooth`).
-pub fn shift_scores(chunk: &Chunk, index: &Index, eps: f64, p: &Params, keep_smoothed: bool) -> Scores {
+pub fn shift_scores(
+    chunk: &Chunk,
+    index: &Index,
+    eps: f64,
+    p: &Params,
+    keep_smoothed: bool,
+) -> Scores {
     let n = chunk.len();
     let all = vec![true; n];
     let knn = knn(chunk, index, p.k, &all);
@@ -146,7 +152,11 @@ pub fn shift_scores(chunk: &Chunk, index: &Index, eps: f64, p: &Params, keep_smo
             continue;
         }
         let nb = wts.of(i);
-        let disp = [pos.x[i] - chunk.x[i], pos.y[i] - chunk.y[i], pos.z[i] - chunk.z[i]];
+        let disp = [
+            pos.x[i] - chunk.x[i],
+            pos.y[i] - chunk.y[i],
+            pos.z[i] - chunk.z[i],
+        ];
         let full = (disp[0] * disp[0] + disp[1] * disp[1] + disp[2] * disp[2]).sqrt();
         let normal = match p.shift {
             ShiftKind::Full => None,

@@ -58,7 +58,10 @@ impl Index {
         let tree = if uniq.is_empty() {
             None
         } else {
-            Some(ImmutableKdTree::new_from_slice(&uniq).expect("u32 indices: chunks are < 4G points"))
+            Some(
+                ImmutableKdTree::new_from_slice(&uniq)
+                    .expect("u32 indices: chunks are < 4G points"),
+            )
         };
         Index {
             tree,
@@ -92,7 +95,14 @@ impl Index {
 
     /// The k nearest other points of chunk point `i`, ordered by (distance, id), into
     /// `out` (squared distances). Fewer than k if the chunk holds fewer other points.
-    pub fn knn(&self, chunk: &Chunk, i: usize, k: usize, out: &mut Vec<Cand>, tmp: &mut Vec<(f64, u32)>) {
+    pub fn knn(
+        &self,
+        chunk: &Chunk,
+        i: usize,
+        k: usize,
+        out: &mut Vec<Cand>,
+        tmp: &mut Vec<(f64, u32)>,
+    ) {
         out.clear();
         let u0 = self.of_point[i] as usize;
         let me = chunk.id[i];
@@ -241,7 +251,9 @@ pub fn knn(chunk: &Chunk, index: &Index, k: usize, select: &[bool]) -> Knn {
                 }
                 cert[o] = whole
                     || chunk.pinned[i]
-                    || (out.len() == k && k > 0 && out[k - 1].0.sqrt() < chunk.region.clearance(chunk.pos(i)));
+                    || (out.len() == k
+                        && k > 0
+                        && out[k - 1].0.sqrt() < chunk.region.clearance(chunk.pos(i)));
             }
         });
     Knn {
@@ -258,7 +270,9 @@ mod tests {
     use super::*;
 
     fn lcg(s: &mut u64) -> f64 {
-        *s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        *s = s
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
         (*s >> 11) as f64 / (1u64 << 53) as f64
     }
 
@@ -343,7 +357,11 @@ mod tests {
         ));
         for a in 0..10 {
             for b in 0..10 {
-                c.push([a as f64 + 0.5, b as f64 + 0.5, 5.0], (a * 10 + b) as u64, true);
+                c.push(
+                    [a as f64 + 0.5, b as f64 + 0.5, 5.0],
+                    (a * 10 + b) as u64,
+                    true,
+                );
             }
         }
         let index = Index::build(&c);

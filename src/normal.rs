@@ -136,7 +136,10 @@ mod tests {
         sorted.sort_by(f64::total_cmp);
         let scale = l.iter().fold(1.0f64, |a, b| a.max(b.abs()));
         for i in 0..3 {
-            assert!((vals[i] - sorted[i]).abs() < 1e-12 * scale, "{vals:?} vs {sorted:?}");
+            assert!(
+                (vals[i] - sorted[i]).abs() < 1e-12 * scale,
+                "{vals:?} vs {sorted:?}"
+            );
             // A v = λ v
             let v = vecs[i];
             let full = [[m[0], m[1], m[2]], [m[1], m[3], m[4]], [m[2], m[4], m[5]]];

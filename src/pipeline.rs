@@ -54,7 +54,9 @@ pub fn output_paths(cfg: &Config) -> Result<Vec<PathBuf>> {
             .collect()
     };
     for p in &paths {
-        let ext = p.extension().map(|e| e.to_string_lossy().to_ascii_lowercase());
+        let ext = p
+            .extension()
+            .map(|e| e.to_string_lossy().to_ascii_lowercase());
         if ext.as_deref() != Some("las") {
             return Err(Error::Config(format!(
                 "{}: output format must be .las (LAZ and PLY output are not implemented yet)",
@@ -66,7 +68,10 @@ pub fn output_paths(cfg: &Config) -> Result<Vec<PathBuf>> {
             _ => PathBuf::from("."),
         };
         if !parent.is_dir() {
-            return Err(Error::Config(format!("{}: output folder does not exist", parent.display())));
+            return Err(Error::Config(format!(
+                "{}: output folder does not exist",
+                parent.display()
+            )));
         }
         for i in &cfg.inputs {
             if same_file(i, p) {
@@ -134,7 +139,9 @@ struct Engine<'a> {
 /// Runs a whole denoise as configured. The configuration must be validated.
 pub fn run(cfg: &Config) -> Result<RunReport> {
     let threads = if cfg.threads == 0 {
-        std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)
+        std::thread::available_parallelism()
+            .map(|n| n.get())
+            .unwrap_or(1)
     } else {
         cfg.threads
     };
@@ -148,7 +155,11 @@ pub fn run(cfg: &Config) -> Result<RunReport> {
 fn run_in_pool(cfg: &Config, threads: usize) -> Result<RunReport> {
     let t0 = Instant::now();
     let outputs = output_paths(cfg)?;
-    let inputs: Vec<LasInput> = cfg.inputs.iter().map(|p| LasInput::open(p)).collect::<Result<_>>()?;
+    let inputs: Vec<LasInput> = cfg
+        .inputs
+        .iter()
+        .map(|p| LasInput::open(p))
+        .collect::<Result<_>>()?;
     if cfg.output.mode == Mode::Classify && cfg.output.class > 31 {
         for i in &inputs {
             if !i.header.format.extended() {
@@ -190,7 +201,12 @@ fn run_in_pool(cfg: &Config, threads: usize) -> Result<RunReport> {
         let h = &inp.header;
         let f = h.format;
         let rl = h.record_len as usize;
-        let (xs, ys, zs, st) = (ax.as_mut_slice(), ay.as_mut_slice(), az.as_mut_slice(), state.as_mut_slice());
+        let (xs, ys, zs, st) = (
+            ax.as_mut_slice(),
+            ay.as_mut_slice(),
+            az.as_mut_slice(),
+            state.as_mut_slice(),
+        );
         let mut tr = truth.as_mut().map(|t| t.as_mut_slice());
         inp.for_each_block(|first, block| {
             for (r, rec) in block.chunks_exact(rl).enumerate() {
@@ -198,13 +214,17 @@ fn run_in_pool(cfg: &Config, threads: usize) -> Result<RunReport> {
                 let xyz = f.xyz(rec);
                 let p = [0, 1, 2].map(|a| xyz[a] as f64 * h.scale[a] + h.offset[a]);
                 if p.iter().any(|v| !v.is_finite()) {
-                    return Err(Error::bad(&inp.path, format!("record {}: coordinate is not finite", first as usize + r)));
+                    return Err(Error::bad(
+                        &inp.path,
+                        format!("record {}: coordinate is not finite", first as usize + r),
+                    ));
                 }
                 xs[g] = p[0];
                 ys[g] = p[1];
                 zs[g] = p[2];
                 let class = f.class(rec);
-                let skip = cfg.ignore_classes.contains(&class) || (!cfg.include_withheld && f.withheld(rec));
+                let skip = cfg.ignore_classes.contains(&class)
+                    || (!cfg.include_withheld && f.withheld(rec));
                 if let Some(t) = tr.as_mut() {
                     t[g] = cfg.truth_classes.contains(&class) as u8;
                 }
@@ -237,7 +257,13 @@ fn run_in_pool(cfg: &Config, threads: usize) -> Result<RunReport> {
     let max_cells = ((cfg.memory / 64) as usize).clamp(1, 1 << 21);
     let grid = Grid::new(extent, (participating as usize / 32).clamp(1, max_cells));
     let (xs, ys, zs) = (ax.as_slice(), ay.as_slice(), az.as_slice());
-    let store = Store::build(grid, n, |g| [xs[g] - lo[0], ys[g] - lo[1], zs[g] - lo[2]], state.as_slice(), &scratch)?;
+    let store = Store::build(
+        grid,
+        n,
+        |g| [xs[g] - lo[0], ys[g] - lo[1], zs[g] - lo[2]],
+        state.as_slice(),
+        &scratch,
+    )?;
     drop((ax, ay, az));
     let per_chunk = (cfg.memory as usize / 8) / bytes_per_point(&cfg.params);
     let target = cfg.chunk_points.unwrap_or(per_chunk.max(1000)) as u64;
@@ -284,7 +310,11 @@ fn run_in_pool(cfg: &Config, threads: usize) -> Result<RunReport> {
     report.stage("passes", t);
 
     if let Some(tr) = &truth {
-        report.truth = Some(Truth::score(tr.as_slice(), eng.state.as_slice(), report.passes.len()));
+        report.truth = Some(Truth::score(
+            tr.as_slice(),
+            eng.state.as_slice(),
+            report.passes.len(),
+        ));
     }
 
     // Write the outputs, streaming the inputs again.
@@ -347,11 +377,20 @@ fn run_in_pool(cfg: &Config, threads: usize) -> Result<RunReport> {
 
 impl Engine<'_> {
     fn alive(&self) -> u64 {
-        self.state.as_slice().iter().filter(|&&s| s == ALIVE).count() as u64
+        self.state
+            .as_slice()
+            .iter()
+            .filter(|&&s| s == ALIVE)
+            .count() as u64
     }
 
     /// One pass; returns its report and whether to stop iterating.
-    fn pass(&mut self, pass: u8, want_smooth: bool, warnings: &mut Vec<String>) -> Result<(PassReport, bool)> {
+    fn pass(
+        &mut self,
+        pass: u8,
+        want_smooth: bool,
+        warnings: &mut Vec<String>,
+    ) -> Result<(PassReport, bool)> {
         let p = self.params;
         let alive = self.alive();
         let mut pr = PassReport {
@@ -374,10 +413,12 @@ impl Engine<'_> {
                 let halo = r * (1.0 + 1e-6) + 1e-9 * self.fp.unit;
                 pr.halo = halo;
                 let (_, bad) = self.sweep(halo, |c, idx| method::radius_scores(c, idx, r))?;
-                for (gid, pos) in bad {
+                for (gid, pos) in bad.into_iter().flatten() {
                     let lo = pos.map(|v| v - 2.0 * r);
                     let hi = pos.map(|v| v + 2.0 * r);
-                    let c = self.store.load_box(lo, hi, self.state.as_slice(), (gid, pos));
+                    let c = self
+                        .store
+                        .load_box(lo, hi, self.state.as_slice(), &[(gid, pos)]);
                     let idx = Index::build(&c);
                     let s = method::radius_scores(&c, &idx, r);
                     let i = c.id.iter().position(|&g| g == gid).unwrap();
@@ -396,10 +437,14 @@ impl Engine<'_> {
         let sor = p.method == Method::Sor;
         let (m1, bad) = self.sweep(halo1, |c, idx| {
             let (kth, knn) = method::kth_distance(c, idx, p.k);
-            if sor { method::sor_scores(c, &knn) } else { kth }
+            if sor {
+                method::sor_scores(c, &knn)
+            } else {
+                kth
+            }
         })?;
         let mut m1 = m1;
-        for (gid, pos) in bad {
+        for (gid, pos) in bad.into_iter().flatten() {
             let nn = self.store.knn_exact(pos, gid, p.k, self.state.as_slice());
             let v = if sor {
                 nn.iter().map(|c| c.0.sqrt()).sum::<f64>() / nn.len().max(1) as f64
@@ -435,9 +480,10 @@ impl Engine<'_> {
         let keep = want_smooth;
         let (m2, bad) = self.sweep_shift(halo2, eps, keep)?;
         let mut m2 = m2;
-        for (gid, pos) in bad {
-            let v = self.resolve_shift(gid, pos, eps, reach, keep)?;
-            m2.push(self.fp.quantise(v));
+        for group in &bad {
+            for v in self.resolve_shift(group, eps, reach, keep)? {
+                m2.push(self.fp.quantise(v));
+            }
         }
         pr.mean = m2.mean(&self.fp);
         pr.std_dev = m2.std_dev(&self.fp);
@@ -456,9 +502,13 @@ impl Engine<'_> {
     /// points are resolved exactly.
     fn knn_halo(&self) -> f64 {
         let g = &self.store.grid;
-        let nonempty = (0..g.cells()).filter(|&c| self.store.cell_count(c) > 0).count().max(1);
+        let nonempty = (0..g.cells())
+            .filter(|&c| self.store.cell_count(c) > 0)
+            .count()
+            .max(1);
         let per_cell = self.store.len() as f64 / nonempty as f64;
-        let est = g.cell * (self.params.k as f64 / (std::f64::consts::PI * per_cell.max(1.0))).sqrt();
+        let est =
+            g.cell * (self.params.k as f64 / (std::f64::consts::PI * per_cell.max(1.0))).sqrt();
         (2.0 * est).max(g.cell / 20.0)
     }
 
@@ -469,14 +519,19 @@ impl Engine<'_> {
         &mut self,
         halo: f64,
         f: impl Fn(&Chunk, &Index) -> Scores + Sync,
-    ) -> Result<(Moments, Vec<(u64, [f64; 3])>)> {
+    ) -> Result<(Moments, Vec<Vec<(u64, [f64; 3])>>)> {
         self.sweep_with(halo, |c| {
             let idx = Index::build(c);
             f(c, &idx)
         })
     }
 
-    fn sweep_shift(&mut self, halo: f64, eps: f64, keep: bool) -> Result<(Moments, Vec<(u64, [f64; 3])>)> {
+    fn sweep_shift(
+        &mut self,
+        halo: f64,
+        eps: f64,
+        keep: bool,
+    ) -> Result<(Moments, Vec<Vec<(u64, [f64; 3])>>)> {
         let p = self.params;
         self.sweep_with(halo, |c| {
             let idx = Index::build(c);
@@ -488,7 +543,7 @@ impl Engine<'_> {
         &mut self,
         halo: f64,
         f: impl Fn(&Chunk) -> Scores + Sync,
-    ) -> Result<(Moments, Vec<(u64, [f64; 3])>)> {
+    ) -> Result<(Moments, Vec<Vec<(u64, [f64; 3])>>)> {
         let (tx, rx) = crossbeam_channel::bounded::<Chunk>(1);
         let store = &self.store;
         let state = self.state.as_slice();
@@ -516,6 +571,7 @@ impl Engine<'_> {
                     continue;
                 }
                 let s = f(&c);
+                let mut chunk_bad = Vec::new();
                 for i in 0..c.len() {
                     if !c.core[i] {
                         continue;
@@ -530,8 +586,11 @@ impl Engine<'_> {
                             sm[2][gid as usize] = pos.z[i];
                         }
                     } else {
-                        bad.push((gid, c.pos(i)));
+                        chunk_bad.push((gid, c.pos(i)));
                     }
+                }
+                if !chunk_bad.is_empty() {
+                    bad.push(chunk_bad);
                 }
             }
             Ok(())
@@ -540,40 +599,66 @@ impl Engine<'_> {
         Ok((moments, bad))
     }
 
-    /// Recomputes one core point's shift from a load around its exact neighbours,
-    /// widening the load until the result is certified.
-    fn resolve_shift(&mut self, gid: u64, pos: [f64; 3], eps: f64, reach: f64, keep: bool) -> Result<f64> {
+    /// Recomputes the shifts of a group of core points (near each other: they come
+    /// from one chunk) from one load around their exact neighbours, widening the load
+    /// for those still uncertified. Returns the shifts.
+    fn resolve_shift(
+        &mut self,
+        group: &[(u64, [f64; 3])],
+        eps: f64,
+        reach: f64,
+        keep: bool,
+    ) -> Result<Vec<f64>> {
         let p = self.params;
-        let nn = self.store.knn_exact(pos, gid, p.k, self.state.as_slice());
-        let mut lo = pos;
-        let mut hi = pos;
-        for c in &nn {
-            for a in 0..3 {
-                lo[a] = lo[a].min(c.2[a]);
-                hi[a] = hi[a].max(c.2[a]);
+        let mut todo: Vec<(u64, [f64; 3])> = group.to_vec();
+        todo.sort_by_key(|t| t.0);
+        let mut lo = [f64::INFINITY; 3];
+        let mut hi = [f64::NEG_INFINITY; 3];
+        for &(gid, pos) in &todo {
+            let nn = self.store.knn_exact(pos, gid, p.k, self.state.as_slice());
+            for q in nn.iter().map(|c| c.2).chain(std::iter::once(pos)) {
+                for a in 0..3 {
+                    lo[a] = lo[a].min(q[a]);
+                    hi[a] = hi[a].max(q[a]);
+                }
             }
         }
+        self.resolved += todo.len() as u64;
+        let mut out = Vec::with_capacity(todo.len());
         let mut margin = reach * (1.0 + 1e-6);
-        self.resolved += 1;
         for _attempt in 0..64 {
             let blo = lo.map(|v| v - margin);
             let bhi = hi.map(|v| v + margin);
-            let c = self.store.load_box(blo, bhi, self.state.as_slice(), (gid, pos));
+            let c = self.store.load_box(blo, bhi, self.state.as_slice(), &todo);
             let idx = Index::build(&c);
             let s = method::shift_scores(&c, &idx, eps, p, keep);
-            let i = c.id.iter().position(|&g| g == gid).expect("target loaded");
-            if s.valid[i] || c.region.is_everything() {
-                self.score.as_mut_slice()[gid as usize] = s.value[i];
-                if let (Some(sm), Some(sp)) = (self.smoothed.as_mut(), s.smoothed.as_ref()) {
-                    sm[0].as_mut_slice()[gid as usize] = sp.x[i];
-                    sm[1].as_mut_slice()[gid as usize] = sp.y[i];
-                    sm[2].as_mut_slice()[gid as usize] = sp.z[i];
+            let everything = c.region.is_everything();
+            let mut left = Vec::new();
+            for i in (0..c.len()).filter(|&i| c.core[i]) {
+                let gid = c.id[i] as usize;
+                if s.valid[i] || everything {
+                    self.score.as_mut_slice()[gid] = s.value[i];
+                    if let (Some(sm), Some(sp)) = (self.smoothed.as_mut(), s.smoothed.as_ref()) {
+                        sm[0].as_mut_slice()[gid] = sp.x[i];
+                        sm[1].as_mut_slice()[gid] = sp.y[i];
+                        sm[2].as_mut_slice()[gid] = sp.z[i];
+                    }
+                    out.push(s.value[i]);
+                } else {
+                    left.push((c.id[i], c.pos(i)));
                 }
-                return Ok(s.value[i]);
             }
+            if left.is_empty() {
+                return Ok(out);
+            }
+            left.sort_by_key(|t| t.0);
+            todo = left;
             margin *= 2.0;
         }
-        Err(Error::Internal(format!("could not certify the result of point {gid}")))
+        Err(Error::Internal(format!(
+            "could not certify the shift of {} points",
+            todo.len()
+        )))
     }
 
     /// Marks alive points whose score satisfies `remove` as removed in `pass`.

@@ -55,15 +55,27 @@ pub struct Score {
 
 impl Score {
     fn from_counts(tp: u64, fp: u64, fn_: u64) -> Score {
-        let p = if tp + fp == 0 { 0.0 } else { tp as f64 / (tp + fp) as f64 };
-        let r = if tp + fn_ == 0 { 0.0 } else { tp as f64 / (tp + fn_) as f64 };
+        let p = if tp + fp == 0 {
+            0.0
+        } else {
+            tp as f64 / (tp + fp) as f64
+        };
+        let r = if tp + fn_ == 0 {
+            0.0
+        } else {
+            tp as f64 / (tp + fn_) as f64
+        };
         Score {
             true_positives: tp,
             false_positives: fp,
             false_negatives: fn_,
             precision: p,
             recall: r,
-            f1: if p + r == 0.0 { 0.0 } else { 2.0 * p * r / (p + r) },
+            f1: if p + r == 0.0 {
+                0.0
+            } else {
+                2.0 * p * r / (p + r)
+            },
         }
     }
 }
@@ -219,12 +231,17 @@ impl RunReport {
 
     /// Records the time of a stage that started at `t`.
     pub fn stage(&mut self, name: &str, t: Instant) {
-        self.stage_seconds.push((name.to_string(), t.elapsed().as_secs_f64()));
+        self.stage_seconds
+            .push((name.to_string(), t.elapsed().as_secs_f64()));
     }
 
     /// The one-line summary printed at the end of a run.
     pub fn summary(&self) -> String {
-        let pct = if self.points == 0 { 0.0 } else { 100.0 * self.removed as f64 / self.points as f64 };
+        let pct = if self.points == 0 {
+            0.0
+        } else {
+            100.0 * self.removed as f64 / self.points as f64
+        };
         format!(
             "removed {} of {} points ({pct:.2}%) in {} pass{}, {:.2}s",
             self.removed,

@@ -62,7 +62,11 @@ impl Grid {
     #[inline]
     pub fn coord(&self, a: usize, v: f64) -> usize {
         let c = (v / self.cell).floor();
-        if c <= 0.0 { 0 } else { (c as usize).min(self.dims[a] - 1) }
+        if c <= 0.0 {
+            0
+        } else {
+            (c as usize).min(self.dims[a] - 1)
+        }
     }
 
     /// Linear index of a cell (x fastest, so x-runs are contiguous in the store).
@@ -74,7 +78,11 @@ impl Grid {
     /// Linear cell index of a point.
     #[inline]
     pub fn cell_of(&self, p: [f64; 3]) -> usize {
-        self.index([self.coord(0, p[0]), self.coord(1, p[1]), self.coord(2, p[2])])
+        self.index([
+            self.coord(0, p[0]),
+            self.coord(1, p[1]),
+            self.coord(2, p[2]),
+        ])
     }
 }
 
@@ -90,7 +98,9 @@ impl Scratch<'_> {
     /// A new array of `len` zeros, heap or file by size.
     pub fn alloc<T: crate::io::mmap::Pod>(&self, len: usize, name: &str) -> Result<ScratchVec<T>> {
         match self.dir {
-            Some(d) if len * std::mem::size_of::<T>() > self.threshold => ScratchVec::file(len, d.join(name)),
+            Some(d) if len * std::mem::size_of::<T>() > self.threshold => {
+                ScratchVec::file(len, d.join(name))
+            }
             _ => Ok(ScratchVec::heap(len)),
         }
     }
@@ -143,7 +153,12 @@ impl Store {
         let mut id = scratch.alloc::<u64>(m, "store-id.bin")?;
         let mut cursor: Vec<u64> = start[..cells].to_vec();
         {
-            let (xs, ys, zs, ids) = (x.as_mut_slice(), y.as_mut_slice(), z.as_mut_slice(), id.as_mut_slice());
+            let (xs, ys, zs, ids) = (
+                x.as_mut_slice(),
+                y.as_mut_slice(),
+                z.as_mut_slice(),
+                id.as_mut_slice(),
+            );
             for g in 0..n {
                 if state[g] != IGNORED {
                     let p = pos(g);
@@ -157,7 +172,14 @@ impl Store {
                 }
             }
         }
-        Ok(Store { grid, start, x, y, z, id })
+        Ok(Store {
+            grid,
+            start,
+            x,
+            y,
+            z,
+            id,
+        })
     }
 
     /// Number of stored points.
@@ -207,7 +229,12 @@ impl Store {
         let lo = [0, 1, 2].map(|a| core.lo[a] as f64 * g.cell - halo);
         let hi = [0, 1, 2].map(|a| core.hi[a] as f64 * g.cell + halo);
         let mut chunk = Chunk::with_region(Region::new(lo, hi, [0.0; 3], g.extent));
-        let (xs, ys, zs, ids) = (self.x.as_slice(), self.y.as_slice(), self.z.as_slice(), self.id.as_slice());
+        let (xs, ys, zs, ids) = (
+            self.x.as_slice(),
+            self.y.as_slice(),
+            self.z.as_slice(),
+            self.id.as_slice(),
+        );
         self.for_slots_in_box(lo, hi, |s, _| {
             let gid = ids[s];
             if state[gid as usize] != ALIVE {
@@ -223,13 +250,25 @@ impl Store {
         chunk
     }
 
-    /// Loads the alive points inside `[lo, hi]`; the point `target` is made core and
-    /// pinned (its exact k-NN is known to lie inside the box), and added if outside.
-    pub fn load_box(&self, lo: [f64; 3], hi: [f64; 3], state: &[u8], target: (u64, [f64; 3])) -> Chunk {
+    /// Loads the alive points inside `[lo, hi]`; the `targets` are made core and pinned
+    /// (their exact k-NN is known to lie inside the box), and added if outside it.
+    /// `targets` must be sorted by id.
+    pub fn load_box(
+        &self,
+        lo: [f64; 3],
+        hi: [f64; 3],
+        state: &[u8],
+        targets: &[(u64, [f64; 3])],
+    ) -> Chunk {
         let g = &self.grid;
         let mut chunk = Chunk::with_region(Region::new(lo, hi, [0.0; 3], g.extent));
-        let (xs, ys, zs, ids) = (self.x.as_slice(), self.y.as_slice(), self.z.as_slice(), self.id.as_slice());
-        let mut found = false;
+        let (xs, ys, zs, ids) = (
+            self.x.as_slice(),
+            self.y.as_slice(),
+            self.z.as_slice(),
+            self.id.as_slice(),
+        );
+        let mut found = vec![false; targets.len()];
         self.for_slots_in_box(lo, hi, |s, _| {
             let gid = ids[s];
             if state[gid as usize] != ALIVE {
@@ -237,27 +276,40 @@ impl Store {
             }
             let p = [xs[s], ys[s], zs[s]];
             if chunk.region.contains(p) {
-                let me = gid == target.0;
-                found |= me;
-                chunk.push(p, gid, me);
-                if me {
+                let t = targets.binary_search_by_key(&gid, |t| t.0).ok();
+                chunk.push(p, gid, t.is_some());
+                if let Some(t) = t {
+                    found[t] = true;
                     *chunk.pinned.last_mut().unwrap() = true;
                 }
             }
         });
-        if !found {
-            chunk.push(target.1, target.0, true);
-            *chunk.pinned.last_mut().unwrap() = true;
+        for (t, &f) in targets.iter().zip(&found) {
+            if !f {
+                chunk.push(t.1, t.0, true);
+                *chunk.pinned.last_mut().unwrap() = true;
+            }
         }
         chunk
     }
 
     /// Exact k-NN of the point `gid` at `p` over all alive points: a ring search over
     /// grid cells, ordered by (distance, id). Returns (squared distance, id, position).
-    pub fn knn_exact(&self, p: [f64; 3], gid: u64, k: usize, state: &[u8]) -> Vec<(f64, u64, [f64; 3])> {
+    pub fn knn_exact(
+        &self,
+        p: [f64; 3],
+        gid: u64,
+        k: usize,
+        state: &[u8],
+    ) -> Vec<(f64, u64, [f64; 3])> {
         let g = &self.grid;
         let c = [g.coord(0, p[0]), g.coord(1, p[1]), g.coord(2, p[2])];
-        let (xs, ys, zs, ids) = (self.x.as_slice(), self.y.as_slice(), self.z.as_slice(), self.id.as_slice());
+        let (xs, ys, zs, ids) = (
+            self.x.as_slice(),
+            self.y.as_slice(),
+            self.z.as_slice(),
+            self.id.as_slice(),
+        );
         let mut best: Vec<(f64, u64, [f64; 3])> = Vec::with_capacity(k + 1);
         let max_r = g.dims.iter().copied().max().unwrap_or(1);
         for r in 0..=max_r {
@@ -322,7 +374,10 @@ impl Store {
 pub fn plan_chunks(store: &Store, target: u64) -> Vec<CellBox> {
     let g = &store.grid;
     let mut out = Vec::new();
-    let mut stack = vec![CellBox { lo: [0; 3], hi: g.dims }];
+    let mut stack = vec![CellBox {
+        lo: [0; 3],
+        hi: g.dims,
+    }];
     let count = |b: &CellBox, axis: usize, v: usize| -> u64 {
         // Points in the slab axis == v of box b.
         let mut lo = b.lo;
@@ -341,7 +396,9 @@ pub fn plan_chunks(store: &Store, target: u64) -> Vec<CellBox> {
     };
     while let Some(b) = stack.pop() {
         let axis = (0..3).max_by_key(|&a| (b.hi[a] - b.lo[a], 3 - a)).unwrap();
-        let slabs: Vec<u64> = (b.lo[axis]..b.hi[axis]).map(|v| count(&b, axis, v)).collect();
+        let slabs: Vec<u64> = (b.lo[axis]..b.hi[axis])
+            .map(|v| count(&b, axis, v))
+            .collect();
         let total: u64 = slabs.iter().sum();
         if total == 0 {
             continue;
@@ -382,10 +439,14 @@ mod tests {
     fn cloud(n: usize) -> Vec<[f64; 3]> {
         let mut s = 12345u64;
         let mut r = || {
-            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
             (s >> 11) as f64 / (1u64 << 53) as f64
         };
-        (0..n).map(|_| [r() * 100.0, r() * 50.0, r() * 3.0]).collect()
+        (0..n)
+            .map(|_| [r() * 100.0, r() * 50.0, r() * 3.0])
+            .collect()
     }
 
     #[test]
@@ -395,7 +456,17 @@ mod tests {
         state[7] = 3; // removed points are skipped
         let ext = [100.0, 50.0, 3.0];
         let grid = Grid::new(ext, 200);
-        let store = Store::build(grid, pts.len(), |g| pts[g], &state, &Scratch { dir: None, threshold: 0 }).unwrap();
+        let store = Store::build(
+            grid,
+            pts.len(),
+            |g| pts[g],
+            &state,
+            &Scratch {
+                dir: None,
+                threshold: 0,
+            },
+        )
+        .unwrap();
         for q in [0usize, 10, 2999] {
             let got = store.knn_exact(pts[q], q as u64, 12, &state);
             let mut want: Vec<(f64, u64)> = (0..pts.len())
@@ -404,7 +475,10 @@ mod tests {
                 .collect();
             want.sort_by(|a, b| a.partial_cmp(b).unwrap());
             want.truncate(12);
-            assert_eq!(got.iter().map(|g| g.1).collect::<Vec<_>>(), want.iter().map(|w| w.1).collect::<Vec<_>>());
+            assert_eq!(
+                got.iter().map(|g| g.1).collect::<Vec<_>>(),
+                want.iter().map(|w| w.1).collect::<Vec<_>>()
+            );
         }
         // A far point outside the data's bulk still finds its neighbours.
         let got = store.knn_exact([99.9, 49.9, 2.9], u64::MAX, 5, &state);
@@ -415,7 +489,17 @@ mod tests {
     fn plan_covers_every_point_once() {
         let pts = cloud(5000);
         let state = vec![ALIVE; pts.len()];
-        let store = Store::build(Grid::new([100.0, 50.0, 3.0], 500), pts.len(), |g| pts[g], &state, &Scratch { dir: None, threshold: 0 }).unwrap();
+        let store = Store::build(
+            Grid::new([100.0, 50.0, 3.0], 500),
+            pts.len(),
+            |g| pts[g],
+            &state,
+            &Scratch {
+                dir: None,
+                threshold: 0,
+            },
+        )
+        .unwrap();
         let plan = plan_chunks(&store, 700);
         assert!(plan.len() >= 8);
         let mut seen = vec![0u8; pts.len()];

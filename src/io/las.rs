@@ -56,7 +56,11 @@ impl Format {
     /// Return number.
     #[inline]
     pub fn return_number(self, r: &[u8]) -> u8 {
-        if self.extended() { r[14] & 0x0F } else { r[14] & 0x07 }
+        if self.extended() {
+            r[14] & 0x0F
+        } else {
+            r[14] & 0x07
+        }
     }
     /// Classification.
     #[inline]
@@ -66,7 +70,11 @@ impl Format {
     /// Withheld flag.
     #[inline]
     pub fn withheld(self, r: &[u8]) -> bool {
-        if self.extended() { r[15] & 0x04 != 0 } else { r[15] & 0x80 != 0 }
+        if self.extended() {
+            r[15] & 0x04 != 0
+        } else {
+            r[15] & 0x80 != 0
+        }
     }
     /// Sets the classification (formats 0–5 keep their synthetic/keypoint/withheld bits).
     #[inline]
@@ -206,11 +214,17 @@ impl LasInput {
             }));
         }
         if bytes.len() < 227 {
-            return Err(bad(format!("truncated header: file has {} bytes, a LAS header needs at least 227", bytes.len())));
+            return Err(bad(format!(
+                "truncated header: file has {} bytes, a LAS header needs at least 227",
+                bytes.len()
+            )));
         }
         let version = (bytes[24], bytes[25]);
         if version.0 != 1 || version.1 > 4 {
-            return Err(bad(format!("unsupported LAS version {}.{}", version.0, version.1)));
+            return Err(bad(format!(
+                "unsupported LAS version {}.{}",
+                version.0, version.1
+            )));
         }
         let header_size = u16_at(bytes, 94) as usize;
         let min_header = match version.1 {
@@ -255,14 +269,22 @@ impl LasInput {
             }
             by_return = (0..15).map(|i| u64_at(bytes, 255 + 8 * i)).collect();
         }
-        let f3 = |o: usize| [f64_at(bytes, o), f64_at(bytes, o + 8), f64_at(bytes, o + 16)];
+        let f3 = |o: usize| {
+            [
+                f64_at(bytes, o),
+                f64_at(bytes, o + 8),
+                f64_at(bytes, o + 16),
+            ]
+        };
         let scale = f3(131);
         let offset = f3(155);
         let bounds = (
             [f64_at(bytes, 187), f64_at(bytes, 203), f64_at(bytes, 219)],
             [f64_at(bytes, 179), f64_at(bytes, 195), f64_at(bytes, 211)],
         );
-        if scale.iter().any(|s| !s.is_finite() || *s == 0.0) || offset.iter().any(|o| !o.is_finite()) {
+        if scale.iter().any(|s| !s.is_finite() || *s == 0.0)
+            || offset.iter().any(|o| !o.is_finite())
+        {
             return Err(bad(format!("invalid scale {scale:?} or offset {offset:?}")));
         }
         if (offset_to_points as usize) < header_size || offset_to_points as u64 > file_len {
@@ -289,7 +311,11 @@ impl LasInput {
             at += 54 + len;
         }
         // Uncompressed point data must fit.
-        let data_end = if evlr_start > 0 { evlr_start.min(file_len) } else { file_len };
+        let data_end = if evlr_start > 0 {
+            evlr_start.min(file_len)
+        } else {
+            file_len
+        };
         if !compressed {
             let need = count.checked_mul(record_len as u64).unwrap_or(u64::MAX);
             let have = data_end.saturating_sub(offset_to_points as u64);
@@ -300,14 +326,18 @@ impl LasInput {
                 )));
             }
         } else if !vlrs.iter().any(Vlr::is_laszip) {
-            return Err(bad("compressed point format but no laszip VLR: not a valid LAZ file".into()));
+            return Err(bad(
+                "compressed point format but no laszip VLR: not a valid LAZ file".into(),
+            ));
         }
         let mut evlrs = Vec::new();
         if num_evlrs > 0 && evlr_start > 0 {
             let mut at = evlr_start;
             for v in 0..num_evlrs {
                 if at + 60 > file_len {
-                    return Err(bad(format!("EVLR {v} of {num_evlrs} at byte {at} lies beyond the end of the file ({file_len})")));
+                    return Err(bad(format!(
+                        "EVLR {v} of {num_evlrs} at byte {at} lies beyond the end of the file ({file_len})"
+                    )));
                 }
                 let len = u64_at(bytes, at as usize + 20);
                 let end = at.checked_add(60).and_then(|a| a.checked_add(len));
@@ -317,7 +347,9 @@ impl LasInput {
                         at = e;
                     }
                     _ => {
-                        return Err(bad(format!("EVLR {v} at byte {at} ({len} bytes) runs past the end of the file ({file_len})")));
+                        return Err(bad(format!(
+                            "EVLR {v} at byte {at} ({len} bytes) runs past the end of the file ({file_len})"
+                        )));
                     }
                 }
             }
@@ -363,13 +395,20 @@ impl LasInput {
             }
             return Ok(());
         }
-        let vlr = self.vlrs.iter().find(|v| v.is_laszip()).expect("checked in open");
+        let vlr = self
+            .vlrs
+            .iter()
+            .find(|v| v.is_laszip())
+            .expect("checked in open");
         let laz_vlr = laz::LazVlr::read_from(vlr.payload())
             .map_err(|e| Error::bad(&self.path, format!("invalid laszip VLR: {e}")))?;
         if laz_vlr.items_size() != rl as u64 {
             return Err(Error::bad(
                 &self.path,
-                format!("laszip items are {} bytes per point but the header says {rl}", laz_vlr.items_size()),
+                format!(
+                    "laszip items are {} bytes per point but the header says {rl}",
+                    laz_vlr.items_size()
+                ),
             ));
         }
         let file = File::open(&self.path).map_err(|e| Error::io(&self.path, e))?;
@@ -377,7 +416,9 @@ impl LasInput {
         src.seek(SeekFrom::Start(h.offset_to_points as u64))
             .map_err(|e| Error::io(&self.path, e))?;
         let path = self.path.clone();
-        let laz_err = move |first: u64, e: String| Error::bad(&path, format!("corrupt LAZ data near record {first}: {e}"));
+        let laz_err = move |first: u64, e: String| {
+            Error::bad(&path, format!("corrupt LAZ data near record {first}: {e}"))
+        };
         let mut dec = guard(|| laz::ParLasZipDecompressor::new(src, laz_vlr))
             .and_then(|r| r.map_err(|e| e.to_string()))
             .map_err(|e| laz_err(0, e))?;
@@ -428,7 +469,10 @@ pub struct LasWriter {
 
 /// The temporary path used while writing `path`.
 pub fn temp_path(path: &Path) -> PathBuf {
-    let name = path.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default();
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().to_string())
+        .unwrap_or_default();
     path.with_file_name(format!(".{name}.pointsieve-{}.tmp", std::process::id()))
 }
 
@@ -509,7 +553,9 @@ impl LasWriter {
         for e in &self.evlrs {
             out.write_all(&e.raw).map_err(w)?;
         }
-        let mut file = out.into_inner().map_err(|e| Error::io(&tmp, e.into_error()))?;
+        let mut file = out
+            .into_inner()
+            .map_err(|e| Error::io(&tmp, e.into_error()))?;
         let hdr = self.patched_header(points_end);
         file.seek(SeekFrom::Start(0)).map_err(w)?;
         file.write_all(&hdr).map_err(w)?;
@@ -523,9 +569,12 @@ impl LasWriter {
     fn patched_header(&self, points_end: u64) -> Vec<u8> {
         let h = &self.header;
         let mut r = h.raw.clone();
-        let put32 = |r: &mut Vec<u8>, o: usize, v: u32| r[o..o + 4].copy_from_slice(&v.to_le_bytes());
-        let put64 = |r: &mut Vec<u8>, o: usize, v: u64| r[o..o + 8].copy_from_slice(&v.to_le_bytes());
-        let putf = |r: &mut Vec<u8>, o: usize, v: f64| r[o..o + 8].copy_from_slice(&v.to_le_bytes());
+        let put32 =
+            |r: &mut Vec<u8>, o: usize, v: u32| r[o..o + 4].copy_from_slice(&v.to_le_bytes());
+        let put64 =
+            |r: &mut Vec<u8>, o: usize, v: u64| r[o..o + 8].copy_from_slice(&v.to_le_bytes());
+        let putf =
+            |r: &mut Vec<u8>, o: usize, v: f64| r[o..o + 8].copy_from_slice(&v.to_le_bytes());
         put32(&mut r, 96, self.offset_to_points);
         put32(&mut r, 100, self.num_vlrs);
         r[104] = h.format.0; // uncompressed output: clear the LAZ bits
@@ -549,7 +598,11 @@ impl LasWriter {
             putf(&mut r, 187 + 16 * a, min[a]);
         }
         if h.version.1 >= 4 {
-            put64(&mut r, 235, if self.evlrs.is_empty() { 0 } else { points_end });
+            put64(
+                &mut r,
+                235,
+                if self.evlrs.is_empty() { 0 } else { points_end },
+            );
             put32(&mut r, 243, self.evlrs.len() as u32);
             put64(&mut r, 247, self.count);
             for i in 0..15 {

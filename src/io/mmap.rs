@@ -106,7 +106,9 @@ impl<T: Pod> ScratchVec<T> {
         match &mut self.map {
             None => &mut self.heap,
             // SAFETY: as in as_slice; &mut self guarantees exclusive access.
-            Some((m, _)) => unsafe { std::slice::from_raw_parts_mut(m.as_mut_ptr() as *mut T, len) },
+            Some((m, _)) => unsafe {
+                std::slice::from_raw_parts_mut(m.as_mut_ptr() as *mut T, len)
+            },
         }
     }
 }

@@ -44,7 +44,13 @@ use crate::synth::{SynthKind, Truth};
 /// (low noise), surface points class 1; the user-data byte holds the [`Truth`] kind
 /// and GPS time the generation index. Clouds up to `shuffle_limit` points are written
 /// in shuffled order (like merged tiles); larger ones are streamed in generation order.
-pub fn write_synth_las(kind: SynthKind, n: usize, seed: u64, path: &Path, shuffle_limit: usize) -> Result<u64> {
+pub fn write_synth_las(
+    kind: SynthKind,
+    n: usize,
+    seed: u64,
+    path: &Path,
+    shuffle_limit: usize,
+) -> Result<u64> {
     let offset = if kind == SynthKind::Scene {
         crate::synth::SCENE_OFFSET
     } else {
@@ -57,7 +63,10 @@ pub fn write_synth_las(kind: SynthKind, n: usize, seed: u64, path: &Path, shuffl
     let mut idx = 0u64;
     let mut put = |x: f64, y: f64, z: f64, t: Truth, w: &mut las::LasWriter| -> Result<()> {
         let q = |v: f64, o: f64| ((v - o) / 0.001).round() as i32;
-        las::Format(1).set_xyz(&mut rec, [q(x, offset[0]), q(y, offset[1]), q(z, offset[2])]);
+        las::Format(1).set_xyz(
+            &mut rec,
+            [q(x, offset[0]), q(y, offset[1]), q(z, offset[2])],
+        );
         rec[15] = if t.is_noise() { 7 } else { 1 };
         rec[17] = t as u8;
         rec[20..28].copy_from_slice(&(idx as f64).to_le_bytes());
