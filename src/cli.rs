@@ -69,7 +69,7 @@ pub struct DenoiseArgs {
     #[arg(long, default_value_t = 10)]
     pub k: usize,
     /// λ of the λ/μ smoother (0 < λ < 1).
-    #[arg(long, default_value_t = 0.5)]
+    #[arg(long, default_value_t = 0.5, allow_negative_numbers = true)]
     pub lambda: f64,
     /// μ of the λ/μ smoother (-1 < μ < -λ).
     #[arg(long, default_value_t = -0.53, allow_negative_numbers = true)]
@@ -78,7 +78,7 @@ pub struct DenoiseArgs {
     #[arg(long, default_value_t = 10)]
     pub iterations: usize,
     /// Threshold coefficient c: remove scores above m + c·σ (> 0).
-    #[arg(long, default_value_t = 2.0)]
+    #[arg(long, default_value_t = 2.0, allow_negative_numbers = true)]
     pub sigma: f64,
     /// Maximum passes; stops early when a pass removes nothing.
     #[arg(long, default_value_t = 3)]
@@ -90,7 +90,7 @@ pub struct DenoiseArgs {
     #[arg(long, value_enum, default_value = "taubin")]
     pub smoother: SmootherArg,
     /// Radius R of --method radius.
-    #[arg(long, default_value_t = 1.0)]
+    #[arg(long, default_value_t = 1.0, allow_negative_numbers = true)]
     pub radius: f64,
     /// Minimum neighbours M within R for --method radius.
     #[arg(long, default_value_t = 2)]

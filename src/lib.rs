@@ -20,6 +20,8 @@
 //! The result is identical for any chunk size and thread count, and equal to the
 //! in-core result (one chunk holding the whole cloud).
 #![deny(missing_docs)]
+// Per-axis loops over [f64; 3] read better indexed than zipped.
+#![allow(clippy::needless_range_loop)]
 
 pub mod chunk;
 pub mod config;

@@ -176,3 +176,182 @@ pub fn shift_scores(
     }
     s
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::chunk::Chunk;
+
+    /// A small bumpy plane with two outliers, ids deliberately not in order.
+    fn tiny() -> Chunk {
+        let mut x = Vec::new();
+        let mut y = Vec::new();
+        let mut z = Vec::new();
+        for i in 0..7 {
+            for j in 0..6 {
+                x.push(i as f64 * 0.5 + 0.03 * ((i * j) % 3) as f64);
+                y.push(j as f64 * 0.5);
+                z.push(0.02 * ((i + 2 * j) % 4) as f64);
+            }
+        }
+        x.push(1.5);
+        y.push(1.2);
+        z.push(1.0); // outlier above the plane
+        x.push(9.0);
+        y.push(9.0);
+        z.push(3.0); // far isolated outlier
+        let n = x.len();
+        let id = (0..n as u64).map(|i| (i * 17) % 101).collect();
+        Chunk::whole(x, y, z, id)
+    }
+
+    /// Independent smallest-eigenvector: analytic eigenvalues of the 3×3 covariance,
+    /// then the null space of (C − λI) by the largest cross product of its rows.
+    fn normal_analytic(c: [[f64; 3]; 3]) -> [f64; 3] {
+        let p1 = c[0][1].powi(2) + c[0][2].powi(2) + c[1][2].powi(2);
+        let q = (c[0][0] + c[1][1] + c[2][2]) / 3.0;
+        let p2 = (c[0][0] - q).powi(2) + (c[1][1] - q).powi(2) + (c[2][2] - q).powi(2) + 2.0 * p1;
+        let p = (p2 / 6.0).sqrt();
+        let mut b = [[0.0; 3]; 3];
+        for i in 0..3 {
+            for j in 0..3 {
+                b[i][j] = (c[i][j] - if i == j { q } else { 0.0 }) / p;
+            }
+        }
+        let det = b[0][0] * (b[1][1] * b[2][2] - b[1][2] * b[2][1])
+            - b[0][1] * (b[1][0] * b[2][2] - b[1][2] * b[2][0])
+            + b[0][2] * (b[1][0] * b[2][1] - b[1][1] * b[2][0]);
+        let r = (det / 2.0).clamp(-1.0, 1.0);
+        let phi = r.acos() / 3.0;
+        let l_min = q + 2.0 * p * (phi + 2.0 * std::f64::consts::PI / 3.0).cos();
+        let m: Vec<[f64; 3]> = (0..3)
+            .map(|i| [0, 1, 2].map(|j| c[i][j] - if i == j { l_min } else { 0.0 }))
+            .collect();
+        let cross = |a: [f64; 3], b: [f64; 3]| {
+            [
+                a[1] * b[2] - a[2] * b[1],
+                a[2] * b[0] - a[0] * b[2],
+                a[0] * b[1] - a[1] * b[0],
+            ]
+        };
+        let cands = [cross(m[0], m[1]), cross(m[0], m[2]), cross(m[1], m[2])];
+        let best = cands
+            .iter()
+            .max_by(|a, b| {
+                let na: f64 = a.iter().map(|v| v * v).sum();
+                let nb: f64 = b.iter().map(|v| v * v).sum();
+                na.total_cmp(&nb)
+            })
+            .unwrap();
+        let n = best.iter().map(|v| v * v).sum::<f64>().sqrt();
+        best.map(|v| v / n)
+    }
+
+    #[test]
+    fn one_pass_matches_a_direct_computation() {
+        let c = tiny();
+        let n = c.len();
+        let k = 6;
+        let p = Params {
+            k,
+            ..Params::default()
+        };
+        // Brute-force k-NN with (distance, id) order.
+        let nn: Vec<Vec<(f64, usize)>> = (0..n)
+            .map(|i| {
+                let mut v: Vec<(f64, u64, usize)> = (0..n)
+                    .filter(|&j| j != i)
+                    .map(|j| (crate::chunk::dist2(c.pos(i), c.pos(j)).sqrt(), c.id[j], j))
+                    .collect();
+                v.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+                v.into_iter().take(k).map(|(d, _, j)| (d, j)).collect()
+            })
+            .collect();
+        let eps: f64 = nn.iter().map(|l| l[k - 1].0).sum::<f64>() / n as f64;
+        let index = Index::build(&c);
+        let (kth, _) = kth_distance(&c, &index, k);
+        let eps_engine: f64 = kth.value.iter().sum::<f64>() / n as f64;
+        assert!((eps - eps_engine).abs() < 1e-12);
+        // ε–k neighbourhoods with fallback, weights, λ/μ smoothing.
+        let hood: Vec<Vec<(f64, usize)>> = nn
+            .iter()
+            .map(|l| {
+                let inside: Vec<(f64, usize)> = l.iter().copied().filter(|e| e.0 <= eps).collect();
+                if inside.is_empty() { l.clone() } else { inside }
+            })
+            .collect();
+        assert!(hood[n - 1].len() == k, "far outlier falls back to its k-NN");
+        let w: Vec<Vec<f64>> = hood
+            .iter()
+            .map(|h| {
+                let phi: Vec<f64> = h.iter().map(|e| 1.0 / e.0.max(1e-9 * eps)).collect();
+                let s: f64 = phi.iter().sum();
+                phi.iter().map(|f| f / s).collect()
+            })
+            .collect();
+        let mut x: Vec<[f64; 3]> = (0..n).map(|i| c.pos(i)).collect();
+        for _ in 0..p.iterations {
+            for f in [p.lambda, p.mu] {
+                let prev = x.clone();
+                for i in 0..n {
+                    let mut d = [0.0; 3];
+                    for (e, wij) in hood[i].iter().zip(&w[i]) {
+                        for a in 0..3 {
+                            d[a] += wij * (prev[e.1][a] - prev[i][a]);
+                        }
+                    }
+                    for a in 0..3 {
+                        x[i][a] = prev[i][a] + f * d[a];
+                    }
+                }
+            }
+        }
+        let shifts: Vec<f64> = (0..n)
+            .map(|i| {
+                let set: Vec<[f64; 3]> = std::iter::once(x[i])
+                    .chain(hood[i].iter().map(|e| x[e.1]))
+                    .collect();
+                let disp = [0, 1, 2].map(|a| x[i][a] - c.pos(i)[a]);
+                if set.len() < 3 {
+                    return disp.iter().map(|v| v * v).sum::<f64>().sqrt();
+                }
+                let m = set.len() as f64;
+                let mean = [0, 1, 2].map(|a| set.iter().map(|q| q[a]).sum::<f64>() / m);
+                let mut cov = [[0.0; 3]; 3];
+                for q in &set {
+                    for r in 0..3 {
+                        for s in 0..3 {
+                            cov[r][s] += (q[r] - mean[r]) * (q[s] - mean[s]);
+                        }
+                    }
+                }
+                let nv = normal_analytic(cov);
+                (disp[0] * nv[0] + disp[1] * nv[1] + disp[2] * nv[2]).abs()
+            })
+            .collect();
+        let got = shift_scores(&c, &index, eps_engine, &p, false);
+        for i in 0..n {
+            assert!(got.valid[i]);
+            assert!(
+                (got.value[i] - shifts[i]).abs() < 1e-9,
+                "point {i}: engine {} direct {}",
+                got.value[i],
+                shifts[i]
+            );
+        }
+        let m = shifts.iter().sum::<f64>() / n as f64;
+        let sd = (shifts.iter().map(|s| (s - m).powi(2)).sum::<f64>() / n as f64).sqrt();
+        let t = m + p.sigma * sd;
+        let removed: Vec<usize> = (0..n).filter(|&i| shifts[i] > t).collect();
+        // Both outliers are caught by the threshold, and the engine's statistics agree.
+        assert!(
+            removed.contains(&(n - 1)) && removed.contains(&(n - 2)),
+            "{removed:?}"
+        );
+        let fp = crate::stats::FixedPoint::for_extent(15.0);
+        let mut mo = crate::stats::Moments::default();
+        got.value.iter().for_each(|&v| mo.push(fp.quantise(v)));
+        assert!((mo.mean(&fp) - m).abs() < 1e-9);
+        assert!((mo.std_dev(&fp) - sd).abs() < 1e-9);
+    }
+}

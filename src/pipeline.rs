@@ -123,6 +123,10 @@ impl Drop for ScratchDir {
     }
 }
 
+/// What a sweep returns: the merged moments of the valid core scores, and per chunk
+/// the core points (id, position) it could not certify.
+type SweepOut = (Moments, Vec<Vec<(u64, [f64; 3])>>);
+
 /// Everything the passes need, indexed by global id where per point.
 struct Engine<'a> {
     params: &'a Params,
@@ -134,6 +138,9 @@ struct Engine<'a> {
     fp: FixedPoint,
     threads: usize,
     resolved: u64,
+    /// Smallest coordinate step of the inputs (LAS scale): scores closer to the mean
+    /// than half of it cannot be told apart from it, so they are never judged outliers.
+    quantum: f64,
 }
 
 /// Runs a whole denoise as configured. The configuration must be validated.
@@ -293,6 +300,11 @@ fn run_in_pool(cfg: &Config, threads: usize) -> Result<RunReport> {
         fp: FixedPoint::for_extent(diag),
         threads,
         resolved: 0,
+        quantum: inputs
+            .iter()
+            .flat_map(|i| i.header.scale)
+            .map(f64::abs)
+            .fold(f64::INFINITY, f64::min),
     };
 
     let t = Instant::now();
@@ -459,7 +471,7 @@ impl Engine<'_> {
         if sor {
             pr.mean = m1.mean(&self.fp);
             pr.std_dev = m1.std_dev(&self.fp);
-            pr.threshold = pr.mean + p.sigma * pr.std_dev;
+            pr.threshold = (pr.mean + p.sigma * pr.std_dev).max(pr.mean + 0.5 * self.quantum);
             let t = pr.threshold;
             pr.removed = self.apply(pass, |s| s > t);
             let stop = pr.removed == 0;
@@ -487,7 +499,7 @@ impl Engine<'_> {
         }
         pr.mean = m2.mean(&self.fp);
         pr.std_dev = m2.std_dev(&self.fp);
-        pr.threshold = pr.mean + p.sigma * pr.std_dev;
+        pr.threshold = (pr.mean + p.sigma * pr.std_dev).max(pr.mean + 0.5 * self.quantum);
         if want_smooth {
             return Ok((pr, true));
         }
@@ -519,7 +531,7 @@ impl Engine<'_> {
         &mut self,
         halo: f64,
         f: impl Fn(&Chunk, &Index) -> Scores + Sync,
-    ) -> Result<(Moments, Vec<Vec<(u64, [f64; 3])>>)> {
+    ) -> Result<SweepOut> {
         self.sweep_with(halo, |c| {
             let idx = Index::build(c);
             f(c, &idx)
@@ -531,7 +543,7 @@ impl Engine<'_> {
         halo: f64,
         eps: f64,
         keep: bool,
-    ) -> Result<(Moments, Vec<Vec<(u64, [f64; 3])>>)> {
+    ) -> Result<SweepOut> {
         let p = self.params;
         self.sweep_with(halo, |c| {
             let idx = Index::build(c);
@@ -543,7 +555,7 @@ impl Engine<'_> {
         &mut self,
         halo: f64,
         f: impl Fn(&Chunk) -> Scores + Sync,
-    ) -> Result<(Moments, Vec<Vec<(u64, [f64; 3])>>)> {
+    ) -> Result<SweepOut> {
         let (tx, rx) = crossbeam_channel::bounded::<Chunk>(1);
         let store = &self.store;
         let state = self.state.as_slice();

@@ -353,7 +353,7 @@ impl Store {
                 // Every unvisited cell is at least this far from p.
                 let mut reach = f64::INFINITY;
                 for a in 0..3 {
-                    if c[a] >= r + 1 {
+                    if c[a] > r {
                         reach = reach.min(p[a] - (c[a] - r) as f64 * g.cell);
                     }
                     if c[a] + r + 1 < g.dims[a] {

@@ -201,7 +201,10 @@ impl LasInput {
     /// Opens and validates a LAS/LAZ file: every size and offset is checked against the
     /// file length before anything is allocated from it.
     pub fn open(path: &Path) -> Result<LasInput> {
-        let file = File::open(path).map_err(|e| Error::io(path, e))?;
+        let file = File::open(path).map_err(|e| Error::bad(path, format!("cannot open: {e}")))?;
+        if file.metadata().map(|m| m.is_dir()).unwrap_or(false) {
+            return Err(Error::bad(path, "is a folder, not a LAS/LAZ file"));
+        }
         let map = map_file(path, &file)?;
         let bytes: &[u8] = map.as_deref().unwrap_or(&[]);
         let file_len = bytes.len() as u64;
@@ -317,7 +320,7 @@ impl LasInput {
             file_len
         };
         if !compressed {
-            let need = count.checked_mul(record_len as u64).unwrap_or(u64::MAX);
+            let need = count.saturating_mul(record_len as u64);
             let have = data_end.saturating_sub(offset_to_points as u64);
             if need > have {
                 return Err(bad(format!(

@@ -1,0 +1,103 @@
+//! Helpers shared by the integration tests: run the binary, make files, read records.
+#![allow(dead_code)]
+
+use pointsieve::io::las::{self, LasInput, LasWriter};
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+/// A fresh temporary folder, removed on drop.
+pub struct TempDir(pub PathBuf);
+
+impl TempDir {
+    pub fn new(name: &str) -> TempDir {
+        let d = std::env::temp_dir().join(format!("pointsieve-test-{}-{name}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&d);
+        std::fs::create_dir_all(&d).unwrap();
+        TempDir(d)
+    }
+    pub fn join(&self, p: &str) -> PathBuf {
+        self.0.join(p)
+    }
+}
+
+impl Drop for TempDir {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
+pub fn bin() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_pointsieve"))
+}
+
+/// Runs the binary with `args`; returns the output.
+pub fn run(args: &[&str]) -> Output {
+    bin().args(args).output().expect("run pointsieve")
+}
+
+/// Runs and asserts success.
+pub fn ok(args: &[&str]) -> Output {
+    let o = run(args);
+    assert!(
+        o.status.success(),
+        "pointsieve {args:?} failed: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    o
+}
+
+pub fn data(name: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/data")
+        .join(name)
+}
+
+/// All raw records of a LAS/LAZ file.
+pub fn records(path: &Path) -> (LasInput, Vec<Vec<u8>>) {
+    let f = LasInput::open(path).unwrap();
+    let rl = f.header.record_len as usize;
+    let mut out = Vec::new();
+    f.for_each_block(|_, b| {
+        out.extend(b.chunks_exact(rl).map(|r| r.to_vec()));
+        Ok(())
+    })
+    .unwrap();
+    (f, out)
+}
+
+/// Writes a LAS 1.2 format-1 file from coordinates (scale 0.001), class 1 unless given.
+pub fn write_las(path: &Path, pts: &[[f64; 3]], classes: Option<&[u8]>, gps: Option<&[f64]>) {
+    let h = las::new_header(1, [0.001; 3], [0.0; 3]);
+    let mut w = LasWriter::with_header(path, &h, &[], &[]).unwrap();
+    for (i, p) in pts.iter().enumerate() {
+        let mut r = [0u8; 28];
+        las::Format(1).set_xyz(&mut r, p.map(|v| (v / 0.001).round() as i32));
+        r[14] = 1 | (1 << 3);
+        r[15] = classes.map(|c| c[i]).unwrap_or(1);
+        let t = gps.map(|g| g[i]).unwrap_or(i as f64);
+        r[20..28].copy_from_slice(&t.to_le_bytes());
+        w.write(&r).unwrap();
+    }
+    w.finish().unwrap();
+}
+
+/// Writes raw records with the header/VLRs of `template`.
+pub fn write_records(path: &Path, template: &LasInput, recs: &[Vec<u8>]) {
+    let mut w = LasWriter::create(path, template).unwrap();
+    for r in recs {
+        w.write(r).unwrap();
+    }
+    w.finish().unwrap();
+}
+
+/// Deterministic pseudo-random numbers in [0, 1).
+pub struct Lcg(pub u64);
+impl Lcg {
+    pub fn next(&mut self) -> f64 {
+        self.0 = self
+            .0
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        (self.0 >> 11) as f64 / (1u64 << 53) as f64
+    }
+}
