@@ -12,6 +12,8 @@
 #   DATA=<repo>/bench-data/peers       where inputs and outputs go (large)
 #   SEED=1  KEEP_DATA=0    keep the generated inputs afterwards (1) or delete them (0)
 #   LIKE_FOR_LIKE=1        also run pointsieve sor --passes 1 (peers' SOR is one pass)
+#   VARIANTS=sor,sor64,sor1,shift,shift64   which pointsieve runs, in this order (sor1 only
+#                          with TOOLS=all and LIKE_FOR_LIKE=1)
 # Output: the raw log on stdout (tee it to benches/results/peers-N.txt), ending with a
 # markdown table; the rows also go to $DATA/rows-N.tsv.
 set -euo pipefail
@@ -25,6 +27,7 @@ TIMEOUT=${TIMEOUT:-0}
 SEED=${SEED:-1}
 KEEP_DATA=${KEEP_DATA:-0}
 LIKE_FOR_LIKE=${LIKE_FOR_LIKE:-1}
+VARIANTS=${VARIANTS:-sor,sor64,sor1,shift,shift64}
 BIN=${POINTSIEVE:-/tmp/bench/pointsieve}
 DATA=${DATA:-$REPO/bench-data/peers}
 VENV=${VENV:-$REPO/.venv-peers}
@@ -101,7 +104,7 @@ measure() {
         local wall maxrss anon code
         wall=$(sed -n 's/^wall_s=//p' "$pm"); maxrss=$(sed -n 's/^maxrss_kb=//p' "$pm")
         anon=$(sed -n 's/^peak_rssanon_kb=//p' "$pm"); code=$(sed -n 's/^exit_code=//p' "$pm")
-        log "  run $r: wall ${wall}s, maxrss ${maxrss} kB, peak RssAnon ${anon} kB, exit $code"
+        log "  run $r: wall ${wall}s, maxrss ${maxrss} kB, peak RssAnon ${anon} kB, exit $code (load $(cut -d' ' -f1 /proc/loadavg))"
         local extra=""
         case $kind in
             ps) [ -s "$OUT/report.json" ] && extra=$("$PY" "$P/report_extra.py" "$OUT/report.json") ;;
@@ -149,13 +152,18 @@ ps_run() {  # LABEL ARGS...
     measure "$label" ps "$PSOUT" -- "$BIN" denoise "$base.las" -o "$PSOUT" "$@" --report "$OUT/report.json" -q
 }
 
-ps_run "pointsieve sor" --method sor --k 16 --sigma 2
-ps_run "pointsieve sor 64MiB" --method sor --k 16 --sigma 2 --memory 64MiB
-if [ "$LIKE_FOR_LIKE" = 1 ] && [ "$TOOLS" = all ]; then
-    ps_run "pointsieve sor 1 pass" --method sor --k 16 --sigma 2 --passes 1
-fi
-ps_run "pointsieve shift" --method shift
-ps_run "pointsieve shift 64MiB" --method shift --memory 64MiB
+for v in ${VARIANTS//,/ }; do
+    case $v in
+        sor) ps_run "pointsieve sor" --method sor --k 16 --sigma 2 ;;
+        sor64) ps_run "pointsieve sor 64MiB" --method sor --k 16 --sigma 2 --memory 64MiB ;;
+        sor1) if [ "$LIKE_FOR_LIKE" = 1 ] && [ "$TOOLS" = all ]; then
+                  ps_run "pointsieve sor 1 pass" --method sor --k 16 --sigma 2 --passes 1
+              fi ;;
+        shift) ps_run "pointsieve shift" --method shift ;;
+        shift64) ps_run "pointsieve shift 64MiB" --method shift --memory 64MiB ;;
+        *) echo "unknown variant $v" >&2; exit 2 ;;
+    esac
+done
 
 if [ "$TOOLS" = all ]; then
     measure "PCL pcl_outlier_removal" pcl "$OUT/pcl.pcd" -- \

@@ -199,11 +199,7 @@ impl DenoiseArgs {
             ModeArg::Remove => Mode::Remove,
             ModeArg::Classify => Mode::Classify,
             ModeArg::Withheld => Mode::Withheld,
-            ModeArg::Score => {
-                return Err(pointsieve::Error::Config(
-                    "--mode score is not implemented yet (see the README)".into(),
-                ));
-            }
+            ModeArg::Score => Mode::Score,
             ModeArg::Smooth => Mode::Smooth,
         };
         let cfg = Config {

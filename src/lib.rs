@@ -42,6 +42,25 @@ pub use error::{Error, Result};
 
 use std::sync::atomic::{AtomicBool, Ordering};
 
+/// Receives progress of long work (the CLI draws bars; the library never prints).
+pub trait Progress: Sync {
+    /// A new stage with `total` units of work.
+    fn stage(&self, name: &str, total: u64);
+    /// `n` more units done.
+    fn inc(&self, n: u64);
+    /// The current stage is done.
+    fn finish(&self);
+}
+
+/// Progress that goes nowhere.
+pub struct NoProgress;
+
+impl Progress for NoProgress {
+    fn stage(&self, _: &str, _: u64) {}
+    fn inc(&self, _: u64) {}
+    fn finish(&self) {}
+}
+
 static INTERRUPTED: AtomicBool = AtomicBool::new(false);
 
 /// Asks a running job to stop at the next chunk or block (from a signal handler).

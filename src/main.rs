@@ -6,7 +6,53 @@ use clap::Parser;
 use cli::{Cli, Command};
 use std::process::ExitCode;
 
+/// Progress bars on stderr (hidden when stderr is not a terminal, or with --quiet).
+struct Bars {
+    bar: indicatif::ProgressBar,
+}
+
+impl Bars {
+    fn new(quiet: bool) -> Bars {
+        use std::io::IsTerminal;
+        let bar = if quiet || !std::io::stderr().is_terminal() {
+            indicatif::ProgressBar::hidden()
+        } else {
+            indicatif::ProgressBar::new(0)
+        };
+        bar.set_style(
+            indicatif::ProgressStyle::with_template(
+                "{msg:>10} [{bar:40}] {pos}/{len} ({eta} left)",
+            )
+            .expect("valid template")
+            .progress_chars("=> "),
+        );
+        Bars { bar }
+    }
+}
+
+impl pointsieve::Progress for Bars {
+    fn stage(&self, name: &str, total: u64) {
+        self.bar.reset();
+        self.bar.set_length(total);
+        self.bar.set_message(name.to_string());
+    }
+    fn inc(&self, n: u64) {
+        self.bar.inc(n);
+    }
+    fn finish(&self) {
+        self.bar.finish_and_clear();
+    }
+}
+
 fn main() -> ExitCode {
+    // First Ctrl-C / SIGTERM: stop at the next block or chunk and clean up. Second: now.
+    let _ = ctrlc::set_handler(|| {
+        if pointsieve::check_interrupt().is_err() {
+            pointsieve::io::remove_temps();
+            std::process::exit(1);
+        }
+        pointsieve::request_interrupt();
+    });
     let cli = match Cli::try_parse() {
         Ok(c) => c,
         Err(e) => {
@@ -28,7 +74,7 @@ fn run(cli: Cli) -> Result<(), pointsieve::Error> {
     match cli.command {
         Command::Denoise(args) => {
             let cfg = args.into_config()?;
-            let report = pointsieve::pipeline::run(&cfg)?;
+            let report = pointsieve::pipeline::run(&cfg, &Bars::new(cfg.quiet))?;
             for w in &report.warnings {
                 eprintln!("pointsieve: warning: {w}");
             }

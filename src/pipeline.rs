@@ -27,6 +27,9 @@ use crate::store::{ALIVE, CellBox, Grid, IGNORED, Scratch, Store, plan_chunks};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
+/// Bytes `--mode score` appends to every record: sieve_shift (f32) and sieve_pass (u8).
+pub const SCORE_BYTES: usize = 5;
+
 /// Bytes a loaded chunk needs per point for a method (arrays, index, k-NN, smoothing).
 fn bytes_per_point(p: &Params) -> usize {
     match p.method {
@@ -57,9 +60,9 @@ pub fn output_paths(cfg: &Config) -> Result<Vec<PathBuf>> {
         let ext = p
             .extension()
             .map(|e| e.to_string_lossy().to_ascii_lowercase());
-        if ext.as_deref() != Some("las") {
+        if !matches!(ext.as_deref(), Some("las") | Some("laz")) {
             return Err(Error::Config(format!(
-                "{}: output format must be .las (LAZ and PLY output are not implemented yet)",
+                "{}: output must end in .las or .laz (PLY output is not implemented yet)",
                 p.display()
             )));
         }
@@ -144,7 +147,7 @@ struct Engine<'a> {
 }
 
 /// Runs a whole denoise as configured. The configuration must be validated.
-pub fn run(cfg: &Config) -> Result<RunReport> {
+pub fn run(cfg: &Config, progress: &dyn crate::Progress) -> Result<RunReport> {
     let threads = if cfg.threads == 0 {
         std::thread::available_parallelism()
             .map(|n| n.get())
@@ -156,10 +159,10 @@ pub fn run(cfg: &Config) -> Result<RunReport> {
         .num_threads(threads)
         .build()
         .map_err(|e| Error::Internal(format!("thread pool: {e}")))?;
-    pool.install(|| run_in_pool(cfg, threads))
+    pool.install(|| run_in_pool(cfg, threads, progress))
 }
 
-fn run_in_pool(cfg: &Config, threads: usize) -> Result<RunReport> {
+fn run_in_pool(cfg: &Config, threads: usize, progress: &dyn crate::Progress) -> Result<RunReport> {
     let t0 = Instant::now();
     let outputs = output_paths(cfg)?;
     let inputs: Vec<LasInput> = cfg
@@ -204,6 +207,7 @@ fn run_in_pool(cfg: &Config, threads: usize) -> Result<RunReport> {
     let mut hi = [f64::NEG_INFINITY; 3];
     let mut base = 0usize;
     let mut ignored = 0u64;
+    progress.stage("reading", total);
     for inp in &inputs {
         let h = &inp.header;
         let f = h.format;
@@ -216,6 +220,8 @@ fn run_in_pool(cfg: &Config, threads: usize) -> Result<RunReport> {
         );
         let mut tr = truth.as_mut().map(|t| t.as_mut_slice());
         inp.for_each_block(|first, block| {
+            crate::check_interrupt()?;
+            progress.inc((block.len() / rl) as u64);
             for (r, rec) in block.chunks_exact(rl).enumerate() {
                 let g = base + first as usize + r;
                 let xyz = f.xyz(rec);
@@ -249,6 +255,7 @@ fn run_in_pool(cfg: &Config, threads: usize) -> Result<RunReport> {
         })?;
         base += h.count as usize;
     }
+    progress.finish();
     report.stage("ingest", t);
     let participating = total - ignored;
     report.participating = participating;
@@ -311,7 +318,13 @@ fn run_in_pool(cfg: &Config, threads: usize) -> Result<RunReport> {
     let passes = if want_smooth { 1 } else { cfg.params.passes };
     for pass in 1..=passes {
         let tp = Instant::now();
-        let (mut pr, stop) = eng.pass(pass as u8, want_smooth, &mut report.warnings)?;
+        let sweeps = match cfg.params.method {
+            Method::Shift => 2,
+            _ => 1,
+        };
+        progress.stage(&format!("pass {pass}"), (sweeps * eng.plan.len()) as u64);
+        let (mut pr, stop) = eng.pass(pass as u8, want_smooth, &mut report.warnings, progress)?;
+        progress.finish();
         pr.seconds = tp.elapsed().as_secs_f64();
         report.passes.push(pr);
         if stop {
@@ -333,42 +346,76 @@ fn run_in_pool(cfg: &Config, threads: usize) -> Result<RunReport> {
     let t = Instant::now();
     let mut base = 0usize;
     let st = eng.state.as_slice();
+    progress.stage("writing", total);
+    let score = eng.score.as_slice();
+    let mode = cfg.output.mode;
     for (inp, out) in inputs.iter().zip(&outputs) {
         let h = &inp.header;
         let f = h.format;
         let rl = h.record_len as usize;
-        let mut w = LasWriter::create(out, inp)?;
-        let mut rec_buf = vec![0u8; rl];
+        let compress = out
+            .extension()
+            .is_some_and(|e| e.eq_ignore_ascii_case("laz"));
+        let mut w = if mode == Mode::Score {
+            let mut hs = h.clone();
+            hs.record_len += SCORE_BYTES as u16;
+            let vlrs = crate::io::las::vlrs_with_extra_bytes(
+                inp,
+                &[
+                    crate::io::las::extra_bytes_descriptor(9, 0, "sieve_shift", "pointsieve score"),
+                    crate::io::las::extra_bytes_descriptor(
+                        1,
+                        0,
+                        "sieve_pass",
+                        "pass that removed it, 0 kept",
+                    ),
+                ],
+            );
+            LasWriter::with_header(out, &hs, &vlrs, &inp.evlrs, compress)?
+        } else {
+            LasWriter::create(out, inp, compress)?
+        };
+        let mut rec_buf = vec![0u8; rl + SCORE_BYTES];
         inp.for_each_block(|first, block| {
             crate::check_interrupt()?;
+            progress.inc(block.len() as u64 / rl as u64);
             for (r, rec) in block.chunks_exact(rl).enumerate() {
                 let g = base + first as usize + r;
                 let s = st[g];
                 let removed = s != ALIVE && s != IGNORED;
-                match cfg.output.mode {
-                    Mode::Remove => {
-                        if !removed {
-                            w.write(rec)?;
-                        }
-                    }
+                match mode {
+                    Mode::Remove if removed => {}
                     Mode::Classify | Mode::Withheld if removed => {
-                        rec_buf.copy_from_slice(rec);
-                        if cfg.output.mode == Mode::Classify {
-                            f.set_class(&mut rec_buf, cfg.output.class);
+                        let b = &mut rec_buf[..rl];
+                        b.copy_from_slice(rec);
+                        if mode == Mode::Classify {
+                            f.set_class(b, cfg.output.class);
                         } else {
-                            f.set_withheld(&mut rec_buf);
+                            f.set_withheld(b);
                         }
-                        w.write(&rec_buf)?;
+                        w.write(b)?;
                     }
                     Mode::Smooth if s != IGNORED => {
                         let sm = eng.smoothed.as_ref().expect("smooth arrays");
-                        rec_buf.copy_from_slice(rec);
+                        let b = &mut rec_buf[..rl];
+                        b.copy_from_slice(rec);
                         let v = [0, 1, 2].map(|a| {
                             let abs = sm[a].as_slice()[g] + lo[a];
                             let q = ((abs - h.offset[a]) / h.scale[a]).round();
                             q.clamp(i32::MIN as f64, i32::MAX as f64) as i32
                         });
-                        f.set_xyz(&mut rec_buf, v);
+                        f.set_xyz(b, v);
+                        w.write(b)?;
+                    }
+                    Mode::Score => {
+                        rec_buf[..rl].copy_from_slice(rec);
+                        let (v, pass) = if s == IGNORED {
+                            (0.0, 0)
+                        } else {
+                            (score[g] as f32, if removed { s } else { 0 })
+                        };
+                        rec_buf[rl..rl + 4].copy_from_slice(&v.to_le_bytes());
+                        rec_buf[rl + 4] = pass;
                         w.write(&rec_buf)?;
                     }
                     _ => w.write(rec)?,
@@ -380,6 +427,7 @@ fn run_in_pool(cfg: &Config, threads: usize) -> Result<RunReport> {
         w.finish()?;
         base += h.count as usize;
     }
+    progress.finish();
     report.stage("write", t);
     report.removed = st.iter().filter(|&&s| s != ALIVE && s != IGNORED).count() as u64;
     report.seconds = t0.elapsed().as_secs_f64();
@@ -402,6 +450,7 @@ impl Engine<'_> {
         pass: u8,
         want_smooth: bool,
         warnings: &mut Vec<String>,
+        progress: &dyn crate::Progress,
     ) -> Result<(PassReport, bool)> {
         let p = self.params;
         let alive = self.alive();
@@ -424,7 +473,8 @@ impl Engine<'_> {
                 let r = p.radius;
                 let halo = r * (1.0 + 1e-6) + 1e-9 * self.fp.unit;
                 pr.halo = halo;
-                let (_, bad) = self.sweep(halo, |c, idx| method::radius_scores(c, idx, r))?;
+                let (_, bad) =
+                    self.sweep(halo, progress, |c, idx| method::radius_scores(c, idx, r))?;
                 for (gid, pos) in bad.into_iter().flatten() {
                     let lo = pos.map(|v| v - 2.0 * r);
                     let hi = pos.map(|v| v + 2.0 * r);
@@ -447,7 +497,7 @@ impl Engine<'_> {
         // Sweep 1: k-th distances (ε), or SOR's mean distances.
         let halo1 = self.knn_halo();
         let sor = p.method == Method::Sor;
-        let (m1, bad) = self.sweep(halo1, |c, idx| {
+        let (m1, bad) = self.sweep(halo1, progress, |c, idx| {
             let (kth, knn) = method::kth_distance(c, idx, p.k);
             if sor {
                 method::sor_scores(c, &knn)
@@ -490,7 +540,7 @@ impl Engine<'_> {
         let halo2 = reach * (1.0 + 1e-6);
         pr.halo = halo2;
         let keep = want_smooth;
-        let (m2, bad) = self.sweep_shift(halo2, eps, keep)?;
+        let (m2, bad) = self.sweep_shift(halo2, eps, keep, progress)?;
         let mut m2 = m2;
         for group in &bad {
             for v in self.resolve_shift(group, eps, reach, keep)? {
@@ -530,9 +580,10 @@ impl Engine<'_> {
     fn sweep(
         &mut self,
         halo: f64,
+        progress: &dyn crate::Progress,
         f: impl Fn(&Chunk, &Index) -> Scores + Sync,
     ) -> Result<SweepOut> {
-        self.sweep_with(halo, |c| {
+        self.sweep_with(halo, progress, |c| {
             let idx = Index::build(c);
             f(c, &idx)
         })
@@ -543,9 +594,10 @@ impl Engine<'_> {
         halo: f64,
         eps: f64,
         keep: bool,
+        progress: &dyn crate::Progress,
     ) -> Result<SweepOut> {
         let p = self.params;
-        self.sweep_with(halo, |c| {
+        self.sweep_with(halo, progress, |c| {
             let idx = Index::build(c);
             method::shift_scores(c, &idx, eps, p, keep)
         })
@@ -554,6 +606,7 @@ impl Engine<'_> {
     fn sweep_with(
         &mut self,
         halo: f64,
+        progress: &dyn crate::Progress,
         f: impl Fn(&Chunk) -> Scores + Sync,
     ) -> Result<SweepOut> {
         let (tx, rx) = crossbeam_channel::bounded::<Chunk>(1);
@@ -579,6 +632,7 @@ impl Engine<'_> {
             });
             for c in rx.iter() {
                 crate::check_interrupt()?;
+                progress.inc(1);
                 if c.is_empty() {
                     continue;
                 }

@@ -518,11 +518,32 @@ fn laspy_reads_the_outputs() {
     };
     let t = TempDir::new("laspy");
     let script = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/laspy_check.py");
-    for (name, mode) in [("norway_class7.laz", "remove"), ("autzen_trim.laz", "classify")] {
+    for (name, mode) in [
+        ("norway_class7.laz", "remove"),
+        ("autzen_trim.laz", "classify"),
+    ] {
         let out = t.join(&format!("{name}.{mode}.las"));
-        ok(&["denoise", data(name).to_str().unwrap(), "-o", out.to_str().unwrap(), "--mode", mode, "--class", "31", "-q"]);
-        let o = std::process::Command::new(&python).arg(&script).arg(&out).output().expect("run python");
-        assert!(o.status.success(), "laspy failed on {name}: {}", String::from_utf8_lossy(&o.stderr));
+        ok(&[
+            "denoise",
+            data(name).to_str().unwrap(),
+            "-o",
+            out.to_str().unwrap(),
+            "--mode",
+            mode,
+            "--class",
+            "31",
+            "-q",
+        ]);
+        let o = std::process::Command::new(&python)
+            .arg(&script)
+            .arg(&out)
+            .output()
+            .expect("run python");
+        assert!(
+            o.status.success(),
+            "laspy failed on {name}: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
         let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
         let (ours, recs) = records(&out);
         assert_eq!(v["points"].as_u64().unwrap(), recs.len() as u64);
@@ -531,9 +552,18 @@ fn laspy_reads_the_outputs() {
         for a in 0..3 {
             assert_eq!(v["scales"][a].as_f64().unwrap(), ours.header.scale[a]);
             assert_eq!(v["offsets"][a].as_f64().unwrap(), ours.header.offset[a]);
-            let (lo, hi) = (v["mins"][a].as_f64().unwrap(), v["maxs"][a].as_f64().unwrap());
-            assert!((lo - v["data_mins"][a].as_f64().unwrap()).abs() < 1e-6, "header min is the data min");
-            assert!((hi - v["data_maxs"][a].as_f64().unwrap()).abs() < 1e-6, "header max is the data max");
+            let (lo, hi) = (
+                v["mins"][a].as_f64().unwrap(),
+                v["maxs"][a].as_f64().unwrap(),
+            );
+            assert!(
+                (lo - v["data_mins"][a].as_f64().unwrap()).abs() < 1e-6,
+                "header min is the data min"
+            );
+            assert!(
+                (hi - v["data_maxs"][a].as_f64().unwrap()).abs() < 1e-6,
+                "header max is the data max"
+            );
         }
         if mode == "classify" {
             let n31 = v["classes"]["31"].as_u64().unwrap_or(0);

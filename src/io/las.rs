@@ -450,16 +450,31 @@ fn guard<T>(f: impl FnOnce() -> T) -> std::result::Result<T, String> {
     })
 }
 
-/// Writes a LAS file: header copied from the input and patched at the end, VLRs copied
-/// (minus the laszip VLR), records appended as given, EVLRs copied after them. The file
-/// is written under a temporary name in the target folder and renamed by [`finish`];
-/// dropping an unfinished writer removes the temporary file.
+/// Where records go: straight to the file, or through the LAZ compressor.
+enum Sink {
+    Plain(BufWriter<File>),
+    Laz {
+        comp: Box<laz::ParLasZipCompressor<BufWriter<File>>>,
+        pending: Vec<u8>,
+    },
+}
+
+/// Records buffered before handing them to the LAZ compressor (whole laszip chunks
+/// compress in parallel).
+const LAZ_BUFFER_RECORDS: usize = 200_000;
+
+/// Writes a LAS or LAZ file: header copied from a template and patched at the end, VLRs
+/// copied (the input's laszip VLR dropped, a new one added for LAZ), records appended
+/// as given, EVLRs copied after them. The file is written under a temporary name in
+/// the target folder and renamed by [`finish`]; dropping an unfinished writer removes
+/// the temporary file.
 ///
 /// [`finish`]: LasWriter::finish
 pub struct LasWriter {
     path: PathBuf,
     tmp: PathBuf,
-    out: Option<BufWriter<File>>,
+    out: Option<Sink>,
+    laz: bool,
     header: Header,
     evlrs: Vec<Vlr>,
     offset_to_points: u32,
@@ -479,15 +494,103 @@ pub fn temp_path(path: &Path) -> PathBuf {
     path.with_file_name(format!(".{name}.pointsieve-{}.tmp", std::process::id()))
 }
 
+/// Builds a VLR from its parts (user id, record id, description, payload).
+pub fn make_vlr(user: &str, record_id: u16, description: &str, payload: &[u8]) -> Vlr {
+    let mut raw = vec![0u8; 54];
+    raw[2..2 + user.len().min(16)].copy_from_slice(&user.as_bytes()[..user.len().min(16)]);
+    raw[18..20].copy_from_slice(&record_id.to_le_bytes());
+    raw[20..22].copy_from_slice(&(payload.len() as u16).to_le_bytes());
+    raw[22..22 + description.len().min(32)]
+        .copy_from_slice(&description.as_bytes()[..description.len().min(32)]);
+    raw.extend_from_slice(payload);
+    Vlr::parse(raw, false)
+}
+
+/// One extra-bytes descriptor (LAS 1.4 R15 §2.7, 192 bytes).
+pub fn extra_bytes_descriptor(
+    data_type: u8,
+    options: u8,
+    name: &str,
+    description: &str,
+) -> [u8; 192] {
+    let mut d = [0u8; 192];
+    d[2] = data_type;
+    d[3] = options;
+    d[4..4 + name.len().min(32)].copy_from_slice(&name.as_bytes()[..name.len().min(32)]);
+    d[160..160 + description.len().min(32)]
+        .copy_from_slice(&description.as_bytes()[..description.len().min(32)]);
+    d
+}
+
+/// The VLRs of `input` with `new` extra-bytes descriptors appended: to the existing
+/// extra-bytes VLR if there is one, else in a new one (describing any undocumented
+/// extra bytes first, so the new fields land at the right offsets).
+pub fn vlrs_with_extra_bytes(input: &LasInput, new: &[[u8; 192]]) -> Vec<Vlr> {
+    let mut vlrs: Vec<Vlr> = input
+        .vlrs
+        .iter()
+        .filter(|v| !v.is_laszip())
+        .cloned()
+        .collect();
+    let is_eb = |v: &Vlr| v.user_id == "LASF_Spec" && v.record_id == 4;
+    // Some files split their descriptors over several extra-bytes VLRs: merge them, in
+    // order, into one at the position of the first.
+    let mut payload = Vec::new();
+    let first = vlrs.iter().position(is_eb);
+    for v in vlrs.iter().filter(|v| is_eb(v)) {
+        payload.extend_from_slice(v.payload());
+    }
+    if first.is_none() && input.header.extra_bytes() > 0 {
+        let mut left = input.header.extra_bytes();
+        while left > 0 {
+            let n = left.min(255) as u8;
+            payload.extend_from_slice(&extra_bytes_descriptor(0, n, "undocumented", ""));
+            left -= n as u16;
+        }
+    }
+    for d in new {
+        payload.extend_from_slice(d);
+    }
+    let merged = make_vlr("LASF_Spec", 4, "Extra Bytes Record", &payload);
+    let at = first.unwrap_or(vlrs.len());
+    vlrs.retain(|v| !is_eb(v));
+    vlrs.insert(at.min(vlrs.len()), merged);
+    vlrs
+}
+
 impl LasWriter {
-    /// Starts writing `path` with the header and VLRs of `input`.
-    pub fn create(path: &Path, input: &LasInput) -> Result<LasWriter> {
-        LasWriter::with_header(path, &input.header, &input.vlrs, &input.evlrs)
+    /// Starts writing `path` (LAS, or LAZ when `compress`) with the header and VLRs of `input`.
+    pub fn create(path: &Path, input: &LasInput, compress: bool) -> Result<LasWriter> {
+        LasWriter::with_header(path, &input.header, &input.vlrs, &input.evlrs, compress)
     }
 
     /// Starts writing `path` with a given header template, VLRs and EVLRs.
-    pub fn with_header(path: &Path, h: &Header, vlrs: &[Vlr], evlrs: &[Vlr]) -> Result<LasWriter> {
+    pub fn with_header(
+        path: &Path,
+        h: &Header,
+        vlrs: &[Vlr],
+        evlrs: &[Vlr],
+        compress: bool,
+    ) -> Result<LasWriter> {
         let tmp = temp_path(path);
+        let mut vlrs: Vec<Vlr> = vlrs.iter().filter(|v| !v.is_laszip()).cloned().collect();
+        let laz_vlr = if compress {
+            let items =
+                laz::LazItemRecordBuilder::default_for_point_format_id(h.format.0, h.extra_bytes())
+                    .map_err(|e| Error::Config(format!("{}: LAZ output: {e}", path.display())))?;
+            let lv = laz::LazVlr::from_laz_items(items);
+            let mut payload = Vec::new();
+            lv.write_to(&mut payload).map_err(|e| Error::io(path, e))?;
+            vlrs.push(make_vlr(
+                "laszip encoded",
+                LASZIP_RECORD,
+                "http://laszip.org",
+                &payload,
+            ));
+            Some(lv)
+        } else {
+            None
+        };
         let file = std::fs::OpenOptions::new()
             .write(true)
             .create_new(true)
@@ -495,7 +598,6 @@ impl LasWriter {
             .map_err(|e| Error::io(&tmp, e))?;
         crate::io::register_temp(&tmp);
         let mut out = BufWriter::with_capacity(1 << 20, file);
-        let vlrs: Vec<&Vlr> = vlrs.iter().filter(|v| !v.is_laszip()).collect();
         let vlr_bytes: usize = vlrs.iter().map(|v| v.raw.len()).sum();
         // Bytes between the last VLR and the points belong to no record; the output
         // points straight after the last VLR.
@@ -505,10 +607,21 @@ impl LasWriter {
         for v in &vlrs {
             out.write_all(&v.raw).map_err(w)?;
         }
+        let sink = match laz_vlr {
+            None => Sink::Plain(out),
+            Some(lv) => Sink::Laz {
+                comp: Box::new(
+                    laz::ParLasZipCompressor::new(out, lv)
+                        .map_err(|e| Error::Internal(format!("LAZ: {e}")))?,
+                ),
+                pending: Vec::with_capacity(LAZ_BUFFER_RECORDS * h.record_len as usize),
+            },
+        };
         Ok(LasWriter {
             path: path.to_path_buf(),
             tmp: tmp.clone(),
-            out: Some(out),
+            laz: matches!(sink, Sink::Laz { .. }),
+            out: Some(sink),
             header: h.clone(),
             evlrs: evlrs.to_vec(),
             offset_to_points,
@@ -535,11 +648,17 @@ impl LasWriter {
         }
         self.count += 1;
         let tmp = &self.tmp;
-        self.out
-            .as_mut()
-            .expect("writer used after finish")
-            .write_all(rec)
-            .map_err(|e| Error::io(tmp, e))
+        match self.out.as_mut().expect("writer used after finish") {
+            Sink::Plain(o) => o.write_all(rec).map_err(|e| Error::io(tmp, e)),
+            Sink::Laz { comp, pending } => {
+                pending.extend_from_slice(rec);
+                if pending.len() >= LAZ_BUFFER_RECORDS * rec.len() {
+                    comp.compress_many(pending).map_err(|e| Error::io(tmp, e))?;
+                    pending.clear();
+                }
+                Ok(())
+            }
+        }
     }
 
     /// Points written so far.
@@ -549,17 +668,28 @@ impl LasWriter {
 
     /// Writes the EVLRs, patches the header, syncs and renames into place.
     pub fn finish(mut self) -> Result<()> {
-        let mut out = self.out.take().expect("finish twice");
         let tmp = self.tmp.clone();
         let w = |e| Error::io(&tmp, e);
-        let points_end = self.offset_to_points as u64 + self.count * self.header.record_len as u64;
+        let mut out = match self.out.take().expect("finish twice") {
+            Sink::Plain(o) => o,
+            Sink::Laz { mut comp, pending } => {
+                if !pending.is_empty() {
+                    comp.compress_many(&pending).map_err(w)?;
+                }
+                comp.done()
+                    .map_err(|e| Error::io(&tmp, std::io::Error::other(e.to_string())))?;
+                comp.into_inner()
+            }
+        };
+        let points_end = out.stream_position().map_err(w)?;
         for e in &self.evlrs {
             out.write_all(&e.raw).map_err(w)?;
         }
         let mut file = out
             .into_inner()
             .map_err(|e| Error::io(&tmp, e.into_error()))?;
-        let hdr = self.patched_header(points_end);
+        let compressed = self.is_laz();
+        let hdr = self.patched_header(points_end, compressed);
         file.seek(SeekFrom::Start(0)).map_err(w)?;
         file.write_all(&hdr).map_err(w)?;
         file.sync_all().map_err(w)?;
@@ -569,9 +699,15 @@ impl LasWriter {
         Ok(())
     }
 
-    fn patched_header(&self, points_end: u64) -> Vec<u8> {
+    fn is_laz(&self) -> bool {
+        self.laz
+    }
+
+    fn patched_header(&self, points_end: u64, compressed: bool) -> Vec<u8> {
         let h = &self.header;
         let mut r = h.raw.clone();
+        let put16 =
+            |r: &mut Vec<u8>, o: usize, v: u16| r[o..o + 2].copy_from_slice(&v.to_le_bytes());
         let put32 =
             |r: &mut Vec<u8>, o: usize, v: u32| r[o..o + 4].copy_from_slice(&v.to_le_bytes());
         let put64 =
@@ -580,7 +716,8 @@ impl LasWriter {
             |r: &mut Vec<u8>, o: usize, v: f64| r[o..o + 8].copy_from_slice(&v.to_le_bytes());
         put32(&mut r, 96, self.offset_to_points);
         put32(&mut r, 100, self.num_vlrs);
-        r[104] = h.format.0; // uncompressed output: clear the LAZ bits
+        r[104] = h.format.0 | if compressed { 0x80 } else { 0 };
+        put16(&mut r, 105, h.record_len);
         let legacy_ok = self.count <= u32::MAX as u64 && (h.version.1 < 4 || !h.format.extended());
         let legacy = |v: u64| if legacy_ok { v as u32 } else { 0 };
         put32(&mut r, 107, legacy(self.count));

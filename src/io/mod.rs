@@ -57,7 +57,7 @@ pub fn write_synth_las(
         [0.0; 3]
     };
     let h = las::new_header(1, [0.001; 3], offset);
-    let mut w = las::LasWriter::with_header(path, &h, &[], &[])?;
+    let mut w = las::LasWriter::with_header(path, &h, &[], &[], false)?;
     let mut rec = [0u8; 28];
     rec[14] = 1 | (1 << 3);
     let mut idx = 0u64;

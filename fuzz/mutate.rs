@@ -1,0 +1,1147 @@
+//! A std-only mutation fuzzer for pointsieve's LAS/LAZ reader and binary (runs on stable
+//! Rust; libFuzzer/cargo-fuzz need nightly).
+//!
+//! It takes valid LAS/LAZ seed files, applies structure-aware random byte mutations
+//! (bit flips, truncations, header count/offset/size fields, VLR lengths, the laszip
+//! VLR, the LAZ chunk-table offset and table, the compressed chunks, EVLR fields,
+//! insertions and deletions), and runs each mutant in a **child process** (so that an
+//! abort, a segfault, an out-of-memory kill or a hang is observed, not suffered), under
+//! an address-space limit (`ulimit -v`, so an allocation sized from an untrusted header
+//! field fails loudly) and a deadline:
+//!
+//! - library mode: `mutate one FILE` = `LasInput::open(FILE)` + `for_each_block`;
+//! - binary mode (every `--bin-every`-th mutant of a small seed): `pointsieve info FILE`
+//!   and `pointsieve denoise FILE -o DIR/o.las` in an empty folder.
+//!
+//! A mutant is a finding when: the child is killed by a signal, exceeds the deadline,
+//! prints `panicked` (even a panic caught inside the library), exits with an unexpected
+//! code, reports an error that does not name the file, reads a different number of
+//! records than the header says, or (binary) leaves files behind in the output folder.
+//! Findings are deduplicated by a signature, minimised (mutation ops dropped one by one
+//! while the signature stays) and saved with their exact mutation ops.
+//!
+//! ```text
+//! mutate seeds DIR                      # write the seed files (LAS/LAZ 1.1–1.4) into DIR
+//! mutate run [options] SEED...          # fuzz; prints progress and a summary
+//!     --seconds S     total run time (default 60)
+//!     --jobs J        worker threads (default 2)
+//!     --rng N         random seed (default: time)
+//!     --bin PATH      pointsieve binary for binary mode (default: next to this program)
+//!     --bin-every K   binary mode on every K-th mutant of a seed under 200 kB (default 8; 0: never)
+//!     --out DIR       where findings are saved (default /tmp/pointsieve-fuzz-out)
+//!     --mem-mb M      address-space limit of a child, MiB (default 4096)
+//!     --timeout S     deadline of a child, seconds (default 20)
+//! mutate one FILE                       # child: open + read FILE, print OK/ERR
+//! mutate replay SEED OPS                # apply OPS (as printed in a finding) and write stdout
+//! ```
+
+use pointsieve::io::las::{self, LasInput, LasWriter, Vlr};
+use std::collections::BTreeMap;
+use std::io::{Read, Write};
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+// ---------------------------------------------------------------- random numbers
+
+/// SplitMix64.
+#[derive(Clone)]
+pub struct Rng(pub u64);
+
+impl Rng {
+    pub fn next(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9E3779B97F4A7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58476D1CE4E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D049BB133111EB);
+        z ^ (z >> 31)
+    }
+    /// Uniform in 0..n (n > 0).
+    pub fn below(&mut self, n: u64) -> u64 {
+        if n == 0 { 0 } else { self.next() % n }
+    }
+    pub fn range(&mut self, lo: usize, hi: usize) -> usize {
+        if hi <= lo { lo } else { lo + self.below((hi - lo) as u64) as usize }
+    }
+    pub fn chance(&mut self, percent: u64) -> bool {
+        self.below(100) < percent
+    }
+    pub fn bytes(&mut self, n: usize) -> Vec<u8> {
+        (0..n).map(|_| self.next() as u8).collect()
+    }
+}
+
+// ---------------------------------------------------------------- mutation ops
+
+/// One byte-level edit; a mutant is a seed plus a list of these, applied in order.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Op {
+    /// Overwrite bytes at an offset (clipped to the file).
+    Set(usize, Vec<u8>),
+    /// XOR one byte with a mask.
+    Xor(usize, u8),
+    /// Cut the file to this length.
+    Truncate(usize),
+    /// Insert bytes at an offset.
+    Insert(usize, Vec<u8>),
+    /// Delete a range.
+    Delete(usize, usize),
+}
+
+impl std::fmt::Display for Op {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let hex = |b: &[u8]| b.iter().map(|x| format!("{x:02x}")).collect::<String>();
+        match self {
+            Op::Set(a, b) => write!(f, "set@{a}={}", hex(b)),
+            Op::Xor(a, m) => write!(f, "xor@{a}={m:02x}"),
+            Op::Truncate(n) => write!(f, "truncate={n}"),
+            Op::Insert(a, b) => write!(f, "insert@{a}={}", hex(b)),
+            Op::Delete(a, n) => write!(f, "delete@{a}={n}"),
+        }
+    }
+}
+
+impl Op {
+    /// Parses the Display form.
+    pub fn parse(s: &str) -> Option<Op> {
+        let unhex = |h: &str| -> Option<Vec<u8>> {
+            (0..h.len() / 2)
+                .map(|i| u8::from_str_radix(&h[2 * i..2 * i + 2], 16).ok())
+                .collect()
+        };
+        if let Some(n) = s.strip_prefix("truncate=") {
+            return n.parse().ok().map(Op::Truncate);
+        }
+        let (kind, rest) = s.split_once('@')?;
+        let (at, val) = rest.split_once('=')?;
+        let at: usize = at.parse().ok()?;
+        match kind {
+            "set" => Some(Op::Set(at, unhex(val)?)),
+            "xor" => Some(Op::Xor(at, u8::from_str_radix(val, 16).ok()?)),
+            "insert" => Some(Op::Insert(at, unhex(val)?)),
+            "delete" => Some(Op::Delete(at, val.parse().ok()?)),
+            _ => None,
+        }
+    }
+}
+
+/// Applies ops to a copy of `seed`.
+pub fn apply(seed: &[u8], ops: &[Op]) -> Vec<u8> {
+    let mut b = seed.to_vec();
+    for op in ops {
+        match op {
+            Op::Set(at, v) => {
+                for (i, x) in v.iter().enumerate() {
+                    if let Some(y) = b.get_mut(at + i) {
+                        *y = *x;
+                    }
+                }
+            }
+            Op::Xor(at, m) => {
+                if let Some(y) = b.get_mut(*at) {
+                    *y ^= m;
+                }
+            }
+            Op::Truncate(n) => b.truncate(*n),
+            Op::Insert(at, v) => {
+                let at = (*at).min(b.len());
+                b.splice(at..at, v.iter().copied());
+            }
+            Op::Delete(at, n) => {
+                let at = (*at).min(b.len());
+                let end = (at + n).min(b.len());
+                b.drain(at..end);
+            }
+        }
+    }
+    b
+}
+
+// ---------------------------------------------------------------- seed layout
+
+fn rd(b: &[u8], at: usize, w: usize) -> u64 {
+    let mut v = 0u64;
+    for i in 0..w {
+        v |= (*b.get(at + i).unwrap_or(&0) as u64) << (8 * i);
+    }
+    v
+}
+
+/// Where things are in a (valid) seed file.
+#[derive(Clone, Debug, Default)]
+pub struct Layout {
+    pub len: usize,
+    pub minor: u8,
+    pub header_size: usize,
+    pub otp: usize,
+    pub compressed: bool,
+    pub record_len: usize,
+    pub count: u64,
+    /// (start of VLR header, payload length)
+    pub vlrs: Vec<(usize, usize)>,
+    /// Start of the laszip VLR payload.
+    pub laszip: Option<usize>,
+    /// Start of the LAZ chunk table.
+    pub chunk_table: Option<usize>,
+    /// Starts of the compressed chunks (from the chunk table).
+    pub chunk_starts: Vec<usize>,
+    /// Start of the first EVLR.
+    pub evlr_start: Option<usize>,
+}
+
+impl Layout {
+    pub fn of(b: &[u8]) -> Layout {
+        let mut l = Layout {
+            len: b.len(),
+            minor: b[25],
+            header_size: rd(b, 94, 2) as usize,
+            otp: rd(b, 96, 4) as usize,
+            compressed: b[104] & 0xC0 != 0,
+            record_len: rd(b, 105, 2) as usize,
+            count: rd(b, 107, 4),
+            ..Layout::default()
+        };
+        if l.minor >= 4 {
+            let c = rd(b, 247, 8);
+            if c != 0 {
+                l.count = c;
+            }
+            let e = rd(b, 235, 8) as usize;
+            if e > 0 && e < b.len() {
+                l.evlr_start = Some(e);
+            }
+        }
+        let mut at = l.header_size;
+        for _ in 0..rd(b, 100, 4) {
+            let n = rd(b, at + 20, 2) as usize;
+            if &b[at + 2..at + 16] == b"laszip encoded" {
+                l.laszip = Some(at + 54);
+            }
+            l.vlrs.push((at, n));
+            at += 54 + n;
+        }
+        if l.compressed {
+            let ct = rd(b, l.otp, 8) as usize;
+            if ct > l.otp && ct < b.len() {
+                l.chunk_table = Some(ct);
+            }
+            if let Some(p) = l.laszip {
+                if let Ok(vlr) = laz::LazVlr::read_from(&b[p..]) {
+                    let mut cur = std::io::Cursor::new(b);
+                    cur.set_position(l.otp as u64);
+                    if let Ok(t) = laz::laszip::ChunkTable::read_from(&mut cur, &vlr) {
+                        let mut s = l.otp + 8;
+                        for e in t.as_ref() {
+                            l.chunk_starts.push(s);
+                            s += e.byte_count as usize;
+                        }
+                    }
+                }
+            }
+        }
+        l
+    }
+}
+
+// ---------------------------------------------------------------- mutators
+
+const F64S: [f64; 14] = [
+    0.0, -0.0, f64::NAN, f64::INFINITY, f64::NEG_INFINITY, 1e-300, 1e300, 1e-9, 1.0, -1.0,
+    0.001, 1e6, 5e6, f64::MAX,
+];
+
+fn interesting(r: &mut Rng, width: usize, cur: u64, l: &Layout) -> u64 {
+    let max = if width >= 8 { u64::MAX } else { (1u64 << (8 * width)) - 1 };
+    let len = l.len as u64;
+    let v = match r.below(24) {
+        0 => 0,
+        1 => 1,
+        2 => 2,
+        3 => max,
+        4 => max - 1,
+        5 => max / 2,
+        6 => max / 2 + 1,
+        7 => cur.wrapping_add(1),
+        8 => cur.wrapping_sub(1),
+        9 => cur.wrapping_add(r.range(1, 1000) as u64),
+        10 => cur.wrapping_sub(r.range(1, 1000) as u64),
+        11 => cur.wrapping_mul(2),
+        12 => cur / 2,
+        13 => len,
+        14 => len - 1,
+        15 => len + 1,
+        16 => len / 2,
+        17 => l.otp as u64,
+        18 => l.header_size as u64,
+        19 => [227, 235, 375, 54, 60, 20, 28, 34, 30][r.range(0, 9)],
+        20 => 1u64 << r.below(8 * width as u64),
+        21 => (1u64 << r.below(8 * width as u64)).wrapping_sub(1),
+        22 => cur ^ (1 << r.below(8 * width as u64)),
+        _ => r.next(),
+    };
+    v & max
+}
+
+fn set_int(r: &mut Rng, b: &[u8], l: &Layout, at: usize, width: usize) -> Op {
+    let cur = rd(b, at, width);
+    let v = interesting(r, width, cur, l);
+    Op::Set(at, v.to_le_bytes()[..width].to_vec())
+}
+
+fn flip(r: &mut Rng, lo: usize, hi: usize) -> Op {
+    Op::Xor(r.range(lo, hi), 1 << r.below(8))
+}
+
+/// Header fields (offset, width) of the LAS version of the seed.
+fn header_fields(l: &Layout) -> Vec<(usize, usize)> {
+    let mut v = vec![
+        (24, 1), (25, 1), (94, 2), (96, 4), (100, 4), (104, 1), (105, 2), (107, 4),
+        (111, 4), (115, 4), (119, 4), (123, 4), (127, 4),
+    ];
+    if l.minor >= 3 {
+        v.push((227, 8));
+    }
+    if l.minor >= 4 {
+        v.extend([(235, 8), (243, 4), (247, 8), (255, 8), (263, 8)]);
+    }
+    v
+}
+
+/// One random op, aware of the seed's structure.
+fn one_op(r: &mut Rng, b: &[u8], l: &Layout) -> Op {
+    let len = b.len();
+    loop {
+        match r.below(100) {
+            // Anywhere.
+            0..=7 => return flip(r, 0, len),
+            8..=11 => {
+                let at = r.range(0, len);
+                let n = r.range(1, 9);
+                let v = match r.below(3) {
+                    0 => vec![0u8; n],
+                    1 => vec![0xFF; n],
+                    _ => r.bytes(n),
+                };
+                return Op::Set(at, v);
+            }
+            // Header.
+            12..=17 => return flip(r, 0, l.header_size.min(len)),
+            18..=39 => {
+                let f = header_fields(l);
+                let (at, w) = f[r.range(0, f.len())];
+                // The format byte: a compression bit or a format number.
+                if at == 104 && r.chance(50) {
+                    let fmt = b[104] & 0x3F;
+                    let v = match r.below(4) {
+                        0 => fmt ^ 0x80,
+                        1 => (b[104] & 0xC0) | r.below(16) as u8,
+                        2 => b[104] ^ 0x40,
+                        _ => r.next() as u8,
+                    };
+                    return Op::Set(104, vec![v]);
+                }
+                return set_int(r, b, l, at, w);
+            }
+            40..=43 => {
+                // Scale, offset or bounds doubles.
+                let at = 131 + 8 * r.range(0, 12);
+                let v = F64S[r.range(0, F64S.len())];
+                return Op::Set(at, v.to_le_bytes().to_vec());
+            }
+            // VLR headers.
+            44..=50 if !l.vlrs.is_empty() => {
+                let (at, _) = l.vlrs[r.range(0, l.vlrs.len())];
+                return match r.below(5) {
+                    0..=2 => set_int(r, b, l, at + 20, 2),
+                    3 => set_int(r, b, l, at + 18, 2),
+                    _ => flip(r, at, at + 54),
+                };
+            }
+            // laszip VLR payload.
+            51..=60 if l.laszip.is_some() => {
+                let p = l.laszip.unwrap();
+                let n_items = rd(b, p + 32, 2) as usize;
+                let fields = [
+                    (0, 2), (2, 2), (4, 1), (5, 1), (6, 2), (8, 4), (12, 4), (12, 4), (16, 8),
+                    (24, 8), (32, 2), (32, 2),
+                ];
+                if r.chance(35) && n_items > 0 {
+                    let i = r.range(0, n_items);
+                    let off = [0, 2, 4][r.range(0, 3)];
+                    return set_int(r, b, l, p + 34 + 6 * i + off, 2);
+                }
+                let (o, w) = fields[r.range(0, fields.len())];
+                return set_int(r, b, l, p + o, w);
+            }
+            // LAZ chunk-table offset (start of point data, or the copy at the end).
+            61..=64 if l.compressed => {
+                let at = if r.chance(80) { l.otp } else { len - 8 };
+                let cur = rd(b, at, 8);
+                let v: u64 = match r.below(6) {
+                    0 => cur.wrapping_add(r.range(1, 64) as u64),
+                    1 => cur.wrapping_sub(r.range(1, 64) as u64),
+                    2 => [0, u64::MAX, i64::MAX as u64, len as u64, len as u64 - 8][r.range(0, 5)],
+                    3 => r.range(0, len + 100) as u64,
+                    4 => l.otp as u64 + 8,
+                    _ => interesting(r, 8, cur, l),
+                };
+                return Op::Set(at, v.to_le_bytes().to_vec());
+            }
+            // LAZ chunk table.
+            65..=74 if l.chunk_table.is_some() => {
+                let ct = l.chunk_table.unwrap();
+                let end = l.evlr_start.filter(|&e| e > ct).unwrap_or(len);
+                return match r.below(6) {
+                    0 => set_int(r, b, l, ct, 4),
+                    1 | 2 => set_int(r, b, l, ct + 4, 4),
+                    3 => flip(r, ct + 8, end),
+                    4 => {
+                        let at = r.range(ct + 8, end);
+                        let n = r.range(1, 9);
+                        Op::Set(at, r.bytes(n))
+                    }
+                    _ => Op::Truncate(r.range(ct, end)),
+                };
+            }
+            // Compressed data / point records.
+            75..=84 => {
+                let lo = l.otp + if l.compressed { 8 } else { 0 };
+                let hi = l.chunk_table.or(l.evlr_start).unwrap_or(len).max(lo + 1);
+                // Near a chunk start: the raw first point and the decoder's init bytes.
+                let at = if !l.chunk_starts.is_empty() && r.chance(40) {
+                    l.chunk_starts[r.range(0, l.chunk_starts.len())] + r.range(0, 48)
+                } else {
+                    r.range(lo, hi)
+                };
+                return match r.below(5) {
+                    0 | 1 => Op::Xor(at, 1 << r.below(8)),
+                    2 => {
+                        let n = r.range(1, 65);
+                        Op::Set(at, r.bytes(n))
+                    }
+                    3 => Op::Set(at, vec![0; r.range(1, 65)]),
+                    _ => Op::Set(at, vec![0xFF; r.range(1, 65)]),
+                };
+            }
+            // Truncation.
+            85..=91 => {
+                let n = match r.below(6) {
+                    0 => r.range(0, l.header_size + 1),
+                    1 => r.range(l.header_size, l.otp + 1),
+                    2 => (l.otp + r.range(0, 64)).min(len - 1),
+                    3 => r.range(l.otp, len),
+                    4 => len - r.range(1, 200.min(len)),
+                    _ => r.range(0, len),
+                };
+                return Op::Truncate(n);
+            }
+            // Insertions and deletions (everything behind them shifts).
+            92..=95 => {
+                let at = r.range(0, len);
+                return if r.chance(50) {
+                    let n = r.range(1, 65);
+                    Op::Insert(at, r.bytes(n))
+                } else {
+                    Op::Delete(at, r.range(1, 65))
+                };
+            }
+            // EVLRs.
+            96..=99 if l.minor >= 4 => {
+                if let Some(e) = l.evlr_start {
+                    return match r.below(3) {
+                        0 => set_int(r, b, l, e + 20, 8),
+                        1 => flip(r, e, (e + 60).min(len)),
+                        _ => set_int(r, b, l, 235, 8),
+                    };
+                }
+                return set_int(r, b, l, 243, 4);
+            }
+            _ => continue,
+        }
+    }
+}
+
+/// A list of 1–3 ops for a seed.
+pub fn mutation(r: &mut Rng, b: &[u8], l: &Layout) -> Vec<Op> {
+    let n = match r.below(10) {
+        0..=5 => 1,
+        6..=8 => 2,
+        _ => 3,
+    };
+    (0..n).map(|_| one_op(r, b, l)).collect()
+}
+
+// ---------------------------------------------------------------- seeds
+
+fn write_las_from(input: &Path, out: &Path, keep: usize) {
+    let f = LasInput::open(input).expect("seed input");
+    let rl = f.header.record_len as usize;
+    let mut w = LasWriter::create(out, &f).unwrap();
+    let mut n = 0;
+    f.for_each_block(|_, b| {
+        for r in b.chunks_exact(rl) {
+            if n < keep {
+                w.write(r)?;
+                n += 1;
+            }
+        }
+        Ok(())
+    })
+    .unwrap();
+    w.finish().unwrap();
+}
+
+fn vlr(user: &str, id: u16, payload: &[u8], extended: bool) -> Vlr {
+    let (hl, desc_at) = if extended { (60, 28) } else { (54, 22) };
+    let mut raw = vec![0u8; hl];
+    raw[2..2 + user.len()].copy_from_slice(user.as_bytes());
+    raw[18..20].copy_from_slice(&id.to_le_bytes());
+    if extended {
+        raw[20..28].copy_from_slice(&(payload.len() as u64).to_le_bytes());
+    } else {
+        raw[20..22].copy_from_slice(&(payload.len() as u16).to_le_bytes());
+    }
+    raw[desc_at..desc_at + 4].copy_from_slice(b"seed");
+    raw.extend_from_slice(payload);
+    Vlr {
+        raw,
+        user_id: user.into(),
+        record_id: id,
+        description: "seed".into(),
+        payload_at: hl,
+    }
+}
+
+/// A LAS 1.4 point-format-6 file with one VLR and one EVLR, from the first `n`
+/// points of a LAS/LAZ file.
+fn write_las14(input: &Path, out: &Path, n: usize) {
+    let src = LasInput::open(input).unwrap();
+    let sf = src.header.format;
+    let srl = src.header.record_len as usize;
+    let mut h = las::new_header(6, src.header.scale, src.header.offset);
+    h.raw.resize(375, 0);
+    h.raw[25] = 4;
+    h.raw[94..96].copy_from_slice(&375u16.to_le_bytes());
+    h.raw[96..100].copy_from_slice(&375u32.to_le_bytes());
+    h.version = (1, 4);
+    h.offset_to_points = 375;
+    h.by_return = vec![0; 15];
+    let vlrs = [vlr("seed", 1, b"a VLR payload", false)];
+    let evlrs = [vlr("seed", 2, b"an EVLR payload of some length", true)];
+    let mut w = LasWriter::with_header(out, &h, &vlrs, &evlrs).unwrap();
+    let mut k = 0;
+    src.for_each_block(|_, b| {
+        for r in b.chunks_exact(srl) {
+            if k >= n {
+                break;
+            }
+            let mut o = [0u8; 30];
+            o[0..12].copy_from_slice(&r[0..12]);
+            o[12..14].copy_from_slice(&r[12..14]);
+            o[14] = 0x11;
+            o[16] = sf.class(r);
+            o[22..30].copy_from_slice(&(k as f64).to_le_bytes());
+            w.write(&o)?;
+            k += 1;
+        }
+        Ok(())
+    })
+    .unwrap();
+    w.finish().unwrap();
+}
+
+/// A LAZ 1.4 point-format-6 file (written by the las crate) with an EVLR.
+fn write_laz14(input: &Path, out: &Path, n: usize) {
+    let mut reader = ::las::Reader::from_path(input).unwrap();
+    let mut b = ::las::Builder::from((1, 4));
+    b.point_format = ::las::point::Format::new(6).unwrap();
+    b.point_format.is_compressed = true;
+    b.transforms = *reader.header().transforms();
+    b.evlrs.push(::las::Vlr {
+        user_id: "seed".into(),
+        record_id: 2,
+        description: "seed".into(),
+        data: b"an EVLR payload".to_vec(),
+    });
+    let header = b.into_header().unwrap();
+    let mut w = ::las::Writer::from_path(out, header).unwrap();
+    for p in reader.points().take(n) {
+        let mut p = p.unwrap();
+        p.gps_time = Some(p.gps_time.unwrap_or(0.0));
+        p.color = None;
+        w.write_point(p).unwrap();
+    }
+    w.close().unwrap();
+}
+
+/// Writes the seed files into `dir`; returns their paths.
+pub fn make_seeds(dir: &Path, data: &Path) -> Vec<PathBuf> {
+    std::fs::create_dir_all(dir).unwrap();
+    let norway = data.join("norway_class7.laz");
+    let autzen = data.join("autzen_trim.laz");
+    let mut out = Vec::new();
+    for (name, src) in [("norway_class7.laz", &norway), ("autzen_trim.laz", &autzen)] {
+        let p = dir.join(name);
+        std::fs::copy(src, &p).unwrap();
+        out.push(p);
+    }
+    let jobs: [(&str, &Path, usize, u8); 5] = [
+        ("norway_11_f1.las", &norway, usize::MAX, 0),
+        ("autzen_12_f3_4000.las", &autzen, 4000, 0),
+        ("norway_14_f6_evlr.las", &norway, 3000, 1),
+        ("autzen_14_f6_evlr_small.las", &autzen, 300, 1),
+        ("autzen_14_f6_evlr.laz", &autzen, 3000, 2),
+    ];
+    for (name, src, n, kind) in jobs {
+        let p = dir.join(name);
+        let _ = std::fs::remove_file(&p);
+        match kind {
+            0 => write_las_from(src, &p, n),
+            1 => write_las14(src, &p, n),
+            _ => write_laz14(src, &p, n),
+        }
+        out.push(p);
+    }
+    out
+}
+
+// ---------------------------------------------------------------- the child
+
+/// `mutate one FILE`: open and read, print the outcome on stdout.
+fn child_one(path: &Path) -> i32 {
+    match LasInput::open(path) {
+        Err(e) => {
+            println!("ERR open: {e}");
+        }
+        Ok(f) => {
+            let rl = f.header.record_len as usize;
+            let mut n = 0u64;
+            let mut bad_block = false;
+            let r = f.for_each_block(|first, b| {
+                if b.len() % rl != 0 || first != n {
+                    bad_block = true;
+                }
+                n += (b.len() / rl) as u64;
+                Ok(())
+            });
+            match r {
+                Err(e) => println!("ERR read: {e}"),
+                Ok(()) if bad_block => println!("BADBLOCK"),
+                Ok(()) if n != f.header.count => {
+                    println!("COUNT read {n} records, header says {}", f.header.count)
+                }
+                Ok(()) => println!("OK {n}"),
+            }
+        }
+    }
+    0
+}
+
+// ---------------------------------------------------------------- running children
+
+struct Outcome {
+    code: Option<i32>,
+    signal: Option<i32>,
+    timed_out: bool,
+    stdout: String,
+    stderr: String,
+    secs: f64,
+}
+
+fn run_child(prog: &Path, args: &[&str], mem_mb: u64, timeout: Duration) -> Outcome {
+    let mut cmd = Command::new("sh");
+    cmd.arg("-c")
+        .arg(format!("ulimit -v {} && exec \"$0\" \"$@\"", mem_mb * 1024))
+        .arg(prog)
+        .args(args)
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .env("RUST_BACKTRACE", "1");
+    let t = Instant::now();
+    let mut child = cmd.spawn().expect("spawn child");
+    let mut so = child.stdout.take().unwrap();
+    let mut se = child.stderr.take().unwrap();
+    let ho = std::thread::spawn(move || {
+        let mut s = Vec::new();
+        let _ = so.read_to_end(&mut s);
+        s
+    });
+    let he = std::thread::spawn(move || {
+        let mut s = Vec::new();
+        let _ = se.read_to_end(&mut s);
+        s
+    });
+    let mut timed_out = false;
+    let status = loop {
+        if let Some(s) = child.try_wait().unwrap() {
+            break s;
+        }
+        if t.elapsed() > timeout {
+            timed_out = true;
+            let _ = child.kill();
+            break child.wait().unwrap();
+        }
+        std::thread::sleep(Duration::from_millis(2));
+    };
+    let stdout = String::from_utf8_lossy(&ho.join().unwrap()).to_string();
+    let stderr = String::from_utf8_lossy(&he.join().unwrap()).to_string();
+    #[cfg(unix)]
+    let signal = {
+        use std::os::unix::process::ExitStatusExt;
+        status.signal()
+    };
+    #[cfg(not(unix))]
+    let signal = None;
+    Outcome {
+        code: status.code(),
+        signal,
+        timed_out,
+        stdout,
+        stderr,
+        secs: t.elapsed().as_secs_f64(),
+    }
+}
+
+/// Digits → '#', temp names and paths stripped: a stable signature of a message.
+fn normalise(s: &str) -> String {
+    let mut o = String::new();
+    let mut last_digit = false;
+    for c in s.chars() {
+        if c.is_ascii_digit() {
+            if !last_digit {
+                o.push('#');
+            }
+            last_digit = true;
+        } else {
+            o.push(c);
+            last_digit = false;
+        }
+    }
+    o.chars().take(160).collect()
+}
+
+fn panic_sig(stderr: &str) -> Option<String> {
+    let line = stderr.lines().find(|l| l.contains("panicked at"))?;
+    let loc = line.split("panicked at").nth(1).unwrap_or("").trim();
+    // "src/foo.rs:12:5:" → file and line; the message is on the next line.
+    let loc: String = loc.split(':').take(2).collect::<Vec<_>>().join(":");
+    let msg = stderr
+        .lines()
+        .skip_while(|l| !l.contains("panicked at"))
+        .nth(1)
+        .unwrap_or("");
+    Some(format!("{loc} {}", normalise(msg)))
+}
+
+fn abort_sig(o: &Outcome) -> String {
+    let last = o.stderr.lines().rev().find(|l| !l.trim().is_empty()).unwrap_or("");
+    normalise(last)
+}
+
+/// A finding: (kind, signature, detail).
+type Finding = (String, String, String);
+
+fn judge_lib(o: &Outcome, path: &str) -> Option<Finding> {
+    let det = || format!("stdout: {}\nstderr: {}", o.stdout.trim(), o.stderr.trim());
+    if o.timed_out {
+        return Some(("hang-lib".into(), "timeout".into(), det()));
+    }
+    if let Some(s) = o.signal {
+        return Some(("signal-lib".into(), format!("signal {s}: {}", abort_sig(o)), det()));
+    }
+    if let Some(p) = panic_sig(&o.stderr) {
+        let kind = if o.code == Some(101) { "panic-lib" } else { "caught-panic-lib" };
+        return Some((kind.into(), p, det()));
+    }
+    if o.code != Some(0) {
+        return Some(("exit-lib".into(), format!("exit {:?}: {}", o.code, abort_sig(o)), det()));
+    }
+    let out = o.stdout.trim();
+    if out.starts_with("COUNT") || out.starts_with("BADBLOCK") {
+        return Some(("count-lib".into(), normalise(out), det()));
+    }
+    if out.starts_with("ERR") && !out.contains(path) {
+        return Some(("nopath-lib".into(), normalise(out), det()));
+    }
+    if !out.starts_with("ERR") && !out.starts_with("OK") {
+        return Some(("weird-lib".into(), normalise(out), det()));
+    }
+    None
+}
+
+fn leftovers(dir: &Path, allowed: &[&str]) -> Vec<String> {
+    std::fs::read_dir(dir)
+        .map(|r| {
+            r.filter_map(|e| e.ok())
+                .map(|e| e.file_name().to_string_lossy().to_string())
+                .filter(|n| !allowed.contains(&n.as_str()))
+                .collect()
+        })
+        .unwrap_or_default()
+}
+
+fn judge_bin(o: &Outcome, path: &str, what: &str, outdir: Option<&Path>) -> Option<Finding> {
+    let det = || format!("exit {:?} signal {:?} in {:.2}s\nstderr: {}", o.code, o.signal, o.secs, o.stderr.trim());
+    if o.timed_out {
+        return Some((format!("hang-{what}"), "timeout".into(), det()));
+    }
+    if let Some(s) = o.signal {
+        return Some((format!("signal-{what}"), format!("signal {s}: {}", abort_sig(o)), det()));
+    }
+    if let Some(p) = panic_sig(&o.stderr) {
+        return Some((format!("panic-{what}"), p, det()));
+    }
+    let err_line = o
+        .stderr
+        .lines()
+        .find(|l| l.contains("error"))
+        .unwrap_or("")
+        .to_string();
+    match o.code {
+        Some(0) => {}
+        Some(2) => {
+            if !err_line.contains(path) {
+                return Some((format!("nopath-{what}"), normalise(&err_line), det()));
+            }
+        }
+        c => {
+            return Some((format!("exit-{what}"), format!("exit {c:?}: {}", normalise(&err_line)), det()));
+        }
+    }
+    if let Some(d) = outdir {
+        let allowed: &[&str] = if o.code == Some(0) { &["o.las"] } else { &[] };
+        let left = leftovers(d, allowed);
+        if !left.is_empty() {
+            let names: Vec<String> = left.iter().map(|n| normalise(n)).collect();
+            return Some((format!("leftover-{what}"), names.join(","), format!("left {left:?}\n{}", det())));
+        }
+        if o.code == Some(0) {
+            let out = d.join("o.las");
+            if !out.exists() {
+                return Some((format!("nooutput-{what}"), "exit 0 without output".into(), det()));
+            }
+        }
+    }
+    None
+}
+
+// ---------------------------------------------------------------- the fuzz loop
+
+struct Cfg {
+    me: PathBuf,
+    bin: PathBuf,
+    bin_every: u64,
+    mem_mb: u64,
+    timeout: Duration,
+    out: PathBuf,
+}
+
+struct Seed {
+    path: PathBuf,
+    name: String,
+    bytes: Vec<u8>,
+    layout: Layout,
+}
+
+#[derive(Default)]
+struct Stats {
+    inputs: u64,
+    lib_runs: u64,
+    bin_runs: u64,
+    lib_ok: u64,
+    lib_err: u64,
+    bin_ok: u64,
+    bin_err: u64,
+    per_seed: BTreeMap<String, u64>,
+    /// signature → (count, first seed, minimised ops, detail)
+    findings: BTreeMap<(String, String), (u64, String, Vec<Op>, String)>,
+}
+
+/// Runs every check on one mutant; returns the findings.
+fn check(cfg: &Cfg, work: &Path, seed: &Seed, ops: &[Op], bin_mode: bool) -> (Vec<Finding>, bool, Option<bool>) {
+    let ext = seed.path.extension().unwrap().to_string_lossy().to_string();
+    let file = work.join(format!("in.{ext}"));
+    std::fs::write(&file, apply(&seed.bytes, ops)).unwrap();
+    let fs = file.to_str().unwrap();
+    let mut found = Vec::new();
+    let o = run_child(&cfg.me, &["one", fs], cfg.mem_mb, cfg.timeout);
+    let lib_ok = o.stdout.starts_with("OK");
+    found.extend(judge_lib(&o, fs));
+    let mut bin_ok = None;
+    if bin_mode {
+        let o = run_child(&cfg.bin, &["info", fs], cfg.mem_mb, cfg.timeout);
+        found.extend(judge_bin(&o, fs, "info", None));
+        let outdir = work.join("out");
+        let _ = std::fs::remove_dir_all(&outdir);
+        std::fs::create_dir_all(&outdir).unwrap();
+        let out = outdir.join("o.las");
+        let o = run_child(
+            &cfg.bin,
+            &["denoise", fs, "-o", out.to_str().unwrap(), "-q", "--threads", "1", "--passes", "2"],
+            cfg.mem_mb,
+            cfg.timeout,
+        );
+        bin_ok = Some(o.code == Some(0));
+        found.extend(judge_bin(&o, fs, "denoise", Some(&outdir)));
+        let _ = std::fs::remove_dir_all(&outdir);
+    }
+    (found, lib_ok, bin_ok)
+}
+
+/// Drops ops one by one while the same finding (kind, signature) persists.
+fn minimise(cfg: &Cfg, work: &Path, seed: &Seed, ops: &[Op], f: &Finding, bin_mode: bool) -> Vec<Op> {
+    let mut cur = ops.to_vec();
+    let mut i = 0;
+    while cur.len() > 1 && i < cur.len() {
+        let mut cand = cur.clone();
+        cand.remove(i);
+        let (found, _, _) = check(cfg, work, seed, &cand, bin_mode);
+        if found.iter().any(|g| g.0 == f.0 && g.1 == f.1) {
+            cur = cand;
+        } else {
+            i += 1;
+        }
+    }
+    cur
+}
+
+fn save(cfg: &Cfg, seed: &Seed, ops: &[Op], f: &Finding, n: u64) {
+    let slug: String = format!("{}-{}", f.0, f.1)
+        .chars()
+        .map(|c| if c.is_ascii_alphanumeric() { c } else { '_' })
+        .take(80)
+        .collect();
+    let dir = cfg.out.join(slug);
+    let _ = std::fs::create_dir_all(&dir);
+    let ext = seed.path.extension().unwrap().to_string_lossy().to_string();
+    let base = format!("{}-{n}", seed.name);
+    let _ = std::fs::write(dir.join(format!("{base}.{ext}")), apply(&seed.bytes, ops));
+    let ops_s: Vec<String> = ops.iter().map(|o| o.to_string()).collect();
+    let _ = std::fs::write(
+        dir.join(format!("{base}.txt")),
+        format!(
+            "kind: {}\nsignature: {}\nseed: {}\nops: {}\n{}\n",
+            f.0,
+            f.1,
+            seed.path.display(),
+            ops_s.join(" "),
+            f.2
+        ),
+    );
+}
+
+fn worker(cfg: Arc<Cfg>, seeds: Arc<Vec<Seed>>, stats: Arc<Mutex<Stats>>, mut rng: Rng, deadline: Instant, id: usize, counter: Arc<AtomicU64>) {
+    let work = std::env::temp_dir().join(format!("pointsieve-fuzz-{}-w{id}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&work);
+    std::fs::create_dir_all(&work).unwrap();
+    while Instant::now() < deadline {
+        let k = counter.fetch_add(1, Ordering::Relaxed);
+        let seed = &seeds[(k % seeds.len() as u64) as usize];
+        let ops = mutation(&mut rng, &seed.bytes, &seed.layout);
+        let small = seed.bytes.len() < 200_000;
+        let bin_mode = cfg.bin_every > 0 && small && (k / seeds.len() as u64) % cfg.bin_every == 0;
+        let (found, lib_ok, bin_ok) = check(&cfg, &work, seed, &ops, bin_mode);
+        {
+            let mut s = stats.lock().unwrap();
+            s.inputs += 1;
+            s.lib_runs += 1;
+            *s.per_seed.entry(seed.name.clone()).or_default() += 1;
+            if lib_ok { s.lib_ok += 1 } else { s.lib_err += 1 }
+            if let Some(b) = bin_ok {
+                s.bin_runs += 1;
+                if b { s.bin_ok += 1 } else { s.bin_err += 1 }
+            }
+        }
+        for f in found {
+            let key = (f.0.clone(), f.1.clone());
+            let new = {
+                let mut s = stats.lock().unwrap();
+                let e = s.findings.entry(key.clone()).or_insert((0, String::new(), Vec::new(), String::new()));
+                e.0 += 1;
+                e.0 == 1
+            };
+            let n = stats.lock().unwrap().findings[&key].0;
+            if new {
+                let min = minimise(&cfg, &work, seed, &ops, &f, bin_mode);
+                let ops_s: Vec<String> = min.iter().map(|o| o.to_string()).collect();
+                eprintln!(
+                    "NEW [{}] {}\n    seed {} ops {}\n    {}",
+                    f.0,
+                    f.1,
+                    seed.name,
+                    ops_s.join(" "),
+                    f.2.lines().take(6).collect::<Vec<_>>().join("\n    ")
+                );
+                save(&cfg, seed, &min, &f, n);
+                let mut s = stats.lock().unwrap();
+                let e = s.findings.get_mut(&key).unwrap();
+                e.1 = seed.name.clone();
+                e.2 = min;
+                e.3 = f.2.clone();
+            } else if n <= 3 {
+                save(&cfg, seed, &ops, &f, n);
+            }
+        }
+    }
+    let _ = std::fs::remove_dir_all(&work);
+}
+
+fn summary(s: &Stats, secs: f64) -> String {
+    let mut o = format!(
+        "{:.0}s: {} inputs ({:.1}/s); library runs {} (ok {}, error {}); binary runs {} (exit 0 {}, nonzero {}); {} distinct findings\n",
+        secs,
+        s.inputs,
+        s.inputs as f64 / secs.max(1e-9),
+        s.lib_runs,
+        s.lib_ok,
+        s.lib_err,
+        s.bin_runs,
+        s.bin_ok,
+        s.bin_err,
+        s.findings.len()
+    );
+    for (seed, n) in &s.per_seed {
+        o += &format!("  seed {seed}: {n}\n");
+    }
+    for ((k, sig), (n, seed, ops, _)) in &s.findings {
+        let ops_s: Vec<String> = ops.iter().map(|o| o.to_string()).collect();
+        o += &format!("  [{k}] x{n} {sig}\n      e.g. {seed}: {}\n", ops_s.join(" "));
+    }
+    o
+}
+
+fn fuzz(args: &[String]) -> i32 {
+    let me = std::env::current_exe().unwrap();
+    let mut seconds = 60u64;
+    let mut jobs = 2usize;
+    let mut rng_seed = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap()
+        .as_nanos() as u64;
+    let mut bin = me.parent().unwrap().join("pointsieve");
+    let mut bin_every = 8;
+    let mut out = PathBuf::from("/tmp/pointsieve-fuzz-out");
+    let mut mem_mb = 4096;
+    let mut timeout = 20u64;
+    let mut seed_paths = Vec::new();
+    let mut it = args.iter();
+    while let Some(a) = it.next() {
+        let mut val = || it.next().expect("option value").clone();
+        match a.as_str() {
+            "--seconds" => seconds = val().parse().unwrap(),
+            "--jobs" => jobs = val().parse().unwrap(),
+            "--rng" => rng_seed = val().parse().unwrap(),
+            "--bin" => bin = PathBuf::from(val()),
+            "--bin-every" => bin_every = val().parse().unwrap(),
+            "--out" => out = PathBuf::from(val()),
+            "--mem-mb" => mem_mb = val().parse().unwrap(),
+            "--timeout" => timeout = val().parse().unwrap(),
+            s => seed_paths.push(PathBuf::from(s)),
+        }
+    }
+    if seed_paths.is_empty() {
+        eprintln!("no seeds given: use `mutate seeds DIR` and pass DIR/*");
+        return 2;
+    }
+    if bin_every > 0 && !bin.exists() {
+        eprintln!("{}: no such binary (use --bin or --bin-every 0)", bin.display());
+        return 2;
+    }
+    let seeds: Vec<Seed> = seed_paths
+        .iter()
+        .map(|p| {
+            let bytes = std::fs::read(p).unwrap();
+            Seed {
+                name: p.file_name().unwrap().to_string_lossy().to_string(),
+                layout: Layout::of(&bytes),
+                path: p.clone(),
+                bytes,
+            }
+        })
+        .collect();
+    for s in &seeds {
+        eprintln!(
+            "seed {}: {} bytes, LAS 1.{}, {} points, {}{} VLRs, {} chunks",
+            s.name,
+            s.bytes.len(),
+            s.layout.minor,
+            s.layout.count,
+            if s.layout.compressed { "LAZ, " } else { "" },
+            s.layout.vlrs.len(),
+            s.layout.chunk_starts.len()
+        );
+    }
+    eprintln!("rng seed {rng_seed}, {jobs} jobs, {seconds} s, findings in {}", out.display());
+    std::fs::create_dir_all(&out).unwrap();
+    let cfg = Arc::new(Cfg {
+        me,
+        bin,
+        bin_every,
+        mem_mb,
+        timeout: Duration::from_secs(timeout),
+        out: out.clone(),
+    });
+    let seeds = Arc::new(seeds);
+    let stats = Arc::new(Mutex::new(Stats::default()));
+    let t0 = Instant::now();
+    let deadline = t0 + Duration::from_secs(seconds);
+    let counter = Arc::new(AtomicU64::new(0));
+    let mut rng = Rng(rng_seed);
+    let handles: Vec<_> = (0..jobs)
+        .map(|j| {
+            let (cfg, seeds, stats, counter) = (cfg.clone(), seeds.clone(), stats.clone(), counter.clone());
+            let r = Rng(rng.next());
+            std::thread::spawn(move || worker(cfg, seeds, stats, r, deadline, j, counter))
+        })
+        .collect();
+    let mut last = Instant::now();
+    while Instant::now() < deadline {
+        std::thread::sleep(Duration::from_millis(500));
+        if last.elapsed() > Duration::from_secs(60) {
+            last = Instant::now();
+            let s = stats.lock().unwrap();
+            eprintln!("... {} inputs, {} findings", s.inputs, s.findings.len());
+        }
+    }
+    for h in handles {
+        h.join().unwrap();
+    }
+    let s = stats.lock().unwrap();
+    let text = summary(&s, t0.elapsed().as_secs_f64());
+    print!("{text}");
+    let _ = std::fs::write(out.join(format!("summary-{rng_seed}.txt")), &text);
+    0
+}
+
+fn main() {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let code = match args.first().map(|s| s.as_str()) {
+        Some("one") => child_one(Path::new(&args[1])),
+        Some("seeds") => {
+            let data = Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/data");
+            for p in make_seeds(Path::new(&args[1]), &data) {
+                println!("{}", p.display());
+            }
+            0
+        }
+        Some("replay") => {
+            let seed = std::fs::read(&args[1]).unwrap();
+            let ops: Vec<Op> = args[2..]
+                .iter()
+                .flat_map(|s| s.split_whitespace())
+                .map(|s| Op::parse(s).unwrap_or_else(|| panic!("bad op {s}")))
+                .collect();
+            std::io::stdout().write_all(&apply(&seed, &ops)).unwrap();
+            0
+        }
+        Some("run") => fuzz(&args[1..]),
+        _ => {
+            eprintln!("usage: mutate seeds DIR | run [options] SEED... | one FILE | replay SEED OPS...");
+            2
+        }
+    };
+    std::process::exit(code);
+}
