@@ -35,7 +35,7 @@
 //! mutate replay SEED OPS                # apply OPS (as printed in a finding) and write stdout
 //! ```
 
-use pointsieve::io::las::{self, LasInput, LasWriter, Vlr};
+use pointsieve::io::las::LasInput;
 use std::collections::BTreeMap;
 use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
@@ -474,103 +474,51 @@ pub fn mutation(r: &mut Rng, b: &[u8], l: &Layout) -> Vec<Op> {
 }
 
 // ---------------------------------------------------------------- seeds
+//
+// Seeds are written with the `las` crate (not pointsieve's writer), so the fuzzer does not
+// depend on pointsieve's API beyond `LasInput::open` + `for_each_block`.
 
-fn write_las_from(input: &Path, out: &Path, keep: usize) {
-    let f = LasInput::open(input).expect("seed input");
-    let rl = f.header.record_len as usize;
-    let mut w = LasWriter::create(out, &f).unwrap();
-    let mut n = 0;
-    f.for_each_block(|_, b| {
-        for r in b.chunks_exact(rl) {
-            if n < keep {
-                w.write(r)?;
-                n += 1;
-            }
-        }
-        Ok(())
-    })
-    .unwrap();
-    w.finish().unwrap();
-}
-
-fn vlr(user: &str, id: u16, payload: &[u8], extended: bool) -> Vlr {
-    let (hl, desc_at) = if extended { (60, 28) } else { (54, 22) };
-    let mut raw = vec![0u8; hl];
-    raw[2..2 + user.len()].copy_from_slice(user.as_bytes());
-    raw[18..20].copy_from_slice(&id.to_le_bytes());
-    if extended {
-        raw[20..28].copy_from_slice(&(payload.len() as u64).to_le_bytes());
-    } else {
-        raw[20..22].copy_from_slice(&(payload.len() as u16).to_le_bytes());
-    }
-    raw[desc_at..desc_at + 4].copy_from_slice(b"seed");
-    raw.extend_from_slice(payload);
-    Vlr {
-        raw,
-        user_id: user.into(),
-        record_id: id,
-        description: "seed".into(),
-        payload_at: hl,
-    }
-}
-
-/// A LAS 1.4 point-format-6 file with one VLR and one EVLR, from the first `n`
-/// points of a LAS/LAZ file.
-fn write_las14(input: &Path, out: &Path, n: usize) {
-    let src = LasInput::open(input).unwrap();
-    let sf = src.header.format;
-    let srl = src.header.record_len as usize;
-    let mut h = las::new_header(6, src.header.scale, src.header.offset);
-    h.raw.resize(375, 0);
-    h.raw[25] = 4;
-    h.raw[94..96].copy_from_slice(&375u16.to_le_bytes());
-    h.raw[96..100].copy_from_slice(&375u32.to_le_bytes());
-    h.version = (1, 4);
-    h.offset_to_points = 375;
-    h.by_return = vec![0; 15];
-    let vlrs = [vlr("seed", 1, b"a VLR payload", false)];
-    let evlrs = [vlr("seed", 2, b"an EVLR payload of some length", true)];
-    let mut w = LasWriter::with_header(out, &h, &vlrs, &evlrs).unwrap();
-    let mut k = 0;
-    src.for_each_block(|_, b| {
-        for r in b.chunks_exact(srl) {
-            if k >= n {
-                break;
-            }
-            let mut o = [0u8; 30];
-            o[0..12].copy_from_slice(&r[0..12]);
-            o[12..14].copy_from_slice(&r[12..14]);
-            o[14] = 0x11;
-            o[16] = sf.class(r);
-            o[22..30].copy_from_slice(&(k as f64).to_le_bytes());
-            w.write(&o)?;
-            k += 1;
-        }
-        Ok(())
-    })
-    .unwrap();
-    w.finish().unwrap();
-}
-
-/// A LAZ 1.4 point-format-6 file (written by the las crate) with an EVLR.
-fn write_laz14(input: &Path, out: &Path, n: usize) {
+/// Writes the first `n` points of `input` as LAS `version`, point format `format`
+/// (compressed: LAZ), keeping the input's VLRs, with one EVLR when `evlr`.
+fn write_seed(input: &Path, out: &Path, version: (u8, u8), format: u8, compressed: bool, n: usize, evlr: bool) {
     let mut reader = ::las::Reader::from_path(input).unwrap();
-    let mut b = ::las::Builder::from((1, 4));
-    b.point_format = ::las::point::Format::new(6).unwrap();
-    b.point_format.is_compressed = true;
-    b.transforms = *reader.header().transforms();
-    b.evlrs.push(::las::Vlr {
+    let mut b = ::las::Builder::from(reader.header().clone());
+    b.version = ::las::Version::new(version.0, version.1);
+    b.point_format = ::las::point::Format::new(format).unwrap();
+    b.point_format.is_compressed = compressed;
+    if version.1 < 2 {
+        b.gps_time_type = ::las::GpsTimeType::Week;
+    }
+    b.vlrs.retain(|v| v.user_id != "laszip encoded");
+    b.vlrs.push(::las::Vlr {
         user_id: "seed".into(),
-        record_id: 2,
-        description: "seed".into(),
-        data: b"an EVLR payload".to_vec(),
+        record_id: 1,
+        description: "a seed VLR".into(),
+        data: b"a VLR payload".to_vec(),
     });
+    b.evlrs.clear();
+    if evlr {
+        b.evlrs.push(::las::Vlr {
+            user_id: "seed".into(),
+            record_id: 2,
+            description: "a seed EVLR".into(),
+            data: b"an EVLR payload of some length".to_vec(),
+        });
+    }
+    let fmt = b.point_format;
     let header = b.into_header().unwrap();
     let mut w = ::las::Writer::from_path(out, header).unwrap();
-    for p in reader.points().take(n) {
+    let data = reader.read_points(n.min(reader.header().number_of_points() as usize) as u64).unwrap();
+    for p in data.points() {
         let mut p = p.unwrap();
-        p.gps_time = Some(p.gps_time.unwrap_or(0.0));
-        p.color = None;
+        p.gps_time = if fmt.has_gps_time { Some(p.gps_time.unwrap_or(0.0)) } else { None };
+        p.color = if fmt.has_color { Some(p.color.unwrap_or_default()) } else { None };
+        if !fmt.is_extended && p.return_number > 5 {
+            p.return_number = 5;
+        }
+        if !fmt.is_extended && p.number_of_returns > 5 {
+            p.number_of_returns = 5;
+        }
         w.write_point(p).unwrap();
     }
     w.close().unwrap();
@@ -584,24 +532,23 @@ pub fn make_seeds(dir: &Path, data: &Path) -> Vec<PathBuf> {
     let mut out = Vec::new();
     for (name, src) in [("norway_class7.laz", &norway), ("autzen_trim.laz", &autzen)] {
         let p = dir.join(name);
+        let _ = std::fs::remove_file(&p);
         std::fs::copy(src, &p).unwrap();
         out.push(p);
     }
-    let jobs: [(&str, &Path, usize, u8); 5] = [
-        ("norway_11_f1.las", &norway, usize::MAX, 0),
-        ("autzen_12_f3_4000.las", &autzen, 4000, 0),
-        ("norway_14_f6_evlr.las", &norway, 3000, 1),
-        ("autzen_14_f6_evlr_small.las", &autzen, 300, 1),
-        ("autzen_14_f6_evlr.laz", &autzen, 3000, 2),
+    type Job<'a> = (&'a str, &'a Path, (u8, u8), u8, bool, usize, bool);
+    let jobs: [Job; 6] = [
+        ("norway_11_f1.las", &norway, (1, 1), 1, false, usize::MAX, false),
+        ("autzen_12_f3_4000.las", &autzen, (1, 2), 3, false, 4000, false),
+        ("autzen_13_f0_500.las", &autzen, (1, 3), 0, false, 500, false),
+        ("norway_14_f6_evlr.las", &norway, (1, 4), 6, false, 3000, true),
+        ("autzen_14_f7_evlr_300.las", &autzen, (1, 4), 7, false, 300, true),
+        ("autzen_14_f6_evlr_3000.laz", &autzen, (1, 4), 6, true, 3000, true),
     ];
-    for (name, src, n, kind) in jobs {
+    for (name, src, v, f, c, n, e) in jobs {
         let p = dir.join(name);
         let _ = std::fs::remove_file(&p);
-        match kind {
-            0 => write_las_from(src, &p, n),
-            1 => write_las14(src, &p, n),
-            _ => write_laz14(src, &p, n),
-        }
+        write_seed(src, &p, v, f, c, n, e);
         out.push(p);
     }
     out
@@ -723,22 +670,56 @@ fn normalise(s: &str) -> String {
     o.chars().take(160).collect()
 }
 
+/// The first backtrace frame in laz or pointsieve code (skipping std, the panic
+/// machinery and the fuzzer), e.g. `laz::laszip::chunk_table::ChunkTable::read`.
+fn first_frame(stderr: &str) -> String {
+    for l in stderr.lines() {
+        let t = l.trim_start();
+        let Some((num, f)) = t.split_once(": ") else { continue };
+        if !num.chars().all(|c| c.is_ascii_digit()) {
+            continue;
+        }
+        let f = f.trim_start_matches('<');
+        if f.starts_with("laz::") || f.starts_with("pointsieve::") || f.starts_with("las::") {
+            // Drop generic arguments and closure hashes.
+            let mut s = String::new();
+            let mut depth = 0;
+            for c in f.chars() {
+                match c {
+                    '<' => depth += 1,
+                    '>' => depth -= 1,
+                    _ if depth == 0 => s.push(c),
+                    _ => {}
+                }
+            }
+            return s.split(" as ").next().unwrap_or("").to_string();
+        }
+    }
+    String::new()
+}
+
 fn panic_sig(stderr: &str) -> Option<String> {
     let line = stderr.lines().find(|l| l.contains("panicked at"))?;
     let loc = line.split("panicked at").nth(1).unwrap_or("").trim();
     // "src/foo.rs:12:5:" → file and line; the message is on the next line.
     let loc: String = loc.split(':').take(2).collect::<Vec<_>>().join(":");
+    let loc = loc.rsplit("/src/").next().unwrap_or(&loc).to_string();
     let msg = stderr
         .lines()
         .skip_while(|l| !l.contains("panicked at"))
         .nth(1)
         .unwrap_or("");
-    Some(format!("{loc} {}", normalise(msg)))
+    Some(format!("{loc} {} in {}", normalise(msg), first_frame(stderr)))
 }
 
 fn abort_sig(o: &Outcome) -> String {
-    let last = o.stderr.lines().rev().find(|l| !l.trim().is_empty()).unwrap_or("");
-    normalise(last)
+    let first = o
+        .stderr
+        .lines()
+        .find(|l| l.contains("memory allocation") || l.contains("error"))
+        .or_else(|| o.stderr.lines().find(|l| !l.trim().is_empty()))
+        .unwrap_or("");
+    format!("{} in {}", normalise(first), first_frame(&o.stderr))
 }
 
 /// A finding: (kind, signature, detail).
@@ -792,7 +773,8 @@ fn judge_bin(o: &Outcome, path: &str, what: &str, outdir: Option<&Path>) -> Opti
         return Some((format!("signal-{what}"), format!("signal {s}: {}", abort_sig(o)), det()));
     }
     if let Some(p) = panic_sig(&o.stderr) {
-        return Some((format!("panic-{what}"), p, det()));
+        let kind = if o.code == Some(101) { "panic" } else { "caught-panic" };
+        return Some((format!("{kind}-{what}"), p, det()));
     }
     let err_line = o
         .stderr

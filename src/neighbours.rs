@@ -27,6 +27,19 @@ pub struct Index {
     of_point: Vec<u32>,
 }
 
+/// Interleaves the low 21 bits of three integers (a Morton / Z-order code).
+fn morton3(v: [u64; 3]) -> u64 {
+    fn spread(mut x: u64) -> u64 {
+        x &= 0x1f_ffff;
+        x = (x | (x << 32)) & 0x1f00000000ffff;
+        x = (x | (x << 16)) & 0x1f0000ff0000ff;
+        x = (x | (x << 8)) & 0x100f00f00f00f00f;
+        x = (x | (x << 4)) & 0x10c30c30c30c30c3;
+        (x | (x << 2)) & 0x1249249249249249
+    }
+    spread(v[0]) | (spread(v[1]) << 1) | (spread(v[2]) << 2)
+}
+
 /// One neighbour candidate: squared distance, global id, chunk index.
 type Cand = (f64, u64, u32);
 
@@ -34,11 +47,34 @@ impl Index {
     /// Builds the index over all points of the chunk.
     pub fn build(chunk: &Chunk) -> Index {
         let n = chunk.len();
+        // Morton order (then exact position, then id): identical positions end up
+        // adjacent for deduplication, and queries walked in this order touch the tree
+        // with good locality (about 2x faster than file order on shuffled input).
+        let mut lo = [f64::INFINITY; 3];
+        let mut hi = [f64::NEG_INFINITY; 3];
+        for i in 0..n {
+            let p = chunk.pos(i);
+            for a in 0..3 {
+                lo[a] = lo[a].min(p[a]);
+                hi[a] = hi[a].max(p[a]);
+            }
+        }
+        let scale = [0, 1, 2].map(|a| {
+            let e = hi[a] - lo[a];
+            if e > 0.0 { 2097151.0 / e } else { 0.0 }
+        });
+        let code: Vec<u64> = (0..n)
+            .map(|i| {
+                let p = chunk.pos(i);
+                morton3([0, 1, 2].map(|a| ((p[a] - lo[a]) * scale[a]) as u64))
+            })
+            .collect();
         let mut order: Vec<u32> = (0..n as u32).collect();
         order.par_sort_unstable_by(|&a, &b| {
             let (a, b) = (a as usize, b as usize);
-            chunk.x[a]
-                .total_cmp(&chunk.x[b])
+            code[a]
+                .cmp(&code[b])
+                .then(chunk.x[a].total_cmp(&chunk.x[b]))
                 .then(chunk.y[a].total_cmp(&chunk.y[b]))
                 .then(chunk.z[a].total_cmp(&chunk.z[b]))
                 .then(chunk.id[a].cmp(&chunk.id[b]))
@@ -70,6 +106,11 @@ impl Index {
             members: order,
             of_point,
         }
+    }
+
+    /// Chunk indices in Morton order (the order queries should be made in).
+    pub fn order(&self) -> &[u32] {
+        &self.members
     }
 
     fn members_of(&self, u: usize) -> &[u32] {
@@ -224,38 +265,56 @@ impl Knn {
 /// when the chunk holds the whole cloud.
 pub fn knn(chunk: &Chunk, index: &Index, k: usize, select: &[bool]) -> Knn {
     let n = chunk.len();
+    let whole = chunk.region.is_everything();
+    const BLOCK: usize = 1024;
+    // Queries run in Morton order; each block returns its results, scattered after.
+    let results: Vec<(Vec<u32>, Vec<(u32, f64)>, Vec<bool>)> = index
+        .order()
+        .par_chunks(BLOCK)
+        .map(|slots| {
+            let mut out = Vec::with_capacity(k + 8);
+            let mut tmp = Vec::with_capacity(k + 8);
+            let mut lens = Vec::with_capacity(slots.len());
+            let mut nb = Vec::with_capacity(slots.len() * k);
+            let mut cert = Vec::with_capacity(slots.len());
+            for &i in slots {
+                let i = i as usize;
+                if !select[i] {
+                    lens.push(0);
+                    cert.push(false);
+                    continue;
+                }
+                index.knn(chunk, i, k, &mut out, &mut tmp);
+                lens.push(out.len() as u32);
+                nb.extend(out.iter().map(|c| (c.2, c.0.sqrt())));
+                cert.push(
+                    whole
+                        || chunk.pinned[i]
+                        || (out.len() == k
+                            && k > 0
+                            && out[k - 1].0.sqrt() < chunk.region.clearance(chunk.pos(i))),
+                );
+            }
+            (lens, nb, cert)
+        })
+        .collect();
     let mut idx = vec![0u32; n * k];
     let mut dist = vec![0f64; n * k];
     let mut len = vec![0u32; n];
     let mut certified = vec![false; n];
-    let whole = chunk.region.is_everything();
-    const BLOCK: usize = 1024;
-    idx.par_chunks_mut(BLOCK * k)
-        .zip(dist.par_chunks_mut(BLOCK * k))
-        .zip(len.par_chunks_mut(BLOCK))
-        .zip(certified.par_chunks_mut(BLOCK))
-        .enumerate()
-        .for_each(|(b, (((idx, dist), len), cert))| {
-            let mut out = Vec::with_capacity(k + 8);
-            let mut tmp = Vec::with_capacity(k + 8);
-            for o in 0..len.len() {
-                let i = b * BLOCK + o;
-                if !select[i] {
-                    continue;
-                }
-                index.knn(chunk, i, k, &mut out, &mut tmp);
-                len[o] = out.len() as u32;
-                for (s, c) in out.iter().enumerate() {
-                    idx[o * k + s] = c.2;
-                    dist[o * k + s] = c.0.sqrt();
-                }
-                cert[o] = whole
-                    || chunk.pinned[i]
-                    || (out.len() == k
-                        && k > 0
-                        && out[k - 1].0.sqrt() < chunk.region.clearance(chunk.pos(i)));
+    for (slots, (lens, nb, cert)) in index.order().chunks(BLOCK).zip(results) {
+        let mut at = 0;
+        for ((&i, &l), &c) in slots.iter().zip(&lens).zip(&cert) {
+            let i = i as usize;
+            len[i] = l;
+            certified[i] = c;
+            for s in 0..l as usize {
+                idx[i * k + s] = nb[at + s].0;
+                dist[i * k + s] = nb[at + s].1;
             }
-        });
+            at += l as usize;
+        }
+    }
     Knn {
         k,
         idx,

@@ -256,7 +256,7 @@ struct Header {
 
 /// Text after a header keyword, less the one separating blank.
 fn keyword_text<'a>(line: &'a str, keyword: &str) -> &'a str {
-    let rest = &line.trim_start()[keyword.len()..];
+    let rest = &line.trim_start_matches(|c: char| c.is_ascii_whitespace())[keyword.len()..];
     rest.strip_prefix([' ', '\t']).unwrap_or(rest)
 }
 
@@ -397,7 +397,11 @@ fn parse_header(lines: &mut Lines) -> Result<Header, String> {
                 });
             }
             "end_header" => break,
-            other if other.parse::<f64>().is_ok() || line.contains(|c: char| c.is_control()) => {
+            other
+                if other.parse::<f64>().is_ok()
+                    || line
+                        .contains(|c: char| (c.is_control() && c != '\t') || c == '\u{fffd}') =>
+            {
                 return Err(format!(
                     "line {n}: end_header missing (found body data where a header line \
                      was expected)"
@@ -1863,6 +1867,14 @@ mod tests {
             (
                 "ply\nformat ascii 1.0\nbanana\n",
                 "line 3: unknown header keyword 'banana'",
+            ),
+            (
+                "ply\nformat ascii 1.0\nbanana\tsplit\n",
+                "line 3: unknown header keyword 'banana'",
+            ),
+            (
+                "ply\nformat ascii 1.0\ncomment \u{e9}t\u{e9}\n\u{80}\n",
+                "line 4: end_header missing",
             ),
             (
                 "ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\n",
