@@ -258,6 +258,9 @@ impl Knn {
     }
 }
 
+/// One query block's answers: list lengths, (neighbour, distance) pairs, certified flags.
+type BlockResult = (Vec<u32>, Vec<(u32, f64)>, Vec<bool>);
+
 /// Computes the k-NN of every chunk point with `select[i]`, in parallel.
 ///
 /// A list is certified when its k-th neighbour lies strictly inside the completely
@@ -268,7 +271,7 @@ pub fn knn(chunk: &Chunk, index: &Index, k: usize, select: &[bool]) -> Knn {
     let whole = chunk.region.is_everything();
     const BLOCK: usize = 1024;
     // Queries run in Morton order; each block returns its results, scattered after.
-    let results: Vec<(Vec<u32>, Vec<(u32, f64)>, Vec<bool>)> = index
+    let results: Vec<BlockResult> = index
         .order()
         .par_chunks(BLOCK)
         .map(|slots| {
