@@ -297,6 +297,20 @@ def section_table1(R, md):
             rm = removed_mask_by_gps(raw, do)
             check_truth(f"cyl10k shift N={N}", d["report"], rm, kind != 0)
             rows.append((f"denoised, shift (kept points)", N, cyl_metrics(xyz_of(do))))
+    # score mode: sieve_pass must match the per-pass counts of the report, and of remove mode
+    sc = R.denoise(inp, "cyl10k_score", [], mode="score")
+    sco = check_output("score", sc, raw, expect_all=True)
+    if sco is not None and sc["report"] is not None:
+        try:
+            sp = np.bincount(np.asarray(sco.sieve_pass), minlength=len(sc["report"]["passes"]) + 1)
+            want = [p["removed"] for p in sc["report"]["passes"]]
+            if list(sp[1:len(want) + 1]) != want:
+                problem(f"score mode: sieve_pass counts {list(sp[1:])} != report per-pass removed {want}")
+            ro = read_las(R.path("cyl10k_shift_N10.las"))
+            if ro is not None and not np.array_equal(np.asarray(sco.sieve_pass) > 0, removed_mask_by_gps(raw, ro)):
+                problem("score mode: sieve_pass > 0 differs from the points remove mode drops")
+        except Exception as e:  # noqa: BLE001
+            problem(f"score mode output lacks sieve_shift/sieve_pass: {e}")
     d = R.denoise(inp, "cyl10k_sor", ["--method", "sor", "--k", 16, "--sigma", 2], truth=7)
     do = check_output("sor", d, raw)
     if do is not None:
@@ -489,13 +503,9 @@ def section_sweep(R, md):
         md.append(f"Best F1 in this grid: {best[0]:.3f} at σ = {best[1]}, passes = {best[2]}.\n")
 
 
-def ranking(xyz, truth, **kw):
-    """Pass-1 shift scores from the reference implementation; best F1 over thresholds."""
-    from sieve_ref import one_pass
-    p = xyz - xyz.min(axis=0)
-    _, info = one_pass(p, kw.get("k", 10), 0.5, -0.53, kw.get("iterations", 10), 2.0, kw.get("shift", "normal"))
-    s = info["_s"]
-    m, sg = info["m"], info["sigma"]
+def rank_scores(s, truth):
+    """Sorts by decreasing score; best F1 of any threshold; ranks of the labelled points."""
+    m, sg = float(s.mean()), float(s.std())
     order = np.argsort(-s, kind="stable")
     t = truth[order]
     tp = np.cumsum(t)
@@ -504,17 +514,48 @@ def ranking(xyz, truth, **kw):
     rec = tp / truth.sum()
     f1 = np.where(tp > 0, 2 * prec * rec / (prec + rec + 1e-300), 0)
     b = int(np.argmax(f1))
-    ranks = np.sort(np.nonzero(t)[0] + 1)
     zs = (s[truth] - m) / sg
     return {"best_f1": float(f1[b]), "best_removed": b + 1, "best_tp": int(tp[b]),
-            "best_c": float((s[order[b]] - m) / sg), "ranks": ranks.tolist(),
+            "best_c": float((s[order[b]] - m) / sg), "ranks": np.sort(np.nonzero(t)[0] + 1).tolist(),
             "z": np.sort(zs)[::-1].tolist(), "m": m, "sigma": sg, "n": len(s),
             "removed_c2": int((s > m + 2 * sg).sum())}
 
 
-def section_real(R, md, data):
+def reference_pass1(xyz, k=10, lam=0.5, mu=-0.53, iterations=10):
+    """Pass-1 shifts of the reference implementation, and which points have a collinear
+    (rank <= 1) smoothed neighbourhood, where the PCA normal is undefined."""
+    from sieve_ref import one_pass, knn_exact, umbrella
+    p = xyz - xyz.min(axis=0)
+    _, info = one_pass(p, k, lam, mu, iterations, 2.0, "normal")
+    nbr, d2, _ = knn_exact(p, k)
+    dist = np.sqrt(d2)
+    eps = dist[:, k - 1].mean()
+    mask = dist <= eps
+    mask[~mask.any(axis=1)] = True
+    cnt = mask.sum(axis=1)
+    phi = np.where(mask, 1.0 / np.maximum(dist, 1e-9 * eps), 0.0)
+    w = phi / phi.sum(axis=1, keepdims=True)
+    x = p.copy()
+    for _ in range(iterations):
+        x = x + lam * umbrella(x, nbr, w)
+        x = x + mu * umbrella(x, nbr, w)
+    m_ = mask[..., None]
+    xn = x[nbr]
+    tot = cnt + 1.0
+    mean = (x + np.where(m_, xn, 0.0).sum(axis=1)) / tot[:, None]
+    ci = x - mean
+    cj = np.where(m_, xn - mean[:, None, :], 0.0)
+    cov = (ci[:, :, None] * ci[:, None, :] + np.einsum("ija,ijb->iab", cj, cj)) / tot[:, None, None]
+    ev = np.linalg.eigvalsh(cov)
+    collinear = (ev[:, 1] <= 1e-10 * ev[:, 2]) & (cnt + 1 >= 3)
+    return info["_s"], collinear
+
+
+def section_real(R, md, data, only=None):
     md.append("## 3. Real files\n")
     files = [("autzen_trim.laz", None), ("ign_lidarhd_697k.laz", 65), ("lone-star.laz", None), ("norway_class7.laz", 7)]
+    if only:
+        files = [f for f in files if f[0] in only]
     md.append("| file | points | method | removed | removed % | truth class | labelled | TP | FP | precision | recall | F1 | wall s |")
     md.append("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     loaded = {}
@@ -607,15 +648,45 @@ def section_real(R, md, data):
                       f"horizontally (neighbours' z std in brackets): "
                       + ", ".join(f"{a:+.2f} ({b:.2f})" for a, b, c in sorted(depth)) + ".\n")
         try:
-            rk = ranking(xyz_of(las), truth)
-            md.append(f"Threshold-free view (pass-1 shift scores s from the reference implementation "
-                      f"`benches/reference/sieve_ref.py`, defaults k 10, N 10): m = {rk['m']:.4g}, σ = {rk['sigma']:.4g}; "
-                      f"at c = 2 it removes {rk['removed_c2']} points (compare the pass-1 count above). "
-                      f"Ranks of the {int(truth.sum())} labelled points when all {rk['n']} points are sorted by "
-                      f"decreasing shift: {rk['ranks']}; their scores in σ units above m: "
-                      f"{', '.join(f'{z:.1f}' for z in rk['z'])}. "
-                      f"Best F1 of any single-pass threshold: **{rk['best_f1']:.3f}** "
-                      f"(remove the top {rk['best_removed']}, of which {rk['best_tp']} labelled; c ≈ {rk['best_c']:.2f}).\n")
+            tag = fn.split(".")[0] + "_score"
+            sres = R.denoise(inp, tag, ["--passes", 1], mode="score")
+            so = check_output(tag, sres, las, expect_all=True)
+            s_rust = np.asarray(so.sieve_shift, dtype=np.float64) if so is not None else None
+            s_ref, collinear = reference_pass1(xyz)
+            for who, sc in (("pointsieve (`--mode score --passes 1`, f32 `sieve_shift`)", s_rust),
+                            ("the reference implementation `benches/reference/sieve_ref.py`", s_ref)):
+                if sc is None:
+                    continue
+                rk = rank_scores(sc, truth)
+                md.append(f"Threshold-free view, pass-1 shift scores of {who}: m = {rk['m']:.4g}, σ = {rk['sigma']:.4g}, "
+                          f"{rk['removed_c2']} points above m + 2σ. Ranks of the {nl} labelled points when all "
+                          f"{rk['n']} are sorted by decreasing shift: {rk['ranks']}; in σ units above m: "
+                          f"{', '.join(f'{z:.1f}' for z in rk['z'])}. Best F1 of any single-pass threshold: "
+                          f"**{rk['best_f1']:.3f}** (remove the top {rk['best_removed']}, of which {rk['best_tp']} "
+                          f"labelled; c ≈ {rk['best_c']:.2f}).\n")
+            if s_rust is not None:
+                diff = np.abs(s_rust - s_ref) > 1e-4 * max(1.0, float(np.abs(s_ref).max()))
+                md.append(f"pointsieve vs reference, pass-1 shifts: {int(diff.sum())} points differ by more than 1e-4 "
+                          f"(max |Δ| {np.abs(s_rust - s_ref).max():.4f}); {int(collinear.sum())} points have a collinear "
+                          f"smoothed neighbourhood (rank ≤ 1 covariance: the normal, hence the shift, is undefined), "
+                          f"and {int((diff & collinear).sum())} of the differing points are among them.\n")
+            if tc == 65:
+                d2k, i2k = cKDTree(xyz[:, :2]).query(xyz[:, :2], k=31)
+                zz = xyz[i2k[:, 1:], 2]
+                dep = xyz[:, 2] - np.median(zz, axis=1)
+                sd = zz.std(axis=1)
+                best = None
+                for th in (-0.08, -0.09, -0.10, -0.12):
+                    for smax in (0.03, 0.05, 0.1):
+                        f = (dep < th) & (sd < smax)
+                        tp = int((f & truth).sum())
+                        f1 = 2 * tp / (f.sum() + nl)
+                        if best is None or f1 > best[0]:
+                            best = (f1, th, smax, int(f.sum()), tp)
+                md.append(f"For context, a hand-made low-point rule (z more than |t| below the median z of the 30 "
+                          f"horizontal neighbours, whose z std is below s; grid t ∈ {{0.08, 0.09, 0.10, 0.12}} m, "
+                          f"s ∈ {{0.03, 0.05, 0.1}} m) reaches at best F1 {best[0]:.3f} (t = {best[1]}, s = {best[2]}: "
+                          f"flags {best[3]}, {best[4]} labelled).\n")
         except Exception as e:  # noqa: BLE001
             md.append(f"(ranking analysis failed: {e})\n")
 
@@ -647,6 +718,7 @@ def main():
     ap.add_argument("--out", default=None)
     ap.add_argument("--big", type=int, default=1000000, help="points of the big scene (0: skip)")
     ap.add_argument("--sections", default="1,2,sweep,3")
+    ap.add_argument("--real-files", default="", help="comma list of file names for section 3 (default: all)")
     a = ap.parse_args()
     os.makedirs(a.work, exist_ok=True)
     R = Runner(os.path.abspath(a.bin), os.path.abspath(a.work))
@@ -670,7 +742,7 @@ def main():
     if "sweep" in secs:
         section_sweep(R, md)
     if "3" in secs:
-        section_real(R, md, a.data)
+        section_real(R, md, a.data, a.real_files.split(",") if a.real_files else None)
     md.append("## Checks\n")
     md.append("Every output was re-read with laspy; header count, record count, report count, header bounds, "
               "byte-identity of kept records (real files) and the report's truth counts were checked.\n")

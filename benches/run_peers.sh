@@ -85,8 +85,13 @@ OUT=$DATA/out-$N
 mkdir -p "$OUT"
 
 # measure LABEL KIND OUTFILE -- CMD...   (KIND: ps | pcl | o3d | cc)
+# OUTFILE must lie under $OUT: it is deleted before each run.
 measure() {
     local label=$1 kind=$2 outfile=$3; shift 4
+    case $outfile in
+        "$OUT"/*) ;;
+        *) echo "measure: output $outfile is not under $OUT" >&2; exit 2 ;;
+    esac
     local r stopped=0
     log ""
     log "## $label"
@@ -101,10 +106,11 @@ measure() {
         local rc=$?
         set -e
         sed 's/^/    /' "$tlog" | grep -v -e '\[Plugin' -e 'Plugin found' | tail -n 8 || true
-        local wall maxrss anon code
+        local wall maxrss anon code cpu
         wall=$(sed -n 's/^wall_s=//p' "$pm"); maxrss=$(sed -n 's/^maxrss_kb=//p' "$pm")
         anon=$(sed -n 's/^peak_rssanon_kb=//p' "$pm"); code=$(sed -n 's/^exit_code=//p' "$pm")
-        log "  run $r: wall ${wall}s, maxrss ${maxrss} kB, peak RssAnon ${anon} kB, exit $code (load $(cut -d' ' -f1 /proc/loadavg))"
+        cpu=$(sed -n 's/^cpu_s=//p' "$pm")
+        log "  run $r: wall ${wall}s, maxrss ${maxrss} kB, peak RssAnon ${anon} kB, cpu ${cpu}s, exit $code (load $(cut -d' ' -f1 /proc/loadavg))"
         local extra=""
         case $kind in
             ps) [ -s "$OUT/report.json" ] && extra=$("$PY" "$P/report_extra.py" "$OUT/report.json") ;;
@@ -116,7 +122,7 @@ measure() {
         if [ "$code" != 0 ]; then
             stopped=1
             [ "$TIMEOUT" != 0 ] && [ "$code" = 124 -o "$code" = 130 ] && log "  STOPPED by timeout ${TIMEOUT}s" || log "  FAILED (exit $code)"
-            printf '%s\t%s\t%s\t%s\t%s\t%s\t%s\n' "$label" "$r" "$wall" "$maxrss" "$anon" "FAILED($code)" "$extra" >> "$ROWS"
+            printf '%s\t%s\t%s\t%s\t%s\t%s\t%s\t%s\n' "$label" "$r" "$wall" "$maxrss" "$anon" "FAILED($code)" "$extra" "$cpu" >> "$ROWS"
             rm -f "$OUT/report.json"
             break
         fi
@@ -139,7 +145,7 @@ measure() {
             fi
             echo "$score" > "$OUT/score.txt"
         fi
-        printf '%s\t%s\t%s\t%s\t%s\t%s\t%s\n' "$label" "$r" "$wall" "$maxrss" "$anon" "$(cat "$OUT/score.txt")" "$extra" >> "$ROWS"
+        printf '%s\t%s\t%s\t%s\t%s\t%s\t%s\t%s\n' "$label" "$r" "$wall" "$maxrss" "$anon" "$(cat "$OUT/score.txt")" "$extra" "$cpu" >> "$ROWS"
         rm -f "$OUT/report.json"
     done
     rm -f "$outfile"
@@ -178,7 +184,8 @@ if [ "$TOOLS" = all ]; then
         -PLY_EXPORT_FMT BINARY_LE -O "$CCD/in.ply" -SOR 16 2
     rm -rf "$CCD"
     if [ -x "$REPO/target/release/examples/knn_floor" ]; then
-        measure "knn_floor (Rust)" ps /dev/null -- "$REPO/target/release/examples/knn_floor" "$base.las"
+        # writes nothing: "$OUT/knn_floor.none" stays absent, so there is no quality line
+        measure "knn_floor (Rust)" floor "$OUT/knn_floor.none" -- "$REPO/target/release/examples/knn_floor" "$base.las" 16
     else
         log ""; log "## knn_floor: skipped (no $REPO/target/release/examples/knn_floor)"
     fi

@@ -122,6 +122,9 @@ pub struct DenoiseArgs {
     /// Write a JSON report.
     #[arg(long)]
     pub report: Option<PathBuf>,
+    /// Draw the score histogram of each pass, with the fitted Gaussian and the threshold (SVG).
+    #[arg(long)]
+    pub plot: Option<PathBuf>,
     /// No progress or summary on stderr.
     #[arg(long, short)]
     pub quiet: bool,
@@ -217,6 +220,7 @@ impl DenoiseArgs {
             memory: self.memory.unwrap_or_else(default_memory),
             chunk_points: self.chunk_points,
             report: self.report,
+            plot: self.plot,
             quiet: self.quiet,
         };
         cfg.validate()?;

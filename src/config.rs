@@ -197,6 +197,8 @@ pub struct Config {
     pub chunk_points: Option<usize>,
     /// JSON report path.
     pub report: Option<PathBuf>,
+    /// SVG plot path.
+    pub plot: Option<PathBuf>,
     /// Silence progress and summary.
     pub quiet: bool,
 }

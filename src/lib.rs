@@ -7,14 +7,15 @@
 //!
 //! Data flow, one module per step:
 //!
-//! - [`io`]: LAS/LAZ in (streamed), LAS out (records copied byte for byte).
+//! - [`io`]: LAS/LAZ/PLY in (streamed) and out (records copied byte for byte).
 //! - [`store`]: the participating points binned by grid cell, heap or scratch file.
 //! - [`chunk`]: a loaded chunk (core + halo) and the region it certainly covers.
 //! - [`neighbours`]: k-NN with the (distance, id) tie-break; the only user of kiddo.
 //! - [`smooth`], [`normal`]: the λ/μ and Laplacian smoothers; PCA normals.
 //! - [`method`]: shift, SOR and radius scores on one chunk.
 //! - [`stats`]: exact, order-independent merging of ε, m and σ.
-//! - [`pipeline`]: passes over chunks, certification, masks, output.
+//! - [`pipeline`]: passes over chunks, certification, masks.
+//! - [`output`]: one output per input, in the format its extension names.
 //! - [`report`]: summary, JSON report, truth scores. [`synth`]: test clouds with truth.
 //!
 //! The result is identical for any chunk size and thread count, and equal to the
@@ -26,10 +27,12 @@
 pub mod chunk;
 pub mod config;
 pub mod error;
+pub mod info;
 pub mod io;
 pub mod method;
 pub mod neighbours;
 pub mod normal;
+pub mod output;
 pub mod pipeline;
 pub mod report;
 pub mod smooth;

@@ -78,9 +78,17 @@ fn run(cli: Cli) -> Result<(), pointsieve::Error> {
             for w in &report.warnings {
                 eprintln!("pointsieve: warning: {w}");
             }
+            if !cfg.quiet {
+                for n in &report.notes {
+                    eprintln!("pointsieve: {n}");
+                }
+            }
             if let Some(path) = &cfg.report {
                 let json = serde_json::to_string_pretty(&report).expect("report serialises");
                 std::fs::write(path, json).map_err(|e| pointsieve::Error::io(path, e))?;
+            }
+            if let Some(path) = &cfg.plot {
+                pointsieve::report::plot_svg(path, &report)?;
             }
             if !cfg.quiet {
                 for p in &report.passes {
@@ -122,39 +130,10 @@ fn run(cli: Cli) -> Result<(), pointsieve::Error> {
         }
         Command::Info(a) => {
             for p in &a.inputs {
-                let f = pointsieve::io::las::LasInput::open(p)?;
-                let h = &f.header;
-                println!("{}", p.display());
-                println!(
-                    "  {} {}.{}, point format {}, {} bytes per record ({} extra)",
-                    if h.compressed { "LAZ" } else { "LAS" },
-                    h.version.0,
-                    h.version.1,
-                    h.format.0,
-                    h.record_len,
-                    h.extra_bytes()
+                print!(
+                    "{}",
+                    pointsieve::info::describe(p, cli::default_memory(), 10)?
                 );
-                println!("  points: {}", h.count);
-                println!("  scale {:?}, offset {:?}", h.scale, h.offset);
-                println!("  bounds min {:?} max {:?}", h.bounds.0, h.bounds.1);
-                for v in &f.vlrs {
-                    println!(
-                        "  VLR {} {} ({} bytes) {}",
-                        v.user_id,
-                        v.record_id,
-                        v.payload().len(),
-                        v.description
-                    );
-                }
-                for v in &f.evlrs {
-                    println!(
-                        "  EVLR {} {} ({} bytes) {}",
-                        v.user_id,
-                        v.record_id,
-                        v.payload().len(),
-                        v.description
-                    );
-                }
             }
             Ok(())
         }

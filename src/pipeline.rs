@@ -17,18 +17,15 @@
 use crate::chunk::Chunk;
 use crate::config::{Config, Method, Mode, Params};
 use crate::error::{Error, Result};
-use crate::io::las::{LasInput, LasWriter};
 use crate::io::mmap::ScratchVec;
+use crate::io::source::Source;
 use crate::method::{self, Scores};
 use crate::neighbours::Index;
-use crate::report::{PassReport, RunReport, Truth};
+use crate::report::{Histogram, PassReport, RunReport, Truth};
 use crate::stats::{FixedPoint, Moments};
 use crate::store::{ALIVE, CellBox, Grid, IGNORED, Scratch, Store, plan_chunks};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
-
-/// Bytes `--mode score` appends to every record: sieve_shift (f32) and sieve_pass (u8).
-pub const SCORE_BYTES: usize = 5;
 
 /// Bytes a loaded chunk needs per point for a method (arrays, index, k-NN, smoothing).
 fn bytes_per_point(p: &Params) -> usize {
@@ -60,9 +57,9 @@ pub fn output_paths(cfg: &Config) -> Result<Vec<PathBuf>> {
         let ext = p
             .extension()
             .map(|e| e.to_string_lossy().to_ascii_lowercase());
-        if !matches!(ext.as_deref(), Some("las") | Some("laz")) {
+        if !matches!(ext.as_deref(), Some("las") | Some("laz") | Some("ply")) {
             return Err(Error::Config(format!(
-                "{}: output must end in .las or .laz (PLY output is not implemented yet)",
+                "{}: output must end in .las, .laz or .ply",
                 p.display()
             )));
         }
@@ -165,26 +162,31 @@ pub fn run(cfg: &Config, progress: &dyn crate::Progress) -> Result<RunReport> {
 fn run_in_pool(cfg: &Config, threads: usize, progress: &dyn crate::Progress) -> Result<RunReport> {
     let t0 = Instant::now();
     let outputs = output_paths(cfg)?;
-    let inputs: Vec<LasInput> = cfg
+    let inputs: Vec<Source> = cfg
         .inputs
         .iter()
-        .map(|p| LasInput::open(p))
+        .map(|p| Source::open(p))
         .collect::<Result<_>>()?;
     if cfg.output.mode == Mode::Classify && cfg.output.class > 31 {
-        for i in &inputs {
-            if !i.header.format.extended() {
+        for (i, out) in inputs.iter().zip(&outputs) {
+            let fmt = match i {
+                Source::Las(l) => l.header.format.0,
+                Source::Ply(..) => 0,
+            };
+            let to_las = crate::output::Kind::of(out) != Some(crate::output::Kind::Ply);
+            if to_las && fmt < 6 {
                 return Err(Error::bad(
-                    &i.path,
+                    i.path(),
                     format!(
-                        "--class {} needs point formats 6-10 (this file is format {}, classes 0-31)",
-                        cfg.output.class, i.header.format.0
+                        "--class {} needs point formats 6-10 (the output is format {fmt}, classes 0-31)",
+                        cfg.output.class
                     ),
                 ));
             }
         }
     }
     let mut report = RunReport::new(cfg, &inputs, threads);
-    let total: u64 = inputs.iter().map(|i| i.header.count).sum();
+    let total: u64 = inputs.iter().map(|i| i.count()).sum();
     let n = usize::try_from(total).map_err(|_| Error::Internal("too many points".into()))?;
     let scratch_dir = ScratchDir::new(&outputs[0])?;
     let scratch = Scratch {
@@ -209,9 +211,7 @@ fn run_in_pool(cfg: &Config, threads: usize, progress: &dyn crate::Progress) -> 
     let mut ignored = 0u64;
     progress.stage("reading", total);
     for inp in &inputs {
-        let h = &inp.header;
-        let f = h.format;
-        let rl = h.record_len as usize;
+        let rl = inp.record_len();
         let (xs, ys, zs, st) = (
             ax.as_mut_slice(),
             ay.as_mut_slice(),
@@ -224,20 +224,19 @@ fn run_in_pool(cfg: &Config, threads: usize, progress: &dyn crate::Progress) -> 
             progress.inc((block.len() / rl) as u64);
             for (r, rec) in block.chunks_exact(rl).enumerate() {
                 let g = base + first as usize + r;
-                let xyz = f.xyz(rec);
-                let p = [0, 1, 2].map(|a| xyz[a] as f64 * h.scale[a] + h.offset[a]);
+                let p = inp.xyz(rec);
                 if p.iter().any(|v| !v.is_finite()) {
                     return Err(Error::bad(
-                        &inp.path,
+                        inp.path(),
                         format!("record {}: coordinate is not finite", first as usize + r),
                     ));
                 }
                 xs[g] = p[0];
                 ys[g] = p[1];
                 zs[g] = p[2];
-                let class = f.class(rec);
+                let class = inp.class(rec);
                 let skip = cfg.ignore_classes.contains(&class)
-                    || (!cfg.include_withheld && f.withheld(rec));
+                    || (!cfg.include_withheld && inp.withheld(rec));
                 if let Some(t) = tr.as_mut() {
                     t[g] = cfg.truth_classes.contains(&class) as u8;
                 }
@@ -253,7 +252,7 @@ fn run_in_pool(cfg: &Config, threads: usize, progress: &dyn crate::Progress) -> 
             }
             Ok(())
         })?;
-        base += h.count as usize;
+        base += inp.count() as usize;
     }
     progress.finish();
     report.stage("ingest", t);
@@ -309,8 +308,7 @@ fn run_in_pool(cfg: &Config, threads: usize, progress: &dyn crate::Progress) -> 
         resolved: 0,
         quantum: inputs
             .iter()
-            .flat_map(|i| i.header.scale)
-            .map(f64::abs)
+            .map(Source::quantum)
             .fold(f64::INFINITY, f64::min),
     };
 
@@ -345,91 +343,38 @@ fn run_in_pool(cfg: &Config, threads: usize, progress: &dyn crate::Progress) -> 
     // Write the outputs, streaming the inputs again.
     let t = Instant::now();
     let mut base = 0usize;
-    let st = eng.state.as_slice();
     progress.stage("writing", total);
-    let score = eng.score.as_slice();
-    let mode = cfg.output.mode;
+    let decisions = crate::output::Decisions {
+        state: eng.state.as_slice(),
+        score: eng.score.as_slice(),
+        smoothed: eng
+            .smoothed
+            .as_ref()
+            .map(|s| [s[0].as_slice(), s[1].as_slice(), s[2].as_slice()]),
+        origin: lo,
+    };
     for (inp, out) in inputs.iter().zip(&outputs) {
-        let h = &inp.header;
-        let f = h.format;
-        let rl = h.record_len as usize;
-        let compress = out
-            .extension()
-            .is_some_and(|e| e.eq_ignore_ascii_case("laz"));
-        let mut w = if mode == Mode::Score {
-            let mut hs = h.clone();
-            hs.record_len += SCORE_BYTES as u16;
-            let vlrs = crate::io::las::vlrs_with_extra_bytes(
-                inp,
-                &[
-                    crate::io::las::extra_bytes_descriptor(9, 0, "sieve_shift", "pointsieve score"),
-                    crate::io::las::extra_bytes_descriptor(
-                        1,
-                        0,
-                        "sieve_pass",
-                        "pass that removed it, 0 kept",
-                    ),
-                ],
-            );
-            LasWriter::with_header(out, &hs, &vlrs, &inp.evlrs, compress)?
-        } else {
-            LasWriter::create(out, inp, compress)?
-        };
-        let mut rec_buf = vec![0u8; rl + SCORE_BYTES];
-        inp.for_each_block(|first, block| {
-            crate::check_interrupt()?;
-            progress.inc(block.len() as u64 / rl as u64);
-            for (r, rec) in block.chunks_exact(rl).enumerate() {
-                let g = base + first as usize + r;
-                let s = st[g];
-                let removed = s != ALIVE && s != IGNORED;
-                match mode {
-                    Mode::Remove if removed => {}
-                    Mode::Classify | Mode::Withheld if removed => {
-                        let b = &mut rec_buf[..rl];
-                        b.copy_from_slice(rec);
-                        if mode == Mode::Classify {
-                            f.set_class(b, cfg.output.class);
-                        } else {
-                            f.set_withheld(b);
-                        }
-                        w.write(b)?;
-                    }
-                    Mode::Smooth if s != IGNORED => {
-                        let sm = eng.smoothed.as_ref().expect("smooth arrays");
-                        let b = &mut rec_buf[..rl];
-                        b.copy_from_slice(rec);
-                        let v = [0, 1, 2].map(|a| {
-                            let abs = sm[a].as_slice()[g] + lo[a];
-                            let q = ((abs - h.offset[a]) / h.scale[a]).round();
-                            q.clamp(i32::MIN as f64, i32::MAX as f64) as i32
-                        });
-                        f.set_xyz(b, v);
-                        w.write(b)?;
-                    }
-                    Mode::Score => {
-                        rec_buf[..rl].copy_from_slice(rec);
-                        let (v, pass) = if s == IGNORED {
-                            (0.0, 0)
-                        } else {
-                            (score[g] as f32, if removed { s } else { 0 })
-                        };
-                        rec_buf[rl..rl + 4].copy_from_slice(&v.to_le_bytes());
-                        rec_buf[rl + 4] = pass;
-                        w.write(&rec_buf)?;
-                    }
-                    _ => w.write(rec)?,
-                }
-            }
-            Ok(())
-        })?;
-        report.outputs.push((out.clone(), w.count()));
-        w.finish()?;
-        base += h.count as usize;
+        let (n, notes) = crate::output::write(
+            inp,
+            base,
+            out,
+            cfg.output.mode,
+            cfg.output.class,
+            &decisions,
+            progress,
+        )?;
+        report.outputs.push((out.clone(), n));
+        report.notes.extend(notes);
+        base += inp.count() as usize;
     }
     progress.finish();
     report.stage("write", t);
-    report.removed = st.iter().filter(|&&s| s != ALIVE && s != IGNORED).count() as u64;
+    report.removed = eng
+        .state
+        .as_slice()
+        .iter()
+        .filter(|&&s| s != ALIVE && s != IGNORED)
+        .count() as u64;
     report.seconds = t0.elapsed().as_secs_f64();
     report.peak_rss_bytes = crate::report::peak_rss();
     Ok(report)
@@ -523,6 +468,7 @@ impl Engine<'_> {
             pr.std_dev = m1.std_dev(&self.fp);
             pr.threshold = (pr.mean + p.sigma * pr.std_dev).max(pr.mean + 0.5 * self.quantum);
             let t = pr.threshold;
+            pr.histogram = Some(self.histogram(&pr));
             pr.removed = self.apply(pass, |s| s > t);
             let stop = pr.removed == 0;
             return Ok((pr, stop));
@@ -554,6 +500,7 @@ impl Engine<'_> {
             return Ok((pr, true));
         }
         let t = pr.threshold;
+        pr.histogram = Some(self.histogram(&pr));
         pr.removed = self.apply(pass, |s| s > t);
         let stop = pr.removed == 0;
         Ok((pr, stop))
@@ -725,6 +672,33 @@ impl Engine<'_> {
             "could not certify the shift of {} points",
             todo.len()
         )))
+    }
+
+    /// Histogram of the alive points' scores for the plot and the report: 80 bins over
+    /// [0, max(2T, m + 6σ)], the rest counted as overflow.
+    fn histogram(&self, pr: &PassReport) -> Histogram {
+        let hi = (2.0 * pr.threshold)
+            .max(pr.mean + 6.0 * pr.std_dev)
+            .max(f64::MIN_POSITIVE);
+        let mut h = Histogram {
+            lo: 0.0,
+            hi,
+            counts: vec![0; 80],
+            overflow: 0,
+        };
+        let score = self.score.as_slice();
+        for (g, &s) in self.state.as_slice().iter().enumerate() {
+            if s == ALIVE {
+                let v = score[g];
+                let b = (v / hi * 80.0).floor();
+                if b >= 80.0 {
+                    h.overflow += 1;
+                } else {
+                    h.counts[b.max(0.0) as usize] += 1;
+                }
+            }
+        }
+        h
     }
 
     /// Marks alive points whose score satisfies `remove` as removed in `pass`.

@@ -2,7 +2,7 @@
 //! JSON report (`--report`). The schema is versioned; keys are stable.
 
 use crate::config::{Config, Method, Mode, ShiftKind, Smoother};
-use crate::io::las::LasInput;
+use crate::io::source::Source;
 use crate::store::{ALIVE, IGNORED};
 use serde::Serialize;
 use std::path::PathBuf;
@@ -34,6 +34,21 @@ pub struct PassReport {
     pub halo: f64,
     /// Wall time of the pass.
     pub seconds: f64,
+    /// Histogram of the scores judged in this pass (shift and sor).
+    pub histogram: Option<Histogram>,
+}
+
+/// A histogram of scores with equal bins over `[lo, hi)`.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct Histogram {
+    /// Lower edge of the first bin.
+    pub lo: f64,
+    /// Upper edge of the last bin.
+    pub hi: f64,
+    /// Points per bin.
+    pub counts: Vec<u64>,
+    /// Points at or above `hi`.
+    pub overflow: u64,
 }
 
 /// Precision, recall and F1 of removed points against labelled noise.
@@ -173,11 +188,13 @@ pub struct RunReport {
     pub truth: Option<Truth>,
     /// Warnings (degenerate input and the like).
     pub warnings: Vec<String>,
+    /// Notes on the outputs (conversions, dropped faces).
+    pub notes: Vec<String>,
 }
 
 impl RunReport {
     /// An empty report for a run about to start.
-    pub fn new(cfg: &Config, inputs: &[LasInput], threads: usize) -> RunReport {
+    pub fn new(cfg: &Config, inputs: &[Source], threads: usize) -> RunReport {
         let p = &cfg.params;
         let parameters = serde_json::json!({
             "method": match p.method { Method::Shift => "shift", Method::Sor => "sor", Method::Radius => "radius" },
@@ -197,21 +214,15 @@ impl RunReport {
             inputs: inputs
                 .iter()
                 .map(|i| InputReport {
-                    path: i.path.clone(),
-                    points: i.header.count,
-                    format: format!(
-                        "{} {}.{} format {}",
-                        if i.header.compressed { "LAZ" } else { "LAS" },
-                        i.header.version.0,
-                        i.header.version.1,
-                        i.header.format.0
-                    ),
+                    path: i.path().to_path_buf(),
+                    points: i.count(),
+                    format: i.describe(),
                 })
                 .collect(),
             parameters,
             threads,
             memory_budget_bytes: cfg.memory,
-            points: inputs.iter().map(|i| i.header.count).sum(),
+            points: inputs.iter().map(|i| i.count()).sum(),
             participating: 0,
             removed: 0,
             origin: [0.0; 3],
@@ -226,6 +237,7 @@ impl RunReport {
             outputs: Vec::new(),
             truth: None,
             warnings: Vec::new(),
+            notes: Vec::new(),
         }
     }
 
@@ -259,4 +271,93 @@ pub fn peak_rss() -> Option<u64> {
     let line = s.lines().find(|l| l.starts_with("VmHWM:"))?;
     let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
     Some(kb * 1024)
+}
+
+/// Draws the paper's Figures 1–2 for every pass: the histogram of scores (log count
+/// axis, since the outlier tail is what matters), the fitted Gaussian and the threshold.
+pub fn plot_svg(path: &std::path::Path, report: &RunReport) -> crate::Result<()> {
+    use plotters::prelude::*;
+    let passes: Vec<&PassReport> = report
+        .passes
+        .iter()
+        .filter(|p| p.histogram.is_some())
+        .collect();
+    let rows = passes.len().max(1) as u32;
+    let err = |e: String| crate::Error::io(path, std::io::Error::other(e));
+    let root = SVGBackend::new(path, (900, 320 * rows)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| err(e.to_string()))?;
+    let panels = root.split_evenly((rows as usize, 1));
+    for (p, area) in passes.iter().zip(panels.iter()) {
+        let h = p.histogram.as_ref().expect("filtered");
+        let n = h.counts.len();
+        let w = (h.hi - h.lo) / n as f64;
+        let total: u64 = h.counts.iter().sum::<u64>() + h.overflow;
+        let ymax = h.counts.iter().copied().max().unwrap_or(1).max(1) as f64 * 2.0;
+        let mut chart = ChartBuilder::on(area)
+            .caption(
+                format!(
+                    "pass {}: {} points, m = {:.4}, σ = {:.4}, T = {:.4}, removed {} ({} beyond the axis)",
+                    p.pass, p.alive, p.mean, p.std_dev, p.threshold, p.removed, h.overflow
+                ),
+                ("sans-serif", 16),
+            )
+            .margin(10)
+            .x_label_area_size(40)
+            .y_label_area_size(60)
+            .build_cartesian_2d(h.lo..h.hi, (0.5f64..ymax).log_scale())
+            .map_err(|e| err(e.to_string()))?;
+        chart
+            .configure_mesh()
+            .x_desc("score (shift along the normal, or mean k-NN distance)")
+            .y_desc("points per bin")
+            .draw()
+            .map_err(|e| err(e.to_string()))?;
+        chart
+            .draw_series(
+                h.counts
+                    .iter()
+                    .enumerate()
+                    .filter(|(_, c)| **c > 0)
+                    .map(|(i, &c)| {
+                        let x0 = h.lo + i as f64 * w;
+                        Rectangle::new([(x0, 0.5), (x0 + w, c as f64)], BLUE.mix(0.5).filled())
+                    }),
+            )
+            .map_err(|e| err(e.to_string()))?
+            .label("histogram")
+            .legend(|(x, y)| Rectangle::new([(x, y - 5), (x + 10, y + 5)], BLUE.mix(0.5).filled()));
+        if p.std_dev > 0.0 {
+            let g = |x: f64| {
+                let z = (x - p.mean) / p.std_dev;
+                total as f64 * w * (-0.5 * z * z).exp()
+                    / (p.std_dev * (2.0 * std::f64::consts::PI).sqrt())
+            };
+            chart
+                .draw_series(LineSeries::new(
+                    (0..=400)
+                        .map(|i| h.lo + (h.hi - h.lo) * i as f64 / 400.0)
+                        .map(|x| (x, g(x).max(0.5))),
+                    RED.stroke_width(2),
+                ))
+                .map_err(|e| err(e.to_string()))?
+                .label("fitted Gaussian")
+                .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 15, y)], RED));
+        }
+        chart
+            .draw_series(LineSeries::new(
+                vec![(p.threshold, 0.5), (p.threshold, ymax)],
+                BLACK.stroke_width(2),
+            ))
+            .map_err(|e| err(e.to_string()))?
+            .label("threshold T = m + cσ")
+            .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 15, y)], BLACK));
+        chart
+            .configure_series_labels()
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK)
+            .draw()
+            .map_err(|e| err(e.to_string()))?;
+    }
+    root.present().map_err(|e| err(e.to_string()))?;
+    Ok(())
 }

@@ -10,7 +10,8 @@ RssAnon is summed per sample, VmHWM is the max over processes. Sampling can miss
 shorter than the interval, so peak RssAnon is a lower bound.
 
 Output (one line each, key=value), to stdout or --out:
-  wall_s, exit_code, peak_vmhwm_kb, peak_rssanon_kb, maxrss_kb (from time -v, or -1)
+  wall_s, exit_code, peak_vmhwm_kb, peak_rssanon_kb, maxrss_kb and cpu_s (user + system
+  seconds, from time -v; -1 without it)
 """
 import os
 import subprocess
@@ -86,17 +87,20 @@ def main():
         time.sleep(interval)
     wall = time.perf_counter() - t0
     maxrss = -1
+    cpu = -1.0
     if tv is not None:
         try:
             with open(tv) as f:
                 for line in f:
                     if "Maximum resident set size" in line:
                         maxrss = int(line.rsplit(":", 1)[1])
+                    elif "User time (seconds)" in line or "System time (seconds)" in line:
+                        cpu = max(cpu, 0.0) + float(line.rsplit(":", 1)[1])
         finally:
             os.unlink(tv)
     rc = p.returncode
     text = (f"wall_s={wall:.3f}\nexit_code={rc}\npeak_vmhwm_kb={peak_hwm}\n"
-            f"peak_rssanon_kb={peak_anon}\nmaxrss_kb={maxrss}\n")
+            f"peak_rssanon_kb={peak_anon}\nmaxrss_kb={maxrss}\ncpu_s={cpu:.2f}\n")
     if out_path:
         with open(out_path, "w") as f:
             f.write(text)

@@ -45,7 +45,10 @@ def read_pcd(path):
     with open(path, "rb") as f:
         hdr = {}
         while True:
-            line = f.readline().decode("ascii", "replace").strip()
+            raw = f.readline()
+            if not raw:
+                raise SystemExit(f"{path}: no DATA line in PCD header")
+            line = raw.decode("ascii", "replace").strip()
             if not line or line.startswith("#"):
                 continue
             k, _, v = line.partition(" ")
@@ -91,7 +94,10 @@ def read_ply(path):
         fmt, props, n, cur = None, [], 0, None
         elems = []
         while True:
-            line = f.readline().decode("ascii", "replace").strip()
+            raw = f.readline()
+            if not raw:
+                raise SystemExit(f"{path}: no end_header in PLY header")
+            line = raw.decode("ascii", "replace").strip()
             if line == "end_header":
                 break
             w = line.split()

@@ -1,5 +1,6 @@
 #!/usr/bin/env python3
-"""Markdown table from run_peers.sh rows (label, rep, wall_s, maxrss_kb, rssanon_kb, score, extra).
+"""Markdown table from run_peers.sh rows (label, rep, wall_s, maxrss_kb, rssanon_kb, score, extra
+[, cpu_s]). CPU seconds (user + system, median) are shown where the rows have them.
 
 Usage: summarize.py ROWS.tsv N
 """
@@ -23,9 +24,9 @@ def main():
     if "pointsieve sor" in groups:
         ok = [float(r[2]) for r in groups["pointsieve sor"] if not r[5].startswith("FAILED")]
         base = statistics.median(ok) if ok else None
-    print(f"| tool (N={n:,}) | runs | wall s (median) | points/s | peak RSS MB | peak RssAnon MB "
-          "| removed | precision | recall | F1 | ratio to pointsieve sor |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    print(f"| tool (N={n:,}) | runs | wall s (median) | points/s | CPU s (median) | peak RSS MB "
+          "| peak RssAnon MB | removed | precision | recall | F1 | ratio to pointsieve sor |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for label, rows in groups.items():
         failed = [r for r in rows if r[5].startswith("FAILED")]
         ok = [r for r in rows if not r[5].startswith("FAILED")]
@@ -37,12 +38,14 @@ def main():
             sc = kv(ok[0][5])
             ratio = f"{med / base:.2f}" if base else "-"
             spread = f" ({min(walls):.2f}-{max(walls):.2f})" if len(walls) > 1 else ""
-            print(f"| {label} | {len(ok)} | {med:.2f}{spread} | {n / med:,.0f} | {rss:.0f} | {anon:.0f} "
+            cpus = [float(r[7]) for r in ok if len(r) > 7 and r[7] and float(r[7]) >= 0]
+            cpu = f"{statistics.median(cpus):.2f}" if cpus else "-"
+            print(f"| {label} | {len(ok)} | {med:.2f}{spread} | {n / med:,.0f} | {cpu} | {rss:.0f} | {anon:.0f} "
                   f"| {sc.get('removed', '-')} | {sc.get('precision', '-')} | {sc.get('recall', '-')} "
                   f"| {sc.get('f1', '-')} | {ratio} |")
         if failed:
             r = failed[0]
-            print(f"| {label} | {r[5]} | >{float(r[2]):.0f} (stopped) | - | {rss:.0f} (so far) "
+            print(f"| {label} | {r[5]} | >{float(r[2]):.0f} (stopped) | - | - | {rss:.0f} (so far) "
                   f"| {anon:.0f} (so far) | - | - | - | - | - |")
 
 

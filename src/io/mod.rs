@@ -1,6 +1,8 @@
 //! File formats and the plumbing around them.
 //!
-//! - [`las`]: LAS/LAZ reading (streamed blocks) and byte-faithful LAS writing.
+//! - [`las`]: LAS/LAZ reading (streamed blocks) and byte-faithful LAS/LAZ writing.
+//! - [`ply`]: PLY (ascii, binary LE/BE) reading and writing, every vertex property kept.
+//! - [`source`]: one input of either kind, as the engine sees it.
 //! - [`mmap`]: the memory maps (input files, scratch arrays), the only `unsafe`.
 //!
 //! Temporary files (outputs being written, scratch arrays) are registered here so an
@@ -8,6 +10,8 @@
 
 pub mod las;
 pub mod mmap;
+pub mod ply;
+pub mod source;
 
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;

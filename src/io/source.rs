@@ -1,0 +1,143 @@
+//! One input file, LAS/LAZ or PLY, behind one interface for the engine: records stream
+//! in blocks; each record yields its absolute coordinates and, where the format has
+//! them, its class and withheld flag.
+
+use crate::error::{Error, Result};
+use crate::io::las::LasInput;
+use crate::io::ply::{PlyInput, ScalarType};
+use std::io::Read;
+use std::path::{Path, PathBuf};
+
+/// An opened input file.
+pub enum Source {
+    /// LAS or LAZ.
+    Las(LasInput),
+    /// PLY (records are normalised little-endian vertex records).
+    Ply(PlyInput, PathBuf, Option<usize>),
+}
+
+impl Source {
+    /// Opens a file, choosing the reader by its first bytes (not its name).
+    pub fn open(path: &Path) -> Result<Source> {
+        let mut magic = [0u8; 4];
+        let n = std::fs::File::open(path)
+            .and_then(|mut f| f.read(&mut magic))
+            .map_err(|e| Error::bad(path, format!("cannot open: {e}")))?;
+        if n >= 3 && &magic[..3] == b"ply" {
+            let p = PlyInput::open(path).map_err(|m| Error::bad(path, m))?;
+            // A uchar "classification"/"class" property takes part in --ignore-class and --truth-class.
+            let class = p
+                .properties
+                .iter()
+                .find(|q| {
+                    (q.name == "classification" || q.name == "class") && q.ty == ScalarType::U8
+                })
+                .map(|q| q.offset);
+            return Ok(Source::Ply(p, path.to_path_buf(), class));
+        }
+        Ok(Source::Las(LasInput::open(path)?))
+    }
+
+    /// The file's path.
+    pub fn path(&self) -> &Path {
+        match self {
+            Source::Las(l) => &l.path,
+            Source::Ply(_, p, _) => p,
+        }
+    }
+
+    /// Number of records (points, vertices).
+    pub fn count(&self) -> u64 {
+        match self {
+            Source::Las(l) => l.header.count,
+            Source::Ply(p, _, _) => p.vertex_count,
+        }
+    }
+
+    /// Bytes per record as streamed.
+    pub fn record_len(&self) -> usize {
+        match self {
+            Source::Las(l) => l.header.record_len as usize,
+            Source::Ply(p, _, _) => p.record_len,
+        }
+    }
+
+    /// The smallest coordinate step (LAS scale; 0 for PLY floats).
+    pub fn quantum(&self) -> f64 {
+        match self {
+            Source::Las(l) => l
+                .header
+                .scale
+                .iter()
+                .map(|s| s.abs())
+                .fold(f64::INFINITY, f64::min),
+            Source::Ply(..) => 0.0,
+        }
+    }
+
+    /// Absolute coordinates of a record.
+    #[inline]
+    pub fn xyz(&self, rec: &[u8]) -> [f64; 3] {
+        match self {
+            Source::Las(l) => {
+                let h = &l.header;
+                let v = h.format.xyz(rec);
+                [0, 1, 2].map(|a| v[a] as f64 * h.scale[a] + h.offset[a])
+            }
+            Source::Ply(p, _, _) => p.xyz(rec),
+        }
+    }
+
+    /// Class of a record (PLY: its uchar classification property, or 0).
+    #[inline]
+    pub fn class(&self, rec: &[u8]) -> u8 {
+        match self {
+            Source::Las(l) => l.header.format.class(rec),
+            Source::Ply(_, _, c) => c.map(|o| rec[o]).unwrap_or(0),
+        }
+    }
+
+    /// Withheld flag (never set for PLY).
+    #[inline]
+    pub fn withheld(&self, rec: &[u8]) -> bool {
+        match self {
+            Source::Las(l) => l.header.format.withheld(rec),
+            Source::Ply(..) => false,
+        }
+    }
+
+    /// "LAZ 1.4 format 8", "PLY binary_little_endian" and the like.
+    pub fn describe(&self) -> String {
+        match self {
+            Source::Las(l) => format!(
+                "{} {}.{} format {}",
+                if l.header.compressed { "LAZ" } else { "LAS" },
+                l.header.version.0,
+                l.header.version.1,
+                l.header.format.0
+            ),
+            Source::Ply(p, _, _) => format!("PLY {}", p.format.ply_name()),
+        }
+    }
+
+    /// Streams the records in order in bounded blocks: `f(first_record, records)`.
+    pub fn for_each_block(&self, mut f: impl FnMut(u64, &[u8]) -> Result<()>) -> Result<()> {
+        match self {
+            Source::Las(l) => l.for_each_block(f),
+            Source::Ply(p, path, _) => {
+                let mut inner: Option<Error> = None;
+                let r = p.for_each_block(|first, b| {
+                    f(first, b).map_err(|e| {
+                        inner = Some(e);
+                        String::from("stopped")
+                    })
+                });
+                match (r, inner) {
+                    (_, Some(e)) => Err(e),
+                    (Err(m), None) => Err(Error::bad(path, m)),
+                    (Ok(()), None) => Ok(()),
+                }
+            }
+        }
+    }
+}

@@ -1,0 +1,727 @@
+//! Writing the results: one output per input, in its record order, in the format the
+//! output's extension names (.las, .laz, .ply), so a denoise can also convert.
+//!
+//! Same-format outputs copy each record's bytes and change only what the mode says
+//! (class, withheld flag, coordinates for `smooth`, two appended fields for `score`).
+//! Conversions map the common fields (coordinates, intensity, class, colour, GPS time).
+
+use crate::config::Mode;
+use crate::error::{Error, Result};
+use crate::io::las::{self, LasInput, LasWriter};
+use crate::io::ply::{PlyFormat, PlyWriter, Property, ScalarType, layout};
+use crate::io::source::Source;
+use crate::store::{ALIVE, IGNORED};
+use std::path::Path;
+
+/// Bytes `--mode score` appends to every LAS record: sieve_shift (f32) and sieve_pass (u8).
+pub const SCORE_BYTES: usize = 5;
+
+/// What the engine decided, by global id.
+pub struct Decisions<'a> {
+    /// State per point: ALIVE (kept), IGNORED, or the pass that removed it.
+    pub state: &'a [u8],
+    /// Last score per point.
+    pub score: &'a [f64],
+    /// Smoothed coordinates (global frame) for `--mode smooth`.
+    pub smoothed: Option<[&'a [f64]; 3]>,
+    /// The global origin the smoothed coordinates are relative to.
+    pub origin: [f64; 3],
+}
+
+impl Decisions<'_> {
+    #[inline]
+    fn removed(&self, g: usize) -> bool {
+        let s = self.state[g];
+        s != ALIVE && s != IGNORED
+    }
+    /// sieve_pass: the pass that removed the point, 0 if kept or ignored.
+    #[inline]
+    fn pass(&self, g: usize) -> u8 {
+        if self.removed(g) { self.state[g] } else { 0 }
+    }
+    #[inline]
+    fn score32(&self, g: usize) -> f32 {
+        if self.state[g] == IGNORED {
+            0.0
+        } else {
+            self.score[g] as f32
+        }
+    }
+    /// Absolute output coordinates: smoothed if asked and the point took part.
+    #[inline]
+    fn xyz(&self, g: usize, original: [f64; 3]) -> [f64; 3] {
+        match self.smoothed {
+            Some(s) if self.state[g] != IGNORED => [0, 1, 2].map(|a| s[a][g] + self.origin[a]),
+            _ => original,
+        }
+    }
+}
+
+/// Output format, from the extension.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Kind {
+    /// LAS.
+    Las,
+    /// LAZ.
+    Laz,
+    /// PLY (binary little-endian unless the input was a PLY, whose format is kept).
+    Ply,
+}
+
+impl Kind {
+    /// The output kind of a path, if its extension is known.
+    pub fn of(path: &Path) -> Option<Kind> {
+        match path
+            .extension()?
+            .to_string_lossy()
+            .to_ascii_lowercase()
+            .as_str()
+        {
+            "las" => Some(Kind::Las),
+            "laz" => Some(Kind::Laz),
+            "ply" => Some(Kind::Ply),
+            _ => None,
+        }
+    }
+}
+
+/// Writes the output of one input. `base` is the input's first global id. Returns
+/// the points written and notes for the user (conversions, dropped faces).
+pub fn write(
+    src: &Source,
+    base: usize,
+    out: &Path,
+    mode: Mode,
+    class: u8,
+    d: &Decisions,
+    progress: &dyn crate::Progress,
+) -> Result<(u64, Vec<String>)> {
+    let kind = Kind::of(out)
+        .ok_or_else(|| Error::Config(format!("{}: unknown output format", out.display())))?;
+    match (src, kind) {
+        (Source::Las(l), Kind::Las | Kind::Laz) => {
+            las_to_las(l, base, out, kind == Kind::Laz, mode, class, d, progress)
+        }
+        (Source::Las(l), Kind::Ply) => las_to_ply(src, l, base, out, mode, class, d, progress),
+        (Source::Ply(..), Kind::Ply) => ply_to_ply(src, base, out, mode, class, d, progress),
+        (Source::Ply(..), Kind::Las | Kind::Laz) => {
+            ply_to_las(src, base, out, kind == Kind::Laz, mode, class, d, progress)
+        }
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+fn las_to_las(
+    inp: &LasInput,
+    base: usize,
+    out: &Path,
+    compress: bool,
+    mode: Mode,
+    class: u8,
+    d: &Decisions,
+    progress: &dyn crate::Progress,
+) -> Result<(u64, Vec<String>)> {
+    let h = &inp.header;
+    let f = h.format;
+    let rl = h.record_len as usize;
+    let mut w = if mode == Mode::Score {
+        let mut hs = h.clone();
+        hs.record_len += SCORE_BYTES as u16;
+        let vlrs = las::vlrs_with_extra_bytes(
+            inp,
+            &[
+                las::extra_bytes_descriptor(9, 0, "sieve_shift", "pointsieve score"),
+                las::extra_bytes_descriptor(1, 0, "sieve_pass", "pass that removed it, 0 kept"),
+            ],
+        );
+        LasWriter::with_header(out, &hs, &vlrs, &inp.evlrs, compress)?
+    } else {
+        LasWriter::create(out, inp, compress)?
+    };
+    let mut buf = vec![0u8; rl + SCORE_BYTES];
+    inp.for_each_block(|first, block| {
+        crate::check_interrupt()?;
+        progress.inc((block.len() / rl) as u64);
+        for (r, rec) in block.chunks_exact(rl).enumerate() {
+            let g = base + first as usize + r;
+            let removed = d.removed(g);
+            match mode {
+                Mode::Remove if removed => {}
+                Mode::Classify | Mode::Withheld if removed => {
+                    let b = &mut buf[..rl];
+                    b.copy_from_slice(rec);
+                    if mode == Mode::Classify {
+                        f.set_class(b, class);
+                    } else {
+                        f.set_withheld(b);
+                    }
+                    w.write(b)?;
+                }
+                Mode::Smooth if d.state[g] != IGNORED => {
+                    let b = &mut buf[..rl];
+                    b.copy_from_slice(rec);
+                    let v = f.xyz(rec);
+                    let orig = [0, 1, 2].map(|a| v[a] as f64 * h.scale[a] + h.offset[a]);
+                    let p = d.xyz(g, orig);
+                    f.set_xyz(
+                        b,
+                        [0, 1, 2].map(|a| quantise(p[a], h.scale[a], h.offset[a])),
+                    );
+                    w.write(b)?;
+                }
+                Mode::Score => {
+                    buf[..rl].copy_from_slice(rec);
+                    buf[rl..rl + 4].copy_from_slice(&d.score32(g).to_le_bytes());
+                    buf[rl + 4] = d.pass(g);
+                    w.write(&buf)?;
+                }
+                _ => w.write(rec)?,
+            }
+        }
+        Ok(())
+    })?;
+    let n = w.count();
+    w.finish()?;
+    Ok((n, vec![]))
+}
+
+#[inline]
+fn quantise(v: f64, scale: f64, offset: f64) -> i32 {
+    ((v - offset) / scale)
+        .round()
+        .clamp(i32::MIN as f64, i32::MAX as f64) as i32
+}
+
+/// How many records of this input the output holds.
+fn output_count(src: &Source, base: usize, mode: Mode, d: &Decisions) -> u64 {
+    let n = src.count() as usize;
+    if mode == Mode::Remove {
+        (base..base + n).filter(|&g| !d.removed(g)).count() as u64
+    } else {
+        n as u64
+    }
+}
+
+fn get(rec: &[u8], p: &Property) -> f64 {
+    let b = &rec[p.offset..p.offset + p.ty.size()];
+    match p.ty {
+        ScalarType::I8 => b[0] as i8 as f64,
+        ScalarType::U8 => b[0] as f64,
+        ScalarType::I16 => i16::from_le_bytes([b[0], b[1]]) as f64,
+        ScalarType::U16 => u16::from_le_bytes([b[0], b[1]]) as f64,
+        ScalarType::I32 => i32::from_le_bytes(b.try_into().unwrap()) as f64,
+        ScalarType::U32 => u32::from_le_bytes(b.try_into().unwrap()) as f64,
+        ScalarType::F32 => f32::from_le_bytes(b.try_into().unwrap()) as f64,
+        ScalarType::F64 => f64::from_le_bytes(b.try_into().unwrap()),
+    }
+}
+
+fn put(rec: &mut [u8], p: &Property, v: f64) {
+    let b = &mut rec[p.offset..p.offset + p.ty.size()];
+    match p.ty {
+        ScalarType::I8 => b[0] = v.round().clamp(-128.0, 127.0) as i8 as u8,
+        ScalarType::U8 => b[0] = v.round().clamp(0.0, 255.0) as u8,
+        ScalarType::I16 => {
+            b.copy_from_slice(&(v.round().clamp(-32768.0, 32767.0) as i16).to_le_bytes())
+        }
+        ScalarType::U16 => b.copy_from_slice(&(v.round().clamp(0.0, 65535.0) as u16).to_le_bytes()),
+        ScalarType::I32 => b.copy_from_slice(
+            &(v.round().clamp(i32::MIN as f64, i32::MAX as f64) as i32).to_le_bytes(),
+        ),
+        ScalarType::U32 => {
+            b.copy_from_slice(&(v.round().clamp(0.0, u32::MAX as f64) as u32).to_le_bytes())
+        }
+        ScalarType::F32 => b.copy_from_slice(&(v as f32).to_le_bytes()),
+        ScalarType::F64 => b.copy_from_slice(&v.to_le_bytes()),
+    }
+}
+
+fn find<'a>(props: &'a [Property], names: &[&str]) -> Option<&'a Property> {
+    props.iter().find(|p| names.contains(&p.name.as_str()))
+}
+
+/// Writes a PLY through a temporary file, renamed at the end.
+struct PlyOut {
+    w: Option<PlyWriter>,
+    tmp: std::path::PathBuf,
+    path: std::path::PathBuf,
+}
+
+impl PlyOut {
+    fn create(
+        path: &Path,
+        format: PlyFormat,
+        props: &[Property],
+        n: u64,
+        faces: u64,
+        comments: &[String],
+        info: &[String],
+    ) -> Result<PlyOut> {
+        let tmp = las::temp_path(path);
+        if tmp.exists() {
+            return Err(Error::io(
+                &tmp,
+                std::io::Error::from(std::io::ErrorKind::AlreadyExists),
+            ));
+        }
+        crate::io::register_temp(&tmp);
+        let w = PlyWriter::create_with_info(&tmp, format, props, n, faces, comments, info);
+        let w = match w {
+            Ok(w) => w,
+            Err(m) => {
+                let _ = std::fs::remove_file(&tmp);
+                crate::io::unregister_temp(&tmp);
+                return Err(Error::io(&tmp, std::io::Error::other(m)));
+            }
+        };
+        Ok(PlyOut {
+            w: Some(w),
+            tmp,
+            path: path.to_path_buf(),
+        })
+    }
+    fn vertex(&mut self, rec: &[u8]) -> Result<()> {
+        let tmp = &self.tmp;
+        self.w
+            .as_mut()
+            .unwrap()
+            .write_vertex(rec)
+            .map_err(|m| Error::io(tmp, std::io::Error::other(m)))
+    }
+    fn face(&mut self, idx: &[u64]) -> Result<()> {
+        let tmp = &self.tmp;
+        self.w
+            .as_mut()
+            .unwrap()
+            .write_face(idx)
+            .map_err(|m| Error::io(tmp, std::io::Error::other(m)))
+    }
+    fn finish(mut self) -> Result<()> {
+        let w = self.w.take().unwrap();
+        w.finish()
+            .map_err(|m| Error::io(&self.tmp, std::io::Error::other(m)))?;
+        std::fs::rename(&self.tmp, &self.path).map_err(|e| Error::io(&self.path, e))?;
+        crate::io::unregister_temp(&self.tmp);
+        Ok(())
+    }
+}
+
+impl Drop for PlyOut {
+    fn drop(&mut self) {
+        if self.w.is_some() {
+            self.w = None;
+            let _ = std::fs::remove_file(&self.tmp);
+            crate::io::unregister_temp(&self.tmp);
+        }
+    }
+}
+
+/// Properties a mode adds to a PLY: classification (classify, if absent) and the score fields.
+fn mode_props(
+    mut props: Vec<(String, ScalarType)>,
+    mode: Mode,
+) -> Result<Vec<(String, ScalarType)>> {
+    match mode {
+        Mode::Classify
+            if !props
+                .iter()
+                .any(|p| p.0 == "classification" || p.0 == "class") =>
+        {
+            props.push(("classification".into(), ScalarType::U8));
+        }
+        Mode::Score => {
+            props.push(("sieve_shift".into(), ScalarType::F32));
+            props.push(("sieve_pass".into(), ScalarType::U8));
+        }
+        Mode::Withheld => {
+            return Err(Error::Config(
+                "--mode withheld needs LAS/LAZ output (PLY has no withheld flag)".into(),
+            ));
+        }
+        _ => {}
+    }
+    Ok(props)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn ply_to_ply(
+    src: &Source,
+    base: usize,
+    out: &Path,
+    mode: Mode,
+    class: u8,
+    d: &Decisions,
+    progress: &dyn crate::Progress,
+) -> Result<(u64, Vec<String>)> {
+    let Source::Ply(p, _, _) = src else {
+        unreachable!()
+    };
+    let names: Vec<(String, ScalarType)> = p
+        .properties
+        .iter()
+        .map(|q| (q.name.clone(), q.ty))
+        .collect();
+    let names = mode_props(names, mode)?;
+    let refs: Vec<(&str, ScalarType)> = names.iter().map(|(n, t)| (n.as_str(), *t)).collect();
+    let props = layout(&refs);
+    let rl_in = p.record_len;
+    let rl_out: usize = props.iter().map(|q| q.ty.size()).sum();
+    let n_out = output_count(src, base, mode, d);
+    let n_v = p.vertex_count as usize;
+    // Faces: in remove mode, faces that lost a vertex are dropped (counted first).
+    let mut keep_faces = 0u64;
+    let mut dropped = 0u64;
+    let remap: Option<Vec<u64>> = (mode == Mode::Remove).then(|| {
+        let mut next = 0u64;
+        (0..n_v)
+            .map(|v| {
+                if d.removed(base + v) {
+                    u64::MAX
+                } else {
+                    next += 1;
+                    next - 1
+                }
+            })
+            .collect()
+    });
+    p.for_each_face(|idx| {
+        if remap
+            .as_ref()
+            .is_some_and(|m| idx.iter().any(|&v| m[v as usize] == u64::MAX))
+        {
+            dropped += 1;
+        } else {
+            keep_faces += 1;
+        }
+        Ok(())
+    })
+    .map_err(|m| Error::bad(src.path(), m))?;
+    let mut w = PlyOut::create(
+        out,
+        p.format,
+        &props,
+        n_out,
+        keep_faces,
+        &p.comments,
+        &p.obj_info,
+    )?;
+    let xyz = [
+        find(&props, &["x"]),
+        find(&props, &["y"]),
+        find(&props, &["z"]),
+    ];
+    let cls = find(&props, &["classification", "class"]).cloned();
+    let (sh, ps) = (
+        find(&props, &["sieve_shift"]).cloned(),
+        find(&props, &["sieve_pass"]).cloned(),
+    );
+    let mut buf = vec![0u8; rl_out];
+    src.for_each_block(|first, block| {
+        crate::check_interrupt()?;
+        progress.inc((block.len() / rl_in) as u64);
+        for (r, rec) in block.chunks_exact(rl_in).enumerate() {
+            let g = base + first as usize + r;
+            if mode == Mode::Remove && d.removed(g) {
+                continue;
+            }
+            buf[..rl_in].copy_from_slice(rec);
+            buf[rl_in..].fill(0);
+            if mode == Mode::Classify
+                && let Some(c) = &cls
+                && d.removed(g)
+            {
+                put(&mut buf, c, class as f64);
+            }
+            if mode == Mode::Smooth {
+                let q = d.xyz(g, src.xyz(rec));
+                for a in 0..3 {
+                    put(&mut buf, xyz[a].expect("x, y, z checked on open"), q[a]);
+                }
+            }
+            if let (Some(s), Some(pp)) = (&sh, &ps) {
+                put(&mut buf, s, d.score32(g) as f64);
+                put(&mut buf, pp, d.pass(g) as f64);
+            }
+            w.vertex(&buf)?;
+        }
+        Ok(())
+    })?;
+    p.for_each_face(|idx| {
+        match &remap {
+            Some(m) => {
+                if idx.iter().all(|&v| m[v as usize] != u64::MAX) {
+                    let new: Vec<u64> = idx.iter().map(|&v| m[v as usize]).collect();
+                    w.face(&new).map_err(|e| e.to_string())?;
+                }
+            }
+            None => w.face(idx).map_err(|e| e.to_string())?,
+        }
+        Ok(())
+    })
+    .map_err(|m| Error::bad(src.path(), m))?;
+    w.finish()?;
+    let mut notes = vec![];
+    if dropped > 0 {
+        notes.push(format!(
+            "{}: dropped {dropped} faces that lost a vertex",
+            out.display()
+        ));
+    }
+    Ok((n_out, notes))
+}
+
+#[allow(clippy::too_many_arguments)]
+fn las_to_ply(
+    src: &Source,
+    inp: &LasInput,
+    base: usize,
+    out: &Path,
+    mode: Mode,
+    class: u8,
+    d: &Decisions,
+    progress: &dyn crate::Progress,
+) -> Result<(u64, Vec<String>)> {
+    let h = &inp.header;
+    let f = h.format;
+    let gps = matches!(f.0, 1 | 3 | 4 | 5 | 6 | 7 | 8 | 9 | 10);
+    let rgb = matches!(f.0, 2 | 3 | 5 | 7 | 8 | 10);
+    let mut names: Vec<(String, ScalarType)> = vec![
+        ("x".into(), ScalarType::F64),
+        ("y".into(), ScalarType::F64),
+        ("z".into(), ScalarType::F64),
+        ("intensity".into(), ScalarType::U16),
+        ("return_number".into(), ScalarType::U8),
+        ("number_of_returns".into(), ScalarType::U8),
+        ("classification".into(), ScalarType::U8),
+    ];
+    if gps {
+        names.push(("gps_time".into(), ScalarType::F64));
+    }
+    if rgb {
+        for c in ["red", "green", "blue"] {
+            names.push((c.into(), ScalarType::U16));
+        }
+    }
+    let names = mode_props(names, mode)?;
+    let refs: Vec<(&str, ScalarType)> = names.iter().map(|(n, t)| (n.as_str(), *t)).collect();
+    let props = layout(&refs);
+    let rl_out: usize = props.iter().map(|q| q.ty.size()).sum();
+    let n_out = output_count(src, base, mode, d);
+    let mut w = PlyOut::create(
+        out,
+        PlyFormat::BinaryLittleEndian,
+        &props,
+        n_out,
+        0,
+        &[format!("converted from {} by pointsieve", src.describe())],
+        &[],
+    )?;
+    let rl = h.record_len as usize;
+    let gps_at = if f.extended() { 22 } else { 20 };
+    let rgb_at = match f.0 {
+        2 => 20,
+        3 | 5 => 28,
+        7 | 8 | 10 => 30,
+        _ => 0,
+    };
+    let by = |n: &str| find(&props, &[n]).cloned();
+    let (sh, ps) = (by("sieve_shift"), by("sieve_pass"));
+    let mut buf = vec![0u8; rl_out];
+    inp.for_each_block(|first, block| {
+        crate::check_interrupt()?;
+        progress.inc((block.len() / rl) as u64);
+        for (r, rec) in block.chunks_exact(rl).enumerate() {
+            let g = base + first as usize + r;
+            let removed = d.removed(g);
+            if mode == Mode::Remove && removed {
+                continue;
+            }
+            let q = d.xyz(g, src.xyz(rec));
+            let mut o = 0;
+            for v in q {
+                buf[o..o + 8].copy_from_slice(&v.to_le_bytes());
+                o += 8;
+            }
+            buf[o..o + 2].copy_from_slice(&rec[12..14]);
+            o += 2;
+            buf[o] = f.return_number(rec);
+            buf[o + 1] = if f.extended() {
+                rec[14] >> 4
+            } else {
+                (rec[14] >> 3) & 7
+            };
+            buf[o + 2] = if mode == Mode::Classify && removed {
+                class
+            } else {
+                f.class(rec)
+            };
+            o += 3;
+            if gps {
+                buf[o..o + 8].copy_from_slice(&rec[gps_at..gps_at + 8]);
+                o += 8;
+            }
+            if rgb {
+                buf[o..o + 6].copy_from_slice(&rec[rgb_at..rgb_at + 6]);
+            }
+            if let (Some(s), Some(pp)) = (&sh, &ps) {
+                put(&mut buf, s, d.score32(g) as f64);
+                put(&mut buf, pp, d.pass(g) as f64);
+            }
+            w.vertex(&buf)?;
+        }
+        Ok(())
+    })?;
+    w.finish()?;
+    Ok((
+        n_out,
+        vec![format!(
+            "{}: LAS converted to PLY (x, y, z as double; intensity, returns, class{}{})",
+            out.display(),
+            if gps { ", GPS time" } else { "" },
+            if rgb { ", colour" } else { "" }
+        )],
+    ))
+}
+
+#[allow(clippy::too_many_arguments)]
+fn ply_to_las(
+    src: &Source,
+    base: usize,
+    out: &Path,
+    compress: bool,
+    mode: Mode,
+    class: u8,
+    d: &Decisions,
+    progress: &dyn crate::Progress,
+) -> Result<(u64, Vec<String>)> {
+    let Source::Ply(p, _, class_at) = src else {
+        unreachable!()
+    };
+    if mode == Mode::Classify && class > 31 {
+        return Err(Error::Config(format!(
+            "--class {class}: PLY converts to LAS point format 0/2, classes 0-31"
+        )));
+    }
+    // Bounds first, to pick the scale and offset.
+    let mut lo = [f64::INFINITY; 3];
+    let mut hi = [f64::NEG_INFINITY; 3];
+    src.for_each_block(|first, block| {
+        for (r, rec) in block.chunks_exact(p.record_len).enumerate() {
+            let q = d.xyz(base + first as usize + r, src.xyz(rec));
+            for a in 0..3 {
+                lo[a] = lo[a].min(q[a]);
+                hi[a] = hi[a].max(q[a]);
+            }
+        }
+        Ok(())
+    })?;
+    if p.vertex_count == 0 {
+        lo = [0.0; 3];
+        hi = [0.0; 3];
+    }
+    let extent = (0..3).map(|a| hi[a] - lo[a]).fold(0.0f64, f64::max);
+    // The finest power-of-ten step that keeps the extent within ±2³⁰ steps, at most 1 mm
+    // for objects in metres and at least 1e-9.
+    let mut scale = 1e-9f64;
+    while extent / scale > (1u64 << 30) as f64 {
+        scale *= 10.0;
+    }
+    let offset = lo.map(|v| {
+        if v.is_finite() {
+            (v / scale).floor() * scale
+        } else {
+            0.0
+        }
+    });
+    let rgb = ["red", "green", "blue"].map(|n| find(&p.properties, &[n]).cloned());
+    let has_rgb = rgb.iter().all(|c| c.is_some());
+    let intensity = find(&p.properties, &["intensity", "scalar_intensity"]).cloned();
+    let fmt = if has_rgb { 2 } else { 0 };
+    let mut h = las::new_header(fmt, [scale; 3], offset);
+    let mut vlrs = vec![];
+    if mode == Mode::Score {
+        h.record_len += SCORE_BYTES as u16;
+        h.raw[105..107].copy_from_slice(&h.record_len.to_le_bytes());
+        let payload: Vec<u8> = [
+            las::extra_bytes_descriptor(9, 0, "sieve_shift", "pointsieve score"),
+            las::extra_bytes_descriptor(1, 0, "sieve_pass", "pass that removed it, 0 kept"),
+        ]
+        .concat();
+        vlrs.push(las::make_vlr(
+            "LASF_Spec",
+            4,
+            "Extra Bytes Record",
+            &payload,
+        ));
+    }
+    let mut w = LasWriter::with_header(out, &h, &vlrs, &[], compress)?;
+    let rgb_max = rgb
+        .iter()
+        .flatten()
+        .map(|c| if c.ty == ScalarType::U8 { 257.0 } else { 1.0 })
+        .next()
+        .unwrap_or(1.0);
+    let lf = las::Format(fmt);
+    let mut rec = vec![0u8; h.record_len as usize];
+    src.for_each_block(|first, block| {
+        crate::check_interrupt()?;
+        progress.inc((block.len() / p.record_len) as u64);
+        for (r, v) in block.chunks_exact(p.record_len).enumerate() {
+            let g = base + first as usize + r;
+            let removed = d.removed(g);
+            if mode == Mode::Remove && removed {
+                continue;
+            }
+            rec.fill(0);
+            let q = d.xyz(g, src.xyz(v));
+            lf.set_xyz(
+                &mut rec,
+                [0, 1, 2].map(|a| quantise(q[a], scale, offset[a])),
+            );
+            if let Some(i) = &intensity {
+                rec[12..14]
+                    .copy_from_slice(&(get(v, i).round().clamp(0.0, 65535.0) as u16).to_le_bytes());
+            }
+            rec[14] = 1 | (1 << 3);
+            let c = class_at.map(|o| v[o]).unwrap_or(0);
+            lf.set_class(
+                &mut rec,
+                if mode == Mode::Classify && removed {
+                    class
+                } else {
+                    c
+                },
+            );
+            if mode == Mode::Withheld && removed {
+                lf.set_withheld(&mut rec);
+            }
+            if has_rgb {
+                for (k, c) in rgb.iter().enumerate() {
+                    let val = (get(v, c.as_ref().unwrap()) * rgb_max)
+                        .round()
+                        .clamp(0.0, 65535.0) as u16;
+                    rec[20 + 2 * k..22 + 2 * k].copy_from_slice(&val.to_le_bytes());
+                }
+            }
+            if mode == Mode::Score {
+                let at = h.record_len as usize - SCORE_BYTES;
+                rec[at..at + 4].copy_from_slice(&d.score32(g).to_le_bytes());
+                rec[at + 4] = d.pass(g);
+            }
+            w.write(&rec)?;
+        }
+        Ok(())
+    })?;
+    let n = w.count();
+    w.finish()?;
+    Ok((
+        n,
+        vec![format!(
+            "{}: PLY converted to LAS 1.2 point format {fmt}: scale {scale:e}, offset [{:.6}, {:.6}, {:.6}] (picked from the data)",
+            out.display(),
+            offset[0],
+            offset[1],
+            offset[2]
+        )],
+    ))
+}
