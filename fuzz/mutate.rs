@@ -598,7 +598,7 @@ struct Outcome {
 }
 
 fn run_child(prog: &Path, args: &[&str], mem_mb: u64, timeout: Duration) -> Outcome {
-    let mut cmd = Command::new("sh");
+    let mut cmd = Command::new("/bin/sh");
     cmd.arg("-c")
         .arg(format!("ulimit -v {} && exec \"$0\" \"$@\"", mem_mb * 1024))
         .arg(prog)
@@ -608,7 +608,19 @@ fn run_child(prog: &Path, args: &[&str], mem_mb: u64, timeout: Duration) -> Outc
         .stderr(Stdio::piped())
         .env("RUST_BACKTRACE", "1");
     let t = Instant::now();
-    let mut child = cmd.spawn().expect("spawn child");
+    // Retry: a busy machine (or a package manager replacing /bin/sh) can make a spawn fail.
+    let mut tries = 0;
+    let mut child = loop {
+        match cmd.spawn() {
+            Ok(c) => break c,
+            Err(e) if tries < 50 => {
+                tries += 1;
+                eprintln!("spawn failed ({e}), retrying");
+                std::thread::sleep(Duration::from_millis(200 * tries));
+            }
+            Err(e) => panic!("spawn child: {e}"),
+        }
+    };
     let mut so = child.stdout.take().unwrap();
     let mut se = child.stderr.take().unwrap();
     let ho = std::thread::spawn(move || {
@@ -920,12 +932,26 @@ fn worker(cfg: Arc<Cfg>, seeds: Arc<Vec<Seed>>, stats: Arc<Mutex<Stats>>, mut rn
     let _ = std::fs::remove_dir_all(&work);
     std::fs::create_dir_all(&work).unwrap();
     while Instant::now() < deadline {
+        let _ = std::fs::create_dir_all(&work);
+        let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            one_iteration(&cfg, &seeds, &stats, &mut rng, &work, &counter)
+        }));
+        if r.is_err() {
+            eprintln!("worker {id}: iteration failed (harness error), continuing");
+            std::thread::sleep(Duration::from_secs(1));
+        }
+    }
+    let _ = std::fs::remove_dir_all(&work);
+}
+
+fn one_iteration(cfg: &Cfg, seeds: &[Seed], stats: &Mutex<Stats>, rng: &mut Rng, work: &Path, counter: &AtomicU64) {
+    {
         let k = counter.fetch_add(1, Ordering::Relaxed);
         let seed = &seeds[(k % seeds.len() as u64) as usize];
-        let ops = mutation(&mut rng, &seed.bytes, &seed.layout);
+        let ops = mutation(rng, &seed.bytes, &seed.layout);
         let small = seed.bytes.len() < 200_000;
         let bin_mode = cfg.bin_every > 0 && small && (k / seeds.len() as u64) % cfg.bin_every == 0;
-        let (found, lib_ok, bin_ok) = check(&cfg, &work, seed, &ops, bin_mode);
+        let (found, lib_ok, bin_ok) = check(cfg, work, seed, &ops, bin_mode);
         {
             let mut s = stats.lock().unwrap();
             s.inputs += 1;
@@ -947,7 +973,7 @@ fn worker(cfg: Arc<Cfg>, seeds: Arc<Vec<Seed>>, stats: Arc<Mutex<Stats>>, mut rn
             };
             let n = stats.lock().unwrap().findings[&key].0;
             if new {
-                let min = minimise(&cfg, &work, seed, &ops, &f, bin_mode);
+                let min = minimise(cfg, work, seed, &ops, &f, bin_mode);
                 let ops_s: Vec<String> = min.iter().map(|o| o.to_string()).collect();
                 eprintln!(
                     "NEW [{}] {}\n    seed {} ops {}\n    {}",
@@ -957,18 +983,17 @@ fn worker(cfg: Arc<Cfg>, seeds: Arc<Vec<Seed>>, stats: Arc<Mutex<Stats>>, mut rn
                     ops_s.join(" "),
                     f.2.lines().take(6).collect::<Vec<_>>().join("\n    ")
                 );
-                save(&cfg, seed, &min, &f, n);
+                save(cfg, seed, &min, &f, n);
                 let mut s = stats.lock().unwrap();
                 let e = s.findings.get_mut(&key).unwrap();
                 e.1 = seed.name.clone();
                 e.2 = min;
                 e.3 = f.2.clone();
             } else if n <= 3 {
-                save(&cfg, seed, &ops, &f, n);
+                save(cfg, seed, &ops, &f, n);
             }
         }
     }
-    let _ = std::fs::remove_dir_all(&work);
 }
 
 fn summary(s: &Stats, secs: f64) -> String {
