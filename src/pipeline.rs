@@ -39,6 +39,16 @@ fn bytes_per_point(p: &Params) -> usize {
 /// Resolves where each input's output goes, refusing to overwrite an input.
 pub fn output_paths(cfg: &Config) -> Result<Vec<PathBuf>> {
     let out = &cfg.output.path;
+    if out.as_os_str() == "-" {
+        if cfg.inputs.len() != 1 {
+            return Err(Error::Config(
+                "-o - (stdout) takes exactly one input".into(),
+            ));
+        }
+        // LAS to stdout: written to a temporary file first (the header is patched at
+        // the end), then copied out.
+        return Ok(vec![stdout_temp()]);
+    }
     let paths: Vec<PathBuf> = if cfg.inputs.len() == 1 && !out.is_dir() {
         vec![out.clone()]
     } else {
@@ -84,6 +94,11 @@ pub fn output_paths(cfg: &Config) -> Result<Vec<PathBuf>> {
         }
     }
     Ok(paths)
+}
+
+/// Where `-o -` is staged before it is copied to stdout.
+fn stdout_temp() -> PathBuf {
+    std::env::temp_dir().join(format!("pointsieve-stdout-{}.las", std::process::id()))
 }
 
 fn same_file(a: &Path, b: &Path) -> bool {
@@ -368,6 +383,15 @@ fn run_in_pool(cfg: &Config, threads: usize, progress: &dyn crate::Progress) -> 
         base += inp.count() as usize;
     }
     progress.finish();
+    if cfg.output.path.as_os_str() == "-" {
+        let staged = &outputs[0];
+        let copied = std::fs::File::open(staged).and_then(|mut f| {
+            let mut so = std::io::stdout().lock();
+            std::io::copy(&mut f, &mut so).and_then(|_| std::io::Write::flush(&mut so))
+        });
+        let _ = std::fs::remove_file(staged);
+        copied.map_err(|e| Error::io("<stdout>", e))?;
+    }
     report.stage("write", t);
     report.removed = eng
         .state

@@ -571,3 +571,70 @@ fn laspy_reads_the_outputs() {
         }
     }
 }
+
+#[test]
+fn stdout_output_is_the_same_las() {
+    let t = TempDir::new("stdout");
+    let input = data("norway_class7.laz");
+    let file = t.join("f.las");
+    ok(&[
+        "denoise",
+        input.to_str().unwrap(),
+        "-o",
+        file.to_str().unwrap(),
+        "-q",
+    ]);
+    let o = ok(&["denoise", input.to_str().unwrap(), "-o", "-", "-q"]);
+    assert!(
+        o.stdout == std::fs::read(&file).unwrap(),
+        "stdout LAS equals file LAS"
+    );
+}
+
+/// SIGINT and SIGTERM mid-run: exit 1, a message, no output and no temporary file left.
+#[test]
+fn interrupted_runs_leave_nothing_behind() {
+    let t = TempDir::new("sigint");
+    let input = synth(&t, "scene", 400_000, 9);
+    for sig in ["INT", "TERM"] {
+        let outdir = t.join(&format!("out-{sig}"));
+        std::fs::create_dir_all(&outdir).unwrap();
+        let out = outdir.join("o.las");
+        let mut child = bin()
+            .args([
+                "denoise",
+                input.to_str().unwrap(),
+                "-o",
+                out.to_str().unwrap(),
+                "--threads",
+                "1",
+            ])
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap();
+        std::thread::sleep(std::time::Duration::from_millis(400));
+        let _ = std::process::Command::new("kill")
+            .args([&format!("-{sig}"), &child.id().to_string()])
+            .status();
+        let start = std::time::Instant::now();
+        let status = child.wait().unwrap();
+        assert!(
+            start.elapsed().as_secs() < 30,
+            "{sig}: did not stop promptly"
+        );
+        assert!(
+            !status.success(),
+            "{sig}: the run (several seconds) finished before the signal"
+        );
+        let mut err = String::new();
+        std::io::Read::read_to_string(&mut child.stderr.take().unwrap(), &mut err).unwrap();
+        assert_eq!(status.code(), Some(1), "{sig}: {err}");
+        assert!(err.contains("interrupted"), "{sig}: {err}");
+        let left: Vec<_> = std::fs::read_dir(&outdir)
+            .unwrap()
+            .filter_map(|e| e.ok())
+            .map(|e| e.file_name())
+            .collect();
+        assert!(left.is_empty(), "{sig}: left {left:?}");
+    }
+}

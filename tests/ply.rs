@@ -26,13 +26,29 @@ fn make_ply(path: &std::path::Path, format: PlyFormat) -> (usize, usize) {
             faces.push(vec![v, v + 1, v + side as u64]);
         }
     }
-    let mut w = PlyWriter::create(path, format, &props, n as u64, faces.len() as u64, &["test cloud".into()]).unwrap();
+    let mut w = PlyWriter::create(
+        path,
+        format,
+        &props,
+        n as u64,
+        faces.len() as u64,
+        &["test cloud".into()],
+    )
+    .unwrap();
     let mut r = Lcg(3);
     for k in 0..n {
         let (x, y, z) = if k < side * side {
-            ((k / side) as f32 * 0.1, (k % side) as f32 * 0.1, 0.002 * r.next())
+            (
+                (k / side) as f32 * 0.1,
+                (k % side) as f32 * 0.1,
+                0.002 * r.next(),
+            )
         } else {
-            (r.next() as f32 * 6.0, r.next() as f32 * 6.0, 1.0 + r.next() * 2.0)
+            (
+                r.next() as f32 * 6.0,
+                r.next() as f32 * 6.0,
+                1.0 + r.next() * 2.0,
+            )
         };
         let mut rec = Vec::new();
         rec.extend_from_slice(&x.to_le_bytes());
@@ -64,29 +80,57 @@ fn vertices(path: &std::path::Path) -> (PlyInput, Vec<Vec<u8>>) {
 #[test]
 fn ply_round_trips_keep_every_property_and_drop_broken_faces() {
     let t = TempDir::new("ply");
-    for format in [PlyFormat::Ascii, PlyFormat::BinaryLittleEndian, PlyFormat::BinaryBigEndian] {
+    for format in [
+        PlyFormat::Ascii,
+        PlyFormat::BinaryLittleEndian,
+        PlyFormat::BinaryBigEndian,
+    ] {
         let input = t.join(&format!("in-{}.ply", format.ply_name()));
         let (n, nf) = make_ply(&input, format);
         let (src, recs) = vertices(&input);
         let cls = t.join("cls.ply");
-        let o = ok(&["denoise", input.to_str().unwrap(), "-o", cls.to_str().unwrap(), "--mode", "classify"]);
+        let o = ok(&[
+            "denoise",
+            input.to_str().unwrap(),
+            "-o",
+            cls.to_str().unwrap(),
+            "--mode",
+            "classify",
+        ]);
         let (cp, crecs) = vertices(&cls);
         assert_eq!(cp.format, format);
         assert_eq!(crecs.len(), n);
-        assert_eq!(cp.properties.len(), src.properties.len() + 1, "classification added");
+        assert_eq!(
+            cp.properties.len(),
+            src.properties.len() + 1,
+            "classification added"
+        );
         let removed: Vec<bool> = crecs.iter().map(|r| r[src.record_len] == 7).collect();
         let nrem = removed.iter().filter(|&&x| x).count();
         assert!(nrem >= 5, "{nrem} removed");
         for (a, b) in recs.iter().zip(&crecs) {
             assert_eq!(&b[..src.record_len], &a[..], "vertex properties unchanged");
         }
-        assert!(removed[n - 10..].iter().filter(|&&x| x).count() >= 5, "outliers found");
+        assert!(
+            removed[n - 10..].iter().filter(|&&x| x).count() >= 5,
+            "outliers found"
+        );
         let rem = t.join("rem.ply");
-        let o2 = ok(&["denoise", input.to_str().unwrap(), "-o", rem.to_str().unwrap()]);
+        let o2 = ok(&[
+            "denoise",
+            input.to_str().unwrap(),
+            "-o",
+            rem.to_str().unwrap(),
+        ]);
         let (rp, rrecs) = vertices(&rem);
         assert_eq!(rp.properties, src.properties);
         assert_eq!(rp.comments, src.comments);
-        let kept: Vec<&Vec<u8>> = recs.iter().zip(&removed).filter(|(_, r)| !**r).map(|(a, _)| a).collect();
+        let kept: Vec<&Vec<u8>> = recs
+            .iter()
+            .zip(&removed)
+            .filter(|(_, r)| !**r)
+            .map(|(a, _)| a)
+            .collect();
         assert_eq!(rrecs.len(), kept.len());
         assert!(rrecs.iter().zip(kept).all(|(a, b)| a == b));
         // Faces: those that lost a vertex are dropped and the count reported.
@@ -116,8 +160,25 @@ fn conversions_las_ply_las_keep_coordinates() {
     let input = data("norway_class7.laz");
     let ply = t.join("n.ply");
     let back = t.join("n.las");
-    ok(&["denoise", input.to_str().unwrap(), "-o", ply.to_str().unwrap(), "--mode", "classify", "-q"]);
-    let o = ok(&["denoise", ply.to_str().unwrap(), "-o", back.to_str().unwrap(), "--mode", "classify", "--passes", "1"]);
+    ok(&[
+        "denoise",
+        input.to_str().unwrap(),
+        "-o",
+        ply.to_str().unwrap(),
+        "--mode",
+        "classify",
+        "-q",
+    ]);
+    let o = ok(&[
+        "denoise",
+        ply.to_str().unwrap(),
+        "-o",
+        back.to_str().unwrap(),
+        "--mode",
+        "classify",
+        "--passes",
+        "1",
+    ]);
     assert!(String::from_utf8_lossy(&o.stderr).contains("picked from the data"));
     let (src, a) = records(&input);
     let (dst, b) = records(&back);
@@ -132,7 +193,10 @@ fn conversions_las_ply_las_keep_coordinates() {
             let ca = xa[k] as f64 * src.header.scale[k] + src.header.offset[k];
             let cb = xb[k] as f64 * dst.header.scale[k] + dst.header.offset[k];
             assert!((ca - pv[k]).abs() < 1e-9, "LAS -> PLY keeps coordinates");
-            assert!((ca - cb).abs() <= dst.header.scale[k], "PLY -> LAS within one step");
+            assert!(
+                (ca - cb).abs() <= dst.header.scale[k],
+                "PLY -> LAS within one step"
+            );
         }
     }
 }
