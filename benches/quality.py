@@ -18,6 +18,9 @@ Prints markdown on stdout (and to --out if given). Needs numpy, scipy, laspy, la
 Every output file pointsieve writes is re-read with laspy and checked: header count ==
 records == the report's count, kept records byte-identical to input records, and the
 report's truth counts == counts recomputed from the kept records.
+
+Cost: about 10 min of CPU on 2 cores (1M-point scene, 697k IGN tile with a 9-setting sweep
+and a reference-implementation pass); wall time grows if the machine is shared.
 """
 
 import argparse

@@ -88,6 +88,8 @@ pub enum Op {
     Insert(usize, Vec<u8>),
     /// Delete a range.
     Delete(usize, usize),
+    /// Replace `len` bytes at an offset by other bytes.
+    Splice(usize, usize, Vec<u8>),
 }
 
 impl std::fmt::Display for Op {
@@ -99,6 +101,7 @@ impl std::fmt::Display for Op {
             Op::Truncate(n) => write!(f, "truncate={n}"),
             Op::Insert(a, b) => write!(f, "insert@{a}={}", hex(b)),
             Op::Delete(a, n) => write!(f, "delete@{a}={n}"),
+            Op::Splice(a, n, b) => write!(f, "splice@{a}+{n}={}", hex(b)),
         }
     }
 }
@@ -113,6 +116,11 @@ impl Op {
         };
         if let Some(n) = s.strip_prefix("truncate=") {
             return n.parse().ok().map(Op::Truncate);
+        }
+        if let Some(rest) = s.strip_prefix("splice@") {
+            let (an, val) = rest.split_once('=')?;
+            let (a, n) = an.split_once('+')?;
+            return Some(Op::Splice(a.parse().ok()?, n.parse().ok()?, unhex(val)?));
         }
         let (kind, rest) = s.split_once('@')?;
         let (at, val) = rest.split_once('=')?;
@@ -154,6 +162,11 @@ pub fn apply(seed: &[u8], ops: &[Op]) -> Vec<u8> {
                 let end = (at + n).min(b.len());
                 b.drain(at..end);
             }
+            Op::Splice(at, n, v) => {
+                let at = (*at).min(b.len());
+                let end = (at + n).min(b.len());
+                b.splice(at..end, v.iter().copied());
+            }
         }
     }
     b
@@ -189,10 +202,16 @@ pub struct Layout {
     pub chunk_starts: Vec<usize>,
     /// Start of the first EVLR.
     pub evlr_start: Option<usize>,
+    /// A PLY file (header_size = otp = end of the text header).
+    pub ply: bool,
 }
 
 impl Layout {
     pub fn of(b: &[u8]) -> Layout {
+        if b.starts_with(b"ply") {
+            let end = b.windows(11).position(|w| w == b"end_header\n").map(|p| p + 11).unwrap_or(0);
+            return Layout { len: b.len(), ply: true, header_size: end, otp: end, ..Layout::default() };
+        }
         let mut l = Layout {
             len: b.len(),
             minor: b[25],
@@ -463,6 +482,83 @@ fn one_op(r: &mut Rng, b: &[u8], l: &Layout) -> Op {
     }
 }
 
+/// One op on a PLY file: header words and numbers, or generic byte edits.
+fn one_ply_op(r: &mut Rng, b: &[u8], l: &Layout) -> Op {
+    let len = b.len();
+    let hdr = &b[..l.header_size.min(len)];
+    // Numbers and words of the header, as (start, end) ranges.
+    let mut nums = Vec::new();
+    let mut words = Vec::new();
+    let mut i = 0;
+    while i < hdr.len() {
+        let j = (i..hdr.len()).find(|&j| !hdr[j].is_ascii_alphanumeric() && hdr[j] != b'_' && hdr[j] != b'.').unwrap_or(hdr.len());
+        if j > i {
+            if hdr[i..j].iter().all(|c| c.is_ascii_digit()) {
+                nums.push((i, j));
+            } else {
+                words.push((i, j));
+            }
+            i = j;
+        } else {
+            i += 1;
+        }
+    }
+    match r.below(10) {
+        0..=2 if !nums.is_empty() => {
+            let (a, e) = nums[r.range(0, nums.len())];
+            let cur: u64 = std::str::from_utf8(&hdr[a..e]).unwrap().parse().unwrap_or(0);
+            let v = match r.below(8) {
+                0 => 0,
+                1 => u64::MAX,
+                2 => u32::MAX as u64,
+                3 => cur + 1,
+                4 => cur.saturating_sub(1),
+                5 => cur * 1000,
+                6 => 1 << r.below(64),
+                _ => r.below(100),
+            };
+            let mut bytes = v.to_string().into_bytes();
+            if r.chance(10) {
+                bytes.insert(0, b'-');
+            }
+            return Op::Splice(a, e - a, bytes);
+        }
+        3..=5 if !words.is_empty() => {
+            let (a, e) = words[r.range(0, words.len())];
+            const W: [&str; 14] = [
+                "float", "double", "uchar", "int", "list", "x", "y", "z", "vertex", "face",
+                "ascii", "binary_big_endian", "char", "property",
+            ];
+            let w = W[r.range(0, W.len())];
+            if r.chance(50) {
+                // Same length: overwrite with a prefix of the word, padded.
+                let mut v = w.as_bytes().to_vec();
+                v.resize(e - a, b' ');
+                return Op::Set(a, v);
+            }
+            return Op::Insert(a, format!("{w} ").into_bytes());
+        }
+        6 => return Op::Truncate(r.range(l.header_size.min(len), len)),
+        7 => {
+            // Delete or duplicate a header line.
+            let starts: Vec<usize> = std::iter::once(0).chain(hdr.iter().enumerate().filter(|(_, c)| **c == b'\n').map(|(i, _)| i + 1)).filter(|&i| i < hdr.len()).collect();
+            let a = starts[r.range(0, starts.len())];
+            let e = (a..hdr.len()).find(|&j| hdr[j] == b'\n').map(|j| j + 1).unwrap_or(hdr.len());
+            return if r.chance(50) { Op::Delete(a, e - a) } else { Op::Insert(a, hdr[a..e].to_vec()) };
+        }
+        _ => {}
+    }
+    match r.below(3) {
+        0 => flip(r, 0, len),
+        1 => flip(r, l.header_size.min(len - 1), len),
+        _ => {
+            let at = r.range(0, len);
+            let n = r.range(1, 9);
+            Op::Set(at, r.bytes(n))
+        }
+    }
+}
+
 /// A list of 1–3 ops for a seed.
 pub fn mutation(r: &mut Rng, b: &[u8], l: &Layout) -> Vec<Op> {
     let n = match r.below(10) {
@@ -470,6 +566,9 @@ pub fn mutation(r: &mut Rng, b: &[u8], l: &Layout) -> Vec<Op> {
         6..=8 => 2,
         _ => 3,
     };
+    if l.ply {
+        return (0..n).map(|_| one_ply_op(r, b, l)).collect();
+    }
     (0..n).map(|_| one_op(r, b, l)).collect()
 }
 
@@ -524,6 +623,54 @@ fn write_seed(input: &Path, out: &Path, version: (u8, u8), format: u8, compresse
     w.close().unwrap();
 }
 
+/// A small PLY seed: `n` vertices of a noisy patch, `faces` triangles.
+fn write_ply(out: &Path, format: &str, n: usize, faces: usize, double: bool) {
+    let mut r = Rng(n as u64);
+    let t = if double { "double" } else { "float" };
+    let mut h = format!("ply\nformat {format} 1.0\ncomment pointsieve fuzz seed\nelement vertex {n}\n");
+    h += &format!("property {t} x\nproperty {t} y\nproperty {t} z\nproperty uchar red\nproperty float intensity\n");
+    if faces > 0 {
+        h += &format!("element face {faces}\nproperty list uchar int vertex_indices\n");
+    }
+    h += "end_header\n";
+    let mut b = h.into_bytes();
+    let unit = |r: &mut Rng| (r.next() >> 11) as f64 / (1u64 << 53) as f64;
+    for i in 0..n {
+        let v = [unit(&mut r) * 20.0, unit(&mut r) * 20.0, unit(&mut r) * 0.1];
+        match format {
+            "ascii" => b.extend(format!("{} {} {} {} {}\n", v[0], v[1], v[2], i % 256, i as f32 * 0.5).into_bytes()),
+            _ => {
+                let be = format == "binary_big_endian";
+                for x in v {
+                    if double {
+                        b.extend(if be { x.to_be_bytes() } else { x.to_le_bytes() });
+                    } else {
+                        let x = x as f32;
+                        b.extend(if be { x.to_be_bytes() } else { x.to_le_bytes() });
+                    }
+                }
+                b.push((i % 256) as u8);
+                let f = i as f32 * 0.5;
+                b.extend(if be { f.to_be_bytes() } else { f.to_le_bytes() });
+            }
+        }
+    }
+    for i in 0..faces {
+        let idx = [i % n, (i + 1) % n, (i + 7) % n].map(|v| v as i32);
+        match format {
+            "ascii" => b.extend(format!("3 {} {} {}\n", idx[0], idx[1], idx[2]).into_bytes()),
+            _ => {
+                let be = format == "binary_big_endian";
+                b.push(3);
+                for v in idx {
+                    b.extend(if be { v.to_be_bytes() } else { v.to_le_bytes() });
+                }
+            }
+        }
+    }
+    std::fs::write(out, b).unwrap();
+}
+
 /// Writes the seed files into `dir`; returns their paths.
 pub fn make_seeds(dir: &Path, data: &Path) -> Vec<PathBuf> {
     std::fs::create_dir_all(dir).unwrap();
@@ -551,6 +698,15 @@ pub fn make_seeds(dir: &Path, data: &Path) -> Vec<PathBuf> {
         write_seed(src, &p, v, f, c, n, e);
         out.push(p);
     }
+    for (name, format, n, faces, double) in [
+        ("ply_ascii_500.ply", "ascii", 500, 100, false),
+        ("ply_le_2000.ply", "binary_little_endian", 2000, 300, true),
+        ("ply_be_300.ply", "binary_big_endian", 300, 0, false),
+    ] {
+        let p = dir.join(name);
+        write_ply(&p, format, n, faces, double);
+        out.push(p);
+    }
     out
 }
 
@@ -558,6 +714,10 @@ pub fn make_seeds(dir: &Path, data: &Path) -> Vec<PathBuf> {
 
 /// `mutate one FILE`: open and read, print the outcome on stdout.
 fn child_one(path: &Path) -> i32 {
+    if path.extension().is_some_and(|e| e == "ply") {
+        println!("OK skipped (PLY: binary mode only)");
+        return 0;
+    }
     match LasInput::open(path) {
         Err(e) => {
             println!("ERR open: {e}");
@@ -950,7 +1110,9 @@ fn one_iteration(cfg: &Cfg, seeds: &[Seed], stats: &Mutex<Stats>, rng: &mut Rng,
         let seed = &seeds[(k % seeds.len() as u64) as usize];
         let ops = mutation(rng, &seed.bytes, &seed.layout);
         let small = seed.bytes.len() < 200_000;
-        let bin_mode = cfg.bin_every > 0 && small && (k / seeds.len() as u64) % cfg.bin_every == 0;
+        let bin_mode = cfg.bin_every > 0
+            && small
+            && (seed.layout.ply || (k / seeds.len() as u64) % cfg.bin_every == 0);
         let (found, lib_ok, bin_ok) = check(cfg, work, seed, &ops, bin_mode);
         {
             let mut s = stats.lock().unwrap();

@@ -80,9 +80,9 @@ pub struct DenoiseArgs {
     /// Threshold coefficient c: remove scores above m + c·σ (> 0).
     #[arg(long, default_value_t = 2.0, allow_negative_numbers = true)]
     pub sigma: f64,
-    /// Maximum passes; stops early when a pass removes nothing.
-    #[arg(long, default_value_t = 3)]
-    pub passes: usize,
+    /// Maximum passes; stops early when a pass removes nothing [default: 3 for shift; 1 for sor and radius, as PCL, Open3D and PDAL run them].
+    #[arg(long)]
+    pub passes: Option<usize>,
     /// Shift measure: along the PCA normal, or the full displacement.
     #[arg(long, value_enum, default_value = "normal")]
     pub shift: ShiftArg,
@@ -186,7 +186,10 @@ impl DenoiseArgs {
             mu: self.mu,
             iterations: self.iterations,
             sigma: self.sigma,
-            passes: self.passes,
+            passes: self.passes.unwrap_or(match self.method {
+                MethodArg::Shift => 3,
+                MethodArg::Sor | MethodArg::Radius => 1,
+            }),
             shift: match self.shift {
                 ShiftArg::Normal => ShiftKind::Normal,
                 ShiftArg::Full => ShiftKind::Full,

@@ -56,8 +56,9 @@ fn top_level_epsg(wkt: &str) -> Option<String> {
             b']' | b')' => depth = depth.saturating_sub(1),
             _ => {}
         }
-        if depth == 1 {
-            let rest = &wkt[i..];
+        if depth == 1
+            && let Some(rest) = wkt.get(i..)
+        {
             for tag in ["AUTHORITY[\"EPSG\",", "ID[\"EPSG\","] {
                 if let Some(r) = rest.strip_prefix(tag) {
                     let code: String = r

@@ -45,6 +45,17 @@ impl pointsieve::Progress for Bars {
 }
 
 fn main() -> ExitCode {
+    // The LAZ decoder panics on some corrupt data; those panics are caught and reported
+    // as "corrupt LAZ data" errors, so their default message would only add noise.
+    let default_hook = std::panic::take_hook();
+    std::panic::set_hook(Box::new(move |info| {
+        let in_laz = info
+            .location()
+            .is_some_and(|l| l.file().contains("/laz-") || l.file().contains("\\laz-"));
+        if !in_laz {
+            default_hook(info);
+        }
+    }));
     // First Ctrl-C / SIGTERM: stop at the next block or chunk and clean up. Second: now.
     let _ = ctrlc::set_handler(|| {
         if pointsieve::check_interrupt().is_err() {
@@ -129,11 +140,16 @@ fn run(cli: Cli) -> Result<(), pointsieve::Error> {
             Ok(())
         }
         Command::Info(a) => {
+            use std::io::Write;
+            let mut out = std::io::stdout().lock();
             for p in &a.inputs {
-                print!(
-                    "{}",
-                    pointsieve::info::describe(p, cli::default_memory(), 10)?
-                );
+                let text = pointsieve::info::describe(p, cli::default_memory(), 10)?;
+                match out.write_all(text.as_bytes()).and_then(|_| out.flush()) {
+                    Ok(()) => {}
+                    // A closed pipe (`info | head`) is not an error.
+                    Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => return Ok(()),
+                    Err(e) => return Err(pointsieve::Error::io("<stdout>", e)),
+                }
             }
             Ok(())
         }

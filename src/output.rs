@@ -257,6 +257,7 @@ impl PlyOut {
         comments: &[String],
         info: &[String],
     ) -> Result<PlyOut> {
+        las::check_output(path)?;
         let tmp = las::temp_path(path);
         if tmp.exists() {
             return Err(Error::io(
@@ -298,11 +299,17 @@ impl PlyOut {
     }
     fn finish(mut self) -> Result<()> {
         let w = self.w.take().unwrap();
-        w.finish()
-            .map_err(|m| Error::io(&self.tmp, std::io::Error::other(m)))?;
-        std::fs::rename(&self.tmp, &self.path).map_err(|e| Error::io(&self.path, e))?;
+        let r = w
+            .finish()
+            .map_err(|m| Error::io(&self.tmp, std::io::Error::other(m)))
+            .and_then(|_| {
+                std::fs::rename(&self.tmp, &self.path).map_err(|e| Error::io(&self.path, e))
+            });
+        if r.is_err() {
+            let _ = std::fs::remove_file(&self.tmp);
+        }
         crate::io::unregister_temp(&self.tmp);
-        Ok(())
+        r
     }
 }
 

@@ -23,7 +23,7 @@ use crate::method::{self, Scores};
 use crate::neighbours::Index;
 use crate::report::{Histogram, PassReport, RunReport, Truth};
 use crate::stats::{FixedPoint, Moments};
-use crate::store::{ALIVE, CellBox, Grid, IGNORED, Scratch, Store, plan_chunks};
+use crate::store::{ALIVE, CellBox, ChunkLimit, Grid, IGNORED, Scratch, Store, plan_chunks};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -149,7 +149,9 @@ struct Engine<'a> {
     state: ScratchVec<u8>,
     score: ScratchVec<f64>,
     smoothed: Option<[ScratchVec<f64>; 3]>,
-    plan: Vec<CellBox>,
+    limit: ChunkLimit,
+    chunks: usize,
+    pass_no: usize,
     fp: FixedPoint,
     threads: usize,
     resolved: u64,
@@ -240,10 +242,15 @@ fn run_in_pool(cfg: &Config, threads: usize, progress: &dyn crate::Progress) -> 
             for (r, rec) in block.chunks_exact(rl).enumerate() {
                 let g = base + first as usize + r;
                 let p = inp.xyz(rec);
-                if p.iter().any(|v| !v.is_finite()) {
+                // Squared distances of coordinates beyond 1e150 overflow f64.
+                if p.iter().any(|v| !v.is_finite() || v.abs() > 1e150) {
                     return Err(Error::bad(
                         inp.path(),
-                        format!("record {}: coordinate is not finite", first as usize + r),
+                        format!(
+                            "record {}: coordinate {:?} is not finite or beyond 1e150 (check the scale and offset)",
+                            first as usize + r,
+                            p
+                        ),
                     ));
                 }
                 xs[g] = p[0];
@@ -293,11 +300,16 @@ fn run_in_pool(cfg: &Config, threads: usize, progress: &dyn crate::Progress) -> 
         &scratch,
     )?;
     drop((ax, ay, az));
-    let per_chunk = (cfg.memory as usize / 8) / bytes_per_point(&cfg.params);
-    let target = cfg.chunk_points.unwrap_or(per_chunk.max(1000)) as u64;
-    let plan = plan_chunks(&store, target);
-    report.chunk_target = target;
-    report.chunks = plan.len();
+    // A chunk being computed holds about bytes_per_point per loaded point; two more
+    // (one loading, one queued) hold only their coordinates. Half the budget goes to
+    // them, the rest to the per-point arrays that stay on the heap.
+    let max_loaded =
+        ((cfg.memory as usize / 2) / (bytes_per_point(&cfg.params) + 80)).max(2000) as u64;
+    let limit = match cfg.chunk_points {
+        Some(c) => ChunkLimit::Core(c as u64),
+        None => ChunkLimit::Loaded(max_loaded, 0.0),
+    };
+    report.chunk_target = cfg.chunk_points.map(|c| c as u64).unwrap_or(max_loaded);
     report.grid_cells = store.grid.cells();
     report.stage("bin", t);
 
@@ -317,7 +329,9 @@ fn run_in_pool(cfg: &Config, threads: usize, progress: &dyn crate::Progress) -> 
         },
         store,
         state,
-        plan,
+        limit,
+        chunks: 0,
+        pass_no: 0,
         fp: FixedPoint::for_extent(diag),
         threads,
         resolved: 0,
@@ -331,12 +345,11 @@ fn run_in_pool(cfg: &Config, threads: usize, progress: &dyn crate::Progress) -> 
     let passes = if want_smooth { 1 } else { cfg.params.passes };
     for pass in 1..=passes {
         let tp = Instant::now();
-        let sweeps = match cfg.params.method {
-            Method::Shift => 2,
-            _ => 1,
-        };
-        progress.stage(&format!("pass {pass}"), (sweeps * eng.plan.len()) as u64);
+        progress.stage(&format!("pass {pass}"), 0);
+        eng.pass_no = pass;
         let (mut pr, stop) = eng.pass(pass as u8, want_smooth, &mut report.warnings, progress)?;
+        pr.chunks = eng.chunks;
+        report.chunks = report.chunks.max(eng.chunks);
         progress.finish();
         pr.seconds = tp.elapsed().as_secs_f64();
         report.passes.push(pr);
@@ -426,7 +439,7 @@ impl Engine<'_> {
         let mut pr = PassReport {
             pass: pass as usize,
             alive,
-            chunks: self.plan.len(),
+            chunks: 0,
             ..PassReport::default()
         };
         let k = p.k as u64;
@@ -580,10 +593,19 @@ impl Engine<'_> {
         progress: &dyn crate::Progress,
         f: impl Fn(&Chunk) -> Scores + Sync,
     ) -> Result<SweepOut> {
+        let plan: Vec<CellBox> = plan_chunks(
+            &self.store,
+            match self.limit {
+                ChunkLimit::Loaded(n, _) => ChunkLimit::Loaded(n, halo),
+                core => core,
+            },
+        );
+        self.chunks = plan.len();
+        progress.stage(&format!("pass {}", self.pass_no), plan.len() as u64);
         let (tx, rx) = crossbeam_channel::bounded::<Chunk>(1);
         let store = &self.store;
         let state = self.state.as_slice();
-        let plan = &self.plan;
+        let plan = &plan;
         let score = self.score.as_mut_slice();
         let fp = self.fp;
         let mut smoothed = self.smoothed.as_mut().map(|s| {

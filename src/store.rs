@@ -369,9 +369,19 @@ impl Store {
     }
 }
 
-/// Splits the grid into blocks of at most `target` points (a k-d split on cell counts,
-/// along the longest axis at the count median). Single cells are never split.
-pub fn plan_chunks(store: &Store, target: u64) -> Vec<CellBox> {
+/// How big a chunk may be.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum ChunkLimit {
+    /// At most this many core points (`--chunk-points`).
+    Core(u64),
+    /// At most this many loaded points (core plus a halo of the given width): what the
+    /// memory budget bounds.
+    Loaded(u64, f64),
+}
+
+/// Splits the grid into blocks within `limit` (a k-d split on cell counts, along the
+/// longest axis at the count median). Single cells are never split.
+pub fn plan_chunks(store: &Store, limit: ChunkLimit) -> Vec<CellBox> {
     let g = &store.grid;
     let mut out = Vec::new();
     let mut stack = vec![CellBox {
@@ -403,7 +413,23 @@ pub fn plan_chunks(store: &Store, target: u64) -> Vec<CellBox> {
         if total == 0 {
             continue;
         }
-        if total <= target || b.hi.iter().zip(&b.lo).all(|(h, l)| h - l == 1) {
+        let fits = match limit {
+            ChunkLimit::Core(t) => total <= t,
+            ChunkLimit::Loaded(t, halo) => {
+                let hc = (halo / g.cell).ceil().min(1e9) as usize;
+                let lo = [0, 1, 2].map(|a| b.lo[a].saturating_sub(hc));
+                let hi = [0, 1, 2].map(|a| (b.hi[a] + hc).min(g.dims[a]));
+                let mut n = 0;
+                for cz in lo[2]..hi[2] {
+                    for cy in lo[1]..hi[1] {
+                        n += store.start[g.index([hi[0] - 1, cy, cz]) + 1]
+                            - store.start[g.index([lo[0], cy, cz])];
+                    }
+                }
+                n <= t
+            }
+        };
+        if fits || b.hi.iter().zip(&b.lo).all(|(h, l)| h - l == 1) {
             out.push(b);
             continue;
         }
@@ -500,7 +526,7 @@ mod tests {
             },
         )
         .unwrap();
-        let plan = plan_chunks(&store, 700);
+        let plan = plan_chunks(&store, ChunkLimit::Core(700));
         assert!(plan.len() >= 8);
         let mut seen = vec![0u8; pts.len()];
         for b in &plan {

@@ -327,8 +327,8 @@ fn build_las(minor: u8, offset: [f64; 3], ints: &[[i32; 3]], vlr: &[u8], evlr: &
     // The points: return 1 of 1, class 1, GPS time = index.
     for (i, p) in ints.iter().enumerate() {
         let mut r = vec![0u8; rl];
-        for a in 0..3 {
-            put(&mut r, 4 * a, &p[a].to_le_bytes());
+        for (a, v) in p.iter().enumerate() {
+            put(&mut r, 4 * a, &v.to_le_bytes());
         }
         if fmt >= 6 {
             r[14] = 0x11;
@@ -405,15 +405,30 @@ fn laz_layout(b: &[u8]) -> LazLayout {
     }
 }
 
-/// A LAS 1.4 point-format-6 LAZ (layered compression) of the first 3000 points of
-/// autzen_trim.laz, written by the `las` crate.
+/// A LAS 1.4 point-format-6 LAZ (layered compression) with an EVLR, written by the `las`
+/// crate from the first 3000 points of autzen_trim.laz: byte for byte the fuzzer's seed
+/// `autzen_14_f6_evlr_3000.laz` (fuzz/mutate.rs `write_seed`), so fuzz offsets apply.
 fn laz14_bytes(t: &TempDir) -> Vec<u8> {
     let p = t.join("laz14.laz");
     let mut reader = las::Reader::from_path(data("autzen_trim.laz")).unwrap();
-    let mut b = las::Builder::from((1, 4));
+    let mut b = las::Builder::from(reader.header().clone());
+    b.version = las::Version::new(1, 4);
     b.point_format = las::point::Format::new(6).unwrap();
     b.point_format.is_compressed = true;
-    b.transforms = *reader.header().transforms();
+    b.vlrs.retain(|v| v.user_id != "laszip encoded");
+    b.vlrs.push(las::Vlr {
+        user_id: "seed".into(),
+        record_id: 1,
+        description: "a seed VLR".into(),
+        data: b"a VLR payload".to_vec(),
+    });
+    b.evlrs.clear();
+    b.evlrs.push(las::Vlr {
+        user_id: "seed".into(),
+        record_id: 2,
+        description: "a seed EVLR".into(),
+        data: b"an EVLR payload of some length".to_vec(),
+    });
     let mut w = las::Writer::from_path(&p, b.into_header().unwrap()).unwrap();
     let pts = reader.read_points(3000).unwrap();
     for q in pts.points() {
@@ -424,21 +439,13 @@ fn laz14_bytes(t: &TempDir) -> Vec<u8> {
     }
     w.close().unwrap();
     drop(w);
-    std::fs::read(&p).unwrap()
-}
-
-fn is_root() -> bool {
-    // The uid of a file we just created is our effective uid.
-    let t = TempDir::new("rob-uid");
-    let p = t.join("f");
-    std::fs::write(&p, b"x").unwrap();
-    #[cfg(unix)]
-    {
-        use std::os::unix::fs::MetadataExt;
-        std::fs::metadata(&p).unwrap().uid() == 0
-    }
-    #[cfg(not(unix))]
-    false
+    let bytes = std::fs::read(&p).unwrap();
+    assert_eq!(
+        bytes.len(),
+        23312,
+        "the LAZ 1.4 seed is no longer the fuzzer's seed"
+    );
+    bytes
 }
 
 /// A tmpfs mounted on a fresh folder (root only), unmounted on drop.
@@ -634,6 +641,77 @@ fn las14_evlr_start_beyond_the_file() {
     bad_las_bytes("evlr-start-in-points", &c);
 }
 
+/// Huge but finite coordinates (x scale 1e300: x ≈ 3e307): squared distances overflow to
+/// infinity and the k-NN search never finishes (fuzz: autzen LAZ 1.4 `set@131=9c75…`;
+/// gdb: stuck in neighbours::Index::within called from Index::knn). Coordinates whose
+/// squares overflow should be refused like NaN/inf (exit 2).
+#[test]
+fn fuzz_huge_scale_factor() {
+    // norway_class7.laz as LAS, then as LAZ, with x scale 1e300.
+    let t = TempDir::new("rob-in-scale");
+    let (src, recs) = records(&data("norway_class7.laz"));
+    let las = t.join("norway.las");
+    write_records(&las, &src, &recs);
+    let mut b = std::fs::read(&las).unwrap();
+    put(&mut b, 131, &1e300f64.to_le_bytes());
+    let p = t.join("scale.las");
+    std::fs::write(&p, &b).unwrap();
+    expect_bad_input("scale-1e300-las", &p);
+    bad_laz("scale-1e300-laz", "norway_class7.laz", |b| {
+        put(b, 131, &1e300f64.to_le_bytes())
+    });
+}
+
+/// Valid but extreme scale factors that do not overflow finish normally.
+#[test]
+fn extreme_but_finite_scale_factors() {
+    for (case, sc) in [("scale-1e-300", 1e-300f64), ("scale-1e30", 1e30)] {
+        let mut b = valid_las(500);
+        put(&mut b, 131, &sc.to_le_bytes());
+        let t = TempDir::new(&format!("rob-in-{case}"));
+        let p = t.join(&format!("{case}.las"));
+        std::fs::write(&p, &b).unwrap();
+        expect_ok(case, &p, &["--threads", "2"], 30);
+    }
+}
+
+/// `info` on a WKT CRS VLR with a non-ASCII character at the top level of the WKT:
+/// `top_level_epsg` slices the string at a byte index inside the character and panics
+/// ("start byte index 332 is not a char boundary", src/info.rs, exit 101). Valid UTF-8
+/// (a CRS name with an accent) does it as well as a corrupt byte (fuzz: autzen LAS 1.4
+/// seed `set@1276=19a635`, the same at byte 1128 of autzen_trim.laz).
+#[test]
+#[ignore = "bug: info panics (str slice not on a char boundary) on a non-ASCII WKT VLR"]
+fn info_on_a_non_ascii_wkt() {
+    let t = TempDir::new("rob-wkt");
+    let wkt = "PROJCS[\"RGF93 / Lambert-93 réseau géodésique\",GEOGCS[\"RGF93\"],AUTHORITY[\"EPSG\",\"2154\"]]";
+    let mut b = build_las(
+        2,
+        [0.0; 3],
+        &ints_of(&patch(100, 3), [0.0; 3]),
+        wkt.as_bytes(),
+        b"",
+    );
+    let vlr = u16_at(&b, 94);
+    let mut user = [0u8; 16];
+    user[..15].copy_from_slice(b"LASF_Projection");
+    put(&mut b, vlr + 2, &user);
+    put(&mut b, vlr + 18, &2112u16.to_le_bytes());
+    let p = t.join("wkt.las");
+    std::fs::write(&p, &b).unwrap();
+    let mut corrupt = std::fs::read(data("autzen_trim.laz")).unwrap();
+    put(&mut corrupt, 1128, &[0x19, 0xa6, 0x35]);
+    let q = t.join("wkt-corrupt.laz");
+    std::fs::write(&q, &corrupt).unwrap();
+    for f in [&p, &q] {
+        let r = exec(&["info", f.to_str().unwrap()]);
+        let d = r.describe();
+        assert!(!r.stderr.contains("panicked"), "{d}");
+        assert_eq!(r.code, Some(0), "{d}");
+        assert!(r.stdout.contains("CRS"), "{d}");
+    }
+}
+
 #[test]
 fn directory_as_input() {
     let t = TempDir::new("rob-dir-in");
@@ -646,7 +724,6 @@ fn directory_as_input() {
 /// before it opens them (and SIGTERM does not end the blocked process either).
 #[test]
 #[cfg(unix)]
-#[ignore = "bug: a FIFO as input blocks forever in open() (hang), even SIGTERM does not end it"]
 fn fifo_as_input() {
     let t = TempDir::new("rob-fifo");
     let f = t.join("pipe.las");
@@ -660,6 +737,118 @@ fn fifo_as_input() {
         return;
     }
     expect_bad_input("fifo", &f);
+}
+
+/// Several tiles, one of them bad: the run fails naming the bad tile and writes nothing
+/// for any tile.
+#[test]
+fn one_bad_tile_in_a_batch() {
+    let t = TempDir::new("rob-batch");
+    let good = t.join("good.las");
+    write_las(&good, &patch(2000, 12), None, None);
+    let bad = t.join("bad.las");
+    let b = valid_las(2000);
+    std::fs::write(&bad, &b[..b.len() - 100]).unwrap();
+    let outdir = t.join("out");
+    std::fs::create_dir_all(&outdir).unwrap();
+    let (g, bd, o) = (
+        good.to_str().unwrap(),
+        bad.to_str().unwrap(),
+        outdir.to_str().unwrap(),
+    );
+    for args in [
+        vec!["denoise", g, bd, "-o", o, "-q"],
+        vec!["denoise", bd, g, "-o", o, "-q"],
+    ] {
+        let r = exec(&args);
+        assert_clean_failure("batch", &r, bd, 2, &outdir);
+    }
+}
+
+/// PLY input: non-finite coordinates, missing z, counts the body cannot hold.
+#[test]
+fn bad_ply_input() {
+    let t = TempDir::new("rob-ply");
+    let hdr = |fmt: &str, n: u64, props: &[&str]| {
+        let mut h = format!("ply\nformat {fmt} 1.0\nelement vertex {n}\n");
+        for p in props {
+            h += &format!("property {p}\n");
+        }
+        h + "end_header\n"
+    };
+    let xyz = ["float x", "float y", "float z"];
+    let dxyz = ["double x", "double y", "double z"];
+    let mut bin_nan = hdr("binary_little_endian", 2, &dxyz).into_bytes();
+    for v in [0.0f64, 0.0, f64::NAN, 1.0, 1.0, 1.0] {
+        bin_nan.extend(v.to_le_bytes());
+    }
+    let mut bin_inf = hdr("binary_little_endian", 2, &dxyz).into_bytes();
+    for v in [0.0f64, f64::INFINITY, 0.0, 1.0, 1.0, 1.0] {
+        bin_inf.extend(v.to_le_bytes());
+    }
+    let mut bin_short = hdr("binary_little_endian", 1000, &xyz).into_bytes();
+    bin_short.extend(vec![0u8; 12 * 999 + 5]);
+    let cases: Vec<(&str, Vec<u8>)> = vec![
+        (
+            "ascii-nan",
+            (hdr("ascii", 3, &xyz) + "0 0 0\n1 0 0\nnan 1 0\n").into_bytes(),
+        ),
+        (
+            "ascii-inf",
+            (hdr("ascii", 3, &xyz) + "0 0 0\n1 0 inf\n0 1 0\n").into_bytes(),
+        ),
+        (
+            "ascii-1e39-float",
+            (hdr("ascii", 3, &xyz) + "0 0 0\n1e39 0 0\n0 1 0\n").into_bytes(),
+        ),
+        (
+            "ascii-missing-z",
+            (hdr("ascii", 3, &["float x", "float y"]) + "0 0\n1 0\n0 1\n").into_bytes(),
+        ),
+        (
+            "ascii-short",
+            (hdr("ascii", 5, &xyz) + "0 0 0\n1 0 0\n").into_bytes(),
+        ),
+        (
+            "ascii-garbage-value",
+            (hdr("ascii", 2, &xyz) + "0 0 0\n1 zz 0\n").into_bytes(),
+        ),
+        ("binary-nan", bin_nan),
+        ("binary-inf", bin_inf),
+        ("binary-short", bin_short),
+        (
+            "binary-count-huge",
+            hdr("binary_little_endian", u64::MAX, &xyz).into_bytes(),
+        ),
+        (
+            "ascii-count-huge",
+            hdr("ascii", 4_000_000_000, &xyz).into_bytes(),
+        ),
+        (
+            "list-x",
+            hdr("ascii", 1, &["list uchar float x", "float y", "float z"]).into_bytes(),
+        ),
+        (
+            "no-end-header",
+            b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\n".to_vec(),
+        ),
+        ("header-only-magic", b"ply\n".to_vec()),
+    ];
+    for (case, bytes) in cases {
+        let p = t.join(&format!("{case}.ply"));
+        std::fs::write(&p, &bytes).unwrap();
+        let outdir = t.join(&format!("out-{case}"));
+        std::fs::create_dir_all(&outdir).unwrap();
+        let out = outdir.join("o.las");
+        let r = exec(&[
+            "denoise",
+            p.to_str().unwrap(),
+            "-o",
+            out.to_str().unwrap(),
+            "-q",
+        ]);
+        assert_clean_failure(case, &r, p.to_str().unwrap(), 2, &outdir);
+    }
 }
 
 // ------------------------------------------------------------------ bad LAZ input
@@ -700,7 +889,6 @@ fn laz_compressed_data_overwritten() {
 /// (norway_class7.laz `set@628=7c02000000000000` → "memory allocation of 10758719776
 /// bytes failed", SIGABRT, in laz::laszip::chunk_table::ChunkTable::with_capacity).
 #[test]
-#[ignore = "bug: abort (allocation from the LAZ chunk count) in laz ChunkTable::with_capacity"]
 fn fuzz_laz_chunk_table_offset_into_the_data() {
     bad_laz("ct-offset-into-data", "norway_class7.laz", |b| {
         let l = laz_layout(b);
@@ -710,7 +898,6 @@ fn fuzz_laz_chunk_table_offset_into_the_data() {
 
 /// fuzz: a huge chunk count in the chunk table (norway_class7.laz `set@32356=ff×8`).
 #[test]
-#[ignore = "bug: abort (allocation from the LAZ chunk count) in laz ChunkTable::with_capacity"]
 fn fuzz_laz_chunk_count_huge() {
     for name in ["norway_class7.laz", "autzen_trim.laz"] {
         bad_laz(&format!("ct-count-{name}"), name, |b| {
@@ -725,7 +912,6 @@ fn fuzz_laz_chunk_count_huge() {
 /// message and backtrace reach stderr (autzen_trim.laz `set@603345=61c73a6a63000000`,
 /// also `set@603341=ff×8`; norway_class7.laz gives the same).
 #[test]
-#[ignore = "bug: 'panicked at ... capacity overflow' printed (caught panic in laz decompress_many)"]
 fn fuzz_laz_chunk_table_entries_overwritten() {
     bad_laz("ct-entries-autzen", "autzen_trim.laz", |b| {
         let l = laz_layout(b);
@@ -740,7 +926,6 @@ fn fuzz_laz_chunk_table_entries_overwritten() {
 /// its rest buffer as chunk_size × record length: "memory allocation of 73012744032
 /// bytes failed", SIGABRT, in ParLasZipDecompressor::decompress_many.
 #[test]
-#[ignore = "bug: abort (allocation from the laszip chunk size) in laz decompress_many"]
 fn fuzz_laz_chunk_size_huge() {
     bad_laz("chunk-size-2^31", "autzen_trim.laz", |b| {
         let l = laz_layout(b);
@@ -751,7 +936,6 @@ fn fuzz_laz_chunk_size_huge() {
 /// fuzz: laszip VLR chunk size u32::MAX − 1 (autzen LAZ 1.4 `set@2319=feffffff`):
 /// `Vec::with_capacity(chunk_size)` of 4 GiB in ParLasZipDecompressor::selective.
 #[test]
-#[ignore = "bug: 4 GiB allocation from the laszip chunk size in laz ParLasZipDecompressor::selective"]
 fn fuzz_laz_chunk_size_near_max() {
     bad_laz("chunk-size-max-1", "norway_class7.laz", |b| {
         let l = laz_layout(b);
@@ -760,15 +944,18 @@ fn fuzz_laz_chunk_size_near_max() {
 }
 
 /// fuzz: laszip VLR chunk size small but wrong: the chunk table's point counts no longer
-/// match the data (autzen LAZ 1.4 `set@2319=2b090000`, chunk size 2347): "capacity
-/// overflow" panic (caught, printed) in decompress_many.
+/// match the data (autzen LAZ 1.4 `set@2319=2b090000` and `set@2319=02000000`, chunk
+/// size 2347 and 2; norway_class7.laz the same at its VLR): a subtraction in laz wraps
+/// and the rest buffer is resized to ~2^64: "capacity overflow" panic (caught, printed)
+/// in ParLasZipDecompressor::decompress_many.
 #[test]
-#[ignore = "bug: 'panicked at ... capacity overflow' printed (wrong chunk size, laz decompress_many)"]
 fn fuzz_laz_chunk_size_wrong() {
-    bad_laz("chunk-size-2347", "autzen_trim.laz", |b| {
-        let l = laz_layout(b);
-        put(b, l.laszip + 12, &2347u32.to_le_bytes());
-    });
+    for size in [2u32, 2347] {
+        bad_laz(&format!("chunk-size-{size}"), "norway_class7.laz", |b| {
+            let l = laz_layout(b);
+            put(b, l.laszip + 12, &size.to_le_bytes());
+        });
+    }
 }
 
 /// fuzz: LAZ 1.4 (layered chunks): the per-layer byte counts at the start of a chunk
@@ -791,12 +978,10 @@ fn fuzz_laz14_layer_sizes_overwritten() {
 /// `set@15271=ff×56`): "index out of bounds" panic (caught, printed) in
 /// laz::decoders::ArithmeticDecoder::decode_symbol.
 #[test]
-#[ignore = "bug: 'panicked at ... index out of bounds' printed (laz ArithmeticDecoder::decode_symbol)"]
 fn fuzz_laz14_data_overwritten() {
     let t = TempDir::new("rob-laz14-data");
     let mut b = laz14_bytes(&t);
-    let at = b.len() * 2 / 3;
-    put(&mut b, at, &[0xFF; 56]);
+    put(&mut b, 15271, &[0xFF; 56]);
     let p = t.join("laz14-data.laz");
     std::fs::write(&p, &b).unwrap();
     expect_bad_input("laz14-data", &p);
@@ -807,7 +992,6 @@ fn fuzz_laz14_data_overwritten() {
 /// `set@107=feffffff`) makes 4 scratch files of 32 GiB (exit 1 "raw-x.bin: Cannot
 /// allocate memory" under a memory limit, naming a scratch file, not the input).
 #[test]
-#[ignore = "bug: per-point arrays sized from an unchecked LAZ point count (exit 1, scratch file named)"]
 fn fuzz_laz_point_count_larger_than_the_chunks_hold() {
     for (case, n) in [("laz-count-max", u32::MAX), ("laz-count-2^30", 1 << 30)] {
         bad_laz(case, "norway_class7.laz", |b| {
@@ -819,11 +1003,12 @@ fn fuzz_laz_point_count_larger_than_the_chunks_hold() {
     });
 }
 
-/// LAZ 1.4 with a 64-bit point count of 2^61: `n * 8` overflows in the scratch
-/// allocation: "capacity overflow" panic, exit 101 (fuzz `set@247=...`); with other huge
-/// counts "internal error: scratch size overflow", exit 1, no file named.
+/// LAZ 1.4 with a 64-bit point count of 2^61 or 2^63: `n * 8` overflows in the scratch
+/// allocation: "capacity overflow" panic in ScratchVec::heap, exit 101 (fuzz
+/// `set@247=0000000000000080`); with other huge counts "internal error: scratch size
+/// overflow", exit 1, no file named (`set@247=ffffffffffffffff`), or "raw-x.bin: File
+/// too large" (`xor@252=08`).
 #[test]
-#[ignore = "bug: LAZ 1.4 point count 2^61 panics (capacity overflow, exit 101)"]
 fn fuzz_laz14_point_count_huge() {
     let t = TempDir::new("rob-laz14-count");
     let b = laz14_bytes(&t);
@@ -955,7 +1140,6 @@ fn output_to_dev_full_is_refused() {
 /// output must not be replaced by a regular file with exit 0.
 #[test]
 #[cfg(unix)]
-#[ignore = "bug: denoise -o <char device named x.las> renames the output over the device node, exit 0"]
 fn output_onto_a_device_named_las_is_refused() {
     let t = TempDir::new("rob-devlas");
     let input = t.join("in.las");
@@ -987,7 +1171,6 @@ fn output_onto_a_device_named_las_is_refused() {
 /// (with `-o /dev/full` that would be the real /dev/full).
 #[test]
 #[cfg(unix)]
-#[ignore = "bug: synth -o /dev/full (as root) replaces the device node with a LAS file, exit 0"]
 fn synth_onto_a_device_is_refused() {
     let t = TempDir::new("rob-devsynth");
     let dev = t.join("full");
@@ -1015,7 +1198,6 @@ fn synth_onto_a_device_is_refused() {
 /// `info` with stdout on a full device: an error exit, not a panic in println!.
 #[test]
 #[cfg(unix)]
-#[ignore = "bug: info > /dev/full panics 'failed printing to stdout' (exit 101); so does a closed pipe"]
 fn info_to_a_full_stdout() {
     let mut cmd = Command::new(env!("CARGO_BIN_EXE_pointsieve"));
     cmd.arg("info").arg(data("norway_class7.laz")).stdout(
@@ -1037,7 +1219,6 @@ fn info_to_a_full_stdout() {
 /// writer gave up its file handle, and `.o.las.pointsieve-PID.tmp` stays behind.
 #[test]
 #[cfg(unix)]
-#[ignore = "bug: a write error in LasWriter::finish leaves .o.las.pointsieve-PID.tmp behind"]
 fn write_failure_at_finish_leaves_nothing() {
     let t = TempDir::new("rob-efbig");
     let input = t.join("in.las");
@@ -1089,7 +1270,6 @@ fn write_failure_mid_output_leaves_nothing() {
 /// enough to sit in the writer's buffer until `finish`.
 #[test]
 #[cfg(unix)]
-#[ignore = "bug: ENOSPC in LasWriter::finish leaves .o.las.pointsieve-PID.tmp behind"]
 fn disk_full_at_finish_leaves_nothing() {
     let Some(fs) = Tmpfs::new("rob-full-small", "size=64k") else {
         eprintln!("skipped: cannot mount a tmpfs (needs root)");
@@ -1117,7 +1297,6 @@ fn disk_full_at_finish_leaves_nothing() {
 /// (fallocate or writing zeros) so the failure is an error.
 #[test]
 #[cfg(unix)]
-#[ignore = "bug: disk full under memory-mapped scratch files: SIGBUS, .pointsieve-scratch-PID left behind"]
 fn disk_full_under_scratch_files_is_an_error() {
     let Some(fs) = Tmpfs::new("rob-full-scratch", "size=4m") else {
         eprintln!("skipped: cannot mount a tmpfs (needs root)");

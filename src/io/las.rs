@@ -201,10 +201,8 @@ impl LasInput {
     /// Opens and validates a LAS/LAZ file: every size and offset is checked against the
     /// file length before anything is allocated from it.
     pub fn open(path: &Path) -> Result<LasInput> {
+        check_regular(path)?;
         let file = File::open(path).map_err(|e| Error::bad(path, format!("cannot open: {e}")))?;
-        if file.metadata().map(|m| m.is_dir()).unwrap_or(false) {
-            return Err(Error::bad(path, "is a folder, not a LAS/LAZ file"));
-        }
         let map = map_file(path, &file)?;
         let bytes: &[u8] = map.as_deref().unwrap_or(&[]);
         let file_len = bytes.len() as u64;
@@ -285,6 +283,12 @@ impl LasInput {
             [f64_at(bytes, 187), f64_at(bytes, 203), f64_at(bytes, 219)],
             [f64_at(bytes, 179), f64_at(bytes, 195), f64_at(bytes, 211)],
         );
+        // Coordinates X·scale + offset must stay where squared distances are finite.
+        if (0..3).any(|a| scale[a].abs() * 2147483648.0 + offset[a].abs() > 1e150) {
+            return Err(bad(format!(
+                "scale {scale:?} and offset {offset:?} give coordinates beyond 1e150"
+            )));
+        }
         if scale.iter().any(|s| !s.is_finite() || *s == 0.0)
             || offset.iter().any(|o| !o.is_finite())
         {
@@ -328,10 +332,20 @@ impl LasInput {
                     have / record_len as u64
                 )));
             }
-        } else if !vlrs.iter().any(Vlr::is_laszip) {
-            return Err(bad(
-                "compressed point format but no laszip VLR: not a valid LAZ file".into(),
-            ));
+        } else {
+            let Some(v) = vlrs.iter().find(|v| v.is_laszip()) else {
+                return Err(bad(
+                    "compressed point format but no laszip VLR: not a valid LAZ file".into(),
+                ));
+            };
+            validate_laz(
+                path,
+                bytes,
+                count,
+                record_len as usize,
+                offset_to_points as u64,
+                v,
+            )?;
         }
         let mut evlrs = Vec::new();
         if num_evlrs > 0 && evlr_start > 0 {
@@ -438,6 +452,118 @@ impl LasInput {
         }
         Ok(())
     }
+}
+
+/// Refuses an output path that exists but is not a regular file (a device such as
+/// /dev/full, a folder): renaming over it would replace the device node.
+pub fn check_output(path: &Path) -> Result<()> {
+    match std::fs::symlink_metadata(path) {
+        Ok(m) if !m.is_file() => Err(Error::Config(format!(
+            "{}: exists and is not a regular file; refusing to replace it",
+            path.display()
+        ))),
+        _ => Ok(()),
+    }
+}
+
+/// Refuses folders, FIFOs and devices before opening them (opening a FIFO blocks).
+pub fn check_regular(path: &Path) -> Result<()> {
+    let m = std::fs::metadata(path).map_err(|e| Error::bad(path, format!("cannot open: {e}")))?;
+    if m.is_dir() {
+        return Err(Error::bad(path, "is a folder, not a point cloud file"));
+    }
+    if !m.is_file() {
+        return Err(Error::bad(path, "is not a regular file (pipe or device)"));
+    }
+    Ok(())
+}
+
+/// Checks a LAZ file's laszip VLR and chunk table against the file before anything is
+/// sized from them: the decoder would otherwise allocate from corrupt counts.
+fn validate_laz(
+    path: &Path,
+    bytes: &[u8],
+    h_count: u64,
+    rl: usize,
+    offset_to_points: u64,
+    vlr: &Vlr,
+) -> Result<()> {
+    let bad = |m: String| Error::bad(path, m);
+    let lv = laz::LazVlr::read_from(vlr.payload())
+        .map_err(|e| bad(format!("invalid laszip VLR: {e}")))?;
+    if lv.items_size() != rl as u64 {
+        return Err(bad(format!(
+            "laszip items are {} bytes per point but the header says {rl}",
+            lv.items_size()
+        )));
+    }
+    let variable = lv.uses_variable_size_chunks();
+    if !variable && (lv.chunk_size() == 0 || lv.chunk_size() as u64 * rl as u64 > 1 << 30) {
+        return Err(bad(format!(
+            "laszip chunk size {} is invalid",
+            lv.chunk_size()
+        )));
+    }
+    if h_count == 0 {
+        return Ok(());
+    }
+    let file_len = bytes.len() as u64;
+    let at = offset_to_points as usize;
+    if at + 8 > bytes.len() {
+        return Err(bad(format!(
+            "LAZ data missing: file ends at byte {file_len}"
+        )));
+    }
+    let mut table_at = i64::from_le_bytes(bytes[at..at + 8].try_into().unwrap());
+    if table_at <= offset_to_points as i64 && bytes.len() >= 8 {
+        table_at = i64::from_le_bytes(bytes[bytes.len() - 8..].try_into().unwrap());
+    }
+    if table_at <= offset_to_points as i64 || table_at as u64 + 8 > file_len {
+        return Err(bad(format!(
+            "LAZ chunk table offset {table_at} lies outside the file ({file_len} bytes): truncated or corrupt"
+        )));
+    }
+    let t = table_at as usize;
+    let chunks = u32::from_le_bytes(bytes[t + 4..t + 8].try_into().unwrap()) as u64;
+    let max_chunks = if variable {
+        h_count
+    } else {
+        h_count.div_ceil(lv.chunk_size() as u64)
+    };
+    if chunks == 0 || chunks > max_chunks.max(1) || chunks > file_len {
+        return Err(bad(format!(
+            "LAZ chunk table lists {chunks} chunks for {h_count} points: corrupt chunk table or wrong point count"
+        )));
+    }
+    let mut cur = std::io::Cursor::new(bytes);
+    cur.set_position(offset_to_points);
+    let table = guard(|| laz::laszip::ChunkTable::read_from(&mut cur, &lv))
+        .and_then(|r| r.map_err(|e| e.to_string()))
+        .map_err(|e| bad(format!("corrupt LAZ chunk table: {e}")))?;
+    let entries = table.as_ref();
+    let mut bytes_total = 0u64;
+    let mut points_total = 0u64;
+    for (i, e) in entries.iter().enumerate() {
+        bytes_total = bytes_total.saturating_add(e.byte_count);
+        points_total = points_total.saturating_add(e.point_count);
+        if e.byte_count > file_len || (variable && e.point_count > h_count) {
+            return Err(bad(format!(
+                "LAZ chunk {i} claims {} bytes / {} points: corrupt chunk table",
+                e.byte_count, e.point_count
+            )));
+        }
+    }
+    if bytes_total > file_len {
+        return Err(bad(format!(
+            "LAZ chunks claim {bytes_total} bytes but the file has {file_len}: truncated or corrupt"
+        )));
+    }
+    if points_total < h_count {
+        return Err(bad(format!(
+            "header says {h_count} points but the LAZ chunks hold at most {points_total}: truncated or wrong header"
+        )));
+    }
+    Ok(())
 }
 
 /// Runs third-party decoding code, turning a panic on corrupt data into an error.
@@ -572,6 +698,7 @@ impl LasWriter {
         evlrs: &[Vlr],
         compress: bool,
     ) -> Result<LasWriter> {
+        check_output(path)?;
         let tmp = temp_path(path);
         let mut vlrs: Vec<Vlr> = vlrs.iter().filter(|v| !v.is_laszip()).cloned().collect();
         let laz_vlr = if compress {
@@ -666,8 +793,19 @@ impl LasWriter {
         self.count
     }
 
-    /// Writes the EVLRs, patches the header, syncs and renames into place.
+    /// Writes the EVLRs, patches the header, syncs and renames into place. On failure the
+    /// temporary file is removed.
     pub fn finish(mut self) -> Result<()> {
+        let tmp = self.tmp.clone();
+        let r = self.finish_inner();
+        if r.is_err() {
+            let _ = std::fs::remove_file(&tmp);
+            crate::io::unregister_temp(&tmp);
+        }
+        r
+    }
+
+    fn finish_inner(&mut self) -> Result<()> {
         let tmp = self.tmp.clone();
         let w = |e| Error::io(&tmp, e);
         let mut out = match self.out.take().expect("finish twice") {

@@ -64,6 +64,19 @@ impl<T: Pod> ScratchVec<T> {
             .open(&path)
             .map_err(|e| Error::io(&path, e))?;
         f.set_len(bytes as u64).map_err(|e| Error::io(&path, e))?;
+        // Reserve the blocks now: writing into a sparse map on a full disk is a SIGBUS,
+        // whereas a failed reservation is an ordinary error (ENOSPC) we can report.
+        {
+            use std::os::unix::io::AsRawFd;
+            // SAFETY: posix_fallocate only reads its integer arguments; the descriptor
+            // belongs to `f`, which is open for writing for the whole call.
+            let rc = unsafe { libc::posix_fallocate(f.as_raw_fd(), 0, bytes as libc::off_t) };
+            if rc != 0 && rc != libc::EOPNOTSUPP && rc != libc::EINVAL {
+                drop(f);
+                let _ = std::fs::remove_file(&path);
+                return Err(Error::io(&path, std::io::Error::from_raw_os_error(rc)));
+            }
+        }
         // SAFETY: the file was created just now with create_new, so no other mapping or
         // handle of ours aliases it; it has exactly `bytes` bytes (set_len), and it is
         // removed when this value drops. A page-aligned map satisfies T's alignment.

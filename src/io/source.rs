@@ -19,6 +19,7 @@ pub enum Source {
 impl Source {
     /// Opens a file, choosing the reader by its first bytes (not its name).
     pub fn open(path: &Path) -> Result<Source> {
+        crate::io::las::check_regular(path)?;
         let mut magic = [0u8; 4];
         let n = std::fs::File::open(path)
             .and_then(|mut f| f.read(&mut magic))
