@@ -207,7 +207,8 @@ mod tests {
 
     /// Independent smallest-eigenvector: analytic eigenvalues of the 3×3 covariance,
     /// then the null space of (C − λI) by the largest cross product of its rows.
-    fn normal_analytic(c: [[f64; 3]; 3]) -> [f64; 3] {
+    /// `None` when the middle eigenvalue is ≤ 1e-9 of the largest (collinear points).
+    fn normal_analytic(c: [[f64; 3]; 3]) -> Option<[f64; 3]> {
         let p1 = c[0][1].powi(2) + c[0][2].powi(2) + c[1][2].powi(2);
         let q = (c[0][0] + c[1][1] + c[2][2]) / 3.0;
         let p2 = (c[0][0] - q).powi(2) + (c[1][1] - q).powi(2) + (c[2][2] - q).powi(2) + 2.0 * p1;
@@ -224,6 +225,11 @@ mod tests {
         let r = (det / 2.0).clamp(-1.0, 1.0);
         let phi = r.acos() / 3.0;
         let l_min = q + 2.0 * p * (phi + 2.0 * std::f64::consts::PI / 3.0).cos();
+        let l_max = q + 2.0 * p * phi.cos();
+        let l_mid = 3.0 * q - l_min - l_max;
+        if l_mid <= 1e-9 * l_max {
+            return None;
+        }
         let m: Vec<[f64; 3]> = (0..3)
             .map(|i| [0, 1, 2].map(|j| c[i][j] - if i == j { l_min } else { 0.0 }))
             .collect();
@@ -244,7 +250,7 @@ mod tests {
             })
             .unwrap();
         let n = best.iter().map(|v| v * v).sum::<f64>().sqrt();
-        best.map(|v| v / n)
+        Some(best.map(|v| v / n))
     }
 
     #[test]
@@ -325,8 +331,10 @@ mod tests {
                         }
                     }
                 }
-                let nv = normal_analytic(cov);
-                (disp[0] * nv[0] + disp[1] * nv[1] + disp[2] * nv[2]).abs()
+                match normal_analytic(cov) {
+                    Some(nv) => (disp[0] * nv[0] + disp[1] * nv[1] + disp[2] * nv[2]).abs(),
+                    None => disp.iter().map(|v| v * v).sum::<f64>().sqrt(),
+                }
             })
             .collect();
         let got = shift_scores(&c, &index, eps_engine, &p, false);

@@ -70,8 +70,14 @@ pub fn eigen_sym3(m: &Sym3) -> ([f64; 3], [[f64; 3]; 3]) {
     (values, vectors)
 }
 
+/// Below this ratio of middle to largest eigenvalue the points lie on a line (or on one
+/// spot): every direction across the line is an eigenvector of eigenvalue 0, so the
+/// "normal" would be an accident of rounding. Such sets have no normal.
+pub const COLLINEAR: f64 = 1e-9;
+
 /// The unit normal of a set of positions: the eigenvector of the smallest eigenvalue
-/// of their covariance about their mean. `None` for fewer than three points.
+/// of their covariance about their mean. `None` for fewer than three points, and for
+/// collinear (or coincident) points, whose normal is undefined (see [`COLLINEAR`]).
 ///
 /// `pos(i)` yields the i-th position for `i in 0..count`; the summation order is the
 /// index order, so the result does not depend on who calls it.
@@ -99,7 +105,10 @@ pub fn pca_normal(count: usize, pos: impl Fn(usize) -> [f64; 3]) -> Option<[f64;
         c[4] += d[1] * d[2];
         c[5] += d[2] * d[2];
     }
-    let (_, vecs) = eigen_sym3(&c);
+    let (vals, vecs) = eigen_sym3(&c);
+    if vals[1] <= COLLINEAR * vals[2] {
+        return None;
+    }
     Some(vecs[0])
 }
 
@@ -193,5 +202,8 @@ mod tests {
         let n = pca_normal(pts.len(), |i| pts[i]).unwrap();
         assert!((n[2].abs() - 1.0).abs() < 1e-12);
         assert!(pca_normal(2, |i| pts[i]).is_none());
+        let line = [[0.0, 0.0, 0.0], [1.0, 2.0, 3.0], [2.0, 4.0, 6.0], [3.0, 6.0, 9.0]];
+        assert!(pca_normal(line.len(), |i| line[i]).is_none(), "collinear: no normal");
+        assert!(pca_normal(3, |_| [1.0, 1.0, 1.0]).is_none(), "coincident: no normal");
     }
 }

@@ -1195,7 +1195,8 @@ fn synth_onto_a_device_is_refused() {
     );
 }
 
-/// `info` with stdout on a full device: an error exit, not a panic in println!.
+/// `info` with stdout on a full device: an error exit, not a panic in println!; with
+/// stdout a closed pipe: no panic either.
 #[test]
 #[cfg(unix)]
 fn info_to_a_full_stdout() {
@@ -1210,6 +1211,16 @@ fn info_to_a_full_stdout() {
     let d = r.describe();
     assert!(!r.stderr.contains("panicked"), "{d}");
     assert_eq!(r.code, Some(1), "{d}");
+    // A pipe whose reader is gone (`info | head -0`): EPIPE, quietly.
+    let (reader, writer) = std::io::pipe().unwrap();
+    drop(reader);
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_pointsieve"));
+    cmd.arg("info").arg(data("norway_class7.laz")).stdout(writer);
+    let r = wait_deadline(cmd, "info | closed pipe", DEADLINE);
+    let d = r.describe();
+    assert!(!r.stderr.contains("panicked"), "{d}");
+    assert_eq!(r.signal, None, "{d}");
+    assert!(matches!(r.code, Some(0) | Some(1)), "{d}");
 }
 
 /// A write failure at the end of the run (the last buffered megabyte, the header patch,

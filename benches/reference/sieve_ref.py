@@ -189,8 +189,11 @@ def one_pass(p, k, lam, mu, iterations, c, shift_mode):
         cj = np.where(m_, xn - mean[:, None, :], 0.0)
         cov = (ci[:, :, None] * ci[:, None, :]
                + np.einsum("ija,ijb->iab", cj, cj)) / tot[:, None, None]
-        _, vecs = np.linalg.eigh(cov)
+        vals, vecs = np.linalg.eigh(cov)
         normal = vecs[:, :, 0]
+        # Collinear (or coincident) neighbourhoods have no defined normal: same rule as
+        # pointsieve (middle eigenvalue <= 1e-9 of the largest).
+        has_normal = has_normal & (vals[:, 1] > 1e-9 * vals[:, 2])
         s = np.where(has_normal, np.abs((disp * normal).sum(axis=1)), full)
         info["t_normal"] = time.time() - t0
 
