@@ -27,6 +27,14 @@ const MEM_LIMIT_KB: u64 = 3 << 20;
 
 // ------------------------------------------------------------------ running
 
+/// A fresh temporary folder with a name unique in this process (tests run in parallel
+/// and several build the same kind of file).
+fn tmp(name: &str) -> TempDir {
+    static N: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+    let n = N.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    TempDir::new(&format!("{name}-{n}"))
+}
+
 struct Res {
     code: Option<i32>,
     signal: Option<i32>,
@@ -163,7 +171,7 @@ fn assert_clean_failure(case: &str, r: &Res, names: &str, code: i32, outdir: &Pa
 /// `pointsieve denoise INPUT -o EMPTY/o.las` and `pointsieve info INPUT` on bad input:
 /// both exit 2 and name the file; nothing is written.
 fn expect_bad_input(case: &str, input: &Path) {
-    let t = TempDir::new(&format!("rob-out-{case}"));
+    let t = tmp(&format!("rob-out-{case}"));
     let outdir = t.join("out");
     std::fs::create_dir_all(&outdir).unwrap();
     let out = outdir.join("o.las");
@@ -198,7 +206,7 @@ fn expect_library_refuses(case: &str, input: &Path) {
 
 /// Both of the above, for an uncompressed file given as bytes.
 fn bad_las_bytes(case: &str, bytes: &[u8]) {
-    let t = TempDir::new(&format!("rob-in-{case}"));
+    let t = tmp(&format!("rob-in-{case}"));
     let p = t.join(&format!("{case}.las"));
     std::fs::write(&p, bytes).unwrap();
     expect_library_refuses(case, &p);
@@ -207,7 +215,7 @@ fn bad_las_bytes(case: &str, bytes: &[u8]) {
 
 /// A LAZ variant of a test file, with `edit` applied to its bytes.
 fn bad_laz(case: &str, name: &str, edit: impl FnOnce(&mut Vec<u8>)) {
-    let t = TempDir::new(&format!("rob-in-{case}"));
+    let t = tmp(&format!("rob-in-{case}"));
     let mut b = std::fs::read(data(name)).unwrap();
     edit(&mut b);
     let p = t.join(&format!("{case}.laz"));
@@ -218,7 +226,7 @@ fn bad_laz(case: &str, name: &str, edit: impl FnOnce(&mut Vec<u8>)) {
 /// A successful denoise of `input` into an empty folder, within `secs`; returns the
 /// kept records.
 fn expect_ok(case: &str, input: &Path, extra: &[&str], secs: u64) -> Vec<Vec<u8>> {
-    let t = TempDir::new(&format!("rob-ok-{case}"));
+    let t = tmp(&format!("rob-ok-{case}"));
     let outdir = t.join("out");
     std::fs::create_dir_all(&outdir).unwrap();
     let out = outdir.join("o.las");
@@ -269,7 +277,7 @@ fn patch(n: usize, seed: u64) -> Vec<[f64; 3]> {
 
 /// Bytes of a valid LAS 1.2 format-1 file from the common helper.
 fn valid_las(n: usize) -> Vec<u8> {
-    let t = TempDir::new(&format!("rob-valid-{n}"));
+    let t = tmp(&format!("rob-valid-{n}"));
     let p = t.join("v.las");
     write_las(&p, &patch(n, 11), None, None);
     std::fs::read(&p).unwrap()
@@ -453,7 +461,7 @@ struct Tmpfs(TempDir);
 
 impl Tmpfs {
     fn new(name: &str, opts: &str) -> Option<Tmpfs> {
-        let t = TempDir::new(name);
+        let t = tmp(name);
         let ok = Command::new("mount")
             .args(["-t", "tmpfs", "-o", opts, "tmpfs", t.0.to_str().unwrap()])
             .stderr(Stdio::null())
@@ -475,7 +483,7 @@ impl Drop for Tmpfs {
 /// The hand-built files that the cases below corrupt are valid to begin with.
 #[test]
 fn control_hand_built_files_are_accepted() {
-    let t = TempDir::new("rob-control");
+    let t = tmp("rob-control");
     for (name, bytes) in [
         ("v14.las", las14(500)),
         ("v12.las", las12_with_vlr(500)),
@@ -648,7 +656,7 @@ fn las14_evlr_start_beyond_the_file() {
 #[test]
 fn fuzz_huge_scale_factor() {
     // norway_class7.laz as LAS, then as LAZ, with x scale 1e300.
-    let t = TempDir::new("rob-in-scale");
+    let t = tmp("rob-in-scale");
     let (src, recs) = records(&data("norway_class7.laz"));
     let las = t.join("norway.las");
     write_records(&las, &src, &recs);
@@ -668,7 +676,7 @@ fn extreme_but_finite_scale_factors() {
     for (case, sc) in [("scale-1e-300", 1e-300f64), ("scale-1e30", 1e30)] {
         let mut b = valid_las(500);
         put(&mut b, 131, &sc.to_le_bytes());
-        let t = TempDir::new(&format!("rob-in-{case}"));
+        let t = tmp(&format!("rob-in-{case}"));
         let p = t.join(&format!("{case}.las"));
         std::fs::write(&p, &b).unwrap();
         expect_ok(case, &p, &["--threads", "2"], 30);
@@ -683,7 +691,7 @@ fn extreme_but_finite_scale_factors() {
 #[test]
 #[ignore = "bug: info panics (str slice not on a char boundary) on a non-ASCII WKT VLR"]
 fn info_on_a_non_ascii_wkt() {
-    let t = TempDir::new("rob-wkt");
+    let t = tmp("rob-wkt");
     let wkt = "PROJCS[\"RGF93 / Lambert-93 réseau géodésique\",GEOGCS[\"RGF93\"],AUTHORITY[\"EPSG\",\"2154\"]]";
     let mut b = build_las(
         2,
@@ -714,7 +722,7 @@ fn info_on_a_non_ascii_wkt() {
 
 #[test]
 fn directory_as_input() {
-    let t = TempDir::new("rob-dir-in");
+    let t = tmp("rob-dir-in");
     let d = t.join("a-folder.las");
     std::fs::create_dir_all(&d).unwrap();
     expect_bad_input("directory", &d);
@@ -725,7 +733,7 @@ fn directory_as_input() {
 #[test]
 #[cfg(unix)]
 fn fifo_as_input() {
-    let t = TempDir::new("rob-fifo");
+    let t = tmp("rob-fifo");
     let f = t.join("pipe.las");
     let ok = Command::new("mkfifo")
         .arg(&f)
@@ -743,7 +751,7 @@ fn fifo_as_input() {
 /// for any tile.
 #[test]
 fn one_bad_tile_in_a_batch() {
-    let t = TempDir::new("rob-batch");
+    let t = tmp("rob-batch");
     let good = t.join("good.las");
     write_las(&good, &patch(2000, 12), None, None);
     let bad = t.join("bad.las");
@@ -768,7 +776,7 @@ fn one_bad_tile_in_a_batch() {
 /// PLY input: non-finite coordinates, missing z, counts the body cannot hold.
 #[test]
 fn bad_ply_input() {
-    let t = TempDir::new("rob-ply");
+    let t = tmp("rob-ply");
     let hdr = |fmt: &str, n: u64, props: &[&str]| {
         let mut h = format!("ply\nformat {fmt} 1.0\nelement vertex {n}\n");
         for p in props {
@@ -964,7 +972,7 @@ fn fuzz_laz_chunk_size_wrong() {
 #[test]
 #[ignore = "bug: abort (allocation from a LAZ 1.4 layer size) in laz copy_bytes_into_decoder"]
 fn fuzz_laz14_layer_sizes_overwritten() {
-    let t = TempDir::new("rob-laz14");
+    let t = tmp("rob-laz14");
     let mut b = laz14_bytes(&t);
     let l = laz_layout(&b);
     // Chunk start: u32 point count, then the raw first point (30 bytes), then layer sizes.
@@ -979,7 +987,7 @@ fn fuzz_laz14_layer_sizes_overwritten() {
 /// laz::decoders::ArithmeticDecoder::decode_symbol.
 #[test]
 fn fuzz_laz14_data_overwritten() {
-    let t = TempDir::new("rob-laz14-data");
+    let t = tmp("rob-laz14-data");
     let mut b = laz14_bytes(&t);
     put(&mut b, 15271, &[0xFF; 56]);
     let p = t.join("laz14-data.laz");
@@ -1010,7 +1018,7 @@ fn fuzz_laz_point_count_larger_than_the_chunks_hold() {
 /// too large" (`xor@252=08`).
 #[test]
 fn fuzz_laz14_point_count_huge() {
-    let t = TempDir::new("rob-laz14-count");
+    let t = tmp("rob-laz14-count");
     let b = laz14_bytes(&t);
     for (case, n) in [
         ("2^61", 1u64 << 61),
@@ -1033,7 +1041,7 @@ fn fuzz_laz14_point_count_huge() {
 #[cfg(unix)]
 fn output_folder_not_writable() {
     use std::os::unix::fs::PermissionsExt;
-    let t = TempDir::new("rob-ro");
+    let t = tmp("rob-ro");
     let input = t.join("in.las");
     write_las(&input, &patch(2000, 5), None, None);
     let ro = t.join("ro");
@@ -1113,7 +1121,7 @@ fn is_char_device(p: &Path) -> bool {
 #[test]
 #[cfg(unix)]
 fn output_to_dev_full_is_refused() {
-    let t = TempDir::new("rob-devfull");
+    let t = tmp("rob-devfull");
     let input = t.join("in.las");
     write_las(&input, &patch(2000, 6), None, None);
     let dev = t.join("full");
@@ -1141,7 +1149,7 @@ fn output_to_dev_full_is_refused() {
 #[test]
 #[cfg(unix)]
 fn output_onto_a_device_named_las_is_refused() {
-    let t = TempDir::new("rob-devlas");
+    let t = tmp("rob-devlas");
     let input = t.join("in.las");
     write_las(&input, &patch(2000, 6), None, None);
     let dev = t.join("full.las");
@@ -1172,7 +1180,7 @@ fn output_onto_a_device_named_las_is_refused() {
 #[test]
 #[cfg(unix)]
 fn synth_onto_a_device_is_refused() {
-    let t = TempDir::new("rob-devsynth");
+    let t = tmp("rob-devsynth");
     let dev = t.join("full");
     if !mknod_full(&dev) {
         eprintln!("skipped: mknod needs root");
@@ -1231,7 +1239,7 @@ fn info_to_a_full_stdout() {
 #[test]
 #[cfg(unix)]
 fn write_failure_at_finish_leaves_nothing() {
-    let t = TempDir::new("rob-efbig");
+    let t = tmp("rob-efbig");
     let input = t.join("in.las");
     write_las(&input, &patch(4000, 9), None, None);
     let outdir = t.join("out");
@@ -1255,7 +1263,7 @@ fn write_failure_at_finish_leaves_nothing() {
 #[test]
 #[cfg(unix)]
 fn write_failure_mid_output_leaves_nothing() {
-    let t = TempDir::new("rob-efbig-mid");
+    let t = tmp("rob-efbig-mid");
     let input = t.join("in.las");
     write_las(&input, &patch(60_000, 9), None, None);
     let outdir = t.join("out");
@@ -1286,7 +1294,7 @@ fn disk_full_at_finish_leaves_nothing() {
         eprintln!("skipped: cannot mount a tmpfs (needs root)");
         return;
     };
-    let t = TempDir::new("rob-full-small-in");
+    let t = tmp("rob-full-small-in");
     let input = t.join("in.las");
     write_las(&input, &patch(20_000, 9), None, None);
     let out = fs.0.join("o.las");
@@ -1313,7 +1321,7 @@ fn disk_full_under_scratch_files_is_an_error() {
         eprintln!("skipped: cannot mount a tmpfs (needs root)");
         return;
     };
-    let t = TempDir::new("rob-full-scratch-in");
+    let t = tmp("rob-full-scratch-in");
     let input = t.join("in.las");
     ok(&[
         "synth",
@@ -1358,7 +1366,7 @@ fn kept_times(recs: &[Vec<u8>]) -> Vec<u64> {
 /// the origin keeps the same points: arithmetic must be f64 about a local origin.
 #[test]
 fn utm_offsets_keep_the_same_points_as_at_the_origin() {
-    let t = TempDir::new("rob-utm");
+    let t = tmp("rob-utm");
     let mut r = Lcg(21);
     let mut pts = Vec::new();
     for _ in 0..6000 {
@@ -1405,7 +1413,7 @@ fn utm_offsets_keep_the_same_points_as_at_the_origin() {
 /// Degenerate but valid clouds finish with exit 0 in seconds.
 #[test]
 fn degenerate_clouds_exit_0_in_seconds() {
-    let t = TempDir::new("rob-degenerate");
+    let t = tmp("rob-degenerate");
     let mut r = Lcg(4);
     let mut dup10 = Vec::new();
     for _ in 0..400 {
