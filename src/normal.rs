@@ -202,8 +202,19 @@ mod tests {
         let n = pca_normal(pts.len(), |i| pts[i]).unwrap();
         assert!((n[2].abs() - 1.0).abs() < 1e-12);
         assert!(pca_normal(2, |i| pts[i]).is_none());
-        let line = [[0.0, 0.0, 0.0], [1.0, 2.0, 3.0], [2.0, 4.0, 6.0], [3.0, 6.0, 9.0]];
-        assert!(pca_normal(line.len(), |i| line[i]).is_none(), "collinear: no normal");
-        assert!(pca_normal(3, |_| [1.0, 1.0, 1.0]).is_none(), "coincident: no normal");
+        let line = [
+            [0.0, 0.0, 0.0],
+            [1.0, 2.0, 3.0],
+            [2.0, 4.0, 6.0],
+            [3.0, 6.0, 9.0],
+        ];
+        assert!(
+            pca_normal(line.len(), |i| line[i]).is_none(),
+            "collinear: no normal"
+        );
+        assert!(
+            pca_normal(3, |_| [1.0, 1.0, 1.0]).is_none(),
+            "coincident: no normal"
+        );
     }
 }

@@ -638,3 +638,72 @@ fn interrupted_runs_leave_nothing_behind() {
         assert!(left.is_empty(), "{sig}: left {left:?}");
     }
 }
+
+/// The removed set equals that of an independent implementation of SPEC §1
+/// (`benches/reference/sieve_ref.py`, numpy + scipy) on a real tile.
+#[test]
+fn independent_reference_implementation_agrees() {
+    let Ok(python) = std::env::var("POINTSIEVE_PYTHON") else {
+        assert!(std::env::var("POINTSIEVE_REQUIRE_LASPY").is_err());
+        eprintln!(
+            "skipping: set POINTSIEVE_PYTHON to a python with numpy, scipy and laspy (.ci/run does)"
+        );
+        return;
+    };
+    let t = TempDir::new("reference");
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+    let input = data("norway_class7.laz");
+    let mask = t.join("ref.npy");
+    let o = std::process::Command::new(&python)
+        .arg(root.join("benches/reference/sieve_ref.py"))
+        .arg(&input)
+        .arg("--out-mask")
+        .arg(&mask)
+        .output()
+        .unwrap();
+    assert!(
+        o.status.success(),
+        "reference failed: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let o = std::process::Command::new(&python)
+        .args(["-c", "import sys, numpy as np; m = np.load(sys.argv[1]); print(','.join(str(i) for i in np.nonzero(m)[0]))"])
+        .arg(&mask)
+        .output()
+        .unwrap();
+    let want: BTreeSet<usize> = String::from_utf8_lossy(&o.stdout)
+        .trim()
+        .split(',')
+        .filter(|s| !s.is_empty())
+        .map(|s| s.parse().unwrap())
+        .collect();
+    let out = t.join("cls.las");
+    ok(&[
+        "denoise",
+        input.to_str().unwrap(),
+        "-o",
+        out.to_str().unwrap(),
+        "--mode",
+        "classify",
+        "--class",
+        "31",
+        "-q",
+    ]);
+    let (f, recs) = records(&out);
+    let got: BTreeSet<usize> = recs
+        .iter()
+        .enumerate()
+        .filter(|(_, r)| f.header.format.class(r) == 31)
+        .map(|(i, _)| i)
+        .collect();
+    assert!(got.len() > 100);
+    let inter = got.intersection(&want).count();
+    let jaccard = inter as f64 / (got.len() + want.len() - inter) as f64;
+    assert!(
+        jaccard >= 0.95,
+        "Jaccard {jaccard} (ours {}, reference {})",
+        got.len(),
+        want.len()
+    );
+    assert_eq!(got, want, "identical removed sets (Jaccard {jaccard})");
+}

@@ -1223,7 +1223,9 @@ fn info_to_a_full_stdout() {
     let (reader, writer) = std::io::pipe().unwrap();
     drop(reader);
     let mut cmd = Command::new(env!("CARGO_BIN_EXE_pointsieve"));
-    cmd.arg("info").arg(data("norway_class7.laz")).stdout(writer);
+    cmd.arg("info")
+        .arg(data("norway_class7.laz"))
+        .stdout(writer);
     let r = wait_deadline(cmd, "info | closed pipe", DEADLINE);
     let d = r.describe();
     assert!(!r.stderr.contains("panicked"), "{d}");
