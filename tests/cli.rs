@@ -572,6 +572,79 @@ fn laspy_reads_the_outputs() {
     }
 }
 
+/// `info` shows the right counts and CRS of the real files.
+#[test]
+fn info_shows_counts_and_crs() {
+    for (name, points, crs, classes) in [
+        ("norway_class7.laz", "points: 5658", "EPSG:25832", "7: 30"),
+        (
+            "autzen_trim.laz",
+            "points: 110000",
+            "NAD_1983_HARN_Lambert_Conformal_Conic",
+            "2: 26107",
+        ),
+    ] {
+        let o = ok(&["info", data(name).to_str().unwrap()]);
+        let s = String::from_utf8_lossy(&o.stdout);
+        assert!(
+            s.contains(points) && s.contains(crs) && s.contains(classes),
+            "{name}: {s}"
+        );
+    }
+}
+
+/// The SVG plot holds, for each pass, the histogram bars, the Gaussian curve and the threshold.
+#[test]
+fn plot_has_histogram_curve_and_threshold_per_pass() {
+    let t = TempDir::new("plot");
+    let svg = t.join("p.svg");
+    let out = t.join("o.las");
+    let rep = t.join("r.json");
+    ok(&[
+        "denoise",
+        data("norway_class7.laz").to_str().unwrap(),
+        "-o",
+        out.to_str().unwrap(),
+        "-q",
+        "--plot",
+        svg.to_str().unwrap(),
+        "--report",
+        rep.to_str().unwrap(),
+    ]);
+    let s = std::fs::read_to_string(&svg).unwrap();
+    assert!(
+        s.starts_with("<svg") && s.trim_end().ends_with("</svg>"),
+        "well-formed SVG"
+    );
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&rep).unwrap()).unwrap();
+    let passes = r["passes"].as_array().unwrap();
+    assert_eq!(s.matches("fitted Gaussian").count(), passes.len());
+    assert_eq!(s.matches("threshold T = m + cσ").count(), passes.len());
+    for p in passes {
+        assert!(
+            s.contains(&format!("pass {}:", p["pass"])),
+            "caption of pass {}",
+            p["pass"]
+        );
+        let bars = p["histogram"]["counts"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .filter(|c| c.as_u64().unwrap() > 0)
+            .count();
+        assert!(bars > 10);
+    }
+    assert!(
+        s.matches("<rect").count() > passes.len() * 10,
+        "histogram bars drawn"
+    );
+    assert!(
+        s.matches("<polyline").count() >= 2 * passes.len(),
+        "curve and threshold lines drawn"
+    );
+}
+
 #[test]
 fn stdout_output_is_the_same_las() {
     let t = TempDir::new("stdout");
@@ -654,11 +727,14 @@ fn independent_reference_implementation_agrees() {
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
     let input = data("norway_class7.laz");
     let mask = t.join("ref.npy");
+    let stats = t.join("ref.json");
     let o = std::process::Command::new(&python)
         .arg(root.join("benches/reference/sieve_ref.py"))
         .arg(&input)
         .arg("--out-mask")
         .arg(&mask)
+        .arg("--stats-json")
+        .arg(&stats)
         .output()
         .unwrap();
     assert!(
