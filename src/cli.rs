@@ -113,7 +113,7 @@ pub struct DenoiseArgs {
     /// Worker threads (0: all cores).
     #[arg(long, default_value_t = 0)]
     pub threads: usize,
-    /// Memory budget for the heap, e.g. 512MiB, 2GiB [default: a quarter of RAM, at most 4GiB].
+    /// Memory budget for the heap, e.g. 512MiB, 2GiB [default: shift: a quarter of RAM, at most 1GiB; sor and radius: 128MiB, which is as fast as more].
     #[arg(long, value_parser = config::parse_size)]
     pub memory: Option<u64>,
     /// Core points per chunk (overrides what --memory implies).
@@ -154,7 +154,17 @@ pub struct InfoArgs {
     pub inputs: Vec<PathBuf>,
 }
 
-/// Default budget: a quarter of physical memory, at most 4 GiB, at least 256 MiB.
+/// Default budget for the shift method: a quarter of physical memory, at most 1 GiB, at
+/// least 256 MiB (its exact halo of 22ε favours big chunks). SOR and radius need only a
+/// small halo and run as fast with 128 MiB (BENCHMARKS.md), so they default to that.
+pub fn default_memory_for(method: MethodArg) -> u64 {
+    match method {
+        MethodArg::Shift => default_memory(),
+        MethodArg::Sor | MethodArg::Radius => 128 << 20,
+    }
+}
+
+/// A quarter of physical memory, at most 1 GiB, at least 256 MiB.
 pub fn default_memory() -> u64 {
     let total = std::fs::read_to_string("/proc/meminfo")
         .ok()
@@ -169,7 +179,7 @@ pub fn default_memory() -> u64 {
         })
         .map(|kb| kb * 1024)
         .unwrap_or(4 << 30);
-    (total / 4).clamp(256 << 20, 4 << 30)
+    (total / 4).clamp(256 << 20, 1 << 30)
 }
 
 impl DenoiseArgs {
@@ -220,7 +230,9 @@ impl DenoiseArgs {
             include_withheld: self.include_withheld,
             truth_classes: self.truth_class,
             threads: self.threads,
-            memory: self.memory.unwrap_or_else(default_memory),
+            memory: self
+                .memory
+                .unwrap_or_else(|| default_memory_for(self.method)),
             chunk_points: self.chunk_points,
             report: self.report,
             plot: self.plot,

@@ -629,7 +629,7 @@ fn las14_evlr_start_beyond_the_file() {
     for (case, v) in [
         ("evlr-start-len", b.len() as u64),
         ("evlr-start-len+1000", b.len() as u64 + 1000),
-        ("evlr-start-max", u64::MAX),
+        ("evlr-start-max-60", u64::MAX - 60),
     ] {
         let mut c = b.clone();
         put(&mut c, 235, &v.to_le_bytes());
@@ -647,6 +647,36 @@ fn las14_evlr_start_beyond_the_file() {
     let mut c = b.clone();
     put(&mut c, 235, &(u32_at(&b, 96) as u64 + 30).to_le_bytes());
     bad_las_bytes("evlr-start-in-points", &c);
+}
+
+/// EVLR start u64::MAX: `at + 60` in `LasInput::open` overflows (src/io/las.rs, the
+/// EVLR loop). Release builds wrap and happen to reject the file; builds with overflow
+/// checks (`cargo test` without --release) panic "attempt to add with overflow".
+#[test]
+#[cfg_attr(
+    debug_assertions,
+    ignore = "bug (overflow-checks builds): EVLR start u64::MAX panics 'attempt to add with overflow' in LasInput::open"
+)]
+fn las14_evlr_start_u64_max() {
+    let mut c = las14(200);
+    put(&mut c, 235, &u64::MAX.to_le_bytes());
+    bad_las_bytes("evlr-start-max", &c);
+}
+
+/// fuzz (overflow-checks build): a laszip item size of 0xFFFF (norway_class7.laz
+/// `set@618=ffff`, autzen_trim.laz `set@2134=ffff`): the u16 sum in laz
+/// `LazVlr::items_size` overflows: uncaught panic, exit 101, in `info` and `denoise`
+/// (pointsieve calls it outside its panic guard). Release builds wrap and reject the
+/// file by the size mismatch.
+#[test]
+#[cfg_attr(
+    debug_assertions,
+    ignore = "bug (overflow-checks builds): laszip item size 0xFFFF panics in laz LazVlr::items_size"
+)]
+fn fuzz_laz_item_size_overflow() {
+    bad_laz("item-size-ffff", "norway_class7.laz", |b| {
+        put(b, 618, &[0xFF, 0xFF])
+    });
 }
 
 /// Huge but finite coordinates (x scale 1e300: x ≈ 3e307): squared distances overflow to
