@@ -153,7 +153,6 @@ struct Engine<'a> {
     chunks: usize,
     pass_no: usize,
     fp: FixedPoint,
-    threads: usize,
     resolved: u64,
     /// Smallest coordinate step of the inputs (LAS scale): scores closer to the mean
     /// than half of it cannot be told apart from it, so they are never judged outliers.
@@ -333,7 +332,6 @@ fn run_in_pool(cfg: &Config, threads: usize, progress: &dyn crate::Progress) -> 
         chunks: 0,
         pass_no: 0,
         fp: FixedPoint::for_extent(diag),
-        threads,
         resolved: 0,
         quantum: inputs
             .iter()
@@ -654,7 +652,6 @@ impl Engine<'_> {
             }
             Ok(())
         })?;
-        let _ = self.threads;
         Ok((moments, bad))
     }
 
