@@ -63,7 +63,11 @@ impl Rng {
         if n == 0 { 0 } else { self.next() % n }
     }
     pub fn range(&mut self, lo: usize, hi: usize) -> usize {
-        if hi <= lo { lo } else { lo + self.below((hi - lo) as u64) as usize }
+        if hi <= lo {
+            lo
+        } else {
+            lo + self.below((hi - lo) as u64) as usize
+        }
     }
     pub fn chance(&mut self, percent: u64) -> bool {
         self.below(100) < percent
@@ -209,8 +213,18 @@ pub struct Layout {
 impl Layout {
     pub fn of(b: &[u8]) -> Layout {
         if b.starts_with(b"ply") {
-            let end = b.windows(11).position(|w| w == b"end_header\n").map(|p| p + 11).unwrap_or(0);
-            return Layout { len: b.len(), ply: true, header_size: end, otp: end, ..Layout::default() };
+            let end = b
+                .windows(11)
+                .position(|w| w == b"end_header\n")
+                .map(|p| p + 11)
+                .unwrap_or(0);
+            return Layout {
+                len: b.len(),
+                ply: true,
+                header_size: end,
+                otp: end,
+                ..Layout::default()
+            };
         }
         let mut l = Layout {
             len: b.len(),
@@ -267,12 +281,28 @@ impl Layout {
 // ---------------------------------------------------------------- mutators
 
 const F64S: [f64; 14] = [
-    0.0, -0.0, f64::NAN, f64::INFINITY, f64::NEG_INFINITY, 1e-300, 1e300, 1e-9, 1.0, -1.0,
-    0.001, 1e6, 5e6, f64::MAX,
+    0.0,
+    -0.0,
+    f64::NAN,
+    f64::INFINITY,
+    f64::NEG_INFINITY,
+    1e-300,
+    1e300,
+    1e-9,
+    1.0,
+    -1.0,
+    0.001,
+    1e6,
+    5e6,
+    f64::MAX,
 ];
 
 fn interesting(r: &mut Rng, width: usize, cur: u64, l: &Layout) -> u64 {
-    let max = if width >= 8 { u64::MAX } else { (1u64 << (8 * width)) - 1 };
+    let max = if width >= 8 {
+        u64::MAX
+    } else {
+        (1u64 << (8 * width)) - 1
+    };
     let len = l.len as u64;
     let v = match r.below(24) {
         0 => 0,
@@ -316,8 +346,19 @@ fn flip(r: &mut Rng, lo: usize, hi: usize) -> Op {
 /// Header fields (offset, width) of the LAS version of the seed.
 fn header_fields(l: &Layout) -> Vec<(usize, usize)> {
     let mut v = vec![
-        (24, 1), (25, 1), (94, 2), (96, 4), (100, 4), (104, 1), (105, 2), (107, 4),
-        (111, 4), (115, 4), (119, 4), (123, 4), (127, 4),
+        (24, 1),
+        (25, 1),
+        (94, 2),
+        (96, 4),
+        (100, 4),
+        (104, 1),
+        (105, 2),
+        (107, 4),
+        (111, 4),
+        (115, 4),
+        (119, 4),
+        (123, 4),
+        (127, 4),
     ];
     if l.minor >= 3 {
         v.push((227, 8));
@@ -383,8 +424,18 @@ fn one_op(r: &mut Rng, b: &[u8], l: &Layout) -> Op {
                 let p = l.laszip.unwrap();
                 let n_items = rd(b, p + 32, 2) as usize;
                 let fields = [
-                    (0, 2), (2, 2), (4, 1), (5, 1), (6, 2), (8, 4), (12, 4), (12, 4), (16, 8),
-                    (24, 8), (32, 2), (32, 2),
+                    (0, 2),
+                    (2, 2),
+                    (4, 1),
+                    (5, 1),
+                    (6, 2),
+                    (8, 4),
+                    (12, 4),
+                    (12, 4),
+                    (16, 8),
+                    (24, 8),
+                    (32, 2),
+                    (32, 2),
                 ];
                 if r.chance(35) && n_items > 0 {
                     let i = r.range(0, n_items);
@@ -491,7 +542,9 @@ fn one_ply_op(r: &mut Rng, b: &[u8], l: &Layout) -> Op {
     let mut words = Vec::new();
     let mut i = 0;
     while i < hdr.len() {
-        let j = (i..hdr.len()).find(|&j| !hdr[j].is_ascii_alphanumeric() && hdr[j] != b'_' && hdr[j] != b'.').unwrap_or(hdr.len());
+        let j = (i..hdr.len())
+            .find(|&j| !hdr[j].is_ascii_alphanumeric() && hdr[j] != b'_' && hdr[j] != b'.')
+            .unwrap_or(hdr.len());
         if j > i {
             if hdr[i..j].iter().all(|c| c.is_ascii_digit()) {
                 nums.push((i, j));
@@ -506,7 +559,10 @@ fn one_ply_op(r: &mut Rng, b: &[u8], l: &Layout) -> Op {
     match r.below(10) {
         0..=2 if !nums.is_empty() => {
             let (a, e) = nums[r.range(0, nums.len())];
-            let cur: u64 = std::str::from_utf8(&hdr[a..e]).unwrap().parse().unwrap_or(0);
+            let cur: u64 = std::str::from_utf8(&hdr[a..e])
+                .unwrap()
+                .parse()
+                .unwrap_or(0);
             let v = match r.below(8) {
                 0 => 0,
                 1 => u64::MAX,
@@ -526,8 +582,20 @@ fn one_ply_op(r: &mut Rng, b: &[u8], l: &Layout) -> Op {
         3..=5 if !words.is_empty() => {
             let (a, e) = words[r.range(0, words.len())];
             const W: [&str; 14] = [
-                "float", "double", "uchar", "int", "list", "x", "y", "z", "vertex", "face",
-                "ascii", "binary_big_endian", "char", "property",
+                "float",
+                "double",
+                "uchar",
+                "int",
+                "list",
+                "x",
+                "y",
+                "z",
+                "vertex",
+                "face",
+                "ascii",
+                "binary_big_endian",
+                "char",
+                "property",
             ];
             let w = W[r.range(0, W.len())];
             if r.chance(50) {
@@ -541,10 +609,25 @@ fn one_ply_op(r: &mut Rng, b: &[u8], l: &Layout) -> Op {
         6 => return Op::Truncate(r.range(l.header_size.min(len), len)),
         7 => {
             // Delete or duplicate a header line.
-            let starts: Vec<usize> = std::iter::once(0).chain(hdr.iter().enumerate().filter(|(_, c)| **c == b'\n').map(|(i, _)| i + 1)).filter(|&i| i < hdr.len()).collect();
+            let starts: Vec<usize> = std::iter::once(0)
+                .chain(
+                    hdr.iter()
+                        .enumerate()
+                        .filter(|(_, c)| **c == b'\n')
+                        .map(|(i, _)| i + 1),
+                )
+                .filter(|&i| i < hdr.len())
+                .collect();
             let a = starts[r.range(0, starts.len())];
-            let e = (a..hdr.len()).find(|&j| hdr[j] == b'\n').map(|j| j + 1).unwrap_or(hdr.len());
-            return if r.chance(50) { Op::Delete(a, e - a) } else { Op::Insert(a, hdr[a..e].to_vec()) };
+            let e = (a..hdr.len())
+                .find(|&j| hdr[j] == b'\n')
+                .map(|j| j + 1)
+                .unwrap_or(hdr.len());
+            return if r.chance(50) {
+                Op::Delete(a, e - a)
+            } else {
+                Op::Insert(a, hdr[a..e].to_vec())
+            };
         }
         _ => {}
     }
@@ -579,7 +662,15 @@ pub fn mutation(r: &mut Rng, b: &[u8], l: &Layout) -> Vec<Op> {
 
 /// Writes the first `n` points of `input` as LAS `version`, point format `format`
 /// (compressed: LAZ), keeping the input's VLRs, with one EVLR when `evlr`.
-fn write_seed(input: &Path, out: &Path, version: (u8, u8), format: u8, compressed: bool, n: usize, evlr: bool) {
+fn write_seed(
+    input: &Path,
+    out: &Path,
+    version: (u8, u8),
+    format: u8,
+    compressed: bool,
+    n: usize,
+    evlr: bool,
+) {
     let mut reader = ::las::Reader::from_path(input).unwrap();
     let mut b = ::las::Builder::from(reader.header().clone());
     b.version = ::las::Version::new(version.0, version.1);
@@ -607,11 +698,21 @@ fn write_seed(input: &Path, out: &Path, version: (u8, u8), format: u8, compresse
     let fmt = b.point_format;
     let header = b.into_header().unwrap();
     let mut w = ::las::Writer::from_path(out, header).unwrap();
-    let data = reader.read_points(n.min(reader.header().number_of_points() as usize) as u64).unwrap();
+    let data = reader
+        .read_points(n.min(reader.header().number_of_points() as usize) as u64)
+        .unwrap();
     for p in data.points() {
         let mut p = p.unwrap();
-        p.gps_time = if fmt.has_gps_time { Some(p.gps_time.unwrap_or(0.0)) } else { None };
-        p.color = if fmt.has_color { Some(p.color.unwrap_or_default()) } else { None };
+        p.gps_time = if fmt.has_gps_time {
+            Some(p.gps_time.unwrap_or(0.0))
+        } else {
+            None
+        };
+        p.color = if fmt.has_color {
+            Some(p.color.unwrap_or_default())
+        } else {
+            None
+        };
         if !fmt.is_extended && p.return_number > 5 {
             p.return_number = 5;
         }
@@ -627,8 +728,11 @@ fn write_seed(input: &Path, out: &Path, version: (u8, u8), format: u8, compresse
 fn write_ply(out: &Path, format: &str, n: usize, faces: usize, double: bool) {
     let mut r = Rng(n as u64);
     let t = if double { "double" } else { "float" };
-    let mut h = format!("ply\nformat {format} 1.0\ncomment pointsieve fuzz seed\nelement vertex {n}\n");
-    h += &format!("property {t} x\nproperty {t} y\nproperty {t} z\nproperty uchar red\nproperty float intensity\n");
+    let mut h =
+        format!("ply\nformat {format} 1.0\ncomment pointsieve fuzz seed\nelement vertex {n}\n");
+    h += &format!(
+        "property {t} x\nproperty {t} y\nproperty {t} z\nproperty uchar red\nproperty float intensity\n"
+    );
     if faces > 0 {
         h += &format!("element face {faces}\nproperty list uchar int vertex_indices\n");
     }
@@ -638,7 +742,17 @@ fn write_ply(out: &Path, format: &str, n: usize, faces: usize, double: bool) {
     for i in 0..n {
         let v = [unit(&mut r) * 20.0, unit(&mut r) * 20.0, unit(&mut r) * 0.1];
         match format {
-            "ascii" => b.extend(format!("{} {} {} {} {}\n", v[0], v[1], v[2], i % 256, i as f32 * 0.5).into_bytes()),
+            "ascii" => b.extend(
+                format!(
+                    "{} {} {} {} {}\n",
+                    v[0],
+                    v[1],
+                    v[2],
+                    i % 256,
+                    i as f32 * 0.5
+                )
+                .into_bytes(),
+            ),
             _ => {
                 let be = format == "binary_big_endian";
                 for x in v {
@@ -685,12 +799,60 @@ pub fn make_seeds(dir: &Path, data: &Path) -> Vec<PathBuf> {
     }
     type Job<'a> = (&'a str, &'a Path, (u8, u8), u8, bool, usize, bool);
     let jobs: [Job; 6] = [
-        ("norway_11_f1.las", &norway, (1, 1), 1, false, usize::MAX, false),
-        ("autzen_12_f3_4000.las", &autzen, (1, 2), 3, false, 4000, false),
-        ("autzen_13_f0_500.las", &autzen, (1, 3), 0, false, 500, false),
-        ("norway_14_f6_evlr.las", &norway, (1, 4), 6, false, 3000, true),
-        ("autzen_14_f7_evlr_300.las", &autzen, (1, 4), 7, false, 300, true),
-        ("autzen_14_f6_evlr_3000.laz", &autzen, (1, 4), 6, true, 3000, true),
+        (
+            "norway_11_f1.las",
+            &norway,
+            (1, 1),
+            1,
+            false,
+            usize::MAX,
+            false,
+        ),
+        (
+            "autzen_12_f3_4000.las",
+            &autzen,
+            (1, 2),
+            3,
+            false,
+            4000,
+            false,
+        ),
+        (
+            "autzen_13_f0_500.las",
+            &autzen,
+            (1, 3),
+            0,
+            false,
+            500,
+            false,
+        ),
+        (
+            "norway_14_f6_evlr.las",
+            &norway,
+            (1, 4),
+            6,
+            false,
+            3000,
+            true,
+        ),
+        (
+            "autzen_14_f7_evlr_300.las",
+            &autzen,
+            (1, 4),
+            7,
+            false,
+            300,
+            true,
+        ),
+        (
+            "autzen_14_f6_evlr_3000.laz",
+            &autzen,
+            (1, 4),
+            6,
+            true,
+            3000,
+            true,
+        ),
     ];
     for (name, src, v, f, c, n, e) in jobs {
         let p = dir.join(name);
@@ -847,7 +1009,9 @@ fn normalise(s: &str) -> String {
 fn first_frame(stderr: &str) -> String {
     for l in stderr.lines() {
         let t = l.trim_start();
-        let Some((num, f)) = t.split_once(": ") else { continue };
+        let Some((num, f)) = t.split_once(": ") else {
+            continue;
+        };
         if !num.chars().all(|c| c.is_ascii_digit()) {
             continue;
         }
@@ -881,7 +1045,11 @@ fn panic_sig(stderr: &str) -> Option<String> {
         .skip_while(|l| !l.contains("panicked at"))
         .nth(1)
         .unwrap_or("");
-    Some(format!("{loc} {} in {}", normalise(msg), first_frame(stderr)))
+    Some(format!(
+        "{loc} {} in {}",
+        normalise(msg),
+        first_frame(stderr)
+    ))
 }
 
 fn abort_sig(o: &Outcome) -> String {
@@ -903,14 +1071,26 @@ fn judge_lib(o: &Outcome, path: &str) -> Option<Finding> {
         return Some(("hang-lib".into(), "timeout".into(), det()));
     }
     if let Some(s) = o.signal {
-        return Some(("signal-lib".into(), format!("signal {s}: {}", abort_sig(o)), det()));
+        return Some((
+            "signal-lib".into(),
+            format!("signal {s}: {}", abort_sig(o)),
+            det(),
+        ));
     }
     if let Some(p) = panic_sig(&o.stderr) {
-        let kind = if o.code == Some(101) { "panic-lib" } else { "caught-panic-lib" };
+        let kind = if o.code == Some(101) {
+            "panic-lib"
+        } else {
+            "caught-panic-lib"
+        };
         return Some((kind.into(), p, det()));
     }
     if o.code != Some(0) {
-        return Some(("exit-lib".into(), format!("exit {:?}: {}", o.code, abort_sig(o)), det()));
+        return Some((
+            "exit-lib".into(),
+            format!("exit {:?}: {}", o.code, abort_sig(o)),
+            det(),
+        ));
     }
     let out = o.stdout.trim();
     if out.starts_with("COUNT") || out.starts_with("BADBLOCK") {
@@ -937,15 +1117,31 @@ fn leftovers(dir: &Path, allowed: &[&str]) -> Vec<String> {
 }
 
 fn judge_bin(o: &Outcome, path: &str, what: &str, outdir: Option<&Path>) -> Option<Finding> {
-    let det = || format!("exit {:?} signal {:?} in {:.2}s\nstderr: {}", o.code, o.signal, o.secs, o.stderr.trim());
+    let det = || {
+        format!(
+            "exit {:?} signal {:?} in {:.2}s\nstderr: {}",
+            o.code,
+            o.signal,
+            o.secs,
+            o.stderr.trim()
+        )
+    };
     if o.timed_out {
         return Some((format!("hang-{what}"), "timeout".into(), det()));
     }
     if let Some(s) = o.signal {
-        return Some((format!("signal-{what}"), format!("signal {s}: {}", abort_sig(o)), det()));
+        return Some((
+            format!("signal-{what}"),
+            format!("signal {s}: {}", abort_sig(o)),
+            det(),
+        ));
     }
     if let Some(p) = panic_sig(&o.stderr) {
-        let kind = if o.code == Some(101) { "panic" } else { "caught-panic" };
+        let kind = if o.code == Some(101) {
+            "panic"
+        } else {
+            "caught-panic"
+        };
         return Some((format!("{kind}-{what}"), p, det()));
     }
     let err_line = o
@@ -962,7 +1158,11 @@ fn judge_bin(o: &Outcome, path: &str, what: &str, outdir: Option<&Path>) -> Opti
             }
         }
         c => {
-            return Some((format!("exit-{what}"), format!("exit {c:?}: {}", normalise(&err_line)), det()));
+            return Some((
+                format!("exit-{what}"),
+                format!("exit {c:?}: {}", normalise(&err_line)),
+                det(),
+            ));
         }
     }
     if let Some(d) = outdir {
@@ -970,12 +1170,20 @@ fn judge_bin(o: &Outcome, path: &str, what: &str, outdir: Option<&Path>) -> Opti
         let left = leftovers(d, allowed);
         if !left.is_empty() {
             let names: Vec<String> = left.iter().map(|n| normalise(n)).collect();
-            return Some((format!("leftover-{what}"), names.join(","), format!("left {left:?}\n{}", det())));
+            return Some((
+                format!("leftover-{what}"),
+                names.join(","),
+                format!("left {left:?}\n{}", det()),
+            ));
         }
         if o.code == Some(0) {
             let out = d.join("o.las");
             if !out.exists() {
-                return Some((format!("nooutput-{what}"), "exit 0 without output".into(), det()));
+                return Some((
+                    format!("nooutput-{what}"),
+                    "exit 0 without output".into(),
+                    det(),
+                ));
             }
         }
     }
@@ -1015,7 +1223,13 @@ struct Stats {
 }
 
 /// Runs every check on one mutant; returns the findings.
-fn check(cfg: &Cfg, work: &Path, seed: &Seed, ops: &[Op], bin_mode: bool) -> (Vec<Finding>, bool, Option<bool>) {
+fn check(
+    cfg: &Cfg,
+    work: &Path,
+    seed: &Seed,
+    ops: &[Op],
+    bin_mode: bool,
+) -> (Vec<Finding>, bool, Option<bool>) {
     let ext = seed.path.extension().unwrap().to_string_lossy().to_string();
     let file = work.join(format!("in.{ext}"));
     std::fs::write(&file, apply(&seed.bytes, ops)).unwrap();
@@ -1034,7 +1248,17 @@ fn check(cfg: &Cfg, work: &Path, seed: &Seed, ops: &[Op], bin_mode: bool) -> (Ve
         let out = outdir.join("o.las");
         let o = run_child(
             &cfg.bin,
-            &["denoise", fs, "-o", out.to_str().unwrap(), "-q", "--threads", "1", "--passes", "2"],
+            &[
+                "denoise",
+                fs,
+                "-o",
+                out.to_str().unwrap(),
+                "-q",
+                "--threads",
+                "1",
+                "--passes",
+                "2",
+            ],
             cfg.mem_mb,
             cfg.timeout,
         );
@@ -1046,7 +1270,14 @@ fn check(cfg: &Cfg, work: &Path, seed: &Seed, ops: &[Op], bin_mode: bool) -> (Ve
 }
 
 /// Drops ops one by one while the same finding (kind, signature) persists.
-fn minimise(cfg: &Cfg, work: &Path, seed: &Seed, ops: &[Op], f: &Finding, bin_mode: bool) -> Vec<Op> {
+fn minimise(
+    cfg: &Cfg,
+    work: &Path,
+    seed: &Seed,
+    ops: &[Op],
+    f: &Finding,
+    bin_mode: bool,
+) -> Vec<Op> {
     let mut cur = ops.to_vec();
     let mut i = 0;
     while cur.len() > 1 && i < cur.len() {
@@ -1087,7 +1318,15 @@ fn save(cfg: &Cfg, seed: &Seed, ops: &[Op], f: &Finding, n: u64) {
     );
 }
 
-fn worker(cfg: Arc<Cfg>, seeds: Arc<Vec<Seed>>, stats: Arc<Mutex<Stats>>, mut rng: Rng, deadline: Instant, id: usize, counter: Arc<AtomicU64>) {
+fn worker(
+    cfg: Arc<Cfg>,
+    seeds: Arc<Vec<Seed>>,
+    stats: Arc<Mutex<Stats>>,
+    mut rng: Rng,
+    deadline: Instant,
+    id: usize,
+    counter: Arc<AtomicU64>,
+) {
     let work = std::env::temp_dir().join(format!("pointsieve-fuzz-{}-w{id}", std::process::id()));
     let _ = std::fs::remove_dir_all(&work);
     std::fs::create_dir_all(&work).unwrap();
@@ -1104,7 +1343,14 @@ fn worker(cfg: Arc<Cfg>, seeds: Arc<Vec<Seed>>, stats: Arc<Mutex<Stats>>, mut rn
     let _ = std::fs::remove_dir_all(&work);
 }
 
-fn one_iteration(cfg: &Cfg, seeds: &[Seed], stats: &Mutex<Stats>, rng: &mut Rng, work: &Path, counter: &AtomicU64) {
+fn one_iteration(
+    cfg: &Cfg,
+    seeds: &[Seed],
+    stats: &Mutex<Stats>,
+    rng: &mut Rng,
+    work: &Path,
+    counter: &AtomicU64,
+) {
     {
         let k = counter.fetch_add(1, Ordering::Relaxed);
         let seed = &seeds[(k % seeds.len() as u64) as usize];
@@ -1119,7 +1365,11 @@ fn one_iteration(cfg: &Cfg, seeds: &[Seed], stats: &Mutex<Stats>, rng: &mut Rng,
             s.inputs += 1;
             s.lib_runs += 1;
             *s.per_seed.entry(seed.name.clone()).or_default() += 1;
-            if lib_ok { s.lib_ok += 1 } else { s.lib_err += 1 }
+            if lib_ok {
+                s.lib_ok += 1
+            } else {
+                s.lib_err += 1
+            }
             if let Some(b) = bin_ok {
                 s.bin_runs += 1;
                 if b { s.bin_ok += 1 } else { s.bin_err += 1 }
@@ -1129,7 +1379,12 @@ fn one_iteration(cfg: &Cfg, seeds: &[Seed], stats: &Mutex<Stats>, rng: &mut Rng,
             let key = (f.0.clone(), f.1.clone());
             let new = {
                 let mut s = stats.lock().unwrap();
-                let e = s.findings.entry(key.clone()).or_insert((0, String::new(), Vec::new(), String::new()));
+                let e = s.findings.entry(key.clone()).or_insert((
+                    0,
+                    String::new(),
+                    Vec::new(),
+                    String::new(),
+                ));
                 e.0 += 1;
                 e.0 == 1
             };
@@ -1177,7 +1432,10 @@ fn summary(s: &Stats, secs: f64) -> String {
     }
     for ((k, sig), (n, seed, ops, _)) in &s.findings {
         let ops_s: Vec<String> = ops.iter().map(|o| o.to_string()).collect();
-        o += &format!("  [{k}] x{n} {sig}\n      e.g. {seed}: {}\n", ops_s.join(" "));
+        o += &format!(
+            "  [{k}] x{n} {sig}\n      e.g. {seed}: {}\n",
+            ops_s.join(" ")
+        );
     }
     o
 }
@@ -1216,7 +1474,10 @@ fn fuzz(args: &[String]) -> i32 {
         return 2;
     }
     if bin_every > 0 && !bin.exists() {
-        eprintln!("{}: no such binary (use --bin or --bin-every 0)", bin.display());
+        eprintln!(
+            "{}: no such binary (use --bin or --bin-every 0)",
+            bin.display()
+        );
         return 2;
     }
     let seeds: Vec<Seed> = seed_paths
@@ -1243,7 +1504,10 @@ fn fuzz(args: &[String]) -> i32 {
             s.layout.chunk_starts.len()
         );
     }
-    eprintln!("rng seed {rng_seed}, {jobs} jobs, {seconds} s, findings in {}", out.display());
+    eprintln!(
+        "rng seed {rng_seed}, {jobs} jobs, {seconds} s, findings in {}",
+        out.display()
+    );
     std::fs::create_dir_all(&out).unwrap();
     let cfg = Arc::new(Cfg {
         me,
@@ -1261,7 +1525,8 @@ fn fuzz(args: &[String]) -> i32 {
     let mut rng = Rng(rng_seed);
     let handles: Vec<_> = (0..jobs)
         .map(|j| {
-            let (cfg, seeds, stats, counter) = (cfg.clone(), seeds.clone(), stats.clone(), counter.clone());
+            let (cfg, seeds, stats, counter) =
+                (cfg.clone(), seeds.clone(), stats.clone(), counter.clone());
             let r = Rng(rng.next());
             std::thread::spawn(move || worker(cfg, seeds, stats, r, deadline, j, counter))
         })
@@ -1308,7 +1573,9 @@ fn main() {
         }
         Some("run") => fuzz(&args[1..]),
         _ => {
-            eprintln!("usage: mutate seeds DIR | run [options] SEED... | one FILE | replay SEED OPS...");
+            eprintln!(
+                "usage: mutate seeds DIR | run [options] SEED... | one FILE | replay SEED OPS..."
+            );
             2
         }
     };

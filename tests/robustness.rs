@@ -10,7 +10,9 @@
 //!
 //! Cases named `fuzz_*` were found by the mutation fuzzer (`fuzz/mutate.rs`, see
 //! `fuzz/README.md`); each rebuilds its input from a file in tests/data plus the exact
-//! byte edits the fuzzer made. Tests marked `#[ignore = "bug: ..."]` fail today.
+//! byte edits the fuzzer made. Tests marked `#[ignore = "bug: ..."]` fail today; those
+//! with `cfg_attr(debug_assertions, ignore = ...)` fail only in builds with overflow
+//! checks (`cargo test` without `--release`).
 
 mod common;
 
@@ -719,7 +721,6 @@ fn extreme_but_finite_scale_factors() {
 /// (a CRS name with an accent) does it as well as a corrupt byte (fuzz: autzen LAS 1.4
 /// seed `set@1276=19a635`, the same at byte 1128 of autzen_trim.laz).
 #[test]
-#[ignore = "bug: info panics (str slice not on a char boundary) on a non-ASCII WKT VLR"]
 fn info_on_a_non_ascii_wkt() {
     let t = tmp("rob-wkt");
     let wkt = "PROJCS[\"RGF93 / Lambert-93 réseau géodésique\",GEOGCS[\"RGF93\"],AUTHORITY[\"EPSG\",\"2154\"]]";
