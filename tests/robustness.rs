@@ -11,7 +11,7 @@
 //! Cases named `fuzz_*` were found by the mutation fuzzer (`fuzz/mutate.rs`, see
 //! `fuzz/README.md`); each rebuilds its input from a file in tests/data plus the exact
 //! byte edits the fuzzer made. Tests marked `#[ignore = "bug: ..."]` fail today; those
-//! with `cfg_attr(debug_assertions, ignore = ...)` fail only in builds with overflow
+//! (formerly `cfg_attr(debug_assertions, ignore = ...)`: failed only in builds with overflow
 //! checks (`cargo test` without `--release`).
 
 mod common;
@@ -655,10 +655,6 @@ fn las14_evlr_start_beyond_the_file() {
 /// EVLR loop). Release builds wrap and happen to reject the file; builds with overflow
 /// checks (`cargo test` without --release) panic "attempt to add with overflow".
 #[test]
-#[cfg_attr(
-    debug_assertions,
-    ignore = "bug (overflow-checks builds): EVLR start u64::MAX panics 'attempt to add with overflow' in LasInput::open"
-)]
 fn las14_evlr_start_u64_max() {
     let mut c = las14(200);
     put(&mut c, 235, &u64::MAX.to_le_bytes());
@@ -671,10 +667,6 @@ fn las14_evlr_start_u64_max() {
 /// (pointsieve calls it outside its panic guard). Release builds wrap and reject the
 /// file by the size mismatch.
 #[test]
-#[cfg_attr(
-    debug_assertions,
-    ignore = "bug (overflow-checks builds): laszip item size 0xFFFF panics in laz LazVlr::items_size"
-)]
 fn fuzz_laz_item_size_overflow() {
     bad_laz("item-size-ffff", "norway_class7.laz", |b| {
         put(b, 618, &[0xFF, 0xFF])

@@ -351,7 +351,7 @@ impl LasInput {
         if num_evlrs > 0 && evlr_start > 0 {
             let mut at = evlr_start;
             for v in 0..num_evlrs {
-                if at + 60 > file_len {
+                if at.checked_add(60).is_none_or(|e| e > file_len) {
                     return Err(bad(format!(
                         "EVLR {v} of {num_evlrs} at byte {at} lies beyond the end of the file ({file_len})"
                     )));
@@ -417,17 +417,9 @@ impl LasInput {
             .iter()
             .find(|v| v.is_laszip())
             .expect("checked in open");
+        // The VLR, its item sizes and the chunk table were validated in `open`.
         let laz_vlr = laz::LazVlr::read_from(vlr.payload())
             .map_err(|e| Error::bad(&self.path, format!("invalid laszip VLR: {e}")))?;
-        if laz_vlr.items_size() != rl as u64 {
-            return Err(Error::bad(
-                &self.path,
-                format!(
-                    "laszip items are {} bytes per point but the header says {rl}",
-                    laz_vlr.items_size()
-                ),
-            ));
-        }
         let file = File::open(&self.path).map_err(|e| Error::io(&self.path, e))?;
         let mut src = BufReader::new(file);
         src.seek(SeekFrom::Start(h.offset_to_points as u64))
@@ -491,10 +483,11 @@ fn validate_laz(
     let bad = |m: String| Error::bad(path, m);
     let lv = laz::LazVlr::read_from(vlr.payload())
         .map_err(|e| bad(format!("invalid laszip VLR: {e}")))?;
-    if lv.items_size() != rl as u64 {
+    // Item sizes are u16 and their sum can overflow inside laz: add them here.
+    let items: u64 = lv.items().iter().map(|i| i.size() as u64).sum();
+    if items != rl as u64 {
         return Err(bad(format!(
-            "laszip items are {} bytes per point but the header says {rl}",
-            lv.items_size()
+            "laszip items are {items} bytes per point but the header says {rl}"
         )));
     }
     let variable = lv.uses_variable_size_chunks();
