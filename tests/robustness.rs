@@ -10,9 +10,7 @@
 //!
 //! Cases named `fuzz_*` were found by the mutation fuzzer (`fuzz/mutate.rs`, see
 //! `fuzz/README.md`); each rebuilds its input from a file in tests/data plus the exact
-//! byte edits the fuzzer made. Tests marked `#[ignore = "bug: ..."]` fail today; those
-//! (formerly `cfg_attr(debug_assertions, ignore = ...)`: failed only in builds with overflow
-//! checks (`cargo test` without `--release`).
+//! byte edits the fuzzer made. Tests marked `#[ignore = "bug: ..."]` fail today.
 
 mod common;
 
