@@ -300,10 +300,10 @@ fn run_in_pool(cfg: &Config, threads: usize, progress: &dyn crate::Progress) -> 
     )?;
     drop((ax, ay, az));
     // A chunk being computed holds about bytes_per_point per loaded point; two more
-    // (one loading, one queued) hold only their coordinates. Half the budget goes to
-    // them, the rest to the per-point arrays that stay on the heap.
+    // (one loading, one queued) hold only their coordinates. Measured peaks were about
+    // twice that (BENCHMARKS.md §4), so a fifth of the budget is planned per chunk.
     let max_loaded =
-        ((cfg.memory as usize / 2) / (bytes_per_point(&cfg.params) + 80)).max(2000) as u64;
+        ((cfg.memory as usize / 5) / (bytes_per_point(&cfg.params) + 80)).max(2000) as u64;
     let limit = match cfg.chunk_points {
         Some(c) => ChunkLimit::Core(c as u64),
         None => ChunkLimit::Loaded(max_loaded, 0.0),
