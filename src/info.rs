@@ -181,12 +181,15 @@ pub fn describe(path: &Path, memory: u64, k: usize) -> Result<String> {
     let _ = writeln!(s, "  classes: {}", hist.join(", "));
     let _ = writeln!(s, "  withheld: {withheld}");
     // Cost: chunk plan from the budget (as the pipeline computes it).
-    let per_point = 220 + 28 * k as u64;
-    let chunk = ((memory / 8) / per_point).max(1000);
+    let params = crate::config::Params {
+        k,
+        ..crate::config::Params::default()
+    };
+    let chunk = crate::pipeline::max_loaded_points(memory, &params);
     let chunks = h.count.div_ceil(chunk).max(1);
     let _ = writeln!(
         s,
-        "  a default denoise (shift, k = {k}) with --memory {} MiB: about {chunks} chunk(s) of up to {chunk} core points, halo (2N + 2)·ε = 22ε; scratch files beside the output when arrays exceed {} MiB",
+        "  a default denoise (shift, k = {k}) with --memory {} MiB: at least {chunks} chunk(s) of up to {chunk} loaded points (core and halo), halo (2N + 2)·ε = 22ε; scratch files beside the output when arrays exceed {} MiB",
         memory >> 20,
         memory >> 23
     );

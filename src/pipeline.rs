@@ -36,6 +36,14 @@ fn bytes_per_point(p: &Params) -> usize {
     }
 }
 
+/// Loaded points (core plus halo) a chunk may hold under a memory budget. A chunk being
+/// computed holds about `bytes_per_point` per loaded point; the next one is loading
+/// meanwhile. Measured peaks were about twice the estimate (BENCHMARKS.md §4), so a fifth
+/// of the budget is planned per chunk.
+pub fn max_loaded_points(memory: u64, p: &Params) -> u64 {
+    ((memory as usize / 5) / (bytes_per_point(p) + 80)).max(2000) as u64
+}
+
 /// Resolves where each input's output goes, refusing to overwrite an input.
 pub fn output_paths(cfg: &Config) -> Result<Vec<PathBuf>> {
     let out = &cfg.output.path;
@@ -299,11 +307,7 @@ fn run_in_pool(cfg: &Config, threads: usize, progress: &dyn crate::Progress) -> 
         &scratch,
     )?;
     drop((ax, ay, az));
-    // A chunk being computed holds about bytes_per_point per loaded point; two more
-    // (one loading, one queued) hold only their coordinates. Measured peaks were about
-    // twice that (BENCHMARKS.md §4), so a fifth of the budget is planned per chunk.
-    let max_loaded =
-        ((cfg.memory as usize / 5) / (bytes_per_point(&cfg.params) + 80)).max(2000) as u64;
+    let max_loaded = max_loaded_points(cfg.memory, &cfg.params);
     let limit = match cfg.chunk_points {
         Some(c) => ChunkLimit::Core(c as u64),
         None => ChunkLimit::Loaded(max_loaded, 0.0),
@@ -521,7 +525,9 @@ impl Engine<'_> {
         let halo2 = reach * (1.0 + 1e-6);
         pr.halo = halo2;
         let keep = want_smooth;
-        let (m2, bad) = self.sweep_shift(halo2, eps, keep, progress)?;
+        let (m2, bad) = self.sweep(halo2, progress, |c, idx| {
+            method::shift_scores(c, idx, eps, p, keep)
+        })?;
         let mut m2 = m2;
         for group in &bad {
             for v in self.resolve_shift(group, eps, reach, keep)? {
@@ -565,32 +571,6 @@ impl Engine<'_> {
         progress: &dyn crate::Progress,
         f: impl Fn(&Chunk, &Index) -> Scores + Sync,
     ) -> Result<SweepOut> {
-        self.sweep_with(halo, progress, |c| {
-            let idx = Index::build(c);
-            f(c, &idx)
-        })
-    }
-
-    fn sweep_shift(
-        &mut self,
-        halo: f64,
-        eps: f64,
-        keep: bool,
-        progress: &dyn crate::Progress,
-    ) -> Result<SweepOut> {
-        let p = self.params;
-        self.sweep_with(halo, progress, |c| {
-            let idx = Index::build(c);
-            method::shift_scores(c, &idx, eps, p, keep)
-        })
-    }
-
-    fn sweep_with(
-        &mut self,
-        halo: f64,
-        progress: &dyn crate::Progress,
-        f: impl Fn(&Chunk) -> Scores + Sync,
-    ) -> Result<SweepOut> {
         let plan: Vec<CellBox> = plan_chunks(
             &self.store,
             match self.limit {
@@ -627,7 +607,7 @@ impl Engine<'_> {
                 if c.is_empty() {
                     continue;
                 }
-                let s = f(&c);
+                let s = f(&c, &Index::build(&c));
                 let mut chunk_bad = Vec::new();
                 for i in 0..c.len() {
                     if !c.core[i] {

@@ -207,7 +207,7 @@ impl Store {
     }
 
     /// Calls `f(slot)` for every store slot in cells overlapping `[lo, hi]`.
-    fn for_slots_in_box(&self, lo: [f64; 3], hi: [f64; 3], mut f: impl FnMut(usize, [usize; 3])) {
+    fn for_slots_in_box(&self, lo: [f64; 3], hi: [f64; 3], mut f: impl FnMut(usize)) {
         let g = &self.grid;
         let c0 = [0, 1, 2].map(|a| g.coord(a, lo[a]));
         let c1 = [0, 1, 2].map(|a| g.coord(a, hi[a]));
@@ -216,7 +216,7 @@ impl Store {
                 let a = self.start[g.index([c0[0], cy, cz])] as usize;
                 let b = self.start[g.index([c1[0], cy, cz]) + 1] as usize;
                 for s in a..b {
-                    f(s, [0, cy, cz]);
+                    f(s);
                 }
             }
         }
@@ -235,7 +235,7 @@ impl Store {
             self.z.as_slice(),
             self.id.as_slice(),
         );
-        self.for_slots_in_box(lo, hi, |s, _| {
+        self.for_slots_in_box(lo, hi, |s| {
             let gid = ids[s];
             if state[gid as usize] != ALIVE {
                 return;
@@ -269,7 +269,7 @@ impl Store {
             self.id.as_slice(),
         );
         let mut found = vec![false; targets.len()];
-        self.for_slots_in_box(lo, hi, |s, _| {
+        self.for_slots_in_box(lo, hi, |s| {
             let gid = ids[s];
             if state[gid as usize] != ALIVE {
                 return;
