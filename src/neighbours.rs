@@ -159,7 +159,9 @@ impl Index {
         let Some(tree) = &self.tree else { return };
         let q = self.uniq[u0];
         let total = self.uniq.len();
-        let want = (need + 1).min(total);
+        // Self, the `need` nearest others, and one more: if that one is clearly
+        // farther than the cut-off, nothing unreturned can tie with it.
+        let want = (need + 2).min(total);
         let res = tree
             .query(&q)
             .nearest_n::<SquaredEuclidean<f64>>(NonZeroUsize::new(want).unwrap())
@@ -192,7 +194,9 @@ impl Index {
             return;
         };
         let last = tmp.last().map(|t| t.0).unwrap_or(0.0);
-        if want < total && last >= cut * (1.0 - SLACK) {
+        // Unreturned positions are at least as far as `last` by kiddo's metric, which
+        // differs from ours by an ulp or so: widen only when `last` may tie with `cut`.
+        if want < total && last * (1.0 - 4.0 * SLACK) <= cut {
             // More unique positions may tie with the cut-off: fetch all of them.
             let mut wide = Vec::new();
             self.within(q, cut, &mut wide);
