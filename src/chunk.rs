@@ -98,6 +98,8 @@ pub struct Chunk {
     pub z: Vec<f64>,
     /// Global point ids (dense index over all input records); tie-breaks use them.
     pub id: Vec<u64>,
+    /// Store slot of each point (`u32::MAX` for points that are not in the store).
+    pub slot: Vec<u32>,
     /// True for the points this chunk reports results for.
     pub core: Vec<bool>,
     /// Points whose k-NN is known to be exact whatever the region says (injected by
@@ -124,6 +126,7 @@ impl Chunk {
             y,
             z,
             id,
+            slot: (0..n as u32).collect(),
             core: vec![true; n],
             pinned: vec![false; n],
             region: Region::everything(),
@@ -132,11 +135,12 @@ impl Chunk {
 
     /// Appends one point.
     #[inline]
-    pub fn push(&mut self, p: [f64; 3], id: u64, core: bool) {
+    pub fn push(&mut self, p: [f64; 3], id: u64, slot: u32, core: bool) {
         self.x.push(p[0]);
         self.y.push(p[1]);
         self.z.push(p[2]);
         self.id.push(id);
+        self.slot.push(slot);
         self.core.push(core);
         self.pinned.push(false);
     }
@@ -159,7 +163,10 @@ impl Chunk {
 
     /// Bytes held by the arrays (for the memory budget).
     pub fn heap_bytes(&self) -> usize {
-        self.x.capacity() * 8 * 3 + self.id.capacity() * 8 + self.core.capacity() * 2
+        self.x.capacity() * 8 * 3
+            + self.id.capacity() * 8
+            + self.slot.capacity() * 4
+            + self.core.capacity() * 2
     }
 }
 

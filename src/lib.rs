@@ -11,8 +11,10 @@
 //! - [`store`]: the participating points binned by grid cell, heap or scratch file.
 //! - [`chunk`]: a loaded chunk (core + halo) and the region it certainly covers.
 //! - [`neighbours`]: k-NN with the (distance, id) tie-break; the only user of kiddo.
-//! - [`smooth`], [`normal`]: the λ/μ and Laplacian smoothers; PCA normals.
-//! - [`method`]: shift, SOR and radius scores on one chunk.
+//! - [`method`]: k-th distance, SOR and radius scores on one chunk.
+//! - [`graph`]: every point's exact k-NN list by store slot, kept across passes.
+//! - [`shift`], [`smooth`], [`normal`]: the paper's shift over the graph: λ/μ (or
+//!   Laplacian) smoothing, PCA normals.
 //! - [`stats`]: exact, order-independent merging of ε, m and σ.
 //! - [`pipeline`]: passes over chunks, certification, masks.
 //! - [`output`]: one output per input, in the format its extension names.
@@ -27,6 +29,7 @@
 pub mod chunk;
 pub mod config;
 pub mod error;
+pub mod graph;
 pub mod info;
 pub mod io;
 pub mod method;
@@ -35,6 +38,7 @@ pub mod normal;
 pub mod output;
 pub mod pipeline;
 pub mod report;
+pub mod shift;
 pub mod smooth;
 pub mod stats;
 pub mod store;

@@ -368,7 +368,7 @@ mod tests {
                 (lcg(&mut s) * grid).floor(),
                 (lcg(&mut s) * 2.0).floor(),
             ];
-            c.push(p, id, true);
+            c.push(p, id, 0, true);
         }
         c
     }
@@ -402,7 +402,7 @@ mod tests {
     fn all_identical_points_are_fast_and_ordered_by_id() {
         let mut c = Chunk::with_region(crate::chunk::Region::everything());
         for i in 0..200_000u64 {
-            c.push([1.0, 2.0, 3.0], 199_999 - i, true);
+            c.push([1.0, 2.0, 3.0], 199_999 - i, 0, true);
         }
         let index = Index::build(&c);
         let knn = knn(&c, &index, 10, &vec![true; c.len()]);
@@ -426,6 +426,7 @@ mod tests {
                 c.push(
                     [a as f64 + 0.5, b as f64 + 0.5, 5.0],
                     (a * 10 + b) as u64,
+                    0,
                     true,
                 );
             }
@@ -442,10 +443,10 @@ mod tests {
     fn count_within_counts_duplicates() {
         let mut c = Chunk::with_region(crate::chunk::Region::everything());
         for i in 0..5 {
-            c.push([0.0, 0.0, 0.0], i, true);
+            c.push([0.0, 0.0, 0.0], i, 0, true);
         }
-        c.push([1.0, 0.0, 0.0], 9, true);
-        c.push([3.0, 0.0, 0.0], 10, true);
+        c.push([1.0, 0.0, 0.0], 9, 0, true);
+        c.push([3.0, 0.0, 0.0], 10, 0, true);
         let index = Index::build(&c);
         let mut tmp = Vec::new();
         assert_eq!(index.count_within(0, 1.0, &mut tmp), 5);

@@ -3,35 +3,38 @@
 //! ```text
 //!  inputs ──stream──▶ ingest (coords per id, state) ──▶ Store (binned by cell)
 //!                                                        │ plan: k-d split of cells
-//!  per pass:  loader thread ──bounded(1)──▶ method on chunk (rayon) ──▶ scores by id
-//!             sweep ε (halo ~2ε) → merge exactly → sweep shifts (halo (S+2)ε)
-//!             → merge m, σ exactly → T → mask
+//!  per pass:  loader thread ──bounded(1)──▶ k-NN on chunk (rayon), halo ~2 k-NN radii
+//!             sor:   mean distances → merge m, σ exactly → T → mask
+//!             shift: stale lists into the graph → ε (exact merge) → smoothing,
+//!                    normals, shifts over the whole graph → merge m, σ → T → mask
 //!  outputs ◀──stream records again, copy byte for byte / patch per mode
 //! ```
 //!
-//! This module knows chunks and merging but none of the method's arithmetic; the
-//! method (see [`crate::method`]) knows nothing of files or other chunks. A core point
-//! whose result a chunk could not certify is recomputed from a wider load, so the
+//! This module knows chunks and merging but none of the method's arithmetic. A core
+//! point whose k-NN a chunk could not certify is recomputed by an exact search, so the
 //! output does not depend on the chunk plan or the thread count.
 
 use crate::chunk::Chunk;
 use crate::config::{Config, Method, Mode, Params};
 use crate::error::{Error, Result};
+use crate::graph::Graph;
 use crate::io::mmap::ScratchVec;
 use crate::io::source::Source;
 use crate::method::{self, Scores};
-use crate::neighbours::Index;
+use crate::neighbours::{Index, knn};
 use crate::report::{Histogram, PassReport, RunReport, Truth};
+use crate::shift::ShiftWork;
 use crate::stats::{FixedPoint, Moments};
 use crate::store::{ALIVE, CellBox, ChunkLimit, Grid, IGNORED, Scratch, Store, plan_chunks};
+use rayon::prelude::*;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-/// Bytes a loaded chunk needs per point for a method (arrays, index, k-NN, smoothing).
+/// Bytes a loaded chunk needs per point for a method (arrays, index, k-NN lists). The
+/// shift method's per-point arrays are global, not per chunk (see [`crate::graph`]).
 fn bytes_per_point(p: &Params) -> usize {
     match p.method {
-        Method::Shift => 220 + 28 * p.k,
-        Method::Sor => 120 + 12 * p.k,
+        Method::Shift | Method::Sor => 120 + 12 * p.k,
         Method::Radius => 120,
     }
 }
@@ -157,14 +160,37 @@ struct Engine<'a> {
     state: ScratchVec<u8>,
     score: ScratchVec<f64>,
     smoothed: Option<[ScratchVec<f64>; 3]>,
+    /// The shift method's graph and working arrays, with alive and stale flags by slot.
+    shift: Option<ShiftState>,
     limit: ChunkLimit,
     chunks: usize,
     pass_no: usize,
     fp: FixedPoint,
     resolved: u64,
+    /// k-NN lists computed in the last graph update (stale ones only after pass 1).
+    requeried: u64,
     /// Smallest coordinate step of the inputs (LAS scale): scores closer to the mean
     /// than half of it cannot be told apart from it, so they are never judged outliers.
     quantum: f64,
+}
+
+/// What the shift method keeps from pass to pass, by store slot.
+struct ShiftState {
+    graph: Graph,
+    work: ShiftWork,
+    alive: ScratchVec<u8>,
+    stale: ScratchVec<u8>,
+}
+
+impl ShiftState {
+    fn new(points: usize, k: usize, scratch: &Scratch) -> Result<ShiftState> {
+        Ok(ShiftState {
+            graph: Graph::new(points, k, scratch)?,
+            work: ShiftWork::new(points, k, scratch)?,
+            alive: scratch.alloc::<u8>(points, "alive.bin")?,
+            stale: scratch.alloc::<u8>(points, "stale.bin")?,
+        })
+    }
 }
 
 /// Runs a whole denoise as configured. The configuration must be validated.
@@ -330,6 +356,11 @@ fn run_in_pool(cfg: &Config, threads: usize, progress: &dyn crate::Progress) -> 
         } else {
             None
         },
+        shift: if cfg.params.method == Method::Shift {
+            Some(ShiftState::new(store.len(), cfg.params.k, &scratch)?)
+        } else {
+            None
+        },
         store,
         state,
         limit,
@@ -337,6 +368,7 @@ fn run_in_pool(cfg: &Config, threads: usize, progress: &dyn crate::Progress) -> 
         pass_no: 0,
         fp: FixedPoint::for_extent(diag),
         resolved: 0,
+        requeried: 0,
         quantum: inputs
             .iter()
             .map(Source::quantum)
@@ -478,31 +510,21 @@ impl Engine<'_> {
             }
             Method::Sor | Method::Shift => {}
         }
-        // Sweep 1: k-th distances (ε), or SOR's mean distances.
         let halo1 = self.knn_halo();
-        let sor = p.method == Method::Sor;
-        let (m1, bad) = self.sweep(halo1, progress, |c, idx| {
-            let (kth, knn) = method::kth_distance(c, idx, p.k);
-            if sor {
-                method::sor_scores(c, &knn)
-            } else {
-                kth
-            }
-        })?;
-        let mut m1 = m1;
-        for (gid, pos) in bad.into_iter().flatten() {
-            let nn = self.store.knn_exact(pos, gid, p.k, self.state.as_slice());
-            let v = if sor {
-                nn.iter().map(|c| c.0.sqrt()).sum::<f64>() / nn.len().max(1) as f64
-            } else {
-                nn.last().map(|c| c.0.sqrt()).unwrap_or(0.0)
-            };
-            self.score.as_mut_slice()[gid as usize] = v;
-            m1.push(self.fp.quantise(v));
-            self.resolved += 1;
-        }
         pr.halo = halo1;
-        if sor {
+        if p.method == Method::Sor {
+            // One sweep of mean k-NN distances.
+            let (mut m1, bad) = self.sweep(halo1, progress, |c, idx| {
+                let (_, knn) = method::kth_distance(c, idx, p.k);
+                method::sor_scores(c, &knn)
+            })?;
+            for (gid, pos) in bad.into_iter().flatten() {
+                let nn = self.store.knn_exact(pos, gid, p.k, self.state.as_slice());
+                let v = nn.iter().map(|c| c.0.sqrt()).sum::<f64>() / nn.len().max(1) as f64;
+                self.score.as_mut_slice()[gid as usize] = v;
+                m1.push(self.fp.quantise(v));
+                self.resolved += 1;
+            }
             pr.mean = m1.mean(&self.fp);
             pr.std_dev = m1.std_dev(&self.fp);
             pr.threshold = (pr.mean + p.sigma * pr.std_dev).max(pr.mean + 0.5 * self.quantum);
@@ -512,6 +534,10 @@ impl Engine<'_> {
             let stop = pr.removed == 0;
             return Ok((pr, stop));
         }
+        // Shift: bring the graph up to date (ε from its k-th distances), then the
+        // method over the whole graph.
+        let m1 = self.update_graph(halo1, progress)?;
+        pr.knn_queries = self.requeried;
         let eps = m1.mean(&self.fp);
         pr.eps = eps;
         if eps <= 0.0 {
@@ -520,20 +546,7 @@ impl Engine<'_> {
             ));
             return Ok((pr, true));
         }
-        // Sweep 2: shifts, with a halo covering every dependency of a core point.
-        let reach = (p.steps() + 2) as f64 * eps;
-        let halo2 = reach * (1.0 + 1e-6);
-        pr.halo = halo2;
-        let keep = want_smooth;
-        let (m2, bad) = self.sweep(halo2, progress, |c, idx| {
-            method::shift_scores(c, idx, eps, p, keep)
-        })?;
-        let mut m2 = m2;
-        for group in &bad {
-            for v in self.resolve_shift(group, eps, reach, keep)? {
-                m2.push(self.fp.quantise(v));
-            }
-        }
+        let m2 = self.shifts(eps, want_smooth);
         pr.mean = m2.mean(&self.fp);
         pr.std_dev = m2.std_dev(&self.fp);
         pr.threshold = (pr.mean + p.sigma * pr.std_dev).max(pr.mean + 0.5 * self.quantum);
@@ -545,6 +558,113 @@ impl Engine<'_> {
         pr.removed = self.apply(pass, |s| s > t);
         let stop = pr.removed == 0;
         Ok((pr, stop))
+    }
+
+    /// Recomputes the stale k-NN lists of the graph (all of them in the first pass):
+    /// one sweep over the chunks holding stale points, certified lists from the chunk,
+    /// the others by an exact search. Returns the moments of the k-th distances.
+    fn update_graph(&mut self, halo: f64, progress: &dyn crate::Progress) -> Result<Moments> {
+        let k = self.params.k;
+        let full_plan = self.plan(halo);
+        let sh = self.shift.as_mut().expect("shift state");
+        {
+            let ids = self.store.ids();
+            let state = self.state.as_slice();
+            sh.alive
+                .as_mut_slice()
+                .par_iter_mut()
+                .zip(ids.par_iter())
+                .with_min_len(4096)
+                .for_each(|(a, &g)| *a = (state[g as usize] == ALIVE) as u8);
+        }
+        let n_stale = sh
+            .graph
+            .mark_stale(sh.alive.as_slice(), sh.stale.as_mut_slice());
+        let stale = sh.stale.as_slice();
+        let plan: Vec<CellBox> = full_plan
+            .into_iter()
+            .filter(|b| self.store.any_in_core(b, |s| stale[s] != 0))
+            .collect();
+        self.chunks = plan.len();
+        let mut bad: Vec<(u64, u32, [f64; 3])> = Vec::new();
+        let graph = &mut sh.graph;
+        for_each_chunk(
+            &self.store,
+            self.state.as_slice(),
+            &plan,
+            halo,
+            self.pass_no,
+            progress,
+            |c, idx| {
+                let select: Vec<bool> = (0..c.len())
+                    .map(|i| c.core[i] && stale[c.slot[i] as usize] != 0)
+                    .collect();
+                let nn = knn(c, idx, k, &select);
+                for i in (0..c.len()).filter(|&i| select[i]) {
+                    if nn.certified[i] {
+                        graph.set(
+                            c.slot[i] as usize,
+                            nn.of(i).iter().map(|&j| c.slot[j as usize]),
+                        );
+                    } else {
+                        bad.push((c.id[i], c.slot[i], c.pos(i)));
+                    }
+                }
+                Ok(())
+            },
+        )?;
+        for &(gid, slot, pos) in &bad {
+            let nn = self.store.knn_exact(pos, gid, k, self.state.as_slice());
+            graph.set(slot as usize, nn.iter().map(|c| c.2));
+        }
+        self.resolved += bad.len() as u64;
+        self.requeried = n_stale;
+        Ok(graph.kth_moments(self.store.axes(), sh.alive.as_slice(), &self.fp))
+    }
+
+    /// The shift of every alive point into `score` (and the smoothed positions when
+    /// asked); returns their exact moments.
+    fn shifts(&mut self, eps: f64, keep: bool) -> Moments {
+        let sh = self.shift.as_mut().expect("shift state");
+        sh.work.run(
+            self.store.axes(),
+            &sh.graph,
+            sh.alive.as_slice(),
+            eps,
+            self.params,
+        );
+        let (alive, ids, v) = (sh.alive.as_slice(), self.store.ids(), sh.work.scores());
+        let score = self.score.as_mut_slice();
+        let mut m = Moments::default();
+        for s in 0..alive.len() {
+            if alive[s] != 0 {
+                score[ids[s] as usize] = v[s];
+                m.push(self.fp.quantise(v[s]));
+            }
+        }
+        if keep && let Some(out) = self.smoothed.as_mut() {
+            let sm = sh.work.smoothed();
+            for a in 0..3 {
+                let o = out[a].as_mut_slice();
+                for s in 0..alive.len() {
+                    if alive[s] != 0 {
+                        o[ids[s] as usize] = sm[a][s];
+                    }
+                }
+            }
+        }
+        m
+    }
+
+    /// The chunk plan for a sweep with `halo`.
+    fn plan(&self, halo: f64) -> Vec<CellBox> {
+        plan_chunks(
+            &self.store,
+            match self.limit {
+                ChunkLimit::Loaded(n, _) => ChunkLimit::Loaded(n, halo),
+                core => core,
+            },
+        )
     }
 
     /// Halo for k-NN sweeps: about twice the typical k-NN radius, estimated from the
@@ -562,66 +682,35 @@ impl Engine<'_> {
         (2.0 * est).max(g.cell / 20.0)
     }
 
-    /// Loads every chunk (on a loader thread, one chunk ahead) and runs `f` on it; stores
-    /// valid core scores by id and merges them. Returns the moments and the core points
-    /// that could not be certified.
+    /// Runs `f` on every chunk; stores valid core scores by id and merges them.
+    /// Returns the moments and the core points that could not be certified.
     fn sweep(
         &mut self,
         halo: f64,
         progress: &dyn crate::Progress,
         f: impl Fn(&Chunk, &Index) -> Scores + Sync,
     ) -> Result<SweepOut> {
-        let plan: Vec<CellBox> = plan_chunks(
-            &self.store,
-            match self.limit {
-                ChunkLimit::Loaded(n, _) => ChunkLimit::Loaded(n, halo),
-                core => core,
-            },
-        );
+        let plan = self.plan(halo);
         self.chunks = plan.len();
-        progress.stage(&format!("pass {}", self.pass_no), plan.len() as u64);
-        let (tx, rx) = crossbeam_channel::bounded::<Chunk>(1);
-        let store = &self.store;
-        let state = self.state.as_slice();
-        let plan = &plan;
         let score = self.score.as_mut_slice();
         let fp = self.fp;
-        let mut smoothed = self.smoothed.as_mut().map(|s| {
-            let [a, b, c] = s;
-            [a.as_mut_slice(), b.as_mut_slice(), c.as_mut_slice()]
-        });
         let mut moments = Moments::default();
         let mut bad = Vec::new();
-        std::thread::scope(|sc| -> Result<()> {
-            sc.spawn(move || {
-                for b in plan {
-                    let c = store.load(*b, halo, state);
-                    if tx.send(c).is_err() {
-                        break;
-                    }
-                }
-            });
-            for c in rx.iter() {
-                crate::check_interrupt()?;
-                progress.inc(1);
-                if c.is_empty() {
-                    continue;
-                }
-                let s = f(&c, &Index::build(&c));
+        for_each_chunk(
+            &self.store,
+            self.state.as_slice(),
+            &plan,
+            halo,
+            self.pass_no,
+            progress,
+            |c, idx| {
+                let s = f(c, idx);
                 let mut chunk_bad = Vec::new();
-                for i in 0..c.len() {
-                    if !c.core[i] {
-                        continue;
-                    }
+                for i in (0..c.len()).filter(|&i| c.core[i]) {
                     let gid = c.id[i];
                     if s.valid[i] {
                         score[gid as usize] = s.value[i];
                         moments.push(fp.quantise(s.value[i]));
-                        if let (Some(sm), Some(pos)) = (smoothed.as_mut(), s.smoothed.as_ref()) {
-                            sm[0][gid as usize] = pos.x[i];
-                            sm[1][gid as usize] = pos.y[i];
-                            sm[2][gid as usize] = pos.z[i];
-                        }
                     } else {
                         chunk_bad.push((gid, c.pos(i)));
                     }
@@ -629,72 +718,10 @@ impl Engine<'_> {
                 if !chunk_bad.is_empty() {
                     bad.push(chunk_bad);
                 }
-            }
-            Ok(())
-        })?;
+                Ok(())
+            },
+        )?;
         Ok((moments, bad))
-    }
-
-    /// Recomputes the shifts of a group of core points (near each other: they come
-    /// from one chunk) from one load around their exact neighbours, widening the load
-    /// for those still uncertified. Returns the shifts.
-    fn resolve_shift(
-        &mut self,
-        group: &[(u64, [f64; 3])],
-        eps: f64,
-        reach: f64,
-        keep: bool,
-    ) -> Result<Vec<f64>> {
-        let p = self.params;
-        let mut todo: Vec<(u64, [f64; 3])> = group.to_vec();
-        todo.sort_by_key(|t| t.0);
-        let mut lo = [f64::INFINITY; 3];
-        let mut hi = [f64::NEG_INFINITY; 3];
-        for &(gid, pos) in &todo {
-            let nn = self.store.knn_exact(pos, gid, p.k, self.state.as_slice());
-            for q in nn.iter().map(|c| c.2).chain(std::iter::once(pos)) {
-                for a in 0..3 {
-                    lo[a] = lo[a].min(q[a]);
-                    hi[a] = hi[a].max(q[a]);
-                }
-            }
-        }
-        self.resolved += todo.len() as u64;
-        let mut out = Vec::with_capacity(todo.len());
-        let mut margin = reach * (1.0 + 1e-6);
-        for _attempt in 0..64 {
-            let blo = lo.map(|v| v - margin);
-            let bhi = hi.map(|v| v + margin);
-            let c = self.store.load_box(blo, bhi, self.state.as_slice(), &todo);
-            let idx = Index::build(&c);
-            let s = method::shift_scores(&c, &idx, eps, p, keep);
-            let everything = c.region.is_everything();
-            let mut left = Vec::new();
-            for i in (0..c.len()).filter(|&i| c.core[i]) {
-                let gid = c.id[i] as usize;
-                if s.valid[i] || everything {
-                    self.score.as_mut_slice()[gid] = s.value[i];
-                    if let (Some(sm), Some(sp)) = (self.smoothed.as_mut(), s.smoothed.as_ref()) {
-                        sm[0].as_mut_slice()[gid] = sp.x[i];
-                        sm[1].as_mut_slice()[gid] = sp.y[i];
-                        sm[2].as_mut_slice()[gid] = sp.z[i];
-                    }
-                    out.push(s.value[i]);
-                } else {
-                    left.push((c.id[i], c.pos(i)));
-                }
-            }
-            if left.is_empty() {
-                return Ok(out);
-            }
-            left.sort_by_key(|t| t.0);
-            todo = left;
-            margin *= 2.0;
-        }
-        Err(Error::Internal(format!(
-            "could not certify the shift of {} points",
-            todo.len()
-        )))
     }
 
     /// Histogram of the alive points' scores for the plot and the report: 80 bins over
@@ -736,4 +763,39 @@ impl Engine<'_> {
         }
         n
     }
+}
+
+/// Loads the chunks of `plan` with `halo` on a loader thread (one chunk ahead, through
+/// a bounded channel, so at most two chunks exist at once) and runs `f` on each
+/// non-empty one, with its spatial index, in plan order.
+fn for_each_chunk(
+    store: &Store,
+    state: &[u8],
+    plan: &[CellBox],
+    halo: f64,
+    pass_no: usize,
+    progress: &dyn crate::Progress,
+    mut f: impl FnMut(&Chunk, &Index) -> Result<()>,
+) -> Result<()> {
+    progress.stage(&format!("pass {pass_no}"), plan.len() as u64);
+    let (tx, rx) = crossbeam_channel::bounded::<Chunk>(1);
+    std::thread::scope(|sc| -> Result<()> {
+        sc.spawn(move || {
+            for b in plan {
+                let c = store.load(*b, halo, state);
+                if tx.send(c).is_err() {
+                    break;
+                }
+            }
+        });
+        for c in rx.iter() {
+            crate::check_interrupt()?;
+            progress.inc(1);
+            if c.is_empty() {
+                continue;
+            }
+            f(&c, &Index::build(&c))?;
+        }
+        Ok(())
+    })
 }

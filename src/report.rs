@@ -30,8 +30,12 @@ pub struct PassReport {
     pub removed: u64,
     /// Chunks processed.
     pub chunks: usize,
-    /// Halo width of the last sweep.
+    /// Halo width of the chunk sweep (the k-NN sweep; the shift method's smoothing runs
+    /// over the global graph and needs none).
     pub halo: f64,
+    /// k-NN lists computed in this pass (shift: every point in pass 1, afterwards only
+    /// those that lost a neighbour; sor and radius: 0, not tracked).
+    pub knn_queries: u64,
     /// Wall time of the pass.
     pub seconds: f64,
     /// Histogram of the scores judged in this pass (shift and sor).

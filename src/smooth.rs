@@ -1,88 +1,81 @@
 //! Low-pass smoothers over fixed weights: λ/μ (Taubin) and plain Laplacian.
 //!
 //! Smoothing is only a probe: it moves copies of the positions, never the output.
-//! Each step also propagates a validity flag: a point's new position is exact only
-//! if its own neighbourhood was exact and every neighbour's previous position was,
-//! so the engine learns precisely which results a partial load got right.
+//! The neighbourhoods are the global graph's (see [`crate::graph`]), so a smoothed
+//! position is the in-core one by construction, whatever the chunk plan.
 
 use rayon::prelude::*;
 
-/// Flat neighbourhoods with weights: point i owns slots `i*stride..i*stride+len[i]`.
-#[derive(Debug, Clone, Default)]
-pub struct Weights {
+/// Flat neighbourhoods with weights: point i owns slots `i*stride..i*stride+size[i]`.
+#[derive(Debug, Clone, Copy)]
+pub struct Hoods<'a> {
     /// Slots per point.
     pub stride: usize,
-    /// Neighbourhood size per point.
-    pub len: Vec<u32>,
-    /// Chunk indices of the neighbours.
-    pub idx: Vec<u32>,
+    /// Neighbourhood size per point (0: the point does not move).
+    pub size: &'a [u16],
+    /// Indices of the neighbours.
+    pub idx: &'a [u32],
     /// Normalised weights w_ij (sum to 1 over a neighbourhood).
-    pub w: Vec<f64>,
+    pub w: &'a [f64],
 }
 
-impl Weights {
+impl Hoods<'_> {
     /// Neighbours of point i.
     #[inline]
     pub fn of(&self, i: usize) -> &[u32] {
-        &self.idx[i * self.stride..i * self.stride + self.len[i] as usize]
+        &self.idx[i * self.stride..i * self.stride + self.size[i] as usize]
     }
 
     /// Weights of point i.
     #[inline]
     pub fn weights(&self, i: usize) -> &[f64] {
-        &self.w[i * self.stride..i * self.stride + self.len[i] as usize]
+        &self.w[i * self.stride..i * self.stride + self.size[i] as usize]
     }
 }
 
-/// Positions being smoothed, arrays per axis, with a validity flag per point.
-#[derive(Debug, Clone)]
-pub struct Positions {
-    /// x.
-    pub x: Vec<f64>,
-    /// y.
-    pub y: Vec<f64>,
-    /// z.
-    pub z: Vec<f64>,
-    /// Whether the position equals what an in-core run would compute.
-    pub valid: Vec<bool>,
-}
+/// Positions as arrays per axis.
+pub type Axes<'a> = [&'a mut [f64]; 3];
 
-/// Applies one umbrella step x ← x + f·Δx per factor in `factors`, in order.
-/// Δx_i = Σ_j w_ij (x_j − x_i), summed in neighbour order so results are bitwise stable.
-pub fn smooth(pos: &mut Positions, wts: &Weights, factors: &[f64]) {
-    let n = pos.x.len();
-    let mut next = Positions {
-        x: vec![0.0; n],
-        y: vec![0.0; n],
-        z: vec![0.0; n],
-        valid: vec![false; n],
-    };
+/// Applies one umbrella step x ← x + f·Δx per factor in `factors`, in order, to `pos`;
+/// `spare` (same length) is working space. Δx_i = Σ_j w_ij (x_j − x_i), summed in
+/// neighbour order so results are bitwise stable for any thread count.
+pub fn smooth(pos: Axes, spare: Axes, hoods: &Hoods, factors: &[f64]) {
+    const BLOCK: usize = 4096;
+    let [px, py, pz] = pos;
+    let [sx, sy, sz] = spare;
+    let (mut cur, mut next) = ([px, py, pz], [sx, sy, sz]);
     for &f in factors {
-        let cur = &*pos;
-        next.x
-            .par_iter_mut()
-            .zip(next.y.par_iter_mut())
-            .zip(next.z.par_iter_mut())
-            .zip(next.valid.par_iter_mut())
-            .enumerate()
-            .with_min_len(512)
-            .for_each(|(i, (((nx, ny), nz), nv))| {
-                let (xi, yi, zi) = (cur.x[i], cur.y[i], cur.z[i]);
-                let mut d = [0.0f64; 3];
-                let mut ok = cur.valid[i];
-                for (&j, &w) in wts.of(i).iter().zip(wts.weights(i)) {
-                    let j = j as usize;
-                    d[0] += w * (cur.x[j] - xi);
-                    d[1] += w * (cur.y[j] - yi);
-                    d[2] += w * (cur.z[j] - zi);
-                    ok &= cur.valid[j];
-                }
-                *nx = xi + f * d[0];
-                *ny = yi + f * d[1];
-                *nz = zi + f * d[2];
-                *nv = ok;
-            });
-        std::mem::swap(pos, &mut next);
+        {
+            let [cx, cy, cz] = &cur;
+            let [nx, ny, nz] = &mut next;
+            nx.par_chunks_mut(BLOCK)
+                .zip(ny.par_chunks_mut(BLOCK))
+                .zip(nz.par_chunks_mut(BLOCK))
+                .enumerate()
+                .for_each(|(b, ((ox, oy), oz))| {
+                    for t in 0..ox.len() {
+                        let i = b * BLOCK + t;
+                        let (xi, yi, zi) = (cx[i], cy[i], cz[i]);
+                        let mut d = [0.0f64; 3];
+                        for (&j, &w) in hoods.of(i).iter().zip(hoods.weights(i)) {
+                            let j = j as usize;
+                            d[0] += w * (cx[j] - xi);
+                            d[1] += w * (cy[j] - yi);
+                            d[2] += w * (cz[j] - zi);
+                        }
+                        ox[t] = xi + f * d[0];
+                        oy[t] = yi + f * d[1];
+                        oz[t] = zi + f * d[2];
+                    }
+                });
+        }
+        std::mem::swap(&mut cur, &mut next);
+    }
+    if factors.len() % 2 == 1 {
+        // The result is in the spare arrays: copy it back.
+        for a in 0..3 {
+            next[a].copy_from_slice(cur[a]);
+        }
     }
 }
 
@@ -103,26 +96,35 @@ mod tests {
     use super::*;
 
     #[test]
-    fn laplacian_on_a_line_and_validity_spreads() {
-        // Three points on a line, middle one displaced; neighbours: each other.
-        let wts = Weights {
+    fn laplacian_on_a_line() {
+        // Three points; neighbours: each other; the middle one has no neighbourhood.
+        let size = [1u16, 0, 1];
+        let idx = [1u32, 0, 0, 2, 1, 0];
+        let w = [1.0, 0.0, 0.5, 0.5, 1.0, 0.0];
+        let hoods = Hoods {
             stride: 2,
-            len: vec![1, 2, 1],
-            idx: vec![1, 0, 0, 2, 1, 0],
-            w: vec![1.0, 0.0, 0.5, 0.5, 1.0, 0.0],
+            size: &size,
+            idx: &idx,
+            w: &w,
         };
-        let mut p = Positions {
-            x: vec![0.0, 1.0, 2.0],
-            y: vec![0.0, 1.0, 0.0],
-            z: vec![0.0; 3],
-            valid: vec![true, true, false],
-        };
-        smooth(&mut p, &wts, &[0.5]);
-        assert_eq!(p.x, vec![0.5, 1.0, 1.5]);
-        assert_eq!(p.y, vec![0.5, 0.5, 0.5]);
-        assert_eq!(p.valid, vec![true, false, false]);
-        smooth(&mut p, &wts, &[0.5]);
-        assert_eq!(p.valid, vec![false, false, false]);
+        let (mut x, mut y, mut z) = (vec![0.0, 1.0, 2.0], vec![0.0, 1.0, 0.0], vec![0.0; 3]);
+        let mut s = [vec![9.0; 3], vec![9.0; 3], vec![9.0; 3]];
+        let [s0, s1, s2] = &mut s;
+        smooth([&mut x, &mut y, &mut z], [s0, s1, s2], &hoods, &[0.5]);
+        assert_eq!(x, vec![0.5, 1.0, 1.5]);
+        assert_eq!(y, vec![0.5, 1.0, 0.5]);
+        // Two steps end in `pos` without a copy; the same as two single steps.
+        let (mut x2, mut y2, mut z2) = (vec![0.0, 1.0, 2.0], vec![0.0, 1.0, 0.0], vec![0.0; 3]);
+        let [s0, s1, s2] = &mut s;
+        smooth(
+            [&mut x2, &mut y2, &mut z2],
+            [s0, s1, s2],
+            &hoods,
+            &[0.5, 0.5],
+        );
+        let [s0, s1, s2] = &mut s;
+        smooth([&mut x, &mut y, &mut z], [s0, s1, s2], &hoods, &[0.5]);
+        assert_eq!((x, y, z), (x2, y2, z2));
     }
 
     #[test]

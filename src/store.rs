@@ -95,6 +95,14 @@ pub struct Scratch<'a> {
 }
 
 impl Scratch<'_> {
+    /// Everything on the heap.
+    pub fn heap() -> Scratch<'static> {
+        Scratch {
+            dir: None,
+            threshold: usize::MAX,
+        }
+    }
+
     /// A new array of `len` zeros, heap or file by size.
     pub fn alloc<T: crate::io::mmap::Pod>(&self, len: usize, name: &str) -> Result<ScratchVec<T>> {
         match self.dir {
@@ -182,6 +190,16 @@ impl Store {
         })
     }
 
+    /// Coordinates by slot, per axis.
+    pub fn axes(&self) -> [&[f64]; 3] {
+        [self.x.as_slice(), self.y.as_slice(), self.z.as_slice()]
+    }
+
+    /// Global id by slot.
+    pub fn ids(&self) -> &[u64] {
+        self.id.as_slice()
+    }
+
     /// Number of stored points.
     pub fn len(&self) -> usize {
         self.x.len()
@@ -204,6 +222,21 @@ impl Store {
             + self.y.heap_bytes()
             + self.z.heap_bytes()
             + self.id.heap_bytes()
+    }
+
+    /// True if `pred(slot)` holds for some slot in the cells of `b`.
+    pub fn any_in_core(&self, b: &CellBox, pred: impl Fn(usize) -> bool) -> bool {
+        let g = &self.grid;
+        for cz in b.lo[2]..b.hi[2] {
+            for cy in b.lo[1]..b.hi[1] {
+                let a = self.start[g.index([b.lo[0], cy, cz])] as usize;
+                let e = self.start[g.index([b.hi[0] - 1, cy, cz]) + 1] as usize;
+                if (a..e).any(&pred) {
+                    return true;
+                }
+            }
+        }
+        false
     }
 
     /// Calls `f(slot)` for every store slot in cells overlapping `[lo, hi]`.
@@ -244,7 +277,7 @@ impl Store {
             if chunk.region.contains(p) {
                 let c = [g.coord(0, p[0]), g.coord(1, p[1]), g.coord(2, p[2])];
                 let is_core = (0..3).all(|a| c[a] >= core.lo[a] && c[a] < core.hi[a]);
-                chunk.push(p, gid, is_core);
+                chunk.push(p, gid, s as u32, is_core);
             }
         });
         chunk
@@ -277,7 +310,7 @@ impl Store {
             let p = [xs[s], ys[s], zs[s]];
             if chunk.region.contains(p) {
                 let t = targets.binary_search_by_key(&gid, |t| t.0).ok();
-                chunk.push(p, gid, t.is_some());
+                chunk.push(p, gid, s as u32, t.is_some());
                 if let Some(t) = t {
                     found[t] = true;
                     *chunk.pinned.last_mut().unwrap() = true;
@@ -286,7 +319,7 @@ impl Store {
         });
         for (t, &f) in targets.iter().zip(&found) {
             if !f {
-                chunk.push(t.1, t.0, true);
+                chunk.push(t.1, t.0, u32::MAX, true);
                 *chunk.pinned.last_mut().unwrap() = true;
             }
         }
@@ -294,14 +327,8 @@ impl Store {
     }
 
     /// Exact k-NN of the point `gid` at `p` over all alive points: a ring search over
-    /// grid cells, ordered by (distance, id). Returns (squared distance, id, position).
-    pub fn knn_exact(
-        &self,
-        p: [f64; 3],
-        gid: u64,
-        k: usize,
-        state: &[u8],
-    ) -> Vec<(f64, u64, [f64; 3])> {
+    /// grid cells, ordered by (distance, id). Returns (squared distance, id, slot).
+    pub fn knn_exact(&self, p: [f64; 3], gid: u64, k: usize, state: &[u8]) -> Vec<(f64, u64, u32)> {
         let g = &self.grid;
         let c = [g.coord(0, p[0]), g.coord(1, p[1]), g.coord(2, p[2])];
         let (xs, ys, zs, ids) = (
@@ -310,7 +337,7 @@ impl Store {
             self.z.as_slice(),
             self.id.as_slice(),
         );
-        let mut best: Vec<(f64, u64, [f64; 3])> = Vec::with_capacity(k + 1);
+        let mut best: Vec<(f64, u64, u32)> = Vec::with_capacity(k + 1);
         let max_r = g.dims.iter().copied().max().unwrap_or(1);
         for r in 0..=max_r {
             // Cells at Chebyshev distance exactly r from c.
@@ -335,7 +362,7 @@ impl Store {
                                 continue;
                             }
                             let q = [xs[s], ys[s], zs[s]];
-                            let cand = (dist2(p, q), id, q);
+                            let cand = (dist2(p, q), id, s as u32);
                             if best.len() == k {
                                 let w = best[k - 1];
                                 if (cand.0, cand.1) >= (w.0, w.1) {

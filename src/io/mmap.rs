@@ -26,6 +26,7 @@ pub fn map_file(path: &Path, file: &File) -> Result<Option<Mmap>> {
 /// Plain-old-data element types that a scratch array may hold.
 pub trait Pod: Copy + Default + Send + Sync + 'static {}
 impl Pod for u8 {}
+impl Pod for u16 {}
 impl Pod for u32 {}
 impl Pod for u64 {}
 impl Pod for f32 {}
