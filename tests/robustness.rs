@@ -990,13 +990,14 @@ fn fuzz_laz_chunk_size_wrong() {
 /// fuzz: LAZ 1.4 (layered chunks): the per-layer byte counts at the start of a chunk
 /// overwritten with 0xFF (autzen LAZ 1.4 `set@2399=ff×9`): laz allocates a layer of
 /// 4294967295 bytes, SIGABRT, in laz::las::utils::copy_bytes_into_decoder.
+/// Fixed by checking every layered chunk's layer sizes against its byte count before
+/// decoding (`check_layer_sizes` in src/io/las.rs).
 #[test]
-#[ignore = "bug: abort (allocation from a LAZ 1.4 layer size) in laz copy_bytes_into_decoder"]
 fn fuzz_laz14_layer_sizes_overwritten() {
     let t = tmp("rob-laz14");
     let mut b = laz14_bytes(&t);
     let l = laz_layout(&b);
-    // Chunk start: u32 point count, then the raw first point (30 bytes), then layer sizes.
+    // Chunk start: the raw first point (30 bytes), a u32 point count, then layer sizes.
     put(&mut b, l.otp + 8 + 4 + 30 + 10, &[0xFF; 9]);
     let p = t.join("laz14-layers.laz");
     std::fs::write(&p, &b).unwrap();

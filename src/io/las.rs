@@ -556,6 +556,66 @@ fn validate_laz(
             "header says {h_count} points but the LAZ chunks hold at most {points_total}: truncated or wrong header"
         )));
     }
+    check_layer_sizes(path, bytes, &lv, rl, offset_to_points + 8, entries)
+}
+
+/// Layered (LAS 1.4) LAZ chunks start with the raw first point, a u32 point count and
+/// one u32 byte size per layer; the decoder allocates each layer at the size given, so
+/// they must fit in the chunk's bytes (a corrupt size would be a multi-GB allocation).
+fn check_layer_sizes(
+    path: &Path,
+    bytes: &[u8],
+    lv: &laz::LazVlr,
+    rl: usize,
+    first_chunk: u64,
+    entries: &[laz::laszip::ChunkTableEntry],
+) -> Result<()> {
+    use laz::LazItemType as T;
+    let mut layers = 0usize;
+    for item in lv.items() {
+        if item.version() < 3 {
+            return Ok(()); // not layered: sequential arithmetic coding, no sizes
+        }
+        layers += match item.item_type() {
+            T::Point14 => 9,
+            T::RGB14 | T::WavePacket14 => 1,
+            T::RGBNIR14 => 2,
+            T::Byte14(n) => n as usize,
+            _ => 0,
+        };
+    }
+    let header = (rl + 4 + 4 * layers) as u64;
+    let mut at = first_chunk;
+    for (i, e) in entries.iter().enumerate() {
+        if e.point_count == 0 {
+            at = at.saturating_add(e.byte_count);
+            continue;
+        }
+        let start = at as usize;
+        if e.byte_count < header || at.saturating_add(header) > bytes.len() as u64 {
+            return Err(Error::bad(
+                path,
+                format!(
+                    "LAZ chunk {i} at byte {at} is too short for its layer table: truncated or corrupt"
+                ),
+            ));
+        }
+        let sizes = &bytes[start + rl + 4..start + header as usize];
+        let total: u64 = sizes
+            .chunks_exact(4)
+            .map(|b| u32::from_le_bytes(b.try_into().unwrap()) as u64)
+            .sum();
+        if total > e.byte_count - header {
+            return Err(Error::bad(
+                path,
+                format!(
+                    "LAZ chunk {i} at byte {at}: its layers claim {total} bytes but the chunk holds {}: corrupt",
+                    e.byte_count - header
+                ),
+            ));
+        }
+        at = at.saturating_add(e.byte_count);
+    }
     Ok(())
 }
 

@@ -1,0 +1,171 @@
+//! Criterion benchmarks of the kernels: k-NN (index build and queries), λ/μ smoothing
+//! over a graph, the 3×3 eigen-solver, the exact statistics merge, and the whole shift
+//! computation over a graph. Run with `cargo bench --bench kernels`.
+
+use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
+use pointsieve::chunk::Chunk;
+use pointsieve::config::Params;
+use pointsieve::graph::Graph;
+use pointsieve::neighbours::{Index, knn};
+use pointsieve::normal::{eigen_sym3, pca_normal};
+use pointsieve::shift::ShiftWork;
+use pointsieve::smooth::{Hoods, factors, smooth};
+use pointsieve::stats::{FixedPoint, Moments};
+use pointsieve::store::Scratch;
+use std::hint::black_box;
+
+/// A bumpy 100 m × 100 m surface of `n` points with 1 % outliers, in shuffled order.
+fn surface(n: usize) -> Chunk {
+    let mut s = 0x2545_F491_4F6C_DD1Du64;
+    let mut r = move || {
+        s ^= s << 13;
+        s ^= s >> 7;
+        s ^= s << 17;
+        (s >> 11) as f64 / (1u64 << 53) as f64
+    };
+    let (mut x, mut y, mut z) = (Vec::new(), Vec::new(), Vec::new());
+    for i in 0..n {
+        let (a, b) = (r() * 100.0, r() * 100.0);
+        let h = (a * 0.1).sin() + (b * 0.07).cos() + 0.02 * r();
+        x.push(a);
+        y.push(b);
+        z.push(if i % 100 == 0 { h + 5.0 * r() } else { h });
+    }
+    Chunk::whole(x, y, z, (0..n as u64).collect())
+}
+
+fn graph_of(c: &Chunk, k: usize) -> Graph {
+    let index = Index::build(c);
+    let nn = knn(c, &index, k, &vec![true; c.len()]);
+    let mut g = Graph::new(c.len(), k, &Scratch::heap()).unwrap();
+    for i in 0..c.len() {
+        g.set(i, nn.of(i).iter().copied());
+    }
+    g
+}
+
+fn bench_knn(cr: &mut Criterion) {
+    let mut g = cr.benchmark_group("knn");
+    for n in [20_000usize, 200_000] {
+        let c = surface(n);
+        g.throughput(Throughput::Elements(n as u64));
+        g.bench_with_input(BenchmarkId::new("index_build", n), &c, |b, c| {
+            b.iter(|| black_box(Index::build(c)))
+        });
+        let index = Index::build(&c);
+        let all = vec![true; n];
+        g.bench_with_input(BenchmarkId::new("query_k10", n), &c, |b, c| {
+            b.iter(|| black_box(knn(c, &index, 10, &all)))
+        });
+    }
+    g.finish();
+}
+
+fn bench_smooth(cr: &mut Criterion) {
+    let n = 200_000;
+    let k = 10;
+    let c = surface(n);
+    let graph = graph_of(&c, k);
+    let (nbr, len) = graph.arrays();
+    let w = vec![1.0 / k as f64; n * k];
+    let hoods = Hoods {
+        stride: k,
+        size: len,
+        idx: nbr,
+        w: &w,
+    };
+    let f = factors(true, 0.5, -0.53, 10);
+    let mut g = cr.benchmark_group("smooth");
+    g.throughput(Throughput::Elements((n * f.len()) as u64));
+    g.bench_function("taubin_20_steps_200k", |b| {
+        let (mut px, mut py, mut pz) = (c.x.clone(), c.y.clone(), c.z.clone());
+        let (mut sx, mut sy, mut sz) = (vec![0.0; n], vec![0.0; n], vec![0.0; n]);
+        b.iter(|| {
+            px.copy_from_slice(&c.x);
+            py.copy_from_slice(&c.y);
+            pz.copy_from_slice(&c.z);
+            smooth(
+                [&mut px, &mut py, &mut pz],
+                [&mut sx, &mut sy, &mut sz],
+                &hoods,
+                &f,
+            );
+            black_box(px[0])
+        })
+    });
+    g.finish();
+}
+
+fn bench_eigen(cr: &mut Criterion) {
+    let c = surface(11);
+    let mut g = cr.benchmark_group("eigen");
+    g.bench_function("eigen_sym3", |b| {
+        let m = [2.0, 0.3, 0.1, 1.5, 0.2, 0.01];
+        b.iter(|| black_box(eigen_sym3(black_box(&m))))
+    });
+    g.bench_function("pca_normal_11_points", |b| {
+        b.iter(|| black_box(pca_normal(11, |i| c.pos(i))))
+    });
+    g.finish();
+}
+
+fn bench_stats(cr: &mut Criterion) {
+    let fp = FixedPoint::for_extent(150.0);
+    let vals: Vec<u64> = (0..1_000_000u64)
+        .map(|i| fp.quantise((i % 977) as f64 * 1e-3))
+        .collect();
+    let mut g = cr.benchmark_group("stats");
+    g.throughput(Throughput::Elements(vals.len() as u64));
+    g.bench_function("push_1m", |b| {
+        b.iter(|| {
+            let mut m = Moments::default();
+            vals.iter().for_each(|&q| m.push(q));
+            black_box(m)
+        })
+    });
+    g.bench_function("merge_1000_parts", |b| {
+        let parts: Vec<Moments> = vals
+            .chunks(1000)
+            .map(|c| {
+                let mut m = Moments::default();
+                c.iter().for_each(|&q| m.push(q));
+                m
+            })
+            .collect();
+        b.iter(|| {
+            let mut m = Moments::default();
+            parts.iter().for_each(|p| m.merge(p));
+            black_box(m)
+        })
+    });
+    g.finish();
+}
+
+fn bench_shift(cr: &mut Criterion) {
+    let n = 200_000;
+    let p = Params::default();
+    let c = surface(n);
+    let graph = graph_of(&c, p.k);
+    let alive = vec![1u8; n];
+    let mut work = ShiftWork::new(n, p.k, &Scratch::heap()).unwrap();
+    let mut g = cr.benchmark_group("shift");
+    g.throughput(Throughput::Elements(n as u64));
+    g.sample_size(10);
+    g.bench_function("weights_smooth_normals_200k", |b| {
+        b.iter(|| {
+            work.run([&c.x, &c.y, &c.z], &graph, &alive, 0.5, &p);
+            black_box(work.scores()[0])
+        })
+    });
+    g.finish();
+}
+
+criterion_group!(
+    kernels,
+    bench_knn,
+    bench_smooth,
+    bench_eigen,
+    bench_stats,
+    bench_shift
+);
+criterion_main!(kernels);
