@@ -149,10 +149,6 @@ impl Drop for ScratchDir {
     }
 }
 
-/// What a sweep returns: the merged moments of the valid core scores, and per chunk
-/// the core points (id, position) it could not certify.
-type SweepOut = (Moments, Vec<Vec<(u64, [f64; 3])>>);
-
 /// Everything the passes need, indexed by global id where per point.
 struct Engine<'a> {
     params: &'a Params,
@@ -489,20 +485,20 @@ impl Engine<'_> {
                 let r = p.radius;
                 let halo = r * (1.0 + 1e-6) + 1e-9 * self.fp.unit;
                 pr.halo = halo;
-                let (_, bad) =
-                    self.sweep(halo, progress, |c, idx| method::radius_scores(c, idx, r))?;
-                for (gid, pos) in bad.into_iter().flatten() {
-                    let lo = pos.map(|v| v - 2.0 * r);
-                    let hi = pos.map(|v| v + 2.0 * r);
-                    let c = self
-                        .store
-                        .load_box(lo, hi, self.state.as_slice(), &[(gid, pos)]);
-                    let idx = Index::build(&c);
-                    let s = method::radius_scores(&c, &idx, r);
-                    let i = c.id.iter().position(|&g| g == gid).unwrap();
-                    self.score.as_mut_slice()[gid as usize] = s.value[i];
-                    self.resolved += 1;
-                }
+                self.sweep(
+                    halo,
+                    progress,
+                    |c, idx| method::radius_scores(c, idx, r),
+                    |store, state, gid, pos| {
+                        let lo = pos.map(|v| v - 2.0 * r);
+                        let hi = pos.map(|v| v + 2.0 * r);
+                        let c = store.load_box(lo, hi, state, &[(gid, pos)]);
+                        let idx = Index::build(&c);
+                        let s = method::radius_scores(&c, &idx, r);
+                        let i = c.id.iter().position(|&g| g == gid).unwrap();
+                        s.value[i]
+                    },
+                )?;
                 pr.threshold = p.min_neighbours as f64;
                 let removed = self.apply(pass, |s| s < p.min_neighbours as f64);
                 pr.removed = removed;
@@ -514,17 +510,19 @@ impl Engine<'_> {
         pr.halo = halo1;
         if p.method == Method::Sor {
             // One sweep of mean k-NN distances.
-            let (mut m1, bad) = self.sweep(halo1, progress, |c, idx| {
-                let (_, knn) = method::kth_distance(c, idx, p.k);
-                method::sor_scores(c, &knn)
-            })?;
-            for (gid, pos) in bad.into_iter().flatten() {
-                let nn = self.store.knn_exact(pos, gid, p.k, self.state.as_slice());
-                let v = nn.iter().map(|c| c.0.sqrt()).sum::<f64>() / nn.len().max(1) as f64;
-                self.score.as_mut_slice()[gid as usize] = v;
-                m1.push(self.fp.quantise(v));
-                self.resolved += 1;
-            }
+            let k = p.k;
+            let m1 = self.sweep(
+                halo1,
+                progress,
+                |c, idx| {
+                    let (_, knn) = method::kth_distance(c, idx, k);
+                    method::sor_scores(c, &knn)
+                },
+                |store, state, gid, pos| {
+                    let nn = store.knn_exact(pos, gid, k, state);
+                    nn.iter().map(|c| c.0.sqrt()).sum::<f64>() / nn.len().max(1) as f64
+                },
+            )?;
             pr.mean = m1.mean(&self.fp);
             pr.std_dev = m1.std_dev(&self.fp);
             pr.threshold = (pr.mean + p.sigma * pr.std_dev).max(pr.mean + 0.5 * self.quantum);
@@ -586,11 +584,12 @@ impl Engine<'_> {
             .filter(|b| self.store.any_in_core(b, |s| stale[s] != 0))
             .collect();
         self.chunks = plan.len();
-        let mut bad: Vec<(u64, u32, [f64; 3])> = Vec::new();
         let graph = &mut sh.graph;
+        let (store, state) = (&self.store, self.state.as_slice());
+        let mut resolved = 0u64;
         for_each_chunk(
-            &self.store,
-            self.state.as_slice(),
+            store,
+            state,
             &plan,
             halo,
             self.pass_no,
@@ -607,17 +606,16 @@ impl Engine<'_> {
                             nn.of(i).iter().map(|&j| c.slot[j as usize]),
                         );
                     } else {
-                        bad.push((c.id[i], c.slot[i], c.pos(i)));
+                        // Resolved at once, so nothing accumulates over the sweep.
+                        let exact = store.knn_exact(c.pos(i), c.id[i], k, state);
+                        graph.set(c.slot[i] as usize, exact.iter().map(|e| e.2));
+                        resolved += 1;
                     }
                 }
                 Ok(())
             },
         )?;
-        for &(gid, slot, pos) in &bad {
-            let nn = self.store.knn_exact(pos, gid, k, self.state.as_slice());
-            graph.set(slot as usize, nn.iter().map(|c| c.2));
-        }
-        self.resolved += bad.len() as u64;
+        self.resolved += resolved;
         self.requeried = n_stale;
         Ok(graph.kth_moments(self.store.axes(), sh.alive.as_slice(), &self.fp))
     }
@@ -682,46 +680,49 @@ impl Engine<'_> {
         (2.0 * est).max(g.cell / 20.0)
     }
 
-    /// Runs `f` on every chunk; stores valid core scores by id and merges them.
-    /// Returns the moments and the core points that could not be certified.
+    /// Runs `f` on every chunk; stores valid core scores by id and merges them. A core
+    /// point that a chunk could not certify gets `resolve(store, state, gid, position)`
+    /// at once (an exact computation), so nothing accumulates over the sweep. Returns
+    /// the moments of all the scores.
     fn sweep(
         &mut self,
         halo: f64,
         progress: &dyn crate::Progress,
         f: impl Fn(&Chunk, &Index) -> Scores + Sync,
-    ) -> Result<SweepOut> {
+        resolve: impl Fn(&Store, &[u8], u64, [f64; 3]) -> f64,
+    ) -> Result<Moments> {
         let plan = self.plan(halo);
         self.chunks = plan.len();
         let score = self.score.as_mut_slice();
         let fp = self.fp;
         let mut moments = Moments::default();
-        let mut bad = Vec::new();
+        let mut resolved = 0u64;
+        let (store, state) = (&self.store, self.state.as_slice());
         for_each_chunk(
-            &self.store,
-            self.state.as_slice(),
+            store,
+            state,
             &plan,
             halo,
             self.pass_no,
             progress,
             |c, idx| {
                 let s = f(c, idx);
-                let mut chunk_bad = Vec::new();
                 for i in (0..c.len()).filter(|&i| c.core[i]) {
                     let gid = c.id[i];
-                    if s.valid[i] {
-                        score[gid as usize] = s.value[i];
-                        moments.push(fp.quantise(s.value[i]));
+                    let v = if s.valid[i] {
+                        s.value[i]
                     } else {
-                        chunk_bad.push((gid, c.pos(i)));
-                    }
-                }
-                if !chunk_bad.is_empty() {
-                    bad.push(chunk_bad);
+                        resolved += 1;
+                        resolve(store, state, gid, c.pos(i))
+                    };
+                    score[gid as usize] = v;
+                    moments.push(fp.quantise(v));
                 }
                 Ok(())
             },
         )?;
-        Ok((moments, bad))
+        self.resolved += resolved;
+        Ok(moments)
     }
 
     /// Histogram of the alive points' scores for the plot and the report: 80 bins over

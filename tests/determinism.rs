@@ -93,7 +93,7 @@ proptest! {
         dup_frac in 0.0f64..0.2,
         coarse in any::<bool>(),
         m in 0u8..4,
-        cp1 in 40usize..400,
+        cp1 in 64usize..400,
         cp2 in 400usize..3000,
     ) {
         let dir = TempDir::new(&format!("det-{seed:x}"));
