@@ -113,7 +113,7 @@ pub struct DenoiseArgs {
     /// Worker threads (0: all cores).
     #[arg(long, default_value_t = 0)]
     pub threads: usize,
-    /// Memory budget for the heap, e.g. 512MiB, 2GiB [default: shift: a quarter of RAM, at most 1GiB; sor and radius: 128MiB, which is as fast as more].
+    /// Memory budget for the heap, e.g. 512MiB, 2GiB [default: shift: a quarter of RAM, at most 1GiB; sor and radius: 64MiB, which is as fast as more].
     #[arg(long, value_parser = config::parse_size)]
     pub memory: Option<u64>,
     /// Core points per chunk (overrides what --memory implies).
@@ -155,12 +155,13 @@ pub struct InfoArgs {
 }
 
 /// Default budget for the shift method: a quarter of physical memory, at most 1 GiB, at
-/// least 256 MiB (its exact halo of 22ε favours big chunks). SOR and radius need only a
-/// small halo and run as fast with 128 MiB (BENCHMARKS.md), so they default to that.
+/// least 256 MiB (its per-point graph and smoothing arrays are faster on the heap than in
+/// scratch files: 29 % at 20M points). SOR and radius run as fast with 64 MiB as with
+/// gigabytes (BENCHMARKS.md), so they default to that.
 pub fn default_memory_for(method: MethodArg) -> u64 {
     match method {
         MethodArg::Shift => default_memory(),
-        MethodArg::Sor | MethodArg::Radius => 128 << 20,
+        MethodArg::Sor | MethodArg::Radius => 64 << 20,
     }
 }
 

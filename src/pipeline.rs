@@ -318,6 +318,9 @@ fn run_in_pool(cfg: &Config, threads: usize, progress: &dyn crate::Progress) -> 
     // Bin into the store, in global coordinates about the minimum corner.
     let t = Instant::now();
     let extent = [0, 1, 2].map(|a| hi[a] - lo[a]);
+    // The grid's offsets take 8 bytes a cell, at most 1/8 of the budget. Coarser grids
+    // would cap the heap sooner but slow the chunk plan and exact searches (a 20M-point
+    // SOR took 1.35x as long with 1/64 of the budget; BENCHMARKS.md §0).
     let max_cells = ((cfg.memory / 64) as usize).clamp(1, 1 << 21);
     let grid = Grid::new(extent, (participating as usize / 32).clamp(1, max_cells));
     let (xs, ys, zs) = (ax.as_slice(), ay.as_slice(), az.as_slice());
