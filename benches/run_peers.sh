@@ -12,7 +12,7 @@
 #   DATA=<repo>/bench-data/peers       where inputs and outputs go (large)
 #   SEED=1  KEEP_DATA=0    keep the generated inputs afterwards (1) or delete them (0)
 #   LIKE_FOR_LIKE=1        also run pointsieve sor --passes 1 (peers' SOR is one pass)
-#   VARIANTS=sor,sor64,sor1,shift,shift64   which pointsieve runs, in this order (sor1 only
+#   VARIANTS=sor,sor64,sor1,shift,shift64   which pointsieve runs (sor: default memory), in this order (sor1 only
 #                          with TOOLS=all and LIKE_FOR_LIKE=1)
 # Output: the raw log on stdout (tee it to benches/results/peers-N.txt), ending with a
 # markdown table; the rows also go to $DATA/rows-N.tsv.
@@ -186,6 +186,7 @@ if [ "$TOOLS" = all ]; then
     if [ -x "$REPO/target/release/examples/knn_floor" ]; then
         # writes nothing: "$OUT/knn_floor.none" stays absent, so there is no quality line
         measure "knn_floor (Rust)" floor "$OUT/knn_floor.none" -- "$REPO/target/release/examples/knn_floor" "$base.las" 16
+        measure "knn_floor (Rust) Morton-sorted queries" floor "$OUT/knn_floor.none" -- "$REPO/target/release/examples/knn_floor" "$base.las" 16 --sorted
     else
         log ""; log "## knn_floor: skipped (no $REPO/target/release/examples/knn_floor)"
     fi

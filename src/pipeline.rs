@@ -235,9 +235,12 @@ fn run_in_pool(cfg: &Config, threads: usize, progress: &dyn crate::Progress) -> 
     let total: u64 = inputs.iter().map(|i| i.count()).sum();
     let n = usize::try_from(total).map_err(|_| Error::Internal("too many points".into()))?;
     let scratch_dir = ScratchDir::new(&outputs[0])?;
+    // Per-point arrays share half of the budget (each at most an eighth of it); the
+    // chunks being computed and loaded take most of the rest (see max_loaded_points).
     let scratch = Scratch {
         dir: Some(&scratch_dir.0),
         threshold: (cfg.memory / 8) as usize,
+        heap_left: std::cell::Cell::new((cfg.memory / 2) as usize),
     };
 
     // Ingest: absolute coordinates per id, who takes part, and the truth labels.

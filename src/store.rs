@@ -86,12 +86,16 @@ impl Grid {
     }
 }
 
-/// Where scratch arrays go (None: heap) and above which size.
+/// Where per-point arrays go: the heap while they are small and the heap share of the
+/// budget lasts, else a memory-mapped scratch file in `dir`.
 pub struct Scratch<'a> {
-    /// Folder for scratch files.
+    /// Folder for scratch files (None: always the heap).
     pub dir: Option<&'a Path>,
     /// Arrays larger than this many bytes are file-backed.
     pub threshold: usize,
+    /// Heap bytes still available to arrays; every heap array is charged here (and not
+    /// refunded when dropped, so the sum of all heap arrays stays within it).
+    pub heap_left: std::cell::Cell<usize>,
 }
 
 impl Scratch<'_> {
@@ -100,16 +104,22 @@ impl Scratch<'_> {
         Scratch {
             dir: None,
             threshold: usize::MAX,
+            heap_left: std::cell::Cell::new(usize::MAX),
         }
     }
 
-    /// A new array of `len` zeros, heap or file by size.
+    /// A new array of `len` zeros, heap or file by size and by what the budget has left.
     pub fn alloc<T: crate::io::mmap::Pod>(&self, len: usize, name: &str) -> Result<ScratchVec<T>> {
+        let bytes = len.saturating_mul(std::mem::size_of::<T>());
         match self.dir {
-            Some(d) if len * std::mem::size_of::<T>() > self.threshold => {
+            Some(d) if bytes > self.threshold || bytes > self.heap_left.get() => {
                 ScratchVec::file(len, d.join(name))
             }
-            _ => Ok(ScratchVec::heap(len)),
+            _ => {
+                self.heap_left
+                    .set(self.heap_left.get().saturating_sub(bytes));
+                Ok(ScratchVec::heap(len))
+            }
         }
     }
 }
@@ -509,17 +519,7 @@ mod tests {
         state[7] = 3; // removed points are skipped
         let ext = [100.0, 50.0, 3.0];
         let grid = Grid::new(ext, 200);
-        let store = Store::build(
-            grid,
-            pts.len(),
-            |g| pts[g],
-            &state,
-            &Scratch {
-                dir: None,
-                threshold: 0,
-            },
-        )
-        .unwrap();
+        let store = Store::build(grid, pts.len(), |g| pts[g], &state, &Scratch::heap()).unwrap();
         for q in [0usize, 10, 2999] {
             let got = store.knn_exact(pts[q], q as u64, 12, &state);
             let mut want: Vec<(f64, u64)> = (0..pts.len())
@@ -539,6 +539,27 @@ mod tests {
     }
 
     #[test]
+    fn heap_arrays_share_one_budget() {
+        let dir = std::env::temp_dir().join(format!("ps-budget-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let s = Scratch {
+            dir: Some(&dir),
+            threshold: 1000,
+            heap_left: std::cell::Cell::new(100),
+        };
+        let a = s.alloc::<f64>(10, "a.bin").unwrap(); // 80 bytes: heap
+        let b = s.alloc::<f64>(10, "b.bin").unwrap(); // 80 more than the 20 left: file
+        let c = s.alloc::<u8>(20, "c.bin").unwrap(); // fits what is left: heap
+        assert_eq!(
+            (a.heap_bytes(), b.heap_bytes(), c.heap_bytes()),
+            (80, 0, 20)
+        );
+        assert_eq!(s.heap_left.get(), 0);
+        drop((a, b, c));
+        std::fs::remove_dir_all(dir).unwrap();
+    }
+
+    #[test]
     fn plan_covers_every_point_once() {
         let pts = cloud(5000);
         let state = vec![ALIVE; pts.len()];
@@ -547,10 +568,7 @@ mod tests {
             pts.len(),
             |g| pts[g],
             &state,
-            &Scratch {
-                dir: None,
-                threshold: 0,
-            },
+            &Scratch::heap(),
         )
         .unwrap();
         let plan = plan_chunks(&store, ChunkLimit::Core(700));
