@@ -453,7 +453,7 @@ pub fn plan_chunks(store: &Store, limit: ChunkLimit) -> Vec<CellBox> {
         let fits = match limit {
             ChunkLimit::Core(t) => total <= t,
             ChunkLimit::Loaded(t, halo) => {
-                let hc = (halo / g.cell).ceil().min(1e9) as usize;
+                let hc = (halo / g.cell).ceil().clamp(1.0, 1e9) as usize;
                 let lo = [0, 1, 2].map(|a| b.lo[a].saturating_sub(hc));
                 let hi = [0, 1, 2].map(|a| (b.hi[a] + hc).min(g.dims[a]));
                 let mut n = 0;
@@ -463,7 +463,12 @@ pub fn plan_chunks(store: &Store, limit: ChunkLimit) -> Vec<CellBox> {
                             - store.start[g.index([lo[0], cy, cz])];
                     }
                 }
-                n <= t
+                // The load takes only the points within `halo` of the core box, a slice
+                // of the surrounding cells about halo / (hc · cell) thick: counting whole
+                // cells would make chunks tiny when cells are large (big clouds at a
+                // capped grid).
+                let frac = (halo / (hc as f64 * g.cell)).min(1.0);
+                total + ((n - total) as f64 * frac).ceil() as u64 <= t
             }
         };
         if fits || b.hi.iter().zip(&b.lo).all(|(h, l)| h - l == 1) {
