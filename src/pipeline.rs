@@ -605,6 +605,7 @@ impl Engine<'_> {
                     .map(|i| c.core[i] && stale[c.slot[i] as usize] != 0)
                     .collect();
                 let nn = knn(c, idx, k, &select);
+                let mut bad = Vec::new();
                 for i in (0..c.len()).filter(|&i| select[i]) {
                     if nn.certified[i] {
                         graph.set(
@@ -612,12 +613,18 @@ impl Engine<'_> {
                             nn.of(i).iter().map(|&j| c.slot[j as usize]),
                         );
                     } else {
-                        // Resolved at once, so nothing accumulates over the sweep.
-                        let exact = store.knn_exact(c.pos(i), c.id[i], k, state);
-                        graph.set(c.slot[i] as usize, exact.iter().map(|e| e.2));
-                        resolved += 1;
+                        bad.push(i);
                     }
                 }
+                // Resolved per chunk, in parallel, so nothing accumulates over the sweep.
+                let exact: Vec<Vec<(f64, u64, u32)>> = bad
+                    .par_iter()
+                    .map(|&i| store.knn_exact(c.pos(i), c.id[i], k, state))
+                    .collect();
+                for (&i, e) in bad.iter().zip(&exact) {
+                    graph.set(c.slot[i] as usize, e.iter().map(|e| e.2));
+                }
+                resolved += bad.len() as u64;
                 Ok(())
             },
         )?;
@@ -695,7 +702,7 @@ impl Engine<'_> {
         halo: f64,
         progress: &dyn crate::Progress,
         f: impl Fn(&Chunk, &Index) -> Scores + Sync,
-        resolve: impl Fn(&Store, &[u8], u64, [f64; 3]) -> f64,
+        resolve: impl Fn(&Store, &[u8], u64, [f64; 3]) -> f64 + Sync,
     ) -> Result<Moments> {
         let plan = self.plan(halo);
         self.chunks = plan.len();
@@ -713,15 +720,19 @@ impl Engine<'_> {
             progress,
             |c, idx| {
                 let s = f(c, idx);
-                for i in (0..c.len()).filter(|&i| c.core[i]) {
-                    let gid = c.id[i];
-                    let v = if s.valid[i] {
-                        s.value[i]
-                    } else {
-                        resolved += 1;
-                        resolve(store, state, gid, c.pos(i))
-                    };
-                    score[gid as usize] = v;
+                let bad: Vec<usize> = (0..c.len()).filter(|&i| c.core[i] && !s.valid[i]).collect();
+                // Exact answers for what the chunk could not certify, in parallel.
+                let exact: Vec<f64> = bad
+                    .par_iter()
+                    .map(|&i| resolve(store, state, c.id[i], c.pos(i)))
+                    .collect();
+                resolved += bad.len() as u64;
+                for i in (0..c.len()).filter(|&i| c.core[i] && s.valid[i]) {
+                    score[c.id[i] as usize] = s.value[i];
+                    moments.push(fp.quantise(s.value[i]));
+                }
+                for (&i, &v) in bad.iter().zip(&exact) {
+                    score[c.id[i] as usize] = v;
                     moments.push(fp.quantise(v));
                 }
                 Ok(())
