@@ -806,6 +806,10 @@ fn for_each_chunk(
                 }
             }
         });
+        // Moved in here so that it is dropped whenever this closure returns, early or
+        // not: a loader blocked on the full channel then wakes up and ends. (Kept
+        // outside, an error or Ctrl-C here left the scope waiting for it forever.)
+        let rx = rx;
         for c in rx.iter() {
             crate::check_interrupt()?;
             progress.inc(1);
@@ -816,4 +820,52 @@ fn for_each_chunk(
         }
         Ok(())
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::store::{ALIVE, Grid, Scratch};
+
+    /// Regression: an error (or Ctrl-C) in the first chunk of a sweep hung the run,
+    /// because the loader thread stayed blocked on the full channel.
+    #[test]
+    fn a_failing_chunk_ends_the_sweep_instead_of_hanging() {
+        let n = 5000;
+        let pts: Vec<[f64; 3]> = (0..n)
+            .map(|i| {
+                [
+                    (i % 100) as f64,
+                    (i / 100) as f64,
+                    ((i * 7) % 13) as f64 * 0.1,
+                ]
+            })
+            .collect();
+        let state = vec![ALIVE; n];
+        let store = Store::build(
+            Grid::new([99.0, 49.0, 1.2], 400),
+            n,
+            |g| pts[g],
+            &state,
+            &Scratch::heap(),
+        )
+        .unwrap();
+        let plan = plan_chunks(&store, ChunkLimit::Core(200));
+        assert!(plan.len() >= 10);
+        let (tx, rx) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            let mut seen = 0;
+            let r = for_each_chunk(&store, &state, &plan, 1.0, 1, &crate::NoProgress, |_, _| {
+                seen += 1;
+                Err(Error::Internal("stop".into()))
+            });
+            let _ = tx.send((r.is_err(), seen));
+        });
+        let got = rx.recv_timeout(std::time::Duration::from_secs(20));
+        assert_eq!(
+            got.ok(),
+            Some((true, 1)),
+            "the sweep did not end after its error"
+        );
+    }
 }

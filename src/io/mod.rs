@@ -32,11 +32,16 @@ pub fn unregister_temp(p: &Path) {
     }
 }
 
-/// Removes every registered temporary file (called on SIGINT/SIGTERM).
+/// Removes every registered temporary file or folder (called on SIGINT/SIGTERM).
 pub fn remove_temps() {
     if let Ok(t) = TEMPS.lock() {
         for p in t.iter() {
-            let _ = std::fs::remove_file(p);
+            // The scratch folder is registered as a whole; its files are not.
+            if p.is_dir() {
+                let _ = std::fs::remove_dir_all(p);
+            } else {
+                let _ = std::fs::remove_file(p);
+            }
         }
     }
 }
@@ -98,4 +103,26 @@ pub fn write_synth_las(
     let count = w.count();
     w.finish()?;
     Ok(count)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Regression: a second Ctrl-C (immediate exit) left the scratch folder and its
+    /// scratch files behind, because only plain files were removed.
+    #[test]
+    fn remove_temps_removes_registered_folders() {
+        let d = std::env::temp_dir().join(format!("ps-temps-{}", std::process::id()));
+        std::fs::create_dir_all(&d).unwrap();
+        std::fs::write(d.join("store-x.bin"), b"x").unwrap();
+        let f = std::env::temp_dir().join(format!("ps-temps-{}.tmp", std::process::id()));
+        std::fs::write(&f, b"y").unwrap();
+        register_temp(&d);
+        register_temp(&f);
+        remove_temps();
+        assert!(!d.exists() && !f.exists());
+        unregister_temp(&d);
+        unregister_temp(&f);
+    }
 }
