@@ -189,9 +189,9 @@ pub fn describe(path: &Path, memory: u64, k: usize) -> Result<String> {
     let chunks = h.count.div_ceil(chunk).max(1);
     let _ = writeln!(
         s,
-        "  a default denoise (shift, k = {k}) with --memory {} MiB: at least {chunks} chunk(s) of up to {chunk} loaded points (core and halo), halo (2N + 2)·ε = 22ε; scratch files beside the output when arrays exceed {} MiB",
+        "  a default denoise (shift, k = {k}) with --memory {} MiB: at least {chunks} chunk(s) of up to {chunk} loaded points (core and halo, halo about 2 k-NN radii); per-point arrays (about 200 bytes a point) in scratch files beside the output beyond {} MiB of heap",
         memory >> 20,
-        memory >> 23
+        memory >> 21
     );
     Ok(s)
 }

@@ -178,7 +178,8 @@ pub struct RunReport {
     pub chunks: usize,
     /// Cells of the binning grid.
     pub grid_cells: usize,
-    /// Core points recomputed from a wider load because a chunk could not certify them.
+    /// Core points whose k-NN (or radius count) a chunk could not certify, recomputed by
+    /// an exact search.
     pub resolved: u64,
     /// Seconds per stage (ingest, bin, passes, write).
     pub stage_seconds: Vec<(String, f64)>,

@@ -196,9 +196,6 @@ fn chunked_equals_in_core_for_every_method() {
                 &[m.as_slice(), &["--threads", "1"]].concat(),
             );
             for (cp, th) in [("700", "1"), ("1500", "2"), ("4321", "8"), ("64", "2")] {
-                if cp == "64" && m[1] == "shift" && input == &scene {
-                    continue; // very small chunks with a 22ε halo: correct but slow
-                }
                 let got = denoise_bytes(
                     &[input],
                     &out,
