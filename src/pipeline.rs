@@ -163,8 +163,6 @@ struct Engine<'a> {
     pass_no: usize,
     fp: FixedPoint,
     resolved: u64,
-    /// k-NN lists computed in the last graph update (stale ones only after pass 1).
-    requeried: u64,
     /// Smallest coordinate step of the inputs (LAS scale): scores closer to the mean
     /// than half of it cannot be told apart from it, so they are never judged outliers.
     quantum: f64,
@@ -370,7 +368,6 @@ fn run_in_pool(cfg: &Config, threads: usize, progress: &dyn crate::Progress) -> 
         pass_no: 0,
         fp: FixedPoint::for_extent(diag),
         resolved: 0,
-        requeried: 0,
         quantum: inputs
             .iter()
             .map(Source::quantum)
@@ -540,8 +537,8 @@ impl Engine<'_> {
         }
         // Shift: bring the graph up to date (ε from its k-th distances), then the
         // method over the whole graph.
-        let m1 = self.update_graph(halo1, progress)?;
-        pr.knn_queries = self.requeried;
+        let (m1, queries) = self.update_graph(halo1, progress)?;
+        pr.knn_queries = queries;
         let eps = m1.mean(&self.fp);
         pr.eps = eps;
         if eps <= 0.0 {
@@ -566,8 +563,13 @@ impl Engine<'_> {
 
     /// Recomputes the stale k-NN lists of the graph (all of them in the first pass):
     /// one sweep over the chunks holding stale points, certified lists from the chunk,
-    /// the others by an exact search. Returns the moments of the k-th distances.
-    fn update_graph(&mut self, halo: f64, progress: &dyn crate::Progress) -> Result<Moments> {
+    /// the others by an exact search. Returns the moments of the k-th distances and the
+    /// number of lists computed.
+    fn update_graph(
+        &mut self,
+        halo: f64,
+        progress: &dyn crate::Progress,
+    ) -> Result<(Moments, u64)> {
         let k = self.params.k;
         let full_plan = self.plan(halo);
         let sh = self.shift.as_mut().expect("shift state");
@@ -629,8 +631,8 @@ impl Engine<'_> {
             },
         )?;
         self.resolved += resolved;
-        self.requeried = n_stale;
-        Ok(graph.kth_moments(self.store.axes(), sh.alive.as_slice(), &self.fp))
+        let moments = graph.kth_moments(self.store.axes(), sh.alive.as_slice(), &self.fp);
+        Ok((moments, n_stale))
     }
 
     /// The shift of every alive point into `score` (and the smoothed positions when

@@ -234,35 +234,37 @@ impl Store {
             + self.id.heap_bytes()
     }
 
+    /// The store slots of the cells in `b`, as one contiguous run per (y, z) row of
+    /// cells (cells are stored x fastest).
+    fn runs(&self, b: CellBox) -> impl Iterator<Item = std::ops::Range<usize>> + '_ {
+        let g = &self.grid;
+        let rows =
+            (b.lo[2]..b.hi[2]).flat_map(move |cz| (b.lo[1]..b.hi[1]).map(move |cy| (cy, cz)));
+        rows.filter(move |_| b.lo[0] < b.hi[0])
+            .map(move |(cy, cz)| {
+                self.start[g.index([b.lo[0], cy, cz])] as usize
+                    ..self.start[g.index([b.hi[0] - 1, cy, cz]) + 1] as usize
+            })
+    }
+
+    /// Points in the cells of `b`.
+    fn count(&self, b: CellBox) -> u64 {
+        self.runs(b).map(|r| r.len() as u64).sum()
+    }
+
     /// True if `pred(slot)` holds for some slot in the cells of `b`.
     pub fn any_in_core(&self, b: &CellBox, pred: impl Fn(usize) -> bool) -> bool {
-        let g = &self.grid;
-        for cz in b.lo[2]..b.hi[2] {
-            for cy in b.lo[1]..b.hi[1] {
-                let a = self.start[g.index([b.lo[0], cy, cz])] as usize;
-                let e = self.start[g.index([b.hi[0] - 1, cy, cz]) + 1] as usize;
-                if (a..e).any(&pred) {
-                    return true;
-                }
-            }
-        }
-        false
+        self.runs(*b).any(|mut r| r.any(&pred))
     }
 
     /// Calls `f(slot)` for every store slot in cells overlapping `[lo, hi]`.
     fn for_slots_in_box(&self, lo: [f64; 3], hi: [f64; 3], mut f: impl FnMut(usize)) {
         let g = &self.grid;
-        let c0 = [0, 1, 2].map(|a| g.coord(a, lo[a]));
-        let c1 = [0, 1, 2].map(|a| g.coord(a, hi[a]));
-        for cz in c0[2]..=c1[2] {
-            for cy in c0[1]..=c1[1] {
-                let a = self.start[g.index([c0[0], cy, cz])] as usize;
-                let b = self.start[g.index([c1[0], cy, cz]) + 1] as usize;
-                for s in a..b {
-                    f(s);
-                }
-            }
-        }
+        let cells = CellBox {
+            lo: [0, 1, 2].map(|a| g.coord(a, lo[a])),
+            hi: [0, 1, 2].map(|a| g.coord(a, hi[a]) + 1),
+        };
+        self.runs(cells).flatten().for_each(&mut f);
     }
 
     /// Loads the alive points of the core cells plus every alive point within `halo`
@@ -425,21 +427,12 @@ pub fn plan_chunks(store: &Store, limit: ChunkLimit) -> Vec<CellBox> {
         lo: [0; 3],
         hi: g.dims,
     }];
+    // Points in the slab axis == v of box b.
     let count = |b: &CellBox, axis: usize, v: usize| -> u64 {
-        // Points in the slab axis == v of box b.
-        let mut lo = b.lo;
-        let mut hi = b.hi;
-        lo[axis] = v;
-        hi[axis] = v + 1;
-        let mut s = 0;
-        for cz in lo[2]..hi[2] {
-            for cy in lo[1]..hi[1] {
-                let a = store.start[g.index([lo[0], cy, cz])];
-                let b2 = store.start[g.index([hi[0] - 1, cy, cz]) + 1];
-                s += b2 - a;
-            }
-        }
-        s
+        let mut slab = *b;
+        slab.lo[axis] = v;
+        slab.hi[axis] = v + 1;
+        store.count(slab)
     };
     while let Some(b) = stack.pop() {
         let axis = (0..3).max_by_key(|&a| (b.hi[a] - b.lo[a], 3 - a)).unwrap();
@@ -454,15 +447,10 @@ pub fn plan_chunks(store: &Store, limit: ChunkLimit) -> Vec<CellBox> {
             ChunkLimit::Core(t) => total <= t,
             ChunkLimit::Loaded(t, halo) => {
                 let hc = (halo / g.cell).ceil().clamp(1.0, 1e9) as usize;
-                let lo = [0, 1, 2].map(|a| b.lo[a].saturating_sub(hc));
-                let hi = [0, 1, 2].map(|a| (b.hi[a] + hc).min(g.dims[a]));
-                let mut n = 0;
-                for cz in lo[2]..hi[2] {
-                    for cy in lo[1]..hi[1] {
-                        n += store.start[g.index([hi[0] - 1, cy, cz]) + 1]
-                            - store.start[g.index([lo[0], cy, cz])];
-                    }
-                }
+                let n = store.count(CellBox {
+                    lo: [0, 1, 2].map(|a| b.lo[a].saturating_sub(hc)),
+                    hi: [0, 1, 2].map(|a| (b.hi[a] + hc).min(g.dims[a])),
+                });
                 // The load takes only the points within `halo` of the core box, a slice
                 // of the surrounding cells about halo / (hc · cell) thick: counting whole
                 // cells would make chunks tiny when cells are large (big clouds at a
