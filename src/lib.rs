@@ -10,7 +10,8 @@
 //! - [`io`]: LAS/LAZ/PLY in (streamed) and out (records copied byte for byte).
 //! - [`store`]: the participating points binned by grid cell, heap or scratch file.
 //! - [`chunk`]: a loaded chunk (core + halo) and the region it certainly covers.
-//! - [`neighbours`]: k-NN with the (distance, id) tie-break; the only user of kiddo.
+//! - [`neighbours`]: k-NN with the (distance, id) tie-break, over a k-d tree of its own
+//!   that answers the queries of a leaf together.
 //! - [`method`]: k-th distance, SOR and radius scores on one chunk.
 //! - [`graph`]: every point's exact k-NN list by store slot, kept across passes.
 //! - [`shift`], [`smooth`], [`normal`]: the paper's shift over the graph: λ/μ (or

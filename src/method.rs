@@ -15,6 +15,20 @@ pub struct Scores {
     pub value: Vec<f64>,
     /// True where the score equals the in-core result.
     pub valid: Vec<bool>,
+    /// Where known, an upper bound of the k-th neighbour distance (the chunk's own
+    /// k-th distance: the true k nearest can only be nearer), else infinity. Exact
+    /// searches for uncertified points start from it.
+    pub reach: Vec<f64>,
+}
+
+impl Scores {
+    fn new(n: usize) -> Scores {
+        Scores {
+            value: vec![0.0; n],
+            valid: vec![false; n],
+            reach: vec![f64::INFINITY; n],
+        }
+    }
 }
 
 /// Distance to the k-th neighbour of every core point (for the global ε, and SOR's halo).
@@ -22,14 +36,12 @@ pub struct Scores {
 pub fn kth_distance(chunk: &Chunk, index: &Index, k: usize) -> (Scores, Knn) {
     let knn = knn(chunk, index, k, &chunk.core);
     let n = chunk.len();
-    let mut s = Scores {
-        value: vec![0.0; n],
-        valid: vec![false; n],
-    };
+    let mut s = Scores::new(n);
     for i in 0..n {
         if chunk.core[i] {
             if let Some(d) = knn.kth(i) {
                 s.value[i] = d;
+                s.reach[i] = d;
             }
             s.valid[i] = knn.certified[i];
         }
@@ -40,15 +52,13 @@ pub fn kth_distance(chunk: &Chunk, index: &Index, k: usize) -> (Scores, Knn) {
 /// SOR score: mean distance to the k neighbours, from a k-NN computed for the core.
 pub fn sor_scores(chunk: &Chunk, knn: &Knn) -> Scores {
     let n = chunk.len();
-    let mut s = Scores {
-        value: vec![0.0; n],
-        valid: vec![false; n],
-    };
+    let mut s = Scores::new(n);
     for i in 0..n {
         if chunk.core[i] && knn.len[i] > 0 {
             let d = knn.dists(i);
             s.value[i] = d.iter().sum::<f64>() / d.len() as f64;
             s.valid[i] = knn.certified[i];
+            s.reach[i] = knn.kth(i).unwrap_or(f64::INFINITY);
         }
     }
     s
@@ -57,10 +67,7 @@ pub fn sor_scores(chunk: &Chunk, knn: &Knn) -> Scores {
 /// Radius score: number of other points within `r`.
 pub fn radius_scores(chunk: &Chunk, index: &Index, r: f64) -> Scores {
     let n = chunk.len();
-    let mut s = Scores {
-        value: vec![0.0; n],
-        valid: vec![false; n],
-    };
+    let mut s = Scores::new(n);
     let mut tmp = Vec::new();
     for i in 0..n {
         if chunk.core[i] {

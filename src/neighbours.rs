@@ -1,30 +1,54 @@
-//! k-nearest neighbours with an exact, global tie-break — the one module that knows kiddo.
+//! k-nearest neighbours with an exact, global tie-break.
 //!
 //! Real lidar has many duplicate coordinates and many equal distances (quantised
 //! coordinates), so "the k nearest" is only well defined with a tie-break: we order
 //! candidates by (squared distance, global id). Duplicates are collapsed into unique
 //! positions first, so a cloud of a million identical points costs O(k) per query
-//! instead of O(n). kiddo answers "which unique positions are nearest"; this module
-//! expands them into points and settles ties at the cut-off distance exactly.
+//! instead of O(n), and one search serves every point at a position.
+//!
+//! The index is a k-d tree of our own over the unique positions (median splits on the
+//! widest axis, tight boxes, small leaves stored as arrays per axis). Every point of a
+//! chunk is queried, so queries are made leaf by leaf: the points of one leaf walk the
+//! tree together, pruned by box-to-box distance, and test each visited leaf against
+//! their own bound. All distances are computed here with [`dist2`], and the box bounds
+//! are exact lower bounds of it in floating point, so ties at the cut-off are settled
+//! without any slack. (It replaced kiddo, which answered one query at a time and
+//! allocated per query: BENCHMARKS.md §8.)
 
 use crate::chunk::{Chunk, dist2};
-use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use rayon::prelude::*;
-use std::num::NonZeroUsize;
 
-/// Relative slack when asking kiddo for candidates near a cut-off: kiddo may evaluate
-/// distances in another order (SIMD), so its values can differ from ours by an ulp.
-const SLACK: f64 = 1e-12;
+/// Unique positions per leaf at most.
+const LEAF: usize = 16;
+
+/// Leaves per parallel task.
+const TASK_LEAVES: usize = 32;
+
+/// A tree node: a tight bounding box and either a range of tree-ordered positions
+/// (leaf, `left == 0`) or two children at `left` and `left + 1`.
+#[derive(Debug, Clone, Copy)]
+struct Node {
+    lo: [f64; 3],
+    hi: [f64; 3],
+    begin: u32,
+    end: u32,
+    left: u32,
+}
 
 /// Spatial index over the unique positions of a chunk.
 pub struct Index {
-    tree: Option<ImmutableKdTree<f64, 3>>,
-    uniq: Vec<[f64; 3]>,
+    /// Unique positions in tree order, per axis.
+    ux: Vec<f64>,
+    uy: Vec<f64>,
+    uz: Vec<f64>,
     /// `members[start[u]..start[u + 1]]` are the chunk indices at unique position u, by id.
     start: Vec<u32>,
     members: Vec<u32>,
     /// Unique position of each chunk point.
     of_point: Vec<u32>,
+    nodes: Vec<Node>,
+    /// Leaf node numbers in tree order.
+    leaves: Vec<u32>,
 }
 
 /// Interleaves the low 21 bits of three integers (a Morton / Z-order code).
@@ -43,13 +67,66 @@ fn morton3(v: [u64; 3]) -> u64 {
 /// One neighbour candidate: squared distance, global id, chunk index.
 type Cand = (f64, u64, u32);
 
+/// Squared distance from `q` to the box `[lo, hi]`: never more than [`dist2`] from `q`
+/// to any point in the box, in floating point too (rounding is monotonic, and the
+/// terms are summed in the same order).
+#[inline]
+fn box_dist2(q: [f64; 3], lo: &[f64; 3], hi: &[f64; 3]) -> f64 {
+    let g = |a: usize| {
+        if q[a] < lo[a] {
+            lo[a] - q[a]
+        } else if q[a] > hi[a] {
+            q[a] - hi[a]
+        } else {
+            0.0
+        }
+    };
+    let (gx, gy, gz) = (g(0), g(1), g(2));
+    gx * gx + gy * gy + gz * gz
+}
+
+/// Squared distance between two boxes: a lower bound of [`dist2`] between any point of
+/// one and any point of the other, in floating point too.
+#[inline]
+fn box_box_dist2(a: &Node, b: &Node) -> f64 {
+    let g = |x: usize| {
+        if b.lo[x] > a.hi[x] {
+            b.lo[x] - a.hi[x]
+        } else if a.lo[x] > b.hi[x] {
+            a.lo[x] - b.hi[x]
+        } else {
+            0.0
+        }
+    };
+    let (gx, gy, gz) = (g(0), g(1), g(2));
+    gx * gx + gy * gy + gz * gz
+}
+
+/// The search state of one unique position: the nearest other unique positions found
+/// so far, by (squared distance, position), holding `need` points counted with
+/// multiplicity plus every tie at the cut-off.
+struct Query {
+    /// (squared distance, unique position, its multiplicity).
+    best: Vec<(f64, u32, u32)>,
+    /// Points in `best`, with multiplicity.
+    total: usize,
+    cut: f64,
+    need: usize,
+}
+
+impl Query {
+    #[inline]
+    fn active(&self) -> bool {
+        self.need > 0
+    }
+}
+
 impl Index {
     /// Builds the index over all points of the chunk.
     pub fn build(chunk: &Chunk) -> Index {
         let n = chunk.len();
-        // Morton order (then exact position, then id): identical positions end up
-        // adjacent for deduplication, and queries walked in this order touch the tree
-        // with good locality (about 2x faster than file order on shuffled input).
+        // Sort by Morton code, then exact position, then id: identical positions end up
+        // adjacent (and ordered by id) for deduplication.
         let mut lo = [f64::INFINITY; 3];
         let mut hi = [f64::NEG_INFINITY; 3];
         for i in 0..n {
@@ -79,75 +156,197 @@ impl Index {
                 .then(chunk.z[a].total_cmp(&chunk.z[b]))
                 .then(chunk.id[a].cmp(&chunk.id[b]))
         });
-        let mut uniq = Vec::new();
-        let mut start = Vec::new();
-        let mut of_point = vec![0u32; n];
-        for (slot, &i) in order.iter().enumerate() {
+        drop(code);
+        // Unique positions (in Morton order for now) and where their members start.
+        let mut uniq: Vec<[f64; 3]> = Vec::new();
+        let mut first: Vec<u32> = Vec::new();
+        for (at, &i) in order.iter().enumerate() {
             let p = chunk.pos(i as usize);
             if uniq.last() != Some(&p) {
                 uniq.push(p);
-                start.push(slot as u32);
+                first.push(at as u32);
             }
-            of_point[i as usize] = (uniq.len() - 1) as u32;
+        }
+        first.push(n as u32);
+        let nu = uniq.len();
+        // The tree permutes the unique positions; then everything is renumbered into
+        // tree order so that leaves are contiguous.
+        let mut perm: Vec<u32> = (0..nu as u32).collect();
+        let mut nodes = Vec::with_capacity(2 * nu / LEAF + 2);
+        if nu > 0 {
+            nodes.push(Node {
+                lo: [0.0; 3],
+                hi: [0.0; 3],
+                begin: 0,
+                end: nu as u32,
+                left: 0,
+            });
+            build_node(&mut nodes, &mut perm, &uniq, 0);
+        }
+        let mut ux = Vec::with_capacity(nu);
+        let mut uy = Vec::with_capacity(nu);
+        let mut uz = Vec::with_capacity(nu);
+        let mut start = Vec::with_capacity(nu + 1);
+        let mut members = Vec::with_capacity(n);
+        let mut of_point = vec![0u32; n];
+        for (t, &u) in perm.iter().enumerate() {
+            let p = uniq[u as usize];
+            ux.push(p[0]);
+            uy.push(p[1]);
+            uz.push(p[2]);
+            start.push(members.len() as u32);
+            for &i in &order[first[u as usize] as usize..first[u as usize + 1] as usize] {
+                members.push(i);
+                of_point[i as usize] = t as u32;
+            }
         }
         start.push(n as u32);
-        let tree = if uniq.is_empty() {
-            None
-        } else {
-            Some(
-                ImmutableKdTree::new_from_slice(&uniq)
-                    .expect("u32 indices: chunks are < 4G points"),
-            )
-        };
+        let mut leaves: Vec<u32> = (0..nodes.len() as u32)
+            .filter(|&i| nodes[i as usize].left == 0)
+            .collect();
+        leaves.sort_unstable_by_key(|&i| nodes[i as usize].begin);
         Index {
-            tree,
-            uniq,
+            ux,
+            uy,
+            uz,
             start,
-            members: order,
+            members,
             of_point,
+            nodes,
+            leaves,
         }
     }
 
-    /// Chunk indices in Morton order (the order queries should be made in).
-    pub fn order(&self) -> &[u32] {
-        &self.members
+    #[inline]
+    fn upos(&self, t: usize) -> [f64; 3] {
+        [self.ux[t], self.uy[t], self.uz[t]]
+    }
+
+    #[inline]
+    fn mult(&self, t: usize) -> usize {
+        (self.start[t + 1] - self.start[t]) as usize
     }
 
     fn members_of(&self, u: usize) -> &[u32] {
         &self.members[self.start[u] as usize..self.start[u + 1] as usize]
     }
 
-    /// Unique positions with squared distance ≤ `r2` from `q` (by our own metric).
-    fn within(&self, q: [f64; 3], r2: f64, out: &mut Vec<(f64, u32)>) {
-        out.clear();
-        if let Some(tree) = &self.tree {
-            let res = tree
-                .query(&q)
-                .within::<SquaredEuclidean<f64>>(r2 * (1.0 + SLACK) + f64::MIN_POSITIVE)
-                .execute();
-            for r in res {
-                let d = dist2(q, self.uniq[r.item as usize]);
-                if d <= r2 {
-                    out.push((d, r.item));
+    /// Offers every position of leaf `node` to query `q` (at unique position `t`).
+    #[inline]
+    fn scan(&self, node: &Node, t: usize, q: &mut Query) {
+        let p = self.upos(t);
+        if box_dist2(p, &node.lo, &node.hi) > q.cut {
+            return;
+        }
+        let (b, e) = (node.begin as usize, node.end as usize);
+        let (xs, ys, zs) = (&self.ux[b..e], &self.uy[b..e], &self.uz[b..e]);
+        // All distances first (a loop the compiler vectorises), then the rare offers.
+        let mut d = [0f64; LEAF];
+        for j in 0..xs.len() {
+            d[j] = dist2(p, [xs[j], ys[j], zs[j]]);
+        }
+        for (j, &dj) in d[..xs.len()].iter().enumerate() {
+            if dj <= q.cut && b + j != t {
+                self.offer(q, dj, (b + j) as u32);
+            }
+        }
+    }
+
+    /// Inserts a candidate with `d <= q.cut`, then drops the farthest group of equal
+    /// distances while the nearer ones still hold `need` points; the cut-off is then
+    /// the farthest distance kept, once the list holds `need` points (ties stay).
+    #[inline]
+    fn offer(&self, q: &mut Query, d: f64, s: u32) {
+        let m = self.mult(s as usize) as u32;
+        // Insertion from the back: most candidates land near the end, and the loop's
+        // branch predicts well (a binary search here cost 40 % of the search time).
+        // Equal distances stay in arrival order: only the distances matter here.
+        q.best.push((d, s, m));
+        let mut at = q.best.len() - 1;
+        while at > 0 && q.best[at - 1].0 > d {
+            q.best[at] = q.best[at - 1];
+            at -= 1;
+        }
+        q.best[at] = (d, s, m);
+        q.total += m as usize;
+        if q.total < q.need {
+            return;
+        }
+        loop {
+            let last = q.best[q.best.len() - 1].0;
+            let mut g = q.best.len() - 1;
+            let mut group = q.best[g].2 as usize;
+            while g > 0 && q.best[g - 1].0 == last {
+                g -= 1;
+                group += q.best[g].2 as usize;
+            }
+            if q.total - group >= q.need {
+                q.best.truncate(g);
+                q.total -= group;
+            } else {
+                q.cut = last;
+                return;
+            }
+        }
+    }
+
+    /// Runs the searches of the unique positions of leaf `leaf` together.
+    fn search_leaf(&self, leaf: usize, qs: &mut [Query], stack: &mut Vec<(u32, f64)>) {
+        let l = self.nodes[leaf];
+        let qs = &mut qs[..(l.end - l.begin) as usize];
+        for (t, q) in (l.begin as usize..).zip(qs.iter_mut()) {
+            if q.active() {
+                self.scan(&l, t, q);
+            }
+        }
+        let worst = |qs: &[Query]| {
+            qs.iter()
+                .filter(|q| q.active())
+                .fold(f64::NEG_INFINITY, |m, q| m.max(q.cut))
+        };
+        let mut bound = worst(qs);
+        stack.clear();
+        stack.push((0, 0.0));
+        while let Some((n, lb)) = stack.pop() {
+            if lb > bound {
+                continue;
+            }
+            let node = &self.nodes[n as usize];
+            if node.left == 0 {
+                if n as usize != leaf {
+                    for (t, q) in (l.begin as usize..).zip(qs.iter_mut()) {
+                        if q.active() {
+                            self.scan(node, t, q);
+                        }
+                    }
+                    bound = worst(qs);
                 }
+                continue;
+            }
+            let (a, b) = (node.left, node.left + 1);
+            let da = box_box_dist2(&l, &self.nodes[a as usize]);
+            let db = box_box_dist2(&l, &self.nodes[b as usize]);
+            // Nearer child on top of the stack.
+            let (near, far) = if da <= db {
+                ((a, da), (b, db))
+            } else {
+                ((b, db), (a, da))
+            };
+            if far.1 <= bound {
+                stack.push(far);
+            }
+            if near.1 <= bound {
+                stack.push(near);
             }
         }
     }
 
     /// The k nearest other points of chunk point `i`, ordered by (distance, id), into
-    /// `out` (squared distances). Fewer than k if the chunk holds fewer other points.
-    pub fn knn(
-        &self,
-        chunk: &Chunk,
-        i: usize,
-        k: usize,
-        out: &mut Vec<Cand>,
-        tmp: &mut Vec<(f64, u32)>,
-    ) {
+    /// `out`, given the finished search `q` of its unique position.
+    fn expand(&self, chunk: &Chunk, i: usize, k: usize, q: &Query, out: &mut Vec<Cand>) {
         out.clear();
-        let u0 = self.of_point[i] as usize;
-        let me = chunk.id[i];
-        for &j in self.members_of(u0) {
+        let t = self.of_point[i] as usize;
+        for &j in self.members_of(t) {
             if j as usize != i {
                 out.push((0.0, chunk.id[j as usize], j));
                 if out.len() == k {
@@ -155,76 +354,98 @@ impl Index {
                 }
             }
         }
-        let need = k - out.len();
-        let Some(tree) = &self.tree else { return };
-        let q = self.uniq[u0];
-        let total = self.uniq.len();
-        // Self, the `need` nearest others, and one more: if that one is clearly
-        // farther than the cut-off, nothing unreturned can tie with it.
-        let want = (need + 2).min(total);
-        let res = tree
-            .query(&q)
-            .nearest_n::<SquaredEuclidean<f64>>(NonZeroUsize::new(want).unwrap())
-            .execute();
-        tmp.clear();
-        tmp.extend(
-            res.iter()
-                .filter(|r| r.item as usize != u0)
-                .map(|r| (dist2(q, self.uniq[r.item as usize]), r.item)),
-        );
-        tmp.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-        // Cut-off: the distance at which the cumulative multiplicity reaches `need`.
-        let mut cum = 0usize;
-        let mut cut = None;
-        for &(d, u) in tmp.iter() {
-            cum += self.members_of(u as usize).len();
-            if cum >= need {
-                cut = Some(d);
-                break;
-            }
-        }
-        let Some(cut) = cut else {
-            // Fewer points than k in the whole chunk: take them all.
-            for &(d, u) in tmp.iter() {
-                for &j in self.members_of(u as usize) {
-                    out.push((d, chunk.id[j as usize], j));
-                }
-            }
-            out.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-            return;
-        };
-        let last = tmp.last().map(|t| t.0).unwrap_or(0.0);
-        // Unreturned positions are at least as far as `last` by kiddo's metric, which
-        // differs from ours by an ulp or so: widen only when `last` may tie with `cut`.
-        if want < total && last * (1.0 - 4.0 * SLACK) <= cut {
-            // More unique positions may tie with the cut-off: fetch all of them.
-            let mut wide = Vec::new();
-            self.within(q, cut, &mut wide);
-            wide.retain(|&(_, u)| u as usize != u0);
-            *tmp = wide;
-        }
         let base = out.len();
-        for &(d, u) in tmp.iter() {
-            if d <= cut {
-                for &j in self.members_of(u as usize) {
-                    out.push((d, chunk.id[j as usize], j));
-                }
+        for &(d, u, _) in &q.best {
+            for &j in self.members_of(u as usize) {
+                out.push((d, chunk.id[j as usize], j));
             }
         }
-        out[base..].sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+        // Already in distance order; only equal distances may need their ids ordered.
+        let tail = &mut out[base..];
+        if !tail.is_sorted_by(|a, b| a.0 < b.0 || (a.0 == b.0 && a.1 <= b.1)) {
+            tail.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+        }
         out.truncate(k);
-        debug_assert!(out.iter().all(|c| c.1 != me));
+    }
+
+    /// Unique positions with squared distance ≤ `r2` from `q`, with their distances.
+    fn within(&self, q: [f64; 3], r2: f64, out: &mut Vec<(f64, u32)>, stack: &mut Vec<u32>) {
+        out.clear();
+        if self.nodes.is_empty() {
+            return;
+        }
+        stack.clear();
+        stack.push(0);
+        while let Some(n) = stack.pop() {
+            let node = &self.nodes[n as usize];
+            if box_dist2(q, &node.lo, &node.hi) > r2 {
+                continue;
+            }
+            if node.left == 0 {
+                for s in node.begin as usize..node.end as usize {
+                    let d = dist2(q, self.upos(s));
+                    if d <= r2 {
+                        out.push((d, s as u32));
+                    }
+                }
+            } else {
+                stack.push(node.left);
+                stack.push(node.left + 1);
+            }
+        }
     }
 
     /// Number of other points within distance `r` of chunk point `i` (inclusive).
     pub fn count_within(&self, i: usize, r: f64, tmp: &mut Vec<(f64, u32)>) -> usize {
-        let u0 = self.of_point[i] as usize;
-        self.within(self.uniq[u0], r * r, tmp);
+        let t = self.of_point[i] as usize;
+        let mut stack = Vec::new();
+        self.within(self.upos(t), r * r, tmp, &mut stack);
         tmp.iter()
-            .map(|&(_, u)| self.members_of(u as usize).len())
+            .map(|&(_, u)| self.mult(u as usize))
             .sum::<usize>()
             - 1
     }
+}
+
+/// Splits node `at` (whose range is set) recursively; computes its tight box.
+fn build_node(nodes: &mut Vec<Node>, perm: &mut [u32], pos: &[[f64; 3]], at: usize) {
+    let (begin, end) = (nodes[at].begin as usize, nodes[at].end as usize);
+    let mut lo = [f64::INFINITY; 3];
+    let mut hi = [f64::NEG_INFINITY; 3];
+    for &u in &perm[begin..end] {
+        let p = pos[u as usize];
+        for a in 0..3 {
+            lo[a] = lo[a].min(p[a]);
+            hi[a] = hi[a].max(p[a]);
+        }
+    }
+    nodes[at].lo = lo;
+    nodes[at].hi = hi;
+    if end - begin <= LEAF {
+        return;
+    }
+    let axis = (0..3)
+        .max_by(|&a, &b| (hi[a] - lo[a]).total_cmp(&(hi[b] - lo[b])))
+        .unwrap();
+    let mid = (end - begin) / 2;
+    perm[begin..end].select_nth_unstable_by(mid, |&a, &b| {
+        pos[a as usize][axis]
+            .total_cmp(&pos[b as usize][axis])
+            .then(a.cmp(&b))
+    });
+    let left = nodes.len();
+    let child = |b: usize, e: usize| Node {
+        lo: [0.0; 3],
+        hi: [0.0; 3],
+        begin: b as u32,
+        end: e as u32,
+        left: 0,
+    };
+    nodes.push(child(begin, begin + mid));
+    nodes.push(child(begin + mid, end));
+    nodes[at].left = left as u32;
+    build_node(nodes, perm, pos, left);
+    build_node(nodes, perm, pos, left + 1);
 }
 
 /// k-NN lists of the selected points of a chunk, flat: point i owns slots `i*k..i*k+len[i]`.
@@ -262,8 +483,9 @@ impl Knn {
     }
 }
 
-/// One query block's answers: list lengths, (neighbour, distance) pairs, certified flags.
-type BlockResult = (Vec<u32>, Vec<(u32, f64)>, Vec<bool>);
+/// One task's answers: the points, their list lengths, (neighbour, distance) pairs and
+/// certified flags.
+type TaskResult = (Vec<u32>, Vec<u32>, Vec<(u32, f64)>, Vec<bool>);
 
 /// Computes the k-NN of every chunk point with `select[i]`, in parallel.
 ///
@@ -273,45 +495,72 @@ type BlockResult = (Vec<u32>, Vec<(u32, f64)>, Vec<bool>);
 pub fn knn(chunk: &Chunk, index: &Index, k: usize, select: &[bool]) -> Knn {
     let n = chunk.len();
     let whole = chunk.region.is_everything();
-    const BLOCK: usize = 1024;
-    // Queries run in Morton order; each block returns its results, scattered after.
-    let results: Vec<BlockResult> = index
-        .order()
-        .par_chunks(BLOCK)
-        .map(|slots| {
+    let results: Vec<TaskResult> = index
+        .leaves
+        .par_chunks(TASK_LEAVES)
+        .map(|leaves| {
+            let mut qs: Vec<Query> = (0..LEAF)
+                .map(|_| Query {
+                    best: Vec::with_capacity(k + 8),
+                    total: 0,
+                    cut: f64::INFINITY,
+                    need: 0,
+                })
+                .collect();
+            let mut stack = Vec::with_capacity(64);
             let mut out = Vec::with_capacity(k + 8);
-            let mut tmp = Vec::with_capacity(k + 8);
-            let mut lens = Vec::with_capacity(slots.len());
-            let mut nb = Vec::with_capacity(slots.len() * k);
-            let mut cert = Vec::with_capacity(slots.len());
-            for &i in slots {
-                let i = i as usize;
-                if !select[i] {
-                    lens.push(0);
-                    cert.push(false);
-                    continue;
+            let mut pts = Vec::new();
+            let mut lens = Vec::new();
+            let mut nb = Vec::new();
+            let mut cert = Vec::new();
+            for &leaf in leaves {
+                let l = index.nodes[leaf as usize];
+                let mut any = false;
+                for (t, q) in (l.begin as usize..l.end as usize).zip(qs.iter_mut()) {
+                    let wanted = index.members_of(t).iter().any(|&i| select[i as usize]);
+                    q.best.clear();
+                    q.total = 0;
+                    q.cut = f64::INFINITY;
+                    q.need = if wanted {
+                        k.saturating_sub(index.mult(t) - 1)
+                    } else {
+                        0
+                    };
+                    any |= q.need > 0;
                 }
-                index.knn(chunk, i, k, &mut out, &mut tmp);
-                lens.push(out.len() as u32);
-                nb.extend(out.iter().map(|c| (c.2, c.0.sqrt())));
-                cert.push(
-                    whole
-                        || chunk.pinned[i]
-                        || (out.len() == k
-                            && k > 0
-                            && out[k - 1].0.sqrt() < chunk.region.clearance(chunk.pos(i))),
-                );
+                if any {
+                    index.search_leaf(leaf as usize, &mut qs, &mut stack);
+                }
+                for (t, q) in (l.begin as usize..l.end as usize).zip(qs.iter()) {
+                    for &i in index.members_of(t) {
+                        let i = i as usize;
+                        if !select[i] {
+                            continue;
+                        }
+                        index.expand(chunk, i, k, q, &mut out);
+                        pts.push(i as u32);
+                        lens.push(out.len() as u32);
+                        nb.extend(out.iter().map(|c| (c.2, c.0.sqrt())));
+                        cert.push(
+                            whole
+                                || chunk.pinned[i]
+                                || (out.len() == k
+                                    && k > 0
+                                    && out[k - 1].0.sqrt() < chunk.region.clearance(chunk.pos(i))),
+                        );
+                    }
+                }
             }
-            (lens, nb, cert)
+            (pts, lens, nb, cert)
         })
         .collect();
     let mut idx = vec![0u32; n * k];
     let mut dist = vec![0f64; n * k];
     let mut len = vec![0u32; n];
     let mut certified = vec![false; n];
-    for (slots, (lens, nb, cert)) in index.order().chunks(BLOCK).zip(results) {
+    for (pts, lens, nb, cert) in results {
         let mut at = 0;
-        for ((&i, &l), &c) in slots.iter().zip(&lens).zip(&cert) {
+        for ((&i, &l), &c) in pts.iter().zip(&lens).zip(&cert) {
             let i = i as usize;
             len[i] = l;
             certified[i] = c;
@@ -330,7 +579,6 @@ pub fn knn(chunk: &Chunk, index: &Index, k: usize, select: &[bool]) -> Knn {
         certified,
     }
 }
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -394,6 +642,35 @@ mod tests {
                     assert!((g.0 - w.0).abs() <= 1e-12 * (1.0 + w.0));
                 }
                 assert!(knn.certified[i]);
+            }
+        }
+    }
+
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig::with_cases(64))]
+        /// The tree against brute force on random clouds: sizes around the leaf size
+        /// and far above it, lattices coarse enough for many duplicates and ties, any
+        /// k, a random selection of query points.
+        #[test]
+        fn knn_equals_brute_force(
+            n in 1usize..1500,
+            seed in 0u64..1_000_000,
+            grid in 1.0f64..60.0,
+            k in 1usize..40,
+            every in 1usize..4,
+        ) {
+            let c = lattice_cloud(n, seed, grid.floor());
+            let index = Index::build(&c);
+            let sel: Vec<bool> = (0..c.len()).map(|i| i % every == 0).collect();
+            let knn = knn(&c, &index, k, &sel);
+            for i in 0..c.len() {
+                if !sel[i] {
+                    proptest::prop_assert_eq!(knn.len[i], 0);
+                    continue;
+                }
+                let want: Vec<u64> = brute(&c, i, k).iter().map(|w| w.1).collect();
+                let got: Vec<u64> = knn.of(i).iter().map(|&j| c.id[j as usize]).collect();
+                proptest::prop_assert_eq!(got, want, "point {}", i);
             }
         }
     }

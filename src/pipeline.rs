@@ -492,7 +492,7 @@ impl Engine<'_> {
                     halo,
                     progress,
                     |c, idx| method::radius_scores(c, idx, r),
-                    |store, state, gid, pos| {
+                    |store, state, gid, pos, _| {
                         let lo = pos.map(|v| v - 2.0 * r);
                         let hi = pos.map(|v| v + 2.0 * r);
                         let c = store.load_box(lo, hi, state, &[(gid, pos)]);
@@ -521,8 +521,8 @@ impl Engine<'_> {
                     let (_, knn) = method::kth_distance(c, idx, k);
                     method::sor_scores(c, &knn)
                 },
-                |store, state, gid, pos| {
-                    let nn = store.knn_exact(pos, gid, k, state);
+                |store, state, gid, pos, reach| {
+                    let nn = store.knn_exact(pos, gid, k, state, reach);
                     nn.iter().map(|c| c.0.sqrt()).sum::<f64>() / nn.len().max(1) as f64
                 },
             )?;
@@ -621,7 +621,10 @@ impl Engine<'_> {
                 // Resolved per chunk, in parallel, so nothing accumulates over the sweep.
                 let exact: Vec<Vec<(f64, u64, u32)>> = bad
                     .par_iter()
-                    .map(|&i| store.knn_exact(c.pos(i), c.id[i], k, state))
+                    .map(|&i| {
+                        let reach = nn.kth(i).unwrap_or(f64::INFINITY);
+                        store.knn_exact(c.pos(i), c.id[i], k, state, reach)
+                    })
                     .collect();
                 for (&i, e) in bad.iter().zip(&exact) {
                     graph.set(c.slot[i] as usize, e.iter().map(|e| e.2));
@@ -696,15 +699,15 @@ impl Engine<'_> {
     }
 
     /// Runs `f` on every chunk; stores valid core scores by id and merges them. A core
-    /// point that a chunk could not certify gets `resolve(store, state, gid, position)`
-    /// at once (an exact computation), so nothing accumulates over the sweep. Returns
+    /// point that a chunk could not certify gets `resolve(store, state, gid, position,
+    /// reach)` at once (an exact computation; `reach` from [`Scores::reach`]), so nothing accumulates over the sweep. Returns
     /// the moments of all the scores.
     fn sweep(
         &mut self,
         halo: f64,
         progress: &dyn crate::Progress,
         f: impl Fn(&Chunk, &Index) -> Scores + Sync,
-        resolve: impl Fn(&Store, &[u8], u64, [f64; 3]) -> f64 + Sync,
+        resolve: impl Fn(&Store, &[u8], u64, [f64; 3], f64) -> f64 + Sync,
     ) -> Result<Moments> {
         let plan = self.plan(halo);
         self.chunks = plan.len();
@@ -726,7 +729,7 @@ impl Engine<'_> {
                 // Exact answers for what the chunk could not certify, in parallel.
                 let exact: Vec<f64> = bad
                     .par_iter()
-                    .map(|&i| resolve(store, state, c.id[i], c.pos(i)))
+                    .map(|&i| resolve(store, state, c.id[i], c.pos(i), s.reach[i]))
                     .collect();
                 resolved += bad.len() as u64;
                 for i in (0..c.len()).filter(|&i| c.core[i] && s.valid[i]) {

@@ -281,12 +281,14 @@ impl Store {
             self.id.as_slice(),
         );
         self.for_slots_in_box(lo, hi, |s| {
-            let gid = ids[s];
-            if state[gid as usize] != ALIVE {
+            // Position first: the state lookup is a random access, and most points of
+            // the halo cells lie outside the box.
+            let p = [xs[s], ys[s], zs[s]];
+            if !chunk.region.contains(p) {
                 return;
             }
-            let p = [xs[s], ys[s], zs[s]];
-            if chunk.region.contains(p) {
+            let gid = ids[s];
+            if state[gid as usize] == ALIVE {
                 let c = [g.coord(0, p[0]), g.coord(1, p[1]), g.coord(2, p[2])];
                 let is_core = (0..3).all(|a| c[a] >= core.lo[a] && c[a] < core.hi[a]);
                 chunk.push(p, gid, s as u32, is_core);
@@ -315,12 +317,12 @@ impl Store {
         );
         let mut found = vec![false; targets.len()];
         self.for_slots_in_box(lo, hi, |s| {
-            let gid = ids[s];
-            if state[gid as usize] != ALIVE {
+            let p = [xs[s], ys[s], zs[s]];
+            if !chunk.region.contains(p) {
                 return;
             }
-            let p = [xs[s], ys[s], zs[s]];
-            if chunk.region.contains(p) {
+            let gid = ids[s];
+            if state[gid as usize] == ALIVE {
                 let t = targets.binary_search_by_key(&gid, |t| t.0).ok();
                 chunk.push(p, gid, s as u32, t.is_some());
                 if let Some(t) = t {
@@ -338,18 +340,49 @@ impl Store {
         chunk
     }
 
-    /// Exact k-NN of the point `gid` at `p` over all alive points: a ring search over
-    /// grid cells, ordered by (distance, id). Returns (squared distance, id, slot).
-    pub fn knn_exact(&self, p: [f64; 3], gid: u64, k: usize, state: &[u8]) -> Vec<(f64, u64, u32)> {
+    /// Exact k-NN of the point `gid` at `p` over all alive points, ordered by
+    /// (distance, id). Returns (squared distance, id, slot).
+    ///
+    /// `reach` is an upper bound of the k-th distance, or infinity: a chunk's list of
+    /// k alive points is one, since the true k nearest can only be nearer. With a bound,
+    /// only the cells within it are read; without one (or when it spans many cells), a
+    /// ring search over grid cells grows until it is certain.
+    pub fn knn_exact(
+        &self,
+        p: [f64; 3],
+        gid: u64,
+        k: usize,
+        state: &[u8],
+        reach: f64,
+    ) -> Vec<(f64, u64, u32)> {
         let g = &self.grid;
-        let c = [g.coord(0, p[0]), g.coord(1, p[1]), g.coord(2, p[2])];
-        let (xs, ys, zs, ids) = (
-            self.x.as_slice(),
-            self.y.as_slice(),
-            self.z.as_slice(),
-            self.id.as_slice(),
-        );
         let mut best: Vec<(f64, u64, u32)> = Vec::with_capacity(k + 1);
+        if k == 0 {
+            return best;
+        }
+        if reach.is_finite() {
+            // Squared bound a little above the chunk's own squared distance (`reach` is
+            // its rounded square root); the box a little wider than that.
+            let bound2 = reach * reach * (1.0 + 1e-9);
+            let b = reach * (1.0 + 1e-6) + 1e-9 * g.cell;
+            let cells = CellBox {
+                lo: [0, 1, 2].map(|a| g.coord(a, p[a] - b)),
+                hi: [0, 1, 2].map(|a| g.coord(a, p[a] + b) + 1),
+            };
+            let n_cells: usize = (0..3).map(|a| cells.hi[a] - cells.lo[a]).product();
+            if n_cells <= BOUNDED_CELLS {
+                for r in self.runs(cells) {
+                    self.offer_slots(r, p, gid, k, state, bound2, &mut best);
+                }
+                if best.len() == k {
+                    return best;
+                }
+                // Not reached: `reach` was not a bound after all; search unbounded.
+                debug_assert!(false, "knn_exact: reach {reach} is not a bound");
+                best.clear();
+            }
+        }
+        let c = [g.coord(0, p[0]), g.coord(1, p[1]), g.coord(2, p[2])];
         let max_r = g.dims.iter().copied().max().unwrap_or(1);
         for r in 0..=max_r {
             // Cells at Chebyshev distance exactly r from c.
@@ -368,23 +401,8 @@ impl Store {
                             continue;
                         }
                         let ci = g.index([cx, cy, cz]);
-                        for s in self.start[ci] as usize..self.start[ci + 1] as usize {
-                            let id = ids[s];
-                            if id == gid || state[id as usize] != ALIVE {
-                                continue;
-                            }
-                            let q = [xs[s], ys[s], zs[s]];
-                            let cand = (dist2(p, q), id, s as u32);
-                            if best.len() == k {
-                                let w = best[k - 1];
-                                if (cand.0, cand.1) >= (w.0, w.1) {
-                                    continue;
-                                }
-                                best.pop();
-                            }
-                            let at = best.partition_point(|b| (b.0, b.1) < (cand.0, cand.1));
-                            best.insert(at, cand);
-                        }
+                        let slots = self.start[ci] as usize..self.start[ci + 1] as usize;
+                        self.offer_slots(slots, p, gid, k, state, f64::INFINITY, &mut best);
                     }
                 }
             }
@@ -406,7 +424,55 @@ impl Store {
         }
         best
     }
+
+    /// Offers the alive points of store `slots` (other than `gid`, within squared
+    /// distance `bound2`) to the sorted list `best` of the k nearest.
+    #[allow(clippy::too_many_arguments)]
+    #[inline]
+    fn offer_slots(
+        &self,
+        slots: std::ops::Range<usize>,
+        p: [f64; 3],
+        gid: u64,
+        k: usize,
+        state: &[u8],
+        bound2: f64,
+        best: &mut Vec<(f64, u64, u32)>,
+    ) {
+        let (xs, ys, zs, ids) = (
+            self.x.as_slice(),
+            self.y.as_slice(),
+            self.z.as_slice(),
+            self.id.as_slice(),
+        );
+        for s in slots {
+            // Distance first: the state lookup is a random access, needed only for
+            // the few candidates that could enter the list.
+            let d = dist2(p, [xs[s], ys[s], zs[s]]);
+            if d > bound2 {
+                continue;
+            }
+            let id = ids[s];
+            if best.len() == k {
+                let w = best[k - 1];
+                if (d, id) >= (w.0, w.1) {
+                    continue;
+                }
+            }
+            if id == gid || state[id as usize] != ALIVE {
+                continue;
+            }
+            if best.len() == k {
+                best.pop();
+            }
+            let at = best.partition_point(|b| (b.0, b.1) < (d, id));
+            best.insert(at, (d, id, s as u32));
+        }
+    }
 }
+
+/// Cells a bounded exact search may read before it becomes a ring search instead.
+const BOUNDED_CELLS: usize = 64;
 
 /// How big a chunk may be.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -513,21 +579,28 @@ mod tests {
         let ext = [100.0, 50.0, 3.0];
         let grid = Grid::new(ext, 200);
         let store = Store::build(grid, pts.len(), |g| pts[g], &state, &Scratch::heap()).unwrap();
-        for q in [0usize, 10, 2999] {
-            let got = store.knn_exact(pts[q], q as u64, 12, &state);
+        for q in [0usize, 10, 1500, 2999] {
             let mut want: Vec<(f64, u64)> = (0..pts.len())
                 .filter(|&j| j != q && state[j] == ALIVE)
                 .map(|j| (dist2(pts[q], pts[j]), j as u64))
                 .collect();
             want.sort_by(|a, b| a.partial_cmp(b).unwrap());
             want.truncate(12);
-            assert_eq!(
-                got.iter().map(|g| g.1).collect::<Vec<_>>(),
-                want.iter().map(|w| w.1).collect::<Vec<_>>()
-            );
+            let want: Vec<u64> = want.iter().map(|w| w.1).collect();
+            // Unbounded (ring search), bounded by the exact k-th distance (the tightest
+            // bound: its ties must survive) and by looser bounds.
+            let kth = dist2(pts[q], pts[want[11] as usize]).sqrt();
+            for reach in [f64::INFINITY, kth, kth * 1.5, kth * 40.0] {
+                let got = store.knn_exact(pts[q], q as u64, 12, &state, reach);
+                assert_eq!(
+                    got.iter().map(|g| g.1).collect::<Vec<_>>(),
+                    want,
+                    "reach {reach}"
+                );
+            }
         }
         // A far point outside the data's bulk still finds its neighbours.
-        let got = store.knn_exact([99.9, 49.9, 2.9], u64::MAX, 5, &state);
+        let got = store.knn_exact([99.9, 49.9, 2.9], u64::MAX, 5, &state, f64::INFINITY);
         assert_eq!(got.len(), 5);
     }
 
