@@ -160,6 +160,8 @@ struct Engine<'a> {
     shift: Option<ShiftState>,
     limit: ChunkLimit,
     chunks: usize,
+    /// Points loaded by the last sweep, core and halo.
+    loaded: u64,
     pass_no: usize,
     fp: FixedPoint,
     resolved: u64,
@@ -365,6 +367,7 @@ fn run_in_pool(cfg: &Config, threads: usize, progress: &dyn crate::Progress) -> 
         state,
         limit,
         chunks: 0,
+        loaded: 0,
         pass_no: 0,
         fp: FixedPoint::for_extent(diag),
         resolved: 0,
@@ -382,6 +385,7 @@ fn run_in_pool(cfg: &Config, threads: usize, progress: &dyn crate::Progress) -> 
         eng.pass_no = pass;
         let (mut pr, stop) = eng.pass(pass as u8, want_smooth, &mut report.warnings, progress)?;
         pr.chunks = eng.chunks;
+        pr.loaded = eng.loaded;
         report.chunks = report.chunks.max(eng.chunks);
         progress.finish();
         pr.seconds = tp.elapsed().as_secs_f64();
@@ -595,7 +599,7 @@ impl Engine<'_> {
         let graph = &mut sh.graph;
         let (store, state) = (&self.store, self.state.as_slice());
         let mut resolved = 0u64;
-        for_each_chunk(
+        self.loaded = for_each_chunk(
             store,
             state,
             &plan,
@@ -683,19 +687,35 @@ impl Engine<'_> {
         )
     }
 
-    /// Halo for k-NN sweeps: about twice the typical k-NN radius, estimated from the
-    /// previous ε or from the grid density. Only speed depends on it: uncertified
-    /// points are resolved exactly.
+    /// Halo for k-NN sweeps: the 90th percentile of the k-th neighbour distance over a
+    /// sample of alive points (exact searches, evenly spaced in store order, so dense
+    /// regions weigh as much as they hold). Only speed depends on it: points whose list
+    /// reaches beyond it are resolved exactly, from their chunk's list as a bound. (The
+    /// grid-density estimate it replaced came out at four k-NN radii on airborne scenes,
+    /// and up to half of each load was halo; the 98th percentile is pulled up by noise.)
     fn knn_halo(&self) -> f64 {
+        const SAMPLE: usize = 4096;
         let g = &self.store.grid;
-        let nonempty = (0..g.cells())
-            .filter(|&c| self.store.cell_count(c) > 0)
-            .count()
-            .max(1);
-        let per_cell = self.store.len() as f64 / nonempty as f64;
-        let est =
-            g.cell * (self.params.k as f64 / (std::f64::consts::PI * per_cell.max(1.0))).sqrt();
-        (2.0 * est).max(g.cell / 20.0)
+        let (k, state, ids) = (self.params.k, self.state.as_slice(), self.store.ids());
+        let axes = self.store.axes();
+        let step = (ids.len() / SAMPLE).max(1);
+        let mut kth: Vec<f64> = (0..ids.len())
+            .step_by(step)
+            .filter(|&s| state[ids[s] as usize] == ALIVE)
+            .collect::<Vec<usize>>()
+            .par_iter()
+            .filter_map(|&s| {
+                let p = [axes[0][s], axes[1][s], axes[2][s]];
+                let nn = self.store.knn_exact(p, ids[s], k, state, f64::INFINITY);
+                (nn.len() == k && k > 0).then(|| nn[k - 1].0.sqrt())
+            })
+            .collect();
+        if kth.is_empty() {
+            return g.cell;
+        }
+        let at = (kth.len() * 90 / 100).min(kth.len() - 1);
+        let (_, q, _) = kth.select_nth_unstable_by(at, |a, b| a.total_cmp(b));
+        (*q * 1.05).max(g.cell * 1e-3)
     }
 
     /// Runs `f` on every chunk; stores valid core scores by id and merges them. A core
@@ -716,7 +736,7 @@ impl Engine<'_> {
         let mut moments = Moments::default();
         let mut resolved = 0u64;
         let (store, state) = (&self.store, self.state.as_slice());
-        for_each_chunk(
+        self.loaded = for_each_chunk(
             store,
             state,
             &plan,
@@ -790,7 +810,7 @@ impl Engine<'_> {
 
 /// Loads the chunks of `plan` with `halo` on a loader thread (one chunk ahead, through
 /// a bounded channel, so at most two chunks exist at once) and runs `f` on each
-/// non-empty one, with its spatial index, in plan order.
+/// non-empty one, with its spatial index, in plan order. Returns the points loaded.
 fn for_each_chunk(
     store: &Store,
     state: &[u8],
@@ -799,10 +819,10 @@ fn for_each_chunk(
     pass_no: usize,
     progress: &dyn crate::Progress,
     mut f: impl FnMut(&Chunk, &Index) -> Result<()>,
-) -> Result<()> {
+) -> Result<u64> {
     progress.stage(&format!("pass {pass_no}"), plan.len() as u64);
     let (tx, rx) = crossbeam_channel::bounded::<Chunk>(1);
-    std::thread::scope(|sc| -> Result<()> {
+    std::thread::scope(|sc| -> Result<u64> {
         sc.spawn(move || {
             for b in plan {
                 let c = store.load(*b, halo, state);
@@ -815,15 +835,17 @@ fn for_each_chunk(
         // not: a loader blocked on the full channel then wakes up and ends. (Kept
         // outside, an error or Ctrl-C here left the scope waiting for it forever.)
         let rx = rx;
+        let mut loaded = 0u64;
         for c in rx.iter() {
             crate::check_interrupt()?;
             progress.inc(1);
             if c.is_empty() {
                 continue;
             }
+            loaded += c.len() as u64;
             f(&c, &Index::build(&c))?;
         }
-        Ok(())
+        Ok(loaded)
     })
 }
 

@@ -30,6 +30,9 @@ pub struct PassReport {
     pub removed: u64,
     /// Chunks processed.
     pub chunks: usize,
+    /// Points loaded over all chunks of the pass, core and halo: divided by the points
+    /// taking part, the chunking overhead.
+    pub loaded: u64,
     /// Halo width of the chunk sweep (the k-NN sweep; the shift method's smoothing runs
     /// over the global graph and needs none).
     pub halo: f64,

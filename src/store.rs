@@ -500,40 +500,29 @@ pub fn plan_chunks(store: &Store, limit: ChunkLimit) -> Vec<CellBox> {
         slab.hi[axis] = v + 1;
         store.count(slab)
     };
-    while let Some(b) = stack.pop() {
-        let axis = (0..3).max_by_key(|&a| (b.hi[a] - b.lo[a], 3 - a)).unwrap();
+    // Points a load of box b takes: its cells, plus the slice of the surrounding cells
+    // within `halo` (about halo / (hc · cell) of them, hc rings of cells being read).
+    // Counting whole cells would make chunks tiny when cells are large (big clouds at a
+    // capped grid).
+    let loaded = |b: &CellBox, halo: f64| -> u64 {
+        let total = store.count(*b);
+        let hc = (halo / g.cell).ceil().clamp(1.0, 1e9) as usize;
+        let n = store.count(CellBox {
+            lo: [0, 1, 2].map(|a| b.lo[a].saturating_sub(hc)),
+            hi: [0, 1, 2].map(|a| (b.hi[a] + hc).min(g.dims[a])),
+        });
+        let frac = (halo / (hc as f64 * g.cell)).min(1.0);
+        total + ((n - total) as f64 * frac).ceil() as u64
+    };
+    // The median cut of box b along `axis` (in cells), if b is more than one cell wide.
+    let median_cut = |b: &CellBox, axis: usize| -> Option<usize> {
+        if b.hi[axis] - b.lo[axis] < 2 {
+            return None;
+        }
         let slabs: Vec<u64> = (b.lo[axis]..b.hi[axis])
-            .map(|v| count(&b, axis, v))
+            .map(|v| count(b, axis, v))
             .collect();
         let total: u64 = slabs.iter().sum();
-        if total == 0 {
-            continue;
-        }
-        let fits = match limit {
-            ChunkLimit::Core(t) => total <= t,
-            ChunkLimit::Loaded(t, halo) => {
-                let hc = (halo / g.cell).ceil().clamp(1.0, 1e9) as usize;
-                let n = store.count(CellBox {
-                    lo: [0, 1, 2].map(|a| b.lo[a].saturating_sub(hc)),
-                    hi: [0, 1, 2].map(|a| (b.hi[a] + hc).min(g.dims[a])),
-                });
-                // The load takes only the points within `halo` of the core box, a slice
-                // of the surrounding cells about halo / (hc · cell) thick: counting whole
-                // cells would make chunks tiny when cells are large (big clouds at a
-                // capped grid).
-                let frac = (halo / (hc as f64 * g.cell)).min(1.0);
-                total + ((n - total) as f64 * frac).ceil() as u64 <= t
-            }
-        };
-        if fits || b.hi.iter().zip(&b.lo).all(|(h, l)| h - l == 1) {
-            out.push(b);
-            continue;
-        }
-        if b.hi[axis] - b.lo[axis] == 1 {
-            // Longest axis is one cell wide: all are; handled above.
-            out.push(b);
-            continue;
-        }
         let mut acc = 0;
         let mut cut = b.lo[axis] + 1;
         for (i, &s) in slabs.iter().enumerate() {
@@ -543,10 +532,49 @@ pub fn plan_chunks(store: &Store, limit: ChunkLimit) -> Vec<CellBox> {
                 break;
             }
         }
-        let mut left = b;
-        let mut right = b;
+        Some(cut)
+    };
+    let halves = |b: &CellBox, axis: usize, cut: usize| {
+        let mut left = *b;
+        let mut right = *b;
         left.hi[axis] = cut;
         right.lo[axis] = cut;
+        (left, right)
+    };
+    while let Some(b) = stack.pop() {
+        let total = store.count(b);
+        if total == 0 {
+            continue;
+        }
+        let fits = match limit {
+            ChunkLimit::Core(t) => total <= t,
+            ChunkLimit::Loaded(t, halo) => loaded(&b, halo) <= t,
+        };
+        if fits || b.hi.iter().zip(&b.lo).all(|(h, l)| h - l == 1) {
+            out.push(b);
+            continue;
+        }
+        // Split at the count median along the axis whose halves load the fewest points
+        // in all. (The longest axis alone cut airborne scenes into horizontal layers,
+        // each loading the dense ground beside it as halo.) Ties: the longest axis.
+        let halo = match limit {
+            ChunkLimit::Loaded(_, h) => h,
+            ChunkLimit::Core(_) => 0.0,
+        };
+        let mut best: Option<(u64, usize, usize, usize)> = None;
+        for axis in 0..3 {
+            let Some(cut) = median_cut(&b, axis) else {
+                continue;
+            };
+            let (l, r) = halves(&b, axis, cut);
+            let cost = loaded(&l, halo) + loaded(&r, halo);
+            let key = (cost, usize::MAX - (b.hi[axis] - b.lo[axis]), axis, cut);
+            if best.is_none_or(|w| (key.0, key.1, key.2) < (w.0, w.1, w.2)) {
+                best = Some(key);
+            }
+        }
+        let (_, _, axis, cut) = best.expect("a box wider than one cell has a split");
+        let (left, right) = halves(&b, axis, cut);
         // Push right first so chunks come out in ascending order (deterministic plan).
         stack.push(right);
         stack.push(left);
