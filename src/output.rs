@@ -20,7 +20,7 @@ pub const SCORE_BYTES: usize = 5;
 pub struct Decisions<'a> {
     /// State per point: ALIVE (kept), IGNORED, or the pass that removed it.
     pub state: &'a [u8],
-    /// Last score per point.
+    /// Last score per point, by global id (empty unless `--mode score`).
     pub score: &'a [f64],
     /// Smoothed coordinates (global frame) for `--mode smooth`.
     pub smoothed: Option<[&'a [f64]; 3]>,

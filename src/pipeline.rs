@@ -149,11 +149,15 @@ impl Drop for ScratchDir {
     }
 }
 
-/// Everything the passes need, indexed by global id where per point.
+/// Everything the passes need, per point by global id or by store slot.
 struct Engine<'a> {
     params: &'a Params,
     store: Store,
+    /// By global id.
     state: ScratchVec<u8>,
+    /// By store slot: a chunk's core points are runs of slots, so a sweep writes this
+    /// nearly in order (by id, a 300M-point run rewrote its pages scattered over the
+    /// whole file for every chunk, and the kernel wrote them back over and over).
     score: ScratchVec<f64>,
     smoothed: Option<[ScratchVec<f64>; 3]>,
     /// The shift method's graph and working arrays, with alive and stale flags by slot.
@@ -348,7 +352,7 @@ fn run_in_pool(cfg: &Config, threads: usize, progress: &dyn crate::Progress) -> 
     let want_smooth = cfg.output.mode == Mode::Smooth;
     let mut eng = Engine {
         params: &cfg.params,
-        score: scratch.alloc::<f64>(n, "score.bin")?,
+        score: scratch.alloc::<f64>(store.len(), "score.bin")?,
         smoothed: if want_smooth {
             Some([
                 scratch.alloc::<f64>(n, "smooth-x.bin")?,
@@ -409,9 +413,14 @@ fn run_in_pool(cfg: &Config, threads: usize, progress: &dyn crate::Progress) -> 
     let t = Instant::now();
     let mut base = 0usize;
     progress.stage("writing", total);
+    let by_id = if cfg.output.mode == Mode::Score {
+        Some(eng.scores_by_id(n, &scratch)?)
+    } else {
+        None
+    };
     let decisions = crate::output::Decisions {
         state: eng.state.as_slice(),
-        score: eng.score.as_slice(),
+        score: by_id.as_ref().map_or(&[][..], |v| v.as_slice()),
         smoothed: eng
             .smoothed
             .as_ref()
@@ -658,7 +667,7 @@ impl Engine<'_> {
         let mut m = Moments::default();
         for s in 0..alive.len() {
             if alive[s] != 0 {
-                score[ids[s] as usize] = v[s];
+                score[s] = v[s];
                 m.push(self.fp.quantise(v[s]));
             }
         }
@@ -718,7 +727,7 @@ impl Engine<'_> {
         (*q * 1.05).max(g.cell * 1e-3)
     }
 
-    /// Runs `f` on every chunk; stores valid core scores by id and merges them. A core
+    /// Runs `f` on every chunk; stores valid core scores by slot and merges them. A core
     /// point that a chunk could not certify gets `resolve(store, state, gid, position,
     /// reach)` at once (an exact computation; `reach` from [`Scores::reach`]), so nothing accumulates over the sweep. Returns
     /// the moments of all the scores.
@@ -753,11 +762,11 @@ impl Engine<'_> {
                     .collect();
                 resolved += bad.len() as u64;
                 for i in (0..c.len()).filter(|&i| c.core[i] && s.valid[i]) {
-                    score[c.id[i] as usize] = s.value[i];
+                    score[c.slot[i] as usize] = s.value[i];
                     moments.push(fp.quantise(s.value[i]));
                 }
                 for (&i, &v) in bad.iter().zip(&exact) {
-                    score[c.id[i] as usize] = v;
+                    score[c.slot[i] as usize] = v;
                     moments.push(fp.quantise(v));
                 }
                 Ok(())
@@ -779,10 +788,9 @@ impl Engine<'_> {
             counts: vec![0; 80],
             overflow: 0,
         };
-        let score = self.score.as_slice();
-        for (g, &s) in self.state.as_slice().iter().enumerate() {
-            if s == ALIVE {
-                let v = score[g];
+        let (score, state) = (self.score.as_slice(), self.state.as_slice());
+        for (&g, &v) in self.store.ids().iter().zip(score) {
+            if state[g as usize] == ALIVE {
                 let b = (v / hi * 80.0).floor();
                 if b >= 80.0 {
                     h.overflow += 1;
@@ -796,15 +804,26 @@ impl Engine<'_> {
 
     /// Marks alive points whose score satisfies `remove` as removed in `pass`.
     fn apply(&mut self, pass: u8, remove: impl Fn(f64) -> bool) -> u64 {
-        let score = self.score.as_slice();
+        let (score, state) = (self.score.as_slice(), self.state.as_mut_slice());
         let mut n = 0;
-        for (g, s) in self.state.as_mut_slice().iter_mut().enumerate() {
-            if *s == ALIVE && remove(score[g]) {
+        for (&g, &v) in self.store.ids().iter().zip(score) {
+            let s = &mut state[g as usize];
+            if *s == ALIVE && remove(v) {
                 *s = pass;
                 n += 1;
             }
         }
         n
+    }
+
+    /// The scores by global id (for `--mode score`), from the slot-ordered ones.
+    fn scores_by_id(&self, n: usize, scratch: &Scratch) -> Result<ScratchVec<f64>> {
+        let mut out = scratch.alloc::<f64>(n, "score-by-id.bin")?;
+        let o = out.as_mut_slice();
+        for (&g, &v) in self.store.ids().iter().zip(self.score.as_slice()) {
+            o[g as usize] = v;
+        }
+        Ok(out)
     }
 }
 
