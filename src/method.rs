@@ -6,7 +6,7 @@
 //! over the global graph instead (see [`crate::shift`]).
 
 use crate::chunk::Chunk;
-use crate::neighbours::{Index, Knn, knn};
+use crate::neighbours::{Index, Knn, knn, knn_summary};
 
 /// Per-point outcome of a chunk (entries are meaningful for core points only).
 #[derive(Debug, Clone, Default)]
@@ -49,16 +49,16 @@ pub fn kth_distance(chunk: &Chunk, index: &Index, k: usize) -> (Scores, Knn) {
     (s, knn)
 }
 
-/// SOR score: mean distance to the k neighbours, from a k-NN computed for the core.
-pub fn sor_scores(chunk: &Chunk, knn: &Knn) -> Scores {
+/// SOR score: mean distance to the k neighbours of every core point.
+pub fn sor_scores(chunk: &Chunk, index: &Index, k: usize) -> Scores {
+    let nn = knn_summary(chunk, index, k, &chunk.core);
     let n = chunk.len();
     let mut s = Scores::new(n);
     for i in 0..n {
-        if chunk.core[i] && knn.len[i] > 0 {
-            let d = knn.dists(i);
-            s.value[i] = d.iter().sum::<f64>() / d.len() as f64;
-            s.valid[i] = knn.certified[i];
-            s.reach[i] = knn.kth(i).unwrap_or(f64::INFINITY);
+        if chunk.core[i] && nn.len[i] > 0 {
+            s.value[i] = nn.mean[i];
+            s.valid[i] = nn.certified[i];
+            s.reach[i] = nn.kth[i];
         }
     }
     s

@@ -487,15 +487,24 @@ impl Knn {
 /// certified flags.
 type TaskResult = (Vec<u32>, Vec<u32>, Vec<(u32, f64)>, Vec<bool>);
 
-/// Computes the k-NN of every chunk point with `select[i]`, in parallel.
+/// Runs the k-NN search of every chunk point with `select[i]`, in parallel tasks of
+/// [`TASK_LEAVES`] leaves; each task folds its points' lists into an accumulator made
+/// by `init` with `each(acc, point, list, certified)`. Returns the accumulators in
+/// task order.
 ///
 /// A list is certified when its k-th neighbour lies strictly inside the completely
 /// loaded region (so no unloaded point can be nearer), when the point is pinned, or
 /// when the chunk holds the whole cloud.
-pub fn knn(chunk: &Chunk, index: &Index, k: usize, select: &[bool]) -> Knn {
-    let n = chunk.len();
+fn for_each_list<R: Send>(
+    chunk: &Chunk,
+    index: &Index,
+    k: usize,
+    select: &[bool],
+    init: impl Fn() -> R + Sync,
+    each: impl Fn(&mut R, usize, &[Cand], bool) + Sync,
+) -> Vec<R> {
     let whole = chunk.region.is_everything();
-    let results: Vec<TaskResult> = index
+    index
         .leaves
         .par_chunks(TASK_LEAVES)
         .map(|leaves| {
@@ -509,10 +518,7 @@ pub fn knn(chunk: &Chunk, index: &Index, k: usize, select: &[bool]) -> Knn {
                 .collect();
             let mut stack = Vec::with_capacity(64);
             let mut out = Vec::with_capacity(k + 8);
-            let mut pts = Vec::new();
-            let mut lens = Vec::new();
-            let mut nb = Vec::new();
-            let mut cert = Vec::new();
+            let mut acc = init();
             for &leaf in leaves {
                 let l = index.nodes[leaf as usize];
                 let mut any = false;
@@ -538,22 +544,37 @@ pub fn knn(chunk: &Chunk, index: &Index, k: usize, select: &[bool]) -> Knn {
                             continue;
                         }
                         index.expand(chunk, i, k, q, &mut out);
-                        pts.push(i as u32);
-                        lens.push(out.len() as u32);
-                        nb.extend(out.iter().map(|c| (c.2, c.0.sqrt())));
-                        cert.push(
-                            whole
-                                || chunk.pinned[i]
-                                || (out.len() == k
-                                    && k > 0
-                                    && out[k - 1].0.sqrt() < chunk.region.clearance(chunk.pos(i))),
-                        );
+                        let certified = whole
+                            || chunk.pinned[i]
+                            || (out.len() == k
+                                && k > 0
+                                && out[k - 1].0.sqrt() < chunk.region.clearance(chunk.pos(i)));
+                        each(&mut acc, i, &out, certified);
                     }
                 }
             }
-            (pts, lens, nb, cert)
+            acc
         })
-        .collect();
+        .collect()
+}
+
+/// Computes the k-NN of every chunk point with `select[i]`, in parallel (see
+/// [`for_each_list`] for certification).
+pub fn knn(chunk: &Chunk, index: &Index, k: usize, select: &[bool]) -> Knn {
+    let n = chunk.len();
+    let results: Vec<TaskResult> = for_each_list(
+        chunk,
+        index,
+        k,
+        select,
+        || (Vec::new(), Vec::new(), Vec::new(), Vec::new()),
+        |(pts, lens, nb, cert): &mut TaskResult, i, out, c| {
+            pts.push(i as u32);
+            lens.push(out.len() as u32);
+            nb.extend(out.iter().map(|c| (c.2, c.0.sqrt())));
+            cert.push(c);
+        },
+    );
     let mut idx = vec![0u32; n * k];
     let mut dist = vec![0f64; n * k];
     let mut len = vec![0u32; n];
@@ -579,6 +600,63 @@ pub fn knn(chunk: &Chunk, index: &Index, k: usize, select: &[bool]) -> Knn {
         certified,
     }
 }
+
+/// What SOR needs of each k-NN list, without keeping the lists.
+#[derive(Debug, Clone, Default)]
+pub struct KnnSummary {
+    /// Mean distance to the neighbours (0 without neighbours).
+    pub mean: Vec<f64>,
+    /// Distance to the k-th neighbour, if the point has k neighbours, else infinity.
+    pub kth: Vec<f64>,
+    /// How many neighbours point i has (0 if not selected).
+    pub len: Vec<u32>,
+    /// As [`Knn::certified`].
+    pub certified: Vec<bool>,
+}
+
+/// The mean and k-th neighbour distances of every chunk point with `select[i]`: what
+/// [`knn`] followed by a mean over each list gives, bit for bit (same summation
+/// order), without the n × k arrays.
+pub fn knn_summary(chunk: &Chunk, index: &Index, k: usize, select: &[bool]) -> KnnSummary {
+    let n = chunk.len();
+    type Row = (u32, f64, f64, u32, bool);
+    let results: Vec<Vec<Row>> = for_each_list(
+        chunk,
+        index,
+        k,
+        select,
+        Vec::new,
+        |rows: &mut Vec<Row>, i, out, c| {
+            let mut sum = 0.0;
+            for e in out {
+                sum += e.0.sqrt();
+            }
+            let len = out.len();
+            let mean = if len > 0 { sum / len as f64 } else { 0.0 };
+            let kth = if len == k && k > 0 {
+                out[k - 1].0.sqrt()
+            } else {
+                f64::INFINITY
+            };
+            rows.push((i as u32, mean, kth, len as u32, c));
+        },
+    );
+    let mut s = KnnSummary {
+        mean: vec![0.0; n],
+        kth: vec![f64::INFINITY; n],
+        len: vec![0; n],
+        certified: vec![false; n],
+    };
+    for (i, mean, kth, len, c) in results.into_iter().flatten() {
+        let i = i as usize;
+        s.mean[i] = mean;
+        s.kth[i] = kth;
+        s.len[i] = len;
+        s.certified[i] = c;
+    }
+    s
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -671,6 +749,29 @@ mod tests {
                 let want: Vec<u64> = brute(&c, i, k).iter().map(|w| w.1).collect();
                 let got: Vec<u64> = knn.of(i).iter().map(|&j| c.id[j as usize]).collect();
                 proptest::prop_assert_eq!(got, want, "point {}", i);
+            }
+        }
+    }
+
+    #[test]
+    fn summary_equals_the_lists_bit_for_bit() {
+        for (n, grid, k) in [(500, 20.0, 16), (300, 6.0, 10), (12, 3.0, 30)] {
+            let c = lattice_cloud(n, 7 + n as u64, grid);
+            let index = Index::build(&c);
+            let sel: Vec<bool> = (0..c.len()).map(|i| i % 3 != 0).collect();
+            let lists = knn(&c, &index, k, &sel);
+            let s = knn_summary(&c, &index, k, &sel);
+            for i in 0..c.len() {
+                let d = lists.dists(i);
+                let mean = if d.is_empty() {
+                    0.0
+                } else {
+                    d.iter().sum::<f64>() / d.len() as f64
+                };
+                assert_eq!(s.mean[i].to_bits(), mean.to_bits(), "point {i}");
+                assert_eq!(s.kth[i], lists.kth(i).unwrap_or(f64::INFINITY));
+                assert_eq!(s.len[i], lists.len[i]);
+                assert_eq!(s.certified[i], lists.certified[i]);
             }
         }
     }

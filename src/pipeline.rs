@@ -34,7 +34,10 @@ use std::time::Instant;
 /// shift method's per-point arrays are global, not per chunk (see [`crate::graph`]).
 fn bytes_per_point(p: &Params) -> usize {
     match p.method {
-        Method::Shift | Method::Sor => 120 + 12 * p.k,
+        // The shift method keeps each chunk's k-NN lists (12 bytes a neighbour) until
+        // they are copied into the graph; SOR keeps only their mean and k-th distance.
+        Method::Shift => 120 + 12 * p.k,
+        Method::Sor => 170,
         Method::Radius => 120,
     }
 }
@@ -530,10 +533,7 @@ impl Engine<'_> {
             let m1 = self.sweep(
                 halo1,
                 progress,
-                |c, idx| {
-                    let (_, knn) = method::kth_distance(c, idx, k);
-                    method::sor_scores(c, &knn)
-                },
+                |c, idx| method::sor_scores(c, idx, k),
                 |store, state, gid, pos, reach| {
                     let nn = store.knn_exact(pos, gid, k, state, reach);
                     nn.iter().map(|c| c.0.sqrt()).sum::<f64>() / nn.len().max(1) as f64
@@ -827,8 +827,9 @@ impl Engine<'_> {
     }
 }
 
-/// Loads the chunks of `plan` with `halo` on a loader thread (one chunk ahead, through
-/// a bounded channel, so at most two chunks exist at once) and runs `f` on each
+/// Loads the chunks of `plan` with `halo` and builds their indexes on a loader thread
+/// (one chunk ahead, through a bounded channel, so at most three chunks exist at once:
+/// one computed, one waiting, one being loaded) and runs `f` on each
 /// non-empty one, with its spatial index, in plan order. Returns the points loaded.
 fn for_each_chunk(
     store: &Store,
@@ -840,12 +841,15 @@ fn for_each_chunk(
     mut f: impl FnMut(&Chunk, &Index) -> Result<()>,
 ) -> Result<u64> {
     progress.stage(&format!("pass {pass_no}"), plan.len() as u64);
-    let (tx, rx) = crossbeam_channel::bounded::<Chunk>(1);
+    let (tx, rx) = crossbeam_channel::bounded::<(Chunk, Option<Index>)>(1);
     std::thread::scope(|sc| -> Result<u64> {
+        // The loader also builds each chunk's index (mostly serial work), so that it
+        // overlaps the previous chunk's parallel queries instead of idling a core.
         sc.spawn(move || {
             for b in plan {
                 let c = store.load(*b, halo, state);
-                if tx.send(c).is_err() {
+                let idx = (!c.is_empty()).then(|| Index::build(&c));
+                if tx.send((c, idx)).is_err() {
                     break;
                 }
             }
@@ -855,14 +859,12 @@ fn for_each_chunk(
         // outside, an error or Ctrl-C here left the scope waiting for it forever.)
         let rx = rx;
         let mut loaded = 0u64;
-        for c in rx.iter() {
+        for (c, idx) in rx.iter() {
             crate::check_interrupt()?;
             progress.inc(1);
-            if c.is_empty() {
-                continue;
-            }
+            let Some(idx) = idx else { continue };
             loaded += c.len() as u64;
-            f(&c, &Index::build(&c))?;
+            f(&c, &idx)?;
         }
         Ok(loaded)
     })
