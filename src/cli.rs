@@ -113,7 +113,7 @@ pub struct DenoiseArgs {
     /// Worker threads (0: all cores).
     #[arg(long, default_value_t = 0)]
     pub threads: usize,
-    /// Memory budget for the heap, e.g. 512MiB, 2GiB [default: shift: a quarter of RAM, at most 1GiB; sor and radius: 64MiB, which is as fast as more].
+    /// Memory budget for the heap, e.g. 512MiB, 2GiB [default: 64MiB; more is barely faster].
     #[arg(long, value_parser = config::parse_size)]
     pub memory: Option<u64>,
     /// Core points per chunk (overrides what --memory implies).
@@ -154,34 +154,10 @@ pub struct InfoArgs {
     pub inputs: Vec<PathBuf>,
 }
 
-/// Default budget for the shift method: a quarter of physical memory, at most 1 GiB, at
-/// least 256 MiB (its per-point graph and smoothing arrays are faster on the heap than in
-/// scratch files: 29 % at 20M points). SOR and radius run as fast with 64 MiB as with
-/// gigabytes (BENCHMARKS.md), so they default to that.
-pub fn default_memory_for(method: MethodArg) -> u64 {
-    match method {
-        MethodArg::Shift => default_memory(),
-        MethodArg::Sor | MethodArg::Radius => 64 << 20,
-    }
-}
-
-/// A quarter of physical memory, at most 1 GiB, at least 256 MiB.
-pub fn default_memory() -> u64 {
-    let total = std::fs::read_to_string("/proc/meminfo")
-        .ok()
-        .and_then(|s| {
-            s.lines()
-                .find(|l| l.starts_with("MemTotal:"))
-                .and_then(|l| {
-                    l.split_whitespace()
-                        .nth(1)
-                        .and_then(|v| v.parse::<u64>().ok())
-                })
-        })
-        .map(|kb| kb * 1024)
-        .unwrap_or(4 << 30);
-    (total / 4).clamp(256 << 20, 1 << 30)
-}
+/// Default memory budget for every method. SOR and radius run as fast with it as with
+/// gigabytes; the shift method 3 % slower than with 1 GiB at 20M points, for 42 instead of
+/// 621 MB of heap (BENCHMARKS.md §8), so it no longer defaults to a quarter of RAM.
+pub const DEFAULT_MEMORY: u64 = 64 << 20;
 
 impl DenoiseArgs {
     /// Converts the flags into a validated configuration (no I/O).
@@ -231,9 +207,7 @@ impl DenoiseArgs {
             include_withheld: self.include_withheld,
             truth_classes: self.truth_class,
             threads: self.threads,
-            memory: self
-                .memory
-                .unwrap_or_else(|| default_memory_for(self.method)),
+            memory: self.memory.unwrap_or(DEFAULT_MEMORY),
             chunk_points: self.chunk_points,
             report: self.report,
             plot: self.plot,

@@ -189,7 +189,7 @@ pub fn describe(path: &Path, memory: u64, k: usize) -> Result<String> {
     let chunks = h.count.div_ceil(chunk).max(1);
     let _ = writeln!(
         s,
-        "  a default denoise (shift, k = {k}) with --memory {} MiB: at least {chunks} chunk(s) of up to {chunk} loaded points (core and halo, halo about 2 k-NN radii); per-point arrays (about 220 bytes a point) in scratch files beside the output beyond {} MiB of heap",
+        "  a default denoise (shift, k = {k}) with --memory {} MiB: at least {chunks} chunk(s) of up to {chunk} loaded points (core and halo, halo about one k-NN radius); per-point arrays (about 220 bytes a point) in scratch files beside the output beyond {} MiB of heap",
         memory >> 20,
         memory >> 21
     );

@@ -143,7 +143,7 @@ fn run(cli: Cli) -> Result<(), pointsieve::Error> {
             use std::io::Write;
             let mut out = std::io::stdout().lock();
             for p in &a.inputs {
-                let text = pointsieve::info::describe(p, cli::default_memory(), 10)?;
+                let text = pointsieve::info::describe(p, cli::DEFAULT_MEMORY, 10)?;
                 match out.write_all(text.as_bytes()).and_then(|_| out.flush()) {
                     Ok(()) => {}
                     // A closed pipe (`info | head`) is not an error.
