@@ -558,8 +558,11 @@ fn for_each_list<R: Send>(
         .collect()
 }
 
-/// Computes the k-NN of every chunk point with `select[i]`, in parallel (see
-/// [`for_each_list`] for certification).
+/// Computes the k-NN of every chunk point with `select[i]`, in parallel.
+///
+/// A list is certified when its k-th neighbour lies strictly inside the completely
+/// loaded region (so no unloaded point can be nearer), when the point is pinned, or
+/// when the chunk holds the whole cloud.
 pub fn knn(chunk: &Chunk, index: &Index, k: usize, select: &[bool]) -> Knn {
     let n = chunk.len();
     let results: Vec<TaskResult> = for_each_list(
