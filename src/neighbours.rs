@@ -147,7 +147,10 @@ impl Index {
             })
             .collect();
         let mut order: Vec<u32> = (0..n as u32).collect();
-        order.par_sort_unstable_by(|&a, &b| {
+        // Serial: the index is built on the chunk loader, a thread outside the run's
+        // pool, where a parallel sort would start rayon's global pool and ignore
+        // `--threads`. It overlaps the previous chunk's queries instead.
+        order.sort_unstable_by(|&a, &b| {
             let (a, b) = (a as usize, b as usize);
             code[a]
                 .cmp(&code[b])

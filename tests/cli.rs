@@ -709,6 +709,50 @@ fn interrupted_runs_leave_nothing_behind() {
     }
 }
 
+/// `--threads 1` means one worker: besides it, only the main thread, the Ctrl-C
+/// handler and the chunk loader may exist. (Regression: the loader built each chunk's
+/// index with a parallel sort, which started rayon's global pool of one thread per core
+/// outside the run's pool.)
+#[test]
+fn threads_flag_bounds_the_threads() {
+    let t = TempDir::new("threads");
+    let input = synth(&t, "scene", 400_000, 5);
+    let out = t.join("o.las");
+    let mut child = bin()
+        .args([
+            "denoise",
+            input.to_str().unwrap(),
+            "-o",
+            out.to_str().unwrap(),
+            "-q",
+            "--method",
+            "sor",
+            "--passes",
+            "3",
+            "--chunk-points",
+            "5000",
+            "--threads",
+            "1",
+        ])
+        .spawn()
+        .unwrap();
+    let tasks = format!("/proc/{}/task", child.id());
+    let (mut most, mut samples) = (0, 0);
+    while child.try_wait().unwrap().is_none() {
+        if let Ok(d) = std::fs::read_dir(&tasks) {
+            most = most.max(d.count());
+            samples += 1;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    }
+    assert!(child.wait().unwrap().success());
+    assert!(
+        samples >= 20,
+        "the run ended before it could be watched ({samples} samples)"
+    );
+    assert!(most <= 4, "{most} threads with --threads 1");
+}
+
 /// The removed set equals that of an independent implementation of SPEC §1
 /// (`benches/reference/sieve_ref.py`, numpy + scipy) on a real tile.
 #[test]
