@@ -114,13 +114,6 @@ struct Query {
     need: usize,
 }
 
-impl Query {
-    #[inline]
-    fn active(&self) -> bool {
-        self.need > 0
-    }
-}
-
 impl Index {
     /// Builds the index over all points of the chunk.
     pub fn build(chunk: &Chunk) -> Index {
@@ -298,13 +291,13 @@ impl Index {
         let l = self.nodes[leaf];
         let qs = &mut qs[..(l.end - l.begin) as usize];
         for (t, q) in (l.begin as usize..).zip(qs.iter_mut()) {
-            if q.active() {
+            if q.need > 0 {
                 self.scan(&l, t, q);
             }
         }
         let worst = |qs: &[Query]| {
             qs.iter()
-                .filter(|q| q.active())
+                .filter(|q| q.need > 0)
                 .fold(f64::NEG_INFINITY, |m, q| m.max(q.cut))
         };
         let mut bound = worst(qs);
@@ -318,7 +311,7 @@ impl Index {
             if node.left == 0 {
                 if n as usize != leaf {
                     for (t, q) in (l.begin as usize..).zip(qs.iter_mut()) {
-                        if q.active() {
+                        if q.need > 0 {
                             self.scan(node, t, q);
                         }
                     }

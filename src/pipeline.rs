@@ -729,8 +729,8 @@ impl Engine<'_> {
 
     /// Runs `f` on every chunk; stores valid core scores by slot and merges them. A core
     /// point that a chunk could not certify gets `resolve(store, state, gid, position,
-    /// reach)` at once (an exact computation; `reach` from [`Scores::reach`]), so nothing accumulates over the sweep. Returns
-    /// the moments of all the scores.
+    /// reach)` at once (an exact computation; `reach` from [`Scores::reach`]), so
+    /// nothing accumulates over the sweep. Returns the moments of all the scores.
     fn sweep(
         &mut self,
         halo: f64,
@@ -829,8 +829,8 @@ impl Engine<'_> {
 
 /// Loads the chunks of `plan` with `halo` and builds their indexes on a loader thread
 /// (one chunk ahead, through a bounded channel, so at most three chunks exist at once:
-/// one computed, one waiting, one being loaded) and runs `f` on each
-/// non-empty one, with its spatial index, in plan order. Returns the points loaded.
+/// one computed, one waiting, one being loaded), and runs `f` on each non-empty one
+/// with its index, in plan order. Returns the points loaded.
 fn for_each_chunk(
     store: &Store,
     state: &[u8],

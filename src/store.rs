@@ -561,19 +561,14 @@ pub fn plan_chunks(store: &Store, limit: ChunkLimit) -> Vec<CellBox> {
             ChunkLimit::Loaded(_, h) => h,
             ChunkLimit::Core(_) => 0.0,
         };
-        let mut best: Option<(u64, usize, usize, usize)> = None;
-        for axis in 0..3 {
-            let Some(cut) = median_cut(&b, axis) else {
-                continue;
-            };
-            let (l, r) = halves(&b, axis, cut);
-            let cost = loaded(&l, halo) + loaded(&r, halo);
-            let key = (cost, usize::MAX - (b.hi[axis] - b.lo[axis]), axis, cut);
-            if best.is_none_or(|w| (key.0, key.1, key.2) < (w.0, w.1, w.2)) {
-                best = Some(key);
-            }
-        }
-        let (_, _, axis, cut) = best.expect("a box wider than one cell has a split");
+        let (axis, cut) = (0..3)
+            .filter_map(|a| median_cut(&b, a).map(|cut| (a, cut)))
+            .min_by_key(|&(a, cut)| {
+                let (l, r) = halves(&b, a, cut);
+                let cost = loaded(&l, halo) + loaded(&r, halo);
+                (cost, std::cmp::Reverse(b.hi[a] - b.lo[a]))
+            })
+            .expect("a box wider than one cell has a split");
         let (left, right) = halves(&b, axis, cut);
         // Push right first so chunks come out in ascending order (deterministic plan).
         stack.push(right);
