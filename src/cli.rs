@@ -2,10 +2,13 @@
 //! validated [`Config`] (or the other subcommands' arguments) and nothing more.
 
 use clap::{Args, Parser, Subcommand, ValueEnum};
-use pointsieve::config::{self, Config, Method, Mode, Output, Params, ShiftKind, Smoother};
+use pointsieve::config::{
+    self, Config, Method, Mode, Output, Params, RadiusParams, ShiftKind, ShiftParams, Smoother,
+    SorParams,
+};
 use std::path::PathBuf;
 
-/// Removes noise and outliers from large point clouds (LAS/LAZ), with bounded memory.
+/// Removes noise and outliers from large point clouds (LAS/LAZ/PLY), with bounded memory.
 #[derive(Debug, Parser)]
 #[command(name = "pointsieve", version, about)]
 pub struct Cli {
@@ -56,45 +59,45 @@ pub enum ModeArg {
 /// `pointsieve denoise`.
 #[derive(Debug, Args)]
 pub struct DenoiseArgs {
-    /// Input LAS/LAZ files (several tiles form one cloud).
+    /// Input LAS, LAZ or PLY files, recognised by their first bytes (several tiles form one cloud).
     #[arg(required = true)]
     pub inputs: Vec<PathBuf>,
-    /// Output file (one input) or existing folder (several inputs). Must end in .las.
+    /// Output file (one input) or existing folder (several inputs): .las, .laz or .ply (the format follows the extension); - for LAS on stdout.
     #[arg(short, long)]
     pub output: PathBuf,
     /// Detector: the paper's shift method, statistical (sor) or radius outlier removal.
     #[arg(long, value_enum, default_value = "shift")]
     pub method: MethodArg,
-    /// Neighbours per point (1..=1000).
-    #[arg(long, default_value_t = 10)]
-    pub k: usize,
-    /// λ of the λ/μ smoother (0 < λ < 1).
-    #[arg(long, default_value_t = 0.5, allow_negative_numbers = true)]
-    pub lambda: f64,
-    /// μ of the λ/μ smoother (-1 < μ < -λ).
-    #[arg(long, default_value_t = -0.53, allow_negative_numbers = true)]
-    pub mu: f64,
-    /// Smoothing iterations N.
-    #[arg(long, default_value_t = 10)]
-    pub iterations: usize,
-    /// Threshold coefficient c: remove scores above m + c·σ (> 0).
-    #[arg(long, default_value_t = 2.0, allow_negative_numbers = true)]
-    pub sigma: f64,
+    /// Neighbours per point (1..=1000) [shift, sor; default: 10].
+    #[arg(long)]
+    pub k: Option<usize>,
+    /// λ of the λ/μ smoother (0 < λ < 1) [shift; default: 0.5].
+    #[arg(long, allow_negative_numbers = true)]
+    pub lambda: Option<f64>,
+    /// μ of the λ/μ smoother (-1 < μ < -λ) [shift; default: -0.53].
+    #[arg(long, allow_negative_numbers = true)]
+    pub mu: Option<f64>,
+    /// Smoothing iterations N [shift; default: 10].
+    #[arg(long)]
+    pub iterations: Option<usize>,
+    /// Threshold coefficient c: remove scores above m + c·σ (> 0) [shift, sor; default: 2].
+    #[arg(long, allow_negative_numbers = true)]
+    pub sigma: Option<f64>,
     /// Maximum passes; stops early when a pass removes nothing [default: 3 for shift; 1 for sor and radius, as PCL, Open3D and PDAL run them].
     #[arg(long)]
     pub passes: Option<usize>,
-    /// Shift measure: along the PCA normal, or the full displacement.
-    #[arg(long, value_enum, default_value = "normal")]
-    pub shift: ShiftArg,
-    /// Low-pass smoother.
-    #[arg(long, value_enum, default_value = "taubin")]
-    pub smoother: SmootherArg,
-    /// Radius R of --method radius.
-    #[arg(long, default_value_t = 1.0, allow_negative_numbers = true)]
-    pub radius: f64,
-    /// Minimum neighbours M within R for --method radius.
-    #[arg(long, default_value_t = 2)]
-    pub min_neighbours: usize,
+    /// Shift measure: along the PCA normal, or the full displacement [shift; default: normal].
+    #[arg(long, value_enum)]
+    pub shift: Option<ShiftArg>,
+    /// Low-pass smoother [shift; default: taubin].
+    #[arg(long, value_enum)]
+    pub smoother: Option<SmootherArg>,
+    /// Radius R [radius; default: 1].
+    #[arg(long, allow_negative_numbers = true)]
+    pub radius: Option<f64>,
+    /// Minimum neighbours M within R [radius; default: 2].
+    #[arg(long)]
+    pub min_neighbours: Option<usize>,
     /// Classes that take no part, e.g. 2,7,18.
     #[arg(long, value_delimiter = ',')]
     pub ignore_class: Vec<u8>,
@@ -149,7 +152,7 @@ pub struct SynthArgs {
 /// `pointsieve info`.
 #[derive(Debug, Args)]
 pub struct InfoArgs {
-    /// Input LAS/LAZ files.
+    /// Input LAS, LAZ or PLY files.
     #[arg(required = true)]
     pub inputs: Vec<PathBuf>,
 }
@@ -160,33 +163,89 @@ pub struct InfoArgs {
 pub const DEFAULT_MEMORY: u64 = 64 << 20;
 
 impl DenoiseArgs {
+    /// The detector's parameters from its own flags; a flag of another method is an
+    /// error rather than silently ignored.
+    fn method(&self) -> Result<Method, pointsieve::Error> {
+        let given = |set: bool, flag: &str, methods: &str| -> Result<(), pointsieve::Error> {
+            if set {
+                Err(pointsieve::Error::Config(format!(
+                    "--{flag} applies to --method {methods} only"
+                )))
+            } else {
+                Ok(())
+            }
+        };
+        let shift_only = [
+            (self.lambda.is_some(), "lambda"),
+            (self.mu.is_some(), "mu"),
+            (self.iterations.is_some(), "iterations"),
+            (self.shift.is_some(), "shift"),
+            (self.smoother.is_some(), "smoother"),
+        ];
+        let radius_only = [
+            (self.radius.is_some(), "radius"),
+            (self.min_neighbours.is_some(), "min-neighbours"),
+        ];
+        let knn = [(self.k.is_some(), "k"), (self.sigma.is_some(), "sigma")];
+        Ok(match self.method {
+            MethodArg::Shift => {
+                for (set, flag) in radius_only {
+                    given(set, flag, "radius")?;
+                }
+                let d = ShiftParams::default();
+                Method::Shift(ShiftParams {
+                    k: self.k.unwrap_or(d.k),
+                    lambda: self.lambda.unwrap_or(d.lambda),
+                    mu: self.mu.unwrap_or(d.mu),
+                    iterations: self.iterations.unwrap_or(d.iterations),
+                    sigma: self.sigma.unwrap_or(d.sigma),
+                    shift: match self.shift {
+                        None => d.shift,
+                        Some(ShiftArg::Normal) => ShiftKind::Normal,
+                        Some(ShiftArg::Full) => ShiftKind::Full,
+                    },
+                    smoother: match self.smoother {
+                        None => d.smoother,
+                        Some(SmootherArg::Taubin) => Smoother::Taubin,
+                        Some(SmootherArg::Laplacian) => Smoother::Laplacian,
+                    },
+                })
+            }
+            MethodArg::Sor => {
+                for (set, flag) in shift_only {
+                    given(set, flag, "shift")?;
+                }
+                for (set, flag) in radius_only {
+                    given(set, flag, "radius")?;
+                }
+                let d = SorParams::default();
+                Method::Sor(SorParams {
+                    k: self.k.unwrap_or(d.k),
+                    sigma: self.sigma.unwrap_or(d.sigma),
+                })
+            }
+            MethodArg::Radius => {
+                for (set, flag) in shift_only {
+                    given(set, flag, "shift")?;
+                }
+                for (set, flag) in knn {
+                    given(set, flag, "shift and sor")?;
+                }
+                let d = RadiusParams::default();
+                Method::Radius(RadiusParams {
+                    radius: self.radius.unwrap_or(d.radius),
+                    min_neighbours: self.min_neighbours.unwrap_or(d.min_neighbours),
+                })
+            }
+        })
+    }
+
     /// Converts the flags into a validated configuration (no I/O).
     pub fn into_config(self) -> Result<Config, pointsieve::Error> {
+        let method = self.method()?;
         let params = Params {
-            method: match self.method {
-                MethodArg::Shift => Method::Shift,
-                MethodArg::Sor => Method::Sor,
-                MethodArg::Radius => Method::Radius,
-            },
-            k: self.k,
-            lambda: self.lambda,
-            mu: self.mu,
-            iterations: self.iterations,
-            sigma: self.sigma,
-            passes: self.passes.unwrap_or(match self.method {
-                MethodArg::Shift => 3,
-                MethodArg::Sor | MethodArg::Radius => 1,
-            }),
-            shift: match self.shift {
-                ShiftArg::Normal => ShiftKind::Normal,
-                ShiftArg::Full => ShiftKind::Full,
-            },
-            smoother: match self.smoother {
-                SmootherArg::Taubin => Smoother::Taubin,
-                SmootherArg::Laplacian => Smoother::Laplacian,
-            },
-            radius: self.radius,
-            min_neighbours: self.min_neighbours,
+            passes: self.passes.unwrap_or(method.default_passes()),
+            method,
         };
         let mode = match self.mode {
             ModeArg::Remove => Mode::Remove,

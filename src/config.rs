@@ -1,167 +1,12 @@
 //! Validated run configuration. Built once (by the CLI or a library user) and checked
 //! before any file is opened; nothing downstream re-validates.
 
-use crate::error::Error;
+use pointsieve_core::Error;
+pub use pointsieve_core::params::{
+    Method, Params, RadiusParams, ShiftKind, ShiftParams, Smoother, SorParams,
+};
+pub use pointsieve_io::output::Mode;
 use std::path::PathBuf;
-
-/// Which detector runs.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Method {
-    /// The paper's method: shift after low-pass smoothing, Gaussian threshold.
-    Shift,
-    /// Statistical outlier removal: mean k-NN distance, threshold m + c·σ.
-    Sor,
-    /// Radius outlier removal: fewer than M neighbours within R.
-    Radius,
-}
-
-/// The low-pass smoother of the shift method.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Smoother {
-    /// λ/μ (Taubin): λ step then μ step, N times.
-    Taubin,
-    /// Plain Laplacian (Gaussian): λ step N times (μ = 0).
-    Laplacian,
-}
-
-/// How the shift is measured.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum ShiftKind {
-    /// Along the PCA normal of the smoothed neighbourhood.
-    Normal,
-    /// The full displacement |x − p|.
-    Full,
-}
-
-/// What the output holds.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Mode {
-    /// Kept points only.
-    Remove,
-    /// All points; removed ones get the noise class.
-    Classify,
-    /// All points; removed ones get the withheld flag.
-    Withheld,
-    /// All points plus extra bytes `sieve_shift` and `sieve_pass`.
-    Score,
-    /// All points with their λ/μ-smoothed coordinates (the classic smoothing result).
-    Smooth,
-}
-
-/// Parameters of the detector, validated.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Params {
-    /// Detector.
-    pub method: Method,
-    /// Neighbours per point.
-    pub k: usize,
-    /// λ (0 < λ < 1).
-    pub lambda: f64,
-    /// μ (μ < −λ).
-    pub mu: f64,
-    /// Smoothing iterations N.
-    pub iterations: usize,
-    /// Threshold coefficient c in T = m + c·σ.
-    pub sigma: f64,
-    /// Maximum passes.
-    pub passes: usize,
-    /// Shift measure.
-    pub shift: ShiftKind,
-    /// Smoother.
-    pub smoother: Smoother,
-    /// Radius R of the radius method.
-    pub radius: f64,
-    /// Minimum neighbours M of the radius method.
-    pub min_neighbours: usize,
-}
-
-impl Default for Params {
-    fn default() -> Params {
-        Params {
-            method: Method::Shift,
-            k: 10,
-            lambda: 0.5,
-            mu: -0.53,
-            iterations: 10,
-            sigma: 2.0,
-            passes: 3,
-            shift: ShiftKind::Normal,
-            smoother: Smoother::Taubin,
-            radius: 1.0,
-            min_neighbours: 2,
-        }
-    }
-}
-
-impl Params {
-    /// Checks every value against its allowed range; the error names the flag.
-    pub fn validate(&self) -> Result<(), Error> {
-        let bad = |flag: &str, msg: String| Err(Error::Config(format!("--{flag}: {msg}")));
-        if self.k < 1 || self.k > 1000 {
-            return bad("k", format!("must be in 1..=1000, got {}", self.k));
-        }
-        if !(self.lambda > 0.0 && self.lambda < 1.0) {
-            return bad(
-                "lambda",
-                format!("must satisfy 0 < λ < 1, got {}", self.lambda),
-            );
-        }
-        if self.smoother == Smoother::Taubin && !(self.mu < -self.lambda && self.mu > -1.0) {
-            return bad(
-                "mu",
-                format!(
-                    "must satisfy -1 < μ < -λ = {}, got {}",
-                    -self.lambda, self.mu
-                ),
-            );
-        }
-        if self.iterations < 1 || self.iterations > 10_000 {
-            return bad(
-                "iterations",
-                format!("must be in 1..=10000, got {}", self.iterations),
-            );
-        }
-        if !(self.sigma > 0.0 && self.sigma.is_finite()) {
-            return bad(
-                "sigma",
-                format!("must be a finite number > 0, got {}", self.sigma),
-            );
-        }
-        if self.passes < 1 || self.passes > 100 {
-            return bad("passes", format!("must be in 1..=100, got {}", self.passes));
-        }
-        if self.method == Method::Radius {
-            if !(self.radius > 0.0 && self.radius.is_finite()) {
-                return bad(
-                    "radius",
-                    format!("must be a finite number > 0, got {}", self.radius),
-                );
-            }
-            if self.min_neighbours < 1 {
-                return bad("min-neighbours", "must be at least 1".into());
-            }
-        }
-        Ok(())
-    }
-
-    /// The step factors of the smoother, in order.
-    pub fn factors(&self) -> Vec<f64> {
-        crate::smooth::factors(
-            self.smoother == Smoother::Taubin,
-            self.lambda,
-            self.mu,
-            self.iterations,
-        )
-    }
-
-    /// Smoothing steps (each widens the dependency radius by one ε).
-    pub fn steps(&self) -> usize {
-        match self.smoother {
-            Smoother::Taubin => 2 * self.iterations,
-            Smoother::Laplacian => self.iterations,
-        }
-    }
-}
 
 /// Which points take part, and how the output is written.
 #[derive(Debug, Clone, PartialEq)]
@@ -177,7 +22,7 @@ pub struct Output {
 /// A whole validated run.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Config {
-    /// Input files (LAS/LAZ), treated as one cloud.
+    /// Input files (LAS/LAZ/PLY), treated as one cloud.
     pub inputs: Vec<PathBuf>,
     /// Output.
     pub output: Output,
@@ -223,7 +68,7 @@ impl Config {
                 "--chunk-points: must be at least 64, got {c}"
             )));
         }
-        if self.output.mode == Mode::Smooth && self.params.method != Method::Shift {
+        if self.output.mode == Mode::Smooth && !matches!(self.params.method, Method::Shift(_)) {
             return Err(Error::Config("--mode smooth needs --method shift".into()));
         }
         Ok(())
@@ -258,53 +103,6 @@ pub fn parse_size(s: &str) -> Result<u64, String> {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn ranges_are_checked_and_named() {
-        let ok = Params::default();
-        assert!(ok.validate().is_ok());
-        for (p, flag) in [
-            (Params { k: 0, ..ok.clone() }, "--k"),
-            (
-                Params {
-                    lambda: 1.0,
-                    ..ok.clone()
-                },
-                "--lambda",
-            ),
-            (
-                Params {
-                    mu: -0.4,
-                    ..ok.clone()
-                },
-                "--mu",
-            ),
-            (
-                Params {
-                    sigma: 0.0,
-                    ..ok.clone()
-                },
-                "--sigma",
-            ),
-            (
-                Params {
-                    passes: 0,
-                    ..ok.clone()
-                },
-                "--passes",
-            ),
-            (
-                Params {
-                    iterations: 0,
-                    ..ok.clone()
-                },
-                "--iterations",
-            ),
-        ] {
-            let e = p.validate().unwrap_err().to_string();
-            assert!(e.contains(flag), "{e}");
-        }
-    }
 
     #[test]
     fn sizes() {

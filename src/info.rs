@@ -1,7 +1,8 @@
 //! `pointsieve info`: what a file holds and what a denoise run would cost.
 
-use crate::error::Result;
-use crate::io::las::LasInput;
+use pointsieve_core::Result;
+use pointsieve_engine::detect::{Needs, max_loaded_points};
+use pointsieve_io::las::LasInput;
 use std::fmt::Write as _;
 use std::path::Path;
 
@@ -181,15 +182,11 @@ pub fn describe(path: &Path, memory: u64, k: usize) -> Result<String> {
     let _ = writeln!(s, "  classes: {}", hist.join(", "));
     let _ = writeln!(s, "  withheld: {withheld}");
     // Cost: chunk plan from the budget (as the pipeline computes it).
-    let params = crate::config::Params {
-        k,
-        ..crate::config::Params::default()
-    };
-    let chunk = crate::pipeline::max_loaded_points(memory, &params);
+    let chunk = max_loaded_points(memory, Needs::Graph { k });
     let chunks = h.count.div_ceil(chunk).max(1);
     let _ = writeln!(
         s,
-        "  a default denoise (shift, k = {k}) with --memory {} MiB: at least {chunks} chunk(s) of up to {chunk} loaded points (core and halo, halo about one k-NN radius); per-point arrays (about 220 bytes a point) in scratch files beside the output beyond {} MiB of heap",
+        "  a default denoise (shift, k = {k}) with --memory {} MiB: at least {chunks} chunk(s) of up to {chunk} loaded points (core and halo; the halo is the 90th percentile of the k-th neighbour distance, sampled); per-point arrays (about 220 bytes a point) in scratch files beside the output beyond {} MiB of heap",
         memory >> 20,
         memory >> 21
     );

@@ -1,86 +1,34 @@
 //! # pointsieve
 //!
-//! Removes noise and outliers from large point clouds (LAS/LAZ) with bounded memory,
-//! by the method of *Denoising point cloud* (2011): smooth a copy of the cloud with a
-//! low-pass filter (λ/μ), measure how far each point moved along its normal, fit a
-//! Gaussian to those shifts and remove the points beyond m + c·σ; repeat.
+//! Removes noise and outliers from large point clouds (LAS/LAZ/PLY) with bounded
+//! memory: the paper *Denoising point cloud* (2011), SOR and radius outlier removal on
+//! one out-of-core engine whose result does not depend on chunks, threads or tiling.
 //!
-//! Data flow, one module per step:
+//! The layers, each a crate that depends only on the ones before it (ARCHITECTURE.md):
 //!
-//! - [`io`]: LAS/LAZ/PLY in (streamed) and out (records copied byte for byte).
-//! - [`store`]: the participating points binned by grid cell, heap or scratch file.
-//! - [`chunk`]: a loaded chunk (core + halo) and the region it certainly covers.
-//! - [`neighbours`]: k-NN with the (distance, id) tie-break, over a k-d tree of its own
-//!   that answers the queries of a leaf together.
-//! - [`method`]: k-th distance, SOR and radius scores on one chunk.
-//! - [`graph`]: every point's exact k-NN list by store slot, kept across passes.
-//! - [`shift`], [`smooth`], [`normal`]: the paper's shift over the graph: λ/μ (or
-//!   Laplacian) smoothing, PCA normals.
-//! - [`stats`]: exact, order-independent merging of ε, m and σ.
-//! - [`pipeline`]: passes over chunks, certification, masks.
-//! - [`output`]: one output per input, in the format its extension names.
-//! - [`report`]: summary, JSON report, truth scores. [`synth`]: test clouds with truth.
-//!
-//! The result is identical for any chunk size and thread count, and equal to the
-//! in-core result (one chunk holding the whole cloud).
+//! - `pointsieve-core` ([`core`]): the arithmetic (k-NN, smoothing, normals, statistics,
+//!   scores, parameters). No files, no engine.
+//! - `pointsieve-engine` ([`engine`]): store, chunk plan, sweeps, graph, scratch arrays
+//!   and the memory budget, the detectors and the pass loop. No file formats.
+//! - `pointsieve-io` ([`io`]): LAS/LAZ/PLY readers and writers, staged outputs. No
+//!   arithmetic.
+//! - this crate: a whole run ([`run`]): configuration ([`config`]), the output plan
+//!   checked before any work ([`plan`]), ingest, engine, writing, the report and plot
+//!   ([`report`]), `info` ([`info`]) and generated clouds ([`synth`], a tool beside the
+//!   library). The `pointsieve` binary adds only the CLI.
 #![deny(missing_docs)]
-// Per-axis loops over [f64; 3] read better indexed than zipped.
-#![allow(clippy::needless_range_loop)]
 
-pub mod chunk;
 pub mod config;
-pub mod error;
-pub mod graph;
 pub mod info;
-pub mod io;
-pub mod method;
-pub mod neighbours;
-pub mod normal;
-pub mod output;
-pub mod pipeline;
+pub mod plan;
 pub mod report;
-pub mod shift;
-pub mod smooth;
-pub mod stats;
-pub mod store;
+pub mod run;
 pub mod synth;
 
 pub use config::Config;
-pub use error::{Error, Result};
-
-use std::sync::atomic::{AtomicBool, Ordering};
-
-/// Receives progress of long work (the CLI draws bars; the library never prints).
-pub trait Progress: Sync {
-    /// A new stage with `total` units of work.
-    fn stage(&self, name: &str, total: u64);
-    /// `n` more units done.
-    fn inc(&self, n: u64);
-    /// The current stage is done.
-    fn finish(&self);
-}
-
-/// Progress that goes nowhere.
-pub struct NoProgress;
-
-impl Progress for NoProgress {
-    fn stage(&self, _: &str, _: u64) {}
-    fn inc(&self, _: u64) {}
-    fn finish(&self) {}
-}
-
-static INTERRUPTED: AtomicBool = AtomicBool::new(false);
-
-/// Asks a running job to stop at the next chunk or block (from a signal handler).
-pub fn request_interrupt() {
-    INTERRUPTED.store(true, Ordering::SeqCst);
-}
-
-/// Fails with [`Error::Interrupted`] once an interrupt was requested.
-pub fn check_interrupt() -> Result<()> {
-    if INTERRUPTED.load(Ordering::Relaxed) {
-        Err(Error::Interrupted)
-    } else {
-        Ok(())
-    }
-}
+pub use pointsieve_core as core;
+pub use pointsieve_core::run::{Cancel, NoProgress, Progress};
+pub use pointsieve_core::{Error, Result};
+pub use pointsieve_engine as engine;
+pub use pointsieve_io as io;
+pub use run::{RunContext, run};

@@ -56,14 +56,20 @@ fn main() -> ExitCode {
             default_hook(info);
         }
     }));
+    // The run's context: the signal handler holds clones of its token and registry.
     // First Ctrl-C / SIGTERM: stop at the next block or chunk and clean up. Second: now.
-    let _ = ctrlc::set_handler(|| {
-        if pointsieve::check_interrupt().is_err() {
-            pointsieve::io::remove_temps();
-            std::process::exit(1);
-        }
-        pointsieve::request_interrupt();
-    });
+    let cancel = pointsieve::Cancel::new();
+    let temps = pointsieve::io::Temps::new();
+    {
+        let (cancel, temps) = (cancel.clone(), temps.clone());
+        let _ = ctrlc::set_handler(move || {
+            if cancel.is_requested() {
+                temps.remove_all();
+                std::process::exit(1);
+            }
+            cancel.request();
+        });
+    }
     let cli = match Cli::try_parse() {
         Ok(c) => c,
         Err(e) => {
@@ -72,7 +78,7 @@ fn main() -> ExitCode {
             return ExitCode::from(code);
         }
     };
-    match run(cli) {
+    match run(cli, cancel, temps) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("pointsieve: error: {e}");
@@ -81,11 +87,22 @@ fn main() -> ExitCode {
     }
 }
 
-fn run(cli: Cli) -> Result<(), pointsieve::Error> {
+fn run(
+    cli: Cli,
+    cancel: pointsieve::Cancel,
+    temps: pointsieve::io::Temps,
+) -> Result<(), pointsieve::Error> {
     match cli.command {
         Command::Denoise(args) => {
             let cfg = args.into_config()?;
-            let report = pointsieve::pipeline::run(&cfg, &Bars::new(cfg.quiet))?;
+            let bars = Bars::new(cfg.quiet);
+            let cx = pointsieve::RunContext {
+                cancel,
+                temps,
+                progress: &bars,
+            };
+            // The report and the plot are written by the run, with its outputs.
+            let report = pointsieve::run(&cfg, &cx)?;
             for w in &report.warnings {
                 eprintln!("pointsieve: warning: {w}");
             }
@@ -93,13 +110,6 @@ fn run(cli: Cli) -> Result<(), pointsieve::Error> {
                 for n in &report.notes {
                     eprintln!("pointsieve: {n}");
                 }
-            }
-            if let Some(path) = &cfg.report {
-                let json = serde_json::to_string_pretty(&report).expect("report serialises");
-                std::fs::write(path, json).map_err(|e| pointsieve::Error::io(path, e))?;
-            }
-            if let Some(path) = &cfg.plot {
-                pointsieve::report::plot_svg(path, &report)?;
             }
             if !cfg.quiet {
                 for p in &report.passes {
@@ -132,7 +142,8 @@ fn run(cli: Cli) -> Result<(), pointsieve::Error> {
                     a.kind
                 ))
             })?;
-            let n = pointsieve::io::write_synth_las(kind, a.points, a.seed, &a.output, 50_000_000)?;
+            let n =
+                pointsieve::synth::write_synth_las(kind, a.points, a.seed, &a.output, 50_000_000)?;
             eprintln!(
                 "wrote {n} points to {} (noise has class 7)",
                 a.output.display()

@@ -1,62 +1,16 @@
 //! What a run reports: per-pass statistics, timings, memory, truth scores, and the
 //! JSON report (`--report`). The schema is versioned; keys are stable.
 
-use crate::config::{Config, Method, Mode, ShiftKind, Smoother};
-use crate::io::source::Source;
-use crate::store::{ALIVE, IGNORED};
+use crate::config::{Config, Method, ShiftKind, Smoother};
+use pointsieve_core::ids::PointState;
+pub use pointsieve_engine::report::{Histogram, PassReport};
+use pointsieve_io::Source;
 use serde::Serialize;
 use std::path::PathBuf;
 use std::time::Instant;
 
 /// Version of the JSON report schema.
-pub const SCHEMA_VERSION: u32 = 1;
-
-/// Statistics of one pass.
-#[derive(Debug, Clone, Default, Serialize)]
-pub struct PassReport {
-    /// Pass number, from 1.
-    pub pass: usize,
-    /// Points taking part at the start of the pass.
-    pub alive: u64,
-    /// ε (mean k-th neighbour distance); 0 for sor and radius.
-    pub eps: f64,
-    /// Mean m of the scores.
-    pub mean: f64,
-    /// Population standard deviation σ of the scores.
-    pub std_dev: f64,
-    /// Threshold T = m + c·σ (for radius: the minimum neighbour count).
-    pub threshold: f64,
-    /// Points removed in this pass.
-    pub removed: u64,
-    /// Chunks processed.
-    pub chunks: usize,
-    /// Points loaded over all chunks of the pass, core and halo: divided by the points
-    /// taking part, the chunking overhead.
-    pub loaded: u64,
-    /// Halo width of the chunk sweep (the k-NN sweep; the shift method's smoothing runs
-    /// over the global graph and needs none).
-    pub halo: f64,
-    /// k-NN lists computed in this pass (shift: every point in pass 1, afterwards only
-    /// those that lost a neighbour; sor and radius: 0, not tracked).
-    pub knn_queries: u64,
-    /// Wall time of the pass.
-    pub seconds: f64,
-    /// Histogram of the scores judged in this pass (shift and sor).
-    pub histogram: Option<Histogram>,
-}
-
-/// A histogram of scores with equal bins over `[lo, hi)`.
-#[derive(Debug, Clone, Default, Serialize)]
-pub struct Histogram {
-    /// Lower edge of the first bin.
-    pub lo: f64,
-    /// Upper edge of the last bin.
-    pub hi: f64,
-    /// Points per bin.
-    pub counts: Vec<u64>,
-    /// Points at or above `hi`.
-    pub overflow: u64,
-}
+pub const SCHEMA_VERSION: u32 = 2;
 
 /// Precision, recall and F1 of removed points against labelled noise.
 #[derive(Debug, Clone, Default, Serialize)]
@@ -115,13 +69,13 @@ pub struct Truth {
 
 impl Truth {
     /// Scores a state array (pass number per removed point) against labels.
-    pub fn score(truth: &[u8], state: &[u8], passes: usize) -> Truth {
+    pub fn score(truth: &[u8], state: &[PointState], passes: usize) -> Truth {
         let labelled = truth.iter().filter(|&&t| t != 0).count() as u64;
         let mut after_pass = Vec::new();
         for p in 1..=passes.max(1) {
             let (mut tp, mut fp) = (0, 0);
             for (t, s) in truth.iter().zip(state) {
-                if *s != ALIVE && *s != IGNORED && (*s as usize) <= p {
+                if s.removed_pass().is_some_and(|r| r as usize <= p) {
                     if *t != 0 {
                         tp += 1;
                     } else {
@@ -204,18 +158,30 @@ impl RunReport {
     /// An empty report for a run about to start.
     pub fn new(cfg: &Config, inputs: &[Source], threads: usize) -> RunReport {
         let p = &cfg.params;
-        let parameters = serde_json::json!({
-            "method": match p.method { Method::Shift => "shift", Method::Sor => "sor", Method::Radius => "radius" },
-            "k": p.k, "lambda": p.lambda, "mu": p.mu, "iterations": p.iterations,
-            "sigma": p.sigma, "passes": p.passes,
-            "shift": match p.shift { ShiftKind::Normal => "normal", ShiftKind::Full => "full" },
-            "smoother": match p.smoother { Smoother::Taubin => "taubin", Smoother::Laplacian => "laplacian" },
-            "radius": p.radius, "min_neighbours": p.min_neighbours,
-            "mode": match cfg.output.mode { Mode::Remove => "remove", Mode::Classify => "classify", Mode::Withheld => "withheld", Mode::Score => "score", Mode::Smooth => "smooth" },
+        // Each method reports its own parameters (a radius run has no λ).
+        let mut parameters = match &p.method {
+            Method::Shift(s) => serde_json::json!({
+                "k": s.k, "lambda": s.lambda, "mu": s.mu, "iterations": s.iterations,
+                "sigma": s.sigma,
+                "shift": match s.shift { ShiftKind::Normal => "normal", ShiftKind::Full => "full" },
+                "smoother": match s.smoother { Smoother::Taubin => "taubin", Smoother::Laplacian => "laplacian" },
+            }),
+            Method::Sor(s) => serde_json::json!({ "k": s.k, "sigma": s.sigma }),
+            Method::Radius(r) => serde_json::json!({
+                "radius": r.radius, "min_neighbours": r.min_neighbours,
+            }),
+        };
+        let common = serde_json::json!({
+            "method": p.method.name(),
+            "passes": p.passes,
+            "mode": cfg.output.mode.name(),
             "class": cfg.output.class,
             "ignore_classes": cfg.ignore_classes, "include_withheld": cfg.include_withheld,
             "truth_classes": cfg.truth_classes,
         });
+        if let (Some(m), Some(c)) = (parameters.as_object_mut(), common.as_object()) {
+            m.extend(c.iter().map(|(k, v)| (k.clone(), v.clone())));
+        }
         RunReport {
             schema_version: SCHEMA_VERSION,
             tool_version: env!("CARGO_PKG_VERSION").to_string(),
@@ -283,8 +249,10 @@ pub fn peak_rss() -> Option<u64> {
 
 /// Draws the paper's Figures 1–2 for every pass: the histogram of scores (log count
 /// axis, since the outlier tail is what matters), the fitted Gaussian and the threshold.
-pub fn plot_svg(path: &std::path::Path, report: &RunReport) -> crate::Result<()> {
+/// Returns the SVG text; `path` names the plot in errors.
+pub fn plot_svg(path: &std::path::Path, report: &RunReport) -> crate::Result<String> {
     use plotters::prelude::*;
+    let mut svg = String::new();
     let passes: Vec<&PassReport> = report
         .passes
         .iter()
@@ -292,16 +260,17 @@ pub fn plot_svg(path: &std::path::Path, report: &RunReport) -> crate::Result<()>
         .collect();
     let rows = passes.len().max(1) as u32;
     let err = |e: String| crate::Error::io(path, std::io::Error::other(e));
-    let root = SVGBackend::new(path, (900, 320 * rows)).into_drawing_area();
-    root.fill(&WHITE).map_err(|e| err(e.to_string()))?;
-    let panels = root.split_evenly((rows as usize, 1));
-    for (p, area) in passes.iter().zip(panels.iter()) {
-        let h = p.histogram.as_ref().expect("filtered");
-        let n = h.counts.len();
-        let w = (h.hi - h.lo) / n as f64;
-        let total: u64 = h.counts.iter().sum::<u64>() + h.overflow;
-        let ymax = h.counts.iter().copied().max().unwrap_or(1).max(1) as f64 * 2.0;
-        let mut chart = ChartBuilder::on(area)
+    {
+        let root = SVGBackend::with_string(&mut svg, (900, 320 * rows)).into_drawing_area();
+        root.fill(&WHITE).map_err(|e| err(e.to_string()))?;
+        let panels = root.split_evenly((rows as usize, 1));
+        for (p, area) in passes.iter().zip(panels.iter()) {
+            let h = p.histogram.as_ref().expect("filtered");
+            let n = h.counts.len();
+            let w = (h.hi - h.lo) / n as f64;
+            let total: u64 = h.counts.iter().sum::<u64>() + h.overflow;
+            let ymax = h.counts.iter().copied().max().unwrap_or(1).max(1) as f64 * 2.0;
+            let mut chart = ChartBuilder::on(area)
             .caption(
                 format!(
                     "pass {}: {} points, m = {:.4}, σ = {:.4}, T = {:.4}, removed {} ({} beyond the axis)",
@@ -314,58 +283,61 @@ pub fn plot_svg(path: &std::path::Path, report: &RunReport) -> crate::Result<()>
             .y_label_area_size(60)
             .build_cartesian_2d(h.lo..h.hi, (0.5f64..ymax).log_scale())
             .map_err(|e| err(e.to_string()))?;
-        chart
-            .configure_mesh()
-            .x_desc("score (shift along the normal, or mean k-NN distance)")
-            .y_desc("points per bin")
-            .draw()
-            .map_err(|e| err(e.to_string()))?;
-        chart
-            .draw_series(
-                h.counts
-                    .iter()
-                    .enumerate()
-                    .filter(|(_, c)| **c > 0)
-                    .map(|(i, &c)| {
-                        let x0 = h.lo + i as f64 * w;
-                        Rectangle::new([(x0, 0.5), (x0 + w, c as f64)], BLUE.mix(0.5).filled())
-                    }),
-            )
-            .map_err(|e| err(e.to_string()))?
-            .label("histogram")
-            .legend(|(x, y)| Rectangle::new([(x, y - 5), (x + 10, y + 5)], BLUE.mix(0.5).filled()));
-        if p.std_dev > 0.0 {
-            let g = |x: f64| {
-                let z = (x - p.mean) / p.std_dev;
-                total as f64 * w * (-0.5 * z * z).exp()
-                    / (p.std_dev * (2.0 * std::f64::consts::PI).sqrt())
-            };
+            chart
+                .configure_mesh()
+                .x_desc("score (shift along the normal, or mean k-NN distance)")
+                .y_desc("points per bin")
+                .draw()
+                .map_err(|e| err(e.to_string()))?;
+            chart
+                .draw_series(
+                    h.counts
+                        .iter()
+                        .enumerate()
+                        .filter(|(_, c)| **c > 0)
+                        .map(|(i, &c)| {
+                            let x0 = h.lo + i as f64 * w;
+                            Rectangle::new([(x0, 0.5), (x0 + w, c as f64)], BLUE.mix(0.5).filled())
+                        }),
+                )
+                .map_err(|e| err(e.to_string()))?
+                .label("histogram")
+                .legend(|(x, y)| {
+                    Rectangle::new([(x, y - 5), (x + 10, y + 5)], BLUE.mix(0.5).filled())
+                });
+            if p.std_dev > 0.0 {
+                let g = |x: f64| {
+                    let z = (x - p.mean) / p.std_dev;
+                    total as f64 * w * (-0.5 * z * z).exp()
+                        / (p.std_dev * (2.0 * std::f64::consts::PI).sqrt())
+                };
+                chart
+                    .draw_series(LineSeries::new(
+                        (0..=400)
+                            .map(|i| h.lo + (h.hi - h.lo) * i as f64 / 400.0)
+                            .map(|x| (x, g(x).max(0.5))),
+                        RED.stroke_width(2),
+                    ))
+                    .map_err(|e| err(e.to_string()))?
+                    .label("fitted Gaussian")
+                    .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 15, y)], RED));
+            }
             chart
                 .draw_series(LineSeries::new(
-                    (0..=400)
-                        .map(|i| h.lo + (h.hi - h.lo) * i as f64 / 400.0)
-                        .map(|x| (x, g(x).max(0.5))),
-                    RED.stroke_width(2),
+                    vec![(p.threshold, 0.5), (p.threshold, ymax)],
+                    BLACK.stroke_width(2),
                 ))
                 .map_err(|e| err(e.to_string()))?
-                .label("fitted Gaussian")
-                .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 15, y)], RED));
+                .label("threshold T = m + cσ")
+                .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 15, y)], BLACK));
+            chart
+                .configure_series_labels()
+                .background_style(WHITE.mix(0.8))
+                .border_style(BLACK)
+                .draw()
+                .map_err(|e| err(e.to_string()))?;
         }
-        chart
-            .draw_series(LineSeries::new(
-                vec![(p.threshold, 0.5), (p.threshold, ymax)],
-                BLACK.stroke_width(2),
-            ))
-            .map_err(|e| err(e.to_string()))?
-            .label("threshold T = m + cσ")
-            .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 15, y)], BLACK));
-        chart
-            .configure_series_labels()
-            .background_style(WHITE.mix(0.8))
-            .border_style(BLACK)
-            .draw()
-            .map_err(|e| err(e.to_string()))?;
+        root.present().map_err(|e| err(e.to_string()))?;
     }
-    root.present().map_err(|e| err(e.to_string()))?;
-    Ok(())
+    Ok(svg)
 }

@@ -104,7 +104,10 @@
 //! consequence the surface points for a smaller `n` are a prefix of the
 //! surface points for a larger `n` with the same seed.
 
+use pointsieve_core::Result;
+use pointsieve_io::las;
 use std::f64::consts::{FRAC_2_PI, FRAC_PI_2, LN_2, SQRT_2, TAU};
+use std::path::Path;
 
 // ===========================================================================
 // Public API
@@ -1170,6 +1173,63 @@ fn ln(x: f64) -> f64 {
 // ===========================================================================
 // Tests
 // ===========================================================================
+
+/// Writes a generated cloud as LAS 1.2 point format 1: injected noise has class 7
+/// (low noise), surface points class 1; the user-data byte holds the [`Truth`] kind
+/// and GPS time the generation index. Clouds up to `shuffle_limit` points are written
+/// in shuffled order (like merged tiles); larger ones are streamed in generation order.
+pub fn write_synth_las(
+    kind: SynthKind,
+    n: usize,
+    seed: u64,
+    path: &Path,
+    shuffle_limit: usize,
+) -> Result<u64> {
+    let offset = if kind == SynthKind::Scene {
+        SCENE_OFFSET
+    } else {
+        [0.0; 3]
+    };
+    let h = las::new_header(1, [0.001; 3], offset);
+    let temps = pointsieve_io::Temps::new();
+    let mut w = las::LasWriter::with_header(path, &h, &[], &[], false, &temps)?;
+    let mut rec = [0u8; 28];
+    rec[14] = 1 | (1 << 3);
+    let mut idx = 0u64;
+    let mut put = |x: f64, y: f64, z: f64, t: Truth, w: &mut las::LasWriter| -> Result<()> {
+        let q = |v: f64, o: f64| ((v - o) / 0.001).round() as i32;
+        las::Format(1).set_xyz(
+            &mut rec,
+            [q(x, offset[0]), q(y, offset[1]), q(z, offset[2])],
+        );
+        rec[15] = if t.is_noise() { 7 } else { 1 };
+        rec[17] = t as u8;
+        rec[20..28].copy_from_slice(&(idx as f64).to_le_bytes());
+        idx += 1;
+        w.write(&rec)
+    };
+    if n <= shuffle_limit {
+        let c = generate(kind, n, seed);
+        for i in 0..c.len() {
+            put(c.x[i], c.y[i], c.z[i], c.truth[i], &mut w)?;
+        }
+    } else {
+        let mut err = None;
+        generate_into(kind, n, seed, |x, y, z, t| {
+            if err.is_none()
+                && let Err(e) = put(x, y, z, t, &mut w)
+            {
+                err = Some(e);
+            }
+        });
+        if let Some(e) = err {
+            return Err(e);
+        }
+    }
+    let count = w.count();
+    w.finish()?.commit()?;
+    Ok(count)
+}
 
 #[cfg(test)]
 mod tests {

@@ -59,7 +59,15 @@ fn make_file(
     } else {
         vec![]
     };
-    let mut w = LasWriter::with_header(path, &h, &vlrs, &evlrs, false).unwrap();
+    let mut w = LasWriter::with_header(
+        path,
+        &h,
+        &vlrs,
+        &evlrs,
+        false,
+        &pointsieve::io::Temps::new(),
+    )
+    .unwrap();
     let mut r = Lcg(fmt as u64 * 31 + minor as u64);
     let mut recs = Vec::new();
     for i in 0..3000 {
@@ -87,7 +95,7 @@ fn make_file(
         w.write(&rec).unwrap();
         recs.push(rec);
     }
-    w.finish().unwrap();
+    w.finish().unwrap().commit().unwrap();
     recs
 }
 

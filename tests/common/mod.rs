@@ -68,7 +68,8 @@ pub fn records(path: &Path) -> (LasInput, Vec<Vec<u8>>) {
 /// Writes a LAS 1.2 format-1 file from coordinates (scale 0.001), class 1 unless given.
 pub fn write_las(path: &Path, pts: &[[f64; 3]], classes: Option<&[u8]>, gps: Option<&[f64]>) {
     let h = las::new_header(1, [0.001; 3], [0.0; 3]);
-    let mut w = LasWriter::with_header(path, &h, &[], &[], false).unwrap();
+    let mut w =
+        LasWriter::with_header(path, &h, &[], &[], false, &pointsieve::io::Temps::new()).unwrap();
     for (i, p) in pts.iter().enumerate() {
         let mut r = [0u8; 28];
         las::Format(1).set_xyz(&mut r, p.map(|v| (v / 0.001).round() as i32));
@@ -78,16 +79,16 @@ pub fn write_las(path: &Path, pts: &[[f64; 3]], classes: Option<&[u8]>, gps: Opt
         r[20..28].copy_from_slice(&t.to_le_bytes());
         w.write(&r).unwrap();
     }
-    w.finish().unwrap();
+    w.finish().unwrap().commit().unwrap();
 }
 
 /// Writes raw records with the header/VLRs of `template`.
 pub fn write_records(path: &Path, template: &LasInput, recs: &[Vec<u8>]) {
-    let mut w = LasWriter::create(path, template, false).unwrap();
+    let mut w = LasWriter::create(path, template, false, &pointsieve::io::Temps::new()).unwrap();
     for r in recs {
         w.write(r).unwrap();
     }
-    w.finish().unwrap();
+    w.finish().unwrap().commit().unwrap();
 }
 
 /// Deterministic pseudo-random numbers in [0, 1).

@@ -7,15 +7,12 @@
 //! arrays live on the heap for small clouds and in memory-mapped scratch files for
 //! large ones, so their size does not count against the heap budget.
 
-use crate::chunk::{Chunk, Region, dist2};
-use crate::error::Result;
-use crate::io::mmap::ScratchVec;
-use std::path::Path;
-
-/// State byte of a point that is alive (not removed, taking part).
-pub const ALIVE: u8 = 0;
-/// State byte of a point that takes no part (ignored class, withheld).
-pub const IGNORED: u8 = 255;
+use crate::Slot;
+use crate::chunk::Chunk;
+use crate::scratch::{Scratch, ScratchVec};
+use pointsieve_core::Result;
+use pointsieve_core::ids::{PointId, PointState};
+use pointsieve_core::points::{Region, dist2};
 
 /// A uniform grid of cubic cells over the cloud's bounds (global coordinates).
 #[derive(Debug, Clone, PartialEq)]
@@ -86,44 +83,6 @@ impl Grid {
     }
 }
 
-/// Where per-point arrays go: the heap while they are small and the heap share of the
-/// budget lasts, else a memory-mapped scratch file in `dir`.
-pub struct Scratch<'a> {
-    /// Folder for scratch files (None: always the heap).
-    pub dir: Option<&'a Path>,
-    /// Arrays larger than this many bytes are file-backed.
-    pub threshold: usize,
-    /// Heap bytes still available to arrays; every heap array is charged here (and not
-    /// refunded when dropped, so the sum of all heap arrays stays within it).
-    pub heap_left: std::cell::Cell<usize>,
-}
-
-impl Scratch<'_> {
-    /// Everything on the heap.
-    pub fn heap() -> Scratch<'static> {
-        Scratch {
-            dir: None,
-            threshold: usize::MAX,
-            heap_left: std::cell::Cell::new(usize::MAX),
-        }
-    }
-
-    /// A new array of `len` zeros, heap or file by size and by what the budget has left.
-    pub fn alloc<T: crate::io::mmap::Pod>(&self, len: usize, name: &str) -> Result<ScratchVec<T>> {
-        let bytes = len.saturating_mul(std::mem::size_of::<T>());
-        match self.dir {
-            Some(d) if bytes > self.threshold || bytes > self.heap_left.get() => {
-                ScratchVec::file(len, d.join(name))
-            }
-            _ => {
-                self.heap_left
-                    .set(self.heap_left.get().saturating_sub(bytes));
-                Ok(ScratchVec::heap(len))
-            }
-        }
-    }
-}
-
 /// The participating points binned by cell.
 pub struct Store {
     /// The grid.
@@ -133,7 +92,7 @@ pub struct Store {
     x: ScratchVec<f64>,
     y: ScratchVec<f64>,
     z: ScratchVec<f64>,
-    id: ScratchVec<u64>,
+    id: ScratchVec<PointId>,
 }
 
 /// An axis-aligned block of cells, half-open `[lo, hi)`.
@@ -146,18 +105,18 @@ pub struct CellBox {
 }
 
 impl Store {
-    /// Bins the points `pos(gid)` for which `state[gid] != IGNORED`.
+    /// Bins the points `pos(gid)` that take part (`state[gid]` is not ignored).
     pub fn build(
         grid: Grid,
         n: usize,
         pos: impl Fn(usize) -> [f64; 3],
-        state: &[u8],
+        state: &[PointState],
         scratch: &Scratch,
     ) -> Result<Store> {
         let cells = grid.cells();
         let mut start = vec![0u64; cells + 1];
         for g in 0..n {
-            if state[g] != IGNORED {
+            if state[g].takes_part() {
                 start[grid.cell_of(pos(g)) + 1] += 1;
             }
         }
@@ -168,7 +127,7 @@ impl Store {
         let mut x = scratch.alloc::<f64>(m, "store-x.bin")?;
         let mut y = scratch.alloc::<f64>(m, "store-y.bin")?;
         let mut z = scratch.alloc::<f64>(m, "store-z.bin")?;
-        let mut id = scratch.alloc::<u64>(m, "store-id.bin")?;
+        let mut id = scratch.alloc::<PointId>(m, "store-id.bin")?;
         let mut cursor: Vec<u64> = start[..cells].to_vec();
         {
             let (xs, ys, zs, ids) = (
@@ -178,7 +137,7 @@ impl Store {
                 id.as_mut_slice(),
             );
             for g in 0..n {
-                if state[g] != IGNORED {
+                if state[g].takes_part() {
                     let p = pos(g);
                     let c = grid.cell_of(p);
                     let s = cursor[c] as usize;
@@ -186,7 +145,7 @@ impl Store {
                     xs[s] = p[0];
                     ys[s] = p[1];
                     zs[s] = p[2];
-                    ids[s] = g as u64;
+                    ids[s] = PointId(g as u64);
                 }
             }
         }
@@ -206,7 +165,7 @@ impl Store {
     }
 
     /// Global id by slot.
-    pub fn ids(&self) -> &[u64] {
+    pub fn ids(&self) -> &[PointId] {
         self.id.as_slice()
     }
 
@@ -269,7 +228,7 @@ impl Store {
 
     /// Loads the alive points of the core cells plus every alive point within `halo`
     /// of the core box. Core membership is by cell, so each point is core exactly once.
-    pub fn load(&self, core: CellBox, halo: f64, state: &[u8]) -> Chunk {
+    pub fn load(&self, core: CellBox, halo: f64, state: &[PointState]) -> Chunk {
         let g = &self.grid;
         let lo = [0, 1, 2].map(|a| core.lo[a] as f64 * g.cell - halo);
         let hi = [0, 1, 2].map(|a| core.hi[a] as f64 * g.cell + halo);
@@ -288,10 +247,10 @@ impl Store {
                 return;
             }
             let gid = ids[s];
-            if state[gid as usize] == ALIVE {
+            if state[gid.index()].is_alive() {
                 let c = [g.coord(0, p[0]), g.coord(1, p[1]), g.coord(2, p[2])];
                 let is_core = (0..3).all(|a| c[a] >= core.lo[a] && c[a] < core.hi[a]);
-                chunk.push(p, gid, s as u32, is_core);
+                chunk.push(p, gid, Slot(s as u32), is_core);
             }
         });
         chunk
@@ -304,8 +263,8 @@ impl Store {
         &self,
         lo: [f64; 3],
         hi: [f64; 3],
-        state: &[u8],
-        targets: &[(u64, [f64; 3])],
+        state: &[PointState],
+        targets: &[(PointId, [f64; 3])],
     ) -> Chunk {
         let g = &self.grid;
         let mut chunk = Chunk::with_region(Region::new(lo, hi, [0.0; 3], g.extent));
@@ -322,9 +281,9 @@ impl Store {
                 return;
             }
             let gid = ids[s];
-            if state[gid as usize] == ALIVE {
+            if state[gid.index()].is_alive() {
                 let t = targets.binary_search_by_key(&gid, |t| t.0).ok();
-                chunk.push(p, gid, s as u32, t.is_some());
+                chunk.push(p, gid, Slot(s as u32), t.is_some());
                 if let Some(t) = t {
                     found[t] = true;
                     *chunk.pinned.last_mut().unwrap() = true;
@@ -333,7 +292,7 @@ impl Store {
         });
         for (t, &f) in targets.iter().zip(&found) {
             if !f {
-                chunk.push(t.1, t.0, u32::MAX, true);
+                chunk.push(t.1, t.0, Slot::NONE, true);
                 *chunk.pinned.last_mut().unwrap() = true;
             }
         }
@@ -350,13 +309,13 @@ impl Store {
     pub fn knn_exact(
         &self,
         p: [f64; 3],
-        gid: u64,
+        gid: PointId,
         k: usize,
-        state: &[u8],
+        state: &[PointState],
         reach: f64,
-    ) -> Vec<(f64, u64, u32)> {
+    ) -> Vec<(f64, PointId, Slot)> {
         let g = &self.grid;
-        let mut best: Vec<(f64, u64, u32)> = Vec::with_capacity(k + 1);
+        let mut best: Vec<(f64, PointId, Slot)> = Vec::with_capacity(k + 1);
         if k == 0 {
             return best;
         }
@@ -433,11 +392,11 @@ impl Store {
         &self,
         slots: std::ops::Range<usize>,
         p: [f64; 3],
-        gid: u64,
+        gid: PointId,
         k: usize,
-        state: &[u8],
+        state: &[PointState],
         bound2: f64,
-        best: &mut Vec<(f64, u64, u32)>,
+        best: &mut Vec<(f64, PointId, Slot)>,
     ) {
         let (xs, ys, zs, ids) = (
             self.x.as_slice(),
@@ -459,14 +418,14 @@ impl Store {
                     continue;
                 }
             }
-            if id == gid || state[id as usize] != ALIVE {
+            if id == gid || !state[id.index()].is_alive() {
                 continue;
             }
             if best.len() == k {
                 best.pop();
             }
             let at = best.partition_point(|b| (b.0, b.1) < (d, id));
-            best.insert(at, (d, id, s as u32));
+            best.insert(at, (d, id, Slot(s as u32)));
         }
     }
 }
@@ -580,6 +539,7 @@ pub fn plan_chunks(store: &Store, limit: ChunkLimit) -> Vec<CellBox> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::scratch::Scratch;
 
     fn cloud(n: usize) -> Vec<[f64; 3]> {
         let mut s = 12345u64;
@@ -597,14 +557,14 @@ mod tests {
     #[test]
     fn exact_knn_matches_brute_force() {
         let pts = cloud(3000);
-        let mut state = vec![ALIVE; pts.len()];
-        state[7] = 3; // removed points are skipped
+        let mut state = vec![PointState::ALIVE; pts.len()];
+        state[7] = PointState::removed_in(3); // removed points are skipped
         let ext = [100.0, 50.0, 3.0];
         let grid = Grid::new(ext, 200);
         let store = Store::build(grid, pts.len(), |g| pts[g], &state, &Scratch::heap()).unwrap();
         for q in [0usize, 10, 1500, 2999] {
             let mut want: Vec<(f64, u64)> = (0..pts.len())
-                .filter(|&j| j != q && state[j] == ALIVE)
+                .filter(|&j| j != q && state[j].is_alive())
                 .map(|j| (dist2(pts[q], pts[j]), j as u64))
                 .collect();
             want.sort_by(|a, b| a.partial_cmp(b).unwrap());
@@ -614,44 +574,29 @@ mod tests {
             // bound: its ties must survive) and by looser bounds.
             let kth = dist2(pts[q], pts[want[11] as usize]).sqrt();
             for reach in [f64::INFINITY, kth, kth * 1.5, kth * 40.0] {
-                let got = store.knn_exact(pts[q], q as u64, 12, &state, reach);
+                let got = store.knn_exact(pts[q], PointId(q as u64), 12, &state, reach);
                 assert_eq!(
-                    got.iter().map(|g| g.1).collect::<Vec<_>>(),
+                    got.iter().map(|g| g.1.0).collect::<Vec<_>>(),
                     want,
                     "reach {reach}"
                 );
             }
         }
         // A far point outside the data's bulk still finds its neighbours.
-        let got = store.knn_exact([99.9, 49.9, 2.9], u64::MAX, 5, &state, f64::INFINITY);
-        assert_eq!(got.len(), 5);
-    }
-
-    #[test]
-    fn heap_arrays_share_one_budget() {
-        let dir = std::env::temp_dir().join(format!("ps-budget-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
-        let s = Scratch {
-            dir: Some(&dir),
-            threshold: 1000,
-            heap_left: std::cell::Cell::new(100),
-        };
-        let a = s.alloc::<f64>(10, "a.bin").unwrap(); // 80 bytes: heap
-        let b = s.alloc::<f64>(10, "b.bin").unwrap(); // 80 more than the 20 left: file
-        let c = s.alloc::<u8>(20, "c.bin").unwrap(); // fits what is left: heap
-        assert_eq!(
-            (a.heap_bytes(), b.heap_bytes(), c.heap_bytes()),
-            (80, 0, 20)
+        let got = store.knn_exact(
+            [99.9, 49.9, 2.9],
+            PointId(u64::MAX),
+            5,
+            &state,
+            f64::INFINITY,
         );
-        assert_eq!(s.heap_left.get(), 0);
-        drop((a, b, c));
-        std::fs::remove_dir_all(dir).unwrap();
+        assert_eq!(got.len(), 5);
     }
 
     #[test]
     fn plan_covers_every_point_once() {
         let pts = cloud(5000);
-        let state = vec![ALIVE; pts.len()];
+        let state = vec![PointState::ALIVE; pts.len()];
         let store = Store::build(
             Grid::new([100.0, 50.0, 3.0], 500),
             pts.len(),
@@ -669,7 +614,7 @@ mod tests {
             assert!(cores <= 700 || b.hi.iter().zip(&b.lo).all(|(h, l)| h - l == 1));
             for i in 0..c.len() {
                 if c.core[i] {
-                    seen[c.id[i] as usize] += 1;
+                    seen[c.id[i].index()] += 1;
                 }
             }
         }

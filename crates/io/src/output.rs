@@ -5,21 +5,60 @@
 //! (class, withheld flag, coordinates for `smooth`, two appended fields for `score`).
 //! Conversions map the common fields (coordinates, intensity, class, colour, GPS time).
 
-use crate::config::Mode;
-use crate::error::{Error, Result};
-use crate::io::las::{self, LasInput, LasWriter};
-use crate::io::ply::{PlyFormat, PlyWriter, Property, ScalarType, layout};
-use crate::io::source::Source;
-use crate::store::{ALIVE, IGNORED};
+use crate::las::{self, LasInput, LasWriter};
+use crate::ply::{PlyFormat, PlyWriter, Property, ScalarType, layout};
+use crate::source::Source;
+use crate::staged::{Staged, Temps};
+use pointsieve_core::ids::PointState;
+use pointsieve_core::run::{Cancel, Progress};
+use pointsieve_core::{Error, Result};
 use std::path::Path;
+
+/// What the output holds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Mode {
+    /// Kept points only.
+    Remove,
+    /// All points; removed ones get the noise class.
+    Classify,
+    /// All points; removed ones get the withheld flag.
+    Withheld,
+    /// All points plus extra bytes `sieve_shift` and `sieve_pass`.
+    Score,
+    /// All points with their λ/μ-smoothed coordinates (the classic smoothing result).
+    Smooth,
+}
+
+impl Mode {
+    /// The name users give to `--mode`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Mode::Remove => "remove",
+            Mode::Classify => "classify",
+            Mode::Withheld => "withheld",
+            Mode::Score => "score",
+            Mode::Smooth => "smooth",
+        }
+    }
+}
+
+/// What writing needs from the run: cancellation, progress, the temporary-file registry.
+pub struct WriteCx<'a> {
+    /// Stops at the next block once requested.
+    pub cancel: &'a Cancel,
+    /// Counts written records.
+    pub progress: &'a dyn Progress,
+    /// Where temporary outputs are registered.
+    pub temps: &'a Temps,
+}
 
 /// Bytes `--mode score` appends to every LAS record: sieve_shift (f32) and sieve_pass (u8).
 pub const SCORE_BYTES: usize = 5;
 
 /// What the engine decided, by global id.
 pub struct Decisions<'a> {
-    /// State per point: ALIVE (kept), IGNORED, or the pass that removed it.
-    pub state: &'a [u8],
+    /// State per point, by global id.
+    pub state: &'a [PointState],
     /// Last score per point, by global id (empty unless `--mode score`).
     pub score: &'a [f64],
     /// Smoothed coordinates (global frame) for `--mode smooth`.
@@ -31,17 +70,16 @@ pub struct Decisions<'a> {
 impl Decisions<'_> {
     #[inline]
     fn removed(&self, g: usize) -> bool {
-        let s = self.state[g];
-        s != ALIVE && s != IGNORED
+        self.state[g].removed_pass().is_some()
     }
     /// sieve_pass: the pass that removed the point, 0 if kept or ignored.
     #[inline]
     fn pass(&self, g: usize) -> u8 {
-        if self.removed(g) { self.state[g] } else { 0 }
+        self.state[g].removed_pass().unwrap_or(0)
     }
     #[inline]
     fn score32(&self, g: usize) -> f32 {
-        if self.state[g] == IGNORED {
+        if !self.state[g].takes_part() {
             0.0
         } else {
             self.score[g] as f32
@@ -51,7 +89,7 @@ impl Decisions<'_> {
     #[inline]
     fn xyz(&self, g: usize, original: [f64; 3]) -> [f64; 3] {
         match self.smoothed {
-            Some(s) if self.state[g] != IGNORED => [0, 1, 2].map(|a| s[a][g] + self.origin[a]),
+            Some(s) if self.state[g].takes_part() => [0, 1, 2].map(|a| s[a][g] + self.origin[a]),
             _ => original,
         }
     }
@@ -85,8 +123,18 @@ impl Kind {
     }
 }
 
-/// Writes the output of one input. `base` is the input's first global id. Returns
-/// the points written and notes for the user (conversions, dropped faces).
+/// What one output came to: its staged file (renamed by the run's commit step), the
+/// points written and notes for the user (conversions, dropped faces).
+pub struct Written {
+    /// The finished temporary file.
+    pub staged: Staged,
+    /// Points written.
+    pub points: u64,
+    /// Notes for the user.
+    pub notes: Vec<String>,
+}
+
+/// Writes the output of one input. `base` is the input's first global id.
 pub fn write(
     src: &Source,
     base: usize,
@@ -94,18 +142,18 @@ pub fn write(
     mode: Mode,
     class: u8,
     d: &Decisions,
-    progress: &dyn crate::Progress,
-) -> Result<(u64, Vec<String>)> {
+    cx: &WriteCx,
+) -> Result<Written> {
     let kind = Kind::of(out)
         .ok_or_else(|| Error::Config(format!("{}: unknown output format", out.display())))?;
     match (src, kind) {
         (Source::Las(l), Kind::Las | Kind::Laz) => {
-            las_to_las(l, base, out, kind == Kind::Laz, mode, class, d, progress)
+            las_to_las(l, base, out, kind == Kind::Laz, mode, class, d, cx)
         }
-        (Source::Las(l), Kind::Ply) => las_to_ply(src, l, base, out, mode, class, d, progress),
-        (Source::Ply(..), Kind::Ply) => ply_to_ply(src, base, out, mode, class, d, progress),
+        (Source::Las(l), Kind::Ply) => las_to_ply(src, l, base, out, mode, class, d, cx),
+        (Source::Ply(..), Kind::Ply) => ply_to_ply(src, base, out, mode, class, d, cx),
         (Source::Ply(..), Kind::Las | Kind::Laz) => {
-            ply_to_las(src, base, out, kind == Kind::Laz, mode, class, d, progress)
+            ply_to_las(src, base, out, kind == Kind::Laz, mode, class, d, cx)
         }
     }
 }
@@ -119,8 +167,8 @@ fn las_to_las(
     mode: Mode,
     class: u8,
     d: &Decisions,
-    progress: &dyn crate::Progress,
-) -> Result<(u64, Vec<String>)> {
+    cx: &WriteCx,
+) -> Result<Written> {
     let h = &inp.header;
     let f = h.format;
     let rl = h.record_len as usize;
@@ -134,14 +182,14 @@ fn las_to_las(
                 las::extra_bytes_descriptor(1, 0, "sieve_pass", "pass that removed it, 0 kept"),
             ],
         );
-        LasWriter::with_header(out, &hs, &vlrs, &inp.evlrs, compress)?
+        LasWriter::with_header(out, &hs, &vlrs, &inp.evlrs, compress, cx.temps)?
     } else {
-        LasWriter::create(out, inp, compress)?
+        LasWriter::create(out, inp, compress, cx.temps)?
     };
     let mut buf = vec![0u8; rl + SCORE_BYTES];
     inp.for_each_block(|first, block| {
-        crate::check_interrupt()?;
-        progress.inc((block.len() / rl) as u64);
+        cx.cancel.check()?;
+        cx.progress.inc((block.len() / rl) as u64);
         for (r, rec) in block.chunks_exact(rl).enumerate() {
             let g = base + first as usize + r;
             let removed = d.removed(g);
@@ -157,7 +205,7 @@ fn las_to_las(
                     }
                     w.write(b)?;
                 }
-                Mode::Smooth if d.state[g] != IGNORED => {
+                Mode::Smooth if d.state[g].takes_part() => {
                     let b = &mut buf[..rl];
                     b.copy_from_slice(rec);
                     let v = f.xyz(rec);
@@ -180,9 +228,13 @@ fn las_to_las(
         }
         Ok(())
     })?;
-    let n = w.count();
-    w.finish()?;
-    Ok((n, vec![]))
+    let points = w.count();
+    let staged = w.finish()?;
+    Ok(Written {
+        staged,
+        points,
+        notes: vec![],
+    })
 }
 
 #[inline]
@@ -240,14 +292,15 @@ fn find<'a>(props: &'a [Property], names: &[&str]) -> Option<&'a Property> {
     props.iter().find(|p| names.contains(&p.name.as_str()))
 }
 
-/// Writes a PLY through a temporary file, renamed at the end.
+/// Writes a PLY through a [`Staged`] temporary file. Errors name the output.
 struct PlyOut {
     w: Option<PlyWriter>,
-    tmp: std::path::PathBuf,
+    staged: Option<Staged>,
     path: std::path::PathBuf,
 }
 
 impl PlyOut {
+    #[allow(clippy::too_many_arguments)]
     fn create(
         path: &Path,
         format: PlyFormat,
@@ -256,70 +309,39 @@ impl PlyOut {
         faces: u64,
         comments: &[String],
         info: &[String],
+        temps: &Temps,
     ) -> Result<PlyOut> {
         las::check_output(path)?;
-        let tmp = las::temp_path(path);
-        if tmp.exists() {
-            return Err(Error::io(
-                &tmp,
-                std::io::Error::from(std::io::ErrorKind::AlreadyExists),
-            ));
-        }
-        crate::io::register_temp(&tmp);
-        let w = PlyWriter::create_with_info(&tmp, format, props, n, faces, comments, info);
-        let w = match w {
-            Ok(w) => w,
-            Err(m) => {
-                let _ = std::fs::remove_file(&tmp);
-                crate::io::unregister_temp(&tmp);
-                return Err(Error::io(&tmp, std::io::Error::other(m)));
-            }
-        };
+        let (staged, file) = Staged::create(path, temps)?;
+        let w = PlyWriter::create_with_info(file, format, props, n, faces, comments, info)
+            .map_err(|m| Error::io(path, std::io::Error::other(m)))?;
         Ok(PlyOut {
             w: Some(w),
-            tmp,
+            staged: Some(staged),
             path: path.to_path_buf(),
         })
     }
     fn vertex(&mut self, rec: &[u8]) -> Result<()> {
-        let tmp = &self.tmp;
+        let path = &self.path;
         self.w
             .as_mut()
-            .unwrap()
+            .expect("writer used after finish")
             .write_vertex(rec)
-            .map_err(|m| Error::io(tmp, std::io::Error::other(m)))
+            .map_err(|m| Error::io(path, std::io::Error::other(m)))
     }
     fn face(&mut self, idx: &[u64]) -> Result<()> {
-        let tmp = &self.tmp;
+        let path = &self.path;
         self.w
             .as_mut()
-            .unwrap()
+            .expect("writer used after finish")
             .write_face(idx)
-            .map_err(|m| Error::io(tmp, std::io::Error::other(m)))
+            .map_err(|m| Error::io(path, std::io::Error::other(m)))
     }
-    fn finish(mut self) -> Result<()> {
-        let w = self.w.take().unwrap();
-        let r = w
-            .finish()
-            .map_err(|m| Error::io(&self.tmp, std::io::Error::other(m)))
-            .and_then(|_| {
-                std::fs::rename(&self.tmp, &self.path).map_err(|e| Error::io(&self.path, e))
-            });
-        if r.is_err() {
-            let _ = std::fs::remove_file(&self.tmp);
-        }
-        crate::io::unregister_temp(&self.tmp);
-        r
-    }
-}
-
-impl Drop for PlyOut {
-    fn drop(&mut self) {
-        if self.w.is_some() {
-            self.w = None;
-            let _ = std::fs::remove_file(&self.tmp);
-            crate::io::unregister_temp(&self.tmp);
-        }
+    fn finish(mut self) -> Result<Staged> {
+        let w = self.w.take().expect("finish once");
+        w.finish()
+            .map_err(|m| Error::io(&self.path, std::io::Error::other(m)))?;
+        Ok(self.staged.take().expect("finish once"))
     }
 }
 
@@ -358,8 +380,8 @@ fn ply_to_ply(
     mode: Mode,
     class: u8,
     d: &Decisions,
-    progress: &dyn crate::Progress,
-) -> Result<(u64, Vec<String>)> {
+    cx: &WriteCx,
+) -> Result<Written> {
     let Source::Ply(p, _, _) = src else {
         unreachable!()
     };
@@ -411,6 +433,7 @@ fn ply_to_ply(
         keep_faces,
         &p.comments,
         &p.obj_info,
+        cx.temps,
     )?;
     let xyz = [
         find(&props, &["x"]),
@@ -424,8 +447,8 @@ fn ply_to_ply(
     );
     let mut buf = vec![0u8; rl_out];
     src.for_each_block(|first, block| {
-        crate::check_interrupt()?;
-        progress.inc((block.len() / rl_in) as u64);
+        cx.cancel.check()?;
+        cx.progress.inc((block.len() / rl_in) as u64);
         for (r, rec) in block.chunks_exact(rl_in).enumerate() {
             let g = base + first as usize + r;
             if mode == Mode::Remove && d.removed(g) {
@@ -466,7 +489,7 @@ fn ply_to_ply(
         Ok(())
     })
     .map_err(|m| Error::bad(src.path(), m))?;
-    w.finish()?;
+    let staged = w.finish()?;
     let mut notes = vec![];
     if dropped > 0 {
         notes.push(format!(
@@ -474,7 +497,11 @@ fn ply_to_ply(
             out.display()
         ));
     }
-    Ok((n_out, notes))
+    Ok(Written {
+        staged,
+        points: n_out,
+        notes,
+    })
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -486,8 +513,8 @@ fn las_to_ply(
     mode: Mode,
     class: u8,
     d: &Decisions,
-    progress: &dyn crate::Progress,
-) -> Result<(u64, Vec<String>)> {
+    cx: &WriteCx,
+) -> Result<Written> {
     let h = &inp.header;
     let f = h.format;
     let gps = matches!(f.0, 1 | 3 | 4 | 5 | 6 | 7 | 8 | 9 | 10);
@@ -522,6 +549,7 @@ fn las_to_ply(
         0,
         &[format!("converted from {} by pointsieve", src.describe())],
         &[],
+        cx.temps,
     )?;
     let rl = h.record_len as usize;
     let gps_at = if f.extended() { 22 } else { 20 };
@@ -535,8 +563,8 @@ fn las_to_ply(
     let (sh, ps) = (by("sieve_shift"), by("sieve_pass"));
     let mut buf = vec![0u8; rl_out];
     inp.for_each_block(|first, block| {
-        crate::check_interrupt()?;
-        progress.inc((block.len() / rl) as u64);
+        cx.cancel.check()?;
+        cx.progress.inc((block.len() / rl) as u64);
         for (r, rec) in block.chunks_exact(rl).enumerate() {
             let g = base + first as usize + r;
             let removed = d.removed(g);
@@ -578,16 +606,17 @@ fn las_to_ply(
         }
         Ok(())
     })?;
-    w.finish()?;
-    Ok((
-        n_out,
-        vec![format!(
+    let staged = w.finish()?;
+    Ok(Written {
+        staged,
+        points: n_out,
+        notes: vec![format!(
             "{}: LAS converted to PLY (x, y, z as double; intensity, returns, class{}{})",
             out.display(),
             if gps { ", GPS time" } else { "" },
             if rgb { ", colour" } else { "" }
         )],
-    ))
+    })
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -599,8 +628,8 @@ fn ply_to_las(
     mode: Mode,
     class: u8,
     d: &Decisions,
-    progress: &dyn crate::Progress,
-) -> Result<(u64, Vec<String>)> {
+    cx: &WriteCx,
+) -> Result<Written> {
     let Source::Ply(p, _, class_at) = src else {
         unreachable!()
     };
@@ -661,7 +690,7 @@ fn ply_to_las(
             &payload,
         ));
     }
-    let mut w = LasWriter::with_header(out, &h, &vlrs, &[], compress)?;
+    let mut w = LasWriter::with_header(out, &h, &vlrs, &[], compress, cx.temps)?;
     let rgb_max = rgb
         .iter()
         .flatten()
@@ -671,8 +700,8 @@ fn ply_to_las(
     let lf = las::Format(fmt);
     let mut rec = vec![0u8; h.record_len as usize];
     src.for_each_block(|first, block| {
-        crate::check_interrupt()?;
-        progress.inc((block.len() / p.record_len) as u64);
+        cx.cancel.check()?;
+        cx.progress.inc((block.len() / p.record_len) as u64);
         for (r, v) in block.chunks_exact(p.record_len).enumerate() {
             let g = base + first as usize + r;
             let removed = d.removed(g);
@@ -719,16 +748,17 @@ fn ply_to_las(
         }
         Ok(())
     })?;
-    let n = w.count();
-    w.finish()?;
-    Ok((
-        n,
-        vec![format!(
+    let points = w.count();
+    let staged = w.finish()?;
+    Ok(Written {
+        staged,
+        points,
+        notes: vec![format!(
             "{}: PLY converted to LAS 1.2 point format {fmt}: scale {scale:e}, offset [{:.6}, {:.6}, {:.6}] (picked from the data)",
             out.display(),
             offset[0],
             offset[1],
             offset[2]
         )],
-    ))
+    })
 }

@@ -2,9 +2,9 @@
 //! in blocks; each record yields its absolute coordinates and, where the format has
 //! them, its class and withheld flag.
 
-use crate::error::{Error, Result};
-use crate::io::las::LasInput;
-use crate::io::ply::{PlyInput, ScalarType};
+use crate::las::LasInput;
+use crate::ply::{PlyInput, ScalarType};
+use pointsieve_core::{Error, Result};
 use std::io::Read;
 use std::path::{Path, PathBuf};
 
@@ -19,7 +19,7 @@ pub enum Source {
 impl Source {
     /// Opens a file, choosing the reader by its first bytes (not its name).
     pub fn open(path: &Path) -> Result<Source> {
-        crate::io::las::check_regular(path)?;
+        crate::las::check_regular(path)?;
         let mut magic = [0u8; 4];
         let n = std::fs::File::open(path)
             .and_then(|mut f| f.read(&mut magic))

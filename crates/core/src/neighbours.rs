@@ -15,7 +15,7 @@
 //! without any slack. (It replaced kiddo, which answered one query at a time and
 //! allocated per query: BENCHMARKS.md §8.)
 
-use crate::chunk::{Chunk, dist2};
+use crate::points::{Points, dist2};
 use rayon::prelude::*;
 
 /// Unique positions per leaf at most.
@@ -116,7 +116,7 @@ struct Query {
 
 impl Index {
     /// Builds the index over all points of the chunk.
-    pub fn build(chunk: &Chunk) -> Index {
+    pub fn build(chunk: &Points) -> Index {
         let n = chunk.len();
         // Sort by Morton code, then exact position, then id: identical positions end up
         // adjacent (and ordered by id) for deduplication.
@@ -339,12 +339,12 @@ impl Index {
 
     /// The k nearest other points of chunk point `i`, ordered by (distance, id), into
     /// `out`, given the finished search `q` of its unique position.
-    fn expand(&self, chunk: &Chunk, i: usize, k: usize, q: &Query, out: &mut Vec<Cand>) {
+    fn expand(&self, chunk: &Points, i: usize, k: usize, q: &Query, out: &mut Vec<Cand>) {
         out.clear();
         let t = self.of_point[i] as usize;
         for &j in self.members_of(t) {
             if j as usize != i {
-                out.push((0.0, chunk.id[j as usize], j));
+                out.push((0.0, chunk.id[j as usize].0, j));
                 if out.len() == k {
                     return;
                 }
@@ -353,7 +353,7 @@ impl Index {
         let base = out.len();
         for &(d, u, _) in &q.best {
             for &j in self.members_of(u as usize) {
-                out.push((d, chunk.id[j as usize], j));
+                out.push((d, chunk.id[j as usize].0, j));
             }
         }
         // Already in distance order; only equal distances may need their ids ordered.
@@ -449,7 +449,7 @@ fn build_node(nodes: &mut Vec<Node>, perm: &mut [u32], pos: &[[f64; 3]], at: usi
 pub struct Knn {
     /// Neighbours per point (the k asked for).
     pub k: usize,
-    /// Chunk indices of the neighbours, ordered by (distance, id).
+    /// Points indices of the neighbours, ordered by (distance, id).
     pub idx: Vec<u32>,
     /// Distances (not squared) to the neighbours.
     pub dist: Vec<f64>,
@@ -492,7 +492,7 @@ type TaskResult = (Vec<u32>, Vec<u32>, Vec<(u32, f64)>, Vec<bool>);
 /// loaded region (so no unloaded point can be nearer), when the point is pinned, or
 /// when the chunk holds the whole cloud.
 fn for_each_list<R: Send>(
-    chunk: &Chunk,
+    chunk: &Points,
     index: &Index,
     k: usize,
     select: &[bool],
@@ -559,7 +559,7 @@ fn for_each_list<R: Send>(
 /// A list is certified when its k-th neighbour lies strictly inside the completely
 /// loaded region (so no unloaded point can be nearer), when the point is pinned, or
 /// when the chunk holds the whole cloud.
-pub fn knn(chunk: &Chunk, index: &Index, k: usize, select: &[bool]) -> Knn {
+pub fn knn(chunk: &Points, index: &Index, k: usize, select: &[bool]) -> Knn {
     let n = chunk.len();
     let results: Vec<TaskResult> = for_each_list(
         chunk,
@@ -616,7 +616,7 @@ pub struct KnnSummary {
 /// The mean and k-th neighbour distances of every chunk point with `select[i]`: what
 /// [`knn`] followed by a mean over each list gives, bit for bit (same summation
 /// order), without the n × k arrays.
-pub fn knn_summary(chunk: &Chunk, index: &Index, k: usize, select: &[bool]) -> KnnSummary {
+pub fn knn_summary(chunk: &Points, index: &Index, k: usize, select: &[bool]) -> KnnSummary {
     let n = chunk.len();
     type Row = (u32, f64, f64, u32, bool);
     let results: Vec<Vec<Row>> = for_each_list(
@@ -659,6 +659,7 @@ pub fn knn_summary(chunk: &Chunk, index: &Index, k: usize, select: &[bool]) -> K
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::ids::PointId;
 
     fn lcg(s: &mut u64) -> f64 {
         *s = s
@@ -667,10 +668,10 @@ mod tests {
         (*s >> 11) as f64 / (1u64 << 53) as f64
     }
 
-    fn brute(chunk: &Chunk, i: usize, k: usize) -> Vec<(f64, u64)> {
+    fn brute(chunk: &Points, i: usize, k: usize) -> Vec<(f64, u64)> {
         let mut all: Vec<(f64, u64)> = (0..chunk.len())
             .filter(|&j| j != i)
-            .map(|j| (dist2(chunk.pos(i), chunk.pos(j)), chunk.id[j]))
+            .map(|j| (dist2(chunk.pos(i), chunk.pos(j)), chunk.id[j].0))
             .collect();
         all.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
         all.truncate(k);
@@ -678,9 +679,9 @@ mod tests {
     }
 
     /// Random cloud on a coarse lattice: many duplicates and many equal distances.
-    fn lattice_cloud(n: usize, seed: u64, grid: f64) -> Chunk {
+    fn lattice_cloud(n: usize, seed: u64, grid: f64) -> Points {
         let mut s = seed;
-        let mut c = Chunk::with_region(crate::chunk::Region::everything());
+        let mut c = Points::with_region(crate::points::Region::everything());
         let mut ids: Vec<u64> = (0..n as u64).map(|i| i * 7 + 3).collect();
         // Ids not in coordinate order, so the tie-break is actually exercised.
         for i in (1..n).rev() {
@@ -693,7 +694,7 @@ mod tests {
                 (lcg(&mut s) * grid).floor(),
                 (lcg(&mut s) * 2.0).floor(),
             ];
-            c.push(p, id, 0, true);
+            c.push(p, PointId(id), true);
         }
         c
     }
@@ -711,7 +712,7 @@ mod tests {
                     .of(i)
                     .iter()
                     .zip(knn.dists(i))
-                    .map(|(&j, &d)| (d * d, c.id[j as usize]))
+                    .map(|(&j, &d)| (d * d, c.id[j as usize].0))
                     .collect();
                 assert_eq!(got.len(), want.len());
                 for (g, w) in got.iter().zip(&want) {
@@ -746,7 +747,7 @@ mod tests {
                     continue;
                 }
                 let want: Vec<u64> = brute(&c, i, k).iter().map(|w| w.1).collect();
-                let got: Vec<u64> = knn.of(i).iter().map(|&j| c.id[j as usize]).collect();
+                let got: Vec<u64> = knn.of(i).iter().map(|&j| c.id[j as usize].0).collect();
                 proptest::prop_assert_eq!(got, want, "point {}", i);
             }
         }
@@ -777,22 +778,22 @@ mod tests {
 
     #[test]
     fn all_identical_points_are_fast_and_ordered_by_id() {
-        let mut c = Chunk::with_region(crate::chunk::Region::everything());
+        let mut c = Points::with_region(crate::points::Region::everything());
         for i in 0..200_000u64 {
-            c.push([1.0, 2.0, 3.0], 199_999 - i, 0, true);
+            c.push([1.0, 2.0, 3.0], PointId(199_999 - i), true);
         }
         let index = Index::build(&c);
         let knn = knn(&c, &index, 10, &vec![true; c.len()]);
         // Point with id 0 is the last pushed; its neighbours are ids 1..=10.
         let i = c.len() - 1;
-        let ids: Vec<u64> = knn.of(i).iter().map(|&j| c.id[j as usize]).collect();
+        let ids: Vec<u64> = knn.of(i).iter().map(|&j| c.id[j as usize].0).collect();
         assert_eq!(ids, (1..=10).collect::<Vec<u64>>());
         assert_eq!(knn.kth(i), Some(0.0));
     }
 
     #[test]
     fn certification_uses_the_region() {
-        let mut c = Chunk::with_region(crate::chunk::Region::new(
+        let mut c = Points::with_region(crate::points::Region::new(
             [0.0; 3],
             [10.0, 10.0, 10.0],
             [-100.0; 3],
@@ -802,8 +803,7 @@ mod tests {
             for b in 0..10 {
                 c.push(
                     [a as f64 + 0.5, b as f64 + 0.5, 5.0],
-                    (a * 10 + b) as u64,
-                    0,
+                    PointId((a * 10 + b) as u64),
                     true,
                 );
             }
@@ -818,12 +818,12 @@ mod tests {
 
     #[test]
     fn count_within_counts_duplicates() {
-        let mut c = Chunk::with_region(crate::chunk::Region::everything());
+        let mut c = Points::with_region(crate::points::Region::everything());
         for i in 0..5 {
-            c.push([0.0, 0.0, 0.0], i, 0, true);
+            c.push([0.0, 0.0, 0.0], PointId(i), true);
         }
-        c.push([1.0, 0.0, 0.0], 9, 0, true);
-        c.push([3.0, 0.0, 0.0], 10, 0, true);
+        c.push([1.0, 0.0, 0.0], PointId(9), true);
+        c.push([3.0, 0.0, 0.0], PointId(10), true);
         let index = Index::build(&c);
         let mut tmp = Vec::new();
         assert_eq!(index.count_within(0, 1.0, &mut tmp), 5);

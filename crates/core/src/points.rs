@@ -1,9 +1,12 @@
-//! A chunk: the points loaded for one unit of work, as arrays per axis.
+//! A point set: the points handed to the arithmetic for one unit of work, as arrays
+//! per axis.
 //!
-//! A chunk holds its *core* points (the ones it reports results for) and a *halo* of
+//! A set holds its *core* points (the ones it reports results for) and a *halo* of
 //! surrounding points. The [`Region`] says which part of space was loaded completely,
 //! so neighbour queries can tell whether their answer is certainly the global one.
-//! The method code sees only this type: no files, no other chunks.
+//! The arithmetic sees only this type: no files, no store, no other chunks.
+
+use crate::ids::PointId;
 
 /// An axis-aligned box that was loaded completely: every alive point of the cloud
 /// inside it is in the chunk. Faces that lie beyond the cloud's bounds are open
@@ -87,19 +90,18 @@ impl Region {
     }
 }
 
-/// Points of one chunk, arrays per axis, coordinates in f64 about the global origin.
+/// Points of one unit of work, arrays per axis, coordinates in f64 about the global
+/// origin. Indices into these arrays are local to the set.
 #[derive(Debug, Clone, Default)]
-pub struct Chunk {
+pub struct Points {
     /// x coordinates.
     pub x: Vec<f64>,
     /// y coordinates.
     pub y: Vec<f64>,
     /// z coordinates.
     pub z: Vec<f64>,
-    /// Global point ids (dense index over all input records); tie-breaks use them.
-    pub id: Vec<u64>,
-    /// Store slot of each point (`u32::MAX` for points that are not in the store).
-    pub slot: Vec<u32>,
+    /// Global point ids; tie-breaks use them.
+    pub id: Vec<PointId>,
     /// True for the points this chunk reports results for.
     pub core: Vec<bool>,
     /// Points whose k-NN is known to be exact whatever the region says (injected by
@@ -109,24 +111,23 @@ pub struct Chunk {
     pub region: Region,
 }
 
-impl Chunk {
-    /// An empty chunk covering `region`.
-    pub fn with_region(region: Region) -> Chunk {
-        Chunk {
+impl Points {
+    /// An empty set covering `region`.
+    pub fn with_region(region: Region) -> Points {
+        Points {
             region,
-            ..Chunk::default()
+            ..Points::default()
         }
     }
 
-    /// A chunk holding a whole cloud, every point core.
-    pub fn whole(x: Vec<f64>, y: Vec<f64>, z: Vec<f64>, id: Vec<u64>) -> Chunk {
+    /// A set holding a whole cloud, every point core.
+    pub fn whole(x: Vec<f64>, y: Vec<f64>, z: Vec<f64>, id: Vec<PointId>) -> Points {
         let n = x.len();
-        Chunk {
+        Points {
             x,
             y,
             z,
             id,
-            slot: (0..n as u32).collect(),
             core: vec![true; n],
             pinned: vec![false; n],
             region: Region::everything(),
@@ -135,12 +136,11 @@ impl Chunk {
 
     /// Appends one point.
     #[inline]
-    pub fn push(&mut self, p: [f64; 3], id: u64, slot: u32, core: bool) {
+    pub fn push(&mut self, p: [f64; 3], id: PointId, core: bool) {
         self.x.push(p[0]);
         self.y.push(p[1]);
         self.z.push(p[2]);
         self.id.push(id);
-        self.slot.push(slot);
         self.core.push(core);
         self.pinned.push(false);
     }
@@ -163,10 +163,7 @@ impl Chunk {
 
     /// Bytes held by the arrays (for the memory budget).
     pub fn heap_bytes(&self) -> usize {
-        self.x.capacity() * 8 * 3
-            + self.id.capacity() * 8
-            + self.slot.capacity() * 4
-            + self.core.capacity() * 2
+        self.x.capacity() * 8 * 3 + self.id.capacity() * 8 + self.core.capacity() * 2
     }
 }
 

@@ -7,11 +7,11 @@
 //! its points was removed: removing candidates cannot change which of the remaining
 //! ones are the k nearest, so later passes query only the stale lists.
 
-use crate::chunk::dist2;
-use crate::error::{Error, Result};
-use crate::io::mmap::ScratchVec;
-use crate::stats::{FixedPoint, Moments};
-use crate::store::Scratch;
+use crate::Slot;
+use crate::scratch::{Scratch, ScratchVec};
+use pointsieve_core::points::dist2;
+use pointsieve_core::stats::{FixedPoint, Moments};
+use pointsieve_core::{Error, Result};
 use rayon::prelude::*;
 
 /// Slots handled per parallel task.
@@ -21,7 +21,7 @@ pub(crate) const BLOCK: usize = 4096;
 pub struct Graph {
     /// Neighbours per list.
     pub k: usize,
-    nbr: ScratchVec<u32>,
+    nbr: ScratchVec<Slot>,
     len: ScratchVec<u16>,
 }
 
@@ -42,7 +42,7 @@ impl Graph {
             .ok_or_else(|| Error::Internal("graph size overflow".into()))?;
         Ok(Graph {
             k,
-            nbr: scratch.alloc::<u32>(slots, "graph-nbr.bin")?,
+            nbr: scratch.alloc::<Slot>(slots, "graph-nbr.bin")?,
             len: scratch.alloc::<u16>(points, "graph-len.bin")?,
         })
     }
@@ -53,7 +53,7 @@ impl Graph {
     }
 
     /// Sets the list of slot `s` (at most k entries, nearest first).
-    pub fn set(&mut self, s: usize, list: impl IntoIterator<Item = u32>) {
+    pub fn set(&mut self, s: usize, list: impl IntoIterator<Item = Slot>) {
         let k = self.k;
         let row = &mut self.nbr.as_mut_slice()[s * k..s * k + k];
         let mut n = 0;
@@ -66,12 +66,12 @@ impl Graph {
 
     /// The neighbour slots of slot `s`.
     #[inline]
-    pub fn of(&self, s: usize) -> &[u32] {
+    pub fn of(&self, s: usize) -> &[Slot] {
         &self.nbr.as_slice()[s * self.k..s * self.k + self.len.as_slice()[s] as usize]
     }
 
     /// The raw arrays: stride-k neighbour slots and list lengths.
-    pub fn arrays(&self) -> (&[u32], &[u16]) {
+    pub fn arrays(&self) -> (&[Slot], &[u16]) {
         (self.nbr.as_slice(), self.len.as_slice())
     }
 
@@ -89,10 +89,7 @@ impl Graph {
                     let s = b * BLOCK + t;
                     let l = len[s] as usize;
                     let bad = alive[s] != 0
-                        && (l < k
-                            || nbr[s * k..s * k + l]
-                                .iter()
-                                .any(|&j| alive[j as usize] == 0));
+                        && (l < k || nbr[s * k..s * k + l].iter().any(|&j| alive[j.index()] == 0));
                     *o = bad as u8;
                     n += bad as u64;
                 }
@@ -114,7 +111,7 @@ impl Graph {
                     if alive[s] == 0 || len[s] as usize != k || k == 0 {
                         continue;
                     }
-                    let j = nbr[s * k + k - 1] as usize;
+                    let j = nbr[s * k + k - 1].index();
                     let d = dist2([x[s], y[s], z[s]], [x[j], y[j], z[j]]).sqrt();
                     m.push(fp.quantise(d));
                 }

@@ -1117,8 +1117,9 @@ impl PlyWriter {
         face_count: u64,
         comments: &[String],
     ) -> Result<PlyWriter, String> {
+        let file = File::create(path).map_err(|e| format!("cannot create: {e}"))?;
         PlyWriter::create_with_info(
-            path,
+            file,
             format,
             properties,
             vertex_count,
@@ -1128,10 +1129,10 @@ impl PlyWriter {
         )
     }
 
-    /// Like [`PlyWriter::create`], also writing `obj_info` lines (as
+    /// Like [`PlyWriter::create`] on an open file, also writing `obj_info` lines (as
     /// [`PlyInput::obj_info`] gives them).
     pub fn create_with_info(
-        path: &Path,
+        file: File,
         format: PlyFormat,
         properties: &[Property],
         vertex_count: u64,
@@ -1178,7 +1179,6 @@ impl PlyWriter {
             h.push_str("property list uchar int vertex_indices\n");
         }
         h.push_str("end_header\n");
-        let file = File::create(path).map_err(|e| format!("cannot create: {e}"))?;
         let mut out = BufWriter::with_capacity(1 << 20, file);
         out.write_all(h.as_bytes())
             .map_err(|e| format!("write error: {e}"))?;
@@ -1471,9 +1471,16 @@ mod tests {
     ) {
         let len: usize = props.iter().map(|p| p.ty.size()).sum();
         let n = (recs.len() / len) as u64;
-        let mut w =
-            PlyWriter::create_with_info(path, format, props, n, faces.len() as u64, comments, info)
-                .unwrap();
+        let mut w = PlyWriter::create_with_info(
+            File::create(path).unwrap(),
+            format,
+            props,
+            n,
+            faces.len() as u64,
+            comments,
+            info,
+        )
+        .unwrap();
         for r in recs.chunks_exact(len) {
             w.write_vertex(r).unwrap();
         }

@@ -1,28 +1,41 @@
 //! Low-pass smoothers over fixed weights: λ/μ (Taubin) and plain Laplacian.
 //!
 //! Smoothing is only a probe: it moves copies of the positions, never the output.
-//! The neighbourhoods are the global graph's (see [`crate::graph`]), so a smoothed
-//! position is the in-core one by construction, whatever the chunk plan.
+//! The neighbourhoods come from the engine's global k-NN graph, so a smoothed position
+//! is the in-core one by construction, whatever the chunk plan.
 
 use rayon::prelude::*;
 
-/// Flat neighbourhoods with weights: point i owns slots `i*stride..i*stride+size[i]`.
+/// An index into the position arrays (the engine's store slot, or a plain `u32`).
+pub trait AsIndex: Copy + Send + Sync {
+    /// The index as a `usize`.
+    fn at(self) -> usize;
+}
+
+impl AsIndex for u32 {
+    #[inline]
+    fn at(self) -> usize {
+        self as usize
+    }
+}
+
+/// Flat neighbourhoods with weights: point i owns entries `i*stride..i*stride+size[i]`.
 #[derive(Debug, Clone, Copy)]
-pub struct Hoods<'a> {
+pub struct Hoods<'a, I: AsIndex = u32> {
     /// Slots per point.
     pub stride: usize,
     /// Neighbourhood size per point (0: the point does not move).
     pub size: &'a [u16],
     /// Indices of the neighbours.
-    pub idx: &'a [u32],
+    pub idx: &'a [I],
     /// Normalised weights w_ij (sum to 1 over a neighbourhood).
     pub w: &'a [f64],
 }
 
-impl Hoods<'_> {
+impl<I: AsIndex> Hoods<'_, I> {
     /// Neighbours of point i.
     #[inline]
-    pub fn of(&self, i: usize) -> &[u32] {
+    pub fn of(&self, i: usize) -> &[I] {
         &self.idx[i * self.stride..i * self.stride + self.size[i] as usize]
     }
 
@@ -39,7 +52,7 @@ pub type Axes<'a> = [&'a mut [f64]; 3];
 /// Applies one umbrella step x ← x + f·Δx per factor in `factors`, in order, to `pos`;
 /// `spare` (same length) is working space. Δx_i = Σ_j w_ij (x_j − x_i), summed in
 /// neighbour order so results are bitwise stable for any thread count.
-pub fn smooth(pos: Axes, spare: Axes, hoods: &Hoods, factors: &[f64]) {
+pub fn smooth<I: AsIndex>(pos: Axes, spare: Axes, hoods: &Hoods<I>, factors: &[f64]) {
     const BLOCK: usize = 4096;
     let [px, py, pz] = pos;
     let [sx, sy, sz] = spare;
@@ -58,7 +71,7 @@ pub fn smooth(pos: Axes, spare: Axes, hoods: &Hoods, factors: &[f64]) {
                         let (xi, yi, zi) = (cx[i], cy[i], cz[i]);
                         let mut d = [0.0f64; 3];
                         for (&j, &w) in hoods.of(i).iter().zip(hoods.weights(i)) {
-                            let j = j as usize;
+                            let j = j.at();
                             d[0] += w * (cx[j] - xi);
                             d[1] += w * (cy[j] - yi);
                             d[2] += w * (cz[j] - zi);

@@ -5,9 +5,10 @@
 //! LAS is read through a memory map; LAZ through the laz crate's parallel chunk
 //! decompressor into a bounded block buffer. Nothing here holds a whole cloud.
 
-use crate::error::{Error, Result};
-use crate::io::mmap::map_file;
+use crate::mmap::map_file;
+use crate::staged::{Staged, Temps};
 use memmap2::Mmap;
+use pointsieve_core::{Error, Result};
 use std::fs::File;
 use std::io::{BufReader, BufWriter, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
@@ -645,13 +646,13 @@ const LAZ_BUFFER_RECORDS: usize = 200_000;
 /// Writes a LAS or LAZ file: header copied from a template and patched at the end, VLRs
 /// copied (the input's laszip VLR dropped, a new one added for LAZ), records appended
 /// as given, EVLRs copied after them. The file is written under a temporary name in
-/// the target folder and renamed by [`finish`]; dropping an unfinished writer removes
-/// the temporary file.
+/// the target folder ([`Staged`]); [`finish`] returns it for the run's commit step, and
+/// dropping an unfinished writer removes it. Errors name the output the user asked for.
 ///
 /// [`finish`]: LasWriter::finish
 pub struct LasWriter {
     path: PathBuf,
-    tmp: PathBuf,
+    staged: Option<Staged>,
     out: Option<Sink>,
     laz: bool,
     header: Header,
@@ -662,15 +663,6 @@ pub struct LasWriter {
     by_return: [u64; 15],
     min: [i32; 3],
     max: [i32; 3],
-}
-
-/// The temporary path used while writing `path`.
-pub fn temp_path(path: &Path) -> PathBuf {
-    let name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().to_string())
-        .unwrap_or_default();
-    path.with_file_name(format!(".{name}.pointsieve-{}.tmp", std::process::id()))
 }
 
 /// Builds a VLR from its parts (user id, record id, description, payload).
@@ -739,8 +731,20 @@ pub fn vlrs_with_extra_bytes(input: &LasInput, new: &[[u8; 192]]) -> Vec<Vlr> {
 
 impl LasWriter {
     /// Starts writing `path` (LAS, or LAZ when `compress`) with the header and VLRs of `input`.
-    pub fn create(path: &Path, input: &LasInput, compress: bool) -> Result<LasWriter> {
-        LasWriter::with_header(path, &input.header, &input.vlrs, &input.evlrs, compress)
+    pub fn create(
+        path: &Path,
+        input: &LasInput,
+        compress: bool,
+        temps: &Temps,
+    ) -> Result<LasWriter> {
+        LasWriter::with_header(
+            path,
+            &input.header,
+            &input.vlrs,
+            &input.evlrs,
+            compress,
+            temps,
+        )
     }
 
     /// Starts writing `path` with a given header template, VLRs and EVLRs.
@@ -750,9 +754,9 @@ impl LasWriter {
         vlrs: &[Vlr],
         evlrs: &[Vlr],
         compress: bool,
+        temps: &Temps,
     ) -> Result<LasWriter> {
         check_output(path)?;
-        let tmp = temp_path(path);
         let mut vlrs: Vec<Vlr> = vlrs.iter().filter(|v| !v.is_laszip()).cloned().collect();
         let laz_vlr = if compress {
             let items =
@@ -771,18 +775,13 @@ impl LasWriter {
         } else {
             None
         };
-        let file = std::fs::OpenOptions::new()
-            .write(true)
-            .create_new(true)
-            .open(&tmp)
-            .map_err(|e| Error::io(&tmp, e))?;
-        crate::io::register_temp(&tmp);
+        let (staged, file) = Staged::create(path, temps)?;
         let mut out = BufWriter::with_capacity(1 << 20, file);
         let vlr_bytes: usize = vlrs.iter().map(|v| v.raw.len()).sum();
         // Bytes between the last VLR and the points belong to no record; the output
         // points straight after the last VLR.
         let offset_to_points = (h.raw.len() + vlr_bytes) as u32;
-        let w = |e| Error::io(&tmp, e);
+        let w = |e| Error::io(path, e);
         out.write_all(&h.raw).map_err(w)?;
         for v in &vlrs {
             out.write_all(&v.raw).map_err(w)?;
@@ -799,7 +798,7 @@ impl LasWriter {
         };
         Ok(LasWriter {
             path: path.to_path_buf(),
-            tmp: tmp.clone(),
+            staged: Some(staged),
             laz: matches!(sink, Sink::Laz { .. }),
             out: Some(sink),
             header: h.clone(),
@@ -827,7 +826,7 @@ impl LasWriter {
             self.by_return[rn - 1] += 1;
         }
         self.count += 1;
-        let tmp = &self.tmp;
+        let tmp = &self.path;
         match self.out.as_mut().expect("writer used after finish") {
             Sink::Plain(o) => o.write_all(rec).map_err(|e| Error::io(tmp, e)),
             Sink::Laz { comp, pending } => {
@@ -846,20 +845,15 @@ impl LasWriter {
         self.count
     }
 
-    /// Writes the EVLRs, patches the header, syncs and renames into place. On failure the
-    /// temporary file is removed.
-    pub fn finish(mut self) -> Result<()> {
-        let tmp = self.tmp.clone();
-        let r = self.finish_inner();
-        if r.is_err() {
-            let _ = std::fs::remove_file(&tmp);
-            crate::io::unregister_temp(&tmp);
-        }
-        r
+    /// Writes the EVLRs, patches the header and syncs; returns the staged file for the
+    /// run's commit step. On failure the temporary file is removed.
+    pub fn finish(mut self) -> Result<Staged> {
+        self.finish_inner()?;
+        Ok(self.staged.take().expect("finish once"))
     }
 
     fn finish_inner(&mut self) -> Result<()> {
-        let tmp = self.tmp.clone();
+        let tmp = self.path.clone();
         let w = |e| Error::io(&tmp, e);
         let mut out = match self.out.take().expect("finish twice") {
             Sink::Plain(o) => o,
@@ -884,9 +878,6 @@ impl LasWriter {
         file.seek(SeekFrom::Start(0)).map_err(w)?;
         file.write_all(&hdr).map_err(w)?;
         file.sync_all().map_err(w)?;
-        drop(file);
-        std::fs::rename(&self.tmp, &self.path).map_err(|e| Error::io(&self.path, e))?;
-        crate::io::unregister_temp(&self.tmp);
         Ok(())
     }
 
@@ -941,16 +932,6 @@ impl LasWriter {
             }
         }
         r
-    }
-}
-
-impl Drop for LasWriter {
-    fn drop(&mut self) {
-        if self.out.is_some() {
-            self.out = None;
-            let _ = std::fs::remove_file(&self.tmp);
-            crate::io::unregister_temp(&self.tmp);
-        }
     }
 }
 

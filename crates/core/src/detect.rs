@@ -1,0 +1,98 @@
+//! The scores computed on one chunk: k-th neighbour distance (for ε), SOR and radius.
+//!
+//! Each function takes a loaded [`Points`], computes what it can and reports, for every
+//! core point, a score and whether that score is certainly the in-core one. Nothing
+//! here knows about files, other chunks or merging. The shift method's smoothing runs
+//! over the engine's global k-NN graph instead.
+
+use crate::neighbours::{Index, Knn, knn, knn_summary};
+use crate::points::Points;
+
+/// Per-point outcome of a chunk (entries are meaningful for core points only).
+#[derive(Debug, Clone, Default)]
+pub struct Scores {
+    /// The score (k-th distance, shift, mean distance or neighbour count).
+    pub value: Vec<f64>,
+    /// True where the score equals the in-core result.
+    pub valid: Vec<bool>,
+    /// Where known, an upper bound of the k-th neighbour distance (the chunk's own
+    /// k-th distance: the true k nearest can only be nearer), else infinity. Exact
+    /// searches for uncertified points start from it.
+    pub reach: Vec<f64>,
+}
+
+impl Scores {
+    fn new(n: usize) -> Scores {
+        Scores {
+            value: vec![0.0; n],
+            valid: vec![false; n],
+            reach: vec![f64::INFINITY; n],
+        }
+    }
+}
+
+/// Distance to the k-th neighbour of every core point (for the global ε, and SOR's halo).
+/// `valid` is false where the k-NN could not be certified or the point has < k neighbours.
+pub fn kth_distance(chunk: &Points, index: &Index, k: usize) -> (Scores, Knn) {
+    let knn = knn(chunk, index, k, &chunk.core);
+    let n = chunk.len();
+    let mut s = Scores::new(n);
+    for i in 0..n {
+        if chunk.core[i] {
+            if let Some(d) = knn.kth(i) {
+                s.value[i] = d;
+                s.reach[i] = d;
+            }
+            s.valid[i] = knn.certified[i];
+        }
+    }
+    (s, knn)
+}
+
+/// SOR score: mean distance to the k neighbours of every core point.
+pub fn sor_scores(chunk: &Points, index: &Index, k: usize) -> Scores {
+    let nn = knn_summary(chunk, index, k, &chunk.core);
+    let n = chunk.len();
+    let mut s = Scores::new(n);
+    for i in 0..n {
+        if chunk.core[i] && nn.len[i] > 0 {
+            s.value[i] = nn.mean[i];
+            s.valid[i] = nn.certified[i];
+            s.reach[i] = nn.kth[i];
+        }
+    }
+    s
+}
+
+/// Radius score: number of other points within `r`.
+pub fn radius_scores(chunk: &Points, index: &Index, r: f64) -> Scores {
+    let n = chunk.len();
+    let mut s = Scores::new(n);
+    let mut tmp = Vec::new();
+    for i in 0..n {
+        if chunk.core[i] {
+            s.value[i] = index.count_within(i, r, &mut tmp) as f64;
+            s.valid[i] = chunk.region.is_everything() || chunk.region.clearance(chunk.pos(i)) > r;
+        }
+    }
+    s
+}
+
+/// Inverse-distance weights of one ε–k neighbourhood (SPEC §1 steps 3–4), from the
+/// sorted distances `d` of a k-NN list: the prefix within `eps`, or the whole list for
+/// an isolated point (empty prefix). Writes the normalised weights into `w` and
+/// returns the neighbourhood size.
+pub fn hood_weights(d: &[f64], eps: f64, w: &mut [f64]) -> usize {
+    let delta = 1e-9 * eps;
+    let inside = d.iter().take_while(|&&x| x <= eps).count();
+    let m = if inside == 0 { d.len() } else { inside };
+    let mut total = 0.0;
+    for (slot, &dist) in w[..m].iter_mut().zip(d) {
+        *slot = 1.0 / dist.max(delta);
+        total += *slot;
+    }
+    for slot in w[..m].iter_mut() {
+        *slot /= total;
+    }
+    m
+}

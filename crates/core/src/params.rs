@@ -1,0 +1,327 @@
+//! Detector parameters: one type per method, each validated once before any I/O.
+//! Nothing downstream re-validates.
+
+use crate::error::Error;
+
+/// The low-pass smoother of the shift method.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Smoother {
+    /// λ/μ (Taubin): λ step then μ step, N times.
+    Taubin,
+    /// Plain Laplacian (Gaussian): λ step N times (μ = 0).
+    Laplacian,
+}
+
+/// How the shift is measured.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ShiftKind {
+    /// Along the PCA normal of the smoothed neighbourhood.
+    Normal,
+    /// The full displacement |x − p|.
+    Full,
+}
+
+/// The paper's method: shift after low-pass smoothing, Gaussian threshold (SPEC §1).
+#[derive(Debug, Clone, PartialEq)]
+pub struct ShiftParams {
+    /// Neighbours per point.
+    pub k: usize,
+    /// λ (0 < λ < 1).
+    pub lambda: f64,
+    /// μ (−1 < μ < −λ).
+    pub mu: f64,
+    /// Smoothing iterations N.
+    pub iterations: usize,
+    /// Threshold coefficient c in T = m + c·σ.
+    pub sigma: f64,
+    /// Shift measure.
+    pub shift: ShiftKind,
+    /// Smoother.
+    pub smoother: Smoother,
+}
+
+impl Default for ShiftParams {
+    fn default() -> ShiftParams {
+        ShiftParams {
+            k: 10,
+            lambda: 0.5,
+            mu: -0.53,
+            iterations: 10,
+            sigma: 2.0,
+            shift: ShiftKind::Normal,
+            smoother: Smoother::Taubin,
+        }
+    }
+}
+
+/// Statistical outlier removal: mean k-NN distance above m + c·σ (as PCL, Open3D, PDAL).
+#[derive(Debug, Clone, PartialEq)]
+pub struct SorParams {
+    /// Neighbours per point.
+    pub k: usize,
+    /// Threshold coefficient c.
+    pub sigma: f64,
+}
+
+impl Default for SorParams {
+    fn default() -> SorParams {
+        SorParams { k: 10, sigma: 2.0 }
+    }
+}
+
+/// Radius outlier removal: fewer than M other points within R.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RadiusParams {
+    /// Radius R.
+    pub radius: f64,
+    /// Minimum neighbours M.
+    pub min_neighbours: usize,
+}
+
+impl Default for RadiusParams {
+    fn default() -> RadiusParams {
+        RadiusParams {
+            radius: 1.0,
+            min_neighbours: 2,
+        }
+    }
+}
+
+/// The detector of a run with its own parameters.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Method {
+    /// The paper's shift method.
+    Shift(ShiftParams),
+    /// Statistical outlier removal.
+    Sor(SorParams),
+    /// Radius outlier removal.
+    Radius(RadiusParams),
+}
+
+impl Method {
+    /// The name users give to `--method`.
+    pub fn name(&self) -> &'static str {
+        match self {
+            Method::Shift(_) => "shift",
+            Method::Sor(_) => "sor",
+            Method::Radius(_) => "radius",
+        }
+    }
+
+    /// Neighbours per point, for the methods that use k-NN.
+    pub fn k(&self) -> Option<usize> {
+        match self {
+            Method::Shift(p) => Some(p.k),
+            Method::Sor(p) => Some(p.k),
+            Method::Radius(_) => None,
+        }
+    }
+
+    /// Passes a run makes when the user does not say: 3 for the shift method; 1 for
+    /// SOR and radius, as PCL, Open3D and PDAL run them.
+    pub fn default_passes(&self) -> usize {
+        match self {
+            Method::Shift(_) => 3,
+            Method::Sor(_) | Method::Radius(_) => 1,
+        }
+    }
+}
+
+/// Parameters of the detector, validated.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Params {
+    /// Detector and its parameters.
+    pub method: Method,
+    /// Maximum passes.
+    pub passes: usize,
+}
+
+impl Default for Params {
+    fn default() -> Params {
+        Params {
+            method: Method::Shift(ShiftParams::default()),
+            passes: 3,
+        }
+    }
+}
+
+fn bad(flag: &str, msg: String) -> Result<(), Error> {
+    Err(Error::Config(format!("--{flag}: {msg}")))
+}
+
+fn check_k(k: usize) -> Result<(), Error> {
+    if !(1..=1000).contains(&k) {
+        return bad("k", format!("must be in 1..=1000, got {k}"));
+    }
+    Ok(())
+}
+
+fn check_sigma(sigma: f64) -> Result<(), Error> {
+    if !(sigma > 0.0 && sigma.is_finite()) {
+        return bad("sigma", format!("must be a finite number > 0, got {sigma}"));
+    }
+    Ok(())
+}
+
+impl ShiftParams {
+    /// Checks every value against its allowed range; the error names the flag.
+    pub fn validate(&self) -> Result<(), Error> {
+        check_k(self.k)?;
+        if !(self.lambda > 0.0 && self.lambda < 1.0) {
+            return bad(
+                "lambda",
+                format!("must satisfy 0 < λ < 1, got {}", self.lambda),
+            );
+        }
+        if self.smoother == Smoother::Taubin && !(self.mu < -self.lambda && self.mu > -1.0) {
+            return bad(
+                "mu",
+                format!(
+                    "must satisfy -1 < μ < -λ = {}, got {}",
+                    -self.lambda, self.mu
+                ),
+            );
+        }
+        if self.iterations < 1 || self.iterations > 10_000 {
+            return bad(
+                "iterations",
+                format!("must be in 1..=10000, got {}", self.iterations),
+            );
+        }
+        check_sigma(self.sigma)
+    }
+
+    /// The step factors of the smoother, in order.
+    pub fn factors(&self) -> Vec<f64> {
+        crate::smooth::factors(
+            self.smoother == Smoother::Taubin,
+            self.lambda,
+            self.mu,
+            self.iterations,
+        )
+    }
+
+    /// Smoothing steps (each widens the dependency radius by one neighbour hop).
+    pub fn steps(&self) -> usize {
+        match self.smoother {
+            Smoother::Taubin => 2 * self.iterations,
+            Smoother::Laplacian => self.iterations,
+        }
+    }
+}
+
+impl SorParams {
+    /// Checks every value against its allowed range; the error names the flag.
+    pub fn validate(&self) -> Result<(), Error> {
+        check_k(self.k)?;
+        check_sigma(self.sigma)
+    }
+}
+
+impl RadiusParams {
+    /// Checks every value against its allowed range; the error names the flag.
+    pub fn validate(&self) -> Result<(), Error> {
+        if !(self.radius > 0.0 && self.radius.is_finite()) {
+            return bad(
+                "radius",
+                format!("must be a finite number > 0, got {}", self.radius),
+            );
+        }
+        if self.min_neighbours < 1 {
+            return bad("min-neighbours", "must be at least 1".into());
+        }
+        Ok(())
+    }
+}
+
+impl Params {
+    /// Checks the method's parameters and the pass count; the error names the flag.
+    pub fn validate(&self) -> Result<(), Error> {
+        match &self.method {
+            Method::Shift(p) => p.validate()?,
+            Method::Sor(p) => p.validate()?,
+            Method::Radius(p) => p.validate()?,
+        }
+        if self.passes < 1 || self.passes > 100 {
+            return bad("passes", format!("must be in 1..=100, got {}", self.passes));
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn ranges_are_checked_and_named() {
+        let ok = ShiftParams::default();
+        assert!(ok.validate().is_ok());
+        for (p, flag) in [
+            (ShiftParams { k: 0, ..ok.clone() }, "--k"),
+            (
+                ShiftParams {
+                    lambda: 1.0,
+                    ..ok.clone()
+                },
+                "--lambda",
+            ),
+            (
+                ShiftParams {
+                    mu: -0.4,
+                    ..ok.clone()
+                },
+                "--mu",
+            ),
+            (
+                ShiftParams {
+                    sigma: 0.0,
+                    ..ok.clone()
+                },
+                "--sigma",
+            ),
+            (
+                ShiftParams {
+                    iterations: 0,
+                    ..ok.clone()
+                },
+                "--iterations",
+            ),
+        ] {
+            let e = p.validate().unwrap_err().to_string();
+            assert!(e.contains(flag), "{e}");
+        }
+        let e = Params {
+            passes: 0,
+            ..Params::default()
+        }
+        .validate()
+        .unwrap_err();
+        assert!(e.to_string().contains("--passes"), "{e}");
+        let e = SorParams {
+            k: 2000,
+            sigma: 1.0,
+        }
+        .validate()
+        .unwrap_err();
+        assert!(e.to_string().contains("--k"), "{e}");
+        let e = RadiusParams {
+            radius: -1.0,
+            min_neighbours: 2,
+        }
+        .validate()
+        .unwrap_err();
+        assert!(e.to_string().contains("--radius"), "{e}");
+    }
+
+    /// A radius run does not validate the shift method's values, and vice versa: each
+    /// method owns its parameters.
+    #[test]
+    fn each_method_validates_only_its_own() {
+        let p = Params {
+            method: Method::Radius(RadiusParams::default()),
+            passes: 1,
+        };
+        assert!(p.validate().is_ok());
+    }
+}

@@ -1,0 +1,100 @@
+//! The detector interface. A detector declares the neighbourhood it needs, computes a
+//! score for every alive point in a pass through the engine's facilities ([`PassCx`]),
+//! and returns the rule that judges those scores. The engine's pass loop knows no
+//! method: it asks [`build`] for the detector, runs it, and applies its [`Rule`].
+//!
+//! Adding a detector: a module here with its parameter type (validated in
+//! `pointsieve_core::params`), an implementation of [`Detector`], and one arm in
+//! [`build`].
+
+pub mod radius;
+pub mod shift;
+pub mod sor;
+
+use crate::engine::PassCx;
+use crate::scratch::Scratch;
+use pointsieve_core::Result;
+use pointsieve_core::params::Method;
+
+/// The neighbourhood a detector needs from the engine.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Needs {
+    /// Each point's k nearest neighbours, computed per chunk in every pass.
+    Knn {
+        /// Neighbours per point.
+        k: usize,
+    },
+    /// Every point's exact k-NN list kept in a global graph across passes (the engine
+    /// allocates it and keeps it up to date through [`PassCx::update_graph`]).
+    Graph {
+        /// Neighbours per point.
+        k: usize,
+    },
+    /// The points within a fixed radius.
+    Radius {
+        /// The radius.
+        r: f64,
+    },
+}
+
+/// How a pass's scores are judged.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Rule {
+    /// Remove the alive points whose score is above the threshold.
+    Above(f64),
+    /// Remove the alive points whose score is below the threshold.
+    Below(f64),
+    /// Judge nothing and stop iterating (degenerate input, or smoothing only).
+    Stop,
+}
+
+/// One method of finding noise.
+pub trait Detector {
+    /// The name users give to `--method`.
+    fn name(&self) -> &'static str;
+    /// The neighbourhood it needs.
+    fn needs(&self) -> Needs;
+    /// Computes the score of every alive point into the engine's score array (by slot)
+    /// and returns the rule that judges them. Statistics go into `cx.report`.
+    fn pass(&mut self, cx: &mut PassCx) -> Result<Rule>;
+}
+
+/// The registry: the detector of `method`, with its working arrays for `slots` stored
+/// points allocated from `scratch`.
+pub fn build(method: &Method, slots: usize, scratch: &Scratch) -> Result<Box<dyn Detector>> {
+    Ok(match method {
+        Method::Shift(p) => Box::new(shift::Shift::new(p.clone(), slots, scratch)?),
+        Method::Sor(p) => Box::new(sor::Sor::new(p.clone())),
+        Method::Radius(p) => Box::new(radius::Radius::new(p.clone())),
+    })
+}
+
+/// Bytes a loaded chunk needs per point for a detector's neighbourhood (arrays, index,
+/// k-NN lists). The graph's per-point arrays are global, not per chunk.
+pub fn chunk_bytes_per_point(needs: Needs) -> usize {
+    match needs {
+        // The graph sweep keeps each chunk's k-NN lists (12 bytes a neighbour) until
+        // they are copied into the graph; a plain k-NN sweep (SOR) keeps only their
+        // mean and k-th distance.
+        Needs::Graph { k } => 120 + 12 * k,
+        Needs::Knn { .. } => 170,
+        Needs::Radius { .. } => 120,
+    }
+}
+
+/// The neighbourhood of `method` without building it (for planning and `info`).
+pub fn needs_of(method: &Method) -> Needs {
+    match method {
+        Method::Shift(p) => Needs::Graph { k: p.k },
+        Method::Sor(p) => Needs::Knn { k: p.k },
+        Method::Radius(p) => Needs::Radius { r: p.radius },
+    }
+}
+
+/// Loaded points (core plus halo) a chunk may hold under a memory budget. A chunk being
+/// computed holds about [`chunk_bytes_per_point`] per loaded point; the next one is
+/// loading meanwhile. Measured peaks were about twice the estimate (BENCHMARKS.md), so a
+/// fifth of the budget is planned per chunk.
+pub fn max_loaded_points(memory: u64, needs: Needs) -> u64 {
+    ((memory as usize / 5) / (chunk_bytes_per_point(needs) + 80)).max(2000) as u64
+}

@@ -1,0 +1,73 @@
+//! Statistical outlier removal (as PCL, Open3D and PDAL define it): the mean distance
+//! to the k nearest neighbours, removed above m + c·σ of all those means.
+
+use super::{Detector, Needs, Rule};
+use crate::engine::PassCx;
+use pointsieve_core::Result;
+use pointsieve_core::detect::sor_scores;
+use pointsieve_core::params::SorParams;
+
+/// The SOR detector.
+pub struct Sor {
+    p: SorParams,
+}
+
+impl Sor {
+    /// A detector with validated parameters.
+    pub fn new(p: SorParams) -> Sor {
+        Sor { p }
+    }
+}
+
+impl Detector for Sor {
+    fn name(&self) -> &'static str {
+        "sor"
+    }
+
+    fn needs(&self) -> Needs {
+        Needs::Knn { k: self.p.k }
+    }
+
+    fn pass(&mut self, cx: &mut PassCx) -> Result<Rule> {
+        let k = self.p.k;
+        let alive = cx.report.alive;
+        if alive <= k as u64 {
+            cx.warn(too_few(cx.pass(), alive, k));
+            return Ok(Rule::Stop);
+        }
+        let halo = cx.knn_halo(k);
+        cx.report.halo = halo;
+        let m = cx.sweep(
+            halo,
+            |c, idx| sor_scores(c, idx, k),
+            |store, state, gid, pos, reach| {
+                let nn = store.knn_exact(pos, gid, k, state, reach);
+                nn.iter().map(|c| c.0.sqrt()).sum::<f64>() / nn.len().max(1) as f64
+            },
+        )?;
+        let (mean, sd) = (m.mean(cx.fp()), m.std_dev(cx.fp()));
+        cx.report.mean = mean;
+        cx.report.std_dev = sd;
+        Ok(Rule::Above(gaussian_threshold(
+            mean,
+            sd,
+            self.p.sigma,
+            cx.quantum(),
+        )))
+    }
+}
+
+/// The warning of a pass with too few points for k-NN.
+pub(crate) fn too_few(pass: usize, alive: u64, k: usize) -> String {
+    format!(
+        "pass {pass}: only {alive} points take part, fewer than k + 1 = {}: nothing could be judged",
+        k + 1
+    )
+}
+
+/// T = m + c·σ, at least half a coordinate step above the mean: a score that close to
+/// the mean cannot be told apart from it (rounding noise of 1e-10 m on clouds with no
+/// real noise would otherwise be cut).
+pub(crate) fn gaussian_threshold(mean: f64, sd: f64, c: f64, quantum: f64) -> f64 {
+    (mean + c * sd).max(mean + 0.5 * quantum)
+}

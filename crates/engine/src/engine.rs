@@ -1,0 +1,542 @@
+//! The pass loop: passes of (sweep, merge, judge) over the store, until the pass limit
+//! or a pass that removes nothing.
+//!
+//! ```text
+//!  per pass:  detector.pass(cx) ──▶ scores by slot (through the sweeps of PassCx:
+//!                                    chunks with halos on a loader thread, exact
+//!                                    searches for what a chunk cannot certify)
+//!             rule (threshold from exact global merges) ──▶ state by id
+//! ```
+//!
+//! A core point whose k-NN a chunk could not certify is recomputed by an exact search,
+//! so the output does not depend on the chunk plan or the thread count.
+
+use crate::Slot;
+use crate::chunk::Chunk;
+use crate::detect::{self, Detector, Needs, Rule};
+use crate::graph::Graph;
+use crate::report::{Histogram, PassReport};
+use crate::scratch::{Scratch, ScratchVec};
+use crate::store::{CellBox, ChunkLimit, Store, plan_chunks};
+use crate::sweep::for_each_chunk;
+use pointsieve_core::Result;
+use pointsieve_core::detect::Scores;
+use pointsieve_core::ids::{PointId, PointState};
+use pointsieve_core::neighbours::{Index, knn};
+use pointsieve_core::params::Params;
+use pointsieve_core::run::{Cancel, Progress};
+use pointsieve_core::stats::{FixedPoint, Moments};
+use rayon::prelude::*;
+use std::time::Instant;
+
+/// How the engine runs, beyond the detector's parameters.
+#[derive(Debug, Clone)]
+pub struct EngineOptions {
+    /// Memory budget in bytes (sets the chunk size).
+    pub memory: u64,
+    /// Override: core points per chunk.
+    pub chunk_points: Option<usize>,
+    /// Smallest coordinate step of the inputs (LAS scale): scores closer to the mean
+    /// than half of it cannot be told apart from it, so they are never judged outliers.
+    pub quantum: f64,
+    /// Length of the cloud's bounding-box diagonal (sets the fixed-point unit).
+    pub diagonal: f64,
+    /// Keep the smoothed positions (smoothing only, one pass, nothing removed).
+    pub smooth_only: bool,
+}
+
+/// What a run of passes produced, beyond the point states.
+#[derive(Debug, Clone, Default)]
+pub struct PassesSummary {
+    /// One report per pass run.
+    pub passes: Vec<PassReport>,
+    /// Warnings (degenerate input and the like).
+    pub warnings: Vec<String>,
+    /// Most chunks of any pass.
+    pub chunks: usize,
+    /// Core points a chunk could not certify, recomputed by an exact search.
+    pub resolved: u64,
+    /// Core points per chunk the plan aimed at.
+    pub chunk_target: u64,
+}
+
+/// The global k-NN graph and its flags by slot, for detectors that need one.
+pub struct GraphState {
+    /// Every alive point's exact k-NN list.
+    pub graph: Graph,
+    /// 1 where the slot's point is alive.
+    pub alive: ScratchVec<u8>,
+    stale: ScratchVec<u8>,
+}
+
+/// The engine: the store, the state of every point, the scores, and the detector.
+pub struct Engine {
+    store: Store,
+    /// By global id.
+    state: ScratchVec<PointState>,
+    /// By store slot: a chunk's core points are runs of slots, so a sweep writes this
+    /// nearly in order (by id, a 300M-point run rewrote its pages scattered over the
+    /// whole file for every chunk, and the kernel wrote them back over and over).
+    score: ScratchVec<f64>,
+    /// Smoothed positions by id (smoothing only).
+    smoothed: Option<[ScratchVec<f64>; 3]>,
+    graph: Option<GraphState>,
+    detector: Box<dyn Detector>,
+    passes: usize,
+    limit: ChunkLimit,
+    fp: FixedPoint,
+    opts: EngineOptions,
+}
+
+impl Engine {
+    /// An engine over `store` (built from the points whose `state` is not ignored),
+    /// with the detector of `params`. Its arrays come from `scratch`.
+    pub fn new(
+        params: &Params,
+        store: Store,
+        state: ScratchVec<PointState>,
+        opts: EngineOptions,
+        scratch: &Scratch,
+    ) -> Result<Engine> {
+        let n = state.len();
+        let detector = detect::build(&params.method, store.len(), scratch)?;
+        let needs = detector.needs();
+        let graph = match needs {
+            Needs::Graph { k } => Some(GraphState {
+                graph: Graph::new(store.len(), k, scratch)?,
+                alive: scratch.alloc::<u8>(store.len(), "alive.bin")?,
+                stale: scratch.alloc::<u8>(store.len(), "stale.bin")?,
+            }),
+            _ => None,
+        };
+        let max_loaded = detect::max_loaded_points(opts.memory, needs);
+        let limit = match opts.chunk_points {
+            Some(c) => ChunkLimit::Core(c as u64),
+            None => ChunkLimit::Loaded(max_loaded, 0.0),
+        };
+        Ok(Engine {
+            score: scratch.alloc::<f64>(store.len(), "score.bin")?,
+            smoothed: if opts.smooth_only {
+                Some([
+                    scratch.alloc::<f64>(n, "smooth-x.bin")?,
+                    scratch.alloc::<f64>(n, "smooth-y.bin")?,
+                    scratch.alloc::<f64>(n, "smooth-z.bin")?,
+                ])
+            } else {
+                None
+            },
+            graph,
+            detector,
+            passes: if opts.smooth_only { 1 } else { params.passes },
+            limit,
+            fp: FixedPoint::for_extent(opts.diagonal),
+            store,
+            state,
+            opts,
+        })
+    }
+
+    /// Core points per chunk the plan aims at.
+    pub fn chunk_target(&self) -> u64 {
+        match self.limit {
+            ChunkLimit::Core(c) => c,
+            ChunkLimit::Loaded(n, _) => n,
+        }
+    }
+
+    /// The store.
+    pub fn store(&self) -> &Store {
+        &self.store
+    }
+
+    /// The state of every point, by global id.
+    pub fn state(&self) -> &[PointState] {
+        self.state.as_slice()
+    }
+
+    /// The smoothed positions by id (about the store's origin), when kept.
+    pub fn smoothed(&self) -> Option<[&[f64]; 3]> {
+        self.smoothed
+            .as_ref()
+            .map(|s| [s[0].as_slice(), s[1].as_slice(), s[2].as_slice()])
+    }
+
+    /// The last score of every stored point, by global id (0 for ignored points).
+    pub fn scores_by_id(&self, scratch: &Scratch) -> Result<ScratchVec<f64>> {
+        let mut out = scratch.alloc::<f64>(self.state.len(), "score-by-id.bin")?;
+        let o = out.as_mut_slice();
+        for (&g, &v) in self.store.ids().iter().zip(self.score.as_slice()) {
+            o[g.index()] = v;
+        }
+        Ok(out)
+    }
+
+    /// Runs the passes.
+    pub fn run(&mut self, cancel: &Cancel, progress: &dyn Progress) -> Result<PassesSummary> {
+        let mut sum = PassesSummary {
+            chunk_target: self.chunk_target(),
+            ..PassesSummary::default()
+        };
+        for pass in 1..=self.passes {
+            let tp = Instant::now();
+            progress.stage(&format!("pass {pass}"), 0);
+            let mut pr = PassReport {
+                pass,
+                alive: self.alive(),
+                ..PassReport::default()
+            };
+            let mut cx = PassCx {
+                store: &self.store,
+                state: self.state.as_slice(),
+                score: &mut self.score,
+                smoothed: self.smoothed.as_mut(),
+                graph: self.graph.as_mut(),
+                limit: self.limit,
+                fp: self.fp,
+                quantum: self.opts.quantum,
+                smooth_only: self.opts.smooth_only,
+                pass,
+                cancel,
+                progress,
+                report: &mut pr,
+                warnings: &mut sum.warnings,
+                chunks: 0,
+                loaded: 0,
+                resolved: 0,
+            };
+            let rule = self.detector.pass(&mut cx)?;
+            let (chunks, loaded, resolved) = (cx.chunks, cx.loaded, cx.resolved);
+            pr.chunks = chunks;
+            pr.loaded = loaded;
+            sum.chunks = sum.chunks.max(chunks);
+            sum.resolved += resolved;
+            let stop = match rule {
+                Rule::Stop => true,
+                Rule::Above(t) => {
+                    pr.threshold = t;
+                    pr.histogram = Some(self.histogram(&pr));
+                    pr.removed = self.apply(pass as u8, |s| s > t);
+                    pr.removed == 0
+                }
+                Rule::Below(t) => {
+                    pr.threshold = t;
+                    pr.removed = self.apply(pass as u8, |s| s < t);
+                    pr.removed == 0
+                }
+            };
+            progress.finish();
+            pr.seconds = tp.elapsed().as_secs_f64();
+            sum.passes.push(pr);
+            if stop {
+                break;
+            }
+        }
+        Ok(sum)
+    }
+
+    fn alive(&self) -> u64 {
+        self.state
+            .as_slice()
+            .iter()
+            .filter(|s| s.is_alive())
+            .count() as u64
+    }
+
+    /// Histogram of the alive points' scores for the plot and the report: 80 bins over
+    /// [0, max(2T, m + 6σ)], the rest counted as overflow.
+    fn histogram(&self, pr: &PassReport) -> Histogram {
+        let hi = (2.0 * pr.threshold)
+            .max(pr.mean + 6.0 * pr.std_dev)
+            .max(f64::MIN_POSITIVE);
+        let mut h = Histogram {
+            lo: 0.0,
+            hi,
+            counts: vec![0; 80],
+            overflow: 0,
+        };
+        let (score, state) = (self.score.as_slice(), self.state.as_slice());
+        for (&g, &v) in self.store.ids().iter().zip(score) {
+            if state[g.index()].is_alive() {
+                let b = (v / hi * 80.0).floor();
+                if b >= 80.0 {
+                    h.overflow += 1;
+                } else {
+                    h.counts[b.max(0.0) as usize] += 1;
+                }
+            }
+        }
+        h
+    }
+
+    /// Marks alive points whose score satisfies `remove` as removed in `pass`.
+    fn apply(&mut self, pass: u8, remove: impl Fn(f64) -> bool) -> u64 {
+        let (score, state) = (self.score.as_slice(), self.state.as_mut_slice());
+        let mut n = 0;
+        for (&g, &v) in self.store.ids().iter().zip(score) {
+            let s = &mut state[g.index()];
+            if s.is_alive() && remove(v) {
+                *s = PointState::removed_in(pass);
+                n += 1;
+            }
+        }
+        n
+    }
+}
+
+/// What a detector may use during one pass: sweeps over chunks, the graph, the score
+/// array, the pass's report and warnings.
+pub struct PassCx<'a> {
+    store: &'a Store,
+    state: &'a [PointState],
+    score: &'a mut ScratchVec<f64>,
+    smoothed: Option<&'a mut [ScratchVec<f64>; 3]>,
+    graph: Option<&'a mut GraphState>,
+    limit: ChunkLimit,
+    fp: FixedPoint,
+    quantum: f64,
+    smooth_only: bool,
+    pass: usize,
+    cancel: &'a Cancel,
+    progress: &'a dyn Progress,
+    /// The pass's statistics; the detector fills in what it computes (ε, m, σ, halo).
+    pub report: &'a mut PassReport,
+    warnings: &'a mut Vec<String>,
+    chunks: usize,
+    loaded: u64,
+    resolved: u64,
+}
+
+impl PassCx<'_> {
+    /// The pass number, from 1.
+    pub fn pass(&self) -> usize {
+        self.pass
+    }
+
+    /// The fixed-point unit of the exact merges.
+    pub fn fp(&self) -> &FixedPoint {
+        &self.fp
+    }
+
+    /// Smallest coordinate step of the inputs.
+    pub fn quantum(&self) -> f64 {
+        self.quantum
+    }
+
+    /// True when the run only smooths (keep the smoothed positions, remove nothing).
+    pub fn smooth_only(&self) -> bool {
+        self.smooth_only
+    }
+
+    /// Records a warning for the run's report.
+    pub fn warn(&mut self, msg: String) {
+        self.warnings.push(msg);
+    }
+
+    /// The store.
+    pub fn store(&self) -> &Store {
+        self.store
+    }
+
+    /// The chunk plan for a sweep with `halo`.
+    fn plan(&self, halo: f64) -> Vec<CellBox> {
+        plan_chunks(
+            self.store,
+            match self.limit {
+                ChunkLimit::Loaded(n, _) => ChunkLimit::Loaded(n, halo),
+                core => core,
+            },
+        )
+    }
+
+    /// Halo for k-NN sweeps: the 90th percentile of the k-th neighbour distance over a
+    /// sample of alive points (exact searches, evenly spaced in store order, so dense
+    /// regions weigh as much as they hold). Only speed depends on it: points whose list
+    /// reaches beyond it are resolved exactly, from their chunk's list as a bound. (The
+    /// grid-density estimate it replaced came out at four k-NN radii on airborne scenes,
+    /// and up to half of each load was halo; the 98th percentile is pulled up by noise.)
+    pub fn knn_halo(&self, k: usize) -> f64 {
+        const SAMPLE: usize = 4096;
+        let g = &self.store.grid;
+        let (state, ids) = (self.state, self.store.ids());
+        let axes = self.store.axes();
+        let step = (ids.len() / SAMPLE).max(1);
+        let mut kth: Vec<f64> = (0..ids.len())
+            .step_by(step)
+            .filter(|&s| state[ids[s].index()].is_alive())
+            .collect::<Vec<usize>>()
+            .par_iter()
+            .filter_map(|&s| {
+                let p = [axes[0][s], axes[1][s], axes[2][s]];
+                let nn = self.store.knn_exact(p, ids[s], k, state, f64::INFINITY);
+                (nn.len() == k && k > 0).then(|| nn[k - 1].0.sqrt())
+            })
+            .collect();
+        if kth.is_empty() {
+            return g.cell;
+        }
+        let at = (kth.len() * 90 / 100).min(kth.len() - 1);
+        let (_, q, _) = kth.select_nth_unstable_by(at, |a, b| a.total_cmp(b));
+        (*q * 1.05).max(g.cell * 1e-3)
+    }
+
+    /// Runs `f` on every chunk; stores valid core scores by slot and merges them. A core
+    /// point that a chunk could not certify gets `resolve(store, state, id, position,
+    /// reach)` at once (an exact computation; `reach` from [`Scores::reach`]), so
+    /// nothing accumulates over the sweep. Returns the moments of all the scores.
+    pub fn sweep(
+        &mut self,
+        halo: f64,
+        f: impl Fn(&Chunk, &Index) -> Scores + Sync,
+        resolve: impl Fn(&Store, &[PointState], PointId, [f64; 3], f64) -> f64 + Sync,
+    ) -> Result<Moments> {
+        let plan = self.plan(halo);
+        self.chunks = plan.len();
+        let score = self.score.as_mut_slice();
+        let fp = self.fp;
+        let mut moments = Moments::default();
+        let mut resolved = 0u64;
+        let (store, state) = (self.store, self.state);
+        self.loaded = for_each_chunk(
+            store,
+            state,
+            &plan,
+            halo,
+            self.pass,
+            self.cancel,
+            self.progress,
+            |c, idx| {
+                let s = f(c, idx);
+                let bad: Vec<usize> = (0..c.len()).filter(|&i| c.core[i] && !s.valid[i]).collect();
+                // Exact answers for what the chunk could not certify, in parallel.
+                let exact: Vec<f64> = bad
+                    .par_iter()
+                    .map(|&i| resolve(store, state, c.id[i], c.pos(i), s.reach[i]))
+                    .collect();
+                resolved += bad.len() as u64;
+                for i in (0..c.len()).filter(|&i| c.core[i] && s.valid[i]) {
+                    score[c.slot[i].index()] = s.value[i];
+                    moments.push(fp.quantise(s.value[i]));
+                }
+                for (&i, &v) in bad.iter().zip(&exact) {
+                    score[c.slot[i].index()] = v;
+                    moments.push(fp.quantise(v));
+                }
+                Ok(())
+            },
+        )?;
+        self.resolved += resolved;
+        Ok(moments)
+    }
+
+    /// Recomputes the stale k-NN lists of the graph (all of them in the first pass):
+    /// one sweep over the chunks holding stale points, certified lists from the chunk,
+    /// the others by an exact search. Returns the moments of the k-th distances and the
+    /// number of lists computed. Only for detectors that declared [`Needs::Graph`].
+    pub fn update_graph(&mut self, halo: f64) -> Result<(Moments, u64)> {
+        let full_plan = self.plan(halo);
+        let sh = self
+            .graph
+            .as_deref_mut()
+            .expect("update_graph needs a detector that declared Needs::Graph");
+        let k = sh.graph.k;
+        {
+            let ids = self.store.ids();
+            let state = self.state;
+            sh.alive
+                .as_mut_slice()
+                .par_iter_mut()
+                .zip(ids.par_iter())
+                .with_min_len(4096)
+                .for_each(|(a, &g)| *a = state[g.index()].is_alive() as u8);
+        }
+        let n_stale = sh
+            .graph
+            .mark_stale(sh.alive.as_slice(), sh.stale.as_mut_slice());
+        let stale = sh.stale.as_slice();
+        let plan: Vec<CellBox> = full_plan
+            .into_iter()
+            .filter(|b| self.store.any_in_core(b, |s| stale[s] != 0))
+            .collect();
+        self.chunks = plan.len();
+        let graph = &mut sh.graph;
+        let (store, state) = (self.store, self.state);
+        let mut resolved = 0u64;
+        self.loaded = for_each_chunk(
+            store,
+            state,
+            &plan,
+            halo,
+            self.pass,
+            self.cancel,
+            self.progress,
+            |c, idx| {
+                let select: Vec<bool> = (0..c.len())
+                    .map(|i| c.core[i] && stale[c.slot[i].index()] != 0)
+                    .collect();
+                let nn = knn(c, idx, k, &select);
+                let mut bad = Vec::new();
+                for i in (0..c.len()).filter(|&i| select[i]) {
+                    if nn.certified[i] {
+                        graph.set(
+                            c.slot[i].index(),
+                            nn.of(i).iter().map(|&j| c.slot[j as usize]),
+                        );
+                    } else {
+                        bad.push(i);
+                    }
+                }
+                // Resolved per chunk, in parallel, so nothing accumulates over the sweep.
+                let exact: Vec<Vec<(f64, PointId, Slot)>> = bad
+                    .par_iter()
+                    .map(|&i| {
+                        let reach = nn.kth(i).unwrap_or(f64::INFINITY);
+                        store.knn_exact(c.pos(i), c.id[i], k, state, reach)
+                    })
+                    .collect();
+                for (&i, e) in bad.iter().zip(&exact) {
+                    graph.set(c.slot[i].index(), e.iter().map(|e| e.2));
+                }
+                resolved += bad.len() as u64;
+                Ok(())
+            },
+        )?;
+        self.resolved += resolved;
+        let moments = graph.kth_moments(self.store.axes(), sh.alive.as_slice(), &self.fp);
+        Ok((moments, n_stale))
+    }
+
+    /// The graph and its alive flags by slot (after [`PassCx::update_graph`]).
+    pub fn graph(&self) -> Option<(&Graph, &[u8])> {
+        self.graph
+            .as_deref()
+            .map(|g| (&g.graph, g.alive.as_slice()))
+    }
+
+    /// Stores `values` (by slot) as the scores of the alive slots and returns their
+    /// exact moments. With `smoothed` (by slot) in a smoothing-only run, keeps those
+    /// positions by id for the output.
+    pub fn put_scores(&mut self, values: &[f64], smoothed: Option<[&[f64]; 3]>) -> Moments {
+        let ids = self.store.ids();
+        let state = self.state;
+        let alive = |s: usize| state[ids[s].index()].is_alive();
+        let score = self.score.as_mut_slice();
+        let mut m = Moments::default();
+        for s in 0..ids.len() {
+            if alive(s) {
+                score[s] = values[s];
+                m.push(self.fp.quantise(values[s]));
+            }
+        }
+        if let (Some(sm), Some(out)) = (smoothed, self.smoothed.as_deref_mut()) {
+            for a in 0..3 {
+                let o = out[a].as_mut_slice();
+                for s in 0..ids.len() {
+                    if alive(s) {
+                        o[ids[s].index()] = sm[a][s];
+                    }
+                }
+            }
+        }
+        m
+    }
+}

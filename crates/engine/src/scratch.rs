@@ -1,0 +1,234 @@
+//! Scratch arrays and the memory budget they report to.
+//!
+//! Large per-point arrays are mapped from a temporary file so they live in the kernel's
+//! page cache instead of the process heap (they count against `--memory` only as far as
+//! they are resident and dirty); small ones stay on the heap while the budget's heap
+//! share lasts. Every array is allocated through a [`Scratch`], which charges it.
+
+use memmap2::MmapMut;
+use pointsieve_core::ids::{PointId, PointState};
+use pointsieve_core::{Error, Result};
+use std::path::{Path, PathBuf};
+
+/// Element types that a scratch array may hold, read straight from mapped bytes.
+///
+/// # Safety
+/// Every bit pattern of `size_of::<Self>()` bytes must be a valid value, the all-zero
+/// pattern must equal `Self::default()`, and the type must have no padding and an
+/// alignment of at most a page. (An enum, a `bool` or a reference would break the first
+/// rule: mapped bytes could then produce invalid values from safe code.)
+pub unsafe trait Pod: Copy + Default + Send + Sync + 'static {}
+// SAFETY: primitive integers and floats accept every bit pattern; zero is their default.
+unsafe impl Pod for u8 {}
+// SAFETY: as above.
+unsafe impl Pod for u16 {}
+// SAFETY: as above.
+unsafe impl Pod for u32 {}
+// SAFETY: as above.
+unsafe impl Pod for u64 {}
+// SAFETY: as above.
+unsafe impl Pod for f32 {}
+// SAFETY: as above.
+unsafe impl Pod for f64 {}
+// SAFETY: repr(transparent) over u64; every value is a valid id; the default is 0.
+unsafe impl Pod for PointId {}
+// SAFETY: repr(transparent) over u8; every byte decodes (alive, ignored or a pass);
+// the default is ALIVE = 0.
+unsafe impl Pod for PointState {}
+// SAFETY: repr(transparent) over u32; the default is 0.
+unsafe impl Pod for crate::Slot {}
+
+/// A fixed-length array of `T`, on the heap or in a memory-mapped scratch file.
+pub struct ScratchVec<T: Pod> {
+    heap: Vec<T>,
+    map: Option<(MmapMut, PathBuf)>,
+    len: usize,
+}
+
+impl<T: Pod> ScratchVec<T> {
+    /// A heap array of `len` default values.
+    pub fn heap(len: usize) -> ScratchVec<T> {
+        ScratchVec {
+            heap: vec![T::default(); len],
+            map: None,
+            len,
+        }
+    }
+
+    /// An array of `len` zeroed values in a new scratch file at `path` (removed on drop).
+    /// Zero bytes are `T::default()` (a [`Pod`] rule).
+    pub fn file(len: usize, path: PathBuf) -> Result<ScratchVec<T>> {
+        if len == 0 {
+            return Ok(ScratchVec::heap(0));
+        }
+        let bytes = len
+            .checked_mul(std::mem::size_of::<T>())
+            .ok_or_else(|| Error::Internal("scratch size overflow".into()))?;
+        let f = std::fs::OpenOptions::new()
+            .read(true)
+            .write(true)
+            .create_new(true)
+            .open(&path)
+            .map_err(|e| Error::io(&path, e))?;
+        f.set_len(bytes as u64).map_err(|e| Error::io(&path, e))?;
+        // Reserve the blocks now: writing into a sparse map on a full disk is a SIGBUS,
+        // whereas a failed reservation is an ordinary error (ENOSPC) we can report.
+        {
+            use std::os::unix::io::AsRawFd;
+            // SAFETY: posix_fallocate only reads its integer arguments; the descriptor
+            // belongs to `f`, which is open for writing for the whole call.
+            let rc = unsafe { libc::posix_fallocate(f.as_raw_fd(), 0, bytes as libc::off_t) };
+            if rc != 0 && rc != libc::EOPNOTSUPP && rc != libc::EINVAL {
+                drop(f);
+                let _ = std::fs::remove_file(&path);
+                return Err(Error::io(&path, std::io::Error::from_raw_os_error(rc)));
+            }
+        }
+        // SAFETY: the file was created just now with create_new, so no other mapping or
+        // handle of ours aliases it; it has exactly `bytes` bytes (set_len), and it is
+        // removed when this value drops. A page-aligned map satisfies T's alignment.
+        let map = unsafe { MmapMut::map_mut(&f) }.map_err(|e| Error::io(&path, e))?;
+        Ok(ScratchVec {
+            heap: Vec::new(),
+            map: Some((map, path)),
+            len,
+        })
+    }
+
+    /// Number of elements.
+    pub fn len(&self) -> usize {
+        self.len
+    }
+
+    /// True if empty.
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+
+    /// Heap bytes held (0 when file-backed).
+    pub fn heap_bytes(&self) -> usize {
+        self.heap.capacity() * std::mem::size_of::<T>()
+    }
+
+    /// The elements.
+    pub fn as_slice(&self) -> &[T] {
+        match &self.map {
+            None => &self.heap,
+            // SAFETY: the map holds exactly len·size_of::<T>() bytes, is page aligned
+            // (≥ align_of::<T>()), and every bit pattern is a valid T (the Pod contract).
+            Some((m, _)) => unsafe { std::slice::from_raw_parts(m.as_ptr() as *const T, self.len) },
+        }
+    }
+
+    /// The elements, mutably.
+    pub fn as_mut_slice(&mut self) -> &mut [T] {
+        let len = self.len;
+        match &mut self.map {
+            None => &mut self.heap,
+            // SAFETY: as in as_slice; &mut self guarantees exclusive access.
+            Some((m, _)) => unsafe {
+                std::slice::from_raw_parts_mut(m.as_mut_ptr() as *mut T, len)
+            },
+        }
+    }
+}
+
+impl<T: Pod> Drop for ScratchVec<T> {
+    fn drop(&mut self) {
+        if let Some((m, path)) = self.map.take() {
+            drop(m);
+            let _ = std::fs::remove_file(path);
+        }
+    }
+}
+
+/// Where per-point arrays go: the heap while they are small and the heap share of the
+/// budget lasts, else a memory-mapped scratch file in `dir`.
+pub struct Scratch<'a> {
+    /// Folder for scratch files (None: always the heap).
+    pub dir: Option<&'a Path>,
+    /// Arrays larger than this many bytes are file-backed.
+    pub threshold: usize,
+    /// Heap bytes still available to arrays; every heap array is charged here (and not
+    /// refunded when dropped, so the sum of all heap arrays stays within it).
+    pub heap_left: std::cell::Cell<usize>,
+}
+
+impl Scratch<'_> {
+    /// Everything on the heap.
+    pub fn heap() -> Scratch<'static> {
+        Scratch {
+            dir: None,
+            threshold: usize::MAX,
+            heap_left: std::cell::Cell::new(usize::MAX),
+        }
+    }
+
+    /// The arrays of a run with `memory` bytes of budget and scratch files in `dir`:
+    /// per-point arrays share half of the budget (each at most an eighth of it); the
+    /// chunks being computed and loaded take most of the rest.
+    pub fn for_budget(dir: &Path, memory: u64) -> Scratch<'_> {
+        Scratch {
+            dir: Some(dir),
+            threshold: (memory / 8) as usize,
+            heap_left: std::cell::Cell::new((memory / 2) as usize),
+        }
+    }
+
+    /// A new array of `len` zeros, heap or file by size and by what the budget has left.
+    pub fn alloc<T: Pod>(&self, len: usize, name: &str) -> Result<ScratchVec<T>> {
+        let bytes = len.saturating_mul(std::mem::size_of::<T>());
+        match self.dir {
+            Some(d) if bytes > self.threshold || bytes > self.heap_left.get() => {
+                ScratchVec::file(len, d.join(name))
+            }
+            _ => {
+                self.heap_left
+                    .set(self.heap_left.get().saturating_sub(bytes));
+                Ok(ScratchVec::heap(len))
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn file_backed_scratch_reads_back_and_cleans_up() {
+        let dir = std::env::temp_dir().join(format!("ps-scratch-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("a.bin");
+        {
+            let mut v = ScratchVec::<f64>::file(1000, path.clone()).unwrap();
+            v.as_mut_slice()[999] = 2.5;
+            assert_eq!(v.as_slice()[999], 2.5);
+            assert_eq!(v.as_slice()[0], 0.0);
+            assert!(path.exists());
+        }
+        assert!(!path.exists());
+        std::fs::remove_dir_all(dir).unwrap();
+    }
+
+    #[test]
+    fn heap_arrays_share_one_budget() {
+        let dir = std::env::temp_dir().join(format!("ps-budget-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let s = Scratch {
+            dir: Some(&dir),
+            threshold: 1000,
+            heap_left: std::cell::Cell::new(100),
+        };
+        let a = s.alloc::<f64>(10, "a.bin").unwrap(); // 80 bytes: heap
+        let b = s.alloc::<f64>(10, "b.bin").unwrap(); // 80 more than the 20 left: file
+        let c = s.alloc::<u8>(20, "c.bin").unwrap(); // fits what is left: heap
+        assert_eq!(
+            (a.heap_bytes(), b.heap_bytes(), c.heap_bytes()),
+            (80, 0, 20)
+        );
+        assert_eq!(s.heap_left.get(), 0);
+        drop((a, b, c));
+        std::fs::remove_dir_all(dir).unwrap();
+    }
+}

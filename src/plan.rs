@@ -1,0 +1,230 @@
+//! The output plan: every path a run will write (outputs, report, plot, scratch
+//! folder), resolved and checked against every input and against each other before
+//! the first point is read. A run that cannot write what it was asked to write fails
+//! here, with exit code 2 and nothing written.
+
+use crate::config::{Config, Mode};
+use pointsieve_core::{Error, Result};
+use std::path::{Path, PathBuf};
+
+/// Output formats, from the extension.
+pub use pointsieve_io::output::Kind;
+
+/// Where everything of a run goes.
+#[derive(Debug, Clone, PartialEq)]
+pub struct OutputPlan {
+    /// One output per input, in input order (for `-o -`, the staging file).
+    pub outputs: Vec<PathBuf>,
+    /// `-o -`: the one output is copied to stdout after the run.
+    pub to_stdout: bool,
+    /// The JSON report.
+    pub report: Option<PathBuf>,
+    /// The SVG plot.
+    pub plot: Option<PathBuf>,
+    /// The folder the scratch folder is created in.
+    pub scratch_parent: PathBuf,
+}
+
+/// The folder a path's file goes in (`.` for a bare name).
+pub fn parent_of(p: &Path) -> PathBuf {
+    match p.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
+        _ => PathBuf::from("."),
+    }
+}
+
+/// True if `a` and `b` name the same existing file (same device and inode: hard links
+/// and symbolic links included).
+pub fn same_file(a: &Path, b: &Path) -> bool {
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::MetadataExt;
+        if let (Ok(x), Ok(y)) = (std::fs::metadata(a), std::fs::metadata(b)) {
+            return x.dev() == y.dev() && x.ino() == y.ino();
+        }
+    }
+    match (a.canonicalize(), b.canonicalize()) {
+        (Ok(x), Ok(y)) => x == y,
+        _ => false,
+    }
+}
+
+/// The path a written file will have, for comparing planned paths with each other (the
+/// file may not exist yet): its folder resolved, its name kept.
+fn resolved(p: &Path) -> PathBuf {
+    let dir = parent_of(p);
+    let dir = dir.canonicalize().unwrap_or(dir);
+    match p.file_name() {
+        Some(n) => dir.join(n),
+        None => dir,
+    }
+}
+
+fn refuse(msg: String) -> Error {
+    Error::Config(msg)
+}
+
+/// Checks one path the run will create or replace: `what` names it in messages
+/// ("output", "--report", "--plot").
+fn check_target(p: &Path, what: &str) -> Result<()> {
+    let s = p.as_os_str().to_string_lossy();
+    if s.ends_with('/') || p.file_name().is_none() {
+        return Err(refuse(format!(
+            "{}: {what} names a folder, not a file",
+            p.display()
+        )));
+    }
+    if let Ok(m) = std::fs::symlink_metadata(p) {
+        if m.file_type().is_symlink() {
+            return Err(refuse(format!(
+                "{}: {what} is a symbolic link; refusing to replace it (name the file it points to)",
+                p.display()
+            )));
+        }
+        if !m.is_file() {
+            return Err(refuse(format!(
+                "{}: {what} exists and is not a regular file; refusing to replace it",
+                p.display()
+            )));
+        }
+    }
+    let dir = parent_of(p);
+    match std::fs::metadata(&dir) {
+        Ok(m) if m.is_dir() => {}
+        _ => {
+            return Err(refuse(format!(
+                "{}: the folder of {what} {} does not exist",
+                dir.display(),
+                p.display()
+            )));
+        }
+    }
+    if !writable(&dir) {
+        return Err(refuse(format!(
+            "{}: the folder of {what} {} is not writable",
+            dir.display(),
+            p.display()
+        )));
+    }
+    Ok(())
+}
+
+fn writable(dir: &Path) -> bool {
+    use std::os::unix::ffi::OsStrExt;
+    let Ok(c) = std::ffi::CString::new(dir.as_os_str().as_bytes()) else {
+        return false;
+    };
+    // SAFETY: access() only reads the NUL-terminated path it is given.
+    unsafe { libc::access(c.as_ptr(), libc::W_OK | libc::X_OK) == 0 }
+}
+
+impl OutputPlan {
+    /// Resolves and checks every path of `cfg` (no point is read; only file metadata).
+    pub fn make(cfg: &Config) -> Result<OutputPlan> {
+        // The same file given twice (or a hard link to it) would double every point.
+        for (i, a) in cfg.inputs.iter().enumerate() {
+            for b in &cfg.inputs[..i] {
+                if same_file(a, b) {
+                    return Err(refuse(format!(
+                        "{} and {} are the same file: give each input once",
+                        b.display(),
+                        a.display()
+                    )));
+                }
+            }
+        }
+        let out = &cfg.output.path;
+        let to_stdout = out.as_os_str() == "-";
+        let outputs: Vec<PathBuf> = if to_stdout {
+            if cfg.inputs.len() != 1 {
+                return Err(refuse("-o - (stdout) takes exactly one input".into()));
+            }
+            // LAS to stdout: staged in a temporary file (the header is patched at the
+            // end), then copied out.
+            vec![std::env::temp_dir().join(format!("pointsieve-stdout-{}.las", std::process::id()))]
+        } else if cfg.inputs.len() == 1 && !out.is_dir() {
+            vec![out.clone()]
+        } else {
+            if !out.is_dir() {
+                return Err(refuse(format!(
+                    "{}: with several inputs, -o must be an existing folder",
+                    out.display()
+                )));
+            }
+            let paths: Vec<PathBuf> = cfg
+                .inputs
+                .iter()
+                .map(|i| out.join(i.file_name().unwrap_or_default()))
+                .collect();
+            for (i, p) in paths.iter().enumerate() {
+                if let Some(j) = paths[..i].iter().position(|q| q == p) {
+                    return Err(refuse(format!(
+                        "{} and {} would both be written to {}: inputs in one run need distinct file names",
+                        cfg.inputs[j].display(),
+                        cfg.inputs[i].display(),
+                        p.display()
+                    )));
+                }
+            }
+            paths
+        };
+        for p in &outputs {
+            let kind = Kind::of(p).ok_or_else(|| {
+                refuse(format!(
+                    "{}: output must end in .las, .laz or .ply",
+                    p.display()
+                ))
+            })?;
+            if kind == Kind::Ply && cfg.output.mode == Mode::Withheld {
+                return Err(refuse(format!(
+                    "{}: --mode withheld needs LAS/LAZ output (PLY has no withheld flag)",
+                    p.display()
+                )));
+            }
+            check_target(p, "output")?;
+        }
+        let mut planned: Vec<(PathBuf, String)> = outputs
+            .iter()
+            .map(|p| (resolved(p), format!("the output {}", p.display())))
+            .collect();
+        for (p, what) in [(&cfg.report, "--report"), (&cfg.plot, "--plot")] {
+            if let Some(p) = p {
+                check_target(p, what)?;
+                let r = resolved(p);
+                if let Some((_, other)) = planned.iter().find(|(q, _)| *q == r) {
+                    return Err(refuse(format!(
+                        "{}: {what} would overwrite {other}",
+                        p.display()
+                    )));
+                }
+                planned.push((r, format!("{what} {}", p.display())));
+            }
+        }
+        // Nothing the run writes may be an input (by inode: hard links count).
+        for (p, what) in cfg
+            .report
+            .iter()
+            .map(|p| (p, "--report"))
+            .chain(cfg.plot.iter().map(|p| (p, "--plot")))
+            .chain(outputs.iter().map(|p| (p, "output")))
+        {
+            for i in &cfg.inputs {
+                if same_file(i, p) || resolved(i) == resolved(p) {
+                    return Err(refuse(format!(
+                        "{}: refusing to overwrite the input {} ({what})",
+                        p.display(),
+                        i.display()
+                    )));
+                }
+            }
+        }
+        let scratch_parent = parent_of(&outputs[0]);
+        Ok(OutputPlan {
+            outputs,
+            to_stdout,
+            report: cfg.report.clone(),
+            plot: cfg.plot.clone(),
+            scratch_parent,
+        })
+    }
+}

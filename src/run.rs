@@ -1,0 +1,370 @@
+//! A whole denoise: plan → open → ingest → bin → passes → truth → write → commit.
+//!
+//! ```text
+//!  OutputPlan::make (every path checked, nothing read yet)
+//!  inputs ──stream──▶ ingest: coordinates by global id, state, truth labels
+//!                     ──▶ Store (binned by cell) ──▶ Engine::run (passes of the detector)
+//!  outputs ◀──stream records again, staged under temporary names
+//!  commit: every output, the report and the plot renamed into place together
+//! ```
+
+use crate::config::{Config, Mode};
+use crate::plan::{Kind, OutputPlan};
+use crate::report::{RunReport, Truth};
+use pointsieve_core::ids::PointState;
+use pointsieve_core::run::{Cancel, Progress};
+use pointsieve_core::{Error, Result};
+use pointsieve_engine::scratch::{Scratch, ScratchVec};
+use pointsieve_engine::store::Grid;
+use pointsieve_engine::{Engine, EngineOptions, Store};
+use pointsieve_io::output::{self, Decisions, WriteCx};
+use pointsieve_io::{Source, Staged, Temps};
+use std::io::Write as _;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// What a run is given from outside: cancellation (set by a signal handler or a library
+/// user), the registry of temporary files (removed by a second interrupt), progress.
+pub struct RunContext<'a> {
+    /// Stops the run at its next chunk or block.
+    pub cancel: Cancel,
+    /// Temporary files and folders of the run.
+    pub temps: Temps,
+    /// Progress sink.
+    pub progress: &'a dyn Progress,
+}
+
+impl RunContext<'_> {
+    /// A context with a fresh token and registry and no progress display.
+    pub fn quiet() -> RunContext<'static> {
+        RunContext {
+            cancel: Cancel::new(),
+            temps: Temps::new(),
+            progress: &pointsieve_core::run::NoProgress,
+        }
+    }
+}
+
+/// Runs a whole denoise as configured. The configuration must be validated.
+pub fn run(cfg: &Config, cx: &RunContext) -> Result<RunReport> {
+    let threads = if cfg.threads == 0 {
+        std::thread::available_parallelism()
+            .map(|n| n.get())
+            .unwrap_or(1)
+    } else {
+        cfg.threads
+    };
+    // Everything the run will write is checked before any input is opened.
+    let plan = OutputPlan::make(cfg)?;
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .map_err(|e| Error::Internal(format!("thread pool: {e}")))?;
+    pool.install(|| run_in_pool(cfg, &plan, threads, cx))
+}
+
+/// Scratch folder beside the first output, removed on drop.
+struct ScratchDir {
+    dir: PathBuf,
+    temps: Temps,
+}
+
+impl ScratchDir {
+    fn new(parent: &Path, temps: &Temps) -> Result<ScratchDir> {
+        let dir = parent.join(format!(".pointsieve-scratch-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
+        temps.register(&dir);
+        Ok(ScratchDir {
+            dir,
+            temps: temps.clone(),
+        })
+    }
+}
+
+impl Drop for ScratchDir {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.dir);
+        self.temps.unregister(&self.dir);
+    }
+}
+
+/// The inputs as the engine needs them: coordinates by id (dropped after binning),
+/// state by id, truth labels, and the bounds of the participating points.
+struct Ingested {
+    xyz: [ScratchVec<f64>; 3],
+    state: ScratchVec<PointState>,
+    truth: Option<ScratchVec<u8>>,
+    lo: [f64; 3],
+    hi: [f64; 3],
+    participating: u64,
+}
+
+fn open_inputs(cfg: &Config, plan: &OutputPlan) -> Result<Vec<Source>> {
+    let inputs: Vec<Source> = cfg
+        .inputs
+        .iter()
+        .map(|p| Source::open(p))
+        .collect::<Result<_>>()?;
+    // Headers are known now: refuse what the outputs cannot hold before any work.
+    if cfg.output.mode == Mode::Classify && cfg.output.class > 31 {
+        for (i, out) in inputs.iter().zip(&plan.outputs) {
+            let fmt = match i {
+                Source::Las(l) => l.header.format.0,
+                Source::Ply(..) => 0,
+            };
+            let to_las = Kind::of(out) != Some(Kind::Ply);
+            if to_las && fmt < 6 {
+                return Err(Error::bad(
+                    i.path(),
+                    format!(
+                        "--class {} needs point formats 6-10 (the output is format {fmt}, classes 0-31)",
+                        cfg.output.class
+                    ),
+                ));
+            }
+        }
+    }
+    Ok(inputs)
+}
+
+fn ingest(
+    cfg: &Config,
+    inputs: &[Source],
+    n: usize,
+    scratch: &Scratch,
+    cx: &RunContext,
+) -> Result<Ingested> {
+    let total = n as u64;
+    let mut ax = scratch.alloc::<f64>(n, "raw-x.bin")?;
+    let mut ay = scratch.alloc::<f64>(n, "raw-y.bin")?;
+    let mut az = scratch.alloc::<f64>(n, "raw-z.bin")?;
+    let mut state = scratch.alloc::<PointState>(n, "state.bin")?;
+    let mut truth = if cfg.truth_classes.is_empty() {
+        None
+    } else {
+        Some(scratch.alloc::<u8>(n, "truth.bin")?)
+    };
+    let mut lo = [f64::INFINITY; 3];
+    let mut hi = [f64::NEG_INFINITY; 3];
+    let mut base = 0usize;
+    let mut ignored = 0u64;
+    cx.progress.stage("reading", total);
+    for inp in inputs {
+        let rl = inp.record_len();
+        let (xs, ys, zs, st) = (
+            ax.as_mut_slice(),
+            ay.as_mut_slice(),
+            az.as_mut_slice(),
+            state.as_mut_slice(),
+        );
+        let mut tr = truth.as_mut().map(|t| t.as_mut_slice());
+        inp.for_each_block(|first, block| {
+            cx.cancel.check()?;
+            cx.progress.inc((block.len() / rl) as u64);
+            for (r, rec) in block.chunks_exact(rl).enumerate() {
+                let g = base + first as usize + r;
+                let p = inp.xyz(rec);
+                // Squared distances of coordinates beyond 1e150 overflow f64.
+                if p.iter().any(|v| !v.is_finite() || v.abs() > 1e150) {
+                    return Err(Error::bad(
+                        inp.path(),
+                        format!(
+                            "record {}: coordinate {:?} is not finite or beyond 1e150 (check the scale and offset)",
+                            first as usize + r,
+                            p
+                        ),
+                    ));
+                }
+                xs[g] = p[0];
+                ys[g] = p[1];
+                zs[g] = p[2];
+                let class = inp.class(rec);
+                let skip = cfg.ignore_classes.contains(&class)
+                    || (!cfg.include_withheld && inp.withheld(rec));
+                if let Some(t) = tr.as_mut() {
+                    t[g] = cfg.truth_classes.contains(&class) as u8;
+                }
+                if skip {
+                    st[g] = PointState::IGNORED;
+                    ignored += 1;
+                } else {
+                    for a in 0..3 {
+                        lo[a] = lo[a].min(p[a]);
+                        hi[a] = hi[a].max(p[a]);
+                    }
+                }
+            }
+            Ok(())
+        })?;
+        base += inp.count() as usize;
+    }
+    cx.progress.finish();
+    let participating = total - ignored;
+    if participating == 0 {
+        lo = [0.0; 3];
+        hi = [0.0; 3];
+    }
+    Ok(Ingested {
+        xyz: [ax, ay, az],
+        state,
+        truth,
+        lo,
+        hi,
+        participating,
+    })
+}
+
+fn run_in_pool(
+    cfg: &Config,
+    plan: &OutputPlan,
+    threads: usize,
+    cx: &RunContext,
+) -> Result<RunReport> {
+    let t0 = Instant::now();
+    let inputs = open_inputs(cfg, plan)?;
+    let mut report = RunReport::new(cfg, &inputs, threads);
+    let total: u64 = inputs.iter().map(|i| i.count()).sum();
+    let n = usize::try_from(total).map_err(|_| Error::Internal("too many points".into()))?;
+    let scratch_dir = ScratchDir::new(&plan.scratch_parent, &cx.temps)?;
+    let scratch = Scratch::for_budget(&scratch_dir.dir, cfg.memory);
+
+    let t = Instant::now();
+    let ing = ingest(cfg, &inputs, n, &scratch, cx)?;
+    report.stage("ingest", t);
+    report.participating = ing.participating;
+    let (lo, hi) = (ing.lo, ing.hi);
+    report.origin = lo;
+
+    // Bin into the store, in global coordinates about the minimum corner.
+    let t = Instant::now();
+    let extent = [0, 1, 2].map(|a| hi[a] - lo[a]);
+    // The grid's offsets take 8 bytes a cell, at most 1/8 of the budget. Coarser grids
+    // would cap the heap sooner but slow the chunk plan and exact searches (a 20M-point
+    // SOR took 1.35x as long with 1/64 of the budget; BENCHMARKS.md).
+    let max_cells = ((cfg.memory / 64) as usize).clamp(1, 1 << 21);
+    let grid = Grid::new(
+        extent,
+        (ing.participating as usize / 32).clamp(1, max_cells),
+    );
+    let [ax, ay, az] = ing.xyz;
+    let (xs, ys, zs) = (ax.as_slice(), ay.as_slice(), az.as_slice());
+    let store = Store::build(
+        grid,
+        n,
+        |g| [xs[g] - lo[0], ys[g] - lo[1], zs[g] - lo[2]],
+        ing.state.as_slice(),
+        &scratch,
+    )?;
+    drop((ax, ay, az));
+    report.grid_cells = store.grid.cells();
+    report.stage("bin", t);
+
+    let diagonal = (extent[0] * extent[0] + extent[1] * extent[1] + extent[2] * extent[2]).sqrt();
+    let opts = EngineOptions {
+        memory: cfg.memory,
+        chunk_points: cfg.chunk_points,
+        quantum: inputs
+            .iter()
+            .map(Source::quantum)
+            .fold(f64::INFINITY, f64::min),
+        diagonal,
+        smooth_only: cfg.output.mode == Mode::Smooth,
+    };
+    let mut engine = Engine::new(&cfg.params, store, ing.state, opts, &scratch)?;
+    let t = Instant::now();
+    let sum = engine.run(&cx.cancel, cx.progress)?;
+    report.chunk_target = sum.chunk_target;
+    report.chunks = sum.chunks;
+    report.resolved = sum.resolved;
+    report.passes = sum.passes;
+    report.warnings.extend(sum.warnings);
+    report.stage("passes", t);
+
+    if let Some(tr) = &ing.truth {
+        report.truth = Some(Truth::score(
+            tr.as_slice(),
+            engine.state(),
+            report.passes.len(),
+        ));
+    }
+
+    // Write the outputs, streaming the inputs again, each under a temporary name.
+    let t = Instant::now();
+    cx.progress.stage("writing", total);
+    let by_id = if cfg.output.mode == Mode::Score {
+        Some(engine.scores_by_id(&scratch)?)
+    } else {
+        None
+    };
+    let decisions = Decisions {
+        state: engine.state(),
+        score: by_id.as_ref().map_or(&[][..], |v| v.as_slice()),
+        smoothed: engine.smoothed(),
+        origin: lo,
+    };
+    let wcx = WriteCx {
+        cancel: &cx.cancel,
+        progress: cx.progress,
+        temps: &cx.temps,
+    };
+    let mut staged: Vec<Staged> = Vec::with_capacity(plan.outputs.len() + 2);
+    let mut base = 0usize;
+    for (inp, out) in inputs.iter().zip(&plan.outputs) {
+        let w = output::write(
+            inp,
+            base,
+            out,
+            cfg.output.mode,
+            cfg.output.class,
+            &decisions,
+            &wcx,
+        )?;
+        report.outputs.push((out.clone(), w.points));
+        report.notes.extend(w.notes);
+        staged.push(w.staged);
+        base += inp.count() as usize;
+    }
+    cx.progress.finish();
+    report.stage("write", t);
+    report.removed = engine
+        .state()
+        .iter()
+        .filter(|s| s.removed_pass().is_some())
+        .count() as u64;
+    report.seconds = t0.elapsed().as_secs_f64();
+    report.peak_rss_bytes = crate::report::peak_rss();
+    if let Some(path) = &plan.report {
+        let json = serde_json::to_string_pretty(&report).expect("report serialises");
+        staged.push(stage_bytes(path, json.as_bytes(), &cx.temps)?);
+    }
+    if let Some(path) = &plan.plot {
+        let svg = crate::report::plot_svg(path, &report)?;
+        staged.push(stage_bytes(path, svg.as_bytes(), &cx.temps)?);
+    }
+    cx.cancel.check()?;
+    if plan.to_stdout {
+        // The one output goes to stdout; only the report and plot are renamed.
+        let mut it = staged.into_iter();
+        let out = it.next().expect("one output");
+        let copied = std::fs::File::open(out.tmp()).and_then(|mut f| {
+            let mut so = std::io::stdout().lock();
+            std::io::copy(&mut f, &mut so).and_then(|_| so.flush())
+        });
+        copied.map_err(|e| Error::io("<stdout>", e))?;
+        drop(out);
+        pointsieve_io::staged::commit_all(it.collect())?;
+    } else {
+        // Every output of the run appears together, only after all of them succeeded.
+        pointsieve_io::staged::commit_all(staged)?;
+    }
+    Ok(report)
+}
+
+/// A small file (report, plot) staged beside its final path.
+fn stage_bytes(path: &Path, bytes: &[u8], temps: &Temps) -> Result<Staged> {
+    let (st, mut f) = Staged::create(path, temps)?;
+    f.write_all(bytes)
+        .and_then(|_| f.sync_all())
+        .map_err(|e| Error::io(path, e))?;
+    Ok(st)
+}
