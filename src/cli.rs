@@ -3,8 +3,8 @@
 
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use pointsieve::config::{
-    self, Config, Method, Mode, Output, Params, RadiusParams, ShiftKind, ShiftParams, Smoother,
-    SorParams,
+    self, Config, Method, Mode, Output, Params, RadiusParams, ShiftKind, ShiftParams, ShiftRule,
+    Smoother, SorParams,
 };
 use std::path::PathBuf;
 
@@ -33,6 +33,20 @@ pub enum MethodArg {
     Shift,
     Sor,
     Radius,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, ValueEnum)]
+pub enum ThresholdArg {
+    /// The default: a cluster pass, then T = max(m + c·σ, a·ε) with c = 3.
+    Adaptive,
+    /// SPEC §1 exactly (the paper): T = m + c·σ with c = 2, no cluster pass.
+    Paper,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, ValueEnum)]
+pub enum OnOff {
+    On,
+    Off,
 }
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
@@ -80,9 +94,18 @@ pub struct DenoiseArgs {
     /// Smoothing iterations N [shift; default: 10].
     #[arg(long)]
     pub iterations: Option<usize>,
-    /// Threshold coefficient c: remove scores above m + c·σ (> 0) [shift, sor; default: 2].
+    /// Threshold coefficient c: remove scores above m + c·σ (> 0) [shift, sor; default: 3 for the adaptive shift rule, 2 for --threshold paper and sor].
     #[arg(long, allow_negative_numbers = true)]
     pub sigma: Option<f64>,
+    /// How the shift method judges its scores: adaptive (cluster pass, then T = max(m + c·σ, a·ε)) or paper (SPEC §1: T = m + c·σ) [shift; default: adaptive].
+    #[arg(long, value_enum)]
+    pub threshold: Option<ThresholdArg>,
+    /// The ε floor a of the adaptive rule: no shift below a·ε is judged noise [shift, adaptive; default: 0.8].
+    #[arg(long, allow_negative_numbers = true)]
+    pub eps_floor: Option<f64>,
+    /// The cluster pass of the adaptive rule: small detached blobs of the mutual k-NN graph removed whole [shift, adaptive; default: on].
+    #[arg(long, value_enum)]
+    pub clusters: Option<OnOff>,
     /// Maximum passes; stops early when a pass removes nothing [default: 3 for shift; 1 for sor and radius, as PCL, Open3D and PDAL run them].
     #[arg(long)]
     pub passes: Option<usize>,
@@ -176,6 +199,9 @@ impl DenoiseArgs {
             }
         };
         let shift_only = [
+            (self.threshold.is_some(), "threshold"),
+            (self.eps_floor.is_some(), "eps-floor"),
+            (self.clusters.is_some(), "clusters"),
             (self.lambda.is_some(), "lambda"),
             (self.mu.is_some(), "mu"),
             (self.iterations.is_some(), "iterations"),
@@ -192,13 +218,33 @@ impl DenoiseArgs {
                 for (set, flag) in radius_only {
                     given(set, flag, "radius")?;
                 }
+                let rule = match self.threshold.unwrap_or(ThresholdArg::Adaptive) {
+                    ThresholdArg::Paper => {
+                        given(
+                            self.eps_floor.is_some(),
+                            "eps-floor",
+                            "shift --threshold adaptive",
+                        )?;
+                        given(
+                            self.clusters.is_some(),
+                            "clusters",
+                            "shift --threshold adaptive",
+                        )?;
+                        ShiftRule::Paper
+                    }
+                    ThresholdArg::Adaptive => ShiftRule::Adaptive {
+                        eps_floor: self.eps_floor.unwrap_or(ShiftRule::EPS_FLOOR),
+                        clusters: self.clusters != Some(OnOff::Off),
+                    },
+                };
                 let d = ShiftParams::default();
                 Method::Shift(ShiftParams {
+                    rule,
                     k: self.k.unwrap_or(d.k),
                     lambda: self.lambda.unwrap_or(d.lambda),
                     mu: self.mu.unwrap_or(d.mu),
                     iterations: self.iterations.unwrap_or(d.iterations),
-                    sigma: self.sigma.unwrap_or(d.sigma),
+                    sigma: self.sigma.unwrap_or(rule.default_sigma()),
                     shift: match self.shift {
                         None => d.shift,
                         Some(ShiftArg::Normal) => ShiftKind::Normal,

@@ -3,7 +3,7 @@
 
 use pointsieve_core::Error;
 pub use pointsieve_core::params::{
-    Method, Params, RadiusParams, ShiftKind, ShiftParams, Smoother, SorParams,
+    Method, Params, RadiusParams, ShiftKind, ShiftParams, ShiftRule, Smoother, SorParams,
 };
 pub use pointsieve_io::output::Mode;
 use std::path::PathBuf;

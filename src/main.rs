@@ -114,8 +114,9 @@ fn run(
             if !cfg.quiet {
                 for p in &report.passes {
                     eprintln!(
-                        "pass {}: {} points, eps {:.4}, m {:.5}, sigma {:.5}, T {:.5}, removed {} ({:.2}s)",
+                        "pass {} ({}): {} points, eps {:.4}, m {:.5}, sigma {:.5}, T {:.5}, removed {} ({:.2}s)",
                         p.pass,
+                        p.stage,
                         p.alive,
                         p.eps,
                         p.mean,

@@ -1,7 +1,7 @@
 //! What a run reports: per-pass statistics, timings, memory, truth scores, and the
 //! JSON report (`--report`). The schema is versioned; keys are stable.
 
-use crate::config::{Config, Method, ShiftKind, Smoother};
+use crate::config::{Config, Method, ShiftKind, ShiftRule, Smoother};
 use pointsieve_core::ids::PointState;
 pub use pointsieve_engine::report::{Histogram, PassReport};
 use pointsieve_io::Source;
@@ -165,6 +165,9 @@ impl RunReport {
                 "sigma": s.sigma,
                 "shift": match s.shift { ShiftKind::Normal => "normal", ShiftKind::Full => "full" },
                 "smoother": match s.smoother { Smoother::Taubin => "taubin", Smoother::Laplacian => "laplacian" },
+                "threshold": match s.rule { ShiftRule::Paper => "paper", ShiftRule::Adaptive { .. } => "adaptive" },
+                "eps_floor": match s.rule { ShiftRule::Paper => None, ShiftRule::Adaptive { eps_floor, .. } => Some(eps_floor) },
+                "clusters": matches!(s.rule, ShiftRule::Adaptive { clusters: true, .. }),
             }),
             Method::Sor(s) => serde_json::json!({ "k": s.k, "sigma": s.sigma }),
             Method::Radius(r) => serde_json::json!({

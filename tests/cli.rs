@@ -163,6 +163,7 @@ fn chunked_equals_in_core_for_every_method() {
             &scene,
             vec![
                 vec!["--method", "shift"],
+                vec!["--method", "shift", "--threshold", "paper"],
                 vec!["--method", "sor", "--k", "16"],
                 vec![
                     "--method",
@@ -303,14 +304,19 @@ fn tiles_give_the_same_kept_points_as_one_file() {
     }
 }
 
-/// Precision and recall of the default run on generated clouds stay above floors.
+/// Precision and recall of the default run (the adaptive rule) and of the paper's rule
+/// on generated clouds stay above floors (measured values at the time of writing, in
+/// the comments, minus a margin).
 #[test]
 fn generated_clouds_meet_quality_floors() {
     let t = TempDir::new("quality");
-    for (kind, n, min_p, min_r) in [
-        ("plane", 40_000, 0.85, 0.70),
-        ("cylinder", 10_000, 0.55, 0.90),
-        ("scene", 60_000, 0.40, 0.68),
+    for (kind, n, rule, min_p, min_r) in [
+        ("plane", 40_000, "adaptive", 0.95, 0.58), // 0.994, 0.633
+        ("cylinder", 10_000, "adaptive", 0.95, 0.80), // 1.000, 0.850
+        ("scene", 60_000, "adaptive", 0.70, 0.55), // 0.756, 0.601
+        ("plane", 40_000, "paper", 0.85, 0.70),
+        ("cylinder", 10_000, "paper", 0.55, 0.90),
+        ("scene", 60_000, "paper", 0.40, 0.68),
     ] {
         let input = synth(&t, kind, n, 1);
         let rep = t.join("r.json");
@@ -323,6 +329,8 @@ fn generated_clouds_meet_quality_floors() {
             "-q",
             "--truth-class",
             "7",
+            "--threshold",
+            rule,
             "--report",
             rep.to_str().unwrap(),
         ]);
@@ -332,7 +340,7 @@ fn generated_clouds_meet_quality_floors() {
         let rc = r["truth"]["overall"]["recall"].as_f64().unwrap();
         assert!(
             p >= min_p && rc >= min_r,
-            "{kind}: precision {p:.3} recall {rc:.3}"
+            "{kind} ({rule}): precision {p:.3} recall {rc:.3}"
         );
         // The report agrees with the output: kept + removed = input.
         let removed = r["removed"].as_u64().unwrap();
@@ -615,10 +623,20 @@ fn plot_has_histogram_curve_and_threshold_per_pass() {
     );
     let r: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&rep).unwrap()).unwrap();
-    let passes = r["passes"].as_array().unwrap();
+    // The cluster pass judges components, not scores: it has no histogram.
+    let passes: Vec<&serde_json::Value> = r["passes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|p| !p["histogram"].is_null())
+        .collect();
+    assert!(passes.len() >= 2);
     assert_eq!(s.matches("fitted Gaussian").count(), passes.len());
-    assert_eq!(s.matches("threshold T = m + cσ").count(), passes.len());
-    for p in passes {
+    assert_eq!(
+        s.matches("threshold T = m + cσ").count() + s.matches("threshold T = a·ε").count(),
+        passes.len()
+    );
+    for p in &passes {
         assert!(
             s.contains(&format!("pass {}:", p["pass"])),
             "caption of pass {}",
@@ -804,6 +822,8 @@ fn independent_reference_implementation_agrees() {
         "classify",
         "--class",
         "31",
+        "--threshold",
+        "paper",
         "-q",
     ]);
     let (f, recs) = records(&out);

@@ -21,7 +21,46 @@ pub enum ShiftKind {
     Full,
 }
 
-/// The paper's method: shift after low-pass smoothing, Gaussian threshold (SPEC §1).
+/// How the shift method judges each pass's scores.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum ShiftRule {
+    /// SPEC §1 exactly: T = m + c·σ in every pass (c defaults to 2), no cluster step.
+    Paper,
+    /// The default: a cluster pass first (small, detached, undense components of the
+    /// mutual k-NN graph are removed whole), then shift passes with
+    /// T = max(m + c·σ, a·ε) (c defaults to 3): the ε floor stops the Gaussian cut
+    /// from eating into clean but rough surfaces when there is no noise left.
+    Adaptive {
+        /// a in T ≥ a·ε.
+        eps_floor: f64,
+        /// Run the cluster pass.
+        clusters: bool,
+    },
+}
+
+impl ShiftRule {
+    /// The default rule's ε floor (measured: BENCHMARKS.md, quality).
+    pub const EPS_FLOOR: f64 = 0.8;
+
+    /// The default rule.
+    pub fn adaptive() -> ShiftRule {
+        ShiftRule::Adaptive {
+            eps_floor: Self::EPS_FLOOR,
+            clusters: true,
+        }
+    }
+
+    /// The default c of this rule.
+    pub fn default_sigma(&self) -> f64 {
+        match self {
+            ShiftRule::Paper => 2.0,
+            ShiftRule::Adaptive { .. } => 3.0,
+        }
+    }
+}
+
+/// The paper's method: shift after low-pass smoothing, a threshold on the shifts
+/// (SPEC §1, or the adaptive rule by default).
 #[derive(Debug, Clone, PartialEq)]
 pub struct ShiftParams {
     /// Neighbours per point.
@@ -38,10 +77,24 @@ pub struct ShiftParams {
     pub shift: ShiftKind,
     /// Smoother.
     pub smoother: Smoother,
+    /// How the scores are judged.
+    pub rule: ShiftRule,
 }
 
 impl Default for ShiftParams {
+    /// The default run: the adaptive rule.
     fn default() -> ShiftParams {
+        ShiftParams {
+            sigma: ShiftRule::adaptive().default_sigma(),
+            rule: ShiftRule::adaptive(),
+            ..ShiftParams::paper()
+        }
+    }
+}
+
+impl ShiftParams {
+    /// SPEC §1's parameters: k 10, λ 0.5, μ −0.53, N 10, c 2, the paper's threshold.
+    pub fn paper() -> ShiftParams {
         ShiftParams {
             k: 10,
             lambda: 0.5,
@@ -50,6 +103,7 @@ impl Default for ShiftParams {
             sigma: 2.0,
             shift: ShiftKind::Normal,
             smoother: Smoother::Taubin,
+            rule: ShiftRule::Paper,
         }
     }
 }
@@ -188,7 +242,16 @@ impl ShiftParams {
                 format!("must be in 1..=10000, got {}", self.iterations),
             );
         }
-        check_sigma(self.sigma)
+        check_sigma(self.sigma)?;
+        if let ShiftRule::Adaptive { eps_floor, .. } = self.rule
+            && !(eps_floor >= 0.0 && eps_floor.is_finite())
+        {
+            return bad(
+                "eps-floor",
+                format!("must be a finite number >= 0, got {eps_floor}"),
+            );
+        }
+        Ok(())
     }
 
     /// The step factors of the smoother, in order.
@@ -255,8 +318,9 @@ mod tests {
 
     #[test]
     fn ranges_are_checked_and_named() {
-        let ok = ShiftParams::default();
+        let ok = ShiftParams::paper();
         assert!(ok.validate().is_ok());
+        assert!(ShiftParams::default().validate().is_ok());
         for (p, flag) in [
             (ShiftParams { k: 0, ..ok.clone() }, "--k"),
             (

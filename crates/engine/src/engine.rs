@@ -109,6 +109,7 @@ impl Engine {
             }),
             _ => None,
         };
+        let extra = detector.extra_passes();
         let max_loaded = detect::max_loaded_points(opts.memory, needs);
         let limit = match opts.chunk_points {
             Some(c) => ChunkLimit::Core(c as u64),
@@ -127,7 +128,11 @@ impl Engine {
             },
             graph,
             detector,
-            passes: if opts.smooth_only { 1 } else { params.passes },
+            passes: if opts.smooth_only {
+                1
+            } else {
+                params.passes + extra
+            },
             limit,
             fp: FixedPoint::for_extent(opts.diagonal),
             store,
@@ -206,12 +211,23 @@ impl Engine {
             };
             let rule = self.detector.pass(&mut cx)?;
             let (chunks, loaded, resolved) = (cx.chunks, cx.loaded, cx.resolved);
+            if pr.stage.is_empty() {
+                pr.stage = self.detector.name().to_string();
+            }
             pr.chunks = chunks;
             pr.loaded = loaded;
             sum.chunks = sum.chunks.max(chunks);
             sum.resolved += resolved;
             let stop = match rule {
                 Rule::Stop => true,
+                Rule::Listed(slots) => {
+                    let (ids, state) = (self.store.ids(), self.state.as_mut_slice());
+                    for s in &slots {
+                        state[ids[s.index()].index()] = PointState::removed_in(pass as u8);
+                    }
+                    pr.removed = slots.len() as u64;
+                    false
+                }
                 Rule::Above(t) => {
                     pr.threshold = t;
                     pr.histogram = Some(self.histogram(&pr));
@@ -335,6 +351,11 @@ impl PassCx<'_> {
     /// The store.
     pub fn store(&self) -> &Store {
         self.store
+    }
+
+    /// The state of every point, by global id.
+    pub fn state(&self) -> &[PointState] {
+        self.state
     }
 
     /// The chunk plan for a sweep with `halo`.

@@ -7,6 +7,8 @@ use serde::Serialize;
 pub struct PassReport {
     /// Pass number, from 1.
     pub pass: usize,
+    /// What the pass judged: the detector's name, or "clusters" for the cluster pass.
+    pub stage: String,
     /// Points taking part at the start of the pass.
     pub alive: u64,
     /// ε (mean k-th neighbour distance); 0 for sor and radius.
@@ -15,8 +17,11 @@ pub struct PassReport {
     pub mean: f64,
     /// Population standard deviation σ of the scores.
     pub std_dev: f64,
-    /// Threshold T = m + c·σ (for radius: the minimum neighbour count).
+    /// Threshold T applied (for radius: the minimum neighbour count).
     pub threshold: f64,
+    /// The Gaussian part m + c·σ of the threshold (equal to T unless a floor such as
+    /// the adaptive rule's a·ε lifted it).
+    pub gaussian_threshold: f64,
     /// Points removed in this pass.
     pub removed: u64,
     /// Chunks processed.

@@ -7,6 +7,7 @@
 //! `pointsieve_core::params`), an implementation of [`Detector`], and one arm in
 //! [`build`].
 
+pub mod clusters;
 pub mod radius;
 pub mod shift;
 pub mod sor;
@@ -38,8 +39,11 @@ pub enum Needs {
 }
 
 /// How a pass's scores are judged.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 pub enum Rule {
+    /// Remove exactly these alive points (a detector that judges groups, not scores),
+    /// and go on to the next pass whatever their number.
+    Listed(Vec<crate::Slot>),
     /// Remove the alive points whose score is above the threshold.
     Above(f64),
     /// Remove the alive points whose score is below the threshold.
@@ -54,6 +58,10 @@ pub trait Detector {
     fn name(&self) -> &'static str;
     /// The neighbourhood it needs.
     fn needs(&self) -> Needs;
+    /// Passes it runs beyond the `--passes` the user asked for (a preparatory pass).
+    fn extra_passes(&self) -> usize {
+        0
+    }
     /// Computes the score of every alive point into the engine's score array (by slot)
     /// and returns the rule that judges them. Statistics go into `cx.report`.
     fn pass(&mut self, cx: &mut PassCx) -> Result<Rule>;

@@ -6,15 +6,17 @@
 //! nearby slots, so memory access stays local), and each shift is the displacement along
 //! the normal of the smoothed neighbourhood. Nothing here depends on a chunk plan.
 
+use super::clusters;
 use super::sor::{gaussian_threshold, too_few};
 use super::{Detector, Needs, Rule};
 use crate::engine::PassCx;
 use crate::graph::{BLOCK, Graph};
 use crate::scratch::{Scratch, ScratchVec};
 use pointsieve_core::Result;
+use pointsieve_core::clusters::ClusterRule;
 use pointsieve_core::detect::hood_weights;
 use pointsieve_core::normal::pca_normal;
-use pointsieve_core::params::{ShiftKind, ShiftParams};
+use pointsieve_core::params::{ShiftKind, ShiftParams, ShiftRule};
 use pointsieve_core::points::dist2;
 use pointsieve_core::smooth::{Hoods, smooth};
 use rayon::prelude::*;
@@ -158,13 +160,22 @@ impl ShiftWork {
 pub struct Shift {
     p: ShiftParams,
     work: ShiftWork,
+    /// The cluster pass's working arrays (label and size per slot), until it ran.
+    clusters: Option<(ScratchVec<u32>, ScratchVec<u32>)>,
 }
 
 impl Shift {
     /// A detector with validated parameters and working arrays for `slots` points.
     pub fn new(p: ShiftParams, slots: usize, scratch: &Scratch) -> Result<Shift> {
         let work = ShiftWork::new(slots, p.k, scratch)?;
-        Ok(Shift { p, work })
+        let clusters = match p.rule {
+            ShiftRule::Adaptive { clusters: true, .. } => Some((
+                scratch.alloc::<u32>(slots, "cluster-label.bin")?,
+                scratch.alloc::<u32>(slots, "cluster-size.bin")?,
+            )),
+            _ => None,
+        };
+        Ok(Shift { p, work, clusters })
     }
 }
 
@@ -175,6 +186,10 @@ impl Detector for Shift {
 
     fn needs(&self) -> Needs {
         Needs::Graph { k: self.p.k }
+    }
+
+    fn extra_passes(&self) -> usize {
+        self.clusters.is_some() as usize
     }
 
     fn pass(&mut self, cx: &mut PassCx) -> Result<Rule> {
@@ -192,6 +207,14 @@ impl Detector for Shift {
         cx.report.knn_queries = queries;
         let eps = m1.mean(cx.fp());
         cx.report.eps = eps;
+        if !cx.smooth_only()
+            && let Some((mut labels, mut sizes)) = self.clusters.take()
+        {
+            // The cluster pass (first, once): blobs go before they bias m and σ.
+            cx.report.stage = "clusters".into();
+            let found = clusters::find(cx, &ClusterRule::default(), &mut labels, &mut sizes)?;
+            return Ok(Rule::Listed(found));
+        }
         if eps <= 0.0 {
             let pass = cx.pass();
             cx.warn(format!(
@@ -210,7 +233,13 @@ impl Detector for Shift {
         let (mean, sd) = (m2.mean(cx.fp()), m2.std_dev(cx.fp()));
         cx.report.mean = mean;
         cx.report.std_dev = sd;
-        let t = gaussian_threshold(mean, sd, self.p.sigma, cx.quantum());
+        let mut t = gaussian_threshold(mean, sd, self.p.sigma, cx.quantum());
+        cx.report.gaussian_threshold = t;
+        if let ShiftRule::Adaptive { eps_floor, .. } = self.p.rule {
+            // A rough clean surface has a wide Gaussian tail of its own: no shift below
+            // a·ε (a fraction of the typical k-NN radius) is judged noise.
+            t = t.max(eps_floor * eps);
+        }
         if cx.smooth_only() {
             cx.report.threshold = t;
             return Ok(Rule::Stop);
@@ -308,7 +337,7 @@ mod direct_tests {
         let k = 6;
         let p = ShiftParams {
             k,
-            ..ShiftParams::default()
+            ..ShiftParams::paper()
         };
         // Brute-force k-NN with (distance, id) order.
         let nn: Vec<Vec<(f64, usize)>> = (0..n)

@@ -1,0 +1,162 @@
+//! Small detached clusters (birds, dust, multipath blobs): components of the mutual
+//! k-NN graph that are small, far from everything else compared with their own point
+//! spacing, and not reached by any denser point. SOR and the shift miss them: inside a
+//! blob every point has close neighbours and the blob smooths onto itself.
+//!
+//! "Apart" is judged against the component's own spacing and density, not a fixed
+//! radius, so sparse vegetation, wires and lone genuine returns (which are reached by
+//! the denser surface around them) stay.
+//!
+//! This module holds the arithmetic: a union-find over a caller's array, and the rule
+//! that judges a component from its exact statistics.
+
+/// Union-find over indices `0..n`, stored in a caller's `parent` array (so the engine
+/// can keep it in a scratch file). The partition it ends with does not depend on the
+/// order of the unions.
+pub struct UnionFind<'a> {
+    parent: &'a mut [u32],
+}
+
+impl<'a> UnionFind<'a> {
+    /// Every index its own set.
+    pub fn new(parent: &'a mut [u32]) -> UnionFind<'a> {
+        for (i, p) in parent.iter_mut().enumerate() {
+            *p = i as u32;
+        }
+        UnionFind { parent }
+    }
+
+    /// The representative of `i`'s set (the smallest index of the set once
+    /// [`UnionFind::flatten`] ran; before that, some member), halving paths on the way.
+    #[inline]
+    pub fn find(&mut self, mut i: u32) -> u32 {
+        while self.parent[i as usize] != i {
+            let g = self.parent[self.parent[i as usize] as usize];
+            self.parent[i as usize] = g;
+            i = g;
+        }
+        i
+    }
+
+    /// Joins the sets of `a` and `b`; the smaller representative wins, so every set
+    /// ends up represented by its smallest member whatever the order of the unions.
+    #[inline]
+    pub fn union(&mut self, a: u32, b: u32) {
+        let (ra, rb) = (self.find(a), self.find(b));
+        if ra != rb {
+            let (lo, hi) = if ra < rb { (ra, rb) } else { (rb, ra) };
+            self.parent[hi as usize] = lo;
+        }
+    }
+
+    /// Points every index straight at its representative (the smallest member), so the
+    /// array is a label per index.
+    pub fn flatten(mut self) -> &'a mut [u32] {
+        for i in 0..self.parent.len() as u32 {
+            let r = self.find(i);
+            self.parent[i as usize] = r;
+        }
+        self.parent
+    }
+}
+
+/// The rule that judges a component, with its constants (measured on the evaluation
+/// set: BENCHMARKS.md, quality).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ClusterRule {
+    /// Smallest component judged (3–4-point fragments are mostly real fine structure).
+    pub min_size: usize,
+    /// Largest component judged (larger ones are structures, not blobs).
+    pub max_size: usize,
+    /// Removed only if its gap to the rest exceeds this many times its own spacing.
+    pub gap_factor: f64,
+    /// Neighbours of the "reach" test: a point outside the component that has one of
+    /// its members among its this-many nearest, while being at least about as dense.
+    pub reach_k: usize,
+    /// "At least about as dense": that point's reach_k-th distance is at most this many
+    /// times the component's largest k-th distance.
+    pub reach_factor: f64,
+}
+
+impl Default for ClusterRule {
+    fn default() -> ClusterRule {
+        ClusterRule {
+            min_size: 5,
+            max_size: 60,
+            gap_factor: 6.0,
+            reach_k: 16,
+            reach_factor: 2.0,
+        }
+    }
+}
+
+/// Exact statistics of one component.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Component {
+    /// Members.
+    pub size: usize,
+    /// Distinct positions among the members (duplicate returns count once).
+    pub distinct: usize,
+    /// Mean distance of a member to its nearest neighbour at another position (the
+    /// component's spacing).
+    pub spacing: f64,
+    /// Smallest distance from a member to a point outside the component.
+    pub gap: f64,
+}
+
+impl ClusterRule {
+    /// True if a component of `size` members is judged at all.
+    pub fn judged(&self, size: usize) -> bool {
+        (self.min_size..=self.max_size).contains(&size)
+    }
+
+    /// True if the component is far enough from the rest (the reach test comes after).
+    /// It needs `min_size` distinct positions: a few stacks of duplicate returns are not
+    /// a blob.
+    pub fn detached(&self, c: &Component) -> bool {
+        self.judged(c.size) && c.distinct >= self.min_size && c.gap > self.gap_factor * c.spacing
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_partition_does_not_depend_on_the_union_order() {
+        let edges = [(0u32, 5u32), (5, 9), (2, 3), (7, 3), (8, 8), (1, 9)];
+        let mut a = vec![0u32; 10];
+        let mut uf = UnionFind::new(&mut a);
+        for &(x, y) in &edges {
+            uf.union(x, y);
+        }
+        let la = uf.flatten().to_vec();
+        let mut b = vec![0u32; 10];
+        let mut uf = UnionFind::new(&mut b);
+        for &(x, y) in edges.iter().rev() {
+            uf.union(y, x);
+        }
+        let lb = uf.flatten().to_vec();
+        assert_eq!(la, lb);
+        assert_eq!(la, vec![0, 0, 2, 2, 4, 0, 6, 2, 8, 0]);
+    }
+
+    #[test]
+    fn components_are_judged_by_size_and_gap() {
+        let r = ClusterRule::default();
+        let c = Component {
+            size: 20,
+            distinct: 20,
+            spacing: 0.1,
+            gap: 1.0,
+        };
+        assert!(r.detached(&c));
+        assert!(
+            !r.detached(&Component { distinct: 2, ..c }),
+            "two stacks of duplicates"
+        );
+        assert!(!r.detached(&Component { gap: 0.5, ..c }));
+        assert!(!r.detached(&Component { size: 4, ..c }));
+        assert!(!r.detached(&Component { size: 61, ..c }));
+    }
+}

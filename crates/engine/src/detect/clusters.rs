@@ -1,0 +1,164 @@
+//! The cluster pass of the adaptive shift rule: components of the mutual k-NN graph
+//! (from the global graph, so the partition is the in-core one for any chunk plan),
+//! judged by [`ClusterRule`] from exact statistics. Only components of judged size
+//! (a few dozen points at most) need spatial queries: exact searches over the store
+//! for their gap, and one box load around each for the reach test.
+
+use crate::Slot;
+use crate::engine::PassCx;
+use crate::scratch::ScratchVec;
+use pointsieve_core::Result;
+use pointsieve_core::clusters::{ClusterRule, Component, UnionFind};
+use pointsieve_core::neighbours::{Index, knn};
+use pointsieve_core::points::dist2;
+use rayon::prelude::*;
+
+/// The slots of every point in a component the rule removes, in slot order. `labels`
+/// and `sizes` are working arrays of one entry per store slot.
+pub fn find(
+    cx: &PassCx,
+    rule: &ClusterRule,
+    labels: &mut ScratchVec<u32>,
+    sizes: &mut ScratchVec<u32>,
+) -> Result<Vec<Slot>> {
+    let (graph, alive) = cx.graph().expect("the cluster pass runs on the k-NN graph");
+    let store = cx.store();
+    let n = alive.len();
+    // Mutual k-NN edges, joined by a union-find whose partition is order-free.
+    let mut uf = UnionFind::new(labels.as_mut_slice());
+    for s in 0..n {
+        if alive[s] == 0 {
+            continue;
+        }
+        let me = Slot(s as u32);
+        for &j in graph.of(s) {
+            if j > me && alive[j.index()] != 0 && graph.of(j.index()).contains(&me) {
+                uf.union(me.0, j.0);
+            }
+        }
+    }
+    let labels = uf.flatten();
+    let sz = sizes.as_mut_slice();
+    sz.fill(0);
+    for s in 0..n {
+        if alive[s] != 0 {
+            sz[labels[s] as usize] += 1;
+        }
+    }
+    // Members of the components of judged size, grouped by label, in slot order.
+    let mut members: Vec<(u32, u32)> = (0..n)
+        .filter(|&s| alive[s] != 0 && rule.judged(sz[labels[s] as usize] as usize))
+        .map(|s| (labels[s], s as u32))
+        .collect();
+    members.sort_unstable();
+    let groups: Vec<&[(u32, u32)]> = members.chunk_by(|a, b| a.0 == b.0).collect();
+    let (state, ids, axes) = (cx.state(), store.ids(), store.axes());
+    let labels: &[u32] = labels;
+    let pos = |s: usize| [axes[0][s], axes[1][s], axes[2][s]];
+    let removed: Vec<bool> = groups
+        .par_iter()
+        .map(|g| {
+            let label = g[0].0;
+            let slots: Vec<usize> = g.iter().map(|m| m.1 as usize).collect();
+            let mut spacing = 0.0;
+            let mut kth = 0.0f64;
+            for &s in &slots {
+                let l = graph.of(s);
+                // Spacing: the nearest neighbour at another position (duplicate returns
+                // would make a stack of duplicates look infinitely detached).
+                let d: Vec<f64> = l
+                    .iter()
+                    .map(|j| dist2(pos(s), pos(j.index())).sqrt())
+                    .collect();
+                if let Some(&k) = d.last() {
+                    spacing += d.iter().copied().find(|&v| v > 0.0).unwrap_or(k);
+                    kth = kth.max(k);
+                }
+            }
+            spacing /= slots.len() as f64;
+            // The gap: the nearest point outside the component, for every member (it is
+            // among a member's `size` nearest, since at most size − 1 members precede it).
+            let mut gap = f64::INFINITY;
+            for &s in &slots {
+                let nn = store.knn_exact(pos(s), ids[s], slots.len(), state, f64::INFINITY);
+                if let Some(o) = nn.iter().find(|o| labels[o.2.index()] != label) {
+                    gap = gap.min(o.0.sqrt());
+                }
+            }
+            if !gap.is_finite() {
+                return false; // the whole cloud is this component
+            }
+            let mut at: Vec<[u64; 3]> = slots.iter().map(|&s| pos(s).map(f64::to_bits)).collect();
+            at.sort_unstable();
+            at.dedup();
+            let c = Component {
+                size: slots.len(),
+                distinct: at.len(),
+                spacing,
+                gap,
+            };
+            if !rule.detached(&c) {
+                return false;
+            }
+            !reached(cx, rule, &slots, label, labels, kth * rule.reach_factor)
+        })
+        .collect();
+    Ok(groups
+        .iter()
+        .zip(&removed)
+        .filter(|(_, r)| **r)
+        .flat_map(|(g, _)| g.iter().map(|m| Slot(m.1)))
+        .collect())
+}
+
+/// True if a point outside the component whose `reach_k`-th neighbour lies within `r`
+/// has a member among its `reach_k` nearest (a point at least about as dense as the
+/// component reaches into it: it belongs to a structure, not a floating blob).
+fn reached(
+    cx: &PassCx,
+    rule: &ClusterRule,
+    slots: &[usize],
+    label: u32,
+    labels: &[u32],
+    r: f64,
+) -> bool {
+    let store = cx.store();
+    let axes = store.axes();
+    let pos = |s: usize| [axes[0][s], axes[1][s], axes[2][s]];
+    let mut lo = [f64::INFINITY; 3];
+    let mut hi = [f64::NEG_INFINITY; 3];
+    for &s in slots {
+        let p = pos(s);
+        for a in 0..3 {
+            lo[a] = lo[a].min(p[a]);
+            hi[a] = hi[a].max(p[a]);
+        }
+    }
+    // A point within r of a member has its whole r-ball inside this box, so its k-NN
+    // list is exact whenever its k-th distance is within r (certified by the region).
+    let m = 2.0 * r * (1.0 + 1e-9) + 1e-12;
+    let chunk = store.load_box(lo.map(|v| v - m), hi.map(|v| v + m), cx.state(), &[]);
+    if chunk.is_empty() {
+        return false;
+    }
+    let inside: Vec<bool> = chunk
+        .slot
+        .iter()
+        .map(|s| *s != Slot::NONE && labels[s.index()] == label)
+        .collect();
+    let member_pos: Vec<[f64; 3]> = slots.iter().map(|&s| pos(s)).collect();
+    let r2 = r * r;
+    let select: Vec<bool> = (0..chunk.len())
+        .map(|i| !inside[i] && member_pos.iter().any(|&p| dist2(p, chunk.pos(i)) <= r2))
+        .collect();
+    if !select.iter().any(|&s| s) {
+        return false;
+    }
+    let index = Index::build(&chunk);
+    let nn = knn(&chunk, &index, rule.reach_k, &select);
+    (0..chunk.len()).filter(|&i| select[i]).any(|i| {
+        nn.kth(i).is_some_and(|d| d <= r)
+            && nn.of(i).len() == rule.reach_k
+            && nn.of(i).iter().any(|&j| inside[j as usize])
+    })
+}
