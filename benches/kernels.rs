@@ -1,18 +1,29 @@
 //! Criterion benchmarks of the kernels: k-NN (index build and queries), λ/μ smoothing
 //! over a graph, the 3×3 eigen-solver, the exact statistics merge, and the whole shift
 //! computation over a graph. Run with `cargo bench --bench kernels`.
+//!
+//! `knn_scene` (issue 12) compares the own tree with lean kiddo 6 variants on generated
+//! scenes, in one run, on a 2-thread rayon pool: set `KNN_SCENES=a.las,b.las` (and
+//! optionally `KNN_KS=10,16`); without it the group is skipped. See benches/floor.sh.
 
 use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
+use kiddo::leaf_strategies::{VecOfArenas, VecOfArrays};
+use kiddo::{Eytzinger, KdTree, SquaredEuclidean};
 use pointsieve::chunk::Chunk;
 use pointsieve::config::Params;
 use pointsieve::graph::Graph;
+use pointsieve::io::las::LasInput;
+use pointsieve::neighbours::knn_summary;
 use pointsieve::neighbours::{Index, knn};
 use pointsieve::normal::{eigen_sym3, pca_normal};
 use pointsieve::shift::ShiftWork;
 use pointsieve::smooth::{Hoods, factors, smooth};
 use pointsieve::stats::{FixedPoint, Moments};
 use pointsieve::store::Scratch;
+use rayon::prelude::*;
 use std::hint::black_box;
+use std::num::NonZeroUsize;
+use std::time::Duration;
 
 /// A bumpy 100 m × 100 m surface of `n` points with 1 % outliers, in shuffled order.
 fn surface(n: usize) -> Chunk {
@@ -160,8 +171,242 @@ fn bench_shift(cr: &mut Criterion) {
     g.finish();
 }
 
+/// kiddo 6 trees: immutable (VecOfArenas leaves; `ImmutableKdTree` is the B = 32 one)
+/// and mutable (VecOfArrays leaves; `MutableKdTree` is the B = 32 one), bucket 16 or 32.
+type Imm16 = KdTree<f64, u32, Eytzinger, VecOfArenas<f64, u32, 3, 16>, 3, 16>;
+type Imm32 = KdTree<f64, u32, Eytzinger, VecOfArenas<f64, u32, 3, 32>, 3, 32>;
+type Mut16 = KdTree<f64, u32, Eytzinger, VecOfArrays<f64, u32, 3, 16>, 3, 16>;
+type Mut32 = KdTree<f64, u32, Eytzinger, VecOfArrays<f64, u32, 3, 32>, 3, 32>;
+
+/// All points of a LAS file at their absolute coordinates (as the pipeline reads them).
+fn read_las(path: &str) -> Chunk {
+    let f = LasInput::open(std::path::Path::new(path)).expect("open scene");
+    let h = f.header.clone();
+    let rl = h.record_len as usize;
+    let (mut x, mut y, mut z) = (Vec::new(), Vec::new(), Vec::new());
+    f.for_each_block(|_, b| {
+        for r in b.chunks_exact(rl) {
+            let v = h.format.xyz(r);
+            let p = [0, 1, 2].map(|a| v[a] as f64 * h.scale[a] + h.offset[a]);
+            x.push(p[0]);
+            y.push(p[1]);
+            z.push(p[2]);
+        }
+        Ok(())
+    })
+    .expect("read scene");
+    let n = x.len();
+    Chunk::whole(x, y, z, (0..n as u64).collect())
+}
+
+/// Morton key of a point with 21 bits per axis over the box `[lo, hi]`.
+fn morton_key(p: &[f64; 3], lo: &[f64; 3], hi: &[f64; 3]) -> u64 {
+    fn spread(mut x: u64) -> u64 {
+        x &= 0x1f_ffff;
+        x = (x | (x << 32)) & 0x1f00000000ffff;
+        x = (x | (x << 16)) & 0x1f0000ff0000ff;
+        x = (x | (x << 8)) & 0x100f00f00f00f00f;
+        x = (x | (x << 4)) & 0x10c30c30c30c30c3;
+        (x | (x << 2)) & 0x1249249249249249
+    }
+    let q = |a: usize| (((p[a] - lo[a]) / (hi[a] - lo[a]).max(1e-300)) * 2097151.0) as u64;
+    spread(q(0)) | (spread(q(1)) << 1) | (spread(q(2)) << 2)
+}
+
+/// The chunk's points as `[f64; 3]` in Morton order, with their chunk indices.
+fn morton_sorted(c: &Chunk) -> (Vec<[f64; 3]>, Vec<u32>) {
+    let pts: Vec<[f64; 3]> = (0..c.len()).map(|i| c.pos(i)).collect();
+    let lo = pts
+        .iter()
+        .fold([f64::INFINITY; 3], |m, p| [0, 1, 2].map(|a| m[a].min(p[a])));
+    let hi = pts.iter().fold([f64::NEG_INFINITY; 3], |m, p| {
+        [0, 1, 2].map(|a| m[a].max(p[a]))
+    });
+    let mut keyed: Vec<(u64, u32)> = pts
+        .par_iter()
+        .enumerate()
+        .map(|(i, p)| (morton_key(p, &lo, &hi), i as u32))
+        .collect();
+    keyed.par_sort_unstable();
+    let perm: Vec<u32> = keyed.iter().map(|e| e.1).collect();
+    (perm.iter().map(|&i| pts[i as usize]).collect(), perm)
+}
+
+/// Flat k-NN lists from a kiddo tree (`tree`), for points `pts` (Morton order):
+/// `nearest_n(k + 1)`, SquaredEuclidean, sorted by distance as kiddo returns them, the
+/// first result (the point itself, or a duplicate at distance 0) dropped; neighbour
+/// items and squared distances written into preallocated n × k arrays, 4,096 queries
+/// per rayon task, one reusable traversal scratch per task. kiddo's `execute` returns
+/// a `Vec` per query: that allocation is the API's, and the only one per query.
+macro_rules! kiddo_lists {
+    ($tree:expr, $pts:expr, $k:expr, $idx:expr, $d2:expr) => {{
+        let tree = $tree;
+        let k: usize = $k;
+        let nk = NonZeroUsize::new(k + 1).unwrap();
+        $idx.par_chunks_mut(4096 * k)
+            .zip($d2.par_chunks_mut(4096 * k))
+            .zip($pts.par_chunks(4096))
+            .for_each(|((idx, d2), pts)| {
+                let mut scratch = tree.create_scratch::<SquaredEuclidean<f64>>();
+                for (j, p) in pts.iter().enumerate() {
+                    let r = tree
+                        .query(p)
+                        .nearest_n::<SquaredEuclidean<f64>>(nk)
+                        .with_scratch(&mut scratch)
+                        .execute();
+                    for (s, e) in r.iter().skip(1).enumerate() {
+                        idx[j * k + s] = e.item;
+                        d2[j * k + s] = e.distance;
+                    }
+                }
+            });
+    }};
+}
+
+/// Largest relative difference between the own tree's k-NN distances and kiddo's for
+/// the same points (kiddo's lists map back through `perm`): the two searches must
+/// agree on the distances (their tie orders differ: kiddo has no id tie-break).
+fn max_rel_diff(own: &pointsieve::neighbours::Knn, perm: &[u32], d2: &[f64], k: usize) -> f64 {
+    perm.par_iter()
+        .enumerate()
+        .map(|(j, &i)| {
+            let o = own.dists(i as usize);
+            (0..k)
+                .map(|s| {
+                    let a = o[s];
+                    let b = d2[j * k + s].sqrt();
+                    (a - b).abs() / a.abs().max(1e-12)
+                })
+                .fold(0.0, f64::max)
+        })
+        .reduce(|| 0.0, f64::max)
+}
+
+fn bench_knn_scene(cr: &mut Criterion) {
+    let Ok(scenes) = std::env::var("KNN_SCENES") else {
+        eprintln!("knn_scene: KNN_SCENES not set, skipped");
+        return;
+    };
+    let ks: Vec<usize> = std::env::var("KNN_KS")
+        .unwrap_or_else(|_| "10,16".into())
+        .split(',')
+        .map(|s| s.trim().parse().expect("KNN_KS"))
+        .collect();
+    // Two threads (criterion's group cannot move into a pool's `install`, so this is
+    // rayon's global pool; kiddo's parallel build and the queries all run on it).
+    let _ = rayon::ThreadPoolBuilder::new()
+        .num_threads(2)
+        .build_global();
+    eprintln!("knn_scene: rayon threads {}", rayon::current_num_threads());
+    let mut g = cr.benchmark_group("knn_scene");
+    g.sample_size(10);
+    g.warm_up_time(Duration::from_secs(1));
+    g.measurement_time(Duration::from_secs(4));
+    for path in scenes.split(',') {
+        let c = read_las(path);
+        let n = c.len();
+        eprintln!("knn_scene: {path}: {n} points");
+        g.throughput(Throughput::Elements(n as u64));
+        let (pts, perm) = morton_sorted(&c);
+        // Builds. The own build includes its Morton sort and deduplication (serial, on
+        // one thread); kiddo builds from points already in Morton order (their sort is
+        // `kiddo_morton_sort`). kiddo's `new_from_slice` builds in parallel on the
+        // current pool from 262,144 points on; `serial` forces its serial build.
+        {
+            g.bench_function(BenchmarkId::new("build/own", n), |b| {
+                b.iter(|| black_box(Index::build(&c)))
+            });
+            g.bench_function(BenchmarkId::new("build/kiddo_morton_sort", n), |b| {
+                b.iter(|| black_box(morton_sorted(&c)))
+            });
+            macro_rules! builds {
+                ($($name:literal, $t:ty);*) => {$(
+                    g.bench_function(BenchmarkId::new(concat!("build/", $name), n), |b| {
+                        b.iter(|| black_box(<$t>::new_from_slice(&pts).unwrap()))
+                    });
+                    g.bench_function(BenchmarkId::new(concat!("build/", $name, "_serial"), n), |b| {
+                        b.iter(|| black_box(<$t>::builder().with_serial_construction()
+                            .build_from_slice(&pts).unwrap()))
+                    });
+                )*};
+            }
+            builds!("kiddo_imm_b16", Imm16; "kiddo_imm_b32", Imm32;
+                    "kiddo_mut_b16", Mut16; "kiddo_mut_b32", Mut32);
+        }
+        let index = Index::build(&c);
+        let t16 = Imm16::new_from_slice(&pts).unwrap();
+        let t32 = Imm32::new_from_slice(&pts).unwrap();
+        let m16 = Mut16::new_from_slice(&pts).unwrap();
+        let m32 = Mut32::new_from_slice(&pts).unwrap();
+        let all = vec![true; n];
+        for &k in &ks {
+            let own = knn(&c, &index, k, &all);
+            let mut idx = vec![0u32; n * k];
+            let mut d2 = vec![0f64; n * k];
+            {
+                // The searches agree on the distances before anything is timed.
+                kiddo_lists!(&t16, &pts, k, idx, d2);
+                eprintln!(
+                    "knn_scene: n {n} k {k}: kiddo_imm_b16 vs own, max rel diff {:.1e}",
+                    max_rel_diff(&own, &perm, &d2, k)
+                );
+                kiddo_lists!(&m32, &pts, k, idx, d2);
+                eprintln!(
+                    "knn_scene: n {n} k {k}: kiddo_mut_b32 vs own, max rel diff {:.1e}",
+                    max_rel_diff(&own, &perm, &d2, k)
+                );
+                g.bench_function(BenchmarkId::new(format!("query_k{k}/own_knn"), n), |b| {
+                    b.iter(|| black_box(knn(&c, &index, k, &all)))
+                });
+                g.bench_function(
+                    BenchmarkId::new(format!("query_k{k}/own_summary"), n),
+                    |b| b.iter(|| black_box(knn_summary(&c, &index, k, &all))),
+                );
+                g.bench_function(
+                    BenchmarkId::new(format!("query_k{k}/kiddo_imm_b16"), n),
+                    |b| {
+                        b.iter(|| {
+                            kiddo_lists!(&t16, &pts, k, idx, d2);
+                            black_box(d2[0])
+                        })
+                    },
+                );
+                g.bench_function(
+                    BenchmarkId::new(format!("query_k{k}/kiddo_imm_b32"), n),
+                    |b| {
+                        b.iter(|| {
+                            kiddo_lists!(&t32, &pts, k, idx, d2);
+                            black_box(d2[0])
+                        })
+                    },
+                );
+                g.bench_function(
+                    BenchmarkId::new(format!("query_k{k}/kiddo_mut_b16"), n),
+                    |b| {
+                        b.iter(|| {
+                            kiddo_lists!(&m16, &pts, k, idx, d2);
+                            black_box(d2[0])
+                        })
+                    },
+                );
+                g.bench_function(
+                    BenchmarkId::new(format!("query_k{k}/kiddo_mut_b32"), n),
+                    |b| {
+                        b.iter(|| {
+                            kiddo_lists!(&m32, &pts, k, idx, d2);
+                            black_box(d2[0])
+                        })
+                    },
+                );
+            }
+        }
+    }
+    g.finish();
+}
+
 criterion_group!(
     kernels,
+    bench_knn_scene,
     bench_knn,
     bench_smooth,
     bench_eigen,
