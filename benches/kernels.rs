@@ -7,12 +7,9 @@
 //! optionally `KNN_KS=10,16`); without it the group is skipped. See benches/floor.sh.
 
 use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
-use kiddo::leaf_strategies::{VecOfArenas, VecOfArrays};
-use kiddo::{Eytzinger, KdTree, SquaredEuclidean};
 use pointsieve::chunk::Chunk;
 use pointsieve::config::Params;
 use pointsieve::graph::Graph;
-use pointsieve::io::las::LasInput;
 use pointsieve::neighbours::knn_summary;
 use pointsieve::neighbours::{Index, knn};
 use pointsieve::normal::{eigen_sym3, pca_normal};
@@ -20,10 +17,13 @@ use pointsieve::shift::ShiftWork;
 use pointsieve::smooth::{Hoods, factors, smooth};
 use pointsieve::stats::{FixedPoint, Moments};
 use pointsieve::store::Scratch;
-use rayon::prelude::*;
 use std::hint::black_box;
-use std::num::NonZeroUsize;
 use std::time::Duration;
+
+#[macro_use]
+#[path = "knn_scene_common.rs"]
+mod scene;
+use scene::{Imm16, Imm32, Mut16, Mut32, max_rel_diff, morton_sorted, read_las};
 
 /// A bumpy 100 m × 100 m surface of `n` points with 1 % outliers, in shuffled order.
 fn surface(n: usize) -> Chunk {
@@ -171,117 +171,6 @@ fn bench_shift(cr: &mut Criterion) {
     g.finish();
 }
 
-/// kiddo 6 trees: immutable (VecOfArenas leaves; `ImmutableKdTree` is the B = 32 one)
-/// and mutable (VecOfArrays leaves; `MutableKdTree` is the B = 32 one), bucket 16 or 32.
-type Imm16 = KdTree<f64, u32, Eytzinger, VecOfArenas<f64, u32, 3, 16>, 3, 16>;
-type Imm32 = KdTree<f64, u32, Eytzinger, VecOfArenas<f64, u32, 3, 32>, 3, 32>;
-type Mut16 = KdTree<f64, u32, Eytzinger, VecOfArrays<f64, u32, 3, 16>, 3, 16>;
-type Mut32 = KdTree<f64, u32, Eytzinger, VecOfArrays<f64, u32, 3, 32>, 3, 32>;
-
-/// All points of a LAS file at their absolute coordinates (as the pipeline reads them).
-fn read_las(path: &str) -> Chunk {
-    let f = LasInput::open(std::path::Path::new(path)).expect("open scene");
-    let h = f.header.clone();
-    let rl = h.record_len as usize;
-    let (mut x, mut y, mut z) = (Vec::new(), Vec::new(), Vec::new());
-    f.for_each_block(|_, b| {
-        for r in b.chunks_exact(rl) {
-            let v = h.format.xyz(r);
-            let p = [0, 1, 2].map(|a| v[a] as f64 * h.scale[a] + h.offset[a]);
-            x.push(p[0]);
-            y.push(p[1]);
-            z.push(p[2]);
-        }
-        Ok(())
-    })
-    .expect("read scene");
-    let n = x.len();
-    Chunk::whole(x, y, z, (0..n as u64).collect())
-}
-
-/// Morton key of a point with 21 bits per axis over the box `[lo, hi]`.
-fn morton_key(p: &[f64; 3], lo: &[f64; 3], hi: &[f64; 3]) -> u64 {
-    fn spread(mut x: u64) -> u64 {
-        x &= 0x1f_ffff;
-        x = (x | (x << 32)) & 0x1f00000000ffff;
-        x = (x | (x << 16)) & 0x1f0000ff0000ff;
-        x = (x | (x << 8)) & 0x100f00f00f00f00f;
-        x = (x | (x << 4)) & 0x10c30c30c30c30c3;
-        (x | (x << 2)) & 0x1249249249249249
-    }
-    let q = |a: usize| (((p[a] - lo[a]) / (hi[a] - lo[a]).max(1e-300)) * 2097151.0) as u64;
-    spread(q(0)) | (spread(q(1)) << 1) | (spread(q(2)) << 2)
-}
-
-/// The chunk's points as `[f64; 3]` in Morton order, with their chunk indices.
-fn morton_sorted(c: &Chunk) -> (Vec<[f64; 3]>, Vec<u32>) {
-    let pts: Vec<[f64; 3]> = (0..c.len()).map(|i| c.pos(i)).collect();
-    let lo = pts
-        .iter()
-        .fold([f64::INFINITY; 3], |m, p| [0, 1, 2].map(|a| m[a].min(p[a])));
-    let hi = pts.iter().fold([f64::NEG_INFINITY; 3], |m, p| {
-        [0, 1, 2].map(|a| m[a].max(p[a]))
-    });
-    let mut keyed: Vec<(u64, u32)> = pts
-        .par_iter()
-        .enumerate()
-        .map(|(i, p)| (morton_key(p, &lo, &hi), i as u32))
-        .collect();
-    keyed.par_sort_unstable();
-    let perm: Vec<u32> = keyed.iter().map(|e| e.1).collect();
-    (perm.iter().map(|&i| pts[i as usize]).collect(), perm)
-}
-
-/// Flat k-NN lists from a kiddo tree (`tree`), for points `pts` (Morton order):
-/// `nearest_n(k + 1)`, SquaredEuclidean, sorted by distance as kiddo returns them, the
-/// first result (the point itself, or a duplicate at distance 0) dropped; neighbour
-/// items and squared distances written into preallocated n × k arrays, 4,096 queries
-/// per rayon task, one reusable traversal scratch per task. kiddo's `execute` returns
-/// a `Vec` per query: that allocation is the API's, and the only one per query.
-macro_rules! kiddo_lists {
-    ($tree:expr, $pts:expr, $k:expr, $idx:expr, $d2:expr) => {{
-        let tree = $tree;
-        let k: usize = $k;
-        let nk = NonZeroUsize::new(k + 1).unwrap();
-        $idx.par_chunks_mut(4096 * k)
-            .zip($d2.par_chunks_mut(4096 * k))
-            .zip($pts.par_chunks(4096))
-            .for_each(|((idx, d2), pts)| {
-                let mut scratch = tree.create_scratch::<SquaredEuclidean<f64>>();
-                for (j, p) in pts.iter().enumerate() {
-                    let r = tree
-                        .query(p)
-                        .nearest_n::<SquaredEuclidean<f64>>(nk)
-                        .with_scratch(&mut scratch)
-                        .execute();
-                    for (s, e) in r.iter().skip(1).enumerate() {
-                        idx[j * k + s] = e.item;
-                        d2[j * k + s] = e.distance;
-                    }
-                }
-            });
-    }};
-}
-
-/// Largest relative difference between the own tree's k-NN distances and kiddo's for
-/// the same points (kiddo's lists map back through `perm`): the two searches must
-/// agree on the distances (their tie orders differ: kiddo has no id tie-break).
-fn max_rel_diff(own: &pointsieve::neighbours::Knn, perm: &[u32], d2: &[f64], k: usize) -> f64 {
-    perm.par_iter()
-        .enumerate()
-        .map(|(j, &i)| {
-            let o = own.dists(i as usize);
-            (0..k)
-                .map(|s| {
-                    let a = o[s];
-                    let b = d2[j * k + s].sqrt();
-                    (a - b).abs() / a.abs().max(1e-12)
-                })
-                .fold(0.0, f64::max)
-        })
-        .reduce(|| 0.0, f64::max)
-}
-
 fn bench_knn_scene(cr: &mut Criterion) {
     let Ok(scenes) = std::env::var("KNN_SCENES") else {
         eprintln!("knn_scene: KNN_SCENES not set, skipped");
@@ -377,6 +266,16 @@ fn bench_knn_scene(cr: &mut Criterion) {
                         b.iter(|| {
                             kiddo_lists!(&t32, &pts, k, idx, d2);
                             black_box(d2[0])
+                        })
+                    },
+                );
+                g.bench_function(
+                    BenchmarkId::new(format!("query_k{k}/kiddo_imm_b32_summary"), n),
+                    |b| {
+                        let (mut mean, mut kth) = (vec![0f64; n], vec![0f64; n]);
+                        b.iter(|| {
+                            kiddo_summary!(&t32, &pts, k, mean, kth);
+                            black_box(mean[0])
                         })
                     },
                 );
