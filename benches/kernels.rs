@@ -1,11 +1,16 @@
 //! Criterion benchmarks of the kernels: k-NN (index build and queries), λ/μ smoothing
 //! over a graph, the 3×3 eigen-solver, the exact statistics merge, and the whole shift
 //! computation over a graph. Run with `cargo bench --bench kernels`.
+//!
+//! `knn_scene` (issue 12) compares the own tree with lean kiddo 6 variants on generated
+//! scenes, in one run, on a 2-thread rayon pool: set `KNN_SCENES=a.las,b.las` (and
+//! optionally `KNN_KS=10,16`); without it the group is skipped. See benches/floor.sh.
 
 use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
 use pointsieve::chunk::Chunk;
 use pointsieve::config::Params;
 use pointsieve::graph::Graph;
+use pointsieve::neighbours::knn_summary;
 use pointsieve::neighbours::{Index, knn};
 use pointsieve::normal::{eigen_sym3, pca_normal};
 use pointsieve::shift::ShiftWork;
@@ -13,6 +18,12 @@ use pointsieve::smooth::{Hoods, factors, smooth};
 use pointsieve::stats::{FixedPoint, Moments};
 use pointsieve::store::Scratch;
 use std::hint::black_box;
+use std::time::Duration;
+
+#[macro_use]
+#[path = "knn_scene_common.rs"]
+mod scene;
+use scene::{Imm16, Imm32, Mut16, Mut32, max_rel_diff, morton_sorted, read_las};
 
 /// A bumpy 100 m × 100 m surface of `n` points with 1 % outliers, in shuffled order.
 fn surface(n: usize) -> Chunk {
@@ -160,8 +171,141 @@ fn bench_shift(cr: &mut Criterion) {
     g.finish();
 }
 
+fn bench_knn_scene(cr: &mut Criterion) {
+    let Ok(scenes) = std::env::var("KNN_SCENES") else {
+        eprintln!("knn_scene: KNN_SCENES not set, skipped");
+        return;
+    };
+    let ks: Vec<usize> = std::env::var("KNN_KS")
+        .unwrap_or_else(|_| "10,16".into())
+        .split(',')
+        .map(|s| s.trim().parse().expect("KNN_KS"))
+        .collect();
+    // Two threads (criterion's group cannot move into a pool's `install`, so this is
+    // rayon's global pool; kiddo's parallel build and the queries all run on it).
+    let _ = rayon::ThreadPoolBuilder::new()
+        .num_threads(2)
+        .build_global();
+    eprintln!("knn_scene: rayon threads {}", rayon::current_num_threads());
+    let mut g = cr.benchmark_group("knn_scene");
+    g.sample_size(10);
+    g.warm_up_time(Duration::from_secs(1));
+    g.measurement_time(Duration::from_secs(4));
+    for path in scenes.split(',') {
+        let c = read_las(path);
+        let n = c.len();
+        eprintln!("knn_scene: {path}: {n} points");
+        g.throughput(Throughput::Elements(n as u64));
+        let (pts, perm) = morton_sorted(&c);
+        // Builds. The own build includes its Morton sort and deduplication (serial, on
+        // one thread); kiddo builds from points already in Morton order (their sort is
+        // `kiddo_morton_sort`). kiddo's `new_from_slice` builds in parallel on the
+        // current pool from 262,144 points on; `serial` forces its serial build.
+        {
+            g.bench_function(BenchmarkId::new("build/own", n), |b| {
+                b.iter(|| black_box(Index::build(&c)))
+            });
+            g.bench_function(BenchmarkId::new("build/kiddo_morton_sort", n), |b| {
+                b.iter(|| black_box(morton_sorted(&c)))
+            });
+            macro_rules! builds {
+                ($($name:literal, $t:ty);*) => {$(
+                    g.bench_function(BenchmarkId::new(concat!("build/", $name), n), |b| {
+                        b.iter(|| black_box(<$t>::new_from_slice(&pts).unwrap()))
+                    });
+                    g.bench_function(BenchmarkId::new(concat!("build/", $name, "_serial"), n), |b| {
+                        b.iter(|| black_box(<$t>::builder().with_serial_construction()
+                            .build_from_slice(&pts).unwrap()))
+                    });
+                )*};
+            }
+            builds!("kiddo_imm_b16", Imm16; "kiddo_imm_b32", Imm32;
+                    "kiddo_mut_b16", Mut16; "kiddo_mut_b32", Mut32);
+        }
+        let index = Index::build(&c);
+        let t16 = Imm16::new_from_slice(&pts).unwrap();
+        let t32 = Imm32::new_from_slice(&pts).unwrap();
+        let m16 = Mut16::new_from_slice(&pts).unwrap();
+        let m32 = Mut32::new_from_slice(&pts).unwrap();
+        let all = vec![true; n];
+        for &k in &ks {
+            let own = knn(&c, &index, k, &all);
+            let mut idx = vec![0u32; n * k];
+            let mut d2 = vec![0f64; n * k];
+            {
+                // The searches agree on the distances before anything is timed.
+                kiddo_lists!(&t16, &pts, k, idx, d2);
+                eprintln!(
+                    "knn_scene: n {n} k {k}: kiddo_imm_b16 vs own, max rel diff {:.1e}",
+                    max_rel_diff(&own, &perm, &d2, k)
+                );
+                kiddo_lists!(&m32, &pts, k, idx, d2);
+                eprintln!(
+                    "knn_scene: n {n} k {k}: kiddo_mut_b32 vs own, max rel diff {:.1e}",
+                    max_rel_diff(&own, &perm, &d2, k)
+                );
+                g.bench_function(BenchmarkId::new(format!("query_k{k}/own_knn"), n), |b| {
+                    b.iter(|| black_box(knn(&c, &index, k, &all)))
+                });
+                g.bench_function(
+                    BenchmarkId::new(format!("query_k{k}/own_summary"), n),
+                    |b| b.iter(|| black_box(knn_summary(&c, &index, k, &all))),
+                );
+                g.bench_function(
+                    BenchmarkId::new(format!("query_k{k}/kiddo_imm_b16"), n),
+                    |b| {
+                        b.iter(|| {
+                            kiddo_lists!(&t16, &pts, k, idx, d2);
+                            black_box(d2[0])
+                        })
+                    },
+                );
+                g.bench_function(
+                    BenchmarkId::new(format!("query_k{k}/kiddo_imm_b32"), n),
+                    |b| {
+                        b.iter(|| {
+                            kiddo_lists!(&t32, &pts, k, idx, d2);
+                            black_box(d2[0])
+                        })
+                    },
+                );
+                g.bench_function(
+                    BenchmarkId::new(format!("query_k{k}/kiddo_imm_b32_summary"), n),
+                    |b| {
+                        let (mut mean, mut kth) = (vec![0f64; n], vec![0f64; n]);
+                        b.iter(|| {
+                            kiddo_summary!(&t32, &pts, k, mean, kth);
+                            black_box(mean[0])
+                        })
+                    },
+                );
+                g.bench_function(
+                    BenchmarkId::new(format!("query_k{k}/kiddo_mut_b16"), n),
+                    |b| {
+                        b.iter(|| {
+                            kiddo_lists!(&m16, &pts, k, idx, d2);
+                            black_box(d2[0])
+                        })
+                    },
+                );
+                g.bench_function(
+                    BenchmarkId::new(format!("query_k{k}/kiddo_mut_b32"), n),
+                    |b| {
+                        b.iter(|| {
+                            kiddo_lists!(&m32, &pts, k, idx, d2);
+                            black_box(d2[0])
+                        })
+                    },
+                );
+            }
+        }
+    }
+    g.finish();
+}
+
 criterion_group!(
     kernels,
+    bench_knn_scene,
     bench_knn,
     bench_smooth,
     bench_eigen,
