@@ -76,6 +76,8 @@ pub struct ClusterRule {
     /// "At least about as dense": that point's reach_k-th distance is at most this many
     /// times the component's largest k-th distance.
     pub reach_factor: f64,
+    /// Smallest isotropy of a blob: flat and linear detached pieces are structure.
+    pub min_isotropy: f64,
 }
 
 impl Default for ClusterRule {
@@ -86,6 +88,7 @@ impl Default for ClusterRule {
             gap_factor: 6.0,
             reach_k: 16,
             reach_factor: 2.0,
+            min_isotropy: 0.1,
         }
     }
 }
@@ -102,6 +105,9 @@ pub struct Component {
     pub spacing: f64,
     /// Smallest distance from a member to a point outside the component.
     pub gap: f64,
+    /// Smallest over largest eigenvalue of the members' covariance: near 0 for flat or
+    /// linear pieces (a detached patch of wall, a wire), 0.07–0.67 for blobs.
+    pub isotropy: f64,
 }
 
 impl ClusterRule {
@@ -114,7 +120,10 @@ impl ClusterRule {
     /// It needs `min_size` distinct positions: a few stacks of duplicate returns are not
     /// a blob.
     pub fn detached(&self, c: &Component) -> bool {
-        self.judged(c.size) && c.distinct >= self.min_size && c.gap > self.gap_factor * c.spacing
+        self.judged(c.size)
+            && c.distinct >= self.min_size
+            && c.gap > self.gap_factor * c.spacing
+            && c.isotropy >= self.min_isotropy
     }
 }
 
@@ -149,7 +158,15 @@ mod tests {
             distinct: 20,
             spacing: 0.1,
             gap: 1.0,
+            isotropy: 0.3,
         };
+        assert!(
+            !r.detached(&Component {
+                isotropy: 0.01,
+                ..c
+            }),
+            "a flat piece"
+        );
         assert!(r.detached(&c));
         assert!(
             !r.detached(&Component { distinct: 2, ..c }),

@@ -112,6 +112,47 @@ pub fn pca_normal(count: usize, pos: impl Fn(usize) -> [f64; 3]) -> Option<[f64;
     Some(vecs[0])
 }
 
+/// Mean and population covariance of `count` positions, summed in index order.
+pub fn covariance(count: usize, pos: impl Fn(usize) -> [f64; 3]) -> ([f64; 3], Sym3) {
+    let mut mean = [0.0; 3];
+    for i in 0..count {
+        let p = pos(i);
+        for a in 0..3 {
+            mean[a] += p[a];
+        }
+    }
+    let inv = 1.0 / count.max(1) as f64;
+    mean = mean.map(|v| v * inv);
+    let mut c = [0.0; 6];
+    for i in 0..count {
+        let p = pos(i);
+        let d = [p[0] - mean[0], p[1] - mean[1], p[2] - mean[2]];
+        c[0] += d[0] * d[0];
+        c[1] += d[0] * d[1];
+        c[2] += d[0] * d[2];
+        c[3] += d[1] * d[1];
+        c[4] += d[1] * d[2];
+        c[5] += d[2] * d[2];
+    }
+    (mean, c.map(|v| v * inv))
+}
+
+/// How far `x` lies off the plane of its neighbours, in units of their own spread
+/// across that plane: |(x − c)·n| / max(√λ₀, `floor`), with c, λ₀ and n the mean, the
+/// smallest eigenvalue and its eigenvector of the neighbours' covariance (x excluded).
+/// A scale-free score: large for a point hovering beside a surface, whatever the
+/// surface's roughness or the sampling density.
+pub fn plane_z(x: [f64; 3], count: usize, pos: impl Fn(usize) -> [f64; 3], floor: f64) -> f64 {
+    if count < 3 {
+        return 0.0;
+    }
+    let (c, cov) = covariance(count, pos);
+    let (vals, vecs) = eigen_sym3(&cov);
+    let n = vecs[0];
+    let d = (x[0] - c[0]) * n[0] + (x[1] - c[1]) * n[1] + (x[2] - c[2]) * n[2];
+    d.abs() / vals[0].max(0.0).sqrt().max(floor)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -99,7 +99,7 @@ impl Engine {
         scratch: &Scratch,
     ) -> Result<Engine> {
         let n = state.len();
-        let detector = detect::build(&params.method, store.len(), scratch)?;
+        let detector = detect::build(params, store.len(), scratch)?;
         let needs = detector.needs();
         let graph = match needs {
             Needs::Graph { k } => Some(GraphState {
@@ -109,7 +109,7 @@ impl Engine {
             }),
             _ => None,
         };
-        let extra = detector.extra_passes();
+        let max_passes = detector.max_passes();
         let max_loaded = detect::max_loaded_points(opts.memory, needs);
         let limit = match opts.chunk_points {
             Some(c) => ChunkLimit::Core(c as u64),
@@ -128,11 +128,7 @@ impl Engine {
             },
             graph,
             detector,
-            passes: if opts.smooth_only {
-                1
-            } else {
-                params.passes + extra
-            },
+            passes: if opts.smooth_only { 1 } else { max_passes },
             limit,
             fp: FixedPoint::for_extent(opts.diagonal),
             store,
@@ -220,24 +216,29 @@ impl Engine {
             sum.resolved += resolved;
             let stop = match rule {
                 Rule::Stop => true,
+                Rule::Skip => !self.detector.judged(0),
                 Rule::Listed(slots) => {
-                    let (ids, state) = (self.store.ids(), self.state.as_mut_slice());
-                    for s in &slots {
-                        state[ids[s.index()].index()] = PointState::removed_in(pass as u8);
-                    }
-                    pr.removed = slots.len() as u64;
-                    false
+                    pr.removed = self.remove_listed(pass as u8, &slots);
+                    !self.detector.judged(pr.removed)
                 }
                 Rule::Above(t) => {
                     pr.threshold = t;
                     pr.histogram = Some(self.histogram(&pr));
                     pr.removed = self.apply(pass as u8, |s| s > t);
-                    pr.removed == 0
+                    !self.detector.judged(pr.removed)
+                }
+                Rule::AboveOrListed(t, slots) => {
+                    pr.threshold = t;
+                    pr.histogram = Some(self.histogram(&pr));
+                    // The listed points first: their scores are of the same pass.
+                    let listed = self.remove_listed(pass as u8, &slots);
+                    pr.removed = listed + self.apply(pass as u8, |s| s > t);
+                    !self.detector.judged(pr.removed)
                 }
                 Rule::Below(t) => {
                     pr.threshold = t;
                     pr.removed = self.apply(pass as u8, |s| s < t);
-                    pr.removed == 0
+                    !self.detector.judged(pr.removed)
                 }
             };
             progress.finish();
@@ -282,6 +283,20 @@ impl Engine {
             }
         }
         h
+    }
+
+    /// Marks the listed alive points as removed in `pass`; returns how many.
+    fn remove_listed(&mut self, pass: u8, slots: &[Slot]) -> u64 {
+        let (ids, state) = (self.store.ids(), self.state.as_mut_slice());
+        let mut n = 0;
+        for s in slots {
+            let st = &mut state[ids[s.index()].index()];
+            if st.is_alive() {
+                *st = PointState::removed_in(pass);
+                n += 1;
+            }
+        }
+        n
     }
 
     /// Marks alive points whose score satisfies `remove` as removed in `pass`.
@@ -524,6 +539,30 @@ impl PassCx<'_> {
         self.resolved += resolved;
         let moments = graph.kth_moments(self.store.axes(), sh.alive.as_slice(), &self.fp);
         Ok((moments, n_stale))
+    }
+
+    /// Alive points whose score (of this pass) is above `t`.
+    pub fn count_above(&self, t: f64) -> u64 {
+        let (ids, state) = (self.store.ids(), self.state);
+        self.score
+            .as_slice()
+            .iter()
+            .zip(ids)
+            .filter(|(v, g)| state[g.index()].is_alive() && **v > t)
+            .count() as u64
+    }
+
+    /// Alive slots whose score (of this pass) is above `t`, in slot order.
+    pub fn slots_above(&self, t: f64) -> Vec<Slot> {
+        let (ids, state) = (self.store.ids(), self.state);
+        self.score
+            .as_slice()
+            .iter()
+            .zip(ids)
+            .enumerate()
+            .filter(|(_, (v, g))| state[g.index()].is_alive() && **v > t)
+            .map(|(s, _)| Slot(s as u32))
+            .collect()
     }
 
     /// The graph and its alive flags by slot (after [`PassCx::update_graph`]).

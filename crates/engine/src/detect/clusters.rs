@@ -10,6 +10,7 @@ use crate::scratch::ScratchVec;
 use pointsieve_core::Result;
 use pointsieve_core::clusters::{ClusterRule, Component, UnionFind};
 use pointsieve_core::neighbours::{Index, knn};
+use pointsieve_core::normal::{covariance, eigen_sym3};
 use pointsieve_core::points::dist2;
 use rayon::prelude::*;
 
@@ -91,7 +92,15 @@ pub fn find(
             let mut at: Vec<[u64; 3]> = slots.iter().map(|&s| pos(s).map(f64::to_bits)).collect();
             at.sort_unstable();
             at.dedup();
+            let (_, cov) = covariance(slots.len(), |t| pos(slots[t]));
+            let (ev, _) = eigen_sym3(&cov);
+            let isotropy = if ev[2] > 0.0 {
+                ev[0].max(0.0) / ev[2]
+            } else {
+                0.0
+            };
             let c = Component {
+                isotropy,
                 size: slots.len(),
                 distinct: at.len(),
                 spacing,

@@ -15,7 +15,7 @@ pub mod sor;
 use crate::engine::PassCx;
 use crate::scratch::Scratch;
 use pointsieve_core::Result;
-use pointsieve_core::params::Method;
+use pointsieve_core::params::{Method, Params};
 
 /// The neighbourhood a detector needs from the engine.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -44,6 +44,10 @@ pub enum Rule {
     /// Remove exactly these alive points (a detector that judges groups, not scores),
     /// and go on to the next pass whatever their number.
     Listed(Vec<crate::Slot>),
+    /// Remove the alive points whose score is above the threshold, and these.
+    AboveOrListed(f64, Vec<crate::Slot>),
+    /// Judge nothing in this pass, and go on (a detector's phase ended).
+    Skip,
     /// Remove the alive points whose score is above the threshold.
     Above(f64),
     /// Remove the alive points whose score is below the threshold.
@@ -58,22 +62,26 @@ pub trait Detector {
     fn name(&self) -> &'static str;
     /// The neighbourhood it needs.
     fn needs(&self) -> Needs;
-    /// Passes it runs beyond the `--passes` the user asked for (a preparatory pass).
-    fn extra_passes(&self) -> usize {
-        0
+    /// The most passes it may run (the engine's loop bound).
+    fn max_passes(&self) -> usize;
+    /// Told how many points its last pass removed; returns whether to run another.
+    /// By default a pass that removes nothing ends the run, as SPEC §1 says.
+    fn judged(&mut self, removed: u64) -> bool {
+        removed > 0
     }
     /// Computes the score of every alive point into the engine's score array (by slot)
     /// and returns the rule that judges them. Statistics go into `cx.report`.
     fn pass(&mut self, cx: &mut PassCx) -> Result<Rule>;
 }
 
-/// The registry: the detector of `method`, with its working arrays for `slots` stored
+/// The registry: the detector of `params`, with its working arrays for `slots` stored
 /// points allocated from `scratch`.
-pub fn build(method: &Method, slots: usize, scratch: &Scratch) -> Result<Box<dyn Detector>> {
-    Ok(match method {
-        Method::Shift(p) => Box::new(shift::Shift::new(p.clone(), slots, scratch)?),
-        Method::Sor(p) => Box::new(sor::Sor::new(p.clone())),
-        Method::Radius(p) => Box::new(radius::Radius::new(p.clone())),
+pub fn build(params: &Params, slots: usize, scratch: &Scratch) -> Result<Box<dyn Detector>> {
+    let passes = params.passes;
+    Ok(match &params.method {
+        Method::Shift(p) => Box::new(shift::Shift::new(p.clone(), passes, slots, scratch)?),
+        Method::Sor(p) => Box::new(sor::Sor::new(p.clone(), passes)),
+        Method::Radius(p) => Box::new(radius::Radius::new(p.clone(), passes)),
     })
 }
 

@@ -10,18 +10,23 @@ use pointsieve_core::params::RadiusParams;
 /// The radius detector.
 pub struct Radius {
     p: RadiusParams,
+    passes: usize,
 }
 
 impl Radius {
     /// A detector with validated parameters.
-    pub fn new(p: RadiusParams) -> Radius {
-        Radius { p }
+    pub fn new(p: RadiusParams, passes: usize) -> Radius {
+        Radius { p, passes }
     }
 }
 
 impl Detector for Radius {
     fn name(&self) -> &'static str {
         "radius"
+    }
+
+    fn max_passes(&self) -> usize {
+        self.passes
     }
 
     fn needs(&self) -> Needs {

@@ -9,13 +9,15 @@
 use super::clusters;
 use super::sor::{gaussian_threshold, too_few};
 use super::{Detector, Needs, Rule};
+use crate::Slot;
 use crate::engine::PassCx;
 use crate::graph::{BLOCK, Graph};
 use crate::scratch::{Scratch, ScratchVec};
 use pointsieve_core::Result;
 use pointsieve_core::clusters::ClusterRule;
-use pointsieve_core::detect::hood_weights;
+use pointsieve_core::detect::{hood_weights, plane_z_scores, sor_scores};
 use pointsieve_core::normal::pca_normal;
+use pointsieve_core::normal::plane_z;
 use pointsieve_core::params::{ShiftKind, ShiftParams, ShiftRule};
 use pointsieve_core::points::dist2;
 use pointsieve_core::smooth::{Hoods, smooth};
@@ -155,18 +157,56 @@ impl ShiftWork {
     }
 }
 
-/// The paper's shift detector (SPEC §1): the global k-NN graph brought up to date,
-/// ε from its k-th distances, λ/μ smoothing, shifts along the normals, T = m + c·σ.
+/// The shift detector. With [`ShiftRule::Paper`] it is SPEC §1: passes of (graph
+/// brought up to date, ε from its k-th distances, λ/μ smoothing, shifts along the
+/// normals, T = m + c·σ) until `passes` or a pass that removes nothing.
+///
+/// With the default [`ShiftRule::Adaptive`] a run has phases:
+/// 1. **clusters**: small detached blobs of the mutual k-NN graph, removed whole;
+/// 2. **shift** passes with T = max(m + c·σ, a·ε); the first also removes the density
+///    outliers (mean distance to the 16 nearest above its mean + 4σ); later ones cut
+///    only while the tail above T is heavier than three times what the fitted Gaussian
+///    predicts (a clean but rough surface's own tail is not);
+/// 3. **plane** rounds: points whose distance off the plane of their 32 nearest
+///    neighbours exceeds 6 times those neighbours' own spread across it, until a round
+///    removes nothing (at most 3).
+///
+/// Every statistic is an exact global merge, so the result is the in-core one.
 pub struct Shift {
     p: ShiftParams,
+    passes: usize,
     work: ShiftWork,
     /// The cluster pass's working arrays (label and size per slot), until it ran.
     clusters: Option<(ScratchVec<u32>, ScratchVec<u32>)>,
+    phase: Phase,
+    /// ε of the last shift pass (scales the plane test's spread floor).
+    eps: f64,
 }
+
+/// Where an adaptive run is.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Phase {
+    Clusters,
+    Shift(usize),
+    Plane(usize),
+    Done,
+}
+
+/// Neighbours of the density test, and its c.
+const DENSITY_K: usize = 16;
+const DENSITY_SIGMA: f64 = 4.0;
+/// A later shift pass cuts only if more points lie above T than this many times the
+/// Gaussian tail 1 − Φ(3) predicts.
+const TAIL_FACTOR: f64 = 3.0;
+const GAUSS_TAIL_3: f64 = 0.001_349_898_031_630_094_6;
+/// Neighbours, threshold and rounds of the plane test.
+const PLANE_K: usize = 32;
+const PLANE_Z: f64 = 6.0;
+const PLANE_ROUNDS: usize = 3;
 
 impl Shift {
     /// A detector with validated parameters and working arrays for `slots` points.
-    pub fn new(p: ShiftParams, slots: usize, scratch: &Scratch) -> Result<Shift> {
+    pub fn new(p: ShiftParams, passes: usize, slots: usize, scratch: &Scratch) -> Result<Shift> {
         let work = ShiftWork::new(slots, p.k, scratch)?;
         let clusters = match p.rule {
             ShiftRule::Adaptive { clusters: true, .. } => Some((
@@ -175,7 +215,85 @@ impl Shift {
             )),
             _ => None,
         };
-        Ok(Shift { p, work, clusters })
+        let phase = if clusters.is_some() {
+            Phase::Clusters
+        } else {
+            Phase::Shift(0)
+        };
+        Ok(Shift {
+            p,
+            passes,
+            work,
+            clusters,
+            phase,
+            eps: 0.0,
+        })
+    }
+
+    fn adaptive(&self) -> bool {
+        matches!(self.p.rule, ShiftRule::Adaptive { .. })
+    }
+
+    /// The phase after the shift passes.
+    fn after_shift(&self) -> Phase {
+        if self.adaptive() {
+            Phase::Plane(0)
+        } else {
+            Phase::Done
+        }
+    }
+
+    /// Density outliers of the alive points: mean distance to the 16 nearest above
+    /// its mean + 4σ (one SOR sweep into the score array).
+    fn density(&self, cx: &mut PassCx) -> Result<Vec<Slot>> {
+        let k = DENSITY_K;
+        let halo = cx.knn_halo(k);
+        let m = cx.sweep(
+            halo,
+            |c, idx| sor_scores(c, idx, k),
+            |store, state, gid, pos, reach| {
+                let nn = store.knn_exact(pos, gid, k, state, reach);
+                nn.iter().map(|c| c.0.sqrt()).sum::<f64>() / nn.len().max(1) as f64
+            },
+        )?;
+        let t = gaussian_threshold(
+            m.mean(cx.fp()),
+            m.std_dev(cx.fp()),
+            DENSITY_SIGMA,
+            cx.quantum(),
+        );
+        Ok(cx.slots_above(t))
+    }
+
+    /// One round of the plane test.
+    fn plane(&self, cx: &mut PassCx, eps: f64) -> Result<Rule> {
+        let k = PLANE_K;
+        // The spread floor: a coordinate step (exactly coplanar neighbours would make
+        // any rounding off the plane infinite), or a tiny fraction of ε without one.
+        let floor = cx.quantum().max(1e-9 * eps).max(f64::MIN_POSITIVE);
+        let halo = cx.knn_halo(k);
+        cx.report.halo = halo;
+        let m = cx.sweep(
+            halo,
+            |c, idx| plane_z_scores(c, idx, k, floor),
+            |store, state, gid, pos, reach| {
+                let nn = store.knn_exact(pos, gid, k, state, reach);
+                let axes = store.axes();
+                plane_z(
+                    pos,
+                    nn.len(),
+                    |t| {
+                        let s = nn[t].2.index();
+                        [axes[0][s], axes[1][s], axes[2][s]]
+                    },
+                    floor,
+                )
+            },
+        )?;
+        cx.report.mean = m.mean(cx.fp());
+        cx.report.std_dev = m.std_dev(cx.fp());
+        cx.report.gaussian_threshold = PLANE_Z;
+        Ok(Rule::Above(PLANE_Z))
     }
 }
 
@@ -188,16 +306,42 @@ impl Detector for Shift {
         Needs::Graph { k: self.p.k }
     }
 
-    fn extra_passes(&self) -> usize {
-        self.clusters.is_some() as usize
+    fn max_passes(&self) -> usize {
+        if self.adaptive() {
+            self.clusters.is_some() as usize + self.passes + PLANE_ROUNDS
+        } else {
+            self.passes
+        }
+    }
+
+    fn judged(&mut self, removed: u64) -> bool {
+        self.phase = match self.phase {
+            Phase::Clusters => Phase::Shift(0),
+            Phase::Shift(i) if removed == 0 || i + 1 >= self.passes => self.after_shift(),
+            Phase::Shift(i) => Phase::Shift(i + 1),
+            Phase::Plane(i) if removed == 0 || i + 1 >= PLANE_ROUNDS => Phase::Done,
+            Phase::Plane(i) => Phase::Plane(i + 1),
+            Phase::Done => Phase::Done,
+        };
+        self.phase != Phase::Done
     }
 
     fn pass(&mut self, cx: &mut PassCx) -> Result<Rule> {
         let k = self.p.k;
         let alive = cx.report.alive;
-        if alive <= k as u64 {
+        if alive
+            <= k.max(if matches!(self.phase, Phase::Plane(_)) {
+                PLANE_K
+            } else {
+                0
+            }) as u64
+        {
             cx.warn(too_few(cx.pass(), alive, k));
             return Ok(Rule::Stop);
+        }
+        if let Phase::Plane(_) = self.phase {
+            cx.report.stage = "plane".into();
+            return self.plane(cx, self.eps);
         }
         let halo = cx.knn_halo(k);
         cx.report.halo = halo;
@@ -207,6 +351,7 @@ impl Detector for Shift {
         cx.report.knn_queries = queries;
         let eps = m1.mean(cx.fp());
         cx.report.eps = eps;
+        self.eps = eps;
         if !cx.smooth_only()
             && let Some((mut labels, mut sizes)) = self.clusters.take()
         {
@@ -222,6 +367,14 @@ impl Detector for Shift {
             ));
             return Ok(Rule::Stop);
         }
+        let first = self.phase == Phase::Shift(0);
+        // The density test of the adaptive rule's first shift pass is measured on the
+        // same points as the shifts (it uses the score array first).
+        let dense = if self.adaptive() && first && !cx.smooth_only() {
+            Some(self.density(cx)?)
+        } else {
+            None
+        };
         {
             let (graph, alive) = cx
                 .graph()
@@ -243,6 +396,18 @@ impl Detector for Shift {
         if cx.smooth_only() {
             cx.report.threshold = t;
             return Ok(Rule::Stop);
+        }
+        if let Some(dense) = dense {
+            return Ok(Rule::AboveOrListed(t, dense));
+        }
+        if self.adaptive() {
+            let above = cx.count_above(t);
+            if (above as f64) <= TAIL_FACTOR * GAUSS_TAIL_3 * alive as f64 {
+                // The tail is no heavier than a clean surface's: the shift phase ends.
+                cx.report.threshold = t;
+                cx.report.stage = "shift (tail within 3x the Gaussian's: not cut)".into();
+                return Ok(Rule::Skip);
+            }
         }
         Ok(Rule::Above(t))
     }

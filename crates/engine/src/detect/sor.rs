@@ -10,18 +10,23 @@ use pointsieve_core::params::SorParams;
 /// The SOR detector.
 pub struct Sor {
     p: SorParams,
+    passes: usize,
 }
 
 impl Sor {
     /// A detector with validated parameters.
-    pub fn new(p: SorParams) -> Sor {
-        Sor { p }
+    pub fn new(p: SorParams, passes: usize) -> Sor {
+        Sor { p, passes }
     }
 }
 
 impl Detector for Sor {
     fn name(&self) -> &'static str {
         "sor"
+    }
+
+    fn max_passes(&self) -> usize {
+        self.passes
     }
 
     fn needs(&self) -> Needs {
