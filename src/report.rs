@@ -276,8 +276,8 @@ pub fn plot_svg(path: &std::path::Path, report: &RunReport) -> crate::Result<Str
             let mut chart = ChartBuilder::on(area)
             .caption(
                 format!(
-                    "pass {}: {} points, m = {:.4}, σ = {:.4}, T = {:.4}, removed {} ({} beyond the axis)",
-                    p.pass, p.alive, p.mean, p.std_dev, p.threshold, p.removed, h.overflow
+                    "pass {} ({}): {} points, m = {:.4}, σ = {:.4}, T = {:.4}, removed {} ({} beyond the axis)",
+                    p.pass, p.stage, p.alive, p.mean, p.std_dev, p.threshold, p.removed, h.overflow
                 ),
                 ("sans-serif", 16),
             )
@@ -288,7 +288,11 @@ pub fn plot_svg(path: &std::path::Path, report: &RunReport) -> crate::Result<Str
             .map_err(|e| err(e.to_string()))?;
             chart
                 .configure_mesh()
-                .x_desc("score (shift along the normal, or mean k-NN distance)")
+                .x_desc(if p.stage == "plane" {
+                "z: distance off the plane of the 32 nearest / their spread"
+            } else {
+                "score (shift along the normal, or mean k-NN distance)"
+            })
                 .y_desc("points per bin")
                 .draw()
                 .map_err(|e| err(e.to_string()))?;

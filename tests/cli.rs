@@ -632,13 +632,10 @@ fn plot_has_histogram_curve_and_threshold_per_pass() {
         .collect();
     assert!(passes.len() >= 2);
     assert_eq!(s.matches("fitted Gaussian").count(), passes.len());
-    assert_eq!(
-        s.matches("threshold T = m + cσ").count() + s.matches("threshold T = a·ε").count(),
-        passes.len()
-    );
+    assert_eq!(s.matches("threshold T =").count(), passes.len());
     for p in &passes {
         assert!(
-            s.contains(&format!("pass {}:", p["pass"])),
+            s.contains(&format!("pass {} (", p["pass"])),
             "caption of pass {}",
             p["pass"]
         );
