@@ -109,13 +109,33 @@ fn check_target(p: &Path, what: &str) -> Result<()> {
     Ok(())
 }
 
+/// True if files can be created in `dir`. `access()` alone is not enough: for root it
+/// ignores the permission bits, yet some folders refuse new files to everyone (`/proc`,
+/// `/sys`), and a report refused there came only after all passes. So a probe file is
+/// created and removed at once.
 fn writable(dir: &Path) -> bool {
     use std::os::unix::ffi::OsStrExt;
     let Ok(c) = std::ffi::CString::new(dir.as_os_str().as_bytes()) else {
         return false;
     };
     // SAFETY: access() only reads the NUL-terminated path it is given.
-    unsafe { libc::access(c.as_ptr(), libc::W_OK | libc::X_OK) == 0 }
+    if unsafe { libc::access(c.as_ptr(), libc::W_OK | libc::X_OK) } != 0 {
+        return false;
+    }
+    let probe = dir.join(format!(".pointsieve-probe-{}.tmp", std::process::id()));
+    match std::fs::OpenOptions::new()
+        .write(true)
+        .create_new(true)
+        .open(&probe)
+    {
+        Ok(f) => {
+            drop(f);
+            let _ = std::fs::remove_file(&probe);
+            true
+        }
+        // A file of that name exists, so files can be created here.
+        Err(e) => e.kind() == std::io::ErrorKind::AlreadyExists,
+    }
 }
 
 impl OutputPlan {

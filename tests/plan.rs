@@ -18,12 +18,12 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
-/// Makes the work of a run slow (20,000 smoothing steps over the graph) without making
+/// Makes the work of a run slow (20,000 smoothing steps over a 30-NN graph, about 3 s of one core) without making
 /// a refusal any slower.
-const SLOW: &[&str] = &["--iterations", "10000"];
+const SLOW: &[&str] = &["--iterations", "10000", "--k", "30"];
 
 /// A refusal must come within this (the slow work takes far longer).
-const PROMPT: Duration = Duration::from_secs(2);
+const PROMPT: Duration = Duration::from_secs(1);
 
 /// A tilted plane of `n` points with a few far outliers.
 fn cloud(n: usize, seed: u64) -> Vec<[f64; 3]> {
@@ -89,7 +89,9 @@ fn leftovers(dir: &Path) -> Vec<String> {
         .filter(|n| {
             let base = n.rsplit('/').next().unwrap_or(n);
             base.starts_with(".pointsieve-scratch-")
-                || (base.starts_with('.') && base.contains(".pointsieve-") && base.ends_with(".tmp"))
+                || (base.starts_with('.')
+                    && base.contains(".pointsieve-")
+                    && base.ends_with(".tmp"))
         })
         .collect()
 }
@@ -108,9 +110,16 @@ fn refused(case: &str, args: &[&str], needle: &str, watch: &Path) {
     assert_eq!(o.status.code(), Some(2), "{case}: {all:?}: {err}");
     assert!(err.contains(needle), "{case}: wants {needle:?} in: {err}");
     assert!(!err.contains("panicked"), "{case}: {err}");
-    assert!(!err.contains("pass 1"), "{case}: a pass ran before the refusal: {err}");
+    assert!(
+        !err.contains("pass 1"),
+        "{case}: a pass ran before the refusal: {err}"
+    );
     assert!(secs < PROMPT, "{case}: refused only after {secs:?}");
-    assert_eq!(leftovers(watch), Vec::<String>::new(), "{case}: left behind");
+    assert_eq!(
+        leftovers(watch),
+        Vec::<String>::new(),
+        "{case}: left behind"
+    );
     let after = snapshot(watch);
     assert!(
         before == after,
@@ -177,7 +186,11 @@ fn plot_naming_an_input_is_refused() {
     std::fs::create_dir_all(&out).unwrap();
     let link = t.join("b-link.svg");
     std::fs::hard_link(&b, &link).unwrap();
-    for (case, plot) in [("first input", &a), ("second input", &b), ("hard link", &link)] {
+    for (case, plot) in [
+        ("first input", &a),
+        ("second input", &b),
+        ("hard link", &link),
+    ] {
         refused(
             case,
             &[s(&a), s(&b), "-o", s(&out), "--plot", s(plot)],
@@ -313,12 +326,7 @@ fn output_that_is_a_symbolic_link_is_refused() {
     let target = las(&t.join("other.las"), 2);
     let link = t.join("o.las");
     std::os::unix::fs::symlink(&target, &link).unwrap();
-    refused(
-        "link",
-        &[s(&a), "-o", s(&link)],
-        "is a symbolic link",
-        &t.0,
-    );
+    refused("link", &[s(&a), "-o", s(&link)], "is a symbolic link", &t.0);
     let dangling = t.join("dangling.las");
     std::os::unix::fs::symlink(t.join("nowhere.las"), &dangling).unwrap();
     refused(
