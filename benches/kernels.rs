@@ -3,15 +3,17 @@
 //! computation over a graph. Run with `cargo bench --bench kernels`.
 
 use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
-use pointsieve::chunk::Chunk;
-use pointsieve::config::Params;
-use pointsieve::graph::Graph;
-use pointsieve::neighbours::{Index, knn};
-use pointsieve::normal::{eigen_sym3, pca_normal};
-use pointsieve::shift::ShiftWork;
-use pointsieve::smooth::{Hoods, factors, smooth};
-use pointsieve::stats::{FixedPoint, Moments};
-use pointsieve::store::Scratch;
+use pointsieve::config::ShiftParams;
+use pointsieve::core::ids::PointId;
+use pointsieve::core::neighbours::{Index, knn};
+use pointsieve::core::normal::{eigen_sym3, pca_normal};
+use pointsieve::core::points::Points as Chunk;
+use pointsieve::core::smooth::{Hoods, factors, smooth};
+use pointsieve::core::stats::{FixedPoint, Moments};
+use pointsieve::engine::Slot;
+use pointsieve::engine::detect::shift::ShiftWork;
+use pointsieve::engine::graph::Graph;
+use pointsieve::engine::scratch::Scratch;
 use std::hint::black_box;
 
 /// A bumpy 100 m × 100 m surface of `n` points with 1 % outliers, in shuffled order.
@@ -31,7 +33,7 @@ fn surface(n: usize) -> Chunk {
         y.push(b);
         z.push(if i % 100 == 0 { h + 5.0 * r() } else { h });
     }
-    Chunk::whole(x, y, z, (0..n as u64).collect())
+    Chunk::whole(x, y, z, (0..n as u64).map(PointId).collect())
 }
 
 fn graph_of(c: &Chunk, k: usize) -> Graph {
@@ -39,7 +41,7 @@ fn graph_of(c: &Chunk, k: usize) -> Graph {
     let nn = knn(c, &index, k, &vec![true; c.len()]);
     let mut g = Graph::new(c.len(), k, &Scratch::heap()).unwrap();
     for i in 0..c.len() {
-        g.set(i, nn.of(i).iter().copied());
+        g.set(i, nn.of(i).iter().map(|&j| Slot(j)));
     }
     g
 }
@@ -143,7 +145,7 @@ fn bench_stats(cr: &mut Criterion) {
 
 fn bench_shift(cr: &mut Criterion) {
     let n = 200_000;
-    let p = Params::default();
+    let p = ShiftParams::default();
     let c = surface(n);
     let graph = graph_of(&c, p.k);
     let alive = vec![1u8; n];

@@ -19,6 +19,10 @@ pub struct Cli {
 
 /// Subcommands.
 #[derive(Debug, Subcommand)]
+#[allow(
+    clippy::large_enum_variant,
+    reason = "parsed once per process: boxing would only add noise"
+)]
 pub enum Command {
     /// Denoise one or more tiles, treated as one cloud.
     Denoise(DenoiseArgs),

@@ -12,7 +12,7 @@
 //!   and the memory budget, the detectors and the pass loop. No file formats.
 //! - `pointsieve-io` ([`io`]): LAS/LAZ/PLY readers and writers, staged outputs. No
 //!   arithmetic.
-//! - this crate: a whole run ([`run`]): configuration ([`config`]), the output plan
+//! - this crate: a whole run ([`run()`]): configuration ([`config`]), the output plan
 //!   checked before any work ([`plan`]), ingest, engine, writing, the report and plot
 //!   ([`report`]), `info` ([`info`]) and generated clouds ([`synth`], a tool beside the
 //!   library). The `pointsieve` binary adds only the CLI.

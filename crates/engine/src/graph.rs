@@ -3,7 +3,7 @@
 //! Each pass's first sweep fills it chunk by chunk (certified lists from the chunk,
 //! the rest from exact searches over the store), so every list is the in-core one.
 //! Smoothing, normals and shifts then run over the whole cloud with no halo at all
-//! (see [`crate::shift`]). A list stays valid from one pass to the next unless one of
+//! (see [`crate::detect::shift`]). A list stays valid from one pass to the next unless one of
 //! its points was removed: removing candidates cannot change which of the remaining
 //! ones are the k nearest, so later passes query only the stale lists.
 
