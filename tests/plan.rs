@@ -4,9 +4,10 @@
 //! Each refusal must exit 2 with a message naming the problem, and must come before any
 //! work: the runs below ask for 10,000 λ/μ iterations, so a refusal that came only after
 //! the passes would take seconds (`the_slow_arguments_really_are_slow` measures it);
-//! no pass line is printed, and the watched folders are byte-identical afterwards (no
-//! output, no `.NAME.pointsieve-PID.tmp`, no `.pointsieve-scratch-PID/`, inputs
-//! untouched).
+//! and the watched folders are byte-identical afterwards (no output, no
+//! `.NAME.pointsieve-PID.tmp`, no `.pointsieve-scratch-PID/`, inputs untouched). (The
+//! binary prints pass lines only after a successful run, so stderr cannot show whether
+//! passes ran; the time limit does.)
 //!
 //! The last two tests cover the commit step: a run whose later output (or report) fails
 //! at write time leaves none of its outputs behind.
@@ -97,7 +98,8 @@ fn leftovers(dir: &Path) -> Vec<String> {
 }
 
 /// Runs `denoise ARGS --iterations 10000` and asserts a prompt refusal: exit 2, the
-/// message contains `needle`, no pass ran, and `watch` is byte-identical afterwards.
+/// message contains `needle`, it comes within [`PROMPT`], and `watch` is byte-identical
+/// afterwards.
 fn refused(case: &str, args: &[&str], needle: &str, watch: &Path) {
     let before = snapshot(watch);
     let mut all = vec!["denoise"];
@@ -110,10 +112,6 @@ fn refused(case: &str, args: &[&str], needle: &str, watch: &Path) {
     assert_eq!(o.status.code(), Some(2), "{case}: {all:?}: {err}");
     assert!(err.contains(needle), "{case}: wants {needle:?} in: {err}");
     assert!(!err.contains("panicked"), "{case}: {err}");
-    assert!(
-        !err.contains("pass 1"),
-        "{case}: a pass ran before the refusal: {err}"
-    );
     assert!(secs < PROMPT, "{case}: refused only after {secs:?}");
     assert_eq!(
         leftovers(watch),
