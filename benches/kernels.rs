@@ -7,16 +7,18 @@
 //! optionally `KNN_KS=10,16`); without it the group is skipped. See benches/floor.sh.
 
 use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
-use pointsieve::chunk::Chunk;
-use pointsieve::config::Params;
-use pointsieve::graph::Graph;
-use pointsieve::neighbours::knn_summary;
-use pointsieve::neighbours::{Index, knn};
-use pointsieve::normal::{eigen_sym3, pca_normal};
-use pointsieve::shift::ShiftWork;
-use pointsieve::smooth::{Hoods, factors, smooth};
-use pointsieve::stats::{FixedPoint, Moments};
-use pointsieve::store::Scratch;
+use pointsieve::core::ids::PointId;
+use pointsieve::core::neighbours::knn_summary;
+use pointsieve::core::neighbours::{Index, knn};
+use pointsieve::core::normal::{eigen_sym3, pca_normal};
+use pointsieve::core::params::ShiftParams;
+use pointsieve::core::points::Points;
+use pointsieve::core::smooth::{Hoods, factors, smooth};
+use pointsieve::core::stats::{FixedPoint, Moments};
+use pointsieve::engine::Slot;
+use pointsieve::engine::detect::shift::ShiftWork;
+use pointsieve::engine::graph::Graph;
+use pointsieve::engine::scratch::Scratch;
 use std::hint::black_box;
 use std::time::Duration;
 
@@ -26,7 +28,7 @@ mod scene;
 use scene::{Imm16, Imm32, Mut16, Mut32, max_rel_diff, morton_sorted, read_las};
 
 /// A bumpy 100 m × 100 m surface of `n` points with 1 % outliers, in shuffled order.
-fn surface(n: usize) -> Chunk {
+fn surface(n: usize) -> Points {
     let mut s = 0x2545_F491_4F6C_DD1Du64;
     let mut r = move || {
         s ^= s << 13;
@@ -42,15 +44,16 @@ fn surface(n: usize) -> Chunk {
         y.push(b);
         z.push(if i % 100 == 0 { h + 5.0 * r() } else { h });
     }
-    Chunk::whole(x, y, z, (0..n as u64).collect())
+    Points::whole(x, y, z, (0..n as u64).map(PointId).collect())
 }
 
-fn graph_of(c: &Chunk, k: usize) -> Graph {
+/// The k-NN graph of `c`, with slot = index in `c`.
+fn graph_of(c: &Points, k: usize) -> Graph {
     let index = Index::build(c);
     let nn = knn(c, &index, k, &vec![true; c.len()]);
     let mut g = Graph::new(c.len(), k, &Scratch::heap()).unwrap();
     for i in 0..c.len() {
-        g.set(i, nn.of(i).iter().copied());
+        g.set(i, nn.of(i).iter().map(|&j| Slot(j)));
     }
     g
 }
@@ -154,7 +157,9 @@ fn bench_stats(cr: &mut Criterion) {
 
 fn bench_shift(cr: &mut Criterion) {
     let n = 200_000;
-    let p = Params::default();
+    // The old `Params::default()` (the paper's values); run reads k, the smoother and
+    // the shift measure only.
+    let p = ShiftParams::paper();
     let c = surface(n);
     let graph = graph_of(&c, p.k);
     let alive = vec![1u8; n];

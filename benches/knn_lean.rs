@@ -15,7 +15,7 @@
 #[path = "knn_scene_common.rs"]
 mod scene;
 
-use pointsieve::neighbours::{Index, knn, knn_summary};
+use pointsieve::core::neighbours::{Index, knn, knn_summary};
 use scene::{Imm16, Imm32, Mut16, Mut32, max_rel_diff, morton_sorted, read_las};
 use std::collections::BTreeMap;
 use std::hint::black_box;

@@ -4,7 +4,9 @@
 
 use kiddo::leaf_strategies::{VecOfArenas, VecOfArrays};
 use kiddo::{Eytzinger, KdTree};
-use pointsieve::chunk::Chunk;
+use pointsieve::core::ids::PointId;
+use pointsieve::core::neighbours::Knn;
+use pointsieve::core::points::Points;
 use pointsieve::io::las::LasInput;
 use rayon::prelude::*;
 
@@ -16,7 +18,7 @@ pub type Mut16 = KdTree<f64, u32, Eytzinger, VecOfArrays<f64, u32, 3, 16>, 3, 16
 pub type Mut32 = KdTree<f64, u32, Eytzinger, VecOfArrays<f64, u32, 3, 32>, 3, 32>;
 
 /// All points of a LAS file at their absolute coordinates (as the pipeline reads them).
-pub fn read_las(path: &str) -> Chunk {
+pub fn read_las(path: &str) -> Points {
     let f = LasInput::open(std::path::Path::new(path)).expect("open scene");
     let h = f.header.clone();
     let rl = h.record_len as usize;
@@ -33,7 +35,7 @@ pub fn read_las(path: &str) -> Chunk {
     })
     .expect("read scene");
     let n = x.len();
-    Chunk::whole(x, y, z, (0..n as u64).collect())
+    Points::whole(x, y, z, (0..n as u64).map(PointId).collect())
 }
 
 /// Morton key of a point with 21 bits per axis over the box `[lo, hi]`.
@@ -50,8 +52,8 @@ pub fn morton_key(p: &[f64; 3], lo: &[f64; 3], hi: &[f64; 3]) -> u64 {
     spread(q(0)) | (spread(q(1)) << 1) | (spread(q(2)) << 2)
 }
 
-/// The chunk's points as `[f64; 3]` in Morton order, with their chunk indices.
-pub fn morton_sorted(c: &Chunk) -> (Vec<[f64; 3]>, Vec<u32>) {
+/// The set's points as `[f64; 3]` in Morton order, with their indices in the set.
+pub fn morton_sorted(c: &Points) -> (Vec<[f64; 3]>, Vec<u32>) {
     let pts: Vec<[f64; 3]> = (0..c.len()).map(|i| c.pos(i)).collect();
     let lo = pts
         .iter()
@@ -107,7 +109,7 @@ macro_rules! kiddo_lists {
 /// Largest relative difference between the own tree's k-NN distances and kiddo's for
 /// the same points (kiddo's lists map back through `perm`): the two searches must
 /// agree on the distances (their tie orders differ: kiddo has no id tie-break).
-pub fn max_rel_diff(own: &pointsieve::neighbours::Knn, perm: &[u32], d2: &[f64], k: usize) -> f64 {
+pub fn max_rel_diff(own: &Knn, perm: &[u32], d2: &[f64], k: usize) -> f64 {
     perm.par_iter()
         .enumerate()
         .map(|(j, &i)| {
