@@ -289,10 +289,10 @@ pub fn plot_svg(path: &std::path::Path, report: &RunReport) -> crate::Result<Str
             chart
                 .configure_mesh()
                 .x_desc(if p.stage == "plane" {
-                "z: distance off the plane of the 32 nearest / their spread"
-            } else {
-                "score (shift along the normal, or mean k-NN distance)"
-            })
+                    "z: distance off the plane of the 32 nearest / their spread"
+                } else {
+                    "score (shift along the normal, or mean k-NN distance)"
+                })
                 .y_desc("points per bin")
                 .draw()
                 .map_err(|e| err(e.to_string()))?;
