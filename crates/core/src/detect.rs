@@ -97,14 +97,20 @@ pub fn hood_weights(d: &[f64], eps: f64, w: &mut [f64]) -> usize {
     m
 }
 
-/// The plane z-score ([`crate::normal::plane_z`]) of every core point over its k nearest
-/// neighbours. `reach` holds the k-th distance (an upper bound for exact searches).
-pub fn plane_z_scores(chunk: &Points, index: &Index, k: usize, floor: f64) -> Scores {
-    let nn = knn(chunk, index, k, &chunk.core);
+/// The plane z-score ([`crate::normal::plane_z`]) over its k nearest neighbours of every
+/// `select`ed point. `reach` holds the k-th distance (an upper bound for exact searches).
+pub fn plane_z_scores(
+    chunk: &Points,
+    index: &Index,
+    k: usize,
+    floor: f64,
+    select: &[bool],
+) -> Scores {
+    let nn = knn(chunk, index, k, select);
     let n = chunk.len();
     let mut s = Scores::new(n);
     for i in 0..n {
-        if chunk.core[i] {
+        if select[i] {
             let l = nn.of(i);
             s.value[i] =
                 crate::normal::plane_z(chunk.pos(i), l.len(), |t| chunk.pos(l[t] as usize), floor);

@@ -464,6 +464,90 @@ impl PassCx<'_> {
         Ok(moments)
     }
 
+    /// Like [`PassCx::sweep`], for the alive points whose slot is `pick`ed only: chunks
+    /// without such a core point are not loaded, the other points keep their score. Each
+    /// computed point's reach (its k-th neighbour distance, from [`Scores::reach`] or
+    /// the exact search) is stored by slot in `reach_out`. `f` gets the chunk, its index
+    /// and the mask of points to compute; `resolve` returns (score, reach). Returns the
+    /// moments of every alive point's score afterwards.
+    pub fn sweep_some(
+        &mut self,
+        halo: f64,
+        pick: &[u8],
+        reach_out: &mut [f64],
+        f: impl Fn(&Chunk, &Index, &[bool]) -> Scores + Sync,
+        resolve: impl Fn(&Store, &[PointState], PointId, [f64; 3], f64) -> (f64, f64) + Sync,
+    ) -> Result<Moments> {
+        let plan: Vec<CellBox> = self
+            .plan(halo)
+            .into_iter()
+            .filter(|b| self.store.any_in_core(b, |s| pick[s] != 0))
+            .collect();
+        self.chunks = plan.len();
+        let score = self.score.as_mut_slice();
+        let mut resolved = 0u64;
+        let (store, state) = (self.store, self.state);
+        self.loaded = for_each_chunk(
+            store,
+            state,
+            &plan,
+            halo,
+            self.pass,
+            self.cancel,
+            self.progress,
+            |c, idx| {
+                let select: Vec<bool> = (0..c.len())
+                    .map(|i| c.core[i] && pick[c.slot[i].index()] != 0)
+                    .collect();
+                let s = f(c, idx, &select);
+                let bad: Vec<usize> = (0..c.len()).filter(|&i| select[i] && !s.valid[i]).collect();
+                let exact: Vec<(f64, f64)> = bad
+                    .par_iter()
+                    .map(|&i| resolve(store, state, c.id[i], c.pos(i), s.reach[i]))
+                    .collect();
+                resolved += bad.len() as u64;
+                for i in (0..c.len()).filter(|&i| select[i] && s.valid[i]) {
+                    score[c.slot[i].index()] = s.value[i];
+                    reach_out[c.slot[i].index()] = s.reach[i];
+                }
+                for (&i, &(v, r)) in bad.iter().zip(&exact) {
+                    score[c.slot[i].index()] = v;
+                    reach_out[c.slot[i].index()] = r;
+                }
+                Ok(())
+            },
+        )?;
+        self.resolved += resolved;
+        let ids = store.ids();
+        let mut moments = Moments::default();
+        for (s, &v) in score.iter().enumerate() {
+            if state[ids[s].index()].is_alive() {
+                moments.push(self.fp.quantise(v));
+            }
+        }
+        Ok(moments)
+    }
+
+    /// Alive slots (1) and the others (0), by slot.
+    pub fn alive_slots(&self, out: &mut [u8]) {
+        let (ids, state) = (self.store.ids(), self.state);
+        out.par_iter_mut()
+            .zip(ids.par_iter())
+            .with_min_len(4096)
+            .for_each(|(a, &g)| *a = state[g.index()].is_alive() as u8);
+    }
+
+    /// Positions of the points removed in pass `pass`, sorted by x.
+    pub fn removed_in(&self, pass: usize) -> Vec<[f64; 3]> {
+        let (ids, state, axes) = (self.store.ids(), self.state, self.store.axes());
+        let mut v: Vec<[f64; 3]> = (0..ids.len())
+            .filter(|&s| state[ids[s].index()].removed_pass() == Some(pass as u8))
+            .map(|s| [axes[0][s], axes[1][s], axes[2][s]])
+            .collect();
+        v.sort_by(|a, b| a[0].total_cmp(&b[0]));
+        v
+    }
+
     /// Recomputes the stale k-NN lists of the graph (all of them in the first pass):
     /// one sweep over the chunks holding stale points, certified lists from the chunk,
     /// the others by an exact search. Returns the moments of the k-th distances and the

@@ -181,6 +181,9 @@ pub struct Shift {
     phase: Phase,
     /// ε of the last shift pass (scales the plane test's spread floor).
     eps: f64,
+    /// The plane rounds' working arrays by slot: each point's 32nd-neighbour distance
+    /// from the round that last computed it, and which points to compute.
+    plane: Option<(ScratchVec<f64>, ScratchVec<u8>)>,
 }
 
 /// Where an adaptive run is.
@@ -215,6 +218,13 @@ impl Shift {
             )),
             _ => None,
         };
+        let plane = match p.rule {
+            ShiftRule::Adaptive { .. } => Some((
+                scratch.alloc::<f64>(slots, "plane-reach.bin")?,
+                scratch.alloc::<u8>(slots, "plane-pick.bin")?,
+            )),
+            ShiftRule::Paper => None,
+        };
         let phase = if clusters.is_some() {
             Phase::Clusters
         } else {
@@ -227,6 +237,7 @@ impl Shift {
             clusters,
             phase,
             eps: 0.0,
+            plane,
         })
     }
 
@@ -265,21 +276,54 @@ impl Shift {
         Ok(cx.slots_above(t))
     }
 
-    /// One round of the plane test.
-    fn plane(&self, cx: &mut PassCx, eps: f64) -> Result<Rule> {
+    /// One round of the plane test. The first round computes every alive point; later
+    /// ones only the points that may have lost a neighbour in the round before (one
+    /// removed within their 32nd-neighbour distance): the others have the same 32
+    /// nearest, so the same score, bit for bit, and keep it.
+    fn plane(&mut self, cx: &mut PassCx, eps: f64, round: usize) -> Result<Rule> {
         let k = PLANE_K;
         // The spread floor: a coordinate step (exactly coplanar neighbours would make
         // any rounding off the plane infinite), or a tiny fraction of ε without one.
         let floor = cx.quantum().max(1e-9 * eps).max(f64::MIN_POSITIVE);
+        let (reach, pick) = self
+            .plane
+            .as_mut()
+            .expect("the adaptive rule allocates the plane arrays");
+        cx.alive_slots(pick.as_mut_slice());
+        if round > 0 {
+            let gone = cx.removed_in(cx.pass() - 1);
+            let axes = cx.store().axes();
+            let r = reach.as_slice();
+            pick.as_mut_slice()
+                .par_iter_mut()
+                .enumerate()
+                .with_min_len(4096)
+                .for_each(|(s, p)| {
+                    if *p == 0 {
+                        return;
+                    }
+                    let x = [axes[0][s], axes[1][s], axes[2][s]];
+                    let d = r[s];
+                    let bound = d * d * (1.0 + 1e-9);
+                    let from = gone.partition_point(|q| q[0] < x[0] - d);
+                    let hit = gone[from..]
+                        .iter()
+                        .take_while(|q| q[0] <= x[0] + d)
+                        .any(|q| dist2(x, *q) <= bound);
+                    *p = hit as u8;
+                });
+        }
         let halo = cx.knn_halo(k);
         cx.report.halo = halo;
-        let m = cx.sweep(
+        let m = cx.sweep_some(
             halo,
-            |c, idx| plane_z_scores(c, idx, k, floor),
+            pick.as_slice(),
+            reach.as_mut_slice(),
+            |c, idx, select| plane_z_scores(c, idx, k, floor, select),
             |store, state, gid, pos, reach| {
                 let nn = store.knn_exact(pos, gid, k, state, reach);
                 let axes = store.axes();
-                plane_z(
+                let z = plane_z(
                     pos,
                     nn.len(),
                     |t| {
@@ -287,7 +331,13 @@ impl Shift {
                         [axes[0][s], axes[1][s], axes[2][s]]
                     },
                     floor,
-                )
+                );
+                let r = if nn.len() == k {
+                    nn[k - 1].0.sqrt()
+                } else {
+                    f64::INFINITY
+                };
+                (z, r)
             },
         )?;
         cx.report.mean = m.mean(cx.fp());
@@ -339,9 +389,9 @@ impl Detector for Shift {
             cx.warn(too_few(cx.pass(), alive, k));
             return Ok(Rule::Stop);
         }
-        if let Phase::Plane(_) = self.phase {
+        if let Phase::Plane(round) = self.phase {
             cx.report.stage = "plane".into();
-            return self.plane(cx, self.eps);
+            return self.plane(cx, self.eps, round);
         }
         let halo = cx.knn_halo(k);
         cx.report.halo = halo;
