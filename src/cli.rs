@@ -131,6 +131,12 @@ pub struct DenoiseArgs {
     /// No progress or summary on stderr.
     #[arg(long, short)]
     pub quiet: bool,
+    /// PLY to LAS/LAZ: write even when the LAS grid rounds coordinates by more than the input's own precision.
+    #[arg(long)]
+    pub allow_precision_loss: bool,
+    /// Merge inputs whose coordinate reference systems differ (no reprojection is done).
+    #[arg(long)]
+    pub allow_mixed_crs: bool,
 }
 
 /// `pointsieve synth`.
@@ -260,6 +266,7 @@ impl DenoiseArgs {
                 path: self.output,
                 mode,
                 class: self.class,
+                allow_precision_loss: self.allow_precision_loss,
             },
             params,
             ignore_classes: self.ignore_class,
@@ -271,6 +278,7 @@ impl DenoiseArgs {
             report: self.report,
             plot: self.plot,
             quiet: self.quiet,
+            allow_mixed_crs: self.allow_mixed_crs,
         };
         cfg.validate()?;
         Ok(cfg)

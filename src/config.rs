@@ -17,6 +17,9 @@ pub struct Output {
     pub mode: Mode,
     /// Class given to removed points in classify mode.
     pub class: u8,
+    /// PLY to LAS/LAZ: write even when the LAS grid rounds coordinates by more than the
+    /// input's own precision.
+    pub allow_precision_loss: bool,
 }
 
 /// A whole validated run.
@@ -46,6 +49,8 @@ pub struct Config {
     pub plot: Option<PathBuf>,
     /// Silence progress and summary.
     pub quiet: bool,
+    /// Merge inputs whose coordinate reference systems differ.
+    pub allow_mixed_crs: bool,
 }
 
 impl Config {
@@ -61,6 +66,14 @@ impl Config {
                 self.memory
             )));
         }
+        let limit = max_threads();
+        if self.threads > limit {
+            return Err(Error::Config(format!(
+                "--threads: at most {limit} (4 x the {} cores, at least 8), got {}",
+                cores(),
+                self.threads
+            )));
+        }
         if let Some(c) = self.chunk_points
             && c < 64
         {
@@ -73,6 +86,19 @@ impl Config {
         }
         Ok(())
     }
+}
+
+/// Cores available to this process.
+fn cores() -> usize {
+    std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1)
+}
+
+/// The most worker threads `--threads` accepts: 4 x the cores, at least 8 (more only
+/// costs thread start-up and makes the run slow to stop).
+pub fn max_threads() -> usize {
+    (4 * cores()).max(8)
 }
 
 /// Parses a size such as `2GiB`, `512MiB`, `64MB` or `1000000`.

@@ -306,6 +306,7 @@ fn run_in_pool(
         cancel: &cx.cancel,
         progress: cx.progress,
         temps: &cx.temps,
+        allow_precision_loss: cfg.output.allow_precision_loss,
     };
     let mut staged: Vec<Staged> = Vec::with_capacity(plan.outputs.len() + 2);
     let mut base = 0usize;

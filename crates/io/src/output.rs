@@ -5,8 +5,9 @@
 //! (class, withheld flag, coordinates for `smooth`, two appended fields for `score`).
 //! Conversions map the common fields (coordinates, intensity, class, colour, GPS time).
 
+use crate::extra_bytes::{self, SIEVE_PASS, SIEVE_SHIFT};
 use crate::las::{self, LasInput, LasWriter};
-use crate::ply::{PlyFormat, PlyWriter, Property, ScalarType, layout};
+use crate::ply::{OutElement, PlyFormat, PlyWriter, Property, ScalarType, get, layout, put};
 use crate::source::Source;
 use crate::staged::{Staged, Temps};
 use pointsieve_core::ids::PointState;
@@ -50,6 +51,9 @@ pub struct WriteCx<'a> {
     pub progress: &'a dyn Progress,
     /// Where temporary outputs are registered.
     pub temps: &'a Temps,
+    /// PLY to LAS/LAZ: write even when rounding to the LAS grid loses more than the
+    /// input's own precision (`--allow-precision-loss`).
+    pub allow_precision_loss: bool,
 }
 
 /// Bytes `--mode score` appends to every LAS record: sieve_shift (f32) and sieve_pass (u8).
@@ -77,6 +81,7 @@ impl Decisions<'_> {
     fn pass(&self, g: usize) -> u8 {
         self.state[g].removed_pass().unwrap_or(0)
     }
+    /// sieve_shift: the last score (0 if the point took no part). Only in score mode.
     #[inline]
     fn score32(&self, g: usize) -> f32 {
         if !self.state[g].takes_part() {
@@ -148,7 +153,7 @@ pub fn write(
         .ok_or_else(|| Error::Config(format!("{}: unknown output format", out.display())))?;
     match (src, kind) {
         (Source::Las(l), Kind::Las | Kind::Laz) => {
-            las_to_las(l, base, out, kind == Kind::Laz, mode, class, d, cx)
+            las_to_las(src, l, base, out, kind == Kind::Laz, mode, class, d, cx)
         }
         (Source::Las(l), Kind::Ply) => las_to_ply(src, l, base, out, mode, class, d, cx),
         (Source::Ply(..), Kind::Ply) => ply_to_ply(src, base, out, mode, class, d, cx),
@@ -158,8 +163,49 @@ pub fn write(
     }
 }
 
+/// The one record loop of every writer: streams the input's records in order and hands
+/// each one the mode writes to `emit(global id, removed, record)` (remove mode skips the
+/// removed points). `progress`: count the records (the writing pass, not a pre-pass).
+fn each_written(
+    src: &Source,
+    base: usize,
+    mode: Mode,
+    d: &Decisions,
+    cx: &WriteCx,
+    progress: bool,
+    mut emit: impl FnMut(usize, bool, &[u8]) -> Result<()>,
+) -> Result<()> {
+    let rl = src.record_len();
+    src.for_each_block(|first, block| {
+        cx.cancel.check()?;
+        if progress {
+            cx.progress.inc((block.len() / rl) as u64);
+        }
+        for (r, rec) in block.chunks_exact(rl).enumerate() {
+            let g = base + first as usize + r;
+            let removed = d.removed(g);
+            if mode == Mode::Remove && removed {
+                continue;
+            }
+            emit(g, removed, rec)?;
+        }
+        Ok(())
+    })
+}
+
+/// The note when an input carries an earlier run's score fields and the mode is not
+/// `score`: they are written as 0, never left with the earlier run's values.
+fn stale_score_note(out: &Path) -> String {
+    format!(
+        "{}: the input has {SIEVE_SHIFT}/{SIEVE_PASS} fields from an earlier run; they are \
+         written as 0 (only --mode score fills them)",
+        out.display()
+    )
+}
+
 #[allow(clippy::too_many_arguments)]
 fn las_to_las(
+    src: &Source,
     inp: &LasInput,
     base: usize,
     out: &Path,
@@ -172,68 +218,72 @@ fn las_to_las(
     let h = &inp.header;
     let f = h.format;
     let rl = h.record_len as usize;
-    let mut w = if mode == Mode::Score {
-        let mut hs = h.clone();
-        hs.record_len += SCORE_BYTES as u16;
-        let vlrs = las::vlrs_with_extra_bytes(
-            inp,
-            &[
-                las::extra_bytes_descriptor(9, 0, "sieve_shift", "pointsieve score"),
-                las::extra_bytes_descriptor(1, 0, "sieve_pass", "pass that removed it, 0 kept"),
-            ],
-        );
-        LasWriter::with_header(out, &hs, &vlrs, &inp.evlrs, compress, cx.temps)?
-    } else {
-        LasWriter::create(out, inp, compress, cx.temps)?
+    // An earlier score run's fields are reused in place (score mode) or zeroed.
+    let earlier = match extra_bytes::score_fields(inp) {
+        Ok(at) => at,
+        Err(m) if mode == Mode::Score => return Err(Error::bad(&inp.path, m)),
+        Err(_) => None,
     };
-    let mut buf = vec![0u8; rl + SCORE_BYTES];
-    inp.for_each_block(|first, block| {
-        cx.cancel.check()?;
-        cx.progress.inc((block.len() / rl) as u64);
-        for (r, rec) in block.chunks_exact(rl).enumerate() {
-            let g = base + first as usize + r;
-            let removed = d.removed(g);
-            match mode {
-                Mode::Remove if removed => {}
-                Mode::Classify | Mode::Withheld if removed => {
-                    let b = &mut buf[..rl];
-                    b.copy_from_slice(rec);
-                    if mode == Mode::Classify {
-                        f.set_class(b, class);
-                    } else {
-                        f.set_withheld(b);
-                    }
-                    w.write(b)?;
-                }
-                Mode::Smooth if d.state[g].takes_part() => {
-                    let b = &mut buf[..rl];
-                    b.copy_from_slice(rec);
-                    let v = f.xyz(rec);
-                    let orig = [0, 1, 2].map(|a| v[a] as f64 * h.scale[a] + h.offset[a]);
-                    let p = d.xyz(g, orig);
-                    f.set_xyz(
-                        b,
-                        [0, 1, 2].map(|a| quantise(p[a], h.scale[a], h.offset[a])),
-                    );
-                    w.write(b)?;
-                }
-                Mode::Score => {
-                    buf[..rl].copy_from_slice(rec);
-                    buf[rl..rl + 4].copy_from_slice(&d.score32(g).to_le_bytes());
-                    buf[rl + 4] = d.pass(g);
-                    w.write(&buf)?;
-                }
-                _ => w.write(rec)?,
-            }
+    let (mut w, at) = match (mode, earlier) {
+        (Mode::Score, None) => {
+            let mut hs = h.clone();
+            hs.record_len += SCORE_BYTES as u16;
+            let vlrs = las::vlrs_with_extra_bytes(inp, &extra_bytes::score_descriptors());
+            let w = LasWriter::with_header(out, &hs, &vlrs, &inp.evlrs, compress, cx.temps)?;
+            (w, Some(extra_bytes::ScoreAt { shift: rl, pass: rl + 4 }))
         }
-        Ok(())
+        (_, at) => (LasWriter::create(out, inp, compress, cx.temps)?, at),
+    };
+    let rl_out = if mode == Mode::Score && earlier.is_none() {
+        rl + SCORE_BYTES
+    } else {
+        rl
+    };
+    let mut buf = vec![0u8; rl_out];
+    each_written(src, base, mode, d, cx, true, |g, removed, rec| {
+        let touched = match mode {
+            Mode::Classify | Mode::Withheld => removed,
+            Mode::Smooth => d.state[g].takes_part(),
+            Mode::Score => true,
+            Mode::Remove => false,
+        } || at.is_some();
+        if !touched {
+            return w.write(rec);
+        }
+        let b = &mut buf[..];
+        b[..rl].copy_from_slice(rec);
+        match mode {
+            Mode::Classify if removed => f.set_class(b, class),
+            Mode::Withheld if removed => f.set_withheld(b),
+            Mode::Smooth if d.state[g].takes_part() => {
+                let v = f.xyz(rec);
+                let orig = [0, 1, 2].map(|a| v[a] as f64 * h.scale[a] + h.offset[a]);
+                let p = d.xyz(g, orig);
+                f.set_xyz(b, [0, 1, 2].map(|a| quantise(p[a], h.scale[a], h.offset[a])));
+            }
+            _ => {}
+        }
+        if let Some(at) = at {
+            let (s, p) = if mode == Mode::Score {
+                (d.score32(g), d.pass(g))
+            } else {
+                (0.0, 0)
+            };
+            b[at.shift..at.shift + 4].copy_from_slice(&s.to_le_bytes());
+            b[at.pass] = p;
+        }
+        w.write(b)
     })?;
     let points = w.count();
     let staged = w.finish()?;
+    let mut notes = vec![];
+    if earlier.is_some() && mode != Mode::Score {
+        notes.push(stale_score_note(out));
+    }
     Ok(Written {
         staged,
         points,
-        notes: vec![],
+        notes,
     })
 }
 
@@ -254,40 +304,6 @@ fn output_count(src: &Source, base: usize, mode: Mode, d: &Decisions) -> u64 {
     }
 }
 
-fn get(rec: &[u8], p: &Property) -> f64 {
-    let b = &rec[p.offset..p.offset + p.ty.size()];
-    match p.ty {
-        ScalarType::I8 => b[0] as i8 as f64,
-        ScalarType::U8 => b[0] as f64,
-        ScalarType::I16 => i16::from_le_bytes([b[0], b[1]]) as f64,
-        ScalarType::U16 => u16::from_le_bytes([b[0], b[1]]) as f64,
-        ScalarType::I32 => i32::from_le_bytes(b.try_into().unwrap()) as f64,
-        ScalarType::U32 => u32::from_le_bytes(b.try_into().unwrap()) as f64,
-        ScalarType::F32 => f32::from_le_bytes(b.try_into().unwrap()) as f64,
-        ScalarType::F64 => f64::from_le_bytes(b.try_into().unwrap()),
-    }
-}
-
-fn put(rec: &mut [u8], p: &Property, v: f64) {
-    let b = &mut rec[p.offset..p.offset + p.ty.size()];
-    match p.ty {
-        ScalarType::I8 => b[0] = v.round().clamp(-128.0, 127.0) as i8 as u8,
-        ScalarType::U8 => b[0] = v.round().clamp(0.0, 255.0) as u8,
-        ScalarType::I16 => {
-            b.copy_from_slice(&(v.round().clamp(-32768.0, 32767.0) as i16).to_le_bytes())
-        }
-        ScalarType::U16 => b.copy_from_slice(&(v.round().clamp(0.0, 65535.0) as u16).to_le_bytes()),
-        ScalarType::I32 => b.copy_from_slice(
-            &(v.round().clamp(i32::MIN as f64, i32::MAX as f64) as i32).to_le_bytes(),
-        ),
-        ScalarType::U32 => {
-            b.copy_from_slice(&(v.round().clamp(0.0, u32::MAX as f64) as u32).to_le_bytes())
-        }
-        ScalarType::F32 => b.copy_from_slice(&(v as f32).to_le_bytes()),
-        ScalarType::F64 => b.copy_from_slice(&v.to_le_bytes()),
-    }
-}
-
 fn find<'a>(props: &'a [Property], names: &[&str]) -> Option<&'a Property> {
     props.iter().find(|p| names.contains(&p.name.as_str()))
 }
@@ -300,20 +316,18 @@ struct PlyOut {
 }
 
 impl PlyOut {
-    #[allow(clippy::too_many_arguments)]
     fn create(
         path: &Path,
         format: PlyFormat,
         props: &[Property],
-        n: u64,
-        faces: u64,
+        elements: &[OutElement],
         comments: &[String],
         info: &[String],
         temps: &Temps,
     ) -> Result<PlyOut> {
         las::check_output(path)?;
         let (staged, file) = Staged::create(path, temps)?;
-        let w = PlyWriter::create_with_info(file, format, props, n, faces, comments, info)
+        let w = PlyWriter::create_elements(file, format, props, elements, comments, info)
             .map_err(|m| Error::io(path, std::io::Error::other(m)))?;
         Ok(PlyOut {
             w: Some(w),
@@ -321,46 +335,50 @@ impl PlyOut {
             path: path.to_path_buf(),
         })
     }
-    fn vertex(&mut self, rec: &[u8]) -> Result<()> {
-        let path = &self.path;
-        self.w
-            .as_mut()
-            .expect("writer used after finish")
-            .write_vertex(rec)
-            .map_err(|m| Error::io(path, std::io::Error::other(m)))
+    fn err(&self, m: String) -> Error {
+        Error::io(&self.path, std::io::Error::other(m))
     }
-    fn face(&mut self, idx: &[u64]) -> Result<()> {
-        let path = &self.path;
-        self.w
+    fn vertex(&mut self, rec: &[u8]) -> Result<()> {
+        let r = self
+            .w
             .as_mut()
             .expect("writer used after finish")
-            .write_face(idx)
-            .map_err(|m| Error::io(path, std::io::Error::other(m)))
+            .write_vertex(rec);
+        r.map_err(|m| self.err(m))
+    }
+    fn raw(&mut self, rec: &[u8]) -> Result<()> {
+        let r = self
+            .w
+            .as_mut()
+            .expect("writer used after finish")
+            .write_raw(rec);
+        r.map_err(|m| self.err(m))
     }
     fn finish(mut self) -> Result<Staged> {
         let w = self.w.take().expect("finish once");
-        w.finish()
-            .map_err(|m| Error::io(&self.path, std::io::Error::other(m)))?;
+        w.finish().map_err(|m| self.err(m))?;
         Ok(self.staged.take().expect("finish once"))
     }
 }
 
-/// Properties a mode adds to a PLY: classification (classify, if absent) and the score fields.
+/// Properties a mode adds to a PLY: classification (classify, if absent) and the score
+/// fields (score, those not already there from an earlier run).
 fn mode_props(
     mut props: Vec<(String, ScalarType)>,
     mode: Mode,
 ) -> Result<Vec<(String, ScalarType)>> {
+    let has = |props: &[(String, ScalarType)], n: &str| props.iter().any(|p| p.0 == n);
     match mode {
-        Mode::Classify
-            if !props
-                .iter()
-                .any(|p| p.0 == "classification" || p.0 == "class") =>
-        {
+        Mode::Classify if !has(&props, "classification") && !has(&props, "class") => {
             props.push(("classification".into(), ScalarType::U8));
         }
         Mode::Score => {
-            props.push(("sieve_shift".into(), ScalarType::F32));
-            props.push(("sieve_pass".into(), ScalarType::U8));
+            if !has(&props, SIEVE_SHIFT) {
+                props.push((SIEVE_SHIFT.into(), ScalarType::F32));
+            }
+            if !has(&props, SIEVE_PASS) {
+                props.push((SIEVE_PASS.into(), ScalarType::U8));
+            }
         }
         Mode::Withheld => {
             return Err(Error::Config(
@@ -370,6 +388,29 @@ fn mode_props(
         _ => {}
     }
     Ok(props)
+}
+
+/// Streams the raw records of a PLY element into `f`, carrying `f`'s errors through.
+fn each_raw(
+    p: &crate::ply::PlyInput,
+    path: &Path,
+    elem: usize,
+    cx: &WriteCx,
+    mut f: impl FnMut(&[u8]) -> Result<()>,
+) -> Result<()> {
+    let mut inner: Option<Error> = None;
+    let r = p.for_each_raw(elem, |i, rec| {
+        let step = if i % 4096 == 0 { cx.cancel.check() } else { Ok(()) };
+        step.and_then(|_| f(rec)).map_err(|e| {
+            inner = Some(e);
+            String::from("stopped")
+        })
+    });
+    match (r, inner) {
+        (_, Some(e)) => Err(e),
+        (Err(m), None) => Err(Error::bad(path, m)),
+        (Ok(()), None) => Ok(()),
+    }
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -425,12 +466,13 @@ fn ply_to_ply(
         Ok(())
     })
     .map_err(|m| Error::bad(src.path(), m))?;
+    // Every element of the input, in order, with its properties and types.
+    let elements = p.out_elements(n_out, keep_faces);
     let mut w = PlyOut::create(
         out,
         p.format,
         &props,
-        n_out,
-        keep_faces,
+        &elements,
         &p.comments,
         &p.obj_info,
         cx.temps,
@@ -442,23 +484,36 @@ fn ply_to_ply(
     ];
     let cls = find(&props, &["classification", "class"]).cloned();
     let (sh, ps) = (
-        find(&props, &["sieve_shift"]).cloned(),
-        find(&props, &["sieve_pass"]).cloned(),
+        find(&props, &[SIEVE_SHIFT]).cloned(),
+        find(&props, &[SIEVE_PASS]).cloned(),
     );
+    let earlier = [SIEVE_SHIFT, SIEVE_PASS]
+        .iter()
+        .any(|n| find(&p.properties, &[n]).is_some());
     let mut buf = vec![0u8; rl_out];
-    src.for_each_block(|first, block| {
-        cx.cancel.check()?;
-        cx.progress.inc((block.len() / rl_in) as u64);
-        for (r, rec) in block.chunks_exact(rl_in).enumerate() {
-            let g = base + first as usize + r;
-            if mode == Mode::Remove && d.removed(g) {
-                continue;
-            }
+    let mut face = Vec::new();
+    for e in 0..p.element_len() {
+        if e != p.vertex_element() {
+            let remap = remap.as_ref().filter(|_| p.face_element() == Some(e));
+            each_raw(p, src.path(), e, cx, |rec| match remap {
+                Some(m) => {
+                    if p.remap_face(rec, m, &mut face)
+                        .map_err(|m| Error::bad(src.path(), m))?
+                    {
+                        w.raw(&face)?;
+                    }
+                    Ok(())
+                }
+                None => w.raw(rec),
+            })?;
+            continue;
+        }
+        each_written(src, base, mode, d, cx, true, |g, removed, rec| {
             buf[..rl_in].copy_from_slice(rec);
             buf[rl_in..].fill(0);
             if mode == Mode::Classify
                 && let Some(c) = &cls
-                && d.removed(g)
+                && removed
             {
                 put(&mut buf, c, class as f64);
             }
@@ -468,27 +523,21 @@ fn ply_to_ply(
                     put(&mut buf, xyz[a].expect("x, y, z checked on open"), q[a]);
                 }
             }
-            if let (Some(s), Some(pp)) = (&sh, &ps) {
-                put(&mut buf, s, d.score32(g) as f64);
-                put(&mut buf, pp, d.pass(g) as f64);
+            // Score mode fills the fields; other modes zero an earlier run's.
+            let (s, pp) = if mode == Mode::Score {
+                (d.score32(g) as f64, d.pass(g) as f64)
+            } else {
+                (0.0, 0.0)
+            };
+            if let Some(q) = &sh {
+                put(&mut buf, q, s);
             }
-            w.vertex(&buf)?;
-        }
-        Ok(())
-    })?;
-    p.for_each_face(|idx| {
-        match &remap {
-            Some(m) => {
-                if idx.iter().all(|&v| m[v as usize] != u64::MAX) {
-                    let new: Vec<u64> = idx.iter().map(|&v| m[v as usize]).collect();
-                    w.face(&new).map_err(|e| e.to_string())?;
-                }
+            if let Some(q) = &ps {
+                put(&mut buf, q, pp);
             }
-            None => w.face(idx).map_err(|e| e.to_string())?,
-        }
-        Ok(())
-    })
-    .map_err(|m| Error::bad(src.path(), m))?;
+            w.vertex(&buf)
+        })?;
+    }
     let staged = w.finish()?;
     let mut notes = vec![];
     if dropped > 0 {
@@ -496,6 +545,9 @@ fn ply_to_ply(
             "{}: dropped {dropped} faces that lost a vertex",
             out.display()
         ));
+    }
+    if earlier && mode != Mode::Score {
+        notes.push(stale_score_note(out));
     }
     Ok(Written {
         staged,
@@ -545,13 +597,15 @@ fn las_to_ply(
         out,
         PlyFormat::BinaryLittleEndian,
         &props,
-        n_out,
-        0,
+        &[OutElement {
+            name: "vertex".into(),
+            count: n_out,
+            decl: None,
+        }],
         &[format!("converted from {} by pointsieve", src.describe())],
         &[],
         cx.temps,
     )?;
-    let rl = h.record_len as usize;
     let gps_at = if f.extended() { 22 } else { 20 };
     let rgb_at = match f.0 {
         2 => 20,
@@ -560,51 +614,41 @@ fn las_to_ply(
         _ => 0,
     };
     let by = |n: &str| find(&props, &[n]).cloned();
-    let (sh, ps) = (by("sieve_shift"), by("sieve_pass"));
+    let (sh, ps) = (by(SIEVE_SHIFT), by(SIEVE_PASS));
     let mut buf = vec![0u8; rl_out];
-    inp.for_each_block(|first, block| {
-        cx.cancel.check()?;
-        cx.progress.inc((block.len() / rl) as u64);
-        for (r, rec) in block.chunks_exact(rl).enumerate() {
-            let g = base + first as usize + r;
-            let removed = d.removed(g);
-            if mode == Mode::Remove && removed {
-                continue;
-            }
-            let q = d.xyz(g, src.xyz(rec));
-            let mut o = 0;
-            for v in q {
-                buf[o..o + 8].copy_from_slice(&v.to_le_bytes());
-                o += 8;
-            }
-            buf[o..o + 2].copy_from_slice(&rec[12..14]);
-            o += 2;
-            buf[o] = f.return_number(rec);
-            buf[o + 1] = if f.extended() {
-                rec[14] >> 4
-            } else {
-                (rec[14] >> 3) & 7
-            };
-            buf[o + 2] = if mode == Mode::Classify && removed {
-                class
-            } else {
-                f.class(rec)
-            };
-            o += 3;
-            if gps {
-                buf[o..o + 8].copy_from_slice(&rec[gps_at..gps_at + 8]);
-                o += 8;
-            }
-            if rgb {
-                buf[o..o + 6].copy_from_slice(&rec[rgb_at..rgb_at + 6]);
-            }
-            if let (Some(s), Some(pp)) = (&sh, &ps) {
-                put(&mut buf, s, d.score32(g) as f64);
-                put(&mut buf, pp, d.pass(g) as f64);
-            }
-            w.vertex(&buf)?;
+    each_written(src, base, mode, d, cx, true, |g, removed, rec| {
+        let q = d.xyz(g, src.xyz(rec));
+        let mut o = 0;
+        for v in q {
+            buf[o..o + 8].copy_from_slice(&v.to_le_bytes());
+            o += 8;
         }
-        Ok(())
+        buf[o..o + 2].copy_from_slice(&rec[12..14]);
+        o += 2;
+        buf[o] = f.return_number(rec);
+        buf[o + 1] = if f.extended() {
+            rec[14] >> 4
+        } else {
+            (rec[14] >> 3) & 7
+        };
+        buf[o + 2] = if mode == Mode::Classify && removed {
+            class
+        } else {
+            f.class(rec)
+        };
+        o += 3;
+        if gps {
+            buf[o..o + 8].copy_from_slice(&rec[gps_at..gps_at + 8]);
+            o += 8;
+        }
+        if rgb {
+            buf[o..o + 6].copy_from_slice(&rec[rgb_at..rgb_at + 6]);
+        }
+        if let (Some(s), Some(pp)) = (&sh, &ps) {
+            put(&mut buf, s, d.score32(g) as f64);
+            put(&mut buf, pp, d.pass(g) as f64);
+        }
+        w.vertex(&buf)
     })?;
     let staged = w.finish()?;
     Ok(Written {
@@ -617,6 +661,22 @@ fn las_to_ply(
             if rgb { ", colour" } else { "" }
         )],
     })
+}
+
+/// One unit in the last place of `v` (its magnitude) in a float of `mantissa` bits.
+fn ulp(v: f64, mantissa: i32) -> f64 {
+    let m = v.abs().max(f64::MIN_POSITIVE);
+    2f64.powi(m.log2().floor() as i32 - mantissa)
+}
+
+/// The precision of a PLY coordinate type at magnitude `m`: half a step of the type
+/// there (integers: 0.5; f32, f64: half an ulp).
+fn type_precision(ty: ScalarType, m: f64) -> f64 {
+    match ty {
+        ScalarType::F32 => 0.5 * ulp(m, 23),
+        ScalarType::F64 => 0.5 * ulp(m, 52),
+        _ => 0.5,
+    }
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -638,20 +698,19 @@ fn ply_to_las(
             "--class {class}: PLY converts to LAS point format 0/2, classes 0-31"
         )));
     }
-    // Bounds first, to pick the scale and offset.
+    // Bounds of the points written (remove mode: the kept ones; smooth mode: their
+    // smoothed positions), to pick the scale and offset.
     let mut lo = [f64::INFINITY; 3];
     let mut hi = [f64::NEG_INFINITY; 3];
-    src.for_each_block(|first, block| {
-        for (r, rec) in block.chunks_exact(p.record_len).enumerate() {
-            let q = d.xyz(base + first as usize + r, src.xyz(rec));
-            for a in 0..3 {
-                lo[a] = lo[a].min(q[a]);
-                hi[a] = hi[a].max(q[a]);
-            }
+    each_written(src, base, mode, d, cx, false, |g, _, rec| {
+        let q = d.xyz(g, src.xyz(rec));
+        for a in 0..3 {
+            lo[a] = lo[a].min(q[a]);
+            hi[a] = hi[a].max(q[a]);
         }
         Ok(())
     })?;
-    if p.vertex_count == 0 {
+    if lo[0] > hi[0] {
         lo = [0.0; 3];
         hi = [0.0; 3];
     }
@@ -669,6 +728,46 @@ fn ply_to_las(
             0.0
         }
     });
+    // The largest rounding error, before anything is written, against the input's own
+    // precision: half a step of its coordinate type at the largest magnitude written,
+    // plus a few f64 ulps for the arithmetic of the conversion itself.
+    let mut err = [0.0f64; 3];
+    each_written(src, base, mode, d, cx, false, |g, _, rec| {
+        let q = d.xyz(g, src.xyz(rec));
+        for a in 0..3 {
+            let back = quantise(q[a], scale, offset[a]) as f64 * scale + offset[a];
+            err[a] = err[a].max((back - q[a]).abs());
+        }
+        Ok(())
+    })?;
+    let types = p.coordinate_types();
+    let mut worst: Option<(usize, f64)> = None;
+    let mut ratio = 1.0;
+    for a in 0..3 {
+        let m = lo[a].abs().max(hi[a].abs());
+        let allowed = type_precision(types[a], m) + 8.0 * ulp(m, 52);
+        if err[a] / allowed > ratio {
+            ratio = err[a] / allowed;
+            worst = Some((a, allowed));
+        }
+    }
+    let max_err = err.iter().fold(0.0f64, |m, &e| m.max(e));
+    if let Some((a, allowed)) = worst
+        && !cx.allow_precision_loss
+    {
+        return Err(Error::Config(format!(
+            "{}: converting {} to LAS at scale {scale:e} would round {} by up to {:.3e}, more \
+             than the input's own precision ({:.3e}: half a step of its {} coordinates at \
+             {:.6e}); nothing written (--allow-precision-loss to write it anyway)",
+            out.display(),
+            src.path().display(),
+            ["x", "y", "z"][a],
+            err[a],
+            allowed,
+            types[a].ply_name(),
+            lo[a].abs().max(hi[a].abs())
+        )));
+    }
     let rgb = ["red", "green", "blue"].map(|n| find(&p.properties, &[n]).cloned());
     let has_rgb = rgb.iter().all(|c| c.is_some());
     let intensity = find(&p.properties, &["intensity", "scalar_intensity"]).cloned();
@@ -678,11 +777,7 @@ fn ply_to_las(
     if mode == Mode::Score {
         h.record_len += SCORE_BYTES as u16;
         h.raw[105..107].copy_from_slice(&h.record_len.to_le_bytes());
-        let payload: Vec<u8> = [
-            las::extra_bytes_descriptor(9, 0, "sieve_shift", "pointsieve score"),
-            las::extra_bytes_descriptor(1, 0, "sieve_pass", "pass that removed it, 0 kept"),
-        ]
-        .concat();
+        let payload: Vec<u8> = extra_bytes::score_descriptors().concat();
         vlrs.push(las::make_vlr(
             "LASF_Spec",
             4,
@@ -699,54 +794,44 @@ fn ply_to_las(
         .unwrap_or(1.0);
     let lf = las::Format(fmt);
     let mut rec = vec![0u8; h.record_len as usize];
-    src.for_each_block(|first, block| {
-        cx.cancel.check()?;
-        cx.progress.inc((block.len() / p.record_len) as u64);
-        for (r, v) in block.chunks_exact(p.record_len).enumerate() {
-            let g = base + first as usize + r;
-            let removed = d.removed(g);
-            if mode == Mode::Remove && removed {
-                continue;
-            }
-            rec.fill(0);
-            let q = d.xyz(g, src.xyz(v));
-            lf.set_xyz(
-                &mut rec,
-                [0, 1, 2].map(|a| quantise(q[a], scale, offset[a])),
-            );
-            if let Some(i) = &intensity {
-                rec[12..14]
-                    .copy_from_slice(&(get(v, i).round().clamp(0.0, 65535.0) as u16).to_le_bytes());
-            }
-            rec[14] = 1 | (1 << 3);
-            let c = class_at.map(|o| v[o]).unwrap_or(0);
-            lf.set_class(
-                &mut rec,
-                if mode == Mode::Classify && removed {
-                    class
-                } else {
-                    c
-                },
-            );
-            if mode == Mode::Withheld && removed {
-                lf.set_withheld(&mut rec);
-            }
-            if has_rgb {
-                for (k, c) in rgb.iter().enumerate() {
-                    let val = (get(v, c.as_ref().unwrap()) * rgb_max)
-                        .round()
-                        .clamp(0.0, 65535.0) as u16;
-                    rec[20 + 2 * k..22 + 2 * k].copy_from_slice(&val.to_le_bytes());
-                }
-            }
-            if mode == Mode::Score {
-                let at = h.record_len as usize - SCORE_BYTES;
-                rec[at..at + 4].copy_from_slice(&d.score32(g).to_le_bytes());
-                rec[at + 4] = d.pass(g);
-            }
-            w.write(&rec)?;
+    each_written(src, base, mode, d, cx, true, |g, removed, v| {
+        rec.fill(0);
+        let q = d.xyz(g, src.xyz(v));
+        lf.set_xyz(
+            &mut rec,
+            [0, 1, 2].map(|a| quantise(q[a], scale, offset[a])),
+        );
+        if let Some(i) = &intensity {
+            rec[12..14]
+                .copy_from_slice(&(get(v, i).round().clamp(0.0, 65535.0) as u16).to_le_bytes());
         }
-        Ok(())
+        rec[14] = 1 | (1 << 3);
+        let c = class_at.map(|o| v[o]).unwrap_or(0);
+        lf.set_class(
+            &mut rec,
+            if mode == Mode::Classify && removed {
+                class
+            } else {
+                c
+            },
+        );
+        if mode == Mode::Withheld && removed {
+            lf.set_withheld(&mut rec);
+        }
+        if has_rgb {
+            for (k, c) in rgb.iter().enumerate() {
+                let val = (get(v, c.as_ref().unwrap()) * rgb_max)
+                    .round()
+                    .clamp(0.0, 65535.0) as u16;
+                rec[20 + 2 * k..22 + 2 * k].copy_from_slice(&val.to_le_bytes());
+            }
+        }
+        if mode == Mode::Score {
+            let at = h.record_len as usize - SCORE_BYTES;
+            rec[at..at + 4].copy_from_slice(&d.score32(g).to_le_bytes());
+            rec[at + 4] = d.pass(g);
+        }
+        w.write(&rec)
     })?;
     let points = w.count();
     let staged = w.finish()?;
@@ -754,11 +839,12 @@ fn ply_to_las(
         staged,
         points,
         notes: vec![format!(
-            "{}: PLY converted to LAS 1.2 point format {fmt}: scale {scale:e}, offset [{:.6}, {:.6}, {:.6}] (picked from the data)",
+            "{}: PLY converted to LAS 1.2 point format {fmt}: scale {scale:e}, offset [{:.6}, {:.6}, {:.6}] (picked from the data written); largest rounding error {max_err:.3e}{}",
             out.display(),
             offset[0],
             offset[1],
-            offset[2]
+            offset[2],
+            if worst.is_some() { ", more than the input's own precision (--allow-precision-loss)" } else { "" }
         )],
     })
 }

@@ -6,11 +6,13 @@
 //! file's format (so an ascii or big-endian file yields the same bytes as the
 //! `binary_little_endian` file with the same header). Every vertex property is kept.
 //!
-//! Elements other than `vertex` and `face` are skipped, wherever they come in the
-//! element order; in binary files elements with list properties are skipped by
-//! parsing their lists. Of the `face` element only the `vertex_indices` (or
-//! `vertex_index`) list is read; other face properties are dropped, and a `face`
-//! element without such a list is treated like any other unknown element.
+//! Every other element is kept as the file holds it: [`PlyInput::out_elements`] declares
+//! it again with its properties and types, and [`PlyInput::for_each_raw`] streams its
+//! records raw (binary bytes, or ascii lines) for a writer of the same format. Of the
+//! `face` element the `vertex_indices` (or `vertex_index`) list is also decoded
+//! ([`PlyInput::for_each_face`]) and can be renumbered in place
+//! ([`PlyInput::remap_face`]); a `face` element without such a list is treated like any
+//! other element.
 //!
 //! Nothing is allocated from a count in the file without first bounding it by the
 //! file size, and every malformed file gives an `Err(String)` naming what is wrong
@@ -651,6 +653,240 @@ impl PlyInput {
         self.face.map_or(0, |(fe, _)| self.elements[fe].count)
     }
 
+    /// The header's elements as an output would declare them, in order: the vertex
+    /// element (its lines come from the writer's properties) with `vertex_count`, the
+    /// face element with `face_count` (if there is a face list), every other element
+    /// as it is, with its properties and their types.
+    pub fn out_elements(&self, vertex_count: u64, face_count: u64) -> Vec<OutElement> {
+        self.elements
+            .iter()
+            .enumerate()
+            .map(|(i, e)| {
+                if i == self.vertex_elem {
+                    return OutElement {
+                        name: e.name.clone(),
+                        count: vertex_count,
+                        decl: None,
+                    };
+                }
+                let mut d = String::new();
+                for p in &e.props {
+                    let _ = match p.kind {
+                        Kind::Scalar(t) => writeln!(d, "property {} {}", t.ply_name(), p.name),
+                        Kind::List(c, t) => writeln!(
+                            d,
+                            "property list {} {} {}",
+                            c.ply_name(),
+                            t.ply_name(),
+                            p.name
+                        ),
+                    };
+                }
+                let count = if self.face.is_some_and(|(fe, _)| fe == i) {
+                    face_count
+                } else {
+                    e.count
+                };
+                OutElement {
+                    name: e.name.clone(),
+                    count,
+                    decl: Some(d),
+                }
+            })
+            .collect()
+    }
+
+    /// The declared types of x, y and z.
+    pub fn coordinate_types(&self) -> [ScalarType; 3] {
+        self.xyz.map(|(_, t)| t)
+    }
+
+    /// Number of elements in the header.
+    pub fn element_len(&self) -> usize {
+        self.elements.len()
+    }
+
+    /// Index of the vertex element.
+    pub fn vertex_element(&self) -> usize {
+        self.vertex_elem
+    }
+
+    /// Index of the face element with a `vertex_indices` or `vertex_index` list.
+    pub fn face_element(&self) -> Option<usize> {
+        self.face.map(|(fe, _)| fe)
+    }
+
+    /// One line per element for `info`: name, count and properties with their types.
+    pub fn element_summaries(&self) -> Vec<String> {
+        self.elements
+            .iter()
+            .map(|e| {
+                let props: Vec<String> = e
+                    .props
+                    .iter()
+                    .map(|p| match p.kind {
+                        Kind::Scalar(t) => format!("{} {}", t.ply_name(), p.name),
+                        Kind::List(c, t) => {
+                            format!("list {} {} {}", c.ply_name(), t.ply_name(), p.name)
+                        }
+                    })
+                    .collect();
+                format!("{} {}: {}", e.name, e.count, props.join(", "))
+            })
+            .collect()
+    }
+
+    /// Streams the records of element `elem` (not the vertex element) as the file holds
+    /// them: binary bytes in the file's byte order (list counts included), or the ascii
+    /// line without its line break and trailing blanks. `f(index, record)`.
+    pub fn for_each_raw(
+        &self,
+        elem: usize,
+        mut f: impl FnMut(u64, &[u8]) -> Result<(), String>,
+    ) -> Result<(), String> {
+        let e = &self.elements[elem];
+        let n = e.count;
+        if self.format == PlyFormat::Ascii {
+            if e.props.is_empty() {
+                for i in 0..n {
+                    f(i, &[])?;
+                }
+                return Ok(());
+            }
+            let mut l = self.lines_at(elem)?;
+            for i in 0..n {
+                if !l.next_nonblank()? {
+                    return Err(format!(
+                        "{} {i} of {n}: file ends at byte {} (line {})",
+                        clip(&e.name),
+                        l.pos,
+                        l.line
+                    ));
+                }
+                let end = l
+                    .buf
+                    .iter()
+                    .rposition(|b| !b.is_ascii_whitespace())
+                    .map_or(0, |k| k + 1);
+                let start = l
+                    .buf
+                    .iter()
+                    .position(|b| !b.is_ascii_whitespace())
+                    .unwrap_or(0);
+                f(i, &l.buf[start..end])?;
+            }
+            return Ok(());
+        }
+        let mut b = self.bin_at(elem)?;
+        let mut rec: Vec<u8> = Vec::new();
+        for i in 0..n {
+            rec.clear();
+            let ctx = |m: String| format!("{} {i} of {n}: {m}", clip(&e.name));
+            for p in &e.props {
+                let (ct, it) = match p.kind {
+                    Kind::Scalar(t) => (None, t),
+                    Kind::List(ct, it) => (Some(ct), it),
+                };
+                let items = match ct {
+                    None => 1,
+                    Some(ct) => {
+                        let at = rec.len();
+                        rec.resize(at + ct.size(), 0);
+                        b.read(&mut rec[at..]).map_err(ctx)?;
+                        let c = int_at(&rec[at..], ct, b.big);
+                        if c < 0 {
+                            return Err(ctx(format!("negative list count {c}")));
+                        }
+                        c as u64
+                    }
+                };
+                let bytes = items * it.size() as u64;
+                if bytes > b.len.saturating_sub(b.pos) {
+                    return Err(ctx(format!("file ends at byte {}", b.len)));
+                }
+                // Bounded by the file size just above.
+                let at = rec.len();
+                rec.resize(at + bytes as usize, 0);
+                b.read(&mut rec[at..]).map_err(ctx)?;
+            }
+            f(i, &rec)?;
+        }
+        Ok(())
+    }
+
+    /// A face record (as [`PlyInput::for_each_raw`] gives it) with its vertex list
+    /// renumbered by `map` (`u64::MAX`: the vertex is gone), into `out` in the same
+    /// format and types. False (and `out` unspecified) if the face lost a vertex.
+    pub fn remap_face(&self, rec: &[u8], map: &[u64], out: &mut Vec<u8>) -> Result<bool, String> {
+        let Some((fe, fp)) = self.face else {
+            return Err("no face list".into());
+        };
+        let e = &self.elements[fe];
+        let new = |v: i64| -> Option<u64> {
+            let m = *map.get(usize::try_from(v).ok()?)?;
+            (m != u64::MAX).then_some(m)
+        };
+        out.clear();
+        if self.format == PlyFormat::Ascii {
+            let s = as_text(rec)?;
+            let mut toks = s.split_ascii_whitespace();
+            let mut words: Vec<String> = Vec::new();
+            for (pi, p) in e.props.iter().enumerate() {
+                let mut next = || toks.next().ok_or("too few values".to_string());
+                match p.kind {
+                    Kind::Scalar(_) => words.push(next()?.to_string()),
+                    Kind::List(..) => {
+                        let c = next()?;
+                        words.push(c.to_string());
+                        let c = parse_int(c)?;
+                        for _ in 0..c.max(0) {
+                            let t = next()?;
+                            if pi == fp {
+                                match new(parse_int(t)?) {
+                                    Some(m) => words.push(m.to_string()),
+                                    None => return Ok(false),
+                                }
+                            } else {
+                                words.push(t.to_string());
+                            }
+                        }
+                    }
+                }
+            }
+            out.extend_from_slice(words.join(" ").as_bytes());
+            return Ok(true);
+        }
+        let big = self.format == PlyFormat::BinaryBigEndian;
+        out.extend_from_slice(rec);
+        let mut at = 0usize;
+        let short = || "face record shorter than its properties".to_string();
+        for (pi, p) in e.props.iter().enumerate() {
+            match p.kind {
+                Kind::Scalar(t) => at += t.size(),
+                Kind::List(ct, it) => {
+                    let c = int_at(rec.get(at..at + ct.size()).ok_or_else(short)?, ct, big);
+                    at += ct.size();
+                    for _ in 0..c.max(0) {
+                        let b = out.get_mut(at..at + it.size()).ok_or_else(short)?;
+                        if pi == fp {
+                            let Some(m) = new(int_at(b, it, big)) else {
+                                return Ok(false);
+                            };
+                            // m is at most the old index, so it fits the item type.
+                            let mut le = (m as i64).to_le_bytes();
+                            if big {
+                                le[..it.size()].reverse();
+                            }
+                            b.copy_from_slice(&le[..it.size()]);
+                        }
+                        at += it.size();
+                    }
+                }
+            }
+        }
+        Ok(true)
+    }
+
     /// Streams faces in order: `f(vertex_indices)` for each face. Only the
     /// `vertex_indices` (or `vertex_index`) list is read; other face properties are
     /// dropped. Every index is checked to be below `vertex_count`.
@@ -766,6 +1002,31 @@ impl PlyInput {
         }
         Ok(l)
     }
+}
+
+/// The value of property `p` in a normalised record, as f64 (NaN if the record is too
+/// short): the one scalar decoder of the crate.
+#[inline]
+pub fn get(rec: &[u8], p: &Property) -> f64 {
+    le_f64(rec, p.offset, p.ty)
+}
+
+/// Stores `v` into property `p` of a normalised record: integers rounded and clamped to
+/// the type's range, floats converted.
+pub fn put(rec: &mut [u8], p: &Property, v: f64) {
+    let b = &mut rec[p.offset..p.offset + p.ty.size()];
+    if p.ty.is_float() {
+        if p.ty == ScalarType::F32 {
+            b.copy_from_slice(&(v as f32).to_le_bytes());
+        } else {
+            b.copy_from_slice(&v.to_le_bytes());
+        }
+        return;
+    }
+    let (lo, hi) = p.ty.int_range();
+    // The ranges are within ±2^32, exact in f64.
+    let i = v.round().clamp(lo as f64, hi as f64) as i64;
+    b.copy_from_slice(&i.to_le_bytes()[..p.ty.size()]);
 }
 
 /// A value of a little-endian record as f64 (NaN if out of the slice).
@@ -1087,16 +1348,32 @@ impl Bin {
     }
 }
 
-/// Writes a PLY: header from the properties, vertices as normalised records
-/// (converted to the chosen format), then optional faces
-/// (`list uchar int vertex_indices`).
+/// One element of an output header, in the order the body holds them.
+#[derive(Debug, Clone, PartialEq)]
+pub struct OutElement {
+    /// The element's name.
+    pub name: String,
+    /// Its instance count.
+    pub count: u64,
+    /// Its `property` lines (each ending in a line break); `None` for the vertex element,
+    /// whose lines come from the writer's properties.
+    pub decl: Option<String>,
+}
+
+/// Writes a PLY: header from the properties and elements, vertices as normalised
+/// records (converted to the chosen format), other elements' records as given (already
+/// in the output's format: copied from an input of the same format, or faces
+/// `list uchar int vertex_indices` through [`PlyWriter::write_face`]).
 pub struct PlyWriter {
     out: BufWriter<File>,
     format: PlyFormat,
     props: Vec<Property>,
     record_len: usize,
     vertex_count: u64,
-    face_count: u64,
+    elements: Vec<OutElement>,
+    /// The element being written and the records written of it.
+    cur: usize,
+    done: u64,
     vertices: u64,
     faces: u64,
     scratch: Vec<u8>,
@@ -1140,6 +1417,32 @@ impl PlyWriter {
         comments: &[String],
         obj_info: &[String],
     ) -> Result<PlyWriter, String> {
+        let mut elements = vec![OutElement {
+            name: "vertex".into(),
+            count: vertex_count,
+            decl: None,
+        }];
+        if face_count > 0 {
+            elements.push(OutElement {
+                name: "face".into(),
+                count: face_count,
+                decl: Some("property list uchar int vertex_indices\n".into()),
+            });
+        }
+        PlyWriter::create_elements(file, format, properties, &elements, comments, obj_info)
+    }
+
+    /// Writes a header of the given elements in order (exactly one of them the vertex
+    /// element, with `decl: None`, whose properties are `properties`). Records are then
+    /// written element by element in that order.
+    pub fn create_elements(
+        file: File,
+        format: PlyFormat,
+        properties: &[Property],
+        elements: &[OutElement],
+        comments: &[String],
+        obj_info: &[String],
+    ) -> Result<PlyWriter, String> {
         let mut offset = 0;
         for (k, p) in properties.iter().enumerate() {
             if p.name.is_empty() || p.name.chars().any(|c| c.is_whitespace() || c.is_control()) {
@@ -1157,6 +1460,14 @@ impl PlyWriter {
             }
             offset += p.ty.size();
         }
+        let vertex: Vec<&OutElement> = elements.iter().filter(|e| e.decl.is_none()).collect();
+        let [v] = vertex[..] else {
+            return Err(format!(
+                "{} vertex elements (exactly one expected)",
+                vertex.len()
+            ));
+        };
+        let vertex_count = v.count;
         let mut h = format!("ply\nformat {} 1.0\n", format.ply_name());
         for (key, lines) in [("comment", comments), ("obj_info", obj_info)] {
             for c in lines {
@@ -1170,13 +1481,16 @@ impl PlyWriter {
                 }
             }
         }
-        let _ = writeln!(h, "element vertex {vertex_count}");
-        for p in properties {
-            let _ = writeln!(h, "property {} {}", p.ty.ply_name(), p.name);
-        }
-        if face_count > 0 {
-            let _ = writeln!(h, "element face {face_count}");
-            h.push_str("property list uchar int vertex_indices\n");
+        for e in elements {
+            let _ = writeln!(h, "element {} {}", e.name, e.count);
+            match &e.decl {
+                None => {
+                    for p in properties {
+                        let _ = writeln!(h, "property {} {}", p.ty.ply_name(), p.name);
+                    }
+                }
+                Some(d) => h.push_str(d),
+            }
         }
         h.push_str("end_header\n");
         let mut out = BufWriter::with_capacity(1 << 20, file);
@@ -1188,12 +1502,57 @@ impl PlyWriter {
             props: properties.to_vec(),
             record_len: offset,
             vertex_count,
-            face_count,
+            elements: elements.to_vec(),
+            cur: 0,
+            done: 0,
             vertices: 0,
             faces: 0,
             scratch: Vec::with_capacity(offset),
             text: String::new(),
         })
+    }
+
+    /// Moves past elements whose records are all written.
+    fn advance(&mut self) {
+        while self.cur < self.elements.len() && self.done >= self.elements[self.cur].count {
+            self.cur += 1;
+            self.done = 0;
+        }
+    }
+
+    /// The element the next record belongs to, if any is left.
+    fn current(&mut self) -> Option<&OutElement> {
+        self.advance();
+        self.elements.get(self.cur)
+    }
+
+    /// Writes one record of the current (non-vertex) element, given in the output's
+    /// format: binary bytes in its byte order, or an ascii line without its line break.
+    pub fn write_raw(&mut self, rec: &[u8]) -> Result<(), String> {
+        match self.current() {
+            None => return Err("more element records than declared".into()),
+            Some(e) if e.decl.is_none() => {
+                return Err(format!(
+                    "element record written before the {} vertices",
+                    self.vertex_count
+                ));
+            }
+            Some(_) => {}
+        }
+        let w = if self.format == PlyFormat::Ascii {
+            if rec.is_empty() {
+                Ok(())
+            } else {
+                self.out
+                    .write_all(rec)
+                    .and_then(|_| self.out.write_all(b"\n"))
+            }
+        } else {
+            self.out.write_all(rec)
+        };
+        w.map_err(|e| format!("write error: {e}"))?;
+        self.done += 1;
+        Ok(())
     }
 
     /// Writes one vertex, given as a normalised record of the writer's properties.
@@ -1209,6 +1568,15 @@ impl PlyWriter {
             return Err(format!(
                 "more vertices than the {} declared",
                 self.vertex_count
+            ));
+        }
+        self.advance();
+        if let Some(e) = self.elements.get(self.cur)
+            && e.decl.is_some()
+        {
+            return Err(format!(
+                "vertex written while element '{}' is due ({} of {} written)",
+                e.name, self.done, e.count
             ));
         }
         let bytes: &[u8] = match self.format {
@@ -1239,11 +1607,12 @@ impl PlyWriter {
             .write_all(bytes)
             .map_err(|e| format!("write error: {e}"))?;
         self.vertices += 1;
+        self.done += 1;
         Ok(())
     }
 
-    /// Writes one face (after all vertices): at most 255 indices, each below the
-    /// vertex count and within `int`.
+    /// Writes one face (after all vertices, as `list uchar int`): at most 255 indices,
+    /// each below the vertex count and within `int`.
     pub fn write_face(&mut self, indices: &[u64]) -> Result<(), String> {
         if self.vertices != self.vertex_count {
             return Err(format!(
@@ -1251,8 +1620,8 @@ impl PlyWriter {
                 self.vertices, self.vertex_count
             ));
         }
-        if self.faces >= self.face_count {
-            return Err(format!("more faces than the {} declared", self.face_count));
+        if self.current().is_none() {
+            return Err(format!("more faces than the {} declared", self.faces));
         }
         if indices.len() > 255 {
             return Err(format!(
@@ -1270,19 +1639,19 @@ impl PlyWriter {
                 self.faces, self.vertex_count
             ));
         }
-        let w = match self.format {
+        let mut rec = std::mem::take(&mut self.scratch);
+        rec.clear();
+        match self.format {
             PlyFormat::Ascii => {
                 self.text.clear();
                 let _ = write!(self.text, "{}", indices.len());
                 for &v in indices {
                     let _ = write!(self.text, " {v}");
                 }
-                self.text.push('\n');
-                self.out.write_all(self.text.as_bytes())
+                rec.extend_from_slice(self.text.as_bytes());
             }
             f => {
-                self.scratch.clear();
-                self.scratch.push(indices.len() as u8);
+                rec.push(indices.len() as u8);
                 for &v in indices {
                     let v = v as i32;
                     let b = if f == PlyFormat::BinaryBigEndian {
@@ -1290,29 +1659,31 @@ impl PlyWriter {
                     } else {
                         v.to_le_bytes()
                     };
-                    self.scratch.extend_from_slice(&b);
+                    rec.extend_from_slice(&b);
                 }
-                self.out.write_all(&self.scratch)
             }
-        };
-        w.map_err(|e| format!("write error: {e}"))?;
+        }
+        let r = self.write_raw(&rec);
+        self.scratch = rec;
+        r?;
         self.faces += 1;
         Ok(())
     }
 
-    /// Flushes and syncs the file; fails if the numbers of vertices or faces written
-    /// differ from those declared.
-    pub fn finish(self) -> Result<(), String> {
+    /// Flushes and syncs the file; fails if the numbers of vertices or other records
+    /// written differ from those declared.
+    pub fn finish(mut self) -> Result<(), String> {
         if self.vertices != self.vertex_count {
             return Err(format!(
                 "wrote {} vertices, {} declared",
                 self.vertices, self.vertex_count
             ));
         }
-        if self.faces != self.face_count {
+        self.advance();
+        if let Some(e) = self.elements.get(self.cur) {
             return Err(format!(
-                "wrote {} faces, {} declared",
-                self.faces, self.face_count
+                "wrote {} {} records, {} declared",
+                self.done, e.name, e.count
             ));
         }
         let file = self
