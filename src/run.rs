@@ -263,10 +263,7 @@ fn run_in_pool(
     let opts = EngineOptions {
         memory: cfg.memory,
         chunk_points: cfg.chunk_points,
-        quantum: inputs
-            .iter()
-            .map(Source::quantum)
-            .fold(f64::INFINITY, f64::min),
+        quantum: Source::floor_quantum(&inputs, lo, hi, diagonal),
         diagonal,
         smooth_only: cfg.output.mode == Mode::Smooth,
     };

@@ -63,8 +63,12 @@ impl Source {
         }
     }
 
-    /// The smallest coordinate step (LAS scale; 0 for PLY floats).
-    pub fn quantum(&self) -> f64 {
+    /// The coordinate step of this input at magnitude `max_abs` (the largest |coordinate|
+    /// of the cloud): LAS, its smallest scale factor; PLY, 1 for integer coordinates and
+    /// 4 ulps of the coarsest float type of x, y, z at `max_abs` (f32: 2⁻²¹, f64: 2⁻⁵⁰ of
+    /// it), so the threshold floor of half a step is two ulps: what coordinates stored in
+    /// that type can tell apart.
+    pub fn quantum(&self, max_abs: f64) -> f64 {
         match self {
             Source::Las(l) => l
                 .header
@@ -72,8 +76,32 @@ impl Source {
                 .iter()
                 .map(|s| s.abs())
                 .fold(f64::INFINITY, f64::min),
-            Source::Ply(..) => 0.0,
+            Source::Ply(p, _, _) => {
+                let m = max_abs.abs().max(f64::MIN_POSITIVE);
+                let ulp = |bits: i32| 2f64.powi(m.log2().floor() as i32 - bits);
+                p.coordinate_types()
+                    .iter()
+                    .map(|t| match t {
+                        ScalarType::F32 => 4.0 * ulp(23),
+                        ScalarType::F64 => 4.0 * ulp(52),
+                        _ => 1.0,
+                    })
+                    .fold(0.0, f64::max)
+            }
         }
+    }
+
+    /// The step the threshold floor of a cloud is made of (T ≥ m + step/2): the coarsest
+    /// of its inputs' steps (a PLY among LAS tiles must not switch the floor off), and at
+    /// least two units of the exact merges (2⁻³⁹ of the diagonal, rounded), so that a
+    /// pass whose σ is 0 after the merge, every score equal to its unit, removes nothing.
+    pub fn floor_quantum(inputs: &[Source], lo: [f64; 3], hi: [f64; 3], diagonal: f64) -> f64 {
+        let max_abs = (0..3).fold(0.0f64, |m, a| m.max(lo[a].abs()).max(hi[a].abs()));
+        let unit = pointsieve_core::stats::FixedPoint::for_extent(diagonal).unit;
+        inputs
+            .iter()
+            .map(|i| i.quantum(max_abs))
+            .fold(2.0 * unit, f64::max)
     }
 
     /// Absolute coordinates of a record.
