@@ -1,8 +1,11 @@
 //! `pointsieve info`: what a file holds and what a denoise run would cost.
 
-use pointsieve_core::Result;
+use pointsieve_core::{Error, Result};
 use pointsieve_engine::detect::{Needs, max_loaded_points};
+use pointsieve_io::Source;
+use pointsieve_io::extra_bytes;
 use pointsieve_io::las::LasInput;
+use pointsieve_io::ply::PlyInput;
 use std::fmt::Write as _;
 use std::path::Path;
 
@@ -79,40 +82,133 @@ fn top_level_epsg(wkt: &str) -> Option<String> {
 
 /// Names and sizes of the extra-bytes fields described by the file.
 pub fn extra_fields(input: &LasInput) -> Vec<String> {
-    let mut out = Vec::new();
-    for v in input
-        .vlrs
+    extra_bytes::fields(input)
         .iter()
-        .filter(|v| v.user_id == "LASF_Spec" && v.record_id == 4)
-    {
-        for d in v.payload().chunks_exact(192) {
-            let name = String::from_utf8_lossy(&d[4..36])
-                .trim_end_matches('\0')
-                .to_string();
-            let ty = match d[2] {
-                0 => format!("{} undocumented bytes", d[3]),
-                1 => "u8".into(),
-                2 => "i8".into(),
-                3 => "u16".into(),
-                4 => "i16".into(),
-                5 => "u32".into(),
-                6 => "i32".into(),
-                7 => "u64".into(),
-                8 => "i64".into(),
-                9 => "f32".into(),
-                10 => "f64".into(),
-                t => format!("type {t}"),
-            };
-            out.push(format!("{name} ({ty})"));
-        }
-    }
-    out
+        .map(|f| format!("{} ({})", f.name, extra_bytes::type_name(f.code, f.options)))
+        .collect()
 }
 
-/// A human-readable description of a LAS/LAZ file, with a run cost estimate for a
-/// memory budget of `memory` bytes and k neighbours.
+/// What two CRS descriptions are compared by: the EPSG code if there is one, else the
+/// whole description.
+fn crs_key(c: &str) -> String {
+    match c.find("EPSG:") {
+        Some(i) => c[i..]
+            .chars()
+            .take_while(|ch| *ch != ',' && *ch != ')' && *ch != ' ')
+            .collect(),
+        None => c.to_string(),
+    }
+}
+
+/// Refuses inputs whose CRSs differ (inputs without one are not compared): merging
+/// them would put points from different places into one cloud.
+pub fn check_crs(inputs: &[Source]) -> Result<()> {
+    let mut first: Option<(&Source, String)> = None;
+    for i in inputs {
+        let Source::Las(l) = i else { continue };
+        let Some(c) = crs(l) else { continue };
+        match &first {
+            None => first = Some((i, c)),
+            Some((f, fc)) if crs_key(fc) != crs_key(&c) => {
+                return Err(Error::Config(format!(
+                    "{} is {fc}, {} is {c}: inputs must share a CRS to be one cloud \
+                     (reproject first, or --allow-mixed-crs to merge anyway)",
+                    f.path().display(),
+                    i.path().display()
+                )));
+            }
+            Some(_) => {}
+        }
+    }
+    Ok(())
+}
+
+/// The cost line of `info`: the chunk plan of a default denoise.
+fn cost_line(s: &mut String, count: u64, memory: u64, k: usize) {
+    let chunk = max_loaded_points(memory, Needs::Graph { k });
+    let chunks = count.div_ceil(chunk).max(1);
+    let _ = writeln!(
+        s,
+        "  a default denoise (shift, k = {k}) with --memory {} MiB: at least {chunks} chunk(s) of up to {chunk} loaded points (core and halo; the halo is the 90th percentile of the k-th neighbour distance, sampled); per-point arrays (about 220 bytes a point) in scratch files beside the output beyond {} MiB of heap",
+        memory >> 20,
+        memory >> 21
+    );
+}
+
+/// The class histogram line (`classes: 2: 10, 7: 3`).
+fn classes_line(s: &mut String, classes: &[u64; 256]) {
+    let hist: Vec<String> = classes
+        .iter()
+        .enumerate()
+        .filter(|(_, c)| **c > 0)
+        .map(|(i, c)| format!("{i}: {c}"))
+        .collect();
+    let _ = writeln!(s, "  classes: {}", hist.join(", "));
+}
+
+/// `info` of a PLY: the same facts as for LAS where PLY has them.
+fn describe_ply(src: &Source, p: &PlyInput, memory: u64, k: usize) -> Result<String> {
+    let mut s = String::new();
+    let _ = writeln!(s, "{}", src.path().display());
+    let _ = writeln!(
+        s,
+        "  PLY {}, {} bytes per vertex record",
+        p.format.ply_name(),
+        p.record_len
+    );
+    let _ = writeln!(s, "  points: {}", p.vertex_count);
+    let props: Vec<String> = p
+        .properties
+        .iter()
+        .map(|q| format!("{} {}", q.ty.ply_name(), q.name))
+        .collect();
+    let _ = writeln!(s, "  properties: {}", props.join(", "));
+    for e in p.element_summaries() {
+        let _ = writeln!(s, "  element {e}");
+    }
+    for c in &p.comments {
+        let _ = writeln!(s, "  comment {c}");
+    }
+    for c in &p.obj_info {
+        let _ = writeln!(s, "  obj_info {c}");
+    }
+    let mut lo = [f64::INFINITY; 3];
+    let mut hi = [f64::NEG_INFINITY; 3];
+    let mut classes = [0u64; 256];
+    let rl = p.record_len;
+    src.for_each_block(|_, b| {
+        for r in b.chunks_exact(rl) {
+            let q = src.xyz(r);
+            for a in 0..3 {
+                lo[a] = lo[a].min(q[a]);
+                hi[a] = hi[a].max(q[a]);
+            }
+            classes[src.class(r) as usize] += 1;
+        }
+        Ok(())
+    })?;
+    if p.vertex_count == 0 {
+        lo = [0.0; 3];
+        hi = [0.0; 3];
+    }
+    let _ = writeln!(s, "  bounds min {lo:?} max {hi:?}");
+    let _ = writeln!(s, "  CRS: none (PLY has none)");
+    if let Source::Ply(_, _, Some(_)) = src {
+        classes_line(&mut s, &classes);
+    }
+    cost_line(&mut s, p.vertex_count, memory, k);
+    Ok(s)
+}
+
+/// A human-readable description of a LAS, LAZ or PLY file (recognised by its first
+/// bytes), with a run cost estimate for a memory budget of `memory` bytes and k
+/// neighbours.
 pub fn describe(path: &Path, memory: u64, k: usize) -> Result<String> {
-    let f = LasInput::open(path)?;
+    let src = Source::open(path)?;
+    let f = match &src {
+        Source::Las(l) => l,
+        Source::Ply(p, _, _) => return describe_ply(&src, p, memory, k),
+    };
     let h = &f.header;
     let mut s = String::new();
     let _ = writeln!(s, "{}", path.display());
@@ -173,22 +269,8 @@ pub fn describe(path: &Path, memory: u64, k: usize) -> Result<String> {
         }
         Ok(())
     })?;
-    let hist: Vec<String> = classes
-        .iter()
-        .enumerate()
-        .filter(|(_, c)| **c > 0)
-        .map(|(i, c)| format!("{i}: {c}"))
-        .collect();
-    let _ = writeln!(s, "  classes: {}", hist.join(", "));
+    classes_line(&mut s, &classes);
     let _ = writeln!(s, "  withheld: {withheld}");
-    // Cost: chunk plan from the budget (as the pipeline computes it).
-    let chunk = max_loaded_points(memory, Needs::Graph { k });
-    let chunks = h.count.div_ceil(chunk).max(1);
-    let _ = writeln!(
-        s,
-        "  a default denoise (shift, k = {k}) with --memory {} MiB: at least {chunks} chunk(s) of up to {chunk} loaded points (core and halo; the halo is the 90th percentile of the k-th neighbour distance, sampled); per-point arrays (about 220 bytes a point) in scratch files beside the output beyond {} MiB of heap",
-        memory >> 20,
-        memory >> 21
-    );
+    cost_line(&mut s, h.count, memory, k);
     Ok(s)
 }

@@ -106,6 +106,13 @@ fn run(
             for w in &report.warnings {
                 eprintln!("pointsieve: warning: {w}");
             }
+            let unlabelled = report
+                .truth
+                .as_ref()
+                .and_then(|t| t.nothing_labelled(&cfg.truth_classes));
+            if let Some(w) = &unlabelled {
+                eprintln!("pointsieve: warning: {w}");
+            }
             if !cfg.quiet {
                 for n in &report.notes {
                     eprintln!("pointsieve: {n}");
@@ -125,7 +132,7 @@ fn run(
                         p.seconds
                     );
                 }
-                if let Some(t) = &report.truth {
+                if let Some(t) = report.truth.as_ref().filter(|_| unlabelled.is_none()) {
                     eprintln!(
                         "truth: {} labelled; precision {:.3}, recall {:.3}, F1 {:.3}",
                         t.labelled, t.overall.precision, t.overall.recall, t.overall.f1

@@ -93,6 +93,20 @@ impl Truth {
     }
 }
 
+impl Truth {
+    /// The warning to give instead of the scores when no point has a truth class:
+    /// precision and recall of nothing labelled would print as a misleading 0.000.
+    pub fn nothing_labelled(&self, classes: &[u8]) -> Option<String> {
+        (self.labelled == 0).then(|| {
+            let list: Vec<String> = classes.iter().map(|c| c.to_string()).collect();
+            format!(
+                "--truth-class {}: no point has these classes; precision and recall not computed",
+                list.join(",")
+            )
+        })
+    }
+}
+
 /// One input file as reported.
 #[derive(Debug, Clone, Serialize)]
 pub struct InputReport {

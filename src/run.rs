@@ -105,6 +105,10 @@ fn open_inputs(cfg: &Config, plan: &OutputPlan) -> Result<Vec<Source>> {
         .iter()
         .map(|p| Source::open(p))
         .collect::<Result<_>>()?;
+    // One cloud needs one coordinate system: refuse before any point is read.
+    if !cfg.allow_mixed_crs {
+        crate::info::check_crs(&inputs)?;
+    }
     // Headers are known now: refuse what the outputs cannot hold before any work.
     if cfg.output.mode == Mode::Classify && cfg.output.class > 31 {
         for (i, out) in inputs.iter().zip(&plan.outputs) {
@@ -225,6 +229,11 @@ fn run_in_pool(
     let mut report = RunReport::new(cfg, &inputs, threads);
     let total: u64 = inputs.iter().map(|i| i.count()).sum();
     let n = usize::try_from(total).map_err(|_| Error::Internal("too many points".into()))?;
+    // Leftovers of killed runs in the folders this run writes to.
+    let mut folders = vec![plan.scratch_parent.clone()];
+    let written = plan.outputs.iter().chain(&plan.report).chain(&plan.plot);
+    folders.extend(written.map(|p| crate::plan::parent_of(p)));
+    report.notes.extend(crate::stale::clean(&folders));
     let scratch_dir = ScratchDir::new(&plan.scratch_parent, &cx.temps)?;
     let scratch = Scratch::for_budget(&scratch_dir.dir, cfg.memory);
 

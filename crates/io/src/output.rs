@@ -230,7 +230,13 @@ fn las_to_las(
             hs.record_len += SCORE_BYTES as u16;
             let vlrs = las::vlrs_with_extra_bytes(inp, &extra_bytes::score_descriptors());
             let w = LasWriter::with_header(out, &hs, &vlrs, &inp.evlrs, compress, cx.temps)?;
-            (w, Some(extra_bytes::ScoreAt { shift: rl, pass: rl + 4 }))
+            (
+                w,
+                Some(extra_bytes::ScoreAt {
+                    shift: rl,
+                    pass: rl + 4,
+                }),
+            )
         }
         (_, at) => (LasWriter::create(out, inp, compress, cx.temps)?, at),
     };
@@ -259,7 +265,10 @@ fn las_to_las(
                 let v = f.xyz(rec);
                 let orig = [0, 1, 2].map(|a| v[a] as f64 * h.scale[a] + h.offset[a]);
                 let p = d.xyz(g, orig);
-                f.set_xyz(b, [0, 1, 2].map(|a| quantise(p[a], h.scale[a], h.offset[a])));
+                f.set_xyz(
+                    b,
+                    [0, 1, 2].map(|a| quantise(p[a], h.scale[a], h.offset[a])),
+                );
             }
             _ => {}
         }
@@ -400,7 +409,11 @@ fn each_raw(
 ) -> Result<()> {
     let mut inner: Option<Error> = None;
     let r = p.for_each_raw(elem, |i, rec| {
-        let step = if i % 4096 == 0 { cx.cancel.check() } else { Ok(()) };
+        let step = if i % 4096 == 0 {
+            cx.cancel.check()
+        } else {
+            Ok(())
+        };
         step.and_then(|_| f(rec)).map_err(|e| {
             inner = Some(e);
             String::from("stopped")
@@ -844,7 +857,11 @@ fn ply_to_las(
             offset[0],
             offset[1],
             offset[2],
-            if worst.is_some() { ", more than the input's own precision (--allow-precision-loss)" } else { "" }
+            if worst.is_some() {
+                ", more than the input's own precision (--allow-precision-loss)"
+            } else {
+                ""
+            }
         )],
     })
 }

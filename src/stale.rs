@@ -1,0 +1,134 @@
+//! What killed runs leave behind: a run that gets SIGKILL (or loses power) cannot remove
+//! its scratch folder `.pointsieve-scratch-PID` or its temporary outputs
+//! `.NAME.pointsieve-PID.tmp`. At the start of a run, those in the folders it uses are
+//! removed when their process is gone, and named when it is still running.
+
+use std::path::{Path, PathBuf};
+
+/// The PID in a leftover's name, if the name is one of ours.
+fn pid_of(name: &str) -> Option<u32> {
+    let digits = if let Some(p) = name.strip_prefix(".pointsieve-scratch-") {
+        p
+    } else {
+        let rest = name.strip_prefix('.')?.strip_suffix(".tmp")?;
+        let at = rest.rfind(".pointsieve-")?;
+        &rest[at + ".pointsieve-".len()..]
+    };
+    if digits.is_empty() || !digits.bytes().all(|b| b.is_ascii_digit()) {
+        return None;
+    }
+    digits.parse().ok()
+}
+
+/// Whether process `pid` exists (on Linux: /proc/PID; elsewhere kill(pid, 0)).
+fn alive(pid: u32) -> bool {
+    if Path::new("/proc/self").exists() {
+        return Path::new(&format!("/proc/{pid}")).exists();
+    }
+    #[cfg(unix)]
+    {
+        let Ok(p) = libc::pid_t::try_from(pid) else {
+            return false;
+        };
+        // SAFETY: kill with signal 0 only checks whether the process exists.
+        let r = unsafe { libc::kill(p, 0) };
+        r == 0 || std::io::Error::last_os_error().raw_os_error() == Some(libc::EPERM)
+    }
+    #[cfg(not(unix))]
+    {
+        true
+    }
+}
+
+/// Bytes under a path (a file, or a folder's files one level deep: scratch folders are flat).
+fn size_of(p: &Path) -> u64 {
+    match std::fs::symlink_metadata(p) {
+        Ok(m) if m.is_dir() => std::fs::read_dir(p)
+            .map(|rd| {
+                rd.flatten()
+                    .filter_map(|e| e.metadata().ok())
+                    .filter(|m| m.is_file())
+                    .map(|m| m.len())
+                    .sum()
+            })
+            .unwrap_or(0),
+        Ok(m) => m.len(),
+        Err(_) => 0,
+    }
+}
+
+/// Removes the leftovers of dead runs in `folders` (each looked at once); returns notes
+/// naming what was removed and what belongs to a run still going.
+pub fn clean(folders: &[PathBuf]) -> Vec<String> {
+    let me = std::process::id();
+    let mut seen: Vec<PathBuf> = Vec::new();
+    let mut notes = Vec::new();
+    for f in folders {
+        let key = f.canonicalize().unwrap_or_else(|_| f.clone());
+        if seen.contains(&key) {
+            continue;
+        }
+        seen.push(key);
+        let Ok(rd) = std::fs::read_dir(f) else {
+            continue;
+        };
+        for e in rd.flatten() {
+            let name = e.file_name().to_string_lossy().into_owned();
+            let Some(pid) = pid_of(&name) else {
+                continue;
+            };
+            if pid == me {
+                continue;
+            }
+            let p = e.path();
+            let Ok(m) = std::fs::symlink_metadata(&p) else {
+                continue;
+            };
+            let scratch = name.starts_with(".pointsieve-scratch-");
+            // Only what we create: scratch folders and temporary files, no links.
+            if m.file_type().is_symlink() || scratch != m.is_dir() {
+                continue;
+            }
+            if alive(pid) {
+                notes.push(format!(
+                    "{} belongs to process {pid}, still running (another pointsieve run?); left alone",
+                    p.display()
+                ));
+                continue;
+            }
+            let bytes = size_of(&p);
+            let r = if scratch {
+                std::fs::remove_dir_all(&p)
+            } else {
+                std::fs::remove_file(&p)
+            };
+            match r {
+                Ok(()) => notes.push(format!(
+                    "removed {} ({:.1} MB), left by process {pid} which is gone",
+                    p.display(),
+                    bytes as f64 / 1e6
+                )),
+                Err(e) => notes.push(format!(
+                    "{} was left by process {pid} which is gone, but cannot be removed: {e}",
+                    p.display()
+                )),
+            }
+        }
+    }
+    notes
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn names() {
+        assert_eq!(pid_of(".pointsieve-scratch-123"), Some(123));
+        assert_eq!(pid_of(".out.las.pointsieve-45.tmp"), Some(45));
+        assert_eq!(pid_of(".a.pointsieve-1.b.pointsieve-7.tmp"), Some(7));
+        assert_eq!(pid_of(".pointsieve-scratch-"), None);
+        assert_eq!(pid_of("out.las"), None);
+        assert_eq!(pid_of(".out.las.pointsieve-x.tmp"), None);
+    }
+}

@@ -1,0 +1,234 @@
+//! Issue 13, run-level classes: LAS score output run again, leftovers of killed runs,
+//! mixed CRSs, `--truth-class` that labels nothing, the `--threads` bound. Inputs are
+//! generated here.
+
+mod common;
+
+use common::*;
+use pointsieve::io::extra_bytes;
+use std::path::Path;
+
+/// A noisy plane with a few outliers (LAS 1.2 format 1, scale 1 mm).
+fn plane(path: &Path) {
+    let mut r = Lcg(11);
+    let mut pts = Vec::new();
+    for i in 0..50 {
+        for j in 0..40 {
+            pts.push([i as f64 * 0.2, j as f64 * 0.2, 0.01 * r.next()]);
+        }
+    }
+    for k in 0..12 {
+        pts.push([r.next() * 10.0, r.next() * 8.0, 1.0 + k as f64 * 0.3]);
+    }
+    write_las(path, &pts, None, None);
+}
+
+fn denoise(args: &[&Path], out: &Path, extra: &[&str]) -> std::process::Output {
+    let mut a: Vec<String> = vec!["denoise".into()];
+    a.extend(args.iter().map(|p| p.to_string_lossy().into_owned()));
+    a.push("-o".into());
+    a.push(out.to_string_lossy().into_owned());
+    a.extend(extra.iter().map(|s| s.to_string()));
+    let refs: Vec<&str> = a.iter().map(|s| s.as_str()).collect();
+    run(&refs)
+}
+
+/// Regression: `--mode score` on a score output appended sieve_shift/sieve_pass a
+/// second time (laspy: "field occurs more than once"); other modes kept the earlier
+/// run's values.
+#[test]
+fn las_score_output_runs_again() {
+    let t = TempDir::new("las-rescore");
+    let input = t.join("plane.las");
+    plane(&input);
+    for ext in ["las", "laz"] {
+        let s = t.join(&format!("s.{ext}"));
+        assert!(
+            denoise(&[&input], &s, &["--mode", "score", "-q"])
+                .status
+                .success()
+        );
+        let (f1, r1) = records(&s);
+        let s2 = t.join(&format!("s2.{ext}"));
+        assert!(
+            denoise(&[&s], &s2, &["--mode", "score", "-q"])
+                .status
+                .success()
+        );
+        let (f2, r2) = records(&s2);
+        assert_eq!(f2.header.record_len, f1.header.record_len, "no second copy");
+        let names: Vec<String> = extra_bytes::fields(&f2)
+            .into_iter()
+            .map(|f| f.name)
+            .collect();
+        assert_eq!(names, ["sieve_shift", "sieve_pass"]);
+        let at = extra_bytes::score_fields(&f2).unwrap().unwrap();
+        // The same run on the same points: the same scores, in place.
+        assert_eq!(r1, r2);
+        assert!(r2.iter().any(|r| r[at.pass] > 0));
+        if let Ok(py) = std::env::var("POINTSIEVE_PYTHON") {
+            let o = std::process::Command::new(py)
+                .args([
+                    "-c",
+                    "import sys, laspy; f = laspy.read(sys.argv[1]); print(len(f.points), int((f.sieve_pass > 0).sum()))",
+                ])
+                .arg(&s2)
+                .output()
+                .unwrap();
+            assert!(
+                o.status.success(),
+                "laspy: {}",
+                String::from_utf8_lossy(&o.stderr)
+            );
+            let removed = r2.iter().filter(|r| r[at.pass] > 0).count();
+            assert_eq!(
+                String::from_utf8_lossy(&o.stdout).trim(),
+                format!("{} {removed}", r2.len())
+            );
+        } else {
+            assert!(std::env::var("POINTSIEVE_REQUIRE_LASPY").is_err());
+        }
+        // Other modes: the fields stay (same layout) but hold 0, with a note.
+        for mode in ["remove", "classify", "withheld", "smooth"] {
+            let o2 = t.join(&format!("m-{mode}.{ext}"));
+            let o = denoise(&[&s], &o2, &["--mode", mode]);
+            assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+            assert!(String::from_utf8_lossy(&o.stderr).contains("written as 0"));
+            let (f, recs) = records(&o2);
+            assert_eq!(f.header.record_len, f1.header.record_len);
+            assert!(
+                recs.iter()
+                    .all(|r| r[at.shift..at.shift + 4] == [0; 4] && r[at.pass] == 0),
+                "{mode}"
+            );
+        }
+    }
+}
+
+/// Regression: SIGKILL left `.pointsieve-scratch-PID` and `.NAME.pointsieve-PID.tmp`
+/// behind and later runs neither removed nor mentioned them.
+#[test]
+fn leftovers_of_killed_runs_are_removed() {
+    let t = TempDir::new("stale");
+    let input = t.join("plane.las");
+    plane(&input);
+    // A PID above Linux's largest (2^22) belongs to no process.
+    let dead = t.join(".pointsieve-scratch-4999999");
+    std::fs::create_dir(&dead).unwrap();
+    std::fs::write(dead.join("state.bin"), vec![0u8; 1000]).unwrap();
+    let dead_tmp = t.join(".out.las.pointsieve-4999998.tmp");
+    std::fs::write(&dead_tmp, b"half").unwrap();
+    // This test's own process is alive: its leftovers are named and kept.
+    let live = t.join(format!(".pointsieve-scratch-{}", std::process::id()));
+    std::fs::create_dir(&live).unwrap();
+    let o = denoise(&[&input], &t.join("out.las"), &[]);
+    assert!(o.status.success());
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(!dead.exists() && !dead_tmp.exists(), "{e}");
+    assert!(
+        e.contains("removed") && e.contains(".pointsieve-scratch-4999999"),
+        "{e}"
+    );
+    assert!(e.contains(".out.las.pointsieve-4999998.tmp"), "{e}");
+    assert!(live.exists());
+    assert!(e.contains("still running"), "{e}");
+}
+
+/// A LAS file with a GeoTIFF key directory naming `epsg` (projected).
+fn with_epsg(src: &Path, dst: &Path, epsg: u16) {
+    let b = std::fs::read(src).unwrap();
+    let hs = u16::from_le_bytes([b[94], b[95]]) as usize;
+    let otp = u32::from_le_bytes(b[96..100].try_into().unwrap()) as usize;
+    let nv = u32::from_le_bytes(b[100..104].try_into().unwrap());
+    let keys: Vec<u16> = vec![1, 1, 0, 1, 3072, 0, 1, epsg];
+    let payload: Vec<u8> = keys.iter().flat_map(|k| k.to_le_bytes()).collect();
+    let mut vlr = vec![0u8; 54];
+    vlr[2..2 + 15].copy_from_slice(b"LASF_Projection");
+    vlr[18..20].copy_from_slice(&34735u16.to_le_bytes());
+    vlr[20..22].copy_from_slice(&(payload.len() as u16).to_le_bytes());
+    vlr.extend_from_slice(&payload);
+    let mut out = b[..otp].to_vec();
+    out.extend_from_slice(&vlr);
+    out.extend_from_slice(&b[otp..]);
+    out[96..100].copy_from_slice(&((otp + vlr.len()) as u32).to_le_bytes());
+    out[100..104].copy_from_slice(&(nv + 1).to_le_bytes());
+    assert!(hs <= otp);
+    std::fs::write(dst, out).unwrap();
+}
+
+/// Regression: tiles in EPSG:32610 and EPSG:2154 were merged into one cloud silently.
+#[test]
+fn mixed_crs_is_refused() {
+    let t = TempDir::new("crs");
+    let base = t.join("base.las");
+    plane(&base);
+    let a = t.join("a.las");
+    let b = t.join("b.las");
+    let c = t.join("c.las");
+    with_epsg(&base, &a, 32610);
+    with_epsg(&base, &b, 2154);
+    with_epsg(&base, &c, 32610);
+    let out = t.join("out");
+    std::fs::create_dir(&out).unwrap();
+    let o = denoise(&[&a, &b], &out, &[]);
+    assert_eq!(o.status.code(), Some(2));
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(e.contains("EPSG:32610") && e.contains("EPSG:2154"), "{e}");
+    assert!(
+        e.contains("a.las") && e.contains("b.las") && e.contains("--allow-mixed-crs"),
+        "{e}"
+    );
+    assert_eq!(
+        std::fs::read_dir(&out).unwrap().count(),
+        0,
+        "nothing written"
+    );
+    // Same CRS, or one without a CRS: fine; the flag overrides.
+    assert!(denoise(&[&a, &c], &out, &["-q"]).status.success());
+    let out2 = t.join("out2");
+    std::fs::create_dir(&out2).unwrap();
+    assert!(denoise(&[&a, &base], &out2, &["-q"]).status.success());
+    let out3 = t.join("out3");
+    std::fs::create_dir(&out3).unwrap();
+    assert!(
+        denoise(&[&a, &b], &out3, &["-q", "--allow-mixed-crs"])
+            .status
+            .success()
+    );
+}
+
+/// Regression: `--truth-class` of a class no point has printed "precision 0.000".
+#[test]
+fn truth_class_that_labels_nothing_warns() {
+    let t = TempDir::new("truth0");
+    let input = t.join("plane.las");
+    plane(&input);
+    let o = denoise(&[&input], &t.join("o.las"), &["--truth-class", "18"]);
+    assert!(o.status.success());
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(!e.contains("precision 0.000"), "{e}");
+    assert!(
+        e.contains("warning: --truth-class 18: no point has these classes"),
+        "{e}"
+    );
+}
+
+/// Regression: `--threads 10000` spent 96 s on 500 points and then ignored SIGTERM.
+#[test]
+fn threads_are_bounded() {
+    let t = TempDir::new("threads");
+    let input = t.join("plane.las");
+    plane(&input);
+    let start = std::time::Instant::now();
+    let o = denoise(&[&input], &t.join("o.las"), &["--threads", "100000"]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--threads: at most"));
+    assert!(start.elapsed().as_secs_f64() < 5.0);
+    assert!(!t.join("o.las").exists());
+    let max = pointsieve::config::max_threads().to_string();
+    assert!(
+        denoise(&[&input], &t.join("o.las"), &["--threads", &max, "-q"])
+            .status
+            .success()
+    );
+}
