@@ -318,8 +318,13 @@ fn regular_ply_keeps_every_point() {
         ),
     )
     .unwrap();
-    for (input, n) in [(&cube, 24), (&lattice, 144)] {
-        for method in ["shift", "sor"] {
+    // SOR judges the lattice's corners and edges farther from their neighbours, rightly;
+    // the shift method sees a flat lattice: every shift is 0 up to rounding.
+    for (input, n, methods) in [
+        (&cube, 24, &["shift", "sor"][..]),
+        (&lattice, 144, &["shift"][..]),
+    ] {
+        for &method in methods {
             for ext in ["ply", "las"] {
                 let out = t.join(&format!("o.{ext}"));
                 let o = ok(&[

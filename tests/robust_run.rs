@@ -119,7 +119,7 @@ fn leftovers_of_killed_runs_are_removed() {
     let dead_tmp = t.join(".out.las.pointsieve-4999998.tmp");
     std::fs::write(&dead_tmp, b"half").unwrap();
     // This test's own process is alive: its leftovers are named and kept.
-    let live = t.join(format!(".pointsieve-scratch-{}", std::process::id()));
+    let live = t.join(&format!(".pointsieve-scratch-{}", std::process::id()));
     std::fs::create_dir(&live).unwrap();
     let o = denoise(&[&input], &t.join("out.las"), &[]);
     assert!(o.status.success());
