@@ -21,7 +21,7 @@ pub struct Cli {
 #[derive(Debug, Subcommand)]
 pub enum Command {
     /// Denoise one or more tiles, treated as one cloud.
-    Denoise(DenoiseArgs),
+    Denoise(Box<DenoiseArgs>),
     /// Generate a test cloud with ground truth (noise has class 7).
     Synth(SynthArgs),
     /// Show what a file holds.

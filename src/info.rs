@@ -233,7 +233,7 @@ pub fn describe(path: &Path, memory: u64, k: usize) -> Result<String> {
     let _ = writeln!(s, "  points by return (header): {}", nonzero.join(", "));
     let _ = writeln!(s, "  scale {:?}, offset {:?}", h.scale, h.offset);
     let _ = writeln!(s, "  bounds min {:?} max {:?}", h.bounds.0, h.bounds.1);
-    let _ = writeln!(s, "  CRS: {}", crs(&f).unwrap_or_else(|| "none".into()));
+    let _ = writeln!(s, "  CRS: {}", crs(f).unwrap_or_else(|| "none".into()));
     for v in &f.vlrs {
         let _ = writeln!(
             s,
@@ -254,7 +254,7 @@ pub fn describe(path: &Path, memory: u64, k: usize) -> Result<String> {
             v.description
         );
     }
-    let extra = extra_fields(&f);
+    let extra = extra_fields(f);
     if !extra.is_empty() {
         let _ = writeln!(s, "  extra bytes: {}", extra.join(", "));
     }

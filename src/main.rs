@@ -94,7 +94,7 @@ fn run(
 ) -> Result<(), pointsieve::Error> {
     match cli.command {
         Command::Denoise(args) => {
-            let cfg = args.into_config()?;
+            let cfg = (*args).into_config()?;
             let bars = Bars::new(cfg.quiet);
             let cx = pointsieve::RunContext {
                 cancel,
