@@ -25,7 +25,7 @@ pub struct Cli {
 )]
 pub enum Command {
     /// Denoise one or more tiles, treated as one cloud.
-    Denoise(DenoiseArgs),
+    Denoise(Box<DenoiseArgs>),
     /// Generate a test cloud with ground truth (noise has class 7).
     Synth(SynthArgs),
     /// Show what a file holds.
@@ -158,6 +158,12 @@ pub struct DenoiseArgs {
     /// No progress or summary on stderr.
     #[arg(long, short)]
     pub quiet: bool,
+    /// PLY to LAS/LAZ: write even when the LAS grid rounds coordinates by more than the input's own precision.
+    #[arg(long)]
+    pub allow_precision_loss: bool,
+    /// Merge inputs whose coordinate reference systems differ (no reprojection is done).
+    #[arg(long)]
+    pub allow_mixed_crs: bool,
 }
 
 /// `pointsieve synth`.
@@ -310,6 +316,7 @@ impl DenoiseArgs {
                 path: self.output,
                 mode,
                 class: self.class,
+                allow_precision_loss: self.allow_precision_loss,
             },
             params,
             ignore_classes: self.ignore_class,
@@ -321,6 +328,7 @@ impl DenoiseArgs {
             report: self.report,
             plot: self.plot,
             quiet: self.quiet,
+            allow_mixed_crs: self.allow_mixed_crs,
         };
         cfg.validate()?;
         Ok(cfg)

@@ -94,7 +94,7 @@ fn run(
 ) -> Result<(), pointsieve::Error> {
     match cli.command {
         Command::Denoise(args) => {
-            let cfg = args.into_config()?;
+            let cfg = (*args).into_config()?;
             let bars = Bars::new(cfg.quiet);
             let cx = pointsieve::RunContext {
                 cancel,
@@ -104,6 +104,13 @@ fn run(
             // The report and the plot are written by the run, with its outputs.
             let report = pointsieve::run(&cfg, &cx)?;
             for w in &report.warnings {
+                eprintln!("pointsieve: warning: {w}");
+            }
+            let unlabelled = report
+                .truth
+                .as_ref()
+                .and_then(|t| t.nothing_labelled(&cfg.truth_classes));
+            if let Some(w) = &unlabelled {
                 eprintln!("pointsieve: warning: {w}");
             }
             if !cfg.quiet {
@@ -126,7 +133,7 @@ fn run(
                         p.seconds
                     );
                 }
-                if let Some(t) = &report.truth {
+                if let Some(t) = report.truth.as_ref().filter(|_| unlabelled.is_none()) {
                     eprintln!(
                         "truth: {} labelled; precision {:.3}, recall {:.3}, F1 {:.3}",
                         t.labelled, t.overall.precision, t.overall.recall, t.overall.f1
