@@ -127,6 +127,12 @@ pub fn describe(path: &Path, memory: u64, k: usize) -> Result<String> {
         h.extra_bytes()
     );
     let _ = writeln!(s, "  points: {}", h.count);
+    for w in &f.warnings {
+        let _ = writeln!(s, "  warning: {w}");
+    }
+    for n in &f.notes {
+        let _ = writeln!(s, "  note: {n}");
+    }
     let nonzero: Vec<String> = h
         .by_return
         .iter()

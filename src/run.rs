@@ -223,6 +223,10 @@ fn run_in_pool(
     let t0 = Instant::now();
     let inputs = open_inputs(cfg, plan)?;
     let mut report = RunReport::new(cfg, &inputs, threads);
+    for i in &inputs {
+        report.warnings.extend(i.warnings().iter().cloned());
+        report.notes.extend(i.notes().iter().cloned());
+    }
     let total: u64 = inputs.iter().map(|i| i.count()).sum();
     let n = usize::try_from(total).map_err(|_| Error::Internal("too many points".into()))?;
     let scratch_dir = ScratchDir::new(&plan.scratch_parent, &cx.temps)?;

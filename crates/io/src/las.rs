@@ -143,6 +143,11 @@ impl Vlr {
     fn is_laszip(&self) -> bool {
         self.raw[2..18].starts_with(LASZIP_USER) && self.record_id == LASZIP_RECORD
     }
+    /// The COPC info VLR ("copc", 1) or hierarchy EVLR ("copc", 1000): they locate
+    /// records by byte offset, so they are wrong in any file whose records were rewritten.
+    pub fn is_copc(&self) -> bool {
+        self.user_id == "copc" && (self.record_id == 1 || self.record_id == 1000)
+    }
 }
 
 /// The parsed public header block (raw bytes kept for a faithful copy).
@@ -174,6 +179,13 @@ pub struct Header {
     pub num_evlrs: u32,
     /// Legacy counts by return (5) or LAS 1.4 counts by return (15).
     pub by_return: Vec<u64>,
+    /// Bytes between the last VLR and the point data (LAS 1.0's 0xCCDD start
+    /// signature, user data after the header); written again after the output's VLRs.
+    pub pre_points: Vec<u8>,
+    /// Which of the file's EVLRs is the waveform data packet record (LAS 1.3/1.4 with
+    /// internal waveforms; for LAS 1.3 the record after the points is listed as an
+    /// EVLR): the writer points header byte 227 at its new position.
+    pub waveform_evlr: Option<usize>,
 }
 
 impl Header {
@@ -195,6 +207,11 @@ pub struct LasInput {
     pub evlrs: Vec<Vlr>,
     /// File length.
     pub file_len: u64,
+    /// Warnings about the file (a header count chosen over another, records the header
+    /// does not count), for the run's warnings.
+    pub warnings: Vec<String>,
+    /// Notes about what its LAS/LAZ outputs change (COPC index dropped).
+    pub notes: Vec<String>,
     map: Option<Mmap>,
 }
 
@@ -260,17 +277,24 @@ impl LasInput {
         }
         let legacy = u32_at(bytes, 107) as u64;
         let mut count = legacy;
+        // LAS 1.4 with a legacy count that disagrees with the 64-bit one: decided below
+        // by what the point data holds.
+        let mut disagree = None;
         let (mut evlr_start, mut num_evlrs) = (0u64, 0u32);
         let mut by_return: Vec<u64> = (0..5).map(|i| u32_at(bytes, 111 + 4 * i) as u64).collect();
         if version.1 >= 4 {
             evlr_start = u64_at(bytes, 235);
             num_evlrs = u32_at(bytes, 243);
             let c64 = u64_at(bytes, 247);
-            if c64 != 0 || legacy == 0 {
-                count = c64;
+            count = c64;
+            if legacy != 0 && legacy != c64 {
+                disagree = Some((legacy, c64));
             }
             by_return = (0..15).map(|i| u64_at(bytes, 255 + 8 * i)).collect();
         }
+        let global_encoding = u16_at(bytes, 6);
+        // Start of the waveform data packet record (LAS 1.3+; 0 when there is none).
+        let waveform_at = if version.1 >= 3 { u64_at(bytes, 227) } else { 0 };
         let f3 = |o: usize| {
             [
                 f64_at(bytes, o),
@@ -295,9 +319,14 @@ impl LasInput {
         {
             return Err(bad(format!("invalid scale {scale:?} or offset {offset:?}")));
         }
-        if (offset_to_points as usize) < header_size || offset_to_points as u64 > file_len {
+        if (offset_to_points as usize) < header_size {
             return Err(bad(format!(
-                "offset to point data {offset_to_points} lies outside the file ({file_len} bytes, header {header_size})"
+                "offset to point data {offset_to_points} lies inside the header ({header_size} bytes)"
+            )));
+        }
+        if offset_to_points as u64 > file_len {
+            return Err(bad(format!(
+                "offset to point data {offset_to_points} lies beyond the end of the file ({file_len} bytes)"
             )));
         }
         // VLRs between the header and the point data.
@@ -318,37 +347,12 @@ impl LasInput {
             vlrs.push(Vlr::parse(bytes[at..at + 54 + len].to_vec(), false));
             at += 54 + len;
         }
-        // Uncompressed point data must fit.
-        let data_end = if evlr_start > 0 {
-            evlr_start.min(file_len)
-        } else {
-            file_len
-        };
-        if !compressed {
-            let need = count.saturating_mul(record_len as u64);
-            let have = data_end.saturating_sub(offset_to_points as u64);
-            if need > have {
-                return Err(bad(format!(
-                    "header says {count} points of {record_len} bytes ({need} bytes) but the file holds {have} bytes of point data ({} complete records): truncated or wrong header",
-                    have / record_len as u64
-                )));
-            }
-        } else {
-            let Some(v) = vlrs.iter().find(|v| v.is_laszip()) else {
-                return Err(bad(
-                    "compressed point format but no laszip VLR: not a valid LAZ file".into(),
-                ));
-            };
-            validate_laz(
-                path,
-                bytes,
-                count,
-                record_len as usize,
-                offset_to_points as u64,
-                v,
-            )?;
-        }
+        let vlrs_end = at;
+        let mut warnings = Vec::new();
+        let name = path.display();
+        // The EVLRs (LAS 1.4), listed with their offsets.
         let mut evlrs = Vec::new();
+        let mut evlr_at = Vec::new();
         if num_evlrs > 0 && evlr_start > 0 {
             let mut at = evlr_start;
             for v in 0..num_evlrs {
@@ -362,6 +366,7 @@ impl LasInput {
                 match end {
                     Some(e) if e <= file_len => {
                         evlrs.push(Vlr::parse(bytes[at as usize..e as usize].to_vec(), true));
+                        evlr_at.push(at);
                         at = e;
                     }
                     _ => {
@@ -371,6 +376,125 @@ impl LasInput {
                     }
                 }
             }
+        }
+        // Waveform packets inside the file (global encoding bit 1): LAS 1.4 has them as
+        // an EVLR; LAS 1.3 as one record (with an EVLR header) after the points, read
+        // here as an EVLR so that every output copies it after its points.
+        let internal_waveforms = global_encoding & 2 != 0;
+        let mut waveform_evlr = None;
+        let mut waveform_end = file_len;
+        if waveform_at != 0 {
+            if let Some(i) = evlr_at.iter().position(|&a| a == waveform_at) {
+                waveform_evlr = Some(i);
+            } else if version.1 == 3
+                && waveform_at >= offset_to_points as u64
+                && waveform_at.checked_add(60).is_some_and(|e| e <= file_len)
+                && (60 + u64_at(bytes, waveform_at as usize + 20))
+                    .checked_add(waveform_at)
+                    .is_some_and(|e| e <= file_len)
+            {
+                let end = waveform_at + 60 + u64_at(bytes, waveform_at as usize + 20);
+                evlrs.push(Vlr::parse(
+                    bytes[waveform_at as usize..end as usize].to_vec(),
+                    true,
+                ));
+                waveform_evlr = Some(evlrs.len() - 1);
+                waveform_end = waveform_at;
+            } else if internal_waveforms {
+                return Err(bad(format!(
+                    "internal waveform data at byte {waveform_at} cannot be kept: it is not a complete {} in the file ({file_len} bytes)",
+                    if version.1 == 3 {
+                        "waveform data packet record after the points"
+                    } else {
+                        "EVLR"
+                    }
+                )));
+            } else {
+                warnings.push(format!(
+                    "{name}: the header's start of waveform data ({waveform_at}) points at no waveform record and the internal-waveform bit is not set: ignored (0 in the outputs)"
+                ));
+            }
+        }
+        // Uncompressed point data must fit.
+        let data_end = if evlr_start > 0 {
+            evlr_start.min(file_len)
+        } else {
+            file_len
+        }
+        .min(waveform_end);
+        if !compressed {
+            let have = data_end.saturating_sub(offset_to_points as u64);
+            let records = have / record_len as u64;
+            if let Some((legacy, c64)) = disagree {
+                count = choose_count(
+                    path,
+                    legacy,
+                    c64,
+                    |n| n <= records,
+                    |n| n == records,
+                    &format!(
+                        "the point data holds {records} records of {record_len} bytes"
+                    ),
+                    &mut warnings,
+                )?;
+            }
+            let need = count.saturating_mul(record_len as u64);
+            if need > have {
+                return Err(bad(format!(
+                    "header says {count} points of {record_len} bytes ({need} bytes) but the file holds {have} bytes of point data ({records} complete records): truncated or wrong header"
+                )));
+            }
+            if records > count {
+                warnings.push(format!(
+                    "{name}: the point data holds {records} complete records but the header counts {count}: the last {} are not read",
+                    records - count
+                ));
+            }
+        } else {
+            let Some(v) = vlrs.iter().find(|v| v.is_laszip()) else {
+                return Err(bad(
+                    "compressed point format but no laszip VLR: not a valid LAZ file".into(),
+                ));
+            };
+            let check = |n: u64| {
+                validate_laz(
+                    path,
+                    bytes,
+                    n,
+                    record_len as usize,
+                    offset_to_points as u64,
+                    v,
+                )
+            };
+            if let Some((legacy, c64)) = disagree {
+                // The compressor version is checked before any count is.
+                check(0)?;
+                let (l, c) = (check(legacy), check(c64));
+                let fits = |n: u64| if n == legacy { l.is_ok() } else { c.is_ok() };
+                let exact = |n: u64| {
+                    if n == legacy {
+                        matches!(l, Ok(true))
+                    } else {
+                        matches!(c, Ok(true))
+                    }
+                };
+                count = choose_count(
+                    path,
+                    legacy,
+                    c64,
+                    fits,
+                    exact,
+                    "the LAZ chunk table",
+                    &mut warnings,
+                )?;
+            }
+            check(count)?;
+        }
+        let mut notes = Vec::new();
+        if vlrs.iter().chain(&evlrs).any(Vlr::is_copc) {
+            notes.push(format!(
+                "{name} is COPC: its LAS/LAZ outputs drop the COPC info VLR and hierarchy EVLR (the records move, so the index would point at the wrong bytes) and are plain LAS/LAZ 1.4; `pdal translate OUT.laz OUT.copc.laz` rebuilds a COPC file"
+            ));
         }
         Ok(LasInput {
             path: path.to_path_buf(),
@@ -388,10 +512,14 @@ impl LasInput {
                 evlr_start,
                 num_evlrs,
                 by_return,
+                pre_points: bytes[vlrs_end..offset_to_points as usize].to_vec(),
+                waveform_evlr,
             },
             vlrs,
             evlrs,
             file_len,
+            warnings,
+            notes,
             map,
         })
     }
@@ -471,8 +599,45 @@ pub fn check_regular(path: &Path) -> Result<()> {
     Ok(())
 }
 
+/// Chooses between the legacy and the 64-bit point count of a LAS 1.4 header that
+/// disagree: the one that is exactly what the point data holds (`exact`), else the only
+/// one that fits in it, else, when both fit, the larger (fewer records left unread).
+/// Neither fitting is an error. The choice is a warning that names both counts.
+fn choose_count(
+    path: &Path,
+    legacy: u64,
+    c64: u64,
+    fits: impl Fn(u64) -> bool,
+    exact: impl Fn(u64) -> bool,
+    what: &str,
+    warnings: &mut Vec<String>,
+) -> Result<u64> {
+    let (use_, why) = match (exact(legacy), exact(c64), fits(legacy), fits(c64)) {
+        (true, false, _, _) => (legacy, "matches"),
+        (false, true, _, _) => (c64, "matches"),
+        (_, _, true, false) => (legacy, "is the one that fits"),
+        (_, _, false, true) => (c64, "is the one that fits"),
+        (_, _, true, true) => (legacy.max(c64), "is the larger; both fit"),
+        (_, _, false, false) => {
+            return Err(Error::bad(
+                path,
+                format!(
+                    "LAS 1.4 header: legacy point count {legacy} and 64-bit point count {c64} disagree and neither fits {what}: truncated or wrong header"
+                ),
+            ));
+        }
+    };
+    warnings.push(format!(
+        "{}: LAS 1.4 header: legacy point count {legacy} and 64-bit point count {c64} disagree; using {use_}, which {why} {what}",
+        path.display()
+    ));
+    Ok(use_)
+}
+
 /// Checks a LAZ file's laszip VLR and chunk table against the file before anything is
-/// sized from them: the decoder would otherwise allocate from corrupt counts.
+/// sized from them: the decoder would otherwise allocate from corrupt counts. Returns
+/// whether `h_count` is exactly what the chunks hold (with fixed-size chunks: falls in
+/// the last chunk), false for a count of 0.
 fn validate_laz(
     path: &Path,
     bytes: &[u8],
@@ -480,8 +645,16 @@ fn validate_laz(
     rl: usize,
     offset_to_points: u64,
     vlr: &Vlr,
-) -> Result<()> {
+) -> Result<bool> {
     let bad = |m: String| Error::bad(path, m);
+    // The compressor first: point-wise LASzip (before 2.0) has no chunk table, so
+    // nothing after this could be read as one.
+    let compressor = vlr.payload().get(0..2).map(|b| u16_at(b, 0));
+    if compressor == Some(1) {
+        return Err(bad(
+            "point-wise LASzip (compressor 1) is not supported; re-compress with laszip or pdal translate".into(),
+        ));
+    }
     let lv = laz::LazVlr::read_from(vlr.payload())
         .map_err(|e| bad(format!("invalid laszip VLR: {e}")))?;
     // Item sizes are u16 and their sum can overflow inside laz: add them here.
@@ -499,7 +672,7 @@ fn validate_laz(
         )));
     }
     if h_count == 0 {
-        return Ok(());
+        return Ok(false);
     }
     let file_len = bytes.len() as u64;
     let at = offset_to_points as usize;
@@ -557,7 +730,12 @@ fn validate_laz(
             "header says {h_count} points but the LAZ chunks hold at most {points_total}: truncated or wrong header"
         )));
     }
-    check_layer_sizes(path, bytes, &lv, rl, offset_to_points + 8, entries)
+    check_layer_sizes(path, bytes, &lv, rl, offset_to_points + 8, entries)?;
+    Ok(if variable {
+        points_total == h_count
+    } else {
+        h_count > points_total.saturating_sub(lv.chunk_size() as u64)
+    })
 }
 
 /// Layered (LAS 1.4) LAZ chunks start with the raw first point, a u32 point count and
@@ -657,6 +835,8 @@ pub struct LasWriter {
     laz: bool,
     header: Header,
     evlrs: Vec<Vlr>,
+    /// Index in `evlrs` of the waveform data packet record.
+    waveform_evlr: Option<usize>,
     offset_to_points: u32,
     num_vlrs: u32,
     count: u64,
@@ -757,7 +937,23 @@ impl LasWriter {
         temps: &Temps,
     ) -> Result<LasWriter> {
         check_output(path)?;
-        let mut vlrs: Vec<Vlr> = vlrs.iter().filter(|v| !v.is_laszip()).cloned().collect();
+        // The records are rewritten (and moved), so a COPC index would be wrong.
+        let mut vlrs: Vec<Vlr> = vlrs
+            .iter()
+            .filter(|v| !v.is_laszip() && !v.is_copc())
+            .cloned()
+            .collect();
+        let mut waveform_evlr = None;
+        let mut kept_evlrs = Vec::with_capacity(evlrs.len());
+        for (i, e) in evlrs.iter().enumerate() {
+            if e.is_copc() {
+                continue;
+            }
+            if h.waveform_evlr == Some(i) {
+                waveform_evlr = Some(kept_evlrs.len());
+            }
+            kept_evlrs.push(e.clone());
+        }
         let laz_vlr = if compress {
             let items =
                 laz::LazItemRecordBuilder::default_for_point_format_id(h.format.0, h.extra_bytes())
@@ -778,14 +974,22 @@ impl LasWriter {
         let (staged, file) = Staged::create(path, temps)?;
         let mut out = BufWriter::with_capacity(1 << 20, file);
         let vlr_bytes: usize = vlrs.iter().map(|v| v.raw.len()).sum();
-        // Bytes between the last VLR and the points belong to no record; the output
-        // points straight after the last VLR.
-        let offset_to_points = (h.raw.len() + vlr_bytes) as u32;
+        // Bytes between the last VLR and the points (user data, LAS 1.0's start
+        // signature) follow the output's last VLR, as las2las keeps them; LAS 1.0
+        // requires the 0xCCDD signature there.
+        let pre: &[u8] = if h.pre_points.is_empty() && h.version == (1, 0) {
+            &[0xDD, 0xCC]
+        } else {
+            &h.pre_points
+        };
+        let offset_to_points = u32::try_from(h.raw.len() + vlr_bytes + pre.len())
+            .map_err(|_| Error::Config(format!("{}: VLRs beyond 4 GiB", path.display())))?;
         let w = |e| Error::io(path, e);
         out.write_all(&h.raw).map_err(w)?;
         for v in &vlrs {
             out.write_all(&v.raw).map_err(w)?;
         }
+        out.write_all(pre).map_err(w)?;
         let sink = match laz_vlr {
             None => Sink::Plain(out),
             Some(lv) => Sink::Laz {
@@ -802,7 +1006,8 @@ impl LasWriter {
             laz: matches!(sink, Sink::Laz { .. }),
             out: Some(sink),
             header: h.clone(),
-            evlrs: evlrs.to_vec(),
+            evlrs: kept_evlrs,
+            waveform_evlr,
             offset_to_points,
             num_vlrs: vlrs.len() as u32,
             count: 0,
@@ -867,14 +1072,20 @@ impl LasWriter {
             }
         };
         let points_end = out.stream_position().map_err(w)?;
-        for e in &self.evlrs {
+        let mut waveform_at = 0u64;
+        let mut at = points_end;
+        for (i, e) in self.evlrs.iter().enumerate() {
+            if self.waveform_evlr == Some(i) {
+                waveform_at = at;
+            }
             out.write_all(&e.raw).map_err(w)?;
+            at += e.raw.len() as u64;
         }
         let mut file = out
             .into_inner()
             .map_err(|e| Error::io(&tmp, e.into_error()))?;
         let compressed = self.is_laz();
-        let hdr = self.patched_header(points_end, compressed);
+        let hdr = self.patched_header(points_end, waveform_at, compressed);
         file.seek(SeekFrom::Start(0)).map_err(w)?;
         file.write_all(&hdr).map_err(w)?;
         file.sync_all().map_err(w)?;
@@ -885,7 +1096,7 @@ impl LasWriter {
         self.laz
     }
 
-    fn patched_header(&self, points_end: u64, compressed: bool) -> Vec<u8> {
+    fn patched_header(&self, points_end: u64, waveform_at: u64, compressed: bool) -> Vec<u8> {
         let h = &self.header;
         let mut r = h.raw.clone();
         let put16 =
@@ -909,15 +1120,24 @@ impl LasWriter {
         let (min, max) = if self.count == 0 {
             ([0.0; 3], [0.0; 3])
         } else {
+            // Bounds of the scaled values: a negative scale turns the raw extremes round.
             let g = |a: usize, v: i32| v as f64 * h.scale[a] + h.offset[a];
+            let (a, b) = (
+                [0, 1, 2].map(|a| g(a, self.min[a])),
+                [0, 1, 2].map(|a| g(a, self.max[a])),
+            );
             (
-                [g(0, self.min[0]), g(1, self.min[1]), g(2, self.min[2])],
-                [g(0, self.max[0]), g(1, self.max[1]), g(2, self.max[2])],
+                [0, 1, 2].map(|i| a[i].min(b[i])),
+                [0, 1, 2].map(|i| a[i].max(b[i])),
             )
         };
         for a in 0..3 {
             putf(&mut r, 179 + 16 * a, max[a]);
             putf(&mut r, 187 + 16 * a, min[a]);
+        }
+        if h.version.1 >= 3 && r.len() >= 235 {
+            // Where the waveform packets are now (0: none in the file).
+            put64(&mut r, 227, waveform_at);
         }
         if h.version.1 >= 4 {
             put64(
@@ -969,5 +1189,7 @@ pub fn new_header(format: u8, scale: [f64; 3], offset: [f64; 3]) -> Header {
         evlr_start: 0,
         num_evlrs: 0,
         by_return: vec![0; 5],
+        pre_points: Vec::new(),
+        waveform_evlr: None,
     }
 }

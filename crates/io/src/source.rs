@@ -47,6 +47,23 @@ impl Source {
         }
     }
 
+    /// Warnings about the file found on opening (LAS: a header count chosen over
+    /// another, records the header does not count); each names the file.
+    pub fn warnings(&self) -> &[String] {
+        match self {
+            Source::Las(l) => &l.warnings,
+            Source::Ply(..) => &[],
+        }
+    }
+
+    /// Notes on what the file's outputs change (LAS: a COPC index dropped).
+    pub fn notes(&self) -> &[String] {
+        match self {
+            Source::Las(l) => &l.notes,
+            Source::Ply(..) => &[],
+        }
+    }
+
     /// Number of records (points, vertices).
     pub fn count(&self) -> u64 {
         match self {
