@@ -294,7 +294,11 @@ impl LasInput {
         }
         let global_encoding = u16_at(bytes, 6);
         // Start of the waveform data packet record (LAS 1.3+; 0 when there is none).
-        let waveform_at = if version.1 >= 3 { u64_at(bytes, 227) } else { 0 };
+        let waveform_at = if version.1 >= 3 {
+            u64_at(bytes, 227)
+        } else {
+            0
+        };
         let f3 = |o: usize| {
             [
                 f64_at(bytes, o),
@@ -432,9 +436,7 @@ impl LasInput {
                     c64,
                     |n| n <= records,
                     |n| n == records,
-                    &format!(
-                        "the point data holds {records} records of {record_len} bytes"
-                    ),
+                    &format!("the point data holds {records} records of {record_len} bytes"),
                     &mut warnings,
                 )?;
             }

@@ -1,0 +1,577 @@
+//! LAS/LAZ inputs that real files have and that the reader and writer got wrong (issue
+//! 13): disagreeing LAS 1.4 point counts, a negative scale, waveform packets inside the
+//! file, COPC, bytes between the VLRs and the points, point-wise LASzip, a point-data
+//! offset inside the header. Inputs are built byte by byte here (one real file in
+//! tests/data, see tests/data/README.md).
+
+mod common;
+
+use common::*;
+use std::path::Path;
+
+fn put(b: &mut [u8], at: usize, v: &[u8]) {
+    b[at..at + v.len()].copy_from_slice(v);
+}
+fn u16_at(b: &[u8], o: usize) -> u16 {
+    u16::from_le_bytes([b[o], b[o + 1]])
+}
+fn u32_at(b: &[u8], o: usize) -> u32 {
+    u32::from_le_bytes(b[o..o + 4].try_into().unwrap())
+}
+fn u64_at(b: &[u8], o: usize) -> u64 {
+    u64::from_le_bytes(b[o..o + 8].try_into().unwrap())
+}
+fn f64_at(b: &[u8], o: usize) -> f64 {
+    f64::from_le_bytes(b[o..o + 8].try_into().unwrap())
+}
+
+/// A raw VLR (54-byte header) or EVLR (60-byte header).
+fn vlr(user: &str, id: u16, payload: &[u8], extended: bool) -> Vec<u8> {
+    let mut r = vec![0u8; if extended { 60 } else { 54 }];
+    put(&mut r, 2, user.as_bytes());
+    put(&mut r, 18, &id.to_le_bytes());
+    if extended {
+        put(&mut r, 20, &(payload.len() as u64).to_le_bytes());
+    } else {
+        put(&mut r, 20, &(payload.len() as u16).to_le_bytes());
+    }
+    r.extend_from_slice(payload);
+    r
+}
+
+/// What a crafted file holds besides its records.
+#[derive(Default)]
+struct Spec {
+    minor: u8,
+    fmt: u8,
+    n: usize,
+    scale_x: Option<f64>,
+    vlrs: Vec<Vec<u8>>,
+    /// Bytes between the last VLR and the points.
+    gap: Vec<u8>,
+    /// LAS 1.3: the waveform data packet record after the points (global encoding bit 1).
+    waveform13: Option<Vec<u8>>,
+    /// LAS 1.4 EVLRs; `waveform14` marks the first as the waveform record (bit 1).
+    evlrs: Vec<Vec<u8>>,
+    waveform14: bool,
+}
+
+const FORMAT_SIZES: [usize; 11] = [20, 28, 26, 34, 57, 63, 30, 36, 38, 59, 67];
+
+/// A noisy 30 m × 30 m plane with 1 % outliers, class 1, single returns.
+fn build(s: &Spec) -> Vec<u8> {
+    let hs = match s.minor {
+        0..=2 => 227,
+        3 => 235,
+        _ => 375,
+    };
+    let rl = FORMAT_SIZES[s.fmt as usize];
+    let mut h = vec![0u8; hs];
+    put(&mut h, 0, b"LASF");
+    h[24] = 1;
+    h[25] = s.minor;
+    put(&mut h, 94, &(hs as u16).to_le_bytes());
+    let vlr_bytes: usize = s.vlrs.iter().map(|v| v.len()).sum();
+    let otp = hs + vlr_bytes + s.gap.len();
+    put(&mut h, 96, &(otp as u32).to_le_bytes());
+    put(&mut h, 100, &(s.vlrs.len() as u32).to_le_bytes());
+    h[104] = s.fmt;
+    put(&mut h, 105, &(rl as u16).to_le_bytes());
+    let sx = s.scale_x.unwrap_or(0.001);
+    for (a, sc) in [sx, 0.001, 0.001].iter().enumerate() {
+        put(&mut h, 131 + 8 * a, &sc.to_le_bytes());
+    }
+    let ext = s.fmt >= 6;
+    if !(s.minor >= 4 && ext) {
+        put(&mut h, 107, &(s.n as u32).to_le_bytes());
+    }
+    if s.minor >= 4 {
+        put(&mut h, 247, &(s.n as u64).to_le_bytes());
+    }
+    let mut out = h;
+    for v in &s.vlrs {
+        out.extend_from_slice(v);
+    }
+    out.extend_from_slice(&s.gap);
+    let mut r = Lcg(7);
+    let (mut lo, mut hi) = ([f64::MAX; 3], [f64::MIN; 3]);
+    for i in 0..s.n {
+        let mut rec = vec![0u8; rl];
+        let p = [
+            r.next() * 30.0,
+            r.next() * 30.0,
+            if i % 100 == 7 {
+                5.0 + r.next() * 10.0
+            } else {
+                0.01 * r.next()
+            },
+        ];
+        for a in 0..3 {
+            let sc = if a == 0 { sx } else { 0.001 };
+            let raw = (p[a] / sc).round() as i32;
+            put(&mut rec, 4 * a, &raw.to_le_bytes());
+            let v = raw as f64 * sc;
+            lo[a] = lo[a].min(v);
+            hi[a] = hi[a].max(v);
+        }
+        if ext {
+            rec[14] = 1 | (1 << 4);
+            rec[16] = 1;
+        } else {
+            rec[14] = 1 | (1 << 3);
+            rec[15] = 1;
+        }
+        out.extend_from_slice(&rec);
+    }
+    for a in 0..3 {
+        put(&mut out, 179 + 16 * a, &hi[a].to_le_bytes());
+        put(&mut out, 187 + 16 * a, &lo[a].to_le_bytes());
+    }
+    if let Some(w) = &s.waveform13 {
+        let at = out.len() as u64;
+        put(&mut out, 227, &at.to_le_bytes());
+        put(&mut out, 6, &2u16.to_le_bytes());
+        out.extend_from_slice(w);
+    }
+    if !s.evlrs.is_empty() {
+        let at = out.len() as u64;
+        put(&mut out, 235, &at.to_le_bytes());
+        put(&mut out, 243, &(s.evlrs.len() as u32).to_le_bytes());
+        if s.waveform14 {
+            put(&mut out, 227, &at.to_le_bytes());
+            put(&mut out, 6, &2u16.to_le_bytes());
+        }
+        for e in &s.evlrs {
+            out.extend_from_slice(e);
+        }
+    }
+    out
+}
+
+fn write(dir: &TempDir, name: &str, b: &[u8]) -> String {
+    let p = dir.join(name);
+    std::fs::write(&p, b).unwrap();
+    p.to_string_lossy().into_owned()
+}
+
+fn read(p: &Path) -> Vec<u8> {
+    std::fs::read(p).unwrap()
+}
+
+/// The output of `denoise IN --mode MODE -o OUT` (asserts exit 0) and its stderr.
+fn denoise(inp: &str, out: &Path, mode: &str) -> String {
+    // Smooth needs the shift method; the others run SOR (faster).
+    let method = if mode == "smooth" { "shift" } else { "sor" };
+    let o = ok(&[
+        "denoise",
+        inp,
+        "--mode",
+        mode,
+        "--method",
+        method,
+        "-o",
+        out.to_str().unwrap(),
+    ]);
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+fn count(p: &Path) -> u64 {
+    pointsieve::io::las::LasInput::open(p).unwrap().header.count
+}
+
+const MODES: [&str; 5] = ["remove", "classify", "withheld", "score", "smooth"];
+
+// ----------------------------------------------------------------- LAS 1.4 counts
+
+/// Legacy and 64-bit counts disagree: the one the point data holds is used, with a
+/// warning naming both; neither fitting is exit 2. bf1e084 used the 64-bit count
+/// silently and dropped 2000 of 3000 records.
+#[test]
+fn las14_counts_disagree_las() {
+    let d = TempDir::new("lr-count-las");
+    let base = build(&Spec {
+        minor: 4,
+        fmt: 1,
+        n: 3000,
+        ..Default::default()
+    });
+    for (case, legacy, c64, want) in [
+        ("c64-short", 3000u32, 1000u64, Some(3000u64)),
+        ("legacy-short", 1000, 3000, Some(3000)),
+        ("c64-long", 3000, 5000, Some(3000)),
+        ("both-long", 4000, 5000, None),
+    ] {
+        let mut b = base.clone();
+        put(&mut b, 107, &legacy.to_le_bytes());
+        put(&mut b, 247, &c64.to_le_bytes());
+        let inp = write(&d, &format!("{case}.las"), &b);
+        let out = d.join(&format!("{case}-out.las"));
+        match want {
+            Some(n) => {
+                let err = denoise(&inp, &out, "classify");
+                assert_eq!(count(&out), n, "{case}: {err}");
+                assert!(
+                    err.contains("warning")
+                        && err.contains(&format!("legacy point count {legacy}"))
+                        && err.contains(&format!("64-bit point count {c64}"))
+                        && err.contains(&format!("using {n}")),
+                    "{case}: {err}"
+                );
+                let info = ok(&["info", &inp]);
+                let s = String::from_utf8_lossy(&info.stdout);
+                assert!(s.contains(&format!("points: {n}")), "{case}: {s}");
+            }
+            None => {
+                let o = run(&["denoise", &inp, "-o", out.to_str().unwrap()]);
+                let err = String::from_utf8_lossy(&o.stderr);
+                assert_eq!(o.status.code(), Some(2), "{case}: {err}");
+                assert!(err.contains("neither fits"), "{case}: {err}");
+            }
+        }
+    }
+    // One count (the legacy one 0, as laspy writes LAS 1.4) shorter than the records:
+    // the header's count is used and the records it leaves out are named.
+    let mut b = base.clone();
+    put(&mut b, 107, &0u32.to_le_bytes());
+    put(&mut b, 247, &1000u64.to_le_bytes());
+    let inp = write(&d, "leftover.las", &b);
+    let out = d.join("leftover-out.las");
+    let err = denoise(&inp, &out, "classify");
+    assert_eq!(count(&out), 1000);
+    assert!(
+        err.contains("holds 3000 complete records but the header counts 1000"),
+        "{err}"
+    );
+}
+
+/// The same for LAZ: the chunk table decides.
+#[test]
+fn las14_counts_disagree_laz() {
+    let d = TempDir::new("lr-count-laz");
+    let inp = write(
+        &d,
+        "a.las",
+        &build(&Spec {
+            minor: 4,
+            fmt: 1,
+            n: 3000,
+            ..Default::default()
+        }),
+    );
+    let laz = d.join("a.laz");
+    denoise(&inp, &laz, "classify");
+    let mut b = read(&laz);
+    assert_eq!(u32_at(&b, 107), 3000);
+    put(&mut b, 247, &1000u64.to_le_bytes());
+    let bad = write(&d, "b.laz", &b);
+    let out = d.join("b-out.laz");
+    let err = denoise(&bad, &out, "classify");
+    assert_eq!(count(&out), 3000, "{err}");
+    assert!(
+        err.contains("using 3000") && err.contains("LAZ chunk table"),
+        "{err}"
+    );
+}
+
+// ----------------------------------------------------------------- negative scale
+
+/// A negative X scale: the output header's bounds are those of the scaled values
+/// (bf1e084 wrote min x > max x), in every mode, LAS and LAZ.
+#[test]
+fn negative_scale_bounds() {
+    let d = TempDir::new("lr-negscale");
+    let inp = write(
+        &d,
+        "neg.las",
+        &build(&Spec {
+            minor: 2,
+            fmt: 1,
+            n: 2000,
+            scale_x: Some(-0.001),
+            ..Default::default()
+        }),
+    );
+    for mode in MODES {
+        for ext in ["las", "laz"] {
+            let out = d.join(&format!("o-{mode}.{ext}"));
+            denoise(&inp, &out, mode);
+            let (f, recs) = records(&out);
+            let b = read(&out);
+            let (min, max) = (f64_at(&b, 187), f64_at(&b, 179));
+            let xs: Vec<f64> = recs
+                .iter()
+                .map(|r| i32::from_le_bytes(r[0..4].try_into().unwrap()) as f64 * -0.001)
+                .collect();
+            let lo = xs.iter().cloned().fold(f64::MAX, f64::min);
+            let hi = xs.iter().cloned().fold(f64::MIN, f64::max);
+            assert!(min <= max, "{mode} {ext}: min {min} > max {max}");
+            assert!(
+                (min - lo).abs() < 1e-9 && (max - hi).abs() < 1e-9,
+                "{mode} {ext}: header [{min}, {max}], data [{lo}, {hi}]"
+            );
+            assert_eq!(f.header.scale[0], -0.001);
+        }
+    }
+}
+
+// ----------------------------------------------------------------- waveforms
+
+fn waveform_record(len: usize) -> Vec<u8> {
+    let payload: Vec<u8> = (0..len).map(|i| (i * 7 % 251) as u8).collect();
+    vlr("LASF_Spec", 65535, &payload, true)
+}
+
+/// Where header byte 227 points in `out`, and that the record there is `want`.
+fn assert_waveform(out: &Path, want: &[u8], what: &str) {
+    let b = read(out);
+    let at = u64_at(&b, 227) as usize;
+    assert!(
+        at > 0 && at + want.len() <= b.len(),
+        "{what}: waveform offset {at}, file {}",
+        b.len()
+    );
+    assert_eq!(&b[at..at + want.len()], want, "{what}: waveform bytes");
+    assert_eq!(u16_at(&b, 6) & 2, 2, "{what}: internal-waveform bit");
+}
+
+/// LAS 1.3 and 1.4 with internal waveform packets: the packet record is copied after
+/// the points (1.4: as its EVLR) and byte 227 points at it, in every mode, LAS and LAZ.
+/// bf1e084 dropped the 1.3 record and left byte 227 dangling (1.4: stale).
+#[test]
+fn internal_waveforms_kept() {
+    let d = TempDir::new("lr-wave");
+    let wf = waveform_record(300);
+    let other = vlr("pointsieve-test", 9, b"after the waveforms", true);
+    let v13 = build(&Spec {
+        minor: 3,
+        fmt: 4,
+        n: 1500,
+        vlrs: vec![vlr("LASF_Spec", 100, &[0u8; 26], false)],
+        waveform13: Some(wf.clone()),
+        ..Default::default()
+    });
+    let v14 = build(&Spec {
+        minor: 4,
+        fmt: 9,
+        n: 1500,
+        vlrs: vec![vlr("LASF_Spec", 100, &[0u8; 26], false)],
+        evlrs: vec![wf.clone(), other.clone()],
+        waveform14: true,
+        ..Default::default()
+    });
+    for (name, bytes) in [("w13.las", &v13), ("w14.las", &v14)] {
+        let inp = write(&d, name, bytes);
+        for mode in MODES {
+            for ext in ["las", "laz"] {
+                let out = d.join(&format!("{name}-{mode}.{ext}"));
+                denoise(&inp, &out, mode);
+                assert_waveform(&out, &wf, &format!("{name} {mode} {ext}"));
+                if name == "w14.las" {
+                    let b = read(&out);
+                    let e = u64_at(&b, 235) as usize;
+                    assert_eq!(e, u64_at(&b, 227) as usize, "{mode} {ext}: first EVLR");
+                    assert_eq!(&b[b.len() - other.len()..], &other[..]);
+                }
+            }
+        }
+    }
+    // Internal waveforms announced where no record is: refused, exit 2, file named.
+    let mut b = v13.clone();
+    let len = b.len() as u64;
+    put(&mut b, 227, &(len + 100).to_le_bytes());
+    let inp = write(&d, "w13-bad.las", &b);
+    let o = run(&["denoise", &inp, "-o", d.join("bad.las").to_str().unwrap()]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("w13-bad.las") && err.contains("internal waveform data"),
+        "{err}"
+    );
+}
+
+// ----------------------------------------------------------------- COPC
+
+/// COPC structures are dropped from every LAS/LAZ output (records move), with a note.
+#[test]
+fn copc_index_dropped() {
+    let d = TempDir::new("lr-copc");
+    let inp = write(
+        &d,
+        "c.las",
+        &build(&Spec {
+            minor: 4,
+            fmt: 6,
+            n: 1000,
+            vlrs: vec![
+                vlr("copc", 1, &[1u8; 160], false),
+                vlr("pointsieve-test", 3, b"kept", false),
+            ],
+            evlrs: vec![
+                vlr("copc", 1000, &[2u8; 32], true),
+                vlr("pointsieve-test", 4, b"kept too", true),
+            ],
+            ..Default::default()
+        }),
+    );
+    for mode in MODES {
+        for ext in ["las", "laz"] {
+            let out = d.join(&format!("o-{mode}.{ext}"));
+            let err = denoise(&inp, &out, mode);
+            assert!(err.contains("is COPC") && err.contains("drop"), "{err}");
+            let f = pointsieve::io::las::LasInput::open(&out).unwrap();
+            let ids: Vec<(String, u16)> = f
+                .vlrs
+                .iter()
+                .chain(&f.evlrs)
+                .map(|v| (v.user_id.clone(), v.record_id))
+                .filter(|v| v.0 != "laszip encoded" && v.0 != "LASF_Spec")
+                .collect();
+            assert_eq!(
+                ids,
+                vec![
+                    ("pointsieve-test".to_string(), 3),
+                    ("pointsieve-test".to_string(), 4)
+                ],
+                "{mode} {ext}"
+            );
+        }
+    }
+}
+
+// ----------------------------------------------------------------- pre-point bytes
+
+/// Bytes between the last VLR and the points (user padding, LAS 1.0's 0xCCDD) are
+/// kept in every mode and format; an output of a LAS 1.0 file without them gets the
+/// signature. bf1e084 dropped them.
+#[test]
+fn pre_point_bytes_kept() {
+    let d = TempDir::new("lr-gap");
+    let pad: Vec<u8> = (0..2400).map(|i| (i % 253) as u8).collect();
+    let cases = [
+        (
+            "pad.las",
+            2u8,
+            vec![vlr("pointsieve-test", 1, b"v", false)],
+            pad,
+        ),
+        ("ccdd.las", 0, vec![], vec![0xDD, 0xCC]),
+        ("pad14.las", 4, vec![], vec![0xAB; 2]),
+    ];
+    for (name, minor, vlrs, gap) in cases {
+        let inp = write(
+            &d,
+            name,
+            &build(&Spec {
+                minor,
+                fmt: if minor == 4 { 7 } else { 1 },
+                n: 1000,
+                vlrs,
+                gap: gap.clone(),
+                ..Default::default()
+            }),
+        );
+        for mode in MODES {
+            for ext in ["las", "laz"] {
+                let out = d.join(&format!("{name}-{mode}.{ext}"));
+                denoise(&inp, &out, mode);
+                let f = pointsieve::io::las::LasInput::open(&out).unwrap();
+                let b = read(&out);
+                let otp = f.header.offset_to_points as usize;
+                let end = f.header.raw.len() + f.vlrs.iter().map(|v| v.raw.len()).sum::<usize>();
+                assert_eq!(&b[end..otp], &gap[..], "{name} {mode} {ext}");
+            }
+        }
+    }
+    // LAS 1.0 without its start signature: the output has it.
+    let inp = write(
+        &d,
+        "bare10.las",
+        &build(&Spec {
+            minor: 0,
+            fmt: 1,
+            n: 500,
+            ..Default::default()
+        }),
+    );
+    let out = d.join("bare10-out.las");
+    denoise(&inp, &out, "classify");
+    let b = read(&out);
+    assert_eq!(u32_at(&b, 96), 229);
+    assert_eq!(&b[227..229], &[0xDD, 0xCC]);
+}
+
+// ----------------------------------------------------------------- messages
+
+/// Point-wise LASzip (compressor 1, no chunk table): said so, before any chunk table
+/// is read. tests/data/pointwise_laszip_1.2r0.laz is PDAL's
+/// test/data/laz/simple-laszip-compressor-version-1.2r0.laz (bf1e084: "chunk table
+/// offset … lies outside the file").
+#[test]
+fn pointwise_laszip_refused() {
+    let f = data("pointwise_laszip_1.2r0.laz");
+    for cmd in [
+        vec!["info"],
+        vec!["denoise", "-o", "/tmp/pointsieve-never.las"],
+    ] {
+        let mut args = vec![cmd[0], f.to_str().unwrap()];
+        args.extend(&cmd[1..]);
+        let o = run(&args);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(2), "{err}");
+        assert!(
+            err.contains(
+                "point-wise LASzip (compressor 1) is not supported; re-compress with laszip or pdal translate"
+            ),
+            "{err}"
+        );
+    }
+    // A chunked file whose laszip VLR says compressor 1: the compressor is checked first.
+    let d = TempDir::new("lr-pointwise");
+    let inp = write(
+        &d,
+        "a.las",
+        &build(&Spec {
+            minor: 2,
+            fmt: 1,
+            n: 300,
+            ..Default::default()
+        }),
+    );
+    let laz = d.join("a.laz");
+    denoise(&inp, &laz, "classify");
+    let mut b = read(&laz);
+    put(&mut b, 227 + 54, &1u16.to_le_bytes());
+    let bad = write(&d, "b.laz", &b);
+    let o = run(&["info", &bad]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(err.contains("point-wise LASzip (compressor 1)"), "{err}");
+}
+
+/// An offset to point data inside the header is said to be inside the header; one
+/// past the end of the file, beyond it.
+#[test]
+fn offset_to_points_messages() {
+    let d = TempDir::new("lr-offset");
+    let b = build(&Spec {
+        minor: 2,
+        fmt: 1,
+        n: 200,
+        ..Default::default()
+    });
+    for (v, want) in [
+        (
+            100u32,
+            "offset to point data 100 lies inside the header (227 bytes)",
+        ),
+        (b.len() as u32 + 10, "lies beyond the end of the file"),
+    ] {
+        let mut c = b.clone();
+        put(&mut c, 96, &v.to_le_bytes());
+        let inp = write(&d, &format!("o{v}.las"), &c);
+        let o = run(&["info", &inp]);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(2), "{err}");
+        assert!(err.contains(want), "{err}");
+    }
+}
