@@ -271,6 +271,14 @@ fn las14_counts_disagree_laz() {
         err.contains("using 3000") && err.contains("LAZ chunk table"),
         "{err}"
     );
+    // A huge 64-bit count (fuzz, tests/robustness.rs) next to a legacy count the chunks
+    // hold: the legacy count is used.
+    put(&mut b, 247, &(1u64 << 61).to_le_bytes());
+    let bad = write(&d, "c.laz", &b);
+    let out = d.join("c-out.laz");
+    let err = denoise(&bad, &out, "classify");
+    assert_eq!(count(&out), 3000, "{err}");
+    assert!(err.contains("using 3000"), "{err}");
 }
 
 // ----------------------------------------------------------------- negative scale

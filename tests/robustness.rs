@@ -1049,6 +1049,9 @@ fn fuzz_laz14_point_count_huge() {
     ] {
         let mut c = b.clone();
         put(&mut c, 247, &n.to_le_bytes());
+        // The huge count alone: with the legacy count intact the two disagree and the
+        // legacy one, which the chunk table holds, is used (tests/las_robust.rs).
+        put(&mut c, 107, &0u32.to_le_bytes());
         let p = t.join(&format!("count-{case}.laz"));
         std::fs::write(&p, &c).unwrap();
         expect_bad_input(&format!("laz14-count-{case}"), &p);

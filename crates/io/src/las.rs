@@ -391,7 +391,13 @@ impl LasInput {
             if let Some(i) = evlr_at.iter().position(|&a| a == waveform_at) {
                 waveform_evlr = Some(i);
             } else if version.1 == 3
-                && waveform_at >= offset_to_points as u64
+                && waveform_at
+                    >= offset_to_points as u64
+                        + if compressed {
+                            0
+                        } else {
+                            count.saturating_mul(record_len as u64)
+                        }
                 && waveform_at.checked_add(60).is_some_and(|e| e <= file_len)
                 && (60 + u64_at(bytes, waveform_at as usize + 20))
                     .checked_add(waveform_at)
