@@ -412,6 +412,7 @@ fn copc_index_dropped() {
             n: 1000,
             vlrs: vec![
                 vlr("copc", 1, &[1u8; 160], false),
+                vlr("copc", 10000, &[3u8; 48], false),
                 vlr("pointsieve-test", 3, b"kept", false),
             ],
             evlrs: vec![
@@ -449,8 +450,8 @@ fn copc_index_dropped() {
 // ----------------------------------------------------------------- pre-point bytes
 
 /// Bytes between the last VLR and the points (user padding, LAS 1.0's 0xCCDD) are
-/// kept in every mode and format; an output of a LAS 1.0 file without them gets the
-/// signature. bf1e084 dropped them.
+/// kept in every mode and format (none added where the input had none). bf1e084
+/// dropped them.
 #[test]
 fn pre_point_bytes_kept() {
     let d = TempDir::new("lr-gap");
@@ -490,7 +491,7 @@ fn pre_point_bytes_kept() {
             }
         }
     }
-    // LAS 1.0 without its start signature: the output has it.
+    // LAS 1.0 without its start signature: none is invented.
     let inp = write(
         &d,
         "bare10.las",
@@ -503,9 +504,7 @@ fn pre_point_bytes_kept() {
     );
     let out = d.join("bare10-out.las");
     denoise(&inp, &out, "classify");
-    let b = read(&out);
-    assert_eq!(u32_at(&b, 96), 229);
-    assert_eq!(&b[227..229], &[0xDD, 0xCC]);
+    assert_eq!(u32_at(&read(&out), 96), 227);
 }
 
 // ----------------------------------------------------------------- messages

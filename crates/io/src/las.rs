@@ -143,10 +143,11 @@ impl Vlr {
     fn is_laszip(&self) -> bool {
         self.raw[2..18].starts_with(LASZIP_USER) && self.record_id == LASZIP_RECORD
     }
-    /// The COPC info VLR ("copc", 1) or hierarchy EVLR ("copc", 1000): they locate
+    /// A COPC record: the info VLR ("copc", 1) and hierarchy EVLR ("copc", 1000) locate
     /// records by byte offset, so they are wrong in any file whose records were rewritten.
+    /// Any other "copc" record (PDAL's extents, 10000) describes the old records too.
     pub fn is_copc(&self) -> bool {
-        self.user_id == "copc" && (self.record_id == 1 || self.record_id == 1000)
+        self.user_id == "copc"
     }
 }
 
@@ -982,14 +983,10 @@ impl LasWriter {
         let (staged, file) = Staged::create(path, temps)?;
         let mut out = BufWriter::with_capacity(1 << 20, file);
         let vlr_bytes: usize = vlrs.iter().map(|v| v.raw.len()).sum();
-        // Bytes between the last VLR and the points (user data, LAS 1.0's start
-        // signature) follow the output's last VLR, as las2las keeps them; LAS 1.0
-        // requires the 0xCCDD signature there.
-        let pre: &[u8] = if h.pre_points.is_empty() && h.version == (1, 0) {
-            &[0xDD, 0xCC]
-        } else {
-            &h.pre_points
-        };
+        // Bytes between the last VLR and the points (user data, LAS 1.0's 0xCCDD start
+        // signature) follow the output's last VLR, as las2las keeps them. None are
+        // invented: a LAS 1.0 file without the signature stays without it.
+        let pre: &[u8] = &h.pre_points;
         let offset_to_points = u32::try_from(h.raw.len() + vlr_bytes + pre.len())
             .map_err(|_| Error::Config(format!("{}: VLRs beyond 4 GiB", path.display())))?;
         let w = |e| Error::io(path, e);
