@@ -155,6 +155,10 @@ fn denoise(input: &Path, out: &Path, mode: &str) -> std::process::Output {
         "4",
         "--passes",
         "1",
+        // The paper's rule: these tests are about what the writer keeps, on tiny clouds
+        // whose one outlier that rule removes in one pass.
+        "--threshold",
+        "paper",
         "--mode",
         mode,
     ])
