@@ -425,63 +425,35 @@ impl PassCx<'_> {
         f: impl Fn(&Chunk, &Index) -> Scores + Sync,
         resolve: impl Fn(&Store, &[PointState], PointId, [f64; 3], f64) -> f64 + Sync,
     ) -> Result<Moments> {
-        let plan = self.plan(halo);
-        self.chunks = plan.len();
-        let score = self.score.as_mut_slice();
-        let fp = self.fp;
-        let mut moments = Moments::default();
-        let mut resolved = 0u64;
-        let (store, state) = (self.store, self.state);
-        self.loaded = for_each_chunk(
-            store,
-            state,
-            &plan,
+        self.sweep_some(
             halo,
-            self.pass,
-            self.cancel,
-            self.progress,
-            |c, idx| {
-                let s = f(c, idx);
-                let bad: Vec<usize> = (0..c.len()).filter(|&i| c.core[i] && !s.valid[i]).collect();
-                // Exact answers for what the chunk could not certify, in parallel.
-                let exact: Vec<f64> = bad
-                    .par_iter()
-                    .map(|&i| resolve(store, state, c.id[i], c.pos(i), s.reach[i]))
-                    .collect();
-                resolved += bad.len() as u64;
-                for i in (0..c.len()).filter(|&i| c.core[i] && s.valid[i]) {
-                    score[c.slot[i].index()] = s.value[i];
-                    moments.push(fp.quantise(s.value[i]));
-                }
-                for (&i, &v) in bad.iter().zip(&exact) {
-                    score[c.slot[i].index()] = v;
-                    moments.push(fp.quantise(v));
-                }
-                Ok(())
-            },
-        )?;
-        self.resolved += resolved;
-        Ok(moments)
+            None,
+            None,
+            |c, idx, _| f(c, idx),
+            |store, state, gid, pos, reach| (resolve(store, state, gid, pos, reach), reach),
+        )
     }
 
-    /// Like [`PassCx::sweep`], for the alive points whose slot is `pick`ed only: chunks
-    /// without such a core point are not loaded, the other points keep their score. Each
-    /// computed point's reach (its k-th neighbour distance, from [`Scores::reach`] or
-    /// the exact search) is stored by slot in `reach_out`. `f` gets the chunk, its index
-    /// and the mask of points to compute; `resolve` returns (score, reach). Returns the
-    /// moments of every alive point's score afterwards.
+    /// Like [`PassCx::sweep`], for the alive points whose slot is `pick`ed only (all of
+    /// them with `None`): chunks without such a core point are not loaded, the other
+    /// points keep their score. Each computed point's reach (its k-th neighbour
+    /// distance, from [`Scores::reach`] or the exact search) is stored by slot in
+    /// `reach_out` if given. `f` gets the chunk, its index and the mask of points to
+    /// compute; `resolve` returns (score, reach). Returns the moments of every alive
+    /// point's score afterwards (integer sums: the same whatever the order).
     pub fn sweep_some(
         &mut self,
         halo: f64,
-        pick: &[u8],
-        reach_out: &mut [f64],
+        pick: Option<&[u8]>,
+        mut reach_out: Option<&mut [f64]>,
         f: impl Fn(&Chunk, &Index, &[bool]) -> Scores + Sync,
         resolve: impl Fn(&Store, &[PointState], PointId, [f64; 3], f64) -> (f64, f64) + Sync,
     ) -> Result<Moments> {
+        let picked = |s: usize| pick.is_none_or(|p| p[s] != 0);
         let plan: Vec<CellBox> = self
             .plan(halo)
             .into_iter()
-            .filter(|b| self.store.any_in_core(b, |s| pick[s] != 0))
+            .filter(|b| pick.is_none() || self.store.any_in_core(b, picked))
             .collect();
         self.chunks = plan.len();
         let score = self.score.as_mut_slice();
@@ -497,7 +469,7 @@ impl PassCx<'_> {
             self.progress,
             |c, idx| {
                 let select: Vec<bool> = (0..c.len())
-                    .map(|i| c.core[i] && pick[c.slot[i].index()] != 0)
+                    .map(|i| c.core[i] && picked(c.slot[i].index()))
                     .collect();
                 let s = f(c, idx, &select);
                 let bad: Vec<usize> = (0..c.len()).filter(|&i| select[i] && !s.valid[i]).collect();
@@ -506,13 +478,15 @@ impl PassCx<'_> {
                     .map(|&i| resolve(store, state, c.id[i], c.pos(i), s.reach[i]))
                     .collect();
                 resolved += bad.len() as u64;
-                for i in (0..c.len()).filter(|&i| select[i] && s.valid[i]) {
-                    score[c.slot[i].index()] = s.value[i];
-                    reach_out[c.slot[i].index()] = s.reach[i];
-                }
-                for (&i, &(v, r)) in bad.iter().zip(&exact) {
+                let computed = (0..c.len())
+                    .filter(|&i| select[i] && s.valid[i])
+                    .map(|i| (i, s.value[i], s.reach[i]))
+                    .chain(bad.iter().zip(&exact).map(|(&i, &(v, r))| (i, v, r)));
+                for (i, v, r) in computed {
                     score[c.slot[i].index()] = v;
-                    reach_out[c.slot[i].index()] = r;
+                    if let Some(out) = reach_out.as_deref_mut() {
+                        out[c.slot[i].index()] = r;
+                    }
                 }
                 Ok(())
             },

@@ -7,7 +7,7 @@
 //! the normal of the smoothed neighbourhood. Nothing here depends on a chunk plan.
 
 use super::clusters;
-use super::sor::{gaussian_threshold, too_few};
+use super::sor::{gaussian_threshold, sor_sweep, too_few};
 use super::{Detector, Needs, Rule};
 use crate::Slot;
 use crate::engine::PassCx;
@@ -15,7 +15,7 @@ use crate::graph::{BLOCK, Graph};
 use crate::scratch::{Scratch, ScratchVec};
 use pointsieve_core::Result;
 use pointsieve_core::clusters::ClusterRule;
-use pointsieve_core::detect::{hood_weights, plane_z_scores, sor_scores};
+use pointsieve_core::detect::{hood_weights, plane_z_scores};
 use pointsieve_core::normal::pca_normal;
 use pointsieve_core::normal::plane_z;
 use pointsieve_core::params::{ShiftKind, ShiftParams, ShiftRule};
@@ -257,16 +257,10 @@ impl Shift {
     /// Density outliers of the alive points: mean distance to the 16 nearest above
     /// its mean + 4σ (one SOR sweep into the score array).
     fn density(&self, cx: &mut PassCx) -> Result<Vec<Slot>> {
-        let k = DENSITY_K;
-        let halo = cx.knn_halo(k);
-        let m = cx.sweep(
-            halo,
-            |c, idx| sor_scores(c, idx, k),
-            |store, state, gid, pos, reach| {
-                let nn = store.knn_exact(pos, gid, k, state, reach);
-                nn.iter().map(|c| c.0.sqrt()).sum::<f64>() / nn.len().max(1) as f64
-            },
-        )?;
+        // The pass's reported halo stays the graph sweep's.
+        let halo = cx.report.halo;
+        let m = sor_sweep(cx, DENSITY_K)?;
+        cx.report.halo = halo;
         let t = gaussian_threshold(
             m.mean(cx.fp()),
             m.std_dev(cx.fp()),
@@ -317,8 +311,8 @@ impl Shift {
         cx.report.halo = halo;
         let m = cx.sweep_some(
             halo,
-            pick.as_slice(),
-            reach.as_mut_slice(),
+            Some(pick.as_slice()),
+            Some(reach.as_mut_slice()),
             |c, idx, select| plane_z_scores(c, idx, k, floor, select),
             |store, state, gid, pos, reach| {
                 let nn = store.knn_exact(pos, gid, k, state, reach);

@@ -6,6 +6,7 @@ use crate::engine::PassCx;
 use pointsieve_core::Result;
 use pointsieve_core::detect::sor_scores;
 use pointsieve_core::params::SorParams;
+use pointsieve_core::stats::Moments;
 
 /// The SOR detector.
 pub struct Sor {
@@ -40,16 +41,7 @@ impl Detector for Sor {
             cx.warn(too_few(cx.pass(), alive, k));
             return Ok(Rule::Stop);
         }
-        let halo = cx.knn_halo(k);
-        cx.report.halo = halo;
-        let m = cx.sweep(
-            halo,
-            |c, idx| sor_scores(c, idx, k),
-            |store, state, gid, pos, reach| {
-                let nn = store.knn_exact(pos, gid, k, state, reach);
-                nn.iter().map(|c| c.0.sqrt()).sum::<f64>() / nn.len().max(1) as f64
-            },
-        )?;
+        let m = sor_sweep(cx, k)?;
         let (mean, sd) = (m.mean(cx.fp()), m.std_dev(cx.fp()));
         cx.report.mean = mean;
         cx.report.std_dev = sd;
@@ -60,6 +52,21 @@ impl Detector for Sor {
             cx.quantum(),
         )))
     }
+}
+
+/// One sweep of SOR scores (mean distance to the k nearest) of every alive point into
+/// the score array; returns their moments. Records the halo in the pass report.
+pub(crate) fn sor_sweep(cx: &mut PassCx, k: usize) -> Result<Moments> {
+    let halo = cx.knn_halo(k);
+    cx.report.halo = halo;
+    cx.sweep(
+        halo,
+        |c, idx| sor_scores(c, idx, k),
+        |store, state, gid, pos, reach| {
+            let nn = store.knn_exact(pos, gid, k, state, reach);
+            nn.iter().map(|c| c.0.sqrt()).sum::<f64>() / nn.len().max(1) as f64
+        },
+    )
 }
 
 /// The warning of a pass with too few points for k-NN.
