@@ -166,8 +166,9 @@ fn every_version_and_format_in_every_mode() {
             .collect();
         assert_eq!(rem.len(), kept.len());
         assert!(rem.iter().zip(kept).all(|(a, b)| a == b));
-        // LAZ output decodes to the same records as LAS output (formats the laz crate writes).
-        if ![4u8, 5, 9, 10].contains(&fmt) {
+        // LAZ output decodes to the same records as LAS output, for every format
+        // (waveform formats 4, 5, 9, 10 included: the README once said otherwise).
+        {
             let (zf, laz) = run_mode("remove", "laz");
             assert!(zf.header.compressed);
             assert!(
