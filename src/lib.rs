@@ -24,7 +24,9 @@ pub mod plan;
 pub mod report;
 pub mod run;
 pub mod stale;
+pub mod stdin;
 pub mod synth;
+pub mod vpc;
 
 pub use config::Config;
 pub use pointsieve_core as core;

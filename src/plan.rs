@@ -4,15 +4,48 @@
 //! here, with exit code 2 and nothing written.
 
 use crate::config::{Config, Mode};
+use crate::stdin;
+use crate::vpc::Vpc;
 use pointsieve_core::{Error, Result};
 use std::path::{Path, PathBuf};
 
 /// Output formats, from the extension.
 pub use pointsieve_io::output::Kind;
 
+/// One input of the run, after `.vpc` files were expanded into their tiles.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Input {
+    /// The file, or `-` for standard input.
+    pub path: PathBuf,
+    /// The `.vpc` it is a tile of (an index into [`OutputPlan::vpcs`]).
+    pub vpc: Option<usize>,
+}
+
+impl Input {
+    /// True for standard input.
+    pub fn is_stdin(&self) -> bool {
+        crate::stdin::is_stdin(&self.path)
+    }
+}
+
+/// A `.vpc` among the inputs.
+#[derive(Debug, Clone, PartialEq)]
+pub struct VpcPlan {
+    /// The parsed file.
+    pub vpc: Vpc,
+    /// Where its tiles start in [`OutputPlan::inputs`] (they are consecutive).
+    pub first: usize,
+    /// With `-o DIR`: the `.vpc` written over the outputs (`DIR/` + its file name).
+    pub output: Option<PathBuf>,
+}
+
 /// Where everything of a run goes.
 #[derive(Debug, Clone, PartialEq)]
 pub struct OutputPlan {
+    /// The inputs in order, `.vpc` files replaced by their tiles.
+    pub inputs: Vec<Input>,
+    /// The `.vpc` files among the inputs.
+    pub vpcs: Vec<VpcPlan>,
     /// One output per input, in input order (for `-o -`, the staging file).
     pub outputs: Vec<PathBuf>,
     /// `-o -`: the one output is copied to stdout after the run.
@@ -141,14 +174,15 @@ fn writable(dir: &Path) -> bool {
 impl OutputPlan {
     /// Resolves and checks every path of `cfg` (no point is read; only file metadata).
     pub fn make(cfg: &Config) -> Result<OutputPlan> {
+        let (inputs, mut vpcs) = expand(&cfg.inputs)?;
         // The same file given twice (or a hard link to it) would double every point.
-        for (i, a) in cfg.inputs.iter().enumerate() {
-            for b in &cfg.inputs[..i] {
-                if same_file(a, b) {
+        for (i, a) in inputs.iter().enumerate() {
+            for b in &inputs[..i] {
+                if !a.is_stdin() && !b.is_stdin() && same_file(&a.path, &b.path) {
                     return Err(refuse(format!(
                         "{} and {} are the same file: give each input once",
-                        b.display(),
-                        a.display()
+                        b.path.display(),
+                        a.path.display()
                     )));
                 }
             }
@@ -156,35 +190,61 @@ impl OutputPlan {
         let out = &cfg.output.path;
         let to_stdout = out.as_os_str() == "-";
         let outputs: Vec<PathBuf> = if to_stdout {
-            if cfg.inputs.len() != 1 {
-                return Err(refuse("-o - (stdout) takes exactly one input".into()));
+            if inputs.len() != 1 {
+                return Err(refuse(format!(
+                    "-o - (stdout) takes exactly one input, got {}{}",
+                    inputs.len(),
+                    if vpcs.is_empty() {
+                        ""
+                    } else {
+                        " (tiles of the .vpc counted)"
+                    }
+                )));
             }
             // LAS to stdout: staged in a temporary file (the header is patched at the
             // end), then copied out.
             vec![std::env::temp_dir().join(format!("pointsieve-stdout-{}.las", std::process::id()))]
-        } else if cfg.inputs.len() == 1 && !out.is_dir() {
+        } else if inputs.len() == 1 && !out.is_dir() {
             vec![out.clone()]
+        } else if inputs.len() == 1 && inputs[0].is_stdin() {
+            return Err(refuse(format!(
+                "{}: standard input (-) has no file name to write under in a folder: give -o FILE or -o -",
+                out.display()
+            )));
         } else {
             if !out.is_dir() {
                 return Err(refuse(format!(
-                    "{}: with several inputs, -o must be an existing folder",
-                    out.display()
+                    "{}: with several inputs{}, -o must be an existing folder",
+                    out.display(),
+                    if vpcs.is_empty() {
+                        ""
+                    } else {
+                        " (a .vpc's tiles)"
+                    }
                 )));
             }
-            let paths: Vec<PathBuf> = cfg
-                .inputs
+            let paths: Vec<PathBuf> = inputs
                 .iter()
-                .map(|i| out.join(i.file_name().unwrap_or_default()))
+                .map(|i| {
+                    if i.is_stdin() {
+                        out.join(STDIN_OUTPUT)
+                    } else {
+                        out.join(i.path.file_name().unwrap_or_default())
+                    }
+                })
                 .collect();
             for (i, p) in paths.iter().enumerate() {
                 if let Some(j) = paths[..i].iter().position(|q| q == p) {
                     return Err(refuse(format!(
                         "{} and {} would both be written to {}: inputs in one run need distinct file names",
-                        cfg.inputs[j].display(),
-                        cfg.inputs[i].display(),
+                        shown(&inputs[j]),
+                        shown(&inputs[i]),
                         p.display()
                     )));
                 }
+            }
+            for v in &mut vpcs {
+                v.output = Some(out.join(v.vpc.path.file_name().unwrap_or_default()));
             }
             paths
         };
@@ -207,6 +267,19 @@ impl OutputPlan {
             .iter()
             .map(|p| (resolved(p), format!("the output {}", p.display())))
             .collect();
+        for v in &vpcs {
+            if let Some(p) = &v.output {
+                check_target(p, "the written .vpc")?;
+                let r = resolved(p);
+                if let Some((_, other)) = planned.iter().find(|(q, _)| *q == r) {
+                    return Err(refuse(format!(
+                        "{}: the .vpc over the outputs would overwrite {other}",
+                        p.display()
+                    )));
+                }
+                planned.push((r, format!("the written .vpc {}", p.display())));
+            }
+        }
         for (p, what) in [(&cfg.report, "--report"), (&cfg.plot, "--plot")] {
             if let Some(p) = p {
                 check_target(p, what)?;
@@ -227,8 +300,19 @@ impl OutputPlan {
             .map(|p| (p, "--report"))
             .chain(cfg.plot.iter().map(|p| (p, "--plot")))
             .chain(outputs.iter().map(|p| (p, "output")))
+            .chain(
+                vpcs.iter()
+                    .filter_map(|v| v.output.as_ref())
+                    .map(|p| (p, "the written .vpc")),
+            )
         {
-            for i in &cfg.inputs {
+            // The inputs on disk: the files and tiles, and the .vpc files themselves.
+            let on_disk = inputs
+                .iter()
+                .filter(|i| !i.is_stdin())
+                .map(|i| &i.path)
+                .chain(vpcs.iter().map(|v| &v.vpc.path));
+            for i in on_disk {
                 if same_file(i, p) || resolved(i) == resolved(p) {
                     return Err(refuse(format!(
                         "{}: refusing to overwrite the input {} ({what})",
@@ -240,6 +324,8 @@ impl OutputPlan {
         }
         let scratch_parent = parent_of(&outputs[0]);
         Ok(OutputPlan {
+            inputs,
+            vpcs,
             outputs,
             to_stdout,
             report: cfg.report.clone(),
@@ -247,4 +333,77 @@ impl OutputPlan {
             scratch_parent,
         })
     }
+}
+
+/// The output's file name for standard input among several inputs with `-o DIR`.
+pub const STDIN_OUTPUT: &str = "stdin.las";
+
+/// An input as messages name it.
+fn shown(i: &Input) -> String {
+    if i.is_stdin() {
+        stdin::NAME.into()
+    } else {
+        i.path.display().to_string()
+    }
+}
+
+/// Replaces each `.vpc` among `given` by its tiles (each checked to exist, so a missing
+/// tile fails before any work) and checks that standard input appears at most once.
+fn expand(given: &[PathBuf]) -> Result<(Vec<Input>, Vec<VpcPlan>)> {
+    let mut inputs = Vec::new();
+    let mut vpcs: Vec<VpcPlan> = Vec::new();
+    let mut dashes = 0;
+    for g in given {
+        if stdin::is_stdin(g) {
+            dashes += 1;
+            if dashes > 1 {
+                return Err(refuse("- (standard input) may be given only once".into()));
+            }
+            if stdin::is_terminal() {
+                return Err(refuse(
+                    "- reads LAS or LAZ from standard input, but standard input is a terminal (pipe a file in)".into(),
+                ));
+            }
+            inputs.push(Input {
+                path: g.clone(),
+                vpc: None,
+            });
+        } else if crate::vpc::is_vpc(g) {
+            let vpc = Vpc::read(g)?;
+            for t in &vpc.tiles {
+                match std::fs::metadata(&t.path) {
+                    Ok(m) if m.is_file() => {}
+                    Ok(_) => {
+                        return Err(Error::bad(
+                            &t.path,
+                            format!("tile {} of {} is not a regular file", t.href, g.display()),
+                        ));
+                    }
+                    Err(e) => {
+                        return Err(Error::bad(
+                            &t.path,
+                            format!("tile {} of {} cannot be opened: {e}", t.href, g.display()),
+                        ));
+                    }
+                }
+            }
+            let idx = vpcs.len();
+            let first = inputs.len();
+            inputs.extend(vpc.tiles.iter().map(|t| Input {
+                path: t.path.clone(),
+                vpc: Some(idx),
+            }));
+            vpcs.push(VpcPlan {
+                vpc,
+                first,
+                output: None,
+            });
+        } else {
+            inputs.push(Input {
+                path: g.clone(),
+                vpc: None,
+            });
+        }
+    }
+    Ok((inputs, vpcs))
 }

@@ -63,6 +63,15 @@ pub fn run(cfg: &Config, cx: &RunContext) -> Result<RunReport> {
     pool.install(|| run_in_pool(cfg, &plan, threads, cx))
 }
 
+/// The spool file of standard input (`None` if `-` is not an input): errors, warnings
+/// and notes name it `<stdin>`.
+fn spool_path(plan: &OutputPlan, scratch: &Path) -> Option<PathBuf> {
+    plan.inputs
+        .iter()
+        .any(|i| i.is_stdin())
+        .then(|| scratch.join("stdin.spool"))
+}
+
 /// Scratch folder beside the first output, removed on drop.
 struct ScratchDir {
     dir: PathBuf,
@@ -99,11 +108,16 @@ struct Ingested {
     participating: u64,
 }
 
-fn open_inputs(cfg: &Config, plan: &OutputPlan) -> Result<Vec<Source>> {
-    let inputs: Vec<Source> = cfg
+/// Opens every input of the plan (standard input: its spool file).
+fn open_inputs(cfg: &Config, plan: &OutputPlan, spool: Option<&Path>) -> Result<Vec<Source>> {
+    let inputs: Vec<Source> = plan
         .inputs
         .iter()
-        .map(|p| Source::open(p))
+        .map(|i| match (i.is_stdin(), spool) {
+            (true, Some(s)) => Source::open(s),
+            (true, None) => Err(Error::Internal("standard input was not spooled".into())),
+            (false, _) => Source::open(&i.path),
+        })
         .collect::<Result<_>>()?;
     // One cloud needs one coordinate system: refuse before any point is read.
     if !cfg.allow_mixed_crs {
@@ -225,7 +239,64 @@ fn run_in_pool(
     cx: &RunContext,
 ) -> Result<RunReport> {
     let t0 = Instant::now();
-    let inputs = open_inputs(cfg, plan)?;
+    // Leftovers of killed runs in the folders this run writes to.
+    let mut folders = vec![plan.scratch_parent.clone()];
+    let vpc_outputs = plan.vpcs.iter().filter_map(|v| v.output.as_ref());
+    let written = plan.outputs.iter().chain(&plan.report).chain(&plan.plot);
+    folders.extend(
+        written
+            .chain(vpc_outputs)
+            .map(|p| crate::plan::parent_of(p)),
+    );
+    let stale_notes = crate::stale::clean(&folders);
+    // The scratch folder comes first: standard input is spooled into it.
+    let scratch_dir = ScratchDir::new(&plan.scratch_parent, &cx.temps)?;
+    let spool = spool_path(plan, &scratch_dir.dir);
+    let r = run_with_scratch(cfg, plan, threads, cx, &scratch_dir, spool.as_deref(), t0);
+    if let Some(s) = &spool {
+        let _ = std::fs::remove_file(s);
+        cx.temps.unregister(s);
+    }
+    match (r, &spool) {
+        (Ok(mut report), Some(s)) => {
+            report.notes.splice(0..0, stale_notes);
+            let fix = |v: &mut Vec<String>| {
+                for m in v.iter_mut() {
+                    *m = crate::stdin::rename_in_text(m, s);
+                }
+            };
+            fix(&mut report.warnings);
+            fix(&mut report.notes);
+            for i in &mut report.inputs {
+                if i.path == *s {
+                    i.path = PathBuf::from(crate::stdin::NAME);
+                }
+            }
+            Ok(report)
+        }
+        (Ok(mut report), None) => {
+            report.notes.splice(0..0, stale_notes);
+            Ok(report)
+        }
+        (Err(e), Some(s)) => Err(crate::stdin::rename_in_error(e, s)),
+        (Err(e), None) => Err(e),
+    }
+}
+
+fn run_with_scratch(
+    cfg: &Config,
+    plan: &OutputPlan,
+    threads: usize,
+    cx: &RunContext,
+    scratch_dir: &ScratchDir,
+    spool: Option<&Path>,
+    t0: Instant,
+) -> Result<RunReport> {
+    if let Some(s) = spool {
+        let got = crate::stdin::spool(&scratch_dir.dir, &cx.temps, &cx.cancel)?;
+        debug_assert_eq!(got, s);
+    }
+    let inputs = open_inputs(cfg, plan, spool)?;
     let mut report = RunReport::new(cfg, &inputs, threads);
     for i in &inputs {
         report.warnings.extend(i.warnings().iter().cloned());
@@ -233,12 +304,6 @@ fn run_in_pool(
     }
     let total: u64 = inputs.iter().map(|i| i.count()).sum();
     let n = usize::try_from(total).map_err(|_| Error::Internal("too many points".into()))?;
-    // Leftovers of killed runs in the folders this run writes to.
-    let mut folders = vec![plan.scratch_parent.clone()];
-    let written = plan.outputs.iter().chain(&plan.report).chain(&plan.plot);
-    folders.extend(written.map(|p| crate::plan::parent_of(p)));
-    report.notes.extend(crate::stale::clean(&folders));
-    let scratch_dir = ScratchDir::new(&plan.scratch_parent, &cx.temps)?;
     let scratch = Scratch::for_budget(&scratch_dir.dir, cfg.memory);
 
     let t = Instant::now();
@@ -342,6 +407,16 @@ fn run_in_pool(
         .iter()
         .filter(|s| s.removed_pass().is_some())
         .count() as u64;
+    // A .vpc over the outputs of each .vpc input (with -o DIR), staged with them.
+    for v in &plan.vpcs {
+        if let Some(path) = &v.output {
+            let outs = &report.outputs[v.first..v.first + v.vpc.tiles.len()];
+            let json = v.vpc.over_outputs(outs)?;
+            let mut text = serde_json::to_string_pretty(&json).expect("vpc serialises");
+            text.push('\n');
+            staged.push(stage_bytes(path, text.as_bytes(), &cx.temps)?);
+        }
+    }
     report.seconds = t0.elapsed().as_secs_f64();
     report.peak_rss_bytes = crate::report::peak_rss();
     if let Some(path) = &plan.report {
