@@ -77,7 +77,7 @@ pub enum ModeArg {
 /// `pointsieve denoise`.
 #[derive(Debug, Args)]
 pub struct DenoiseArgs {
-    /// Input LAS, LAZ or PLY files, recognised by their first bytes (several tiles form one cloud).
+    /// Input LAS, LAZ or PLY files, recognised by their first bytes (several tiles form one cloud); a .vpc virtual point cloud stands for its tiles; - reads LAS/LAZ from standard input (once).
     #[arg(required = true)]
     pub inputs: Vec<PathBuf>,
     /// Output file (one input) or existing folder (several inputs): .las, .laz or .ply (the format follows the extension); - for LAS on stdout.
@@ -185,7 +185,7 @@ pub struct SynthArgs {
 /// `pointsieve info`.
 #[derive(Debug, Args)]
 pub struct InfoArgs {
-    /// Input LAS, LAZ or PLY files.
+    /// Input LAS, LAZ or PLY files, or .vpc virtual point clouds (their tiles and totals).
     #[arg(required = true)]
     pub inputs: Vec<PathBuf>,
 }

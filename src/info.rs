@@ -204,6 +204,14 @@ fn describe_ply(src: &Source, p: &PlyInput, memory: u64, k: usize) -> Result<Str
 /// bytes), with a run cost estimate for a memory budget of `memory` bytes and k
 /// neighbours.
 pub fn describe(path: &Path, memory: u64, k: usize) -> Result<String> {
+    if crate::stdin::is_stdin(path) {
+        return Err(Error::Config(
+            "info reads files, not standard input (-): save the stream to a file first".into(),
+        ));
+    }
+    if crate::vpc::is_vpc(path) {
+        return describe_vpc(path, memory, k);
+    }
     let src = Source::open(path)?;
     let f = match &src {
         Source::Las(l) => l,
@@ -278,5 +286,101 @@ pub fn describe(path: &Path, memory: u64, k: usize) -> Result<String> {
     classes_line(&mut s, &classes);
     let _ = writeln!(s, "  withheld: {withheld}");
     cost_line(&mut s, h.count, memory, k);
+    Ok(s)
+}
+
+/// `info` of a virtual point cloud: each tile (its href, the file it resolves to, its
+/// format and point count, the count the `.vpc` lists), then the totals. A tile that
+/// cannot be opened is listed as missing (a denoise of the `.vpc` would refuse it).
+fn describe_vpc(path: &Path, memory: u64, k: usize) -> Result<String> {
+    let vpc = crate::vpc::Vpc::read(path)?;
+    let mut s = String::new();
+    let _ = writeln!(s, "{}", path.display());
+    let _ = writeln!(
+        s,
+        "  virtual point cloud: {} tile(s); CRS declared: {}",
+        vpc.tiles.len(),
+        vpc.crs().unwrap_or_else(|| "none".into())
+    );
+    let mut opened = Vec::new();
+    let (mut points, mut listed, mut missing) = (0u64, 0u64, 0usize);
+    let mut all_listed = true;
+    let mut lo = [f64::INFINITY; 3];
+    let mut hi = [f64::NEG_INFINITY; 3];
+    let mut ply = false;
+    for (i, t) in vpc.tiles.iter().enumerate() {
+        match t.count {
+            Some(c) => listed += c,
+            None => all_listed = false,
+        }
+        let listed_s = t
+            .count
+            .map_or_else(|| "not listed".into(), |c| format!("listed {c}"));
+        match Source::open(&t.path) {
+            Ok(src) => {
+                let differs = t.count.is_some_and(|c| c != src.count());
+                let _ = writeln!(
+                    s,
+                    "  tile {}: {} ({}): {}, {} points ({listed_s}{})",
+                    i + 1,
+                    t.href,
+                    t.path.display(),
+                    src.describe(),
+                    src.count(),
+                    if differs { ", differs" } else { "" }
+                );
+                points += src.count();
+                match &src {
+                    Source::Las(l) => {
+                        for a in 0..3 {
+                            lo[a] = lo[a].min(l.header.bounds.0[a]);
+                            hi[a] = hi[a].max(l.header.bounds.1[a]);
+                        }
+                    }
+                    Source::Ply(..) => ply = true,
+                }
+                opened.push(src);
+            }
+            Err(e) => {
+                missing += 1;
+                let _ = writeln!(s, "  tile {}: {}: MISSING ({e})", i + 1, t.href);
+            }
+        }
+    }
+    let _ = writeln!(
+        s,
+        "  points: {points} in {} readable tile(s) (the .vpc lists {listed}{})",
+        opened.len(),
+        if all_listed {
+            ""
+        } else {
+            "; some tiles list no count"
+        }
+    );
+    if missing > 0 {
+        let _ = writeln!(
+            s,
+            "  missing tiles: {missing} (a denoise of this .vpc would refuse to start)"
+        );
+    }
+    if lo[0].is_finite() {
+        let _ = writeln!(
+            s,
+            "  bounds min {lo:?} max {hi:?} (LAS headers{})",
+            if ply { "; PLY tiles not included" } else { "" }
+        );
+    }
+    let crs_line = match check_crs(&opened) {
+        Ok(()) => opened
+            .iter()
+            .find_map(|o| match o {
+                Source::Las(l) => crs(l),
+                Source::Ply(..) => None,
+            })
+            .unwrap_or_else(|| "none".into()),
+        Err(e) => format!("mixed: {e}"),
+    };
+    let _ = writeln!(s, "  CRS of the tiles: {crs_line}");
+    cost_line(&mut s, points, memory, k);
     Ok(s)
 }
