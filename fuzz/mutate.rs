@@ -21,7 +21,7 @@
 //! while the signature stays) and saved with their exact mutation ops.
 //!
 //! ```text
-//! mutate seeds DIR                      # write the seed files (LAS/LAZ 1.1–1.4) into DIR
+//! mutate seeds DIR [--ply-corpus D]     # write the seed files (LAS/LAZ 1.1–1.4, PLY) into DIR
 //! mutate run [options] SEED...          # fuzz; prints progress and a summary
 //!     --seconds S     total run time (default 60)
 //!     --jobs J        worker threads (default 2)
@@ -31,11 +31,16 @@
 //!     --out DIR       where findings are saved (default /tmp/pointsieve-fuzz-out)
 //!     --mem-mb M      address-space limit of a child, MiB (default 4096)
 //!     --timeout S     deadline of a child, seconds (default 20)
+//!     --default-pct P binary mode: P % of denoise runs with the default method (default 15;
+//!                     the others `--threshold paper`, `--method sor` or `radius`)
+//!     --clean-pct P   binary mode: P % of inputs unmutated (default 15)
+//!     (POINTSIEVE_PYTHON=python-with-laspy: every LAS/LAZ output is also read by laspy)
 //! mutate one FILE                       # child: open + read FILE, print OK/ERR
 //! mutate replay SEED OPS                # apply OPS (as printed in a finding) and write stdout
 //! ```
 
 use pointsieve::io::las::LasInput;
+use pointsieve::io::Source;
 use std::collections::BTreeMap;
 use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
@@ -872,12 +877,77 @@ pub fn make_seeds(dir: &Path, data: &Path) -> Vec<PathBuf> {
     out
 }
 
+/// trimesh's test models used as PLY seeds (`mutate seeds DIR --ply-corpus
+/// /work/conformance/corpus/trimesh`): ascii and binary little-endian, texcoords and
+/// extra face properties, a `point_list` element, comments and obj_info, 4–1024 vertices.
+const TRIMESH_SEEDS: [&str; 9] = [
+    "models__BoxTextured.ply",
+    "models__cube_blender_uv_meshlab.ply",
+    "models__mirror.ply",
+    "models__points_ascii_with_lists.ply",
+    "models__metadata.ply",
+    "models__multi.ply",
+    "models__tet.ply",
+    "models__points_emptyface.ply",
+    "models__reference.ply",
+];
+
 // ---------------------------------------------------------------- the child
 
-/// `mutate one FILE`: open and read, print the outcome on stdout.
+/// `mutate one FILE`: open and read, print the outcome on stdout. LAS/LAZ through
+/// `LasInput` (blocks must be whole records, numbered in order, and as many as the header
+/// says); PLY through `Source` (the same block checks) and then every face.
 fn child_one(path: &Path) -> i32 {
-    if path.extension().is_some_and(|e| e == "ply") {
-        println!("OK skipped (PLY: binary mode only)");
+    let mut magic = [0u8; 3];
+    let is_ply = std::fs::File::open(path)
+        .and_then(|mut f| f.read_exact(&mut magic))
+        .is_ok()
+        && &magic == b"ply";
+    if is_ply {
+        match Source::open(path) {
+            Err(e) => println!("ERR open: {e}"),
+            Ok(src) => {
+                let rl = src.record_len().max(1);
+                let mut n = 0u64;
+                let mut bad_block = false;
+                let r = src.for_each_block(|first, b| {
+                    if b.len() % rl != 0 || first != n {
+                        bad_block = true;
+                    }
+                    n += (b.len() / rl) as u64;
+                    Ok(())
+                });
+                let faces = match &src {
+                    Source::Ply(p, _, _) => {
+                        let mut k = 0u64;
+                        let vc = p.vertex_count;
+                        let mut bad_index = false;
+                        let r = p.for_each_face(|ix| {
+                            if ix.iter().any(|&i| i >= vc) {
+                                bad_index = true;
+                            }
+                            k += 1;
+                            Ok(())
+                        });
+                        r.map(|()| (k, p.face_count(), bad_index))
+                    }
+                    Source::Las(_) => Ok((0, 0, false)),
+                };
+                match (r, faces) {
+                    (Err(e), _) => println!("ERR read: {e}"),
+                    (Ok(()), _) if bad_block => println!("BADBLOCK"),
+                    (Ok(()), _) if n != src.count() => {
+                        println!("COUNT read {n} vertices, header says {}", src.count())
+                    }
+                    (Ok(()), Err(e)) => println!("ERR faces: {} {e}", path.display()),
+                    (Ok(()), Ok((_, _, true))) => println!("BADFACE an index >= vertex count"),
+                    (Ok(()), Ok((k, fc, _))) if k != fc => {
+                        println!("COUNT read {k} faces, header says {fc}")
+                    }
+                    (Ok(()), Ok((k, _, _))) => println!("OK {n} vertices {k} faces"),
+                }
+            }
+        }
         return 0;
     }
     match LasInput::open(path) {
@@ -1093,7 +1163,7 @@ fn judge_lib(o: &Outcome, path: &str) -> Option<Finding> {
         ));
     }
     let out = o.stdout.trim();
-    if out.starts_with("COUNT") || out.starts_with("BADBLOCK") {
+    if out.starts_with("COUNT") || out.starts_with("BADBLOCK") || out.starts_with("BADFACE") {
         return Some(("count-lib".into(), normalise(out), det()));
     }
     if out.starts_with("ERR") && !out.contains(path) {
@@ -1116,7 +1186,12 @@ fn leftovers(dir: &Path, allowed: &[&str]) -> Vec<String> {
         .unwrap_or_default()
 }
 
-fn judge_bin(o: &Outcome, path: &str, what: &str, outdir: Option<&Path>) -> Option<Finding> {
+fn judge_bin(
+    o: &Outcome,
+    path: &str,
+    what: &str,
+    outdir: Option<(&Path, &str)>,
+) -> Option<Finding> {
     let det = || {
         format!(
             "exit {:?} signal {:?} in {:.2}s\nstderr: {}",
@@ -1165,8 +1240,8 @@ fn judge_bin(o: &Outcome, path: &str, what: &str, outdir: Option<&Path>) -> Opti
             ));
         }
     }
-    if let Some(d) = outdir {
-        let allowed: &[&str] = if o.code == Some(0) { &["o.las"] } else { &[] };
+    if let Some((d, name)) = outdir {
+        let allowed: &[&str] = if o.code == Some(0) { &[name] } else { &[] };
         let left = leftovers(d, allowed);
         if !left.is_empty() {
             let names: Vec<String> = left.iter().map(|n| normalise(n)).collect();
@@ -1177,7 +1252,7 @@ fn judge_bin(o: &Outcome, path: &str, what: &str, outdir: Option<&Path>) -> Opti
             ));
         }
         if o.code == Some(0) {
-            let out = d.join("o.las");
+            let out = d.join(name);
             if !out.exists() {
                 return Some((
                     format!("nooutput-{what}"),
@@ -1199,6 +1274,12 @@ struct Cfg {
     mem_mb: u64,
     timeout: Duration,
     out: PathBuf,
+    /// laspy's interpreter (`POINTSIEVE_PYTHON`), to re-read LAS/LAZ outputs.
+    python: Option<PathBuf>,
+    /// Percentage of binary-mode denoise runs with the default method (adaptive rule).
+    default_pct: u64,
+    /// Percentage of binary-mode inputs left unmutated (the seed under a random plan).
+    clean_pct: u64,
 }
 
 struct Seed {
@@ -1218,18 +1299,233 @@ struct Stats {
     bin_ok: u64,
     bin_err: u64,
     per_seed: BTreeMap<String, u64>,
+    /// "KIND WHAT" → count (KIND: las, laz, ply-ascii, ply-le, ply-be, or all).
+    counts: BTreeMap<String, u64>,
     /// signature → (count, first seed, minimised ops, detail)
     findings: BTreeMap<(String, String), (u64, String, Vec<Op>, String)>,
 }
 
-/// Runs every check on one mutant; returns the findings.
+/// What binary mode runs on one mutant (fixed per mutant, so that minimising replays
+/// the same runs): the first denoise (method options, mode, output extension) and, when
+/// that mode is `score`, a second denoise of the score output.
+#[derive(Clone, Debug)]
+struct Plan {
+    method: Vec<&'static str>,
+    mode: &'static str,
+    ext: &'static str,
+    method2: Vec<&'static str>,
+    mode2: &'static str,
+    ext2: &'static str,
+}
+
+const MODES: [&str; 5] = ["remove", "classify", "withheld", "score", "smooth"];
+const EXTS: [&str; 3] = ["las", "laz", "ply"];
+
+/// Method options: `--threshold paper` or `--method sor` mostly (fast), a few radius
+/// runs, and `default_pct` % with the defaults (the adaptive rule, slower).
+fn pick_method(r: &mut Rng, default_pct: u64) -> Vec<&'static str> {
+    if r.chance(default_pct) {
+        return vec![];
+    }
+    match r.below(10) {
+        0..=4 => vec!["--threshold", "paper"],
+        5..=8 => vec!["--method", "sor"],
+        _ => vec!["--method", "radius"],
+    }
+}
+
+/// A valid run (the usage errors are not what is tested): `smooth` needs the shift
+/// method, `withheld` a LAS/LAZ output.
+fn pick_run(r: &mut Rng, default_pct: u64) -> (Vec<&'static str>, &'static str, &'static str) {
+    let mut method = pick_method(r, default_pct);
+    let mode = MODES[r.below(5) as usize];
+    let mut ext = EXTS[r.below(3) as usize];
+    if mode == "smooth" && method.first() == Some(&"--method") {
+        method = vec!["--threshold", "paper"];
+    }
+    if mode == "withheld" && ext == "ply" {
+        ext = EXTS[r.below(2) as usize];
+    }
+    (method, mode, ext)
+}
+
+fn pick_plan(r: &mut Rng, default_pct: u64) -> Plan {
+    let (method, mode, ext) = pick_run(r, default_pct);
+    let (method2, mode2, ext2) = pick_run(r, default_pct);
+    Plan { method, mode, ext, method2, mode2, ext2 }
+}
+
+/// The kind of a seed: las, laz, ply-ascii, ply-le, ply-be.
+fn kind_of(b: &[u8]) -> &'static str {
+    if b.starts_with(b"ply") {
+        let head = String::from_utf8_lossy(&b[..b.len().min(400)]).to_string();
+        if head.contains("binary_little_endian") {
+            "ply-le"
+        } else if head.contains("binary_big_endian") {
+            "ply-be"
+        } else {
+            "ply-ascii"
+        }
+    } else if b.len() > 104 && b[104] & 0xC0 != 0 {
+        "laz"
+    } else {
+        "las"
+    }
+}
+
+fn label(o: &Outcome) -> String {
+    if o.timed_out {
+        "timeout".into()
+    } else if let Some(s) = o.signal {
+        format!("signal {s}")
+    } else {
+        format!("exit {}", o.code.unwrap_or(-1))
+    }
+}
+
+/// `points: N` (LAS/LAZ) or `vertex N` / `vertices: N` (PLY) from `pointsieve info`.
+fn info_count(stdout: &str) -> Option<u64> {
+    for l in stdout.lines() {
+        let t = l.trim();
+        for key in ["points: ", "vertices: ", "element vertex "] {
+            if let Some(rest) = t.strip_prefix(key) {
+                let d: String = rest.chars().take_while(|c| c.is_ascii_digit()).collect();
+                if let Ok(n) = d.parse() {
+                    return Some(n);
+                }
+            }
+        }
+    }
+    None
+}
+
+/// laspy's check of a LAS/LAZ output: reads every point (laspy refuses duplicate
+/// extra-bytes names), the records read must equal the header count; prints `OK N`.
+const LASPY_CHECK: &str = r#"
+import sys, laspy
+f = laspy.read(sys.argv[1])
+n = len(f.points)
+h = int(f.header.point_count)
+names = list(f.point_format.dimension_names)
+if n != h:
+    sys.exit(f"laspy read {n} points, header says {h}")
+if len(names) != len(set(names)):
+    sys.exit(f"duplicate dimensions {names}")
+print("OK", n)
+"#;
+
+/// What one mutant did, counted in the summary (key → count).
+type Tally = Vec<String>;
+
+/// One `denoise` of `input` under `plan`-like options into an empty folder, then the
+/// re-reading of what it wrote: `pointsieve info OUT` (exit 0, the point count as
+/// expected) and laspy for LAS/LAZ. Returns the output when one was written.
+#[allow(clippy::too_many_arguments)]
+fn denoise_and_reread(
+    cfg: &Cfg,
+    work: &Path,
+    input: &str,
+    in_count: Option<u64>,
+    method: &[&str],
+    mode: &str,
+    ext: &str,
+    tag: &str,
+    found: &mut Vec<Finding>,
+    tally: &mut Tally,
+) -> Option<(PathBuf, Option<u64>)> {
+    let outdir = work.join(format!("out-{tag}"));
+    let _ = std::fs::remove_dir_all(&outdir);
+    std::fs::create_dir_all(&outdir).unwrap();
+    let name = format!("o.{ext}");
+    let out = outdir.join(&name);
+    let os = out.to_str().unwrap().to_string();
+    let mut args = vec![
+        "denoise", input, "-o", &os, "-q", "--threads", "1", "--passes", "2", "--mode", mode,
+    ];
+    args.extend_from_slice(method);
+    let o = run_child(&cfg.bin, &args, cfg.mem_mb, cfg.timeout);
+    let meth = if method.is_empty() { "default" } else { method[method.len() - 1] };
+    tally.push(format!("{tag} {}", label(&o)));
+    tally.push(format!("{tag} {meth} {}", label(&o)));
+    let what = format!("{tag}-{mode}.{ext}");
+    let before = found.len();
+    found.extend(judge_bin(&o, input, &what, Some((&outdir, &name))));
+    if o.code != Some(0) || found.len() > before || !out.exists() {
+        return None;
+    }
+    tally.push(format!("{tag} wrote {mode}.{ext}"));
+    // Re-open with the tool itself.
+    let ri = run_child(&cfg.bin, &["info", &os], cfg.mem_mb, cfg.timeout);
+    let before = found.len();
+    found.extend(judge_bin(&ri, &os, &format!("reinfo-{mode}.{ext}"), None));
+    if found.len() == before && ri.code != Some(0) {
+        let err = ri.stderr.lines().find(|l| l.contains("error")).unwrap_or("");
+        found.push((
+            format!("reopen-{mode}.{ext}"),
+            normalise(err.trim_start_matches(&os)),
+            format!("{tag}: {args:?}\ninfo: {}", ri.stderr.trim()),
+        ));
+    }
+    let out_count = info_count(&ri.stdout);
+    if ri.code == Some(0) {
+        tally.push(format!("{tag} reopened {mode}.{ext}"));
+        // Every mode but remove writes every point; remove writes at most all of them.
+        if let (Some(a), Some(b)) = (in_count, out_count) {
+            let bad = if mode == "remove" { b > a } else { b != a };
+            if bad {
+                found.push((
+                    format!("count-{tag}-{mode}.{ext}"),
+                    format!("{mode}: input {{n}}, output {{m}}"),
+                    format!("input {a} points, output {b}\n{args:?}"),
+                ));
+            }
+        } else if out_count.is_none() {
+            found.push((
+                format!("nocount-{tag}-{mode}.{ext}"),
+                "info prints no count".into(),
+                ri.stdout.chars().take(600).collect(),
+            ));
+        }
+    }
+    if ext != "ply" {
+        if let Some(py) = &cfg.python {
+            let lp = run_child(py, &["-c", LASPY_CHECK, &os], cfg.mem_mb.max(8192), cfg.timeout);
+            if lp.code == Some(0) && lp.stdout.starts_with("OK") {
+                tally.push(format!("{tag} laspy ok {mode}.{ext}"));
+                let n: Option<u64> = lp.stdout.split_whitespace().nth(1).and_then(|x| x.parse().ok());
+                if out_count.is_some() && n != out_count {
+                    found.push((
+                        format!("laspy-count-{tag}-{mode}.{ext}"),
+                        "laspy and info disagree".into(),
+                        format!("laspy {n:?}, info {out_count:?}\n{args:?}"),
+                    ));
+                }
+            } else {
+                let last = lp.stderr.lines().rev().find(|l| !l.trim().is_empty()).unwrap_or("");
+                found.push((
+                    format!("laspy-{tag}-{mode}.{ext}"),
+                    normalise(last),
+                    format!("{}\n{args:?}\nlaspy: {}", label(&lp), lp.stderr.trim()),
+                ));
+            }
+        }
+    }
+    // Keep the output for a second run (moved out of the folder that is reused).
+    let keep = work.join(format!("kept-{tag}.{ext}"));
+    let _ = std::fs::rename(&out, &keep);
+    let _ = std::fs::remove_dir_all(&outdir);
+    Some((keep, out_count))
+}
+
+/// Runs every check on one mutant; returns the findings, whether the library read it,
+/// and (binary mode) the tally of what happened.
 fn check(
     cfg: &Cfg,
     work: &Path,
     seed: &Seed,
     ops: &[Op],
-    bin_mode: bool,
-) -> (Vec<Finding>, bool, Option<bool>) {
+    plan: Option<&Plan>,
+) -> (Vec<Finding>, bool, Tally) {
     let ext = seed.path.extension().unwrap().to_string_lossy().to_string();
     let file = work.join(format!("in.{ext}"));
     std::fs::write(&file, apply(&seed.bytes, ops)).unwrap();
@@ -1238,35 +1534,31 @@ fn check(
     let o = run_child(&cfg.me, &["one", fs], cfg.mem_mb, cfg.timeout);
     let lib_ok = o.stdout.starts_with("OK");
     found.extend(judge_lib(&o, fs));
-    let mut bin_ok = None;
-    if bin_mode {
+    let mut tally = Vec::new();
+    if let Some(plan) = plan {
         let o = run_child(&cfg.bin, &["info", fs], cfg.mem_mb, cfg.timeout);
+        tally.push(format!("info {}", label(&o)));
         found.extend(judge_bin(&o, fs, "info", None));
-        let outdir = work.join("out");
-        let _ = std::fs::remove_dir_all(&outdir);
-        std::fs::create_dir_all(&outdir).unwrap();
-        let out = outdir.join("o.las");
-        let o = run_child(
-            &cfg.bin,
-            &[
-                "denoise",
-                fs,
-                "-o",
-                out.to_str().unwrap(),
-                "-q",
-                "--threads",
-                "1",
-                "--passes",
-                "2",
-            ],
-            cfg.mem_mb,
-            cfg.timeout,
+        let in_count = if o.code == Some(0) { info_count(&o.stdout) } else { None };
+        let first = denoise_and_reread(
+            cfg, work, fs, in_count, &plan.method, plan.mode, plan.ext, "denoise", &mut found,
+            &mut tally,
         );
-        bin_ok = Some(o.code == Some(0));
-        found.extend(judge_bin(&o, fs, "denoise", Some(&outdir)));
-        let _ = std::fs::remove_dir_all(&outdir);
+        if let Some((out, n)) = first {
+            if plan.mode == "score" {
+                let os = out.to_str().unwrap().to_string();
+                let again = denoise_and_reread(
+                    cfg, work, &os, n, &plan.method2, plan.mode2, plan.ext2, "rerun",
+                    &mut found, &mut tally,
+                );
+                if let Some((o2, _)) = again {
+                    let _ = std::fs::remove_file(o2);
+                }
+            }
+            let _ = std::fs::remove_file(out);
+        }
     }
-    (found, lib_ok, bin_ok)
+    (found, lib_ok, tally)
 }
 
 /// Drops ops one by one while the same finding (kind, signature) persists.
@@ -1276,14 +1568,14 @@ fn minimise(
     seed: &Seed,
     ops: &[Op],
     f: &Finding,
-    bin_mode: bool,
+    plan: Option<&Plan>,
 ) -> Vec<Op> {
     let mut cur = ops.to_vec();
     let mut i = 0;
     while cur.len() > 1 && i < cur.len() {
         let mut cand = cur.clone();
         cand.remove(i);
-        let (found, _, _) = check(cfg, work, seed, &cand, bin_mode);
+        let (found, _, _) = check(cfg, work, seed, &cand, plan);
         if found.iter().any(|g| g.0 == f.0 && g.1 == f.1) {
             cur = cand;
         } else {
@@ -1293,7 +1585,7 @@ fn minimise(
     cur
 }
 
-fn save(cfg: &Cfg, seed: &Seed, ops: &[Op], f: &Finding, n: u64) {
+fn save(cfg: &Cfg, seed: &Seed, ops: &[Op], f: &Finding, n: u64, plan: Option<&Plan>) {
     let slug: String = format!("{}-{}", f.0, f.1)
         .chars()
         .map(|c| if c.is_ascii_alphanumeric() { c } else { '_' })
@@ -1308,11 +1600,12 @@ fn save(cfg: &Cfg, seed: &Seed, ops: &[Op], f: &Finding, n: u64) {
     let _ = std::fs::write(
         dir.join(format!("{base}.txt")),
         format!(
-            "kind: {}\nsignature: {}\nseed: {}\nops: {}\n{}\n",
+            "kind: {}\nsignature: {}\nseed: {}\nops: {}\nplan: {:?}\n{}\n",
             f.0,
             f.1,
             seed.path.display(),
             ops_s.join(" "),
+            plan,
             f.2
         ),
     );
@@ -1359,7 +1652,13 @@ fn one_iteration(
         let bin_mode = cfg.bin_every > 0
             && small
             && (seed.layout.ply || (k / seeds.len() as u64) % cfg.bin_every == 0);
-        let (found, lib_ok, bin_ok) = check(cfg, work, seed, &ops, bin_mode);
+        // A share of binary-mode inputs unmutated: the seed itself under a random plan,
+        // so that every output mode and format (and the re-run on score outputs) is
+        // exercised on valid input too, not only on the mutants that still parse.
+        let ops = if bin_mode && rng.chance(cfg.clean_pct) { Vec::new() } else { ops };
+        let plan = bin_mode.then(|| pick_plan(rng, cfg.default_pct));
+        let (found, lib_ok, tally) = check(cfg, work, seed, &ops, plan.as_ref());
+        let kind = kind_of(&seed.bytes);
         {
             let mut s = stats.lock().unwrap();
             s.inputs += 1;
@@ -1370,9 +1669,34 @@ fn one_iteration(
             } else {
                 s.lib_err += 1
             }
-            if let Some(b) = bin_ok {
+            *s.counts.entry(format!("{kind} inputs")).or_default() += 1;
+            if ops.is_empty() {
+                *s.counts.entry(format!("{kind} inputs unmutated")).or_default() += 1;
+            }
+            *s.counts
+                .entry(format!("{kind} lib {}", if lib_ok { "ok" } else { "error" }))
+                .or_default() += 1;
+            if plan.is_some() {
                 s.bin_runs += 1;
-                if b { s.bin_ok += 1 } else { s.bin_err += 1 }
+                if tally.iter().any(|t| t == "denoise exit 0") {
+                    s.bin_ok += 1
+                } else {
+                    s.bin_err += 1
+                }
+            }
+            for t in tally {
+                // Per kind: outcomes without the mode/extension; all kinds: everything.
+                let coarse = if t.contains(" wrote ") || t.contains(" reopened ") || t.contains(" laspy ok ") {
+                    t.rsplit_once(' ').map_or(t.clone(), |(a, _)| a.to_string())
+                } else if t.split(' ').count() == 4 {
+                    String::new()
+                } else {
+                    t.clone()
+                };
+                if !coarse.is_empty() {
+                    *s.counts.entry(format!("{kind} {coarse}")).or_default() += 1;
+                }
+                *s.counts.entry(format!("all {t}")).or_default() += 1;
             }
         }
         for f in found {
@@ -1390,24 +1714,25 @@ fn one_iteration(
             };
             let n = stats.lock().unwrap().findings[&key].0;
             if new {
-                let min = minimise(cfg, work, seed, &ops, &f, bin_mode);
+                let min = minimise(cfg, work, seed, &ops, &f, plan.as_ref());
                 let ops_s: Vec<String> = min.iter().map(|o| o.to_string()).collect();
                 eprintln!(
-                    "NEW [{}] {}\n    seed {} ops {}\n    {}",
+                    "NEW [{}] {}\n    seed {} ops {}\n    plan {:?}\n    {}",
                     f.0,
                     f.1,
                     seed.name,
                     ops_s.join(" "),
+                    plan,
                     f.2.lines().take(6).collect::<Vec<_>>().join("\n    ")
                 );
-                save(cfg, seed, &min, &f, n);
+                save(cfg, seed, &min, &f, n, plan.as_ref());
                 let mut s = stats.lock().unwrap();
                 let e = s.findings.get_mut(&key).unwrap();
                 e.1 = seed.name.clone();
                 e.2 = min;
                 e.3 = f.2.clone();
             } else if n <= 3 {
-                save(cfg, seed, &ops, &f, n);
+                save(cfg, seed, &ops, &f, n, plan.as_ref());
             }
         }
     }
@@ -1429,6 +1754,9 @@ fn summary(s: &Stats, secs: f64) -> String {
     );
     for (seed, n) in &s.per_seed {
         o += &format!("  seed {seed}: {n}\n");
+    }
+    for (k, n) in &s.counts {
+        o += &format!("  {k}: {n}\n");
     }
     for ((k, sig), (n, seed, ops, _)) in &s.findings {
         let ops_s: Vec<String> = ops.iter().map(|o| o.to_string()).collect();
@@ -1453,6 +1781,8 @@ fn fuzz(args: &[String]) -> i32 {
     let mut out = PathBuf::from("/tmp/pointsieve-fuzz-out");
     let mut mem_mb = 4096;
     let mut timeout = 20u64;
+    let mut default_pct = 15u64;
+    let mut clean_pct = 15u64;
     let mut seed_paths = Vec::new();
     let mut it = args.iter();
     while let Some(a) = it.next() {
@@ -1466,6 +1796,8 @@ fn fuzz(args: &[String]) -> i32 {
             "--out" => out = PathBuf::from(val()),
             "--mem-mb" => mem_mb = val().parse().unwrap(),
             "--timeout" => timeout = val().parse().unwrap(),
+            "--default-pct" => default_pct = val().parse().unwrap(),
+            "--clean-pct" => clean_pct = val().parse().unwrap(),
             s => seed_paths.push(PathBuf::from(s)),
         }
     }
@@ -1516,7 +1848,14 @@ fn fuzz(args: &[String]) -> i32 {
         mem_mb,
         timeout: Duration::from_secs(timeout),
         out: out.clone(),
+        python: std::env::var_os("POINTSIEVE_PYTHON").map(PathBuf::from),
+        default_pct,
+        clean_pct,
     });
+    eprintln!(
+        "laspy check: {}",
+        cfg.python.as_ref().map_or("off (POINTSIEVE_PYTHON unset)".into(), |p| p.display().to_string())
+    );
     let seeds = Arc::new(seeds);
     let stats = Arc::new(Mutex::new(Stats::default()));
     let t0 = Instant::now();
@@ -1556,8 +1895,24 @@ fn main() {
         Some("one") => child_one(Path::new(&args[1])),
         Some("seeds") => {
             let data = Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/data");
-            for p in make_seeds(Path::new(&args[1]), &data) {
+            let dir = Path::new(&args[1]);
+            for p in make_seeds(dir, &data) {
                 println!("{}", p.display());
+            }
+            // `--ply-corpus DIR`: small real PLYs (trimesh's test models) as seeds too.
+            if args.get(2).map(|s| s.as_str()) == Some("--ply-corpus") {
+                let corpus = Path::new(&args[3]);
+                for name in TRIMESH_SEEDS {
+                    let src = corpus.join(name);
+                    if !src.exists() {
+                        eprintln!("{}: missing, skipped", src.display());
+                        continue;
+                    }
+                    let p = dir.join(format!("trimesh_{}", name.trim_start_matches("models__")));
+                    let _ = std::fs::remove_file(&p);
+                    std::fs::copy(&src, &p).unwrap();
+                    println!("{}", p.display());
+                }
             }
             0
         }
