@@ -218,10 +218,14 @@ pub struct Layout {
 impl Layout {
     pub fn of(b: &[u8]) -> Layout {
         if b.starts_with(b"ply") {
+            // "end_header\n" or "end_header\r\n" (trimesh's metadata.ply has CRLF lines).
             let end = b
-                .windows(11)
-                .position(|w| w == b"end_header\n")
-                .map(|p| p + 11)
+                .windows(10)
+                .position(|w| w == b"end_header")
+                .map(|p| {
+                    let rest = &b[p + 10..];
+                    p + 10 + if rest.starts_with(b"\r\n") { 2 } else { usize::from(rest.starts_with(b"\n")) }
+                })
                 .unwrap_or(0);
             return Layout {
                 len: b.len(),
@@ -623,6 +627,9 @@ fn one_ply_op(r: &mut Rng, b: &[u8], l: &Layout) -> Op {
                 )
                 .filter(|&i| i < hdr.len())
                 .collect();
+            if starts.is_empty() {
+                return flip(r, 0, len);
+            }
             let a = starts[r.range(0, starts.len())];
             let e = (a..hdr.len())
                 .find(|&j| hdr[j] == b'\n')
