@@ -139,6 +139,19 @@ pub struct Written {
     pub notes: Vec<String>,
 }
 
+/// One output to write: the input, its first global id, the output path, the mode,
+/// the engine's decisions and the run's context (one argument list for every writer).
+#[derive(Clone, Copy)]
+struct Job<'a> {
+    src: &'a Source,
+    base: usize,
+    out: &'a Path,
+    mode: Mode,
+    class: u8,
+    d: &'a Decisions<'a>,
+    cx: &'a WriteCx<'a>,
+}
+
 /// Writes the output of one input. `base` is the input's first global id.
 pub fn write(
     src: &Source,
@@ -151,15 +164,20 @@ pub fn write(
 ) -> Result<Written> {
     let kind = Kind::of(out)
         .ok_or_else(|| Error::Config(format!("{}: unknown output format", out.display())))?;
+    let job = Job {
+        src,
+        base,
+        out,
+        mode,
+        class,
+        d,
+        cx,
+    };
     match (src, kind) {
-        (Source::Las(l), Kind::Las | Kind::Laz) => {
-            las_to_las(src, l, base, out, kind == Kind::Laz, mode, class, d, cx)
-        }
-        (Source::Las(l), Kind::Ply) => las_to_ply(src, l, base, out, mode, class, d, cx),
-        (Source::Ply(..), Kind::Ply) => ply_to_ply(src, base, out, mode, class, d, cx),
-        (Source::Ply(..), Kind::Las | Kind::Laz) => {
-            ply_to_las(src, base, out, kind == Kind::Laz, mode, class, d, cx)
-        }
+        (Source::Las(l), Kind::Las | Kind::Laz) => las_to_las(&job, l, kind == Kind::Laz),
+        (Source::Las(l), Kind::Ply) => las_to_ply(&job, l),
+        (Source::Ply(..), Kind::Ply) => ply_to_ply(&job),
+        (Source::Ply(..), Kind::Las | Kind::Laz) => ply_to_las(&job, kind == Kind::Laz),
     }
 }
 
@@ -203,18 +221,16 @@ fn stale_score_note(out: &Path) -> String {
     )
 }
 
-#[allow(clippy::too_many_arguments)]
-fn las_to_las(
-    src: &Source,
-    inp: &LasInput,
-    base: usize,
-    out: &Path,
-    compress: bool,
-    mode: Mode,
-    class: u8,
-    d: &Decisions,
-    cx: &WriteCx,
-) -> Result<Written> {
+fn las_to_las(job: &Job, inp: &LasInput, compress: bool) -> Result<Written> {
+    let Job {
+        src,
+        base,
+        out,
+        mode,
+        class,
+        d,
+        cx,
+    } = *job;
     let h = &inp.header;
     let f = h.format;
     let rl = h.record_len as usize;
@@ -426,16 +442,16 @@ fn each_raw(
     }
 }
 
-#[allow(clippy::too_many_arguments)]
-fn ply_to_ply(
-    src: &Source,
-    base: usize,
-    out: &Path,
-    mode: Mode,
-    class: u8,
-    d: &Decisions,
-    cx: &WriteCx,
-) -> Result<Written> {
+fn ply_to_ply(job: &Job) -> Result<Written> {
+    let Job {
+        src,
+        base,
+        out,
+        mode,
+        class,
+        d,
+        cx,
+    } = *job;
     let Source::Ply(p, _, _) = src else {
         unreachable!()
     };
@@ -569,17 +585,16 @@ fn ply_to_ply(
     })
 }
 
-#[allow(clippy::too_many_arguments)]
-fn las_to_ply(
-    src: &Source,
-    inp: &LasInput,
-    base: usize,
-    out: &Path,
-    mode: Mode,
-    class: u8,
-    d: &Decisions,
-    cx: &WriteCx,
-) -> Result<Written> {
+fn las_to_ply(job: &Job, inp: &LasInput) -> Result<Written> {
+    let Job {
+        src,
+        base,
+        out,
+        mode,
+        class,
+        d,
+        cx,
+    } = *job;
     let h = &inp.header;
     let f = h.format;
     let gps = matches!(f.0, 1 | 3 | 4 | 5 | 6 | 7 | 8 | 9 | 10);
@@ -692,17 +707,16 @@ fn type_precision(ty: ScalarType, m: f64) -> f64 {
     }
 }
 
-#[allow(clippy::too_many_arguments)]
-fn ply_to_las(
-    src: &Source,
-    base: usize,
-    out: &Path,
-    compress: bool,
-    mode: Mode,
-    class: u8,
-    d: &Decisions,
-    cx: &WriteCx,
-) -> Result<Written> {
+fn ply_to_las(job: &Job, compress: bool) -> Result<Written> {
+    let Job {
+        src,
+        base,
+        out,
+        mode,
+        class,
+        d,
+        cx,
+    } = *job;
     let Source::Ply(p, _, class_at) = src else {
         unreachable!()
     };
