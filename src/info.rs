@@ -129,7 +129,7 @@ fn cost_line(s: &mut String, count: u64, memory: u64, k: usize) {
     let chunks = count.div_ceil(chunk).max(1);
     let _ = writeln!(
         s,
-        "  a default denoise (shift, k = {k}) with --memory {} MiB: at least {chunks} chunk(s) of up to {chunk} loaded points (core and halo; the halo is the 90th percentile of the k-th neighbour distance, sampled); per-point arrays (about 220 bytes a point) in scratch files beside the output beyond {} MiB of heap",
+        "  a default denoise (shift, k = {k}) with --memory {} MiB: at least {chunks} chunk(s) of up to {chunk} loaded points (core and halo; the halo is the 90th percentile of the k-th neighbour distance, sampled); per-point arrays (about 237 bytes a point) in scratch files beside the output beyond {} MiB of heap",
         memory >> 20,
         memory >> 21
     );

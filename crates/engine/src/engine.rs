@@ -504,11 +504,7 @@ impl PassCx<'_> {
 
     /// Alive slots (1) and the others (0), by slot.
     pub fn alive_slots(&self, out: &mut [u8]) {
-        let (ids, state) = (self.store.ids(), self.state);
-        out.par_iter_mut()
-            .zip(ids.par_iter())
-            .with_min_len(4096)
-            .for_each(|(a, &g)| *a = state[g.index()].is_alive() as u8);
+        fill_alive(self.store, self.state, out);
     }
 
     /// Positions of the points removed in pass `pass`, sorted by x.
@@ -533,16 +529,7 @@ impl PassCx<'_> {
             .as_deref_mut()
             .expect("update_graph needs a detector that declared Needs::Graph");
         let k = sh.graph.k;
-        {
-            let ids = self.store.ids();
-            let state = self.state;
-            sh.alive
-                .as_mut_slice()
-                .par_iter_mut()
-                .zip(ids.par_iter())
-                .with_min_len(4096)
-                .for_each(|(a, &g)| *a = state[g.index()].is_alive() as u8);
-        }
+        fill_alive(self.store, self.state, sh.alive.as_mut_slice());
         let n_stale = sh
             .graph
             .mark_stale(sh.alive.as_slice(), sh.stale.as_mut_slice());
@@ -657,4 +644,12 @@ impl PassCx<'_> {
         }
         m
     }
+}
+
+/// 1 for the stored points that are alive, 0 for the others, by slot.
+fn fill_alive(store: &Store, state: &[PointState], out: &mut [u8]) {
+    out.par_iter_mut()
+        .zip(store.ids().par_iter())
+        .with_min_len(4096)
+        .for_each(|(a, &g)| *a = state[g.index()].is_alive() as u8);
 }

@@ -62,10 +62,8 @@ mod tests {
     use pointsieve_core::Error;
     use pointsieve_core::run::NoProgress;
 
-    /// Regression: an error (or Ctrl-C) in the first chunk of a sweep hung the run,
-    /// because the loader thread stayed blocked on the full channel.
-    #[test]
-    fn a_failing_chunk_ends_the_sweep_instead_of_hanging() {
+    /// 5,000 points on a 100 × 50 lattice with some relief, all alive.
+    fn lattice() -> (Store, Vec<PointState>) {
         let n = 5000;
         let pts: Vec<[f64; 3]> = (0..n)
             .map(|i| {
@@ -85,6 +83,14 @@ mod tests {
             &Scratch::heap(),
         )
         .unwrap();
+        (store, state)
+    }
+
+    /// Regression: an error (or Ctrl-C) in the first chunk of a sweep hung the run,
+    /// because the loader thread stayed blocked on the full channel.
+    #[test]
+    fn a_failing_chunk_ends_the_sweep_instead_of_hanging() {
+        let (store, state) = lattice();
         let plan = plan_chunks(&store, ChunkLimit::Core(200));
         assert!(plan.len() >= 10);
         let (tx, rx) = std::sync::mpsc::channel();
@@ -117,19 +123,7 @@ mod tests {
     /// A cancelled token stops a sweep before its first chunk is computed.
     #[test]
     fn a_cancelled_sweep_stops_at_the_next_chunk() {
-        let n = 2000;
-        let pts: Vec<[f64; 3]> = (0..n)
-            .map(|i| [(i % 50) as f64, (i / 50) as f64, 0.0])
-            .collect();
-        let state = vec![PointState::ALIVE; n];
-        let store = Store::build(
-            Grid::new([49.0, 39.0, 0.0], 100),
-            n,
-            |g| pts[g],
-            &state,
-            &Scratch::heap(),
-        )
-        .unwrap();
+        let (store, state) = lattice();
         let plan = plan_chunks(&store, ChunkLimit::Core(100));
         let cancel = Cancel::new();
         cancel.request();
