@@ -10,7 +10,7 @@ use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_m
 use pointsieve::core::ids::PointId;
 use pointsieve::core::neighbours::knn_summary;
 use pointsieve::core::neighbours::{Index, knn};
-use pointsieve::core::normal::{eigen_sym3, pca_normal};
+use pointsieve::core::normal::{eigen_sym3, pca_normal, smallest_eigen};
 use pointsieve::core::params::ShiftParams;
 use pointsieve::core::points::Points;
 use pointsieve::core::smooth::{Hoods, factors, smooth};
@@ -116,6 +116,10 @@ fn bench_eigen(cr: &mut Criterion) {
     g.bench_function("eigen_sym3", |b| {
         let m = [2.0, 0.3, 0.1, 1.5, 0.2, 0.01];
         b.iter(|| black_box(eigen_sym3(black_box(&m))))
+    });
+    g.bench_function("smallest_eigen_closed_form", |b| {
+        let m = [2.0, 0.3, 0.1, 1.5, 0.2, 0.01];
+        b.iter(|| black_box(smallest_eigen(black_box(&m))))
     });
     g.bench_function("pca_normal_11_points", |b| {
         b.iter(|| black_box(pca_normal(11, |i| c.pos(i))))

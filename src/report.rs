@@ -158,6 +158,11 @@ pub struct RunReport {
     pub seconds: f64,
     /// Peak resident set (VmHWM) in bytes, if known.
     pub peak_rss_bytes: Option<u64>,
+    /// The most bytes of scratch files that existed at once (the stdin spool included):
+    /// the free disk the run needed beside its outputs.
+    pub scratch_peak_bytes: u64,
+    /// Bytes of per-point arrays kept on the heap (charged to the budget's heap share).
+    pub heap_arrays_bytes: u64,
     /// Outputs (path, points written).
     pub outputs: Vec<(PathBuf, u64)>,
     /// Truth scores when `--truth-class` was given.
@@ -225,6 +230,8 @@ impl RunReport {
             stage_seconds: Vec::new(),
             seconds: 0.0,
             peak_rss_bytes: None,
+            scratch_peak_bytes: 0,
+            heap_arrays_bytes: 0,
             outputs: Vec::new(),
             truth: None,
             warnings: Vec::new(),

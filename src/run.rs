@@ -419,6 +419,11 @@ fn run_with_scratch(
     }
     report.seconds = t0.elapsed().as_secs_f64();
     report.peak_rss_bytes = crate::report::peak_rss();
+    let spool_bytes = spool
+        .and_then(|s| std::fs::metadata(s).ok())
+        .map_or(0, |m| m.len());
+    report.scratch_peak_bytes = scratch.disk.peak() + spool_bytes;
+    report.heap_arrays_bytes = scratch.heap_charged() as u64;
     if let Some(path) = &plan.report {
         let json = serde_json::to_string_pretty(&report).expect("report serialises");
         staged.push(stage_bytes(path, json.as_bytes(), &cx.temps)?);

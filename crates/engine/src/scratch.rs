@@ -9,6 +9,37 @@ use memmap2::MmapMut;
 use pointsieve_core::ids::{PointId, PointState};
 use pointsieve_core::{Error, Result};
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
+
+/// Bytes of scratch files: how many exist now and the most that existed at once (what a
+/// run needs in free disk, reported by the run).
+#[derive(Debug, Default)]
+pub struct DiskGauge {
+    now: AtomicU64,
+    peak: AtomicU64,
+}
+
+impl DiskGauge {
+    fn add(&self, bytes: u64) {
+        let now = self.now.fetch_add(bytes, Ordering::Relaxed) + bytes;
+        self.peak.fetch_max(now, Ordering::Relaxed);
+    }
+
+    fn sub(&self, bytes: u64) {
+        self.now.fetch_sub(bytes, Ordering::Relaxed);
+    }
+
+    /// Bytes of scratch files that exist now.
+    pub fn now(&self) -> u64 {
+        self.now.load(Ordering::Relaxed)
+    }
+
+    /// The most bytes of scratch files that existed at once.
+    pub fn peak(&self) -> u64 {
+        self.peak.load(Ordering::Relaxed)
+    }
+}
 
 /// Element types that a scratch array may hold, read straight from mapped bytes.
 ///
@@ -43,6 +74,8 @@ pub struct ScratchVec<T: Pod> {
     heap: Vec<T>,
     map: Option<(MmapMut, PathBuf)>,
     len: usize,
+    /// The gauge a file-backed array counts its bytes in.
+    gauge: Option<Arc<DiskGauge>>,
 }
 
 impl<T: Pod> ScratchVec<T> {
@@ -52,6 +85,7 @@ impl<T: Pod> ScratchVec<T> {
             heap: vec![T::default(); len],
             map: None,
             len,
+            gauge: None,
         }
     }
 
@@ -92,7 +126,27 @@ impl<T: Pod> ScratchVec<T> {
             heap: Vec::new(),
             map: Some((map, path)),
             len,
+            gauge: None,
         })
+    }
+
+    /// As [`ScratchVec::file`], with the file's bytes counted in `gauge` while it exists.
+    fn file_counted(len: usize, path: PathBuf, gauge: &Arc<DiskGauge>) -> Result<ScratchVec<T>> {
+        let mut v = ScratchVec::file(len, path)?;
+        if v.map.is_some() {
+            gauge.add(v.file_bytes());
+            v.gauge = Some(gauge.clone());
+        }
+        Ok(v)
+    }
+
+    /// Bytes of its scratch file (0 on the heap).
+    pub fn file_bytes(&self) -> u64 {
+        if self.map.is_some() {
+            (self.len * std::mem::size_of::<T>()) as u64
+        } else {
+            0
+        }
     }
 
     /// Number of elements.
@@ -138,6 +192,9 @@ impl<T: Pod> Drop for ScratchVec<T> {
         if let Some((m, path)) = self.map.take() {
             drop(m);
             let _ = std::fs::remove_file(path);
+            if let Some(g) = self.gauge.take() {
+                g.sub((self.len * std::mem::size_of::<T>()) as u64);
+            }
         }
     }
 }
@@ -152,6 +209,10 @@ pub struct Scratch<'a> {
     /// Heap bytes still available to arrays; every heap array is charged here (and not
     /// refunded when dropped, so the sum of all heap arrays stays within it).
     pub heap_left: std::cell::Cell<usize>,
+    /// The heap share the budget started with (`heap_left`'s first value).
+    pub heap_share: usize,
+    /// Bytes of the scratch files made through this `Scratch`.
+    pub disk: Arc<DiskGauge>,
 }
 
 impl Scratch<'_> {
@@ -161,6 +222,8 @@ impl Scratch<'_> {
             dir: None,
             threshold: usize::MAX,
             heap_left: std::cell::Cell::new(usize::MAX),
+            heap_share: usize::MAX,
+            disk: Arc::default(),
         }
     }
 
@@ -172,7 +235,15 @@ impl Scratch<'_> {
             dir: Some(dir),
             threshold: (memory / 8) as usize,
             heap_left: std::cell::Cell::new((memory / 2) as usize),
+            heap_share: (memory / 2) as usize,
+            disk: Arc::default(),
         }
+    }
+
+    /// Heap bytes charged to arrays so far (never refunded: an upper bound of what the
+    /// per-point heap arrays held at once).
+    pub fn heap_charged(&self) -> usize {
+        self.heap_share - self.heap_left.get()
     }
 
     /// A new array of `len` zeros, heap or file by size and by what the budget has left.
@@ -180,7 +251,7 @@ impl Scratch<'_> {
         let bytes = len.saturating_mul(std::mem::size_of::<T>());
         match self.dir {
             Some(d) if bytes > self.threshold || bytes > self.heap_left.get() => {
-                ScratchVec::file(len, d.join(name))
+                ScratchVec::file_counted(len, d.join(name), &self.disk)
             }
             _ => {
                 self.heap_left
@@ -219,6 +290,8 @@ mod tests {
             dir: Some(&dir),
             threshold: 1000,
             heap_left: std::cell::Cell::new(100),
+            heap_share: 100,
+            disk: Arc::default(),
         };
         let a = s.alloc::<f64>(10, "a.bin").unwrap(); // 80 bytes: heap
         let b = s.alloc::<f64>(10, "b.bin").unwrap(); // 80 more than the 20 left: file
@@ -228,7 +301,15 @@ mod tests {
             (80, 0, 20)
         );
         assert_eq!(s.heap_left.get(), 0);
-        drop((a, b, c));
+        assert_eq!(s.heap_charged(), 100);
+        // The file-backed array is counted while it exists, and the peak stays.
+        assert_eq!((s.disk.now(), s.disk.peak()), (80, 80));
+        let d = s.alloc::<u32>(300, "d.bin").unwrap();
+        assert_eq!((s.disk.now(), s.disk.peak()), (1280, 1280));
+        drop(b);
+        assert_eq!((s.disk.now(), s.disk.peak()), (1200, 1280));
+        drop((a, c, d));
+        assert_eq!((s.disk.now(), s.disk.peak()), (0, 1280));
         std::fs::remove_dir_all(dir).unwrap();
     }
 }
