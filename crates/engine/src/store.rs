@@ -87,8 +87,10 @@ impl Grid {
 pub struct Store {
     /// The grid.
     pub grid: Grid,
-    /// `start[c]..start[c+1]`: the store slots of cell c.
-    pub start: Vec<u64>,
+    /// `start[c]..start[c+1]`: the store slots of cell c. A scratch array like the
+    /// coordinates (up to 2M cells, 16 MB: on the heap it made the heap grow with the
+    /// cloud, 23 MB at 2M points and 38 MB at 300M with SOR).
+    start: ScratchVec<u64>,
     x: ScratchVec<f64>,
     y: ScratchVec<f64>,
     z: ScratchVec<f64>,
@@ -114,7 +116,8 @@ impl Store {
         scratch: &Scratch,
     ) -> Result<Store> {
         let cells = grid.cells();
-        let mut start = vec![0u64; cells + 1];
+        let mut start_v = scratch.alloc::<u64>(cells + 1, "store-cells.bin")?;
+        let start = start_v.as_mut_slice();
         for g in 0..n {
             if state[g].takes_part() {
                 start[grid.cell_of(pos(g)) + 1] += 1;
@@ -128,8 +131,13 @@ impl Store {
         let mut y = scratch.alloc::<f64>(m, "store-y.bin")?;
         let mut z = scratch.alloc::<f64>(m, "store-z.bin")?;
         let mut id = scratch.alloc::<PointId>(m, "store-id.bin")?;
-        let mut cursor: Vec<u64> = start[..cells].to_vec();
         {
+            // start[c + 1] serves as cell c's cursor (no second array of cells): shifted
+            // to cell c's first slot, it counts up to the end of cell c, which is what
+            // it held before, so the starts are whole again after the loop.
+            for c in (0..cells).rev() {
+                start[c + 1] = start[c];
+            }
             let (xs, ys, zs, ids) = (
                 x.as_mut_slice(),
                 y.as_mut_slice(),
@@ -140,8 +148,8 @@ impl Store {
                 if state[g].takes_part() {
                     let p = pos(g);
                     let c = grid.cell_of(p);
-                    let s = cursor[c] as usize;
-                    cursor[c] += 1;
+                    let s = start[c + 1] as usize;
+                    start[c + 1] += 1;
                     xs[s] = p[0];
                     ys[s] = p[1];
                     zs[s] = p[2];
@@ -149,9 +157,10 @@ impl Store {
                 }
             }
         }
+        debug_assert_eq!(start[cells] as usize, m);
         Ok(Store {
             grid,
-            start,
+            start: start_v,
             x,
             y,
             z,
@@ -181,12 +190,13 @@ impl Store {
 
     /// Points in cell c.
     pub fn cell_count(&self, c: usize) -> u64 {
-        self.start[c + 1] - self.start[c]
+        let start = self.start.as_slice();
+        start[c + 1] - start[c]
     }
 
     /// Heap bytes held.
     pub fn heap_bytes(&self) -> usize {
-        self.start.capacity() * 8
+        self.start.heap_bytes()
             + self.x.heap_bytes()
             + self.y.heap_bytes()
             + self.z.heap_bytes()
@@ -201,8 +211,9 @@ impl Store {
             (b.lo[2]..b.hi[2]).flat_map(move |cz| (b.lo[1]..b.hi[1]).map(move |cy| (cy, cz)));
         rows.filter(move |_| b.lo[0] < b.hi[0])
             .map(move |(cy, cz)| {
-                self.start[g.index([b.lo[0], cy, cz])] as usize
-                    ..self.start[g.index([b.hi[0] - 1, cy, cz]) + 1] as usize
+                let start = self.start.as_slice();
+                start[g.index([b.lo[0], cy, cz])] as usize
+                    ..start[g.index([b.hi[0] - 1, cy, cz]) + 1] as usize
             })
     }
 
@@ -360,7 +371,8 @@ impl Store {
                             continue;
                         }
                         let ci = g.index([cx, cy, cz]);
-                        let slots = self.start[ci] as usize..self.start[ci + 1] as usize;
+                        let slots = self.start.as_slice()[ci] as usize
+                            ..self.start.as_slice()[ci + 1] as usize;
                         self.offer_slots(slots, p, gid, k, state, f64::INFINITY, &mut best);
                     }
                 }
