@@ -246,6 +246,17 @@ impl Scratch<'_> {
         self.heap_share - self.heap_left.get()
     }
 
+    /// As [`Scratch::alloc`], but file-backed already beyond 1 MiB: for arrays that grow
+    /// with the cloud but are read in place (the store's cell offsets), so that the
+    /// heap does not grow with the cloud.
+    pub fn alloc_mapped<T: Pod>(&self, len: usize, name: &str) -> Result<ScratchVec<T>> {
+        let bytes = len.saturating_mul(std::mem::size_of::<T>());
+        match self.dir {
+            Some(d) if bytes > 1 << 20 => ScratchVec::file_counted(len, d.join(name), &self.disk),
+            _ => self.alloc(len, name),
+        }
+    }
+
     /// A new array of `len` zeros, heap or file by size and by what the budget has left.
     pub fn alloc<T: Pod>(&self, len: usize, name: &str) -> Result<ScratchVec<T>> {
         let bytes = len.saturating_mul(std::mem::size_of::<T>());

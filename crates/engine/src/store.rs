@@ -87,9 +87,9 @@ impl Grid {
 pub struct Store {
     /// The grid.
     pub grid: Grid,
-    /// `start[c]..start[c+1]`: the store slots of cell c. A scratch array like the
-    /// coordinates (up to 2M cells, 16 MB: on the heap it made the heap grow with the
-    /// cloud, 23 MB at 2M points and 38 MB at 300M with SOR).
+    /// `start[c]..start[c+1]`: the store slots of cell c. A mapped scratch array beyond
+    /// 1 MiB (up to 2M cells, 16 MB: on the heap it made the heap grow with the cloud,
+    /// 23 MB at 2M points and 38 MB at 300M with SOR).
     start: ScratchVec<u64>,
     x: ScratchVec<f64>,
     y: ScratchVec<f64>,
@@ -116,7 +116,7 @@ impl Store {
         scratch: &Scratch,
     ) -> Result<Store> {
         let cells = grid.cells();
-        let mut start_v = scratch.alloc::<u64>(cells + 1, "store-cells.bin")?;
+        let mut start_v = scratch.alloc_mapped::<u64>(cells + 1, "store-cells.bin")?;
         let start = start_v.as_mut_slice();
         for g in 0..n {
             if state[g].takes_part() {
