@@ -193,6 +193,7 @@ impl Engine {
                 smoothed: self.smoothed.as_mut(),
                 graph: self.graph.as_mut(),
                 limit: self.limit,
+                memory: self.opts.memory,
                 fp: self.fp,
                 quantum: self.opts.quantum,
                 smooth_only: self.opts.smooth_only,
@@ -323,6 +324,7 @@ pub struct PassCx<'a> {
     smoothed: Option<&'a mut [ScratchVec<f64>; 3]>,
     graph: Option<&'a mut GraphState>,
     limit: ChunkLimit,
+    memory: u64,
     fp: FixedPoint,
     quantum: f64,
     smooth_only: bool,
@@ -374,6 +376,16 @@ impl PassCx<'_> {
     }
 
     /// The chunk plan for a sweep with `halo`.
+    /// Plans this pass's following sweeps for chunks whose points hold what `needs`
+    /// says (a sweep that keeps more per point than the detector's declared needs, as
+    /// the plane rounds' 32-NN lists, would otherwise overrun the budget). A fixed
+    /// `--chunk-points` stays as it is.
+    pub fn plan_for(&mut self, needs: Needs) {
+        if let ChunkLimit::Loaded(_, h) = self.limit {
+            self.limit = ChunkLimit::Loaded(detect::max_loaded_points(self.memory, needs), h);
+        }
+    }
+
     fn plan(&self, halo: f64) -> Vec<CellBox> {
         plan_chunks(
             self.store,

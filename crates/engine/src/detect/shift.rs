@@ -309,6 +309,9 @@ impl Shift {
         }
         let halo = cx.knn_halo(k);
         cx.report.halo = halo;
+        // Chunks keep every core point's 32-NN list: plan them for that (planned for
+        // the graph's k = 10, the default peaked at 88 MB of heap under 64 MiB).
+        cx.plan_for(Needs::Graph { k });
         let m = cx.sweep_some(
             halo,
             Some(pick.as_slice()),
