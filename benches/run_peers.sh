@@ -12,7 +12,7 @@
 #   DATA=<repo>/bench-data/peers       where inputs and outputs go (large)
 #   SEED=1  KEEP_DATA=0    keep the generated inputs afterwards (1) or delete them (0)
 #   LIKE_FOR_LIKE=1        also run pointsieve sor --passes 1 (peers' SOR is one pass)
-#   VARIANTS=sor,sor64,sor1,shift,shift64   which pointsieve runs (sor: default memory), in this order (sor1 only
+#   VARIANTS=sor,sor64,sor1,shift,shift64,paper   which pointsieve runs (sor: default memory), in this order (sor1 only
 #                          with TOOLS=all and LIKE_FOR_LIKE=1)
 # Output: the raw log on stdout (tee it to benches/results/peers-N.txt), ending with a
 # markdown table; the rows also go to $DATA/rows-N.tsv.
@@ -27,7 +27,7 @@ TIMEOUT=${TIMEOUT:-0}
 SEED=${SEED:-1}
 KEEP_DATA=${KEEP_DATA:-0}
 LIKE_FOR_LIKE=${LIKE_FOR_LIKE:-1}
-VARIANTS=${VARIANTS:-sor,sor64,sor1,shift,shift64}
+VARIANTS=${VARIANTS:-sor,sor64,sor1,shift,shift64,paper}
 BIN=${POINTSIEVE:-/tmp/bench/pointsieve}
 DATA=${DATA:-$REPO/bench-data/peers}
 VENV=${VENV:-$REPO/.venv-peers}
@@ -167,6 +167,7 @@ for v in ${VARIANTS//,/ }; do
               fi ;;
         shift) ps_run "pointsieve shift" --method shift ;;
         shift64) ps_run "pointsieve shift 64MiB" --method shift --memory 64MiB ;;
+        paper) ps_run "pointsieve shift --threshold paper" --method shift --threshold paper ;;
         *) echo "unknown variant $v" >&2; exit 2 ;;
     esac
 done
@@ -183,13 +184,13 @@ if [ "$TOOLS" = all ]; then
         env QT_QPA_PLATFORM=offscreen CloudCompare -SILENT -NO_TIMESTAMP -C_EXPORT_FMT PLY \
         -PLY_EXPORT_FMT BINARY_LE -O "$CCD/in.ply" -SOR 16 2
     rm -rf "$CCD"
-    if [ -x "$REPO/target/release/examples/knn_floor" ]; then
-        # writes nothing: "$OUT/knn_floor.none" stays absent, so there is no quality line
-        measure "knn_floor (Rust)" floor "$OUT/knn_floor.none" -- "$REPO/target/release/examples/knn_floor" "$base.las" 16
-        measure "knn_floor (Rust) Morton-sorted queries" floor "$OUT/knn_floor.none" -- "$REPO/target/release/examples/knn_floor" "$base.las" 16 --sorted
-    else
-        log ""; log "## knn_floor: skipped (no $REPO/target/release/examples/knn_floor)"
-    fi
+    # The floor (issue 15): nanoflann, the best C++ k-d tree, doing SOR's arithmetic with
+    # no I/O beyond reading the LAS (one tree, k + 1 queries in Morton order on all
+    # cores, mean/sigma threshold; benches/nanoflann_sor.cpp). It writes nothing:
+    # "$OUT/nanoflann.none" stays absent, so there is no quality line.
+    NF=$REPO/target/nanoflann_sor
+    [ -x "$NF" ] || "$HERE/build_nanoflann.sh" "$NF" >&2
+    measure "nanoflann SOR floor (C++, read + tree + queries)" floor "$OUT/nanoflann.none" -- "$NF" "$base.las" 16 2
 fi
 
 log ""
