@@ -150,6 +150,17 @@ fn run(
                     a.kind
                 ))
             })?;
+            // It writes LAS 1.2 only: another extension would name LAS bytes wrongly.
+            let is_las = a
+                .output
+                .extension()
+                .is_some_and(|e| e.eq_ignore_ascii_case("las"));
+            if !is_las {
+                return Err(pointsieve::Error::Config(format!(
+                    "{}: synth writes LAS 1.2 only: give an output ending in .las",
+                    a.output.display()
+                )));
+            }
             let n =
                 pointsieve::synth::write_synth_las(kind, a.points, a.seed, &a.output, 50_000_000)?;
             eprintln!(

@@ -841,3 +841,24 @@ fn independent_reference_implementation_agrees() {
     );
     assert_eq!(got, want, "identical removed sets (Jaccard {jaccard})");
 }
+
+/// Regression: `synth -o x.ply` wrote LAS bytes under a PLY name (found in session 5).
+#[test]
+fn synth_refuses_outputs_that_are_not_las() {
+    let t = TempDir::new("synth-ext");
+    for name in ["x.ply", "x.laz", "x"] {
+        let out = t.join(name);
+        let r = run(&[
+            "synth",
+            "plane",
+            "-o",
+            out.to_str().unwrap(),
+            "--points",
+            "100",
+        ]);
+        let err = String::from_utf8_lossy(&r.stderr);
+        assert_eq!(r.status.code(), Some(2), "{name}: {err}");
+        assert!(err.contains(name) && err.contains(".las"), "{name}: {err}");
+        assert!(!out.exists(), "{name}: nothing may be written");
+    }
+}
