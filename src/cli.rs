@@ -2,10 +2,7 @@
 //! validated [`Config`] (or the other subcommands' arguments) and nothing more.
 
 use clap::{Args, Parser, Subcommand, ValueEnum};
-use pointsieve::config::{
-    self, Config, Method, Mode, Output, Params, RadiusParams, ShiftKind, ShiftParams, ShiftRule,
-    Smoother, SorParams,
-};
+use pointsieve::config::{self, Config, Mode, Output, ShiftKind, Smoother};
 use std::path::PathBuf;
 
 /// Removes noise and outliers from large point clouds (LAS/LAZ/PLY), with bounded memory.
@@ -190,119 +187,46 @@ pub struct InfoArgs {
     pub inputs: Vec<PathBuf>,
 }
 
-/// Default memory budget for every method. SOR and radius run as fast with it as with
-/// gigabytes; the shift method 3 % slower than with 1 GiB at 20M points, for 42 instead of
-/// 621 MB of heap (BENCHMARKS.md §8), so it no longer defaults to a quarter of RAM.
-pub const DEFAULT_MEMORY: u64 = 64 << 20;
+pub use pointsieve::config::DEFAULT_MEMORY;
 
 impl DenoiseArgs {
-    /// The detector's parameters from its own flags; a flag of another method is an
-    /// error rather than silently ignored.
-    fn method(&self) -> Result<Method, pointsieve::Error> {
-        let given = |set: bool, flag: &str, methods: &str| -> Result<(), pointsieve::Error> {
-            if set {
-                Err(pointsieve::Error::Config(format!(
-                    "--{flag} applies to --method {methods} only"
-                )))
-            } else {
-                Ok(())
-            }
-        };
-        let shift_only = [
-            (self.threshold.is_some(), "threshold"),
-            (self.eps_floor.is_some(), "eps-floor"),
-            (self.clusters.is_some(), "clusters"),
-            (self.lambda.is_some(), "lambda"),
-            (self.mu.is_some(), "mu"),
-            (self.iterations.is_some(), "iterations"),
-            (self.shift.is_some(), "shift"),
-            (self.smoother.is_some(), "smoother"),
-        ];
-        let radius_only = [
-            (self.radius.is_some(), "radius"),
-            (self.min_neighbours.is_some(), "min-neighbours"),
-        ];
-        let knn = [(self.k.is_some(), "k"), (self.sigma.is_some(), "sigma")];
-        Ok(match self.method {
-            MethodArg::Shift => {
-                for (set, flag) in radius_only {
-                    given(set, flag, "radius")?;
-                }
-                let rule = match self.threshold.unwrap_or(ThresholdArg::Adaptive) {
-                    ThresholdArg::Paper => {
-                        given(
-                            self.eps_floor.is_some(),
-                            "eps-floor",
-                            "shift --threshold adaptive",
-                        )?;
-                        given(
-                            self.clusters.is_some(),
-                            "clusters",
-                            "shift --threshold adaptive",
-                        )?;
-                        ShiftRule::Paper
-                    }
-                    ThresholdArg::Adaptive => ShiftRule::Adaptive {
-                        eps_floor: self.eps_floor.unwrap_or(ShiftRule::EPS_FLOOR),
-                        clusters: self.clusters != Some(OnOff::Off),
-                    },
-                };
-                let d = ShiftParams::default();
-                Method::Shift(ShiftParams {
-                    rule,
-                    k: self.k.unwrap_or(d.k),
-                    lambda: self.lambda.unwrap_or(d.lambda),
-                    mu: self.mu.unwrap_or(d.mu),
-                    iterations: self.iterations.unwrap_or(d.iterations),
-                    sigma: self.sigma.unwrap_or(rule.default_sigma()),
-                    shift: match self.shift {
-                        None => d.shift,
-                        Some(ShiftArg::Normal) => ShiftKind::Normal,
-                        Some(ShiftArg::Full) => ShiftKind::Full,
-                    },
-                    smoother: match self.smoother {
-                        None => d.smoother,
-                        Some(SmootherArg::Taubin) => Smoother::Taubin,
-                        Some(SmootherArg::Laplacian) => Smoother::Laplacian,
-                    },
-                })
-            }
-            MethodArg::Sor => {
-                for (set, flag) in shift_only {
-                    given(set, flag, "shift")?;
-                }
-                for (set, flag) in radius_only {
-                    given(set, flag, "radius")?;
-                }
-                let d = SorParams::default();
-                Method::Sor(SorParams {
-                    k: self.k.unwrap_or(d.k),
-                    sigma: self.sigma.unwrap_or(d.sigma),
-                })
-            }
-            MethodArg::Radius => {
-                for (set, flag) in shift_only {
-                    given(set, flag, "shift")?;
-                }
-                for (set, flag) in knn {
-                    given(set, flag, "shift and sor")?;
-                }
-                let d = RadiusParams::default();
-                Method::Radius(RadiusParams {
-                    radius: self.radius.unwrap_or(d.radius),
-                    min_neighbours: self.min_neighbours.unwrap_or(d.min_neighbours),
-                })
-            }
-        })
+    /// The detector's options as given; [`config::MethodOptions::params`] applies the
+    /// defaults and refuses a flag of another method (shared with the Python module).
+    fn method_options(&self) -> config::MethodOptions {
+        config::MethodOptions {
+            method: match self.method {
+                MethodArg::Shift => config::MethodName::Shift,
+                MethodArg::Sor => config::MethodName::Sor,
+                MethodArg::Radius => config::MethodName::Radius,
+            },
+            k: self.k,
+            lambda: self.lambda,
+            mu: self.mu,
+            iterations: self.iterations,
+            sigma: self.sigma,
+            threshold: self.threshold.map(|t| match t {
+                ThresholdArg::Adaptive => config::Threshold::Adaptive,
+                ThresholdArg::Paper => config::Threshold::Paper,
+            }),
+            eps_floor: self.eps_floor,
+            clusters: self.clusters.map(|c| c == OnOff::On),
+            passes: self.passes,
+            shift: self.shift.map(|s| match s {
+                ShiftArg::Normal => ShiftKind::Normal,
+                ShiftArg::Full => ShiftKind::Full,
+            }),
+            smoother: self.smoother.map(|s| match s {
+                SmootherArg::Taubin => Smoother::Taubin,
+                SmootherArg::Laplacian => Smoother::Laplacian,
+            }),
+            radius: self.radius,
+            min_neighbours: self.min_neighbours,
+        }
     }
 
     /// Converts the flags into a validated configuration (no I/O).
     pub fn into_config(self) -> Result<Config, pointsieve::Error> {
-        let method = self.method()?;
-        let params = Params {
-            passes: self.passes.unwrap_or(method.default_passes()),
-            method,
-        };
+        let params = self.method_options().params()?;
         let mode = match self.mode {
             ModeArg::Remove => Mode::Remove,
             ModeArg::Classify => Mode::Classify,

@@ -8,6 +8,171 @@ pub use pointsieve_core::params::{
 pub use pointsieve_io::output::Mode;
 use std::path::PathBuf;
 
+/// Default memory budget for every method. SOR and radius run as fast with it as with
+/// gigabytes; the shift method 3 % slower than with 1 GiB at 20M points, for 42 instead of
+/// 621 MB of heap (BENCHMARKS.md §8), so it no longer defaults to a quarter of RAM.
+pub const DEFAULT_MEMORY: u64 = 64 << 20;
+
+/// The detector (`--method`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum MethodName {
+    /// The paper's shift method (the default).
+    #[default]
+    Shift,
+    /// Statistical outlier removal.
+    Sor,
+    /// Radius outlier removal.
+    Radius,
+}
+
+/// How the shift method judges its scores (`--threshold`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Threshold {
+    /// A cluster pass, then T = max(m + c·σ, a·ε) with c = 3.
+    Adaptive,
+    /// SPEC §1 exactly: T = m + c·σ with c = 2, no cluster pass.
+    Paper,
+}
+
+/// The detector's options as given (the CLI's flags, or a library caller's keywords):
+/// `None` is "not given". [`MethodOptions::params`] applies the defaults and refuses an
+/// option of another method, so every front end gets the same decisions and messages.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct MethodOptions {
+    /// `--method`.
+    pub method: MethodName,
+    /// `--k`.
+    pub k: Option<usize>,
+    /// `--lambda`.
+    pub lambda: Option<f64>,
+    /// `--mu`.
+    pub mu: Option<f64>,
+    /// `--iterations`.
+    pub iterations: Option<usize>,
+    /// `--sigma`.
+    pub sigma: Option<f64>,
+    /// `--threshold`.
+    pub threshold: Option<Threshold>,
+    /// `--eps-floor`.
+    pub eps_floor: Option<f64>,
+    /// `--clusters` (on: true).
+    pub clusters: Option<bool>,
+    /// `--passes`.
+    pub passes: Option<usize>,
+    /// `--shift`.
+    pub shift: Option<ShiftKind>,
+    /// `--smoother`.
+    pub smoother: Option<Smoother>,
+    /// `--radius`.
+    pub radius: Option<f64>,
+    /// `--min-neighbours`.
+    pub min_neighbours: Option<usize>,
+}
+
+impl MethodOptions {
+    /// The validated parameters: defaults for what is not given; an option of another
+    /// method is an error rather than silently ignored.
+    pub fn params(&self) -> Result<Params, Error> {
+        let method = self.method()?;
+        let params = Params {
+            passes: self.passes.unwrap_or(method.default_passes()),
+            method,
+        };
+        params.validate()?;
+        Ok(params)
+    }
+
+    fn method(&self) -> Result<Method, Error> {
+        let given = |set: bool, flag: &str, methods: &str| -> Result<(), Error> {
+            if set {
+                Err(Error::Config(format!(
+                    "--{flag} applies to --method {methods} only"
+                )))
+            } else {
+                Ok(())
+            }
+        };
+        let shift_only = [
+            (self.threshold.is_some(), "threshold"),
+            (self.eps_floor.is_some(), "eps-floor"),
+            (self.clusters.is_some(), "clusters"),
+            (self.lambda.is_some(), "lambda"),
+            (self.mu.is_some(), "mu"),
+            (self.iterations.is_some(), "iterations"),
+            (self.shift.is_some(), "shift"),
+            (self.smoother.is_some(), "smoother"),
+        ];
+        let radius_only = [
+            (self.radius.is_some(), "radius"),
+            (self.min_neighbours.is_some(), "min-neighbours"),
+        ];
+        let knn = [(self.k.is_some(), "k"), (self.sigma.is_some(), "sigma")];
+        Ok(match self.method {
+            MethodName::Shift => {
+                for (set, flag) in radius_only {
+                    given(set, flag, "radius")?;
+                }
+                let rule = match self.threshold.unwrap_or(Threshold::Adaptive) {
+                    Threshold::Paper => {
+                        given(
+                            self.eps_floor.is_some(),
+                            "eps-floor",
+                            "shift --threshold adaptive",
+                        )?;
+                        given(
+                            self.clusters.is_some(),
+                            "clusters",
+                            "shift --threshold adaptive",
+                        )?;
+                        ShiftRule::Paper
+                    }
+                    Threshold::Adaptive => ShiftRule::Adaptive {
+                        eps_floor: self.eps_floor.unwrap_or(ShiftRule::EPS_FLOOR),
+                        clusters: self.clusters != Some(false),
+                    },
+                };
+                let d = ShiftParams::default();
+                Method::Shift(ShiftParams {
+                    rule,
+                    k: self.k.unwrap_or(d.k),
+                    lambda: self.lambda.unwrap_or(d.lambda),
+                    mu: self.mu.unwrap_or(d.mu),
+                    iterations: self.iterations.unwrap_or(d.iterations),
+                    sigma: self.sigma.unwrap_or(rule.default_sigma()),
+                    shift: self.shift.unwrap_or(d.shift),
+                    smoother: self.smoother.unwrap_or(d.smoother),
+                })
+            }
+            MethodName::Sor => {
+                for (set, flag) in shift_only {
+                    given(set, flag, "shift")?;
+                }
+                for (set, flag) in radius_only {
+                    given(set, flag, "radius")?;
+                }
+                let d = SorParams::default();
+                Method::Sor(SorParams {
+                    k: self.k.unwrap_or(d.k),
+                    sigma: self.sigma.unwrap_or(d.sigma),
+                })
+            }
+            MethodName::Radius => {
+                for (set, flag) in shift_only {
+                    given(set, flag, "shift")?;
+                }
+                for (set, flag) in knn {
+                    given(set, flag, "shift and sor")?;
+                }
+                let d = RadiusParams::default();
+                Method::Radius(RadiusParams {
+                    radius: self.radius.unwrap_or(d.radius),
+                    min_neighbours: self.min_neighbours.unwrap_or(d.min_neighbours),
+                })
+            }
+        })
+    }
+}
+
 /// Which points take part, and how the output is written.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Output {
@@ -54,38 +219,72 @@ pub struct Config {
 }
 
 impl Config {
+    /// A run of `params` over `inputs` into `output` with the CLI's defaults for
+    /// everything else (remove mode, class 7, all cores, [`DEFAULT_MEMORY`]); not yet
+    /// validated.
+    pub fn new(inputs: Vec<PathBuf>, output: PathBuf, params: Params) -> Config {
+        Config {
+            inputs,
+            output: Output {
+                path: output,
+                mode: Mode::Remove,
+                class: 7,
+                allow_precision_loss: false,
+            },
+            params,
+            ignore_classes: Vec::new(),
+            include_withheld: false,
+            truth_classes: Vec::new(),
+            threads: 0,
+            memory: DEFAULT_MEMORY,
+            chunk_points: None,
+            report: None,
+            plot: None,
+            quiet: false,
+            allow_mixed_crs: false,
+        }
+    }
+
     /// Validates everything that can be checked without I/O.
     pub fn validate(&self) -> Result<(), Error> {
         self.params.validate()?;
         if self.inputs.is_empty() {
             return Err(Error::Config("no input files given".into()));
         }
-        if self.memory < 16 << 20 {
-            return Err(Error::Config(format!(
-                "--memory: must be at least 16MiB, got {} bytes",
-                self.memory
-            )));
-        }
-        let limit = max_threads();
-        if self.threads > limit {
-            return Err(Error::Config(format!(
-                "--threads: at most {limit} (4 x the {} cores, at least 8), got {}",
-                cores(),
-                self.threads
-            )));
-        }
-        if let Some(c) = self.chunk_points
-            && c < 64
-        {
-            return Err(Error::Config(format!(
-                "--chunk-points: must be at least 64, got {c}"
-            )));
-        }
+        check_resources(self.threads, self.memory, self.chunk_points)?;
         if self.output.mode == Mode::Smooth && !matches!(self.params.method, Method::Shift(_)) {
             return Err(Error::Config("--mode smooth needs --method shift".into()));
         }
         Ok(())
     }
+}
+
+/// Checks `--threads`, `--memory` and `--chunk-points` (shared by every kind of run).
+pub fn check_resources(
+    threads: usize,
+    memory: u64,
+    chunk_points: Option<usize>,
+) -> Result<(), Error> {
+    if memory < 16 << 20 {
+        return Err(Error::Config(format!(
+            "--memory: must be at least 16MiB, got {memory} bytes"
+        )));
+    }
+    let limit = max_threads();
+    if threads > limit {
+        return Err(Error::Config(format!(
+            "--threads: at most {limit} (4 x the {} cores, at least 8), got {threads}",
+            cores()
+        )));
+    }
+    if let Some(c) = chunk_points
+        && c < 64
+    {
+        return Err(Error::Config(format!(
+            "--chunk-points: must be at least 64, got {c}"
+        )));
+    }
+    Ok(())
 }
 
 /// Cores available to this process.

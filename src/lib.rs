@@ -15,11 +15,13 @@
 //! - this crate: a whole run ([`run()`]): configuration ([`config`]), the output plan
 //!   checked before any work ([`plan`]), ingest, engine, writing, the report and plot
 //!   ([`report`]), `info` ([`info`]) and generated clouds ([`synth`], a tool beside the
-//!   library). The `pointsieve` binary adds only the CLI.
+//!   library), and the same engine over coordinates in memory ([`memory`], for the
+//!   Python module). The `pointsieve` binary adds only the CLI.
 #![deny(missing_docs)]
 
 pub mod config;
 pub mod info;
+pub mod memory;
 pub mod plan;
 pub mod report;
 pub mod run;

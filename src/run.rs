@@ -56,11 +56,16 @@ pub fn run(cfg: &Config, cx: &RunContext) -> Result<RunReport> {
     };
     // Everything the run will write is checked before any input is opened.
     let plan = OutputPlan::make(cfg)?;
+    in_pool(threads, || run_in_pool(cfg, &plan, threads, cx))
+}
+
+/// Runs `f` in a pool of `threads` worker threads.
+pub(crate) fn in_pool<T: Send>(threads: usize, f: impl FnOnce() -> Result<T> + Send) -> Result<T> {
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(threads)
         .build()
         .map_err(|e| Error::Internal(format!("thread pool: {e}")))?;
-    pool.install(|| run_in_pool(cfg, &plan, threads, cx))
+    pool.install(f)
 }
 
 /// The spool file of standard input (`None` if `-` is not an input): errors, warnings
@@ -73,14 +78,22 @@ fn spool_path(plan: &OutputPlan, scratch: &Path) -> Option<PathBuf> {
 }
 
 /// Scratch folder beside the first output, removed on drop.
-struct ScratchDir {
-    dir: PathBuf,
+pub(crate) struct ScratchDir {
+    pub(crate) dir: PathBuf,
     temps: Temps,
 }
 
 impl ScratchDir {
-    fn new(parent: &Path, temps: &Temps) -> Result<ScratchDir> {
-        let dir = parent.join(format!(".pointsieve-scratch-{}", std::process::id()));
+    pub(crate) fn new(parent: &Path, temps: &Temps) -> Result<ScratchDir> {
+        // The first run of a process has the plain name; later or concurrent ones (a
+        // library caller's) a `.N` suffix, so one run's drop cannot remove another's.
+        static RUNS: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+        let nth = RUNS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        let name = match nth {
+            0 => format!(".pointsieve-scratch-{}", std::process::id()),
+            n => format!(".pointsieve-scratch-{}.{n}", std::process::id()),
+        };
+        let dir = parent.join(name);
         std::fs::create_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
         temps.register(&dir);
         Ok(ScratchDir {
@@ -145,6 +158,100 @@ fn open_inputs(cfg: &Config, plan: &OutputPlan, spool: Option<&Path>) -> Result<
     Ok(inputs)
 }
 
+/// Why a point's coordinates cannot take part, if they cannot: squared distances of
+/// coordinates beyond 1e150 overflow f64.
+pub(crate) fn unusable(p: [f64; 3]) -> Option<String> {
+    p.iter()
+        .any(|v| !v.is_finite() || v.abs() > 1e150)
+        .then(|| format!("coordinate {p:?} is not finite or beyond 1e150"))
+}
+
+/// Points ready for the engine: coordinates and state by id, and the bounds of the
+/// participating ones.
+pub(crate) struct Points {
+    pub(crate) xyz: [ScratchVec<f64>; 3],
+    pub(crate) state: ScratchVec<PointState>,
+    pub(crate) lo: [f64; 3],
+    pub(crate) hi: [f64; 3],
+    pub(crate) participating: u64,
+}
+
+/// How the engine runs, beyond the detector's parameters.
+pub(crate) struct EngineRun {
+    pub(crate) memory: u64,
+    pub(crate) chunk_points: Option<usize>,
+    pub(crate) smooth_only: bool,
+}
+
+/// What [`run_engine`] gives back: the engine (state, scores, smoothed positions) and
+/// what the report needs.
+pub(crate) struct Ran {
+    pub(crate) engine: Engine,
+    pub(crate) summary: pointsieve_engine::engine::PassesSummary,
+    pub(crate) grid_cells: usize,
+    pub(crate) bin_seconds: f64,
+    pub(crate) pass_seconds: f64,
+}
+
+/// Bins the points into the store (f64 about the minimum corner) and runs the passes:
+/// the part of a run shared by files and in-memory coordinates, so both decide alike.
+/// `quantum` gives the threshold floor's step from the bounding-box diagonal.
+pub(crate) fn run_engine(
+    params: &crate::config::Params,
+    how: &EngineRun,
+    points: Points,
+    quantum: impl FnOnce(f64) -> f64,
+    scratch: &Scratch,
+    cx: &RunContext,
+) -> Result<Ran> {
+    let t = Instant::now();
+    let Points {
+        xyz,
+        state,
+        lo,
+        hi,
+        participating,
+    } = points;
+    let n = state.len();
+    let extent = [0, 1, 2].map(|a| hi[a] - lo[a]);
+    // The grid's offsets take 8 bytes a cell, at most 1/8 of the budget. Coarser grids
+    // would cap the heap sooner but slow the chunk plan and exact searches (a 20M-point
+    // SOR took 1.35x as long with 1/64 of the budget; BENCHMARKS.md).
+    let max_cells = ((how.memory / 64) as usize).clamp(1, 1 << 21);
+    let grid = Grid::new(extent, (participating as usize / 32).clamp(1, max_cells));
+    let [ax, ay, az] = xyz;
+    let (xs, ys, zs) = (ax.as_slice(), ay.as_slice(), az.as_slice());
+    let store = Store::build(
+        grid,
+        n,
+        |g| [xs[g] - lo[0], ys[g] - lo[1], zs[g] - lo[2]],
+        state.as_slice(),
+        scratch,
+    )?;
+    drop((ax, ay, az));
+    let grid_cells = store.grid.cells();
+    let bin_seconds = t.elapsed().as_secs_f64();
+
+    let diagonal = (extent[0] * extent[0] + extent[1] * extent[1] + extent[2] * extent[2]).sqrt();
+    let opts = EngineOptions {
+        memory: how.memory,
+        chunk_points: how.chunk_points,
+        quantum: quantum(diagonal),
+        diagonal,
+        smooth_only: how.smooth_only,
+    };
+    let mut engine = Engine::new(params, store, state, opts, scratch)?;
+    let t = Instant::now();
+    let summary = engine.run(&cx.cancel, cx.progress)?;
+    Ok(Ran {
+        engine,
+        summary,
+        grid_cells,
+        bin_seconds,
+        pass_seconds: t.elapsed().as_secs_f64(),
+    })
+}
+
 fn ingest(
     cfg: &Config,
     inputs: &[Source],
@@ -182,14 +289,12 @@ fn ingest(
             for (r, rec) in block.chunks_exact(rl).enumerate() {
                 let g = base + first as usize + r;
                 let p = inp.xyz(rec);
-                // Squared distances of coordinates beyond 1e150 overflow f64.
-                if p.iter().any(|v| !v.is_finite() || v.abs() > 1e150) {
+                if let Some(msg) = unusable(p) {
                     return Err(Error::bad(
                         inp.path(),
                         format!(
-                            "record {}: coordinate {:?} is not finite or beyond 1e150 (check the scale and offset)",
-                            first as usize + r,
-                            p
+                            "record {}: {msg} (check the scale and offset)",
+                            first as usize + r
                         ),
                     ));
                 }
@@ -313,49 +418,39 @@ fn run_with_scratch(
     let (lo, hi) = (ing.lo, ing.hi);
     report.origin = lo;
 
-    // Bin into the store, in global coordinates about the minimum corner.
-    let t = Instant::now();
-    let extent = [0, 1, 2].map(|a| hi[a] - lo[a]);
-    // The grid's offsets take 8 bytes a cell, at most 1/8 of the budget. Coarser grids
-    // would cap the heap sooner but slow the chunk plan and exact searches (a 20M-point
-    // SOR took 1.35x as long with 1/64 of the budget; BENCHMARKS.md).
-    let max_cells = ((cfg.memory / 64) as usize).clamp(1, 1 << 21);
-    let grid = Grid::new(
-        extent,
-        (ing.participating as usize / 32).clamp(1, max_cells),
-    );
-    let [ax, ay, az] = ing.xyz;
-    let (xs, ys, zs) = (ax.as_slice(), ay.as_slice(), az.as_slice());
-    let store = Store::build(
-        grid,
-        n,
-        |g| [xs[g] - lo[0], ys[g] - lo[1], zs[g] - lo[2]],
-        ing.state.as_slice(),
+    let truth = ing.truth;
+    let ran = run_engine(
+        &cfg.params,
+        &EngineRun {
+            memory: cfg.memory,
+            chunk_points: cfg.chunk_points,
+            smooth_only: cfg.output.mode == Mode::Smooth,
+        },
+        Points {
+            xyz: ing.xyz,
+            state: ing.state,
+            lo,
+            hi,
+            participating: ing.participating,
+        },
+        |diagonal| Source::floor_quantum(&inputs, lo, hi, diagonal),
         &scratch,
+        cx,
     )?;
-    drop((ax, ay, az));
-    report.grid_cells = store.grid.cells();
-    report.stage("bin", t);
-
-    let diagonal = (extent[0] * extent[0] + extent[1] * extent[1] + extent[2] * extent[2]).sqrt();
-    let opts = EngineOptions {
-        memory: cfg.memory,
-        chunk_points: cfg.chunk_points,
-        quantum: Source::floor_quantum(&inputs, lo, hi, diagonal),
-        diagonal,
-        smooth_only: cfg.output.mode == Mode::Smooth,
-    };
-    let mut engine = Engine::new(&cfg.params, store, ing.state, opts, &scratch)?;
-    let t = Instant::now();
-    let sum = engine.run(&cx.cancel, cx.progress)?;
+    let engine = ran.engine;
+    let sum = ran.summary;
+    report.grid_cells = ran.grid_cells;
+    report.stage_seconds.push(("bin".into(), ran.bin_seconds));
     report.chunk_target = sum.chunk_target;
     report.chunks = sum.chunks;
     report.resolved = sum.resolved;
     report.passes = sum.passes;
     report.warnings.extend(sum.warnings);
-    report.stage("passes", t);
+    report
+        .stage_seconds
+        .push(("passes".into(), ran.pass_seconds));
 
-    if let Some(tr) = &ing.truth {
+    if let Some(tr) = &truth {
         report.truth = Some(Truth::score(
             tr.as_slice(),
             engine.state(),

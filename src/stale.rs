@@ -8,7 +8,12 @@ use std::path::{Path, PathBuf};
 /// The PID in a leftover's name, if the name is one of ours.
 fn pid_of(name: &str) -> Option<u32> {
     let digits = if let Some(p) = name.strip_prefix(".pointsieve-scratch-") {
-        p
+        // A later run of the same process (a library caller's) adds `.N`.
+        match p.split_once('.') {
+            Some((pid, n)) if !n.is_empty() && n.bytes().all(|b| b.is_ascii_digit()) => pid,
+            Some(_) => return None,
+            None => p,
+        }
     } else {
         let rest = name.strip_prefix('.')?.strip_suffix(".tmp")?;
         let at = rest.rfind(".pointsieve-")?;
@@ -128,6 +133,9 @@ mod tests {
         assert_eq!(pid_of(".out.las.pointsieve-45.tmp"), Some(45));
         assert_eq!(pid_of(".a.pointsieve-1.b.pointsieve-7.tmp"), Some(7));
         assert_eq!(pid_of(".pointsieve-scratch-"), None);
+        assert_eq!(pid_of(".pointsieve-scratch-123.4"), Some(123));
+        assert_eq!(pid_of(".pointsieve-scratch-123.x"), None);
+        assert_eq!(pid_of(".pointsieve-scratch-123."), None);
         assert_eq!(pid_of("out.las"), None);
         assert_eq!(pid_of(".out.las.pointsieve-x.tmp"), None);
     }
