@@ -1,0 +1,412 @@
+//! `pointsieve._native`: the Python bindings of the pointsieve library. The keyword
+//! options are the CLI's flags (underscores for dashes) mapped onto the same
+//! `MethodOptions`/`Config` the CLI builds, so defaults, ranges, refusals and their
+//! messages are the CLI's. The public wrappers are in `pointsieve/__init__.py`.
+
+use numpy::{PyArray1, PyReadonlyArray1, PyReadonlyArray2, PyUntypedArrayMethods};
+use pointsieve::config::{self, Config, MethodName, MethodOptions, Mode, ShiftKind, Smoother};
+use pointsieve::memory::{PointsRun, denoise_points};
+use pointsieve::{Cancel, Error, RunContext};
+use pyo3::create_exception;
+use pyo3::exceptions::{PyTypeError, PyValueError};
+use pyo3::prelude::*;
+use pyo3::types::{PyDict, PyString};
+use std::path::PathBuf;
+use std::time::Duration;
+
+create_exception!(
+    _native,
+    PointsieveError,
+    PyValueError,
+    "A pointsieve error: bad options or input, or a failed run; the message is the CLI's."
+);
+
+fn err(e: Error) -> PyErr {
+    PointsieveError::new_err(e.to_string())
+}
+
+fn config_err(msg: String) -> PyErr {
+    PointsieveError::new_err(msg)
+}
+
+/// The keyword options, taken one by one; what is left at the end is refused.
+struct Options<'py> {
+    dict: Option<Bound<'py, PyDict>>,
+    used: Vec<String>,
+}
+
+impl<'py> Options<'py> {
+    fn new(dict: Option<&Bound<'py, PyDict>>) -> Options<'py> {
+        Options {
+            dict: dict.cloned(),
+            used: Vec::new(),
+        }
+    }
+
+    /// The value of `key` (or of its alias, such as `lambda_` for `lambda`); `None` as a
+    /// value is "not given".
+    fn get(&mut self, keys: &[&str]) -> PyResult<Option<Bound<'py, PyAny>>> {
+        let Some(d) = &self.dict else {
+            return Ok(None);
+        };
+        let mut found = None;
+        for k in keys {
+            self.used.push((*k).to_string());
+            if let Some(v) = d.get_item(k)? {
+                if found.is_some() {
+                    return Err(PyTypeError::new_err(format!(
+                        "{} given twice (as {})",
+                        keys[0],
+                        keys.join(" and ")
+                    )));
+                }
+                found = Some(v);
+            }
+        }
+        Ok(found.filter(|v| !v.is_none()))
+    }
+
+    /// The CLI's flag for an option name.
+    fn flag(key: &str) -> String {
+        format!("--{}", key.trim_end_matches('_').replace('_', "-"))
+    }
+
+    /// clap's wording for a value it cannot parse.
+    fn invalid(key: &str, v: &Bound<'py, PyAny>, why: &str) -> PyErr {
+        let shown = v
+            .str()
+            .map(|s| s.to_string())
+            .unwrap_or_else(|_| "?".into());
+        config_err(format!(
+            "invalid value '{shown}' for '{} <{}>': {why}",
+            Self::flag(key),
+            key.trim_end_matches('_').to_ascii_uppercase()
+        ))
+    }
+
+    fn usize(&mut self, keys: &[&str]) -> PyResult<Option<usize>> {
+        let Some(v) = self.get(keys)? else {
+            return Ok(None);
+        };
+        if v.is_instance_of::<pyo3::types::PyBool>() {
+            return Err(Self::invalid(keys[0], &v, "not an integer"));
+        }
+        match v.extract::<i128>() {
+            Ok(i) => usize::try_from(i)
+                .map(Some)
+                .map_err(|_| Self::invalid(keys[0], &v, "not a non-negative integer")),
+            Err(_) => Err(Self::invalid(keys[0], &v, "not an integer")),
+        }
+    }
+
+    fn f64(&mut self, keys: &[&str]) -> PyResult<Option<f64>> {
+        let Some(v) = self.get(keys)? else {
+            return Ok(None);
+        };
+        if v.is_instance_of::<pyo3::types::PyBool>() || v.is_instance_of::<PyString>() {
+            return Err(Self::invalid(keys[0], &v, "not a number"));
+        }
+        v.extract::<f64>()
+            .map(Some)
+            .map_err(|_| Self::invalid(keys[0], &v, "not a number"))
+    }
+
+    fn bool(&mut self, keys: &[&str]) -> PyResult<Option<bool>> {
+        let Some(v) = self.get(keys)? else {
+            return Ok(None);
+        };
+        v.extract::<bool>()
+            .map(Some)
+            .map_err(|_| Self::invalid(keys[0], &v, "not True or False"))
+    }
+
+    /// One of the CLI's value names (`threshold="paper"`), as clap refuses others.
+    fn choice<T: Copy>(&mut self, keys: &[&str], values: &[(&str, T)]) -> PyResult<Option<T>> {
+        let Some(v) = self.get(keys)? else {
+            return Ok(None);
+        };
+        let s: Option<String> = v.extract().ok();
+        match s.and_then(|s| values.iter().find(|(n, _)| *n == s).map(|(_, t)| *t)) {
+            Some(t) => Ok(Some(t)),
+            None => {
+                let names: Vec<&str> = values.iter().map(|(n, _)| *n).collect();
+                let shown = v.str().map(|s| s.to_string()).unwrap_or_default();
+                Err(config_err(format!(
+                    "invalid value '{shown}' for '{} <{}>' [possible values: {}]",
+                    Self::flag(keys[0]),
+                    keys[0].to_ascii_uppercase(),
+                    names.join(", ")
+                )))
+            }
+        }
+    }
+
+    fn path(&mut self, keys: &[&str]) -> PyResult<Option<PathBuf>> {
+        let Some(v) = self.get(keys)? else {
+            return Ok(None);
+        };
+        v.extract::<PathBuf>()
+            .map(Some)
+            .map_err(|_| Self::invalid(keys[0], &v, "not a path"))
+    }
+
+    /// A class list: `[2, 7]` or the CLI's `"2,7"`.
+    fn classes(&mut self, keys: &[&str]) -> PyResult<Vec<u8>> {
+        let Some(v) = self.get(keys)? else {
+            return Ok(Vec::new());
+        };
+        let bad = |v: &Bound<'py, PyAny>| Self::invalid(keys[0], v, "not a list of classes 0-255");
+        if let Ok(s) = v.extract::<String>() {
+            return s
+                .split(',')
+                .map(|c| c.trim().parse::<u8>())
+                .collect::<Result<_, _>>()
+                .map_err(|_| bad(&v));
+        }
+        if let Ok(c) = v.extract::<u8>() {
+            return Ok(vec![c]);
+        }
+        v.extract::<Vec<u8>>().map_err(|_| bad(&v))
+    }
+
+    /// `memory`: bytes, or a size such as "512MiB".
+    fn memory(&mut self) -> PyResult<Option<u64>> {
+        let Some(v) = self.get(&["memory"])? else {
+            return Ok(None);
+        };
+        if let Ok(s) = v.extract::<String>() {
+            return config::parse_size(&s)
+                .map(Some)
+                .map_err(|e| Self::invalid("memory", &v, &e));
+        }
+        if v.is_instance_of::<pyo3::types::PyBool>() {
+            return Err(Self::invalid("memory", &v, "not a size"));
+        }
+        v.extract::<u64>()
+            .map(Some)
+            .map_err(|_| Self::invalid("memory", &v, "not a size"))
+    }
+
+    /// The detector's options: `MethodOptions::params` does the rest, as for the CLI.
+    fn method(&mut self) -> PyResult<MethodOptions> {
+        Ok(MethodOptions {
+            method: self
+                .choice(
+                    &["method"],
+                    &[
+                        ("shift", MethodName::Shift),
+                        ("sor", MethodName::Sor),
+                        ("radius", MethodName::Radius),
+                    ],
+                )?
+                .unwrap_or_default(),
+            k: self.usize(&["k"])?,
+            lambda: self.f64(&["lambda_", "lambda"])?,
+            mu: self.f64(&["mu"])?,
+            iterations: self.usize(&["iterations"])?,
+            sigma: self.f64(&["sigma"])?,
+            threshold: self.choice(
+                &["threshold"],
+                &[
+                    ("adaptive", config::Threshold::Adaptive),
+                    ("paper", config::Threshold::Paper),
+                ],
+            )?,
+            eps_floor: self.f64(&["eps_floor"])?,
+            clusters: match self.get(&["clusters"])? {
+                None => None,
+                Some(v) if v.is_instance_of::<pyo3::types::PyBool>() => Some(v.extract()?),
+                Some(v) => match v.extract::<String>().ok().as_deref() {
+                    Some("on") => Some(true),
+                    Some("off") => Some(false),
+                    _ => {
+                        return Err(config_err(format!(
+                            "invalid value '{}' for '--clusters <CLUSTERS>' [possible values: on, off]",
+                            v.str()?
+                        )));
+                    }
+                },
+            },
+            passes: self.usize(&["passes"])?,
+            shift: self.choice(
+                &["shift"],
+                &[("normal", ShiftKind::Normal), ("full", ShiftKind::Full)],
+            )?,
+            smoother: self.choice(
+                &["smoother"],
+                &[
+                    ("taubin", Smoother::Taubin),
+                    ("laplacian", Smoother::Laplacian),
+                ],
+            )?,
+            radius: self.f64(&["radius"])?,
+            min_neighbours: self.usize(&["min_neighbours"])?,
+        })
+    }
+
+    /// Refuses any keyword not taken, as Python does for an unknown keyword.
+    fn finish(self, function: &str) -> PyResult<()> {
+        let Some(d) = &self.dict else {
+            return Ok(());
+        };
+        for k in d.keys() {
+            let k: String = k.extract()?;
+            if !self.used.contains(&k) {
+                return Err(PyTypeError::new_err(format!(
+                    "{function}() got an unexpected keyword argument '{k}'"
+                )));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Runs `work` on its own thread without the GIL; meanwhile this thread checks for
+/// signals every 50 ms, and a Ctrl-C cancels the run (it stops at its next chunk or
+/// block) and is raised once the run has stopped.
+fn run_detached<T: Send>(
+    py: Python<'_>,
+    cancel: &Cancel,
+    work: impl FnOnce() -> pointsieve::Result<T> + Send,
+) -> PyResult<T> {
+    let mut signal: Option<PyErr> = None;
+    let r = py.detach(|| {
+        std::thread::scope(|s| {
+            let h = s.spawn(work);
+            while !h.is_finished() {
+                std::thread::sleep(Duration::from_millis(50));
+                if signal.is_none()
+                    && let Err(e) = Python::attach(|py| py.check_signals())
+                {
+                    signal = Some(e);
+                    cancel.request();
+                }
+            }
+            h.join()
+        })
+    });
+    match (r, signal) {
+        (_, Some(e)) => Err(e),
+        (Ok(r), None) => r.map_err(err),
+        (Err(p), None) => std::panic::resume_unwind(p),
+    }
+}
+
+/// Denoises `xyz` (C-contiguous float64, N x 3): returns the removed mask and the
+/// run's warnings.
+#[pyfunction]
+#[pyo3(signature = (xyz, ignore=None, **options))]
+fn denoise<'py>(
+    py: Python<'py>,
+    xyz: PyReadonlyArray2<'py, f64>,
+    ignore: Option<PyReadonlyArray1<'py, bool>>,
+    options: Option<&Bound<'py, PyDict>>,
+) -> PyResult<(Bound<'py, PyArray1<bool>>, Vec<String>)> {
+    let mut o = Options::new(options);
+    let method = o.method()?;
+    let threads = o.usize(&["threads"])?;
+    let memory = o.memory()?;
+    let chunk_points = o.usize(&["chunk_points"])?;
+    let quantum = o.f64(&["quantum"])?;
+    let scratch = o.path(&["scratch"])?;
+    o.finish("denoise")?;
+    let mut how = PointsRun::new(method.params().map_err(err)?);
+    how.threads = threads.unwrap_or(0);
+    how.memory = memory.unwrap_or(config::DEFAULT_MEMORY);
+    how.chunk_points = chunk_points;
+    how.quantum = quantum;
+    if let Some(s) = scratch {
+        how.scratch_parent = s;
+    }
+    how.validate().map_err(err)?;
+
+    if xyz.shape()[1] != 3 {
+        return Err(config_err(format!(
+            "xyz: must be an N x 3 array, got shape {:?}",
+            xyz.shape()
+        )));
+    }
+    let flat = xyz
+        .as_slice()
+        .map_err(|_| config_err("xyz: must be C-contiguous".into()))?;
+    let (rows, _) = flat.as_chunks::<3>();
+    let ignore_slice = match &ignore {
+        Some(a) => Some(
+            a.as_slice()
+                .map_err(|_| config_err("ignore: must be contiguous".into()))?,
+        ),
+        None => None,
+    };
+    let cx = RunContext::quiet();
+    let cancel = cx.cancel.clone();
+    let res = run_detached(py, &cancel, || {
+        denoise_points(rows, ignore_slice, &how, &cx)
+    })?;
+    let mask: Vec<bool> = res
+        .state
+        .iter()
+        .map(|s| s.removed_pass().is_some())
+        .collect();
+    Ok((PyArray1::from_vec(py, mask), res.warnings))
+}
+
+/// Runs the CLI's `denoise` on files: returns the JSON report (as `--report` writes it).
+#[pyfunction]
+#[pyo3(signature = (inputs, output, **options))]
+fn denoise_files<'py>(
+    py: Python<'py>,
+    inputs: Vec<PathBuf>,
+    output: PathBuf,
+    options: Option<&Bound<'py, PyDict>>,
+) -> PyResult<String> {
+    let mut o = Options::new(options);
+    let params = o.method()?.params().map_err(err)?;
+    let mut cfg = Config::new(inputs, output, params);
+    if let Some(m) = o.choice(
+        &["mode"],
+        &[
+            ("remove", Mode::Remove),
+            ("classify", Mode::Classify),
+            ("withheld", Mode::Withheld),
+            ("score", Mode::Score),
+            ("smooth", Mode::Smooth),
+        ],
+    )? {
+        cfg.output.mode = m;
+    }
+    if let Some(c) = o.usize(&["class_", "class"])? {
+        cfg.output.class = u8::try_from(c).map_err(|_| {
+            config_err(format!(
+                "invalid value '{c}' for '--class <CLASS>': {c} is not in 0..=255"
+            ))
+        })?;
+    }
+    cfg.output.allow_precision_loss = o.bool(&["allow_precision_loss"])?.unwrap_or(false);
+    cfg.ignore_classes = o.classes(&["ignore_class"])?;
+    cfg.include_withheld = o.bool(&["include_withheld"])?.unwrap_or(false);
+    cfg.truth_classes = o.classes(&["truth_class"])?;
+    cfg.threads = o.usize(&["threads"])?.unwrap_or(0);
+    cfg.memory = o.memory()?.unwrap_or(config::DEFAULT_MEMORY);
+    cfg.chunk_points = o.usize(&["chunk_points"])?;
+    cfg.report = o.path(&["report"])?;
+    cfg.plot = o.path(&["plot"])?;
+    cfg.quiet = o.bool(&["quiet"])?.unwrap_or(false);
+    cfg.allow_mixed_crs = o.bool(&["allow_mixed_crs"])?.unwrap_or(false);
+    o.finish("denoise_files")?;
+    cfg.validate().map_err(err)?;
+
+    let cx = RunContext::quiet();
+    let cancel = cx.cancel.clone();
+    let report = run_detached(py, &cancel, || pointsieve::run(&cfg, &cx))?;
+    Ok(serde_json::to_string(&report).expect("report serialises"))
+}
+
+/// The native part of the `pointsieve` package.
+#[pymodule]
+fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add("PointsieveError", m.py().get_type::<PointsieveError>())?;
+    m.add("DEFAULT_MEMORY", config::DEFAULT_MEMORY)?;
+    m.add_function(wrap_pyfunction!(denoise, m)?)?;
+    m.add_function(wrap_pyfunction!(denoise_files, m)?)?;
+    Ok(())
+}
