@@ -144,6 +144,10 @@ fn denoise_in(
         if g % (1 << 20) == 0 {
             cx.cancel.check()?;
         }
+        // A PLY's reader words non-finite coordinates so; beyond 1e150, as ingest does.
+        if p.iter().any(|v| !v.is_finite()) {
+            return Err(Error::bad("xyz", format!("row {g}: coordinate is not finite")));
+        }
         if let Some(msg) = unusable(p) {
             return Err(Error::bad("xyz", format!("row {g}: {msg}")));
         }

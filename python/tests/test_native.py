@@ -1,0 +1,306 @@
+"""The Python module against the CLI: the same points get the same decisions (every
+point's), the same options the same refusals and messages, denoise_files the same bytes.
+
+The CLI binary is POINTSIEVE_BIN, or target/release/pointsieve, or target/debug/pointsieve
+of the repository; a missing binary or laspy is a failure, not a skip.
+"""
+
+import json
+import os
+import subprocess
+from pathlib import Path
+
+import laspy
+import numpy as np
+import pytest
+
+import pointsieve as ps
+
+REPO = Path(__file__).resolve().parents[2]
+DATA = REPO / "tests" / "data"
+
+
+def cli_bin():
+    env = os.environ.get("POINTSIEVE_BIN")
+    if env:
+        return env
+    for p in (REPO / "target" / "release" / "pointsieve", REPO / "target" / "debug" / "pointsieve"):
+        if p.exists():
+            return str(p)
+    raise AssertionError("no pointsieve binary: set POINTSIEVE_BIN or build target/release/pointsieve")
+
+
+def cli(*args, ok=True):
+    r = subprocess.run([cli_bin(), *map(str, args)], capture_output=True, text=True)
+    if ok:
+        assert r.returncode == 0, r.stderr
+    return r
+
+
+def cli_error(*args):
+    """The CLI's error text: the `pointsieve: error:` line, or clap's first line."""
+    r = cli(*args, ok=False)
+    assert r.returncode == 2, (r.returncode, r.stderr)
+    first = r.stderr.strip().splitlines()[0]
+    for prefix in ("pointsieve: error: ", "error: "):
+        if first.startswith(prefix):
+            return first[len(prefix):]
+    raise AssertionError(r.stderr)
+
+
+@pytest.fixture(scope="session")
+def scene(tmp_path_factory):
+    p = tmp_path_factory.mktemp("scene") / "scene.las"
+    cli("synth", "scene", "--points", 50000, "-o", p)
+    return p
+
+
+def read(path):
+    las = laspy.read(path)
+    xyz = np.column_stack([np.asarray(las.x), np.asarray(las.y), np.asarray(las.z)])
+    return las, xyz
+
+
+def cli_removed(path, tmp_path, *flags):
+    """The CLI's removed set: the points its withheld mode flags (that were not before)."""
+    out = tmp_path / "cli-out.las"
+    cli("denoise", path, "-o", out, "--mode", "withheld", "-q", *flags)
+    before = np.asarray(laspy.read(path).withheld, dtype=bool)
+    after = np.asarray(laspy.read(out).withheld, dtype=bool)
+    assert len(before) == len(after)
+    return after & ~before
+
+
+def py_removed(path, **options):
+    las, xyz = read(path)
+    return ps.denoise(
+        xyz,
+        quantum=float(min(las.header.scales)),
+        ignore=np.asarray(las.withheld, dtype=bool),
+        **options,
+    )
+
+
+CASES = [
+    ("sor", ["--method", "sor"], dict(method="sor")),
+    ("sor-k20-sigma1", ["--method", "sor", "--k", "20", "--sigma", "1"], dict(method="sor", k=20, sigma=1.0)),
+    ("radius", ["--method", "radius", "--radius", "3", "--min-neighbours", "4"],
+     dict(method="radius", radius=3.0, min_neighbours=4)),
+    ("shift-adaptive", [], {}),
+    ("shift-paper", ["--threshold", "paper"], dict(threshold="paper")),
+    ("shift-paper-full-2passes", ["--threshold", "paper", "--shift", "full", "--passes", "2"],
+     dict(threshold="paper", shift="full", passes=2)),
+]
+
+
+@pytest.mark.parametrize("name,flags,options", CASES, ids=[c[0] for c in CASES])
+def test_mask_equals_cli_on_a_scene(scene, tmp_path, name, flags, options):
+    want = cli_removed(scene, tmp_path, *flags)
+    got = py_removed(scene, **options)
+    assert got.dtype == np.bool_ and got.shape == want.shape
+    assert want.sum() > 0, "the scene has noise: a run that removes nothing proves little"
+    assert np.array_equal(got, want), f"{(got != want).sum()} points differ"
+
+
+@pytest.mark.parametrize("name,flags,options", [CASES[0], CASES[3], CASES[4]],
+                         ids=["sor", "shift-adaptive", "shift-paper"])
+def test_mask_equals_cli_on_autzen(tmp_path, name, flags, options):
+    path = DATA / "autzen_trim.laz"
+    want = cli_removed(path, tmp_path, *flags)
+    got = py_removed(path, **options)
+    assert want.sum() > 0
+    assert np.array_equal(got, want), f"{(got != want).sum()} points differ"
+
+
+def test_chunks_and_threads_do_not_change_the_mask(scene):
+    """The engine's promise holds through the module: any chunk size, any thread count."""
+    a = py_removed(scene)
+    b = py_removed(scene, chunk_points=3000, threads=1, memory="16MiB")
+    assert np.array_equal(a, b)
+
+
+def test_ignored_points_as_the_cli_ignores_a_class(scene, tmp_path):
+    las, xyz = read(scene)
+    cls = np.asarray(las.classification)
+    want = cli_removed(scene, tmp_path, "--method", "sor", "--ignore-class", "2")
+    got = ps.denoise(xyz, method="sor", quantum=float(min(las.header.scales)), ignore=cls == 2)
+    assert not got[cls == 2].any()
+    assert np.array_equal(got, want)
+
+
+def write_ply_f64(path, xyz):
+    header = (
+        "ply\nformat binary_little_endian 1.0\n"
+        f"element vertex {len(xyz)}\n"
+        "property double x\nproperty double y\nproperty double z\nend_header\n"
+    )
+    with open(path, "wb") as f:
+        f.write(header.encode())
+        f.write(np.ascontiguousarray(xyz, dtype="<f8").tobytes())
+
+
+def test_default_quantum_is_the_cli_on_a_ply_of_doubles(scene, tmp_path):
+    """Without quantum=, the points are taken as float64 coordinates: the CLI's floor on
+    a PLY of doubles, so the masks are equal there too."""
+    _, xyz = read(scene)
+    # Off the LAS grid, so the floor of the LAS scale would not apply.
+    xyz = xyz + np.random.default_rng(3).normal(0, 1e-4, xyz.shape)
+    ply = tmp_path / "scene.ply"
+    write_ply_f64(ply, xyz)
+    for flags, options in ([["--method", "sor"], dict(method="sor")], [[], {}]):
+        got = ps.denoise(xyz, **options)
+        assert got.any()
+        # A PLY output has no withheld flag: the removed set is what remove mode drops.
+        out_rm = tmp_path / "rm.ply"
+        cli("denoise", ply, "-o", out_rm, "-q", *flags)
+        kept = read_ply_f64(out_rm)
+        assert len(kept) == (~got).sum(), (len(kept), (~got).sum())
+        assert np.array_equal(kept, xyz[~got])
+
+
+def read_ply_f64(path):
+    data = Path(path).read_bytes()
+    end = data.index(b"end_header\n") + len(b"end_header\n")
+    head = data[:end].decode()
+    assert "property double x" in head, head
+    return np.frombuffer(data[end:], dtype="<f8").reshape(-1, 3)
+
+
+# Each refusal as the CLI gives it: (CLI flags, Python options).
+REFUSALS = [
+    (["--method", "sor", "--radius", "1"], dict(method="sor", radius=1.0)),
+    (["--method", "radius", "--k", "5"], dict(method="radius", k=5)),
+    (["--threshold", "paper", "--eps-floor", "0.5"], dict(threshold="paper", eps_floor=0.5)),
+    (["--threshold", "paper", "--clusters", "off"], dict(threshold="paper", clusters="off")),
+    (["--method", "sor", "--lambda", "0.3"], dict(method="sor", lambda_=0.3)),
+    (["--k", "0"], dict(k=0)),
+    (["--k", "5000"], dict(k=5000)),
+    (["--lambda", "1.5"], dict(lambda_=1.5)),
+    (["--mu", "-0.2"], dict(mu=-0.2)),
+    (["--sigma", "0"], dict(sigma=0.0)),
+    (["--passes", "0"], dict(passes=0)),
+    (["--method", "radius", "--radius", "-1"], dict(method="radius", radius=-1.0)),
+    (["--eps-floor", "-1"], dict(eps_floor=-1.0)),
+    (["--memory", "1MiB"], dict(memory="1MiB")),
+    (["--chunk-points", "10"], dict(chunk_points=10)),
+    (["--threads", "100000"], dict(threads=100000)),
+]
+
+
+@pytest.mark.parametrize("flags,options", REFUSALS, ids=[" ".join(f) for f, _ in REFUSALS])
+def test_refusals_have_the_cli_message(scene, tmp_path, flags, options):
+    want = cli_error("denoise", scene, "-o", tmp_path / "o.las", *flags)
+    with pytest.raises(ps.PointsieveError) as e:
+        ps.denoise(np.zeros((10, 3)), **options)
+    assert str(e.value) == want
+    with pytest.raises(ps.PointsieveError) as e:
+        ps.denoise_files(scene, tmp_path / "o.las", **options)
+    assert str(e.value) == want
+    assert not (tmp_path / "o.las").exists()
+
+
+# Values clap cannot parse: the Python message starts with clap's first line.
+UNPARSED = [
+    (["--method", "foo"], dict(method="foo")),
+    (["--threshold", "median"], dict(threshold="median")),
+    (["--clusters", "maybe"], dict(clusters="maybe")),
+    (["--smoother", "box"], dict(smoother="box")),
+    (["--memory", "12parsecs"], dict(memory="12parsecs")),
+]
+
+
+@pytest.mark.parametrize("flags,options", UNPARSED, ids=[" ".join(f) for f, _ in UNPARSED])
+def test_unparsable_values_have_clap_wording(scene, tmp_path, flags, options):
+    want = cli_error("denoise", scene, "-o", tmp_path / "o.las", *flags)
+    with pytest.raises(ps.PointsieveError) as e:
+        ps.denoise(np.zeros((10, 3)), **options)
+    assert str(e.value).startswith(want), (str(e.value), want)
+
+
+def test_bad_arrays():
+    with pytest.raises(ps.PointsieveError, match=r"N x 3 array, got shape \(10, 2\)"):
+        ps.denoise(np.zeros((10, 2)))
+    with pytest.raises(ps.PointsieveError, match=r"N x 3 array, got shape \(30,\)"):
+        ps.denoise(np.zeros(30))
+    with pytest.raises(ps.PointsieveError, match="real numbers"):
+        ps.denoise(np.array([["a", "b", "c"]]))
+    with pytest.raises(ps.PointsieveError, match="ignore: must be a bool array of 10 values"):
+        ps.denoise(np.zeros((10, 3)), ignore=np.zeros(9, dtype=bool))
+    with pytest.raises(TypeError, match="unexpected keyword argument 'radius_'"):
+        ps.denoise(np.zeros((10, 3)), radius_=1.0)
+    with pytest.raises(ps.PointsieveError, match="quantum: must be a finite number >= 0"):
+        ps.denoise(np.zeros((10, 3)), quantum=-1.0)
+    # Not C-contiguous or not float64: converted, same result.
+    pts = np.random.default_rng(0).random((500, 3))
+    assert np.array_equal(ps.denoise(np.asfortranarray(pts), method="sor"), ps.denoise(pts, method="sor"))
+    assert issubclass(ps.PointsieveError, ValueError)
+
+
+def test_bad_coordinates_have_the_cli_message(tmp_path):
+    """Non-finite or huge coordinates: the CLI's messages on a PLY holding them, with the
+    row for the vertex or record."""
+    for bad, cli_word in ((np.nan, "vertex"), (np.inf, "vertex"), (-1e200, "record")):
+        xyz = np.random.default_rng(1).random((100, 3))
+        xyz[17, 1] = bad
+        ply = tmp_path / "bad.ply"
+        write_ply_f64(ply, xyz)
+        want = cli_error("denoise", ply, "-o", tmp_path / "o.ply")
+        with pytest.raises(ps.PointsieveError) as e:
+            ps.denoise(xyz)
+        got = str(e.value)
+        assert got.startswith("xyz: row 17: "), got
+        core = got[len("xyz: row 17: "):]
+        # The CLI adds where to look in a file: "(check the scale and offset)".
+        assert want.startswith(f"{ply}: {cli_word} 17: {core}"), (want, got)
+
+
+def test_degenerate_input_warns_as_the_cli():
+    with pytest.warns(ps.PointsieveWarning, match="fewer than k"):
+        m = ps.denoise(np.zeros((5, 3)) + np.arange(5)[:, None])
+    assert not m.any()
+
+
+def strip_volatile(report):
+    """The report without what differs between two identical runs: times, memory, paths."""
+    r = json.loads(json.dumps(report))
+    for k in ("seconds", "stage_seconds", "peak_rss_bytes", "inputs", "outputs"):
+        r.pop(k, None)
+    for p in r.get("passes", []):
+        p.pop("seconds", None)
+    return r
+
+
+@pytest.mark.parametrize("flags,options", [
+    (["--method", "sor", "--mode", "classify"], dict(method="sor", mode="classify")),
+    (["--threshold", "paper", "--truth-class", "7"], dict(threshold="paper", truth_class=[7])),
+    (["--method", "radius", "--radius", "3", "--mode", "score"], dict(method="radius", radius=3.0, mode="score")),
+], ids=["sor-classify", "paper-truth", "radius-score"])
+def test_denoise_files_writes_the_cli_bytes(scene, tmp_path, flags, options):
+    cli_out, py_out = tmp_path / "cli.laz", tmp_path / "py.laz"
+    cli_rep, py_rep = tmp_path / "cli.json", tmp_path / "py.json"
+    cli("denoise", scene, "-o", cli_out, "-q", "--report", cli_rep, *flags)
+    report = ps.denoise_files([scene], py_out, report=py_rep, **options)
+    assert py_out.read_bytes() == cli_out.read_bytes()
+    cli_report = json.loads(cli_rep.read_text())
+    assert report == json.loads(py_rep.read_text())
+    assert strip_volatile(report) == strip_volatile(cli_report)
+    assert report["removed"] > 0
+    assert report["outputs"][0][0] == str(py_out)
+
+
+def test_denoise_files_refuses_before_any_work(scene, tmp_path):
+    for flags, options, out in [
+        ([], {}, tmp_path / "o.txt"),
+        ([], {}, tmp_path / "missing" / "o.las"),
+        (["--mode", "smooth", "--method", "sor"], dict(mode="smooth", method="sor"), tmp_path / "o.las"),
+    ]:
+        want = cli_error("denoise", scene, "-o", out, *flags)
+        with pytest.raises(ps.PointsieveError) as e:
+            ps.denoise_files(scene, out, **options)
+        assert str(e.value) == want
+    missing = tmp_path / "nope.las"
+    want = cli_error("denoise", missing, "-o", tmp_path / "o.las")
+    with pytest.raises(ps.PointsieveError) as e:
+        ps.denoise_files(missing, tmp_path / "o.las")
+    assert str(e.value) == want
+    assert list(tmp_path.iterdir()) == [] or all(p.name != "o.las" for p in tmp_path.iterdir())
