@@ -146,7 +146,10 @@ fn denoise_in(
         }
         // A PLY's reader words non-finite coordinates so; beyond 1e150, as ingest does.
         if p.iter().any(|v| !v.is_finite()) {
-            return Err(Error::bad("xyz", format!("row {g}: coordinate is not finite")));
+            return Err(Error::bad(
+                "xyz",
+                format!("row {g}: coordinate is not finite"),
+            ));
         }
         if let Some(msg) = unusable(p) {
             return Err(Error::bad("xyz", format!("row {g}: {msg}")));

@@ -128,6 +128,25 @@ def test_ignored_points_as_the_cli_ignores_a_class(scene, tmp_path):
     assert np.array_equal(got, want)
 
 
+def test_quantum_is_what_makes_a_las_file_exact(tmp_path):
+    """On a lattice on the LAS grid the threshold floor (half the scale) decides: with
+    quantum= the LAS scale the mask is the CLI's; with float64's step it is not."""
+    g = np.stack(np.meshgrid(np.arange(40.0), np.arange(40.0)), -1).reshape(-1, 2)
+    xyz = np.column_stack([g, np.zeros(len(g))])
+    xyz[::97, 2] = 0.001
+    h = laspy.LasHeader(point_format=1, version="1.2")
+    h.scales = [0.001] * 3
+    h.offsets = [0.0] * 3
+    las = laspy.LasData(h)
+    las.x, las.y, las.z = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+    path = tmp_path / "grid.las"
+    las.write(path)
+    want = cli_removed(path, tmp_path)
+    assert np.array_equal(py_removed(path), want)
+    _, xyz = read(path)
+    assert not np.array_equal(ps.denoise(xyz), want)
+
+
 def write_ply_f64(path, xyz):
     header = (
         "ply\nformat binary_little_endian 1.0\n"
