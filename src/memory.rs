@@ -1,5 +1,5 @@
 //! A denoise of coordinates held in memory (the Python module's `denoise`): the same
-//! store, engine and threshold floor as a run over files ([`crate::run::run_engine`]),
+//! store, engine and threshold floor as a run over files (`run::run_engine`),
 //! fed from a slice instead of `Source`s, so the same points get the same decisions.
 //!
 //! What a file run takes from its inputs beyond the coordinates is given explicitly:
