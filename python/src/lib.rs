@@ -272,9 +272,17 @@ fn run_detached<T: Send>(
     let mut signal: Option<PyErr> = None;
     let r = py.detach(|| {
         std::thread::scope(|s| {
-            let h = s.spawn(work);
-            while !h.is_finished() {
-                std::thread::sleep(Duration::from_millis(50));
+            // The worker's end is signalled (its sender dropped) so that a short run
+            // returns at once rather than at the next poll.
+            let (tx, rx) = std::sync::mpsc::channel::<()>();
+            let h = s.spawn(move || {
+                let r = work();
+                drop(tx);
+                r
+            });
+            while let Err(std::sync::mpsc::RecvTimeoutError::Timeout) =
+                rx.recv_timeout(Duration::from_millis(50))
+            {
                 if signal.is_none()
                     && let Err(e) = Python::attach(|py| py.check_signals())
                 {

@@ -322,4 +322,31 @@ def test_denoise_files_refuses_before_any_work(scene, tmp_path):
     with pytest.raises(ps.PointsieveError) as e:
         ps.denoise_files(missing, tmp_path / "o.las")
     assert str(e.value) == want
-    assert list(tmp_path.iterdir()) == [] or all(p.name != "o.las" for p in tmp_path.iterdir())
+    assert not (tmp_path / "o.las").exists()
+
+
+def test_ctrl_c_stops_the_run_and_raises_keyboard_interrupt(tmp_path):
+    """SIGINT during a run: the engine stops at its next chunk, its scratch folder is
+    removed, and the caller gets KeyboardInterrupt (the GIL is released meanwhile)."""
+    import signal
+    import sys
+    import time
+
+    script = f"""
+import sys, time, numpy as np, pointsieve as ps
+xyz = np.random.default_rng(0).random((400_000, 3)) * [100, 100, 1]
+print("start", flush=True)
+t = time.monotonic()
+try:
+    ps.denoise(xyz, chunk_points=5000, scratch={str(tmp_path)!r})
+    print("finished", flush=True)
+except KeyboardInterrupt:
+    print("interrupted %.2f" % (time.monotonic() - t), flush=True)
+"""
+    p = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+    assert p.stdout.readline().strip() == "start"
+    time.sleep(1.0)
+    p.send_signal(signal.SIGINT)
+    out, _ = p.communicate(timeout=120)
+    assert out.startswith("interrupted"), out
+    assert list(tmp_path.iterdir()) == [], list(tmp_path.iterdir())
