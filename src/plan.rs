@@ -251,7 +251,7 @@ impl OutputPlan {
         for p in &outputs {
             let kind = Kind::of(p).ok_or_else(|| {
                 refuse(format!(
-                    "{}: output must end in .las, .laz or .ply",
+                    "{}: output must end in .las, .laz, .copc.laz or .ply",
                     p.display()
                 ))
             })?;

@@ -124,13 +124,17 @@ fn open_inputs(cfg: &Config, plan: &OutputPlan, spool: Option<&Path>) -> Result<
         crate::info::check_crs(&inputs)?;
     }
     // Headers are known now: refuse what the outputs cannot hold before any work.
+    for (i, out) in inputs.iter().zip(&plan.outputs) {
+        output::check_output(i, out)?;
+    }
     if cfg.output.mode == Mode::Classify && cfg.output.class > 31 {
         for (i, out) in inputs.iter().zip(&plan.outputs) {
             let fmt = match i {
                 Source::Las(l) => l.header.format.0,
                 Source::Ply(..) => 0,
             };
-            let to_las = Kind::of(out) != Some(Kind::Ply);
+            // COPC converts to formats 6-8, which hold every class.
+            let to_las = matches!(Kind::of(out), Some(Kind::Las | Kind::Laz));
             if to_las && fmt < 6 {
                 return Err(Error::bad(
                     i.path(),

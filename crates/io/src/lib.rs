@@ -3,6 +3,7 @@
 //! File formats and the plumbing around them; no arithmetic.
 //!
 //! - [`las`]: LAS/LAZ reading (streamed blocks) and byte-faithful LAS/LAZ writing.
+//! - [`copc`]: COPC output (LAS 1.4 point formats 6–8, octree-ordered LAZ chunks).
 //! - [`extra_bytes`]: LAS extra-bytes type codes and descriptors (the score fields).
 //! - [`ply`]: PLY (ascii, binary LE/BE) reading and writing, every vertex property kept.
 //! - [`source`]: one input of either kind, as the application sees it.
@@ -12,6 +13,7 @@
 //! - [`mmap`]: input files mapped read-only (the one `unsafe` here).
 #![deny(missing_docs)]
 
+pub mod copc;
 pub mod extra_bytes;
 pub mod las;
 pub mod mmap;

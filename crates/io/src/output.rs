@@ -1,12 +1,15 @@
 //! Writing the results: one output per input, in its record order, in the format the
-//! output's extension names (.las, .laz, .ply), so a denoise can also convert.
+//! output's extension names (.las, .laz, .copc.laz, .ply), so a denoise can also convert.
 //!
 //! Same-format outputs copy each record's bytes and change only what the mode says
 //! (class, withheld flag, coordinates for `smooth`, two appended fields for `score`).
 //! Conversions map the common fields (coordinates, intensity, class, colour, GPS time).
+//! COPC converts every record to point format 6–8 ([`copc::Convert`]) and reorders the
+//! records by octree node.
 
+use crate::copc::{self, CopcWriter, Crs};
 use crate::extra_bytes::{self, SIEVE_PASS, SIEVE_SHIFT};
-use crate::las::{self, LasInput, LasWriter};
+use crate::las::{self, Format, Header, LasInput, LasWriter, Vlr};
 use crate::ply::{OutElement, PlyFormat, PlyWriter, Property, ScalarType, get, layout, put};
 use crate::source::Source;
 use crate::staged::{Staged, Temps};
@@ -107,6 +110,8 @@ pub enum Kind {
     Las,
     /// LAZ.
     Laz,
+    /// COPC (`.copc.laz`): LAS 1.4 LAZ, point formats 6–8, records by octree node.
+    Copc,
     /// PLY (binary little-endian unless the input was a PLY, whose format is kept).
     Ply,
 }
@@ -114,6 +119,10 @@ pub enum Kind {
 impl Kind {
     /// The output kind of a path, if its extension is known.
     pub fn of(path: &Path) -> Option<Kind> {
+        let name = path.file_name()?.to_string_lossy().to_ascii_lowercase();
+        if name.ends_with(".copc.laz") && name.len() > ".copc.laz".len() {
+            return Some(Kind::Copc);
+        }
         match path
             .extension()?
             .to_string_lossy()
@@ -174,11 +183,111 @@ pub fn write(
         cx,
     };
     match (src, kind) {
-        (Source::Las(l), Kind::Las | Kind::Laz) => las_to_las(&job, l, kind == Kind::Laz),
+        (Source::Las(l), Kind::Las | Kind::Laz | Kind::Copc) => las_to_las(&job, l, kind),
         (Source::Las(l), Kind::Ply) => las_to_ply(&job, l),
         (Source::Ply(..), Kind::Ply) => ply_to_ply(&job),
-        (Source::Ply(..), Kind::Las | Kind::Laz) => ply_to_las(&job, kind == Kind::Laz),
+        (Source::Ply(..), Kind::Las | Kind::Laz | Kind::Copc) => ply_to_las(&job, kind),
     }
+}
+
+/// Refuses, before any work, an input whose output `out` cannot be written: a COPC
+/// output of an input whose CRS is given only as GeoTIFF keys (COPC's point formats
+/// need WKT, and converting needs a CRS database).
+pub fn check_output(src: &Source, out: &Path) -> Result<()> {
+    if Kind::of(out) == Some(Kind::Copc)
+        && let Source::Las(l) = src
+        && copc::crs_of(&l.vlrs, &l.evlrs) == Crs::GeoTiffOnly
+    {
+        return Err(Error::bad(
+            &l.path,
+            format!(
+                "its CRS is given only as GeoTIFF keys, which COPC (LAS 1.4 point formats \
+                 6-8) cannot hold; {} needs a WKT CRS (convert the input first, e.g. \
+                 `pdal translate` with a_srs, or write .las/.laz)",
+                out.display()
+            ),
+        ));
+    }
+    Ok(())
+}
+
+/// A LAS-family output: LAS/LAZ streamed to the file, or COPC (the octree is built when
+/// it is finished).
+enum LasOut {
+    Las(LasWriter),
+    Copc(CopcWriter),
+}
+
+impl LasOut {
+    /// Opens `out`: `h` is the header template (record length included for LAS), `fo`
+    /// and `rl` the record format and length given to `write`.
+    #[allow(clippy::too_many_arguments)]
+    fn open(
+        kind: Kind,
+        out: &Path,
+        h: &Header,
+        fo: Format,
+        rl: usize,
+        vlrs: &[Vlr],
+        evlrs: &[Vlr],
+        temps: &Temps,
+    ) -> Result<LasOut> {
+        Ok(match kind {
+            Kind::Copc => LasOut::Copc(CopcWriter::create(out, h, fo, rl, vlrs, evlrs, temps)?),
+            _ => LasOut::Las(LasWriter::with_header(
+                out,
+                h,
+                vlrs,
+                evlrs,
+                kind == Kind::Laz,
+                temps,
+            )?),
+        })
+    }
+    #[inline]
+    fn write(&mut self, rec: &[u8]) -> Result<()> {
+        match self {
+            LasOut::Las(w) => w.write(rec),
+            LasOut::Copc(w) => w.write(rec),
+        }
+    }
+    fn count(&self) -> u64 {
+        match self {
+            LasOut::Las(w) => w.count(),
+            LasOut::Copc(w) => w.count(),
+        }
+    }
+    fn finish(self) -> Result<Staged> {
+        match self {
+            LasOut::Las(w) => w.finish(),
+            LasOut::Copc(w) => w.finish(),
+        }
+    }
+}
+
+/// The notes of a COPC output: the point format conversion and a missing CRS.
+fn copc_notes(out: &Path, from: Format, to: Format, crs: Crs) -> Vec<String> {
+    let mut notes = vec![];
+    if from != to {
+        notes.push(format!(
+            "{}: point format {} converted to COPC point format {} (LAS 1.4 layout; {})",
+            out.display(),
+            from.0,
+            to.0,
+            match from.0 {
+                0 | 2 => "GPS time 0",
+                4 | 5 | 9 | 10 => "waveform packets dropped",
+                _ => "all fields kept",
+            }
+        ));
+    }
+    if crs == Crs::None {
+        notes.push(format!(
+            "{}: the input has no CRS, so the COPC file has none",
+            out.display()
+        ));
+    }
+    notes
 }
 
 /// The one record loop of every writer: streams the input's records in order and hands
@@ -221,7 +330,7 @@ fn stale_score_note(out: &Path) -> String {
     )
 }
 
-fn las_to_las(job: &Job, inp: &LasInput, compress: bool) -> Result<Written> {
+fn las_to_las(job: &Job, inp: &LasInput, kind: Kind) -> Result<Written> {
     let Job {
         src,
         base,
@@ -240,26 +349,49 @@ fn las_to_las(job: &Job, inp: &LasInput, compress: bool) -> Result<Written> {
         Err(m) if mode == Mode::Score => return Err(Error::bad(&inp.path, m)),
         Err(_) => None,
     };
+    // COPC: every record converted to point format 6-8 first, then patched.
+    let conv = (kind == Kind::Copc).then(|| copc::Convert::new(f, h.record_len));
+    let fo = conv.map_or(f, |c| c.to());
+    let rl_conv = conv.map_or(rl, |c| c.out_len());
     let (mut w, at) = match (mode, earlier) {
         (Mode::Score, None) => {
             let mut hs = h.clone();
             hs.record_len += SCORE_BYTES as u16;
             let vlrs = las::vlrs_with_extra_bytes(inp, &extra_bytes::score_descriptors());
-            let w = LasWriter::with_header(out, &hs, &vlrs, &inp.evlrs, compress, cx.temps)?;
+            let w = LasOut::open(
+                kind,
+                out,
+                &hs,
+                fo,
+                rl_conv + SCORE_BYTES,
+                &vlrs,
+                &inp.evlrs,
+                cx.temps,
+            )?;
             (
                 w,
                 Some(extra_bytes::ScoreAt {
-                    shift: rl,
-                    pass: rl + 4,
+                    shift: rl_conv,
+                    pass: rl_conv + 4,
                 }),
             )
         }
-        (_, at) => (LasWriter::create(out, inp, compress, cx.temps)?, at),
+        (_, at) => {
+            let w = LasOut::open(kind, out, h, fo, rl_conv, &inp.vlrs, &inp.evlrs, cx.temps)?;
+            let moved = |a: extra_bytes::ScoreAt| match conv {
+                Some(c) => extra_bytes::ScoreAt {
+                    shift: c.extra_at(a.shift),
+                    pass: c.extra_at(a.pass),
+                },
+                None => a,
+            };
+            (w, at.map(moved))
+        }
     };
     let rl_out = if mode == Mode::Score && earlier.is_none() {
-        rl + SCORE_BYTES
+        rl_conv + SCORE_BYTES
     } else {
-        rl
+        rl_conv
     };
     let mut buf = vec![0u8; rl_out];
     each_written(src, base, mode, d, cx, true, |g, removed, rec| {
@@ -269,19 +401,22 @@ fn las_to_las(job: &Job, inp: &LasInput, compress: bool) -> Result<Written> {
             Mode::Score => true,
             Mode::Remove => false,
         } || at.is_some();
-        if !touched {
+        if !touched && conv.is_none() {
             return w.write(rec);
         }
         let b = &mut buf[..];
-        b[..rl].copy_from_slice(rec);
+        match &conv {
+            Some(c) => c.apply(rec, &mut b[..rl_conv]),
+            None => b[..rl].copy_from_slice(rec),
+        }
         match mode {
-            Mode::Classify if removed => f.set_class(b, class),
-            Mode::Withheld if removed => f.set_withheld(b),
+            Mode::Classify if removed => fo.set_class(b, class),
+            Mode::Withheld if removed => fo.set_withheld(b),
             Mode::Smooth if d.state[g].takes_part() => {
                 let v = f.xyz(rec);
                 let orig = [0, 1, 2].map(|a| v[a] as f64 * h.scale[a] + h.offset[a]);
                 let p = d.xyz(g, orig);
-                f.set_xyz(
+                fo.set_xyz(
                     b,
                     [0, 1, 2].map(|a| quantise(p[a], h.scale[a], h.offset[a])),
                 );
@@ -301,7 +436,10 @@ fn las_to_las(job: &Job, inp: &LasInput, compress: bool) -> Result<Written> {
     })?;
     let points = w.count();
     let staged = w.finish()?;
-    let mut notes = vec![];
+    let mut notes = match conv {
+        Some(c) => copc_notes(out, f, c.to(), copc::crs_of(&inp.vlrs, &inp.evlrs)),
+        None => vec![],
+    };
     if earlier.is_some() && mode != Mode::Score {
         notes.push(stale_score_note(out));
     }
@@ -707,7 +845,7 @@ fn type_precision(ty: ScalarType, m: f64) -> f64 {
     }
 }
 
-fn ply_to_las(job: &Job, compress: bool) -> Result<Written> {
+fn ply_to_las(job: &Job, kind: Kind) -> Result<Written> {
     let Job {
         src,
         base,
@@ -720,7 +858,7 @@ fn ply_to_las(job: &Job, compress: bool) -> Result<Written> {
     let Source::Ply(p, _, class_at) = src else {
         unreachable!()
     };
-    if mode == Mode::Classify && class > 31 {
+    if mode == Mode::Classify && class > 31 && kind != Kind::Copc {
         return Err(Error::Config(format!(
             "--class {class}: PLY converts to LAS point format 0/2, classes 0-31"
         )));
@@ -812,7 +950,12 @@ fn ply_to_las(job: &Job, compress: bool) -> Result<Written> {
             &payload,
         ));
     }
-    let mut w = LasWriter::with_header(out, &h, &vlrs, &[], compress, cx.temps)?;
+    let conv = (kind == Kind::Copc).then(|| copc::Convert::new(las::Format(fmt), h.record_len));
+    let (fo, rl_w) = conv.map_or((las::Format(fmt), h.record_len as usize), |c| {
+        (c.to(), c.out_len())
+    });
+    let mut w = LasOut::open(kind, out, &h, fo, rl_w, &vlrs, &[], cx.temps)?;
+    let mut crec = vec![0u8; rl_w];
     let rgb_max = rgb
         .iter()
         .flatten()
@@ -858,15 +1001,25 @@ fn ply_to_las(job: &Job, compress: bool) -> Result<Written> {
             rec[at..at + 4].copy_from_slice(&d.score32(g).to_le_bytes());
             rec[at + 4] = d.pass(g);
         }
-        w.write(&rec)
+        match &conv {
+            Some(c) => {
+                c.apply(&rec, &mut crec);
+                if mode == Mode::Classify && removed {
+                    fo.set_class(&mut crec, class);
+                }
+                w.write(&crec)
+            }
+            None => w.write(&rec),
+        }
     })?;
     let points = w.count();
     let staged = w.finish()?;
-    Ok(Written {
-        staged,
-        points,
-        notes: vec![format!(
-            "{}: PLY converted to LAS 1.2 point format {fmt}: scale {scale:e}, offset [{:.6}, {:.6}, {:.6}] (picked from the data written); largest rounding error {max_err:.3e}{}",
+    let target = match conv {
+        Some(c) => format!("COPC (LAS 1.4) point format {}", c.to().0),
+        None => format!("LAS 1.2 point format {fmt}"),
+    };
+    let mut notes = vec![format!(
+            "{}: PLY converted to {target}: scale {scale:e}, offset [{:.6}, {:.6}, {:.6}] (picked from the data written); largest rounding error {max_err:.3e}{}",
             out.display(),
             offset[0],
             offset[1],
@@ -876,6 +1029,13 @@ fn ply_to_las(job: &Job, compress: bool) -> Result<Written> {
             } else {
                 ""
             }
-        )],
+        )];
+    if kind == Kind::Copc {
+        notes.push(format!("{}: PLY has no CRS, so the COPC file has none", out.display()));
+    }
+    Ok(Written {
+        staged,
+        points,
+        notes,
     })
 }
