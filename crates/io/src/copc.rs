@@ -312,18 +312,24 @@ impl CopcWriter {
                 [0, 1, 2].map(|i| a[i].max(b[i])),
             )
         };
-        // The octree's cube: centred on the bounds, half its largest side, padded by a
-        // step of the grid so that no point lies on its outer faces.
-        let center = [0, 1, 2].map(|a| 0.5 * (lo[a] + hi[a]));
-        let pad = h.scale.iter().fold(0.0f64, |m, s| m.max(s.abs()));
-        let half = (0..3).fold(0.0f64, |m, a| m.max(0.5 * (hi[a] - lo[a]))) + pad;
-        let cube_lo = center.map(|c| c - half);
+        // The octree's cube: from the header's minimum corner, as wide as the largest
+        // extent. The spec places it by the info VLR's centre and half size; some readers
+        // (copc-lib) take the header's minimum and largest extent instead: both agree.
+        let side = (0..3).fold(0.0f64, |m, a| m.max(hi[a] - lo[a]));
+        let side = if side > 0.0 {
+            side
+        } else {
+            h.scale.iter().fold(0.0f64, |m, s| m.max(s.abs()))
+        };
+        let half = 0.5 * side;
+        let cube_lo = lo;
+        let center = lo.map(|v| v + half);
         let cells = (1u64 << MAX_DEPTH) as f64;
         let mut keys: Vec<(u64, u32)> = (0..n)
             .map(|i| {
                 let xyz = self.format.xyz(&self.recs[i * rl..]);
                 let c = [0, 1, 2].map(|a| {
-                    ((scaled(a, xyz[a]) - cube_lo[a]) / (2.0 * half) * cells)
+                    ((scaled(a, xyz[a]) - cube_lo[a]) / side * cells)
                         .floor()
                         .clamp(0.0, cells - 1.0) as u32
                 });
@@ -480,7 +486,7 @@ impl CopcWriter {
         let mut info = Vec::with_capacity(160);
         // Spacing at the root: the cube's side over 128 cells (a node's sample of 16384
         // points covers a surface of about 128 × 128 of them).
-        let spacing = 2.0 * half / 128.0;
+        let spacing = side / 128.0;
         for v in [center[0], center[1], center[2], half, spacing] {
             info.extend_from_slice(&v.to_le_bytes());
         }
