@@ -363,7 +363,8 @@ impl CopcWriter {
         }
 
         // Points: one chunk per node, in depth-first order, children in Morton order.
-        let mut comp = laz::LasZipCompressor::new(out, lv.clone()).map_err(std::io::Error::other)?;
+        let mut comp =
+            laz::LasZipCompressor::new(out, lv.clone()).map_err(std::io::Error::other)?;
         comp.reserve_offset_to_chunk_table()?;
         let mut entries: Vec<Entry> = Vec::new();
         let mut table = laz::laszip::ChunkTable::default();

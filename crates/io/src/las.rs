@@ -502,7 +502,7 @@ impl LasInput {
         let mut notes = Vec::new();
         if vlrs.iter().chain(&evlrs).any(Vlr::is_copc) {
             notes.push(format!(
-                "{name} is COPC: its LAS/LAZ outputs drop the COPC info VLR and hierarchy EVLR (the records move, so the index would point at the wrong bytes) and are plain LAS/LAZ 1.4; `pdal translate OUT.laz OUT.copc.laz` rebuilds a COPC file"
+                "{name} is COPC: its LAS/LAZ outputs drop the COPC info VLR and hierarchy EVLR (the records move, so the index would point at the wrong bytes) and are plain LAS/LAZ 1.4; -o OUT.copc.laz writes a new COPC file"
             ));
         }
         Ok(LasInput {

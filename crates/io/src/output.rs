@@ -1019,19 +1019,22 @@ fn ply_to_las(job: &Job, kind: Kind) -> Result<Written> {
         None => format!("LAS 1.2 point format {fmt}"),
     };
     let mut notes = vec![format!(
-            "{}: PLY converted to {target}: scale {scale:e}, offset [{:.6}, {:.6}, {:.6}] (picked from the data written); largest rounding error {max_err:.3e}{}",
-            out.display(),
-            offset[0],
-            offset[1],
-            offset[2],
-            if worst.is_some() {
-                ", more than the input's own precision (--allow-precision-loss)"
-            } else {
-                ""
-            }
-        )];
+        "{}: PLY converted to {target}: scale {scale:e}, offset [{:.6}, {:.6}, {:.6}] (picked from the data written); largest rounding error {max_err:.3e}{}",
+        out.display(),
+        offset[0],
+        offset[1],
+        offset[2],
+        if worst.is_some() {
+            ", more than the input's own precision (--allow-precision-loss)"
+        } else {
+            ""
+        }
+    )];
     if kind == Kind::Copc {
-        notes.push(format!("{}: PLY has no CRS, so the COPC file has none", out.display()));
+        notes.push(format!(
+            "{}: PLY has no CRS, so the COPC file has none",
+            out.display()
+        ));
     }
     Ok(Written {
         staged,

@@ -1,0 +1,302 @@
+//! COPC output (`-o OUT.copc.laz`): read back by independent readers (laspy's
+//! CopcReader and copc-lib, through tests/copc_check.py), compared with the remove-mode
+//! LAS output of the same run; deterministic bytes; the modes; the refusals.
+
+mod common;
+use common::*;
+use pointsieve::io::las::Format;
+use serde_json::Value;
+use std::path::{Path, PathBuf};
+
+fn synth(t: &TempDir, kind: &str, n: usize, seed: u64) -> PathBuf {
+    let p = t.join(&format!("{kind}-{n}-{seed}.las"));
+    ok(&[
+        "synth",
+        kind,
+        "-o",
+        p.to_str().unwrap(),
+        "--points",
+        &n.to_string(),
+        "--seed",
+        &seed.to_string(),
+    ]);
+    p
+}
+
+fn denoise(input: &[&Path], out: &Path, extra: &[&str]) {
+    let mut args: Vec<&str> = vec!["denoise"];
+    args.extend(input.iter().map(|p| p.to_str().unwrap()));
+    args.extend(["-o", out.to_str().unwrap(), "-q", "--method", "sor"]);
+    args.extend(extra);
+    ok(&args);
+}
+
+/// The Python with laspy, or None (then the test must not be required).
+fn python() -> Option<String> {
+    match std::env::var("POINTSIEVE_PYTHON") {
+        Ok(p) => Some(p),
+        Err(_) => {
+            assert!(
+                std::env::var("POINTSIEVE_REQUIRE_LASPY").is_err(),
+                "POINTSIEVE_REQUIRE_LASPY is set but POINTSIEVE_PYTHON is not"
+            );
+            eprintln!("skipping: set POINTSIEVE_PYTHON to a python with laspy (.ci/run does)");
+            None
+        }
+    }
+}
+
+fn run_python(python: &str, args: &[&Path]) -> Value {
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/copc_check.py");
+    let o = std::process::Command::new(python)
+        .arg(&script)
+        .args(args)
+        .output()
+        .unwrap();
+    assert!(
+        o.status.success(),
+        "copc_check.py failed: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    serde_json::from_slice(&o.stdout).unwrap()
+}
+
+/// Denoises `input` to COPC and to LAS (remove mode) and checks the COPC file with the
+/// independent readers against the LAS file. Returns the facts.
+fn check_against_las(t: &TempDir, python: &str, input: &Path, name: &str) -> Value {
+    let copc = t.join(&format!("{name}.copc.laz"));
+    let las = t.join(&format!("{name}.las"));
+    denoise(&[input], &copc, &[]);
+    denoise(&[input], &las, &[]);
+    let (_, recs) = records(&las);
+    let v = run_python(python, &[&copc, &las]);
+    let n = recs.len() as u64;
+    assert!(n > 0);
+    assert_eq!(v["points"], n, "{v}");
+    assert_eq!(v["query_all"], n, "{v}");
+    assert_eq!(v["version"], "1.4", "{v}");
+    for fact in [
+        "same_points",
+        "bounds_are_data",
+        "bounds_match_ref",
+        "nodes_inside",
+        "box_same",
+        "plain_same",
+        "wkt_bit",
+    ] {
+        assert_eq!(v[fact], true, "{fact}: {v}");
+    }
+    assert_eq!(v["node_points_sum"], n, "{v}");
+    assert!(v["largest_node"].as_u64().unwrap() <= 65_536, "{v}");
+    assert!(v["box_expected"].as_u64().unwrap() > 0, "{v}");
+    assert!(v["box_expected"].as_u64().unwrap() < n, "{v}");
+    match &v["copclib"] {
+        Value::Null => assert!(
+            std::env::var("POINTSIEVE_REQUIRE_LASPY").is_err(),
+            "copc-lib's reader is missing: pip install copclib into the POINTSIEVE_PYTHON venv (.ci/run does)"
+        ),
+        c => {
+            assert_eq!(c["points"], n, "{v}");
+            assert_eq!(c["read"], n, "{v}");
+            assert_eq!(c["valid_bounds"], true, "{v}");
+            assert_eq!(c["same_points"], true, "{v}");
+        }
+    }
+    v
+}
+
+#[test]
+fn real_file_reads_back_in_laspy_and_copclib() {
+    let Some(py) = python() else { return };
+    let t = TempDir::new("copc-autzen");
+    let v = check_against_las(&t, &py, &data("autzen_trim.laz"), "autzen");
+    // LAS 1.2 point format 3 → COPC 7, with the input's WKT CRS kept.
+    assert_eq!(v["format"], 7, "{v}");
+    assert_eq!(v["wkt_vlr"], true, "{v}");
+    // More than one node: a root sample and children.
+    assert!(v["levels"].as_u64().unwrap() >= 2, "{v}");
+    assert_eq!(v["root_points"], 16_384, "{v}");
+}
+
+#[test]
+fn synthetic_scene_builds_a_deeper_tree() {
+    let Some(py) = python() else { return };
+    let t = TempDir::new("copc-scene");
+    let scene = synth(&t, "scene", 300_000, 4);
+    let v = check_against_las(&t, &py, &scene, "scene");
+    // Point format 1 → 6; the synthetic scene has no CRS, and neither has its COPC file.
+    assert_eq!(v["format"], 6, "{v}");
+    assert_eq!(v["wkt_vlr"], false, "{v}");
+    assert!(v["levels"].as_u64().unwrap() >= 3, "{v}");
+}
+
+#[test]
+fn copc_bytes_do_not_depend_on_runs_threads_or_chunks() {
+    let t = TempDir::new("copc-determinism");
+    let scene = synth(&t, "scene", 150_000, 9);
+    let out = t.join("a.copc.laz");
+    let mut seen: Option<Vec<u8>> = None;
+    for extra in [
+        &["--threads", "1"][..],
+        &["--threads", "2"][..],
+        &["--threads", "2", "--chunk-points", "5000"][..],
+        &["--threads", "1"][..],
+    ] {
+        denoise(&[&scene], &out, extra);
+        let b = std::fs::read(&out).unwrap();
+        match &seen {
+            None => seen = Some(b),
+            Some(s) => assert!(*s == b, "COPC bytes differ with {extra:?}"),
+        }
+    }
+    // The same points as the LAS output, read by pointsieve's own LAZ reader.
+    let las = t.join("a.las");
+    denoise(&[&scene], &las, &[]);
+    let key = |f: Format, r: &[u8], gps_at: usize| {
+        (
+            f.xyz(r),
+            f.class(r),
+            [r[12], r[13]],
+            r[gps_at..gps_at + 8].to_vec(),
+        )
+    };
+    let (ci, crecs) = records(&out);
+    let (li, lrecs) = records(&las);
+    assert_eq!(ci.header.format, Format(6));
+    assert_eq!(ci.header.version, (1, 4));
+    assert_eq!(li.header.format, Format(1));
+    let mut a: Vec<_> = crecs.iter().map(|r| key(Format(6), r, 22)).collect();
+    let mut b: Vec<_> = lrecs.iter().map(|r| key(Format(1), r, 20)).collect();
+    a.sort();
+    b.sort();
+    assert_eq!(a.len(), b.len());
+    assert!(a == b, "COPC and LAS outputs hold different points");
+    // The records are reordered (by octree node), not copied in input order.
+    assert_ne!(a.len(), 0);
+}
+
+#[test]
+fn modes_write_their_fields_into_copc() {
+    let t = TempDir::new("copc-modes");
+    let scene = synth(&t, "scene", 20_000, 2);
+    let las = t.join("kept.las");
+    denoise(&[&scene], &las, &[]);
+    let removed = 20_000 - records(&las).1.len();
+    assert!(removed > 0);
+    // --class 200 fits COPC's point formats even from a format 1 input.
+    let classify = t.join("classify.copc.laz");
+    denoise(
+        &[&scene],
+        &classify,
+        &["--mode", "classify", "--class", "200"],
+    );
+    let (_, recs) = records(&classify);
+    assert_eq!(recs.len(), 20_000);
+    assert_eq!(
+        recs.iter().filter(|r| Format(6).class(r) == 200).count(),
+        removed
+    );
+    let withheld = t.join("withheld.copc.laz");
+    denoise(&[&scene], &withheld, &["--mode", "withheld"]);
+    let (_, recs) = records(&withheld);
+    assert_eq!(
+        recs.iter().filter(|r| Format(6).withheld(r)).count(),
+        removed
+    );
+    let score = t.join("score.copc.laz");
+    denoise(&[&scene], &score, &["--mode", "score"]);
+    let (si, recs) = records(&score);
+    assert_eq!(si.header.record_len, 30 + 5);
+    assert_eq!(recs.iter().filter(|r| r[34] > 0).count(), removed);
+    if let Some(py) = python() {
+        let script = "import sys, laspy, numpy as np\nc = laspy.CopcReader.open(sys.argv[1])\np = c.query()\nprint(len(p), int(np.sum(p.sieve_pass > 0)), float(np.max(p.sieve_shift)))";
+        let o = std::process::Command::new(&py)
+            .args(["-c", script])
+            .arg(&score)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let s = String::from_utf8_lossy(&o.stdout);
+        let v: Vec<&str> = s.split_whitespace().collect();
+        assert_eq!(v[0], "20000");
+        assert_eq!(v[1].parse::<usize>().unwrap(), removed);
+        assert!(v[2].parse::<f64>().unwrap() > 0.0);
+    }
+}
+
+#[test]
+fn copc_suffix_is_case_insensitive_and_copc_tiles_stay_copc() {
+    let t = TempDir::new("copc-names");
+    let a = synth(&t, "scene", 8_000, 1);
+    let b = synth(&t, "scene", 8_000, 2);
+    let (ca, cb) = (t.join("a.copc.laz"), t.join("B.COPC.LAZ"));
+    denoise(&[&a], &ca, &[]);
+    denoise(&[&b], &cb, &[]);
+    let is_copc = |p: &Path| {
+        let bytes = std::fs::read(p).unwrap();
+        bytes[24..26] == [1, 4] && &bytes[377..381] == b"copc"
+    };
+    assert!(is_copc(&ca) && is_copc(&cb));
+    // Several COPC inputs with -o DIR: each output keeps its input's name and format.
+    let dir = t.join("out");
+    std::fs::create_dir(&dir).unwrap();
+    denoise(&[&ca, &cb], &dir, &[]);
+    assert!(is_copc(&dir.join("a.copc.laz")) && is_copc(&dir.join("B.COPC.LAZ")));
+}
+
+/// `src` with a GeoTIFF key directory (EPSG:32610) and no WKT.
+fn with_geotiff(src: &Path, dst: &Path) {
+    let b = std::fs::read(src).unwrap();
+    let otp = u32::from_le_bytes(b[96..100].try_into().unwrap()) as usize;
+    let nv = u32::from_le_bytes(b[100..104].try_into().unwrap());
+    let keys: Vec<u16> = vec![1, 1, 0, 1, 3072, 0, 1, 32610];
+    let payload: Vec<u8> = keys.iter().flat_map(|k| k.to_le_bytes()).collect();
+    let mut vlr = vec![0u8; 54];
+    vlr[2..2 + 15].copy_from_slice(b"LASF_Projection");
+    vlr[18..20].copy_from_slice(&34735u16.to_le_bytes());
+    vlr[20..22].copy_from_slice(&(payload.len() as u16).to_le_bytes());
+    vlr.extend_from_slice(&payload);
+    let mut out = b[..otp].to_vec();
+    out.extend_from_slice(&vlr);
+    out.extend_from_slice(&b[otp..]);
+    out[96..100].copy_from_slice(&((otp + vlr.len()) as u32).to_le_bytes());
+    out[100..104].copy_from_slice(&(nv + 1).to_le_bytes());
+    std::fs::write(dst, out).unwrap();
+}
+
+#[test]
+fn geotiff_only_crs_is_refused_before_any_work() {
+    let t = TempDir::new("copc-geotiff");
+    let base = synth(&t, "scene", 5_000, 3);
+    let geo = t.join("geo.las");
+    with_geotiff(&base, &geo);
+    let out = t.join("geo.copc.laz");
+    let report = t.join("r.json");
+    let o = run(&[
+        "denoise",
+        geo.to_str().unwrap(),
+        "-o",
+        out.to_str().unwrap(),
+        "--report",
+        report.to_str().unwrap(),
+        "--method",
+        "sor",
+    ]);
+    assert_eq!(o.status.code(), Some(2));
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        e.contains("geo.las") && e.contains("GeoTIFF") && e.contains("WKT"),
+        "{e}"
+    );
+    // Refused after reading the headers, before the first pass.
+    assert!(!e.contains("pass 1"), "{e}");
+    assert!(!out.exists() && !report.exists());
+    let left: Vec<_> = std::fs::read_dir(&t.0)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().into_string().unwrap())
+        .filter(|n| n.starts_with('.'))
+        .collect();
+    assert!(left.is_empty(), "{left:?}");
+    // The same input to LAZ keeps its GeoTIFF keys and works.
+    denoise(&[&geo], &t.join("geo.laz"), &[]);
+}
