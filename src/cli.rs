@@ -65,6 +65,19 @@ pub enum SmootherArg {
     Laplacian,
 }
 
+/// `--format`.
+#[derive(Debug, Clone, Copy, ValueEnum)]
+pub enum FormatArg {
+    /// LAS.
+    Las,
+    /// LAZ.
+    Laz,
+    /// COPC (.copc.laz).
+    Copc,
+    /// PLY.
+    Ply,
+}
+
 #[derive(Debug, Clone, Copy, ValueEnum)]
 pub enum ModeArg {
     Remove,
@@ -80,9 +93,12 @@ pub struct DenoiseArgs {
     /// Input LAS, LAZ or PLY files, recognised by their first bytes (several tiles form one cloud); a .vpc virtual point cloud stands for its tiles; - reads LAS/LAZ from standard input (once).
     #[arg(required = true)]
     pub inputs: Vec<PathBuf>,
-    /// Output file (one input) or existing folder (several inputs): .las, .laz or .ply (the format follows the extension); - for LAS on stdout.
+    /// Output file (one input) or existing folder (several inputs): .las, .laz, .copc.laz (COPC) or .ply (the format follows the extension); - for LAS on stdout.
     #[arg(short, long)]
     pub output: PathBuf,
+    /// With -o DIR: write every output in this format, named after its input (tile.laz → DIR/tile.copc.laz) [default: each output keeps its input's file name and format].
+    #[arg(long, value_enum)]
+    pub format: Option<FormatArg>,
     /// Detector: the paper's shift method, statistical (sor) or radius outlier removal.
     #[arg(long, value_enum, default_value = "shift")]
     pub method: MethodArg,
@@ -317,6 +333,12 @@ impl DenoiseArgs {
                 mode,
                 class: self.class,
                 allow_precision_loss: self.allow_precision_loss,
+                format: self.format.map(|f| match f {
+                    FormatArg::Las => config::Kind::Las,
+                    FormatArg::Laz => config::Kind::Laz,
+                    FormatArg::Copc => config::Kind::Copc,
+                    FormatArg::Ply => config::Kind::Ply,
+                }),
             },
             params,
             ignore_classes: self.ignore_class,

@@ -5,7 +5,7 @@ use pointsieve_core::Error;
 pub use pointsieve_core::params::{
     Method, Params, RadiusParams, ShiftKind, ShiftParams, ShiftRule, Smoother, SorParams,
 };
-pub use pointsieve_io::output::Mode;
+pub use pointsieve_io::output::{Kind, Mode};
 use std::path::PathBuf;
 
 /// Which points take part, and how the output is written.
@@ -20,6 +20,9 @@ pub struct Output {
     /// PLY to LAS/LAZ: write even when the LAS grid rounds coordinates by more than the
     /// input's own precision.
     pub allow_precision_loss: bool,
+    /// With `-o DIR`: every output in this format, named after its input's stem (None:
+    /// each output keeps its input's file name, and so its format).
+    pub format: Option<Kind>,
 }
 
 /// A whole validated run.

@@ -189,6 +189,28 @@ impl OutputPlan {
         }
         let out = &cfg.output.path;
         let to_stdout = out.as_os_str() == "-";
+        let format = cfg.output.format;
+        let single = to_stdout || (inputs.len() == 1 && !out.is_dir());
+        if let Some(k) = format
+            && single
+        {
+            let given = if to_stdout {
+                Some(Kind::Las)
+            } else {
+                Kind::of(out)
+            };
+            if given != Some(k) {
+                let what = if to_stdout {
+                    "-o - writes LAS to stdout".to_string()
+                } else {
+                    format!("{}: its extension names its format", out.display())
+                };
+                return Err(refuse(format!(
+                    "--format {} names the format of the outputs in -o DIR; {what}",
+                    k.name()
+                )));
+            }
+        }
         let outputs: Vec<PathBuf> = if to_stdout {
             if inputs.len() != 1 {
                 return Err(refuse(format!(
@@ -226,10 +248,19 @@ impl OutputPlan {
             let paths: Vec<PathBuf> = inputs
                 .iter()
                 .map(|i| {
-                    if i.is_stdin() {
-                        out.join(STDIN_OUTPUT)
+                    let name = if i.is_stdin() {
+                        STDIN_OUTPUT.to_string()
                     } else {
-                        out.join(i.path.file_name().unwrap_or_default())
+                        i.path
+                            .file_name()
+                            .unwrap_or_default()
+                            .to_string_lossy()
+                            .into_owned()
+                    };
+                    match format {
+                        // --format: the input's stem with the format's ending.
+                        Some(k) => out.join(format!("{}{}", Kind::stem(&name), k.suffix())),
+                        None => out.join(name),
                     }
                 })
                 .collect();

@@ -115,7 +115,8 @@ fn real_file_reads_back_in_laspy_and_copclib() {
     assert_eq!(v["wkt_vlr"], true, "{v}");
     // More than one node: a root sample and children.
     assert!(v["levels"].as_u64().unwrap() >= 2, "{v}");
-    assert_eq!(v["root_points"], 16_384, "{v}");
+    let root = v["root_points"].as_u64().unwrap();
+    assert!((15_000..18_000).contains(&root), "{v}");
 }
 
 #[test]
@@ -299,4 +300,48 @@ fn geotiff_only_crs_is_refused_before_any_work() {
     assert!(left.is_empty(), "{left:?}");
     // The same input to LAZ keeps its GeoTIFF keys and works.
     denoise(&[&geo], &t.join("geo.laz"), &[]);
+}
+
+#[test]
+fn format_copc_names_each_tile_after_its_input() {
+    let t = TempDir::new("copc-format");
+    let a = synth(&t, "scene", 6_000, 1);
+    let b_las = synth(&t, "scene", 6_000, 2);
+    let b = t.join("b.laz");
+    denoise(&[&b_las], &b, &["--passes", "1", "--sigma", "100"]);
+    let plain = t.join("plain");
+    let copc = t.join("copc");
+    std::fs::create_dir(&plain).unwrap();
+    std::fs::create_dir(&copc).unwrap();
+    denoise(&[&a, &b], &plain, &[]);
+    denoise(&[&a, &b], &copc, &["--format", "copc"]);
+    let a_name = a.file_stem().unwrap().to_str().unwrap();
+    for (las, cp) in [
+        (
+            plain.join(format!("{a_name}.las")),
+            copc.join(format!("{a_name}.copc.laz")),
+        ),
+        (plain.join("b.laz"), copc.join("b.copc.laz")),
+    ] {
+        let (ci, crecs) = records(&cp);
+        assert_eq!(ci.header.version, (1, 4), "{}", cp.display());
+        assert!(ci.vlrs[0].is_copc());
+        assert_eq!(crecs.len(), records(&las).1.len(), "{}", cp.display());
+    }
+    // --format with one output file or stdout: refused before any work.
+    for o in [t.join("x.laz"), PathBuf::from("-")] {
+        let r = run(&[
+            "denoise",
+            a.to_str().unwrap(),
+            "-o",
+            o.to_str().unwrap(),
+            "--format",
+            "copc",
+        ]);
+        assert_eq!(r.status.code(), Some(2));
+        let e = String::from_utf8_lossy(&r.stderr);
+        assert!(e.contains("--format copc") && !e.contains("pass 1"), "{e}");
+        assert!(r.stdout.is_empty());
+    }
+    assert!(!t.join("x.laz").exists());
 }

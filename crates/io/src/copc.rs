@@ -9,19 +9,24 @@
 //!
 //! The octree is deterministic: points are sorted by their Morton code (21 levels, ties
 //! by their place in the output), and a node with more than [`LEAF_POINTS`] points keeps
-//! the [`NODE_SAMPLE`] of them with the smallest hash of their place (a uniform sample for
-//! the level of detail) and hands the rest to its children. The points are held in memory
-//! until [`CopcWriter::finish`]: about `record length + 16` bytes a point, plus 16 bytes a
-//! point while the tree is built.
+//! about [`NODE_SAMPLE`] of them, those whose hash of their place falls below a threshold
+//! (a uniform sample for the level of detail), and hands the rest to its children.
+//!
+//! Memory: the octree needs every point before the first node can be written, so the
+//! records go to a temporary file beside the output (mapped when the tree is built) and
+//! the heap holds 16 bytes a point (Morton code and place) from
+//! [`CopcWriter::finish`] until the file is written.
 
 use crate::las::{FORMAT_SIZES, Format, Header, Vlr, check_output, make_vlr};
+use crate::mmap::map_file;
 use crate::staged::{Staged, Temps};
 use pointsieve_core::{Error, Result};
 use std::fs::File;
 use std::io::{BufWriter, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
 
-/// Points an octree node keeps when it has to split (the level-of-detail sample).
+/// Points an octree node keeps, on average, when it has to split (the level-of-detail
+/// sample).
 pub const NODE_SAMPLE: usize = 16_384;
 /// Largest node that is not split.
 pub const LEAF_POINTS: usize = 65_536;
@@ -210,12 +215,13 @@ pub struct CopcWriter {
     path: PathBuf,
     staged: Option<Staged>,
     file: Option<File>,
+    /// The records as given, in a temporary file (removed when the writer is dropped).
+    spill: Option<(Staged, BufWriter<File>)>,
     template: Header,
     format: Format,
     record_len: usize,
     vlrs: Vec<Vlr>,
     evlrs: Vec<Vlr>,
-    recs: Vec<u8>,
     count: u64,
     by_return: [u64; 15],
     min: [i32; 3],
@@ -237,16 +243,18 @@ impl CopcWriter {
     ) -> Result<CopcWriter> {
         check_output(path)?;
         let (staged, file) = Staged::create(path, temps)?;
+        let name = path.file_name().unwrap_or_default().to_string_lossy();
+        let (spill, sf) = Staged::create(&path.with_file_name(format!("{name}.points")), temps)?;
         Ok(CopcWriter {
             path: path.to_path_buf(),
             staged: Some(staged),
             file: Some(file),
+            spill: Some((spill, BufWriter::with_capacity(1 << 20, sf))),
             template: template.clone(),
             format,
             record_len,
             vlrs: vlrs.iter().filter(|v| !dropped(v)).cloned().collect(),
             evlrs: evlrs.iter().filter(|v| !dropped(v)).cloned().collect(),
-            recs: Vec::new(),
             count: 0,
             by_return: [0; 15],
             min: [i32::MAX; 3],
@@ -275,8 +283,8 @@ impl CopcWriter {
             self.by_return[rn - 1] += 1;
         }
         self.count += 1;
-        self.recs.extend_from_slice(rec);
-        Ok(())
+        let (_, w) = self.spill.as_mut().expect("writer used after finish");
+        w.write_all(rec).map_err(|e| Error::io(&self.path, e))
     }
 
     /// Points written so far.
@@ -290,11 +298,17 @@ impl CopcWriter {
         let file = self.file.take().expect("finish once");
         let path = self.path.clone();
         let w = |e| Error::io(&path, e);
-        self.write_file(file).map_err(w)?;
+        let (spill, sw) = self.spill.take().expect("finish once");
+        let sf = sw.into_inner().map_err(|e| w(e.into_error()))?;
+        let map = map_file(spill.tmp(), &sf)?;
+        self.write_file(file, map.as_deref().unwrap_or(&[]))
+            .map_err(w)?;
+        drop(map);
+        drop(spill);
         Ok(self.staged.take().expect("finish once"))
     }
 
-    fn write_file(&mut self, file: File) -> std::io::Result<()> {
+    fn write_file(&self, file: File, recs: &[u8]) -> std::io::Result<()> {
         let n = self.count as usize;
         let rl = self.record_len;
         let h = &self.template;
@@ -327,7 +341,7 @@ impl CopcWriter {
         let cells = (1u64 << MAX_DEPTH) as f64;
         let mut keys: Vec<(u64, u32)> = (0..n)
             .map(|i| {
-                let xyz = self.format.xyz(&self.recs[i * rl..]);
+                let xyz = self.format.xyz(&recs[i * rl..]);
                 let c = [0, 1, 2].map(|a| {
                     ((scaled(a, xyz[a]) - cube_lo[a]) / side * cells)
                         .floor()
@@ -369,60 +383,71 @@ impl CopcWriter {
         let mut entries: Vec<Entry> = Vec::new();
         let mut table = laz::laszip::ChunkTable::default();
         let mut chunk: Vec<u8> = Vec::with_capacity(LEAF_POINTS * rl);
-        let mut rest: Vec<(u64, u32)> = Vec::new();
-        let mut prio: Vec<u64> = Vec::new();
+        let mut sample: Vec<(u64, u32)> = Vec::new();
         let mut stack: Vec<(u32, [i32; 3], usize, usize)> = Vec::new();
         if n > 0 {
             stack.push((0, [0; 3], 0, n));
         }
         while let Some((d, k, a, b)) = stack.pop() {
             let len = b - a;
-            let take = if len <= LEAF_POINTS || d == MAX_DEPTH {
-                len
+            sample.clear();
+            // The node's points, and where its children's points are (in Morton order).
+            let rest = if len <= LEAF_POINTS || d == MAX_DEPTH {
+                sample.extend_from_slice(&keys[a..b]);
+                a..a
             } else {
-                prio.clear();
-                prio.extend(keys[a..b].iter().map(|e| priority(e.1)));
-                let t = *prio.select_nth_unstable(NODE_SAMPLE - 1).1;
-                // Stable partition: the sample first, the rest after it, each in order.
-                rest.clear();
+                // Each point is sampled when its priority is below NODE_SAMPLE / len of
+                // the u64 range; the others move forward, keeping their order.
+                let t = ((NODE_SAMPLE as f64 / len as f64) * u64::MAX as f64) as u64;
                 let mut w = a;
                 for i in a..b {
                     let e = keys[i];
-                    if priority(e.1) <= t {
+                    if priority(e.1) < t {
+                        sample.push(e);
+                    } else {
                         keys[w] = e;
                         w += 1;
-                    } else {
-                        rest.push(e);
                     }
                 }
-                keys[w..b].copy_from_slice(&rest);
-                NODE_SAMPLE
+                a..w
             };
-            chunk.clear();
-            for e in &keys[a..a + take] {
-                let i = e.1 as usize * rl;
-                chunk.extend_from_slice(&self.recs[i..i + rl]);
+            let take = sample.len();
+            if take == 0 {
+                // No point was sampled (vanishingly unlikely): an empty node, listed so
+                // that readers walk on to its children.
+                entries.push(Entry {
+                    key: [d as i32, k[0], k[1], k[2]],
+                    offset: 0,
+                    bytes: 0,
+                    points: 0,
+                });
+            } else {
+                chunk.clear();
+                for e in &sample {
+                    let i = e.1 as usize * rl;
+                    chunk.extend_from_slice(&recs[i..i + rl]);
+                }
+                let start = comp.get_mut().stream_position()?;
+                comp.compress_many(&chunk)?;
+                comp.finish_current_chunk()?;
+                let end = comp.get_mut().stream_position()?;
+                table.push(laz::laszip::ChunkTableEntry {
+                    point_count: take as u64,
+                    byte_count: end - start,
+                });
+                entries.push(Entry {
+                    key: [d as i32, k[0], k[1], k[2]],
+                    offset: start,
+                    bytes: (end - start) as i32,
+                    points: take as i32,
+                });
             }
-            let start = comp.get_mut().stream_position()?;
-            comp.compress_many(&chunk)?;
-            comp.finish_current_chunk()?;
-            let end = comp.get_mut().stream_position()?;
-            table.push(laz::laszip::ChunkTableEntry {
-                point_count: take as u64,
-                byte_count: end - start,
-            });
-            entries.push(Entry {
-                key: [d as i32, k[0], k[1], k[2]],
-                offset: start,
-                bytes: (end - start) as i32,
-                points: take as i32,
-            });
-            if take < len {
+            if !rest.is_empty() {
                 // The rest is in Morton order: each child's points are one run.
                 let shift = 3 * (MAX_DEPTH - d - 1);
                 let child = |e: &(u64, u32)| ((e.0 >> shift) & 7) as usize;
                 let mut runs = Vec::with_capacity(8);
-                let mut s = a + take;
+                let (mut s, b) = (rest.start, rest.end);
                 while s < b {
                     let c = child(&keys[s]);
                     let e = s + keys[s..b].partition_point(|x| child(x) <= c);
@@ -476,7 +501,7 @@ impl CopcWriter {
 
         // GPS time range of the points (every COPC format has it at byte 22).
         let (mut gmin, mut gmax) = (f64::INFINITY, f64::NEG_INFINITY);
-        for r in self.recs.chunks_exact(rl) {
+        for r in recs.chunks_exact(rl) {
             let t = f64::from_le_bytes(r[22..30].try_into().unwrap());
             gmin = gmin.min(t);
             gmax = gmax.max(t);
@@ -504,7 +529,6 @@ impl CopcWriter {
         out.write_all(&info)?;
         let file = out.into_inner().map_err(|e| e.into_error())?;
         file.sync_all()?;
-        self.recs = Vec::new();
         Ok(())
     }
 

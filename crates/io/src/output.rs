@@ -117,6 +117,39 @@ pub enum Kind {
 }
 
 impl Kind {
+    /// The format's name (`--format`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Kind::Las => "las",
+            Kind::Laz => "laz",
+            Kind::Copc => "copc",
+            Kind::Ply => "ply",
+        }
+    }
+
+    /// The file name ending of the format (`.copc.laz` for COPC).
+    pub fn suffix(self) -> &'static str {
+        match self {
+            Kind::Las => ".las",
+            Kind::Laz => ".laz",
+            Kind::Copc => ".copc.laz",
+            Kind::Ply => ".ply",
+        }
+    }
+
+    /// `name` without its format's ending (`tile.copc.laz` → `tile`, `a.b.las` → `a.b`);
+    /// a name without a known ending is kept whole.
+    pub fn stem(name: &str) -> &str {
+        let lower = name.to_ascii_lowercase();
+        for k in [Kind::Copc, Kind::Las, Kind::Laz, Kind::Ply] {
+            let s = k.suffix();
+            if lower.ends_with(s) && name.len() > s.len() {
+                return &name[..name.len() - s.len()];
+            }
+        }
+        name
+    }
+
     /// The output kind of a path, if its extension is known.
     pub fn of(path: &Path) -> Option<Kind> {
         let name = path.file_name()?.to_string_lossy().to_ascii_lowercase();
