@@ -20,6 +20,7 @@
 use crate::las::{FORMAT_SIZES, Format, Header, Vlr, check_output, make_vlr};
 use crate::mmap::map_file;
 use crate::staged::{Staged, Temps};
+use pointsieve_core::run::Cancel;
 use pointsieve_core::{Error, Result};
 use std::fs::File;
 use std::io::{BufWriter, Seek, SeekFrom, Write};
@@ -293,22 +294,24 @@ impl CopcWriter {
     }
 
     /// Builds the octree, writes the file and syncs it; returns the staged file for the
-    /// run's commit step. On failure the temporary file is removed.
-    pub fn finish(mut self) -> Result<Staged> {
+    /// run's commit step. Stops at the next node once `cancel` is requested. On failure
+    /// the temporary files are removed.
+    pub fn finish(mut self, cancel: &Cancel) -> Result<Staged> {
         let file = self.file.take().expect("finish once");
         let path = self.path.clone();
         let w = |e| Error::io(&path, e);
         let (spill, sw) = self.spill.take().expect("finish once");
         let sf = sw.into_inner().map_err(|e| w(e.into_error()))?;
         let map = map_file(spill.tmp(), &sf)?;
-        self.write_file(file, map.as_deref().unwrap_or(&[]))
-            .map_err(w)?;
+        let r = self.write_file(file, map.as_deref().unwrap_or(&[]), cancel);
+        cancel.check()?;
+        r.map_err(w)?;
         drop(map);
         drop(spill);
         Ok(self.staged.take().expect("finish once"))
     }
 
-    fn write_file(&self, file: File, recs: &[u8]) -> std::io::Result<()> {
+    fn write_file(&self, file: File, recs: &[u8], cancel: &Cancel) -> std::io::Result<()> {
         let n = self.count as usize;
         let rl = self.record_len;
         let h = &self.template;
@@ -370,6 +373,9 @@ impl CopcWriter {
         vlrs.extend(self.vlrs.iter().cloned());
         let vlr_bytes: usize = vlrs.iter().map(|v| v.raw.len()).sum();
         let offset_to_points = 375 + vlr_bytes as u64;
+        if offset_to_points > u32::MAX as u64 {
+            return Err(std::io::Error::other("VLRs beyond 4 GiB"));
+        }
         let mut out = BufWriter::with_capacity(1 << 20, file);
         out.write_all(&[0u8; 375])?;
         for v in &vlrs {
@@ -389,6 +395,9 @@ impl CopcWriter {
             stack.push((0, [0; 3], 0, n));
         }
         while let Some((d, k, a, b)) = stack.pop() {
+            if cancel.is_requested() {
+                return Err(std::io::Error::other("interrupted"));
+            }
             let len = b - a;
             sample.clear();
             // The node's points, and where its children's points are (in Morton order).

@@ -227,6 +227,16 @@ pub fn write(
 /// output of an input whose CRS is given only as GeoTIFF keys (COPC's point formats
 /// need WKT, and converting needs a CRS database).
 pub fn check_output(src: &Source, out: &Path) -> Result<()> {
+    if Kind::of(out) == Some(Kind::Copc) && src.count() >= u32::MAX as u64 {
+        return Err(Error::bad(
+            src.path(),
+            format!(
+                "{} points: a COPC output ({}) holds fewer than 2^32",
+                src.count(),
+                out.display()
+            ),
+        ));
+    }
     if Kind::of(out) == Some(Kind::Copc)
         && let Source::Las(l) = src
         && copc::crs_of(&l.vlrs, &l.evlrs) == Crs::GeoTiffOnly
@@ -290,10 +300,10 @@ impl LasOut {
             LasOut::Copc(w) => w.count(),
         }
     }
-    fn finish(self) -> Result<Staged> {
+    fn finish(self, cancel: &Cancel) -> Result<Staged> {
         match self {
             LasOut::Las(w) => w.finish(),
-            LasOut::Copc(w) => w.finish(),
+            LasOut::Copc(w) => w.finish(cancel),
         }
     }
 }
@@ -468,7 +478,7 @@ fn las_to_las(job: &Job, inp: &LasInput, kind: Kind) -> Result<Written> {
         w.write(b)
     })?;
     let points = w.count();
-    let staged = w.finish()?;
+    let staged = w.finish(cx.cancel)?;
     let mut notes = match conv {
         Some(c) => copc_notes(out, f, c.to(), copc::crs_of(&inp.vlrs, &inp.evlrs)),
         None => vec![],
@@ -1046,7 +1056,7 @@ fn ply_to_las(job: &Job, kind: Kind) -> Result<Written> {
         }
     })?;
     let points = w.count();
-    let staged = w.finish()?;
+    let staged = w.finish(cx.cancel)?;
     let target = match conv {
         Some(c) => format!("COPC (LAS 1.4) point format {}", c.to().0),
         None => format!("LAS 1.2 point format {fmt}"),
