@@ -345,3 +345,102 @@ fn format_copc_names_each_tile_after_its_input() {
     }
     assert!(!t.join("x.laz").exists());
 }
+
+/// A LAS 1.`minor` file of point format `fmt` with `extra` extra bytes: a noisy plane,
+/// every other byte random (GPS times, flags, scan angles, colour, waveform packets).
+fn every_field_file(path: &Path, minor: u8, fmt: u8, extra: u16) {
+    use pointsieve::io::las::{FORMAT_SIZES, LasWriter, new_header};
+    let size: usize = match minor {
+        0..=2 => 227,
+        3 => 235,
+        _ => 375,
+    };
+    let mut h = new_header(0, [0.001; 3], [1000.0, 2000.0, 0.0]);
+    h.raw.resize(size, 0);
+    h.raw[25] = minor;
+    h.raw[94..96].copy_from_slice(&(size as u16).to_le_bytes());
+    h.raw[96..100].copy_from_slice(&(size as u32).to_le_bytes());
+    h.raw[104] = fmt;
+    let rl = FORMAT_SIZES[fmt as usize] + extra;
+    h.raw[105..107].copy_from_slice(&rl.to_le_bytes());
+    h.version = (1, minor);
+    h.format = Format(fmt);
+    h.record_len = rl;
+    h.offset_to_points = size as u32;
+    let f = h.format;
+    let mut w =
+        LasWriter::with_header(path, &h, &[], &[], false, &pointsieve::io::Temps::new()).unwrap();
+    let mut r = Lcg(fmt as u64 * 7 + 3);
+    for i in 0..3000 {
+        let mut rec: Vec<u8> = (0..rl).map(|_| (r.next() * 256.0) as u8).collect();
+        let (x, y) = (r.next() * 30.0, r.next() * 30.0);
+        let z = if i % 100 == 7 {
+            5.0 + r.next() * 10.0
+        } else {
+            0.01 * r.next()
+        };
+        f.set_xyz(&mut rec, [x, y, z].map(|v| (v / 0.001) as i32));
+        if f.extended() {
+            rec[14] = 0x11 + (rec[14] & 0x10); // return 1 of 1 or 2
+            rec[15] &= !0x04; // not withheld
+        } else {
+            rec[14] = 0x09 | (rec[14] & 0xC0) | (rec[14] & 0x08) << 1; // scan flags random
+            rec[15] &= !0x80;
+        }
+        w.write(&rec).unwrap();
+    }
+    w.finish().unwrap().commit().unwrap();
+}
+
+#[test]
+fn every_point_format_converts_to_copc() {
+    use pointsieve::io::las::FORMAT_SIZES;
+    let py = python();
+    let t = TempDir::new("copc-formats");
+    for fmt in 0..=10u8 {
+        let minor = match fmt {
+            0..=3 => 2,
+            4 | 5 => 3,
+            _ => 4,
+        };
+        let extra = if fmt % 2 == 0 { 3 } else { 0 };
+        let input = t.join(&format!("f{fmt}.las"));
+        every_field_file(&input, minor, fmt, extra);
+        let las = t.join(&format!("f{fmt}-out.las"));
+        let copc = t.join(&format!("f{fmt}-out.copc.laz"));
+        denoise(&[&input], &las, &[]);
+        denoise(&[&input], &copc, &[]);
+        let (ci, crecs) = records(&copc);
+        let (_, lrecs) = records(&las);
+        let want = match fmt {
+            0 | 1 | 4 | 6 | 9 => 6,
+            2 | 3 | 5 | 7 => 7,
+            _ => 8,
+        };
+        assert_eq!(ci.header.format, Format(want), "format {fmt}");
+        assert_eq!(
+            ci.header.record_len,
+            FORMAT_SIZES[want as usize] + extra,
+            "format {fmt}"
+        );
+        // Extra bytes follow the COPC fields, with the points they belong to.
+        let eb = |r: &[u8], f: u8| {
+            let at = FORMAT_SIZES[f as usize] as usize;
+            (Format(f).xyz(r), r[at..at + extra as usize].to_vec())
+        };
+        let mut a: Vec<_> = crecs.iter().map(|r| eb(r, want)).collect();
+        let mut b: Vec<_> = lrecs.iter().map(|r| eb(r, fmt)).collect();
+        a.sort();
+        b.sort();
+        assert!(a == b, "format {fmt}: extra bytes moved or lost");
+        if let Some(py) = &py {
+            let v = run_python(py, &[&copc, &las]);
+            for fact in ["same_points", "plain_same", "nodes_inside", "box_same"] {
+                assert_eq!(v[fact], true, "format {fmt}, {fact}: {v}");
+            }
+            if let Value::Object(c) = &v["copclib"] {
+                assert_eq!(c["same_points"], true, "format {fmt}: {v}");
+            }
+        }
+    }
+}

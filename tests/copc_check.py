@@ -28,14 +28,15 @@ def table(p, legacy):
         angle = np.rint(np.asarray(p.scan_angle_rank).astype(np.float64) * 1000.0 / 6.0)
     else:
         angle = np.asarray(p.scan_angle).astype(np.float64)
-    gps = np.asarray(p.gps_time) if "gps_time" in names else np.zeros(n)
+    # GPS time by its bits: random test records hold NaNs, which compare unequal.
+    gps = np.asarray(p.gps_time, dtype=np.float64) if "gps_time" in names else np.zeros(n)
     cols = [
         col("X"), col("Y"), col("Z"), col("intensity"), col("return_number"),
         col("number_of_returns"), col("classification"), col("synthetic"),
         col("key_point"), col("withheld"), col("scan_direction_flag"),
         col("edge_of_flight_line"), col("user_data"), col("point_source_id"),
-        angle.astype(np.int64), gps.astype(np.float64),
-        col("red"), col("green"), col("blue"),
+        angle.astype(np.int64), gps.view(np.int64),
+        col("red"), col("green"), col("blue"), col("nir"),
     ]
     return np.sort(np.rec.fromarrays(cols))
 
@@ -128,7 +129,7 @@ else:
         ints([p.x for p in pts], 0), ints([p.y for p in pts], 1), ints([p.z for p in pts], 2),
         np.asarray([p.intensity for p in pts], dtype=np.int64),
         np.asarray([p.classification for p in pts], dtype=np.int64),
-        np.asarray([p.gps_time for p in pts], dtype=np.float64),
+        np.asarray([p.gps_time for p in pts], dtype=np.float64).view(np.int64),
     ]
     mine = np.sort(np.rec.fromarrays(cols))
     theirs = np.sort(np.rec.fromarrays([ref_table[f] for f in ("f0", "f1", "f2", "f3", "f6", "f15")]))
