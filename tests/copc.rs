@@ -444,3 +444,61 @@ fn every_point_format_converts_to_copc() {
         }
     }
 }
+
+/// SIGINT while the COPC file is written (its temporary record file exists): exit 1,
+/// and neither the output nor a temporary file is left.
+#[test]
+fn interrupt_while_writing_copc_leaves_nothing() {
+    let t = TempDir::new("copc-sigint");
+    let input = synth(&t, "scene", 600_000, 6);
+    let outdir = t.join("out");
+    std::fs::create_dir(&outdir).unwrap();
+    let out = outdir.join("o.copc.laz");
+    let mut child = bin()
+        .args([
+            "denoise",
+            input.to_str().unwrap(),
+            "-o",
+            out.to_str().unwrap(),
+            "--method",
+            "sor",
+            "--threads",
+            "1",
+        ])
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let spill = |d: &Path| {
+        std::fs::read_dir(d)
+            .unwrap()
+            .filter_map(|e| e.ok())
+            .any(|e| {
+                e.file_name()
+                    .to_string_lossy()
+                    .starts_with(".o.copc.laz.points.")
+            })
+    };
+    let start = std::time::Instant::now();
+    while !spill(&outdir) {
+        assert!(
+            child.try_wait().unwrap().is_none(),
+            "the run ended before its COPC writer started"
+        );
+        assert!(start.elapsed().as_secs() < 120, "no COPC writer started");
+        std::thread::sleep(std::time::Duration::from_millis(2));
+    }
+    let _ = std::process::Command::new("kill")
+        .args(["-INT", &child.id().to_string()])
+        .status();
+    let status = child.wait().unwrap();
+    let mut err = String::new();
+    std::io::Read::read_to_string(&mut child.stderr.take().unwrap(), &mut err).unwrap();
+    assert_eq!(status.code(), Some(1), "{err}");
+    assert!(err.contains("interrupted"), "{err}");
+    let left: Vec<_> = std::fs::read_dir(&outdir)
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .map(|e| e.file_name())
+        .collect();
+    assert!(left.is_empty(), "left {left:?}");
+}
