@@ -155,6 +155,9 @@ pub struct DenoiseArgs {
     /// Draw the score histogram of each pass, with the fitted Gaussian and the threshold (SVG).
     #[arg(long)]
     pub plot: Option<PathBuf>,
+    /// Draw a map of what was removed: plan and side view, removed points coloured by pass (.png or .svg).
+    #[arg(long)]
+    pub map: Option<PathBuf>,
     /// No progress or summary on stderr.
     #[arg(long, short)]
     pub quiet: bool,
@@ -327,6 +330,7 @@ impl DenoiseArgs {
             chunk_points: self.chunk_points,
             report: self.report,
             plot: self.plot,
+            map: self.map,
             quiet: self.quiet,
             allow_mixed_crs: self.allow_mixed_crs,
         };

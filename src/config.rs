@@ -47,6 +47,8 @@ pub struct Config {
     pub report: Option<PathBuf>,
     /// SVG plot path.
     pub plot: Option<PathBuf>,
+    /// Map of the removed points (`.png` or `.svg`).
+    pub map: Option<PathBuf>,
     /// Silence progress and summary.
     pub quiet: bool,
     /// Merge inputs whose coordinate reference systems differ.

@@ -20,6 +20,7 @@
 
 pub mod config;
 pub mod info;
+pub mod map;
 pub mod plan;
 pub mod report;
 pub mod run;

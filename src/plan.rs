@@ -54,6 +54,8 @@ pub struct OutputPlan {
     pub report: Option<PathBuf>,
     /// The SVG plot.
     pub plot: Option<PathBuf>,
+    /// The removal map (`.png` or `.svg`, checked).
+    pub map: Option<PathBuf>,
     /// The folder the scratch folder is created in.
     pub scratch_parent: PathBuf,
 }
@@ -98,7 +100,7 @@ fn refuse(msg: String) -> Error {
 }
 
 /// Checks one path the run will create or replace: `what` names it in messages
-/// ("output", "--report", "--plot").
+/// ("output", "--report", "--plot", "--map").
 fn check_target(p: &Path, what: &str) -> Result<()> {
     let s = p.as_os_str().to_string_lossy();
     if s.ends_with('/') || p.file_name().is_none() {
@@ -280,7 +282,19 @@ impl OutputPlan {
                 planned.push((r, format!("the written .vpc {}", p.display())));
             }
         }
-        for (p, what) in [(&cfg.report, "--report"), (&cfg.plot, "--plot")] {
+        if let Some(p) = &cfg.map
+            && crate::map::Format::of(p).is_none()
+        {
+            return Err(refuse(format!(
+                "{}: --map must end in .png or .svg",
+                p.display()
+            )));
+        }
+        for (p, what) in [
+            (&cfg.report, "--report"),
+            (&cfg.plot, "--plot"),
+            (&cfg.map, "--map"),
+        ] {
             if let Some(p) = p {
                 check_target(p, what)?;
                 let r = resolved(p);
@@ -299,6 +313,7 @@ impl OutputPlan {
             .iter()
             .map(|p| (p, "--report"))
             .chain(cfg.plot.iter().map(|p| (p, "--plot")))
+            .chain(cfg.map.iter().map(|p| (p, "--map")))
             .chain(outputs.iter().map(|p| (p, "output")))
             .chain(
                 vpcs.iter()
@@ -330,6 +345,7 @@ impl OutputPlan {
             to_stdout,
             report: cfg.report.clone(),
             plot: cfg.plot.clone(),
+            map: cfg.map.clone(),
             scratch_parent,
         })
     }

@@ -5,7 +5,7 @@
 //!  inputs ──stream──▶ ingest: coordinates by global id, state, truth labels
 //!                     ──▶ Store (binned by cell) ──▶ Engine::run (passes of the detector)
 //!  outputs ◀──stream records again, staged under temporary names
-//!  commit: every output, the report and the plot renamed into place together
+//!  commit: every output, the report, the plot and the map renamed into place together
 //! ```
 
 use crate::config::{Config, Mode};
@@ -242,7 +242,12 @@ fn run_in_pool(
     // Leftovers of killed runs in the folders this run writes to.
     let mut folders = vec![plan.scratch_parent.clone()];
     let vpc_outputs = plan.vpcs.iter().filter_map(|v| v.output.as_ref());
-    let written = plan.outputs.iter().chain(&plan.report).chain(&plan.plot);
+    let written = plan
+        .outputs
+        .iter()
+        .chain(&plan.report)
+        .chain(&plan.plot)
+        .chain(&plan.map);
     folders.extend(
         written
             .chain(vpc_outputs)
@@ -363,6 +368,24 @@ fn run_with_scratch(
         ));
     }
 
+    // The map is drawn while the store holds the coordinates (one pass over it); its
+    // rasters are charged to the budget and dropped before the outputs are written.
+    let map = match &plan.map {
+        Some(path) => {
+            let t = Instant::now();
+            let mut raster = crate::map::Raster::new(crate::map::Frame::new(extent), &scratch)?;
+            raster.add_store(engine.store(), engine.state(), &cx.cancel)?;
+            raster.add_ignored(total - report.participating);
+            let summary = crate::map::Summary::of(&report, cfg.params.method.name());
+            let format = crate::map::Format::of(path)
+                .ok_or_else(|| Error::Internal("--map format was not planned".into()))?;
+            let bytes = crate::map::render(&raster, &summary, format, path)?;
+            report.stage("map", t);
+            Some((path, bytes))
+        }
+        None => None,
+    };
+
     // Write the outputs, streaming the inputs again, each under a temporary name.
     let t = Instant::now();
     cx.progress.stage("writing", total);
@@ -427,9 +450,12 @@ fn run_with_scratch(
         let svg = crate::report::plot_svg(path, &report)?;
         staged.push(stage_bytes(path, svg.as_bytes(), &cx.temps)?);
     }
+    if let Some((path, bytes)) = &map {
+        staged.push(stage_bytes(path, bytes, &cx.temps)?);
+    }
     cx.cancel.check()?;
     if plan.to_stdout {
-        // The one output goes to stdout; only the report and plot are renamed.
+        // The one output goes to stdout; only the report, plot and map are renamed.
         let mut it = staged.into_iter();
         let out = it.next().expect("one output");
         let copied = std::fs::File::open(out.tmp()).and_then(|mut f| {
@@ -446,7 +472,7 @@ fn run_with_scratch(
     Ok(report)
 }
 
-/// A small file (report, plot) staged beside its final path.
+/// A small file (report, plot, map) staged beside its final path.
 fn stage_bytes(path: &Path, bytes: &[u8], temps: &Temps) -> Result<Staged> {
     let (st, mut f) = Staged::create(path, temps)?;
     f.write_all(bytes)
