@@ -219,7 +219,12 @@ impl Raster {
     }
 
     /// Adds every point of the store (one pass in slot order), with its state by id.
-    pub fn add_store(&mut self, store: &Store, state: &[PointState], cancel: &Cancel) -> Result<()> {
+    pub fn add_store(
+        &mut self,
+        store: &Store,
+        state: &[PointState],
+        cancel: &Cancel,
+    ) -> Result<()> {
         let [x, y, z] = store.axes();
         for (s, id) in store.ids().iter().enumerate() {
             if s % (1 << 20) == 0 {
@@ -533,8 +538,10 @@ impl Summary {
 }
 
 fn file_name(p: &Path) -> String {
-    p.file_name()
-        .map_or_else(|| p.display().to_string(), |n| n.to_string_lossy().into_owned())
+    p.file_name().map_or_else(
+        || p.display().to_string(),
+        |n| n.to_string_lossy().into_owned(),
+    )
 }
 
 /// Cuts `s` to `n` characters (ASCII only: the font has no other glyphs).
@@ -554,14 +561,8 @@ fn layout(raster: &Raster, s: &Summary) -> Layout {
     let f = &raster.frame;
     let mut labels = Vec::new();
     let mut swatches = Vec::new();
-    let mut label = |x: usize, y: usize, text: String, colour: u8| {
-        labels.push(Label {
-            x,
-            y,
-            text,
-            colour,
-        })
-    };
+    let mut label =
+        |x: usize, y: usize, text: String, colour: u8| labels.push(Label { x, y, text, colour });
     let views_w = f.plan[0].max(f.side[0]);
     let w = MARGIN + views_w.max(600) + 24 + LEGEND_W + MARGIN;
     let chars = (w - 2 * MARGIN) / ADVANCE;
@@ -632,7 +633,11 @@ fn layout(raster: &Raster, s: &Summary) -> Layout {
     ly += LINE + 4;
     let lines = (LEGEND_W - 34) / ADVANCE;
     let mut entries: Vec<(u8, String)> = Vec::new();
-    let last = s.passes.iter().filter(|p| p.pass >= PASS_COLOURS).collect::<Vec<_>>();
+    let last = s
+        .passes
+        .iter()
+        .filter(|p| p.pass >= PASS_COLOURS)
+        .collect::<Vec<_>>();
     for p in s.passes.iter().filter(|p| p.pass < PASS_COLOURS) {
         entries.push((
             p.pass as u8,
@@ -668,7 +673,10 @@ fn layout(raster: &Raster, s: &Summary) -> Layout {
         label(
             tx,
             ly,
-            fit(&format!("{} ignored, not drawn", grouped(raster.ignored)), lines),
+            fit(
+                &format!("{} ignored, not drawn", grouped(raster.ignored)),
+                lines,
+            ),
             DIM,
         );
         ly += LINE + 4;
@@ -1104,7 +1112,9 @@ mod tests {
             let mut r = Raster::new(f, &Scratch::heap()).unwrap();
             let mut s = 1u64;
             for i in 0..n {
-                s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                s = s
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
                 let u = |k: u32| ((s >> k) & 0xffff) as f64 / 65535.0;
                 let st = if i % 50 == 0 { removed(1) } else { alive() };
                 r.add([u(0) * 100.0, u(16) * 80.0, u(32) * 20.0], st);

@@ -499,3 +499,51 @@ fn a_report_failure_leaves_no_output() {
     assert_eq!(leftovers(&out), Vec::<String>::new());
     assert_eq!(files(&t.join("rep")), Vec::<PathBuf>::new());
 }
+
+/// `--map` (issue 17) follows the rules of `--report` and `--plot`, and its extension
+/// (.png or .svg) is checked before any work.
+#[test]
+fn bad_map_targets_are_refused() {
+    let t = TempDir::new("plan-map");
+    std::fs::create_dir_all(t.join("d")).unwrap();
+    let a = las(&t.join("a.las"), 1);
+    let out = t.join("o.las");
+    let svg = t.join("d/m.svg");
+    for (case, map, needle) in [
+        (
+            "no extension",
+            t.join("d/map"),
+            "--map must end in .png or .svg",
+        ),
+        (
+            "jpeg",
+            t.join("d/map.jpg"),
+            "--map must end in .png or .svg",
+        ),
+        ("the input", a.clone(), "--map must end in .png or .svg"),
+        ("missing folder", t.join("nowhere/m.png"), "does not exist"),
+        ("a folder", t.join("d/"), "--map"),
+    ] {
+        refused(
+            case,
+            &[s(&a), "-o", s(&out), "--map", s(&map)],
+            needle,
+            &t.0,
+        );
+    }
+    refused(
+        "map == plot",
+        &[s(&a), "-o", s(&out), "--plot", s(&svg), "--map", s(&svg)],
+        "would overwrite",
+        &t.0,
+    );
+    // An input whose name ends in .png is still an input.
+    let png_input = t.join("d/in.png");
+    std::fs::copy(&a, &png_input).unwrap();
+    refused(
+        "an input named .png",
+        &[s(&png_input), "-o", s(&out), "--map", s(&png_input)],
+        "refusing to overwrite the input",
+        &t.0,
+    );
+}
