@@ -82,9 +82,8 @@ impl Frame {
         let side_axis = if e[0] >= e[1] { 0 } else { 1 };
         let natural = (e[2] / mpp).ceil() as usize;
         let side_h = natural.clamp(SIDE_HEIGHT[0], SIDE_HEIGHT[1]);
-        let z_mpp = if e[2] <= 0.0 {
-            mpp
-        } else if natural == side_h {
+        // A flat cloud, or one whose height fits, keeps the plan's scale.
+        let z_mpp = if e[2] <= 0.0 || natural == side_h {
             mpp
         } else {
             e[2] / side_h as f64
@@ -303,7 +302,7 @@ fn grouped(n: u64) -> String {
     let s = n.to_string();
     let mut out = String::with_capacity(s.len() + s.len() / 3);
     for (i, ch) in s.chars().enumerate() {
-        if i > 0 && (s.len() - i) % 3 == 0 {
+        if i > 0 && (s.len() - i).is_multiple_of(3) {
             out.push(',');
         }
         out.push(ch);
@@ -354,13 +353,22 @@ fn palette() -> Vec<[u8; 3]> {
     p
 }
 
-/// The RGB colour of removing pass `p` (1-based).
-pub fn pass_rgb(p: u8) -> [u8; 3] {
-    PASS_RGB[(p.max(1) as usize - 1).min(PASS_COLOURS - 1)]
+/// Palette index by pass number: the passes that removed points get the colours in
+/// order (a pass that removed nothing takes none); from the ninth on they share the last.
+/// Lower passes get lower indices, so "lowest pass wins" compares indices.
+fn pass_colours(passes: &[PassReport]) -> [u8; 256] {
+    let mut c = [PASS0 + PASS_COLOURS as u8 - 1; 256];
+    let mut rank = 0;
+    for p in passes.iter().filter(|p| p.removed > 0 && p.pass < 256) {
+        c[p.pass] = PASS0 + rank.min(PASS_COLOURS - 1) as u8;
+        rank += 1;
+    }
+    c
 }
 
-fn pass_index(p: u8) -> u8 {
-    PASS0 + (p.max(1) as usize - 1).min(PASS_COLOURS - 1) as u8
+/// The stage's name without its parenthesised detail ("shift (tail ...)": "shift").
+fn short_stage(stage: &str) -> &str {
+    stage.split(" (").next().unwrap_or(stage)
 }
 
 /// A palette-indexed drawing.
@@ -401,7 +409,7 @@ impl Canvas {
             let g = glyph(ch);
             let x0 = x + i * ADVANCE;
             for (col, bits) in g.iter().enumerate() {
-                for row in 0..7 {
+                for row in 0..8 {
                     if bits >> row & 1 == 1 {
                         self.rect(x0 + col * SCALE, y + row * SCALE, SCALE, SCALE, c);
                     }
@@ -412,7 +420,7 @@ impl Canvas {
 
     /// Draws a view's counts at (x, y): grey by log density, removed pixels in their
     /// pass's colour, isolated removed pixels grown to 3 × 3 so single noise points show.
-    fn view(&mut self, x: usize, y: usize, v: &View) {
+    fn view(&mut self, x: usize, y: usize, v: &View, colours: &[u8; 256]) {
         let kept = v.kept.as_slice();
         let pass = v.pass.as_slice();
         let max = kept.iter().copied().max().unwrap_or(0);
@@ -423,7 +431,7 @@ impl Canvas {
                 let i = r * v.w + c;
                 let k = kept[i];
                 let colour = if pass[i] != 0 {
-                    pass_index(pass[i])
+                    colours[pass[i] as usize]
                 } else if k > 0 {
                     let t = (1.0 + k as f64).ln() / ln_max;
                     GREY0 + (t * ramp).round() as u8
@@ -450,7 +458,7 @@ impl Canvas {
                 if !isolated {
                     continue;
                 }
-                let idx = pass_index(p);
+                let idx = colours[p as usize];
                 for dr in -1..=1 {
                     for dc in -1..=1 {
                         let (cc, rr) = (c + dc, r + dr);
@@ -632,41 +640,47 @@ fn layout(raster: &Raster, s: &Summary) -> Layout {
     label(tx, ly, "kept: density (log)".into(), BLACK);
     ly += LINE + 4;
     let lines = (LEGEND_W - 34) / ADVANCE;
-    let mut entries: Vec<(u8, String)> = Vec::new();
-    let last = s
-        .passes
+    label(lx, ly, "removed, by pass:".into(), BLACK);
+    ly += LINE + 4;
+    let removing: Vec<&PassReport> = s.passes.iter().filter(|p| p.removed > 0).collect();
+    let split = removing.len().min(PASS_COLOURS - 1);
+    let (own, shared) = if removing.len() > PASS_COLOURS {
+        removing.split_at(split)
+    } else {
+        (&removing[..], &[][..])
+    };
+    let mut entries: Vec<(u8, String)> = own
         .iter()
-        .filter(|p| p.pass >= PASS_COLOURS)
-        .collect::<Vec<_>>();
-    for p in s.passes.iter().filter(|p| p.pass < PASS_COLOURS) {
-        entries.push((
-            p.pass as u8,
-            format!("pass {} {}: {}", p.pass, p.stage, grouped(p.removed)),
-        ));
-    }
-    if let (Some(a), Some(b)) = (last.first(), last.last()) {
-        let n: u64 = last.iter().map(|p| p.removed).sum();
-        let text = if a.pass == b.pass {
-            format!("pass {} {}: {}", a.pass, a.stage, grouped(n))
-        } else {
-            format!("passes {}-{}: {}", a.pass, b.pass, grouped(n))
-        };
-        entries.push((PASS_COLOURS as u8, text));
+        .enumerate()
+        .map(|(rank, p)| {
+            let text = format!(
+                "pass {} {}: {}",
+                p.pass,
+                short_stage(&p.stage),
+                grouped(p.removed)
+            );
+            (PASS0 + rank as u8, text)
+        })
+        .collect();
+    if let (Some(a), Some(b)) = (shared.first(), shared.last()) {
+        let n: u64 = shared.iter().map(|p| p.removed).sum();
+        let text = format!("passes {}-{}: {}", a.pass, b.pass, grouped(n));
+        entries.push((PASS0 + PASS_COLOURS as u8 - 1, text));
     }
     if entries.is_empty() {
-        label(tx, ly, "no passes ran".into(), DIM);
+        label(tx, ly, "none".into(), DIM);
         ly += LINE + 4;
     }
-    for (p, text) in entries {
+    for (colour, text) in entries {
         swatches.push(Swatch {
             x: lx + 6,
             y: ly,
             w: 14,
             h: 14,
-            colour: pass_index(p),
+            colour,
             ramp: false,
         });
-        label(tx, ly, fit(&format!("removed {text}"), lines), BLACK);
+        label(tx, ly, fit(&text, lines), BLACK);
         ly += LINE + 4;
     }
     if raster.ignored > 0 {
@@ -776,12 +790,13 @@ pub fn render(raster: &Raster, s: &Summary, format: Format, path: &Path) -> Resu
     let l = layout(raster, s);
     let f = &raster.frame;
     let mut cv = Canvas::new(l.w, l.h);
+    let colours = pass_colours(&s.passes);
     for (at, size, v) in [
         (l.plan_at, f.plan, &raster.plan),
         (l.side_at, f.side, &raster.side),
     ] {
         cv.frame(at.0, at.1, size[0], size[1], FRAME);
-        cv.view(at.0, at.1, v);
+        cv.view(at.0, at.1, v, &colours);
     }
     let meta = geometry(&l, f, s.origin);
     match format {
@@ -908,8 +923,8 @@ fn base64(bytes: &[u8], out: &mut String) {
     }
 }
 
-/// The 5 × 7 glyph of `c`: five columns, bit 0 the top row (printable ASCII; anything
-/// else is drawn as `?`).
+/// The glyph of `c`: five columns, bit 0 the top row, 7 rows and a descender row
+/// (printable ASCII; anything else is drawn as `?`).
 fn glyph(c: char) -> [u8; 5] {
     let i = c as usize;
     if (32..127).contains(&i) {
@@ -919,7 +934,8 @@ fn glyph(c: char) -> [u8; 5] {
     }
 }
 
-/// Printable ASCII 0x20..=0x7e in the classic 5 × 7 LCD font, column-major.
+/// Printable ASCII 0x20..=0x7e in the classic 5 × 7 LCD font, column-major, with
+/// descenders (row 8) for g, j, p, q and y.
 const FONT: [[u8; 5]; 95] = [
     [0x00, 0x00, 0x00, 0x00, 0x00], // ' '
     [0x00, 0x00, 0x5f, 0x00, 0x00], // !
@@ -992,17 +1008,17 @@ const FONT: [[u8; 5]; 95] = [
     [0x38, 0x44, 0x44, 0x48, 0x7f], // d
     [0x38, 0x54, 0x54, 0x54, 0x18], // e
     [0x08, 0x7e, 0x09, 0x01, 0x02], // f
-    [0x0c, 0x52, 0x52, 0x52, 0x3e], // g
+    [0x18, 0xa4, 0xa4, 0xa4, 0x7c], // g
     [0x7f, 0x08, 0x04, 0x04, 0x78], // h
     [0x00, 0x44, 0x7d, 0x40, 0x00], // i
-    [0x20, 0x40, 0x44, 0x3d, 0x00], // j
+    [0x40, 0x80, 0x84, 0x7d, 0x00], // j
     [0x7f, 0x10, 0x28, 0x44, 0x00], // k
     [0x00, 0x41, 0x7f, 0x40, 0x00], // l
     [0x7c, 0x04, 0x18, 0x04, 0x78], // m
     [0x7c, 0x08, 0x04, 0x04, 0x78], // n
     [0x38, 0x44, 0x44, 0x44, 0x38], // o
-    [0x7c, 0x14, 0x14, 0x14, 0x08], // p
-    [0x08, 0x14, 0x14, 0x18, 0x7c], // q
+    [0xfc, 0x24, 0x24, 0x24, 0x18], // p
+    [0x18, 0x24, 0x24, 0x24, 0xfc], // q
     [0x7c, 0x08, 0x04, 0x04, 0x08], // r
     [0x48, 0x54, 0x54, 0x54, 0x20], // s
     [0x04, 0x3f, 0x44, 0x40, 0x20], // t
@@ -1010,7 +1026,7 @@ const FONT: [[u8; 5]; 95] = [
     [0x1c, 0x20, 0x40, 0x20, 0x1c], // v
     [0x3c, 0x40, 0x30, 0x40, 0x3c], // w
     [0x44, 0x28, 0x10, 0x28, 0x44], // x
-    [0x0c, 0x50, 0x50, 0x50, 0x3c], // y
+    [0x1c, 0xa0, 0xa0, 0xa0, 0x7c], // y
     [0x44, 0x64, 0x54, 0x4c, 0x44], // z
     [0x00, 0x08, 0x36, 0x41, 0x00], // {
     [0x00, 0x00, 0x7f, 0x00, 0x00], // |
@@ -1108,7 +1124,7 @@ mod tests {
     #[test]
     fn raster_size_does_not_grow_with_points() {
         let f = Frame::new([100.0, 80.0, 20.0]);
-        let mut fill = |n: u64| {
+        let fill = |n: u64| {
             let mut r = Raster::new(f, &Scratch::heap()).unwrap();
             let mut s = 1u64;
             for i in 0..n {
@@ -1141,7 +1157,16 @@ mod tests {
         r.add([60.05, 60.05, 5.0], removed(1));
         r.add([60.15, 60.05, 5.0], removed(1));
         let mut cv = Canvas::new(f.plan[0] + 2, f.plan[1] + 2);
-        cv.view(1, 1, &r.plan);
+        let passes: Vec<PassReport> = (1..=2)
+            .map(|pass| PassReport {
+                pass,
+                removed: 1,
+                ..PassReport::default()
+            })
+            .collect();
+        let colours = pass_colours(&passes);
+        let pass_index = |p: u8| colours[p as usize];
+        cv.view(1, 1, &r.plan, &colours);
         let at = |p: [f64; 3], dc: isize, dr: isize| {
             let (c, rr) = f.plan_pixel(p);
             cv.px[(rr as isize + 1 + dr) as usize * cv.w + (c as isize + 1 + dc) as usize]
@@ -1159,6 +1184,30 @@ mod tests {
         // Kept points are grey.
         let g = at([10.0, 50.0, 1.0], 0, 0);
         assert!(g >= GREY0, "{g}");
+    }
+
+    #[test]
+    fn colours_go_to_the_passes_that_removed_points() {
+        let passes: Vec<PassReport> = (1..=12)
+            .map(|pass| PassReport {
+                pass,
+                removed: if pass == 2 { 0 } else { pass as u64 },
+                ..PassReport::default()
+            })
+            .collect();
+        let c = pass_colours(&passes);
+        assert_eq!(c[1], PASS0);
+        assert_eq!(c[3], PASS0 + 1, "pass 2 removed nothing and has no colour");
+        assert_eq!(c[9], PASS0 + 7);
+        for p in 10..=12 {
+            assert_eq!(
+                c[p],
+                PASS0 + PASS_COLOURS as u8 - 1,
+                "the last colour is shared"
+            );
+        }
+        assert_eq!(short_stage("shift (tail within 3x: not cut)"), "shift");
+        assert_eq!(short_stage("plane"), "plane");
     }
 
     #[test]

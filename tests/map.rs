@@ -270,9 +270,10 @@ fn passes_have_their_own_colours() {
         .map(|c| [c[0], c[1], c[2]])
         .collect();
     let palette = [[0xe0, 0x1b, 0x24], [0x1c, 0x71, 0xd8], [0xff, 0x8c, 0x00]];
-    for (pass, _) in &removing {
+    // The passes that removed points take the colours in order.
+    for (rank, (pass, _)) in removing.iter().enumerate() {
         assert!(
-            colours.contains(&palette[*pass as usize - 1]),
+            colours.contains(&palette[rank]),
             "pass {pass}'s colour is missing"
         );
     }
@@ -285,7 +286,7 @@ fn passes_have_their_own_colours() {
         } else {
             n
         };
-        let entry = format!("removed pass {pass} sor: {grouped}");
+        let entry = format!("pass {pass} sor: {grouped}");
         assert!(s.contains(&entry), "legend lacks {entry:?}");
     }
 }
@@ -315,7 +316,7 @@ fn svg_is_well_formed_and_bounded() {
         assert_eq!(s.matches("<image ").count(), 1);
         assert!(s.contains("href=\"data:image/png;base64,"));
         assert!(s.contains("kept: density (log)"));
-        assert!(s.contains("removed pass 1 sor: "));
+        assert!(s.contains("removed, by pass:") && s.contains("pass 1 sor: "));
         assert!(s.contains("scale (plan and side)"));
         assert!(s.contains(" m</text>"), "a scale bar label in metres");
         // Tags balance and no element is drawn per point.
