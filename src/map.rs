@@ -371,6 +371,9 @@ fn short_stage(stage: &str) -> &str {
     stage.split(" (").next().unwrap_or(stage)
 }
 
+/// A removed pixel with at most this many removed neighbours (of 8) is drawn 3 × 3.
+const GROW_MAX_NEIGHBOURS: usize = 2;
+
 /// A palette-indexed drawing.
 struct Canvas {
     w: usize,
@@ -419,7 +422,8 @@ impl Canvas {
     }
 
     /// Draws a view's counts at (x, y): grey by log density, removed pixels in their
-    /// pass's colour, isolated removed pixels grown to 3 × 3 so single noise points show.
+    /// pass's colour; removed pixels with at most [`GROW_MAX_NEIGHBOURS`] removed
+    /// neighbours grown to 3 × 3 so lone noise points and small clusters show.
     fn view(&mut self, x: usize, y: usize, v: &View, colours: &[u8; 256]) {
         let kept = v.kept.as_slice();
         let pass = v.pass.as_slice();
@@ -452,17 +456,26 @@ impl Canvas {
                 if p == 0 {
                     continue;
                 }
-                let isolated = (-1..=1)
+                // Lone points and small groups grow; where noise is dense it is
+                // visible anyway and growing it would hide the kept points.
+                let neighbours = (-1..=1)
                     .flat_map(|dr| (-1..=1).map(move |dc| (dc, dr)))
-                    .all(|(dc, dr)| (dc, dr) == (0, 0) || !removed(c + dc, r + dr));
-                if !isolated {
+                    .filter(|&(dc, dr)| (dc, dr) != (0, 0) && removed(c + dc, r + dr))
+                    .count();
+                if neighbours > GROW_MAX_NEIGHBOURS {
                     continue;
                 }
                 let idx = colours[p as usize];
                 for dr in -1..=1 {
                     for dc in -1..=1 {
                         let (cc, rr) = (c + dc, r + dr);
-                        if cc < 0 || rr < 0 || cc as usize >= v.w || rr as usize >= v.h {
+                        // A pixel with removed points of its own keeps its colour.
+                        if cc < 0
+                            || rr < 0
+                            || cc as usize >= v.w
+                            || rr as usize >= v.h
+                            || removed(cc, rr)
+                        {
                             continue;
                         }
                         let at = &mut self.px[(y + rr as usize) * self.w + x + cc as usize];
@@ -695,7 +708,7 @@ fn layout(raster: &Raster, s: &Summary) -> Layout {
         );
         ly += LINE + 4;
     }
-    label(tx, ly, "lone removed pixels: 3x3".into(), DIM);
+    label(tx, ly, "sparse removed: drawn 3x3".into(), DIM);
     ly += 2 * LINE;
 
     // Scale bar: a round length between about 120 and 300 pixels.
@@ -1145,17 +1158,26 @@ mod tests {
     }
 
     #[test]
-    fn isolated_removed_pixels_grow_and_clusters_do_not() {
+    fn lone_removed_pixels_grow_and_dense_ones_do_not() {
         let f = Frame::new([100.0, 100.0, 10.0]);
         let mut r = Raster::new(f, &Scratch::heap()).unwrap();
         for i in 0..100 {
             r.add([i as f64, 50.0, 1.0], alive());
         }
-        // A lone removed point and a pair side by side.
+        // A lone removed point, a pair side by side (pass 1 and 2), a solid 3 x 3 block.
         let lone = [20.05, 20.05, 5.0];
         r.add(lone, removed(2));
         r.add([60.05, 60.05, 5.0], removed(1));
-        r.add([60.15, 60.05, 5.0], removed(1));
+        r.add([60.15, 60.05, 5.0], removed(2));
+        let block = [80.05, 80.05, 5.0];
+        for i in 0..3 {
+            for j in 0..3 {
+                r.add(
+                    [80.05 + 0.1 * i as f64, 80.05 + 0.1 * j as f64, 5.0],
+                    removed(1),
+                );
+            }
+        }
         let mut cv = Canvas::new(f.plan[0] + 2, f.plan[1] + 2);
         let passes: Vec<PassReport> = (1..=2)
             .map(|pass| PassReport {
@@ -1179,8 +1201,24 @@ mod tests {
         assert_eq!(at(lone, 2, 0), WHITE);
         let pair = [60.05, 60.05, 5.0];
         assert_eq!(at(pair, 0, 0), pass_index(1));
-        assert_eq!(at(pair, 1, 0), pass_index(1));
-        assert_eq!(at(pair, 0, 1), WHITE, "a pair is not grown");
+        assert_eq!(
+            at(pair, 1, 0),
+            pass_index(2),
+            "a removed pixel keeps its own colour"
+        );
+        assert_eq!(at(pair, 0, -1), pass_index(1), "a pair grows");
+        assert_eq!(at(pair, 2, 0), pass_index(2));
+        assert_eq!(
+            at(pair, 1, 1),
+            pass_index(1),
+            "the lower pass wins where both grow"
+        );
+        assert_eq!(at(pair, 3, 0), WHITE);
+        for k in 0..3 {
+            assert_eq!(at(block, k, 0), pass_index(1));
+            assert_eq!(at(block, -1, -k), WHITE, "a dense block is not grown");
+            assert_eq!(at(block, k, 1), WHITE, "a dense block is not grown");
+        }
         // Kept points are grey.
         let g = at([10.0, 50.0, 1.0], 0, 0);
         assert!(g >= GREY0, "{g}");
