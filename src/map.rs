@@ -374,27 +374,30 @@ fn short_stage(stage: &str) -> &str {
 /// A removed pixel with at most this many removed neighbours (of 8) is drawn 3 × 3.
 const GROW_MAX_NEIGHBOURS: usize = 2;
 
-/// A palette-indexed drawing.
+/// A palette-indexed drawing, one byte a pixel (from the run's scratch: charged to
+/// the budget like the counts).
 struct Canvas {
     w: usize,
     h: usize,
-    px: Vec<u8>,
+    px: ScratchVec<u8>,
 }
 
 impl Canvas {
-    fn new(w: usize, h: usize) -> Canvas {
-        Canvas {
+    /// A white canvas (white is palette index 0, the scratch arrays' zero).
+    fn new(w: usize, h: usize, scratch: &Scratch) -> Result<Canvas> {
+        Ok(Canvas {
             w,
             h,
-            px: vec![WHITE; w * h],
-        }
+            px: scratch.alloc::<u8>(w * h, "map-canvas.bin")?,
+        })
     }
 
     fn rect(&mut self, x: usize, y: usize, w: usize, h: usize, c: u8) {
+        let px = self.px.as_mut_slice();
         for r in y.min(self.h)..(y + h).min(self.h) {
             let row = r * self.w;
             for col in x.min(self.w)..(x + w).min(self.w) {
-                self.px[row + col] = c;
+                px[row + col] = c;
             }
         }
     }
@@ -430,6 +433,8 @@ impl Canvas {
         let max = kept.iter().copied().max().unwrap_or(0);
         let ln_max = (1.0 + max as f64).ln();
         let ramp = (255 - GREY0) as f64;
+        let w = self.w;
+        let px = self.px.as_mut_slice();
         for r in 0..v.h {
             for c in 0..v.w {
                 let i = r * v.w + c;
@@ -442,7 +447,7 @@ impl Canvas {
                 } else {
                     continue;
                 };
-                self.px[(y + r) * self.w + x + c] = colour;
+                px[(y + r) * w + x + c] = colour;
             }
         }
         let removed = |c: isize, r: isize| -> bool {
@@ -478,7 +483,7 @@ impl Canvas {
                         {
                             continue;
                         }
-                        let at = &mut self.px[(y + rr as usize) * self.w + x + cc as usize];
+                        let at = &mut px[(y + rr as usize) * w + x + cc as usize];
                         // Where two grown pixels meet, the lower pass wins (as in a pixel).
                         let is_pass = (PASS0..PASS0 + PASS_COLOURS as u8).contains(at);
                         if !is_pass || idx < *at {
@@ -799,10 +804,16 @@ fn geometry(l: &Layout, f: &Frame, origin: [f64; 3]) -> String {
 }
 
 /// Draws the map and returns the file's bytes; `path` names it in errors.
-pub fn render(raster: &Raster, s: &Summary, format: Format, path: &Path) -> Result<Vec<u8>> {
+pub fn render(
+    raster: &Raster,
+    s: &Summary,
+    format: Format,
+    path: &Path,
+    scratch: &Scratch,
+) -> Result<Vec<u8>> {
     let l = layout(raster, s);
     let f = &raster.frame;
-    let mut cv = Canvas::new(l.w, l.h);
+    let mut cv = Canvas::new(l.w, l.h, scratch)?;
     let colours = pass_colours(&s.passes);
     for (at, size, v) in [
         (l.plan_at, f.plan, &raster.plan),
@@ -853,7 +864,7 @@ fn encode_png(cv: &Canvas, meta: &str, path: &Path) -> Result<Vec<u8>> {
         enc.add_text_chunk("pointsieve-map".into(), meta.into())
             .map_err(err)?;
         let mut w = enc.write_header().map_err(err)?;
-        w.write_image_data(&cv.px).map_err(err)?;
+        w.write_image_data(cv.px.as_slice()).map_err(err)?;
         w.finish().map_err(err)?;
     }
     Ok(out)
@@ -1178,7 +1189,7 @@ mod tests {
                 );
             }
         }
-        let mut cv = Canvas::new(f.plan[0] + 2, f.plan[1] + 2);
+        let mut cv = Canvas::new(f.plan[0] + 2, f.plan[1] + 2, &Scratch::heap()).unwrap();
         let passes: Vec<PassReport> = (1..=2)
             .map(|pass| PassReport {
                 pass,
@@ -1191,7 +1202,8 @@ mod tests {
         cv.view(1, 1, &r.plan, &colours);
         let at = |p: [f64; 3], dc: isize, dr: isize| {
             let (c, rr) = f.plan_pixel(p);
-            cv.px[(rr as isize + 1 + dr) as usize * cv.w + (c as isize + 1 + dc) as usize]
+            cv.px.as_slice()
+                [(rr as isize + 1 + dr) as usize * cv.w + (c as isize + 1 + dc) as usize]
         };
         for dr in -1..=1 {
             for dc in -1..=1 {

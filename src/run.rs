@@ -379,7 +379,7 @@ fn run_with_scratch(
             let summary = crate::map::Summary::of(&report, cfg.params.method.name());
             let format = crate::map::Format::of(path)
                 .ok_or_else(|| Error::Internal("--map format was not planned".into()))?;
-            let bytes = crate::map::render(&raster, &summary, format, path)?;
+            let bytes = crate::map::render(&raster, &summary, format, path, &scratch)?;
             report.stage("map", t);
             Some((path, bytes))
         }
