@@ -4,14 +4,15 @@
 //!
 //! Memory is O(pixels), not O(points): the views are rasters of fixed size (the plan
 //! fits 1600 × 1000 pixels, aspect kept), filled in one streaming pass over the store
-//! with the final state by id. Each pixel holds a saturating kept count (`u16`) and the
-//! lowest pass that removed a point there (`u8`); the arrays come from the run's
-//! [`Scratch`], so they are charged to the memory budget.
+//! with the final state by id. Each pixel holds saturating kept and removed counts
+//! (`u16`) and the lowest pass that removed a point there (`u8`): 5 bytes a pixel, and
+//! 3 more for the RGB canvas while drawing. The arrays come from the run's [`Scratch`],
+//! so they are charged to the memory budget.
 //!
 //! Text needs glyphs, and no system font can be assumed: a 5 × 7 bitmap font of
-//! printable ASCII is embedded. The PNG is palette-indexed (one byte a pixel while
-//! drawing). The SVG holds the same raster as one base64 PNG `<image>` plus vector text,
-//! legend swatches and scale bar, so its size is bounded whatever the cloud's size.
+//! printable ASCII is embedded. The SVG holds the same raster as one base64 PNG
+//! `<image>` plus vector text, legend swatches and scale bar, so its size is bounded by
+//! the pixels whatever the cloud's size.
 
 use crate::report::{PassReport, RunReport};
 use pointsieve_core::ids::{Fate, PointState};
@@ -135,12 +136,13 @@ fn cell(v: f64, mpp: f64, n: usize) -> usize {
     }
 }
 
-/// One view's counts: kept points per pixel (saturating) and the lowest pass that
-/// removed a point there (0: none).
+/// One view's counts: kept and removed points per pixel (saturating) and the lowest
+/// pass that removed a point there (0: none).
 struct View {
     w: usize,
     h: usize,
     kept: ScratchVec<u16>,
+    removed: ScratchVec<u16>,
     pass: ScratchVec<u8>,
 }
 
@@ -150,6 +152,7 @@ impl View {
             w,
             h,
             kept: scratch.alloc::<u16>(w * h, &format!("map-{name}-kept.bin"))?,
+            removed: scratch.alloc::<u16>(w * h, &format!("map-{name}-removed.bin"))?,
             pass: scratch.alloc::<u8>(w * h, &format!("map-{name}-pass.bin"))?,
         })
     }
@@ -163,6 +166,8 @@ impl View {
                 *k = k.saturating_add(1);
             }
             Some(p) => {
+                let n = &mut self.removed.as_mut_slice()[i];
+                *n = n.saturating_add(1);
                 let q = &mut self.pass.as_mut_slice()[i];
                 if *q == 0 || p < *q {
                     *q = p;
@@ -171,8 +176,14 @@ impl View {
         }
     }
 
+    /// True if removed pixels cover at most [`SPARSE`] of the view.
+    fn sparse(&self) -> bool {
+        let n = self.pass.as_slice().iter().filter(|&&p| p != 0).count();
+        n as f64 <= SPARSE * self.pass.len() as f64
+    }
+
     fn bytes(&self) -> usize {
-        self.kept.len() * 2 + self.pass.len()
+        self.kept.len() * 2 + self.removed.len() * 2 + self.pass.len()
     }
 }
 
@@ -251,10 +262,14 @@ impl Raster {
         self.points
     }
 
-    /// Kept count and lowest removing pass at a plan pixel (for tests and tools).
-    pub fn plan_at(&self, c: usize, r: usize) -> (u16, u8) {
+    /// Kept count, removed count and lowest removing pass at a plan pixel.
+    pub fn plan_at(&self, c: usize, r: usize) -> (u16, u16, u8) {
         let i = r * self.plan.w + c;
-        (self.plan.kept.as_slice()[i], self.plan.pass.as_slice()[i])
+        (
+            self.plan.kept.as_slice()[i],
+            self.plan.removed.as_slice()[i],
+            self.plan.pass.as_slice()[i],
+        )
     }
 }
 
@@ -374,30 +389,46 @@ fn short_stage(stage: &str) -> &str {
 /// A removed pixel with at most this many removed neighbours (of 8) is drawn 3 × 3.
 const GROW_MAX_NEIGHBOURS: usize = 2;
 
-/// A palette-indexed drawing, one byte a pixel (from the run's scratch: charged to
-/// the budget like the counts).
+/// Where removed pixels cover at most this share of a view, each is drawn in full
+/// colour and small groups are grown; above it the colour's strength follows the
+/// pixel's share of removed points and their density, so a view full of scattered
+/// noise does not turn into one solid colour.
+const SPARSE: f64 = 0.01;
+
+/// Colour strength of removed pixels in a dense view: at least this much.
+const DENSE_ALPHA: f64 = 0.25;
+
+/// An RGB drawing, three bytes a pixel (from the run's scratch: charged to the budget
+/// like the counts).
 struct Canvas {
     w: usize,
     h: usize,
     px: ScratchVec<u8>,
+    palette: Vec<[u8; 3]>,
 }
 
 impl Canvas {
-    /// A white canvas (white is palette index 0, the scratch arrays' zero).
+    /// A white canvas.
     fn new(w: usize, h: usize, scratch: &Scratch) -> Result<Canvas> {
+        let mut px = scratch.alloc::<u8>(3 * w * h, "map-canvas.bin")?;
+        px.as_mut_slice().fill(255);
         Ok(Canvas {
             w,
             h,
-            px: scratch.alloc::<u8>(w * h, "map-canvas.bin")?,
+            px,
+            palette: palette(),
         })
     }
 
+    fn put(&mut self, i: usize, rgb: [u8; 3]) {
+        self.px.as_mut_slice()[3 * i..3 * i + 3].copy_from_slice(&rgb);
+    }
+
     fn rect(&mut self, x: usize, y: usize, w: usize, h: usize, c: u8) {
-        let px = self.px.as_mut_slice();
+        let rgb = self.palette[c as usize];
         for r in y.min(self.h)..(y + h).min(self.h) {
-            let row = r * self.w;
             for col in x.min(self.w)..(x + w).min(self.w) {
-                px[row + col] = c;
+                self.put(r * self.w + col, rgb);
             }
         }
     }
@@ -424,76 +455,122 @@ impl Canvas {
         }
     }
 
-    /// Draws a view's counts at (x, y): grey by log density, removed pixels in their
-    /// pass's colour; removed pixels with at most [`GROW_MAX_NEIGHBOURS`] removed
-    /// neighbours grown to 3 × 3 so lone noise points and small clusters show.
+    /// Draws a view's counts at (x, y): kept points grey by log density, removed
+    /// pixels in the colour of their lowest pass over it. In a sparse view (removed
+    /// pixels at most [`SPARSE`] of it) the colour is solid and removed pixels with at
+    /// most [`GROW_MAX_NEIGHBOURS`] removed neighbours are grown to 3 × 3, so lone
+    /// noise points show; in a dense view its strength is the pixel's removed share
+    /// times its removed density (log, relative to the 99th percentile), at least
+    /// [`DENSE_ALPHA`].
     fn view(&mut self, x: usize, y: usize, v: &View, colours: &[u8; 256]) {
         let kept = v.kept.as_slice();
+        let removed = v.removed.as_slice();
         let pass = v.pass.as_slice();
         let max = kept.iter().copied().max().unwrap_or(0);
         let ln_max = (1.0 + max as f64).ln();
         let ramp = (255 - GREY0) as f64;
-        let w = self.w;
-        let px = self.px.as_mut_slice();
+        let sparse = v.sparse();
+        let ln_p99 = (1.0 + percentile_99(removed) as f64).ln();
         for r in 0..v.h {
             for c in 0..v.w {
                 let i = r * v.w + c;
                 let k = kept[i];
-                let colour = if pass[i] != 0 {
-                    colours[pass[i] as usize]
-                } else if k > 0 {
+                let grey = if k > 0 {
                     let t = (1.0 + k as f64).ln() / ln_max;
-                    GREY0 + (t * ramp).round() as u8
+                    self.palette[(GREY0 + (t * ramp).round() as u8) as usize]
                 } else {
-                    continue;
+                    [255; 3]
                 };
-                px[(y + r) * w + x + c] = colour;
+                let rgb = if pass[i] == 0 {
+                    if k == 0 {
+                        continue;
+                    }
+                    grey
+                } else {
+                    let colour = self.palette[colours[pass[i] as usize] as usize];
+                    let a = if sparse {
+                        1.0
+                    } else {
+                        let n = removed[i] as f64;
+                        let share = n / (n + k as f64);
+                        let density = ((1.0 + n).ln() / ln_p99).min(1.0);
+                        DENSE_ALPHA + (1.0 - DENSE_ALPHA) * share * density
+                    };
+                    blend(grey, colour, a)
+                };
+                self.put((y + r) * self.w + x + c, rgb);
             }
         }
-        let removed = |c: isize, r: isize| -> bool {
+        if !sparse {
+            return;
+        }
+        let is_removed = |c: isize, r: isize| -> bool {
             c >= 0 && r >= 0 && (c as usize) < v.w && (r as usize) < v.h && {
                 pass[r as usize * v.w + c as usize] != 0
             }
         };
-        for r in 0..v.h as isize {
-            for c in 0..v.w as isize {
-                let p = pass[r as usize * v.w + c as usize];
-                if p == 0 {
-                    continue;
-                }
-                // Lone points and small groups grow; where noise is dense it is
-                // visible anyway and growing it would hide the kept points.
-                let neighbours = (-1..=1)
-                    .flat_map(|dr| (-1..=1).map(move |dc| (dc, dr)))
-                    .filter(|&(dc, dr)| (dc, dr) != (0, 0) && removed(c + dc, r + dr))
-                    .count();
-                if neighbours > GROW_MAX_NEIGHBOURS {
-                    continue;
-                }
-                let idx = colours[p as usize];
-                for dr in -1..=1 {
-                    for dc in -1..=1 {
-                        let (cc, rr) = (c + dc, r + dr);
-                        // A pixel with removed points of its own keeps its colour.
-                        if cc < 0
-                            || rr < 0
-                            || cc as usize >= v.w
-                            || rr as usize >= v.h
-                            || removed(cc, rr)
-                        {
-                            continue;
-                        }
-                        let at = &mut px[(y + rr as usize) * w + x + cc as usize];
-                        // Where two grown pixels meet, the lower pass wins (as in a pixel).
-                        let is_pass = (PASS0..PASS0 + PASS_COLOURS as u8).contains(at);
-                        if !is_pass || idx < *at {
-                            *at = idx;
+        // Highest colour first, so where grown pixels meet the lowest pass wins (as
+        // within a pixel).
+        for colour in (PASS0..PASS0 + PASS_COLOURS as u8).rev() {
+            let rgb = self.palette[colour as usize];
+            for r in 0..v.h as isize {
+                for c in 0..v.w as isize {
+                    let p = pass[r as usize * v.w + c as usize];
+                    if p == 0 || colours[p as usize] != colour {
+                        continue;
+                    }
+                    let neighbours = (-1..=1)
+                        .flat_map(|dr| (-1..=1).map(move |dc| (dc, dr)))
+                        .filter(|&(dc, dr)| (dc, dr) != (0, 0) && is_removed(c + dc, r + dr))
+                        .count();
+                    if neighbours > GROW_MAX_NEIGHBOURS {
+                        continue;
+                    }
+                    for dr in -1..=1 {
+                        for dc in -1..=1 {
+                            let (cc, rr) = (c + dc, r + dr);
+                            // A pixel with removed points of its own keeps its colour.
+                            if cc < 0
+                                || rr < 0
+                                || cc as usize >= v.w
+                                || rr as usize >= v.h
+                                || is_removed(cc, rr)
+                            {
+                                continue;
+                            }
+                            self.put((y + rr as usize) * self.w + x + cc as usize, rgb);
                         }
                     }
                 }
             }
         }
     }
+}
+
+/// `a` of the way from `base` to `top`.
+fn blend(base: [u8; 3], top: [u8; 3], a: f64) -> [u8; 3] {
+    [0, 1, 2].map(|i| (base[i] as f64 * (1.0 - a) + top[i] as f64 * a).round() as u8)
+}
+
+/// The 99th percentile of the non-zero counts (1 if there are none), from a histogram
+/// of bounded size.
+fn percentile_99(counts: &[u16]) -> u16 {
+    const BINS: usize = 1024;
+    let mut hist = [0u64; BINS];
+    let mut n = 0u64;
+    for &c in counts.iter().filter(|&&c| c > 0) {
+        hist[(c as usize).min(BINS - 1)] += 1;
+        n += 1;
+    }
+    let want = n - n / 100;
+    let mut seen = 0;
+    for (v, &h) in hist.iter().enumerate() {
+        seen += h;
+        if seen >= want && h > 0 {
+            return v.max(1) as u16;
+        }
+    }
+    1
 }
 
 /// Text drawn beside the raster: bitmap glyphs in the PNG, `<text>` in the SVG.
@@ -713,7 +790,13 @@ fn layout(raster: &Raster, s: &Summary) -> Layout {
         );
         ly += LINE + 4;
     }
-    label(tx, ly, "sparse removed: drawn 3x3".into(), DIM);
+    let note = match (raster.plan.sparse(), raster.side.sparse()) {
+        (true, true) => "few removed: drawn 3x3",
+        (false, false) => "strength: share removed",
+        (true, false) => "side: strength = share",
+        (false, true) => "plan: strength = share",
+    };
+    label(tx, ly, note.into(), DIM);
     ly += 2 * LINE;
 
     // Scale bar: a round length between about 120 and 300 pixels.
@@ -857,9 +940,8 @@ fn encode_png(cv: &Canvas, meta: &str, path: &Path) -> Result<Vec<u8>> {
     let mut out = Vec::new();
     {
         let mut enc = png::Encoder::new(&mut out, cv.w as u32, cv.h as u32);
-        enc.set_color(png::ColorType::Indexed);
+        enc.set_color(png::ColorType::Rgb);
         enc.set_depth(png::BitDepth::Eight);
-        enc.set_palette(palette().concat());
         enc.set_compression(png::Compression::Balanced);
         enc.add_text_chunk("pointsieve-map".into(), meta.into())
             .map_err(err)?;
@@ -1128,14 +1210,14 @@ mod tests {
         r.add([16.0, 10.0, 1.0], removed(2));
         r.add([16.0, 10.0, 1.0], removed(5));
         r.add([5.0, 5.0, 0.5], PointState::IGNORED);
-        assert_eq!(r.plan_at(0, 999), (2, 0));
-        assert_eq!(r.plan_at(1599, 0), (0, 2));
-        assert_eq!(r.plan_at(500, 500), (0, 0));
+        assert_eq!(r.plan_at(0, 999), (2, 0, 0));
+        assert_eq!(r.plan_at(1599, 0), (0, 3, 2));
+        assert_eq!(r.plan_at(500, 500), (0, 0, 0));
         assert_eq!(r.points(), 5);
         assert_eq!(r.ignored, 1);
         // A pixel of x in [0.01, 0.02), y in [0.09, 0.1): column 1, row 999 - 9.
         r.add([0.015, 0.095, 0.0], alive());
-        assert_eq!(r.plan_at(1, 990), (1, 0));
+        assert_eq!(r.plan_at(1, 990), (1, 0, 0));
         // Counts saturate instead of wrapping.
         for _ in 0..70_000 {
             r.add([8.0, 5.0, 0.0], alive());
@@ -1165,7 +1247,7 @@ mod tests {
         let small = fill(1_000);
         let big = fill(1_000_000);
         assert_eq!(small, big);
-        assert_eq!(small, 3 * (f.plan[0] * f.plan[1] + f.side[0] * f.side[1]));
+        assert_eq!(small, 5 * (f.plan[0] * f.plan[1] + f.side[0] * f.side[1]));
     }
 
     #[test]
@@ -1198,12 +1280,16 @@ mod tests {
             })
             .collect();
         let colours = pass_colours(&passes);
-        let pass_index = |p: u8| colours[p as usize];
+        let pal = palette();
+        let pass_index = |p: u8| pal[colours[p as usize] as usize];
+        const WHITE: [u8; 3] = [255; 3];
+        assert!(r.plan.sparse());
         cv.view(1, 1, &r.plan, &colours);
         let at = |p: [f64; 3], dc: isize, dr: isize| {
             let (c, rr) = f.plan_pixel(p);
-            cv.px.as_slice()
-                [(rr as isize + 1 + dr) as usize * cv.w + (c as isize + 1 + dc) as usize]
+            let i = (rr as isize + 1 + dr) as usize * cv.w + (c as isize + 1 + dc) as usize;
+            let px = cv.px.as_slice();
+            [px[3 * i], px[3 * i + 1], px[3 * i + 2]]
         };
         for dr in -1..=1 {
             for dc in -1..=1 {
@@ -1233,7 +1319,49 @@ mod tests {
         }
         // Kept points are grey.
         let g = at([10.0, 50.0, 1.0], 0, 0);
-        assert!(g >= GREY0, "{g}");
+        assert!(g[0] == g[1] && g[1] == g[2] && g[0] < 255, "{g:?}");
+    }
+
+    /// Where removed pixels are many, none is grown, and the colour is strongest where
+    /// a pixel's points were all removed.
+    #[test]
+    fn dense_views_shade_by_removed_share() {
+        let f = Frame::new([100.0, 100.0, 10.0]);
+        let mut r = Raster::new(f, &Scratch::heap()).unwrap();
+        // Every tenth pixel has a removed point: 1 % of pixels, and more.
+        for i in 0..1000 {
+            for j in (0..1000).step_by(10) {
+                let p = [i as f64 * 0.1 + 0.05, j as f64 * 0.1 + 0.05, 1.0];
+                r.add(p, alive());
+                if i % 5 != 4 {
+                    r.add(p, removed(1));
+                }
+            }
+        }
+        let only = [50.05, 50.55, 1.0];
+        r.add(only, removed(1));
+        assert!(!r.plan.sparse());
+        let passes = [PassReport {
+            pass: 1,
+            removed: 1,
+            ..PassReport::default()
+        }];
+        let mut cv = Canvas::new(f.plan[0], f.plan[1], &Scratch::heap()).unwrap();
+        cv.view(0, 0, &r.plan, &pass_colours(&passes));
+        let at = |p: [f64; 3], dc: isize| {
+            let (c, rr) = f.plan_pixel(p);
+            let i = rr * cv.w + (c as isize + dc) as usize;
+            let px = cv.px.as_slice();
+            [px[3 * i], px[3 * i + 1], px[3 * i + 2]]
+        };
+        let red = PASS_RGB[0];
+        assert_eq!(at(only, 0), red, "all removed, as dense as the most: solid");
+        assert_eq!(at(only, 1), [255; 3], "not grown");
+        let half = at([50.05, 50.05, 1.0], 0);
+        assert!(
+            half != red && half[0] > half[1],
+            "half removed: a tint {half:?}"
+        );
     }
 
     #[test]

@@ -334,10 +334,10 @@ fn svg_is_well_formed_and_bounded() {
             .unwrap();
         let img = decode(&unbase64(b64));
         parse_geo(&img.geo);
-        // Bounded by the pixels, not the points: at most the base64 of one byte a
-        // pixel (the raster is palette-indexed) plus the text.
+        // Bounded by the pixels, not the points: at most the base64 of three bytes a
+        // pixel plus the text.
         assert!(
-            s.len() < img.w * img.h * 4 / 3 + (64 << 10),
+            s.len() < img.w * img.h * 3 * 4 / 3 + (64 << 10),
             "{} bytes for {}x{} pixels",
             s.len(),
             img.w,
