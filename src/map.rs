@@ -362,7 +362,7 @@ fn palette() -> Vec<[u8; 3]> {
     let n = 256 - GREY0 as usize;
     for i in 0..n {
         // From a light grey (sparse) to near black (densest).
-        let g = (225.0 - 195.0 * i as f64 / (n - 1) as f64).round() as u8;
+        let g = (230.0 - 180.0 * i as f64 / (n - 1) as f64).round() as u8;
         p[GREY0 as usize + i] = [g, g, g];
     }
     p
@@ -393,10 +393,10 @@ const GROW_MAX_NEIGHBOURS: usize = 2;
 /// colour and small groups are grown; above it the colour's strength follows the
 /// pixel's share of removed points and their density, so a view full of scattered
 /// noise does not turn into one solid colour.
-const SPARSE: f64 = 0.01;
+const SPARSE: f64 = 0.02;
 
 /// Colour strength of removed pixels in a dense view: at least this much.
-const DENSE_ALPHA: f64 = 0.25;
+const DENSE_ALPHA: f64 = 0.35;
 
 /// An RGB drawing, three bytes a pixel (from the run's scratch: charged to the budget
 /// like the counts).
@@ -790,14 +790,16 @@ fn layout(raster: &Raster, s: &Summary) -> Layout {
         );
         ly += LINE + 4;
     }
-    let note = match (raster.plan.sparse(), raster.side.sparse()) {
-        (true, true) => "few removed: drawn 3x3",
-        (false, false) => "strength: share removed",
-        (true, false) => "side: strength = share",
-        (false, true) => "plan: strength = share",
-    };
-    label(tx, ly, note.into(), DIM);
-    ly += 2 * LINE;
+    for (name, v) in [("plan", &raster.plan), ("side", &raster.side)] {
+        let how = if v.sparse() {
+            "lone ones drawn 3x3"
+        } else {
+            "shade = share removed"
+        };
+        label(tx, ly, format!("{name}: {how}"), DIM);
+        ly += LINE;
+    }
+    ly += LINE;
 
     // Scale bar: a round length between about 120 and 300 pixels.
     let len = nice_length(300.0 * f.mpp);
@@ -1328,7 +1330,7 @@ mod tests {
     fn dense_views_shade_by_removed_share() {
         let f = Frame::new([100.0, 100.0, 10.0]);
         let mut r = Raster::new(f, &Scratch::heap()).unwrap();
-        // Every tenth pixel has a removed point: 1 % of pixels, and more.
+        // Every tenth row of pixels has removed points: 8 % of the pixels.
         for i in 0..1000 {
             for j in (0..1000).step_by(10) {
                 let p = [i as f64 * 0.1 + 0.05, j as f64 * 0.1 + 0.05, 1.0];
