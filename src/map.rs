@@ -373,10 +373,9 @@ fn palette() -> Vec<[u8; 3]> {
 /// Lower passes get lower indices, so "lowest pass wins" compares indices.
 fn pass_colours(passes: &[PassReport]) -> [u8; 256] {
     let mut c = [PASS0 + PASS_COLOURS as u8 - 1; 256];
-    let mut rank = 0;
-    for p in passes.iter().filter(|p| p.removed > 0 && p.pass < 256) {
+    let removing = passes.iter().filter(|p| p.removed > 0 && p.pass < 256);
+    for (rank, p) in removing.enumerate() {
         c[p.pass] = PASS0 + rank.min(PASS_COLOURS - 1) as u8;
-        rank += 1;
     }
     c
 }
