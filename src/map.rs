@@ -622,12 +622,20 @@ pub struct Summary {
 }
 
 impl Summary {
-    /// The summary of a run's report.
-    pub fn of(report: &RunReport, method: &str) -> Summary {
-        let input = match report.inputs.as_slice() {
+    /// The summary of a run's report; `inputs` are the plan's (standard input is
+    /// titled `<stdin>`, not by its spool file).
+    pub fn of(report: &RunReport, inputs: &[crate::plan::Input], method: &str) -> Summary {
+        let name = |i: &crate::plan::Input| {
+            if i.is_stdin() {
+                crate::stdin::NAME.to_string()
+            } else {
+                file_name(&i.path)
+            }
+        };
+        let input = match inputs {
             [] => String::new(),
-            [one] => file_name(&one.path),
-            [first, rest @ ..] => format!("{} + {} more", file_name(&first.path), rest.len()),
+            [one] => name(one),
+            [first, rest @ ..] => format!("{} + {} more", name(first), rest.len()),
         };
         Summary {
             input,

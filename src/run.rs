@@ -376,7 +376,7 @@ fn run_with_scratch(
             let mut raster = crate::map::Raster::new(crate::map::Frame::new(extent), &scratch)?;
             raster.add_store(engine.store(), engine.state(), &cx.cancel)?;
             raster.add_ignored(total - report.participating);
-            let summary = crate::map::Summary::of(&report, cfg.params.method.name());
+            let summary = crate::map::Summary::of(&report, &plan.inputs, cfg.params.method.name());
             let format = crate::map::Format::of(path)
                 .ok_or_else(|| Error::Internal("--map format was not planned".into()))?;
             let bytes = crate::map::render(&raster, &summary, format, path, &scratch)?;

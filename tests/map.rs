@@ -384,4 +384,20 @@ fn map_with_stdout_output() {
     assert_eq!(&o.stdout[..4], b"LASF");
     let img = decode(&std::fs::read(&map).unwrap());
     assert!(img.w > 100 && img.h > 100);
+
+    // Standard input in, the map titled <stdin> (not by the spool file).
+    let svg = t.join("m.svg");
+    let o = bin()
+        .args(["denoise", "-", "-o", "-", "--method", "sor", "-q", "--map"])
+        .arg(&svg)
+        .stdin(std::fs::File::open(&input).unwrap())
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let s = std::fs::read_to_string(&svg).unwrap();
+    assert!(
+        s.contains("removal map: &lt;stdin&gt;"),
+        "title names <stdin>"
+    );
+    assert!(!s.contains("spool"));
 }
