@@ -128,12 +128,9 @@ impl Frame {
 /// The pixel index of coordinate `v` at `mpp` units a pixel, clamped into `0..n` (the
 /// maximum lands on the last pixel).
 fn cell(v: f64, mpp: f64, n: usize) -> usize {
-    let i = (v / mpp).floor();
-    if i.is_nan() || i < 0.0 {
-        0
-    } else {
-        (i as usize).min(n - 1)
-    }
+    let i = v / mpp;
+    // Truncation is the floor for i >= 0 (and cheaper: no libm call); NaN lands on 0.
+    if i >= 0.0 { (i as usize).min(n - 1) } else { 0 }
 }
 
 /// One view's counts: kept and removed points per pixel (saturating) and the lowest
@@ -951,6 +948,8 @@ fn encode_png(cv: &Canvas, meta: &str, path: &Path) -> Result<Vec<u8>> {
         let mut enc = png::Encoder::new(&mut out, cv.w as u32, cv.h as u32);
         enc.set_color(png::ColorType::Rgb);
         enc.set_depth(png::BitDepth::Eight);
+        // zlib level 6: about 1 s for a full-size noisy raster, half the bytes of
+        // fdeflate's `Fast`.
         enc.set_compression(png::Compression::Balanced);
         enc.add_text_chunk("pointsieve-map".into(), meta.into())
             .map_err(err)?;
