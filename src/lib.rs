@@ -21,6 +21,7 @@
 
 pub mod config;
 pub mod info;
+pub mod map;
 pub mod memory;
 pub mod plan;
 pub mod report;
