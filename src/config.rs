@@ -235,6 +235,7 @@ impl Config {
                 mode: Mode::Remove,
                 class: 7,
                 allow_precision_loss: false,
+                format: None,
             },
             params,
             ignore_classes: Vec::new(),
@@ -245,6 +246,7 @@ impl Config {
             chunk_points: None,
             report: None,
             plot: None,
+            map: None,
             quiet: false,
             allow_mixed_crs: false,
         }

@@ -472,6 +472,7 @@ fn run_with_scratch(
     let map = match &plan.map {
         Some(path) => {
             let t = Instant::now();
+            let extent = [0, 1, 2].map(|a| hi[a] - lo[a]);
             let mut raster = crate::map::Raster::new(crate::map::Frame::new(extent), &scratch)?;
             raster.add_store(engine.store(), engine.state(), &cx.cancel)?;
             raster.add_ignored(total - report.participating);
