@@ -147,6 +147,30 @@ def test_quantum_is_what_makes_a_las_file_exact(tmp_path):
     assert not np.array_equal(ps.denoise(xyz), want)
 
 
+def test_tiles_of_different_scales_take_the_coarsest(tmp_path):
+    """Several LAS tiles: the CLI's floor is the largest of their smallest scales; with
+    that quantum= the mask over the concatenated points is the CLI's over the tiles."""
+    g = np.stack(np.meshgrid(np.arange(30.0), np.arange(40.0)), -1).reshape(-1, 2)
+    paths = []
+    for i, scale in enumerate((0.001, 0.01)):
+        xyz = np.column_stack([g[:, 0] + 30 * i, g[:, 1], np.zeros(len(g))])
+        xyz[::89, 2] = 0.01
+        h = laspy.LasHeader(point_format=1, version="1.2")
+        h.scales = [scale] * 3
+        h.offsets = [0.0] * 3
+        las = laspy.LasData(h)
+        las.x, las.y, las.z = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+        paths.append(tmp_path / f"tile{i}.las")
+        las.write(paths[-1])
+    out = tmp_path / "out"
+    out.mkdir()
+    cli("denoise", *paths, "-o", out, "--mode", "withheld", "-q")
+    want = np.concatenate([np.asarray(laspy.read(out / p.name).withheld, dtype=bool) for p in paths])
+    xyz = np.concatenate([read(p)[1] for p in paths])
+    assert np.array_equal(ps.denoise(xyz, quantum=0.01), want)
+    assert not np.array_equal(ps.denoise(xyz, quantum=0.001), want)
+
+
 def write_ply_f64(path, xyz):
     header = (
         "ply\nformat binary_little_endian 1.0\n"
