@@ -54,6 +54,8 @@ pub struct OutputPlan {
     pub report: Option<PathBuf>,
     /// The SVG plot.
     pub plot: Option<PathBuf>,
+    /// The removal map (`.png` or `.svg`, checked).
+    pub map: Option<PathBuf>,
     /// The folder the scratch folder is created in.
     pub scratch_parent: PathBuf,
 }
@@ -98,7 +100,7 @@ fn refuse(msg: String) -> Error {
 }
 
 /// Checks one path the run will create or replace: `what` names it in messages
-/// ("output", "--report", "--plot").
+/// ("output", "--report", "--plot", "--map").
 fn check_target(p: &Path, what: &str) -> Result<()> {
     let s = p.as_os_str().to_string_lossy();
     if s.ends_with('/') || p.file_name().is_none() {
@@ -189,6 +191,28 @@ impl OutputPlan {
         }
         let out = &cfg.output.path;
         let to_stdout = out.as_os_str() == "-";
+        let format = cfg.output.format;
+        let single = to_stdout || (inputs.len() == 1 && !out.is_dir());
+        if let Some(k) = format
+            && single
+        {
+            let given = if to_stdout {
+                Some(Kind::Las)
+            } else {
+                Kind::of(out)
+            };
+            if given != Some(k) {
+                let what = if to_stdout {
+                    "-o - writes LAS to stdout".to_string()
+                } else {
+                    format!("{}: its extension names its format", out.display())
+                };
+                return Err(refuse(format!(
+                    "--format {} names the format of the outputs in -o DIR; {what}",
+                    k.name()
+                )));
+            }
+        }
         let outputs: Vec<PathBuf> = if to_stdout {
             if inputs.len() != 1 {
                 return Err(refuse(format!(
@@ -226,10 +250,19 @@ impl OutputPlan {
             let paths: Vec<PathBuf> = inputs
                 .iter()
                 .map(|i| {
-                    if i.is_stdin() {
-                        out.join(STDIN_OUTPUT)
+                    let name = if i.is_stdin() {
+                        STDIN_OUTPUT.to_string()
                     } else {
-                        out.join(i.path.file_name().unwrap_or_default())
+                        i.path
+                            .file_name()
+                            .unwrap_or_default()
+                            .to_string_lossy()
+                            .into_owned()
+                    };
+                    match format {
+                        // --format: the input's stem with the format's ending.
+                        Some(k) => out.join(format!("{}{}", Kind::stem(&name), k.suffix())),
+                        None => out.join(name),
                     }
                 })
                 .collect();
@@ -251,7 +284,7 @@ impl OutputPlan {
         for p in &outputs {
             let kind = Kind::of(p).ok_or_else(|| {
                 refuse(format!(
-                    "{}: output must end in .las, .laz or .ply",
+                    "{}: output must end in .las, .laz, .copc.laz or .ply",
                     p.display()
                 ))
             })?;
@@ -280,7 +313,19 @@ impl OutputPlan {
                 planned.push((r, format!("the written .vpc {}", p.display())));
             }
         }
-        for (p, what) in [(&cfg.report, "--report"), (&cfg.plot, "--plot")] {
+        if let Some(p) = &cfg.map
+            && crate::map::Format::of(p).is_none()
+        {
+            return Err(refuse(format!(
+                "{}: --map must end in .png or .svg",
+                p.display()
+            )));
+        }
+        for (p, what) in [
+            (&cfg.report, "--report"),
+            (&cfg.plot, "--plot"),
+            (&cfg.map, "--map"),
+        ] {
             if let Some(p) = p {
                 check_target(p, what)?;
                 let r = resolved(p);
@@ -299,6 +344,7 @@ impl OutputPlan {
             .iter()
             .map(|p| (p, "--report"))
             .chain(cfg.plot.iter().map(|p| (p, "--plot")))
+            .chain(cfg.map.iter().map(|p| (p, "--map")))
             .chain(outputs.iter().map(|p| (p, "output")))
             .chain(
                 vpcs.iter()
@@ -330,6 +376,7 @@ impl OutputPlan {
             to_stdout,
             report: cfg.report.clone(),
             plot: cfg.plot.clone(),
+            map: cfg.map.clone(),
             scratch_parent,
         })
     }
