@@ -30,6 +30,73 @@ pub enum Command {
     Synth(SynthArgs),
     /// Show what a file holds.
     Info(InfoArgs),
+    /// Sharded run, step 1: check a denoise and cut the cloud into shards (SHARED/plan.json).
+    Plan(Box<PlanArgs>),
+    /// Sharded run: one pass of one shard (exit 3: a reduction needs `merge` first, then run it again).
+    Shard(ShardArgs),
+    /// Sharded run: merge a reduction of a pass (--key K), or end the pass (--key end).
+    Merge(MergeArgs),
+    /// Sharded run, last step: write the outputs (all, or one input's).
+    Write(WriteArgs),
+}
+
+/// `pointsieve plan`: the denoise arguments plus the shared folder.
+#[derive(Debug, Args)]
+pub struct PlanArgs {
+    /// The denoise.
+    #[command(flatten)]
+    pub denoise: DenoiseArgs,
+    /// Folder every worker sees (created beforehand; holds the run's files).
+    #[arg(long)]
+    pub shared: PathBuf,
+    /// Core points per shard [default: --memory / 500 bytes, at least 10000].
+    #[arg(long)]
+    pub shard_points: Option<u64>,
+}
+
+/// Re-parses the arguments a plan recorded (every step rebuilds the same configuration).
+#[derive(Debug, Parser)]
+#[command(name = "pointsieve-plan")]
+pub struct Replan {
+    /// The recorded arguments.
+    #[command(flatten)]
+    pub plan: PlanArgs,
+}
+
+/// `pointsieve shard`.
+#[derive(Debug, Args)]
+pub struct ShardArgs {
+    /// The shared folder of the run.
+    pub shared: PathBuf,
+    /// The shard (0-based, as in plan.json).
+    #[arg(long)]
+    pub shard: usize,
+    /// The pass (from 1).
+    #[arg(long)]
+    pub pass: usize,
+}
+
+/// `pointsieve merge`.
+#[derive(Debug, Args)]
+pub struct MergeArgs {
+    /// The shared folder of the run.
+    pub shared: PathBuf,
+    /// The pass (from 1).
+    #[arg(long)]
+    pub pass: usize,
+    /// The reduction a shard step asked for, or `end` to end the pass.
+    #[arg(long)]
+    pub key: String,
+}
+
+/// `pointsieve write`.
+#[derive(Debug, Args)]
+pub struct WriteArgs {
+    /// The shared folder of the run.
+    pub shared: PathBuf,
+    /// Write only this input's output (0-based).
+    #[arg(long)]
+    pub input: Option<usize>,
 }
 
 #[derive(Debug, Clone, Copy, ValueEnum)]

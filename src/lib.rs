@@ -23,6 +23,7 @@ pub mod info;
 pub mod plan;
 pub mod report;
 pub mod run;
+pub mod shard;
 pub mod stale;
 pub mod stdin;
 pub mod synth;

@@ -87,6 +87,33 @@ fn main() -> ExitCode {
     }
 }
 
+/// The plan of a sharded run and its configuration, re-parsed from the recorded
+/// arguments with paths made absolute.
+fn load_plan(
+    shared: &std::path::Path,
+) -> Result<(pointsieve::shard::ShardPlan, pointsieve::Config), pointsieve::Error> {
+    let plan = pointsieve::shard::load(shared)?;
+    let argv = std::iter::once("pointsieve-plan".to_string()).chain(plan.args.iter().cloned());
+    let re = cli::Replan::try_parse_from(argv).map_err(|e| {
+        pointsieve::Error::Config(format!("plan.json: arguments do not parse: {e}"))
+    })?;
+    let mut cfg = re.plan.denoise.into_config()?;
+    pointsieve::shard::fix_paths(&mut cfg, &plan);
+    Ok((plan, cfg))
+}
+
+/// Runs `f` in a thread pool of the configuration's size (as `denoise` does).
+fn in_pool<T: Send>(
+    cfg: &pointsieve::Config,
+    f: impl FnOnce() -> Result<T, pointsieve::Error> + Send,
+) -> Result<T, pointsieve::Error> {
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(cfg.threads)
+        .build()
+        .map_err(|e| pointsieve::Error::Internal(format!("thread pool: {e}")))?;
+    pool.install(f)
+}
+
 fn run(
     cli: Cli,
     cancel: pointsieve::Cancel,
@@ -156,6 +183,82 @@ fn run(
                 "wrote {n} points to {} (noise has class 7)",
                 a.output.display()
             );
+            Ok(())
+        }
+        Command::Plan(a) => {
+            // Recorded as given (after `plan`), re-parsed by every step.
+            let args: Vec<String> = std::env::args().skip(2).collect();
+            let shared = a.shared.clone();
+            let shard_points = a.shard_points;
+            let cfg = a.denoise.into_config()?;
+            let cx = pointsieve::RunContext {
+                cancel,
+                temps,
+                progress: &pointsieve::NoProgress,
+            };
+            let s = pointsieve::shard::plan(&cfg, &shared, shard_points, args, &cx)?;
+            // One line for drivers: the run id and the shard count.
+            println!(
+                "{{\"run\": \"{}\", \"shards\": {}, \"points\": {}, \"passes\": {}, \"inputs\": {}, \"seconds\": {:.3}}}",
+                s.plan.run,
+                s.plan.shards.len(),
+                s.plan.participating,
+                s.plan.passes,
+                s.plan.inputs.len(),
+                s.seconds
+            );
+            Ok(())
+        }
+        Command::Shard(a) => {
+            let (plan, cfg) = load_plan(&a.shared)?;
+            let cx = pointsieve::RunContext {
+                cancel,
+                temps,
+                progress: &pointsieve::NoProgress,
+            };
+            let s = in_pool(&cfg, || {
+                pointsieve::shard::step(&cfg, &a.shared, &plan, a.shard, a.pass, &cx)
+            })?;
+            println!(
+                "{{\"shard\": {}, \"pass\": {}, \"core\": {}, \"loaded\": {}, \"attempts\": {}, \"halo\": {}, \"removed\": {}, \"reductions\": {}, \"seconds\": {:.3}}}",
+                a.shard,
+                a.pass,
+                s.core,
+                s.loaded,
+                s.attempts,
+                s.halo,
+                s.removed,
+                s.reductions,
+                s.seconds
+            );
+            Ok(())
+        }
+        Command::Merge(a) => {
+            let (plan, cfg) = load_plan(&a.shared)?;
+            let s = pointsieve::shard::merge(&cfg, &a.shared, &plan, a.pass, &a.key, &temps)?;
+            match &s.end {
+                Some(e) => println!(
+                    "{{\"pass\": {}, \"removed\": {}, \"alive\": {}, \"next\": {}, \"seconds\": {:.3}}}",
+                    e.pass, e.removed, e.alive, e.next, s.seconds
+                ),
+                None => println!(
+                    "{{\"pass\": {}, \"key\": \"{}\", \"n\": {}, \"seconds\": {:.3}}}",
+                    a.pass, a.key, s.n, s.seconds
+                ),
+            }
+            Ok(())
+        }
+        Command::Write(a) => {
+            let (plan, cfg) = load_plan(&a.shared)?;
+            let cx = pointsieve::RunContext {
+                cancel,
+                temps,
+                progress: &pointsieve::NoProgress,
+            };
+            let done = pointsieve::shard::write(&cfg, &a.shared, &plan, a.input, &cx)?;
+            for (p, n) in done {
+                eprintln!("wrote {n} points to {}", p.display());
+            }
             Ok(())
         }
         Command::Info(a) => {

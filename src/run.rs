@@ -109,7 +109,11 @@ struct Ingested {
 }
 
 /// Opens every input of the plan (standard input: its spool file).
-fn open_inputs(cfg: &Config, plan: &OutputPlan, spool: Option<&Path>) -> Result<Vec<Source>> {
+pub(crate) fn open_inputs(
+    cfg: &Config,
+    plan: &OutputPlan,
+    spool: Option<&Path>,
+) -> Result<Vec<Source>> {
     let inputs: Vec<Source> = plan
         .inputs
         .iter()

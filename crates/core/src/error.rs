@@ -31,6 +31,40 @@ pub enum Error {
     /// A broken invariant inside pointsieve (a bug: please report it).
     #[error("internal error: {0}")]
     Internal(String),
+    /// A step of a sharded run cannot finish yet (never raised in a one-machine run).
+    #[error("{0}")]
+    Shard(ShardStop),
+}
+
+/// Why a shard step stopped before the end of its pass.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum ShardStop {
+    /// The global value of reduction `key` of pass `pass` is not merged yet: its partial
+    /// is written; run `merge` for it, then the step again.
+    NeedsMerge {
+        /// The pass.
+        pass: usize,
+        /// The reduction.
+        key: String,
+    },
+    /// Some core points depend on points beyond the loaded halo: reload wider.
+    Uncertified {
+        /// How many core points.
+        points: u64,
+    },
+}
+
+impl std::fmt::Display for ShardStop {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            ShardStop::NeedsMerge { pass, key } => {
+                write!(f, "needs merge: pass {pass} key {key}")
+            }
+            ShardStop::Uncertified { points } => {
+                write!(f, "{points} core points reach beyond the halo")
+            }
+        }
+    }
 }
 
 impl Error {
@@ -39,6 +73,9 @@ impl Error {
         match self {
             Error::Config(_) | Error::BadInput { .. } => 2,
             Error::Io { .. } | Error::Interrupted | Error::Internal(_) => 1,
+            // A distinct status, so a driver can tell "merge, then rerun" from a failure.
+            Error::Shard(ShardStop::NeedsMerge { .. }) => 3,
+            Error::Shard(ShardStop::Uncertified { .. }) => 1,
         }
     }
 

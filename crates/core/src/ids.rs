@@ -43,6 +43,18 @@ impl PointState {
     /// The largest pass number a state can record.
     pub const MAX_PASS: u8 = 254;
 
+    /// The state as its byte (for files that carry states: every byte is a state).
+    #[inline]
+    pub fn byte(self) -> u8 {
+        self.0
+    }
+
+    /// The state a byte stands for (the inverse of [`PointState::byte`]).
+    #[inline]
+    pub fn from_byte(b: u8) -> PointState {
+        PointState(b)
+    }
+
     /// Removed in `pass` (1..=254).
     #[inline]
     pub fn removed_in(pass: u8) -> PointState {

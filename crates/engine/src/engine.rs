@@ -19,13 +19,15 @@ use crate::report::{Histogram, PassReport};
 use crate::scratch::{Scratch, ScratchVec};
 use crate::store::{CellBox, ChunkLimit, Store, plan_chunks};
 use crate::sweep::for_each_chunk;
-use pointsieve_core::Result;
 use pointsieve_core::detect::Scores;
+use pointsieve_core::error::ShardStop;
 use pointsieve_core::ids::{PointId, PointState};
 use pointsieve_core::neighbours::{Index, knn};
 use pointsieve_core::params::Params;
+use pointsieve_core::points::Region;
 use pointsieve_core::run::{Cancel, Progress};
 use pointsieve_core::stats::{FixedPoint, Moments};
+use pointsieve_core::{Error, Result};
 use rayon::prelude::*;
 use std::time::Instant;
 
@@ -60,6 +62,34 @@ pub struct PassesSummary {
     pub chunk_target: u64,
 }
 
+/// Where the global statistics of a pass are merged: every reduction a detector makes
+/// (score moments, counts) goes through [`PassCx::reduce`] to here. A one-machine run
+/// holds every point, so its partial is the global value ([`Local`]); a shard of a
+/// sharded run hands its partial to the other shards' and gets the merged value back.
+pub trait Reduce {
+    /// The global value of reduction `key` of `pass`, given this process's partial.
+    fn reduce(&mut self, pass: usize, key: &str, partial: Moments) -> Result<Moments>;
+}
+
+/// The reduction of a run that holds the whole cloud: the identity.
+pub struct Local;
+
+impl Reduce for Local {
+    fn reduce(&mut self, _pass: usize, _key: &str, partial: Moments) -> Result<Moments> {
+        Ok(partial)
+    }
+}
+
+/// What makes a store a shard of a larger cloud: the slots whose results this process
+/// owns (the shard's core), and the box within which the store holds every point of
+/// the cloud (core box plus halo; faces beyond the cloud open).
+pub struct ShardView {
+    /// 1 for the slots of the shard's core points.
+    pub own: Vec<u8>,
+    /// The completely loaded box.
+    pub complete: Region,
+}
+
 /// The global k-NN graph and its flags by slot, for detectors that need one.
 pub struct GraphState {
     /// Every alive point's exact k-NN list.
@@ -86,6 +116,19 @@ pub struct Engine {
     limit: ChunkLimit,
     fp: FixedPoint,
     opts: EngineOptions,
+    /// Set for a shard of a sharded run, with each slot's k-th neighbour distance of
+    /// the pass (NaN where not computed) for certifying the owned points.
+    shard: Option<(ShardView, Vec<f64>)>,
+}
+
+/// How a pass ended, for the pass loop.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum PassEnd {
+    /// The detector stopped the run (no rule applied).
+    Stop,
+    /// A rule was applied (or the pass was skipped, counting 0): the points removed in
+    /// this store, for the detector's [`Detector::judged`].
+    Removed(u64),
 }
 
 impl Engine {
@@ -134,7 +177,26 @@ impl Engine {
             store,
             state,
             opts,
+            shard: None,
         })
+    }
+
+    /// Makes this engine a shard of a larger cloud (see [`ShardView`]): reductions count
+    /// only the owned slots, and a reduction fails with [`ShardStop::Uncertified`] if an
+    /// owned point's neighbours of the pass reach beyond the complete box.
+    pub fn set_shard(&mut self, view: ShardView) {
+        let n = self.store.len();
+        self.shard = Some((view, vec![f64::NAN; n]));
+    }
+
+    /// The score of every stored point by slot (the last one computed).
+    pub fn scores_by_slot(&self) -> &[f64] {
+        self.score.as_slice()
+    }
+
+    /// The detector.
+    pub fn detector_mut(&mut self) -> &mut dyn Detector {
+        self.detector.as_mut()
     }
 
     /// Core points per chunk the plan aims at.
@@ -179,76 +241,121 @@ impl Engine {
             ..PassesSummary::default()
         };
         for pass in 1..=self.passes {
-            let tp = Instant::now();
-            progress.stage(&format!("pass {pass}"), 0);
-            let mut pr = PassReport {
-                pass,
-                alive: self.alive(),
-                ..PassReport::default()
-            };
-            let mut cx = PassCx {
-                store: &self.store,
-                state: self.state.as_slice(),
-                score: &mut self.score,
-                smoothed: self.smoothed.as_mut(),
-                graph: self.graph.as_mut(),
-                limit: self.limit,
-                fp: self.fp,
-                quantum: self.opts.quantum,
-                smooth_only: self.opts.smooth_only,
-                pass,
-                cancel,
-                progress,
-                report: &mut pr,
-                warnings: &mut sum.warnings,
-                chunks: 0,
-                loaded: 0,
-                resolved: 0,
-            };
-            let rule = self.detector.pass(&mut cx)?;
-            let (chunks, loaded, resolved) = (cx.chunks, cx.loaded, cx.resolved);
-            if pr.stage.is_empty() {
-                pr.stage = self.detector.name().to_string();
-            }
-            pr.chunks = chunks;
-            pr.loaded = loaded;
-            sum.chunks = sum.chunks.max(chunks);
-            sum.resolved += resolved;
-            let stop = match rule {
-                Rule::Stop => true,
-                Rule::Skip => !self.detector.judged(0),
-                Rule::Listed(slots) => {
-                    pr.removed = self.remove_listed(pass as u8, &slots);
-                    !self.detector.judged(pr.removed)
-                }
-                Rule::Above(t) => {
-                    pr.threshold = t;
-                    pr.histogram = Some(self.histogram(&pr));
-                    pr.removed = self.apply(pass as u8, |s| s > t);
-                    !self.detector.judged(pr.removed)
-                }
-                Rule::AboveOrListed(t, slots) => {
-                    pr.threshold = t;
-                    pr.histogram = Some(self.histogram(&pr));
-                    // The listed points first: their scores are of the same pass.
-                    let listed = self.remove_listed(pass as u8, &slots);
-                    pr.removed = listed + self.apply(pass as u8, |s| s > t);
-                    !self.detector.judged(pr.removed)
-                }
-                Rule::Below(t) => {
-                    pr.threshold = t;
-                    pr.removed = self.apply(pass as u8, |s| s < t);
-                    !self.detector.judged(pr.removed)
-                }
-            };
-            progress.finish();
-            pr.seconds = tp.elapsed().as_secs_f64();
+            let (pr, end) = self.run_pass(pass, &mut Local, cancel, progress, &mut sum)?;
             sum.passes.push(pr);
+            let stop = match end {
+                PassEnd::Stop => true,
+                PassEnd::Removed(n) => !self.detector.judged(n),
+            };
             if stop {
                 break;
             }
         }
         Ok(sum)
+    }
+
+    /// Runs pass `pass` on the current states, its reductions merged by `reduce`, and
+    /// applies its rule. Chunk counts and warnings go into `sum`.
+    pub fn run_pass(
+        &mut self,
+        pass: usize,
+        reduce: &mut (dyn Reduce + Send + Sync),
+        cancel: &Cancel,
+        progress: &dyn Progress,
+        sum: &mut PassesSummary,
+    ) -> Result<(PassReport, PassEnd)> {
+        let tp = Instant::now();
+        progress.stage(&format!("pass {pass}"), 0);
+        let own_alive = self.own_alive();
+        let mut alive = Moments::default();
+        alive.n = own_alive;
+        let alive = reduce.reduce(pass, "alive", alive)?.n;
+        let mut pr = PassReport {
+            pass,
+            alive,
+            ..PassReport::default()
+        };
+        let (shard, reach) = match self.shard.as_mut() {
+            Some((v, r)) => {
+                r.fill(f64::NAN);
+                (Some(&*v), Some(r.as_mut_slice()))
+            }
+            None => (None, None),
+        };
+        let mut cx = PassCx {
+            store: &self.store,
+            state: self.state.as_slice(),
+            score: &mut self.score,
+            smoothed: self.smoothed.as_mut(),
+            graph: self.graph.as_mut(),
+            limit: self.limit,
+            fp: self.fp,
+            quantum: self.opts.quantum,
+            smooth_only: self.opts.smooth_only,
+            pass,
+            cancel,
+            progress,
+            report: &mut pr,
+            warnings: &mut sum.warnings,
+            chunks: 0,
+            loaded: 0,
+            resolved: 0,
+            reducer: reduce,
+            shard,
+            reach,
+        };
+        let rule = self.detector.pass(&mut cx)?;
+        let (chunks, loaded, resolved) = (cx.chunks, cx.loaded, cx.resolved);
+        if pr.stage.is_empty() {
+            pr.stage = self.detector.name().to_string();
+        }
+        pr.chunks = chunks;
+        pr.loaded = loaded;
+        sum.chunks = sum.chunks.max(chunks);
+        sum.resolved += resolved;
+        let end = match rule {
+            Rule::Stop => PassEnd::Stop,
+            Rule::Skip => PassEnd::Removed(0),
+            Rule::Listed(slots) => {
+                pr.removed = self.remove_listed(pass as u8, &slots);
+                PassEnd::Removed(pr.removed)
+            }
+            Rule::Above(t) => {
+                pr.threshold = t;
+                pr.histogram = Some(self.histogram(&pr));
+                pr.removed = self.apply(pass as u8, |s| s > t);
+                PassEnd::Removed(pr.removed)
+            }
+            Rule::AboveOrListed(t, slots) => {
+                pr.threshold = t;
+                pr.histogram = Some(self.histogram(&pr));
+                // The listed points first: their scores are of the same pass.
+                let listed = self.remove_listed(pass as u8, &slots);
+                pr.removed = listed + self.apply(pass as u8, |s| s > t);
+                PassEnd::Removed(pr.removed)
+            }
+            Rule::Below(t) => {
+                pr.threshold = t;
+                pr.removed = self.apply(pass as u8, |s| s < t);
+                PassEnd::Removed(pr.removed)
+            }
+        };
+        progress.finish();
+        pr.seconds = tp.elapsed().as_secs_f64();
+        Ok((pr, end))
+    }
+
+    /// Alive points this process owns (all of them outside a sharded run).
+    fn own_alive(&self) -> u64 {
+        match &self.shard {
+            None => self.alive(),
+            Some((v, _)) => {
+                let (ids, state) = (self.store.ids(), self.state.as_slice());
+                (0..ids.len())
+                    .filter(|&s| v.own[s] != 0 && state[ids[s].index()].is_alive())
+                    .count() as u64
+            }
+        }
     }
 
     fn alive(&self) -> u64 {
@@ -335,9 +442,41 @@ pub struct PassCx<'a> {
     chunks: usize,
     loaded: u64,
     resolved: u64,
+    reducer: &'a mut (dyn Reduce + Send + Sync),
+    shard: Option<&'a ShardView>,
+    reach: Option<&'a mut [f64]>,
 }
 
 impl PassCx<'_> {
+    /// The global value of reduction `key` of this pass from this process's partial
+    /// (the identity in a one-machine run). In a shard, the owned points' values must be
+    /// exact first: an owned point whose k-th neighbour of this pass lies beyond the
+    /// complete box fails the reduction with [`ShardStop::Uncertified`].
+    pub fn reduce(&mut self, key: &str, partial: Moments) -> Result<Moments> {
+        if let (Some(sh), Some(reach)) = (self.shard, self.reach.as_deref()) {
+            let axes = self.store.axes();
+            let bad = (0..reach.len())
+                .filter(|&s| {
+                    let r = reach[s];
+                    sh.own[s] != 0
+                        && !r.is_nan()
+                        && !(r < sh.complete.clearance([axes[0][s], axes[1][s], axes[2][s]]))
+                })
+                .count() as u64;
+            if bad > 0 {
+                return Err(Error::Shard(ShardStop::Uncertified { points: bad }));
+            }
+        }
+        self.reducer.reduce(self.pass, key, partial)
+    }
+
+    /// True if slot `s` counts in this process's partials (every slot outside a
+    /// sharded run; the core's slots in a shard).
+    #[inline]
+    fn owns(&self, s: usize) -> bool {
+        self.shard.is_none_or(|v| v.own[s] != 0)
+    }
+
     /// The pass number, from 1.
     pub fn pass(&self) -> usize {
         self.pass
@@ -459,6 +598,7 @@ impl PassCx<'_> {
         let score = self.score.as_mut_slice();
         let mut resolved = 0u64;
         let (store, state) = (self.store, self.state);
+        let mut track = self.reach.as_deref_mut();
         self.loaded = for_each_chunk(
             store,
             state,
@@ -487,6 +627,9 @@ impl PassCx<'_> {
                     if let Some(out) = reach_out.as_deref_mut() {
                         out[c.slot[i].index()] = r;
                     }
+                    if let Some(out) = track.as_deref_mut() {
+                        out[c.slot[i].index()] = r;
+                    }
                 }
                 Ok(())
             },
@@ -494,8 +637,9 @@ impl PassCx<'_> {
         self.resolved += resolved;
         let ids = store.ids();
         let mut moments = Moments::default();
+        let score = self.score.as_slice();
         for (s, &v) in score.iter().enumerate() {
-            if state[ids[s].index()].is_alive() {
+            if state[ids[s].index()].is_alive() && self.owns(s) {
                 moments.push(self.fp.quantise(v));
             }
         }

@@ -17,7 +17,10 @@ use pointsieve_core::points::{Region, dist2};
 /// A uniform grid of cubic cells over the cloud's bounds (global coordinates).
 #[derive(Debug, Clone, PartialEq)]
 pub struct Grid {
-    /// Upper corner of the bounds in global coordinates (the lower corner is 0).
+    /// Lower corner of the bounds in global coordinates: 0 for a whole cloud; a shard of
+    /// a sharded run bins its loaded points over their own bounds, in the same frame.
+    pub lo: [f64; 3],
+    /// Upper corner of the bounds in global coordinates.
     pub extent: [f64; 3],
     /// Cell edge length.
     pub cell: f64,
@@ -47,7 +50,26 @@ impl Grid {
             cell = 1.0;
         }
         let dims = [0, 1, 2].map(|a| ((extent[a] / cell).floor() as usize + 1).clamp(1, 1 << 20));
-        Grid { extent, cell, dims }
+        Grid {
+            lo: [0.0; 3],
+            extent,
+            cell,
+            dims,
+        }
+    }
+
+    /// About `target` cells over the box `[lo, hi]` (global coordinates).
+    pub fn over(lo: [f64; 3], hi: [f64; 3], target: usize) -> Grid {
+        let mut g = Grid::new([0, 1, 2].map(|a| (hi[a] - lo[a]).max(0.0)), target);
+        g.lo = lo;
+        g.extent = hi;
+        g
+    }
+
+    /// Global coordinate of the lower face of cell `c` on axis `a`.
+    #[inline]
+    pub fn face(&self, a: usize, c: usize) -> f64 {
+        self.lo[a] + c as f64 * self.cell
     }
 
     /// Total number of cells.
@@ -58,7 +80,8 @@ impl Grid {
     /// Cell coordinate of a value on axis `a` (clamped into the grid).
     #[inline]
     pub fn coord(&self, a: usize, v: f64) -> usize {
-        let c = (v / self.cell).floor();
+        // `v - 0.0` is `v`: a whole cloud's grid bins as it did before grids had a corner.
+        let c = ((v - self.lo[a]) / self.cell).floor();
         if c <= 0.0 {
             0
         } else {
@@ -230,9 +253,9 @@ impl Store {
     /// of the core box. Core membership is by cell, so each point is core exactly once.
     pub fn load(&self, core: CellBox, halo: f64, state: &[PointState]) -> Chunk {
         let g = &self.grid;
-        let lo = [0, 1, 2].map(|a| core.lo[a] as f64 * g.cell - halo);
-        let hi = [0, 1, 2].map(|a| core.hi[a] as f64 * g.cell + halo);
-        let mut chunk = Chunk::with_region(Region::new(lo, hi, [0.0; 3], g.extent));
+        let lo = [0, 1, 2].map(|a| g.face(a, core.lo[a]) - halo);
+        let hi = [0, 1, 2].map(|a| g.face(a, core.hi[a]) + halo);
+        let mut chunk = Chunk::with_region(Region::new(lo, hi, g.lo, g.extent));
         let (xs, ys, zs, ids) = (
             self.x.as_slice(),
             self.y.as_slice(),
@@ -267,7 +290,7 @@ impl Store {
         targets: &[(PointId, [f64; 3])],
     ) -> Chunk {
         let g = &self.grid;
-        let mut chunk = Chunk::with_region(Region::new(lo, hi, [0.0; 3], g.extent));
+        let mut chunk = Chunk::with_region(Region::new(lo, hi, g.lo, g.extent));
         let (xs, ys, zs, ids) = (
             self.x.as_slice(),
             self.y.as_slice(),
@@ -370,10 +393,10 @@ impl Store {
                 let mut reach = f64::INFINITY;
                 for a in 0..3 {
                     if c[a] > r {
-                        reach = reach.min(p[a] - (c[a] - r) as f64 * g.cell);
+                        reach = reach.min(p[a] - g.face(a, c[a] - r));
                     }
                     if c[a] + r + 1 < g.dims[a] {
-                        reach = reach.min((c[a] + r + 1) as f64 * g.cell - p[a]);
+                        reach = reach.min(g.face(a, c[a] + r + 1) - p[a]);
                     }
                 }
                 if reach.is_infinite() || best[k - 1].0.sqrt() < reach * (1.0 - 1e-9) {

@@ -42,6 +42,7 @@ impl Detector for Sor {
             return Ok(Rule::Stop);
         }
         let m = sor_sweep(cx, k)?;
+        let m = cx.reduce("sor-scores", m)?;
         let (mean, sd) = (m.mean(cx.fp()), m.std_dev(cx.fp()));
         cx.report.mean = mean;
         cx.report.std_dev = sd;

@@ -1,0 +1,1263 @@
+//! Sharded runs: a denoise cut into steps that any engine (Dask, Slurm arrays,
+//! Kubernetes jobs) can run on machines sharing one folder, with output bytes equal
+//! to `pointsieve denoise`.
+//!
+//! ```text
+//!  plan   inputs ──▶ bounds (the global origin), coarse cell counts ──▶ shards
+//!                    SHARED/plan.json, SHARED/state-0.bin (state by id)
+//!  shard  per pass p, per shard i: core box + halo read from the inputs, alive after
+//!         pass p-1 (state.bin) ──▶ the same engine and detector as a one-machine run
+//!         on those points; each reduction writes this shard's partial
+//!         (pass-p/reduce-K/shard-i.bin) and stops with exit 3 until `merge` wrote
+//!         the global value (pass-p/reduce-K.bin); then the rerun gets past it
+//!         ("replay"). Owned results: pass-p/shard-i.bin
+//!  merge  --key K: sums the partials (exact integers, any order);
+//!         --key end: states after pass p (pass-p/state.bin) and whether another runs
+//!  write  the outputs through the one-machine output code, staged and committed
+//! ```
+//!
+//! Exactness: a shard's engine sees only its loaded points, so a core point's result is
+//! accepted only when its k-th neighbour of the pass is strictly nearer than the loaded
+//! box's nearest face (faces beyond the cloud are open), checked before any partial is
+//! written; otherwise the step reloads with twice the halo. Coordinates are the same
+//! f64 values about the same origin as in a one-machine run, ties are broken by global
+//! id (the loaded points keep their id order), and the reductions are the engine's
+//! fixed-point sums, so every value equals the one-machine value bit for bit.
+//!
+//! Supported: `--method sor` (the shift method and radius are refused by `plan`).
+//! Every file carries the run id (a hash of the arguments and the inputs' identities);
+//! a file of another run, or an unknown file, in the shared folder is an error naming it.
+
+use crate::config::{Config, Method, Mode};
+use crate::plan::OutputPlan;
+use crate::run::RunContext;
+use pointsieve_core::error::ShardStop;
+use pointsieve_core::ids::PointState;
+use pointsieve_core::points::Region;
+use pointsieve_core::stats::Moments;
+use pointsieve_core::{Error, Result};
+use pointsieve_engine::engine::{PassEnd, PassesSummary, Reduce, ShardView};
+use pointsieve_engine::scratch::Scratch;
+use pointsieve_engine::store::Grid;
+use pointsieve_engine::{Engine, EngineOptions, Store};
+use pointsieve_io::output::{self, Decisions, WriteCx};
+use pointsieve_io::{Source, Staged, Temps};
+use serde::{Deserialize, Serialize};
+use std::io::Write as _;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// Version of the files in the shared folder.
+const FORMAT: u32 = 1;
+/// First bytes of every binary file of a sharded run.
+const MAGIC: &[u8; 8] = b"PSSHARD1";
+/// Bytes of the header of every binary file: magic, run id, pass, shard.
+const HEADER: usize = 32;
+
+/// One input as the plan saw it: a changed or foreign file is refused by every step.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct PlanInput {
+    /// Absolute path.
+    pub path: PathBuf,
+    /// Size in bytes.
+    pub size: u64,
+    /// Modification time, nanoseconds since the epoch.
+    pub mtime_ns: i128,
+    /// FNV-1a hash of the first 64 KiB (the header and the first records).
+    pub head_hash: String,
+    /// Records.
+    pub count: u64,
+}
+
+/// One shard: a box of cells of the plan's coarse grid; its core points are the points
+/// in those cells.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct PlanShard {
+    /// First cell per axis.
+    pub lo: [usize; 3],
+    /// One past the last cell per axis.
+    pub hi: [usize; 3],
+    /// Participating points in its core.
+    pub points: u64,
+}
+
+/// `SHARED/plan.json`: everything the steps need, written once by [`plan`].
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct ShardPlan {
+    /// Version of the folder's files.
+    pub format: u32,
+    /// The run id (hex): every file of the run carries it.
+    pub run: String,
+    /// The `plan` arguments (re-parsed by every step into the same configuration).
+    pub args: Vec<String>,
+    /// The folder relative paths in `args` are relative to.
+    pub cwd: PathBuf,
+    /// The inputs in order (`.vpc` files expanded).
+    pub inputs: Vec<PlanInput>,
+    /// One output per input.
+    pub outputs: Vec<PathBuf>,
+    /// Records over all inputs.
+    pub points: u64,
+    /// Points that take part.
+    pub participating: u64,
+    /// The global origin (minimum corner of the participating points), as f64 bits.
+    pub origin_bits: [u64; 3],
+    /// The maximum corner, as f64 bits.
+    pub hi_bits: [u64; 3],
+    /// The origin, readable (not read back).
+    pub origin: [f64; 3],
+    /// Bounding-box diagonal, as f64 bits.
+    pub diagonal_bits: u64,
+    /// Smallest coordinate step of the inputs, as f64 bits.
+    pub quantum_bits: u64,
+    /// Coarse grid cell edge, as f64 bits (global coordinates about the origin).
+    pub cell_bits: u64,
+    /// Coarse grid cells per axis.
+    pub dims: [usize; 3],
+    /// First halo of every shard (doubled while a core point is not certified).
+    pub halo: f64,
+    /// Target core points per shard.
+    pub shard_points: u64,
+    /// The shards.
+    pub shards: Vec<PlanShard>,
+    /// Most passes.
+    pub passes: usize,
+}
+
+impl ShardPlan {
+    fn run_id(&self) -> u64 {
+        u64::from_str_radix(&self.run, 16).unwrap_or(0)
+    }
+    fn origin(&self) -> [f64; 3] {
+        self.origin_bits.map(f64::from_bits)
+    }
+    fn extent(&self) -> [f64; 3] {
+        let (lo, hi) = (self.origin(), self.hi_bits.map(f64::from_bits));
+        [0, 1, 2].map(|a| hi[a] - lo[a])
+    }
+    fn grid(&self) -> Grid {
+        Grid {
+            lo: [0.0; 3],
+            extent: self.extent(),
+            cell: f64::from_bits(self.cell_bits),
+            dims: self.dims,
+        }
+    }
+}
+
+/// FNV-1a, 64 bits (stable across builds and machines, unlike std's hasher).
+fn fnv(bytes: &[u8], mut h: u64) -> u64 {
+    for &b in bytes {
+        h ^= b as u64;
+        h = h.wrapping_mul(0x100000001b3);
+    }
+    h
+}
+const FNV0: u64 = 0xcbf29ce484222325;
+
+fn identity(path: &Path) -> Result<PlanInput> {
+    use std::io::Read as _;
+    let meta = std::fs::metadata(path).map_err(|e| Error::io(path, e))?;
+    let mtime_ns = meta
+        .modified()
+        .ok()
+        .and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok())
+        .map_or(0, |d| d.as_nanos() as i128);
+    let mut head = Vec::with_capacity(65536);
+    std::fs::File::open(path)
+        .and_then(|f| f.take(65536).read_to_end(&mut head))
+        .map_err(|e| Error::io(path, e))?;
+    Ok(PlanInput {
+        path: path.to_path_buf(),
+        size: meta.len(),
+        mtime_ns,
+        head_hash: format!("{:016x}", fnv(&head, FNV0)),
+        count: 0,
+    })
+}
+
+/// The configuration of a sharded run: what `plan` refuses beyond `denoise`'s checks.
+fn check_supported(cfg: &Config, op: &OutputPlan) -> Result<()> {
+    let no = |what: &str| Err(Error::Config(format!("sharded runs: {what}")));
+    if !matches!(cfg.params.method, Method::Sor(_)) {
+        return no("only --method sor is supported so far (shift and radius are not)");
+    }
+    if cfg.report.is_some() || cfg.plot.is_some() {
+        return no("--report and --plot are not supported");
+    }
+    if !cfg.truth_classes.is_empty() {
+        return no("--truth-class is not supported");
+    }
+    if op.to_stdout || op.inputs.iter().any(|i| i.is_stdin()) {
+        return no("standard input and -o - are not supported (every worker reads the files)");
+    }
+    if op.vpcs.iter().any(|v| v.output.is_some()) {
+        return no("a .vpc written over the outputs is not supported (give the tiles)");
+    }
+    Ok(())
+}
+
+/// What [`plan`] found.
+#[derive(Debug, Clone)]
+pub struct PlanSummary {
+    /// The plan written.
+    pub plan: ShardPlan,
+    /// Seconds.
+    pub seconds: f64,
+}
+
+/// Default core points per shard for a memory budget: a shard holds its loaded points
+/// (core and a halo about as large) in the engine, about 250 bytes a point in all.
+pub fn default_shard_points(memory: u64) -> u64 {
+    (memory / 500).max(10_000)
+}
+
+/// `pointsieve plan`: checks the configuration and the outputs as `denoise` does (exit 2
+/// before reading any point), reads the inputs twice (bounds, then cell counts and the
+/// ignored points), cuts the cloud into shards and writes `SHARED/plan.json` and
+/// `SHARED/state-0.bin`.
+pub fn plan(
+    cfg: &Config,
+    shared: &Path,
+    shard_points: Option<u64>,
+    args: Vec<String>,
+    cx: &RunContext,
+) -> Result<PlanSummary> {
+    let t0 = Instant::now();
+    let op = OutputPlan::make(cfg)?;
+    check_supported(cfg, &op)?;
+    if !shared.is_dir() {
+        return Err(Error::Config(format!(
+            "--shared {}: not a folder (create it first; every worker must see it)",
+            shared.display()
+        )));
+    }
+    let inputs = crate::run::open_inputs(cfg, &op, None)?;
+    let cwd = std::env::current_dir().map_err(|e| Error::io(".", e))?;
+    let mut ids = Vec::new();
+    for (inp, s) in op.inputs.iter().zip(&inputs) {
+        let abs = cwd.join(&inp.path);
+        let mut id = identity(&abs)?;
+        id.count = s.count();
+        ids.push(id);
+    }
+    let n: u64 = inputs.iter().map(|i| i.count()).sum();
+    let mut state = vec![PointState::ALIVE; n as usize];
+    // Pass 1: the bounds of the participating points (the origin), as ingest computes it.
+    let mut lo = [f64::INFINITY; 3];
+    let mut hi = [f64::NEG_INFINITY; 3];
+    let mut base = 0usize;
+    let mut participating = 0u64;
+    for inp in &inputs {
+        let rl = inp.record_len();
+        inp.for_each_block(|first, block| {
+            cx.cancel.check()?;
+            for (r, rec) in block.chunks_exact(rl).enumerate() {
+                let g = base + first as usize + r;
+                let p = inp.xyz(rec);
+                if p.iter().any(|v| !v.is_finite() || v.abs() > 1e150) {
+                    return Err(Error::bad(
+                        inp.path(),
+                        format!(
+                            "record {}: coordinate {:?} is not finite or beyond 1e150 (check the scale and offset)",
+                            first as usize + r,
+                            p
+                        ),
+                    ));
+                }
+                let class = inp.class(rec);
+                if cfg.ignore_classes.contains(&class)
+                    || (!cfg.include_withheld && inp.withheld(rec))
+                {
+                    state[g] = PointState::IGNORED;
+                } else {
+                    participating += 1;
+                    for a in 0..3 {
+                        lo[a] = lo[a].min(p[a]);
+                        hi[a] = hi[a].max(p[a]);
+                    }
+                }
+            }
+            Ok(())
+        })?;
+        base += inp.count() as usize;
+    }
+    if participating == 0 {
+        lo = [0.0; 3];
+        hi = [0.0; 3];
+    }
+    let extent = [0, 1, 2].map(|a| hi[a] - lo[a]);
+    let diagonal = (extent[0] * extent[0] + extent[1] * extent[1] + extent[2] * extent[2]).sqrt();
+    let quantum = Source::floor_quantum(&inputs, lo, hi, diagonal);
+    let target = shard_points
+        .unwrap_or_else(|| default_shard_points(cfg.memory))
+        .max(1);
+    // About 32 coarse cells a shard: enough to cut shards of about the target size.
+    let cells = (participating / (target / 32).max(1)).clamp(1, 1 << 21) as usize;
+    let grid = Grid::new(extent, cells);
+    // Pass 2: points per coarse cell.
+    let mut counts = vec![0u64; grid.cells()];
+    let mut base = 0usize;
+    for inp in &inputs {
+        let rl = inp.record_len();
+        inp.for_each_block(|first, block| {
+            cx.cancel.check()?;
+            for (r, rec) in block.chunks_exact(rl).enumerate() {
+                let g = base + first as usize + r;
+                if state[g].takes_part() {
+                    let p = inp.xyz(rec);
+                    counts[grid.cell_of([p[0] - lo[0], p[1] - lo[1], p[2] - lo[2]])] += 1;
+                }
+            }
+            Ok(())
+        })?;
+        base += inp.count() as usize;
+    }
+    let shards = cut(&grid, &counts, target);
+    let k = match &cfg.params.method {
+        Method::Sor(p) => p.k,
+        Method::Shift(p) => p.k,
+        Method::Radius(_) => 1,
+    };
+    let halo = first_halo(&grid, &counts, k);
+    let mut id_text = format!("{FORMAT}\0{}\0", args.join("\0"));
+    for i in &ids {
+        id_text += &format!(
+            "{}\0{}\0{}\0{}\0",
+            i.path.display(),
+            i.size,
+            i.mtime_ns,
+            i.head_hash
+        );
+    }
+    id_text += &format!("{target}");
+    let run_id = fnv(id_text.as_bytes(), FNV0);
+    let plan = ShardPlan {
+        format: FORMAT,
+        run: format!("{run_id:016x}"),
+        args,
+        cwd: cwd.clone(),
+        inputs: ids,
+        outputs: op.outputs.iter().map(|o| cwd.join(o)).collect(),
+        points: n,
+        participating,
+        origin_bits: lo.map(f64::to_bits),
+        hi_bits: hi.map(f64::to_bits),
+        origin: lo,
+        diagonal_bits: diagonal.to_bits(),
+        quantum_bits: quantum.to_bits(),
+        cell_bits: grid.cell.to_bits(),
+        dims: grid.dims,
+        halo,
+        shard_points: target,
+        shards,
+        passes: cfg.params.passes,
+    };
+    // A folder holding another run is refused: its files would be mixed in.
+    let pj = shared.join("plan.json");
+    if pj.exists() {
+        let old = read_plan_file(&pj)?;
+        if old.run != plan.run {
+            return Err(Error::bad(
+                &pj,
+                format!(
+                    "holds another run ({}, this one is {}): use an empty --shared folder",
+                    old.run, plan.run
+                ),
+            ));
+        }
+    }
+    check_folder(shared, &plan)?;
+    let bytes: Vec<u8> = state.iter().map(|s| s.byte()).collect();
+    write_bin(&shared.join("state-0.bin"), &plan, 0, 0, &bytes, &cx.temps)?;
+    let mut text = serde_json::to_string_pretty(&plan).expect("plan serialises");
+    text.push('\n');
+    write_file(&pj, text.as_bytes(), &cx.temps)?;
+    Ok(PlanSummary {
+        plan,
+        seconds: t0.elapsed().as_secs_f64(),
+    })
+}
+
+/// Cuts the coarse grid into boxes of at most `target` points (single cells are never
+/// cut): a k-d split at the count median along the longest axis, in a fixed order.
+fn cut(grid: &Grid, counts: &[u64], target: u64) -> Vec<PlanShard> {
+    let count = |lo: [usize; 3], hi: [usize; 3]| -> u64 {
+        let mut n = 0;
+        for z in lo[2]..hi[2] {
+            for y in lo[1]..hi[1] {
+                for x in lo[0]..hi[0] {
+                    n += counts[grid.index([x, y, z])];
+                }
+            }
+        }
+        n
+    };
+    let mut out = Vec::new();
+    let mut stack = vec![([0usize; 3], grid.dims)];
+    while let Some((lo, hi)) = stack.pop() {
+        let total = count(lo, hi);
+        if total == 0 {
+            continue;
+        }
+        let wide: Vec<usize> = (0..3).filter(|&a| hi[a] - lo[a] > 1).collect();
+        if total <= target || wide.is_empty() {
+            out.push(PlanShard {
+                lo,
+                hi,
+                points: total,
+            });
+            continue;
+        }
+        let axis = *wide
+            .iter()
+            .max_by_key(|&&a| (hi[a] - lo[a], std::cmp::Reverse(a)))
+            .expect("a wide axis");
+        let mut acc = 0;
+        let mut at = lo[axis] + 1;
+        for v in lo[axis]..hi[axis] {
+            let (mut l, mut h) = (lo, hi);
+            l[axis] = v;
+            h[axis] = v + 1;
+            acc += count(l, h);
+            if acc * 2 >= total {
+                at = (v + 1).clamp(lo[axis] + 1, hi[axis] - 1);
+                break;
+            }
+        }
+        let (mut left_hi, mut right_lo) = (hi, lo);
+        left_hi[axis] = at;
+        right_lo[axis] = at;
+        stack.push((right_lo, hi));
+        stack.push((lo, left_hi));
+    }
+    out
+}
+
+/// A first halo from the cell counts: points are taken to lie on surfaces, so a cell of
+/// the median occupied count c has a spacing of about cell/√c, and the k-th neighbour
+/// is within about 2·√k spacings. Only speed depends on it: shards whose core points
+/// reach further reload with twice the halo.
+fn first_halo(grid: &Grid, counts: &[u64], k: usize) -> f64 {
+    let mut occ: Vec<u64> = counts.iter().copied().filter(|&c| c > 0).collect();
+    if occ.is_empty() {
+        return grid.cell;
+    }
+    let mid = occ.len() / 2;
+    let (_, c, _) = occ.select_nth_unstable(mid);
+    let spacing = grid.cell / (*c as f64).sqrt();
+    (2.0 * spacing * (k.max(1) as f64).sqrt()).max(grid.cell * 1e-6)
+}
+
+fn read_plan_file(path: &Path) -> Result<ShardPlan> {
+    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+    let plan: ShardPlan = serde_json::from_str(&text)
+        .map_err(|e| Error::bad(path, format!("not a plan of a sharded run: {e}")))?;
+    if plan.format != FORMAT {
+        return Err(Error::bad(
+            path,
+            format!(
+                "plan format {} (this pointsieve reads {FORMAT})",
+                plan.format
+            ),
+        ));
+    }
+    Ok(plan)
+}
+
+/// Reads `SHARED/plan.json` and checks the folder and the inputs: every file in the
+/// folder must be one of the run's, and every input must be the file the plan read.
+pub fn load(shared: &Path) -> Result<ShardPlan> {
+    let plan = read_plan_file(&shared.join("plan.json"))?;
+    check_folder(shared, &plan)?;
+    for i in &plan.inputs {
+        if !i.path.exists() {
+            return Err(Error::bad(
+                &i.path,
+                "input of the plan is missing on this machine (every worker must see the inputs at the same path)",
+            ));
+        }
+        let mut now = identity(&i.path)?;
+        now.count = i.count;
+        if now != *i {
+            return Err(Error::bad(
+                &i.path,
+                "changed since the plan was made (size, time or header differ): plan again",
+            ));
+        }
+    }
+    Ok(plan)
+}
+
+/// The paths relative to the plan's folder made absolute, and the inputs as planned.
+pub fn fix_paths(cfg: &mut Config, plan: &ShardPlan) {
+    cfg.inputs = cfg.inputs.iter().map(|p| plan.cwd.join(p)).collect();
+    cfg.output.path = plan.cwd.join(&cfg.output.path);
+}
+
+/// True for a temporary file of a staged write (a killed step may leave one; it is
+/// never read, and the next write of that file does not depend on it).
+fn is_temp(name: &str) -> bool {
+    name.starts_with('.') && name.ends_with(".tmp") && name.contains(".pointsieve-")
+}
+
+/// Every entry of the shared folder must be a file of this run's layout.
+fn check_folder(shared: &Path, plan: &ShardPlan) -> Result<()> {
+    let shard_file = |n: &str| {
+        n.strip_prefix("shard-")
+            .and_then(|r| r.strip_suffix(".bin"))
+            .and_then(|r| r.parse::<usize>().ok())
+            .is_some_and(|i| i < plan.shards.len() && n == format!("shard-{i}.bin"))
+    };
+    let list = |d: &Path| -> Result<Vec<(String, PathBuf, bool)>> {
+        let mut v = Vec::new();
+        for e in std::fs::read_dir(d).map_err(|e| Error::io(d, e))? {
+            let e = e.map_err(|e| Error::io(d, e))?;
+            let name = e.file_name().to_string_lossy().into_owned();
+            let is_dir = e.file_type().map(|t| t.is_dir()).unwrap_or(false);
+            v.push((name, e.path(), is_dir));
+        }
+        Ok(v)
+    };
+    let foreign = |p: &Path| {
+        Err(Error::bad(
+            p,
+            format!(
+                "not a file of sharded run {} (stale or foreign): remove it, or use an empty --shared folder",
+                plan.run
+            ),
+        ))
+    };
+    for (name, path, is_dir) in list(shared)? {
+        if is_temp(&name) || (!is_dir && (name == "plan.json" || name == "state-0.bin")) {
+            continue;
+        }
+        let pass = name
+            .strip_prefix("pass-")
+            .and_then(|r| r.parse::<usize>().ok())
+            .filter(|&p| p >= 1 && p <= plan.passes && name == format!("pass-{p}"));
+        if !is_dir || pass.is_none() {
+            return foreign(&path);
+        }
+        for (n2, p2, d2) in list(&path)? {
+            let ok = is_temp(&n2)
+                || (!d2 && (n2 == "state.bin" || n2 == "end.json" || shard_file(&n2)))
+                || (!d2 && n2.starts_with("reduce-") && n2.ends_with(".bin"))
+                || (d2 && n2.starts_with("reduce-"));
+            if !ok {
+                return foreign(&p2);
+            }
+            if d2 {
+                for (n3, p3, d3) in list(&p2)? {
+                    if !(is_temp(&n3) || (!d3 && shard_file(&n3))) {
+                        return foreign(&p3);
+                    }
+                }
+            }
+        }
+    }
+    Ok(())
+}
+
+fn write_file(path: &Path, bytes: &[u8], temps: &Temps) -> Result<()> {
+    let (st, mut f) = Staged::create(path, temps)?;
+    f.write_all(bytes)
+        .and_then(|_| f.sync_all())
+        .map_err(|e| Error::io(path, e))?;
+    st.commit()
+}
+
+/// Writes `body` under the header of the run, staged and renamed into place (a rerun
+/// overwrites the file with the same bytes).
+fn write_bin(
+    path: &Path,
+    plan: &ShardPlan,
+    pass: usize,
+    shard: usize,
+    body: &[u8],
+    temps: &Temps,
+) -> Result<()> {
+    if let Some(d) = path.parent() {
+        std::fs::create_dir_all(d).map_err(|e| Error::io(d, e))?;
+    }
+    let mut b = Vec::with_capacity(HEADER + body.len());
+    b.extend_from_slice(MAGIC);
+    b.extend_from_slice(&plan.run_id().to_le_bytes());
+    b.extend_from_slice(&(pass as u64).to_le_bytes());
+    b.extend_from_slice(&(shard as u64).to_le_bytes());
+    b.extend_from_slice(body);
+    write_file(path, &b, temps)
+}
+
+/// Reads a file of the run; `None` if it does not exist. A file of another run, pass or
+/// shard is an error naming it.
+fn read_bin(path: &Path, plan: &ShardPlan, pass: usize, shard: usize) -> Result<Option<Vec<u8>>> {
+    let b = match std::fs::read(path) {
+        Ok(b) => b,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+        Err(e) => return Err(Error::io(path, e)),
+    };
+    let u = |o: usize| u64::from_le_bytes(b[o..o + 8].try_into().expect("8 bytes"));
+    if b.len() < HEADER || &b[..8] != MAGIC {
+        return Err(Error::bad(path, "not a file of a sharded run"));
+    }
+    if u(8) != plan.run_id() {
+        return Err(Error::bad(
+            path,
+            format!(
+                "belongs to run {:016x}, not {} (stale or foreign): remove it",
+                u(8),
+                plan.run
+            ),
+        ));
+    }
+    if u(16) != pass as u64 || u(24) != shard as u64 {
+        return Err(Error::bad(
+            path,
+            format!(
+                "holds pass {} shard {}, expected pass {pass} shard {shard}",
+                u(16),
+                u(24)
+            ),
+        ));
+    }
+    Ok(Some(b[HEADER..].to_vec()))
+}
+
+fn moments_bytes(m: &Moments) -> Vec<u8> {
+    let mut b = Vec::with_capacity(56);
+    b.extend_from_slice(&m.n.to_le_bytes());
+    b.extend_from_slice(&m.sum.to_le_bytes());
+    b.extend_from_slice(&m.sum_sq.0.to_le_bytes());
+    b.extend_from_slice(&m.sum_sq.1.to_le_bytes());
+    b
+}
+
+fn moments_of(path: &Path, b: &[u8]) -> Result<Moments> {
+    if b.len() != 56 {
+        return Err(Error::bad(path, "truncated partial"));
+    }
+    let u128_at = |o: usize| u128::from_le_bytes(b[o..o + 16].try_into().expect("16 bytes"));
+    Ok(Moments {
+        n: u64::from_le_bytes(b[..8].try_into().expect("8 bytes")),
+        sum: u128_at(8),
+        sum_sq: (u128_at(24), u128_at(40)),
+    })
+}
+
+fn pass_dir(shared: &Path, pass: usize) -> PathBuf {
+    shared.join(format!("pass-{pass}"))
+}
+
+/// Reduction keys name files: letters, digits and dashes only.
+fn check_key(key: &str) -> Result<()> {
+    if key.is_empty() || !key.chars().all(|c| c.is_ascii_alphanumeric() || c == '-') {
+        return Err(Error::Config(format!("--key {key:?}: not a reduction key")));
+    }
+    Ok(())
+}
+
+/// The reductions of one shard step: the partial is written, and the merged value read
+/// if `merge` wrote it.
+struct ShardReduce<'a> {
+    shared: &'a Path,
+    plan: &'a ShardPlan,
+    shard: usize,
+    temps: &'a Temps,
+    /// Reductions answered in this attempt (for the step's summary).
+    answered: usize,
+}
+
+impl Reduce for ShardReduce<'_> {
+    fn reduce(&mut self, pass: usize, key: &str, partial: Moments) -> Result<Moments> {
+        check_key(key)?;
+        let dir = pass_dir(self.shared, pass);
+        let part = dir
+            .join(format!("reduce-{key}"))
+            .join(format!("shard-{}.bin", self.shard));
+        write_bin(
+            &part,
+            self.plan,
+            pass,
+            self.shard,
+            &moments_bytes(&partial),
+            self.temps,
+        )?;
+        let merged = dir.join(format!("reduce-{key}.bin"));
+        match read_bin(&merged, self.plan, pass, usize::MAX)? {
+            Some(b) => {
+                self.answered += 1;
+                moments_of(&merged, &b)
+            }
+            None => Err(Error::Shard(ShardStop::NeedsMerge {
+                pass,
+                key: key.to_string(),
+            })),
+        }
+    }
+}
+
+/// `SHARED/pass-p/end.json`: how pass p ended.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct PassEndFile {
+    /// The run id.
+    pub run: String,
+    /// The pass.
+    pub pass: usize,
+    /// Points removed in it.
+    pub removed: u64,
+    /// Alive points after it.
+    pub alive: u64,
+    /// The threshold (0 when the pass judged nothing).
+    pub threshold: f64,
+    /// Whether another pass runs.
+    pub next: bool,
+}
+
+/// The states after pass `pass` (0: the plan's), by global id.
+fn states_after(shared: &Path, plan: &ShardPlan, pass: usize) -> Result<Vec<u8>> {
+    let path = if pass == 0 {
+        shared.join("state-0.bin")
+    } else {
+        pass_dir(shared, pass).join("state.bin")
+    };
+    let b = read_bin(&path, plan, pass, 0)?.ok_or_else(|| {
+        Error::bad(
+            &path,
+            format!("missing: pass {pass} has not been merged (run merge --pass {pass} --key end)"),
+        )
+    })?;
+    if b.len() as u64 != plan.points {
+        return Err(Error::bad(&path, "truncated state file"));
+    }
+    Ok(b)
+}
+
+fn read_end(shared: &Path, plan: &ShardPlan, pass: usize) -> Result<Option<PassEndFile>> {
+    let path = pass_dir(shared, pass).join("end.json");
+    let text = match std::fs::read_to_string(&path) {
+        Ok(t) => t,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+        Err(e) => return Err(Error::io(&path, e)),
+    };
+    let end: PassEndFile =
+        serde_json::from_str(&text).map_err(|e| Error::bad(&path, format!("unreadable: {e}")))?;
+    if end.run != plan.run || end.pass != pass {
+        return Err(Error::bad(
+            &path,
+            format!(
+                "belongs to run {} pass {}, not {} pass {pass} (stale or foreign): remove it",
+                end.run, end.pass, plan.run
+            ),
+        ));
+    }
+    Ok(Some(end))
+}
+
+/// Checks that pass `pass` is one the run gets to.
+fn check_pass_runs(shared: &Path, plan: &ShardPlan, pass: usize) -> Result<()> {
+    if pass == 0 || pass > plan.passes {
+        return Err(Error::Config(format!(
+            "--pass {pass}: the run has passes 1 to {}",
+            plan.passes
+        )));
+    }
+    if pass > 1 {
+        match read_end(shared, plan, pass - 1)? {
+            Some(e) if e.next => {}
+            Some(_) => {
+                return Err(Error::Config(format!(
+                    "--pass {pass}: the run ended after pass {}",
+                    pass - 1
+                )));
+            }
+            None => {
+                return Err(Error::Config(format!(
+                    "--pass {pass}: pass {} has not ended (merge --pass {} --key end)",
+                    pass - 1,
+                    pass - 1
+                )));
+            }
+        }
+    }
+    Ok(())
+}
+
+/// What one shard step did.
+#[derive(Debug, Clone, Default)]
+pub struct StepSummary {
+    /// Core points of the shard (alive at the start of the pass).
+    pub core: u64,
+    /// Points loaded in the last attempt (core and halo).
+    pub loaded: u64,
+    /// Attempts (1 + reloads with a doubled halo).
+    pub attempts: u32,
+    /// The halo of the last attempt.
+    pub halo: f64,
+    /// Core points removed.
+    pub removed: u64,
+    /// Reductions answered from merged values.
+    pub reductions: usize,
+    /// Seconds.
+    pub seconds: f64,
+}
+
+/// One record of a shard's result: global id, state after the pass, score.
+const RECORD: usize = 17;
+/// Bytes before the records of a shard's result: end kind, scored flag, threshold bits,
+/// record count.
+const RESULT_HEAD: usize = 18;
+
+/// `pointsieve shard SHARED --shard i --pass p`: pass p on shard i (see the module
+/// documentation). Stops with [`ShardStop::NeedsMerge`] (exit 3) until every reduction
+/// of the pass is merged; then writes `pass-p/shard-i.bin`.
+pub fn step(
+    cfg: &Config,
+    shared: &Path,
+    plan: &ShardPlan,
+    shard: usize,
+    pass: usize,
+    cx: &RunContext,
+) -> Result<StepSummary> {
+    let t0 = Instant::now();
+    let sh = plan.shards.get(shard).ok_or_else(|| {
+        Error::Config(format!(
+            "--shard {shard}: the plan has shards 0 to {}",
+            plan.shards.len().saturating_sub(1)
+        ))
+    })?;
+    check_pass_runs(shared, plan, pass)?;
+    let before = states_after(shared, plan, pass - 1)?;
+    let inputs: Vec<Source> = plan
+        .inputs
+        .iter()
+        .map(|i| Source::open(&i.path))
+        .collect::<Result<_>>()?;
+    let origin = plan.origin();
+    let grid = plan.grid();
+    let extent = plan.extent();
+    let scratch_dir = shared.join(format!(
+        ".shard-{shard}-{}.pointsieve-scratch.tmp",
+        std::process::id()
+    ));
+    let mut sum = StepSummary::default();
+    let mut halo = plan.halo;
+    let diagonal = f64::from_bits(plan.diagonal_bits);
+    loop {
+        sum.attempts += 1;
+        let lo = [0, 1, 2].map(|a| grid.face(a, sh.lo[a]) - halo);
+        let hi = [0, 1, 2].map(|a| grid.face(a, sh.hi[a]) + halo);
+        let complete = Region::new(lo, hi, [0.0; 3], extent);
+        // The alive points in the box, in global id order (ties keep their order).
+        let mut pos: Vec<[f64; 3]> = Vec::new();
+        let mut gid: Vec<u64> = Vec::new();
+        let mut core: Vec<bool> = Vec::new();
+        let mut base = 0u64;
+        for inp in &inputs {
+            let rl = inp.record_len();
+            inp.for_each_block(|first, block| {
+                cx.cancel.check()?;
+                for (r, rec) in block.chunks_exact(rl).enumerate() {
+                    let g = base + first + r as u64;
+                    if !PointState::from_byte(before[g as usize]).is_alive() {
+                        continue;
+                    }
+                    let a = inp.xyz(rec);
+                    let p = [a[0] - origin[0], a[1] - origin[1], a[2] - origin[2]];
+                    if complete.contains(p) {
+                        let c = [0, 1, 2].map(|ax| grid.coord(ax, p[ax]));
+                        pos.push(p);
+                        gid.push(g);
+                        core.push((0..3).all(|ax| c[ax] >= sh.lo[ax] && c[ax] < sh.hi[ax]));
+                    }
+                }
+                Ok(())
+            })?;
+            base += inp.count();
+        }
+        sum.loaded = pos.len() as u64;
+        sum.core = core.iter().filter(|&&c| c).count() as u64;
+        sum.halo = halo;
+        let r = attempt(
+            cfg,
+            shared,
+            plan,
+            shard,
+            pass,
+            &pos,
+            &gid,
+            &core,
+            complete,
+            &scratch_dir,
+            cx,
+        );
+        match r {
+            Ok((records, end, scored, threshold, answered)) => {
+                sum.reductions = answered;
+                let mut body = Vec::with_capacity(RESULT_HEAD + records.len() * RECORD);
+                body.push(match end {
+                    PassEnd::Stop => 0,
+                    PassEnd::Removed(_) => 1,
+                });
+                body.push(scored as u8);
+                body.extend_from_slice(&threshold.to_bits().to_le_bytes());
+                body.extend_from_slice(&(records.len() as u64).to_le_bytes());
+                for (g, s, v) in &records {
+                    body.extend_from_slice(&g.to_le_bytes());
+                    body.push(*s);
+                    body.extend_from_slice(&v.to_bits().to_le_bytes());
+                    if PointState::from_byte(*s).removed_pass().is_some() {
+                        sum.removed += 1;
+                    }
+                }
+                let path = pass_dir(shared, pass).join(format!("shard-{shard}.bin"));
+                write_bin(&path, plan, pass, shard, &body, &cx.temps)?;
+                sum.seconds = t0.elapsed().as_secs_f64();
+                return Ok(sum);
+            }
+            Err(Error::Shard(ShardStop::Uncertified { .. })) if complete.is_everything() => {
+                return Err(Error::Internal(
+                    "a shard holding the whole cloud could not certify its points".into(),
+                ));
+            }
+            Err(Error::Shard(ShardStop::Uncertified { .. })) => {
+                halo *= 2.0;
+                // Past the diagonal the box holds the whole cloud: every face is open.
+                if halo > diagonal {
+                    halo = diagonal * 2.0 + 1.0;
+                }
+            }
+            Err(e) => return Err(e),
+        }
+    }
+}
+
+/// Result records (id, state, score), how the pass ended, whether it computed
+/// scores, the threshold, and the reductions answered.
+type Attempt = (Vec<(u64, u8, f64)>, PassEnd, bool, f64, usize);
+
+/// One attempt of a shard step on the loaded points.
+#[allow(clippy::too_many_arguments)]
+fn attempt(
+    cfg: &Config,
+    shared: &Path,
+    plan: &ShardPlan,
+    shard: usize,
+    pass: usize,
+    pos: &[[f64; 3]],
+    gid: &[u64],
+    core: &[bool],
+    complete: Region,
+    scratch_dir: &Path,
+    cx: &RunContext,
+) -> Result<Attempt> {
+    let n = pos.len();
+    // Scratch files (for a budget smaller than the shard) beside the shared files.
+    std::fs::create_dir_all(scratch_dir).map_err(|e| Error::io(scratch_dir, e))?;
+    cx.temps.register(scratch_dir);
+    let cleanup = Cleanup(scratch_dir.to_path_buf(), cx.temps.clone());
+    let scratch = Scratch::for_budget(scratch_dir, cfg.memory);
+    let mut blo = [f64::INFINITY; 3];
+    let mut bhi = [f64::NEG_INFINITY; 3];
+    for p in pos {
+        for a in 0..3 {
+            blo[a] = blo[a].min(p[a]);
+            bhi[a] = bhi[a].max(p[a]);
+        }
+    }
+    if n == 0 {
+        blo = [0.0; 3];
+        bhi = [0.0; 3];
+    }
+    let grid = Grid::over(blo, bhi, (n / 32).max(1));
+    let mut state = scratch.alloc::<PointState>(n, "shard-state.bin")?;
+    state.as_mut_slice().fill(PointState::ALIVE);
+    // Local ids are the loaded points' indexes, in global id order.
+    let store = Store::build(grid, n, |l| pos[l], state.as_slice(), &scratch)?;
+    let own: Vec<u8> = store.ids().iter().map(|l| core[l.index()] as u8).collect();
+    let opts = EngineOptions {
+        memory: cfg.memory,
+        chunk_points: cfg.chunk_points,
+        quantum: f64::from_bits(plan.quantum_bits),
+        diagonal: f64::from_bits(plan.diagonal_bits),
+        smooth_only: cfg.output.mode == Mode::Smooth,
+    };
+    let mut engine = Engine::new(&cfg.params, store, state, opts, &scratch)?;
+    engine.set_shard(ShardView { own, complete });
+    let mut reduce = ShardReduce {
+        shared,
+        plan,
+        shard,
+        temps: &cx.temps,
+        answered: 0,
+    };
+    let mut psum = PassesSummary::default();
+    let (pr, end) = engine.run_pass(pass, &mut reduce, &cx.cancel, cx.progress, &mut psum)?;
+    // A pass that stopped computed no scores; one that judged did.
+    let scored = end != PassEnd::Stop;
+    let scores = engine.scores_by_slot();
+    let st = engine.state();
+    let mut records: Vec<(u64, u8, f64)> = engine
+        .store()
+        .ids()
+        .iter()
+        .enumerate()
+        .filter(|(_, l)| core[l.index()])
+        .map(|(s, l)| (gid[l.index()], st[l.index()].byte(), scores[s]))
+        .collect();
+    records.sort_unstable_by_key(|r| r.0);
+    drop(engine);
+    drop(cleanup);
+    Ok((records, end, scored, pr.threshold, reduce.answered))
+}
+
+struct Cleanup(PathBuf, Temps);
+impl Drop for Cleanup {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+        self.1.unregister(&self.0);
+    }
+}
+
+/// What `merge` did.
+#[derive(Debug, Clone)]
+pub struct MergeSummary {
+    /// For `--key end`: how the pass ended.
+    pub end: Option<PassEndFile>,
+    /// For a reduction: the merged count.
+    pub n: u64,
+    /// Seconds.
+    pub seconds: f64,
+}
+
+/// `pointsieve merge SHARED --pass p --key K`: sums every shard's partial of reduction
+/// K into `pass-p/reduce-K.bin`; with `--key end`, assembles the states after pass p
+/// from the shards' results into `pass-p/state.bin` and writes `pass-p/end.json`
+/// (whether another pass runs, decided as the one-machine pass loop decides it).
+pub fn merge(
+    cfg: &Config,
+    shared: &Path,
+    plan: &ShardPlan,
+    pass: usize,
+    key: &str,
+    temps: &Temps,
+) -> Result<MergeSummary> {
+    let t0 = Instant::now();
+    check_pass_runs(shared, plan, pass)?;
+    check_key(key)?;
+    let dir = pass_dir(shared, pass);
+    if key != "end" {
+        let mut m = Moments::default();
+        for i in 0..plan.shards.len() {
+            let p = dir
+                .join(format!("reduce-{key}"))
+                .join(format!("shard-{i}.bin"));
+            let b = read_bin(&p, plan, pass, i)?.ok_or_else(|| {
+                Error::bad(
+                    &p,
+                    format!("missing: shard {i} has not reached reduction {key} of pass {pass}"),
+                )
+            })?;
+            m.merge(&moments_of(&p, &b)?);
+        }
+        write_bin(
+            &dir.join(format!("reduce-{key}.bin")),
+            plan,
+            pass,
+            usize::MAX,
+            &moments_bytes(&m),
+            temps,
+        )?;
+        return Ok(MergeSummary {
+            end: None,
+            n: m.n,
+            seconds: t0.elapsed().as_secs_f64(),
+        });
+    }
+    let mut state = states_after(shared, plan, pass - 1)?;
+    let mut kind: Option<(u8, u64)> = None;
+    let mut removed = 0u64;
+    for i in 0..plan.shards.len() {
+        let p = dir.join(format!("shard-{i}.bin"));
+        let b = read_bin(&p, plan, pass, i)?.ok_or_else(|| {
+            Error::bad(
+                &p,
+                format!("missing: shard {i} has not finished pass {pass}"),
+            )
+        })?;
+        let (this, records) = parse_result(&p, &b)?;
+        if kind.is_some_and(|k| k != (this.0, this.2)) {
+            return Err(Error::bad(
+                &p,
+                "ends the pass otherwise than shard 0 (a foreign or stale file)",
+            ));
+        }
+        kind = Some((this.0, this.2));
+        for (g, s, _) in records {
+            let at = state
+                .get_mut(g as usize)
+                .filter(|v| PointState::from_byte(**v).is_alive());
+            let Some(at) = at else {
+                return Err(Error::bad(
+                    &p,
+                    format!("point {g} was not alive before pass {pass}"),
+                ));
+            };
+            *at = s;
+            if PointState::from_byte(s).removed_pass().is_some() {
+                removed += 1;
+            }
+        }
+    }
+    let (end_kind, threshold_bits) = kind.unwrap_or((0, 0));
+    let stopped = end_kind == 0;
+    let next = if stopped || pass >= plan.passes {
+        false
+    } else {
+        // The detector's own judgement, as the one-machine pass loop asks it.
+        let scratch = Scratch::heap();
+        let mut d = pointsieve_engine::detect::build(&cfg.params, 0, &scratch)?;
+        d.judged(removed)
+    };
+    write_bin(&dir.join("state.bin"), plan, pass, 0, &state, temps)?;
+    let alive = state
+        .iter()
+        .filter(|&&s| PointState::from_byte(s).is_alive())
+        .count() as u64;
+    let end = PassEndFile {
+        run: plan.run.clone(),
+        pass,
+        removed,
+        alive,
+        threshold: f64::from_bits(threshold_bits),
+        next,
+    };
+    let mut text = serde_json::to_string_pretty(&end).expect("end serialises");
+    text.push('\n');
+    write_file(&dir.join("end.json"), text.as_bytes(), temps)?;
+    Ok(MergeSummary {
+        end: Some(end),
+        n: removed,
+        seconds: t0.elapsed().as_secs_f64(),
+    })
+}
+
+/// A shard's result: (end kind, scored, threshold bits) and its records.
+type ParsedResult = ((u8, bool, u64), Vec<(u64, u8, f64)>);
+
+fn parse_result(path: &Path, b: &[u8]) -> Result<ParsedResult> {
+    let bad = || Error::bad(path, "truncated shard result");
+    if b.len() < RESULT_HEAD {
+        return Err(bad());
+    }
+    let u = |o: usize| u64::from_le_bytes(b[o..o + 8].try_into().expect("8 bytes"));
+    let n = u(10) as usize;
+    if b.len() != RESULT_HEAD + n * RECORD {
+        return Err(bad());
+    }
+    let recs = (0..n)
+        .map(|r| {
+            let o = RESULT_HEAD + r * RECORD;
+            (u(o), b[o + 8], f64::from_bits(u(o + 9)))
+        })
+        .collect();
+    Ok(((b[0], b[1] != 0, u(2)), recs))
+}
+
+/// The last pass of a finished run.
+fn last_pass(shared: &Path, plan: &ShardPlan) -> Result<usize> {
+    let mut p = 1;
+    loop {
+        match read_end(shared, plan, p)? {
+            Some(e) if e.next => p += 1,
+            Some(_) => return Ok(p),
+            None => {
+                return Err(Error::Config(format!(
+                    "the run has not finished: pass {p} has not ended (merge --pass {p} --key end)"
+                )));
+            }
+        }
+    }
+}
+
+/// What `write` wrote: each output and its points.
+pub type WriteSummary = Vec<(PathBuf, u64)>;
+
+/// `pointsieve write SHARED [--input j]`: writes the outputs (all of them, or input j's)
+/// from the final states through the same output code as `denoise`, staged and then
+/// committed together.
+pub fn write(
+    cfg: &Config,
+    shared: &Path,
+    plan: &ShardPlan,
+    input: Option<usize>,
+    cx: &RunContext,
+) -> Result<WriteSummary> {
+    let op = OutputPlan::make(cfg)?;
+    if op.outputs.len() != plan.outputs.len() {
+        return Err(Error::Internal("the outputs differ from the plan's".into()));
+    }
+    if let Some(j) = input
+        && j >= plan.inputs.len()
+    {
+        return Err(Error::Config(format!(
+            "--input {j}: the plan has inputs 0 to {}",
+            plan.inputs.len() - 1
+        )));
+    }
+    let last = last_pass(shared, plan)?;
+    let raw = states_after(shared, plan, last)?;
+    let state: Vec<PointState> = raw.into_iter().map(PointState::from_byte).collect();
+    let score = if cfg.output.mode == Mode::Score {
+        // The last score computed for each point, pass after pass (as the engine's
+        // score array keeps it).
+        let mut s = vec![0.0f64; plan.points as usize];
+        for p in 1..=last {
+            for i in 0..plan.shards.len() {
+                let path = pass_dir(shared, p).join(format!("shard-{i}.bin"));
+                let b = read_bin(&path, plan, p, i)?
+                    .ok_or_else(|| Error::bad(&path, "missing shard result"))?;
+                let ((_, scored, _), recs) = parse_result(&path, &b)?;
+                if scored {
+                    for (g, _, v) in recs {
+                        s[g as usize] = v;
+                    }
+                }
+            }
+        }
+        s
+    } else {
+        Vec::new()
+    };
+    let inputs: Vec<Source> = plan
+        .inputs
+        .iter()
+        .map(|i| Source::open(&i.path))
+        .collect::<Result<_>>()?;
+    let d = Decisions {
+        state: &state,
+        score: &score,
+        smoothed: None,
+        origin: plan.origin(),
+    };
+    let wcx = WriteCx {
+        cancel: &cx.cancel,
+        progress: cx.progress,
+        temps: &cx.temps,
+        allow_precision_loss: cfg.output.allow_precision_loss,
+    };
+    let mut staged = Vec::new();
+    let mut done = Vec::new();
+    let mut base = 0usize;
+    for (j, (inp, out)) in inputs.iter().zip(&plan.outputs).enumerate() {
+        if input.is_none_or(|want| want == j) {
+            let w = output::write(inp, base, out, cfg.output.mode, cfg.output.class, &d, &wcx)?;
+            done.push((out.clone(), w.points));
+            staged.push(w.staged);
+        }
+        base += inp.count() as usize;
+    }
+    cx.cancel.check()?;
+    pointsieve_io::staged::commit_all(staged)?;
+    Ok(done)
+}
