@@ -1,0 +1,372 @@
+//! Sharded runs (`plan`, `shard`, `merge`, `write`) driven from the test as any engine
+//! would drive them: the output bytes equal `pointsieve denoise` with shards much
+//! smaller than the cloud, for one input and for four tiles; stale, foreign and changed
+//! files are refused by name; a step run twice writes the same bytes.
+
+mod common;
+use common::*;
+use std::path::{Path, PathBuf};
+use std::process::Output;
+
+fn synth(t: &TempDir, kind: &str, n: usize, seed: u64) -> PathBuf {
+    let p = t.join(&format!("{kind}-{seed}.las"));
+    ok(&[
+        "synth",
+        kind,
+        "-o",
+        p.to_str().unwrap(),
+        "--points",
+        &n.to_string(),
+        "--seed",
+        &seed.to_string(),
+    ]);
+    p
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+/// What a driven run did.
+#[derive(Default, Debug)]
+struct Driven {
+    shards: usize,
+    passes: usize,
+    /// Shard steps run (replays included).
+    steps: usize,
+    /// Steps that needed a wider halo at least once.
+    widened: usize,
+    /// Steps whose core was smaller than their load (a halo crossing a shard border).
+    with_halo: usize,
+}
+
+fn field(out: &Output, name: &str) -> f64 {
+    let text = String::from_utf8_lossy(&out.stdout);
+    let v: serde_json::Value = serde_json::from_str(text.trim()).unwrap_or_else(|e| {
+        panic!("not JSON ({e}): {text}");
+    });
+    v[name].as_f64().unwrap_or_else(|| {
+        v[name]
+            .as_bool()
+            .map(|b| b as u8 as f64)
+            .unwrap_or_else(|| panic!("no {name} in {text}"))
+    })
+}
+
+/// Runs every pass of a planned run (replaying steps after each merge), then `write`
+/// (per input when `per_input`).
+fn drive(shared: &Path, per_input: Option<usize>) -> Driven {
+    let plan: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(shared.join("plan.json")).unwrap()).unwrap();
+    let mut d = Driven {
+        shards: plan["shards"].as_array().unwrap().len(),
+        ..Driven::default()
+    };
+    let mut pass = 1;
+    loop {
+        let mut todo: Vec<usize> = (0..d.shards).collect();
+        let mut merges = 0;
+        while !todo.is_empty() {
+            let mut again = Vec::new();
+            let mut key: Option<String> = None;
+            for &i in &todo {
+                let o = run(&[
+                    "shard",
+                    s(shared),
+                    "--shard",
+                    &i.to_string(),
+                    "--pass",
+                    &pass.to_string(),
+                ]);
+                d.steps += 1;
+                match o.status.code() {
+                    Some(0) => {
+                        if field(&o, "attempts") > 1.0 {
+                            d.widened += 1;
+                        }
+                        if field(&o, "loaded") > field(&o, "core") {
+                            d.with_halo += 1;
+                        }
+                    }
+                    Some(3) => {
+                        let err = String::from_utf8_lossy(&o.stderr);
+                        let k = err.trim().rsplit(" key ").next().unwrap().to_string();
+                        assert!(
+                            key.as_ref().is_none_or(|x| *x == k),
+                            "shards ask for different keys"
+                        );
+                        key = Some(k);
+                        again.push(i);
+                    }
+                    _ => panic!(
+                        "shard {i} pass {pass}: {}",
+                        String::from_utf8_lossy(&o.stderr)
+                    ),
+                }
+            }
+            if let Some(k) = key {
+                ok(&["merge", s(shared), "--pass", &pass.to_string(), "--key", &k]);
+                merges += 1;
+                assert!(merges < 20, "no progress");
+            }
+            todo = again;
+        }
+        let end = ok(&[
+            "merge",
+            s(shared),
+            "--pass",
+            &pass.to_string(),
+            "--key",
+            "end",
+        ]);
+        d.passes = pass;
+        if field(&end, "next") == 0.0 {
+            break;
+        }
+        pass += 1;
+    }
+    match per_input {
+        None => {
+            ok(&["write", s(shared)]);
+        }
+        Some(n) => {
+            for j in 0..n {
+                ok(&["write", s(shared), "--input", &j.to_string()]);
+            }
+        }
+    }
+    d
+}
+
+fn plan(args: &[&str], shared: &Path, shard_points: usize) -> Output {
+    std::fs::create_dir_all(shared).unwrap();
+    let sp = shard_points.to_string();
+    let all = [
+        &["plan"],
+        args,
+        &["--shared", s(shared), "--shard-points", &sp, "-q"],
+    ]
+    .concat();
+    ok(&all)
+}
+
+/// One 50k-point scene in shards of about 2,000 points: SOR (one pass, and two passes
+/// with scores) gives the bytes of `denoise`.
+#[test]
+fn sor_sharded_equals_denoise_on_one_input() {
+    let t = TempDir::new("shard-one");
+    let scene = synth(&t, "scene", 50_000, 3);
+    for (name, extra) in [
+        ("remove", vec!["--method", "sor"]),
+        (
+            "score2",
+            vec![
+                "--method", "sor", "--passes", "2", "--k", "8", "--mode", "score",
+            ],
+        ),
+    ] {
+        let want = t.join(&format!("want-{name}.las"));
+        let got = t.join(&format!("got-{name}.las"));
+        let shared = t.join(&format!("shared-{name}"));
+        let dargs = [&[s(&scene), "-o", s(&want), "-q"], extra.as_slice()].concat();
+        ok(&[&["denoise"], dargs.as_slice()].concat());
+        let pargs = [&[s(&scene), "-o", s(&got)], extra.as_slice()].concat();
+        plan(&pargs, &shared, 2000);
+        let d = drive(&shared, None);
+        assert!(d.shards >= 20, "{d:?}");
+        assert!(d.with_halo >= d.shards, "every shard loads a halo: {d:?}");
+        assert!(
+            std::fs::read(&got).unwrap() == std::fs::read(&want).unwrap(),
+            "{name}: sharded output differs from denoise ({d:?})"
+        );
+        if name == "score2" {
+            assert_eq!(d.passes, 2, "{d:?}");
+        }
+    }
+}
+
+/// Four tiles (a 2 x 2 split of one scene) in shards of about 2,000 points, written one
+/// input at a time: the bytes of `denoise` on the same tiles.
+#[test]
+fn sor_sharded_equals_denoise_on_four_tiles() {
+    let t = TempDir::new("shard-tiles");
+    let scene = synth(&t, "scene", 40_000, 5);
+    let (src, recs) = records(&scene);
+    let f = src.header.format;
+    let mut xs: Vec<i32> = recs.iter().map(|r| f.xyz(r)[0]).collect();
+    let mut ys: Vec<i32> = recs.iter().map(|r| f.xyz(r)[1]).collect();
+    let (x0, y0) = (xs.clone(), ys.clone());
+    xs.sort();
+    ys.sort();
+    let (mx, my) = (xs[xs.len() / 2], ys[ys.len() / 2]);
+    let tiles = t.join("tiles");
+    std::fs::create_dir_all(&tiles).unwrap();
+    let mut paths = Vec::new();
+    for tile in 0..4 {
+        let sel: Vec<Vec<u8>> = (0..recs.len())
+            .filter(|&r| (x0[r] >= mx) as usize * 2 + (y0[r] >= my) as usize == tile)
+            .map(|r| recs[r].clone())
+            .collect();
+        let p = tiles.join(format!("tile{tile}.las"));
+        write_records(&p, &src, &sel);
+        paths.push(p);
+    }
+    let want = t.join("want");
+    let got = t.join("got");
+    std::fs::create_dir_all(&want).unwrap();
+    std::fs::create_dir_all(&got).unwrap();
+    let ins: Vec<&str> = paths.iter().map(|p| s(p)).collect();
+    let m = ["--method", "sor", "--mode", "classify", "--passes", "2"];
+    ok(&[&["denoise"], ins.as_slice(), &["-o", s(&want), "-q"], &m].concat());
+    let shared = t.join("shared");
+    plan(
+        &[ins.as_slice(), &["-o", s(&got)], &m].concat(),
+        &shared,
+        2000,
+    );
+    let d = drive(&shared, Some(4));
+    assert!(d.shards >= 16, "{d:?}");
+    for tile in 0..4 {
+        let name = format!("tile{tile}.las");
+        assert!(
+            std::fs::read(got.join(&name)).unwrap() == std::fs::read(want.join(&name)).unwrap(),
+            "{name} differs ({d:?})"
+        );
+    }
+}
+
+/// Refusals: what `denoise` refuses (exit 2, before reading), methods not sharded yet,
+/// a foreign file, a file of another run, a changed input, a missing input; and a
+/// step run twice writes the same bytes.
+#[test]
+fn sharded_runs_refuse_stale_foreign_and_changed_files() {
+    let t = TempDir::new("shard-refuse");
+    let scene = synth(&t, "scene", 6000, 7);
+    let shared = t.join("shared");
+    std::fs::create_dir_all(&shared).unwrap();
+    let out = t.join("out.las");
+    let code = |o: &Output| o.status.code();
+    let err = |o: &Output| String::from_utf8_lossy(&o.stderr).to_string();
+    // The output plan of denoise: a bad extension, exit 2, nothing written.
+    let o = run(&[
+        "plan",
+        s(&scene),
+        "-o",
+        s(&t.join("out.xyz")),
+        "--method",
+        "sor",
+        "--shared",
+        s(&shared),
+    ]);
+    assert_eq!(code(&o), Some(2), "{}", err(&o));
+    assert!(std::fs::read_dir(&shared).unwrap().next().is_none());
+    // Not sharded yet: the shift method.
+    let o = run(&["plan", s(&scene), "-o", s(&out), "--shared", s(&shared)]);
+    assert_eq!(code(&o), Some(2));
+    assert!(err(&o).contains("only --method sor"), "{}", err(&o));
+
+    plan(
+        &[s(&scene), "-o", s(&out), "--method", "sor"],
+        &shared,
+        1500,
+    );
+    // A step before its merge exits 3 and names the reduction.
+    let o = run(&["shard", s(&shared), "--shard", "0", "--pass", "1"]);
+    assert_eq!(code(&o), Some(3), "{}", err(&o));
+    assert!(
+        err(&o).contains("needs merge: pass 1 key alive"),
+        "{}",
+        err(&o)
+    );
+    let d = drive(&shared, None);
+    let first = std::fs::read(&out).unwrap();
+    // A step run again (and the write) gives the same bytes.
+    let res = shared.join("pass-1/shard-1.bin");
+    let before = std::fs::read(&res).unwrap();
+    ok(&["shard", s(&shared), "--shard", "1", "--pass", "1"]);
+    assert_eq!(std::fs::read(&res).unwrap(), before);
+    ok(&["merge", s(&shared), "--pass", "1", "--key", "end"]);
+    ok(&["write", s(&shared)]);
+    assert_eq!(std::fs::read(&out).unwrap(), first, "{d:?}");
+
+    // An unknown file in the shared folder is named.
+    let junk = shared.join("pass-1/notes.txt");
+    std::fs::write(&junk, "x").unwrap();
+    let o = run(&["shard", s(&shared), "--shard", "0", "--pass", "1"]);
+    assert_ne!(code(&o), Some(0));
+    assert!(
+        err(&o).contains("notes.txt") && err(&o).contains("stale or foreign"),
+        "{}",
+        err(&o)
+    );
+    std::fs::remove_file(&junk).unwrap();
+
+    // A file of another run (same names, another plan) is named, never mixed in.
+    let other = t.join("other");
+    plan(
+        &[
+            s(&scene),
+            "-o",
+            s(&t.join("o2.las")),
+            "--method",
+            "sor",
+            "--k",
+            "6",
+        ],
+        &other,
+        1500,
+    );
+    drive(&other, None);
+    std::fs::copy(
+        other.join("pass-1/shard-0.bin"),
+        shared.join("pass-1/shard-0.bin"),
+    )
+    .unwrap();
+    let o = run(&["merge", s(&shared), "--pass", "1", "--key", "end"]);
+    assert_ne!(code(&o), Some(0));
+    assert!(
+        err(&o).contains("shard-0.bin") && err(&o).contains("belongs to run"),
+        "{}",
+        err(&o)
+    );
+    // Planning another run into a used folder is refused.
+    let o = run(&[
+        "plan",
+        s(&scene),
+        "-o",
+        s(&out),
+        "--method",
+        "sor",
+        "--k",
+        "7",
+        "--shared",
+        s(&shared),
+    ]);
+    assert_eq!(code(&o), Some(2));
+    assert!(
+        err(&o).contains("plan.json") && err(&o).contains("another run"),
+        "{}",
+        err(&o)
+    );
+
+    // A changed input, then a missing one (as on a worker without the file).
+    let mut bytes = std::fs::read(&scene).unwrap();
+    let last = bytes.len() - 1;
+    bytes[last] ^= 1;
+    std::fs::write(&scene, &bytes).unwrap();
+    let o = run(&["shard", s(&other), "--shard", "0", "--pass", "1"]);
+    assert_eq!(code(&o), Some(2));
+    assert!(
+        err(&o).contains(s(&scene)) && err(&o).contains("changed"),
+        "{}",
+        err(&o)
+    );
+    std::fs::remove_file(&scene).unwrap();
+    let o = run(&["write", s(&other)]);
+    assert_eq!(code(&o), Some(2));
+    assert!(
+        err(&o).contains(s(&scene)) && err(&o).contains("missing"),
+        "{}",
+        err(&o)
+    );
+}
