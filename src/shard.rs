@@ -314,12 +314,7 @@ pub fn plan(
         base += inp.count() as usize;
     }
     let shards = cut(&grid, &counts, target);
-    let k = match &cfg.params.method {
-        Method::Sor(p) => p.k,
-        Method::Shift(p) => p.k,
-        Method::Radius(_) => 1,
-    };
-    let halo = first_halo(&grid, &counts, k);
+    let halo = first_halo(&grid, &counts);
     let mut id_text = format!("{FORMAT}\0{}\0", args.join("\0"));
     for i in &ids {
         id_text += &format!(
@@ -435,10 +430,11 @@ fn cut(grid: &Grid, counts: &[u64], target: u64) -> Vec<PlanShard> {
 }
 
 /// A first halo from the cell counts: points are taken to lie on surfaces, so a cell of
-/// the median occupied count c has a spacing of about cell/√c, and the k-th neighbour
-/// is within about 2·√k spacings. Only speed depends on it: shards whose core points
-/// reach further reload with twice the halo.
-fn first_halo(grid: &Grid, counts: &[u64], k: usize) -> f64 {
+/// the median occupied count c has a spacing of about cell/√c; the first halo is one
+/// spacing. Only speed depends on it: a step whose core points reach further reloads
+/// with the halo they need (their k-th distance among the loaded points bounds the
+/// true one), and records it for its replays.
+fn first_halo(grid: &Grid, counts: &[u64]) -> f64 {
     let mut occ: Vec<u64> = counts.iter().copied().filter(|&c| c > 0).collect();
     if occ.is_empty() {
         return grid.cell;
@@ -446,7 +442,7 @@ fn first_halo(grid: &Grid, counts: &[u64], k: usize) -> f64 {
     let mid = occ.len() / 2;
     let (_, c, _) = occ.select_nth_unstable(mid);
     let spacing = grid.cell / (*c as f64).sqrt();
-    (2.0 * spacing * (k.max(1) as f64).sqrt()).max(grid.cell * 1e-6)
+    spacing.max(grid.cell * 1e-6)
 }
 
 fn read_plan_file(path: &Path) -> Result<ShardPlan> {
@@ -542,6 +538,10 @@ fn check_folder(shared: &Path, plan: &ShardPlan) -> Result<()> {
         for (n2, p2, d2) in list(&path)? {
             let ok = is_temp(&n2)
                 || (!d2 && (n2 == "state.bin" || n2 == "end.json" || shard_file(&n2)))
+                || (!d2
+                    && n2
+                        .strip_prefix("halo-")
+                        .is_some_and(|r| shard_file(&format!("shard-{r}"))))
                 || (!d2 && n2.starts_with("reduce-") && n2.ends_with(".bin"))
                 || (d2 && n2.starts_with("reduce-"));
             if !ok {
@@ -841,7 +841,12 @@ pub fn step(
         std::process::id()
     ));
     let mut sum = StepSummary::default();
-    let mut halo = plan.halo;
+    // The halo the last attempt of this step ended with (replays start from it).
+    let hint = pass_dir(shared, pass).join(format!("halo-{shard}.bin"));
+    let mut halo = match read_bin(&hint, plan, pass, shard)? {
+        Some(b) if b.len() == 8 => f64::from_le_bytes(b.try_into().expect("8 bytes")),
+        _ => plan.halo,
+    };
     let diagonal = f64::from_bits(plan.diagonal_bits);
     loop {
         sum.attempts += 1;
@@ -920,12 +925,16 @@ pub fn step(
                     "a shard holding the whole cloud could not certify its points".into(),
                 ));
             }
-            Err(Error::Shard(ShardStop::Uncertified { .. })) => {
-                halo *= 2.0;
+            Err(Error::Shard(ShardStop::Uncertified { need, .. })) => {
+                // Wider by what the farthest-reaching core point lacked (its k-th
+                // distance among the loaded points bounds the true one), and at least
+                // doubled, so that the retries end.
+                halo = (halo + need * 1.01 + 1e-9 * diagonal).max(halo * 2.0);
                 // Past the diagonal the box holds the whole cloud: every face is open.
                 if halo > diagonal {
                     halo = diagonal * 2.0 + 1.0;
                 }
+                write_bin(&hint, plan, pass, shard, &halo.to_le_bytes(), &cx.temps)?;
             }
             Err(e) => return Err(e),
         }

@@ -37,7 +37,7 @@ pub enum Error {
 }
 
 /// Why a shard step stopped before the end of its pass.
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq)]
 pub enum ShardStop {
     /// The global value of reduction `key` of pass `pass` is not merged yet: its partial
     /// is written; run `merge` for it, then the step again.
@@ -51,6 +51,9 @@ pub enum ShardStop {
     Uncertified {
         /// How many core points.
         points: u64,
+        /// How much wider the loaded box must be for all of them: their k-th distance
+        /// in the loaded points (an upper bound of the true one) beyond their clearance.
+        need: f64,
     },
 }
 
@@ -60,7 +63,7 @@ impl std::fmt::Display for ShardStop {
             ShardStop::NeedsMerge { pass, key } => {
                 write!(f, "needs merge: pass {pass} key {key}")
             }
-            ShardStop::Uncertified { points } => {
+            ShardStop::Uncertified { points, .. } => {
                 write!(f, "{points} core points reach beyond the halo")
             }
         }

@@ -455,16 +455,16 @@ impl PassCx<'_> {
     pub fn reduce(&mut self, key: &str, partial: Moments) -> Result<Moments> {
         if let (Some(sh), Some(reach)) = (self.shard, self.reach.as_deref()) {
             let axes = self.store.axes();
-            let bad = (0..reach.len())
-                .filter(|&s| {
-                    let r = reach[s];
-                    sh.own[s] != 0
-                        && !r.is_nan()
-                        && !(r < sh.complete.clearance([axes[0][s], axes[1][s], axes[2][s]]))
-                })
-                .count() as u64;
+            let (mut bad, mut need) = (0u64, 0.0f64);
+            for s in (0..reach.len()).filter(|&s| sh.own[s] != 0 && !reach[s].is_nan()) {
+                let c = sh.complete.clearance([axes[0][s], axes[1][s], axes[2][s]]);
+                if !(reach[s] < c) {
+                    bad += 1;
+                    need = need.max(reach[s] - c);
+                }
+            }
             if bad > 0 {
-                return Err(Error::Shard(ShardStop::Uncertified { points: bad }));
+                return Err(Error::Shard(ShardStop::Uncertified { points: bad, need }));
             }
         }
         self.reducer.reduce(self.pass, key, partial)

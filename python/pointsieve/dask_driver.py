@@ -1,0 +1,286 @@
+"""pointsieve-dask: a sharded `pointsieve denoise` on a Dask cluster.
+
+    pointsieve-dask --scheduler local:N|ADDRESS [--shard-points N] [--shared DIR]
+                    denoise INPUT... -o OUTPUT [denoise options]
+
+The binary does the work (`pointsieve plan`, `shard`, `merge`, `write`); this module
+only schedules its steps as Dask tasks. Every step is idempotent (it rewrites only its
+own files in the shared folder), so a task lost with its worker is simply run again
+(`retries`), and the output bytes equal those of `pointsieve denoise`.
+
+A shard step that reaches a reduction whose global value is not merged yet exits with
+status 3 ("needs merge: pass P key K"): once every shard of the pass has written its
+partial, the driver runs `merge --key K` and runs those steps again (a replay).
+
+The binary is found through POINTSIEVE_BIN, else on PATH (on the client for `plan`, on
+each worker for its steps). Inputs, outputs and the shared folder must be at the same
+paths on every worker. This module does not import the compiled `pointsieve` module.
+"""
+
+import argparse
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+
+EXIT_NEEDS_MERGE = 3
+
+
+class StepFailed(Exception):
+    """A step failed in a way that may pass on a retry (I/O, a lost file)."""
+
+
+def _binary(fallback=None):
+    b = os.environ.get("POINTSIEVE_BIN") or shutil.which("pointsieve") or fallback
+    if not b:
+        raise StepFailed("pointsieve binary not found: put it on PATH or set POINTSIEVE_BIN")
+    return b
+
+
+def _maybe_kill_self(argv):
+    """Test hook: with POINTSIEVE_DASK_KILL_FLAG naming an existing file, the first shard
+    step to claim it kills its own worker process while the step runs."""
+    flag = os.environ.get("POINTSIEVE_DASK_KILL_FLAG")
+    if not flag or argv[0] != "shard":
+        return None
+    try:
+        os.rename(flag, flag + ".claimed")
+    except OSError:
+        return None
+    return True
+
+
+def run_step(fallback_bin, argv):
+    """One step of the binary on a worker. Returns ("ok", summary), ("needs", key) or
+    ("error", message) for failures that a retry cannot fix (bad input, exit 2);
+    raises StepFailed for the others, so that Dask retries them."""
+    b = _binary(fallback_bin)
+    if _maybe_kill_self(argv):
+        child = subprocess.Popen([b, *argv], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        time.sleep(0.05)
+        # The worker dies in the middle of its step (the child may finish or not).
+        os.kill(os.getpid(), signal.SIGKILL)
+        child.wait()
+    p = subprocess.run([b, *argv], capture_output=True, text=True)
+    err = p.stderr.strip()
+    if p.returncode == 0:
+        out = p.stdout.strip()
+        return ("ok", json.loads(out) if out.startswith("{") else {})
+    if p.returncode == EXIT_NEEDS_MERGE:
+        return ("needs", err.rsplit(" key ", 1)[-1])
+    msg = f"pointsieve {' '.join(argv)}: exit {p.returncode}: {err}"
+    if p.returncode == 2:
+        return ("error", msg)
+    raise StepFailed(msg)
+
+
+class Progress:
+    """One terminal line, rewritten on a terminal; plain lines otherwise."""
+
+    def __init__(self, quiet):
+        self.quiet = quiet
+        self.tty = sys.stderr.isatty()
+
+    def show(self, text, final=False):
+        if self.quiet:
+            return
+        if self.tty:
+            sys.stderr.write("\r\033[K" + text + ("\n" if final else ""))
+        elif final:
+            sys.stderr.write(text + "\n")
+        sys.stderr.flush()
+
+
+def _parse(argv):
+    ap = argparse.ArgumentParser(
+        prog="pointsieve-dask",
+        description="Run `pointsieve denoise` sharded on a Dask cluster (same output bytes).",
+    )
+    ap.add_argument("--scheduler", required=True,
+                    help="local:N (a LocalCluster of N single-threaded workers) or a scheduler address")
+    ap.add_argument("--shard-points", type=int, default=None,
+                    help="core points per shard (default: from --memory, see `pointsieve plan --help`)")
+    ap.add_argument("--shared", default=None,
+                    help="folder every worker sees, for the run's files (default: a new folder beside the output)")
+    ap.add_argument("--keep-shared", action="store_true", help="keep the shared folder after the run")
+    ap.add_argument("--resume", action="store_true",
+                    help="reuse the plan already in --shared (steps are idempotent)")
+    ap.add_argument("--retries", type=int, default=3, help="retries of a task [default: 3]")
+    ap.add_argument("--quiet", action="store_true", help="no progress on the terminal")
+    ap.add_argument("command", choices=["denoise"])
+    ap.add_argument("args", nargs=argparse.REMAINDER, help="the denoise inputs and options")
+    return ap.parse_args(argv)
+
+
+def _output_of(args):
+    for i, a in enumerate(args):
+        if a in ("-o", "--output") and i + 1 < len(args):
+            return args[i + 1]
+        if a.startswith("--output="):
+            return a.split("=", 1)[1]
+    return None
+
+
+def _client(scheduler):
+    from dask.distributed import Client, LocalCluster
+
+    if scheduler.startswith("local:"):
+        n = int(scheduler.split(":", 1)[1])
+        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                               dashboard_address=":0")
+        return Client(cluster), cluster
+    return Client(scheduler), None
+
+
+def drive(opts, progress):
+    """Runs the whole sharded denoise; returns (exit code, statistics)."""
+    binary = _binary()
+    args = list(opts.args)
+    if "--threads" not in args:
+        # Dask's workers are single-threaded: one core per step.
+        args += ["--threads", "1"]
+    out = _output_of(args)
+    if opts.shared:
+        shared = os.path.abspath(opts.shared)
+        os.makedirs(shared, exist_ok=True)
+        made = False
+    else:
+        parent = os.path.dirname(os.path.abspath(out)) if out and out != "-" else os.getcwd()
+        if out and os.path.isdir(out):
+            parent = os.path.abspath(out)
+        shared = tempfile.mkdtemp(prefix=".pointsieve-dask-", dir=parent)
+        made = True
+    stats = {"steps": 0, "replays": 0, "widened": 0, "loaded": 0, "core": 0,
+             "step_seconds": 0.0, "merge_seconds": 0.0, "merges": 0}
+    t0 = time.time()
+    try:
+        if not (opts.resume and os.path.exists(os.path.join(shared, "plan.json"))):
+            cmd = [binary, "plan", *args, "--shared", shared]
+            if opts.shard_points:
+                cmd += ["--shard-points", str(opts.shard_points)]
+            p = subprocess.run(cmd, capture_output=True, text=True)
+            if p.returncode != 0:
+                sys.stderr.write(p.stderr)
+                return p.returncode, stats
+        with open(os.path.join(shared, "plan.json")) as f:
+            plan = json.load(f)
+        nshards, ninputs = len(plan["shards"]), len(plan["inputs"])
+        stats["plan_seconds"] = time.time() - t0
+        progress.show(f"plan: {plan['participating']} points in {nshards} shards", final=True)
+        client, cluster = _client(opts.scheduler)
+        try:
+            code = _passes(client, binary, shared, nshards, ninputs, opts, progress, stats)
+        finally:
+            client.close()
+            if cluster is not None:
+                cluster.close()
+        stats["seconds"] = time.time() - t0
+        stats["shared_bytes"] = sum(
+            os.path.getsize(os.path.join(d, f)) for d, _, fs in os.walk(shared) for f in fs)
+        return code, stats
+    finally:
+        if made and not opts.keep_shared:
+            shutil.rmtree(shared, ignore_errors=True)
+
+
+def _task(client, argv, binary, retries, key):
+    return client.submit(run_step, binary, argv, key=key, retries=retries, pure=False)
+
+
+def _passes(client, binary, shared, nshards, ninputs, opts, progress, stats):
+    from dask.distributed import as_completed
+
+    run_tag = os.path.basename(shared) + "-" + str(os.getpid())
+    pass_no = 1
+    while True:
+        todo = list(range(nshards))
+        attempt = 0
+        while todo:
+            attempt += 1
+            futs = [
+                _task(client, ["shard", shared, "--shard", str(i), "--pass", str(pass_no)], binary,
+                      opts.retries, f"shard-{run_tag}-p{pass_no}-s{i}-a{attempt}")
+                for i in todo
+            ]
+            index = {f.key: i for f, i in zip(futs, todo)}
+            needs, done = {}, 0
+            for fut in as_completed(futs):
+                kind, val = fut.result()
+                stats["steps"] += 1
+                if kind == "error":
+                    sys.stderr.write(val + "\n")
+                    return 2
+                if kind == "needs":
+                    needs.setdefault(val, []).append(index[fut.key])
+                else:
+                    stats["step_seconds"] += val.get("seconds", 0.0)
+                    stats["loaded"] += val.get("loaded", 0)
+                    stats["core"] += val.get("core", 0)
+                    stats["widened"] += val.get("attempts", 1) > 1
+                done += 1
+                progress.show(f"pass {pass_no}: {done}/{len(todo)} shard steps (round {attempt})")
+            if len(needs) > 1:
+                sys.stderr.write(f"shards of pass {pass_no} ask for different merges: {sorted(needs)}\n")
+                return 1
+            todo = []
+            for key, shards in needs.items():
+                stats["replays"] += len(shards)
+                t = time.time()
+                kind, val = _task(client, ["merge", shared, "--pass", str(pass_no), "--key", key],
+                                  binary, opts.retries, f"merge-{run_tag}-p{pass_no}-{key}").result()
+                stats["merge_seconds"] += time.time() - t
+                stats["merges"] += 1
+                if kind != "ok":
+                    sys.stderr.write(str(val) + "\n")
+                    return 2
+                todo = sorted(shards)
+        t = time.time()
+        kind, end = _task(client, ["merge", shared, "--pass", str(pass_no), "--key", "end"], binary,
+                          opts.retries, f"merge-{run_tag}-p{pass_no}-end").result()
+        stats["merge_seconds"] += time.time() - t
+        stats["merges"] += 1
+        if kind != "ok":
+            sys.stderr.write(str(end) + "\n")
+            return 2
+        progress.show(f"pass {pass_no}: removed {end['removed']}, {end['alive']} alive", final=True)
+        stats["passes"] = pass_no
+        if not end["next"]:
+            break
+        pass_no += 1
+    # One task per input: tiles are written in parallel, each committed when written.
+    futs = [_task(client, ["write", shared, "--input", str(j)], binary, opts.retries,
+                  f"write-{run_tag}-{j}") for j in range(ninputs)]
+    for kind, val in client.gather(futs):
+        if kind != "ok":
+            sys.stderr.write(str(val) + "\n")
+            return 2
+    progress.show(f"wrote {ninputs} output(s)", final=True)
+    return 0
+
+
+def main(argv=None):
+    """Console entry point (`pointsieve-dask`)."""
+    opts = _parse(sys.argv[1:] if argv is None else argv)
+    progress = Progress(opts.quiet or "-q" in opts.args or "--quiet" in opts.args)
+    try:
+        code, stats = drive(opts, progress)
+    except StepFailed as e:
+        sys.stderr.write(f"pointsieve-dask: {e}\n")
+        return 1
+    except Exception as e:  # a task lost more often than Dask allows, a scheduler gone
+        sys.stderr.write(f"pointsieve-dask: {type(e).__name__}: {e}\n")
+        return 1
+    if code == 0 and not progress.quiet:
+        sys.stderr.write("pointsieve-dask: " + json.dumps(stats) + "\n")
+    if os.environ.get("POINTSIEVE_DASK_STATS"):
+        with open(os.environ["POINTSIEVE_DASK_STATS"], "w") as f:
+            json.dump(stats, f)
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())
