@@ -1,0 +1,158 @@
+"""pointsieve-dask on a LocalCluster of 3 workers: the output bytes equal `pointsieve
+denoise` (SOR; one input and four tiles; shards much smaller than the cloud), also
+when a worker process is killed in the middle of a pass; stale/foreign files, an input
+missing on the workers and a rerun over the same shared folder give a clear error or
+the same bytes.
+
+The binary: POINTSIEVE_BIN, else target/debug/pointsieve (what `cargo test` builds).
+Run: PYTHONPATH=python python -m pytest python/tests/test_dask.py
+"""
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+BIN = os.environ.get("POINTSIEVE_BIN") or str(ROOT / "target" / "debug" / "pointsieve")
+
+
+def _env(**extra):
+    env = dict(os.environ)
+    env["POINTSIEVE_BIN"] = BIN
+    env["PYTHONPATH"] = str(ROOT / "python") + os.pathsep + env.get("PYTHONPATH", "")
+    env.update(extra)
+    return env
+
+
+def ps(*args):
+    p = subprocess.run([BIN, *map(str, args)], capture_output=True, text=True)
+    assert p.returncode == 0, f"pointsieve {args}: {p.stderr}"
+    return p
+
+
+def dask(*args, env=None):
+    return subprocess.run(
+        [sys.executable, "-m", "pointsieve.dask_driver", "--scheduler", "local:3", *map(str, args)],
+        capture_output=True, text=True, env=env or _env(), timeout=900)
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    d = tmp_path_factory.mktemp("scene")
+    p = d / "scene.las"
+    ps("synth", "scene", "-o", p, "--points", 20000, "--seed", 4)
+    return p
+
+
+@pytest.fixture(scope="module")
+def tiles(tmp_path_factory, scene):
+    """The scene cut into a 2 x 2 grid of tiles (laspy keeps every record's bytes)."""
+    import laspy
+    import numpy as np
+
+    d = tmp_path_factory.mktemp("tiles")
+    las = laspy.read(scene)
+    mx, my = np.median(las.X), np.median(las.Y)
+    paths = []
+    for t in range(4):
+        sel = ((las.X >= mx).astype(int) * 2 + (las.Y >= my).astype(int)) == t
+        out = laspy.LasData(las.header)
+        out.points = las.points[sel]
+        p = d / f"tile{t}.las"
+        out.write(p)
+        paths.append(p)
+    return paths
+
+
+def test_sor_one_input_equals_denoise(tmp_path, scene):
+    want, got = tmp_path / "want.las", tmp_path / "got.las"
+    ps("denoise", scene, "-o", want, "--method", "sor", "--passes", "2", "-q")
+    r = dask("--shard-points", 1500, "denoise", scene, "-o", got, "--method", "sor", "--passes", "2")
+    assert r.returncode == 0, r.stderr
+    assert "shards" in r.stderr and "pass 1" in r.stderr
+    assert got.read_bytes() == want.read_bytes()
+    # The shared folder (beside the output) is removed after a run.
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".pointsieve-dask-")]
+
+
+def test_sor_four_tiles_equal_denoise(tmp_path, tiles):
+    want, got = tmp_path / "want", tmp_path / "got"
+    want.mkdir()
+    got.mkdir()
+    ps("denoise", *tiles, "-o", want, "--method", "sor", "--mode", "classify", "-q")
+    r = dask("--shard-points", 1500, "denoise", *tiles, "-o", got, "--method", "sor", "--mode", "classify")
+    assert r.returncode == 0, r.stderr
+    for t in tiles:
+        assert (got / t.name).read_bytes() == (want / t.name).read_bytes(), t.name
+
+
+def test_shift_method_is_refused_clearly(tmp_path, scene):
+    r = dask("denoise", scene, "-o", tmp_path / "o.las")
+    assert r.returncode == 2
+    assert "only --method sor" in r.stderr
+    assert not (tmp_path / "o.las").exists()
+
+
+def test_worker_killed_mid_pass_gives_the_same_bytes(tmp_path, scene):
+    want, got = tmp_path / "want.las", tmp_path / "got.las"
+    ps("denoise", scene, "-o", want, "--method", "sor", "-q")
+    flag = tmp_path / "kill-one-worker"
+    flag.write_text("the first shard step to claim this kills its worker\n")
+    r = dask("--shard-points", 1500, "denoise", scene, "-o", got, "--method", "sor",
+             env=_env(POINTSIEVE_DASK_KILL_FLAG=str(flag)))
+    assert r.returncode == 0, r.stderr
+    assert not flag.exists() and Path(str(flag) + ".claimed").exists(), "no worker was killed"
+    assert got.read_bytes() == want.read_bytes()
+
+
+def test_foreign_file_in_shared_folder_is_named(tmp_path, scene):
+    shared = tmp_path / "shared"
+    (shared / "pass-1").mkdir(parents=True)
+    (shared / "pass-1" / "old-notes.bin").write_bytes(b"x")
+    r = dask("--shared", shared, "--shard-points", 1500, "denoise", scene, "-o", tmp_path / "o.las",
+             "--method", "sor")
+    assert r.returncode == 2, r.stderr
+    assert "old-notes.bin" in r.stderr and "stale or foreign" in r.stderr
+    assert not (tmp_path / "o.las").exists()
+
+
+def test_stale_run_in_shared_folder_is_refused(tmp_path, scene):
+    shared = tmp_path / "shared"
+    r = dask("--shared", shared, "--keep-shared", "--shard-points", 1500, "denoise", scene,
+             "-o", tmp_path / "a.las", "--method", "sor")
+    assert r.returncode == 0, r.stderr
+    # Another configuration over the same folder: the old run's files are not mixed in.
+    r = dask("--shared", shared, "--shard-points", 1500, "denoise", scene, "-o", tmp_path / "b.las",
+             "--method", "sor", "--k", "6")
+    assert r.returncode == 2
+    assert "plan.json" in r.stderr and "another run" in r.stderr
+    assert not (tmp_path / "b.las").exists()
+
+
+def test_rerun_over_the_same_folder_gives_the_same_bytes(tmp_path, scene):
+    shared, out = tmp_path / "shared", tmp_path / "o.las"
+    args = ["--shared", shared, "--keep-shared", "--shard-points", 1500, "denoise", scene, "-o", out,
+            "--method", "sor", "--mode", "score"]
+    r = dask(*args)
+    assert r.returncode == 0, r.stderr
+    first = out.read_bytes()
+    out.unlink()
+    r = dask("--resume", *args)  # every step runs a second time over its own files
+    assert r.returncode == 0, r.stderr
+    assert out.read_bytes() == first
+
+
+def test_input_missing_on_the_workers_is_named(tmp_path, scene):
+    local = tmp_path / "in.las"
+    local.write_bytes(scene.read_bytes())
+    shared, out = tmp_path / "shared", tmp_path / "o.las"
+    shared.mkdir()
+    ps("plan", local, "-o", out, "--method", "sor", "--shared", shared, "--shard-points", 1500)
+    local.unlink()  # as if the workers did not see the file
+    r = dask("--shared", shared, "--resume", "denoise", local, "-o", out, "--method", "sor")
+    assert r.returncode == 2, r.stderr
+    assert str(local) in r.stderr and "missing" in r.stderr
+    assert not out.exists()
