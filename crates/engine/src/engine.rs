@@ -266,10 +266,11 @@ impl Engine {
     ) -> Result<(PassReport, PassEnd)> {
         let tp = Instant::now();
         progress.stage(&format!("pass {pass}"), 0);
-        let own_alive = self.own_alive();
-        let mut alive = Moments::default();
-        alive.n = own_alive;
-        let alive = reduce.reduce(pass, "alive", alive)?.n;
+        let own_alive = Moments {
+            n: self.own_alive(),
+            ..Moments::default()
+        };
+        let alive = reduce.reduce(pass, "alive", own_alive)?.n;
         let mut pr = PassReport {
             pass,
             alive,
@@ -458,7 +459,8 @@ impl PassCx<'_> {
             let (mut bad, mut need) = (0u64, 0.0f64);
             for s in (0..reach.len()).filter(|&s| sh.own[s] != 0 && !reach[s].is_nan()) {
                 let c = sh.complete.clearance([axes[0][s], axes[1][s], axes[2][s]]);
-                if !(reach[s] < c) {
+                // Certified only if strictly nearer (a NaN clearance never certifies).
+                if reach[s].partial_cmp(&c) != Some(std::cmp::Ordering::Less) {
                     bad += 1;
                     need = need.max(reach[s] - c);
                 }
