@@ -24,7 +24,10 @@
 //! id (the loaded points keep their id order), and the reductions are the engine's
 //! fixed-point sums, so every value equals the one-machine value bit for bit.
 //!
-//! Supported: `--method sor` (the shift method and radius are refused by `plan`).
+//! Supported: `--method sor` and `--method shift --threshold paper` (the adaptive
+//! default and radius are refused by `plan`). For the shift method a core point's
+//! score is accepted only if no point within steps + 1 hops along the k-NN lists has
+//! an uncertified list (its smoothing steps and its normal read those points).
 //! Every file carries the run id (a hash of the arguments and the inputs' identities);
 //! a file of another run, or an unknown file, in the shared folder is an error naming it.
 
@@ -179,8 +182,20 @@ fn identity(path: &Path) -> Result<PlanInput> {
 /// The configuration of a sharded run: what `plan` refuses beyond `denoise`'s checks.
 fn check_supported(cfg: &Config, op: &OutputPlan) -> Result<()> {
     let no = |what: &str| Err(Error::Config(format!("sharded runs: {what}")));
-    if !matches!(cfg.params.method, Method::Sor(_)) {
-        return no("only --method sor is supported so far (shift and radius are not)");
+    match &cfg.params.method {
+        Method::Sor(_) => {}
+        Method::Shift(p) if p.rule == crate::config::ShiftRule::Paper => {}
+        Method::Shift(_) => {
+            return no(
+                "--method shift is supported with --threshold paper only (the adaptive default's cluster, density and plane phases are not sharded yet)",
+            );
+        }
+        Method::Radius(_) => {
+            return no("--method radius is not supported (use sor, or shift --threshold paper)");
+        }
+    }
+    if cfg.output.mode == Mode::Smooth {
+        return no("--mode smooth is not supported");
     }
     if cfg.report.is_some() || cfg.plot.is_some() {
         return no("--report and --plot are not supported");
@@ -314,7 +329,12 @@ pub fn plan(
         base += inp.count() as usize;
     }
     let shards = cut(&grid, &counts, target);
-    let halo = first_halo(&grid, &counts);
+    // The shift method's values reach steps + 2 lists away (smoothing, normals).
+    let reach = match &cfg.params.method {
+        Method::Shift(p) => (p.steps() + 2) as f64,
+        _ => 1.0,
+    };
+    let halo = first_halo(&grid, &counts) * reach;
     let mut id_text = format!("{FORMAT}\0{}\0", args.join("\0"));
     for i in &ids {
         id_text += &format!(
@@ -827,6 +847,7 @@ pub fn step(
         ))
     })?;
     check_pass_runs(shared, plan, pass)?;
+    check_supported(cfg, &OutputPlan::make(cfg)?)?;
     let before = states_after(shared, plan, pass - 1)?;
     let inputs: Vec<Source> = plan
         .inputs

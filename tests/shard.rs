@@ -151,7 +151,8 @@ fn plan(args: &[&str], shared: &Path, shard_points: usize) -> Output {
 }
 
 /// One 50k-point scene in shards of about 2,000 points: SOR (one pass, and two passes
-/// with scores) gives the bytes of `denoise`.
+/// with scores) and the shift method with the paper's rule (two passes) give the bytes
+/// of `denoise`.
 #[test]
 fn sor_sharded_equals_denoise_on_one_input() {
     let t = TempDir::new("shard-one");
@@ -179,14 +180,15 @@ fn sor_sharded_equals_denoise_on_one_input() {
             std::fs::read(&got).unwrap() == std::fs::read(&want).unwrap(),
             "{name}: sharded output differs from denoise ({d:?})"
         );
-        if name == "score2" {
+        if name != "remove" {
             assert_eq!(d.passes, 2, "{d:?}");
         }
     }
 }
 
 /// Four tiles (a 2 x 2 split of one scene) in shards of about 2,000 points, written one
-/// input at a time: the bytes of `denoise` on the same tiles.
+/// input at a time: the bytes of `denoise` on the same tiles, for SOR and for the shift
+/// method with the paper's rule.
 #[test]
 fn sor_sharded_equals_denoise_on_four_tiles() {
     let t = TempDir::new("shard-tiles");
@@ -260,10 +262,10 @@ fn sharded_runs_refuse_stale_foreign_and_changed_files() {
     ]);
     assert_eq!(code(&o), Some(2), "{}", err(&o));
     assert!(std::fs::read_dir(&shared).unwrap().next().is_none());
-    // Not sharded yet: the shift method.
+    // Not sharded yet: the shift method's adaptive default.
     let o = run(&["plan", s(&scene), "-o", s(&out), "--shared", s(&shared)]);
     assert_eq!(code(&o), Some(2));
-    assert!(err(&o).contains("only --method sor"), "{}", err(&o));
+    assert!(err(&o).contains("--threshold paper only"), "{}", err(&o));
 
     plan(
         &[s(&scene), "-o", s(&out), "--method", "sor"],

@@ -451,9 +451,25 @@ pub struct PassCx<'a> {
 impl PassCx<'_> {
     /// The global value of reduction `key` of this pass from this process's partial
     /// (the identity in a one-machine run). In a shard, the owned points' values must be
-    /// exact first: an owned point whose k-th neighbour of this pass lies beyond the
-    /// complete box fails the reduction with [`ShardStop::Uncertified`].
+    /// exact first: an owned point whose k-th neighbour of this pass's sweeps lies beyond
+    /// the complete box fails the reduction with [`ShardStop::Uncertified`].
     pub fn reduce(&mut self, key: &str, partial: Moments) -> Result<Moments> {
+        self.certify_reach()?;
+        self.reducer.reduce(self.pass, key, partial)
+    }
+
+    /// Like [`PassCx::reduce`], for values computed over the graph: an owned point's
+    /// value is exact only if no point within `hops` hops along the k-NN lists (itself
+    /// included, 0 hops) has a list that reaches beyond the complete box. (A value
+    /// computed from the neighbours' values of the step before, hop by hop: the shift
+    /// method's smoothing steps and its normals.)
+    pub fn reduce_graph(&mut self, key: &str, partial: Moments, hops: usize) -> Result<Moments> {
+        self.certify_reach()?;
+        self.certify_graph(hops)?;
+        self.reducer.reduce(self.pass, key, partial)
+    }
+
+    fn certify_reach(&self) -> Result<()> {
         if let (Some(sh), Some(reach)) = (self.shard, self.reach.as_deref()) {
             let axes = self.store.axes();
             let (mut bad, mut need) = (0u64, 0.0f64);
@@ -469,7 +485,58 @@ impl PassCx<'_> {
                 return Err(Error::Shard(ShardStop::Uncertified { points: bad, need }));
             }
         }
-        self.reducer.reduce(self.pass, key, partial)
+        Ok(())
+    }
+
+    fn certify_graph(&self, hops: usize) -> Result<()> {
+        let (Some(sh), Some(g)) = (self.shard, self.graph.as_deref()) else {
+            return Ok(());
+        };
+        let (k, alive) = (g.graph.k, g.alive.as_slice());
+        let (nbr, len) = g.graph.arrays();
+        let axes = self.store.axes();
+        let at = |s: usize| [axes[0][s], axes[1][s], axes[2][s]];
+        let whole = sh.complete.is_everything();
+        // Hop 0: lists that may differ from the cloud's (a k-th neighbour not strictly
+        // nearer than the box's nearest face, or fewer than k alive points loaded).
+        let mut bad: Vec<u8> = (0..alive.len())
+            .into_par_iter()
+            .map(|s| {
+                if alive[s] == 0 || whole {
+                    return 0;
+                }
+                let l = len[s] as usize;
+                if l < k || k == 0 {
+                    return 1;
+                }
+                let kth =
+                    pointsieve_core::points::dist2(at(s), at(nbr[s * k + l - 1].index())).sqrt();
+                let c = sh.complete.clearance(at(s));
+                (kth.partial_cmp(&c) != Some(std::cmp::Ordering::Less)) as u8
+            })
+            .collect();
+        for _ in 0..hops {
+            let prev = bad;
+            bad = (0..alive.len())
+                .into_par_iter()
+                .map(|s| {
+                    let l = len[s] as usize;
+                    (prev[s] != 0 || nbr[s * k..s * k + l].iter().any(|j| prev[j.index()] != 0))
+                        as u8
+                })
+                .collect();
+        }
+        let n = (0..alive.len())
+            .filter(|&s| alive[s] != 0 && sh.own[s] != 0 && bad[s] != 0)
+            .count() as u64;
+        if n > 0 {
+            // No bound on how far: the step doubles its halo.
+            return Err(Error::Shard(ShardStop::Uncertified {
+                points: n,
+                need: 0.0,
+            }));
+        }
+        Ok(())
     }
 
     /// True if slot `s` counts in this process's partials (every slot outside a
@@ -728,7 +795,20 @@ impl PassCx<'_> {
             },
         )?;
         self.resolved += resolved;
-        let moments = graph.kth_moments(self.store.axes(), sh.alive.as_slice(), &self.fp);
+        let moments = match self.shard {
+            None => graph.kth_moments(self.store.axes(), sh.alive.as_slice(), &self.fp),
+            Some(v) => {
+                // A shard's partial: its own alive points only.
+                let own: Vec<u8> = sh
+                    .alive
+                    .as_slice()
+                    .iter()
+                    .zip(&v.own)
+                    .map(|(a, o)| a & o)
+                    .collect();
+                graph.kth_moments(self.store.axes(), &own, &self.fp)
+            }
+        };
         Ok((moments, n_stale))
     }
 
@@ -770,12 +850,15 @@ impl PassCx<'_> {
         let ids = self.store.ids();
         let state = self.state;
         let alive = |s: usize| state[ids[s].index()].is_alive();
+        let own = self.shard.map(|v| v.own.as_slice());
         let score = self.score.as_mut_slice();
         let mut m = Moments::default();
         for s in 0..ids.len() {
             if alive(s) {
                 score[s] = values[s];
-                m.push(self.fp.quantise(values[s]));
+                if own.is_none_or(|o| o[s] != 0) {
+                    m.push(self.fp.quantise(values[s]));
+                }
             }
         }
         if let (Some(sm), Some(out)) = (smoothed, self.smoothed.as_deref_mut()) {

@@ -392,6 +392,8 @@ impl Detector for Shift {
         // Bring the graph up to date (ε from its k-th distances), then the method over
         // the whole graph.
         let (m1, queries) = cx.update_graph(halo)?;
+        // ε: the mean k-th distance, exact once each list is.
+        let m1 = cx.reduce_graph("eps", m1, 0)?;
         cx.report.knn_queries = queries;
         let eps = m1.mean(cx.fp());
         cx.report.eps = eps;
@@ -427,6 +429,9 @@ impl Detector for Shift {
         }
         let keep = cx.smooth_only().then(|| self.work.smoothed());
         let m2 = cx.put_scores(self.work.scores(), keep);
+        // A shift depends on the lists of every point its smoothing steps reach, and its
+        // normal on its neighbours' smoothed positions: one hop more.
+        let m2 = cx.reduce_graph("shift-scores", m2, self.p.steps() + 1)?;
         let (mean, sd) = (m2.mean(cx.fp()), m2.std_dev(cx.fp()));
         cx.report.mean = mean;
         cx.report.std_dev = sd;
