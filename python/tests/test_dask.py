@@ -1,5 +1,6 @@
 """pointsieve-dask on a LocalCluster of 3 workers: the output bytes equal `pointsieve
-denoise` (SOR; one input and four tiles; shards much smaller than the cloud), also
+denoise` (SOR and the shift method with the paper's rule; one input and four tiles;
+shards much smaller than the cloud; the adaptive default is refused), also
 when a worker process is killed in the middle of a pass; stale/foreign files, an input
 missing on the workers and a rerun over the same shared folder give a clear error or
 the same bytes.
@@ -67,10 +68,15 @@ def tiles(tmp_path_factory, scene):
     return paths
 
 
-def test_sor_one_input_equals_denoise(tmp_path, scene):
+SOR = ["--method", "sor", "--passes", "2"]
+SHIFT = ["--method", "shift", "--threshold", "paper", "--passes", "2"]
+
+
+@pytest.mark.parametrize("method", [SOR, SHIFT], ids=["sor", "shift-paper"])
+def test_one_input_equals_denoise(tmp_path, scene, method):
     want, got = tmp_path / "want.las", tmp_path / "got.las"
-    ps("denoise", scene, "-o", want, "--method", "sor", "--passes", "2", "-q")
-    r = dask("--shard-points", 1500, "denoise", scene, "-o", got, "--method", "sor", "--passes", "2")
+    ps("denoise", scene, "-o", want, *method, "-q")
+    r = dask("--shard-points", 1500, "denoise", scene, "-o", got, *method)
     assert r.returncode == 0, r.stderr
     assert "shards" in r.stderr and "pass 1" in r.stderr
     assert got.read_bytes() == want.read_bytes()
@@ -78,21 +84,22 @@ def test_sor_one_input_equals_denoise(tmp_path, scene):
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".pointsieve-dask-")]
 
 
-def test_sor_four_tiles_equal_denoise(tmp_path, tiles):
+@pytest.mark.parametrize("method", [SOR, SHIFT], ids=["sor", "shift-paper"])
+def test_four_tiles_equal_denoise(tmp_path, tiles, method):
     want, got = tmp_path / "want", tmp_path / "got"
     want.mkdir()
     got.mkdir()
-    ps("denoise", *tiles, "-o", want, "--method", "sor", "--mode", "classify", "-q")
-    r = dask("--shard-points", 1500, "denoise", *tiles, "-o", got, "--method", "sor", "--mode", "classify")
+    ps("denoise", *tiles, "-o", want, *method, "--mode", "classify", "-q")
+    r = dask("--shard-points", 1500, "denoise", *tiles, "-o", got, *method, "--mode", "classify")
     assert r.returncode == 0, r.stderr
     for t in tiles:
         assert (got / t.name).read_bytes() == (want / t.name).read_bytes(), t.name
 
 
-def test_shift_method_is_refused_clearly(tmp_path, scene):
+def test_adaptive_default_is_refused_clearly(tmp_path, scene):
     r = dask("denoise", scene, "-o", tmp_path / "o.las")
     assert r.returncode == 2
-    assert "only --method sor" in r.stderr
+    assert "--threshold paper only" in r.stderr
     assert not (tmp_path / "o.las").exists()
 
 
