@@ -220,11 +220,12 @@ fn run(
                 pointsieve::shard::step(&cfg, &a.shared, &plan, a.shard, a.pass, &cx)
             })?;
             println!(
-                "{{\"shard\": {}, \"pass\": {}, \"core\": {}, \"loaded\": {}, \"attempts\": {}, \"halo\": {}, \"removed\": {}, \"reductions\": {}, \"seconds\": {:.3}}}",
+                "{{\"shard\": {}, \"pass\": {}, \"core\": {}, \"loaded\": {}, \"read\": {}, \"attempts\": {}, \"halo\": {}, \"removed\": {}, \"reductions\": {}, \"seconds\": {:.3}}}",
                 a.shard,
                 a.pass,
                 s.core,
                 s.loaded,
+                s.read,
                 s.attempts,
                 s.halo,
                 s.removed,

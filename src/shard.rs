@@ -70,6 +70,22 @@ pub struct PlanInput {
     pub head_hash: String,
     /// Records.
     pub count: u64,
+    /// Bounds of its participating points about the origin, as f64 bits (an empty
+    /// input has lo > hi): a step reads only the inputs that reach its loaded box.
+    pub lo_bits: [u64; 3],
+    /// Upper bounds, as f64 bits.
+    pub hi_bits: [u64; 3],
+}
+
+impl PlanInput {
+    /// True if some of its participating points may lie in the closed box `[lo, hi]`.
+    fn reaches(&self, lo: [f64; 3], hi: [f64; 3]) -> bool {
+        let (a, b) = (
+            self.lo_bits.map(f64::from_bits),
+            self.hi_bits.map(f64::from_bits),
+        );
+        (0..3).all(|x| a[x] <= hi[x] && b[x] >= lo[x])
+    }
 }
 
 /// One shard: a box of cells of the plan's coarse grid; its core points are the points
@@ -176,6 +192,8 @@ fn identity(path: &Path) -> Result<PlanInput> {
         mtime_ns,
         head_hash: format!("{:016x}", fnv(&head, FNV0)),
         count: 0,
+        lo_bits: [0; 3],
+        hi_bits: [0; 3],
     })
 }
 
@@ -263,8 +281,11 @@ pub fn plan(
     let mut hi = [f64::NEG_INFINITY; 3];
     let mut base = 0usize;
     let mut participating = 0u64;
+    let mut bounds: Vec<([f64; 3], [f64; 3])> = Vec::new();
     for inp in &inputs {
         let rl = inp.record_len();
+        let mut ilo = [f64::INFINITY; 3];
+        let mut ihi = [f64::NEG_INFINITY; 3];
         inp.for_each_block(|first, block| {
             cx.cancel.check()?;
             for (r, rec) in block.chunks_exact(rl).enumerate() {
@@ -288,14 +309,25 @@ pub fn plan(
                 } else {
                     participating += 1;
                     for a in 0..3 {
-                        lo[a] = lo[a].min(p[a]);
-                        hi[a] = hi[a].max(p[a]);
+                        ilo[a] = ilo[a].min(p[a]);
+                        ihi[a] = ihi[a].max(p[a]);
                     }
                 }
             }
             Ok(())
         })?;
+        for a in 0..3 {
+            lo[a] = lo[a].min(ilo[a]);
+            hi[a] = hi[a].max(ihi[a]);
+        }
+        bounds.push((ilo, ihi));
         base += inp.count() as usize;
+    }
+    // About the origin, by the subtraction the steps make (rounding is monotone, so
+    // every point's coordinates lie within these bounds).
+    for (id, (ilo, ihi)) in ids.iter_mut().zip(&bounds) {
+        id.lo_bits = [0, 1, 2].map(|a| (ilo[a] - lo[a]).to_bits());
+        id.hi_bits = [0, 1, 2].map(|a| (ihi[a] - lo[a]).to_bits());
     }
     if participating == 0 {
         lo = [0.0; 3];
@@ -495,6 +527,8 @@ pub fn load(shared: &Path) -> Result<ShardPlan> {
         }
         let mut now = identity(&i.path)?;
         now.count = i.count;
+        now.lo_bits = i.lo_bits;
+        now.hi_bits = i.hi_bits;
         if now != *i {
             return Err(Error::bad(
                 &i.path,
@@ -753,6 +787,54 @@ fn states_after(shared: &Path, plan: &ShardPlan, pass: usize) -> Result<Vec<u8>>
     Ok(b)
 }
 
+/// The states after pass `pass` mapped (only the pages of the records a step reads are
+/// read from the shared folder), header checked.
+fn map_states(
+    shared: &Path,
+    plan: &ShardPlan,
+    pass: usize,
+) -> Result<impl std::ops::Deref<Target = [u8]>> {
+    let path = if pass == 0 {
+        shared.join("state-0.bin")
+    } else {
+        pass_dir(shared, pass).join("state.bin")
+    };
+    let file = std::fs::File::open(&path).map_err(|e| {
+        if e.kind() == std::io::ErrorKind::NotFound {
+            Error::bad(
+                &path,
+                format!(
+                    "missing: pass {pass} has not been merged (run merge --pass {pass} --key end)"
+                ),
+            )
+        } else {
+            Error::io(&path, e)
+        }
+    })?;
+    let map = pointsieve_io::mmap::map_file(&path, &file)?
+        .ok_or_else(|| Error::bad(&path, "empty state file"))?;
+    let b = &map[..];
+    if b.len() as u64 != HEADER as u64 + plan.points || &b[..8] != MAGIC {
+        return Err(Error::bad(
+            &path,
+            "truncated or not a state file of a sharded run",
+        ));
+    }
+    let u = |o: usize| u64::from_le_bytes(b[o..o + 8].try_into().expect("8 bytes"));
+    if u(8) != plan.run_id() || u(16) != pass as u64 {
+        return Err(Error::bad(
+            &path,
+            format!(
+                "belongs to run {:016x} pass {}, not {} pass {pass} (stale or foreign): remove it",
+                u(8),
+                u(16),
+                plan.run
+            ),
+        ));
+    }
+    Ok(map)
+}
+
 fn read_end(shared: &Path, plan: &ShardPlan, pass: usize) -> Result<Option<PassEndFile>> {
     let path = pass_dir(shared, pass).join("end.json");
     let text = match std::fs::read_to_string(&path) {
@@ -810,6 +892,8 @@ pub struct StepSummary {
     pub core: u64,
     /// Points loaded in the last attempt (core and halo).
     pub loaded: u64,
+    /// Records read in the last attempt (of the inputs that reach the loaded box).
+    pub read: u64,
     /// Attempts (1 + reloads with a doubled halo).
     pub attempts: u32,
     /// The halo of the last attempt.
@@ -848,7 +932,8 @@ pub fn step(
     })?;
     check_pass_runs(shared, plan, pass)?;
     check_supported(cfg, &OutputPlan::make(cfg)?)?;
-    let before = states_after(shared, plan, pass - 1)?;
+    let map = map_states(shared, plan, pass - 1)?;
+    let before = &map[HEADER..];
     let inputs: Vec<Source> = plan
         .inputs
         .iter()
@@ -879,7 +964,13 @@ pub fn step(
         let mut gid: Vec<u64> = Vec::new();
         let mut core: Vec<bool> = Vec::new();
         let mut base = 0u64;
-        for inp in &inputs {
+        sum.read = 0;
+        for (inp, planned) in inputs.iter().zip(&plan.inputs) {
+            if !planned.reaches(lo, hi) {
+                base += inp.count();
+                continue;
+            }
+            sum.read += inp.count();
             let rl = inp.record_len();
             inp.for_each_block(|first, block| {
                 cx.cancel.check()?;
@@ -1236,8 +1327,11 @@ pub fn write(
         )));
     }
     let last = last_pass(shared, plan)?;
-    let raw = states_after(shared, plan, last)?;
-    let state: Vec<PointState> = raw.into_iter().map(PointState::from_byte).collect();
+    let map = map_states(shared, plan, last)?;
+    let state: Vec<PointState> = map[HEADER..]
+        .iter()
+        .map(|&b| PointState::from_byte(b))
+        .collect();
     let score = if cfg.output.mode == Mode::Score {
         // The last score computed for each point, pass after pass (as the engine's
         // score array keeps it).

@@ -38,6 +38,8 @@ struct Driven {
     widened: usize,
     /// Steps whose core was smaller than their load (a halo crossing a shard border).
     with_halo: usize,
+    /// Fewest records a finished step read (it skips inputs that do not reach its box).
+    min_read: f64,
 }
 
 fn field(out: &Output, name: &str) -> f64 {
@@ -60,6 +62,7 @@ fn drive(shared: &Path, per_input: Option<usize>) -> Driven {
         serde_json::from_str(&std::fs::read_to_string(shared.join("plan.json")).unwrap()).unwrap();
     let mut d = Driven {
         shards: plan["shards"].as_array().unwrap().len(),
+        min_read: f64::INFINITY,
         ..Driven::default()
     };
     let mut pass = 1;
@@ -87,6 +90,7 @@ fn drive(shared: &Path, per_input: Option<usize>) -> Driven {
                         if field(&o, "loaded") > field(&o, "core") {
                             d.with_halo += 1;
                         }
+                        d.min_read = d.min_read.min(field(&o, "read"));
                     }
                     Some(3) => {
                         let err = String::from_utf8_lossy(&o.stderr);
