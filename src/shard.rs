@@ -417,6 +417,7 @@ pub fn plan(
     check_folder(shared, &plan)?;
     let bytes: Vec<u8> = state.iter().map(|s| s.byte()).collect();
     write_bin(&shared.join("state-0.bin"), &plan, 0, 0, &bytes, &cx.temps)?;
+    known_alive(shared, &plan, 1, participating, &cx.temps)?;
     let mut text = serde_json::to_string_pretty(&plan).expect("plan serialises");
     text.push('\n');
     write_file(&pj, text.as_bytes(), &cx.temps)?;
@@ -1261,6 +1262,25 @@ pub fn merge(
         n: removed,
         seconds: t0.elapsed().as_secs_f64(),
     })
+}
+
+/// Writes the merged alive count of pass `pass` (the engine's first reduction of every
+/// pass) where `merge` would: it is known once the states before the pass are (the sum
+/// of the shards' owned alive points is every alive point), so the steps need no round
+/// for it.
+fn known_alive(
+    shared: &Path,
+    plan: &ShardPlan,
+    pass: usize,
+    alive: u64,
+    temps: &Temps,
+) -> Result<()> {
+    let m = Moments {
+        n: alive,
+        ..Moments::default()
+    };
+    let path = pass_dir(shared, pass).join("reduce-alive.bin");
+    write_bin(&path, plan, pass, usize::MAX, &moments_bytes(&m), temps)
 }
 
 /// A shard's result: (end kind, scored, threshold bits) and its records.

@@ -276,11 +276,12 @@ fn sharded_runs_refuse_stale_foreign_and_changed_files() {
         &shared,
         1500,
     );
-    // A step before its merge exits 3 and names the reduction.
+    // A step before its merge exits 3 and names the reduction (the alive count is
+    // known from the plan: the first merge a step needs is the score moments').
     let o = run(&["shard", s(&shared), "--shard", "0", "--pass", "1"]);
     assert_eq!(code(&o), Some(3), "{}", err(&o));
     assert!(
-        err(&o).contains("needs merge: pass 1 key alive"),
+        err(&o).contains("needs merge: pass 1 key sor-scores"),
         "{}",
         err(&o)
     );
