@@ -26,6 +26,7 @@ pub mod memory;
 pub mod plan;
 pub mod report;
 pub mod run;
+pub mod shard;
 pub mod stale;
 pub mod stdin;
 pub mod synth;
