@@ -10,7 +10,7 @@ use std::path::PathBuf;
 
 /// Default memory budget for every method. SOR and radius run as fast with it as with
 /// gigabytes; the shift method 3 % slower than with 1 GiB at 20M points, for 42 instead of
-/// 621 MB of heap (BENCHMARKS.md §8), so it no longer defaults to a quarter of RAM.
+/// 621 MB of heap (benches/results/BENCHMARKS-2026-12-14-to-17.md §8), so it no longer defaults to a quarter of RAM.
 pub const DEFAULT_MEMORY: u64 = 64 << 20;
 
 /// The detector (`--method`).

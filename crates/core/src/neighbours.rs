@@ -13,7 +13,7 @@
 //! their own bound. All distances are computed here with [`dist2`], and the box bounds
 //! are exact lower bounds of it in floating point, so ties at the cut-off are settled
 //! without any slack. (It replaced kiddo, which answered one query at a time and
-//! allocated per query: BENCHMARKS.md §8.)
+//! allocated per query: benches/results/BENCHMARKS-2026-12-14-to-17.md §8.)
 
 use crate::points::{Points, dist2};
 use rayon::prelude::*;
