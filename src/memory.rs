@@ -9,10 +9,10 @@
 use crate::config::{self, Params};
 use crate::run::{EngineRun, Points, RunContext, ScratchDir, in_pool, run_engine, unusable};
 use pointsieve_core::ids::PointState;
-use pointsieve_core::stats::FixedPoint;
 use pointsieve_core::{Error, Result};
 use pointsieve_engine::report::PassReport;
 use pointsieve_engine::scratch::Scratch;
+use pointsieve_io::source::{float_step, threshold_floor};
 use std::path::PathBuf;
 
 /// How an in-memory run is done.
@@ -78,13 +78,6 @@ pub struct PointsResult {
     pub quantum: f64,
     /// Points that took part.
     pub participating: u64,
-}
-
-/// The step of f64 coordinates at magnitude `max_abs`: 4 ulps, what a PLY of doubles
-/// gets (`Source::quantum`), so its threshold floor of half a step is two ulps.
-fn f64_step(max_abs: f64) -> f64 {
-    let m = max_abs.abs().max(f64::MIN_POSITIVE);
-    4.0 * 2f64.powi(m.log2().floor() as i32 - 52)
 }
 
 /// Denoises `xyz` (absolute coordinates, one row a point); `ignore[i]` marks a point
@@ -187,13 +180,10 @@ fn denoise_in(
             participating,
         },
         |diagonal| {
-            // Source::floor_quantum: at least two units of the exact merges.
-            let max_abs = (0..3).fold(0.0f64, |m, a| m.max(lo[a].abs()).max(hi[a].abs()));
-            let unit = FixedPoint::for_extent(diagonal).unit;
-            floor = how
-                .quantum
-                .unwrap_or_else(|| f64_step(max_abs))
-                .max(2.0 * unit);
+            // As Source::floor_quantum, with the step of a PLY of doubles by default.
+            floor = threshold_floor(lo, hi, diagonal, |max_abs| {
+                how.quantum.unwrap_or_else(|| float_step(max_abs, 52))
+            });
             floor
         },
         scratch,
@@ -207,16 +197,4 @@ fn denoise_in(
         quantum: floor,
         participating,
     })
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn f64_step_is_four_ulps() {
-        assert_eq!(f64_step(1.0), 4.0 * f64::EPSILON);
-        assert_eq!(f64_step(1000.0), 4.0 * (512.0 * f64::EPSILON));
-        assert!(f64_step(0.0) > 0.0);
-    }
 }

@@ -581,8 +581,8 @@ fn run_with_scratch(
     Ok(report)
 }
 
-/// A small file (report, plot, map) staged beside its final path.
-fn stage_bytes(path: &Path, bytes: &[u8], temps: &Temps) -> Result<Staged> {
+/// A small file (report, plot, map, a shard step's file) staged beside its final path.
+pub(crate) fn stage_bytes(path: &Path, bytes: &[u8], temps: &Temps) -> Result<Staged> {
     let (st, mut f) = Staged::create(path, temps)?;
     f.write_all(bytes)
         .and_then(|_| f.sync_all())

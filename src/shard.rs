@@ -44,9 +44,8 @@ use pointsieve_engine::scratch::Scratch;
 use pointsieve_engine::store::Grid;
 use pointsieve_engine::{Engine, EngineOptions, Store};
 use pointsieve_io::output::{self, Decisions, WriteCx};
-use pointsieve_io::{Source, Staged, Temps};
+use pointsieve_io::{Source, Temps};
 use serde::{Deserialize, Serialize};
-use std::io::Write as _;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -615,11 +614,7 @@ fn check_folder(shared: &Path, plan: &ShardPlan) -> Result<()> {
 }
 
 fn write_file(path: &Path, bytes: &[u8], temps: &Temps) -> Result<()> {
-    let (st, mut f) = Staged::create(path, temps)?;
-    f.write_all(bytes)
-        .and_then(|_| f.sync_all())
-        .map_err(|e| Error::io(path, e))?;
-    st.commit()
+    crate::run::stage_bytes(path, bytes, temps)?.commit()
 }
 
 /// Writes `body` under the header of the run, staged and renamed into place (a rerun

@@ -126,21 +126,6 @@ fn real_autzen_output_is_faithful() {
     check_real_file("autzen_trim.laz");
 }
 
-fn synth(t: &TempDir, kind: &str, n: usize, seed: u64) -> std::path::PathBuf {
-    let p = t.join(&format!("{kind}-{n}-{seed}.las"));
-    ok(&[
-        "synth",
-        kind,
-        "-o",
-        p.to_str().unwrap(),
-        "--points",
-        &n.to_string(),
-        "--seed",
-        &seed.to_string(),
-    ]);
-    p
-}
-
 fn denoise_bytes(input: &[&Path], out: &Path, extra: &[&str]) -> Vec<u8> {
     let mut args = vec!["denoise".to_string()];
     args.extend(input.iter().map(|p| p.to_str().unwrap().to_string()));

@@ -8,21 +8,6 @@ use pointsieve::io::las::Format;
 use serde_json::Value;
 use std::path::{Path, PathBuf};
 
-fn synth(t: &TempDir, kind: &str, n: usize, seed: u64) -> PathBuf {
-    let p = t.join(&format!("{kind}-{n}-{seed}.las"));
-    ok(&[
-        "synth",
-        kind,
-        "-o",
-        p.to_str().unwrap(),
-        "--points",
-        &n.to_string(),
-        "--seed",
-        &seed.to_string(),
-    ]);
-    p
-}
-
 fn denoise(input: &[&Path], out: &Path, extra: &[&str]) {
     let mut args: Vec<&str> = vec!["denoise"];
     args.extend(input.iter().map(|p| p.to_str().unwrap()));

@@ -12,21 +12,6 @@ fn s(p: &Path) -> &str {
     p.to_str().unwrap()
 }
 
-fn synth(t: &TempDir, kind: &str, n: usize, seed: u64) -> PathBuf {
-    let p = t.join(&format!("{kind}-{n}-{seed}.las"));
-    ok(&[
-        "synth",
-        kind,
-        "-o",
-        s(&p),
-        "--points",
-        &n.to_string(),
-        "--seed",
-        &seed.to_string(),
-    ]);
-    p
-}
-
 /// Runs the binary with `stdin` piped in (written from another thread, so a large
 /// input cannot dead-lock against a full stdout pipe).
 fn run_piped(args: &[&str], stdin: Vec<u8>, cwd: Option<&Path>) -> Output {

@@ -5,23 +5,8 @@
 
 mod common;
 use common::*;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::Output;
-
-fn synth(t: &TempDir, kind: &str, n: usize, seed: u64) -> PathBuf {
-    let p = t.join(&format!("{kind}-{seed}.las"));
-    ok(&[
-        "synth",
-        kind,
-        "-o",
-        p.to_str().unwrap(),
-        "--points",
-        &n.to_string(),
-        "--seed",
-        &seed.to_string(),
-    ]);
-    p
-}
 
 fn s(p: &Path) -> &str {
     p.to_str().unwrap()

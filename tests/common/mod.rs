@@ -36,6 +36,22 @@ pub fn run(args: &[&str]) -> Output {
 }
 
 /// Runs and asserts success.
+/// `pointsieve synth KIND` of `n` points with `seed` into `t` (`KIND-N-SEED.las`).
+pub fn synth(t: &TempDir, kind: &str, n: usize, seed: u64) -> PathBuf {
+    let p = t.join(&format!("{kind}-{n}-{seed}.las"));
+    ok(&[
+        "synth",
+        kind,
+        "-o",
+        p.to_str().unwrap(),
+        "--points",
+        &n.to_string(),
+        "--seed",
+        &seed.to_string(),
+    ]);
+    p
+}
+
 pub fn ok(args: &[&str]) -> Output {
     let o = run(args);
     assert!(

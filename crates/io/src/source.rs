@@ -93,18 +93,15 @@ impl Source {
                 .iter()
                 .map(|s| s.abs())
                 .fold(f64::INFINITY, f64::min),
-            Source::Ply(p, _, _) => {
-                let m = max_abs.abs().max(f64::MIN_POSITIVE);
-                let ulp = |bits: i32| 2f64.powi(m.log2().floor() as i32 - bits);
-                p.coordinate_types()
-                    .iter()
-                    .map(|t| match t {
-                        ScalarType::F32 => 4.0 * ulp(23),
-                        ScalarType::F64 => 4.0 * ulp(52),
-                        _ => 1.0,
-                    })
-                    .fold(0.0, f64::max)
-            }
+            Source::Ply(p, _, _) => p
+                .coordinate_types()
+                .iter()
+                .map(|t| match t {
+                    ScalarType::F32 => float_step(max_abs, 23),
+                    ScalarType::F64 => float_step(max_abs, 52),
+                    _ => 1.0,
+                })
+                .fold(0.0, f64::max),
         }
     }
 
@@ -113,12 +110,12 @@ impl Source {
     /// least two units of the exact merges (2⁻³⁹ of the diagonal, rounded), so that a
     /// pass whose σ is 0 after the merge, every score equal to its unit, removes nothing.
     pub fn floor_quantum(inputs: &[Source], lo: [f64; 3], hi: [f64; 3], diagonal: f64) -> f64 {
-        let max_abs = (0..3).fold(0.0f64, |m, a| m.max(lo[a].abs()).max(hi[a].abs()));
-        let unit = pointsieve_core::stats::FixedPoint::for_extent(diagonal).unit;
-        inputs
-            .iter()
-            .map(|i| i.quantum(max_abs))
-            .fold(2.0 * unit, f64::max)
+        threshold_floor(lo, hi, diagonal, |max_abs| {
+            inputs
+                .iter()
+                .map(|i| i.quantum(max_abs))
+                .fold(0.0, f64::max)
+        })
     }
 
     /// Absolute coordinates of a record.
@@ -185,5 +182,39 @@ impl Source {
                 }
             }
         }
+    }
+}
+
+/// 4 ulps of a float with `mantissa` explicit bits (f32: 23, f64: 52) at magnitude
+/// `max_abs`: the coordinate step of a PLY of that type ([`Source::quantum`]).
+pub fn float_step(max_abs: f64, mantissa: i32) -> f64 {
+    let m = max_abs.abs().max(f64::MIN_POSITIVE);
+    4.0 * 2f64.powi(m.log2().floor() as i32 - mantissa)
+}
+
+/// The threshold floor's step of a cloud with bounds `lo`..`hi` and bounding-box
+/// `diagonal` ([`Source::floor_quantum`]): `step(max |coordinate|)`, and at least two
+/// units of the exact merges.
+pub fn threshold_floor(
+    lo: [f64; 3],
+    hi: [f64; 3],
+    diagonal: f64,
+    step: impl FnOnce(f64) -> f64,
+) -> f64 {
+    let max_abs = (0..3).fold(0.0f64, |m, a| m.max(lo[a].abs()).max(hi[a].abs()));
+    let unit = pointsieve_core::stats::FixedPoint::for_extent(diagonal).unit;
+    step(max_abs).max(2.0 * unit)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn float_step_is_four_ulps() {
+        assert_eq!(float_step(1.0, 52), 4.0 * f64::EPSILON);
+        assert_eq!(float_step(1000.0, 52), 4.0 * (512.0 * f64::EPSILON));
+        assert_eq!(float_step(1.0, 23), 4.0 * f32::EPSILON as f64);
+        assert!(float_step(0.0, 52) > 0.0);
     }
 }
