@@ -50,7 +50,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 /// Version of the files in the shared folder.
-const FORMAT: u32 = 1;
+const FORMAT: u32 = 2;
 /// First bytes of every binary file of a sharded run.
 const MAGIC: &[u8; 8] = b"PSSHARD1";
 /// Bytes of the header of every binary file: magic, run id, pass, shard.
@@ -200,15 +200,9 @@ fn identity(path: &Path) -> Result<PlanInput> {
 fn check_supported(cfg: &Config, op: &OutputPlan) -> Result<()> {
     let no = |what: &str| Err(Error::Config(format!("sharded runs: {what}")));
     match &cfg.params.method {
-        Method::Sor(_) => {}
-        Method::Shift(p) if p.rule == crate::config::ShiftRule::Paper => {}
-        Method::Shift(_) => {
-            return no(
-                "--method shift is supported with --threshold paper only (the adaptive default's cluster, density and plane phases are not sharded yet)",
-            );
-        }
+        Method::Sor(_) | Method::Shift(_) => {}
         Method::Radius(_) => {
-            return no("--method radius is not supported (use sor, or shift --threshold paper)");
+            return no("--method radius is not supported (use shift or sor)");
         }
     }
     if cfg.output.mode == Mode::Smooth {
@@ -227,6 +221,41 @@ fn check_supported(cfg: &Config, op: &OutputPlan) -> Result<()> {
         return no("a .vpc written over the outputs is not supported (give the tiles)");
     }
     Ok(())
+}
+
+/// The most passes of the run: the detector's (the adaptive shift rule adds its
+/// cluster pass and plane rounds to `--passes`).
+fn max_passes(cfg: &Config) -> Result<usize> {
+    let scratch = Scratch::heap();
+    Ok(pointsieve_engine::detect::build(&cfg.params, 0, &scratch)?.max_passes())
+}
+
+/// A detector brought to where the run is before pass `pass` (see
+/// [`pointsieve_engine::detect::Detector::replay`]), from the merged ends of the passes
+/// before it.
+fn replay_to(d: &mut dyn pointsieve_engine::detect::Detector, ends: &[PassEndFile]) -> Result<()> {
+    for e in ends {
+        if !d.replay(e.removed, e.eps) {
+            return Err(Error::Internal(format!(
+                "the detector ends the run after pass {}, which the merge continued",
+                e.pass
+            )));
+        }
+    }
+    Ok(())
+}
+
+/// The merged ends of passes 1 to `pass` - 1.
+fn ends_before(shared: &Path, plan: &ShardPlan, pass: usize) -> Result<Vec<PassEndFile>> {
+    (1..pass)
+        .map(|q| {
+            read_end(shared, plan, q)?.ok_or_else(|| {
+                Error::Config(format!(
+                    "--pass {pass}: pass {q} has not ended (merge --pass {q} --key end)"
+                ))
+            })
+        })
+        .collect()
 }
 
 /// What [`plan`] found.
@@ -397,7 +426,7 @@ pub fn plan(
         halo,
         shard_points: target,
         shards,
-        passes: cfg.params.passes,
+        passes: max_passes(cfg)?,
     };
     // A folder holding another run is refused: its files would be mixed in.
     let pj = shared.join("plan.json");
@@ -760,6 +789,8 @@ pub struct PassEndFile {
     pub alive: u64,
     /// The threshold (0 when the pass judged nothing).
     pub threshold: f64,
+    /// ε of the pass (0 when it computed none): later passes' detectors get it back.
+    pub eps: f64,
     /// Whether another pass runs.
     pub next: bool,
 }
@@ -905,8 +936,8 @@ pub struct StepSummary {
 /// One record of a shard's result: global id, state after the pass, score.
 const RECORD: usize = 17;
 /// Bytes before the records of a shard's result: end kind, scored flag, threshold bits,
-/// record count.
-const RESULT_HEAD: usize = 18;
+/// ε bits, record count.
+const RESULT_HEAD: usize = 26;
 
 /// `pointsieve shard SHARED --shard i --pass p`: pass p on shard i (see the module
 /// documentation). Stops with [`ShardStop::NeedsMerge`] (exit 3) until every reduction
@@ -930,6 +961,7 @@ pub fn step(
     check_supported(cfg, &OutputPlan::make(cfg)?)?;
     let map = map_states(shared, plan, pass - 1)?;
     let before = &map[HEADER..];
+    let ends = ends_before(shared, plan, pass)?;
     let inputs: Vec<Source> = plan
         .inputs
         .iter()
@@ -1001,11 +1033,12 @@ pub fn step(
             &gid,
             &core,
             complete,
+            &ends,
             &scratch_dir,
             cx,
         );
         match r {
-            Ok((records, end, scored, threshold, answered)) => {
+            Ok((records, end, scored, threshold, eps, answered)) => {
                 sum.reductions = answered;
                 let mut body = Vec::with_capacity(RESULT_HEAD + records.len() * RECORD);
                 body.push(match end {
@@ -1014,6 +1047,7 @@ pub fn step(
                 });
                 body.push(scored as u8);
                 body.extend_from_slice(&threshold.to_bits().to_le_bytes());
+                body.extend_from_slice(&eps.to_bits().to_le_bytes());
                 body.extend_from_slice(&(records.len() as u64).to_le_bytes());
                 for (g, s, v) in &records {
                     body.extend_from_slice(&g.to_le_bytes());
@@ -1050,8 +1084,8 @@ pub fn step(
 }
 
 /// Result records (id, state, score), how the pass ended, whether it computed
-/// scores, the threshold, and the reductions answered.
-type Attempt = (Vec<(u64, u8, f64)>, PassEnd, bool, f64, usize);
+/// scores, the threshold, ε, and the reductions answered.
+type Attempt = (Vec<(u64, u8, f64)>, PassEnd, bool, f64, f64, usize);
 
 /// One attempt of a shard step on the loaded points.
 #[allow(clippy::too_many_arguments)]
@@ -1065,6 +1099,7 @@ fn attempt(
     gid: &[u64],
     core: &[bool],
     complete: Region,
+    ends: &[PassEndFile],
     scratch_dir: &Path,
     cx: &RunContext,
 ) -> Result<Attempt> {
@@ -1101,6 +1136,8 @@ fn attempt(
     };
     let mut engine = Engine::new(&cfg.params, store, state, opts, &scratch)?;
     engine.set_shard(ShardView { own, complete });
+    // A new detector: brought to the phase the passes before this one left.
+    replay_to(engine.detector_mut(), ends)?;
     let mut reduce = ShardReduce {
         shared,
         plan,
@@ -1125,7 +1162,7 @@ fn attempt(
     records.sort_unstable_by_key(|r| r.0);
     drop(engine);
     drop(cleanup);
-    Ok((records, end, scored, pr.threshold, reduce.answered))
+    Ok((records, end, scored, pr.threshold, pr.eps, reduce.answered))
 }
 
 struct Cleanup(PathBuf, Temps);
@@ -1192,7 +1229,7 @@ pub fn merge(
         });
     }
     let mut state = states_after(shared, plan, pass - 1)?;
-    let mut kind: Option<(u8, u64)> = None;
+    let mut kind: Option<(u8, u64, u64)> = None;
     let mut removed = 0u64;
     for i in 0..plan.shards.len() {
         let p = dir.join(format!("shard-{i}.bin"));
@@ -1203,13 +1240,13 @@ pub fn merge(
             )
         })?;
         let (this, records) = parse_result(&p, &b)?;
-        if kind.is_some_and(|k| k != (this.0, this.2)) {
+        if kind.is_some_and(|k| k != (this.0, this.2, this.3)) {
             return Err(Error::bad(
                 &p,
                 "ends the pass otherwise than shard 0 (a foreign or stale file)",
             ));
         }
-        kind = Some((this.0, this.2));
+        kind = Some((this.0, this.2, this.3));
         for (g, s, _) in records {
             let at = state
                 .get_mut(g as usize)
@@ -1226,14 +1263,16 @@ pub fn merge(
             }
         }
     }
-    let (end_kind, threshold_bits) = kind.unwrap_or((0, 0));
+    let (end_kind, threshold_bits, eps_bits) = kind.unwrap_or((0, 0, 0));
     let stopped = end_kind == 0;
     let next = if stopped || pass >= plan.passes {
         false
     } else {
-        // The detector's own judgement, as the one-machine pass loop asks it.
+        // The detector's own judgement, as the one-machine pass loop asks it (after the
+        // passes before this one, for a detector with phases).
         let scratch = Scratch::heap();
         let mut d = pointsieve_engine::detect::build(&cfg.params, 0, &scratch)?;
+        replay_to(d.as_mut(), &ends_before(shared, plan, pass)?)?;
         d.judged(removed)
     };
     write_bin(&dir.join("state.bin"), plan, pass, 0, &state, temps)?;
@@ -1247,6 +1286,7 @@ pub fn merge(
         removed,
         alive,
         threshold: f64::from_bits(threshold_bits),
+        eps: f64::from_bits(eps_bits),
         next,
     };
     let mut text = serde_json::to_string_pretty(&end).expect("end serialises");
@@ -1278,8 +1318,8 @@ fn known_alive(
     write_bin(&path, plan, pass, usize::MAX, &moments_bytes(&m), temps)
 }
 
-/// A shard's result: (end kind, scored, threshold bits) and its records.
-type ParsedResult = ((u8, bool, u64), Vec<(u64, u8, f64)>);
+/// A shard's result: (end kind, scored, threshold bits, ε bits) and its records.
+type ParsedResult = ((u8, bool, u64, u64), Vec<(u64, u8, f64)>);
 
 fn parse_result(path: &Path, b: &[u8]) -> Result<ParsedResult> {
     let bad = || Error::bad(path, "truncated shard result");
@@ -1287,7 +1327,7 @@ fn parse_result(path: &Path, b: &[u8]) -> Result<ParsedResult> {
         return Err(bad());
     }
     let u = |o: usize| u64::from_le_bytes(b[o..o + 8].try_into().expect("8 bytes"));
-    let n = u(10) as usize;
+    let n = u(18) as usize;
     if b.len() != RESULT_HEAD + n * RECORD {
         return Err(bad());
     }
@@ -1297,7 +1337,7 @@ fn parse_result(path: &Path, b: &[u8]) -> Result<ParsedResult> {
             (u(o), b[o + 8], f64::from_bits(u(o + 9)))
         })
         .collect();
-    Ok(((b[0], b[1] != 0, u(2)), recs))
+    Ok(((b[0], b[1] != 0, u(2), u(10)), recs))
 }
 
 /// The last pass of a finished run.
@@ -1356,7 +1396,7 @@ pub fn write(
                 let path = pass_dir(shared, p).join(format!("shard-{i}.bin"));
                 let b = read_bin(&path, plan, p, i)?
                     .ok_or_else(|| Error::bad(&path, "missing shard result"))?;
-                let ((_, scored, _), recs) = parse_result(&path, &b)?;
+                let ((_, scored, _, _), recs) = parse_result(&path, &b)?;
                 if scored {
                     for (g, _, v) in recs {
                         s[g as usize] = v;

@@ -182,7 +182,34 @@ fn sor_sharded_equals_denoise_on_one_input() {
 fn sor_sharded_equals_denoise_on_four_tiles() {
     let t = TempDir::new("shard-tiles");
     let scene = synth(&t, "scene", 40_000, 5);
-    let (src, recs) = records(&scene);
+    let paths = four_tiles(&t, &scene);
+    let want = t.join("want");
+    let got = t.join("got");
+    std::fs::create_dir_all(&want).unwrap();
+    std::fs::create_dir_all(&got).unwrap();
+    let ins: Vec<&str> = paths.iter().map(|p| s(p)).collect();
+    let m = ["--method", "sor", "--mode", "classify", "--passes", "2"];
+    ok(&[&["denoise"], ins.as_slice(), &["-o", s(&want), "-q"], &m].concat());
+    let shared = t.join("shared");
+    plan(
+        &[ins.as_slice(), &["-o", s(&got)], &m].concat(),
+        &shared,
+        2000,
+    );
+    let d = drive(&shared, Some(4));
+    assert!(d.shards >= 16, "{d:?}");
+    for tile in 0..4 {
+        let name = format!("tile{tile}.las");
+        assert!(
+            std::fs::read(got.join(&name)).unwrap() == std::fs::read(want.join(&name)).unwrap(),
+            "{name} differs ({d:?})"
+        );
+    }
+}
+
+/// The scene cut into a 2 x 2 grid of tiles (records copied byte for byte).
+fn four_tiles(t: &TempDir, scene: &Path) -> Vec<std::path::PathBuf> {
+    let (src, recs) = records(scene);
     let f = src.header.format;
     let mut xs: Vec<i32> = recs.iter().map(|r| f.xyz(r)[0]).collect();
     let mut ys: Vec<i32> = recs.iter().map(|r| f.xyz(r)[1]).collect();
@@ -202,21 +229,117 @@ fn sor_sharded_equals_denoise_on_four_tiles() {
         write_records(&p, &src, &sel);
         paths.push(p);
     }
-    let want = t.join("want");
-    let got = t.join("got");
+    paths
+}
+
+/// Removed points per stage of a one-machine run's report (stages named as the report
+/// names them, the first word only).
+fn removed_by_stage(report: &Path) -> Vec<(String, u64)> {
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(report).unwrap()).unwrap();
+    r["passes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|p| {
+            let stage = p["stage"].as_str().unwrap();
+            let first = stage.split_whitespace().next().unwrap_or("").to_string();
+            (first, p["removed"].as_u64().unwrap())
+        })
+        .collect()
+}
+
+/// The shift method at its default (the adaptive rule: cluster pass, shift passes with
+/// the density test and the tail test, plane rounds) in shards of about 2,000 points:
+/// the bytes of `denoise` for one input (removed, and scores: the plane rounds' scores
+/// of points a one-machine run does not recompute) and for four tiles. The one-machine
+/// run removes points in every stage, so each phase's sharding is exercised.
+#[test]
+fn adaptive_default_sharded_equals_denoise() {
+    let t = TempDir::new("shard-adaptive");
+    let scene = synth(&t, "scene", 30_000, 3);
+    let report = t.join("report.json");
+    let want = t.join("want.las");
+    ok(&[
+        "denoise",
+        s(&scene),
+        "-o",
+        s(&want),
+        "--report",
+        s(&report),
+        "-q",
+    ]);
+    let stages = removed_by_stage(&report);
+    for stage in ["clusters", "shift", "plane"] {
+        let n: u64 = stages
+            .iter()
+            .filter(|(s, _)| s == stage)
+            .map(|(_, n)| n)
+            .sum();
+        assert!(
+            n > 0,
+            "the one-machine run removes nothing in {stage}: {stages:?}"
+        );
+    }
+    // At least two plane rounds, so that a round recomputes only some points.
+    assert!(
+        stages.iter().filter(|(s, _)| s == "plane").count() >= 2,
+        "{stages:?}"
+    );
+    let got = t.join("got.las");
+    let shared = t.join("shared");
+    plan(&[s(&scene), "-o", s(&got)], &shared, 2000);
+    let d = drive(&shared, None);
+    assert!(d.shards >= 10, "{d:?}");
+    assert!(d.with_halo >= d.shards, "every shard loads a halo: {d:?}");
+    assert_eq!(d.passes, stages.len(), "{d:?}");
+    assert!(
+        std::fs::read(&got).unwrap() == std::fs::read(&want).unwrap(),
+        "sharded output differs from denoise ({d:?})"
+    );
+    // Scores: the last score of every point, pass after pass.
+    let want = t.join("want-score.las");
+    let got = t.join("got-score.las");
+    ok(&[
+        "denoise",
+        s(&scene),
+        "-o",
+        s(&want),
+        "--mode",
+        "score",
+        "-q",
+    ]);
+    let shared = t.join("shared-score");
+    plan(
+        &[s(&scene), "-o", s(&got), "--mode", "score"],
+        &shared,
+        2000,
+    );
+    let d = drive(&shared, None);
+    assert!(
+        std::fs::read(&got).unwrap() == std::fs::read(&want).unwrap(),
+        "sharded scores differ from denoise ({d:?})"
+    );
+    // Four tiles, written one input at a time.
+    let paths = four_tiles(&t, &scene);
+    let ins: Vec<&str> = paths.iter().map(|p| s(p)).collect();
+    let want = t.join("want-tiles");
+    let got = t.join("got-tiles");
     std::fs::create_dir_all(&want).unwrap();
     std::fs::create_dir_all(&got).unwrap();
-    let ins: Vec<&str> = paths.iter().map(|p| s(p)).collect();
-    let m = ["--method", "sor", "--mode", "classify", "--passes", "2"];
-    ok(&[&["denoise"], ins.as_slice(), &["-o", s(&want), "-q"], &m].concat());
-    let shared = t.join("shared");
+    ok(&[
+        &["denoise"],
+        ins.as_slice(),
+        &["-o", s(&want), "--mode", "classify", "-q"],
+    ]
+    .concat());
+    let shared = t.join("shared-tiles");
     plan(
-        &[ins.as_slice(), &["-o", s(&got)], &m].concat(),
+        &[ins.as_slice(), &["-o", s(&got), "--mode", "classify"]].concat(),
         &shared,
         2000,
     );
     let d = drive(&shared, Some(4));
-    assert!(d.shards >= 16, "{d:?}");
     for tile in 0..4 {
         let name = format!("tile{tile}.las");
         assert!(
@@ -251,10 +374,24 @@ fn sharded_runs_refuse_stale_foreign_and_changed_files() {
     ]);
     assert_eq!(code(&o), Some(2), "{}", err(&o));
     assert!(std::fs::read_dir(&shared).unwrap().next().is_none());
-    // Not sharded yet: the shift method's adaptive default.
-    let o = run(&["plan", s(&scene), "-o", s(&out), "--shared", s(&shared)]);
+    // Not sharded: the radius method.
+    let o = run(&[
+        "plan",
+        s(&scene),
+        "-o",
+        s(&out),
+        "--method",
+        "radius",
+        "--shared",
+        s(&shared),
+    ]);
     assert_eq!(code(&o), Some(2));
-    assert!(err(&o).contains("--threshold paper only"), "{}", err(&o));
+    assert!(
+        err(&o).contains("--method radius is not supported"),
+        "{}",
+        err(&o)
+    );
+    assert!(std::fs::read_dir(&shared).unwrap().next().is_none());
 
     plan(
         &[s(&scene), "-o", s(&out), "--method", "sor"],

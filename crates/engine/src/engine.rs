@@ -490,33 +490,73 @@ impl PassCx<'_> {
         Ok(())
     }
 
-    fn certify_graph(&self, hops: usize) -> Result<()> {
+    /// In a shard, 1 for every alive slot whose graph list may differ from the cloud's
+    /// (its k-th neighbour not strictly nearer than the complete box's nearest face, or
+    /// fewer than k alive points loaded), 0 for the others; `None` outside a shard or
+    /// without a graph (every list is then exact).
+    pub fn uncertified_lists(&self) -> Option<Vec<u8>> {
         let (Some(sh), Some(g)) = (self.shard, self.graph.as_deref()) else {
-            return Ok(());
+            return None;
         };
         let (k, alive) = (g.graph.k, g.alive.as_slice());
         let (nbr, len) = g.graph.arrays();
         let axes = self.store.axes();
         let at = |s: usize| [axes[0][s], axes[1][s], axes[2][s]];
         let whole = sh.complete.is_everything();
-        // Hop 0: lists that may differ from the cloud's (a k-th neighbour not strictly
-        // nearer than the box's nearest face, or fewer than k alive points loaded).
-        let mut bad: Vec<u8> = (0..alive.len())
-            .into_par_iter()
-            .map(|s| {
-                if alive[s] == 0 || whole {
-                    return 0;
-                }
-                let l = len[s] as usize;
-                if l < k || k == 0 {
-                    return 1;
-                }
-                let kth =
-                    pointsieve_core::points::dist2(at(s), at(nbr[s * k + l - 1].index())).sqrt();
-                let c = sh.complete.clearance(at(s));
-                (kth.partial_cmp(&c) != Some(std::cmp::Ordering::Less)) as u8
-            })
-            .collect();
+        Some(
+            (0..alive.len())
+                .into_par_iter()
+                .map(|s| {
+                    if alive[s] == 0 || whole {
+                        return 0;
+                    }
+                    let l = len[s] as usize;
+                    if l < k || k == 0 {
+                        return 1;
+                    }
+                    let kth = pointsieve_core::points::dist2(at(s), at(nbr[s * k + l - 1].index()))
+                        .sqrt();
+                    let c = sh.complete.clearance(at(s));
+                    (kth.partial_cmp(&c) != Some(std::cmp::Ordering::Less)) as u8
+                })
+                .collect(),
+        )
+    }
+
+    /// True if the store holds every alive point of the cloud within distance `d` of
+    /// `p` (always outside a shard; in a shard, `d` strictly below the complete box's
+    /// clearance at `p`).
+    pub fn holds_ball(&self, p: [f64; 3], d: f64) -> bool {
+        self.shard.is_none_or(|sh| {
+            sh.complete.is_everything()
+                || d.partial_cmp(&sh.complete.clearance(p)) == Some(std::cmp::Ordering::Less)
+        })
+    }
+
+    /// True if the store holds every alive point of the cloud in the closed box
+    /// `[lo, hi]` (always outside a shard; in a shard, the box strictly inside the
+    /// complete box, except across its open faces).
+    pub fn holds_box(&self, lo: [f64; 3], hi: [f64; 3]) -> bool {
+        self.shard.is_none_or(|sh| {
+            let c = &sh.complete;
+            (0..3).all(|a| (c.open_lo[a] || lo[a] > c.lo[a]) && (c.open_hi[a] || hi[a] < c.hi[a]))
+        })
+    }
+
+    /// True in a shard of a sharded run (the store holds only the loaded points, and
+    /// nothing of the passes before this one but the states).
+    pub fn is_shard(&self) -> bool {
+        self.shard.is_some()
+    }
+
+    fn certify_graph(&self, hops: usize) -> Result<()> {
+        let (Some(sh), Some(g)) = (self.shard, self.graph.as_deref()) else {
+            return Ok(());
+        };
+        let (k, alive) = (g.graph.k, g.alive.as_slice());
+        let (nbr, len) = g.graph.arrays();
+        // Hop 0: lists that may differ from the cloud's.
+        let mut bad = self.uncertified_lists().expect("a shard with a graph");
         for _ in 0..hops {
             let prev = bad;
             bad = (0..alive.len())
@@ -544,7 +584,7 @@ impl PassCx<'_> {
     /// True if slot `s` counts in this process's partials (every slot outside a
     /// sharded run; the core's slots in a shard).
     #[inline]
-    fn owns(&self, s: usize) -> bool {
+    pub fn owns(&self, s: usize) -> bool {
         self.shard.is_none_or(|v| v.own[s] != 0)
     }
 
@@ -824,18 +864,21 @@ impl PassCx<'_> {
         Ok((moments, n_stale))
     }
 
-    /// Alive points whose score (of this pass) is above `t`.
+    /// Alive points this process owns (every point outside a shard) whose score (of
+    /// this pass) is above `t`: a partial, to be merged through [`PassCx::reduce`].
     pub fn count_above(&self, t: f64) -> u64 {
         let (ids, state) = (self.store.ids(), self.state);
         self.score
             .as_slice()
             .iter()
             .zip(ids)
-            .filter(|(v, g)| state[g.index()].is_alive() && **v > t)
+            .enumerate()
+            .filter(|(s, (v, g))| state[g.index()].is_alive() && **v > t && self.owns(*s))
             .count() as u64
     }
 
-    /// Alive slots whose score (of this pass) is above `t`, in slot order.
+    /// Alive slots this process owns whose score (of this pass) is above `t`, in slot
+    /// order (a shard judges only its own points: the halo's scores are not certified).
     pub fn slots_above(&self, t: f64) -> Vec<Slot> {
         let (ids, state) = (self.store.ids(), self.state);
         self.score
@@ -843,7 +886,7 @@ impl PassCx<'_> {
             .iter()
             .zip(ids)
             .enumerate()
-            .filter(|(_, (v, g))| state[g.index()].is_alive() && **v > t)
+            .filter(|(s, (v, g))| state[g.index()].is_alive() && **v > t && self.owns(*s))
             .map(|(s, _)| Slot(s as u32))
             .collect()
     }

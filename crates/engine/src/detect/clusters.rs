@@ -7,15 +7,25 @@
 use crate::Slot;
 use crate::engine::PassCx;
 use crate::scratch::ScratchVec;
-use pointsieve_core::Result;
 use pointsieve_core::clusters::{ClusterRule, Component, UnionFind};
+use pointsieve_core::error::ShardStop;
 use pointsieve_core::neighbours::{Index, knn};
 use pointsieve_core::normal::{covariance, eigen_sym3};
 use pointsieve_core::points::dist2;
+use pointsieve_core::{Error, Result};
 use rayon::prelude::*;
 
 /// The slots of every point in a component the rule removes, in slot order. `labels`
 /// and `sizes` are working arrays of one entry per store slot.
+///
+/// In a shard of a sharded run ([`PassCx::is_shard`]) only the components with an owned
+/// point are judged, and only their owned points are listed. The union-find then joins
+/// only edges between certified lists (equal to the cloud's), so each component is part
+/// of the cloud's: one of more than `max_size` members stands for a cloud's component
+/// that is not judged; a smaller one is the cloud's component only if every member's
+/// list and every list-neighbour's list is certified (then no edge of the cloud leaves
+/// it). The gap searches and the reach test's box must lie within the completely loaded
+/// box too; otherwise the pass fails with [`ShardStop::Uncertified`] (a wider reload).
 pub fn find(
     cx: &PassCx,
     rule: &ClusterRule,
@@ -25,15 +35,22 @@ pub fn find(
     let (graph, alive) = cx.graph().expect("the cluster pass runs on the k-NN graph");
     let store = cx.store();
     let n = alive.len();
+    // Lists that may differ from the cloud's (a shard's only).
+    let bad = cx.uncertified_lists();
+    let sure = |s: usize| bad.as_ref().is_none_or(|b| b[s] == 0);
     // Mutual k-NN edges, joined by a union-find whose partition is order-free.
     let mut uf = UnionFind::new(labels.as_mut_slice());
     for s in 0..n {
-        if alive[s] == 0 {
+        if alive[s] == 0 || !sure(s) {
             continue;
         }
         let me = Slot(s as u32);
         for &j in graph.of(s) {
-            if j > me && alive[j.index()] != 0 && graph.of(j.index()).contains(&me) {
+            if j > me
+                && alive[j.index()] != 0
+                && sure(j.index())
+                && graph.of(j.index()).contains(&me)
+            {
                 uf.union(me.0, j.0);
             }
         }
@@ -46,21 +63,41 @@ pub fn find(
             sz[labels[s] as usize] += 1;
         }
     }
-    // Members of the components of judged size, grouped by label, in slot order.
-    let mut members: Vec<(u32, u32)> = (0..n)
-        .filter(|&s| alive[s] != 0 && rule.judged(sz[labels[s] as usize] as usize))
-        .map(|s| (labels[s], s as u32))
+    // Members of the components of at most max_size, grouped by label, each group in
+    // global id order (the order of the sums below, whatever the store's layout).
+    let ids = store.ids();
+    let mut members: Vec<(u32, u64, u32)> = (0..n)
+        .filter(|&s| {
+            let size = sz[labels[s] as usize] as usize;
+            // A shard checks the smaller ones too: they may be parts of judged ones.
+            alive[s] != 0 && size <= rule.max_size && (bad.is_some() || rule.judged(size))
+        })
+        .map(|s| (labels[s], ids[s].0, s as u32))
         .collect();
     members.sort_unstable();
-    let groups: Vec<&[(u32, u32)]> = members.chunk_by(|a, b| a.0 == b.0).collect();
-    let (state, ids, axes) = (cx.state(), store.ids(), store.axes());
+    let groups: Vec<&[(u32, u64, u32)]> = members
+        .chunk_by(|a, b| a.0 == b.0)
+        .filter(|g| g.iter().any(|m| cx.owns(m.2 as usize)))
+        .collect();
+    let (state, axes) = (cx.state(), store.axes());
     let labels: &[u32] = labels;
     let pos = |s: usize| [axes[0][s], axes[1][s], axes[2][s]];
-    let removed: Vec<bool> = groups
+    let verdicts: Vec<Verdict> = groups
         .par_iter()
         .map(|g| {
             let label = g[0].0;
-            let slots: Vec<usize> = g.iter().map(|m| m.1 as usize).collect();
+            let slots: Vec<usize> = g.iter().map(|m| m.2 as usize).collect();
+            if bad.is_some()
+                && !slots
+                    .iter()
+                    .all(|&s| sure(s) && graph.of(s).iter().all(|j| sure(j.index())))
+            {
+                // An edge of the cloud may leave it: its true size is not known here.
+                return Verdict::Uncertified;
+            }
+            if !rule.judged(slots.len()) {
+                return Verdict::Kept;
+            }
             let mut spacing = 0.0;
             let mut kth = 0.0f64;
             for &s in &slots {
@@ -82,12 +119,16 @@ pub fn find(
             let mut gap = f64::INFINITY;
             for &s in &slots {
                 let nn = store.knn_exact(pos(s), ids[s], slots.len(), state, f64::INFINITY);
-                if let Some(o) = nn.iter().find(|o| labels[o.2.index()] != label) {
-                    gap = gap.min(o.0.sqrt());
+                let out = nn.iter().find(|o| labels[o.2.index()] != label);
+                // The loaded points nearer than the box's faces are all the cloud's.
+                let d = out.map_or(f64::INFINITY, |o| o.0.sqrt());
+                if !cx.holds_ball(pos(s), d) {
+                    return Verdict::Uncertified;
                 }
+                gap = gap.min(d);
             }
             if !gap.is_finite() {
-                return false; // the whole cloud is this component
+                return Verdict::Kept; // the whole cloud is this component
             }
             let mut at: Vec<[u64; 3]> = slots.iter().map(|&s| pos(s).map(f64::to_bits)).collect();
             at.sort_unstable();
@@ -107,22 +148,51 @@ pub fn find(
                 gap,
             };
             if !rule.detached(&c) {
-                return false;
+                return Verdict::Kept;
             }
-            !reached(cx, rule, &slots, label, labels, kth * rule.reach_factor)
+            match reached(cx, rule, &slots, label, labels, kth * rule.reach_factor) {
+                None => Verdict::Uncertified,
+                Some(true) => Verdict::Kept,
+                Some(false) => Verdict::Removed,
+            }
         })
         .collect();
-    Ok(groups
+    let unsure = verdicts
         .iter()
-        .zip(&removed)
-        .filter(|(_, r)| **r)
-        .flat_map(|(g, _)| g.iter().map(|m| Slot(m.1)))
-        .collect())
+        .filter(|v| **v == Verdict::Uncertified)
+        .count();
+    if unsure > 0 {
+        // No bound on how far the components reach: the step doubles its halo.
+        return Err(Error::Shard(ShardStop::Uncertified {
+            points: unsure as u64,
+            need: 0.0,
+        }));
+    }
+    let mut out: Vec<Slot> = groups
+        .iter()
+        .zip(&verdicts)
+        .filter(|(_, v)| **v == Verdict::Removed)
+        .flat_map(|(g, _)| g.iter().map(|m| m.2 as usize))
+        .filter(|&s| cx.owns(s))
+        .map(|s| Slot(s as u32))
+        .collect();
+    out.sort_unstable();
+    Ok(out)
+}
+
+/// What the rule made of one component.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Verdict {
+    Removed,
+    Kept,
+    /// It may differ from the cloud's component, or its tests reach past the loaded box.
+    Uncertified,
 }
 
 /// True if a point outside the component whose `reach_k`-th neighbour lies within `r`
 /// has a member among its `reach_k` nearest (a point at least about as dense as the
-/// component reaches into it: it belongs to a structure, not a floating blob).
+/// component reaches into it: it belongs to a structure, not a floating blob). `None`
+/// in a shard whose store may not hold every point of the box the test loads.
 fn reached(
     cx: &PassCx,
     rule: &ClusterRule,
@@ -130,7 +200,7 @@ fn reached(
     label: u32,
     labels: &[u32],
     r: f64,
-) -> bool {
+) -> Option<bool> {
     let store = cx.store();
     let axes = store.axes();
     let pos = |s: usize| [axes[0][s], axes[1][s], axes[2][s]];
@@ -146,9 +216,13 @@ fn reached(
     // A point within r of a member has its whole r-ball inside this box, so its k-NN
     // list is exact whenever its k-th distance is within r (certified by the region).
     let m = 2.0 * r * (1.0 + 1e-9) + 1e-12;
-    let chunk = store.load_box(lo.map(|v| v - m), hi.map(|v| v + m), cx.state(), &[]);
+    let (blo, bhi) = (lo.map(|v| v - m), hi.map(|v| v + m));
+    if !cx.holds_box(blo, bhi) {
+        return None;
+    }
+    let chunk = store.load_box(blo, bhi, cx.state(), &[]);
     if chunk.is_empty() {
-        return false;
+        return Some(false);
     }
     let inside: Vec<bool> = chunk
         .slot
@@ -161,13 +235,13 @@ fn reached(
         .map(|i| !inside[i] && member_pos.iter().any(|&p| dist2(p, chunk.pos(i)) <= r2))
         .collect();
     if !select.iter().any(|&s| s) {
-        return false;
+        return Some(false);
     }
     let index = Index::build(&chunk);
     let nn = knn(&chunk, &index, rule.reach_k, &select);
-    (0..chunk.len()).filter(|&i| select[i]).any(|i| {
+    Some((0..chunk.len()).filter(|&i| select[i]).any(|i| {
         nn.kth(i).is_some_and(|d| d <= r)
             && nn.of(i).len() == rule.reach_k
             && nn.of(i).iter().any(|&j| inside[j as usize])
-    })
+    }))
 }

@@ -69,6 +69,15 @@ pub trait Detector {
     fn judged(&mut self, removed: u64) -> bool {
         removed > 0
     }
+    /// Brings a new detector to where a run is after an earlier pass (a shard step of a
+    /// sharded run builds a new detector for every pass, and replays the passes before
+    /// it in order): told that pass's global removed count and its reported ε (0 if it
+    /// computed none). Returns what [`Detector::judged`] returns; by default it is
+    /// `judged(removed)`.
+    fn replay(&mut self, removed: u64, eps: f64) -> bool {
+        let _ = eps;
+        self.judged(removed)
+    }
     /// Computes the score of every alive point into the engine's score array (by slot)
     /// and returns the rule that judges them. Statistics go into `cx.report`.
     fn pass(&mut self, cx: &mut PassCx) -> Result<Rule>;

@@ -21,6 +21,7 @@ use pointsieve_core::normal::plane_z;
 use pointsieve_core::params::{ShiftKind, ShiftParams, ShiftRule};
 use pointsieve_core::points::dist2;
 use pointsieve_core::smooth::{Hoods, smooth};
+use pointsieve_core::stats::Moments;
 use rayon::prelude::*;
 
 /// Working arrays of the shift method, by slot, reused from pass to pass.
@@ -260,6 +261,7 @@ impl Shift {
         // The pass's reported halo stays the graph sweep's.
         let halo = cx.report.halo;
         let m = sor_sweep(cx, DENSITY_K)?;
+        let m = cx.reduce("density", m)?;
         cx.report.halo = halo;
         let t = gaussian_threshold(
             m.mean(cx.fp()),
@@ -284,7 +286,10 @@ impl Shift {
             .as_mut()
             .expect("the adaptive rule allocates the plane arrays");
         cx.alive_slots(pick.as_mut_slice());
-        if round > 0 {
+        // A shard step starts each pass anew (no reach of the round before, and its store
+        // holds only the alive points): it computes every alive point, which gives the
+        // same scores, as the skip is exact.
+        if round > 0 && !cx.is_shard() {
             let gone = cx.removed_in(cx.pass() - 1);
             let axes = cx.store().axes();
             let r = reach.as_slice();
@@ -337,6 +342,9 @@ impl Shift {
                 (z, r)
             },
         )?;
+        // Merged (and, in a shard, every owned point's 32 nearest certified) before the
+        // rule judges the scores.
+        let m = cx.reduce("plane", m)?;
         cx.report.mean = m.mean(cx.fp());
         cx.report.std_dev = m.std_dev(cx.fp());
         cx.report.gaussian_threshold = PLANE_Z;
@@ -373,6 +381,14 @@ impl Detector for Shift {
         self.phase != Phase::Done
     }
 
+    fn replay(&mut self, removed: u64, eps: f64) -> bool {
+        // The cluster and shift passes set ε (the plane rounds use the last one's).
+        if matches!(self.phase, Phase::Clusters | Phase::Shift(_)) {
+            self.eps = eps;
+        }
+        self.judged(removed)
+    }
+
     fn pass(&mut self, cx: &mut PassCx) -> Result<Rule> {
         let k = self.p.k;
         let alive = cx.report.alive;
@@ -402,6 +418,7 @@ impl Detector for Shift {
         cx.report.eps = eps;
         self.eps = eps;
         if !cx.smooth_only()
+            && self.phase == Phase::Clusters
             && let Some((mut labels, mut sizes)) = self.clusters.take()
         {
             // The cluster pass (first, once): blobs go before they bias m and σ.
@@ -453,7 +470,11 @@ impl Detector for Shift {
             return Ok(Rule::AboveOrListed(t, dense));
         }
         if self.adaptive() {
-            let above = cx.count_above(t);
+            let own = Moments {
+                n: cx.count_above(t),
+                ..Moments::default()
+            };
+            let above = cx.reduce("tail", own)?.n;
             if (above as f64) <= TAIL_FACTOR * GAUSS_TAIL_3 * alive as f64 {
                 // The tail is no heavier than a clean surface's: the shift phase ends.
                 cx.report.threshold = t;
