@@ -510,19 +510,29 @@ fn cut(grid: &Grid, counts: &[u64], target: u64) -> Vec<PlanShard> {
     out
 }
 
-/// A first halo from the cell counts: points are taken to lie on surfaces, so a cell of
-/// the median occupied count c has a spacing of about cell/√c; the first halo is one
-/// spacing. Only speed depends on it: a step whose core points reach further reloads
-/// with the halo they need (their k-th distance among the loaded points bounds the
-/// true one), and records it for its replays.
+/// A first halo from the cell counts: points are taken to lie on surfaces, so a cell
+/// holding c points has a spacing of about cell/√c; the first halo is one spacing of the
+/// cell that holds the median point (counted by points, not cells: the many sparse cells
+/// of noise above a surface would otherwise set it). Only speed depends on it: a step
+/// whose core points reach further reloads with the halo they need (their k-th distance
+/// among the loaded points bounds the true one), and records it for its replays.
 fn first_halo(grid: &Grid, counts: &[u64]) -> f64 {
     let mut occ: Vec<u64> = counts.iter().copied().filter(|&c| c > 0).collect();
     if occ.is_empty() {
         return grid.cell;
     }
-    let mid = occ.len() / 2;
-    let (_, c, _) = occ.select_nth_unstable(mid);
-    let spacing = grid.cell / (*c as f64).sqrt();
+    occ.sort_unstable();
+    let total: u64 = occ.iter().sum();
+    let mut acc = 0;
+    let c = occ
+        .iter()
+        .find(|&&c| {
+            acc += c;
+            acc * 2 >= total
+        })
+        .copied()
+        .unwrap_or(1);
+    let spacing = grid.cell / (c as f64).sqrt();
     spacing.max(grid.cell * 1e-6)
 }
 

@@ -25,6 +25,8 @@ struct Driven {
     with_halo: usize,
     /// Fewest records a finished step read (it skips inputs that do not reach its box).
     min_read: f64,
+    /// Fewest points a finished step loaded (core and halo).
+    min_loaded: f64,
 }
 
 fn field(out: &Output, name: &str) -> f64 {
@@ -48,6 +50,7 @@ fn drive(shared: &Path, per_input: Option<usize>) -> Driven {
     let mut d = Driven {
         shards: plan["shards"].as_array().unwrap().len(),
         min_read: f64::INFINITY,
+        min_loaded: f64::INFINITY,
         ..Driven::default()
     };
     let mut pass = 1;
@@ -76,6 +79,7 @@ fn drive(shared: &Path, per_input: Option<usize>) -> Driven {
                             d.with_halo += 1;
                         }
                         d.min_read = d.min_read.min(field(&o, "read"));
+                        d.min_loaded = d.min_loaded.min(field(&o, "loaded"));
                     }
                     Some(3) => {
                         let err = String::from_utf8_lossy(&o.stderr);
@@ -292,6 +296,8 @@ fn adaptive_default_sharded_equals_denoise() {
     let d = drive(&shared, None);
     assert!(d.shards >= 10, "{d:?}");
     assert!(d.with_halo >= d.shards, "every shard loads a halo: {d:?}");
+    // Some loads are far from the whole cloud, so certification is exercised.
+    assert!(d.min_loaded < 15_000.0, "{d:?}");
     assert_eq!(d.passes, stages.len(), "{d:?}");
     assert!(
         std::fs::read(&got).unwrap() == std::fs::read(&want).unwrap(),
