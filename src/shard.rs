@@ -24,10 +24,12 @@
 //! id (the loaded points keep their id order), and the reductions are the engine's
 //! fixed-point sums, so every value equals the one-machine value bit for bit.
 //!
-//! Supported: `--method sor` and `--method shift --threshold paper` (the adaptive
-//! default and radius are refused by `plan`). For the shift method a core point's
-//! score is accepted only if no point within steps + 1 hops along the k-NN lists has
-//! an uncertified list (its smoothing steps and its normal read those points).
+//! Supported: `--method sor` and `--method shift` with either rule (radius is refused by
+//! `plan`). For the shift method a core point's score is accepted only if no point
+//! within steps + 1 hops along the k-NN lists has an uncertified list (its smoothing
+//! steps and its normal read those points). A detector with phases (the adaptive rule)
+//! is brought to its phase by replaying the merged ends of the passes before
+//! (`Detector::replay`: removed counts and ε).
 //! Every file carries the run id (a hash of the arguments and the inputs' identities);
 //! a file of another run, or an unknown file, in the shared folder is an error naming it.
 

@@ -255,8 +255,9 @@ fn removed_by_stage(report: &Path) -> Vec<(String, u64)> {
 
 /// The shift method at its default (the adaptive rule: cluster pass, shift passes with
 /// the density test and the tail test, plane rounds) in shards of about 2,000 points:
-/// the bytes of `denoise` for one input (removed, and scores: the plane rounds' scores
-/// of points a one-machine run does not recompute) and for four tiles. The one-machine
+/// the bytes of `denoise` for one input (`--mode score`: the pass that removed each
+/// point, and the last scores, also of the points that a one-machine plane round does
+/// not recompute) and for four tiles (`--mode classify`). The one-machine
 /// run removes points in every stage, so each phase's sharding is exercised.
 #[test]
 fn adaptive_default_sharded_equals_denoise() {
@@ -290,20 +291,7 @@ fn adaptive_default_sharded_equals_denoise() {
         stages.iter().filter(|(s, _)| s == "plane").count() >= 2,
         "{stages:?}"
     );
-    let got = t.join("got.las");
-    let shared = t.join("shared");
-    plan(&[s(&scene), "-o", s(&got)], &shared, 2000);
-    let d = drive(&shared, None);
-    assert!(d.shards >= 10, "{d:?}");
-    assert!(d.with_halo >= d.shards, "every shard loads a halo: {d:?}");
-    // Some loads are far from the whole cloud, so certification is exercised.
-    assert!(d.min_loaded < 15_000.0, "{d:?}");
-    assert_eq!(d.passes, stages.len(), "{d:?}");
-    assert!(
-        std::fs::read(&got).unwrap() == std::fs::read(&want).unwrap(),
-        "sharded output differs from denoise ({d:?})"
-    );
-    // Scores: the last score of every point, pass after pass.
+    // Scores (the last score of every point, and the pass that removed it).
     let want = t.join("want-score.las");
     let got = t.join("got-score.las");
     ok(&[
@@ -322,9 +310,14 @@ fn adaptive_default_sharded_equals_denoise() {
         2000,
     );
     let d = drive(&shared, None);
+    assert!(d.shards >= 10, "{d:?}");
+    assert!(d.with_halo >= d.shards, "every shard loads a halo: {d:?}");
+    // Some loads are far from the whole cloud, so certification is exercised.
+    assert!(d.min_loaded < 15_000.0, "{d:?}");
+    assert_eq!(d.passes, stages.len(), "{d:?}");
     assert!(
         std::fs::read(&got).unwrap() == std::fs::read(&want).unwrap(),
-        "sharded scores differ from denoise ({d:?})"
+        "sharded scores and passes differ from denoise ({d:?})"
     );
     // Four tiles, written one input at a time.
     let paths = four_tiles(&t, &scene);

@@ -1,6 +1,6 @@
 """pointsieve-dask on a LocalCluster of 3 workers: the output bytes equal `pointsieve
-denoise` (SOR and the shift method with the paper's rule; one input and four tiles;
-shards much smaller than the cloud; the adaptive default is refused), also
+denoise` (SOR, the shift method at its adaptive default and with the paper's rule; one
+input and four tiles; shards much smaller than the cloud; radius is refused), also
 when a worker process is killed in the middle of a pass; stale/foreign files, an input
 missing on the workers and a rerun over the same shared folder give a clear error or
 the same bytes.
@@ -75,9 +75,10 @@ def tiles(tmp_path_factory, scene):
 
 SOR = ["--method", "sor", "--passes", "2"]
 SHIFT = ["--method", "shift", "--threshold", "paper", "--passes", "2"]
+DEFAULT = []  # the shift method's adaptive rule: clusters, density and tail, plane rounds
 
 
-@pytest.mark.parametrize("method", [SOR, SHIFT], ids=["sor", "shift-paper"])
+@pytest.mark.parametrize("method", [SOR, SHIFT, DEFAULT], ids=["sor", "shift-paper", "default"])
 def test_one_input_equals_denoise(tmp_path, scene, method):
     want, got = tmp_path / "want.las", tmp_path / "got.las"
     ps("denoise", scene, "-o", want, *method, "-q")
@@ -101,10 +102,10 @@ def test_four_tiles_equal_denoise(tmp_path, tiles, method):
         assert (got / t.name).read_bytes() == (want / t.name).read_bytes(), t.name
 
 
-def test_adaptive_default_is_refused_clearly(tmp_path, scene):
-    r = dask("denoise", scene, "-o", tmp_path / "o.las")
+def test_radius_is_refused_clearly(tmp_path, scene):
+    r = dask("denoise", scene, "-o", tmp_path / "o.las", "--method", "radius")
     assert r.returncode == 2
-    assert "--threshold paper only" in r.stderr
+    assert "--method radius is not supported" in r.stderr
     assert not (tmp_path / "o.las").exists()
 
 
