@@ -1292,6 +1292,10 @@ pub fn merge(
         .iter()
         .filter(|&&s| PointState::from_byte(s).is_alive())
         .count() as u64;
+    if next {
+        // The next pass's first reduction, known now: its steps need no round for it.
+        known_alive(shared, plan, pass + 1, alive, temps)?;
+    }
     let end = PassEndFile {
         run: plan.run.clone(),
         pass,
