@@ -168,13 +168,25 @@ fn bench_shift(cr: &mut Criterion) {
     let graph = graph_of(&c, p.k);
     let alive = vec![1u8; n];
     let mut work = ShiftWork::new(n, p.k, &Scratch::heap()).unwrap();
+    let mut out = vec![0.0; n];
+    let whole = [std::iter::once(0..n).collect::<Vec<_>>()];
     let mut g = cr.benchmark_group("shift");
     g.throughput(Throughput::Elements(n as u64));
     g.sample_size(10);
     g.bench_function("weights_smooth_normals_200k", |b| {
         b.iter(|| {
-            work.run([&c.x, &c.y, &c.z], &graph, &alive, 0.5, &p);
-            black_box(work.scores()[0])
+            work.run(
+                [&c.x, &c.y, &c.z],
+                &graph,
+                &alive,
+                0.5,
+                &p,
+                &whole,
+                &mut out,
+                false,
+            )
+            .unwrap();
+            black_box(out[0])
         })
     });
     g.finish();

@@ -53,34 +53,13 @@ pub type Axes<'a> = [&'a mut [f64]; 3];
 /// `spare` (same length) is working space. Δx_i = Σ_j w_ij (x_j − x_i), summed in
 /// neighbour order so results are bitwise stable for any thread count.
 pub fn smooth<I: AsIndex>(pos: Axes, spare: Axes, hoods: &Hoods<I>, factors: &[f64]) {
-    const BLOCK: usize = 4096;
     let [px, py, pz] = pos;
     let [sx, sy, sz] = spare;
     let (mut cur, mut next) = ([px, py, pz], [sx, sy, sz]);
     for &f in factors {
         {
             let [cx, cy, cz] = &cur;
-            let [nx, ny, nz] = &mut next;
-            nx.par_chunks_mut(BLOCK)
-                .zip(ny.par_chunks_mut(BLOCK))
-                .zip(nz.par_chunks_mut(BLOCK))
-                .enumerate()
-                .for_each(|(b, ((ox, oy), oz))| {
-                    for t in 0..ox.len() {
-                        let i = b * BLOCK + t;
-                        let (xi, yi, zi) = (cx[i], cy[i], cz[i]);
-                        let mut d = [0.0f64; 3];
-                        for (&j, &w) in hoods.of(i).iter().zip(hoods.weights(i)) {
-                            let j = j.at();
-                            d[0] += w * (cx[j] - xi);
-                            d[1] += w * (cy[j] - yi);
-                            d[2] += w * (cz[j] - zi);
-                        }
-                        ox[t] = xi + f * d[0];
-                        oy[t] = yi + f * d[1];
-                        oz[t] = zi + f * d[2];
-                    }
-                });
+            step([cx, cy, cz], &mut next, hoods, f);
         }
         std::mem::swap(&mut cur, &mut next);
     }
@@ -90,6 +69,35 @@ pub fn smooth<I: AsIndex>(pos: Axes, spare: Axes, hoods: &Hoods<I>, factors: &[f
             next[a].copy_from_slice(cur[a]);
         }
     }
+}
+
+/// One umbrella step: `next[i] = cur[i] + f·Σ_j w_ij (cur[j] − cur[i])` for every i below
+/// `next`'s length (which may be shorter than `cur`: the points of a region whose
+/// neighbourhoods lie within `cur`). The one formula of every smoothing step.
+pub fn step<I: AsIndex>(cur: [&[f64]; 3], next: &mut Axes, hoods: &Hoods<I>, f: f64) {
+    const BLOCK: usize = 4096;
+    let [cx, cy, cz] = cur;
+    let [nx, ny, nz] = next;
+    nx.par_chunks_mut(BLOCK)
+        .zip(ny.par_chunks_mut(BLOCK))
+        .zip(nz.par_chunks_mut(BLOCK))
+        .enumerate()
+        .for_each(|(b, ((ox, oy), oz))| {
+            for t in 0..ox.len() {
+                let i = b * BLOCK + t;
+                let (xi, yi, zi) = (cx[i], cy[i], cz[i]);
+                let mut d = [0.0f64; 3];
+                for (&j, &w) in hoods.of(i).iter().zip(hoods.weights(i)) {
+                    let j = j.at();
+                    d[0] += w * (cx[j] - xi);
+                    d[1] += w * (cy[j] - yi);
+                    d[2] += w * (cz[j] - zi);
+                }
+                ox[t] = xi + f * d[0];
+                oy[t] = yi + f * d[1];
+                oz[t] = zi + f * d[2];
+            }
+        });
 }
 
 /// The step factors of a smoother: `[λ, μ]` N times for Taubin, `[λ]` N times for Laplacian.

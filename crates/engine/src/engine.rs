@@ -861,29 +861,75 @@ impl PassCx<'_> {
     pub fn put_scores(&mut self, values: &[f64], smoothed: Option<[&[f64]; 3]>) -> Moments {
         let ids = self.store.ids();
         let state = self.state;
-        let alive = |s: usize| state[ids[s].index()].is_alive();
-        let own = self.shard.map(|v| v.own.as_slice());
         let score = self.score.as_mut_slice();
-        let mut m = Moments::default();
         for s in 0..ids.len() {
-            if alive(s) {
+            if state[ids[s].index()].is_alive() {
                 score[s] = values[s];
-                if own.is_none_or(|o| o[s] != 0) {
-                    m.push(self.fp.quantise(values[s]));
-                }
             }
         }
+        self.keep_smoothed(smoothed);
+        self.score_moments()
+    }
+
+    /// Lets `f` write the scores of the alive slots in place (by slot: the store, the
+    /// graph and its alive flags, the score array; the scores of the other slots must
+    /// stay as they are), then returns their exact moments, as [`PassCx::put_scores`]
+    /// does without a second array of scores.
+    pub fn fill_scores<T>(
+        &mut self,
+        f: impl FnOnce(&Store, Option<(&Graph, &[u8])>, &mut [f64]) -> Result<T>,
+    ) -> Result<(T, Moments)> {
+        let graph = self
+            .graph
+            .as_deref()
+            .map(|g| (&g.graph, g.alive.as_slice()));
+        let t = f(self.store, graph, self.score.as_mut_slice())?;
+        Ok((t, self.score_moments()))
+    }
+
+    /// Keeps `smoothed` (by slot) as the smoothed positions by id of the alive points,
+    /// in a smoothing-only run.
+    pub fn keep_smoothed(&mut self, smoothed: Option<[&[f64]; 3]>) {
+        let ids = self.store.ids();
+        let state = self.state;
         if let (Some(sm), Some(out)) = (smoothed, self.smoothed.as_deref_mut()) {
             for a in 0..3 {
                 let o = out[a].as_mut_slice();
                 for s in 0..ids.len() {
-                    if alive(s) {
+                    if state[ids[s].index()].is_alive() {
                         o[ids[s].index()] = sm[a][s];
                     }
                 }
             }
         }
+    }
+
+    /// The exact moments of the alive (and owned) slots' scores.
+    fn score_moments(&self) -> Moments {
+        let ids = self.store.ids();
+        let state = self.state;
+        let own = self.shard.map(|v| v.own.as_slice());
+        let score = self.score.as_slice();
+        let mut m = Moments::default();
+        for s in 0..ids.len() {
+            if state[ids[s].index()].is_alive() && own.is_none_or(|o| o[s] != 0) {
+                m.push(self.fp.quantise(score[s]));
+            }
+        }
         m
+    }
+
+    /// The run's memory budget in bytes.
+    pub fn memory(&self) -> u64 {
+        self.memory
+    }
+
+    /// The core points per chunk a run fixed (`--chunk-points`), if it did.
+    pub fn fixed_chunk_points(&self) -> Option<u64> {
+        match self.limit {
+            ChunkLimit::Core(n) => Some(n),
+            ChunkLimit::Loaded(..) => None,
+        }
     }
 }
 

@@ -35,6 +35,12 @@ pub struct PassReport {
     /// k-NN lists computed in this pass (shift: every point in pass 1, afterwards only
     /// those that lost a neighbour; sor and radius: 0, not tracked).
     pub knn_queries: u64,
+    /// Shift method: regions its smoothing was computed in, and the points they held
+    /// (each region's core plus its closure of 2N + 1 neighbourhood hops; divided by
+    /// the alive points, the regions' overhead). 0 for the other methods.
+    pub regions: usize,
+    /// See `regions`.
+    pub region_loaded: u64,
     /// Wall time of the pass.
     pub seconds: f64,
     /// Histogram of the scores judged in this pass (shift and sor).

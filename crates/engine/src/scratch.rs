@@ -10,7 +10,7 @@ use pointsieve_core::ids::{PointId, PointState};
 use pointsieve_core::{Error, Result};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 
 /// Bytes of scratch files: how many exist now and the most that existed at once (what a
 /// run needs in free disk, reported by the run).
@@ -199,29 +199,111 @@ impl<T: Pod> Drop for ScratchVec<T> {
     }
 }
 
+/// A scratch array whose length varies, for working buffers reused unit after unit (a
+/// region of the shift method): it grows by half again when too short, through its
+/// [`Scratch`] (so on the heap while small and the budget lasts, else in a file), and
+/// never shrinks. Elements beyond the old length are unspecified after a resize.
+pub struct GrowVec<T: Pod> {
+    buf: ScratchVec<T>,
+    len: usize,
+    name: &'static str,
+    grown: u32,
+}
+
+impl<T: Pod> GrowVec<T> {
+    /// An empty buffer whose files are named after `name`.
+    pub fn new(name: &'static str) -> GrowVec<T> {
+        GrowVec {
+            buf: ScratchVec::heap(0),
+            len: 0,
+            name,
+            grown: 0,
+        }
+    }
+
+    /// Sets the length to `n`, keeping the first `min(len, n)` elements.
+    pub fn resize(&mut self, n: usize, scratch: &Scratch) -> Result<()> {
+        if n > self.buf.len() {
+            let cap = n.max(self.buf.len() + self.buf.len() / 2);
+            self.grown += 1;
+            let mut next = scratch.alloc::<T>(cap, &format!("{}-{}.bin", self.name, self.grown))?;
+            next.as_mut_slice()[..self.len].copy_from_slice(&self.buf.as_slice()[..self.len]);
+            self.buf = next;
+        }
+        self.len = n;
+        Ok(())
+    }
+
+    /// Appends `v`.
+    #[inline]
+    pub fn push(&mut self, v: T, scratch: &Scratch) -> Result<()> {
+        if self.len == self.buf.len() {
+            self.resize(self.len + 1, scratch)?;
+            self.len -= 1;
+        }
+        let at = self.len;
+        self.len += 1;
+        self.buf.as_mut_slice()[at] = v;
+        Ok(())
+    }
+
+    /// Number of elements.
+    pub fn len(&self) -> usize {
+        self.len
+    }
+
+    /// True if empty.
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+
+    /// Length 0 (the buffer stays).
+    pub fn clear(&mut self) {
+        self.len = 0;
+    }
+
+    /// Heap bytes held (0 when file-backed).
+    pub fn heap_bytes(&self) -> usize {
+        self.buf.heap_bytes()
+    }
+
+    /// The elements.
+    pub fn as_slice(&self) -> &[T] {
+        &self.buf.as_slice()[..self.len]
+    }
+
+    /// The elements, mutably.
+    pub fn as_mut_slice(&mut self) -> &mut [T] {
+        let len = self.len;
+        &mut self.buf.as_mut_slice()[..len]
+    }
+}
+
 /// Where per-point arrays go: the heap while they are small and the heap share of the
-/// budget lasts, else a memory-mapped scratch file in `dir`.
-pub struct Scratch<'a> {
+/// budget lasts, else a memory-mapped scratch file in `dir`. Clones share one budget and
+/// one gauge (a detector keeps one to allocate a phase's arrays when the phase starts).
+#[derive(Debug, Clone)]
+pub struct Scratch {
     /// Folder for scratch files (None: always the heap).
-    pub dir: Option<&'a Path>,
+    pub dir: Option<Arc<Path>>,
     /// Arrays larger than this many bytes are file-backed.
     pub threshold: usize,
     /// Heap bytes still available to arrays; every heap array is charged here (and not
     /// refunded when dropped, so the sum of all heap arrays stays within it).
-    pub heap_left: std::cell::Cell<usize>,
+    heap_left: Arc<AtomicUsize>,
     /// The heap share the budget started with (`heap_left`'s first value).
     pub heap_share: usize,
     /// Bytes of the scratch files made through this `Scratch`.
     pub disk: Arc<DiskGauge>,
 }
 
-impl Scratch<'_> {
+impl Scratch {
     /// Everything on the heap.
-    pub fn heap() -> Scratch<'static> {
+    pub fn heap() -> Scratch {
         Scratch {
             dir: None,
             threshold: usize::MAX,
-            heap_left: std::cell::Cell::new(usize::MAX),
+            heap_left: Arc::new(AtomicUsize::new(usize::MAX)),
             heap_share: usize::MAX,
             disk: Arc::default(),
         }
@@ -230,20 +312,31 @@ impl Scratch<'_> {
     /// The arrays of a run with `memory` bytes of budget and scratch files in `dir`:
     /// per-point arrays share half of the budget (each at most an eighth of it); the
     /// chunks being computed and loaded take most of the rest.
-    pub fn for_budget(dir: &Path, memory: u64) -> Scratch<'_> {
+    pub fn for_budget(dir: &Path, memory: u64) -> Scratch {
+        Scratch::with_share(Some(dir), (memory / 8) as usize, (memory / 2) as usize)
+    }
+
+    /// Arrays above `threshold` bytes in files under `dir`, the others on the heap
+    /// while `heap_share` bytes last.
+    pub fn with_share(dir: Option<&Path>, threshold: usize, heap_share: usize) -> Scratch {
         Scratch {
-            dir: Some(dir),
-            threshold: (memory / 8) as usize,
-            heap_left: std::cell::Cell::new((memory / 2) as usize),
-            heap_share: (memory / 2) as usize,
+            dir: dir.map(Arc::from),
+            threshold,
+            heap_left: Arc::new(AtomicUsize::new(heap_share)),
+            heap_share,
             disk: Arc::default(),
         }
+    }
+
+    /// Heap bytes the arrays may still take.
+    pub fn heap_left(&self) -> usize {
+        self.heap_left.load(Ordering::Relaxed)
     }
 
     /// Heap bytes charged to arrays so far (never refunded: an upper bound of what the
     /// per-point heap arrays held at once).
     pub fn heap_charged(&self) -> usize {
-        self.heap_share - self.heap_left.get()
+        self.heap_share - self.heap_left()
     }
 
     /// As [`Scratch::alloc`], but file-backed already beyond 1 MiB: for arrays that grow
@@ -251,7 +344,7 @@ impl Scratch<'_> {
     /// heap does not grow with the cloud.
     pub fn alloc_mapped<T: Pod>(&self, len: usize, name: &str) -> Result<ScratchVec<T>> {
         let bytes = len.saturating_mul(std::mem::size_of::<T>());
-        match self.dir {
+        match &self.dir {
             Some(d) if bytes > 1 << 20 => ScratchVec::file_counted(len, d.join(name), &self.disk),
             _ => self.alloc(len, name),
         }
@@ -260,16 +353,25 @@ impl Scratch<'_> {
     /// A new array of `len` zeros, heap or file by size and by what the budget has left.
     pub fn alloc<T: Pod>(&self, len: usize, name: &str) -> Result<ScratchVec<T>> {
         let bytes = len.saturating_mul(std::mem::size_of::<T>());
-        match self.dir {
-            Some(d) if bytes > self.threshold || bytes > self.heap_left.get() => {
-                ScratchVec::file_counted(len, d.join(name), &self.disk)
+        if let Some(d) = &self.dir {
+            // Charge the heap only if the whole array fits what is left (an atomic
+            // update: clones may allocate from several places).
+            let fits = bytes <= self.threshold
+                && self
+                    .heap_left
+                    .fetch_update(Ordering::Relaxed, Ordering::Relaxed, |left| {
+                        left.checked_sub(bytes)
+                    })
+                    .is_ok();
+            if !fits {
+                return ScratchVec::file_counted(len, d.join(name), &self.disk);
             }
-            _ => {
-                self.heap_left
-                    .set(self.heap_left.get().saturating_sub(bytes));
-                Ok(ScratchVec::heap(len))
-            }
+        } else {
+            let left = self.heap_left();
+            self.heap_left
+                .store(left.saturating_sub(bytes), Ordering::Relaxed);
         }
+        Ok(ScratchVec::heap(len))
     }
 }
 
@@ -294,16 +396,31 @@ mod tests {
     }
 
     #[test]
+    fn grow_vec_keeps_its_elements_across_files() {
+        let dir = std::env::temp_dir().join(format!("ps-grow-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        // Heap while under 64 bytes, files beyond.
+        let s = Scratch::with_share(Some(&dir), 64, 64);
+        let mut v = GrowVec::<u32>::new("g");
+        for i in 0..100u32 {
+            v.push(i, &s).unwrap();
+        }
+        assert_eq!(v.as_slice(), (0..100).collect::<Vec<u32>>().as_slice());
+        assert!(s.disk.now() >= 400, "the grown buffer is a file");
+        v.resize(10, &s).unwrap();
+        assert_eq!(v.as_slice(), (0..10).collect::<Vec<u32>>().as_slice());
+        v.clear();
+        assert!(v.is_empty());
+        drop(v);
+        assert_eq!(s.disk.now(), 0, "its files are removed");
+        std::fs::remove_dir_all(dir).unwrap();
+    }
+
+    #[test]
     fn heap_arrays_share_one_budget() {
         let dir = std::env::temp_dir().join(format!("ps-budget-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
-        let s = Scratch {
-            dir: Some(&dir),
-            threshold: 1000,
-            heap_left: std::cell::Cell::new(100),
-            heap_share: 100,
-            disk: Arc::default(),
-        };
+        let s = Scratch::with_share(Some(&dir), 1000, 100);
         let a = s.alloc::<f64>(10, "a.bin").unwrap(); // 80 bytes: heap
         let b = s.alloc::<f64>(10, "b.bin").unwrap(); // 80 more than the 20 left: file
         let c = s.alloc::<u8>(20, "c.bin").unwrap(); // fits what is left: heap
@@ -311,7 +428,7 @@ mod tests {
             (a.heap_bytes(), b.heap_bytes(), c.heap_bytes()),
             (80, 0, 20)
         );
-        assert_eq!(s.heap_left.get(), 0);
+        assert_eq!(s.heap_left(), 0);
         assert_eq!(s.heap_charged(), 100);
         // The file-backed array is counted while it exists, and the peak stays.
         assert_eq!((s.disk.now(), s.disk.peak()), (80, 80));

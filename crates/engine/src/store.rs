@@ -228,7 +228,7 @@ impl Store {
 
     /// The store slots of the cells in `b`, as one contiguous run per (y, z) row of
     /// cells (cells are stored x fastest).
-    fn runs(&self, b: CellBox) -> impl Iterator<Item = std::ops::Range<usize>> + '_ {
+    pub fn runs(&self, b: CellBox) -> impl Iterator<Item = std::ops::Range<usize>> + '_ {
         let g = &self.grid;
         let rows =
             (b.lo[2]..b.hi[2]).flat_map(move |cz| (b.lo[1]..b.hi[1]).map(move |cy| (cy, cz)));

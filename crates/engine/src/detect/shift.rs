@@ -12,7 +12,8 @@ use super::{Detector, Needs, Rule};
 use crate::Slot;
 use crate::engine::PassCx;
 use crate::graph::{BLOCK, Graph};
-use crate::scratch::{Scratch, ScratchVec};
+use crate::scratch::{GrowVec, Scratch, ScratchVec};
+use crate::store::{ChunkLimit, plan_chunks};
 use pointsieve_core::Result;
 use pointsieve_core::clusters::ClusterRule;
 use pointsieve_core::detect::{hood_weights, plane_z_scores};
@@ -20,41 +21,126 @@ use pointsieve_core::normal::pca_normal;
 use pointsieve_core::normal::plane_z;
 use pointsieve_core::params::{ShiftKind, ShiftParams, ShiftRule};
 use pointsieve_core::points::dist2;
-use pointsieve_core::smooth::{Hoods, smooth};
+use pointsieve_core::smooth::{Hoods, step};
 use rayon::prelude::*;
 
-/// Working arrays of the shift method, by slot, reused from pass to pass.
+/// The shift method's smoothing, normals and shifts, computed region by region.
+///
+/// A shift depends on the positions its 2N smoothing steps and its normal reach: the
+/// points within 2N + 1 hops along the ε–k neighbourhoods. So a region's core points
+/// (the store slots of a block of cells) are computed exactly from a local copy of that
+/// closure, found hop by hop: step s is computed for the points within 2N + 1 − s hops
+/// of the core, whose neighbourhoods were all computed at step s − 1. Weights, positions
+/// and neighbour indices exist only for the region being computed (heap buffers reused
+/// region after region, sized by the memory budget), not for the whole cloud: what stays
+/// global is one u32 per slot (the slot's place in the current region). Every value is
+/// computed by the same operations in the same order as over the whole cloud at once, so
+/// the result is the same bit for bit whatever the regions.
 pub struct ShiftWork {
-    size: ScratchVec<u16>,
-    w: ScratchVec<f64>,
-    pos: [ScratchVec<f64>; 3],
-    spare: [ScratchVec<f64>; 3],
-    score: ScratchVec<f64>,
+    k: usize,
+    scratch: Scratch,
+    /// By slot: 1 + the slot's index in the region being computed, 0 outside it.
+    local: Option<ScratchVec<u32>>,
+    /// Smoothed positions by slot, kept only for a smoothing-only run.
+    smoothed: Option<[ScratchVec<f64>; 3]>,
+    r: RegionBufs,
+}
+
+/// One region's working buffers, by local index (core points first, then each hop).
+struct RegionBufs {
+    /// Store slot of each local point.
+    slots: GrowVec<u32>,
+    /// `ends[h]`: local points within h hops of the core.
+    ends: Vec<usize>,
+    /// ε–k neighbourhoods (local indices, stride k), sizes and weights, for the points
+    /// within 2N hops (the outermost hop is read, never computed).
+    nbr: GrowVec<u32>,
+    size: GrowVec<u16>,
+    w: GrowVec<f64>,
+    cur: [GrowVec<f64>; 3],
+    next: [GrowVec<f64>; 3],
+    /// The core points' shifts.
+    vals: GrowVec<f64>,
+}
+
+impl Default for RegionBufs {
+    fn default() -> RegionBufs {
+        RegionBufs {
+            slots: GrowVec::new("region-slot"),
+            ends: Vec::new(),
+            nbr: GrowVec::new("region-nbr"),
+            size: GrowVec::new("region-size"),
+            w: GrowVec::new("region-w"),
+            cur: [
+                GrowVec::new("region-a-x"),
+                GrowVec::new("region-a-y"),
+                GrowVec::new("region-a-z"),
+            ],
+            next: [
+                GrowVec::new("region-b-x"),
+                GrowVec::new("region-b-y"),
+                GrowVec::new("region-b-z"),
+            ],
+            vals: GrowVec::new("region-shift"),
+        }
+    }
+}
+
+impl RegionBufs {
+    fn heap_bytes(&self) -> usize {
+        self.slots.heap_bytes()
+            + self.nbr.heap_bytes()
+            + self.size.heap_bytes()
+            + self.w.heap_bytes()
+            + self.vals.heap_bytes()
+            + self
+                .cur
+                .iter()
+                .chain(&self.next)
+                .map(|v| v.heap_bytes())
+                .sum::<usize>()
+    }
+}
+
+/// What a run of the regions did, for the report.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct RegionStats {
+    /// Regions computed.
+    pub regions: usize,
+    /// Alive core points.
+    pub core: u64,
+    /// Local points (core plus its 2N + 1 hops), summed over the regions.
+    pub loaded: u64,
+    /// Most heap bytes the region buffers held.
+    pub heap_bytes: usize,
+}
+
+/// Heap bytes a region takes per local point with lists of `k`: slot, neighbours,
+/// weights, size, two position buffers.
+pub fn region_bytes_per_point(k: usize) -> usize {
+    4 + 12 * k + 2 + 48
 }
 
 impl ShiftWork {
-    /// Arrays for `points` slots and lists of `k`.
+    /// Working state for `points` slots and lists of `k`; its arrays come from `scratch`
+    /// when the first run needs them.
     pub fn new(points: usize, k: usize, scratch: &Scratch) -> Result<ShiftWork> {
-        let f = |name: &str| scratch.alloc::<f64>(points, name);
+        let _ = points;
         Ok(ShiftWork {
-            size: scratch.alloc::<u16>(points, "hood-size.bin")?,
-            w: scratch.alloc::<f64>(points * k, "hood-w.bin")?,
-            pos: [
-                f("smooth-a-x.bin")?,
-                f("smooth-a-y.bin")?,
-                f("smooth-a-z.bin")?,
-            ],
-            spare: [
-                f("smooth-b-x.bin")?,
-                f("smooth-b-y.bin")?,
-                f("smooth-b-z.bin")?,
-            ],
-            score: f("shift.bin")?,
+            k,
+            scratch: scratch.clone(),
+            local: None,
+            smoothed: None,
+            r: RegionBufs::default(),
         })
     }
 
-    /// Computes the shift of every alive slot from the original positions `orig`
-    /// (by slot), the graph and the pass's ε. Read them with [`ShiftWork::scores`].
+    /// Computes the shift of every alive slot of `regions` (each a list of slot runs;
+    /// together they must cover every slot once) into `out` (by slot; other slots are
+    /// left as they are), from the original positions `orig` (by slot), the graph and
+    /// the pass's ε. With `keep`, also keeps the smoothed positions
+    /// ([`ShiftWork::smoothed`]).
+    #[allow(clippy::too_many_arguments)]
     pub fn run(
         &mut self,
         orig: [&[f64]; 3],
@@ -62,98 +148,252 @@ impl ShiftWork {
         alive: &[u8],
         eps: f64,
         p: &ShiftParams,
-    ) {
-        let k = graph.k;
-        let (nbr, len) = graph.arrays();
-        let [ox, oy, oz] = orig;
-        // Neighbourhoods and weights.
-        self.size
-            .as_mut_slice()
-            .par_chunks_mut(BLOCK)
-            .zip(self.w.as_mut_slice().par_chunks_mut(BLOCK * k))
-            .enumerate()
-            .for_each(|(b, (size, w))| {
-                let mut d = vec![0.0; k];
-                for t in 0..size.len() {
-                    let s = b * BLOCK + t;
-                    if alive[s] == 0 {
-                        size[t] = 0;
-                        continue;
-                    }
-                    let l = len[s] as usize;
-                    let ps = [ox[s], oy[s], oz[s]];
-                    for (dj, &j) in d.iter_mut().zip(&nbr[s * k..s * k + l]) {
-                        let j = j.index();
-                        *dj = dist2(ps, [ox[j], oy[j], oz[j]]).sqrt();
-                    }
-                    size[t] = hood_weights(&d[..l], eps, &mut w[t * k..t * k + k]) as u16;
-                }
-            });
-        let hoods = Hoods {
-            stride: k,
-            size: self.size.as_slice(),
-            idx: nbr,
-            w: self.w.as_slice(),
+        regions: &[Vec<std::ops::Range<usize>>],
+        out: &mut [f64],
+        keep: bool,
+    ) -> Result<RegionStats> {
+        let n = alive.len();
+        if self.local.is_none() {
+            self.local = Some(self.scratch.alloc::<u32>(n, "region-local.bin")?);
+        }
+        if keep && self.smoothed.is_none() {
+            let f = |name: &str| self.scratch.alloc::<f64>(n, name);
+            self.smoothed = Some([
+                f("smooth-x-slot.bin")?,
+                f("smooth-y-slot.bin")?,
+                f("smooth-z-slot.bin")?,
+            ]);
+        }
+        let factors = p.factors();
+        let mut stats = RegionStats {
+            regions: regions.len(),
+            ..RegionStats::default()
         };
-        // Smoothing, on copies of the positions.
-        let [px, py, pz] = &mut self.pos;
-        let [sx, sy, sz] = &mut self.spare;
-        let (px, py, pz) = (px.as_mut_slice(), py.as_mut_slice(), pz.as_mut_slice());
-        px.copy_from_slice(ox);
-        py.copy_from_slice(oy);
-        pz.copy_from_slice(oz);
-        smooth(
-            [px, py, pz],
-            [sx.as_mut_slice(), sy.as_mut_slice(), sz.as_mut_slice()],
-            &hoods,
-            &p.factors(),
-        );
-        // Shifts: the displacement along the normal of the smoothed neighbourhood.
-        let (px, py, pz) = (&*px, &*py, &*pz);
-        let shift = p.shift;
-        self.score
-            .as_mut_slice()
-            .par_chunks_mut(BLOCK)
-            .enumerate()
-            .for_each(|(b, out)| {
-                for (t, o) in out.iter_mut().enumerate() {
-                    let s = b * BLOCK + t;
-                    if alive[s] == 0 {
-                        *o = 0.0;
-                        continue;
+        for runs in regions {
+            let local = self.local.as_mut().expect("allocated above").as_mut_slice();
+            let core = self.r.gather(
+                runs,
+                graph,
+                alive,
+                orig,
+                eps,
+                factors.len() + 1,
+                local,
+                &self.scratch,
+            )?;
+            stats.core += core as u64;
+            stats.loaded += self.r.slots.len() as u64;
+            self.r.smooth(&factors);
+            self.r.shifts(core, orig, p.shift, out, &self.scratch)?;
+            if let Some(sm) = self.smoothed.as_mut() {
+                let r = &self.r;
+                for a in 0..3 {
+                    let o = sm[a].as_mut_slice();
+                    for (l, &s) in r.slots.as_slice()[..core].iter().enumerate() {
+                        o[s as usize] = r.cur[a].as_slice()[l];
                     }
-                    let disp = [px[s] - ox[s], py[s] - oy[s], pz[s] - oz[s]];
-                    let full = (disp[0] * disp[0] + disp[1] * disp[1] + disp[2] * disp[2]).sqrt();
-                    let normal = match shift {
-                        ShiftKind::Full => None,
-                        ShiftKind::Normal => {
-                            let nb = hoods.of(s);
-                            pca_normal(nb.len() + 1, |t| {
-                                let j = if t == 0 { s } else { nb[t - 1].index() };
-                                [px[j], py[j], pz[j]]
-                            })
-                        }
-                    };
-                    *o = match normal {
-                        Some(nv) => (disp[0] * nv[0] + disp[1] * nv[1] + disp[2] * nv[2]).abs(),
-                        None => full,
-                    };
                 }
+            }
+            // Clear this region's marks (only its own slots were set).
+            for &s in self.r.slots.as_slice() {
+                local[s as usize] = 0;
+            }
+            stats.heap_bytes = stats.heap_bytes.max(self.r.heap_bytes());
+        }
+        Ok(stats)
+    }
+
+    /// Smoothed positions by slot, of the last run with `keep`.
+    pub fn smoothed(&self) -> Option<[&[f64]; 3]> {
+        self.smoothed
+            .as_ref()
+            .map(|s| [s[0].as_slice(), s[1].as_slice(), s[2].as_slice()])
+    }
+
+    /// Neighbours per list.
+    pub fn k(&self) -> usize {
+        self.k
+    }
+
+    /// Drops the working arrays (a later run allocates them again).
+    pub fn release(&mut self) {
+        self.local = None;
+        self.smoothed = None;
+        self.r = RegionBufs::default();
+    }
+}
+
+impl RegionBufs {
+    /// Collects the alive slots of `runs` (the core) and the points within `hops` hops
+    /// of them along the ε–k neighbourhoods, with the neighbourhoods and weights of all
+    /// but the outermost hop, and copies their original positions into `cur`. `local`
+    /// (by slot) is all 0 on entry and marks the collected slots. Returns the core size.
+    #[allow(clippy::too_many_arguments)]
+    fn gather(
+        &mut self,
+        runs: &[std::ops::Range<usize>],
+        graph: &Graph,
+        alive: &[u8],
+        orig: [&[f64]; 3],
+        eps: f64,
+        hops: usize,
+        local: &mut [u32],
+        scratch: &Scratch,
+    ) -> Result<usize> {
+        let k = graph.k;
+        let (gnbr, glen) = graph.arrays();
+        let [ox, oy, oz] = orig;
+        self.slots.clear();
+        self.ends.clear();
+        for s in runs.iter().cloned().flatten() {
+            if alive[s] != 0 {
+                self.slots.push(s as u32, scratch)?;
+                local[s] = self.slots.len() as u32;
+            }
+        }
+        let core = self.slots.len();
+        self.ends.push(core);
+        let mut from = 0;
+        for _ in 0..hops {
+            let to = self.slots.len();
+            // The neighbourhoods of the last hop's points, in parallel (neighbour slots
+            // first), then their new neighbours numbered in order.
+            self.nbr.resize(to * k, scratch)?;
+            self.w.resize(to * k, scratch)?;
+            self.size.resize(to, scratch)?;
+            self.nbr.as_mut_slice()[from * k..to * k]
+                .par_chunks_mut(BLOCK * k)
+                .zip(self.w.as_mut_slice()[from * k..to * k].par_chunks_mut(BLOCK * k))
+                .zip(self.size.as_mut_slice()[from..to].par_chunks_mut(BLOCK))
+                .zip(self.slots.as_slice()[from..to].par_chunks(BLOCK))
+                .for_each(|(((nbr, w), size), slots)| {
+                    let mut d = vec![0.0; k];
+                    for (t, &s) in slots.iter().enumerate() {
+                        let s = s as usize;
+                        let l = glen[s] as usize;
+                        let ps = [ox[s], oy[s], oz[s]];
+                        let list = &gnbr[s * k..s * k + l];
+                        for (dj, &j) in d.iter_mut().zip(list) {
+                            let j = j.index();
+                            *dj = dist2(ps, [ox[j], oy[j], oz[j]]).sqrt();
+                        }
+                        let m = hood_weights(&d[..l], eps, &mut w[t * k..t * k + k]);
+                        size[t] = m as u16;
+                        for (o, j) in nbr[t * k..t * k + m].iter_mut().zip(list) {
+                            *o = j.0;
+                        }
+                    }
+                });
+            for t in from..to {
+                let m = self.size.as_slice()[t] as usize;
+                for e in t * k..t * k + m {
+                    let j = self.nbr.as_slice()[e] as usize;
+                    debug_assert!(alive[j] != 0, "an alive list holds a removed point");
+                    if local[j] == 0 {
+                        self.slots.push(j as u32, scratch)?;
+                        local[j] = self.slots.len() as u32;
+                    }
+                    self.nbr.as_mut_slice()[e] = local[j] - 1;
+                }
+            }
+            self.ends.push(self.slots.len());
+            from = to;
+        }
+        let m = self.slots.len();
+        let slots = self.slots.as_slice();
+        for a in 0..3 {
+            let src = orig[a];
+            self.cur[a].resize(m, scratch)?;
+            self.next[a].resize(m, scratch)?;
+            self.cur[a]
+                .as_mut_slice()
+                .par_iter_mut()
+                .zip(slots.par_iter())
+                .with_min_len(4096)
+                .for_each(|(c, &s)| *c = src[s as usize]);
+        }
+        Ok(core)
+    }
+
+    /// The smoothing steps: step s computes the points within hops − s of the core.
+    fn smooth(&mut self, factors: &[f64]) {
+        let hops = self.ends.len() - 1;
+        let k = self.nbr.len() / self.size.len().max(1);
+        for (s, &f) in factors.iter().enumerate() {
+            let upto = self.ends[hops - 1 - s];
+            let hoods = Hoods {
+                stride: k,
+                size: self.size.as_slice(),
+                idx: self.nbr.as_slice(),
+                w: self.w.as_slice(),
+            };
+            let [cx, cy, cz] = &self.cur;
+            let [nx, ny, nz] = &mut self.next;
+            step(
+                [cx.as_slice(), cy.as_slice(), cz.as_slice()],
+                &mut [
+                    &mut nx.as_mut_slice()[..upto],
+                    &mut ny.as_mut_slice()[..upto],
+                    &mut nz.as_mut_slice()[..upto],
+                ],
+                &hoods,
+                f,
+            );
+            std::mem::swap(&mut self.cur, &mut self.next);
+        }
+    }
+
+    /// The shifts of the core points into `out` (by slot): the displacement along the
+    /// normal of the smoothed neighbourhood.
+    fn shifts(
+        &mut self,
+        core: usize,
+        orig: [&[f64]; 3],
+        shift: ShiftKind,
+        out: &mut [f64],
+        scratch: &Scratch,
+    ) -> Result<()> {
+        let [ox, oy, oz] = orig;
+        let [px, py, pz] = [
+            self.cur[0].as_slice(),
+            self.cur[1].as_slice(),
+            self.cur[2].as_slice(),
+        ];
+        let k = self.nbr.len() / self.size.len().max(1);
+        let (nbr, size, slots) = (
+            self.nbr.as_slice(),
+            self.size.as_slice(),
+            self.slots.as_slice(),
+        );
+        self.vals.resize(core, scratch)?;
+        self.vals
+            .as_mut_slice()
+            .par_iter_mut()
+            .enumerate()
+            .with_min_len(4096)
+            .for_each(|(l, o)| {
+                let s = slots[l] as usize;
+                let disp = [px[l] - ox[s], py[l] - oy[s], pz[l] - oz[s]];
+                let full = (disp[0] * disp[0] + disp[1] * disp[1] + disp[2] * disp[2]).sqrt();
+                let normal = match shift {
+                    ShiftKind::Full => None,
+                    ShiftKind::Normal => {
+                        let nb = &nbr[l * k..l * k + size[l] as usize];
+                        pca_normal(nb.len() + 1, |t| {
+                            let j = if t == 0 { l } else { nb[t - 1] as usize };
+                            [px[j], py[j], pz[j]]
+                        })
+                    }
+                };
+                *o = match normal {
+                    Some(nv) => (disp[0] * nv[0] + disp[1] * nv[1] + disp[2] * nv[2]).abs(),
+                    None => full,
+                };
             });
-    }
-
-    /// Shift per slot (0 for slots that were not alive).
-    pub fn scores(&self) -> &[f64] {
-        self.score.as_slice()
-    }
-
-    /// Smoothed positions per slot.
-    pub fn smoothed(&self) -> [&[f64]; 3] {
-        [
-            self.pos[0].as_slice(),
-            self.pos[1].as_slice(),
-            self.pos[2].as_slice(),
-        ]
+        for (&s, &v) in slots[..core].iter().zip(self.vals.as_slice()) {
+            out[s as usize] = v;
+        }
+        Ok(())
     }
 }
 
@@ -176,14 +416,17 @@ pub struct Shift {
     p: ShiftParams,
     passes: usize,
     work: ShiftWork,
-    /// The cluster pass's working arrays (label and size per slot), until it ran.
-    clusters: Option<(ScratchVec<u32>, ScratchVec<u32>)>,
+    /// True until the cluster pass ran (if the rule has one).
+    clusters: bool,
     phase: Phase,
     /// ε of the last shift pass (scales the plane test's spread floor).
     eps: f64,
     /// The plane rounds' working arrays by slot: each point's 32nd-neighbour distance
     /// from the round that last computed it, and which points to compute.
     plane: Option<(ScratchVec<f64>, ScratchVec<u8>)>,
+    /// Stored points, and where the arrays of each phase come from.
+    slots: usize,
+    scratch: Scratch,
 }
 
 /// Where an adaptive run is.
@@ -208,24 +451,13 @@ const PLANE_Z: f64 = 6.0;
 const PLANE_ROUNDS: usize = 3;
 
 impl Shift {
-    /// A detector with validated parameters and working arrays for `slots` points.
+    /// A detector with validated parameters for `slots` points; its working arrays come
+    /// from `scratch` when the phase that uses them starts (so that the cluster, shift
+    /// and plane arrays never exist at once).
     pub fn new(p: ShiftParams, passes: usize, slots: usize, scratch: &Scratch) -> Result<Shift> {
         let work = ShiftWork::new(slots, p.k, scratch)?;
-        let clusters = match p.rule {
-            ShiftRule::Adaptive { clusters: true, .. } => Some((
-                scratch.alloc::<u32>(slots, "cluster-label.bin")?,
-                scratch.alloc::<u32>(slots, "cluster-size.bin")?,
-            )),
-            _ => None,
-        };
-        let plane = match p.rule {
-            ShiftRule::Adaptive { .. } => Some((
-                scratch.alloc::<f64>(slots, "plane-reach.bin")?,
-                scratch.alloc::<u8>(slots, "plane-pick.bin")?,
-            )),
-            ShiftRule::Paper => None,
-        };
-        let phase = if clusters.is_some() {
+        let clusters = matches!(p.rule, ShiftRule::Adaptive { clusters: true, .. });
+        let phase = if clusters {
             Phase::Clusters
         } else {
             Phase::Shift(0)
@@ -237,7 +469,9 @@ impl Shift {
             clusters,
             phase,
             eps: 0.0,
-            plane,
+            plane: None,
+            slots,
+            scratch: scratch.clone(),
         })
     }
 
@@ -279,10 +513,15 @@ impl Shift {
         // The spread floor: a coordinate step (exactly coplanar neighbours would make
         // any rounding off the plane infinite), or a tiny fraction of ε without one.
         let floor = cx.quantum().max(1e-9 * eps).max(f64::MIN_POSITIVE);
-        let (reach, pick) = self
-            .plane
-            .as_mut()
-            .expect("the adaptive rule allocates the plane arrays");
+        if self.plane.is_none() {
+            // The shift passes are over: their buffers go before the plane arrays come.
+            self.work.release();
+            self.plane = Some((
+                self.scratch.alloc::<f64>(self.slots, "plane-reach.bin")?,
+                self.scratch.alloc::<u8>(self.slots, "plane-pick.bin")?,
+            ));
+        }
+        let (reach, pick) = self.plane.as_mut().expect("allocated above");
         cx.alive_slots(pick.as_mut_slice());
         if round > 0 {
             let gone = cx.removed_in(cx.pass() - 1);
@@ -344,6 +583,34 @@ impl Shift {
     }
 }
 
+/// Bytes of region buffers the shift computation aims at (a region's points times
+/// [`region_bytes_per_point`]). Small regions cost time: their closure of 2N + 1 hops is
+/// several times their core on vegetation at k = 10 (loaded/core 9.3 with 100k-point
+/// regions, 1.4 with 1.5M on a 2M-point scene). The buffers are scratch arrays (files
+/// beyond the heap share), so this bounds disk, not heap.
+const REGION_BYTES: usize = 512 << 20;
+
+/// The regions of the shift computation: blocks of cells whose alive points plus their
+/// `hops`-hop closure (about `hops` ε-neighbourhood radii around the block, an estimate:
+/// the closure is found exactly) hold about [`REGION_BYTES`] of buffers, or at most the
+/// core points of a chunk when a run fixes them (so that tests can make regions small).
+fn shift_regions(cx: &PassCx, k: usize, eps: f64, hops: usize) -> Vec<Vec<std::ops::Range<usize>>> {
+    /// Hops reach about this fraction of ε each (most ε–k neighbours lie inside ε).
+    const HOP_REACH: f64 = 0.6;
+    let store = cx.store();
+    let limit = match cx.fixed_chunk_points() {
+        Some(n) => ChunkLimit::Core(n),
+        None => ChunkLimit::Loaded(
+            (REGION_BYTES / region_bytes_per_point(k)) as u64,
+            hops as f64 * eps * HOP_REACH,
+        ),
+    };
+    plan_chunks(store, limit)
+        .into_iter()
+        .map(|b| store.runs(b).filter(|r| !r.is_empty()).collect())
+        .collect()
+}
+
 impl Detector for Shift {
     fn name(&self) -> &'static str {
         "shift"
@@ -355,7 +622,7 @@ impl Detector for Shift {
 
     fn max_passes(&self) -> usize {
         if self.adaptive() {
-            self.clusters.is_some() as usize + self.passes + PLANE_ROUNDS
+            self.clusters as usize + self.passes + PLANE_ROUNDS
         } else {
             self.passes
         }
@@ -401,10 +668,11 @@ impl Detector for Shift {
         let eps = m1.mean(cx.fp());
         cx.report.eps = eps;
         self.eps = eps;
-        if !cx.smooth_only()
-            && let Some((mut labels, mut sizes)) = self.clusters.take()
-        {
+        if !cx.smooth_only() && self.clusters {
             // The cluster pass (first, once): blobs go before they bias m and σ.
+            self.clusters = false;
+            let mut labels = self.scratch.alloc::<u32>(self.slots, "cluster-label.bin")?;
+            let mut sizes = self.scratch.alloc::<u32>(self.slots, "cluster-size.bin")?;
             cx.report.stage = "clusters".into();
             let found = clusters::find(cx, &ClusterRule::default(), &mut labels, &mut sizes)?;
             return Ok(Rule::Listed(found));
@@ -424,16 +692,18 @@ impl Detector for Shift {
         } else {
             None
         };
-        {
-            let (graph, alive) = cx
-                .graph()
-                .expect("the engine keeps a graph for Needs::Graph");
-            self.work.run(cx.store().axes(), graph, alive, eps, &self.p);
+        let regions = shift_regions(cx, k, eps, self.p.steps() + 1);
+        let keep = cx.smooth_only();
+        let (p, work) = (&self.p, &mut self.work);
+        let (stats, m2) = cx.fill_scores(|store, graph, out| {
+            let (graph, alive) = graph.expect("the engine keeps a graph for Needs::Graph");
+            work.run(store.axes(), graph, alive, eps, p, &regions, out, keep)
+        })?;
+        if keep {
+            cx.keep_smoothed(self.work.smoothed());
         }
-        let keep = cx.smooth_only().then(|| self.work.smoothed());
-        let m2 = cx.put_scores(self.work.scores(), keep);
-        // A shift depends on the lists of every point its smoothing steps reach, and its
-        // normal on its neighbours' smoothed positions: one hop more.
+        cx.report.regions = stats.regions;
+        cx.report.region_loaded = stats.loaded;
         let m2 = cx.reduce_graph("shift-scores", m2, self.p.steps() + 1)?;
         let (mean, sd) = (m2.mean(cx.fp()), m2.std_dev(cx.fp()));
         cx.report.mean = mean;
@@ -646,8 +916,32 @@ mod direct_tests {
         }
         let alive = vec![1u8; n];
         let mut work = ShiftWork::new(n, k, &heap).unwrap();
-        work.run([&c.x, &c.y, &c.z], &graph, &alive, eps_engine, &p);
-        let got = work.scores();
+        let mut got = vec![0.0; n];
+        let whole = [std::iter::once(0..n).collect::<Vec<_>>()];
+        let pos = [&c.x[..], &c.y[..], &c.z[..]];
+        work.run(pos, &graph, &alive, eps_engine, &p, &whole, &mut got, false)
+            .unwrap();
+        // Regions of any size, in any order (here: runs of `len` slots, and a region of
+        // two runs far apart), give the same bits: each region's closure is exact.
+        for len in [1, 2, 5, 13] {
+            let mut regions: Vec<Vec<std::ops::Range<usize>>> = (0..n)
+                .step_by(len)
+                .map(|a| std::iter::once(a..(a + len).min(n)).collect())
+                .collect();
+            regions.reverse();
+            let (a, b) = (regions.remove(0), regions.pop().unwrap());
+            regions.push(a.into_iter().chain(b).collect());
+            let mut split = vec![-1.0; n];
+            work.run(
+                pos, &graph, &alive, eps_engine, &p, &regions, &mut split, false,
+            )
+            .unwrap();
+            assert_eq!(
+                split.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+                got.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+                "regions of {len} slots"
+            );
+        }
         for i in 0..n {
             assert!(
                 (got[i] - shifts[i]).abs() < 1e-9,
