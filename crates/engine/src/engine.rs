@@ -495,6 +495,9 @@ impl PassCx<'_> {
             return Ok(());
         };
         let (k, alive) = (g.graph.k, g.alive.as_slice());
+        if g.graph.points() != alive.len() {
+            return Err(Error::Internal("the k-NN graph was released".into()));
+        }
         let (nbr, len) = g.graph.arrays();
         let axes = self.store.axes();
         let at = |s: usize| [axes[0][s], axes[1][s], axes[2][s]];
@@ -754,6 +757,9 @@ impl PassCx<'_> {
             .as_deref_mut()
             .expect("update_graph needs a detector that declared Needs::Graph");
         let k = sh.graph.k;
+        if sh.graph.points() != self.store.len() {
+            return Err(Error::Internal("the k-NN graph was released".into()));
+        }
         fill_alive(self.store, self.state, sh.alive.as_mut_slice());
         let n_stale = sh
             .graph
@@ -922,6 +928,17 @@ impl PassCx<'_> {
     /// The run's memory budget in bytes.
     pub fn memory(&self) -> u64 {
         self.memory
+    }
+
+    /// Frees the k-NN graph's lists (for a detector whose remaining passes need none:
+    /// the adaptive rule's plane rounds). Its alive flags stay; a later
+    /// [`PassCx::update_graph`] is an error.
+    pub fn release_graph(&mut self) -> Result<()> {
+        if let Some(g) = self.graph.as_deref_mut() {
+            g.graph = Graph::new(0, g.graph.k, &Scratch::heap())?;
+            g.stale = ScratchVec::heap(0);
+        }
+        Ok(())
     }
 
     /// The core points per chunk a run fixed (`--chunk-points`), if it did.

@@ -514,8 +514,10 @@ impl Shift {
         // any rounding off the plane infinite), or a tiny fraction of ε without one.
         let floor = cx.quantum().max(1e-9 * eps).max(f64::MIN_POSITIVE);
         if self.plane.is_none() {
-            // The shift passes are over: their buffers go before the plane arrays come.
+            // The shift passes are over: their buffers and the graph go before the plane
+            // arrays come.
             self.work.release();
+            cx.release_graph()?;
             self.plane = Some((
                 self.scratch.alloc::<f64>(self.slots, "plane-reach.bin")?,
                 self.scratch.alloc::<u8>(self.slots, "plane-pick.bin")?,
