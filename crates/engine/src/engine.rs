@@ -493,17 +493,20 @@ impl PassCx<'_> {
     /// In a shard, 1 for every alive slot whose graph list may differ from the cloud's
     /// (its k-th neighbour not strictly nearer than the complete box's nearest face, or
     /// fewer than k alive points loaded), 0 for the others; `None` outside a shard or
-    /// without a graph (every list is then exact).
-    pub fn uncertified_lists(&self) -> Option<Vec<u8>> {
+    /// without a graph (every list is then exact). An error once the graph is released.
+    pub fn uncertified_lists(&self) -> Result<Option<Vec<u8>>> {
         let (Some(sh), Some(g)) = (self.shard, self.graph.as_deref()) else {
-            return None;
+            return Ok(None);
         };
         let (k, alive) = (g.graph.k, g.alive.as_slice());
+        if g.graph.points() != alive.len() {
+            return Err(Error::Internal("the k-NN graph was released".into()));
+        }
         let (nbr, len) = g.graph.arrays();
         let axes = self.store.axes();
         let at = |s: usize| [axes[0][s], axes[1][s], axes[2][s]];
         let whole = sh.complete.is_everything();
-        Some(
+        Ok(Some(
             (0..alive.len())
                 .into_par_iter()
                 .map(|s| {
@@ -520,7 +523,7 @@ impl PassCx<'_> {
                     (kth.partial_cmp(&c) != Some(std::cmp::Ordering::Less)) as u8
                 })
                 .collect(),
-        )
+        ))
     }
 
     /// True if the store holds every alive point of the cloud within distance `d` of
@@ -556,7 +559,7 @@ impl PassCx<'_> {
         let (k, alive) = (g.graph.k, g.alive.as_slice());
         let (nbr, len) = g.graph.arrays();
         // Hop 0: lists that may differ from the cloud's.
-        let mut bad = self.uncertified_lists().expect("a shard with a graph");
+        let mut bad = self.uncertified_lists()?.expect("a shard with a graph");
         for _ in 0..hops {
             let prev = bad;
             bad = (0..alive.len())
@@ -794,6 +797,9 @@ impl PassCx<'_> {
             .as_deref_mut()
             .expect("update_graph needs a detector that declared Needs::Graph");
         let k = sh.graph.k;
+        if sh.graph.points() != self.store.len() {
+            return Err(Error::Internal("the k-NN graph was released".into()));
+        }
         fill_alive(self.store, self.state, sh.alive.as_mut_slice());
         let n_stale = sh
             .graph
@@ -904,29 +910,86 @@ impl PassCx<'_> {
     pub fn put_scores(&mut self, values: &[f64], smoothed: Option<[&[f64]; 3]>) -> Moments {
         let ids = self.store.ids();
         let state = self.state;
-        let alive = |s: usize| state[ids[s].index()].is_alive();
-        let own = self.shard.map(|v| v.own.as_slice());
         let score = self.score.as_mut_slice();
-        let mut m = Moments::default();
         for s in 0..ids.len() {
-            if alive(s) {
+            if state[ids[s].index()].is_alive() {
                 score[s] = values[s];
-                if own.is_none_or(|o| o[s] != 0) {
-                    m.push(self.fp.quantise(values[s]));
-                }
             }
         }
+        self.keep_smoothed(smoothed);
+        self.score_moments()
+    }
+
+    /// Lets `f` write the scores of the alive slots in place (by slot: the store, the
+    /// graph and its alive flags, the score array; the scores of the other slots must
+    /// stay as they are), then returns their exact moments, as [`PassCx::put_scores`]
+    /// does without a second array of scores.
+    pub fn fill_scores<T>(
+        &mut self,
+        f: impl FnOnce(&Store, Option<(&Graph, &[u8])>, &mut [f64]) -> Result<T>,
+    ) -> Result<(T, Moments)> {
+        let graph = self
+            .graph
+            .as_deref()
+            .map(|g| (&g.graph, g.alive.as_slice()));
+        let t = f(self.store, graph, self.score.as_mut_slice())?;
+        Ok((t, self.score_moments()))
+    }
+
+    /// Keeps `smoothed` (by slot) as the smoothed positions by id of the alive points,
+    /// in a smoothing-only run.
+    pub fn keep_smoothed(&mut self, smoothed: Option<[&[f64]; 3]>) {
+        let ids = self.store.ids();
+        let state = self.state;
         if let (Some(sm), Some(out)) = (smoothed, self.smoothed.as_deref_mut()) {
             for a in 0..3 {
                 let o = out[a].as_mut_slice();
                 for s in 0..ids.len() {
-                    if alive(s) {
+                    if state[ids[s].index()].is_alive() {
                         o[ids[s].index()] = sm[a][s];
                     }
                 }
             }
         }
+    }
+
+    /// The exact moments of the alive (and owned) slots' scores.
+    fn score_moments(&self) -> Moments {
+        let ids = self.store.ids();
+        let state = self.state;
+        let own = self.shard.map(|v| v.own.as_slice());
+        let score = self.score.as_slice();
+        let mut m = Moments::default();
+        for s in 0..ids.len() {
+            if state[ids[s].index()].is_alive() && own.is_none_or(|o| o[s] != 0) {
+                m.push(self.fp.quantise(score[s]));
+            }
+        }
         m
+    }
+
+    /// The run's memory budget in bytes.
+    pub fn memory(&self) -> u64 {
+        self.memory
+    }
+
+    /// Frees the k-NN graph's lists (for a detector whose remaining passes need none:
+    /// the adaptive rule's plane rounds). Its alive flags stay; a later
+    /// [`PassCx::update_graph`] is an error.
+    pub fn release_graph(&mut self) -> Result<()> {
+        if let Some(g) = self.graph.as_deref_mut() {
+            g.graph = Graph::new(0, g.graph.k, &Scratch::heap())?;
+            g.stale = ScratchVec::heap(0);
+        }
+        Ok(())
+    }
+
+    /// The core points per chunk a run fixed (`--chunk-points`), if it did.
+    pub fn fixed_chunk_points(&self) -> Option<u64> {
+        match self.limit {
+            ChunkLimit::Core(n) => Some(n),
+            ChunkLimit::Loaded(..) => None,
+        }
     }
 }
 

@@ -36,7 +36,7 @@ pub fn find(
     let store = cx.store();
     let n = alive.len();
     // Lists that may differ from the cloud's (a shard's only).
-    let bad = cx.uncertified_lists();
+    let bad = cx.uncertified_lists()?;
     let sure = |s: usize| bad.as_ref().is_none_or(|b| b[s] == 0);
     // Mutual k-NN edges, joined by a union-find whose partition is order-free.
     let mut uf = UnionFind::new(labels.as_mut_slice());
