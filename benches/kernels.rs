@@ -184,6 +184,7 @@ fn bench_shift(cr: &mut Criterion) {
                 &whole,
                 &mut out,
                 false,
+                &pointsieve::core::run::Cancel::new(),
             )
             .unwrap();
             black_box(out[0])

@@ -922,17 +922,18 @@ impl PassCx<'_> {
 
     /// Lets `f` write the scores of the alive slots in place (by slot: the store, the
     /// graph and its alive flags, the score array; the scores of the other slots must
-    /// stay as they are), then returns their exact moments, as [`PassCx::put_scores`]
+    /// stay as they are; `f` checks the run's cancel token between units of work), then
+    /// returns their exact moments, as [`PassCx::put_scores`]
     /// does without a second array of scores.
     pub fn fill_scores<T>(
         &mut self,
-        f: impl FnOnce(&Store, Option<(&Graph, &[u8])>, &mut [f64]) -> Result<T>,
+        f: impl FnOnce(&Store, Option<(&Graph, &[u8])>, &mut [f64], &Cancel) -> Result<T>,
     ) -> Result<(T, Moments)> {
         let graph = self
             .graph
             .as_deref()
             .map(|g| (&g.graph, g.alive.as_slice()));
-        let t = f(self.store, graph, self.score.as_mut_slice())?;
+        let t = f(self.store, graph, self.score.as_mut_slice(), self.cancel)?;
         Ok((t, self.score_moments()))
     }
 

@@ -21,6 +21,7 @@ use pointsieve_core::normal::pca_normal;
 use pointsieve_core::normal::plane_z;
 use pointsieve_core::params::{ShiftKind, ShiftParams, ShiftRule};
 use pointsieve_core::points::dist2;
+use pointsieve_core::run::Cancel;
 use pointsieve_core::smooth::{Hoods, step};
 use pointsieve_core::stats::Moments;
 use rayon::prelude::*;
@@ -152,6 +153,7 @@ impl ShiftWork {
         regions: &[Vec<std::ops::Range<usize>>],
         out: &mut [f64],
         keep: bool,
+        cancel: &Cancel,
     ) -> Result<RegionStats> {
         let n = alive.len();
         if self.local.is_none() {
@@ -171,6 +173,8 @@ impl ShiftWork {
             ..RegionStats::default()
         };
         for runs in regions {
+            // A region of millions of points takes seconds: a cancelled run stops here.
+            cancel.check()?;
             let local = self.local.as_mut().expect("allocated above").as_mut_slice();
             let core = self.r.gather(
                 runs,
@@ -184,7 +188,7 @@ impl ShiftWork {
             )?;
             stats.core += core as u64;
             stats.loaded += self.r.slots.len() as u64;
-            self.r.smooth(&factors);
+            self.r.smooth(&factors, cancel)?;
             self.r.shifts(core, orig, p.shift, out, &self.scratch)?;
             if let Some(sm) = self.smoothed.as_mut() {
                 let r = &self.r;
@@ -317,10 +321,11 @@ impl RegionBufs {
     }
 
     /// The smoothing steps: step s computes the points within hops − s of the core.
-    fn smooth(&mut self, factors: &[f64]) {
+    fn smooth(&mut self, factors: &[f64], cancel: &Cancel) -> Result<()> {
         let hops = self.ends.len() - 1;
         let k = self.nbr.len() / self.size.len().max(1);
         for (s, &f) in factors.iter().enumerate() {
+            cancel.check()?;
             let upto = self.ends[hops - 1 - s];
             let hoods = Hoods {
                 stride: k,
@@ -342,6 +347,7 @@ impl RegionBufs {
             );
             std::mem::swap(&mut self.cur, &mut self.next);
         }
+        Ok(())
     }
 
     /// The shifts of the core points into `out` (by slot): the displacement along the
@@ -713,9 +719,19 @@ impl Detector for Shift {
         let regions = shift_regions(cx, k, eps, self.p.steps() + 1);
         let keep = cx.smooth_only();
         let (p, work) = (&self.p, &mut self.work);
-        let (stats, m2) = cx.fill_scores(|store, graph, out| {
+        let (stats, m2) = cx.fill_scores(|store, graph, out, cancel| {
             let (graph, alive) = graph.expect("the engine keeps a graph for Needs::Graph");
-            work.run(store.axes(), graph, alive, eps, p, &regions, out, keep)
+            work.run(
+                store.axes(),
+                graph,
+                alive,
+                eps,
+                p,
+                &regions,
+                out,
+                keep,
+                cancel,
+            )
         })?;
         if keep {
             cx.keep_smoothed(self.work.smoothed());
@@ -941,8 +957,18 @@ mod direct_tests {
         let mut got = vec![0.0; n];
         let whole = [std::iter::once(0..n).collect::<Vec<_>>()];
         let pos = [&c.x[..], &c.y[..], &c.z[..]];
-        work.run(pos, &graph, &alive, eps_engine, &p, &whole, &mut got, false)
-            .unwrap();
+        work.run(
+            pos,
+            &graph,
+            &alive,
+            eps_engine,
+            &p,
+            &whole,
+            &mut got,
+            false,
+            &pointsieve_core::run::Cancel::new(),
+        )
+        .unwrap();
         // Regions of any size, in any order (here: runs of `len` slots, and a region of
         // two runs far apart), give the same bits: each region's closure is exact.
         for len in [1, 2, 5, 13] {
@@ -955,7 +981,15 @@ mod direct_tests {
             regions.push(a.into_iter().chain(b).collect());
             let mut split = vec![-1.0; n];
             work.run(
-                pos, &graph, &alive, eps_engine, &p, &regions, &mut split, false,
+                pos,
+                &graph,
+                &alive,
+                eps_engine,
+                &p,
+                &regions,
+                &mut split,
+                false,
+                &pointsieve_core::run::Cancel::new(),
             )
             .unwrap();
             assert_eq!(
