@@ -483,23 +483,17 @@ impl Knn {
 /// certified flags.
 type TaskResult = (Vec<u32>, Vec<u32>, Vec<(u32, f64)>, Vec<bool>);
 
-/// Runs the k-NN search of every chunk point with `select[i]`, in parallel tasks of
-/// [`TASK_LEAVES`] leaves; each task folds its points' lists into an accumulator made
-/// by `init` with `each(acc, point, list, certified)`. Returns the accumulators in
-/// task order.
-///
-/// A list is certified when its k-th neighbour lies strictly inside the completely
-/// loaded region (so no unloaded point can be nearer), when the point is pinned, or
-/// when the chunk holds the whole cloud.
-fn for_each_list<R: Send>(
-    chunk: &Points,
+/// Runs the k-NN search of every unique position holding a chunk point with
+/// `select[i]`, in parallel tasks of [`TASK_LEAVES`] leaves; each task folds the
+/// finished searches into an accumulator made by `init` with `each(acc, t, q)` (unique
+/// position `t`, its search `q`). Returns the accumulators in task order.
+fn for_each_search<R: Send>(
     index: &Index,
     k: usize,
     select: &[bool],
     init: impl Fn() -> R + Sync,
-    each: impl Fn(&mut R, usize, &[Cand], bool) + Sync,
+    each: impl Fn(&mut R, usize, &Query) + Sync,
 ) -> Vec<R> {
-    let whole = chunk.region.is_everything();
     index
         .leaves
         .par_chunks(TASK_LEAVES)
@@ -513,7 +507,6 @@ fn for_each_list<R: Send>(
                 })
                 .collect();
             let mut stack = Vec::with_capacity(64);
-            let mut out = Vec::with_capacity(k + 8);
             let mut acc = init();
             for &leaf in leaves {
                 let l = index.nodes[leaf as usize];
@@ -534,24 +527,51 @@ fn for_each_list<R: Send>(
                     index.search_leaf(leaf as usize, &mut qs, &mut stack);
                 }
                 for (t, q) in (l.begin as usize..l.end as usize).zip(qs.iter()) {
-                    for &i in index.members_of(t) {
-                        let i = i as usize;
-                        if !select[i] {
-                            continue;
-                        }
-                        index.expand(chunk, i, k, q, &mut out);
-                        let certified = whole
-                            || chunk.pinned[i]
-                            || (out.len() == k
-                                && k > 0
-                                && out[k - 1].0.sqrt() < chunk.region.clearance(chunk.pos(i)));
-                        each(&mut acc, i, &out, certified);
-                    }
+                    each(&mut acc, t, q);
                 }
             }
             acc
         })
         .collect()
+}
+
+/// True when the list of chunk point `i`, whose k-th neighbour (if it has k) is at
+/// squared distance `kth2`, is certainly its global k-NN: the k-th neighbour lies
+/// strictly inside the completely loaded region (so no unloaded point can be nearer),
+/// or the point is pinned, or the chunk holds the whole cloud.
+#[inline]
+fn certified(chunk: &Points, i: usize, kth2: Option<f64>) -> bool {
+    chunk.region.is_everything()
+        || chunk.pinned[i]
+        || kth2.is_some_and(|d| d.sqrt() < chunk.region.clearance(chunk.pos(i)))
+}
+
+/// Runs the k-NN search of every chunk point with `select[i]`, in parallel tasks of
+/// [`TASK_LEAVES`] leaves; each task folds its points' lists into an accumulator made
+/// by `init` with `each(acc, point, list, certified)`. Returns the accumulators in
+/// task order. Certified as [`certified`] says.
+fn for_each_list<R: Send>(
+    chunk: &Points,
+    index: &Index,
+    k: usize,
+    select: &[bool],
+    init: impl Fn() -> (R, Vec<Cand>) + Sync,
+    each: impl Fn(&mut R, usize, &[Cand], bool) + Sync,
+) -> Vec<R> {
+    for_each_search(index, k, select, init, |(acc, out), t, q| {
+        for &i in index.members_of(t) {
+            let i = i as usize;
+            if !select[i] {
+                continue;
+            }
+            index.expand(chunk, i, k, q, out);
+            let kth2 = (out.len() == k && k > 0).then(|| out[k - 1].0);
+            each(acc, i, out, certified(chunk, i, kth2));
+        }
+    })
+    .into_iter()
+    .map(|(acc, _)| acc)
+    .collect()
 }
 
 /// Computes the k-NN of every chunk point with `select[i]`, in parallel.
@@ -566,7 +586,12 @@ pub fn knn(chunk: &Points, index: &Index, k: usize, select: &[bool]) -> Knn {
         index,
         k,
         select,
-        || (Vec::new(), Vec::new(), Vec::new(), Vec::new()),
+        || {
+            (
+                (Vec::new(), Vec::new(), Vec::new(), Vec::new()),
+                Vec::with_capacity(k + 8),
+            )
+        },
         |(pts, lens, nb, cert): &mut TaskResult, i, out, c| {
             pts.push(i as u32);
             lens.push(out.len() as u32);
@@ -616,30 +641,45 @@ pub struct KnnSummary {
 /// The mean and k-th neighbour distances of every chunk point with `select[i]`: what
 /// [`knn`] followed by a mean over each list gives, bit for bit (same summation
 /// order), without the n × k arrays.
+///
+/// The sum is taken straight from the search, once per unique position: a list's
+/// distances are its position's other members (at 0) followed by the search's
+/// distances in order, each as often as its multiplicity, and the (distance, id) order
+/// of [`knn`] sorts only ids among equal distances, which leaves the sequence of
+/// values, and so the sum, as it is.
 pub fn knn_summary(chunk: &Points, index: &Index, k: usize, select: &[bool]) -> KnnSummary {
     let n = chunk.len();
     type Row = (u32, f64, f64, u32, bool);
-    let results: Vec<Vec<Row>> = for_each_list(
-        chunk,
-        index,
-        k,
-        select,
-        Vec::new,
-        |rows: &mut Vec<Row>, i, out, c| {
-            let mut sum = 0.0;
-            for e in out {
-                sum += e.0.sqrt();
+    let results: Vec<Vec<Row>> = for_each_search(index, k, select, Vec::new, |rows, t, q| {
+        let members = index.members_of(t);
+        if !members.iter().any(|&i| select[i as usize]) {
+            return;
+        }
+        let mut len = (members.len() - 1).min(k);
+        let mut sum = 0.0;
+        let mut last2 = 0.0;
+        for &(d, _, m) in &q.best {
+            if len == k {
+                break;
             }
-            let len = out.len();
-            let mean = if len > 0 { sum / len as f64 } else { 0.0 };
-            let kth = if len == k && k > 0 {
-                out[k - 1].0.sqrt()
-            } else {
-                f64::INFINITY
-            };
-            rows.push((i as u32, mean, kth, len as u32, c));
-        },
-    );
+            let r = d.sqrt();
+            for _ in 0..(m as usize).min(k - len) {
+                sum += r;
+            }
+            len += (m as usize).min(k - len);
+            last2 = d;
+        }
+        let mean = if len > 0 { sum / len as f64 } else { 0.0 };
+        let full = len == k && k > 0;
+        let kth = if full { last2.sqrt() } else { f64::INFINITY };
+        for &i in members {
+            let i = i as usize;
+            if select[i] {
+                let c = certified(chunk, i, full.then_some(last2));
+                rows.push((i as u32, mean, kth, len as u32, c));
+            }
+        }
+    });
     let mut s = KnnSummary {
         mean: vec![0.0; n],
         kth: vec![f64::INFINITY; n],
@@ -749,6 +789,42 @@ mod tests {
                 let want: Vec<u64> = brute(&c, i, k).iter().map(|w| w.1).collect();
                 let got: Vec<u64> = knn.of(i).iter().map(|&j| c.id[j as usize].0).collect();
                 proptest::prop_assert_eq!(got, want, "point {}", i);
+            }
+        }
+    }
+
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig::with_cases(64))]
+        /// The summary, taken straight from the searches, against the lists on random
+        /// lattices: many duplicates (more than k at a position on the coarse ones),
+        /// ties at the k-th distance, any k, a random selection, a bounded region.
+        #[test]
+        fn summary_equals_the_lists_on_random_clouds(
+            n in 1usize..1200,
+            seed in 0u64..1_000_000,
+            grid in 1.0f64..40.0,
+            k in 1usize..40,
+            every in 1usize..4,
+        ) {
+            let mut c = lattice_cloud(n, seed, grid.floor());
+            let g = grid.floor();
+            c.region = crate::points::Region::new(
+                [1.0, 1.0, -1.0],
+                [g - 1.0, g - 1.0, 2.0],
+                [0.0; 3],
+                [g, g, 2.0],
+            );
+            let index = Index::build(&c);
+            let sel: Vec<bool> = (0..c.len()).map(|i| i % every == 0).collect();
+            let lists = knn(&c, &index, k, &sel);
+            let s = knn_summary(&c, &index, k, &sel);
+            for i in 0..c.len() {
+                let d = lists.dists(i);
+                let mean = if d.is_empty() { 0.0 } else { d.iter().sum::<f64>() / d.len() as f64 };
+                proptest::prop_assert_eq!(s.mean[i].to_bits(), mean.to_bits(), "point {}", i);
+                proptest::prop_assert_eq!(s.kth[i].to_bits(), lists.kth(i).unwrap_or(f64::INFINITY).to_bits());
+                proptest::prop_assert_eq!(s.len[i], lists.len[i]);
+                proptest::prop_assert_eq!(s.certified[i], lists.certified[i]);
             }
         }
     }
