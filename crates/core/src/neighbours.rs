@@ -72,15 +72,9 @@ type Cand = (f64, u64, u32);
 /// terms are summed in the same order).
 #[inline]
 fn box_dist2(q: [f64; 3], lo: &[f64; 3], hi: &[f64; 3]) -> f64 {
-    let g = |a: usize| {
-        if q[a] < lo[a] {
-            lo[a] - q[a]
-        } else if q[a] > hi[a] {
-            q[a] - hi[a]
-        } else {
-            0.0
-        }
-    };
+    // Without branches (they mispredict): at most one of the two differences is
+    // positive, and it is the gap.
+    let g = |a: usize| (lo[a] - q[a]).max(q[a] - hi[a]).max(0.0);
     let (gx, gy, gz) = (g(0), g(1), g(2));
     gx * gx + gy * gy + gz * gz
 }
@@ -89,15 +83,7 @@ fn box_dist2(q: [f64; 3], lo: &[f64; 3], hi: &[f64; 3]) -> f64 {
 /// one and any point of the other, in floating point too.
 #[inline]
 fn box_box_dist2(a: &Node, b: &Node) -> f64 {
-    let g = |x: usize| {
-        if b.lo[x] > a.hi[x] {
-            b.lo[x] - a.hi[x]
-        } else if a.lo[x] > b.hi[x] {
-            a.lo[x] - b.hi[x]
-        } else {
-            0.0
-        }
-    };
+    let g = |x: usize| (b.lo[x] - a.hi[x]).max(a.lo[x] - b.hi[x]).max(0.0);
     let (gx, gy, gz) = (g(0), g(1), g(2));
     gx * gx + gy * gy + gz * gz
 }
@@ -227,13 +213,19 @@ impl Index {
         &self.members[self.start[u] as usize..self.start[u + 1] as usize]
     }
 
-    /// Offers every position of leaf `node` to query `q` (at unique position `t`).
-    #[inline]
+    /// Offers every position of leaf `node` to query `q` (at unique position `t`), if
+    /// the leaf's box is within the query's cut-off.
+    #[inline(always)]
     fn scan(&self, node: &Node, t: usize, q: &mut Query) {
         let p = self.upos(t);
-        if box_dist2(p, &node.lo, &node.hi) > q.cut {
-            return;
+        if box_dist2(p, &node.lo, &node.hi) <= q.cut {
+            self.scan_leaf(node, t, p, q);
         }
+    }
+
+    /// Offers every position of leaf `node` to query `q` (at unique position `t`, `p`).
+    #[inline(never)]
+    fn scan_leaf(&self, node: &Node, t: usize, p: [f64; 3], q: &mut Query) {
         let (b, e) = (node.begin as usize, node.end as usize);
         let (xs, ys, zs) = (&self.ux[b..e], &self.uy[b..e], &self.uz[b..e]);
         // All distances first (a loop the compiler vectorises), then the rare offers.
@@ -254,16 +246,15 @@ impl Index {
     #[inline]
     fn offer(&self, q: &mut Query, d: f64, s: u32) {
         let m = self.mult(s as usize) as u32;
-        // Insertion from the back: most candidates land near the end, and the loop's
-        // branch predicts well (a binary search here cost 40 % of the search time).
-        // Equal distances stay in arrival order: only the distances matter here.
-        q.best.push((d, s, m));
-        let mut at = q.best.len() - 1;
-        while at > 0 && q.best[at - 1].0 > d {
-            q.best[at] = q.best[at - 1];
-            at -= 1;
-        }
-        q.best[at] = (d, s, m);
+        // The place after every distance <= d (equal distances stay in arrival order:
+        // only the distances matter here), counted without branches: the exit of a
+        // search loop mispredicts at every offer, and this was most of the search time.
+        let best = &mut q.best;
+        let len = best.len();
+        let at = best.iter().map(|e| (e.0 <= d) as usize).sum::<usize>();
+        best.push((d, s, m));
+        best.copy_within(at..len, at + 1);
+        best[at] = (d, s, m);
         q.total += m as usize;
         if q.total < q.need {
             return;
