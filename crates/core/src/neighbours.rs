@@ -119,26 +119,40 @@ impl Index {
             let e = hi[a] - lo[a];
             if e > 0.0 { 2097151.0 / e } else { 0.0 }
         });
-        let code: Vec<u64> = (0..n)
+        // (code, index) pairs sort as plain integers (one u128 comparison each); only
+        // runs of equal codes, rare beyond duplicates, need the full comparison.
+        let mut keyed: Vec<u128> = (0..n)
             .map(|i| {
                 let p = chunk.pos(i);
-                morton3([0, 1, 2].map(|a| ((p[a] - lo[a]) * scale[a]) as u64))
+                let code = morton3([0, 1, 2].map(|a| ((p[a] - lo[a]) * scale[a]) as u64));
+                ((code as u128) << 32) | i as u128
             })
             .collect();
-        let mut order: Vec<u32> = (0..n as u32).collect();
         // Serial: the index is built on the chunk loader, a thread outside the run's
         // pool, where a parallel sort would start rayon's global pool and ignore
         // `--threads`. It overlaps the previous chunk's queries instead.
-        order.sort_unstable_by(|&a, &b| {
-            let (a, b) = (a as usize, b as usize);
-            code[a]
-                .cmp(&code[b])
-                .then(chunk.x[a].total_cmp(&chunk.x[b]))
-                .then(chunk.y[a].total_cmp(&chunk.y[b]))
-                .then(chunk.z[a].total_cmp(&chunk.z[b]))
-                .then(chunk.id[a].cmp(&chunk.id[b]))
-        });
-        drop(code);
+        keyed.sort_unstable();
+        let mut order: Vec<u32> = keyed.iter().map(|&kc| kc as u32).collect();
+        let mut run = 0;
+        while run < n {
+            let code = keyed[run] >> 32;
+            let mut end = run + 1;
+            while end < n && keyed[end] >> 32 == code {
+                end += 1;
+            }
+            if end - run > 1 {
+                order[run..end].sort_unstable_by(|&a, &b| {
+                    let (a, b) = (a as usize, b as usize);
+                    chunk.x[a]
+                        .total_cmp(&chunk.x[b])
+                        .then(chunk.y[a].total_cmp(&chunk.y[b]))
+                        .then(chunk.z[a].total_cmp(&chunk.z[b]))
+                        .then(chunk.id[a].cmp(&chunk.id[b]))
+                });
+            }
+            run = end;
+        }
+        drop(keyed);
         // Unique positions (in Morton order for now) and where their members start.
         let mut uniq: Vec<[f64; 3]> = Vec::new();
         let mut first: Vec<u32> = Vec::new();
