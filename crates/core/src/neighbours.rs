@@ -300,12 +300,23 @@ impl Index {
                 self.scan(&l, t, q);
             }
         }
-        let worst = |qs: &[Query]| {
-            qs.iter()
-                .filter(|q| q.need > 0)
-                .fold(f64::NEG_INFINITY, |m, q| m.max(q.cut))
-        };
-        let mut bound = worst(qs);
+        // Each query's cut-off (-inf for those not searched: no box is that near), so
+        // that the test of a visited leaf against all of them is one loop without
+        // branches, which the compiler vectorises.
+        let (b0, nq) = (l.begin as usize, qs.len());
+        let mut cuts = [f64::NEG_INFINITY; LEAF];
+        for (c, q) in cuts.iter_mut().zip(qs.iter()) {
+            if q.need > 0 {
+                *c = q.cut;
+            }
+        }
+        let (qx, qy, qz) = (
+            &self.ux[b0..b0 + nq],
+            &self.uy[b0..b0 + nq],
+            &self.uz[b0..b0 + nq],
+        );
+        let worst = |cuts: &[f64; LEAF]| cuts.iter().fold(f64::NEG_INFINITY, |m, &c| m.max(c));
+        let mut bound = worst(&cuts);
         stack.clear();
         stack.push((0, 0.0));
         while let Some((n, lb)) = stack.pop() {
@@ -315,12 +326,19 @@ impl Index {
             let node = &self.nodes[n as usize];
             if node.left == 0 {
                 if n as usize != leaf {
-                    for (t, q) in (l.begin as usize..).zip(qs.iter_mut()) {
-                        if q.need > 0 {
-                            self.scan(node, t, q);
+                    let mut near = [false; LEAF];
+                    for j in 0..nq {
+                        let p = [qx[j], qy[j], qz[j]];
+                        near[j] = box_dist2(p, &node.lo, &node.hi) <= cuts[j];
+                    }
+                    for j in 0..nq {
+                        if near[j] {
+                            let q = &mut qs[j];
+                            self.scan_leaf(node, b0 + j, [qx[j], qy[j], qz[j]], q);
+                            cuts[j] = q.cut;
                         }
                     }
-                    bound = worst(qs);
+                    bound = worst(&cuts);
                 }
                 continue;
             }
