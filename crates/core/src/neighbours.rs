@@ -260,18 +260,27 @@ impl Index {
     #[inline]
     fn offer(&self, q: &mut Query, d: f64, s: u32) {
         let m = self.mult(s as usize) as u32;
-        // The place after every distance <= d (equal distances stay in arrival order:
-        // only the distances matter here), counted without branches: the exit of a
-        // search loop mispredicts at every offer, and this was most of the search time.
-        let best = &mut q.best;
-        let len = best.len();
-        let at = best.iter().map(|e| (e.0 <= d) as usize).sum::<usize>();
-        best.push((d, s, m));
-        best.copy_within(at..len, at + 1);
-        best[at] = (d, s, m);
-        q.total += m as usize;
         if q.total < q.need {
-            return;
+            // Still filling (the cut-off is infinite): append, and sort once, when the
+            // list first holds `need` points ([`Index::search_leaf`] sorts the lists
+            // that never do). Equal distances may come in any order: only the
+            // distances matter here.
+            q.best.push((d, s, m));
+            q.total += m as usize;
+            if q.total < q.need {
+                return;
+            }
+            q.best.sort_unstable_by(|a, b| a.0.total_cmp(&b.0));
+        } else {
+            // The place after every distance <= d, counted without branches: the exit
+            // of a search loop mispredicted at every offer, most of the search time.
+            let best = &mut q.best;
+            let len = best.len();
+            let at = best.iter().map(|e| (e.0 <= d) as usize).sum::<usize>();
+            best.push((d, s, m));
+            best.copy_within(at..len, at + 1);
+            best[at] = (d, s, m);
+            q.total += m as usize;
         }
         loop {
             let last = q.best[q.best.len() - 1].0;
@@ -356,6 +365,12 @@ impl Index {
             }
             if near.1 <= bound {
                 stack.push(near);
+            }
+        }
+        // Lists that never filled were not sorted (tiny chunks).
+        for q in qs.iter_mut() {
+            if q.total < q.need {
+                q.best.sort_unstable_by(|a, b| a.0.total_cmp(&b.0));
             }
         }
     }
