@@ -72,15 +72,9 @@ type Cand = (f64, u64, u32);
 /// terms are summed in the same order).
 #[inline]
 fn box_dist2(q: [f64; 3], lo: &[f64; 3], hi: &[f64; 3]) -> f64 {
-    let g = |a: usize| {
-        if q[a] < lo[a] {
-            lo[a] - q[a]
-        } else if q[a] > hi[a] {
-            q[a] - hi[a]
-        } else {
-            0.0
-        }
-    };
+    // Without branches (they mispredict): at most one of the two differences is
+    // positive, and it is the gap.
+    let g = |a: usize| (lo[a] - q[a]).max(q[a] - hi[a]).max(0.0);
     let (gx, gy, gz) = (g(0), g(1), g(2));
     gx * gx + gy * gy + gz * gz
 }
@@ -89,15 +83,7 @@ fn box_dist2(q: [f64; 3], lo: &[f64; 3], hi: &[f64; 3]) -> f64 {
 /// one and any point of the other, in floating point too.
 #[inline]
 fn box_box_dist2(a: &Node, b: &Node) -> f64 {
-    let g = |x: usize| {
-        if b.lo[x] > a.hi[x] {
-            b.lo[x] - a.hi[x]
-        } else if a.lo[x] > b.hi[x] {
-            a.lo[x] - b.hi[x]
-        } else {
-            0.0
-        }
-    };
+    let g = |x: usize| (b.lo[x] - a.hi[x]).max(a.lo[x] - b.hi[x]).max(0.0);
     let (gx, gy, gz) = (g(0), g(1), g(2));
     gx * gx + gy * gy + gz * gz
 }
@@ -133,26 +119,40 @@ impl Index {
             let e = hi[a] - lo[a];
             if e > 0.0 { 2097151.0 / e } else { 0.0 }
         });
-        let code: Vec<u64> = (0..n)
+        // (code, index) pairs sort as plain integers (one u128 comparison each); only
+        // runs of equal codes, rare beyond duplicates, need the full comparison.
+        let mut keyed: Vec<u128> = (0..n)
             .map(|i| {
                 let p = chunk.pos(i);
-                morton3([0, 1, 2].map(|a| ((p[a] - lo[a]) * scale[a]) as u64))
+                let code = morton3([0, 1, 2].map(|a| ((p[a] - lo[a]) * scale[a]) as u64));
+                ((code as u128) << 32) | i as u128
             })
             .collect();
-        let mut order: Vec<u32> = (0..n as u32).collect();
         // Serial: the index is built on the chunk loader, a thread outside the run's
         // pool, where a parallel sort would start rayon's global pool and ignore
         // `--threads`. It overlaps the previous chunk's queries instead.
-        order.sort_unstable_by(|&a, &b| {
-            let (a, b) = (a as usize, b as usize);
-            code[a]
-                .cmp(&code[b])
-                .then(chunk.x[a].total_cmp(&chunk.x[b]))
-                .then(chunk.y[a].total_cmp(&chunk.y[b]))
-                .then(chunk.z[a].total_cmp(&chunk.z[b]))
-                .then(chunk.id[a].cmp(&chunk.id[b]))
-        });
-        drop(code);
+        keyed.sort_unstable();
+        let mut order: Vec<u32> = keyed.iter().map(|&kc| kc as u32).collect();
+        let mut run = 0;
+        while run < n {
+            let code = keyed[run] >> 32;
+            let mut end = run + 1;
+            while end < n && keyed[end] >> 32 == code {
+                end += 1;
+            }
+            if end - run > 1 {
+                order[run..end].sort_unstable_by(|&a, &b| {
+                    let (a, b) = (a as usize, b as usize);
+                    chunk.x[a]
+                        .total_cmp(&chunk.x[b])
+                        .then(chunk.y[a].total_cmp(&chunk.y[b]))
+                        .then(chunk.z[a].total_cmp(&chunk.z[b]))
+                        .then(chunk.id[a].cmp(&chunk.id[b]))
+                });
+            }
+            run = end;
+        }
+        drop(keyed);
         // Unique positions (in Morton order for now) and where their members start.
         let mut uniq: Vec<[f64; 3]> = Vec::new();
         let mut first: Vec<u32> = Vec::new();
@@ -227,13 +227,19 @@ impl Index {
         &self.members[self.start[u] as usize..self.start[u + 1] as usize]
     }
 
-    /// Offers every position of leaf `node` to query `q` (at unique position `t`).
-    #[inline]
+    /// Offers every position of leaf `node` to query `q` (at unique position `t`), if
+    /// the leaf's box is within the query's cut-off.
+    #[inline(always)]
     fn scan(&self, node: &Node, t: usize, q: &mut Query) {
         let p = self.upos(t);
-        if box_dist2(p, &node.lo, &node.hi) > q.cut {
-            return;
+        if box_dist2(p, &node.lo, &node.hi) <= q.cut {
+            self.scan_leaf(node, t, p, q);
         }
+    }
+
+    /// Offers every position of leaf `node` to query `q` (at unique position `t`, `p`).
+    #[inline(never)]
+    fn scan_leaf(&self, node: &Node, t: usize, p: [f64; 3], q: &mut Query) {
         let (b, e) = (node.begin as usize, node.end as usize);
         let (xs, ys, zs) = (&self.ux[b..e], &self.uy[b..e], &self.uz[b..e]);
         // All distances first (a loop the compiler vectorises), then the rare offers.
@@ -254,19 +260,27 @@ impl Index {
     #[inline]
     fn offer(&self, q: &mut Query, d: f64, s: u32) {
         let m = self.mult(s as usize) as u32;
-        // Insertion from the back: most candidates land near the end, and the loop's
-        // branch predicts well (a binary search here cost 40 % of the search time).
-        // Equal distances stay in arrival order: only the distances matter here.
-        q.best.push((d, s, m));
-        let mut at = q.best.len() - 1;
-        while at > 0 && q.best[at - 1].0 > d {
-            q.best[at] = q.best[at - 1];
-            at -= 1;
-        }
-        q.best[at] = (d, s, m);
-        q.total += m as usize;
         if q.total < q.need {
-            return;
+            // Still filling (the cut-off is infinite): append, and sort once, when the
+            // list first holds `need` points ([`Index::search_leaf`] sorts the lists
+            // that never do). Equal distances may come in any order: only the
+            // distances matter here.
+            q.best.push((d, s, m));
+            q.total += m as usize;
+            if q.total < q.need {
+                return;
+            }
+            q.best.sort_unstable_by(|a, b| a.0.total_cmp(&b.0));
+        } else {
+            // The place after every distance <= d, counted without branches: the exit
+            // of a search loop mispredicted at every offer, most of the search time.
+            let best = &mut q.best;
+            let len = best.len();
+            let at = best.iter().map(|e| (e.0 <= d) as usize).sum::<usize>();
+            best.push((d, s, m));
+            best.copy_within(at..len, at + 1);
+            best[at] = (d, s, m);
+            q.total += m as usize;
         }
         loop {
             let last = q.best[q.best.len() - 1].0;
@@ -295,12 +309,23 @@ impl Index {
                 self.scan(&l, t, q);
             }
         }
-        let worst = |qs: &[Query]| {
-            qs.iter()
-                .filter(|q| q.need > 0)
-                .fold(f64::NEG_INFINITY, |m, q| m.max(q.cut))
-        };
-        let mut bound = worst(qs);
+        // Each query's cut-off (-inf for those not searched: no box is that near), so
+        // that the test of a visited leaf against all of them is one loop without
+        // branches, which the compiler vectorises.
+        let (b0, nq) = (l.begin as usize, qs.len());
+        let mut cuts = [f64::NEG_INFINITY; LEAF];
+        for (c, q) in cuts.iter_mut().zip(qs.iter()) {
+            if q.need > 0 {
+                *c = q.cut;
+            }
+        }
+        let (qx, qy, qz) = (
+            &self.ux[b0..b0 + nq],
+            &self.uy[b0..b0 + nq],
+            &self.uz[b0..b0 + nq],
+        );
+        let worst = |cuts: &[f64; LEAF]| cuts.iter().fold(f64::NEG_INFINITY, |m, &c| m.max(c));
+        let mut bound = worst(&cuts);
         stack.clear();
         stack.push((0, 0.0));
         while let Some((n, lb)) = stack.pop() {
@@ -310,12 +335,19 @@ impl Index {
             let node = &self.nodes[n as usize];
             if node.left == 0 {
                 if n as usize != leaf {
-                    for (t, q) in (l.begin as usize..).zip(qs.iter_mut()) {
-                        if q.need > 0 {
-                            self.scan(node, t, q);
+                    let mut near = [false; LEAF];
+                    for j in 0..nq {
+                        let p = [qx[j], qy[j], qz[j]];
+                        near[j] = box_dist2(p, &node.lo, &node.hi) <= cuts[j];
+                    }
+                    for j in 0..nq {
+                        if near[j] {
+                            let q = &mut qs[j];
+                            self.scan_leaf(node, b0 + j, [qx[j], qy[j], qz[j]], q);
+                            cuts[j] = q.cut;
                         }
                     }
-                    bound = worst(qs);
+                    bound = worst(&cuts);
                 }
                 continue;
             }
@@ -333,6 +365,12 @@ impl Index {
             }
             if near.1 <= bound {
                 stack.push(near);
+            }
+        }
+        // Lists that never filled were not sorted (tiny chunks).
+        for q in qs.iter_mut() {
+            if q.total < q.need {
+                q.best.sort_unstable_by(|a, b| a.0.total_cmp(&b.0));
             }
         }
     }
@@ -483,23 +521,17 @@ impl Knn {
 /// certified flags.
 type TaskResult = (Vec<u32>, Vec<u32>, Vec<(u32, f64)>, Vec<bool>);
 
-/// Runs the k-NN search of every chunk point with `select[i]`, in parallel tasks of
-/// [`TASK_LEAVES`] leaves; each task folds its points' lists into an accumulator made
-/// by `init` with `each(acc, point, list, certified)`. Returns the accumulators in
-/// task order.
-///
-/// A list is certified when its k-th neighbour lies strictly inside the completely
-/// loaded region (so no unloaded point can be nearer), when the point is pinned, or
-/// when the chunk holds the whole cloud.
-fn for_each_list<R: Send>(
-    chunk: &Points,
+/// Runs the k-NN search of every unique position holding a chunk point with
+/// `select[i]`, in parallel tasks of [`TASK_LEAVES`] leaves; each task folds the
+/// finished searches into an accumulator made by `init` with `each(acc, t, q)` (unique
+/// position `t`, its search `q`). Returns the accumulators in task order.
+fn for_each_search<R: Send>(
     index: &Index,
     k: usize,
     select: &[bool],
     init: impl Fn() -> R + Sync,
-    each: impl Fn(&mut R, usize, &[Cand], bool) + Sync,
+    each: impl Fn(&mut R, usize, &Query) + Sync,
 ) -> Vec<R> {
-    let whole = chunk.region.is_everything();
     index
         .leaves
         .par_chunks(TASK_LEAVES)
@@ -513,7 +545,6 @@ fn for_each_list<R: Send>(
                 })
                 .collect();
             let mut stack = Vec::with_capacity(64);
-            let mut out = Vec::with_capacity(k + 8);
             let mut acc = init();
             for &leaf in leaves {
                 let l = index.nodes[leaf as usize];
@@ -534,24 +565,51 @@ fn for_each_list<R: Send>(
                     index.search_leaf(leaf as usize, &mut qs, &mut stack);
                 }
                 for (t, q) in (l.begin as usize..l.end as usize).zip(qs.iter()) {
-                    for &i in index.members_of(t) {
-                        let i = i as usize;
-                        if !select[i] {
-                            continue;
-                        }
-                        index.expand(chunk, i, k, q, &mut out);
-                        let certified = whole
-                            || chunk.pinned[i]
-                            || (out.len() == k
-                                && k > 0
-                                && out[k - 1].0.sqrt() < chunk.region.clearance(chunk.pos(i)));
-                        each(&mut acc, i, &out, certified);
-                    }
+                    each(&mut acc, t, q);
                 }
             }
             acc
         })
         .collect()
+}
+
+/// True when the list of chunk point `i`, whose k-th neighbour (if it has k) is at
+/// squared distance `kth2`, is certainly its global k-NN: the k-th neighbour lies
+/// strictly inside the completely loaded region (so no unloaded point can be nearer),
+/// or the point is pinned, or the chunk holds the whole cloud.
+#[inline]
+fn certified(chunk: &Points, i: usize, kth2: Option<f64>) -> bool {
+    chunk.region.is_everything()
+        || chunk.pinned[i]
+        || kth2.is_some_and(|d| d.sqrt() < chunk.region.clearance(chunk.pos(i)))
+}
+
+/// Runs the k-NN search of every chunk point with `select[i]`, in parallel tasks of
+/// [`TASK_LEAVES`] leaves; each task folds its points' lists into an accumulator made
+/// by `init` with `each(acc, point, list, certified)`. Returns the accumulators in
+/// task order. Certified as [`certified`] says.
+fn for_each_list<R: Send>(
+    chunk: &Points,
+    index: &Index,
+    k: usize,
+    select: &[bool],
+    init: impl Fn() -> (R, Vec<Cand>) + Sync,
+    each: impl Fn(&mut R, usize, &[Cand], bool) + Sync,
+) -> Vec<R> {
+    for_each_search(index, k, select, init, |(acc, out), t, q| {
+        for &i in index.members_of(t) {
+            let i = i as usize;
+            if !select[i] {
+                continue;
+            }
+            index.expand(chunk, i, k, q, out);
+            let kth2 = (out.len() == k && k > 0).then(|| out[k - 1].0);
+            each(acc, i, out, certified(chunk, i, kth2));
+        }
+    })
+    .into_iter()
+    .map(|(acc, _)| acc)
+    .collect()
 }
 
 /// Computes the k-NN of every chunk point with `select[i]`, in parallel.
@@ -566,7 +624,12 @@ pub fn knn(chunk: &Points, index: &Index, k: usize, select: &[bool]) -> Knn {
         index,
         k,
         select,
-        || (Vec::new(), Vec::new(), Vec::new(), Vec::new()),
+        || {
+            (
+                (Vec::new(), Vec::new(), Vec::new(), Vec::new()),
+                Vec::with_capacity(k + 8),
+            )
+        },
         |(pts, lens, nb, cert): &mut TaskResult, i, out, c| {
             pts.push(i as u32);
             lens.push(out.len() as u32);
@@ -616,30 +679,45 @@ pub struct KnnSummary {
 /// The mean and k-th neighbour distances of every chunk point with `select[i]`: what
 /// [`knn`] followed by a mean over each list gives, bit for bit (same summation
 /// order), without the n × k arrays.
+///
+/// The sum is taken straight from the search, once per unique position: a list's
+/// distances are its position's other members (at 0) followed by the search's
+/// distances in order, each as often as its multiplicity, and the (distance, id) order
+/// of [`knn`] sorts only ids among equal distances, which leaves the sequence of
+/// values, and so the sum, as it is.
 pub fn knn_summary(chunk: &Points, index: &Index, k: usize, select: &[bool]) -> KnnSummary {
     let n = chunk.len();
     type Row = (u32, f64, f64, u32, bool);
-    let results: Vec<Vec<Row>> = for_each_list(
-        chunk,
-        index,
-        k,
-        select,
-        Vec::new,
-        |rows: &mut Vec<Row>, i, out, c| {
-            let mut sum = 0.0;
-            for e in out {
-                sum += e.0.sqrt();
+    let results: Vec<Vec<Row>> = for_each_search(index, k, select, Vec::new, |rows, t, q| {
+        let members = index.members_of(t);
+        if !members.iter().any(|&i| select[i as usize]) {
+            return;
+        }
+        let mut len = (members.len() - 1).min(k);
+        let mut sum = 0.0;
+        let mut last2 = 0.0;
+        for &(d, _, m) in &q.best {
+            if len == k {
+                break;
             }
-            let len = out.len();
-            let mean = if len > 0 { sum / len as f64 } else { 0.0 };
-            let kth = if len == k && k > 0 {
-                out[k - 1].0.sqrt()
-            } else {
-                f64::INFINITY
-            };
-            rows.push((i as u32, mean, kth, len as u32, c));
-        },
-    );
+            let r = d.sqrt();
+            for _ in 0..(m as usize).min(k - len) {
+                sum += r;
+            }
+            len += (m as usize).min(k - len);
+            last2 = d;
+        }
+        let mean = if len > 0 { sum / len as f64 } else { 0.0 };
+        let full = len == k && k > 0;
+        let kth = if full { last2.sqrt() } else { f64::INFINITY };
+        for &i in members {
+            let i = i as usize;
+            if select[i] {
+                let c = certified(chunk, i, full.then_some(last2));
+                rows.push((i as u32, mean, kth, len as u32, c));
+            }
+        }
+    });
     let mut s = KnnSummary {
         mean: vec![0.0; n],
         kth: vec![f64::INFINITY; n],
@@ -749,6 +827,42 @@ mod tests {
                 let want: Vec<u64> = brute(&c, i, k).iter().map(|w| w.1).collect();
                 let got: Vec<u64> = knn.of(i).iter().map(|&j| c.id[j as usize].0).collect();
                 proptest::prop_assert_eq!(got, want, "point {}", i);
+            }
+        }
+    }
+
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig::with_cases(64))]
+        /// The summary, taken straight from the searches, against the lists on random
+        /// lattices: many duplicates (more than k at a position on the coarse ones),
+        /// ties at the k-th distance, any k, a random selection, a bounded region.
+        #[test]
+        fn summary_equals_the_lists_on_random_clouds(
+            n in 1usize..1200,
+            seed in 0u64..1_000_000,
+            grid in 1.0f64..40.0,
+            k in 1usize..40,
+            every in 1usize..4,
+        ) {
+            let mut c = lattice_cloud(n, seed, grid.floor());
+            let g = grid.floor();
+            c.region = crate::points::Region::new(
+                [1.0, 1.0, -1.0],
+                [g - 1.0, g - 1.0, 2.0],
+                [0.0; 3],
+                [g, g, 2.0],
+            );
+            let index = Index::build(&c);
+            let sel: Vec<bool> = (0..c.len()).map(|i| i % every == 0).collect();
+            let lists = knn(&c, &index, k, &sel);
+            let s = knn_summary(&c, &index, k, &sel);
+            for i in 0..c.len() {
+                let d = lists.dists(i);
+                let mean = if d.is_empty() { 0.0 } else { d.iter().sum::<f64>() / d.len() as f64 };
+                proptest::prop_assert_eq!(s.mean[i].to_bits(), mean.to_bits(), "point {}", i);
+                proptest::prop_assert_eq!(s.kth[i].to_bits(), lists.kth(i).unwrap_or(f64::INFINITY).to_bits());
+                proptest::prop_assert_eq!(s.len[i], lists.len[i]);
+                proptest::prop_assert_eq!(s.certified[i], lists.certified[i]);
             }
         }
     }
