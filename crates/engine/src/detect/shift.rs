@@ -855,6 +855,44 @@ mod direct_tests {
         Some(best.map(|v| v / n))
     }
 
+    /// Regression: a 300M-point run kept computing for about a minute after SIGTERM,
+    /// inside the regions (no cancel check there). A cancelled run now stops at the next
+    /// region or smoothing step, before writing any score.
+    #[test]
+    fn a_cancelled_run_stops_before_its_regions() {
+        let c = tiny();
+        let n = c.len();
+        let k = 6;
+        let p = ShiftParams {
+            k,
+            ..ShiftParams::paper()
+        };
+        let index = Index::build(&c);
+        let (_, knn) = kth_distance(&c, &index, k);
+        let heap = Scratch::heap();
+        let mut graph = Graph::new(n, k, &heap).unwrap();
+        for i in 0..n {
+            graph.set(i, knn.of(i).iter().map(|&j| crate::Slot(j)));
+        }
+        let alive = vec![1u8; n];
+        let mut work = ShiftWork::new(n, k, &heap).unwrap();
+        let regions: Vec<Vec<std::ops::Range<usize>>> = (0..n)
+            .map(|a| std::iter::once(a..a + 1).collect())
+            .collect();
+        let cancel = pointsieve_core::run::Cancel::new();
+        cancel.request();
+        let mut out = vec![-1.0; n];
+        let pos = [&c.x[..], &c.y[..], &c.z[..]];
+        let got = work.run(
+            pos, &graph, &alive, 0.5, &p, &regions, &mut out, false, &cancel,
+        );
+        assert!(
+            matches!(got, Err(pointsieve_core::Error::Interrupted)),
+            "{got:?}"
+        );
+        assert!(out.iter().all(|&v| v == -1.0), "no score was written");
+    }
+
     #[test]
     fn one_pass_matches_a_direct_computation() {
         let c = tiny();
