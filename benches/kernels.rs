@@ -167,7 +167,7 @@ fn bench_shift(cr: &mut Criterion) {
     let c = surface(n);
     let graph = graph_of(&c, p.k);
     let alive = vec![1u8; n];
-    let mut work = ShiftWork::new(n, p.k, &Scratch::heap()).unwrap();
+    let mut work = ShiftWork::new(&Scratch::heap());
     let mut out = vec![0.0; n];
     let whole = [std::iter::once(0..n).collect::<Vec<_>>()];
     let mut g = cr.benchmark_group("shift");

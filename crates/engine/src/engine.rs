@@ -904,27 +904,10 @@ impl PassCx<'_> {
             .map(|g| (&g.graph, g.alive.as_slice()))
     }
 
-    /// Stores `values` (by slot) as the scores of the alive slots and returns their
-    /// exact moments. With `smoothed` (by slot) in a smoothing-only run, keeps those
-    /// positions by id for the output.
-    pub fn put_scores(&mut self, values: &[f64], smoothed: Option<[&[f64]; 3]>) -> Moments {
-        let ids = self.store.ids();
-        let state = self.state;
-        let score = self.score.as_mut_slice();
-        for s in 0..ids.len() {
-            if state[ids[s].index()].is_alive() {
-                score[s] = values[s];
-            }
-        }
-        self.keep_smoothed(smoothed);
-        self.score_moments()
-    }
-
     /// Lets `f` write the scores of the alive slots in place (by slot: the store, the
     /// graph and its alive flags, the score array; the scores of the other slots must
     /// stay as they are; `f` checks the run's cancel token between units of work), then
-    /// returns their exact moments, as [`PassCx::put_scores`]
-    /// does without a second array of scores.
+    /// returns their exact moments (the owned slots' in a shard).
     pub fn fill_scores<T>(
         &mut self,
         f: impl FnOnce(&Store, Option<(&Graph, &[u8])>, &mut [f64], &Cancel) -> Result<T>,
@@ -967,11 +950,6 @@ impl PassCx<'_> {
             }
         }
         m
-    }
-
-    /// The run's memory budget in bytes.
-    pub fn memory(&self) -> u64 {
-        self.memory
     }
 
     /// Frees the k-NN graph's lists (for a detector whose remaining passes need none:

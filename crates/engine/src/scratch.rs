@@ -223,13 +223,7 @@ impl<T: Pod> GrowVec<T> {
 
     /// Sets the length to `n`, keeping the first `min(len, n)` elements.
     pub fn resize(&mut self, n: usize, scratch: &Scratch) -> Result<()> {
-        if n > self.buf.len() {
-            let cap = n.max(self.buf.len() + self.buf.len() / 2);
-            self.grown += 1;
-            let mut next = scratch.alloc::<T>(cap, &format!("{}-{}.bin", self.name, self.grown))?;
-            next.as_mut_slice()[..self.len].copy_from_slice(&self.buf.as_slice()[..self.len]);
-            self.buf = next;
-        }
+        self.reserve(n, scratch)?;
         self.len = n;
         Ok(())
     }
@@ -237,13 +231,21 @@ impl<T: Pod> GrowVec<T> {
     /// Appends `v`.
     #[inline]
     pub fn push(&mut self, v: T, scratch: &Scratch) -> Result<()> {
-        if self.len == self.buf.len() {
-            self.resize(self.len + 1, scratch)?;
-            self.len -= 1;
-        }
-        let at = self.len;
+        self.reserve(self.len + 1, scratch)?;
+        self.buf.as_mut_slice()[self.len] = v;
         self.len += 1;
-        self.buf.as_mut_slice()[at] = v;
+        Ok(())
+    }
+
+    /// Room for `n` elements, growing by half again at least (the first `len` kept).
+    fn reserve(&mut self, n: usize, scratch: &Scratch) -> Result<()> {
+        if n > self.buf.len() {
+            let cap = n.max(self.buf.len() + self.buf.len() / 2);
+            self.grown += 1;
+            let mut next = scratch.alloc::<T>(cap, &format!("{}-{}.bin", self.name, self.grown))?;
+            next.as_mut_slice()[..self.len].copy_from_slice(&self.buf.as_slice()[..self.len]);
+            self.buf = next;
+        }
         Ok(())
     }
 

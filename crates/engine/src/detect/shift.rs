@@ -33,13 +33,12 @@ use rayon::prelude::*;
 /// (the store slots of a block of cells) are computed exactly from a local copy of that
 /// closure, found hop by hop: step s is computed for the points within 2N + 1 − s hops
 /// of the core, whose neighbourhoods were all computed at step s − 1. Weights, positions
-/// and neighbour indices exist only for the region being computed (heap buffers reused
-/// region after region, sized by the memory budget), not for the whole cloud: what stays
-/// global is one u32 per slot (the slot's place in the current region). Every value is
+/// and neighbour indices exist only for the region being computed (scratch buffers reused
+/// region after region, see [`REGION_BYTES`]), not for the whole cloud: what stays global
+/// is one u32 per slot (the slot's place in the current region). Every value is
 /// computed by the same operations in the same order as over the whole cloud at once, so
 /// the result is the same bit for bit whatever the regions.
 pub struct ShiftWork {
-    k: usize,
     scratch: Scratch,
     /// By slot: 1 + the slot's index in the region being computed, 0 outside it.
     local: Option<ScratchVec<u32>>,
@@ -50,6 +49,8 @@ pub struct ShiftWork {
 
 /// One region's working buffers, by local index (core points first, then each hop).
 struct RegionBufs {
+    /// Entries per neighbourhood (the graph's k).
+    k: usize,
     /// Store slot of each local point.
     slots: GrowVec<u32>,
     /// `ends[h]`: local points within h hops of the core.
@@ -68,6 +69,7 @@ struct RegionBufs {
 impl Default for RegionBufs {
     fn default() -> RegionBufs {
         RegionBufs {
+            k: 0,
             slots: GrowVec::new("region-slot"),
             ends: Vec::new(),
             nbr: GrowVec::new("region-nbr"),
@@ -88,53 +90,30 @@ impl Default for RegionBufs {
     }
 }
 
-impl RegionBufs {
-    fn heap_bytes(&self) -> usize {
-        self.slots.heap_bytes()
-            + self.nbr.heap_bytes()
-            + self.size.heap_bytes()
-            + self.w.heap_bytes()
-            + self.vals.heap_bytes()
-            + self
-                .cur
-                .iter()
-                .chain(&self.next)
-                .map(|v| v.heap_bytes())
-                .sum::<usize>()
-    }
-}
-
 /// What a run of the regions did, for the report.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct RegionStats {
     /// Regions computed.
     pub regions: usize,
-    /// Alive core points.
-    pub core: u64,
     /// Local points (core plus its 2N + 1 hops), summed over the regions.
     pub loaded: u64,
-    /// Most heap bytes the region buffers held.
-    pub heap_bytes: usize,
 }
 
-/// Heap bytes a region takes per local point with lists of `k`: slot, neighbours,
+/// Bytes a region's buffers take per local point with lists of `k`: slot, neighbours,
 /// weights, size, two position buffers.
 pub fn region_bytes_per_point(k: usize) -> usize {
     4 + 12 * k + 2 + 48
 }
 
 impl ShiftWork {
-    /// Working state for `points` slots and lists of `k`; its arrays come from `scratch`
-    /// when the first run needs them.
-    pub fn new(points: usize, k: usize, scratch: &Scratch) -> Result<ShiftWork> {
-        let _ = points;
-        Ok(ShiftWork {
-            k,
+    /// Working state whose arrays come from `scratch` when the first run needs them.
+    pub fn new(scratch: &Scratch) -> ShiftWork {
+        ShiftWork {
             scratch: scratch.clone(),
             local: None,
             smoothed: None,
             r: RegionBufs::default(),
-        })
+        }
     }
 
     /// Computes the shift of every alive slot of `regions` (each a list of slot runs;
@@ -186,7 +165,6 @@ impl ShiftWork {
                 local,
                 &self.scratch,
             )?;
-            stats.core += core as u64;
             stats.loaded += self.r.slots.len() as u64;
             self.r.smooth(&factors, cancel)?;
             self.r.shifts(core, orig, p.shift, out, &self.scratch)?;
@@ -203,7 +181,6 @@ impl ShiftWork {
             for &s in self.r.slots.as_slice() {
                 local[s as usize] = 0;
             }
-            stats.heap_bytes = stats.heap_bytes.max(self.r.heap_bytes());
         }
         Ok(stats)
     }
@@ -213,11 +190,6 @@ impl ShiftWork {
         self.smoothed
             .as_ref()
             .map(|s| [s[0].as_slice(), s[1].as_slice(), s[2].as_slice()])
-    }
-
-    /// Neighbours per list.
-    pub fn k(&self) -> usize {
-        self.k
     }
 
     /// Drops the working arrays (a later run allocates them again).
@@ -246,6 +218,7 @@ impl RegionBufs {
         scratch: &Scratch,
     ) -> Result<usize> {
         let k = graph.k;
+        self.k = k;
         let (gnbr, glen) = graph.arrays();
         let [ox, oy, oz] = orig;
         self.slots.clear();
@@ -322,8 +295,7 @@ impl RegionBufs {
 
     /// The smoothing steps: step s computes the points within hops − s of the core.
     fn smooth(&mut self, factors: &[f64], cancel: &Cancel) -> Result<()> {
-        let hops = self.ends.len() - 1;
-        let k = self.nbr.len() / self.size.len().max(1);
+        let (hops, k) = (self.ends.len() - 1, self.k);
         for (s, &f) in factors.iter().enumerate() {
             cancel.check()?;
             let upto = self.ends[hops - 1 - s];
@@ -366,7 +338,7 @@ impl RegionBufs {
             self.cur[1].as_slice(),
             self.cur[2].as_slice(),
         ];
-        let k = self.nbr.len() / self.size.len().max(1);
+        let k = self.k;
         let (nbr, size, slots) = (
             self.nbr.as_slice(),
             self.size.as_slice(),
@@ -462,7 +434,7 @@ impl Shift {
     /// from `scratch` when the phase that uses them starts (so that the cluster, shift
     /// and plane arrays never exist at once).
     pub fn new(p: ShiftParams, passes: usize, slots: usize, scratch: &Scratch) -> Result<Shift> {
-        let work = ShiftWork::new(slots, p.k, scratch)?;
+        let work = ShiftWork::new(scratch);
         let clusters = matches!(p.rule, ShiftRule::Adaptive { clusters: true, .. });
         let phase = if clusters {
             Phase::Clusters
@@ -599,11 +571,13 @@ impl Shift {
     }
 }
 
-/// Bytes of region buffers the shift computation aims at (a region's points times
+/// Bytes of region buffers the shift computation plans for (a region's points times
 /// [`region_bytes_per_point`]). Small regions cost time: their closure of 2N + 1 hops is
-/// several times their core on vegetation at k = 10 (loaded/core 9.3 with 100k-point
-/// regions, 1.4 with 1.5M on a 2M-point scene). The buffers are scratch arrays (files
-/// beyond the heap share), so this bounds disk, not heap.
+/// several times their core (loaded/core 8.7–9.3 with about 100k-point regions, 1.4 with
+/// 1.5M, on a 2M-point scene). The buffers are scratch arrays (files beyond the heap
+/// share), so this is disk, not heap; and only a plan: the closure is found exactly, and
+/// at 300M points it made the buffers 2.5 GB (the hop estimate of [`shift_regions`] is
+/// several times too short where noise points fall back to their whole k-NN list).
 const REGION_BYTES: usize = 512 << 20;
 
 /// The regions of the shift computation: blocks of cells whose alive points plus their
@@ -611,7 +585,8 @@ const REGION_BYTES: usize = 512 << 20;
 /// the closure is found exactly) hold about [`REGION_BYTES`] of buffers, or at most the
 /// core points of a chunk when a run fixes them (so that tests can make regions small).
 fn shift_regions(cx: &PassCx, k: usize, eps: f64, hops: usize) -> Vec<Vec<std::ops::Range<usize>>> {
-    /// Hops reach about this fraction of ε each (most ε–k neighbours lie inside ε).
+    /// The planned reach of a hop, as a fraction of ε (most ε–k neighbours lie inside ε;
+    /// the fallback lists of isolated points reach much further, so loads exceed it).
     const HOP_REACH: f64 = 0.6;
     let store = cx.store();
     let limit = match cx.fixed_chunk_points() {
@@ -855,6 +830,17 @@ mod direct_tests {
         Some(best.map(|v| v / n))
     }
 
+    /// The global graph of `c`: every point's k-NN list from one in-core index.
+    fn graph_of(c: &Points, k: usize) -> Graph {
+        let index = Index::build(c);
+        let (_, knn) = kth_distance(c, &index, k);
+        let mut graph = Graph::new(c.len(), k, &Scratch::heap()).unwrap();
+        for i in 0..c.len() {
+            graph.set(i, knn.of(i).iter().map(|&j| crate::Slot(j)));
+        }
+        graph
+    }
+
     /// Regression: a 300M-point run kept computing for about a minute after SIGTERM,
     /// inside the regions (no cancel check there). A cancelled run now stops at the next
     /// region or smoothing step, before writing any score.
@@ -867,15 +853,9 @@ mod direct_tests {
             k,
             ..ShiftParams::paper()
         };
-        let index = Index::build(&c);
-        let (_, knn) = kth_distance(&c, &index, k);
-        let heap = Scratch::heap();
-        let mut graph = Graph::new(n, k, &heap).unwrap();
-        for i in 0..n {
-            graph.set(i, knn.of(i).iter().map(|&j| crate::Slot(j)));
-        }
+        let graph = graph_of(&c, k);
         let alive = vec![1u8; n];
-        let mut work = ShiftWork::new(n, k, &heap).unwrap();
+        let mut work = ShiftWork::new(&Scratch::heap());
         let regions: Vec<Vec<std::ops::Range<usize>>> = (0..n)
             .map(|a| std::iter::once(a..a + 1).collect())
             .collect();
@@ -984,14 +964,9 @@ mod direct_tests {
             })
             .collect();
         // The engine's path: the whole chunk's k-NN into a graph, then the shift method.
-        let heap = Scratch::heap();
-        let (_, knn) = kth_distance(&c, &index, k);
-        let mut graph = Graph::new(n, k, &heap).unwrap();
-        for i in 0..n {
-            graph.set(i, knn.of(i).iter().map(|&j| crate::Slot(j)));
-        }
+        let graph = graph_of(&c, k);
         let alive = vec![1u8; n];
-        let mut work = ShiftWork::new(n, k, &heap).unwrap();
+        let mut work = ShiftWork::new(&Scratch::heap());
         let mut got = vec![0.0; n];
         let whole = [std::iter::once(0..n).collect::<Vec<_>>()];
         let pos = [&c.x[..], &c.y[..], &c.z[..]];
