@@ -696,16 +696,7 @@ fn interrupted_runs_leave_nothing_behind() {
             !status.success(),
             "{sig}: the run (several seconds) finished before the signal"
         );
-        let mut err = String::new();
-        std::io::Read::read_to_string(&mut child.stderr.take().unwrap(), &mut err).unwrap();
-        assert_eq!(status.code(), Some(1), "{sig}: {err}");
-        assert!(err.contains("interrupted"), "{sig}: {err}");
-        let left: Vec<_> = std::fs::read_dir(&outdir)
-            .unwrap()
-            .filter_map(|e| e.ok())
-            .map(|e| e.file_name())
-            .collect();
-        assert!(left.is_empty(), "{sig}: left {left:?}");
+        assert_interrupted_cleanly(&mut child, status, &outdir, sig);
     }
 }
 

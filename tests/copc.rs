@@ -476,14 +476,5 @@ fn interrupt_while_writing_copc_leaves_nothing() {
         .args(["-INT", &child.id().to_string()])
         .status();
     let status = child.wait().unwrap();
-    let mut err = String::new();
-    std::io::Read::read_to_string(&mut child.stderr.take().unwrap(), &mut err).unwrap();
-    assert_eq!(status.code(), Some(1), "{err}");
-    assert!(err.contains("interrupted"), "{err}");
-    let left: Vec<_> = std::fs::read_dir(&outdir)
-        .unwrap()
-        .filter_map(|e| e.ok())
-        .map(|e| e.file_name())
-        .collect();
-    assert!(left.is_empty(), "left {left:?}");
+    assert_interrupted_cleanly(&mut child, status, &outdir, "SIGINT while writing COPC");
 }

@@ -26,6 +26,27 @@ impl Drop for TempDir {
     }
 }
 
+/// Checks that a run stopped by a signal (`status`, its stderr still unread in `child`)
+/// failed with exit 1 and "interrupted" and left nothing in `outdir`; `what` names the
+/// case in the messages.
+pub fn assert_interrupted_cleanly(
+    child: &mut std::process::Child,
+    status: std::process::ExitStatus,
+    outdir: &Path,
+    what: &str,
+) {
+    let mut err = String::new();
+    std::io::Read::read_to_string(&mut child.stderr.take().unwrap(), &mut err).unwrap();
+    assert_eq!(status.code(), Some(1), "{what}: {err}");
+    assert!(err.contains("interrupted"), "{what}: {err}");
+    let left: Vec<_> = std::fs::read_dir(outdir)
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .map(|e| e.file_name())
+        .collect();
+    assert!(left.is_empty(), "{what}: left {left:?}");
+}
+
 pub fn bin() -> Command {
     Command::new(env!("CARGO_BIN_EXE_pointsieve"))
 }

@@ -17,7 +17,7 @@
 //! the heap holds 16 bytes a point (Morton code and place) from
 //! [`CopcWriter::finish`] until the file is written.
 
-use crate::las::{FORMAT_SIZES, Format, Header, Vlr, check_output, make_vlr};
+use crate::las::{FORMAT_SIZES, Format, Header, RecordStats, Vlr, check_output, make_vlr};
 use crate::mmap::map_file;
 use crate::staged::{Staged, Temps};
 use pointsieve_core::run::Cancel;
@@ -223,10 +223,7 @@ pub struct CopcWriter {
     record_len: usize,
     vlrs: Vec<Vlr>,
     evlrs: Vec<Vlr>,
-    count: u64,
-    by_return: [u64; 15],
-    min: [i32; 3],
-    max: [i32; 3],
+    stats: RecordStats,
 }
 
 impl CopcWriter {
@@ -256,10 +253,7 @@ impl CopcWriter {
             record_len,
             vlrs: vlrs.iter().filter(|v| !dropped(v)).cloned().collect(),
             evlrs: evlrs.iter().filter(|v| !dropped(v)).cloned().collect(),
-            count: 0,
-            by_return: [0; 15],
-            min: [i32::MAX; 3],
-            max: [i32::MIN; 3],
+            stats: RecordStats::new(),
         })
     }
 
@@ -267,30 +261,21 @@ impl CopcWriter {
     #[inline]
     pub fn write(&mut self, rec: &[u8]) -> Result<()> {
         debug_assert_eq!(rec.len(), self.record_len);
-        if self.count >= u32::MAX as u64 {
+        if self.stats.count >= u32::MAX as u64 {
             return Err(Error::Config(format!(
                 "{}: COPC output holds at most {} points",
                 self.path.display(),
                 u32::MAX
             )));
         }
-        let xyz = self.format.xyz(rec);
-        for a in 0..3 {
-            self.min[a] = self.min[a].min(xyz[a]);
-            self.max[a] = self.max[a].max(xyz[a]);
-        }
-        let rn = self.format.return_number(rec) as usize;
-        if (1..=15).contains(&rn) {
-            self.by_return[rn - 1] += 1;
-        }
-        self.count += 1;
+        self.stats.add(self.format, rec);
         let (_, w) = self.spill.as_mut().expect("writer used after finish");
         w.write_all(rec).map_err(|e| Error::io(&self.path, e))
     }
 
     /// Points written so far.
     pub fn count(&self) -> u64 {
-        self.count
+        self.stats.count
     }
 
     /// Builds the octree, writes the file and syncs it; returns the staged file for the
@@ -312,23 +297,11 @@ impl CopcWriter {
     }
 
     fn write_file(&self, file: File, recs: &[u8], cancel: &Cancel) -> std::io::Result<()> {
-        let n = self.count as usize;
+        let n = self.stats.count as usize;
         let rl = self.record_len;
         let h = &self.template;
         let scaled = |a: usize, v: i32| v as f64 * h.scale[a] + h.offset[a];
-        let (lo, hi) = if n == 0 {
-            ([0.0; 3], [0.0; 3])
-        } else {
-            let (a, b) = (
-                [0, 1, 2].map(|a| scaled(a, self.min[a])),
-                [0, 1, 2].map(|a| scaled(a, self.max[a])),
-            );
-            // A negative scale turns the raw extremes round.
-            (
-                [0, 1, 2].map(|i| a[i].min(b[i])),
-                [0, 1, 2].map(|i| a[i].max(b[i])),
-            )
-        };
+        let (lo, hi) = self.stats.bounds(h.scale, h.offset);
         // The octree's cube: from the header's minimum corner, as wide as the largest
         // extent. The spec places it by the info VLR's centre and half size; some readers
         // (copc-lib) take the header's minimum and largest extent instead: both agree.
@@ -578,9 +551,9 @@ impl CopcWriter {
         }
         r[235..243].copy_from_slice(&evlr_start.to_le_bytes());
         r[243..247].copy_from_slice(&(1 + self.evlrs.len() as u32).to_le_bytes());
-        r[247..255].copy_from_slice(&self.count.to_le_bytes());
+        r[247..255].copy_from_slice(&self.stats.count.to_le_bytes());
         for i in 0..15 {
-            r[255 + 8 * i..263 + 8 * i].copy_from_slice(&self.by_return[i].to_le_bytes());
+            r[255 + 8 * i..263 + 8 * i].copy_from_slice(&self.stats.by_return[i].to_le_bytes());
         }
         r
     }

@@ -848,10 +848,63 @@ pub struct LasWriter {
     waveform_evlr: Option<usize>,
     offset_to_points: u32,
     num_vlrs: u32,
-    count: u64,
-    by_return: [u64; 15],
+    stats: RecordStats,
+}
+
+/// What a header says of the records written: their number, their numbers by return,
+/// and their coordinate bounds. Kept by both writers (LAS/LAZ and COPC).
+#[derive(Debug, Clone)]
+pub(crate) struct RecordStats {
+    /// Records written.
+    pub count: u64,
+    /// Records by return number 1–15.
+    pub by_return: [u64; 15],
     min: [i32; 3],
     max: [i32; 3],
+}
+
+impl RecordStats {
+    /// No record yet.
+    pub fn new() -> RecordStats {
+        RecordStats {
+            count: 0,
+            by_return: [0; 15],
+            min: [i32::MAX; 3],
+            max: [i32::MIN; 3],
+        }
+    }
+
+    /// Counts one record of format `f`.
+    #[inline]
+    pub fn add(&mut self, f: Format, rec: &[u8]) {
+        let xyz = f.xyz(rec);
+        for a in 0..3 {
+            self.min[a] = self.min[a].min(xyz[a]);
+            self.max[a] = self.max[a].max(xyz[a]);
+        }
+        let rn = f.return_number(rec) as usize;
+        if (1..=15).contains(&rn) {
+            self.by_return[rn - 1] += 1;
+        }
+        self.count += 1;
+    }
+
+    /// The bounds (min, max) of the scaled coordinates; zeros without a record.
+    pub fn bounds(&self, scale: [f64; 3], offset: [f64; 3]) -> ([f64; 3], [f64; 3]) {
+        if self.count == 0 {
+            return ([0.0; 3], [0.0; 3]);
+        }
+        // A negative scale turns the raw extremes round.
+        let g = |a: usize, v: i32| v as f64 * scale[a] + offset[a];
+        let (a, b) = (
+            [0, 1, 2].map(|a| g(a, self.min[a])),
+            [0, 1, 2].map(|a| g(a, self.max[a])),
+        );
+        (
+            [0, 1, 2].map(|i| a[i].min(b[i])),
+            [0, 1, 2].map(|i| a[i].max(b[i])),
+        )
+    }
 }
 
 /// Builds a VLR from its parts (user id, record id, description, payload).
@@ -1015,27 +1068,14 @@ impl LasWriter {
             waveform_evlr,
             offset_to_points,
             num_vlrs: vlrs.len() as u32,
-            count: 0,
-            by_return: [0; 15],
-            min: [i32::MAX; 3],
-            max: [i32::MIN; 3],
+            stats: RecordStats::new(),
         })
     }
 
     /// Appends one raw record (already in the output point format).
     #[inline]
     pub fn write(&mut self, rec: &[u8]) -> Result<()> {
-        let f = self.header.format;
-        let xyz = f.xyz(rec);
-        for a in 0..3 {
-            self.min[a] = self.min[a].min(xyz[a]);
-            self.max[a] = self.max[a].max(xyz[a]);
-        }
-        let rn = f.return_number(rec) as usize;
-        if (1..=15).contains(&rn) {
-            self.by_return[rn - 1] += 1;
-        }
-        self.count += 1;
+        self.stats.add(self.header.format, rec);
         let tmp = &self.path;
         match self.out.as_mut().expect("writer used after finish") {
             Sink::Plain(o) => o.write_all(rec).map_err(|e| Error::io(tmp, e)),
@@ -1052,7 +1092,7 @@ impl LasWriter {
 
     /// Points written so far.
     pub fn count(&self) -> u64 {
-        self.count
+        self.stats.count
     }
 
     /// Writes the EVLRs, patches the header and syncs; returns the staged file for the
@@ -1116,26 +1156,14 @@ impl LasWriter {
         put32(&mut r, 100, self.num_vlrs);
         r[104] = h.format.0 | if compressed { 0x80 } else { 0 };
         put16(&mut r, 105, h.record_len);
-        let legacy_ok = self.count <= u32::MAX as u64 && (h.version.1 < 4 || !h.format.extended());
+        let st = &self.stats;
+        let legacy_ok = st.count <= u32::MAX as u64 && (h.version.1 < 4 || !h.format.extended());
         let legacy = |v: u64| if legacy_ok { v as u32 } else { 0 };
-        put32(&mut r, 107, legacy(self.count));
+        put32(&mut r, 107, legacy(st.count));
         for i in 0..5 {
-            put32(&mut r, 111 + 4 * i, legacy(self.by_return[i]));
+            put32(&mut r, 111 + 4 * i, legacy(st.by_return[i]));
         }
-        let (min, max) = if self.count == 0 {
-            ([0.0; 3], [0.0; 3])
-        } else {
-            // Bounds of the scaled values: a negative scale turns the raw extremes round.
-            let g = |a: usize, v: i32| v as f64 * h.scale[a] + h.offset[a];
-            let (a, b) = (
-                [0, 1, 2].map(|a| g(a, self.min[a])),
-                [0, 1, 2].map(|a| g(a, self.max[a])),
-            );
-            (
-                [0, 1, 2].map(|i| a[i].min(b[i])),
-                [0, 1, 2].map(|i| a[i].max(b[i])),
-            )
-        };
+        let (min, max) = st.bounds(h.scale, h.offset);
         for a in 0..3 {
             putf(&mut r, 179 + 16 * a, max[a]);
             putf(&mut r, 187 + 16 * a, min[a]);
@@ -1151,9 +1179,9 @@ impl LasWriter {
                 if self.evlrs.is_empty() { 0 } else { points_end },
             );
             put32(&mut r, 243, self.evlrs.len() as u32);
-            put64(&mut r, 247, self.count);
+            put64(&mut r, 247, st.count);
             for i in 0..15 {
-                put64(&mut r, 255 + 8 * i, self.by_return[i]);
+                put64(&mut r, 255 + 8 * i, st.by_return[i]);
             }
         }
         r
