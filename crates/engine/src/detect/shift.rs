@@ -34,7 +34,7 @@ use rayon::prelude::*;
 /// closure, found hop by hop: step s is computed for the points within 2N + 1 − s hops
 /// of the core, whose neighbourhoods were all computed at step s − 1. Weights, positions
 /// and neighbour indices exist only for the region being computed (scratch buffers reused
-/// region after region, see [`REGION_BYTES`]), not for the whole cloud: what stays global
+/// region after region, planned at 512 MiB), not for the whole cloud: what stays global
 /// is one u32 per slot (the slot's place in the current region). Every value is
 /// computed by the same operations in the same order as over the whole cloud at once, so
 /// the result is the same bit for bit whatever the regions.
