@@ -41,7 +41,7 @@ ROWS=$DATA/rows.tsv
 for n in "${SIZES[@]}"; do
     in=$DATA/scene-$n.las
     [ -s "$in" ] || "$BIN" synth scene -o "$in" --points "$n" --seed 1 >/dev/null
-    insize=$(stat -c %s "$in")
+    insize=$(stat -L -c %s "$in")
     echo "# input $in: $n points, $insize bytes"
     for v in $VARIANTS; do
         rep=$DATA/report.json

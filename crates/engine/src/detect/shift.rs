@@ -34,7 +34,7 @@ use rayon::prelude::*;
 /// closure, found hop by hop: step s is computed for the points within 2N + 1 − s hops
 /// of the core, whose neighbourhoods were all computed at step s − 1. Weights, positions
 /// and neighbour indices exist only for the region being computed (scratch buffers reused
-/// region after region, planned at 512 MiB), not for the whole cloud: what stays global
+/// region after region, planned at 8 bytes a point and at least 512 MiB), not for the whole cloud: what stays global
 /// is one u32 per slot (the slot's place in the current region). Every value is
 /// computed by the same operations in the same order as over the whole cloud at once, so
 /// the result is the same bit for bit whatever the regions.
@@ -571,18 +571,34 @@ impl Shift {
     }
 }
 
-/// Bytes of region buffers the shift computation plans for (a region's points times
-/// [`region_bytes_per_point`]). Small regions cost time: their closure of 2N + 1 hops is
-/// several times their core (loaded/core 8.7–9.3 with about 100k-point regions, 1.4 with
-/// 1.5M, on a 2M-point scene). The buffers are scratch arrays (files beyond the heap
-/// share), so this is disk, not heap; and only a plan: the closure is found exactly, and
-/// at 300M points it made the buffers 2.5 GB (the hop estimate of [`shift_regions`] is
-/// several times too short where noise points fall back to their whole k-NN list).
-const REGION_BYTES: usize = 512 << 20;
+/// The floor of the region buffers the shift computation plans for (a region's points
+/// times [`region_bytes_per_point`]). Small regions cost time: their closure of 2N + 1
+/// hops is several times their core (loaded/core 8.7–9.3 with about 100k-point regions,
+/// 1.4 with 1.5M, on a 2M-point scene).
+const REGION_BYTES_MIN: usize = 512 << 20;
+
+/// Region buffer bytes planned per alive point above the floor. The closure does not
+/// shrink with the cloud: where noise points fall back to their whole k-NN list, chains
+/// of them reach metres in a few hops whatever the density (0.5–5× a region's core at
+/// 300M points of the generated 200 m scene with 3M-point regions), so a denser cloud
+/// needs regions of more points to keep that band a small part of them. At 8 bytes the
+/// buffers stay a tenth of the global arrays (about 85 bytes a point).
+const REGION_BYTES_PER_POINT: usize = 8;
+
+/// The region buffers planned for `alive` points: the buffers are scratch arrays (files
+/// beyond the heap share), so this is disk, not heap; and only a plan: the closure is
+/// found exactly (the hop estimate of [`shift_regions`] is too short where points fall
+/// back to their whole list, so buffers exceed it).
+fn region_budget(alive: u64) -> usize {
+    usize::try_from(alive)
+        .unwrap_or(usize::MAX)
+        .saturating_mul(REGION_BYTES_PER_POINT)
+        .max(REGION_BYTES_MIN)
+}
 
 /// The regions of the shift computation: blocks of cells whose alive points plus their
 /// `hops`-hop closure (about `hops` ε-neighbourhood radii around the block, an estimate:
-/// the closure is found exactly) hold about [`REGION_BYTES`] of buffers, or at most the
+/// the closure is found exactly) hold about [`region_budget`] of buffers, or at most the
 /// core points of a chunk when a run fixes them (so that tests can make regions small).
 fn shift_regions(cx: &PassCx, k: usize, eps: f64, hops: usize) -> Vec<Vec<std::ops::Range<usize>>> {
     /// The planned reach of a hop, as a fraction of ε (most ε–k neighbours lie inside ε;
@@ -592,7 +608,7 @@ fn shift_regions(cx: &PassCx, k: usize, eps: f64, hops: usize) -> Vec<Vec<std::o
     let limit = match cx.fixed_chunk_points() {
         Some(n) => ChunkLimit::Core(n),
         None => ChunkLimit::Loaded(
-            (REGION_BYTES / region_bytes_per_point(k)) as u64,
+            (region_budget(cx.report.alive) / region_bytes_per_point(k)) as u64,
             hops as f64 * eps * HOP_REACH,
         ),
     };
