@@ -46,58 +46,45 @@ impl<I: AsIndex> Hoods<'_, I> {
     }
 }
 
-/// Positions as arrays per axis.
-pub type Axes<'a> = [&'a mut [f64]; 3];
+/// A position (x, y, z). Positions are kept packed, one point per 24 bytes, so that a
+/// neighbour's three coordinates come from one cache line (with one array per axis, a
+/// step read three scattered lines a neighbour).
+pub type Pos = [f64; 3];
 
 /// Applies one umbrella step x ← x + f·Δx per factor in `factors`, in order, to `pos`;
 /// `spare` (same length) is working space. Δx_i = Σ_j w_ij (x_j − x_i), summed in
 /// neighbour order so results are bitwise stable for any thread count.
-pub fn smooth<I: AsIndex>(pos: Axes, spare: Axes, hoods: &Hoods<I>, factors: &[f64]) {
-    let [px, py, pz] = pos;
-    let [sx, sy, sz] = spare;
-    let (mut cur, mut next) = ([px, py, pz], [sx, sy, sz]);
+pub fn smooth<I: AsIndex>(pos: &mut [Pos], spare: &mut [Pos], hoods: &Hoods<I>, factors: &[f64]) {
+    let (mut cur, mut next) = (pos, spare);
     for &f in factors {
-        {
-            let [cx, cy, cz] = &cur;
-            step([cx, cy, cz], &mut next, hoods, f);
-        }
+        step(cur, next, hoods, f);
         std::mem::swap(&mut cur, &mut next);
     }
     if factors.len() % 2 == 1 {
-        // The result is in the spare arrays: copy it back.
-        for a in 0..3 {
-            next[a].copy_from_slice(cur[a]);
-        }
+        // The result is in the spare array: copy it back.
+        next.copy_from_slice(cur);
     }
 }
 
 /// One umbrella step: `next[i] = cur[i] + f·Σ_j w_ij (cur[j] − cur[i])` for every i below
 /// `next`'s length (which may be shorter than `cur`: the points of a region whose
 /// neighbourhoods lie within `cur`). The one formula of every smoothing step.
-pub fn step<I: AsIndex>(cur: [&[f64]; 3], next: &mut Axes, hoods: &Hoods<I>, f: f64) {
+pub fn step<I: AsIndex>(cur: &[Pos], next: &mut [Pos], hoods: &Hoods<I>, f: f64) {
     const BLOCK: usize = 4096;
-    let [cx, cy, cz] = cur;
-    let [nx, ny, nz] = next;
-    nx.par_chunks_mut(BLOCK)
-        .zip(ny.par_chunks_mut(BLOCK))
-        .zip(nz.par_chunks_mut(BLOCK))
-        .enumerate()
-        .for_each(|(b, ((ox, oy), oz))| {
-            for t in 0..ox.len() {
-                let i = b * BLOCK + t;
-                let (xi, yi, zi) = (cx[i], cy[i], cz[i]);
-                let mut d = [0.0f64; 3];
-                for (&j, &w) in hoods.of(i).iter().zip(hoods.weights(i)) {
-                    let j = j.at();
-                    d[0] += w * (cx[j] - xi);
-                    d[1] += w * (cy[j] - yi);
-                    d[2] += w * (cz[j] - zi);
-                }
-                ox[t] = xi + f * d[0];
-                oy[t] = yi + f * d[1];
-                oz[t] = zi + f * d[2];
+    next.par_chunks_mut(BLOCK).enumerate().for_each(|(b, out)| {
+        for (t, o) in out.iter_mut().enumerate() {
+            let i = b * BLOCK + t;
+            let [xi, yi, zi] = cur[i];
+            let mut d = [0.0f64; 3];
+            for (&j, &w) in hoods.of(i).iter().zip(hoods.weights(i)) {
+                let p = cur[j.at()];
+                d[0] += w * (p[0] - xi);
+                d[1] += w * (p[1] - yi);
+                d[2] += w * (p[2] - zi);
             }
-        });
+            *o = [xi + f * d[0], yi + f * d[1], zi + f * d[2]];
+        }
+    });
 }
 
 /// The step factors of a smoother: `[λ, μ]` N times for Taubin, `[λ]` N times for Laplacian.
@@ -128,24 +115,16 @@ mod tests {
             idx: &idx,
             w: &w,
         };
-        let (mut x, mut y, mut z) = (vec![0.0, 1.0, 2.0], vec![0.0, 1.0, 0.0], vec![0.0; 3]);
-        let mut s = [vec![9.0; 3], vec![9.0; 3], vec![9.0; 3]];
-        let [s0, s1, s2] = &mut s;
-        smooth([&mut x, &mut y, &mut z], [s0, s1, s2], &hoods, &[0.5]);
-        assert_eq!(x, vec![0.5, 1.0, 1.5]);
-        assert_eq!(y, vec![0.5, 1.0, 0.5]);
+        let start = vec![[0.0, 0.0, 0.0], [1.0, 1.0, 0.0], [2.0, 0.0, 0.0]];
+        let mut p = start.clone();
+        let mut s = vec![[9.0; 3]; 3];
+        smooth(&mut p, &mut s, &hoods, &[0.5]);
+        assert_eq!(p, vec![[0.5, 0.5, 0.0], [1.0, 1.0, 0.0], [1.5, 0.5, 0.0]]);
         // Two steps end in `pos` without a copy; the same as two single steps.
-        let (mut x2, mut y2, mut z2) = (vec![0.0, 1.0, 2.0], vec![0.0, 1.0, 0.0], vec![0.0; 3]);
-        let [s0, s1, s2] = &mut s;
-        smooth(
-            [&mut x2, &mut y2, &mut z2],
-            [s0, s1, s2],
-            &hoods,
-            &[0.5, 0.5],
-        );
-        let [s0, s1, s2] = &mut s;
-        smooth([&mut x, &mut y, &mut z], [s0, s1, s2], &hoods, &[0.5]);
-        assert_eq!((x, y, z), (x2, y2, z2));
+        let mut p2 = start.clone();
+        smooth(&mut p2, &mut s, &hoods, &[0.5, 0.5]);
+        smooth(&mut p, &mut s, &hoods, &[0.5]);
+        assert_eq!(p, p2);
     }
 
     #[test]

@@ -61,6 +61,9 @@ unsafe impl Pod for u64 {}
 unsafe impl Pod for f32 {}
 // SAFETY: as above.
 unsafe impl Pod for f64 {}
+// SAFETY: three f64 without padding (a position): every bit pattern is valid; zero is
+// the default.
+unsafe impl Pod for [f64; 3] {}
 // SAFETY: repr(transparent) over u64; every value is a valid id; the default is 0.
 unsafe impl Pod for PointId {}
 // SAFETY: repr(transparent) over u8; every byte decodes (alive, ignored or a pass);

@@ -22,7 +22,7 @@ use pointsieve_core::normal::plane_z;
 use pointsieve_core::params::{ShiftKind, ShiftParams, ShiftRule};
 use pointsieve_core::points::dist2;
 use pointsieve_core::run::Cancel;
-use pointsieve_core::smooth::{Hoods, step};
+use pointsieve_core::smooth::{Hoods, Pos, step};
 use pointsieve_core::stats::Moments;
 use rayon::prelude::*;
 
@@ -60,8 +60,9 @@ struct RegionBufs {
     nbr: GrowVec<u32>,
     size: GrowVec<u16>,
     w: GrowVec<f64>,
-    cur: [GrowVec<f64>; 3],
-    next: [GrowVec<f64>; 3],
+    /// Positions before and after a step, packed.
+    cur: GrowVec<Pos>,
+    next: GrowVec<Pos>,
     /// The core points' shifts.
     vals: GrowVec<f64>,
 }
@@ -75,16 +76,8 @@ impl Default for RegionBufs {
             nbr: GrowVec::new("region-nbr"),
             size: GrowVec::new("region-size"),
             w: GrowVec::new("region-w"),
-            cur: [
-                GrowVec::new("region-a-x"),
-                GrowVec::new("region-a-y"),
-                GrowVec::new("region-a-z"),
-            ],
-            next: [
-                GrowVec::new("region-b-x"),
-                GrowVec::new("region-b-y"),
-                GrowVec::new("region-b-z"),
-            ],
+            cur: GrowVec::new("region-a"),
+            next: GrowVec::new("region-b"),
             vals: GrowVec::new("region-shift"),
         }
     }
@@ -172,8 +165,8 @@ impl ShiftWork {
                 let r = &self.r;
                 for a in 0..3 {
                     let o = sm[a].as_mut_slice();
-                    for (l, &s) in r.slots.as_slice()[..core].iter().enumerate() {
-                        o[s as usize] = r.cur[a].as_slice()[l];
+                    for (&s, p) in r.slots.as_slice()[..core].iter().zip(r.cur.as_slice()) {
+                        o[s as usize] = p[a];
                     }
                 }
             }
@@ -279,17 +272,17 @@ impl RegionBufs {
         }
         let m = self.slots.len();
         let slots = self.slots.as_slice();
-        for a in 0..3 {
-            let src = orig[a];
-            self.cur[a].resize(m, scratch)?;
-            self.next[a].resize(m, scratch)?;
-            self.cur[a]
-                .as_mut_slice()
-                .par_iter_mut()
-                .zip(slots.par_iter())
-                .with_min_len(4096)
-                .for_each(|(c, &s)| *c = src[s as usize]);
-        }
+        self.cur.resize(m, scratch)?;
+        self.next.resize(m, scratch)?;
+        self.cur
+            .as_mut_slice()
+            .par_iter_mut()
+            .zip(slots.par_iter())
+            .with_min_len(4096)
+            .for_each(|(c, &s)| {
+                let s = s as usize;
+                *c = [ox[s], oy[s], oz[s]];
+            });
         Ok(core)
     }
 
@@ -305,15 +298,9 @@ impl RegionBufs {
                 idx: self.nbr.as_slice(),
                 w: self.w.as_slice(),
             };
-            let [cx, cy, cz] = &self.cur;
-            let [nx, ny, nz] = &mut self.next;
             step(
-                [cx.as_slice(), cy.as_slice(), cz.as_slice()],
-                &mut [
-                    &mut nx.as_mut_slice()[..upto],
-                    &mut ny.as_mut_slice()[..upto],
-                    &mut nz.as_mut_slice()[..upto],
-                ],
+                self.cur.as_slice(),
+                &mut self.next.as_mut_slice()[..upto],
                 &hoods,
                 f,
             );
@@ -333,11 +320,7 @@ impl RegionBufs {
         scratch: &Scratch,
     ) -> Result<()> {
         let [ox, oy, oz] = orig;
-        let [px, py, pz] = [
-            self.cur[0].as_slice(),
-            self.cur[1].as_slice(),
-            self.cur[2].as_slice(),
-        ];
+        let pos = self.cur.as_slice();
         let k = self.k;
         let (nbr, size, slots) = (
             self.nbr.as_slice(),
@@ -352,7 +335,8 @@ impl RegionBufs {
             .with_min_len(4096)
             .for_each(|(l, o)| {
                 let s = slots[l] as usize;
-                let disp = [px[l] - ox[s], py[l] - oy[s], pz[l] - oz[s]];
+                let p = pos[l];
+                let disp = [p[0] - ox[s], p[1] - oy[s], p[2] - oz[s]];
                 let full = (disp[0] * disp[0] + disp[1] * disp[1] + disp[2] * disp[2]).sqrt();
                 let normal = match shift {
                     ShiftKind::Full => None,
@@ -360,7 +344,7 @@ impl RegionBufs {
                         let nb = &nbr[l * k..l * k + size[l] as usize];
                         pca_normal(nb.len() + 1, |t| {
                             let j = if t == 0 { l } else { nb[t - 1] as usize };
-                            [px[j], py[j], pz[j]]
+                            pos[j]
                         })
                     }
                 };
