@@ -92,19 +92,13 @@ fn bench_smooth(cr: &mut Criterion) {
     let mut g = cr.benchmark_group("smooth");
     g.throughput(Throughput::Elements((n * f.len()) as u64));
     g.bench_function("taubin_20_steps_200k", |b| {
-        let (mut px, mut py, mut pz) = (c.x.clone(), c.y.clone(), c.z.clone());
-        let (mut sx, mut sy, mut sz) = (vec![0.0; n], vec![0.0; n], vec![0.0; n]);
+        let start: Vec<[f64; 3]> = (0..n).map(|i| [c.x[i], c.y[i], c.z[i]]).collect();
+        let mut p = start.clone();
+        let mut s = vec![[0.0; 3]; n];
         b.iter(|| {
-            px.copy_from_slice(&c.x);
-            py.copy_from_slice(&c.y);
-            pz.copy_from_slice(&c.z);
-            smooth(
-                [&mut px, &mut py, &mut pz],
-                [&mut sx, &mut sy, &mut sz],
-                &hoods,
-                &f,
-            );
-            black_box(px[0])
+            p.copy_from_slice(&start);
+            smooth(&mut p, &mut s, &hoods, &f);
+            black_box(p[0])
         })
     });
     g.finish();
