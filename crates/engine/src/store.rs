@@ -106,6 +106,9 @@ impl Grid {
     }
 }
 
+/// Store bytes written by one pass of the scatter in [`Store::build`].
+const SCATTER_WINDOW_BYTES: usize = 2 << 30;
+
 /// The participating points binned by cell.
 pub struct Store {
     /// The grid.
@@ -138,6 +141,20 @@ impl Store {
         state: &[PointState],
         scratch: &Scratch,
     ) -> Result<Store> {
+        let window = SCATTER_WINDOW_BYTES / (24 + std::mem::size_of::<PointId>());
+        Store::build_windowed(grid, n, pos, state, scratch, window)
+    }
+
+    /// [`Store::build`], writing at most `window` slots a pass.
+    fn build_windowed(
+        grid: Grid,
+        n: usize,
+        pos: impl Fn(usize) -> [f64; 3],
+        state: &[PointState],
+        scratch: &Scratch,
+        window: usize,
+    ) -> Result<Store> {
+        let window = window.max(1);
         let cells = grid.cells();
         let mut start_v = scratch.alloc_mapped::<u64>(cells + 1, "store-cells.bin")?;
         let start = start_v.as_mut_slice();
@@ -155,29 +172,45 @@ impl Store {
         let mut z = scratch.alloc::<f64>(m, "store-z.bin")?;
         let mut id = scratch.alloc::<PointId>(m, "store-id.bin")?;
         {
-            // start[c + 1] serves as cell c's cursor (no second array of cells): shifted
-            // to cell c's first slot, it counts up to the end of cell c, which is what
-            // it held before, so the starts are whole again after the loop.
-            for c in (0..cells).rev() {
-                start[c + 1] = start[c];
-            }
+            // Slots are written window by window, each pass over the points writing only
+            // the slots of one window: one scatter over a store bigger than the page cache
+            // left to it wrote random pages of all of it (300M points: 9.6 GB of store
+            // beside 7.2 GB of coordinates) and took 353 s. A cell's points take its slots
+            // in input order, so a point's slot is its cell's start plus its rank among
+            // the cell's points, counted in every pass for the cells the window meets:
+            // the slots are the same for any window.
+            let mut rank_v = scratch.alloc::<u64>(cells, "store-rank.bin")?;
+            let rank = rank_v.as_mut_slice();
             let (xs, ys, zs, ids) = (
                 x.as_mut_slice(),
                 y.as_mut_slice(),
                 z.as_mut_slice(),
                 id.as_mut_slice(),
             );
-            for g in 0..n {
-                if state[g].takes_part() {
+            let mut lo = 0;
+            while lo < m {
+                let hi = (lo + window).min(m);
+                rank.fill(0);
+                for g in 0..n {
+                    if !state[g].takes_part() {
+                        continue;
+                    }
                     let p = pos(g);
                     let c = grid.cell_of(p);
-                    let s = start[c + 1] as usize;
-                    start[c + 1] += 1;
-                    xs[s] = p[0];
-                    ys[s] = p[1];
-                    zs[s] = p[2];
-                    ids[s] = PointId(g as u64);
+                    let (first, end) = (start[c] as usize, start[c + 1] as usize);
+                    if end <= lo || first >= hi {
+                        continue;
+                    }
+                    let s = first + rank[c] as usize;
+                    rank[c] += 1;
+                    if s >= lo && s < hi {
+                        xs[s] = p[0];
+                        ys[s] = p[1];
+                        zs[s] = p[2];
+                        ids[s] = PointId(g as u64);
+                    }
                 }
+                lo = hi;
             }
         }
         debug_assert_eq!(start[cells] as usize, m);
@@ -587,6 +620,32 @@ mod tests {
         (0..n)
             .map(|_| [r() * 100.0, r() * 50.0, r() * 3.0])
             .collect()
+    }
+
+    #[test]
+    fn any_scatter_window_bins_the_same_slots() {
+        let pts = cloud(5000);
+        let mut state = vec![PointState::ALIVE; pts.len()];
+        state[11] = PointState::IGNORED; // ignored points take no slot
+        let build = |window| {
+            let grid = Grid::new([100.0, 50.0, 3.0], 300);
+            Store::build_windowed(
+                grid,
+                pts.len(),
+                |g| pts[g],
+                &state,
+                &Scratch::heap(),
+                window,
+            )
+            .unwrap()
+        };
+        let one = build(usize::MAX);
+        assert_eq!(one.len(), pts.len() - 1);
+        for window in [1, 7, 1000, 4998, 4999] {
+            let w = build(window);
+            assert_eq!(w.ids(), one.ids(), "window {window}");
+            assert_eq!(w.axes(), one.axes(), "window {window}");
+        }
     }
 
     #[test]
