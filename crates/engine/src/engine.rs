@@ -319,7 +319,7 @@ impl Engine {
             Rule::Stop => PassEnd::Stop,
             Rule::Skip => PassEnd::Removed(0),
             Rule::Listed(slots) => {
-                pr.removed = self.remove_listed(pass as u8, &slots);
+                pr.removed = self.remove_listed(pass as u8, slots.as_slice());
                 PassEnd::Removed(pr.removed)
             }
             Rule::Above(t) => {
@@ -332,7 +332,7 @@ impl Engine {
                 pr.threshold = t;
                 pr.histogram = Some(self.histogram(&pr));
                 // The listed points first: their scores are of the same pass.
-                let listed = self.remove_listed(pass as u8, &slots);
+                let listed = self.remove_listed(pass as u8, slots.as_slice());
                 pr.removed = listed + self.apply(pass as u8, |s| s > t);
                 PassEnd::Removed(pr.removed)
             }
@@ -775,15 +775,19 @@ impl PassCx<'_> {
         fill_alive(self.store, self.state, out);
     }
 
-    /// Positions of the points removed in pass `pass`, sorted by x.
-    pub fn removed_in(&self, pass: usize) -> Vec<[f64; 3]> {
-        let (ids, state, axes) = (self.store.ids(), self.state, self.store.axes());
-        let mut v: Vec<[f64; 3]> = (0..ids.len())
-            .filter(|&s| state[ids[s].index()].removed_pass() == Some(pass as u8))
-            .map(|s| [axes[0][s], axes[1][s], axes[2][s]])
-            .collect();
-        v.sort_by(|a, b| a[0].total_cmp(&b[0]));
-        v
+    /// The slots of the points removed in pass `pass`, sorted by x (a scratch array
+    /// from `scratch`: a pass may remove millions of points).
+    pub fn removed_in(&self, pass: usize, scratch: &Scratch) -> Result<ScratchVec<Slot>> {
+        let (ids, state, x) = (self.store.ids(), self.state, self.store.axes()[0]);
+        let gone = |s: &usize| state[ids[*s].index()].removed_pass() == Some(pass as u8);
+        let n = (0..ids.len()).filter(gone).count();
+        let mut v = scratch.alloc::<Slot>(n, "removed-in.bin")?;
+        for (o, s) in v.as_mut_slice().iter_mut().zip((0..ids.len()).filter(gone)) {
+            *o = Slot(s as u32);
+        }
+        v.as_mut_slice()
+            .sort_unstable_by(|a, b| x[a.index()].total_cmp(&x[b.index()]));
+        Ok(v)
     }
 
     /// Recomputes the stale k-NN lists of the graph (all of them in the first pass):
@@ -884,17 +888,21 @@ impl PassCx<'_> {
     }
 
     /// Alive slots this process owns whose score (of this pass) is above `t`, in slot
-    /// order (a shard judges only its own points: the halo's scores are not certified).
-    pub fn slots_above(&self, t: f64) -> Vec<Slot> {
-        let (ids, state) = (self.store.ids(), self.state);
-        self.score
-            .as_slice()
-            .iter()
-            .zip(ids)
-            .enumerate()
-            .filter(|(s, (v, g))| state[g.index()].is_alive() && **v > t && self.owns(*s))
-            .map(|(s, _)| Slot(s as u32))
-            .collect()
+    /// order (a shard judges only its own points: the halo's scores are not certified),
+    /// in a scratch array from `scratch` (they may be millions).
+    pub fn slots_above(&self, t: f64, scratch: &Scratch) -> Result<ScratchVec<Slot>> {
+        let (ids, state, score) = (self.store.ids(), self.state, self.score.as_slice());
+        let above = |s: &usize| state[ids[*s].index()].is_alive() && score[*s] > t && self.owns(*s);
+        let n = (0..ids.len()).filter(above).count();
+        let mut v = scratch.alloc::<Slot>(n, "slots-above.bin")?;
+        for (o, s) in v
+            .as_mut_slice()
+            .iter_mut()
+            .zip((0..ids.len()).filter(above))
+        {
+            *o = Slot(s as u32);
+        }
+        Ok(v)
     }
 
     /// The graph and its alive flags by slot (after [`PassCx::update_graph`]).

@@ -187,6 +187,16 @@ impl<T: Pod> ScratchVec<T> {
     }
 }
 
+impl<T: Pod> std::fmt::Debug for ScratchVec<T> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        // Its length and where it lives, not its (possibly millions of) elements.
+        f.debug_struct("ScratchVec")
+            .field("len", &self.len)
+            .field("file", &self.map.is_some())
+            .finish()
+    }
+}
+
 impl<T: Pod> Drop for ScratchVec<T> {
     fn drop(&mut self) {
         if let Some((m, path)) = self.map.take() {

@@ -6,17 +6,18 @@
 
 use crate::Slot;
 use crate::engine::PassCx;
-use crate::scratch::ScratchVec;
+use crate::scratch::{Scratch, ScratchVec};
+use crate::store::CellBox;
 use pointsieve_core::clusters::{ClusterRule, Component, UnionFind};
 use pointsieve_core::error::ShardStop;
-use pointsieve_core::neighbours::{Index, knn};
 use pointsieve_core::normal::{covariance, eigen_sym3};
 use pointsieve_core::points::dist2;
 use pointsieve_core::{Error, Result};
 use rayon::prelude::*;
 
-/// The slots of every point in a component the rule removes, in slot order. `labels`
-/// and `sizes` are working arrays of one entry per store slot.
+/// The slots of every point in a component the rule removes, in slot order (a scratch
+/// array from `scratch`, as its list of candidate members). `labels` and `sizes` are
+/// working arrays of one entry per store slot.
 ///
 /// In a shard of a sharded run ([`PassCx::is_shard`]) only the components with an owned
 /// point are judged, and only their owned points are listed. The union-find then joins
@@ -31,7 +32,8 @@ pub fn find(
     rule: &ClusterRule,
     labels: &mut ScratchVec<u32>,
     sizes: &mut ScratchVec<u32>,
-) -> Result<Vec<Slot>> {
+    scratch: &Scratch,
+) -> Result<ScratchVec<Slot>> {
     let (graph, alive) = cx.graph().expect("the cluster pass runs on the k-NN graph");
     let store = cx.store();
     let n = alive.len();
@@ -63,104 +65,125 @@ pub fn find(
             sz[labels[s] as usize] += 1;
         }
     }
-    // Members of the components of at most max_size, grouped by label, each group in
-    // global id order (the order of the sums below, whatever the store's layout).
+    // Members of the components of at most max_size (a scratch array: they grow with
+    // the cloud's noise), grouped by label, each group in global id order (the order of
+    // the sums below, whatever the store's layout).
     let ids = store.ids();
-    let mut members: Vec<(u32, u64, u32)> = (0..n)
-        .filter(|&s| {
-            let size = sz[labels[s] as usize] as usize;
-            // A shard checks the smaller ones too: they may be parts of judged ones.
-            alive[s] != 0 && size <= rule.max_size && (bad.is_some() || rule.judged(size))
-        })
-        .map(|s| (labels[s], ids[s].0, s as u32))
-        .collect();
-    members.sort_unstable();
-    let groups: Vec<&[(u32, u64, u32)]> = members
-        .chunk_by(|a, b| a.0 == b.0)
-        .filter(|g| g.iter().any(|m| cx.owns(m.2 as usize)))
-        .collect();
+    let member = |s: &usize| {
+        let size = sz[labels[*s] as usize] as usize;
+        // A shard checks the smaller ones too: they may be parts of judged ones.
+        alive[*s] != 0 && size <= rule.max_size && (bad.is_some() || rule.judged(size))
+    };
+    let count = (0..n).filter(member).count();
+    let mut members = scratch.alloc::<u32>(count, "cluster-members.bin")?;
+    for (m, s) in members.as_mut_slice().iter_mut().zip((0..n).filter(member)) {
+        *m = s as u32;
+    }
+    members
+        .as_mut_slice()
+        .sort_unstable_by_key(|&s| (labels[s as usize], ids[s as usize].0));
+    let mut groups = members
+        .as_slice()
+        .chunk_by(|&a, &b| labels[a as usize] == labels[b as usize])
+        .filter(|g| g.iter().any(|&s| cx.owns(s as usize)))
+        .peekable();
     let (state, axes) = (cx.state(), store.axes());
     let labels: &[u32] = labels;
     let pos = |s: usize| [axes[0][s], axes[1][s], axes[2][s]];
-    let verdicts: Vec<Verdict> = groups
-        .par_iter()
-        .map(|g| {
-            let label = g[0].0;
-            let slots: Vec<usize> = g.iter().map(|m| m.2 as usize).collect();
-            if bad.is_some()
-                && !slots
-                    .iter()
-                    .all(|&s| sure(s) && graph.of(s).iter().all(|j| sure(j.index())))
-            {
-                // An edge of the cloud may leave it: its true size is not known here.
+    let verdict = |g: &&[u32]| {
+        let label = labels[g[0] as usize];
+        let slots: Vec<usize> = g.iter().map(|&s| s as usize).collect();
+        if bad.is_some()
+            && !slots
+                .iter()
+                .all(|&s| sure(s) && graph.of(s).iter().all(|j| sure(j.index())))
+        {
+            // An edge of the cloud may leave it: its true size is not known here.
+            return Verdict::Uncertified;
+        }
+        if !rule.judged(slots.len()) {
+            return Verdict::Kept;
+        }
+        let mut spacing = 0.0;
+        let mut kth = 0.0f64;
+        for &s in &slots {
+            let l = graph.of(s);
+            // Spacing: the nearest neighbour at another position (duplicate returns
+            // would make a stack of duplicates look infinitely detached).
+            let d: Vec<f64> = l
+                .iter()
+                .map(|j| dist2(pos(s), pos(j.index())).sqrt())
+                .collect();
+            if let Some(&k) = d.last() {
+                spacing += d.iter().copied().find(|&v| v > 0.0).unwrap_or(k);
+                kth = kth.max(k);
+            }
+        }
+        spacing /= slots.len() as f64;
+        // The gap: the nearest point outside the component, for every member (it is
+        // among a member's `size` nearest, since at most size − 1 members precede it).
+        let mut gap = f64::INFINITY;
+        for &s in &slots {
+            let nn = store.knn_exact(pos(s), ids[s], slots.len(), state, f64::INFINITY);
+            let out = nn.iter().find(|o| labels[o.2.index()] != label);
+            // The loaded points nearer than the box's faces are all the cloud's.
+            let d = out.map_or(f64::INFINITY, |o| o.0.sqrt());
+            if !cx.holds_ball(pos(s), d) {
                 return Verdict::Uncertified;
             }
-            if !rule.judged(slots.len()) {
-                return Verdict::Kept;
+            gap = gap.min(d);
+        }
+        if !gap.is_finite() {
+            return Verdict::Kept; // the whole cloud is this component
+        }
+        let mut at: Vec<[u64; 3]> = slots.iter().map(|&s| pos(s).map(f64::to_bits)).collect();
+        at.sort_unstable();
+        at.dedup();
+        let (_, cov) = covariance(slots.len(), |t| pos(slots[t]));
+        let (ev, _) = eigen_sym3(&cov);
+        let isotropy = if ev[2] > 0.0 {
+            ev[0].max(0.0) / ev[2]
+        } else {
+            0.0
+        };
+        let c = Component {
+            isotropy,
+            size: slots.len(),
+            distinct: at.len(),
+            spacing,
+            gap,
+        };
+        if !rule.detached(&c) {
+            return Verdict::Kept;
+        }
+        match reached(cx, rule, &slots, label, labels, kth * rule.reach_factor) {
+            None => Verdict::Uncertified,
+            Some(true) => Verdict::Kept,
+            Some(false) => Verdict::Removed,
+        }
+    };
+    // Judged a batch of groups at a time (a list of every group grew with the cloud);
+    // a removed component's size is set to REMOVED.
+    const GROUPS: usize = 4096;
+    const REMOVED: u32 = u32::MAX;
+    let mut unsure = 0;
+    let mut removed = Vec::new();
+    let mut batch: Vec<&[u32]> = Vec::with_capacity(GROUPS);
+    while groups.peek().is_some() {
+        batch.clear();
+        batch.extend(groups.by_ref().take(GROUPS));
+        let verdicts: Vec<Verdict> = batch.par_iter().map(verdict).collect();
+        for (g, v) in batch.iter().zip(&verdicts) {
+            match v {
+                Verdict::Uncertified => unsure += 1,
+                Verdict::Removed => removed.push(labels[g[0] as usize]),
+                Verdict::Kept => {}
             }
-            let mut spacing = 0.0;
-            let mut kth = 0.0f64;
-            for &s in &slots {
-                let l = graph.of(s);
-                // Spacing: the nearest neighbour at another position (duplicate returns
-                // would make a stack of duplicates look infinitely detached).
-                let d: Vec<f64> = l
-                    .iter()
-                    .map(|j| dist2(pos(s), pos(j.index())).sqrt())
-                    .collect();
-                if let Some(&k) = d.last() {
-                    spacing += d.iter().copied().find(|&v| v > 0.0).unwrap_or(k);
-                    kth = kth.max(k);
-                }
-            }
-            spacing /= slots.len() as f64;
-            // The gap: the nearest point outside the component, for every member (it is
-            // among a member's `size` nearest, since at most size − 1 members precede it).
-            let mut gap = f64::INFINITY;
-            for &s in &slots {
-                let nn = store.knn_exact(pos(s), ids[s], slots.len(), state, f64::INFINITY);
-                let out = nn.iter().find(|o| labels[o.2.index()] != label);
-                // The loaded points nearer than the box's faces are all the cloud's.
-                let d = out.map_or(f64::INFINITY, |o| o.0.sqrt());
-                if !cx.holds_ball(pos(s), d) {
-                    return Verdict::Uncertified;
-                }
-                gap = gap.min(d);
-            }
-            if !gap.is_finite() {
-                return Verdict::Kept; // the whole cloud is this component
-            }
-            let mut at: Vec<[u64; 3]> = slots.iter().map(|&s| pos(s).map(f64::to_bits)).collect();
-            at.sort_unstable();
-            at.dedup();
-            let (_, cov) = covariance(slots.len(), |t| pos(slots[t]));
-            let (ev, _) = eigen_sym3(&cov);
-            let isotropy = if ev[2] > 0.0 {
-                ev[0].max(0.0) / ev[2]
-            } else {
-                0.0
-            };
-            let c = Component {
-                isotropy,
-                size: slots.len(),
-                distinct: at.len(),
-                spacing,
-                gap,
-            };
-            if !rule.detached(&c) {
-                return Verdict::Kept;
-            }
-            match reached(cx, rule, &slots, label, labels, kth * rule.reach_factor) {
-                None => Verdict::Uncertified,
-                Some(true) => Verdict::Kept,
-                Some(false) => Verdict::Removed,
-            }
-        })
-        .collect();
-    let unsure = verdicts
-        .iter()
-        .filter(|v| **v == Verdict::Uncertified)
-        .count();
+        }
+        for l in removed.drain(..) {
+            sz[l as usize] = REMOVED;
+        }
+    }
     if unsure > 0 {
         // No bound on how far the components reach: the step doubles its halo.
         return Err(Error::Shard(ShardStop::Uncertified {
@@ -168,15 +191,13 @@ pub fn find(
             need: 0.0,
         }));
     }
-    let mut out: Vec<Slot> = groups
-        .iter()
-        .zip(&verdicts)
-        .filter(|(_, v)| **v == Verdict::Removed)
-        .flat_map(|(g, _)| g.iter().map(|m| m.2 as usize))
-        .filter(|&s| cx.owns(s))
-        .map(|s| Slot(s as u32))
-        .collect();
-    out.sort_unstable();
+    // Every alive slot of a removed component, in slot order.
+    let gone = |s: &usize| alive[*s] != 0 && sz[labels[*s] as usize] == REMOVED && cx.owns(*s);
+    let count = (0..n).filter(gone).count();
+    let mut out = scratch.alloc::<Slot>(count, "cluster-removed.bin")?;
+    for (o, s) in out.as_mut_slice().iter_mut().zip((0..n).filter(gone)) {
+        *o = Slot(s as u32);
+    }
     Ok(out)
 }
 
@@ -192,7 +213,15 @@ enum Verdict {
 /// True if a point outside the component whose `reach_k`-th neighbour lies within `r`
 /// has a member among its `reach_k` nearest (a point at least about as dense as the
 /// component reaches into it: it belongs to a structure, not a floating blob). `None`
-/// in a shard whose store may not hold every point of the box the test loads.
+/// in a shard whose store may not hold every point of the box the test reaches.
+///
+/// The candidates (alive points within `r` of a member, outside the component) get an
+/// exact search each, a batch at a time, until one reaches the component. (Loading the
+/// whole box with its own index made the heap grow with the density: `r` spans many
+/// point spacings, and the box held 10⁵–10⁶ points at 2M–20M.) A candidate whose
+/// `reach_k`-th distance is within `r` has that ball inside the 2r box, which the store
+/// holds completely, so its list is the one a load of the box gave; a candidate beyond
+/// `r` fails either way.
 fn reached(
     cx: &PassCx,
     rule: &ClusterRule,
@@ -201,6 +230,8 @@ fn reached(
     labels: &[u32],
     r: f64,
 ) -> Option<bool> {
+    /// Candidates searched at once (the test ends at the first that reaches).
+    const BATCH: usize = 4096;
     let store = cx.store();
     let axes = store.axes();
     let pos = |s: usize| [axes[0][s], axes[1][s], axes[2][s]];
@@ -214,34 +245,47 @@ fn reached(
         }
     }
     // A point within r of a member has its whole r-ball inside this box, so its k-NN
-    // list is exact whenever its k-th distance is within r (certified by the region).
+    // list is exact whenever its k-th distance is within r.
     let m = 2.0 * r * (1.0 + 1e-9) + 1e-12;
     let (blo, bhi) = (lo.map(|v| v - m), hi.map(|v| v + m));
     if !cx.holds_box(blo, bhi) {
         return None;
     }
-    let chunk = store.load_box(blo, bhi, cx.state(), &[]);
-    if chunk.is_empty() {
-        return Some(false);
-    }
-    let inside: Vec<bool> = chunk
-        .slot
-        .iter()
-        .map(|s| *s != Slot::NONE && labels[s.index()] == label)
-        .collect();
+    let (state, ids) = (cx.state(), store.ids());
     let member_pos: Vec<[f64; 3]> = slots.iter().map(|&s| pos(s)).collect();
     let r2 = r * r;
-    let select: Vec<bool> = (0..chunk.len())
-        .map(|i| !inside[i] && member_pos.iter().any(|&p| dist2(p, chunk.pos(i)) <= r2))
-        .collect();
-    if !select.iter().any(|&s| s) {
-        return Some(false);
+    // The cells that may hold a candidate (a little more than r around the members).
+    let g = &store.grid;
+    let w = r * (1.0 + 1e-9) + 1e-12;
+    let cells = CellBox {
+        lo: [0, 1, 2].map(|a| g.coord(a, lo[a] - w)),
+        hi: [0, 1, 2].map(|a| g.coord(a, hi[a] + w) + 1),
+    };
+    let k = rule.reach_k;
+    let reaches = |q: &u32| {
+        let q = *q as usize;
+        let nn = store.knn_exact(pos(q), ids[q], k, state, f64::INFINITY);
+        nn.len() == k
+            && k > 0
+            && nn[k - 1].0.sqrt() <= r
+            && nn.iter().any(|o| labels[o.2.index()] == label)
+    };
+    let mut batch: Vec<u32> = Vec::with_capacity(BATCH);
+    for q in store.runs(cells).flatten() {
+        let p = pos(q);
+        if labels[q] == label
+            || !state[ids[q].index()].is_alive()
+            || !member_pos.iter().any(|&mp| dist2(mp, p) <= r2)
+        {
+            continue;
+        }
+        batch.push(q as u32);
+        if batch.len() == BATCH {
+            if batch.par_iter().any(reaches) {
+                return Some(true);
+            }
+            batch.clear();
+        }
     }
-    let index = Index::build(&chunk);
-    let nn = knn(&chunk, &index, rule.reach_k, &select);
-    Some((0..chunk.len()).filter(|&i| select[i]).any(|i| {
-        nn.kth(i).is_some_and(|d| d <= r)
-            && nn.of(i).len() == rule.reach_k
-            && nn.of(i).iter().any(|&j| inside[j as usize])
-    }))
+    Some(batch.par_iter().any(reaches))
 }

@@ -13,7 +13,7 @@ pub mod shift;
 pub mod sor;
 
 use crate::engine::PassCx;
-use crate::scratch::Scratch;
+use crate::scratch::{Scratch, ScratchVec};
 use pointsieve_core::Result;
 use pointsieve_core::params::{Method, Params};
 
@@ -38,14 +38,15 @@ pub enum Needs {
     },
 }
 
-/// How a pass's scores are judged.
-#[derive(Debug, Clone, PartialEq)]
+/// How a pass's scores are judged. Lists of slots are scratch arrays: they grow with the
+/// cloud's noise.
+#[derive(Debug)]
 pub enum Rule {
     /// Remove exactly these alive points (a detector that judges groups, not scores),
     /// and go on to the next pass whatever their number.
-    Listed(Vec<crate::Slot>),
+    Listed(ScratchVec<crate::Slot>),
     /// Remove the alive points whose score is above the threshold, and these.
-    AboveOrListed(f64, Vec<crate::Slot>),
+    AboveOrListed(f64, ScratchVec<crate::Slot>),
     /// Judge nothing in this pass, and go on (a detector's phase ended).
     Skip,
     /// Remove the alive points whose score is above the threshold.

@@ -469,7 +469,7 @@ impl Shift {
 
     /// Density outliers of the alive points: mean distance to the 16 nearest above
     /// its mean + 4σ (one SOR sweep into the score array).
-    fn density(&self, cx: &mut PassCx) -> Result<Vec<Slot>> {
+    fn density(&self, cx: &mut PassCx) -> Result<ScratchVec<Slot>> {
         // The pass's reported halo stays the graph sweep's.
         let halo = cx.report.halo;
         let m = sor_sweep(cx, DENSITY_K)?;
@@ -481,7 +481,7 @@ impl Shift {
             DENSITY_SIGMA,
             cx.quantum(),
         );
-        Ok(cx.slots_above(t))
+        cx.slots_above(t, &self.scratch)
     }
 
     /// One round of the plane test. The first round computes every alive point; later
@@ -509,8 +509,10 @@ impl Shift {
         // holds only the alive points): it computes every alive point, which gives the
         // same scores, as the skip is exact.
         if round > 0 && !cx.is_shard() {
-            let gone = cx.removed_in(cx.pass() - 1);
+            let gone = cx.removed_in(cx.pass() - 1, &self.scratch)?;
+            let gone = gone.as_slice();
             let axes = cx.store().axes();
+            let at = |q: &Slot| [0, 1, 2].map(|a| axes[a][q.index()]);
             let r = reach.as_slice();
             pick.as_mut_slice()
                 .par_iter_mut()
@@ -523,11 +525,11 @@ impl Shift {
                     let x = [axes[0][s], axes[1][s], axes[2][s]];
                     let d = r[s];
                     let bound = d * d * (1.0 + 1e-9);
-                    let from = gone.partition_point(|q| q[0] < x[0] - d);
+                    let from = gone.partition_point(|q| axes[0][q.index()] < x[0] - d);
                     let hit = gone[from..]
                         .iter()
-                        .take_while(|q| q[0] <= x[0] + d)
-                        .any(|q| dist2(x, *q) <= bound);
+                        .take_while(|q| axes[0][q.index()] <= x[0] + d)
+                        .any(|q| dist2(x, at(q)) <= bound);
                     *p = hit as u8;
                 });
         }
@@ -673,7 +675,8 @@ impl Detector for Shift {
             let mut labels = self.scratch.alloc::<u32>(self.slots, "cluster-label.bin")?;
             let mut sizes = self.scratch.alloc::<u32>(self.slots, "cluster-size.bin")?;
             cx.report.stage = "clusters".into();
-            let found = clusters::find(cx, &ClusterRule::default(), &mut labels, &mut sizes)?;
+            let rule = ClusterRule::default();
+            let found = clusters::find(cx, &rule, &mut labels, &mut sizes, &self.scratch)?;
             return Ok(Rule::Listed(found));
         }
         if eps <= 0.0 {
