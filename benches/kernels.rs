@@ -80,11 +80,12 @@ fn bench_smooth(cr: &mut Criterion) {
     let k = 10;
     let c = surface(n);
     let graph = graph_of(&c, k);
-    let (nbr, len) = graph.arrays();
+    let nbr = graph.lists().rows();
+    let len: Vec<u16> = (0..n).map(|s| graph.of(s).len() as u16).collect();
     let w = vec![1.0 / k as f64; n * k];
     let hoods = Hoods {
         stride: k,
-        size: len,
+        size: &len,
         idx: nbr,
         w: &w,
     };

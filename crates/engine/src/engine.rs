@@ -17,7 +17,7 @@ use crate::detect::{self, Detector, Needs, Rule};
 use crate::graph::Graph;
 use crate::report::{Histogram, PassReport};
 use crate::scratch::{Scratch, ScratchVec};
-use crate::store::{CellBox, ChunkLimit, Store, plan_chunks};
+use crate::store::{CellBox, ChunkLimit, Store, StoredId, plan_chunks, with_ids};
 use crate::sweep::for_each_chunk;
 use pointsieve_core::detect::Scores;
 use pointsieve_core::error::ShardStop;
@@ -227,10 +227,10 @@ impl Engine {
     /// The last score of every stored point, by global id (0 for ignored points).
     pub fn scores_by_id(&self, scratch: &Scratch) -> Result<ScratchVec<f64>> {
         let mut out = scratch.alloc::<f64>(self.state.len(), "score-by-id.bin")?;
-        let o = out.as_mut_slice();
-        for (&g, &v) in self.store.ids().iter().zip(self.score.as_slice()) {
-            o[g.index()] = v;
-        }
+        let (o, score) = (out.as_mut_slice(), self.score.as_slice());
+        with_ids!(self.store.ids(), ids => for (g, &v) in ids.iter().zip(score) {
+            o[g.id().index()] = v;
+        });
         Ok(out)
     }
 
@@ -354,7 +354,7 @@ impl Engine {
             Some((v, _)) => {
                 let (ids, state) = (self.store.ids(), self.state.as_slice());
                 (0..ids.len())
-                    .filter(|&s| v.own[s] != 0 && state[ids[s].index()].is_alive())
+                    .filter(|&s| v.own[s] != 0 && state[ids.get(s).index()].is_alive())
                     .count() as u64
             }
         }
@@ -381,8 +381,8 @@ impl Engine {
             overflow: 0,
         };
         let (score, state) = (self.score.as_slice(), self.state.as_slice());
-        for (&g, &v) in self.store.ids().iter().zip(score) {
-            if state[g.index()].is_alive() {
+        with_ids!(self.store.ids(), ids => for (g, &v) in ids.iter().zip(score) {
+            if state[g.id().index()].is_alive() {
                 let b = (v / hi * 80.0).floor();
                 if b >= 80.0 {
                     h.overflow += 1;
@@ -390,7 +390,7 @@ impl Engine {
                     h.counts[b.max(0.0) as usize] += 1;
                 }
             }
-        }
+        });
         h
     }
 
@@ -399,7 +399,7 @@ impl Engine {
         let (ids, state) = (self.store.ids(), self.state.as_mut_slice());
         let mut n = 0;
         for s in slots {
-            let st = &mut state[ids[s.index()].index()];
+            let st = &mut state[ids.get(s.index()).index()];
             if st.is_alive() {
                 *st = PointState::removed_in(pass);
                 n += 1;
@@ -412,13 +412,13 @@ impl Engine {
     fn apply(&mut self, pass: u8, remove: impl Fn(f64) -> bool) -> u64 {
         let (score, state) = (self.score.as_slice(), self.state.as_mut_slice());
         let mut n = 0;
-        for (&g, &v) in self.store.ids().iter().zip(score) {
-            let s = &mut state[g.index()];
+        with_ids!(self.store.ids(), ids => for (g, &v) in ids.iter().zip(score) {
+            let s = &mut state[g.id().index()];
             if s.is_alive() && remove(v) {
                 *s = PointState::removed_in(pass);
                 n += 1;
             }
-        }
+        });
         n
     }
 }
@@ -502,7 +502,7 @@ impl PassCx<'_> {
         if g.graph.points() != alive.len() {
             return Err(Error::Internal("the k-NN graph was released".into()));
         }
-        let (nbr, len) = g.graph.arrays();
+        let lists = g.graph.lists();
         let axes = self.store.axes();
         let at = |s: usize| [axes[0][s], axes[1][s], axes[2][s]];
         let whole = sh.complete.is_everything();
@@ -513,12 +513,11 @@ impl PassCx<'_> {
                     if alive[s] == 0 || whole {
                         return 0;
                     }
-                    let l = len[s] as usize;
-                    if l < k || k == 0 {
+                    let list = lists.of(s);
+                    if list.len() < k || k == 0 {
                         return 1;
                     }
-                    let kth = pointsieve_core::points::dist2(at(s), at(nbr[s * k + l - 1].index()))
-                        .sqrt();
+                    let kth = pointsieve_core::points::dist2(at(s), at(list[k - 1].index())).sqrt();
                     let c = sh.complete.clearance(at(s));
                     (kth.partial_cmp(&c) != Some(std::cmp::Ordering::Less)) as u8
                 })
@@ -556,19 +555,15 @@ impl PassCx<'_> {
         let (Some(sh), Some(g)) = (self.shard, self.graph.as_deref()) else {
             return Ok(());
         };
-        let (k, alive) = (g.graph.k, g.alive.as_slice());
-        let (nbr, len) = g.graph.arrays();
+        let alive = g.alive.as_slice();
+        let lists = g.graph.lists();
         // Hop 0: lists that may differ from the cloud's.
         let mut bad = self.uncertified_lists()?.expect("a shard with a graph");
         for _ in 0..hops {
             let prev = bad;
             bad = (0..alive.len())
                 .into_par_iter()
-                .map(|s| {
-                    let l = len[s] as usize;
-                    (prev[s] != 0 || nbr[s * k..s * k + l].iter().any(|j| prev[j.index()] != 0))
-                        as u8
-                })
+                .map(|s| (prev[s] != 0 || lists.of(s).iter().any(|j| prev[j.index()] != 0)) as u8)
                 .collect();
         }
         let n = (0..alive.len())
@@ -661,12 +656,12 @@ impl PassCx<'_> {
         let step = (ids.len() / SAMPLE).max(1);
         let mut kth: Vec<f64> = (0..ids.len())
             .step_by(step)
-            .filter(|&s| state[ids[s].index()].is_alive())
+            .filter(|&s| state[ids.get(s).index()].is_alive())
             .collect::<Vec<usize>>()
             .par_iter()
             .filter_map(|&s| {
                 let p = [axes[0][s], axes[1][s], axes[2][s]];
-                let nn = self.store.knn_exact(p, ids[s], k, state, f64::INFINITY);
+                let nn = self.store.knn_exact(p, ids.get(s), k, state, f64::INFINITY);
                 (nn.len() == k && k > 0).then(|| nn[k - 1].0.sqrt())
             })
             .collect();
@@ -762,11 +757,11 @@ impl PassCx<'_> {
         let ids = store.ids();
         let mut moments = Moments::default();
         let score = self.score.as_slice();
-        for (s, &v) in score.iter().enumerate() {
-            if state[ids[s].index()].is_alive() && self.owns(s) {
+        with_ids!(ids, ids => for (s, (g, &v)) in ids.iter().zip(score).enumerate() {
+            if state[g.id().index()].is_alive() && self.owns(s) {
                 moments.push(self.fp.quantise(v));
             }
-        }
+        });
         Ok(moments)
     }
 
@@ -778,10 +773,10 @@ impl PassCx<'_> {
     /// Positions of the points removed in pass `pass`, sorted by x.
     pub fn removed_in(&self, pass: usize) -> Vec<[f64; 3]> {
         let (ids, state, axes) = (self.store.ids(), self.state, self.store.axes());
-        let mut v: Vec<[f64; 3]> = (0..ids.len())
-            .filter(|&s| state[ids[s].index()].removed_pass() == Some(pass as u8))
+        let mut v: Vec<[f64; 3]> = with_ids!(ids, ids => (0..ids.len())
+            .filter(|&s| state[ids[s].id().index()].removed_pass() == Some(pass as u8))
             .map(|s| [axes[0][s], axes[1][s], axes[2][s]])
-            .collect();
+            .collect());
         v.sort_by(|a, b| a[0].total_cmp(&b[0]));
         v
     }
@@ -873,28 +868,26 @@ impl PassCx<'_> {
     /// Alive points this process owns (every point outside a shard) whose score (of
     /// this pass) is above `t`: a partial, to be merged through [`PassCx::reduce`].
     pub fn count_above(&self, t: f64) -> u64 {
-        let (ids, state) = (self.store.ids(), self.state);
-        self.score
-            .as_slice()
+        let (ids, state, score) = (self.store.ids(), self.state, self.score.as_slice());
+        with_ids!(ids, ids => score
             .iter()
             .zip(ids)
             .enumerate()
-            .filter(|(s, (v, g))| state[g.index()].is_alive() && **v > t && self.owns(*s))
-            .count() as u64
+            .filter(|(s, (v, g))| state[g.id().index()].is_alive() && **v > t && self.owns(*s))
+            .count() as u64)
     }
 
     /// Alive slots this process owns whose score (of this pass) is above `t`, in slot
     /// order (a shard judges only its own points: the halo's scores are not certified).
     pub fn slots_above(&self, t: f64) -> Vec<Slot> {
-        let (ids, state) = (self.store.ids(), self.state);
-        self.score
-            .as_slice()
+        let (ids, state, score) = (self.store.ids(), self.state, self.score.as_slice());
+        with_ids!(ids, ids => score
             .iter()
             .zip(ids)
             .enumerate()
-            .filter(|(s, (v, g))| state[g.index()].is_alive() && **v > t && self.owns(*s))
+            .filter(|(s, (v, g))| state[g.id().index()].is_alive() && **v > t && self.owns(*s))
             .map(|(s, _)| Slot(s as u32))
-            .collect()
+            .collect())
     }
 
     /// The graph and its alive flags by slot (after [`PassCx::update_graph`]).
@@ -928,11 +921,11 @@ impl PassCx<'_> {
         if let (Some(sm), Some(out)) = (smoothed, self.smoothed.as_deref_mut()) {
             for a in 0..3 {
                 let o = out[a].as_mut_slice();
-                for s in 0..ids.len() {
-                    if state[ids[s].index()].is_alive() {
-                        o[ids[s].index()] = sm[a][s];
+                with_ids!(ids, ids => for (s, g) in ids.iter().enumerate() {
+                    if state[g.id().index()].is_alive() {
+                        o[g.id().index()] = sm[a][s];
                     }
-                }
+                });
             }
         }
     }
@@ -944,11 +937,11 @@ impl PassCx<'_> {
         let own = self.shard.map(|v| v.own.as_slice());
         let score = self.score.as_slice();
         let mut m = Moments::default();
-        for s in 0..ids.len() {
-            if state[ids[s].index()].is_alive() && own.is_none_or(|o| o[s] != 0) {
+        with_ids!(ids, ids => for (s, g) in ids.iter().enumerate() {
+            if state[g.id().index()].is_alive() && own.is_none_or(|o| o[s] != 0) {
                 m.push(self.fp.quantise(score[s]));
             }
-        }
+        });
         m
     }
 
@@ -974,8 +967,84 @@ impl PassCx<'_> {
 
 /// 1 for the stored points that are alive, 0 for the others, by slot.
 fn fill_alive(store: &Store, state: &[PointState], out: &mut [u8]) {
-    out.par_iter_mut()
-        .zip(store.ids().par_iter())
+    with_ids!(store.ids(), ids => out
+        .par_iter_mut()
+        .zip(ids.par_iter())
         .with_min_len(4096)
-        .for_each(|(a, &g)| *a = state[g.index()].is_alive() as u8);
+        .for_each(|(a, g)| *a = state[g.id().index()].is_alive() as u8));
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use pointsieve_core::params::{Method, ShiftParams, SorParams};
+    use pointsieve_core::run::NoProgress;
+
+    /// A wavy surface with a few points far above it.
+    fn cloud(n: usize) -> Vec<[f64; 3]> {
+        let mut s = 99u64;
+        let mut r = || {
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (s >> 11) as f64 / (1u64 << 53) as f64
+        };
+        (0..n)
+            .map(|i| {
+                let (x, y) = (r() * 40.0, r() * 40.0);
+                let z =
+                    (x * 0.3).sin() + 0.02 * r() + if i % 97 == 0 { 3.0 * r() + 1.0 } else { 0.0 };
+                [x, y, z]
+            })
+            .collect()
+    }
+
+    /// Runs `params` over `pts` with ids kept narrow or wide: (states, scores by slot).
+    fn run(params: &Params, pts: &[[f64; 3]], wide: bool) -> (Vec<u8>, Vec<u64>) {
+        let scratch = Scratch::heap();
+        let mut state = scratch.alloc::<PointState>(pts.len(), "state").unwrap();
+        state.as_mut_slice()[3] = PointState::IGNORED;
+        let grid = crate::store::Grid::new([40.0, 40.0, 5.0], pts.len() / 16);
+        let store = Store::build_with(
+            grid,
+            pts.len(),
+            |g| pts[g],
+            state.as_slice(),
+            &scratch,
+            wide,
+        )
+        .unwrap();
+        let opts = EngineOptions {
+            memory: 64 << 20,
+            chunk_points: Some(400),
+            quantum: 1e-3,
+            diagonal: 60.0,
+            smooth_only: false,
+        };
+        let mut e = Engine::new(params, store, state, opts, &scratch).unwrap();
+        e.run(&Cancel::new(), &NoProgress).unwrap();
+        let states = e.state().iter().map(|s| s.byte()).collect();
+        let scores = e.scores_by_slot().iter().map(|v| v.to_bits()).collect();
+        (states, scores)
+    }
+
+    /// Ids kept as u64 (a run beyond 4G points) give the bytes of u32 ids, for SOR and
+    /// both rules of the shift method.
+    #[test]
+    fn wide_ids_give_the_same_result() {
+        let pts = cloud(3000);
+        let methods = [
+            Method::Sor(SorParams::default()),
+            Method::Shift(ShiftParams::paper()),
+            Method::Shift(ShiftParams::default()),
+        ];
+        for method in methods {
+            let params = Params { method, passes: 3 };
+            let narrow = run(&params, &pts, false);
+            let wide = run(&params, &pts, true);
+            let removed = narrow.0.iter().filter(|&&s| s != 0 && s != 255).count();
+            assert!(removed > 0, "{params:?}: nothing removed");
+            assert!(narrow == wide, "{params:?}: narrow and wide ids differ");
+        }
+    }
 }

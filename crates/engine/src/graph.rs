@@ -18,11 +18,40 @@ use rayon::prelude::*;
 pub(crate) const BLOCK: usize = 4096;
 
 /// k-NN lists by store slot, ordered by (distance, global id).
+///
+/// A row holds k slots; a list shorter than k ends at the first [`Slot::NONE`] of its
+/// row (no length array: 2 bytes a point less). Slots are below `u32::MAX`, so the
+/// sentinel is never a neighbour.
 pub struct Graph {
     /// Neighbours per list.
     pub k: usize,
+    points: usize,
     nbr: ScratchVec<Slot>,
-    len: ScratchVec<u16>,
+}
+
+/// The lists of a [`Graph`], borrowed once for a loop over many of them.
+#[derive(Clone, Copy)]
+pub struct Lists<'a> {
+    nbr: &'a [Slot],
+    k: usize,
+}
+
+impl<'a> Lists<'a> {
+    /// The neighbour slots of slot `s`.
+    #[inline]
+    pub fn of(&self, s: usize) -> &'a [Slot] {
+        let row = &self.nbr[s * self.k..(s + 1) * self.k];
+        match row.last() {
+            // A full list (nearly all of them): one comparison.
+            Some(&last) if last != Slot::NONE => row,
+            _ => &row[..row.iter().position(|&j| j == Slot::NONE).unwrap_or(0)],
+        }
+    }
+
+    /// The stride-k rows (entries past a list's end are [`Slot::NONE`]).
+    pub fn rows(&self) -> &'a [Slot] {
+        self.nbr
+    }
 }
 
 impl Graph {
@@ -40,16 +69,16 @@ impl Graph {
         let slots = points
             .checked_mul(k)
             .ok_or_else(|| Error::Internal("graph size overflow".into()))?;
-        Ok(Graph {
-            k,
-            nbr: scratch.alloc::<Slot>(slots, "graph-nbr.bin")?,
-            len: scratch.alloc::<u16>(points, "graph-len.bin")?,
-        })
+        let mut nbr = scratch.alloc::<Slot>(slots, "graph-nbr.bin")?;
+        nbr.as_mut_slice()
+            .par_chunks_mut(BLOCK * k.max(1))
+            .for_each(|rows| rows.fill(Slot::NONE));
+        Ok(Graph { k, points, nbr })
     }
 
     /// Number of slots.
     pub fn points(&self) -> usize {
-        self.len.len()
+        self.points
     }
 
     /// Sets the list of slot `s` (at most k entries, nearest first).
@@ -58,27 +87,31 @@ impl Graph {
         let row = &mut self.nbr.as_mut_slice()[s * k..s * k + k];
         let mut n = 0;
         for (slot, v) in row.iter_mut().zip(list) {
+            debug_assert!(v != Slot::NONE, "a list holds a point outside the store");
             *slot = v;
             n += 1;
         }
-        self.len.as_mut_slice()[s] = n as u16;
+        row[n..].fill(Slot::NONE);
     }
 
     /// The neighbour slots of slot `s`.
     #[inline]
     pub fn of(&self, s: usize) -> &[Slot] {
-        &self.nbr.as_slice()[s * self.k..s * self.k + self.len.as_slice()[s] as usize]
+        self.lists().of(s)
     }
 
-    /// The raw arrays: stride-k neighbour slots and list lengths.
-    pub fn arrays(&self) -> (&[Slot], &[u16]) {
-        (self.nbr.as_slice(), self.len.as_slice())
+    /// Every list, for loops over many of them.
+    pub fn lists(&self) -> Lists<'_> {
+        Lists {
+            nbr: self.nbr.as_slice(),
+            k: self.k,
+        }
     }
 
     /// Marks in `stale` (by slot) the alive slots whose list must be computed again:
     /// shorter than k, or holding a point that is no longer alive. Returns their count.
     pub fn mark_stale(&self, alive: &[u8], stale: &mut [u8]) -> u64 {
-        let (nbr, len) = self.arrays();
+        let lists = self.lists();
         let k = self.k;
         stale
             .par_chunks_mut(BLOCK)
@@ -87,9 +120,9 @@ impl Graph {
                 let mut n = 0;
                 for (t, o) in out.iter_mut().enumerate() {
                     let s = b * BLOCK + t;
-                    let l = len[s] as usize;
+                    let list = lists.of(s);
                     let bad = alive[s] != 0
-                        && (l < k || nbr[s * k..s * k + l].iter().any(|&j| alive[j.index()] == 0));
+                        && (list.len() < k || list.iter().any(|&j| alive[j.index()] == 0));
                     *o = bad as u8;
                     n += bad as u64;
                 }
@@ -100,7 +133,7 @@ impl Graph {
 
     /// Exact moments of the k-th neighbour distance over the alive slots (for ε).
     pub fn kth_moments(&self, pos: [&[f64]; 3], alive: &[u8], fp: &FixedPoint) -> Moments {
-        let (nbr, len) = self.arrays();
+        let lists = self.lists();
         let k = self.k;
         let [x, y, z] = pos;
         (0..alive.len().div_ceil(BLOCK))
@@ -108,10 +141,11 @@ impl Graph {
             .map(|b| {
                 let mut m = Moments::default();
                 for s in b * BLOCK..((b + 1) * BLOCK).min(alive.len()) {
-                    if alive[s] == 0 || len[s] as usize != k || k == 0 {
+                    let list = lists.of(s);
+                    if alive[s] == 0 || list.len() != k || k == 0 {
                         continue;
                     }
-                    let j = nbr[s * k + k - 1].index();
+                    let j = list[k - 1].index();
                     let d = dist2([x[s], y[s], z[s]], [x[j], y[j], z[j]]).sqrt();
                     m.push(fp.quantise(d));
                 }
@@ -121,5 +155,57 @@ impl Graph {
                 a.merge(&b);
                 a
             })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn slots(v: &[u32]) -> Vec<Slot> {
+        v.iter().map(|&s| Slot(s)).collect()
+    }
+
+    /// Lists end at the sentinel: a new graph's lists are empty, a list may be shorter
+    /// than k, and a shorter list set over a longer one leaves none of the old entries.
+    #[test]
+    fn lists_shorter_than_k_end_at_the_sentinel() {
+        let mut g = Graph::new(4, 3, &Scratch::heap()).unwrap();
+        assert_eq!(g.points(), 4);
+        assert!((0..4).all(|s| g.of(s).is_empty()));
+        g.set(0, slots(&[1, 2, 3]));
+        g.set(1, slots(&[0]));
+        g.set(2, slots(&[3, 1, 0, 1])); // beyond k: cut at k
+        assert_eq!(g.of(0), &slots(&[1, 2, 3])[..]);
+        assert_eq!(g.of(1), &slots(&[0])[..]);
+        assert_eq!(g.of(2), &slots(&[3, 1, 0])[..]);
+        assert!(g.of(3).is_empty());
+        g.set(0, slots(&[2, 0]));
+        assert_eq!(g.of(0), &slots(&[2, 0])[..]);
+        g.set(1, []);
+        assert!(g.of(1).is_empty());
+        assert_eq!(g.lists().rows().len(), 12);
+        // Stale: alive and shorter than k (0, 1, 3), or holding a dead point (2 holds 1).
+        let alive = [1, 0, 1, 1];
+        let mut stale = [9u8; 4];
+        assert_eq!(g.mark_stale(&alive, &mut stale), 3);
+        assert_eq!(stale, [1, 0, 1, 1]);
+        g.set(2, slots(&[3, 0, 1]));
+        g.set(3, slots(&[0, 2, 1]));
+        let alive = [1, 1, 1, 1];
+        assert_eq!(g.mark_stale(&alive, &mut stale), 2);
+        assert_eq!(stale, [1, 1, 0, 0]);
+    }
+
+    /// k = 1 and k = 0: a one-entry row and an empty one.
+    #[test]
+    fn tiny_k_rows() {
+        let mut g = Graph::new(3, 1, &Scratch::heap()).unwrap();
+        g.set(2, slots(&[0]));
+        assert_eq!(g.of(2), &slots(&[0])[..]);
+        assert!(g.of(0).is_empty() && g.of(1).is_empty());
+        let g = Graph::new(3, 0, &Scratch::heap()).unwrap();
+        assert_eq!(g.points(), 3);
+        assert!(g.of(1).is_empty());
     }
 }

@@ -117,8 +117,135 @@ pub struct Store {
     x: ScratchVec<f64>,
     y: ScratchVec<f64>,
     z: ScratchVec<f64>,
-    id: ScratchVec<PointId>,
+    id: IdVec,
 }
+
+/// The global ids by slot as kept: u32 when every id of the run is below `u32::MAX`
+/// (ids are record numbers, so the point count decides at build time: 4 bytes a point
+/// less), u64 otherwise.
+enum IdVec {
+    Narrow(ScratchVec<u32>),
+    Wide(ScratchVec<PointId>),
+}
+
+/// The global ids by slot ([`Store::ids`]). [`Ids::get`] reads one; a loop over many
+/// matches the width once and runs on the typed slice (both are [`StoredId`]).
+#[derive(Debug, Clone, Copy)]
+pub enum Ids<'a> {
+    /// Every id of the run is below `u32::MAX`.
+    Narrow(&'a [u32]),
+    /// Some id is not.
+    Wide(&'a [PointId]),
+}
+
+/// A global id as the store keeps it.
+pub trait StoredId: Copy + Send + Sync {
+    /// The id.
+    fn id(self) -> PointId;
+    /// The id of record `g` (which must fit).
+    fn of_index(g: usize) -> Self;
+}
+
+impl StoredId for u32 {
+    #[inline]
+    fn id(self) -> PointId {
+        PointId(self as u64)
+    }
+    #[inline]
+    fn of_index(g: usize) -> u32 {
+        g as u32
+    }
+}
+
+impl StoredId for PointId {
+    #[inline]
+    fn id(self) -> PointId {
+        self
+    }
+    #[inline]
+    fn of_index(g: usize) -> PointId {
+        PointId(g as u64)
+    }
+}
+
+/// Runs `$body` with `$v` bound to the typed slice of an [`Ids`] (`&[u32]` or
+/// `&[PointId]`, read with `StoredId::id`): the width is matched once, not per element.
+macro_rules! with_ids {
+    ($ids:expr, $v:ident => $body:expr) => {
+        match $ids {
+            $crate::store::Ids::Narrow($v) => $body,
+            $crate::store::Ids::Wide($v) => $body,
+        }
+    };
+}
+pub(crate) use with_ids;
+
+impl<'a> Ids<'a> {
+    /// The id of slot `s`.
+    #[inline]
+    pub fn get(&self, s: usize) -> PointId {
+        match self {
+            Ids::Narrow(v) => PointId(v[s] as u64),
+            Ids::Wide(v) => v[s],
+        }
+    }
+
+    /// Number of slots.
+    pub fn len(&self) -> usize {
+        with_ids!(self, v => v.len())
+    }
+
+    /// True if there is no slot.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// The ids in slot order.
+    pub fn iter(&self) -> IdIter<'a> {
+        match *self {
+            Ids::Narrow(v) => IdIter::Narrow(v.iter()),
+            Ids::Wide(v) => IdIter::Wide(v.iter()),
+        }
+    }
+}
+
+/// The ids of an [`Ids`] in slot order ([`Ids::iter`]; `fold`, and so `for_each`,
+/// `count` and `sum`, match the width once).
+#[derive(Debug, Clone)]
+pub enum IdIter<'a> {
+    /// Over u32 ids.
+    Narrow(std::slice::Iter<'a, u32>),
+    /// Over u64 ids.
+    Wide(std::slice::Iter<'a, PointId>),
+}
+
+impl Iterator for IdIter<'_> {
+    type Item = PointId;
+
+    #[inline]
+    fn next(&mut self) -> Option<PointId> {
+        match self {
+            IdIter::Narrow(i) => i.next().map(|&g| g.id()),
+            IdIter::Wide(i) => i.next().copied(),
+        }
+    }
+
+    fn size_hint(&self) -> (usize, Option<usize>) {
+        match self {
+            IdIter::Narrow(i) => i.size_hint(),
+            IdIter::Wide(i) => i.size_hint(),
+        }
+    }
+
+    fn fold<B, F: FnMut(B, PointId) -> B>(self, init: B, f: F) -> B {
+        match self {
+            IdIter::Narrow(i) => i.map(|&g| g.id()).fold(init, f),
+            IdIter::Wide(i) => i.copied().fold(init, f),
+        }
+    }
+}
+
+impl ExactSizeIterator for IdIter<'_> {}
 
 /// An axis-aligned block of cells, half-open `[lo, hi)`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -138,6 +265,23 @@ impl Store {
         state: &[PointState],
         scratch: &Scratch,
     ) -> Result<Store> {
+        Store::build_with(grid, n, pos, state, scratch, n > u32::MAX as usize)
+    }
+
+    /// [`Store::build`], its ids kept as u64 if `wide` (they must be if n > `u32::MAX`;
+    /// tests ask for it at any n).
+    pub(crate) fn build_with(
+        grid: Grid,
+        n: usize,
+        pos: impl Fn(usize) -> [f64; 3],
+        state: &[PointState],
+        scratch: &Scratch,
+        wide: bool,
+    ) -> Result<Store> {
+        assert!(
+            wide || n <= u32::MAX as usize,
+            "ids beyond u32 need wide ids"
+        );
         let cells = grid.cells();
         let mut start_v = scratch.alloc_mapped::<u64>(cells + 1, "store-cells.bin")?;
         let start = start_v.as_mut_slice();
@@ -153,32 +297,22 @@ impl Store {
         let mut x = scratch.alloc::<f64>(m, "store-x.bin")?;
         let mut y = scratch.alloc::<f64>(m, "store-y.bin")?;
         let mut z = scratch.alloc::<f64>(m, "store-z.bin")?;
-        let mut id = scratch.alloc::<PointId>(m, "store-id.bin")?;
-        {
-            // start[c + 1] serves as cell c's cursor (no second array of cells): shifted
-            // to cell c's first slot, it counts up to the end of cell c, which is what
-            // it held before, so the starts are whole again after the loop.
-            for c in (0..cells).rev() {
-                start[c + 1] = start[c];
-            }
-            let (xs, ys, zs, ids) = (
-                x.as_mut_slice(),
-                y.as_mut_slice(),
-                z.as_mut_slice(),
-                id.as_mut_slice(),
-            );
-            for g in 0..n {
-                if state[g].takes_part() {
-                    let p = pos(g);
-                    let c = grid.cell_of(p);
-                    let s = start[c + 1] as usize;
-                    start[c + 1] += 1;
-                    xs[s] = p[0];
-                    ys[s] = p[1];
-                    zs[s] = p[2];
-                    ids[s] = PointId(g as u64);
-                }
-            }
+        // Ids are record numbers below n.
+        let mut id = if wide {
+            IdVec::Wide(scratch.alloc::<PointId>(m, "store-id.bin")?)
+        } else {
+            IdVec::Narrow(scratch.alloc::<u32>(m, "store-id.bin")?)
+        };
+        // start[c + 1] serves as cell c's cursor (no second array of cells): shifted
+        // to cell c's first slot, it counts up to the end of cell c, which is what
+        // it held before, so the starts are whole again after the loop.
+        for c in (0..cells).rev() {
+            start[c + 1] = start[c];
+        }
+        let axes = [x.as_mut_slice(), y.as_mut_slice(), z.as_mut_slice()];
+        match &mut id {
+            IdVec::Narrow(v) => place(&grid, n, &pos, state, start, axes, v.as_mut_slice()),
+            IdVec::Wide(v) => place(&grid, n, &pos, state, start, axes, v.as_mut_slice()),
         }
         debug_assert_eq!(start[cells] as usize, m);
         Ok(Store {
@@ -197,8 +331,11 @@ impl Store {
     }
 
     /// Global id by slot.
-    pub fn ids(&self) -> &[PointId] {
-        self.id.as_slice()
+    pub fn ids(&self) -> Ids<'_> {
+        match &self.id {
+            IdVec::Narrow(v) => Ids::Narrow(v.as_slice()),
+            IdVec::Wide(v) => Ids::Wide(v.as_slice()),
+        }
     }
 
     /// Number of stored points.
@@ -223,7 +360,10 @@ impl Store {
             + self.x.heap_bytes()
             + self.y.heap_bytes()
             + self.z.heap_bytes()
-            + self.id.heap_bytes()
+            + match &self.id {
+                IdVec::Narrow(v) => v.heap_bytes(),
+                IdVec::Wide(v) => v.heap_bytes(),
+            }
     }
 
     /// The store slots of the cells in `b`, as one contiguous run per (y, z) row of
@@ -267,26 +407,21 @@ impl Store {
         let lo = [0, 1, 2].map(|a| g.face(a, core.lo[a]) - halo);
         let hi = [0, 1, 2].map(|a| g.face(a, core.hi[a]) + halo);
         let mut chunk = Chunk::with_region(Region::new(lo, hi, g.lo, g.extent));
-        let (xs, ys, zs, ids) = (
-            self.x.as_slice(),
-            self.y.as_slice(),
-            self.z.as_slice(),
-            self.id.as_slice(),
-        );
-        self.for_slots_in_box(lo, hi, |s| {
+        let (xs, ys, zs) = (self.x.as_slice(), self.y.as_slice(), self.z.as_slice());
+        with_ids!(self.ids(), ids => self.for_slots_in_box(lo, hi, |s| {
             // Position first: the state lookup is a random access, and most points of
             // the halo cells lie outside the box.
             let p = [xs[s], ys[s], zs[s]];
             if !chunk.region.contains(p) {
                 return;
             }
-            let gid = ids[s];
+            let gid = ids[s].id();
             if state[gid.index()].is_alive() {
                 let c = [g.coord(0, p[0]), g.coord(1, p[1]), g.coord(2, p[2])];
                 let is_core = (0..3).all(|a| c[a] >= core.lo[a] && c[a] < core.hi[a]);
                 chunk.push(p, gid, Slot(s as u32), is_core);
             }
-        });
+        }));
         chunk
     }
 
@@ -306,7 +441,7 @@ impl Store {
             self.x.as_slice(),
             self.y.as_slice(),
             self.z.as_slice(),
-            self.id.as_slice(),
+            self.ids(),
         );
         let mut found = vec![false; targets.len()];
         self.for_slots_in_box(lo, hi, |s| {
@@ -314,7 +449,7 @@ impl Store {
             if !chunk.region.contains(p) {
                 return;
             }
-            let gid = ids[s];
+            let gid = ids.get(s);
             if state[gid.index()].is_alive() {
                 let t = targets.binary_search_by_key(&gid, |t| t.0).ok();
                 chunk.push(p, gid, Slot(s as u32), t.is_some());
@@ -433,20 +568,15 @@ impl Store {
         bound2: f64,
         best: &mut Vec<(f64, PointId, Slot)>,
     ) {
-        let (xs, ys, zs, ids) = (
-            self.x.as_slice(),
-            self.y.as_slice(),
-            self.z.as_slice(),
-            self.id.as_slice(),
-        );
-        for s in slots {
+        let (xs, ys, zs) = (self.x.as_slice(), self.y.as_slice(), self.z.as_slice());
+        with_ids!(self.ids(), ids => for s in slots {
             // Distance first: the state lookup is a random access, needed only for
             // the few candidates that could enter the list.
             let d = dist2(p, [xs[s], ys[s], zs[s]]);
             if d > bound2 {
                 continue;
             }
-            let id = ids[s];
+            let id = ids[s].id();
             if best.len() == k {
                 let w = best[k - 1];
                 if (d, id) >= (w.0, w.1) {
@@ -461,6 +591,32 @@ impl Store {
             }
             let at = best.partition_point(|b| (b.0, b.1) < (d, id));
             best.insert(at, (d, id, Slot(s as u32)));
+        });
+    }
+}
+
+/// Writes the positions and ids of the points that take part into their slots, cell
+/// by cell (`start[c + 1]` is cell c's cursor, at its first slot on entry).
+fn place<T: StoredId>(
+    grid: &Grid,
+    n: usize,
+    pos: &impl Fn(usize) -> [f64; 3],
+    state: &[PointState],
+    start: &mut [u64],
+    axes: [&mut [f64]; 3],
+    ids: &mut [T],
+) {
+    let [xs, ys, zs] = axes;
+    for g in 0..n {
+        if state[g].takes_part() {
+            let p = pos(g);
+            let c = grid.cell_of(p);
+            let s = start[c + 1] as usize;
+            start[c + 1] += 1;
+            xs[s] = p[0];
+            ys[s] = p[1];
+            zs[s] = p[2];
+            ids[s] = T::of_index(g);
         }
     }
 }
@@ -626,6 +782,69 @@ mod tests {
             f64::INFINITY,
         );
         assert_eq!(got.len(), 5);
+    }
+
+    /// Ids kept as u32 (what a run below 4G points gets) and as u64 (beyond): the same
+    /// ids, loads and exact searches, and 4 bytes a point less.
+    #[test]
+    fn narrow_and_wide_ids_give_the_same_store() {
+        let pts = cloud(4000);
+        let mut state = vec![PointState::ALIVE; pts.len()];
+        state[11] = PointState::IGNORED;
+        state[12] = PointState::removed_in(1);
+        let grid = || Grid::new([100.0, 50.0, 3.0], 300);
+        let build = |wide| {
+            Store::build_with(
+                grid(),
+                pts.len(),
+                |g| pts[g],
+                &state,
+                &Scratch::heap(),
+                wide,
+            )
+            .unwrap()
+        };
+        let (narrow, wide) = (build(false), build(true));
+        assert!(matches!(narrow.ids(), Ids::Narrow(_)));
+        assert!(matches!(wide.ids(), Ids::Wide(_)));
+        let built = Store::build(grid(), pts.len(), |g| pts[g], &state, &Scratch::heap()).unwrap();
+        assert!(matches!(built.ids(), Ids::Narrow(_)));
+        let m = narrow.len();
+        assert_eq!(m, pts.len() - 1);
+        assert_eq!(wide.heap_bytes() - narrow.heap_bytes(), 4 * m);
+        let ids: Vec<PointId> = narrow.ids().iter().collect();
+        assert_eq!(ids, wide.ids().iter().collect::<Vec<_>>());
+        assert_eq!(ids.len(), narrow.ids().len());
+        assert!((0..m).all(|s| narrow.ids().get(s) == ids[s] && wide.ids().get(s) == ids[s]));
+        // Every id but the ignored one, once; the iterator's fold agrees with next().
+        let mut sorted = ids.clone();
+        sorted.sort();
+        assert!(
+            sorted
+                .iter()
+                .map(|g| g.0)
+                .eq((0..4000u64).filter(|&g| g != 11))
+        );
+        let sum = |st: &Store| st.ids().iter().map(|g| g.0).sum::<u64>();
+        assert_eq!(sum(&narrow), (0..4000u64).sum::<u64>() - 11);
+        assert_eq!(sum(&wide), sum(&narrow));
+        for q in [0usize, 777, 3999] {
+            let a = narrow.knn_exact(pts[q], PointId(q as u64), 9, &state, f64::INFINITY);
+            let b = wide.knn_exact(pts[q], PointId(q as u64), 9, &state, f64::INFINITY);
+            assert_eq!(a, b);
+            assert!(a.iter().all(|e| e.1 != PointId(12) && e.1 != PointId(11)));
+        }
+        for b in plan_chunks(&narrow, ChunkLimit::Core(500)) {
+            let (x, y) = (narrow.load(b, 1.5, &state), wide.load(b, 1.5, &state));
+            assert_eq!((&x.id, &x.slot, &x.core), (&y.id, &y.slot, &y.core));
+        }
+        let targets = [(PointId(5), pts[5])];
+        let (x, y) = (
+            narrow.load_box([10.0, 10.0, 0.0], [30.0, 20.0, 3.0], &state, &targets),
+            wide.load_box([10.0, 10.0, 0.0], [30.0, 20.0, 3.0], &state, &targets),
+        );
+        assert!(x.len() > 10);
+        assert_eq!((&x.id, &x.slot, &x.pinned), (&y.id, &y.slot, &y.pinned));
     }
 
     #[test]

@@ -72,7 +72,7 @@ pub fn find(
             // A shard checks the smaller ones too: they may be parts of judged ones.
             alive[s] != 0 && size <= rule.max_size && (bad.is_some() || rule.judged(size))
         })
-        .map(|s| (labels[s], ids[s].0, s as u32))
+        .map(|s| (labels[s], ids.get(s).0, s as u32))
         .collect();
     members.sort_unstable();
     let groups: Vec<&[(u32, u64, u32)]> = members
@@ -118,7 +118,7 @@ pub fn find(
             // among a member's `size` nearest, since at most size − 1 members precede it).
             let mut gap = f64::INFINITY;
             for &s in &slots {
-                let nn = store.knn_exact(pos(s), ids[s], slots.len(), state, f64::INFINITY);
+                let nn = store.knn_exact(pos(s), ids.get(s), slots.len(), state, f64::INFINITY);
                 let out = nn.iter().find(|o| labels[o.2.index()] != label);
                 // The loaded points nearer than the box's faces are all the cloud's.
                 let d = out.map_or(f64::INFINITY, |o| o.0.sqrt());

@@ -219,7 +219,7 @@ impl RegionBufs {
     ) -> Result<usize> {
         let k = graph.k;
         self.k = k;
-        let (gnbr, glen) = graph.arrays();
+        let lists = graph.lists();
         let [ox, oy, oz] = orig;
         self.slots.clear();
         self.ends.clear();
@@ -248,9 +248,9 @@ impl RegionBufs {
                     let mut d = vec![0.0; k];
                     for (t, &s) in slots.iter().enumerate() {
                         let s = s as usize;
-                        let l = glen[s] as usize;
+                        let list = lists.of(s);
+                        let l = list.len();
                         let ps = [ox[s], oy[s], oz[s]];
-                        let list = &gnbr[s * k..s * k + l];
                         for (dj, &j) in d.iter_mut().zip(list) {
                             let j = j.index();
                             *dj = dist2(ps, [ox[j], oy[j], oz[j]]).sqrt();
