@@ -14,7 +14,7 @@
 use crate::Slot;
 use crate::chunk::Chunk;
 use crate::detect::{self, Detector, Needs, Rule};
-use crate::graph::Graph;
+use crate::graph::{Graph, is_set};
 use crate::report::{Histogram, PassReport};
 use crate::scratch::{Scratch, ScratchVec};
 use crate::store::{CellBox, ChunkLimit, Store, StoredId, plan_chunks, with_ids};
@@ -96,7 +96,8 @@ pub struct GraphState {
     pub graph: Graph,
     /// 1 where the slot's point is alive.
     pub alive: ScratchVec<u8>,
-    stale: ScratchVec<u8>,
+    /// Stale lists, one bit a slot (`graph::is_set`).
+    stale: ScratchVec<u64>,
 }
 
 /// The engine: the store, the state of every point, the scores, and the detector.
@@ -148,7 +149,7 @@ impl Engine {
             Needs::Graph { k } => Some(GraphState {
                 graph: Graph::new(store.len(), k, scratch)?,
                 alive: scratch.alloc::<u8>(store.len(), "alive.bin")?,
-                stale: scratch.alloc::<u8>(store.len(), "stale.bin")?,
+                stale: scratch.alloc::<u64>(store.len().div_ceil(64), "stale.bin")?,
             }),
             _ => None,
         };
@@ -802,7 +803,7 @@ impl PassCx<'_> {
         let stale = sh.stale.as_slice();
         let plan: Vec<CellBox> = full_plan
             .into_iter()
-            .filter(|b| self.store.any_in_core(b, |s| stale[s] != 0))
+            .filter(|b| self.store.any_in_core(b, |s| is_set(stale, s)))
             .collect();
         self.chunks = plan.len();
         let graph = &mut sh.graph;
@@ -818,7 +819,7 @@ impl PassCx<'_> {
             self.progress,
             |c, idx| {
                 let select: Vec<bool> = (0..c.len())
-                    .map(|i| c.core[i] && stale[c.slot[i].index()] != 0)
+                    .map(|i| c.core[i] && is_set(stale, c.slot[i].index()))
                     .collect();
                 let nn = knn(c, idx, k, &select);
                 let mut bad = Vec::new();

@@ -14,8 +14,14 @@ use pointsieve_core::stats::{FixedPoint, Moments};
 use pointsieve_core::{Error, Result};
 use rayon::prelude::*;
 
-/// Slots handled per parallel task.
+/// Slots handled per parallel task (a multiple of 64: whole words of a bit set).
 pub(crate) const BLOCK: usize = 4096;
+
+/// Bit `s` of a bit set by slot (bit s % 64 of word s / 64): an eighth of a byte array.
+#[inline]
+pub fn is_set(bits: &[u64], s: usize) -> bool {
+    (bits[s / 64] >> (s % 64)) & 1 != 0
+}
 
 /// k-NN lists by store slot, ordered by (distance, global id).
 ///
@@ -108,23 +114,29 @@ impl Graph {
         }
     }
 
-    /// Marks in `stale` (by slot) the alive slots whose list must be computed again:
-    /// shorter than k, or holding a point that is no longer alive. Returns their count.
-    pub fn mark_stale(&self, alive: &[u8], stale: &mut [u8]) -> u64 {
+    /// Marks in the bit set `stale` (one bit a slot, [`is_set`]; `alive.len()`
+    /// bits) the alive slots whose list must be computed again: shorter than k, or
+    /// holding a point that is no longer alive. Returns their count.
+    pub fn mark_stale(&self, alive: &[u8], stale: &mut [u64]) -> u64 {
         let lists = self.lists();
         let k = self.k;
+        debug_assert_eq!(stale.len(), alive.len().div_ceil(64));
         stale
-            .par_chunks_mut(BLOCK)
+            .par_chunks_mut(BLOCK / 64)
             .enumerate()
-            .map(|(b, out)| {
+            .map(|(b, words)| {
                 let mut n = 0;
-                for (t, o) in out.iter_mut().enumerate() {
-                    let s = b * BLOCK + t;
-                    let list = lists.of(s);
-                    let bad = alive[s] != 0
-                        && (list.len() < k || list.iter().any(|&j| alive[j.index()] == 0));
-                    *o = bad as u8;
-                    n += bad as u64;
+                for (w, word) in words.iter_mut().enumerate() {
+                    let base = (b * (BLOCK / 64) + w) * 64;
+                    let mut bits = 0u64;
+                    for s in base..(base + 64).min(alive.len()) {
+                        let list = lists.of(s);
+                        let bad = alive[s] != 0
+                            && (list.len() < k || list.iter().any(|&j| alive[j.index()] == 0));
+                        bits |= (bad as u64) << (s - base);
+                        n += bad as u64;
+                    }
+                    *word = bits;
                 }
                 n
             })
@@ -187,14 +199,40 @@ mod tests {
         assert_eq!(g.lists().rows().len(), 12);
         // Stale: alive and shorter than k (0, 1, 3), or holding a dead point (2 holds 1).
         let alive = [1, 0, 1, 1];
-        let mut stale = [9u8; 4];
+        let mut stale = [u64::MAX];
+        let bits = |st: &[u64]| (0..4).map(|s| is_set(st, s) as u8).collect::<Vec<_>>();
         assert_eq!(g.mark_stale(&alive, &mut stale), 3);
-        assert_eq!(stale, [1, 0, 1, 1]);
+        assert_eq!(bits(&stale), [1, 0, 1, 1]);
+        assert_eq!(stale, [0b1101]);
         g.set(2, slots(&[3, 0, 1]));
         g.set(3, slots(&[0, 2, 1]));
         let alive = [1, 1, 1, 1];
         assert_eq!(g.mark_stale(&alive, &mut stale), 2);
-        assert_eq!(stale, [1, 1, 0, 0]);
+        assert_eq!(bits(&stale), [1, 1, 0, 0]);
+    }
+
+    /// The stale bits over several words and parallel blocks: bit s is slot s's.
+    #[test]
+    fn stale_bits_span_words_and_blocks() {
+        let n = 2 * BLOCK + 70;
+        let mut g = Graph::new(n, 2, &Scratch::heap()).unwrap();
+        // Slot s lists its two successors; every third slot is dead; slot 5's list is
+        // left empty.
+        for s in (0..n).filter(|&s| s != 5) {
+            g.set(s, [Slot(((s + 1) % n) as u32), Slot(((s + 2) % n) as u32)]);
+        }
+        let alive: Vec<u8> = (0..n).map(|s| (s % 3 != 0) as u8).collect();
+        let want: Vec<bool> = (0..n)
+            .map(|s| {
+                alive[s] != 0 && (s == 5 || alive[(s + 1) % n] == 0 || alive[(s + 2) % n] == 0)
+            })
+            .collect();
+        let mut stale = vec![u64::MAX; n.div_ceil(64)];
+        let count = g.mark_stale(&alive, &mut stale);
+        assert_eq!(count, want.iter().filter(|&&w| w).count() as u64);
+        assert!((0..n).all(|s| is_set(&stale, s) == want[s]));
+        // The bits past the last slot are clear.
+        assert_eq!(stale[n / 64] >> (n % 64), 0);
     }
 
     /// k = 1 and k = 0: a one-entry row and an empty one.

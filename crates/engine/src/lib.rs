@@ -33,7 +33,7 @@ pub use engine::{Engine, EngineOptions};
 pub use store::Store;
 
 /// A participating point's place in the store (cell order). Arrays "by slot" are indexed
-/// by it; a point's global id is `Store::ids()[slot]`.
+/// by it; a point's global id is `Store::ids().get(slot)`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Default)]
 #[repr(transparent)]
 pub struct Slot(pub u32);
