@@ -1013,6 +1013,7 @@ mod tests {
             state.as_slice(),
             &scratch,
             wide,
+            700,
         )
         .unwrap();
         let opts = EngineOptions {

@@ -106,6 +106,9 @@ impl Grid {
     }
 }
 
+/// Store bytes written by one pass of the scatter in [`Store::build`].
+const SCATTER_WINDOW_BYTES: usize = 2 << 30;
+
 /// The participating points binned by cell.
 pub struct Store {
     /// The grid.
@@ -130,7 +133,7 @@ enum IdVec {
 
 /// The global ids by slot ([`Store::ids`]). [`Ids::get`] reads one; a loop over many
 /// matches the width once and runs on the typed slice (both are [`StoredId`]).
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Ids<'a> {
     /// Every id of the run is below `u32::MAX`.
     Narrow(&'a [u32]),
@@ -265,11 +268,27 @@ impl Store {
         state: &[PointState],
         scratch: &Scratch,
     ) -> Result<Store> {
-        Store::build_with(grid, n, pos, state, scratch, n > u32::MAX as usize)
+        let wide = n > u32::MAX as usize;
+        let id_bytes = if wide { 8 } else { 4 };
+        let window = SCATTER_WINDOW_BYTES / (24 + id_bytes);
+        Store::build_with(grid, n, pos, state, scratch, wide, window)
+    }
+
+    /// [`Store::build`], writing at most `window` slots a pass.
+    #[cfg(test)]
+    fn build_windowed(
+        grid: Grid,
+        n: usize,
+        pos: impl Fn(usize) -> [f64; 3],
+        state: &[PointState],
+        scratch: &Scratch,
+        window: usize,
+    ) -> Result<Store> {
+        Store::build_with(grid, n, pos, state, scratch, n > u32::MAX as usize, window)
     }
 
     /// [`Store::build`], its ids kept as u64 if `wide` (they must be if n > `u32::MAX`;
-    /// tests ask for it at any n).
+    /// tests ask for it at any n), writing at most `window` slots a pass.
     pub(crate) fn build_with(
         grid: Grid,
         n: usize,
@@ -277,11 +296,13 @@ impl Store {
         state: &[PointState],
         scratch: &Scratch,
         wide: bool,
+        window: usize,
     ) -> Result<Store> {
         assert!(
             wide || n <= u32::MAX as usize,
             "ids beyond u32 need wide ids"
         );
+        let window = window.max(1);
         let cells = grid.cells();
         let mut start_v = scratch.alloc_mapped::<u64>(cells + 1, "store-cells.bin")?;
         let start = start_v.as_mut_slice();
@@ -303,16 +324,32 @@ impl Store {
         } else {
             IdVec::Narrow(scratch.alloc::<u32>(m, "store-id.bin")?)
         };
-        // start[c + 1] serves as cell c's cursor (no second array of cells): shifted
-        // to cell c's first slot, it counts up to the end of cell c, which is what
-        // it held before, so the starts are whole again after the loop.
-        for c in (0..cells).rev() {
-            start[c + 1] = start[c];
-        }
-        let axes = [x.as_mut_slice(), y.as_mut_slice(), z.as_mut_slice()];
-        match &mut id {
-            IdVec::Narrow(v) => place(&grid, n, &pos, state, start, axes, v.as_mut_slice()),
-            IdVec::Wide(v) => place(&grid, n, &pos, state, start, axes, v.as_mut_slice()),
+        {
+            // Slots are written window by window, each pass over the points writing only
+            // the slots of one window: one scatter over a store bigger than the page cache
+            // left to it wrote random pages of all of it (300M points: 9.6 GB of store
+            // beside 7.2 GB of coordinates) and took 353 s. A cell's points take its slots
+            // in input order, so a point's slot is its cell's start plus its rank among
+            // the cell's points, counted in every pass for the cells the window meets:
+            // the slots are the same for any window.
+            let mut rank_v = scratch.alloc::<u64>(cells, "store-rank.bin")?;
+            let rank = rank_v.as_mut_slice();
+            let mut axes = [x.as_mut_slice(), y.as_mut_slice(), z.as_mut_slice()];
+            let mut lo = 0;
+            while lo < m {
+                let hi = (lo + window).min(m);
+                let w = Window {
+                    grid: &grid,
+                    start,
+                    rank: &mut *rank,
+                    slots: lo..hi,
+                };
+                match &mut id {
+                    IdVec::Narrow(v) => w.place(n, &pos, state, &mut axes, v.as_mut_slice()),
+                    IdVec::Wide(v) => w.place(n, &pos, state, &mut axes, v.as_mut_slice()),
+                }
+                lo = hi;
+            }
         }
         debug_assert_eq!(start[cells] as usize, m);
         Ok(Store {
@@ -595,28 +632,53 @@ impl Store {
     }
 }
 
-/// Writes the positions and ids of the points that take part into their slots, cell
-/// by cell (`start[c + 1]` is cell c's cursor, at its first slot on entry).
-fn place<T: StoredId>(
-    grid: &Grid,
-    n: usize,
-    pos: &impl Fn(usize) -> [f64; 3],
-    state: &[PointState],
-    start: &mut [u64],
-    axes: [&mut [f64]; 3],
-    ids: &mut [T],
-) {
-    let [xs, ys, zs] = axes;
-    for g in 0..n {
-        if state[g].takes_part() {
+/// One pass of the scatter in [`Store::build`]: the slots `slots` and what places a
+/// point in them (each cell's first slot in `start`, its points counted in `rank`).
+struct Window<'a> {
+    grid: &'a Grid,
+    start: &'a [u64],
+    rank: &'a mut [u64],
+    slots: std::ops::Range<usize>,
+}
+
+impl Window<'_> {
+    /// Writes the positions and ids of the points that take part and whose slot is in
+    /// the window.
+    fn place<T: StoredId>(
+        self,
+        n: usize,
+        pos: &impl Fn(usize) -> [f64; 3],
+        state: &[PointState],
+        axes: &mut [&mut [f64]; 3],
+        ids: &mut [T],
+    ) {
+        let Window {
+            grid,
+            start,
+            rank,
+            slots,
+        } = self;
+        let (lo, hi) = (slots.start, slots.end);
+        rank.fill(0);
+        let [xs, ys, zs] = axes;
+        for g in 0..n {
+            if !state[g].takes_part() {
+                continue;
+            }
             let p = pos(g);
             let c = grid.cell_of(p);
-            let s = start[c + 1] as usize;
-            start[c + 1] += 1;
-            xs[s] = p[0];
-            ys[s] = p[1];
-            zs[s] = p[2];
-            ids[s] = T::of_index(g);
+            let (first, end) = (start[c] as usize, start[c + 1] as usize);
+            if end <= lo || first >= hi {
+                continue;
+            }
+            let s = first + rank[c] as usize;
+            rank[c] += 1;
+            if s >= lo && s < hi {
+                xs[s] = p[0];
+                ys[s] = p[1];
+                zs[s] = p[2];
+                ids[s] = T::of_index(g);
+            }
         }
     }
 }
@@ -746,6 +808,32 @@ mod tests {
     }
 
     #[test]
+    fn any_scatter_window_bins_the_same_slots() {
+        let pts = cloud(5000);
+        let mut state = vec![PointState::ALIVE; pts.len()];
+        state[11] = PointState::IGNORED; // ignored points take no slot
+        let build = |window| {
+            let grid = Grid::new([100.0, 50.0, 3.0], 300);
+            Store::build_windowed(
+                grid,
+                pts.len(),
+                |g| pts[g],
+                &state,
+                &Scratch::heap(),
+                window,
+            )
+            .unwrap()
+        };
+        let one = build(usize::MAX);
+        assert_eq!(one.len(), pts.len() - 1);
+        for window in [1, 7, 1000, 4998, 4999] {
+            let w = build(window);
+            assert_eq!(w.ids(), one.ids(), "window {window}");
+            assert_eq!(w.axes(), one.axes(), "window {window}");
+        }
+    }
+
+    #[test]
     fn exact_knn_matches_brute_force() {
         let pts = cloud(3000);
         let mut state = vec![PointState::ALIVE; pts.len()];
@@ -801,6 +889,7 @@ mod tests {
                 &state,
                 &Scratch::heap(),
                 wide,
+                1000,
             )
             .unwrap()
         };

@@ -22,7 +22,7 @@ use pointsieve_core::normal::plane_z;
 use pointsieve_core::params::{ShiftKind, ShiftParams, ShiftRule};
 use pointsieve_core::points::dist2;
 use pointsieve_core::run::Cancel;
-use pointsieve_core::smooth::{Hoods, step};
+use pointsieve_core::smooth::{Hoods, Pos, step};
 use pointsieve_core::stats::Moments;
 use rayon::prelude::*;
 
@@ -34,7 +34,7 @@ use rayon::prelude::*;
 /// closure, found hop by hop: step s is computed for the points within 2N + 1 − s hops
 /// of the core, whose neighbourhoods were all computed at step s − 1. Weights, positions
 /// and neighbour indices exist only for the region being computed (scratch buffers reused
-/// region after region, planned at 512 MiB), not for the whole cloud: what stays global
+/// region after region, planned at 8 bytes a point and at least 512 MiB), not for the whole cloud: what stays global
 /// is one u32 per slot (the slot's place in the current region). Every value is
 /// computed by the same operations in the same order as over the whole cloud at once, so
 /// the result is the same bit for bit whatever the regions.
@@ -60,8 +60,9 @@ struct RegionBufs {
     nbr: GrowVec<u32>,
     size: GrowVec<u16>,
     w: GrowVec<f64>,
-    cur: [GrowVec<f64>; 3],
-    next: [GrowVec<f64>; 3],
+    /// Positions before and after a step, packed.
+    cur: GrowVec<Pos>,
+    next: GrowVec<Pos>,
     /// The core points' shifts.
     vals: GrowVec<f64>,
 }
@@ -75,16 +76,8 @@ impl Default for RegionBufs {
             nbr: GrowVec::new("region-nbr"),
             size: GrowVec::new("region-size"),
             w: GrowVec::new("region-w"),
-            cur: [
-                GrowVec::new("region-a-x"),
-                GrowVec::new("region-a-y"),
-                GrowVec::new("region-a-z"),
-            ],
-            next: [
-                GrowVec::new("region-b-x"),
-                GrowVec::new("region-b-y"),
-                GrowVec::new("region-b-z"),
-            ],
+            cur: GrowVec::new("region-a"),
+            next: GrowVec::new("region-b"),
             vals: GrowVec::new("region-shift"),
         }
     }
@@ -172,8 +165,8 @@ impl ShiftWork {
                 let r = &self.r;
                 for a in 0..3 {
                     let o = sm[a].as_mut_slice();
-                    for (l, &s) in r.slots.as_slice()[..core].iter().enumerate() {
-                        o[s as usize] = r.cur[a].as_slice()[l];
+                    for (&s, p) in r.slots.as_slice()[..core].iter().zip(r.cur.as_slice()) {
+                        o[s as usize] = p[a];
                     }
                 }
             }
@@ -279,17 +272,17 @@ impl RegionBufs {
         }
         let m = self.slots.len();
         let slots = self.slots.as_slice();
-        for a in 0..3 {
-            let src = orig[a];
-            self.cur[a].resize(m, scratch)?;
-            self.next[a].resize(m, scratch)?;
-            self.cur[a]
-                .as_mut_slice()
-                .par_iter_mut()
-                .zip(slots.par_iter())
-                .with_min_len(4096)
-                .for_each(|(c, &s)| *c = src[s as usize]);
-        }
+        self.cur.resize(m, scratch)?;
+        self.next.resize(m, scratch)?;
+        self.cur
+            .as_mut_slice()
+            .par_iter_mut()
+            .zip(slots.par_iter())
+            .with_min_len(4096)
+            .for_each(|(c, &s)| {
+                let s = s as usize;
+                *c = [ox[s], oy[s], oz[s]];
+            });
         Ok(core)
     }
 
@@ -305,15 +298,9 @@ impl RegionBufs {
                 idx: self.nbr.as_slice(),
                 w: self.w.as_slice(),
             };
-            let [cx, cy, cz] = &self.cur;
-            let [nx, ny, nz] = &mut self.next;
             step(
-                [cx.as_slice(), cy.as_slice(), cz.as_slice()],
-                &mut [
-                    &mut nx.as_mut_slice()[..upto],
-                    &mut ny.as_mut_slice()[..upto],
-                    &mut nz.as_mut_slice()[..upto],
-                ],
+                self.cur.as_slice(),
+                &mut self.next.as_mut_slice()[..upto],
                 &hoods,
                 f,
             );
@@ -333,11 +320,7 @@ impl RegionBufs {
         scratch: &Scratch,
     ) -> Result<()> {
         let [ox, oy, oz] = orig;
-        let [px, py, pz] = [
-            self.cur[0].as_slice(),
-            self.cur[1].as_slice(),
-            self.cur[2].as_slice(),
-        ];
+        let pos = self.cur.as_slice();
         let k = self.k;
         let (nbr, size, slots) = (
             self.nbr.as_slice(),
@@ -352,7 +335,8 @@ impl RegionBufs {
             .with_min_len(4096)
             .for_each(|(l, o)| {
                 let s = slots[l] as usize;
-                let disp = [px[l] - ox[s], py[l] - oy[s], pz[l] - oz[s]];
+                let p = pos[l];
+                let disp = [p[0] - ox[s], p[1] - oy[s], p[2] - oz[s]];
                 let full = (disp[0] * disp[0] + disp[1] * disp[1] + disp[2] * disp[2]).sqrt();
                 let normal = match shift {
                     ShiftKind::Full => None,
@@ -360,7 +344,7 @@ impl RegionBufs {
                         let nb = &nbr[l * k..l * k + size[l] as usize];
                         pca_normal(nb.len() + 1, |t| {
                             let j = if t == 0 { l } else { nb[t - 1] as usize };
-                            [px[j], py[j], pz[j]]
+                            pos[j]
                         })
                     }
                 };
@@ -571,18 +555,34 @@ impl Shift {
     }
 }
 
-/// Bytes of region buffers the shift computation plans for (a region's points times
-/// [`region_bytes_per_point`]). Small regions cost time: their closure of 2N + 1 hops is
-/// several times their core (loaded/core 8.7–9.3 with about 100k-point regions, 1.4 with
-/// 1.5M, on a 2M-point scene). The buffers are scratch arrays (files beyond the heap
-/// share), so this is disk, not heap; and only a plan: the closure is found exactly, and
-/// at 300M points it made the buffers 2.5 GB (the hop estimate of [`shift_regions`] is
-/// several times too short where noise points fall back to their whole k-NN list).
-const REGION_BYTES: usize = 512 << 20;
+/// The floor of the region buffers the shift computation plans for (a region's points
+/// times [`region_bytes_per_point`]). Small regions cost time: their closure of 2N + 1
+/// hops is several times their core (loaded/core 8.7–9.3 with about 100k-point regions,
+/// 1.4 with 1.5M, on a 2M-point scene).
+const REGION_BYTES_MIN: usize = 512 << 20;
+
+/// Region buffer bytes planned per alive point above the floor. The closure does not
+/// shrink with the cloud: where noise points fall back to their whole k-NN list, chains
+/// of them reach metres in a few hops whatever the density (0.5–5× a region's core at
+/// 300M points of the generated 200 m scene with 3M-point regions), so a denser cloud
+/// needs regions of more points to keep that band a small part of them. At 8 bytes the
+/// buffers stay a tenth of the global arrays (about 85 bytes a point).
+const REGION_BYTES_PER_POINT: usize = 8;
+
+/// The region buffers planned for `alive` points: the buffers are scratch arrays (files
+/// beyond the heap share), so this is disk, not heap; and only a plan: the closure is
+/// found exactly (the hop estimate of [`shift_regions`] is too short where points fall
+/// back to their whole list, so buffers exceed it).
+fn region_budget(alive: u64) -> usize {
+    usize::try_from(alive)
+        .unwrap_or(usize::MAX)
+        .saturating_mul(REGION_BYTES_PER_POINT)
+        .max(REGION_BYTES_MIN)
+}
 
 /// The regions of the shift computation: blocks of cells whose alive points plus their
 /// `hops`-hop closure (about `hops` ε-neighbourhood radii around the block, an estimate:
-/// the closure is found exactly) hold about [`REGION_BYTES`] of buffers, or at most the
+/// the closure is found exactly) hold about [`region_budget`] of buffers, or at most the
 /// core points of a chunk when a run fixes them (so that tests can make regions small).
 fn shift_regions(cx: &PassCx, k: usize, eps: f64, hops: usize) -> Vec<Vec<std::ops::Range<usize>>> {
     /// The planned reach of a hop, as a fraction of ε (most ε–k neighbours lie inside ε;
@@ -592,7 +592,7 @@ fn shift_regions(cx: &PassCx, k: usize, eps: f64, hops: usize) -> Vec<Vec<std::o
     let limit = match cx.fixed_chunk_points() {
         Some(n) => ChunkLimit::Core(n),
         None => ChunkLimit::Loaded(
-            (REGION_BYTES / region_bytes_per_point(k)) as u64,
+            (region_budget(cx.report.alive) / region_bytes_per_point(k)) as u64,
             hops as f64 * eps * HOP_REACH,
         ),
     };
