@@ -120,8 +120,135 @@ pub struct Store {
     x: ScratchVec<f64>,
     y: ScratchVec<f64>,
     z: ScratchVec<f64>,
-    id: ScratchVec<PointId>,
+    id: IdVec,
 }
+
+/// The global ids by slot as kept: u32 when every id of the run is below `u32::MAX`
+/// (ids are record numbers, so the point count decides at build time: 4 bytes a point
+/// less), u64 otherwise.
+enum IdVec {
+    Narrow(ScratchVec<u32>),
+    Wide(ScratchVec<PointId>),
+}
+
+/// The global ids by slot ([`Store::ids`]). [`Ids::get`] reads one; a loop over many
+/// matches the width once and runs on the typed slice (both are [`StoredId`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Ids<'a> {
+    /// Every id of the run is below `u32::MAX`.
+    Narrow(&'a [u32]),
+    /// Some id is not.
+    Wide(&'a [PointId]),
+}
+
+/// A global id as the store keeps it.
+pub trait StoredId: Copy + Send + Sync {
+    /// The id.
+    fn id(self) -> PointId;
+    /// The id of record `g` (which must fit).
+    fn of_index(g: usize) -> Self;
+}
+
+impl StoredId for u32 {
+    #[inline]
+    fn id(self) -> PointId {
+        PointId(self as u64)
+    }
+    #[inline]
+    fn of_index(g: usize) -> u32 {
+        g as u32
+    }
+}
+
+impl StoredId for PointId {
+    #[inline]
+    fn id(self) -> PointId {
+        self
+    }
+    #[inline]
+    fn of_index(g: usize) -> PointId {
+        PointId(g as u64)
+    }
+}
+
+/// Runs `$body` with `$v` bound to the typed slice of an [`Ids`] (`&[u32]` or
+/// `&[PointId]`, read with `StoredId::id`): the width is matched once, not per element.
+macro_rules! with_ids {
+    ($ids:expr, $v:ident => $body:expr) => {
+        match $ids {
+            $crate::store::Ids::Narrow($v) => $body,
+            $crate::store::Ids::Wide($v) => $body,
+        }
+    };
+}
+pub(crate) use with_ids;
+
+impl<'a> Ids<'a> {
+    /// The id of slot `s`.
+    #[inline]
+    pub fn get(&self, s: usize) -> PointId {
+        match self {
+            Ids::Narrow(v) => PointId(v[s] as u64),
+            Ids::Wide(v) => v[s],
+        }
+    }
+
+    /// Number of slots.
+    pub fn len(&self) -> usize {
+        with_ids!(self, v => v.len())
+    }
+
+    /// True if there is no slot.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// The ids in slot order.
+    pub fn iter(&self) -> IdIter<'a> {
+        match *self {
+            Ids::Narrow(v) => IdIter::Narrow(v.iter()),
+            Ids::Wide(v) => IdIter::Wide(v.iter()),
+        }
+    }
+}
+
+/// The ids of an [`Ids`] in slot order ([`Ids::iter`]; `fold`, and so `for_each`,
+/// `count` and `sum`, match the width once).
+#[derive(Debug, Clone)]
+pub enum IdIter<'a> {
+    /// Over u32 ids.
+    Narrow(std::slice::Iter<'a, u32>),
+    /// Over u64 ids.
+    Wide(std::slice::Iter<'a, PointId>),
+}
+
+impl Iterator for IdIter<'_> {
+    type Item = PointId;
+
+    #[inline]
+    fn next(&mut self) -> Option<PointId> {
+        match self {
+            IdIter::Narrow(i) => i.next().map(|&g| g.id()),
+            IdIter::Wide(i) => i.next().copied(),
+        }
+    }
+
+    fn size_hint(&self) -> (usize, Option<usize>) {
+        match self {
+            IdIter::Narrow(i) => i.size_hint(),
+            IdIter::Wide(i) => i.size_hint(),
+        }
+    }
+
+    fn fold<B, F: FnMut(B, PointId) -> B>(self, init: B, f: F) -> B {
+        match self {
+            IdIter::Narrow(i) => i.map(|&g| g.id()).fold(init, f),
+            IdIter::Wide(i) => i.copied().fold(init, f),
+        }
+    }
+}
+
+impl ExactSizeIterator for IdIter<'_> {}
 
 /// An axis-aligned block of cells, half-open `[lo, hi)`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -141,11 +268,14 @@ impl Store {
         state: &[PointState],
         scratch: &Scratch,
     ) -> Result<Store> {
-        let window = SCATTER_WINDOW_BYTES / (24 + std::mem::size_of::<PointId>());
-        Store::build_windowed(grid, n, pos, state, scratch, window)
+        let wide = n > u32::MAX as usize;
+        let id_bytes = if wide { 8 } else { 4 };
+        let window = SCATTER_WINDOW_BYTES / (24 + id_bytes);
+        Store::build_with(grid, n, pos, state, scratch, wide, window)
     }
 
     /// [`Store::build`], writing at most `window` slots a pass.
+    #[cfg(test)]
     fn build_windowed(
         grid: Grid,
         n: usize,
@@ -154,6 +284,24 @@ impl Store {
         scratch: &Scratch,
         window: usize,
     ) -> Result<Store> {
+        Store::build_with(grid, n, pos, state, scratch, n > u32::MAX as usize, window)
+    }
+
+    /// [`Store::build`], its ids kept as u64 if `wide` (they must be if n > `u32::MAX`;
+    /// tests ask for it at any n), writing at most `window` slots a pass.
+    pub(crate) fn build_with(
+        grid: Grid,
+        n: usize,
+        pos: impl Fn(usize) -> [f64; 3],
+        state: &[PointState],
+        scratch: &Scratch,
+        wide: bool,
+        window: usize,
+    ) -> Result<Store> {
+        assert!(
+            wide || n <= u32::MAX as usize,
+            "ids beyond u32 need wide ids"
+        );
         let window = window.max(1);
         let cells = grid.cells();
         let mut start_v = scratch.alloc_mapped::<u64>(cells + 1, "store-cells.bin")?;
@@ -170,7 +318,12 @@ impl Store {
         let mut x = scratch.alloc::<f64>(m, "store-x.bin")?;
         let mut y = scratch.alloc::<f64>(m, "store-y.bin")?;
         let mut z = scratch.alloc::<f64>(m, "store-z.bin")?;
-        let mut id = scratch.alloc::<PointId>(m, "store-id.bin")?;
+        // Ids are record numbers below n.
+        let mut id = if wide {
+            IdVec::Wide(scratch.alloc::<PointId>(m, "store-id.bin")?)
+        } else {
+            IdVec::Narrow(scratch.alloc::<u32>(m, "store-id.bin")?)
+        };
         {
             // Slots are written window by window, each pass over the points writing only
             // the slots of one window: one scatter over a store bigger than the page cache
@@ -181,34 +334,19 @@ impl Store {
             // the slots are the same for any window.
             let mut rank_v = scratch.alloc::<u64>(cells, "store-rank.bin")?;
             let rank = rank_v.as_mut_slice();
-            let (xs, ys, zs, ids) = (
-                x.as_mut_slice(),
-                y.as_mut_slice(),
-                z.as_mut_slice(),
-                id.as_mut_slice(),
-            );
+            let mut axes = [x.as_mut_slice(), y.as_mut_slice(), z.as_mut_slice()];
             let mut lo = 0;
             while lo < m {
                 let hi = (lo + window).min(m);
-                rank.fill(0);
-                for g in 0..n {
-                    if !state[g].takes_part() {
-                        continue;
-                    }
-                    let p = pos(g);
-                    let c = grid.cell_of(p);
-                    let (first, end) = (start[c] as usize, start[c + 1] as usize);
-                    if end <= lo || first >= hi {
-                        continue;
-                    }
-                    let s = first + rank[c] as usize;
-                    rank[c] += 1;
-                    if s >= lo && s < hi {
-                        xs[s] = p[0];
-                        ys[s] = p[1];
-                        zs[s] = p[2];
-                        ids[s] = PointId(g as u64);
-                    }
+                let w = Window {
+                    grid: &grid,
+                    start,
+                    rank: &mut *rank,
+                    slots: lo..hi,
+                };
+                match &mut id {
+                    IdVec::Narrow(v) => w.place(n, &pos, state, &mut axes, v.as_mut_slice()),
+                    IdVec::Wide(v) => w.place(n, &pos, state, &mut axes, v.as_mut_slice()),
                 }
                 lo = hi;
             }
@@ -230,8 +368,11 @@ impl Store {
     }
 
     /// Global id by slot.
-    pub fn ids(&self) -> &[PointId] {
-        self.id.as_slice()
+    pub fn ids(&self) -> Ids<'_> {
+        match &self.id {
+            IdVec::Narrow(v) => Ids::Narrow(v.as_slice()),
+            IdVec::Wide(v) => Ids::Wide(v.as_slice()),
+        }
     }
 
     /// Number of stored points.
@@ -256,7 +397,10 @@ impl Store {
             + self.x.heap_bytes()
             + self.y.heap_bytes()
             + self.z.heap_bytes()
-            + self.id.heap_bytes()
+            + match &self.id {
+                IdVec::Narrow(v) => v.heap_bytes(),
+                IdVec::Wide(v) => v.heap_bytes(),
+            }
     }
 
     /// The store slots of the cells in `b`, as one contiguous run per (y, z) row of
@@ -300,26 +444,21 @@ impl Store {
         let lo = [0, 1, 2].map(|a| g.face(a, core.lo[a]) - halo);
         let hi = [0, 1, 2].map(|a| g.face(a, core.hi[a]) + halo);
         let mut chunk = Chunk::with_region(Region::new(lo, hi, g.lo, g.extent));
-        let (xs, ys, zs, ids) = (
-            self.x.as_slice(),
-            self.y.as_slice(),
-            self.z.as_slice(),
-            self.id.as_slice(),
-        );
-        self.for_slots_in_box(lo, hi, |s| {
+        let (xs, ys, zs) = (self.x.as_slice(), self.y.as_slice(), self.z.as_slice());
+        with_ids!(self.ids(), ids => self.for_slots_in_box(lo, hi, |s| {
             // Position first: the state lookup is a random access, and most points of
             // the halo cells lie outside the box.
             let p = [xs[s], ys[s], zs[s]];
             if !chunk.region.contains(p) {
                 return;
             }
-            let gid = ids[s];
+            let gid = ids[s].id();
             if state[gid.index()].is_alive() {
                 let c = [g.coord(0, p[0]), g.coord(1, p[1]), g.coord(2, p[2])];
                 let is_core = (0..3).all(|a| c[a] >= core.lo[a] && c[a] < core.hi[a]);
                 chunk.push(p, gid, Slot(s as u32), is_core);
             }
-        });
+        }));
         chunk
     }
 
@@ -339,7 +478,7 @@ impl Store {
             self.x.as_slice(),
             self.y.as_slice(),
             self.z.as_slice(),
-            self.id.as_slice(),
+            self.ids(),
         );
         let mut found = vec![false; targets.len()];
         self.for_slots_in_box(lo, hi, |s| {
@@ -347,7 +486,7 @@ impl Store {
             if !chunk.region.contains(p) {
                 return;
             }
-            let gid = ids[s];
+            let gid = ids.get(s);
             if state[gid.index()].is_alive() {
                 let t = targets.binary_search_by_key(&gid, |t| t.0).ok();
                 chunk.push(p, gid, Slot(s as u32), t.is_some());
@@ -466,20 +605,15 @@ impl Store {
         bound2: f64,
         best: &mut Vec<(f64, PointId, Slot)>,
     ) {
-        let (xs, ys, zs, ids) = (
-            self.x.as_slice(),
-            self.y.as_slice(),
-            self.z.as_slice(),
-            self.id.as_slice(),
-        );
-        for s in slots {
+        let (xs, ys, zs) = (self.x.as_slice(), self.y.as_slice(), self.z.as_slice());
+        with_ids!(self.ids(), ids => for s in slots {
             // Distance first: the state lookup is a random access, needed only for
             // the few candidates that could enter the list.
             let d = dist2(p, [xs[s], ys[s], zs[s]]);
             if d > bound2 {
                 continue;
             }
-            let id = ids[s];
+            let id = ids[s].id();
             if best.len() == k {
                 let w = best[k - 1];
                 if (d, id) >= (w.0, w.1) {
@@ -494,6 +628,57 @@ impl Store {
             }
             let at = best.partition_point(|b| (b.0, b.1) < (d, id));
             best.insert(at, (d, id, Slot(s as u32)));
+        });
+    }
+}
+
+/// One pass of the scatter in [`Store::build`]: the slots `slots` and what places a
+/// point in them (each cell's first slot in `start`, its points counted in `rank`).
+struct Window<'a> {
+    grid: &'a Grid,
+    start: &'a [u64],
+    rank: &'a mut [u64],
+    slots: std::ops::Range<usize>,
+}
+
+impl Window<'_> {
+    /// Writes the positions and ids of the points that take part and whose slot is in
+    /// the window.
+    fn place<T: StoredId>(
+        self,
+        n: usize,
+        pos: &impl Fn(usize) -> [f64; 3],
+        state: &[PointState],
+        axes: &mut [&mut [f64]; 3],
+        ids: &mut [T],
+    ) {
+        let Window {
+            grid,
+            start,
+            rank,
+            slots,
+        } = self;
+        let (lo, hi) = (slots.start, slots.end);
+        rank.fill(0);
+        let [xs, ys, zs] = axes;
+        for g in 0..n {
+            if !state[g].takes_part() {
+                continue;
+            }
+            let p = pos(g);
+            let c = grid.cell_of(p);
+            let (first, end) = (start[c] as usize, start[c + 1] as usize);
+            if end <= lo || first >= hi {
+                continue;
+            }
+            let s = first + rank[c] as usize;
+            rank[c] += 1;
+            if s >= lo && s < hi {
+                xs[s] = p[0];
+                ys[s] = p[1];
+                zs[s] = p[2];
+                ids[s] = T::of_index(g);
+            }
         }
     }
 }
@@ -685,6 +870,70 @@ mod tests {
             f64::INFINITY,
         );
         assert_eq!(got.len(), 5);
+    }
+
+    /// Ids kept as u32 (what a run below 4G points gets) and as u64 (beyond): the same
+    /// ids, loads and exact searches, and 4 bytes a point less.
+    #[test]
+    fn narrow_and_wide_ids_give_the_same_store() {
+        let pts = cloud(4000);
+        let mut state = vec![PointState::ALIVE; pts.len()];
+        state[11] = PointState::IGNORED;
+        state[12] = PointState::removed_in(1);
+        let grid = || Grid::new([100.0, 50.0, 3.0], 300);
+        let build = |wide| {
+            Store::build_with(
+                grid(),
+                pts.len(),
+                |g| pts[g],
+                &state,
+                &Scratch::heap(),
+                wide,
+                1000,
+            )
+            .unwrap()
+        };
+        let (narrow, wide) = (build(false), build(true));
+        assert!(matches!(narrow.ids(), Ids::Narrow(_)));
+        assert!(matches!(wide.ids(), Ids::Wide(_)));
+        let built = Store::build(grid(), pts.len(), |g| pts[g], &state, &Scratch::heap()).unwrap();
+        assert!(matches!(built.ids(), Ids::Narrow(_)));
+        let m = narrow.len();
+        assert_eq!(m, pts.len() - 1);
+        assert_eq!(wide.heap_bytes() - narrow.heap_bytes(), 4 * m);
+        let ids: Vec<PointId> = narrow.ids().iter().collect();
+        assert_eq!(ids, wide.ids().iter().collect::<Vec<_>>());
+        assert_eq!(ids.len(), narrow.ids().len());
+        assert!((0..m).all(|s| narrow.ids().get(s) == ids[s] && wide.ids().get(s) == ids[s]));
+        // Every id but the ignored one, once; the iterator's fold agrees with next().
+        let mut sorted = ids.clone();
+        sorted.sort();
+        assert!(
+            sorted
+                .iter()
+                .map(|g| g.0)
+                .eq((0..4000u64).filter(|&g| g != 11))
+        );
+        let sum = |st: &Store| st.ids().iter().map(|g| g.0).sum::<u64>();
+        assert_eq!(sum(&narrow), (0..4000u64).sum::<u64>() - 11);
+        assert_eq!(sum(&wide), sum(&narrow));
+        for q in [0usize, 777, 3999] {
+            let a = narrow.knn_exact(pts[q], PointId(q as u64), 9, &state, f64::INFINITY);
+            let b = wide.knn_exact(pts[q], PointId(q as u64), 9, &state, f64::INFINITY);
+            assert_eq!(a, b);
+            assert!(a.iter().all(|e| e.1 != PointId(12) && e.1 != PointId(11)));
+        }
+        for b in plan_chunks(&narrow, ChunkLimit::Core(500)) {
+            let (x, y) = (narrow.load(b, 1.5, &state), wide.load(b, 1.5, &state));
+            assert_eq!((&x.id, &x.slot, &x.core), (&y.id, &y.slot, &y.core));
+        }
+        let targets = [(PointId(5), pts[5])];
+        let (x, y) = (
+            narrow.load_box([10.0, 10.0, 0.0], [30.0, 20.0, 3.0], &state, &targets),
+            wide.load_box([10.0, 10.0, 0.0], [30.0, 20.0, 3.0], &state, &targets),
+        );
+        assert!(x.len() > 10);
+        assert_eq!((&x.id, &x.slot, &x.pinned), (&y.id, &y.slot, &y.pinned));
     }
 
     #[test]

@@ -81,7 +81,7 @@ pub fn find(
     }
     members
         .as_mut_slice()
-        .sort_unstable_by_key(|&s| (labels[s as usize], ids[s as usize].0));
+        .sort_unstable_by_key(|&s| (labels[s as usize], ids.get(s as usize).0));
     let mut groups = members
         .as_slice()
         .chunk_by(|&a, &b| labels[a as usize] == labels[b as usize])
@@ -124,7 +124,7 @@ pub fn find(
         // among a member's `size` nearest, since at most size − 1 members precede it).
         let mut gap = f64::INFINITY;
         for &s in &slots {
-            let nn = store.knn_exact(pos(s), ids[s], slots.len(), state, f64::INFINITY);
+            let nn = store.knn_exact(pos(s), ids.get(s), slots.len(), state, f64::INFINITY);
             let out = nn.iter().find(|o| labels[o.2.index()] != label);
             // The loaded points nearer than the box's faces are all the cloud's.
             let d = out.map_or(f64::INFINITY, |o| o.0.sqrt());
@@ -264,7 +264,7 @@ fn reached(
     let k = rule.reach_k;
     let reaches = |q: &u32| {
         let q = *q as usize;
-        let nn = store.knn_exact(pos(q), ids[q], k, state, f64::INFINITY);
+        let nn = store.knn_exact(pos(q), ids.get(q), k, state, f64::INFINITY);
         nn.len() == k
             && k > 0
             && nn[k - 1].0.sqrt() <= r
@@ -274,7 +274,7 @@ fn reached(
     for q in store.runs(cells).flatten() {
         let p = pos(q);
         if labels[q] == label
-            || !state[ids[q].index()].is_alive()
+            || !state[ids.get(q).index()].is_alive()
             || !member_pos.iter().any(|&mp| dist2(mp, p) <= r2)
         {
             continue;
