@@ -887,7 +887,8 @@ impl PassCx<'_> {
     /// in a scratch array from `scratch` (they may be millions).
     pub fn slots_above(&self, t: f64, scratch: &Scratch) -> Result<ScratchVec<Slot>> {
         let (ids, state, score) = (self.store.ids(), self.state, self.score.as_slice());
-        let above = |s: &usize| state[ids.get(*s).index()].is_alive() && score[*s] > t && self.owns(*s);
+        let above =
+            |s: &usize| state[ids.get(*s).index()].is_alive() && score[*s] > t && self.owns(*s);
         let n = (0..ids.len()).filter(above).count();
         let mut v = scratch.alloc::<Slot>(n, "slots-above.bin")?;
         for (o, s) in v
