@@ -16,6 +16,7 @@
 #   MEMORY=            (a --memory value for every pointsieve run; empty: the default)
 #   POINTSIEVE=target/release/pointsieve   NANOFLANN=target/nanoflann_sor
 #   DATA=bench-data/scale  (inputs are deleted after each size unless KEEP_DATA=1)
+#   PYTHON=python3     (with numpy: shuffles the inputs above 50M points, benches/shuffle_las.py)
 set -euo pipefail
 HERE=$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)
 REPO=$(cd "$HERE/.." && pwd)
@@ -40,7 +41,16 @@ ROWS=$DATA/rows.tsv
 : > "$ROWS"
 for n in "${SIZES[@]}"; do
     in=$DATA/scene-$n.las
-    [ -s "$in" ] || "$BIN" synth scene -o "$in" --points "$n" --seed 1 >/dev/null
+    if ! [ -s "$in" ]; then
+        # synth shuffles the records of up to 50M points in memory; beyond, they are
+        # written in generation order and shuffled out of core here (needs numpy).
+        "$BIN" synth scene -o "$in.gen.las" --points "$n" --seed 1 >/dev/null
+        if [ "$n" -gt 50000000 ]; then
+            "${PYTHON:-python3}" "$HERE/shuffle_las.py" "$in.gen.las" "$in" 15 >&2 && rm -f "$in.gen.las"
+        else
+            mv "$in.gen.las" "$in"
+        fi
+    fi
     insize=$(stat -L -c %s "$in")
     echo "# input $in: $n points, $insize bytes"
     for v in $VARIANTS; do
