@@ -552,6 +552,12 @@ impl PassCx<'_> {
         self.shard.is_some()
     }
 
+    /// The run's cancel token, for detector work outside the chunk sweeps (which check it
+    /// between chunks themselves): whole-cloud loops check it between blocks of work.
+    pub fn cancel(&self) -> &Cancel {
+        self.cancel
+    }
+
     fn certify_graph(&self, hops: usize) -> Result<()> {
         let (Some(sh), Some(g)) = (self.shard, self.graph.as_deref()) else {
             return Ok(());
@@ -989,7 +995,7 @@ fn fill_alive(store: &Store, state: &[PointState], out: &mut [u8]) {
 mod tests {
     use super::*;
     use pointsieve_core::params::{Method, ShiftParams, SorParams};
-    use pointsieve_core::run::NoProgress;
+    use pointsieve_core::run::{NoProgress, Progress};
 
     /// A wavy surface with a few points far above it.
     fn cloud(n: usize) -> Vec<[f64; 3]> {
@@ -1012,6 +1018,19 @@ mod tests {
 
     /// Runs `params` over `pts` with ids kept narrow or wide: (states, scores by slot).
     fn run(params: &Params, pts: &[[f64; 3]], wide: bool) -> (Vec<u8>, Vec<u64>) {
+        let (r, out) = run_with(params, pts, wide, &Cancel::new(), &NoProgress);
+        r.unwrap();
+        out
+    }
+
+    /// [`run`] with a cancel token and progress: the run's result beside what it left.
+    fn run_with(
+        params: &Params,
+        pts: &[[f64; 3]],
+        wide: bool,
+        cancel: &Cancel,
+        progress: &dyn Progress,
+    ) -> (Result<PassesSummary>, (Vec<u8>, Vec<u64>)) {
         let scratch = Scratch::heap();
         let mut state = scratch.alloc::<PointState>(pts.len(), "state").unwrap();
         state.as_mut_slice()[3] = PointState::IGNORED;
@@ -1034,10 +1053,63 @@ mod tests {
             smooth_only: false,
         };
         let mut e = Engine::new(params, store, state, opts, &scratch).unwrap();
-        e.run(&Cancel::new(), &NoProgress).unwrap();
+        let r = e.run(cancel, progress);
         let states = e.state().iter().map(|s| s.byte()).collect();
         let scores = e.scores_by_slot().iter().map(|v| v.to_bits()).collect();
-        (states, scores)
+        (r, (states, scores))
+    }
+
+    /// Regression: a 300M-point default run kept computing for more than 15 s after
+    /// SIGTERM, in the cluster pass (its whole-cloud union-find and judging had no cancel
+    /// check). A cancel requested during the last chunk of the graph's sweep now stops the
+    /// run before any later sweep begins.
+    #[test]
+    fn a_cancel_after_the_graph_sweep_stops_in_the_cluster_pass() {
+        use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering::SeqCst};
+        /// Requests the cancel when the first sweep (a stage with chunks) has had its
+        /// last chunk; counts the stages begun after that.
+        struct CancelAtFirstSweepEnd<'a> {
+            cancel: &'a Cancel,
+            total: AtomicU64,
+            done: AtomicU64,
+            sweeps: AtomicUsize,
+            stages_after: AtomicUsize,
+        }
+        impl Progress for CancelAtFirstSweepEnd<'_> {
+            fn stage(&self, _: &str, total: u64) {
+                if self.cancel.is_requested() {
+                    self.stages_after.fetch_add(1, SeqCst);
+                }
+                if total > 0 {
+                    self.sweeps.fetch_add(1, SeqCst);
+                }
+                self.total.store(total, SeqCst);
+                self.done.store(0, SeqCst);
+            }
+            fn inc(&self, n: u64) {
+                let done = self.done.fetch_add(n, SeqCst) + n;
+                if self.sweeps.load(SeqCst) == 1 && done == self.total.load(SeqCst) {
+                    self.cancel.request();
+                }
+            }
+            fn finish(&self) {}
+        }
+        let cancel = Cancel::new();
+        let p = CancelAtFirstSweepEnd {
+            cancel: &cancel,
+            total: AtomicU64::new(0),
+            done: AtomicU64::new(0),
+            sweeps: AtomicUsize::new(0),
+            stages_after: AtomicUsize::new(0),
+        };
+        let params = Params {
+            method: Method::Shift(ShiftParams::default()),
+            passes: 3,
+        };
+        let (r, _) = run_with(&params, &cloud(3000), false, &cancel, &p);
+        assert!(cancel.is_requested(), "the first sweep never ended");
+        assert!(matches!(r, Err(Error::Interrupted)), "{r:?}");
+        assert_eq!(p.stages_after.load(SeqCst), 0, "a stage began after the cancel");
     }
 
     /// Ids kept as u64 (a run beyond 4G points) give the bytes of u32 ids, for SOR and

@@ -43,6 +43,11 @@ pub fn find(
     // Mutual k-NN edges, joined by a union-find whose partition is order-free.
     let mut uf = UnionFind::new(labels.as_mut_slice());
     for s in 0..n {
+        // Whole-cloud loops check for an interrupt between blocks of slots (at 300M
+        // points the union-find alone runs for minutes; regression test below).
+        if s % CANCEL_EVERY == 0 {
+            cx.cancel().check()?;
+        }
         if alive[s] == 0 || !sure(s) {
             continue;
         }
@@ -170,6 +175,7 @@ pub fn find(
     let mut removed = Vec::new();
     let mut batch: Vec<&[u32]> = Vec::with_capacity(GROUPS);
     while groups.peek().is_some() {
+        cx.cancel().check()?;
         batch.clear();
         batch.extend(groups.by_ref().take(GROUPS));
         let verdicts: Vec<Verdict> = batch.par_iter().map(verdict).collect();
@@ -200,6 +206,9 @@ pub fn find(
     }
     Ok(out)
 }
+
+/// Slots between two checks of the run's cancel token in the whole-cloud loops.
+const CANCEL_EVERY: usize = 1 << 20;
 
 /// What the rule made of one component.
 #[derive(Debug, Clone, Copy, PartialEq)]
