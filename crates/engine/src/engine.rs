@@ -1109,7 +1109,11 @@ mod tests {
         let (r, _) = run_with(&params, &cloud(3000), false, &cancel, &p);
         assert!(cancel.is_requested(), "the first sweep never ended");
         assert!(matches!(r, Err(Error::Interrupted)), "{r:?}");
-        assert_eq!(p.stages_after.load(SeqCst), 0, "a stage began after the cancel");
+        assert_eq!(
+            p.stages_after.load(SeqCst),
+            0,
+            "a stage began after the cancel"
+        );
     }
 
     /// Ids kept as u64 (a run beyond 4G points) give the bytes of u32 ids, for SOR and
