@@ -782,11 +782,7 @@ impl PassCx<'_> {
     pub fn removed_in(&self, pass: usize, scratch: &Scratch) -> Result<ScratchVec<Slot>> {
         let (ids, state, x) = (self.store.ids(), self.state, self.store.axes()[0]);
         let gone = |s: &usize| state[ids.get(*s).index()].removed_pass() == Some(pass as u8);
-        let n = (0..ids.len()).filter(gone).count();
-        let mut v = scratch.alloc::<Slot>(n, "removed-in.bin")?;
-        for (o, s) in v.as_mut_slice().iter_mut().zip((0..ids.len()).filter(gone)) {
-            *o = Slot(s as u32);
-        }
+        let mut v = scratch.indices(ids.len(), gone, |s| Slot(s as u32), "removed-in.bin")?;
         v.as_mut_slice()
             .sort_unstable_by(|a, b| x[a.index()].total_cmp(&x[b.index()]));
         Ok(v)
@@ -895,16 +891,7 @@ impl PassCx<'_> {
         let (ids, state, score) = (self.store.ids(), self.state, self.score.as_slice());
         let above =
             |s: &usize| state[ids.get(*s).index()].is_alive() && score[*s] > t && self.owns(*s);
-        let n = (0..ids.len()).filter(above).count();
-        let mut v = scratch.alloc::<Slot>(n, "slots-above.bin")?;
-        for (o, s) in v
-            .as_mut_slice()
-            .iter_mut()
-            .zip((0..ids.len()).filter(above))
-        {
-            *o = Slot(s as u32);
-        }
-        Ok(v)
+        scratch.indices(ids.len(), above, |s| Slot(s as u32), "slots-above.bin")
     }
 
     /// The graph and its alive flags by slot (after [`PassCx::update_graph`]).
@@ -999,13 +986,7 @@ mod tests {
 
     /// A wavy surface with a few points far above it.
     fn cloud(n: usize) -> Vec<[f64; 3]> {
-        let mut s = 99u64;
-        let mut r = || {
-            s = s
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            (s >> 11) as f64 / (1u64 << 53) as f64
-        };
+        let mut r = crate::test_rng(99);
         (0..n)
             .map(|i| {
                 let (x, y) = (r() * 40.0, r() * 40.0);

@@ -28,6 +28,17 @@ pub mod scratch;
 pub mod store;
 pub mod sweep;
 
+/// Uniform numbers in [0, 1) from a 64-bit LCG: the unit tests' generated clouds.
+#[cfg(test)]
+pub(crate) fn test_rng(mut s: u64) -> impl FnMut() -> f64 {
+    move || {
+        s = s
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        (s >> 11) as f64 / (1u64 << 53) as f64
+    }
+}
+
 pub use detect::Detector;
 pub use engine::{Engine, EngineOptions};
 pub use store::Store;

@@ -365,6 +365,24 @@ impl Scratch {
         }
     }
 
+    /// The indices below `n` that `keep` accepts, in order, as an array of `of(index)`
+    /// ([`Scratch::alloc`]: lists of slots that grow with the cloud, such as the points
+    /// a pass removes). Counted in one pass and written in a second, so nothing grows on
+    /// the heap.
+    pub fn indices<T: Pod>(
+        &self,
+        n: usize,
+        keep: impl Fn(&usize) -> bool,
+        of: impl Fn(usize) -> T,
+        name: &str,
+    ) -> Result<ScratchVec<T>> {
+        let mut v = self.alloc::<T>((0..n).filter(&keep).count(), name)?;
+        for (o, i) in v.as_mut_slice().iter_mut().zip((0..n).filter(&keep)) {
+            *o = of(i);
+        }
+        Ok(v)
+    }
+
     /// A new array of `len` zeros, heap or file by size and by what the budget has left.
     pub fn alloc<T: Pod>(&self, len: usize, name: &str) -> Result<ScratchVec<T>> {
         let bytes = len.saturating_mul(std::mem::size_of::<T>());

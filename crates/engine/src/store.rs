@@ -274,19 +274,6 @@ impl Store {
         Store::build_with(grid, n, pos, state, scratch, wide, window)
     }
 
-    /// [`Store::build`], writing at most `window` slots a pass.
-    #[cfg(test)]
-    fn build_windowed(
-        grid: Grid,
-        n: usize,
-        pos: impl Fn(usize) -> [f64; 3],
-        state: &[PointState],
-        scratch: &Scratch,
-        window: usize,
-    ) -> Result<Store> {
-        Store::build_with(grid, n, pos, state, scratch, n > u32::MAX as usize, window)
-    }
-
     /// [`Store::build`], its ids kept as u64 if `wide` (they must be if n > `u32::MAX`;
     /// tests ask for it at any n), writing at most `window` slots a pass.
     pub(crate) fn build_with(
@@ -795,13 +782,7 @@ mod tests {
     use crate::scratch::Scratch;
 
     fn cloud(n: usize) -> Vec<[f64; 3]> {
-        let mut s = 12345u64;
-        let mut r = || {
-            s = s
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            (s >> 11) as f64 / (1u64 << 53) as f64
-        };
+        let mut r = crate::test_rng(12345);
         (0..n)
             .map(|_| [r() * 100.0, r() * 50.0, r() * 3.0])
             .collect()
@@ -814,12 +795,13 @@ mod tests {
         state[11] = PointState::IGNORED; // ignored points take no slot
         let build = |window| {
             let grid = Grid::new([100.0, 50.0, 3.0], 300);
-            Store::build_windowed(
+            Store::build_with(
                 grid,
                 pts.len(),
                 |g| pts[g],
                 &state,
                 &Scratch::heap(),
+                false,
                 window,
             )
             .unwrap()

@@ -79,11 +79,7 @@ pub fn find(
         // A shard checks the smaller ones too: they may be parts of judged ones.
         alive[*s] != 0 && size <= rule.max_size && (bad.is_some() || rule.judged(size))
     };
-    let count = (0..n).filter(member).count();
-    let mut members = scratch.alloc::<u32>(count, "cluster-members.bin")?;
-    for (m, s) in members.as_mut_slice().iter_mut().zip((0..n).filter(member)) {
-        *m = s as u32;
-    }
+    let mut members = scratch.indices(n, member, |s| s as u32, "cluster-members.bin")?;
     members
         .as_mut_slice()
         .sort_unstable_by_key(|&s| (labels[s as usize], ids.get(s as usize).0));
@@ -199,12 +195,7 @@ pub fn find(
     }
     // Every alive slot of a removed component, in slot order.
     let gone = |s: &usize| alive[*s] != 0 && sz[labels[*s] as usize] == REMOVED && cx.owns(*s);
-    let count = (0..n).filter(gone).count();
-    let mut out = scratch.alloc::<Slot>(count, "cluster-removed.bin")?;
-    for (o, s) in out.as_mut_slice().iter_mut().zip((0..n).filter(gone)) {
-        *o = Slot(s as u32);
-    }
-    Ok(out)
+    scratch.indices(n, gone, |s| Slot(s as u32), "cluster-removed.bin")
 }
 
 /// Slots between two checks of the run's cancel token in the whole-cloud loops.
