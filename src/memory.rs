@@ -7,7 +7,7 @@
 //! and the coordinate step of the threshold floor (`quantum`: a LAS file's scale).
 
 use crate::config::{self, Params};
-use crate::run::{EngineRun, Points, RunContext, ScratchDir, in_pool, run_engine, unusable};
+use crate::run::{Coords, EngineRun, Points, RunContext, ScratchDir, in_pool, run_engine, unusable};
 use pointsieve_core::ids::PointState;
 use pointsieve_core::{Error, Result};
 use pointsieve_engine::report::PassReport;
@@ -119,19 +119,11 @@ fn denoise_in(
     cx: &RunContext,
 ) -> Result<PointsResult> {
     let n = xyz.len();
-    let mut ax = scratch.alloc::<f64>(n, "raw-x.bin")?;
-    let mut ay = scratch.alloc::<f64>(n, "raw-y.bin")?;
-    let mut az = scratch.alloc::<f64>(n, "raw-z.bin")?;
     let mut state = scratch.alloc::<PointState>(n, "state.bin")?;
     let mut lo = [f64::INFINITY; 3];
     let mut hi = [f64::NEG_INFINITY; 3];
     let mut participating = 0u64;
-    let (xs, ys, zs, st) = (
-        ax.as_mut_slice(),
-        ay.as_mut_slice(),
-        az.as_mut_slice(),
-        state.as_mut_slice(),
-    );
+    let st = state.as_mut_slice();
     // As a file run's ingest: every point checked, the bounds over participating ones.
     for (g, &p) in xyz.iter().enumerate() {
         if g % (1 << 20) == 0 {
@@ -147,9 +139,6 @@ fn denoise_in(
         if let Some(msg) = unusable(p) {
             return Err(Error::bad("xyz", format!("row {g}: {msg}")));
         }
-        xs[g] = p[0];
-        ys[g] = p[1];
-        zs[g] = p[2];
         if ignore.is_some_and(|ig| ig[g]) {
             st[g] = PointState::IGNORED;
         } else {
@@ -173,7 +162,7 @@ fn denoise_in(
             smooth_only: false,
         },
         Points {
-            xyz: [ax, ay, az],
+            xyz: Coords::Rows(xyz),
             state,
             lo,
             hi,

@@ -113,7 +113,8 @@ impl Drop for ScratchDir {
 /// The inputs as the engine needs them: coordinates by id (dropped after binning),
 /// state by id, truth labels, and the bounds of the participating points.
 struct Ingested {
-    xyz: [ScratchVec<f64>; 3],
+    /// The coordinates' copy, unless every input is memory-mapped.
+    xyz: Option<[ScratchVec<f64>; 3]>,
     state: ScratchVec<PointState>,
     truth: Option<ScratchVec<u8>>,
     lo: [f64; 3],
@@ -174,10 +175,23 @@ pub(crate) fn unusable(p: [f64; 3]) -> Option<String> {
         .then(|| format!("coordinate {p:?} is not finite or beyond 1e150"))
 }
 
+/// Where the bin reads the points' absolute coordinates by id (it reads them once to
+/// count each cell's points and once a window of the scatter).
+pub(crate) enum Coords<'a> {
+    /// Copied by ingest into scratch arrays (LAZ and PLY inputs are decoded once).
+    Copied(Box<[ScratchVec<f64>; 3]>),
+    /// Decoded again from the inputs' memory-mapped records (every input is an
+    /// uncompressed LAS): no copy. At 300M points a copy is 7.2 GB of scratch, and
+    /// input, copy and store together exceeded the page cache.
+    Mapped(&'a [Source]),
+    /// Rows of an in-memory array (the Python module's `denoise`).
+    Rows(&'a [[f64; 3]]),
+}
+
 /// Points ready for the engine: coordinates and state by id, and the bounds of the
 /// participating ones.
-pub(crate) struct Points {
-    pub(crate) xyz: [ScratchVec<f64>; 3],
+pub(crate) struct Points<'a> {
+    pub(crate) xyz: Coords<'a>,
     pub(crate) state: ScratchVec<PointState>,
     pub(crate) lo: [f64; 3],
     pub(crate) hi: [f64; 3],
@@ -207,7 +221,7 @@ pub(crate) struct Ran {
 pub(crate) fn run_engine(
     params: &crate::config::Params,
     how: &EngineRun,
-    points: Points,
+    points: Points<'_>,
     quantum: impl FnOnce(f64) -> f64,
     scratch: &Scratch,
     cx: &RunContext,
@@ -222,21 +236,51 @@ pub(crate) fn run_engine(
     } = points;
     let n = state.len();
     let extent = [0, 1, 2].map(|a| hi[a] - lo[a]);
-    // The grid's offsets take 8 bytes a cell, at most 1/8 of the budget. Coarser grids
-    // would cap the heap sooner but slow the chunk plan and exact searches (a 20M-point
-    // SOR took 1.35x as long with 1/64 of the budget; BENCHMARKS.md).
-    let max_cells = ((how.memory / 64) as usize).clamp(1, 1 << 21);
-    let grid = Grid::new(extent, (participating as usize / 32).clamp(1, max_cells));
-    let [ax, ay, az] = xyz;
-    let (xs, ys, zs) = (ax.as_slice(), ay.as_slice(), az.as_slice());
-    let store = Store::build(
-        grid,
-        n,
-        |g| [xs[g] - lo[0], ys[g] - lo[1], zs[g] - lo[2]],
-        state.as_slice(),
-        scratch,
-    )?;
-    drop((ax, ay, az));
+    // About 32 points a cell at any size. The grid's offsets (8 bytes a cell) and the
+    // bin's cell ranks are scratch files, not heap, so the grid no longer has to stop
+    // at 1/8 of the budget (1M cells at 64 MiB, which left 283 points a cell at 300M
+    // points and made every exact search scan thousands of candidates). 2^24 cells
+    // (128 MiB of offsets) serve 500M points.
+    let grid = Grid::new(extent, (participating as usize / 32).clamp(1, 1 << 24));
+    let rel = |p: [f64; 3]| [p[0] - lo[0], p[1] - lo[1], p[2] - lo[2]];
+    let st = state.as_slice();
+    let store = match xyz {
+        Coords::Copied(copy) => {
+            let [ax, ay, az] = &*copy;
+            let (xs, ys, zs) = (ax.as_slice(), ay.as_slice(), az.as_slice());
+            Store::build(grid, n, |g| rel([xs[g], ys[g], zs[g]]), st, scratch)?
+        }
+        Coords::Rows(rows) => Store::build(grid, n, |g| rel(rows[g]), st, scratch)?,
+        Coords::Mapped(inputs) => {
+            // Each input's first id, its records and record length.
+            let mut base = 0usize;
+            let files: Vec<(usize, &[u8], usize, &Source)> = inputs
+                .iter()
+                .map(|i| {
+                    let recs = i
+                        .mapped_records()
+                        .ok_or_else(|| Error::Internal("input records are not mapped".into()));
+                    let f = recs.map(|r| (base, r, i.record_len(), i));
+                    base += i.count() as usize;
+                    f
+                })
+                .collect::<Result<_>>()?;
+            if base != n {
+                return Err(Error::Internal("mapped inputs do not hold every point".into()));
+            }
+            Store::build(
+                grid,
+                n,
+                |g| {
+                    let (first, recs, rl, inp) = files[files.partition_point(|f| f.0 <= g) - 1];
+                    let r = (g - first) * rl;
+                    rel(inp.xyz(&recs[r..r + rl]))
+                },
+                st,
+                scratch,
+            )?
+        }
+    };
     let grid_cells = store.grid.cells();
     let bin_seconds = t.elapsed().as_secs_f64();
 
@@ -268,9 +312,17 @@ fn ingest(
     cx: &RunContext,
 ) -> Result<Ingested> {
     let total = n as u64;
-    let mut ax = scratch.alloc::<f64>(n, "raw-x.bin")?;
-    let mut ay = scratch.alloc::<f64>(n, "raw-y.bin")?;
-    let mut az = scratch.alloc::<f64>(n, "raw-z.bin")?;
+    // Mapped records are read again by the bin; other inputs are copied once.
+    let mapped = inputs.iter().all(|i| i.mapped_records().is_some());
+    let mut xyz = if mapped {
+        None
+    } else {
+        Some([
+            scratch.alloc::<f64>(n, "raw-x.bin")?,
+            scratch.alloc::<f64>(n, "raw-y.bin")?,
+            scratch.alloc::<f64>(n, "raw-z.bin")?,
+        ])
+    };
     let mut state = scratch.alloc::<PointState>(n, "state.bin")?;
     let mut truth = if cfg.truth_classes.is_empty() {
         None
@@ -284,12 +336,10 @@ fn ingest(
     cx.progress.stage("reading", total);
     for inp in inputs {
         let rl = inp.record_len();
-        let (xs, ys, zs, st) = (
-            ax.as_mut_slice(),
-            ay.as_mut_slice(),
-            az.as_mut_slice(),
-            state.as_mut_slice(),
-        );
+        let st = state.as_mut_slice();
+        let mut copy = xyz
+            .as_mut()
+            .map(|[x, y, z]| [x.as_mut_slice(), y.as_mut_slice(), z.as_mut_slice()]);
         let mut tr = truth.as_mut().map(|t| t.as_mut_slice());
         inp.for_each_block(|first, block| {
             cx.cancel.check()?;
@@ -306,9 +356,11 @@ fn ingest(
                         ),
                     ));
                 }
-                xs[g] = p[0];
-                ys[g] = p[1];
-                zs[g] = p[2];
+                if let Some([xs, ys, zs]) = copy.as_mut() {
+                    xs[g] = p[0];
+                    ys[g] = p[1];
+                    zs[g] = p[2];
+                }
                 let class = inp.class(rec);
                 let skip = cfg.ignore_classes.contains(&class)
                     || (!cfg.include_withheld && inp.withheld(rec));
@@ -336,7 +388,7 @@ fn ingest(
         hi = [0.0; 3];
     }
     Ok(Ingested {
-        xyz: [ax, ay, az],
+        xyz,
         state,
         truth,
         lo,
@@ -440,7 +492,10 @@ fn run_with_scratch(
             smooth_only: cfg.output.mode == Mode::Smooth,
         },
         Points {
-            xyz: ing.xyz,
+            xyz: match ing.xyz {
+                Some(copy) => Coords::Copied(Box::new(copy)),
+                None => Coords::Mapped(&inputs),
+            },
             state: ing.state,
             lo,
             hi,

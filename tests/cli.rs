@@ -3,7 +3,7 @@
 mod common;
 
 use common::*;
-use pointsieve::io::las::LasInput;
+use pointsieve::io::las::{LasInput, LasWriter};
 use std::collections::BTreeSet;
 use std::path::Path;
 
@@ -286,6 +286,55 @@ fn tiles_give_the_same_kept_points_as_one_file() {
         }
         assert_eq!(kept.len(), kept_single.len(), "tiling by {name}");
         assert!(kept == kept_single, "tiling by {name} keeps other points");
+    }
+}
+
+/// Uncompressed LAS is binned from its memory-mapped records, LAZ (and any mix of
+/// tiles with a LAZ among them) from ingest's copy of the coordinates: the two paths
+/// decide the same points, for one file and for tiles of both kinds.
+#[test]
+fn mapped_las_and_copied_laz_decide_alike() {
+    let t = TempDir::new("mapped-bin");
+    let s = |p: &Path| p.to_str().unwrap().to_string();
+    let las = synth(&t, "scene", 12_000, 9);
+    let (src, recs) = records(&las);
+    let laz_of = |path: &Path, recs: &[Vec<u8>]| {
+        let mut w = LasWriter::create(path, &src, true, &pointsieve::io::Temps::new()).unwrap();
+        for r in recs {
+            w.write(r).unwrap();
+        }
+        w.finish().unwrap().commit().unwrap();
+    };
+    let laz = t.join("scene.laz");
+    laz_of(&laz, &recs);
+    assert_eq!(records(&laz).1, recs, "the LAZ copy holds other records");
+    let half = recs.len() / 2;
+    let (a, b, b_laz) = (t.join("a.las"), t.join("b.las"), t.join("b.laz"));
+    write_records(&a, &src, &recs[..half]);
+    write_records(&b, &src, &recs[half..]);
+    laz_of(&b_laz, &recs[half..]);
+    for m in [&[][..], &["--method", "sor"][..]] {
+        let kept = |inputs: &[&Path], name: &str| {
+            let out = t.join(name);
+            std::fs::create_dir_all(&out).unwrap();
+            let mut args = vec!["denoise".to_string()];
+            args.extend(inputs.iter().map(|p| s(p)));
+            args.extend(["-o".into(), s(&out), "-q".into(), "--chunk-points".into(), "2000".into()]);
+            args.extend(m.iter().map(|a| a.to_string()));
+            ok(&args.iter().map(|a| a.as_str()).collect::<Vec<_>>());
+            let mut k = BTreeSet::new();
+            for p in inputs {
+                let stem = p.file_stem().unwrap().to_str().unwrap();
+                let ext = p.extension().unwrap().to_str().unwrap();
+                k.extend(gps_times(&out.join(format!("{stem}.{ext}"))));
+            }
+            k
+        };
+        let one_las = kept(&[&las], "o1");
+        assert!(one_las.len() < recs.len(), "{m:?}: nothing removed");
+        assert!(one_las == kept(&[&laz], "o2"), "{m:?}: LAS and LAZ differ");
+        assert!(one_las == kept(&[&a, &b], "o3"), "{m:?}: two LAS tiles differ");
+        assert!(one_las == kept(&[&a, &b_laz], "o4"), "{m:?}: LAS + LAZ tiles differ");
     }
 }
 

@@ -319,7 +319,7 @@ impl Store {
             // in input order, so a point's slot is its cell's start plus its rank among
             // the cell's points, counted in every pass for the cells the window meets:
             // the slots are the same for any window.
-            let mut rank_v = scratch.alloc::<u64>(cells, "store-rank.bin")?;
+            let mut rank_v = scratch.alloc_mapped::<u64>(cells, "store-rank.bin")?;
             let rank = rank_v.as_mut_slice();
             let mut axes = [x.as_mut_slice(), y.as_mut_slice(), z.as_mut_slice()];
             let mut lo = 0;

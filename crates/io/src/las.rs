@@ -533,6 +533,18 @@ impl LasInput {
         })
     }
 
+    /// The point records as they lie in the memory-mapped file (uncompressed LAS), for
+    /// readers that pass over them more than once; `None` for LAZ.
+    pub fn mapped_records(&self) -> Option<&[u8]> {
+        let h = &self.header;
+        if h.compressed {
+            return None;
+        }
+        let bytes = self.map.as_deref().unwrap_or(&[]);
+        let start = h.offset_to_points as usize;
+        Some(&bytes[start..start + h.count as usize * h.record_len as usize])
+    }
+
     /// Streams the point records in order, in blocks of at most [`BLOCK_RECORDS`]:
     /// `f(first_record_number, records)` with `records.len()` a multiple of record_len.
     pub fn for_each_block(&self, mut f: impl FnMut(u64, &[u8]) -> Result<()>) -> Result<()> {
@@ -541,10 +553,7 @@ impl LasInput {
         if h.count == 0 {
             return Ok(());
         }
-        if !h.compressed {
-            let bytes = self.map.as_deref().unwrap_or(&[]);
-            let start = h.offset_to_points as usize;
-            let data = &bytes[start..start + h.count as usize * rl];
+        if let Some(data) = self.mapped_records() {
             for (b, block) in data.chunks(BLOCK_RECORDS * rl).enumerate() {
                 f((b * BLOCK_RECORDS) as u64, block)?;
             }

@@ -163,6 +163,15 @@ impl Source {
         }
     }
 
+    /// All records, in order and in their streamed layout, when the file is memory-mapped
+    /// so (uncompressed LAS): they can be read again without a copy. `None` for LAZ and PLY.
+    pub fn mapped_records(&self) -> Option<&[u8]> {
+        match self {
+            Source::Las(l) => l.mapped_records(),
+            Source::Ply(..) => None,
+        }
+    }
+
     /// Streams the records in order in bounded blocks: `f(first_record, records)`.
     pub fn for_each_block(&self, mut f: impl FnMut(u64, &[u8]) -> Result<()>) -> Result<()> {
         match self {
