@@ -7,7 +7,9 @@
 //! and the coordinate step of the threshold floor (`quantum`: a LAS file's scale).
 
 use crate::config::{self, Params};
-use crate::run::{Coords, EngineRun, Points, RunContext, ScratchDir, in_pool, run_engine, unusable};
+use crate::run::{
+    Coords, EngineRun, Points, RunContext, ScratchDir, in_pool, run_engine, unusable,
+};
 use pointsieve_core::ids::PointState;
 use pointsieve_core::{Error, Result};
 use pointsieve_engine::report::PassReport;

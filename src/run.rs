@@ -266,7 +266,9 @@ pub(crate) fn run_engine(
                 })
                 .collect::<Result<_>>()?;
             if base != n {
-                return Err(Error::Internal("mapped inputs do not hold every point".into()));
+                return Err(Error::Internal(
+                    "mapped inputs do not hold every point".into(),
+                ));
             }
             Store::build(
                 grid,

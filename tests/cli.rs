@@ -319,7 +319,13 @@ fn mapped_las_and_copied_laz_decide_alike() {
             std::fs::create_dir_all(&out).unwrap();
             let mut args = vec!["denoise".to_string()];
             args.extend(inputs.iter().map(|p| s(p)));
-            args.extend(["-o".into(), s(&out), "-q".into(), "--chunk-points".into(), "2000".into()]);
+            args.extend([
+                "-o".into(),
+                s(&out),
+                "-q".into(),
+                "--chunk-points".into(),
+                "2000".into(),
+            ]);
             args.extend(m.iter().map(|a| a.to_string()));
             ok(&args.iter().map(|a| a.as_str()).collect::<Vec<_>>());
             let mut k = BTreeSet::new();
@@ -333,8 +339,14 @@ fn mapped_las_and_copied_laz_decide_alike() {
         let one_las = kept(&[&las], "o1");
         assert!(one_las.len() < recs.len(), "{m:?}: nothing removed");
         assert!(one_las == kept(&[&laz], "o2"), "{m:?}: LAS and LAZ differ");
-        assert!(one_las == kept(&[&a, &b], "o3"), "{m:?}: two LAS tiles differ");
-        assert!(one_las == kept(&[&a, &b_laz], "o4"), "{m:?}: LAS + LAZ tiles differ");
+        assert!(
+            one_las == kept(&[&a, &b], "o3"),
+            "{m:?}: two LAS tiles differ"
+        );
+        assert!(
+            one_las == kept(&[&a, &b_laz], "o4"),
+            "{m:?}: LAS + LAZ tiles differ"
+        );
     }
 }
 

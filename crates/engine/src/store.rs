@@ -13,6 +13,7 @@ use crate::scratch::{Scratch, ScratchVec};
 use pointsieve_core::Result;
 use pointsieve_core::ids::{PointId, PointState};
 use pointsieve_core::points::{Region, dist2};
+use rayon::prelude::*;
 
 /// A uniform grid of cubic cells over the cloud's bounds (global coordinates).
 #[derive(Debug, Clone, PartialEq)]
@@ -264,7 +265,7 @@ impl Store {
     pub fn build(
         grid: Grid,
         n: usize,
-        pos: impl Fn(usize) -> [f64; 3],
+        pos: impl Fn(usize) -> [f64; 3] + Sync,
         state: &[PointState],
         scratch: &Scratch,
     ) -> Result<Store> {
@@ -275,11 +276,21 @@ impl Store {
     }
 
     /// [`Store::build`], its ids kept as u64 if `wide` (they must be if n > `u32::MAX`;
-    /// tests ask for it at any n), writing at most `window` slots a pass.
+    /// tests ask for it at any n), writing windows of at most `window` slots (or one
+    /// cell).
+    ///
+    /// A counting sort by cell: one pass counts each cell's points (in parallel, a count
+    /// array per block of ids), a second scatters them. The scatter is split into windows
+    /// of whole cells, each a contiguous range of slots that one task fills by reading
+    /// every point and keeping those of its cells: one scatter over a store bigger than
+    /// the page cache left to it wrote random pages of all of it (300M points: 9.6 GB of
+    /// store beside 7.2 GB of coordinates, 353 s), and windows side by side use every
+    /// core. A cell's points take its slots in id order, so the slots are the same for
+    /// any window and thread count.
     pub(crate) fn build_with(
         grid: Grid,
         n: usize,
-        pos: impl Fn(usize) -> [f64; 3],
+        pos: impl Fn(usize) -> [f64; 3] + Sync,
         state: &[PointState],
         scratch: &Scratch,
         wide: bool,
@@ -289,18 +300,15 @@ impl Store {
             wide || n <= u32::MAX as usize,
             "ids beyond u32 need wide ids"
         );
-        let window = window.max(1);
         let cells = grid.cells();
+        let threads = rayon::current_num_threads().max(1);
         let mut start_v = scratch.alloc_mapped::<u64>(cells + 1, "store-cells.bin")?;
         let start = start_v.as_mut_slice();
-        for g in 0..n {
-            if state[g].takes_part() {
-                start[grid.cell_of(pos(g)) + 1] += 1;
-            }
-        }
+        count_cells(&grid, n, &pos, state, threads, start, scratch)?;
         for c in 0..cells {
             start[c + 1] += start[c];
         }
+        let start = &*start;
         let m = start[cells] as usize;
         let mut x = scratch.alloc::<f64>(m, "store-x.bin")?;
         let mut y = scratch.alloc::<f64>(m, "store-y.bin")?;
@@ -311,34 +319,23 @@ impl Store {
         } else {
             IdVec::Narrow(scratch.alloc::<u32>(m, "store-id.bin")?)
         };
-        {
-            // Slots are written window by window, each pass over the points writing only
-            // the slots of one window: one scatter over a store bigger than the page cache
-            // left to it wrote random pages of all of it (300M points: 9.6 GB of store
-            // beside 7.2 GB of coordinates) and took 353 s. A cell's points take its slots
-            // in input order, so a point's slot is its cell's start plus its rank among
-            // the cell's points, counted in every pass for the cells the window meets:
-            // the slots are the same for any window.
-            let mut rank_v = scratch.alloc_mapped::<u64>(cells, "store-rank.bin")?;
-            let rank = rank_v.as_mut_slice();
-            let mut axes = [x.as_mut_slice(), y.as_mut_slice(), z.as_mut_slice()];
-            let mut lo = 0;
-            while lo < m {
-                let hi = (lo + window).min(m);
-                let w = Window {
-                    grid: &grid,
-                    start,
-                    rank: &mut *rank,
-                    slots: lo..hi,
-                };
-                match &mut id {
-                    IdVec::Narrow(v) => w.place(n, &pos, state, &mut axes, v.as_mut_slice()),
-                    IdVec::Wide(v) => w.place(n, &pos, state, &mut axes, v.as_mut_slice()),
-                }
-                lo = hi;
-            }
+        // At least one window a thread, so that a store within one window still uses
+        // every core.
+        let window = window.min(m.div_ceil(threads)).max(1);
+        let windows = cell_windows(start, window);
+        let axes = [x.as_mut_slice(), y.as_mut_slice(), z.as_mut_slice()];
+        let cx = PlaceCx {
+            grid: &grid,
+            start,
+            n,
+            pos: &pos,
+            state,
+            scratch,
+        };
+        match &mut id {
+            IdVec::Narrow(v) => cx.place_all(&windows, axes, v.as_mut_slice())?,
+            IdVec::Wide(v) => cx.place_all(&windows, axes, v.as_mut_slice())?,
         }
-        debug_assert_eq!(start[cells] as usize, m);
         Ok(Store {
             grid,
             start: start_v,
@@ -619,54 +616,136 @@ impl Store {
     }
 }
 
-/// One pass of the scatter in [`Store::build`]: the slots `slots` and what places a
-/// point in them (each cell's first slot in `start`, its points counted in `rank`).
-struct Window<'a> {
-    grid: &'a Grid,
-    start: &'a [u64],
-    rank: &'a mut [u64],
-    slots: std::ops::Range<usize>,
-}
-
-impl Window<'_> {
-    /// Writes the positions and ids of the points that take part and whose slot is in
-    /// the window.
-    fn place<T: StoredId>(
-        self,
-        n: usize,
-        pos: &impl Fn(usize) -> [f64; 3],
-        state: &[PointState],
-        axes: &mut [&mut [f64]; 3],
-        ids: &mut [T],
-    ) {
-        let Window {
-            grid,
-            start,
-            rank,
-            slots,
-        } = self;
-        let (lo, hi) = (slots.start, slots.end);
-        rank.fill(0);
-        let [xs, ys, zs] = axes;
-        for g in 0..n {
-            if !state[g].takes_part() {
-                continue;
-            }
-            let p = pos(g);
-            let c = grid.cell_of(p);
-            let (first, end) = (start[c] as usize, start[c + 1] as usize);
-            if end <= lo || first >= hi {
-                continue;
-            }
-            let s = first + rank[c] as usize;
-            rank[c] += 1;
-            if s >= lo && s < hi {
-                xs[s] = p[0];
-                ys[s] = p[1];
-                zs[s] = p[2];
-                ids[s] = T::of_index(g);
+/// Counts the points that take part in each cell into `out[c + 1]` (`out` holds
+/// `cells + 1` zeros). Blocks of ids are counted in parallel, each into its own array
+/// (scratch, beyond the first block), and summed.
+fn count_cells(
+    grid: &Grid,
+    n: usize,
+    pos: &(impl Fn(usize) -> [f64; 3] + Sync),
+    state: &[PointState],
+    threads: usize,
+    out: &mut [u64],
+    scratch: &Scratch,
+) -> Result<()> {
+    let count = |ids: std::ops::Range<usize>, counts: &mut [u64]| {
+        for g in ids {
+            if state[g].takes_part() {
+                counts[grid.cell_of(pos(g))] += 1;
             }
         }
+    };
+    // Blocks of at least 2^16 ids: a count array per block costs 8 bytes a cell.
+    let blocks = threads.min(n.div_ceil(1 << 16)).max(1);
+    let per = n.div_ceil(blocks);
+    let cells = grid.cells();
+    let (first, rest) = out.split_at_mut(1);
+    debug_assert_eq!(first, [0]);
+    let mut extra = (1..blocks)
+        .map(|b| scratch.alloc_mapped::<u64>(cells, &format!("store-count-{b}.bin")))
+        .collect::<Result<Vec<_>>>()?;
+    rayon::scope(|sc| {
+        for (b, counts) in extra.iter_mut().enumerate() {
+            let ids = ((b + 1) * per).min(n)..((b + 2) * per).min(n);
+            sc.spawn(move |_| count(ids, counts.as_mut_slice()));
+        }
+        count(0..per.min(n), rest);
+    });
+    for counts in &extra {
+        for (o, &c) in rest.iter_mut().zip(counts.as_slice()) {
+            *o += c;
+        }
+    }
+    Ok(())
+}
+
+/// The windows of the scatter: consecutive ranges of whole cells holding at most
+/// `window` slots each (or a single cell that holds more).
+fn cell_windows(start: &[u64], window: usize) -> Vec<std::ops::Range<usize>> {
+    let cells = start.len() - 1;
+    let mut out = Vec::new();
+    let mut lo = 0;
+    while lo < cells {
+        let mut hi = lo + 1;
+        while hi < cells && (start[hi + 1] - start[lo]) as usize <= window {
+            hi += 1;
+        }
+        out.push(lo..hi);
+        lo = hi;
+    }
+    out
+}
+
+/// What the scatter of [`Store::build`] reads: the grid, each cell's first slot, and
+/// the points.
+struct PlaceCx<'a, P> {
+    grid: &'a Grid,
+    start: &'a [u64],
+    n: usize,
+    pos: &'a P,
+    state: &'a [PointState],
+    scratch: &'a Scratch,
+}
+
+impl<P: Fn(usize) -> [f64; 3] + Sync> PlaceCx<'_, P> {
+    /// Fills the windows (cell ranges) in parallel, each into its own slice of the store.
+    fn place_all<T: StoredId>(
+        &self,
+        windows: &[std::ops::Range<usize>],
+        axes: [&mut [f64]; 3],
+        ids: &mut [T],
+    ) -> Result<()> {
+        let [mut xs, mut ys, mut zs] = axes;
+        let mut ids = ids;
+        let mut parts = Vec::with_capacity(windows.len());
+        for w in windows {
+            let len = (self.start[w.end] - self.start[w.start]) as usize;
+            let (a, xr) = std::mem::take(&mut xs).split_at_mut(len);
+            let (b, yr) = std::mem::take(&mut ys).split_at_mut(len);
+            let (c, zr) = std::mem::take(&mut zs).split_at_mut(len);
+            let (d, ir) = std::mem::take(&mut ids).split_at_mut(len);
+            (xs, ys, zs, ids) = (xr, yr, zr, ir);
+            parts.push((w.clone(), [a, b, c], d));
+        }
+        parts
+            .into_par_iter()
+            .enumerate()
+            .try_for_each(|(i, (cells, axes, ids))| self.place(i, cells, axes, ids))
+    }
+
+    /// Writes the positions and ids of the points of `cells` into their slots, counted
+    /// from the window's first slot.
+    fn place<T: StoredId>(
+        &self,
+        i: usize,
+        cells: std::ops::Range<usize>,
+        axes: [&mut [f64]; 3],
+        ids: &mut [T],
+    ) -> Result<()> {
+        let mut rank_v = self
+            .scratch
+            .alloc_mapped::<u64>(cells.len(), &format!("store-rank-{i}.bin"))?;
+        let rank = rank_v.as_mut_slice();
+        let base = self.start[cells.start];
+        let [xs, ys, zs] = axes;
+        for g in 0..self.n {
+            if !self.state[g].takes_part() {
+                continue;
+            }
+            let p = (self.pos)(g);
+            let c = self.grid.cell_of(p);
+            if c < cells.start || c >= cells.end {
+                continue;
+            }
+            let r = &mut rank[c - cells.start];
+            let s = (self.start[c] - base + *r) as usize;
+            *r += 1;
+            xs[s] = p[0];
+            ys[s] = p[1];
+            zs[s] = p[2];
+            ids[s] = T::of_index(g);
+        }
+        Ok(())
     }
 }
 
