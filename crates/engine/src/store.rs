@@ -107,8 +107,12 @@ impl Grid {
     }
 }
 
-/// Store bytes written by one pass of the scatter in [`Store::build`].
-const SCATTER_WINDOW_BYTES: usize = 2 << 30;
+/// Store bytes one window of the scatter in [`Store::build`] writes: small enough that
+/// the windows being filled (one a thread) stay a small part of the page cache, whose
+/// dirty pages the kernel starts writing back at about a tenth of RAM (windows of 2 GiB
+/// at 300M points: 1.5 µs a point placed, with 200-360 MB/s written back meanwhile).
+/// Each window reads the cell array again (4 bytes a point).
+const SCATTER_WINDOW_BYTES: usize = 256 << 20;
 
 /// The participating points binned by cell.
 pub struct Store {
@@ -279,14 +283,14 @@ impl Store {
     /// tests ask for it at any n), writing windows of at most `window` slots (or one
     /// cell).
     ///
-    /// A counting sort by cell: one pass counts each cell's points (in parallel, a count
-    /// array per block of ids), a second scatters them. The scatter is split into windows
-    /// of whole cells, each a contiguous range of slots that one task fills by reading
-    /// every point and keeping those of its cells: one scatter over a store bigger than
-    /// the page cache left to it wrote random pages of all of it (300M points: 9.6 GB of
-    /// store beside 7.2 GB of coordinates, 353 s), and windows side by side use every
-    /// core. A cell's points take its slots in id order, so the slots are the same for
-    /// any window and thread count.
+    /// A counting sort by cell: one pass counts each cell's points and notes each point's
+    /// cell (in parallel, a count array per block of ids), a second scatters them. The
+    /// scatter is split into windows of whole cells, each a contiguous range of slots
+    /// that one task fills by reading every point's cell and placing those of its cells:
+    /// one scatter over a store bigger than the page cache left to it wrote random pages
+    /// of all of it (300M points: 9.6 GB of store beside 7.2 GB of coordinates, 353 s),
+    /// and windows side by side use every core. A cell's points take its slots in id
+    /// order, so the slots are the same for any window and thread count.
     pub(crate) fn build_with(
         grid: Grid,
         n: usize,
@@ -301,10 +305,20 @@ impl Store {
             "ids beyond u32 need wide ids"
         );
         let cells = grid.cells();
+        if cells >= u32::MAX as usize {
+            return Err(pointsieve_core::Error::Internal(format!(
+                "a grid of {cells} cells is too fine to bin"
+            )));
+        }
         let threads = rayon::current_num_threads().max(1);
         let mut start_v = scratch.alloc_mapped::<u64>(cells + 1, "store-cells.bin")?;
         let start = start_v.as_mut_slice();
-        count_cells(&grid, n, &pos, state, threads, start, scratch)?;
+        // Each point's cell (u32::MAX: takes no part), so that the scatter's windows read
+        // 4 bytes a point instead of decoding every point again.
+        let mut cell_v = scratch.alloc_mapped::<u32>(n, "store-cell-of.bin")?;
+        let cell_of = cell_v.as_mut_slice();
+        count_cells(&grid, &pos, state, threads, start, cell_of, scratch)?;
+        let cell_of = &*cell_of;
         for c in 0..cells {
             start[c + 1] += start[c];
         }
@@ -325,17 +339,16 @@ impl Store {
         let windows = cell_windows(start, window);
         let axes = [x.as_mut_slice(), y.as_mut_slice(), z.as_mut_slice()];
         let cx = PlaceCx {
-            grid: &grid,
             start,
-            n,
+            cell_of,
             pos: &pos,
-            state,
             scratch,
         };
         match &mut id {
             IdVec::Narrow(v) => cx.place_all(&windows, axes, v.as_mut_slice())?,
             IdVec::Wide(v) => cx.place_all(&windows, axes, v.as_mut_slice())?,
         }
+        drop(cell_v);
         Ok(Store {
             grid,
             start: start_v,
@@ -617,39 +630,47 @@ impl Store {
 }
 
 /// Counts the points that take part in each cell into `out[c + 1]` (`out` holds
-/// `cells + 1` zeros). Blocks of ids are counted in parallel, each into its own array
-/// (scratch, beyond the first block), and summed.
+/// `cells + 1` zeros) and writes each point's cell into `cell_of` (by id; `u32::MAX`
+/// for a point that takes no part). Blocks of ids are counted in parallel, each into
+/// its own array (scratch, beyond the first block), and summed.
 fn count_cells(
     grid: &Grid,
-    n: usize,
     pos: &(impl Fn(usize) -> [f64; 3] + Sync),
     state: &[PointState],
     threads: usize,
     out: &mut [u64],
+    cell_of: &mut [u32],
     scratch: &Scratch,
 ) -> Result<()> {
-    let count = |ids: std::ops::Range<usize>, counts: &mut [u64]| {
-        for g in ids {
-            if state[g].takes_part() {
-                counts[grid.cell_of(pos(g))] += 1;
-            }
+    let n = cell_of.len();
+    let count = |first: usize, cells_of: &mut [u32], counts: &mut [u64]| {
+        for (i, co) in cells_of.iter_mut().enumerate() {
+            let g = first + i;
+            *co = if state[g].takes_part() {
+                let c = grid.cell_of(pos(g));
+                counts[c] += 1;
+                c as u32
+            } else {
+                u32::MAX
+            };
         }
     };
     // Blocks of at least 2^16 ids: a count array per block costs 8 bytes a cell.
     let blocks = threads.min(n.div_ceil(1 << 16)).max(1);
-    let per = n.div_ceil(blocks);
+    let per = n.div_ceil(blocks).max(1);
     let cells = grid.cells();
     let (first, rest) = out.split_at_mut(1);
     debug_assert_eq!(first, [0]);
     let mut extra = (1..blocks)
         .map(|b| scratch.alloc_mapped::<u64>(cells, &format!("store-count-{b}.bin")))
         .collect::<Result<Vec<_>>>()?;
+    let mut parts = cell_of.chunks_mut(per);
+    let head = parts.next().unwrap_or_default();
     rayon::scope(|sc| {
-        for (b, counts) in extra.iter_mut().enumerate() {
-            let ids = ((b + 1) * per).min(n)..((b + 2) * per).min(n);
-            sc.spawn(move |_| count(ids, counts.as_mut_slice()));
+        for (b, (counts, part)) in extra.iter_mut().zip(parts).enumerate() {
+            sc.spawn(move |_| count((b + 1) * per, part, counts.as_mut_slice()));
         }
-        count(0..per.min(n), rest);
+        count(0, head, rest);
     });
     for counts in &extra {
         for (o, &c) in rest.iter_mut().zip(counts.as_slice()) {
@@ -676,14 +697,12 @@ fn cell_windows(start: &[u64], window: usize) -> Vec<std::ops::Range<usize>> {
     out
 }
 
-/// What the scatter of [`Store::build`] reads: the grid, each cell's first slot, and
-/// the points.
+/// What the scatter of [`Store::build`] reads: each cell's first slot, each point's
+/// cell, and the points.
 struct PlaceCx<'a, P> {
-    grid: &'a Grid,
     start: &'a [u64],
-    n: usize,
+    cell_of: &'a [u32],
     pos: &'a P,
-    state: &'a [PointState],
     scratch: &'a Scratch,
 }
 
@@ -727,16 +746,15 @@ impl<P: Fn(usize) -> [f64; 3] + Sync> PlaceCx<'_, P> {
             .alloc_mapped::<u64>(cells.len(), &format!("store-rank-{i}.bin"))?;
         let rank = rank_v.as_mut_slice();
         let base = self.start[cells.start];
+        let (lo, hi) = (cells.start as u32, cells.end as u32);
         let [xs, ys, zs] = axes;
-        for g in 0..self.n {
-            if !self.state[g].takes_part() {
+        for (g, &c) in self.cell_of.iter().enumerate() {
+            // u32::MAX (no part) is never below `hi`.
+            if c < lo || c >= hi {
                 continue;
             }
+            let c = c as usize;
             let p = (self.pos)(g);
-            let c = self.grid.cell_of(p);
-            if c < cells.start || c >= cells.end {
-                continue;
-            }
             let r = &mut rank[c - cells.start];
             let s = (self.start[c] - base + *r) as usize;
             *r += 1;
