@@ -175,8 +175,8 @@ pub(crate) fn unusable(p: [f64; 3]) -> Option<String> {
         .then(|| format!("coordinate {p:?} is not finite or beyond 1e150"))
 }
 
-/// Where the bin reads the points' absolute coordinates by id (it reads them once to
-/// count each cell's points and once a window of the scatter).
+/// Where the bin reads the points' absolute coordinates by id (every point once to find
+/// its cell, and once more when the scatter places it).
 pub(crate) enum Coords<'a> {
     /// Copied by ingest into scratch arrays (LAZ and PLY inputs are decoded once).
     Copied(Box<[ScratchVec<f64>; 3]>),

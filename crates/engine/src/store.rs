@@ -109,9 +109,10 @@ impl Grid {
 
 /// Store bytes one window of the scatter in [`Store::build`] writes: small enough that
 /// the windows being filled (one a thread) stay a small part of the page cache, whose
-/// dirty pages the kernel starts writing back at about a tenth of RAM (windows of 2 GiB
-/// at 300M points: 1.5 µs a point placed, with 200-360 MB/s written back meanwhile).
-/// Each window reads the cell array again (4 bytes a point).
+/// dirty pages the kernel starts writing back at about a tenth of RAM. At 300M points,
+/// windows of 2 GiB two at a time placed a point in 1.4-1.8 µs (scatter 246 s), 256 MiB
+/// ones in 96 s; a serial 2 GiB window ran with 200-360 MB/s written back. Each window
+/// reads the cell array again (4 bytes a point).
 const SCATTER_WINDOW_BYTES: usize = 256 << 20;
 
 /// The participating points binned by cell.
@@ -119,8 +120,8 @@ pub struct Store {
     /// The grid.
     pub grid: Grid,
     /// `start[c]..start[c+1]`: the store slots of cell c. A mapped scratch array beyond
-    /// 1 MiB (up to 2M cells, 16 MB: on the heap it made the heap grow with the cloud,
-    /// 23 MB at 2M points and 38 MB at 300M with SOR).
+    /// 1 MiB (up to 2^24 cells, 128 MB: on the heap it made the heap grow with the
+    /// cloud, 23 MB at 2M points and 38 MB at 300M with SOR).
     start: ScratchVec<u64>,
     x: ScratchVec<f64>,
     y: ScratchVec<f64>,
