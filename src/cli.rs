@@ -239,8 +239,12 @@ pub struct DenoiseArgs {
     #[arg(long)]
     pub map: Option<PathBuf>,
     /// No progress or summary on stderr.
-    #[arg(long, short)]
+    #[arg(long, short, conflicts_with = "verbose")]
     pub quiet: bool,
+    /// One line on stderr as each step ends (read, bin, each sweep, the shift regions,
+    /// each pass), with the seconds since the start: kept in logs, unlike the bars.
+    #[arg(long, short)]
+    pub verbose: bool,
     /// PLY to LAS/LAZ: write even when the LAS grid rounds coordinates by more than the input's own precision.
     #[arg(long)]
     pub allow_precision_loss: bool,
@@ -345,6 +349,7 @@ impl DenoiseArgs {
             plot: self.plot,
             map: self.map,
             quiet: self.quiet,
+            verbose: self.verbose,
             allow_mixed_crs: self.allow_mixed_crs,
         };
         cfg.validate()?;

@@ -219,6 +219,8 @@ pub struct Config {
     pub map: Option<PathBuf>,
     /// Silence progress and summary.
     pub quiet: bool,
+    /// Log each step on stderr as it ends, with the time since the start.
+    pub verbose: bool,
     /// Merge inputs whose coordinate reference systems differ.
     pub allow_mixed_crs: bool,
 }
@@ -248,6 +250,7 @@ impl Config {
             plot: None,
             map: None,
             quiet: false,
+            verbose: false,
             allow_mixed_crs: false,
         }
     }

@@ -6,13 +6,16 @@ use clap::Parser;
 use cli::{Cli, Command};
 use std::process::ExitCode;
 
-/// Progress bars on stderr (hidden when stderr is not a terminal, or with --quiet).
+/// Progress bars on stderr (hidden when stderr is not a terminal, or with --quiet), and
+/// with --verbose a line per step with the seconds since the start.
 struct Bars {
     bar: indicatif::ProgressBar,
+    /// The start of the run, when steps are logged.
+    log: Option<std::time::Instant>,
 }
 
 impl Bars {
-    fn new(quiet: bool) -> Bars {
+    fn new(quiet: bool, verbose: bool) -> Bars {
         use std::io::IsTerminal;
         let bar = if quiet || !std::io::stderr().is_terminal() {
             indicatif::ProgressBar::hidden()
@@ -26,7 +29,10 @@ impl Bars {
             .expect("valid template")
             .progress_chars("=> "),
         );
-        Bars { bar }
+        Bars {
+            bar,
+            log: verbose.then(std::time::Instant::now),
+        }
     }
 }
 
@@ -41,6 +47,14 @@ impl pointsieve::Progress for Bars {
     }
     fn finish(&self) {
         self.bar.finish_and_clear();
+    }
+    fn log(&self, line: &str) {
+        if let Some(t0) = self.log {
+            let t = t0.elapsed().as_secs_f64();
+            // Above the bar when there is one; a plain line otherwise.
+            self.bar
+                .suspend(|| eprintln!("pointsieve: [{t:9.1} s] {line}"));
+        }
     }
 }
 
@@ -122,7 +136,7 @@ fn run(
     match cli.command {
         Command::Denoise(args) => {
             let cfg = (*args).into_config()?;
-            let bars = Bars::new(cfg.quiet);
+            let bars = Bars::new(cfg.quiet, cfg.verbose);
             let cx = pointsieve::RunContext {
                 cancel,
                 temps,

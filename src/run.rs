@@ -285,6 +285,9 @@ pub(crate) fn run_engine(
     };
     let grid_cells = store.grid.cells();
     let bin_seconds = t.elapsed().as_secs_f64();
+    cx.progress.log(&format!(
+        "binned {participating} points into {grid_cells} grid cells ({bin_seconds:.1} s)"
+    ));
 
     let diagonal = (extent[0] * extent[0] + extent[1] * extent[1] + extent[2] * extent[2]).sqrt();
     let opts = EngineOptions {
@@ -385,6 +388,10 @@ fn ingest(
     }
     cx.progress.finish();
     let participating = total - ignored;
+    cx.progress.log(&format!(
+        "read {total} points from {} input(s), {participating} taking part",
+        inputs.len()
+    ));
     if participating == 0 {
         lo = [0.0; 3];
         hi = [0.0; 3];
@@ -586,6 +593,11 @@ fn run_with_scratch(
     }
     cx.progress.finish();
     report.stage("write", t);
+    cx.progress.log(&format!(
+        "wrote {} output(s) ({:.1} s)",
+        staged.len(),
+        t.elapsed().as_secs_f64()
+    ));
     report.removed = engine
         .state()
         .iter()

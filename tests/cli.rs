@@ -899,3 +899,67 @@ fn synth_refuses_outputs_that_are_not_las() {
         assert!(!out.exists(), "{name}: nothing may be written");
     }
 }
+
+/// `--verbose` logs each step as it ends even when stderr is a pipe (as in a batch
+/// job's log), with the seconds since the start, one `pass N:` line per sweep and per
+/// region run; the output is the same as without it; `--quiet --verbose` is refused.
+#[test]
+fn verbose_logs_each_step_and_changes_nothing() {
+    let t = TempDir::new("verbose");
+    let input = synth(&t, "scene", 20_000, 5);
+    let (a, b) = (t.join("a.las"), t.join("b.las"));
+    let i = input.to_str().unwrap();
+    let args = [
+        "--threshold",
+        "paper",
+        "--memory",
+        "16MiB",
+        "--chunk-points",
+        "4000",
+    ];
+    let mut v = vec!["denoise", i, "-o", a.to_str().unwrap(), "-v"];
+    v.extend(args);
+    let out = ok(&v);
+    let err = String::from_utf8_lossy(&out.stderr);
+    let lines: Vec<&str> = err
+        .lines()
+        .filter(|l| l.starts_with("pointsieve: ["))
+        .collect();
+    for want in [
+        "] read 20000 points from 1 input(s)",
+        "] binned ",
+        "] pass 1: k-NN sweep of ",
+        "] pass 1: graph up to date: ",
+        "] pass 1: shifts of ",
+        "] pass 1 (shift) done: ",
+        "] wrote 1 output(s)",
+    ] {
+        assert!(
+            lines.iter().any(|l| l.contains(want)),
+            "no line with {want:?} in:\n{err}"
+        );
+    }
+    // Times since the start never go back.
+    let times: Vec<f64> = lines
+        .iter()
+        .map(|l| {
+            let s = &l["pointsieve: [".len()..l.find(" s]").unwrap()];
+            s.trim().parse::<f64>().unwrap()
+        })
+        .collect();
+    assert!(times.windows(2).all(|w| w[0] <= w[1]), "{times:?}");
+    // Several chunks: the regions line reports the closure's overhead.
+    assert!(err.contains("loaded/alive "), "{err}");
+    let mut q = vec!["denoise", i, "-o", b.to_str().unwrap(), "-q"];
+    q.extend(args);
+    let quiet = ok(&q);
+    assert!(
+        quiet.stderr.is_empty(),
+        "{}",
+        String::from_utf8_lossy(&quiet.stderr)
+    );
+    assert_eq!(std::fs::read(&a).unwrap(), std::fs::read(&b).unwrap());
+    let both = run(&["denoise", i, "-o", b.to_str().unwrap(), "-q", "-v"]);
+    assert_eq!(both.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&both.stderr).contains("--verbose"));
+}

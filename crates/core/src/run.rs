@@ -14,6 +14,10 @@ pub trait Progress: Sync {
     fn inc(&self, n: u64);
     /// The current stage is done.
     fn finish(&self);
+    /// One line about a step that just ended (read, bin, a sweep, the regions, a pass),
+    /// for a log that is kept when stderr is not a terminal (`--verbose`). Ignored by
+    /// default.
+    fn log(&self, _line: &str) {}
 }
 
 /// Progress that goes nowhere.

@@ -345,6 +345,10 @@ impl Engine {
         };
         progress.finish();
         pr.seconds = tp.elapsed().as_secs_f64();
+        progress.log(&format!(
+            "pass {pass} ({}) done: {} points, threshold {:.6}, removed {} ({:.1} s)",
+            pr.stage, pr.alive, pr.threshold, pr.removed, pr.seconds
+        ));
         Ok((pr, end))
     }
 
@@ -611,6 +615,11 @@ impl PassCx<'_> {
     /// True when the run only smooths (keep the smoothed positions, remove nothing).
     pub fn smooth_only(&self) -> bool {
         self.smooth_only
+    }
+
+    /// One line for the run's log ([`Progress::log`]), prefixed with the pass number.
+    pub fn log(&self, line: &str) {
+        self.progress.log(&format!("pass {}: {line}", self.pass));
     }
 
     /// Records a warning for the run's report.

@@ -42,6 +42,7 @@ pub fn for_each_chunk(
         // not: a loader blocked on the full channel then wakes up and ends. (Kept
         // outside, an error or Ctrl-C here left the scope waiting for it forever.)
         let rx = rx;
+        let t = std::time::Instant::now();
         let mut loaded = 0u64;
         for (c, idx) in rx.iter() {
             cancel.check()?;
@@ -50,6 +51,11 @@ pub fn for_each_chunk(
             loaded += c.len() as u64;
             f(&c, &idx)?;
         }
+        progress.log(&format!(
+            "pass {pass_no}: k-NN sweep of {} chunks, {loaded} points loaded with halos ({:.1} s)",
+            plan.len(),
+            t.elapsed().as_secs_f64()
+        ));
         Ok(loaded)
     })
 }

@@ -669,6 +669,9 @@ impl Detector for Shift {
         let eps = m1.mean(cx.fp());
         cx.report.eps = eps;
         self.eps = eps;
+        cx.log(&format!(
+            "graph up to date: {queries} k-NN lists computed, ε {eps:.6}"
+        ));
         if !cx.smooth_only() && self.clusters && self.phase == Phase::Clusters {
             // The cluster pass (first, once): blobs go before they bias m and σ.
             self.clusters = false;
@@ -694,6 +697,7 @@ impl Detector for Shift {
         } else {
             None
         };
+        let tr = std::time::Instant::now();
         let regions = shift_regions(cx, k, eps, self.p.steps() + 1);
         let keep = cx.smooth_only();
         let (p, work) = (&self.p, &mut self.work);
@@ -716,6 +720,12 @@ impl Detector for Shift {
         }
         cx.report.regions = stats.regions;
         cx.report.region_loaded = stats.loaded;
+        cx.log(&format!(
+            "shifts of {alive} points in {} region(s), loaded/alive {:.2} ({:.1} s)",
+            stats.regions,
+            stats.loaded as f64 / alive.max(1) as f64,
+            tr.elapsed().as_secs_f64()
+        ));
         let m2 = cx.reduce_graph("shift-scores", m2, self.p.steps() + 1)?;
         let (mean, sd) = (m2.mean(cx.fp()), m2.std_dev(cx.fp()));
         cx.report.mean = mean;
