@@ -18,8 +18,11 @@
 use crate::points::{Points, dist2};
 use rayon::prelude::*;
 
-/// Unique positions per leaf at most.
-const LEAF: usize = 16;
+/// Unique positions per leaf at most. A leaf's points search together, so larger leaves
+/// share more of the tree walk and scan more positions a visited leaf: on the 2M-point
+/// scene (SOR, k = 16, 6 interleaved runs each) 32 beat 8, 16, 48 and 64 (wall medians
+/// 4.0-4.1 s against 4.2-4.4 s for 16), and at 20M 43-44 s against 45-48 s.
+const LEAF: usize = 32;
 
 /// Leaves per parallel task.
 const TASK_LEAVES: usize = 32;
