@@ -351,14 +351,19 @@ def test_denoise_files_refuses_before_any_work(scene, tmp_path):
 
 def test_ctrl_c_stops_the_run_and_raises_keyboard_interrupt(tmp_path):
     """SIGINT during a run: the engine stops at its next chunk, its scratch folder is
-    removed, and the caller gets KeyboardInterrupt (the GIL is released meanwhile)."""
+    removed, and the caller gets KeyboardInterrupt (the GIL is released meanwhile).
+
+    The signal is sent once the run's scratch folder exists (the run has started), on a
+    cloud that takes several seconds: a fixed sleep of 1 s on 400k points raced the run,
+    which once finished first (regression of 2026-12-17, after the k-d tree's larger
+    leaves made it faster)."""
     import signal
     import sys
     import time
 
     script = f"""
 import sys, time, numpy as np, pointsieve as ps
-xyz = np.random.default_rng(0).random((400_000, 3)) * [100, 100, 1]
+xyz = np.random.default_rng(0).random((1_000_000, 3)) * [100, 100, 1]
 print("start", flush=True)
 t = time.monotonic()
 try:
@@ -369,7 +374,11 @@ except KeyboardInterrupt:
 """
     p = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
     assert p.stdout.readline().strip() == "start"
-    time.sleep(1.0)
+    deadline = time.monotonic() + 60
+    while not any(tmp_path.iterdir()):
+        assert time.monotonic() < deadline, "the run made no scratch folder in 60 s"
+        assert p.poll() is None, "the run ended before its scratch folder was seen"
+        time.sleep(0.01)
     p.send_signal(signal.SIGINT)
     out, _ = p.communicate(timeout=120)
     assert out.startswith("interrupted"), out
