@@ -353,16 +353,18 @@ def test_ctrl_c_stops_the_run_and_raises_keyboard_interrupt(tmp_path):
     """SIGINT during a run: the engine stops at its next chunk, its scratch folder is
     removed, and the caller gets KeyboardInterrupt (the GIL is released meanwhile).
 
-    The signal is sent once the run's scratch folder exists (the run has started), on a
-    cloud that takes several seconds: a fixed sleep of 1 s on 400k points raced the run,
-    which once finished first (regression of 2026-12-17, after the k-d tree's larger
-    leaves made it faster)."""
+    The child installs Python's SIGINT handler itself: started from a background job
+    (`./.ci/run &`), it inherits SIGINT ignored, and Python then installs none, so the
+    signal was lost and the run finished (regression of 2026-12-17). The signal is sent
+    once the run's scratch folder exists (the run has started) rather than after a fixed
+    sleep, on a cloud that takes several seconds."""
     import signal
     import sys
     import time
 
     script = f"""
-import sys, time, numpy as np, pointsieve as ps
+import signal, sys, time, numpy as np, pointsieve as ps
+signal.signal(signal.SIGINT, signal.default_int_handler)
 xyz = np.random.default_rng(0).random((1_000_000, 3)) * [100, 100, 1]
 print("start", flush=True)
 t = time.monotonic()
