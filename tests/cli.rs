@@ -948,8 +948,15 @@ fn verbose_logs_each_step_and_changes_nothing() {
         })
         .collect();
     assert!(times.windows(2).all(|w| w[0] <= w[1]), "{times:?}");
-    // Several chunks: the regions line reports the closure's overhead.
-    assert!(err.contains("loaded/alive "), "{err}");
+    // Regions smaller than the cloud (4000-point chunks): their closure loads more than
+    // the alive points, and the regions line says by how much.
+    let overhead: f64 = err
+        .split("loaded/alive ")
+        .nth(1)
+        .and_then(|r| r.split_whitespace().next())
+        .and_then(|v| v.parse().ok())
+        .unwrap_or_else(|| panic!("no loaded/alive figure in:\n{err}"));
+    assert!(overhead > 1.0, "loaded/alive {overhead} with small regions");
     let mut q = vec!["denoise", i, "-o", b.to_str().unwrap(), "-q"];
     q.extend(args);
     let quiet = ok(&q);
