@@ -222,3 +222,250 @@ fn bad_ply_inputs_exit_2_with_the_path() {
         assert!(!out.exists());
     }
 }
+
+/// A PLY with vertices (a grid and outliers above it), an `edge` element
+/// (`vertex1`, `vertex2`, `red`) and a `tristrips` element (a `vertex_indices` list with
+/// -1 restart marks), in `format`. Returns the vertex count.
+fn make_linked_ply(path: &std::path::Path, format: PlyFormat, edges: &[(i32, i32)]) -> usize {
+    let side = 40usize;
+    let n = side * side + 10;
+    let mut r = Lcg(11);
+    let mut pts = Vec::new();
+    for k in 0..n {
+        pts.push(if k < side * side {
+            [(k / side) as f32 * 0.1, (k % side) as f32 * 0.1, 0.0]
+        } else {
+            [
+                r.next() as f32 * 4.0,
+                r.next() as f32 * 4.0,
+                2.0 + r.next() as f32 * 2.0,
+            ]
+        });
+    }
+    let strips: [&[i32]; 2] = [&[0, 1, 2, -1, 3, 4, 5], &[n as i32 - 1, 0, 1]];
+    let mut b: Vec<u8> = format!(
+        "ply\nformat {} 1.0\nelement vertex {n}\nproperty float x\nproperty float y\n\
+         property float z\nelement edge {}\nproperty int vertex1\nproperty int vertex2\n\
+         property uchar red\nelement tristrips 2\nproperty list uchar int vertex_indices\n\
+         end_header\n",
+        format.ply_name(),
+        edges.len()
+    )
+    .into_bytes();
+    let big = format == PlyFormat::BinaryBigEndian;
+    let f32b = |v: f32| {
+        if big {
+            v.to_be_bytes()
+        } else {
+            v.to_le_bytes()
+        }
+    };
+    let i32b = |v: i32| {
+        if big {
+            v.to_be_bytes()
+        } else {
+            v.to_le_bytes()
+        }
+    };
+    for p in &pts {
+        if format == PlyFormat::Ascii {
+            b.extend_from_slice(format!("{} {} {}\n", p[0], p[1], p[2]).as_bytes());
+        } else {
+            p.iter().for_each(|&c| b.extend_from_slice(&f32b(c)));
+        }
+    }
+    for (e, &(v1, v2)) in edges.iter().enumerate() {
+        let red = (e % 256) as u8;
+        if format == PlyFormat::Ascii {
+            b.extend_from_slice(format!("{v1} {v2} {red}\n").as_bytes());
+        } else {
+            b.extend_from_slice(&i32b(v1));
+            b.extend_from_slice(&i32b(v2));
+            b.push(red);
+        }
+    }
+    for s in strips {
+        if format == PlyFormat::Ascii {
+            let items: Vec<String> = s.iter().map(|v| v.to_string()).collect();
+            b.extend_from_slice(format!("{} {}\n", s.len(), items.join(" ")).as_bytes());
+        } else {
+            b.push(s.len() as u8);
+            s.iter().for_each(|&v| b.extend_from_slice(&i32b(v)));
+        }
+    }
+    std::fs::write(path, b).unwrap();
+    n
+}
+
+/// The integers of a raw record of ints (edge: v1 v2 red; strip: count then items).
+fn raw_ints(format: PlyFormat, rec: &[u8], layout: &[usize]) -> Vec<i64> {
+    if format == PlyFormat::Ascii {
+        let s = std::str::from_utf8(rec).unwrap();
+        return s.split_whitespace().map(|t| t.parse().unwrap()).collect();
+    }
+    let big = format == PlyFormat::BinaryBigEndian;
+    let mut at = 0;
+    let mut out = Vec::new();
+    let mut sizes = layout.to_vec();
+    // A list: its count (1 byte) gives the number of 4-byte items that follow.
+    if sizes == [1] {
+        let c = rec[0] as usize;
+        sizes.extend(std::iter::repeat_n(4, c));
+    }
+    for s in sizes {
+        let mut a = [0u8; 4];
+        a[..s].copy_from_slice(&rec[at..at + s]);
+        if big {
+            a[..s].reverse();
+        }
+        out.push(if s == 4 {
+            i32::from_le_bytes(a) as i64
+        } else {
+            a[0] as i64
+        });
+        at += s;
+    }
+    out
+}
+
+// Regression: records of elements other than `face` that refer to vertices (an
+// `edge`'s vertex1/vertex2, a strip's vertex_indices) were copied unchanged when
+// vertices were removed, so they pointed at the wrong vertices.
+#[test]
+fn edges_and_strips_are_renumbered_when_vertices_go() {
+    let t = TempDir::new("ply-edges");
+    for format in [
+        PlyFormat::Ascii,
+        PlyFormat::BinaryLittleEndian,
+        PlyFormat::BinaryBigEndian,
+    ] {
+        let input = t.join(&format!("in-{}.ply", format.ply_name()));
+        let side = 40i32;
+        let nv = side * side + 10;
+        // Every vertex to its successor, and each outlier to the grid's first vertex.
+        let mut edges: Vec<(i32, i32)> = (0..nv - 1).map(|v| (v, v + 1)).collect();
+        edges.extend((side * side..nv).map(|v| (v, 0)));
+        let n = make_linked_ply(&input, format, &edges);
+        let out = t.join(&format!("out-{}.ply", format.ply_name()));
+        let o = ok(&[
+            "denoise",
+            input.to_str().unwrap(),
+            "-o",
+            out.to_str().unwrap(),
+        ]);
+        let (src, srecs) = vertices(&input);
+        let (dst, drecs) = vertices(&out);
+        assert_eq!(srecs.len(), n);
+        // Output vertex -> input vertex, by their (unique) coordinates.
+        let back: Vec<usize> = drecs
+            .iter()
+            .map(|r| srecs.iter().position(|s| s == r).expect("kept vertex"))
+            .collect();
+        let kept: std::collections::HashSet<usize> = back.iter().copied().collect();
+        assert!(n - kept.len() >= 5, "outliers removed ({})", n - kept.len());
+        let edge = 1;
+        let mut got = Vec::new();
+        dst.for_each_raw(edge, |_, rec| {
+            got.push(raw_ints(format, rec, &[4, 4, 1]));
+            Ok(())
+        })
+        .unwrap();
+        let want: Vec<(usize, (i32, i32))> = edges
+            .iter()
+            .copied()
+            .enumerate()
+            .filter(|(_, (a, b))| kept.contains(&(*a as usize)) && kept.contains(&(*b as usize)))
+            .collect();
+        assert_eq!(got.len(), want.len(), "{}", format.ply_name());
+        for (g, (e, (a, b))) in got.iter().zip(&want) {
+            assert_eq!(back[g[0] as usize], *a as usize, "vertex1 renumbered");
+            assert_eq!(back[g[1] as usize], *b as usize, "vertex2 renumbered");
+            assert_eq!(g[2], (*e % 256) as i64, "other properties kept");
+        }
+        let dropped = edges.len() - want.len();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(
+            err.contains(&format!(
+                "dropped {dropped} 'edge' records that lost a vertex"
+            )),
+            "{err}"
+        );
+        // The strip of grid vertices keeps its -1 mark; the one through an outlier goes.
+        let mut strips = Vec::new();
+        dst.for_each_raw(2, |_, rec| {
+            strips.push(raw_ints(format, rec, &[1]));
+            Ok(())
+        })
+        .unwrap();
+        assert_eq!(strips.len(), 1, "strip through a removed outlier dropped");
+        let s: Vec<i64> = strips[0][1..]
+            .iter()
+            .map(|&v| if v < 0 { v } else { back[v as usize] as i64 })
+            .collect();
+        assert_eq!(s, [0, 1, 2, -1, 3, 4, 5]);
+        // Other modes keep every record as it is (no vertex is removed).
+        let cls = t.join(&format!("cls-{}.ply", format.ply_name()));
+        ok(&[
+            "denoise",
+            input.to_str().unwrap(),
+            "-o",
+            cls.to_str().unwrap(),
+            "--mode",
+            "classify",
+            "-q",
+        ]);
+        let (cp, _) = vertices(&cls);
+        let mut m = 0;
+        cp.for_each_raw(edge, |_, _| {
+            m += 1;
+            Ok(())
+        })
+        .unwrap();
+        assert_eq!(m, edges.len());
+        drop(src);
+    }
+}
+
+#[test]
+fn an_edge_index_out_of_range_is_refused_before_writing() {
+    let t = TempDir::new("ply-edge-bad");
+    let input = t.join("in.ply");
+    let n = make_linked_ply(
+        &input,
+        PlyFormat::BinaryLittleEndian,
+        &[(0, 1), (2, 99_999)],
+    );
+    let out = t.join("out.ply");
+    let o = run(&[
+        "denoise",
+        input.to_str().unwrap(),
+        "-o",
+        out.to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("in.ply"), "{err}");
+    assert!(
+        err.contains(&format!(
+            "edge 1: 'vertex2' vertex index 99999 out of range ({n} vertices)"
+        )),
+        "{err}"
+    );
+    assert!(!out.exists(), "no output");
+    // A float vertex reference is refused when the header is read.
+    let fl = t.join("float.ply");
+    std::fs::write(
+        &fl,
+        "ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\n\
+         property float z\nelement edge 0\nproperty float vertex1\nproperty int vertex2\n\
+         end_header\n0 0 0\n",
+    )
+    .unwrap();
+    let o = run(&["denoise", fl.to_str().unwrap(), "-o", out.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("edge property 'vertex1' must have integer, not float"),
+        "{err}"
+    );
+}

@@ -602,7 +602,7 @@ fn each_raw(
     path: &Path,
     elem: usize,
     cx: &WriteCx,
-    mut f: impl FnMut(&[u8]) -> Result<()>,
+    mut f: impl FnMut(u64, &[u8]) -> Result<()>,
 ) -> Result<()> {
     let mut inner: Option<Error> = None;
     let r = p.for_each_raw(elem, |i, rec| {
@@ -611,7 +611,7 @@ fn each_raw(
         } else {
             Ok(())
         };
-        step.and_then(|_| f(rec)).map_err(|e| {
+        step.and_then(|_| f(i, rec)).map_err(|e| {
             inner = Some(e);
             String::from("stopped")
         })
@@ -648,9 +648,8 @@ fn ply_to_ply(job: &Job) -> Result<Written> {
     let rl_out: usize = props.iter().map(|q| q.ty.size()).sum();
     let n_out = output_count(src, base, mode, d);
     let n_v = p.vertex_count as usize;
-    // Faces: in remove mode, faces that lost a vertex are dropped (counted first).
-    let mut keep_faces = 0u64;
-    let mut dropped = 0u64;
+    // In remove mode, records that refer to a removed vertex (faces, edges) are
+    // dropped and the others renumbered: counted here, before the header is written.
     let remap: Option<Vec<u64>> = (mode == Mode::Remove).then(|| {
         let mut next = 0u64;
         (0..n_v)
@@ -664,20 +663,32 @@ fn ply_to_ply(job: &Job) -> Result<Written> {
             })
             .collect()
     });
-    p.for_each_face(|idx| {
-        if remap
-            .as_ref()
-            .is_some_and(|m| idx.iter().any(|&v| m[v as usize] == u64::MAX))
-        {
-            dropped += 1;
-        } else {
-            keep_faces += 1;
+    // Face indices are checked in every mode (one decoder for them).
+    p.for_each_face(|_| Ok(()))
+        .map_err(|m| Error::bad(src.path(), m))?;
+    // (element, records kept, records dropped) of each element renumbered.
+    let mut kept: Vec<(usize, u64, u64)> = Vec::new();
+    if let Some(m) = &remap {
+        let mut scratch = Vec::new();
+        for e in p.ref_elements() {
+            let (mut keep, mut drop) = (0u64, 0u64);
+            each_raw(p, src.path(), e, cx, |i, rec| {
+                match p.remap_record(e, rec, m, &mut scratch) {
+                    Ok(true) => keep += 1,
+                    Ok(false) => drop += 1,
+                    Err(msg) => {
+                        let at = format!("{} {i}: {msg}", p.element_name(e));
+                        return Err(Error::bad(src.path(), at));
+                    }
+                }
+                Ok(())
+            })?;
+            kept.push((e, keep, drop));
         }
-        Ok(())
-    })
-    .map_err(|m| Error::bad(src.path(), m))?;
+    }
     // Every element of the input, in order, with its properties and types.
-    let elements = p.out_elements(n_out, keep_faces);
+    let counts: Vec<(usize, u64)> = kept.iter().map(|&(e, k, _)| (e, k)).collect();
+    let elements = p.out_elements(n_out, &counts);
     let mut w = PlyOut::create(
         out,
         p.format,
@@ -704,10 +715,10 @@ fn ply_to_ply(job: &Job) -> Result<Written> {
     let mut face = Vec::new();
     for e in 0..p.element_len() {
         if e != p.vertex_element() {
-            let remap = remap.as_ref().filter(|_| p.face_element() == Some(e));
-            each_raw(p, src.path(), e, cx, |rec| match remap {
+            let remap = remap.as_ref().filter(|_| kept.iter().any(|k| k.0 == e));
+            each_raw(p, src.path(), e, cx, |_, rec| match remap {
                 Some(m) => {
-                    if p.remap_face(rec, m, &mut face)
+                    if p.remap_record(e, rec, m, &mut face)
                         .map_err(|m| Error::bad(src.path(), m))?
                     {
                         w.raw(&face)?;
@@ -750,9 +761,17 @@ fn ply_to_ply(job: &Job) -> Result<Written> {
     }
     let staged = w.finish()?;
     let mut notes = vec![];
-    if dropped > 0 {
+    for &(e, _, dropped) in &kept {
+        if dropped == 0 {
+            continue;
+        }
+        let what = if p.face_element() == Some(e) {
+            "faces".to_string()
+        } else {
+            format!("'{}' records", p.element_name(e))
+        };
         notes.push(format!(
-            "{}: dropped {dropped} faces that lost a vertex",
+            "{}: dropped {dropped} {what} that lost a vertex",
             out.display()
         ));
     }

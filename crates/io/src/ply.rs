@@ -10,9 +10,9 @@
 //! it again with its properties and types, and [`PlyInput::for_each_raw`] streams its
 //! records raw (binary bytes, or ascii lines) for a writer of the same format. Of the
 //! `face` element the `vertex_indices` (or `vertex_index`) list is also decoded
-//! ([`PlyInput::for_each_face`]) and can be renumbered in place
-//! ([`PlyInput::remap_face`]); a `face` element without such a list is treated like any
-//! other element.
+//! ([`PlyInput::for_each_face`]). Records that refer to vertices (the face list, an
+//! `edge`'s `vertex1`/`vertex2`, any other element's `vertex_indices` list) can be
+//! renumbered in place ([`PlyInput::remap_record`]) when vertices are removed.
 //!
 //! Nothing is allocated from a count in the file without first bounding it by the
 //! file size, and every malformed file gives an `Err(String)` naming what is wrong
@@ -240,6 +240,10 @@ pub struct PlyInput {
     vertex_elem: usize,
     /// (element index, property index) of the face index list.
     face: Option<(usize, usize)>,
+    /// Every element other than the vertices whose records refer to vertices, with
+    /// the referring properties (see [`is_vertex_ref`]): the face element's list and,
+    /// for example, an `edge` element's `vertex1` and `vertex2`. In element order.
+    refs: Vec<(usize, Vec<usize>)>,
     /// Offset and type of x, y, z in a normalised record.
     xyz: [(usize, ScalarType); 3],
     header_len: u64,
@@ -383,13 +387,20 @@ fn parse_header(lines: &mut Lines) -> Result<Header, String> {
                         clip(name)
                     ));
                 }
-                if elem.name == "face"
-                    && (name == "vertex_indices" || name == "vertex_index")
-                    && let Kind::List(_, it) = kind
+                if elem.name != "vertex"
+                    && is_vertex_ref(name, kind)
+                    && let Kind::Scalar(it) | Kind::List(_, it) = kind
                     && it.is_float()
                 {
+                    let what = if matches!(kind, Kind::List(..)) {
+                        "list"
+                    } else {
+                        "property"
+                    };
+                    let items = if what == "list" { " items" } else { "" };
                     return Err(format!(
-                        "line {n}: face list '{name}' must have integer items, not {}",
+                        "line {n}: {} {what} '{name}' must have integer{items}, not {}",
+                        clip(&elem.name),
                         it.ply_name()
                     ));
                 }
@@ -524,6 +535,23 @@ impl PlyInput {
                     })
                     .map(|fp| (fe, fp))
             });
+        let refs = h
+            .elements
+            .iter()
+            .enumerate()
+            .filter(|&(i, _)| i != vertex_elem)
+            .filter_map(|(i, e)| {
+                let ps: Vec<usize> = if face.is_some_and(|(fe, _)| fe == i) {
+                    vec![face.map_or(0, |(_, fp)| fp)]
+                } else {
+                    (e.props.iter().enumerate())
+                        .filter(|(_, p)| is_vertex_ref(&p.name, p.kind))
+                        .map(|(pi, _)| pi)
+                        .collect()
+                };
+                (!ps.is_empty()).then_some((i, ps))
+            })
+            .collect();
         check_body(&h, file_len)?;
         Ok(PlyInput {
             format: h.format,
@@ -535,6 +563,7 @@ impl PlyInput {
             path: path.to_path_buf(),
             vertex_elem,
             face,
+            refs,
             xyz,
             header_len: h.len,
             header_lines: h.lines,
@@ -655,9 +684,9 @@ impl PlyInput {
 
     /// The header's elements as an output would declare them, in order: the vertex
     /// element (its lines come from the writer's properties) with `vertex_count`, the
-    /// face element with `face_count` (if there is a face list), every other element
-    /// as it is, with its properties and their types.
-    pub fn out_elements(&self, vertex_count: u64, face_count: u64) -> Vec<OutElement> {
+    /// elements listed in `counts` (element index, records kept) with those counts,
+    /// every other element as it is, with its properties and their types.
+    pub fn out_elements(&self, vertex_count: u64, counts: &[(usize, u64)]) -> Vec<OutElement> {
         self.elements
             .iter()
             .enumerate()
@@ -682,11 +711,10 @@ impl PlyInput {
                         ),
                     };
                 }
-                let count = if self.face.is_some_and(|(fe, _)| fe == i) {
-                    face_count
-                } else {
-                    e.count
-                };
+                let count = counts
+                    .iter()
+                    .find(|&&(ce, _)| ce == i)
+                    .map_or(e.count, |&(_, c)| c);
                 OutElement {
                     name: e.name.clone(),
                     count,
@@ -714,6 +742,19 @@ impl PlyInput {
     /// Index of the face element with a `vertex_indices` or `vertex_index` list.
     pub fn face_element(&self) -> Option<usize> {
         self.face.map(|(fe, _)| fe)
+    }
+
+    /// The elements whose records refer to vertices (renumbered by
+    /// [`PlyInput::remap_record`] when vertices are removed), in element order: the
+    /// face element and any other with an integer `vertex<digits>` property (an
+    /// `edge`'s `vertex1`, `vertex2`) or a `vertex_indices`/`vertex_index` list.
+    pub fn ref_elements(&self) -> impl Iterator<Item = usize> + '_ {
+        self.refs.iter().map(|(e, _)| *e)
+    }
+
+    /// Name of element `elem`.
+    pub fn element_name(&self, elem: usize) -> &str {
+        &self.elements[elem].name
     }
 
     /// One line per element for `info`: name, count and properties with their types.
@@ -814,17 +855,34 @@ impl PlyInput {
         Ok(())
     }
 
-    /// A face record (as [`PlyInput::for_each_raw`] gives it) with its vertex list
-    /// renumbered by `map` (`u64::MAX`: the vertex is gone), into `out` in the same
-    /// format and types. False (and `out` unspecified) if the face lost a vertex.
-    pub fn remap_face(&self, rec: &[u8], map: &[u64], out: &mut Vec<u8>) -> Result<bool, String> {
-        let Some((fe, fp)) = self.face else {
-            return Err("no face list".into());
-        };
-        let e = &self.elements[fe];
-        let new = |v: i64| -> Option<u64> {
-            let m = *map.get(usize::try_from(v).ok()?)?;
-            (m != u64::MAX).then_some(m)
+    /// A record of element `elem` (as [`PlyInput::for_each_raw`] gives it) with its
+    /// vertex references renumbered by `map` (`u64::MAX`: the vertex is gone), into
+    /// `out` in the same format and types. `Ok(false)` (and `out` unspecified) if the
+    /// record lost a vertex; an element without references is copied. An index outside
+    /// `map` is an error, except -1 inside a list (a strip's restart mark), kept.
+    pub fn remap_record(
+        &self,
+        elem: usize,
+        rec: &[u8],
+        map: &[u64],
+        out: &mut Vec<u8>,
+    ) -> Result<bool, String> {
+        let e = &self.elements[elem];
+        let none: &[usize] = &[];
+        let refs = (self.refs.iter().find(|(re, _)| *re == elem)).map_or(none, |(_, ps)| ps);
+        // Some(new index), None if the vertex is gone; -1 in a list stays -1.
+        let new = |v: i64, pi: usize, list: bool| -> Result<Option<i64>, String> {
+            if list && v == -1 {
+                return Ok(Some(-1));
+            }
+            match usize::try_from(v).ok().and_then(|i| map.get(i)) {
+                Some(&m) => Ok((m != u64::MAX).then_some(m as i64)),
+                None => Err(format!(
+                    "'{}' vertex index {v} out of range ({} vertices)",
+                    clip(&e.props[pi].name),
+                    map.len()
+                )),
+            }
         };
         out.clear();
         if self.format == PlyFormat::Ascii {
@@ -832,8 +890,13 @@ impl PlyInput {
             let mut toks = s.split_ascii_whitespace();
             let mut words: Vec<String> = Vec::new();
             for (pi, p) in e.props.iter().enumerate() {
+                let is_ref = refs.contains(&pi);
                 let mut next = || toks.next().ok_or("too few values".to_string());
                 match p.kind {
+                    Kind::Scalar(_) if is_ref => match new(parse_int(next()?)?, pi, false)? {
+                        Some(m) => words.push(m.to_string()),
+                        None => return Ok(false),
+                    },
                     Kind::Scalar(_) => words.push(next()?.to_string()),
                     Kind::List(..) => {
                         let c = next()?;
@@ -841,8 +904,8 @@ impl PlyInput {
                         let c = parse_int(c)?;
                         for _ in 0..c.max(0) {
                             let t = next()?;
-                            if pi == fp {
-                                match new(parse_int(t)?) {
+                            if is_ref {
+                                match new(parse_int(t)?, pi, true)? {
                                     Some(m) => words.push(m.to_string()),
                                     None => return Ok(false),
                                 }
@@ -859,30 +922,44 @@ impl PlyInput {
         let big = self.format == PlyFormat::BinaryBigEndian;
         out.extend_from_slice(rec);
         let mut at = 0usize;
-        let short = || "face record shorter than its properties".to_string();
+        let short = || format!("{} record shorter than its properties", clip(&e.name));
+        // Renumbers the item of type `it` at `at` in place; false if its vertex is gone.
+        let put = |out: &mut Vec<u8>, at: usize, it: ScalarType, pi: usize, list: bool| {
+            let b = out.get_mut(at..at + it.size()).ok_or_else(short)?;
+            let Some(m) = new(int_at(b, it, big), pi, list)? else {
+                return Ok::<bool, String>(false);
+            };
+            // m is -1 or at most the old index, so it fits the item type.
+            let mut le = m.to_le_bytes();
+            if big {
+                le[..it.size()].reverse();
+            }
+            b.copy_from_slice(&le[..it.size()]);
+            Ok(true)
+        };
         for (pi, p) in e.props.iter().enumerate() {
+            let is_ref = refs.contains(&pi);
             match p.kind {
-                Kind::Scalar(t) => at += t.size(),
+                Kind::Scalar(t) => {
+                    if is_ref && !put(out, at, t, pi, false)? {
+                        return Ok(false);
+                    }
+                    at += t.size();
+                }
                 Kind::List(ct, it) => {
                     let c = int_at(rec.get(at..at + ct.size()).ok_or_else(short)?, ct, big);
                     at += ct.size();
                     for _ in 0..c.max(0) {
-                        let b = out.get_mut(at..at + it.size()).ok_or_else(short)?;
-                        if pi == fp {
-                            let Some(m) = new(int_at(b, it, big)) else {
-                                return Ok(false);
-                            };
-                            // m is at most the old index, so it fits the item type.
-                            let mut le = (m as i64).to_le_bytes();
-                            if big {
-                                le[..it.size()].reverse();
-                            }
-                            b.copy_from_slice(&le[..it.size()]);
+                        if is_ref && !put(out, at, it, pi, true)? {
+                            return Ok(false);
                         }
                         at += it.size();
                     }
                 }
             }
+        }
+        if at > rec.len() {
+            return Err(short());
         }
         Ok(true)
     }
@@ -1073,6 +1150,18 @@ fn int_at(b: &[u8], ty: ScalarType, big: bool) -> i64 {
         ScalarType::I32 => i64::from(i32::from_le_bytes([b0, b1, b2, b3])),
         ScalarType::U32 => i64::from(u32::from_le_bytes([b0, b1, b2, b3])),
         ScalarType::F32 | ScalarType::F64 => value_f64(a, ty) as i64,
+    }
+}
+
+/// Whether a property of an element other than the vertices refers to vertices: a
+/// scalar named `vertex` and digits (the PLY edge's `vertex1`, `vertex2`) or a list
+/// named `vertex_indices` or `vertex_index` (faces, strips).
+fn is_vertex_ref(name: &str, kind: Kind) -> bool {
+    match kind {
+        Kind::Scalar(_) => name
+            .strip_prefix("vertex")
+            .is_some_and(|d| !d.is_empty() && d.bytes().all(|b| b.is_ascii_digit())),
+        Kind::List(..) => name == "vertex_indices" || name == "vertex_index",
     }
 }
 
