@@ -143,7 +143,7 @@ pub(crate) fn open_inputs(
     }
     // Headers are known now: refuse what the outputs cannot hold before any work.
     for (i, out) in inputs.iter().zip(&plan.outputs) {
-        output::check_output(i, out)?;
+        output::check_output(i, out, cfg.output.mode)?;
     }
     if cfg.output.mode == Mode::Classify && cfg.output.class > 31 {
         for (i, out) in inputs.iter().zip(&plan.outputs) {

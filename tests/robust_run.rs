@@ -105,6 +105,52 @@ fn las_score_output_runs_again() {
     }
 }
 
+/// Regression: `--mode score` on a LAS whose `sieve_shift` field has another type did
+/// the whole run and only refused when it came to write the output.
+#[test]
+fn las_score_fields_of_another_type_are_refused_before_any_work() {
+    let t = TempDir::new("las-rescore-bad");
+    let input = t.join("plane.las");
+    plane(&input);
+    let s = t.join("s.las");
+    assert!(
+        denoise(&[&input], &s, &["--mode", "score", "-q"])
+            .status
+            .success()
+    );
+    // The descriptor's data type (2 bytes before its name): f32 (9) becomes u32 (5),
+    // the same size, so the file stays a valid LAS.
+    let mut b = std::fs::read(&s).unwrap();
+    let at = b.windows(11).position(|w| w == b"sieve_shift").unwrap();
+    assert_eq!(b[at - 2], 9);
+    b[at - 2] = 5;
+    let bad = t.join("bad.las");
+    std::fs::write(&bad, &b).unwrap();
+    let out = t.join("o.las");
+    for ext in ["las", "laz", "copc.laz"] {
+        let out = t.join(&format!("o.{ext}"));
+        let o = denoise(&[&bad], &out, &["--mode", "score", "-v"]);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(2), "{err}");
+        assert!(err.contains("bad.las"), "{err}");
+        assert!(err.contains("sieve_shift (u32)"), "{err}");
+        assert!(
+            !err.contains("] read "),
+            "refused before any point is read: {err}"
+        );
+        assert!(!out.exists());
+    }
+    // A PLY output carries no extra bytes; other modes write the fields as 0.
+    let ply = t.join("o.ply");
+    assert!(
+        denoise(&[&bad], &ply, &["--mode", "score", "-q"])
+            .status
+            .success()
+    );
+    let o = denoise(&[&bad], &out, &["--mode", "remove", "-q"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+}
+
 /// Regression: SIGKILL left `.pointsieve-scratch-PID` and `.NAME.pointsieve-PID.tmp`
 /// behind and later runs neither removed nor mentioned them.
 #[test]

@@ -223,10 +223,18 @@ pub fn write(
     }
 }
 
-/// Refuses, before any work, an input whose output `out` cannot be written: a COPC
-/// output of an input whose CRS is given only as GeoTIFF keys (COPC's point formats
-/// need WKT, and converting needs a CRS database).
-pub fn check_output(src: &Source, out: &Path) -> Result<()> {
+/// Refuses, before any work, an input whose output `out` cannot be written in `mode`: a
+/// COPC output of an input whose CRS is given only as GeoTIFF keys (COPC's point formats
+/// need WKT, and converting needs a CRS database), or of 2^32 points or more; a score
+/// output of a LAS whose `sieve_*` extra bytes cannot be updated in place.
+pub fn check_output(src: &Source, out: &Path, mode: Mode) -> Result<()> {
+    if mode == Mode::Score
+        && matches!(Kind::of(out), Some(Kind::Las | Kind::Laz | Kind::Copc))
+        && let Source::Las(l) = src
+        && let Err(m) = extra_bytes::score_fields(l)
+    {
+        return Err(Error::bad(&l.path, m));
+    }
     if Kind::of(out) == Some(Kind::Copc) && src.count() >= u32::MAX as u64 {
         return Err(Error::bad(
             src.path(),
