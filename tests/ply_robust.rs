@@ -512,3 +512,35 @@ fn writer_errors_name_the_output() {
         assert!(!e.contains(".tmp"), "{e}");
     }
 }
+
+/// Regression: `--mode score` on a PLY whose `sieve_shift` is an integer wrote the
+/// scores truncated into it without a word.
+#[test]
+fn ply_score_fields_of_another_type_are_refused_before_any_work() {
+    let t = TempDir::new("ply-rescore-bad");
+    let mut body = String::new();
+    for i in 0..30 {
+        body.push_str(&format!("{} {} 0 0 0\n", i % 6, i / 6));
+    }
+    body.push_str("2 2 9 0 0\n");
+    let input = t.join("bad.ply");
+    std::fs::write(
+        &input,
+        format!(
+            "ply\nformat ascii 1.0\nelement vertex 31\nproperty float x\nproperty float y\n\
+             property float z\nproperty uchar sieve_shift\nproperty uchar sieve_pass\n\
+             end_header\n{body}"
+        ),
+    )
+    .unwrap();
+    let out = t.join("o.ply");
+    let o = denoise(&input, &out, "score");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(err.contains("bad.ply"), "{err}");
+    assert!(err.contains("sieve_shift uchar"), "{err}");
+    assert!(!out.exists());
+    // Other modes zero them, as for any earlier score output.
+    let o = denoise(&input, &out, "remove");
+    assert_eq!(o.status.code(), Some(0), "{}", String::from_utf8_lossy(&o.stderr));
+}

@@ -235,6 +235,32 @@ pub fn check_output(src: &Source, out: &Path, mode: Mode) -> Result<()> {
     {
         return Err(Error::bad(&l.path, m));
     }
+    // A PLY's earlier score fields are rewritten in place, in their own types.
+    if mode == Mode::Score
+        && Kind::of(out) == Some(Kind::Ply)
+        && let Source::Ply(p, path, _) = src
+    {
+        let ty = |n: &str| p.properties.iter().find(|q| q.name == n).map(|q| q.ty);
+        let shift_ok =
+            ty(SIEVE_SHIFT).is_none_or(|t| matches!(t, ScalarType::F32 | ScalarType::F64));
+        let pass_ok =
+            ty(SIEVE_PASS).is_none_or(|t| !matches!(t, ScalarType::F32 | ScalarType::F64));
+        if !shift_ok || !pass_ok {
+            return Err(Error::bad(
+                path,
+                format!(
+                    "its {SIEVE_SHIFT}/{SIEVE_PASS} properties ({}) are not as an earlier \
+                     --mode score wrote them ({SIEVE_SHIFT} a float, {SIEVE_PASS} an integer): \
+                     they cannot hold the scores",
+                    [SIEVE_SHIFT, SIEVE_PASS]
+                        .iter()
+                        .filter_map(|n| ty(n).map(|t| format!("{n} {}", t.ply_name())))
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                ),
+            ));
+        }
+    }
     if Kind::of(out) == Some(Kind::Copc) && src.count() >= u32::MAX as u64 {
         return Err(Error::bad(
             src.path(),
