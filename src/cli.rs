@@ -248,6 +248,9 @@ pub struct DenoiseArgs {
     /// PLY to LAS/LAZ: write even when the LAS grid rounds coordinates by more than the input's own precision.
     #[arg(long)]
     pub allow_precision_loss: bool,
+    /// PLY to LAS/LAZ/COPC: the coordinate step (scale) of the LAS written, e.g. 0.001 for millimetres; its rounding is taken as asked (reported, not refused) [default: the finest power of ten that fits the data, refused if it rounds by more than the input's own precision]
+    #[arg(long, value_name = "STEP")]
+    pub las_scale: Option<f64>,
     /// Merge inputs whose coordinate reference systems differ (no reprojection is done).
     #[arg(long)]
     pub allow_mixed_crs: bool,
@@ -331,6 +334,7 @@ impl DenoiseArgs {
                 mode,
                 class: self.class,
                 allow_precision_loss: self.allow_precision_loss,
+                las_scale: self.las_scale,
                 format: self.format.map(|f| match f {
                     FormatArg::Las => config::Kind::Las,
                     FormatArg::Laz => config::Kind::Laz,

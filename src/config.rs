@@ -185,6 +185,9 @@ pub struct Output {
     /// PLY to LAS/LAZ: write even when the LAS grid rounds coordinates by more than the
     /// input's own precision.
     pub allow_precision_loss: bool,
+    /// PLY to LAS/LAZ/COPC: the LAS coordinate step to write (None: the finest power of
+    /// ten that fits the data, checked against the input's own precision).
+    pub las_scale: Option<f64>,
     /// With `-o DIR`: every output in this format, named after its input's stem (None:
     /// each output keeps its input's file name, and so its format).
     pub format: Option<Kind>,
@@ -237,6 +240,7 @@ impl Config {
                 mode: Mode::Remove,
                 class: 7,
                 allow_precision_loss: false,
+                las_scale: None,
                 format: None,
             },
             params,
@@ -262,6 +266,14 @@ impl Config {
             return Err(Error::Config("no input files given".into()));
         }
         check_resources(self.threads, self.memory, self.chunk_points)?;
+        if let Some(s) = self.output.las_scale
+            && !(1e-9..=1e6).contains(&s)
+        {
+            return Err(Error::Config(format!(
+                "--las-scale {s}: the LAS coordinate step must be between 1e-9 and 1e6 \
+                 (e.g. 0.001 for millimetres)"
+            )));
+        }
         if self.output.mode == Mode::Smooth && !matches!(self.params.method, Method::Shift(_)) {
             return Err(Error::Config("--mode smooth needs --method shift".into()));
         }

@@ -145,6 +145,17 @@ pub(crate) fn open_inputs(
     for (i, out) in inputs.iter().zip(&plan.outputs) {
         output::check_output(i, out, cfg.output.mode)?;
     }
+    let converted = |(i, out): (&Source, &PathBuf)| {
+        matches!(i, Source::Ply(..))
+            && matches!(Kind::of(out), Some(Kind::Las | Kind::Laz | Kind::Copc))
+    };
+    if cfg.output.las_scale.is_some() && !inputs.iter().zip(&plan.outputs).any(converted) {
+        return Err(Error::Config(
+            "--las-scale applies to PLY inputs written as LAS, LAZ or COPC; LAS and LAZ \
+             inputs keep their own scale (their records are copied as they are)"
+                .into(),
+        ));
+    }
     if cfg.output.mode == Mode::Classify && cfg.output.class > 31 {
         for (i, out) in inputs.iter().zip(&plan.outputs) {
             let fmt = match i {
@@ -573,6 +584,7 @@ fn run_with_scratch(
         progress: cx.progress,
         temps: &cx.temps,
         allow_precision_loss: cfg.output.allow_precision_loss,
+        las_scale: cfg.output.las_scale,
     };
     let mut staged: Vec<Staged> = Vec::with_capacity(plan.outputs.len() + 2);
     let mut base = 0usize;

@@ -1440,6 +1440,7 @@ pub fn write(
         progress: cx.progress,
         temps: &cx.temps,
         allow_precision_loss: cfg.output.allow_precision_loss,
+        las_scale: cfg.output.las_scale,
     };
     let mut staged = Vec::new();
     let mut done = Vec::new();

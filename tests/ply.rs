@@ -469,3 +469,74 @@ fn an_edge_index_out_of_range_is_refused_before_writing() {
         "{err}"
     );
 }
+
+#[test]
+fn las_scale_sets_the_step_of_a_ply_converted_to_las() {
+    let t = TempDir::new("ply-las-scale");
+    let input = t.join("in.ply");
+    make_linked_ply(&input, PlyFormat::BinaryLittleEndian, &[]);
+    let (_, v) = vertices(&input);
+    let p = PlyInput::open(&input).unwrap();
+    for ext in ["las", "laz"] {
+        let out = t.join(&format!("o.{ext}"));
+        let o = ok(&[
+            "denoise",
+            input.to_str().unwrap(),
+            "-o",
+            out.to_str().unwrap(),
+            "--mode",
+            "classify",
+            "--las-scale",
+            "0.01",
+        ]);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(err.contains("scale 1e-2"), "{err}");
+        assert!(err.contains("--las-scale"), "{err}");
+        let (l, recs) = records(&out);
+        assert_eq!(l.header.scale, [0.01; 3]);
+        assert_eq!(recs.len(), v.len());
+        for (r, pv) in recs.iter().zip(&v) {
+            let q = l.header.format.xyz(r);
+            let c = p.xyz(pv);
+            for k in 0..3 {
+                let back = q[k] as f64 * l.header.scale[k] + l.header.offset[k];
+                assert!((back - c[k]).abs() <= 0.005 + 1e-9, "within half a step");
+            }
+        }
+    }
+    let out = t.join("bad.las");
+    // Too fine for the extent (about 4 units: 4e10 steps), and not a step at all.
+    for (scale, want) in [
+        ("1e-9", "needs more than 2^31 steps"),
+        ("-1", "between 1e-9"),
+    ] {
+        let o = run(&[
+            "denoise",
+            input.to_str().unwrap(),
+            "-o",
+            out.to_str().unwrap(),
+            &format!("--las-scale={scale}"),
+        ]);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(2), "{err}");
+        assert!(err.contains(want), "{err}");
+        assert!(!out.exists());
+    }
+    // A LAS input keeps its own scale: the flag would be ignored, so it is refused.
+    let las = t.join("o.las");
+    let o = run(&[
+        "denoise",
+        las.to_str().unwrap(),
+        "-o",
+        out.to_str().unwrap(),
+        "--las-scale",
+        "0.01",
+    ]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("LAS and LAZ inputs keep their own scale"),
+        "{err}"
+    );
+    assert!(!out.exists());
+}

@@ -542,5 +542,10 @@ fn ply_score_fields_of_another_type_are_refused_before_any_work() {
     assert!(!out.exists());
     // Other modes zero them, as for any earlier score output.
     let o = denoise(&input, &out, "remove");
-    assert_eq!(o.status.code(), Some(0), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(
+        o.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
 }

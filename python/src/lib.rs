@@ -390,6 +390,7 @@ fn denoise_files<'py>(
         })?;
     }
     cfg.output.allow_precision_loss = o.bool(&["allow_precision_loss"])?.unwrap_or(false);
+    cfg.output.las_scale = o.f64(&["las_scale"])?;
     cfg.ignore_classes = o.classes(&["ignore_class"])?;
     cfg.include_withheld = o.bool(&["include_withheld"])?.unwrap_or(false);
     cfg.truth_classes = o.classes(&["truth_class"])?;

@@ -57,6 +57,9 @@ pub struct WriteCx<'a> {
     /// PLY to LAS/LAZ: write even when rounding to the LAS grid loses more than the
     /// input's own precision (`--allow-precision-loss`).
     pub allow_precision_loss: bool,
+    /// PLY to LAS/LAZ/COPC: the LAS coordinate step asked for (`--las-scale`); None:
+    /// the finest power of ten that fits the data.
+    pub las_scale: Option<f64>,
 }
 
 /// Bytes `--mode score` appends to every LAS record: sieve_shift (f32) and sieve_pass (u8).
@@ -976,12 +979,29 @@ fn ply_to_las(job: &Job, kind: Kind) -> Result<Written> {
         hi = [0.0; 3];
     }
     let extent = (0..3).map(|a| hi[a] - lo[a]).fold(0.0f64, f64::max);
-    // The finest power-of-ten step that keeps the extent within ±2³⁰ steps, at most 1 mm
-    // for objects in metres and at least 1e-9.
-    let mut scale = 1e-9f64;
-    while extent / scale > (1u64 << 30) as f64 {
-        scale *= 10.0;
-    }
+    // The step asked for, or the finest power of ten that keeps the extent within 2³⁰
+    // steps (at least 1e-9).
+    let scale = match cx.las_scale {
+        Some(s) => {
+            // Quantised from the minimum corner: 0..=extent/s must fit LAS's i32.
+            if extent / s >= i32::MAX as f64 {
+                return Err(Error::Config(format!(
+                    "{}: --las-scale {s:e} is too fine for {}: its extent of {extent:.6} \
+                     needs more than 2^31 steps (LAS coordinates are 32-bit integers)",
+                    out.display(),
+                    src.path().display()
+                )));
+            }
+            s
+        }
+        None => {
+            let mut scale = 1e-9f64;
+            while extent / scale > (1u64 << 30) as f64 {
+                scale *= 10.0;
+            }
+            scale
+        }
+    };
     let offset = lo.map(|v| {
         if v.is_finite() {
             (v / scale).floor() * scale
@@ -1013,8 +1033,10 @@ fn ply_to_las(job: &Job, kind: Kind) -> Result<Written> {
         }
     }
     let max_err = err.iter().fold(0.0f64, |m, &e| m.max(e));
+    // A step the user chose is taken with its rounding (reported in the note).
     if let Some((a, allowed)) = worst
         && !cx.allow_precision_loss
+        && cx.las_scale.is_none()
     {
         return Err(Error::Config(format!(
             "{}: converting {} to LAS at scale {scale:e} would round {} by up to {:.3e}, more \
@@ -1115,15 +1137,20 @@ fn ply_to_las(job: &Job, kind: Kind) -> Result<Written> {
         None => format!("LAS 1.2 point format {fmt}"),
     };
     let mut notes = vec![format!(
-        "{}: PLY converted to {target}: scale {scale:e}, offset [{:.6}, {:.6}, {:.6}] (picked from the data written); largest rounding error {max_err:.3e}{}",
+        "{}: PLY converted to {target}: scale {scale:e}, offset [{:.6}, {:.6}, {:.6}] ({}); largest rounding error {max_err:.3e}{}",
         out.display(),
         offset[0],
         offset[1],
         offset[2],
-        if worst.is_some() {
-            ", more than the input's own precision (--allow-precision-loss)"
+        if cx.las_scale.is_some() {
+            "scale from --las-scale, offset picked from the data written"
         } else {
-            ""
+            "picked from the data written"
+        },
+        match (worst.is_some(), cx.las_scale.is_some()) {
+            (true, true) => ", more than the input's own precision (--las-scale)",
+            (true, false) => ", more than the input's own precision (--allow-precision-loss)",
+            _ => "",
         }
     )];
     if kind == Kind::Copc {
