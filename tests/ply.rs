@@ -397,12 +397,20 @@ fn edges_and_strips_are_renumbered_when_vertices_go() {
             Ok(())
         })
         .unwrap();
-        assert_eq!(strips.len(), 1, "strip through a removed outlier dropped");
-        let s: Vec<i64> = strips[0][1..]
+        assert_eq!(strips.len(), 2, "strips are kept");
+        let s: Vec<Vec<i64>> = strips
             .iter()
-            .map(|&v| if v < 0 { v } else { back[v as usize] as i64 })
+            .map(|st| {
+                assert_eq!(st[0] as usize, st.len() - 1, "list count rewritten");
+                (st[1..].iter())
+                    .map(|&v| if v < 0 { v } else { back[v as usize] as i64 })
+                    .collect()
+            })
             .collect();
-        assert_eq!(s, [0, 1, 2, -1, 3, 4, 5]);
+        assert_eq!(s[0], [0, 1, 2, -1, 3, 4, 5]);
+        // The outlier that started the second strip is gone, and no mark is left.
+        assert!(!kept.contains(&(n - 1)), "the last outlier is removed");
+        assert_eq!(s[1], [0, 1]);
         // Other modes keep every record as it is (no vertex is removed).
         let cls = t.join(&format!("cls-{}.ply", format.ply_name()));
         ok(&[
@@ -465,7 +473,7 @@ fn an_edge_index_out_of_range_is_refused_before_writing() {
     assert_eq!(o.status.code(), Some(2));
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(
-        err.contains("edge property 'vertex1' must have integer, not float"),
+        err.contains("edge property 'vertex1' must be of an integer type, not float"),
         "{err}"
     );
 }

@@ -700,27 +700,44 @@ fn ply_to_ply(job: &Job) -> Result<Written> {
             })
             .collect()
     });
-    // Face indices are checked in every mode (one decoder for them).
-    p.for_each_face(|_| Ok(()))
-        .map_err(|m| Error::bad(src.path(), m))?;
     // (element, records kept, records dropped) of each element renumbered.
     let mut kept: Vec<(usize, u64, u64)> = Vec::new();
+    // Face indices are checked in every mode (one decoder for them) and, in remove
+    // mode, the faces that lost a vertex counted.
+    let (mut keep_faces, mut lost_faces) = (0u64, 0u64);
+    p.for_each_face(|idx| {
+        if remap
+            .as_ref()
+            .is_some_and(|m| idx.iter().any(|&v| m[v as usize] == u64::MAX))
+        {
+            lost_faces += 1;
+        } else {
+            keep_faces += 1;
+        }
+        Ok(())
+    })
+    .map_err(|m| Error::bad(src.path(), m))?;
     if let Some(m) = &remap {
+        if let Some(fe) = p.face_element() {
+            kept.push((fe, keep_faces, lost_faces));
+        }
+        // The other elements that refer to vertices: every index checked, and the
+        // records that will be dropped (edges that lost a vertex) counted.
         let mut scratch = Vec::new();
-        for e in p.ref_elements() {
-            let (mut keep, mut drop) = (0u64, 0u64);
+        for e in p.ref_elements().filter(|&e| p.face_element() != Some(e)) {
+            let (mut keep, mut lost) = (0u64, 0u64);
             each_raw(p, src.path(), e, cx, |i, rec| {
                 match p.remap_record(e, rec, m, &mut scratch) {
                     Ok(true) => keep += 1,
-                    Ok(false) => drop += 1,
+                    Ok(false) => lost += 1,
                     Err(msg) => {
-                        let at = format!("{} {i}: {msg}", p.element_name(e));
-                        return Err(Error::bad(src.path(), at));
+                        let name = p.element_name(e).chars().take(40).collect::<String>();
+                        return Err(Error::bad(src.path(), format!("{name} {i}: {msg}")));
                     }
                 }
                 Ok(())
             })?;
-            kept.push((e, keep, drop));
+            kept.push((e, keep, lost));
         }
     }
     // Every element of the input, in order, with its properties and types.
@@ -805,7 +822,8 @@ fn ply_to_ply(job: &Job) -> Result<Written> {
         let what = if p.face_element() == Some(e) {
             "faces".to_string()
         } else {
-            format!("'{}' records", p.element_name(e))
+            let name = p.element_name(e).chars().take(40).collect::<String>();
+            format!("'{name}' records")
         };
         notes.push(format!(
             "{}: dropped {dropped} {what} that lost a vertex",
@@ -984,7 +1002,8 @@ fn ply_to_las(job: &Job, kind: Kind) -> Result<Written> {
     let scale = match cx.las_scale {
         Some(s) => {
             // Quantised from the minimum corner: 0..=extent/s must fit LAS's i32.
-            if extent / s >= i32::MAX as f64 {
+            // (+1: the offset is floored to a step, which can add one.)
+            if extent / s + 1.0 >= i32::MAX as f64 {
                 return Err(Error::Config(format!(
                     "{}: --las-scale {s:e} is too fine for {}: its extent of {extent:.6} \
                      needs more than 2^31 steps (LAS coordinates are 32-bit integers)",

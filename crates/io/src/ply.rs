@@ -393,13 +393,13 @@ fn parse_header(lines: &mut Lines) -> Result<Header, String> {
                     && it.is_float()
                 {
                     let what = if matches!(kind, Kind::List(..)) {
-                        "list"
+                        "list '{}' must have integer items"
                     } else {
-                        "property"
-                    };
-                    let items = if what == "list" { " items" } else { "" };
+                        "property '{}' must be of an integer type"
+                    }
+                    .replace("{}", &clip(name));
                     return Err(format!(
-                        "line {n}: {} {what} '{name}' must have integer{items}, not {}",
+                        "line {n}: {} {what}, not {}",
                         clip(&elem.name),
                         it.ply_name()
                     ));
@@ -541,8 +541,10 @@ impl PlyInput {
             .enumerate()
             .filter(|&(i, _)| i != vertex_elem)
             .filter_map(|(i, e)| {
-                let ps: Vec<usize> = if face.is_some_and(|(fe, _)| fe == i) {
-                    vec![face.map_or(0, |(_, fp)| fp)]
+                let ps: Vec<usize> = if let Some((fe, fp)) = face
+                    && fe == i
+                {
+                    vec![fp]
                 } else {
                     (e.props.iter().enumerate())
                         .filter(|(_, p)| is_vertex_ref(&p.name, p.kind))
@@ -857,9 +859,12 @@ impl PlyInput {
 
     /// A record of element `elem` (as [`PlyInput::for_each_raw`] gives it) with its
     /// vertex references renumbered by `map` (`u64::MAX`: the vertex is gone), into
-    /// `out` in the same format and types. `Ok(false)` (and `out` unspecified) if the
-    /// record lost a vertex; an element without references is copied. An index outside
-    /// `map` is an error, except -1 inside a list (a strip's restart mark), kept.
+    /// `out` in the same format and types. A record that loses a vertex: a face, or one
+    /// with a scalar reference (an edge), is dropped (`Ok(false)`, `out` unspecified);
+    /// in a strip's list (element name with `strip`) the vertex becomes a restart mark
+    /// -1 (the strip splits there; no leading, trailing or doubled marks); from any other
+    /// list (a `range_grid` cell) it is taken out. Every reference is checked: an index
+    /// outside `map` is an error, except -1 inside a list (a strip's restart mark), kept.
     pub fn remap_record(
         &self,
         elem: usize,
@@ -870,6 +875,8 @@ impl PlyInput {
         let e = &self.elements[elem];
         let none: &[usize] = &[];
         let refs = (self.refs.iter().find(|(re, _)| *re == elem)).map_or(none, |(_, ps)| ps);
+        let is_face = self.face.is_some_and(|(fe, _)| fe == elem);
+        let strip = e.name.contains("strip");
         // Some(new index), None if the vertex is gone; -1 in a list stays -1.
         let new = |v: i64, pi: usize, list: bool| -> Result<Option<i64>, String> {
             if list && v == -1 {
@@ -884,6 +891,38 @@ impl PlyInput {
                 )),
             }
         };
+        let mut lost = false;
+        let mut items: Vec<i64> = Vec::new();
+        // The new items of a reference list (in `items`), from the old ones; true if
+        // a face lost a vertex.
+        let relist = |old: &mut dyn Iterator<Item = Result<i64, String>>,
+                      pi: usize,
+                      items: &mut Vec<i64>|
+         -> Result<bool, String> {
+            items.clear();
+            let mut lost = false;
+            for v in old {
+                match new(v?, pi, true)? {
+                    Some(m) => items.push(m),
+                    None if is_face => lost = true,
+                    None if strip => items.push(-1),
+                    None => {}
+                }
+            }
+            if strip && !is_face {
+                let mut k = Vec::with_capacity(items.len());
+                for &v in items.iter() {
+                    if v != -1 || k.last().is_some_and(|&l| l != -1) {
+                        k.push(v);
+                    }
+                }
+                if k.last() == Some(&-1) {
+                    k.pop();
+                }
+                *items = k;
+            }
+            Ok(lost)
+        };
         out.clear();
         if self.format == PlyFormat::Ascii {
             let s = as_text(rec)?;
@@ -891,77 +930,104 @@ impl PlyInput {
             let mut words: Vec<String> = Vec::new();
             for (pi, p) in e.props.iter().enumerate() {
                 let is_ref = refs.contains(&pi);
-                let mut next = || toks.next().ok_or("too few values".to_string());
+                let missing = || format!("too few values (property '{}' missing)", clip(&p.name));
                 match p.kind {
-                    Kind::Scalar(_) if is_ref => match new(parse_int(next()?)?, pi, false)? {
-                        Some(m) => words.push(m.to_string()),
-                        None => return Ok(false),
-                    },
-                    Kind::Scalar(_) => words.push(next()?.to_string()),
-                    Kind::List(..) => {
-                        let c = next()?;
-                        words.push(c.to_string());
-                        let c = parse_int(c)?;
-                        for _ in 0..c.max(0) {
-                            let t = next()?;
-                            if is_ref {
-                                match new(parse_int(t)?, pi, true)? {
-                                    Some(m) => words.push(m.to_string()),
-                                    None => return Ok(false),
-                                }
-                            } else {
-                                words.push(t.to_string());
-                            }
+                    Kind::Scalar(_) if is_ref => {
+                        let v = parse_int(toks.next().ok_or_else(missing)?)?;
+                        match new(v, pi, false)? {
+                            Some(m) => words.push(m.to_string()),
+                            None => lost = true,
                         }
+                    }
+                    Kind::Scalar(_) => words.push(toks.next().ok_or_else(missing)?.to_string()),
+                    Kind::List(ct, _) => {
+                        let c = parse_int(toks.next().ok_or_else(missing)?)?;
+                        if c < 0 || c > ct.int_range().1 {
+                            return Err(format!(
+                                "list '{}' count {c} is out of range for {}",
+                                clip(&p.name),
+                                ct.ply_name()
+                            ));
+                        }
+                        let mut old = Vec::with_capacity(c as usize);
+                        for _ in 0..c {
+                            let t = toks.next().ok_or_else(|| {
+                                format!("list '{}' has fewer than {c} values", clip(&p.name))
+                            })?;
+                            old.push(t);
+                        }
+                        if !is_ref {
+                            words.push(c.to_string());
+                            words.extend(old.iter().map(|t| t.to_string()));
+                            continue;
+                        }
+                        lost |= relist(&mut old.iter().map(|t| parse_int(t)), pi, &mut items)?;
+                        words.push(items.len().to_string());
+                        words.extend(items.iter().map(|v| v.to_string()));
                     }
                 }
             }
+            if toks.next().is_some() {
+                return Err("extra values after the last property".into());
+            }
             out.extend_from_slice(words.join(" ").as_bytes());
-            return Ok(true);
+            return Ok(!lost);
         }
         let big = self.format == PlyFormat::BinaryBigEndian;
-        out.extend_from_slice(rec);
-        let mut at = 0usize;
         let short = || format!("{} record shorter than its properties", clip(&e.name));
-        // Renumbers the item of type `it` at `at` in place; false if its vertex is gone.
-        let put = |out: &mut Vec<u8>, at: usize, it: ScalarType, pi: usize, list: bool| {
-            let b = out.get_mut(at..at + it.size()).ok_or_else(short)?;
-            let Some(m) = new(int_at(b, it, big), pi, list)? else {
-                return Ok::<bool, String>(false);
-            };
-            // m is -1 or at most the old index, so it fits the item type.
-            let mut le = m.to_le_bytes();
+        // `v` in type `t` and the file's byte order (v is -1 or at most an index of
+        // the same property, or a count below the old one, so it fits).
+        let push = |out: &mut Vec<u8>, t: ScalarType, v: i64| {
+            let mut le = v.to_le_bytes();
             if big {
-                le[..it.size()].reverse();
+                le[..t.size()].reverse();
             }
-            b.copy_from_slice(&le[..it.size()]);
-            Ok(true)
+            out.extend_from_slice(&le[..t.size()]);
         };
+        let mut at = 0usize;
         for (pi, p) in e.props.iter().enumerate() {
             let is_ref = refs.contains(&pi);
             match p.kind {
                 Kind::Scalar(t) => {
-                    if is_ref && !put(out, at, t, pi, false)? {
-                        return Ok(false);
-                    }
+                    let b = rec.get(at..at + t.size()).ok_or_else(short)?;
                     at += t.size();
+                    if !is_ref {
+                        out.extend_from_slice(b);
+                        continue;
+                    }
+                    match new(int_at(b, t, big), pi, false)? {
+                        Some(m) => push(out, t, m),
+                        None => lost = true,
+                    }
                 }
                 Kind::List(ct, it) => {
-                    let c = int_at(rec.get(at..at + ct.size()).ok_or_else(short)?, ct, big);
-                    at += ct.size();
-                    for _ in 0..c.max(0) {
-                        if is_ref && !put(out, at, it, pi, true)? {
-                            return Ok(false);
-                        }
-                        at += it.size();
+                    let cb = rec.get(at..at + ct.size()).ok_or_else(short)?;
+                    let c = int_at(cb, ct, big);
+                    if c < 0 {
+                        return Err(format!("negative list count {c}"));
+                    }
+                    let body = rec
+                        .get(at + ct.size()..at + ct.size() + c as usize * it.size())
+                        .ok_or_else(short)?;
+                    at += ct.size() + body.len();
+                    if !is_ref {
+                        out.extend_from_slice(cb);
+                        out.extend_from_slice(body);
+                        continue;
+                    }
+                    lost |= relist(
+                        &mut body.chunks_exact(it.size()).map(|b| Ok(int_at(b, it, big))),
+                        pi,
+                        &mut items,
+                    )?;
+                    push(out, ct, items.len() as i64);
+                    for &v in &items {
+                        push(out, it, v);
                     }
                 }
             }
         }
-        if at > rec.len() {
-            return Err(short());
-        }
-        Ok(true)
+        Ok(!lost)
     }
 
     /// Streams faces in order: `f(vertex_indices)` for each face. Only the
@@ -2123,6 +2189,123 @@ mod tests {
             }
         }
         out
+    }
+
+    /// Records of `elem` after `remap_record` with `map`: Some(integers of the record)
+    /// if kept, None if dropped.
+    fn remapped(p: &PlyInput, elem: usize, map: &[u64]) -> Result<Vec<Option<Vec<i64>>>, String> {
+        let mut got = Vec::new();
+        let mut out = Vec::new();
+        p.for_each_raw(elem, |_, rec| {
+            if !p.remap_record(elem, rec, map, &mut out)? {
+                got.push(None);
+                return Ok(());
+            }
+            let ints: Vec<i64> = if p.format == PlyFormat::Ascii {
+                let s = std::str::from_utf8(&out).unwrap();
+                s.split_whitespace().map(|t| t.parse().unwrap()).collect()
+            } else {
+                // Every test property is a uchar count or an int.
+                let big = p.format == PlyFormat::BinaryBigEndian;
+                let e = &p.elements[elem];
+                let mut at = 0;
+                let mut v = Vec::new();
+                for q in &e.props {
+                    let n = match q.kind {
+                        Kind::Scalar(_) => 1,
+                        Kind::List(..) => {
+                            v.push(i64::from(out[at]));
+                            at += 1;
+                            out[at - 1] as usize
+                        }
+                    };
+                    for _ in 0..n {
+                        v.push(int_at(&out[at..at + 4], ScalarType::I32, big));
+                        at += 4;
+                    }
+                }
+                assert_eq!(at, out.len());
+                v
+            };
+            got.push(Some(ints));
+            Ok(())
+        })?;
+        Ok(got)
+    }
+
+    #[test]
+    fn remap_record_renumbers_edges_strips_and_grids() {
+        use ScalarType::*;
+        let s = |v: f64| TV::S(v);
+        let l = |v: &[f64]| TV::L(v.to_vec());
+        // 5 vertices; vertex 1 is removed: 0→0, 2→1, 3→2, 4→3.
+        let map = [0, u64::MAX, 1, 2, 3];
+        for format in [
+            PlyFormat::Ascii,
+            PlyFormat::BinaryLittleEndian,
+            PlyFormat::BinaryBigEndian,
+        ] {
+            let elems = [
+                TE {
+                    name: "vertex",
+                    props: vec![("x", TP::S(F32)), ("y", TP::S(F32)), ("z", TP::S(F32))],
+                    rows: (0..5).map(|i| vec![s(i as f64), s(0.0), s(0.0)]).collect(),
+                },
+                TE {
+                    name: "edge",
+                    props: vec![("vertex1", TP::S(I32)), ("vertex2", TP::S(I32))],
+                    rows: vec![
+                        vec![s(0.0), s(2.0)],
+                        vec![s(1.0), s(4.0)],
+                        vec![s(4.0), s(3.0)],
+                    ],
+                },
+                TE {
+                    name: "tristrips",
+                    props: vec![("vertex_indices", TP::L(U8, I32))],
+                    rows: vec![
+                        vec![l(&[0.0, 1.0, 2.0, 3.0, -1.0, 4.0, 3.0, 2.0])],
+                        vec![l(&[1.0, 2.0, 3.0])],
+                    ],
+                },
+                TE {
+                    name: "range_grid",
+                    props: vec![("vertex_indices", TP::L(U8, I32))],
+                    rows: vec![vec![l(&[1.0])], vec![l(&[])], vec![l(&[3.0])]],
+                },
+            ];
+            let f = file_with(&build(format, &elems));
+            let p = PlyInput::open(&f.0).unwrap();
+            assert_eq!(p.ref_elements().collect::<Vec<_>>(), [1, 2, 3]);
+            let some = |v: &[i64]| Some(v.to_vec());
+            // Edges: renumbered, the one that lost vertex 1 dropped.
+            assert_eq!(
+                remapped(&p, 1, &map).unwrap(),
+                [some(&[0, 1]), None, some(&[3, 2])]
+            );
+            // Strips: split at the removed vertex, marks kept, none leading or doubled.
+            assert_eq!(
+                remapped(&p, 2, &map).unwrap(),
+                [some(&[8, 0, -1, 1, 2, -1, 3, 2, 1]), some(&[2, 1, 2])]
+            );
+            // Grid cells: the removed vertex's cell becomes empty; none dropped.
+            assert_eq!(
+                remapped(&p, 3, &map).unwrap(),
+                [some(&[0]), some(&[0]), some(&[1, 2])]
+            );
+            // Every reference is checked, also after one that lost its vertex.
+            let bad = [TE {
+                name: "edge",
+                props: vec![("vertex1", TP::S(I32)), ("vertex2", TP::S(I32))],
+                rows: vec![vec![s(1.0), s(9.0)]],
+            }];
+            let mut elems = elems;
+            elems[1] = bad.into_iter().next().unwrap();
+            let f = file_with(&build(format, &elems));
+            let p = PlyInput::open(&f.0).unwrap();
+            let err = remapped(&p, 1, &map).unwrap_err();
+            assert_eq!(err, "'vertex2' vertex index 9 out of range (5 vertices)");
+        }
     }
 
     fn mesh(face_first: bool) -> Vec<TE> {
