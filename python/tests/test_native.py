@@ -201,6 +201,28 @@ def test_default_quantum_is_the_cli_on_a_ply_of_doubles(scene, tmp_path):
         assert np.array_equal(kept, xyz[~got])
 
 
+def test_las_scale_sets_the_step_of_a_ply_written_as_las(scene, tmp_path):
+    """las_scale= is the CLI's --las-scale: the same points at the same step; refused
+    (with the CLI's message) when no PLY is written as LAS."""
+    _, xyz = read(scene)
+    ply = tmp_path / "scene.ply"
+    write_ply_f64(ply, xyz)
+    out = tmp_path / "py.las"
+    ps.denoise_files(ply, out, method="sor", las_scale=0.01)
+    want = tmp_path / "cli.las"
+    cli("denoise", ply, "-o", want, "-q", "--method", "sor", "--las-scale", "0.01")
+    a, b = laspy.read(out), laspy.read(want)
+    assert np.allclose(a.header.scales, 0.01)
+    assert len(a.points) == len(b.points) > 0
+    for axis in "XYZ":
+        assert np.array_equal(a[axis], b[axis])
+    err = cli_error("denoise", scene, "-o", tmp_path / "o.las", "--las-scale", "0.01")
+    with pytest.raises(ps.PointsieveError) as e:
+        ps.denoise_files(scene, tmp_path / "o.las", las_scale=0.01)
+    assert str(e.value) == err
+    assert "keep their own scale" in err
+
+
 def read_ply_f64(path):
     data = Path(path).read_bytes()
     end = data.index(b"end_header\n") + len(b"end_header\n")
