@@ -731,7 +731,7 @@ fn ply_to_ply(job: &Job) -> Result<Written> {
                     Ok(true) => keep += 1,
                     Ok(false) => lost += 1,
                     Err(msg) => {
-                        let name = p.element_name(e).chars().take(40).collect::<String>();
+                        let name = crate::ply::clip(p.element_name(e));
                         return Err(Error::bad(src.path(), format!("{name} {i}: {msg}")));
                     }
                 }
@@ -822,7 +822,7 @@ fn ply_to_ply(job: &Job) -> Result<Written> {
         let what = if p.face_element() == Some(e) {
             "faces".to_string()
         } else {
-            let name = p.element_name(e).chars().take(40).collect::<String>();
+            let name = crate::ply::clip(p.element_name(e));
             format!("'{name}' records")
         };
         notes.push(format!(

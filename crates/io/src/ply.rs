@@ -892,36 +892,37 @@ impl PlyInput {
             }
         };
         let mut lost = false;
-        let mut items: Vec<i64> = Vec::new();
-        // The new items of a reference list (in `items`), from the old ones; true if
-        // a face lost a vertex.
+        // Emits the new items of a reference list, from the old ones; gives (a face lost
+        // a vertex, items emitted). A strip's marks are held back until a vertex follows
+        // one, so none leads, trails or doubles. Nothing is allocated (records stream).
         let relist = |old: &mut dyn Iterator<Item = Result<i64, String>>,
                       pi: usize,
-                      items: &mut Vec<i64>|
-         -> Result<bool, String> {
-            items.clear();
-            let mut lost = false;
+                      emit: &mut dyn FnMut(i64)|
+         -> Result<(bool, usize), String> {
+            let (mut lost, mut n, mut mark) = (false, 0usize, false);
             for v in old {
-                match new(v?, pi, true)? {
-                    Some(m) => items.push(m),
-                    None if is_face => lost = true,
-                    None if strip => items.push(-1),
-                    None => {}
-                }
-            }
-            if strip && !is_face {
-                let mut k = Vec::with_capacity(items.len());
-                for &v in items.iter() {
-                    if v != -1 || k.last().is_some_and(|&l| l != -1) {
-                        k.push(v);
+                let m = match new(v?, pi, true)? {
+                    Some(m) => m,
+                    None if is_face => {
+                        lost = true;
+                        continue;
                     }
+                    None if strip => -1,
+                    None => continue,
+                };
+                if strip && m == -1 {
+                    mark = n > 0;
+                    continue;
                 }
-                if k.last() == Some(&-1) {
-                    k.pop();
+                if mark {
+                    emit(-1);
+                    n += 1;
+                    mark = false;
                 }
-                *items = k;
+                emit(m);
+                n += 1;
             }
-            Ok(lost)
+            Ok((lost, n))
         };
         out.clear();
         if self.format == PlyFormat::Ascii {
@@ -949,21 +950,24 @@ impl PlyInput {
                                 ct.ply_name()
                             ));
                         }
-                        let mut old = Vec::with_capacity(c as usize);
-                        for _ in 0..c {
-                            let t = toks.next().ok_or_else(|| {
-                                format!("list '{}' has fewer than {c} values", clip(&p.name))
-                            })?;
-                            old.push(t);
+                        let slot = words.len();
+                        words.push(c.to_string());
+                        let mut seen = 0i64;
+                        let mut old = (&mut toks).take(c as usize).inspect(|_| seen += 1);
+                        if is_ref {
+                            let mut ints = (&mut old).map(parse_int);
+                            let (l, n) = relist(&mut ints, pi, &mut |v| words.push(v.to_string()))?;
+                            lost |= l;
+                            words[slot] = n.to_string();
+                        } else {
+                            words.extend(old.map(str::to_string));
                         }
-                        if !is_ref {
-                            words.push(c.to_string());
-                            words.extend(old.iter().map(|t| t.to_string()));
-                            continue;
+                        if seen < c {
+                            return Err(format!(
+                                "list '{}' has fewer than {c} values",
+                                clip(&p.name)
+                            ));
                         }
-                        lost |= relist(&mut old.iter().map(|t| parse_int(t)), pi, &mut items)?;
-                        words.push(items.len().to_string());
-                        words.extend(items.iter().map(|v| v.to_string()));
                     }
                 }
             }
@@ -975,14 +979,19 @@ impl PlyInput {
         }
         let big = self.format == PlyFormat::BinaryBigEndian;
         let short = || format!("{} record shorter than its properties", clip(&e.name));
-        // `v` in type `t` and the file's byte order (v is -1 or at most an index of
-        // the same property, or a count below the old one, so it fits).
-        let push = |out: &mut Vec<u8>, t: ScalarType, v: i64| {
+        // `v` in type `t` and the file's byte order at `out[at..]` (v is -1 or at most an
+        // index of the same property, or a count below the old one, so it fits).
+        let put = |out: &mut [u8], t: ScalarType, v: i64| {
             let mut le = v.to_le_bytes();
             if big {
                 le[..t.size()].reverse();
             }
-            out.extend_from_slice(&le[..t.size()]);
+            out.copy_from_slice(&le[..t.size()]);
+        };
+        let push = |out: &mut Vec<u8>, t: ScalarType, v: i64| {
+            let at = out.len();
+            out.resize(at + t.size(), 0);
+            put(&mut out[at..], t, v);
         };
         let mut at = 0usize;
         for (pi, p) in e.props.iter().enumerate() {
@@ -1010,20 +1019,17 @@ impl PlyInput {
                         .get(at + ct.size()..at + ct.size() + c as usize * it.size())
                         .ok_or_else(short)?;
                     at += ct.size() + body.len();
+                    out.extend_from_slice(cb);
                     if !is_ref {
-                        out.extend_from_slice(cb);
                         out.extend_from_slice(body);
                         continue;
                     }
-                    lost |= relist(
-                        &mut body.chunks_exact(it.size()).map(|b| Ok(int_at(b, it, big))),
-                        pi,
-                        &mut items,
-                    )?;
-                    push(out, ct, items.len() as i64);
-                    for &v in &items {
-                        push(out, it, v);
-                    }
+                    // The count is written once the items are known.
+                    let slot = out.len() - ct.size();
+                    let mut ints = body.chunks_exact(it.size()).map(|b| Ok(int_at(b, it, big)));
+                    let (l, n) = relist(&mut ints, pi, &mut |v| push(out, it, v))?;
+                    lost |= l;
+                    put(&mut out[slot..slot + ct.size()], ct, n as i64);
                 }
             }
         }
@@ -1232,7 +1238,7 @@ fn is_vertex_ref(name: &str, kind: Kind) -> bool {
 }
 
 /// A token for an error message, shortened if long.
-fn clip(s: &str) -> String {
+pub(crate) fn clip(s: &str) -> String {
     if s.chars().count() <= 40 {
         s.to_string()
     } else {
