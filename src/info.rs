@@ -200,6 +200,26 @@ fn describe_ply(src: &Source, p: &PlyInput, memory: u64, k: usize) -> Result<Str
     Ok(s)
 }
 
+/// A point as `[x, y, z]` with each coordinate to the decimals of its axis's scale factor,
+/// so that header bounds print as the file stores them, not as the nearest
+/// f64's shortest expansion (`848935.2000000001`).
+fn at_scale(p: [f64; 3], scale: [f64; 3]) -> String {
+    let parts: Vec<String> = (0..3)
+        .map(|a| {
+            // The fewest decimals that hold a multiple of the scale (0.01 → 2, 0.25 → 2).
+            let s = scale[a].abs();
+            let d = (0..=12)
+                .find(|&d| {
+                    let m = s * 10f64.powi(d);
+                    (m - m.round()).abs() <= 1e-9 * m.max(1.0)
+                })
+                .unwrap_or(12) as usize;
+            format!("{:.*}", d, p[a])
+        })
+        .collect();
+    format!("[{}]", parts.join(", "))
+}
+
 /// A human-readable description of a LAS, LAZ or PLY file (recognised by its first
 /// bytes), with a run cost estimate for a memory budget of `memory` bytes and k
 /// neighbours.
@@ -246,7 +266,12 @@ pub fn describe(path: &Path, memory: u64, k: usize) -> Result<String> {
         .collect();
     let _ = writeln!(s, "  points by return (header): {}", nonzero.join(", "));
     let _ = writeln!(s, "  scale {:?}, offset {:?}", h.scale, h.offset);
-    let _ = writeln!(s, "  bounds min {:?} max {:?}", h.bounds.0, h.bounds.1);
+    let _ = writeln!(
+        s,
+        "  bounds min {} max {}",
+        at_scale(h.bounds.0, h.scale),
+        at_scale(h.bounds.1, h.scale)
+    );
     let _ = writeln!(s, "  CRS: {}", crs(f).unwrap_or_else(|| "none".into()));
     for v in &f.vlrs {
         let _ = writeln!(
@@ -383,4 +408,23 @@ fn describe_vpc(path: &Path, memory: u64, k: usize) -> Result<String> {
     let _ = writeln!(s, "  CRS of the tiles: {crs_line}");
     cost_line(&mut s, points, memory, k);
     Ok(s)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::at_scale;
+
+    /// Regression: bounds printed as `848935.2000000001` (the f64 nearest the header's value).
+    #[test]
+    fn bounds_print_at_the_files_scale() {
+        let p = [848935.2000000001, 4e5 + 0.5, -3.25];
+        assert_eq!(
+            at_scale(p, [0.01, 0.1, 0.25]),
+            "[848935.20, 400000.5, -3.25]"
+        );
+        assert_eq!(
+            at_scale([1.0, 2.0, 3.0], [1.0, 10.0, 0.001]),
+            "[1, 2, 3.000]"
+        );
+    }
 }
