@@ -30,6 +30,7 @@ pub mod shard;
 pub mod stale;
 pub mod stdin;
 pub mod synth;
+pub mod units;
 pub mod vpc;
 
 pub use config::Config;

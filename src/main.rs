@@ -161,18 +161,7 @@ fn run(
             }
             if !cfg.quiet {
                 for p in &report.passes {
-                    eprintln!(
-                        "pass {} ({}): {} points, eps {:.4}, m {:.5}, sigma {:.5}, T {:.5}, removed {} ({:.2}s)",
-                        p.pass,
-                        p.stage,
-                        p.alive,
-                        p.eps,
-                        p.mean,
-                        p.std_dev,
-                        p.threshold,
-                        p.removed,
-                        p.seconds
-                    );
+                    eprintln!("{}", report.stage_line(p));
                 }
                 if let Some(t) = report.truth.as_ref().filter(|_| unlabelled.is_none()) {
                     eprintln!(
@@ -181,6 +170,9 @@ fn run(
                     );
                 }
                 eprintln!("{}", report.summary());
+                for line in report.written_lines(&cfg) {
+                    eprintln!("{line}");
+                }
             }
             Ok(())
         }

@@ -293,22 +293,6 @@ pub fn nice_length(max: f64) -> f64 {
     m * base
 }
 
-/// A length as the scale bar labels it: km, m, cm or mm, no trailing zeros.
-pub fn length_label(len: f64) -> String {
-    let (v, unit) = if len >= 1000.0 {
-        (len / 1000.0, "km")
-    } else if len >= 1.0 {
-        (len, "m")
-    } else if len >= 0.01 {
-        (len * 100.0, "cm")
-    } else {
-        (len * 1000.0, "mm")
-    };
-    let s = format!("{v:.3}");
-    let s = s.trim_end_matches('0').trim_end_matches('.');
-    format!("{s} {unit}")
-}
-
 /// 1234567 as "1,234,567".
 fn grouped(n: u64) -> String {
     let s = n.to_string();
@@ -616,6 +600,8 @@ pub struct Summary {
     pub passes: Vec<PassReport>,
     /// The minimum corner the views are drawn about.
     pub origin: [f64; 3],
+    /// The coordinates' unit (from the inputs' CRS) the scale bar is labelled in.
+    pub unit: crate::units::LinearUnit,
 }
 
 impl Summary {
@@ -640,6 +626,7 @@ impl Summary {
             method: method.to_string(),
             passes: report.passes.clone(),
             origin: report.origin,
+            unit: report.unit.clone(),
         }
     }
 }
@@ -690,12 +677,12 @@ fn layout(raster: &Raster, s: &Summary) -> Layout {
         MARGIN + LINE,
         fit(
             &format!(
-                "{} points, {} removed ({pct:.2}%) by {} in {} pass{}",
+                "{} points, {} removed ({pct:.2}%) by {} in {} stage{}",
                 grouped(s.points),
                 grouped(removed),
                 s.method,
                 s.passes.len(),
-                if s.passes.len() == 1 { "" } else { "es" }
+                if s.passes.len() == 1 { "" } else { "s" }
             ),
             chars,
         ),
@@ -808,7 +795,12 @@ fn layout(raster: &Raster, s: &Summary) -> Layout {
     // Scale bar: a round length between about 120 and 300 pixels.
     let len = nice_length(300.0 * f.mpp);
     let bar = ((len / f.mpp).round() as usize).max(1);
-    label(lx, ly, "scale (plan and side)".into(), BLACK);
+    label(
+        lx,
+        ly,
+        fit(&format!("scale in {}", s.unit.name()), lines + 3),
+        BLACK,
+    );
     ly += LINE + 4;
     swatches.push(Swatch {
         x: lx,
@@ -828,12 +820,15 @@ fn layout(raster: &Raster, s: &Summary) -> Layout {
             ramp: false,
         });
     }
-    label(lx + bar + 10, ly - 4, length_label(len), BLACK);
+    label(lx + bar + 10, ly - 4, s.unit.length_label(len), BLACK);
     ly += LINE + 4;
     label(
         lx,
         ly,
-        fit(&format!("1 pixel = {}", length_label(f.mpp)), lines + 3),
+        fit(
+            &format!("1 pixel = {}", s.unit.length_label(f.mpp)),
+            lines + 3,
+        ),
         DIM,
     );
     ly += 2 * LINE;
@@ -1178,11 +1173,14 @@ mod tests {
             assert!((got - want).abs() <= want * 1e-12, "{max}: {got} != {want}");
             assert!(got <= max * (1.0 + 1e-12));
         }
-        assert_eq!(length_label(50.0), "50 m");
-        assert_eq!(length_label(2000.0), "2 km");
-        assert_eq!(length_label(0.2), "20 cm");
-        assert_eq!(length_label(0.125), "12.5 cm");
-        assert_eq!(length_label(0.005), "5 mm");
+        assert_eq!(crate::units::LinearUnit::Metre.length_label(50.0), "50 m");
+        assert_eq!(crate::units::LinearUnit::Metre.length_label(2000.0), "2 km");
+        assert_eq!(crate::units::LinearUnit::Metre.length_label(0.2), "20 cm");
+        assert_eq!(
+            crate::units::LinearUnit::Metre.length_label(0.125),
+            "12.5 cm"
+        );
+        assert_eq!(crate::units::LinearUnit::Metre.length_label(0.005), "5 mm");
     }
 
     #[test]

@@ -171,6 +171,12 @@ pub struct RunReport {
     pub warnings: Vec<String>,
     /// Notes on the outputs (conversions, dropped faces).
     pub notes: Vec<String>,
+    /// The linear unit of the coordinates from the inputs' CRS ("metre", "US survey
+    /// foot"); absent without a CRS, or when the inputs disagree.
+    pub coordinate_unit: Option<String>,
+    /// The same unit, for the lines printed and the map's scale bar.
+    #[serde(skip)]
+    pub unit: crate::units::LinearUnit,
 }
 
 impl RunReport {
@@ -204,6 +210,7 @@ impl RunReport {
         if let (Some(m), Some(c)) = (parameters.as_object_mut(), common.as_object()) {
             m.extend(c.iter().map(|(k, v)| (k.clone(), v.clone())));
         }
+        let unit = crate::units::LinearUnit::of_inputs(inputs);
         RunReport {
             schema_version: SCHEMA_VERSION,
             tool_version: env!("CARGO_PKG_VERSION").to_string(),
@@ -236,6 +243,8 @@ impl RunReport {
             truth: None,
             warnings: Vec::new(),
             notes: Vec::new(),
+            coordinate_unit: unit.report_name(),
+            unit,
         }
     }
 
@@ -252,14 +261,98 @@ impl RunReport {
         } else {
             100.0 * self.removed as f64 / self.points as f64
         };
+        // "stages": the adaptive rule's cluster pass and plane rounds are passes of the
+        // engine but not the `--passes` a user asked for.
+        let n = self.passes.len();
         format!(
-            "removed {} of {} points ({pct:.2}%) in {} pass{}, {:.2}s",
+            "removed {} of {} points ({pct:.2}%) in {n} stage{}, {:.2}s",
             self.removed,
             self.points,
-            self.passes.len(),
-            if self.passes.len() == 1 { "" } else { "es" },
+            if n == 1 { "" } else { "s" },
             self.seconds
         )
+    }
+
+    /// One line for a pass: what its stage measured, in the coordinates' unit where the
+    /// number is a length, and the rule that set its threshold.
+    pub fn stage_line(&self, p: &PassReport) -> String {
+        let u = match self.unit.symbol() {
+            "" => String::new(),
+            s => format!(" {s}"),
+        };
+        let head = format!("pass {} ({}): {} points", p.pass, p.stage, p.alive);
+        let tail = format!("removed {} ({:.2}s)", p.removed, p.seconds);
+        let measured = if p.stage == "clusters" {
+            format!("ε {:.4}{u}; detached clusters removed whole", p.eps)
+        } else if p.stage.starts_with("shift") {
+            let rule = threshold_rule(p);
+            format!(
+                "ε {:.4}{u}, shifts m {:.5}{u} σ {:.5}{u}, T {:.5}{u} ({rule})",
+                p.eps, p.mean, p.std_dev, p.threshold
+            )
+        } else if p.stage == "plane" {
+            format!(
+                "distance off the plane of the 32 nearest over their spread: m {:.3} σ {:.3}, T {}",
+                p.mean,
+                p.std_dev,
+                threshold_rule(p)
+            )
+        } else if p.stage == "sor" {
+            format!(
+                "mean k-NN distance m {:.5}{u} σ {:.5}{u}, T {:.5}{u} ({})",
+                p.mean,
+                p.std_dev,
+                p.threshold,
+                threshold_rule(p)
+            )
+        } else if p.stage == "radius" {
+            format!("fewer than {} neighbours within the radius", p.threshold)
+        } else {
+            format!("m {:.5}, σ {:.5}, T {:.5}", p.mean, p.std_dev, p.threshold)
+        };
+        format!("{head}, {measured}, {tail}")
+    }
+
+    /// Where the run's files went, one line each (outputs with their point counts).
+    pub fn written_lines(&self, cfg: &Config) -> Vec<String> {
+        // With `-o -` the one output is staged in the temporary folder, then copied.
+        let to_stdout = cfg.output.path.as_os_str() == crate::stdin::DASH;
+        let mut v: Vec<String> = self
+            .outputs
+            .iter()
+            .map(|(p, n)| {
+                if to_stdout {
+                    format!("wrote {n} points to standard output")
+                } else {
+                    format!("wrote {n} points to {}", p.display())
+                }
+            })
+            .collect();
+        for (what, path) in [
+            ("report", &cfg.report),
+            ("plot", &cfg.plot),
+            ("map", &cfg.map),
+        ] {
+            if let Some(p) = path {
+                v.push(format!("wrote the {what} to {}", p.display()));
+            }
+        }
+        v
+    }
+}
+
+/// The rule that set a pass's threshold, as its line and its plot say it.
+pub fn threshold_rule(p: &PassReport) -> String {
+    if p.stage == "plane" {
+        format!("{} (fixed ratio)", p.threshold)
+    } else if p.stage == "radius" {
+        "the minimum neighbour count".into()
+    } else if p.threshold > p.gaussian_threshold {
+        // The coordinate step's floor is inside the Gaussian part; only the adaptive
+        // rule's a·ε lifts T above it.
+        format!("the ε floor a·ε (m + c·σ = {:.5})", p.gaussian_threshold)
+    } else {
+        "m + c·σ".into()
     }
 }
 
@@ -356,7 +449,7 @@ pub fn plot_svg(path: &std::path::Path, report: &RunReport) -> crate::Result<Str
                     BLACK.stroke_width(2),
                 ))
                 .map_err(|e| err(e.to_string()))?
-                .label("threshold T = m + cσ")
+                .label(format!("threshold T = {}", threshold_rule(p)))
                 .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 15, y)], BLACK));
             chart
                 .configure_series_labels()

@@ -317,8 +317,9 @@ fn svg_is_well_formed_and_bounded() {
         assert!(s.contains("href=\"data:image/png;base64,"));
         assert!(s.contains("kept: density (log)"));
         assert!(s.contains("removed, by pass:") && s.contains("pass 1 sor: "));
-        assert!(s.contains("scale (plan and side)"));
-        assert!(s.contains(" m</text>"), "a scale bar label in metres");
+        // A generated scene has no CRS: its lengths are in coordinate units.
+        assert!(s.contains("scale in coordinate units"));
+        assert!(s.contains(" coordinate units</text>"), "a scale bar label");
         // Tags balance and no element is drawn per point.
         assert_eq!(s.matches("<text").count(), s.matches("</text>").count());
         assert!(

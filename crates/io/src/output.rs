@@ -934,15 +934,23 @@ fn las_to_ply(job: &Job, inp: &LasInput) -> Result<Written> {
         w.vertex(&buf)
     })?;
     let staged = w.finish()?;
+    let mut notes = vec![format!(
+        "{}: LAS converted to PLY (x, y, z as double; intensity, returns, class{}{})",
+        out.display(),
+        if gps { ", GPS time" } else { "" },
+        if rgb { ", colour" } else { "" }
+    )];
+    // PLY has no place for a CRS: say so rather than lose it silently.
+    if crate::copc::crs_of(&inp.vlrs, &inp.evlrs) != Crs::None {
+        notes.push(format!(
+            "{}: PLY has no coordinate reference system: the input's CRS is not carried over",
+            out.display()
+        ));
+    }
     Ok(Written {
         staged,
         points: n_out,
-        notes: vec![format!(
-            "{}: LAS converted to PLY (x, y, z as double; intensity, returns, class{}{})",
-            out.display(),
-            if gps { ", GPS time" } else { "" },
-            if rgb { ", colour" } else { "" }
-        )],
+        notes,
     })
 }
 
