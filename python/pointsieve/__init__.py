@@ -67,17 +67,19 @@ def denoise_files(inputs, output, **options):
     """Runs the CLI's ``denoise`` on ``inputs`` (a path or a list of paths) into ``output``.
 
     The options are the CLI's flags (``method="sor"``, ``mode="classify"``, ``class_=7``,
-    ``ignore_class=[2, 7]``, ``report="r.json"``, ...). Returns the report as a dict: the
+    ``ignore_class=[2, 7]``, ``report="r.json"``, ``plot=``, ``map="m.png"``, ``format="copc"``,
+    ``verbose=True``, ...). Paths may be str, bytes or path-like. Returns the report as a dict: the
     JSON the CLI writes with ``--report``. Its warnings are also issued as
     :class:`PointsieveWarning`.
     """
     if isinstance(inputs, (str, bytes, os.PathLike)):
         inputs = [inputs]
-    inputs = [os.fspath(i) for i in inputs]
-    for key in ("report", "plot"):
+    # fsdecode: str, bytes and path-like objects alike (bytes as the file system encodes them).
+    inputs = [os.fsdecode(i) for i in inputs]
+    for key in ("report", "plot", "map", "scratch"):
         if options.get(key) is not None:
-            options[key] = os.fspath(options[key])
-    report = json.loads(_native.denoise_files(inputs, os.fspath(output), **options))
+            options[key] = os.fsdecode(options[key])
+    report = json.loads(_native.denoise_files(inputs, os.fsdecode(output), **options))
     for w in report.get("warnings", []):
         warnings.warn(w, PointsieveWarning, stacklevel=2)
     return report

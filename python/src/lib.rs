@@ -22,11 +22,53 @@ create_exception!(
 );
 
 fn err(e: Error) -> PyErr {
-    PointsieveError::new_err(e.to_string())
+    config_err(e.to_string())
 }
 
 fn config_err(msg: String) -> PyErr {
-    PointsieveError::new_err(msg)
+    PointsieveError::new_err(keywords(&msg))
+}
+
+/// Flags that take no value: in Python they are `name=True`.
+const SWITCHES: &[&str] = &[
+    "allow-mixed-crs",
+    "allow-precision-loss",
+    "include-withheld",
+    "quiet",
+    "verbose",
+];
+
+/// A message of the shared configuration code with each CLI flag spelled as the Python
+/// keyword that sets it (`--allow-mixed-crs` → `allow_mixed_crs=True`, `--k` → `k`,
+/// `--lambda` → `lambda_`), so that a Python user is told what to type.
+fn keywords(msg: &str) -> String {
+    let mut out = String::with_capacity(msg.len());
+    let mut rest = msg;
+    while let Some(i) = rest.find("--") {
+        let name_len = rest[i + 2..]
+            .find(|c: char| !(c.is_ascii_lowercase() || c == '-'))
+            .unwrap_or(rest.len() - i - 2);
+        let name = rest[i + 2..i + 2 + name_len].trim_end_matches('-');
+        let starts_word = i == 0 || !rest[..i].ends_with(|c: char| c.is_alphanumeric());
+        if name.is_empty() || !starts_word {
+            out.push_str(&rest[..i + 2]);
+            rest = &rest[i + 2..];
+            continue;
+        }
+        out.push_str(&rest[..i]);
+        let mut kw = name.replace('-', "_");
+        if kw == "lambda" || kw == "class" {
+            kw.push('_');
+        }
+        out.push_str(&kw);
+        rest = &rest[i + 2 + name.len()..];
+        // A switch named in prose ("or --allow-mixed-crs to merge") is set with =True.
+        if SWITCHES.contains(&name) && !rest.starts_with(':') {
+            out.push_str("=True");
+        }
+    }
+    out.push_str(rest);
+    out
 }
 
 /// The keyword options, taken one by one; what is left at the end is refused.
@@ -399,15 +441,59 @@ fn denoise_files<'py>(
     cfg.chunk_points = o.usize(&["chunk_points"])?;
     cfg.report = o.path(&["report"])?;
     cfg.plot = o.path(&["plot"])?;
+    cfg.map = o.path(&["map"])?;
+    cfg.output.format = o.choice(
+        &["format"],
+        &[
+            ("las", config::Kind::Las),
+            ("laz", config::Kind::Laz),
+            ("copc", config::Kind::Copc),
+            ("ply", config::Kind::Ply),
+        ],
+    )?;
     cfg.quiet = o.bool(&["quiet"])?.unwrap_or(false);
+    cfg.verbose = o.bool(&["verbose"])?.unwrap_or(false);
     cfg.allow_mixed_crs = o.bool(&["allow_mixed_crs"])?.unwrap_or(false);
     o.finish("denoise_files")?;
     cfg.validate().map_err(err)?;
 
-    let cx = RunContext::quiet();
+    let log = StepLog(std::time::Instant::now());
+    let mut cx = RunContext::quiet();
+    if cfg.verbose {
+        cx.progress = &log;
+    }
     let cancel = cx.cancel.clone();
     let report = run_detached(py, &cancel, || pointsieve::run(&cfg, &cx))?;
     Ok(serde_json::to_string(&report).expect("report serialises"))
+}
+
+/// `verbose=True`: the CLI's `--verbose` lines on stderr, with the seconds since the start.
+struct StepLog(std::time::Instant);
+
+impl pointsieve::Progress for StepLog {
+    fn stage(&self, _: &str, _: u64) {}
+    fn inc(&self, _: u64) {}
+    fn finish(&self) {}
+    fn log(&self, line: &str) {
+        eprintln!("pointsieve: [{:9.1} s] {line}", self.0.elapsed().as_secs_f64());
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::keywords;
+
+    #[test]
+    fn flags_become_keywords() {
+        assert_eq!(
+            keywords("a.las and b.las differ: or --allow-mixed-crs to merge anyway"),
+            "a.las and b.las differ: or allow_mixed_crs=True to merge anyway"
+        );
+        assert_eq!(keywords("--k: must be in 1..=1000, got 0"), "k: must be in 1..=1000, got 0");
+        assert_eq!(keywords("--lambda applies to --method shift"), "lambda_ applies to method shift");
+        assert_eq!(keywords("invalid value 'x' for '--class <CLASS>'"), "invalid value 'x' for 'class_ <CLASS>'");
+        assert_eq!(keywords("a--b -- c"), "a--b -- c");
+    }
 }
 
 /// The native part of the `pointsieve` package.

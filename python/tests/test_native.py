@@ -7,6 +7,7 @@ of the repository; a missing binary or laspy is a failure, not a skip.
 
 import json
 import os
+import re
 import subprocess
 from pathlib import Path
 
@@ -35,6 +36,19 @@ def cli(*args, ok=True):
     if ok:
         assert r.returncode == 0, r.stderr
     return r
+
+
+SWITCHES = {"allow-mixed-crs", "allow-precision-loss", "include-withheld", "quiet", "verbose"}
+
+
+def as_keywords(msg):
+    """The CLI's message as Python says it: each --flag as the keyword that sets it."""
+    def kw(m):
+        name = m.group(1)
+        word = name.replace("-", "_") + ("_" if name in ("lambda", "class") else "")
+        after = msg[m.end():m.end() + 1]
+        return word + ("=True" if name in SWITCHES and after != ":" else "")
+    return re.sub(r"(?<![A-Za-z0-9])--([a-z][a-z-]*[a-z]|[a-z])", kw, msg)
 
 
 def cli_error(*args):
@@ -219,7 +233,7 @@ def test_las_scale_sets_the_step_of_a_ply_written_as_las(scene, tmp_path):
     err = cli_error("denoise", scene, "-o", tmp_path / "o.las", "--las-scale", "0.01")
     with pytest.raises(ps.PointsieveError) as e:
         ps.denoise_files(scene, tmp_path / "o.las", las_scale=0.01)
-    assert str(e.value) == err
+    assert str(e.value) == as_keywords(err)
     assert "keep their own scale" in err
 
 
@@ -257,10 +271,11 @@ def test_refusals_have_the_cli_message(scene, tmp_path, flags, options):
     want = cli_error("denoise", scene, "-o", tmp_path / "o.las", *flags)
     with pytest.raises(ps.PointsieveError) as e:
         ps.denoise(np.zeros((10, 3)), **options)
-    assert str(e.value) == want
+    assert str(e.value) == as_keywords(want)
+    assert "--" not in str(e.value)
     with pytest.raises(ps.PointsieveError) as e:
         ps.denoise_files(scene, tmp_path / "o.las", **options)
-    assert str(e.value) == want
+    assert str(e.value) == as_keywords(want)
     assert not (tmp_path / "o.las").exists()
 
 
@@ -279,7 +294,7 @@ def test_unparsable_values_have_clap_wording(scene, tmp_path, flags, options):
     want = cli_error("denoise", scene, "-o", tmp_path / "o.las", *flags)
     with pytest.raises(ps.PointsieveError) as e:
         ps.denoise(np.zeros((10, 3)), **options)
-    assert str(e.value).startswith(want), (str(e.value), want)
+    assert str(e.value).startswith(as_keywords(want)), (str(e.value), want)
 
 
 def test_bad_arrays():
@@ -362,12 +377,12 @@ def test_denoise_files_refuses_before_any_work(scene, tmp_path):
         want = cli_error("denoise", scene, "-o", out, *flags)
         with pytest.raises(ps.PointsieveError) as e:
             ps.denoise_files(scene, out, **options)
-        assert str(e.value) == want
+        assert str(e.value) == as_keywords(want)
     missing = tmp_path / "nope.las"
     want = cli_error("denoise", missing, "-o", tmp_path / "o.las")
     with pytest.raises(ps.PointsieveError) as e:
         ps.denoise_files(missing, tmp_path / "o.las")
-    assert str(e.value) == want
+    assert str(e.value) == as_keywords(want)
     assert not (tmp_path / "o.las").exists()
 
 
@@ -407,3 +422,32 @@ except KeyboardInterrupt:
     out, _ = p.communicate(timeout=120)
     assert out.startswith("interrupted"), out
     assert list(tmp_path.iterdir()) == [], list(tmp_path.iterdir())
+
+
+def test_errors_name_the_keyword_not_the_flag(tmp_path):
+    """Regression: Python errors said "or --allow-mixed-crs to merge anyway"."""
+    data = DATA
+    (tmp_path / "out").mkdir()
+    with pytest.raises(ps.PointsieveError) as e:
+        ps.denoise_files([data / "autzen_trim.laz", data / "norway_class7.laz"], tmp_path / "out")
+    assert "allow_mixed_crs=True" in str(e.value) and "--" not in str(e.value), str(e.value)
+
+
+def test_denoise_files_takes_map_format_verbose_and_bytes(scene, tmp_path, capfd):
+    """Regression: denoise_files had no map=, format= or verbose= and refused bytes paths,
+    although its options are the CLI's."""
+    want = tmp_path / "cli"
+    got = tmp_path / "py"
+    want.mkdir()
+    got.mkdir()
+    cli("denoise", scene, "-o", want, "--format", "laz", "--method", "sor", "-q",
+        "--map", want / "m.png")
+    capfd.readouterr()
+    report = ps.denoise_files([os.fsencode(scene)], os.fsencode(got), format="laz", method="sor",
+                              map=os.fsencode(got / "m.png"), verbose=True)
+    err = capfd.readouterr().err
+    name = Path(scene).stem + ".laz"
+    assert (got / name).read_bytes() == (want / name).read_bytes()
+    assert (got / "m.png").read_bytes() == (want / "m.png").read_bytes()
+    assert report["outputs"][0][0].endswith(name)
+    assert "pointsieve: [" in err and "s] " in err, err
