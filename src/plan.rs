@@ -191,6 +191,13 @@ impl OutputPlan {
         }
         let out = &cfg.output.path;
         let to_stdout = out.as_os_str() == "-";
+        if to_stdout && std::io::IsTerminal::is_terminal(&std::io::stdout()) {
+            // As gzip and zstd refuse: binary LAS would garble the terminal.
+            return Err(Error::Config(
+                "-o -: standard output is a terminal; redirect it to a file (> out.las) or a pipe"
+                    .into(),
+            ));
+        }
         let format = cfg.output.format;
         let single = to_stdout || (inputs.len() == 1 && !out.is_dir());
         if let Some(k) = format

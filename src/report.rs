@@ -315,13 +315,11 @@ impl RunReport {
 
     /// Where the run's files went, one line each (outputs with their point counts).
     pub fn written_lines(&self, cfg: &Config) -> Vec<String> {
-        // With `-o -` the one output is staged in the temporary folder, then copied.
-        let to_stdout = cfg.output.path.as_os_str() == crate::stdin::DASH;
         let mut v: Vec<String> = self
             .outputs
             .iter()
             .map(|(p, n)| {
-                if to_stdout {
+                if p.as_os_str() == crate::stdin::DASH {
                     format!("wrote {n} points to standard output")
                 } else {
                     format!("wrote {n} points to {}", p.display())
@@ -347,7 +345,7 @@ pub fn threshold_rule(p: &PassReport) -> String {
         format!("{} (fixed ratio)", p.threshold)
     } else if p.stage == "radius" {
         "the minimum neighbour count".into()
-    } else if p.threshold > p.gaussian_threshold {
+    } else if p.stage.starts_with("shift") && p.threshold > p.gaussian_threshold {
         // The coordinate step's floor is inside the Gaussian part; only the adaptive
         // rule's a·ε lifts T above it.
         format!("the ε floor a·ε (m + c·σ = {:.5})", p.gaussian_threshold)

@@ -473,6 +473,10 @@ fn run_in_pool(
     }
 }
 
+fn is_stdout(p: &Path) -> bool {
+    p.as_os_str() == crate::stdin::DASH
+}
+
 fn run_with_scratch(
     cfg: &Config,
     plan: &OutputPlan,
@@ -488,6 +492,14 @@ fn run_with_scratch(
     }
     let inputs = open_inputs(cfg, plan, spool)?;
     let mut report = RunReport::new(cfg, &inputs, threads);
+    // The report names what the user gave: `<stdin>`, not its spool file.
+    for i in report
+        .inputs
+        .iter_mut()
+        .filter(|i| Some(i.path.as_path()) == spool)
+    {
+        i.path = PathBuf::from(crate::stdin::NAME);
+    }
     for i in &inputs {
         report.warnings.extend(i.warnings().iter().cloned());
         report.notes.extend(i.notes().iter().cloned());
@@ -598,7 +610,13 @@ fn run_with_scratch(
             &decisions,
             &wcx,
         )?;
-        report.outputs.push((out.clone(), w.points));
+        // `-o -` is staged in the temporary folder: the report names it `-`.
+        let named = if is_stdout(&cfg.output.path) {
+            PathBuf::from(crate::stdin::DASH)
+        } else {
+            out.clone()
+        };
+        report.outputs.push((named, w.points));
         report.notes.extend(w.notes);
         staged.push(w.staged);
         base += inp.count() as usize;

@@ -33,7 +33,57 @@ pub fn is_terminal() -> bool {
 /// removes it) in blocks of 1 MiB, checking `cancel` between blocks. Returns the spool
 /// file's path.
 pub fn spool(dir: &Path, temps: &Temps, cancel: &Cancel) -> Result<PathBuf> {
-    spool_from(&mut std::io::stdin().lock(), dir, temps, cancel)
+    spool_from(&mut StdinUntilCancelled { cancel }, dir, temps, cancel)
+}
+
+/// How long a read of an idle pipe waits before it looks at the stop flag again.
+const POLL_MS: i32 = 100;
+
+/// Standard input read straight from descriptor 0, waiting in `poll` slices of
+/// [`POLL_MS`] so that a stop requested while the pipe is idle (SIGTERM before any data
+/// came) is seen at once instead of when data comes or the writer closes the pipe.
+struct StdinUntilCancelled<'a> {
+    cancel: &'a Cancel,
+}
+
+impl Read for StdinUntilCancelled<'_> {
+    fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
+        loop {
+            if self.cancel.is_requested() {
+                // The spool loop retries on Interrupted, and its cancel check then stops.
+                return Err(std::io::ErrorKind::Interrupted.into());
+            }
+            let mut p = libc::pollfd {
+                fd: 0,
+                events: libc::POLLIN,
+                revents: 0,
+            };
+            // SAFETY: one valid, initialised pollfd and a count of 1.
+            let r = unsafe { libc::poll(&mut p, 1, POLL_MS) };
+            if r < 0 {
+                let e = std::io::Error::last_os_error();
+                if e.kind() == std::io::ErrorKind::Interrupted {
+                    continue;
+                }
+                return Err(e);
+            }
+            if r == 0 {
+                continue;
+            }
+            // Readable, closed or failed: a read no longer blocks. Not through
+            // `std::io::stdin()`, whose buffer would hide data from the next poll.
+            // SAFETY: `buf` is valid for writes of `buf.len()` bytes.
+            let n = unsafe { libc::read(0, buf.as_mut_ptr().cast(), buf.len()) };
+            if n < 0 {
+                let e = std::io::Error::last_os_error();
+                if e.kind() == std::io::ErrorKind::Interrupted {
+                    continue;
+                }
+                return Err(e);
+            }
+            return Ok(n as usize);
+        }
+    }
 }
 
 /// [`spool`] from any reader.
@@ -61,9 +111,13 @@ pub fn spool_from(
             Err(e) => return Err(Error::io(NAME, e)),
         };
         f.write_all(&buf[..n]).map_err(|e| {
+            // A full disk must name where the room was missing.
             Error::io(
                 &path,
-                std::io::Error::new(e.kind(), format!("spooling {NAME}: {e}")),
+                std::io::Error::new(
+                    e.kind(),
+                    format!("spooling {NAME} into {}: {e}", dir.display()),
+                ),
             )
         })?;
         total += n as u64;

@@ -58,7 +58,9 @@ impl Vpc {
     pub fn read(path: &Path) -> Result<Vpc> {
         let bad = |m: String| Error::bad(path, m);
         let text = std::fs::read(path).map_err(|e| bad(format!("cannot open: {e}")))?;
-        let json: Value = serde_json::from_slice(&text)
+        // Editors on Windows start UTF-8 with a byte-order mark, which JSON does not allow.
+        let text = text.strip_prefix(b"\xEF\xBB\xBF").unwrap_or(&text);
+        let json: Value = serde_json::from_slice(text)
             .map_err(|e| bad(format!("not a virtual point cloud (invalid JSON: {e})")))?;
         if json.get("type").and_then(Value::as_str) != Some("FeatureCollection") {
             return Err(bad(
@@ -89,17 +91,16 @@ impl Vpc {
                 .and_then(Value::as_str)
                 .ok_or_else(|| at("the data asset has no \"href\""))?
                 .to_string();
-            let local = href.strip_prefix("file://").unwrap_or(&href);
-            if local.contains("://") {
-                return Err(at(&format!(
+            let local = local_href(&href).ok_or_else(|| {
+                at(&format!(
                     "remote tile {href}: only local files are read (download it first)"
-                )));
-            }
-            let p = Path::new(local);
+                ))
+            })?;
+            let p = Path::new(&local);
             let tile_path = if p.is_absolute() {
                 p.to_path_buf()
             } else {
-                folder.join(local.strip_prefix("./").unwrap_or(local))
+                folder.join(p.strip_prefix("./").unwrap_or(p))
             };
             if is_vpc(&tile_path) {
                 return Err(at(&format!(
@@ -178,17 +179,13 @@ impl Vpc {
             )));
         }
         for (f, (out, points)) in features.iter_mut().zip(outputs) {
-            let name = out
-                .file_name()
-                .map(|n| n.to_string_lossy().into_owned())
-                .unwrap_or_default();
             if let Some(assets) = f.get_mut("assets").and_then(Value::as_object_mut) {
                 let key = data_asset(assets).map(|(k, _)| k.clone());
                 if let Some(a) = key
                     .and_then(|k| assets.get_mut(&k))
                     .and_then(Value::as_object_mut)
                 {
-                    a.insert("href".into(), Value::String(format!("./{name}")));
+                    a.insert("href".into(), Value::String(format!("./{}", encode(out))));
                     a.remove("file:size");
                     a.remove("file:checksum");
                 }
@@ -199,6 +196,68 @@ impl Vpc {
         }
         Ok(json)
     }
+}
+
+/// The local path an `href` names, or `None` for a remote one. An href is a URI
+/// reference: `file:` URIs (`file:///p`, `file://localhost/p`, `file:/p`, any case) give
+/// their path, and `%XX` escapes are decoded (`a%20b.laz` is `a b.laz`); other schemes
+/// (`https://`, `s3://`) are remote.
+fn local_href(href: &str) -> Option<std::ffi::OsString> {
+    let lower = href.to_ascii_lowercase();
+    let path = if lower.starts_with("file://localhost/") {
+        &href["file://localhost".len()..]
+    } else if lower.starts_with("file://") {
+        &href["file://".len()..]
+    } else if lower.starts_with("file:/") {
+        &href["file:".len()..]
+    } else {
+        href
+    };
+    if path.contains("://") {
+        return None;
+    }
+    Some(percent_decode(path))
+}
+
+/// `%XX` escapes decoded to their bytes (a `%` not followed by two hex digits stays).
+fn percent_decode(s: &str) -> std::ffi::OsString {
+    use std::os::unix::ffi::OsStringExt;
+    let b = s.as_bytes();
+    let hex = |c: u8| (c as char).to_digit(16).map(|d| d as u8);
+    let mut out = Vec::with_capacity(b.len());
+    let mut i = 0;
+    while i < b.len() {
+        if b[i] == b'%'
+            && let (Some(h), Some(l)) = (
+                b.get(i + 1).and_then(|&c| hex(c)),
+                b.get(i + 2).and_then(|&c| hex(c)),
+            )
+        {
+            out.push(h << 4 | l);
+            i += 3;
+            continue;
+        }
+        out.push(b[i]);
+        i += 1;
+    }
+    std::ffi::OsString::from_vec(out)
+}
+
+/// A file name as a relative URI reference: bytes outside RFC 3986's unreserved set
+/// (and `/`, which a file name has none of) percent-encoded, so that a space or a
+/// non-UTF-8 byte reads back as the same name.
+fn encode(out: &Path) -> String {
+    use std::os::unix::ffi::OsStrExt;
+    let name = out.file_name().map(|n| n.as_bytes()).unwrap_or_default();
+    let mut s = String::with_capacity(name.len());
+    for &c in name {
+        if c.is_ascii_alphanumeric() || b"-._~".contains(&c) {
+            s.push(c as char);
+        } else {
+            s.push_str(&format!("%{c:02X}"));
+        }
+    }
+    s
 }
 
 #[cfg(test)]
@@ -232,6 +291,46 @@ mod tests {
             .unwrap();
         assert_eq!(out["features"][1]["assets"]["other"]["href"], "./t2.las");
         assert_eq!(out["features"][0]["properties"]["pc:count"], 4);
+        std::fs::remove_dir_all(d).unwrap();
+    }
+
+    /// Regression: hrefs in URI form were taken literally, and written ones unencoded.
+    #[test]
+    fn hrefs_are_uri_references() {
+        let l = |h: &str| local_href(h).map(|p| p.into_string().unwrap());
+        assert_eq!(l("a%20b.laz").as_deref(), Some("a b.laz"));
+        assert_eq!(l("file:///d/t.laz").as_deref(), Some("/d/t.laz"));
+        assert_eq!(l("FILE:///d/t.laz").as_deref(), Some("/d/t.laz"));
+        assert_eq!(
+            l("file://localhost/d/t%25.laz").as_deref(),
+            Some("/d/t%.laz")
+        );
+        assert_eq!(l("file:/d/t.laz").as_deref(), Some("/d/t.laz"));
+        assert_eq!(l("100%.laz").as_deref(), Some("100%.laz"));
+        assert_eq!(l("https://x/t.laz"), None);
+        assert_eq!(l("S3://b/t.laz"), None);
+        assert_eq!(encode(Path::new("o/a b%.laz")), "a%20b%25.laz");
+        use std::os::unix::ffi::OsStrExt;
+        let odd = Path::new(std::ffi::OsStr::from_bytes(b"o/t\xFF.laz"));
+        assert_eq!(encode(odd), "t%FF.laz");
+        assert_eq!(
+            local_href(&format!("./{}", encode(odd))).unwrap(),
+            std::ffi::OsStr::from_bytes(b"./t\xFF.laz")
+        );
+    }
+
+    /// Regression: a `.vpc` starting with a UTF-8 byte-order mark was "invalid JSON".
+    #[test]
+    fn a_byte_order_mark_is_skipped() {
+        let d = std::env::temp_dir().join(format!("ps-vpc-bom-{}", std::process::id()));
+        std::fs::create_dir_all(&d).unwrap();
+        let v = d.join("a.vpc");
+        let mut text = b"\xEF\xBB\xBF".to_vec();
+        text.extend_from_slice(
+            br#"{"type":"FeatureCollection","features":[{"type":"Feature","assets":{"data":{"href":"t.laz"}}}]}"#,
+        );
+        std::fs::write(&v, text).unwrap();
+        assert_eq!(Vpc::read(&v).unwrap().tiles[0].path, d.join("t.laz"));
         std::fs::remove_dir_all(d).unwrap();
     }
 }

@@ -574,3 +574,85 @@ fn vpc_and_stdin_in_one_run() {
         serde_json::from_slice(&std::fs::read(via.join("three.vpc")).unwrap()).unwrap();
     assert_eq!(written["features"].as_array().unwrap().len(), 3);
 }
+
+/// Regression: SIGTERM while `denoise -` waited on an idle pipe was ignored until data
+/// came or the writer closed the pipe.
+#[test]
+fn sigterm_stops_a_run_waiting_on_an_idle_pipe() {
+    let t = TempDir::new("idle-pipe");
+    let outdir = t.join("out");
+    std::fs::create_dir_all(&outdir).unwrap();
+    let out = outdir.join("o.las");
+    let mut child = bin()
+        .args(["denoise", "-", "-o", out.to_str().unwrap()])
+        .stdin(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    // The pipe stays open and empty: the writer end is held here until the end.
+    let writer = child.stdin.take().unwrap();
+    std::thread::sleep(std::time::Duration::from_millis(500));
+    let _ = std::process::Command::new("kill")
+        .args(["-TERM", &child.id().to_string()])
+        .status();
+    let start = std::time::Instant::now();
+    let status = loop {
+        if let Some(s) = child.try_wait().unwrap() {
+            break s;
+        }
+        if start.elapsed().as_secs() > 10 {
+            let _ = child.kill();
+            panic!("SIGTERM on an idle pipe was not acted on within 10 s");
+        }
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    };
+    drop(writer);
+    assert_interrupted_cleanly(&mut child, status, &outdir, "SIGTERM on an idle pipe");
+}
+
+/// Regression: a piped run's report named the spool file as its input and the staging
+/// file `pointsieve-stdout-PID.las` in the temporary folder as its output.
+#[test]
+fn a_piped_report_names_stdin_and_stdout() {
+    let t = TempDir::new("piped-report");
+    let input = synth(&t, "plane", 3000, 5);
+    let rep = t.join("r.json");
+    let args = [
+        "denoise",
+        "-",
+        "-o",
+        "-",
+        "--method",
+        "sor",
+        "--report",
+        rep.to_str().unwrap(),
+    ];
+    ok_piped(&args, std::fs::read(&input).unwrap());
+    let r: Value = serde_json::from_slice(&std::fs::read(&rep).unwrap()).unwrap();
+    assert_eq!(r["inputs"][0]["path"], "<stdin>", "{r}");
+    assert_eq!(r["outputs"][0][0], "-", "{r}");
+}
+
+/// Regression: `-o -` with a terminal on standard output wrote binary LAS onto it.
+#[test]
+fn stdout_to_a_terminal_is_refused() {
+    let t = TempDir::new("stdout-tty");
+    let input = synth(&t, "plane", 2000, 6);
+    // `script` gives the command a pseudo-terminal as its standard output.
+    let cmd = format!(
+        "{} denoise {} -o - --method sor; echo \"exit=$?\"",
+        env!("CARGO_BIN_EXE_pointsieve"),
+        input.display()
+    );
+    let o = std::process::Command::new("script")
+        .args(["-qec", &cmd, "/dev/null"])
+        .stdin(Stdio::null())
+        .output()
+        .expect("script (util-linux) runs");
+    let s = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        s.contains("standard output is a terminal") && s.contains("exit=2"),
+        "{s}"
+    );
+    assert!(!s.contains("LASF"), "LAS bytes on the terminal");
+}
