@@ -270,7 +270,7 @@ impl Config {
             && !(1e-9..=1e6).contains(&s)
         {
             return Err(Error::Config(format!(
-                "--las-scale {s}: the LAS coordinate step must be between 1e-9 and 1e6 \
+                "--las-scale {s:e}: the LAS coordinate step must be between 1e-9 and 1e6 \
                  (e.g. 0.001 for millimetres)"
             )));
         }

@@ -192,3 +192,43 @@ fn converting_to_ply_says_the_crs_is_not_kept() {
     ]));
     assert!(!e.contains("coordinate reference system"), "{e}");
 }
+
+/// Regression: `--method sor` on identical points gave no warning (the shift method does).
+#[test]
+fn sor_on_identical_points_warns() {
+    let t = TempDir::new("msg-sor-identical");
+    let input = t.join("same.las");
+    write_las(&input, &vec![[3.0, 4.0, 5.0]; 2000], None, None);
+    let out = t.join("o.las");
+    let e = stderr(&ok(&[
+        "denoise",
+        input.to_str().unwrap(),
+        "-o",
+        out.to_str().unwrap(),
+        "--method",
+        "sor",
+    ]));
+    assert!(
+        e.contains("warning") && e.contains("nothing could be judged"),
+        "{e}"
+    );
+    assert_eq!(records(&out).1.len(), 2000);
+}
+
+/// Regression: `--las-scale 1e300` was echoed as 302 digits.
+#[test]
+fn a_huge_las_scale_is_echoed_short() {
+    let t = TempDir::new("msg-las-scale");
+    let input = synth(&t, "plane", 500, 1);
+    let o = run(&[
+        "denoise",
+        input.to_str().unwrap(),
+        "-o",
+        t.join("o.las").to_str().unwrap(),
+        "--las-scale",
+        "1e300",
+    ]);
+    let e = stderr(&o);
+    assert_eq!(o.status.code(), Some(2), "{e}");
+    assert!(e.contains("--las-scale 1e300:") && e.len() < 300, "{e}");
+}

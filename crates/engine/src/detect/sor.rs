@@ -46,6 +46,14 @@ impl Detector for Sor {
         let (mean, sd) = (m.mean(cx.fp()), m.std_dev(cx.fp()));
         cx.report.mean = mean;
         cx.report.std_dev = sd;
+        if mean <= 0.0 {
+            // Every score is 0 (the sums are exact): no point can stand out.
+            let pass = cx.pass();
+            cx.warn(format!(
+                "pass {pass}: every point has {k} duplicates (mean k-NN distance 0): nothing could be judged"
+            ));
+            return Ok(Rule::Stop);
+        }
         Ok(Rule::Above(gaussian_threshold(
             mean,
             sd,
