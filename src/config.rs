@@ -3,7 +3,7 @@
 
 use pointsieve_core::Error;
 pub use pointsieve_core::params::{
-    Method, Params, RadiusParams, ShiftKind, ShiftParams, ShiftRule, Smoother, SorParams,
+    Field, Method, Params, RadiusParams, ShiftKind, ShiftParams, ShiftRule, Smoother, SorParams,
 };
 pub use pointsieve_io::output::{Kind, Mode};
 use std::path::PathBuf;
@@ -12,6 +12,19 @@ use std::path::PathBuf;
 /// gigabytes; the shift method 3 % slower than with 1 GiB at 20M points, for 42 instead of
 /// 621 MB of heap (benches/results/BENCHMARKS-2026-12-14-to-17.md §8), so it no longer defaults to a quarter of RAM.
 pub const DEFAULT_MEMORY: u64 = 64 << 20;
+
+/// The CLI flag of a detector parameter (`Field::EpsFloor`: `--eps-floor`). The Python
+/// module's refusals use the same words, so that a refusal reads alike in both.
+pub fn flag(field: Field) -> String {
+    format!("--{}", field.name().replace('_', "-"))
+}
+
+/// Checks the detector parameters ([`Params::validate`]); the refusal names the flag.
+pub fn check_params(params: &Params) -> Result<(), Error> {
+    params
+        .validate()
+        .map_err(|e| Error::Config(format!("{}: {}", flag(e.field), e.msg)))
+}
 
 /// The detector (`--method`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -78,7 +91,7 @@ impl MethodOptions {
             passes: self.passes.unwrap_or(method.default_passes()),
             method,
         };
-        params.validate()?;
+        check_params(&params)?;
         Ok(params)
     }
 
@@ -261,7 +274,7 @@ impl Config {
 
     /// Validates everything that can be checked without I/O.
     pub fn validate(&self) -> Result<(), Error> {
-        self.params.validate()?;
+        check_params(&self.params)?;
         if self.inputs.is_empty() {
             return Err(Error::Config("no input files given".into()));
         }

@@ -3,82 +3,12 @@
 use pointsieve_core::{Error, Result};
 use pointsieve_engine::detect::{Needs, max_loaded_points};
 use pointsieve_io::Source;
+use pointsieve_io::crs::describe as crs;
 use pointsieve_io::extra_bytes;
 use pointsieve_io::las::LasInput;
 use pointsieve_io::ply::PlyInput;
 use std::fmt::Write as _;
 use std::path::Path;
-
-/// The CRS of a file: the WKT VLR if present, else an EPSG code from the GeoTIFF keys.
-pub fn crs(input: &LasInput) -> Option<String> {
-    if let Some(v) = input
-        .vlrs
-        .iter()
-        .chain(&input.evlrs)
-        .find(|v| v.user_id == "LASF_Projection" && v.record_id == 2112)
-    {
-        let wkt = String::from_utf8_lossy(v.payload())
-            .trim_end_matches('\0')
-            .to_string();
-        let name = wkt.split('"').nth(1).unwrap_or("").to_string();
-        let epsg = top_level_epsg(&wkt);
-        return Some(match epsg {
-            Some(e) => format!("{name} (EPSG:{e}, WKT)"),
-            None => format!("{name} (WKT)"),
-        });
-    }
-    let keys = input
-        .vlrs
-        .iter()
-        .find(|v| v.user_id == "LASF_Projection" && v.record_id == 34735)?;
-    let p = keys.payload();
-    let u16_at = |o: usize| p.get(o..o + 2).map(|b| u16::from_le_bytes([b[0], b[1]]));
-    let n = u16_at(6)? as usize;
-    for k in 0..n {
-        let o = 8 + 8 * k;
-        let (id, loc, val) = (u16_at(o)?, u16_at(o + 2)?, u16_at(o + 6)?);
-        if loc == 0 && (id == 3072 || id == 2048) && val != 32767 {
-            let what = if id == 3072 {
-                "projected"
-            } else {
-                "geographic"
-            };
-            return Some(format!("EPSG:{val} ({what}, GeoTIFF keys)"));
-        }
-    }
-    Some("GeoTIFF keys without an EPSG code".into())
-}
-
-/// The EPSG code of the top-level WKT element (AUTHORITY or ID directly inside it, not
-/// the one of a unit or datum nested deeper).
-fn top_level_epsg(wkt: &str) -> Option<String> {
-    let b = wkt.as_bytes();
-    let mut depth = 0usize;
-    for i in 0..b.len() {
-        match b[i] {
-            b'[' | b'(' => depth += 1,
-            b']' | b')' => depth = depth.saturating_sub(1),
-            _ => {}
-        }
-        if depth == 1
-            && let Some(rest) = wkt.get(i..)
-        {
-            for tag in ["AUTHORITY[\"EPSG\",", "ID[\"EPSG\","] {
-                if let Some(r) = rest.strip_prefix(tag) {
-                    let code: String = r
-                        .trim_start_matches('"')
-                        .chars()
-                        .take_while(|c| c.is_ascii_digit())
-                        .collect();
-                    if !code.is_empty() {
-                        return Some(code);
-                    }
-                }
-            }
-        }
-    }
-    None
-}
 
 /// Names and sizes of the extra-bytes fields described by the file.
 pub fn extra_fields(input: &LasInput) -> Vec<String> {
@@ -86,41 +16,6 @@ pub fn extra_fields(input: &LasInput) -> Vec<String> {
         .iter()
         .map(|f| format!("{} ({})", f.name, extra_bytes::type_name(f.code, f.options)))
         .collect()
-}
-
-/// What two CRS descriptions are compared by: the EPSG code if there is one, else the
-/// whole description.
-fn crs_key(c: &str) -> String {
-    match c.find("EPSG:") {
-        Some(i) => c[i..]
-            .chars()
-            .take_while(|ch| *ch != ',' && *ch != ')' && *ch != ' ')
-            .collect(),
-        None => c.to_string(),
-    }
-}
-
-/// Refuses inputs whose CRSs differ (inputs without one are not compared): merging
-/// them would put points from different places into one cloud.
-pub fn check_crs(inputs: &[Source]) -> Result<()> {
-    let mut first: Option<(&Source, String)> = None;
-    for i in inputs {
-        let Source::Las(l) = i else { continue };
-        let Some(c) = crs(l) else { continue };
-        match &first {
-            None => first = Some((i, c)),
-            Some((f, fc)) if crs_key(fc) != crs_key(&c) => {
-                return Err(Error::Config(format!(
-                    "{} is {fc}, {} is {c}: inputs must share a CRS to be one cloud \
-                     (reproject first, or --allow-mixed-crs to merge anyway)",
-                    f.path().display(),
-                    i.path().display()
-                )));
-            }
-            Some(_) => {}
-        }
-    }
-    Ok(())
 }
 
 /// The cost line of `info`: the chunk plan of a default denoise.
@@ -370,7 +265,7 @@ fn describe_vpc(path: &Path, memory: u64, k: usize) -> Result<String> {
             if ply { "; PLY tiles not included" } else { "" }
         );
     }
-    let crs_line = match check_crs(&opened) {
+    let crs_line = match crate::pipeline::check_crs(&opened) {
         Ok(()) => opened
             .iter()
             .find_map(|o| match o {

@@ -96,8 +96,24 @@ fn main() -> ExitCode {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("pointsieve: error: {e}");
-            ExitCode::from(e.exit_code() as u8)
+            ExitCode::from(exit_code(&e))
         }
+    }
+}
+
+/// The exit status of a failed command: 2 for bad usage or bad input (nothing was
+/// done), 3 for a shard step that needs a merge first (a driver merges, then reruns
+/// it), 1 for every other failure.
+fn exit_code(e: &pointsieve::Error) -> u8 {
+    use pointsieve::Error;
+    match e {
+        Error::Config(_) | Error::BadInput { .. } => 2,
+        _ if pointsieve::shard::NeedsMerge::of(e).is_some() => 3,
+        Error::Io { .. }
+        | Error::Interrupted
+        | Error::Internal(_)
+        | Error::Shard(_)
+        | Error::Stopped(_) => 1,
     }
 }
 

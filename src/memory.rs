@@ -1,5 +1,5 @@
 //! A denoise of coordinates held in memory (the Python module's `denoise`): the same
-//! store, engine and threshold floor as a run over files (`run::run_engine`),
+//! pipeline (`pipeline`: bounds, grid, store, engine, threshold floor) as a run over files,
 //! fed from a slice instead of `Source`s, so the same points get the same decisions.
 //!
 //! What a file run takes from its inputs beyond the coordinates is given explicitly:
@@ -7,14 +7,13 @@
 //! and the coordinate step of the threshold floor (`quantum`: a LAS file's scale).
 
 use crate::config::{self, Params};
-use crate::run::{
-    Coords, EngineRun, Points, RunContext, ScratchDir, in_pool, run_engine, unusable,
-};
+use crate::pipeline::{Bounds, Coords, EngineRun, Points, run_engine, unusable};
+use crate::run::{RunContext, ScratchDir, in_pool};
+use pointsieve_core::floor;
 use pointsieve_core::ids::PointState;
 use pointsieve_core::{Error, Result};
 use pointsieve_engine::report::PassReport;
 use pointsieve_engine::scratch::Scratch;
-use pointsieve_io::source::{float_step, threshold_floor};
 use std::path::PathBuf;
 
 /// How an in-memory run is done.
@@ -52,7 +51,7 @@ impl PointsRun {
 
     /// Checks what can be checked without the points, with the CLI's messages.
     pub fn validate(&self) -> Result<()> {
-        self.params.validate()?;
+        config::check_params(&self.params)?;
         config::check_resources(self.threads, self.memory, self.chunk_points)?;
         if let Some(q) = self.quantum
             && !(q >= 0.0 && q.is_finite())
@@ -122,9 +121,7 @@ fn denoise_in(
 ) -> Result<PointsResult> {
     let n = xyz.len();
     let mut state = scratch.alloc::<PointState>(n, "state.bin")?;
-    let mut lo = [f64::INFINITY; 3];
-    let mut hi = [f64::NEG_INFINITY; 3];
-    let mut participating = 0u64;
+    let mut bounds = Bounds::EMPTY;
     let st = state.as_mut_slice();
     // As a file run's ingest: every point checked, the bounds over participating ones.
     for (g, &p) in xyz.iter().enumerate() {
@@ -144,18 +141,12 @@ fn denoise_in(
         if ignore.is_some_and(|ig| ig[g]) {
             st[g] = PointState::IGNORED;
         } else {
-            participating += 1;
-            for a in 0..3 {
-                lo[a] = lo[a].min(p[a]);
-                hi[a] = hi[a].max(p[a]);
-            }
+            bounds.add(p);
         }
     }
-    if participating == 0 {
-        lo = [0.0; 3];
-        hi = [0.0; 3];
-    }
-    let mut floor = 0.0;
+    let (lo, hi) = bounds.corners();
+    let participating = bounds.points;
+    let mut q = 0.0;
     let ran = run_engine(
         &how.params,
         &EngineRun {
@@ -171,11 +162,12 @@ fn denoise_in(
             participating,
         },
         |diagonal| {
-            // As Source::floor_quantum, with the step of a PLY of doubles by default.
-            floor = threshold_floor(lo, hi, diagonal, |max_abs| {
-                how.quantum.unwrap_or_else(|| float_step(max_abs, 52))
+            // As a file run's, with the step of a PLY of doubles by default.
+            q = floor::quantum(lo, hi, diagonal, |max_abs| {
+                how.quantum
+                    .unwrap_or_else(|| floor::float_step(max_abs, 52))
             });
-            floor
+            q
         },
         scratch,
         cx,
@@ -185,7 +177,7 @@ fn denoise_in(
         passes: ran.summary.passes,
         warnings: ran.summary.warnings,
         origin: lo,
-        quantum: floor,
+        quantum: q,
         participating,
     })
 }

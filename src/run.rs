@@ -9,15 +9,15 @@
 //! ```
 
 use crate::config::{Config, Mode};
+use crate::pipeline::{self, Coords, EngineRun, Ignore, Points, run_engine};
 use crate::plan::{Kind, OutputPlan};
 use crate::report::{RunReport, Truth};
+use pointsieve_core::floor;
 use pointsieve_core::ids::PointState;
 use pointsieve_core::run::{Cancel, Progress};
 use pointsieve_core::{Error, Result};
 use pointsieve_engine::scratch::{Scratch, ScratchVec};
-use pointsieve_engine::store::Grid;
-use pointsieve_engine::{Engine, EngineOptions, Store};
-use pointsieve_io::output::{self, Decisions, WriteCx};
+use pointsieve_io::output::{self, Decisions};
 use pointsieve_io::{Source, Staged, Temps};
 use std::io::Write as _;
 use std::path::{Path, PathBuf};
@@ -139,7 +139,7 @@ pub(crate) fn open_inputs(
         .collect::<Result<_>>()?;
     // One cloud needs one coordinate system: refuse before any point is read.
     if !cfg.allow_mixed_crs {
-        crate::info::check_crs(&inputs)?;
+        pipeline::check_crs(&inputs)?;
     }
     // Headers are known now: refuse what the outputs cannot hold before any work.
     for (i, out) in inputs.iter().zip(&plan.outputs) {
@@ -178,148 +178,6 @@ pub(crate) fn open_inputs(
     Ok(inputs)
 }
 
-/// Why a point's coordinates cannot take part, if they cannot: squared distances of
-/// coordinates beyond 1e150 overflow f64.
-pub(crate) fn unusable(p: [f64; 3]) -> Option<String> {
-    p.iter()
-        .any(|v| !v.is_finite() || v.abs() > 1e150)
-        .then(|| format!("coordinate {p:?} is not finite or beyond 1e150"))
-}
-
-/// Where the bin reads the points' absolute coordinates by id (every point once to find
-/// its cell, and once more when the scatter places it).
-pub(crate) enum Coords<'a> {
-    /// Copied by ingest into scratch arrays (LAZ and PLY inputs are decoded once).
-    Copied(Box<[ScratchVec<f64>; 3]>),
-    /// Decoded again from the inputs' memory-mapped records (every input is an
-    /// uncompressed LAS): no copy. At 300M points a copy is 7.2 GB of scratch, and
-    /// input, copy and store together exceeded the page cache.
-    Mapped(&'a [Source]),
-    /// Rows of an in-memory array (the Python module's `denoise`).
-    Rows(&'a [[f64; 3]]),
-}
-
-/// Points ready for the engine: coordinates and state by id, and the bounds of the
-/// participating ones.
-pub(crate) struct Points<'a> {
-    pub(crate) xyz: Coords<'a>,
-    pub(crate) state: ScratchVec<PointState>,
-    pub(crate) lo: [f64; 3],
-    pub(crate) hi: [f64; 3],
-    pub(crate) participating: u64,
-}
-
-/// How the engine runs, beyond the detector's parameters.
-pub(crate) struct EngineRun {
-    pub(crate) memory: u64,
-    pub(crate) chunk_points: Option<usize>,
-    pub(crate) smooth_only: bool,
-}
-
-/// What [`run_engine`] gives back: the engine (state, scores, smoothed positions) and
-/// what the report needs.
-pub(crate) struct Ran {
-    pub(crate) engine: Engine,
-    pub(crate) summary: pointsieve_engine::engine::PassesSummary,
-    pub(crate) grid_cells: usize,
-    pub(crate) bin_seconds: f64,
-    pub(crate) pass_seconds: f64,
-}
-
-/// Bins the points into the store (f64 about the minimum corner) and runs the passes:
-/// the part of a run shared by files and in-memory coordinates, so both decide alike.
-/// `quantum` gives the threshold floor's step from the bounding-box diagonal.
-pub(crate) fn run_engine(
-    params: &crate::config::Params,
-    how: &EngineRun,
-    points: Points<'_>,
-    quantum: impl FnOnce(f64) -> f64,
-    scratch: &Scratch,
-    cx: &RunContext,
-) -> Result<Ran> {
-    let t = Instant::now();
-    let Points {
-        xyz,
-        state,
-        lo,
-        hi,
-        participating,
-    } = points;
-    let n = state.len();
-    let extent = [0, 1, 2].map(|a| hi[a] - lo[a]);
-    // About 32 points a cell at any size. The grid's offsets (8 bytes a cell) and the
-    // bin's cell ranks are scratch files, not heap, so the grid no longer has to stop
-    // at 1/8 of the budget (1M cells at 64 MiB, which left 283 points a cell at 300M
-    // points and made every exact search scan thousands of candidates). 2^24 cells
-    // (128 MiB of offsets) serve 500M points.
-    let grid = Grid::new(extent, (participating as usize / 32).clamp(1, 1 << 24));
-    let rel = |p: [f64; 3]| [p[0] - lo[0], p[1] - lo[1], p[2] - lo[2]];
-    let st = state.as_slice();
-    let store = match xyz {
-        Coords::Copied(copy) => {
-            let [ax, ay, az] = &*copy;
-            let (xs, ys, zs) = (ax.as_slice(), ay.as_slice(), az.as_slice());
-            Store::build(grid, n, |g| rel([xs[g], ys[g], zs[g]]), st, scratch)?
-        }
-        Coords::Rows(rows) => Store::build(grid, n, |g| rel(rows[g]), st, scratch)?,
-        Coords::Mapped(inputs) => {
-            // Each input's first id, its records and record length.
-            let mut base = 0usize;
-            let files: Vec<(usize, &[u8], usize, &Source)> = inputs
-                .iter()
-                .map(|i| {
-                    let recs = i
-                        .mapped_records()
-                        .ok_or_else(|| Error::Internal("input records are not mapped".into()));
-                    let f = recs.map(|r| (base, r, i.record_len(), i));
-                    base += i.count() as usize;
-                    f
-                })
-                .collect::<Result<_>>()?;
-            if base != n {
-                return Err(Error::Internal(
-                    "mapped inputs do not hold every point".into(),
-                ));
-            }
-            Store::build(
-                grid,
-                n,
-                |g| {
-                    let (first, recs, rl, inp) = files[files.partition_point(|f| f.0 <= g) - 1];
-                    let r = (g - first) * rl;
-                    rel(inp.xyz(&recs[r..r + rl]))
-                },
-                st,
-                scratch,
-            )?
-        }
-    };
-    let grid_cells = store.grid.cells();
-    let bin_seconds = t.elapsed().as_secs_f64();
-    cx.progress.log(&format!(
-        "binned {participating} points into {grid_cells} grid cells ({bin_seconds:.1} s)"
-    ));
-
-    let diagonal = (extent[0] * extent[0] + extent[1] * extent[1] + extent[2] * extent[2]).sqrt();
-    let opts = EngineOptions {
-        memory: how.memory,
-        chunk_points: how.chunk_points,
-        quantum: quantum(diagonal),
-        diagonal,
-        smooth_only: how.smooth_only,
-    };
-    let mut engine = Engine::new(params, store, state, opts, scratch)?;
-    let t = Instant::now();
-    let summary = engine.run(&cx.cancel, cx.progress)?;
-    Ok(Ran {
-        engine,
-        summary,
-        grid_cells,
-        bin_seconds,
-        pass_seconds: t.elapsed().as_secs_f64(),
-    })
-}
-
 fn ingest(
     cfg: &Config,
     inputs: &[Source],
@@ -345,68 +203,34 @@ fn ingest(
     } else {
         Some(scratch.alloc::<u8>(n, "truth.bin")?)
     };
-    let mut lo = [f64::INFINITY; 3];
-    let mut hi = [f64::NEG_INFINITY; 3];
-    let mut base = 0usize;
-    let mut ignored = 0u64;
     cx.progress.stage("reading", total);
-    for inp in inputs {
-        let rl = inp.record_len();
-        let st = state.as_mut_slice();
-        let mut copy = xyz
-            .as_mut()
-            .map(|[x, y, z]| [x.as_mut_slice(), y.as_mut_slice(), z.as_mut_slice()]);
-        let mut tr = truth.as_mut().map(|t| t.as_mut_slice());
-        inp.for_each_block(|first, block| {
-            cx.cancel.check()?;
-            cx.progress.inc((block.len() / rl) as u64);
-            for (r, rec) in block.chunks_exact(rl).enumerate() {
-                let g = base + first as usize + r;
-                let p = inp.xyz(rec);
-                if let Some(msg) = unusable(p) {
-                    return Err(Error::bad(
-                        inp.path(),
-                        format!(
-                            "record {}: {msg} (check the scale and offset)",
-                            first as usize + r
-                        ),
-                    ));
-                }
-                if let Some([xs, ys, zs]) = copy.as_mut() {
-                    xs[g] = p[0];
-                    ys[g] = p[1];
-                    zs[g] = p[2];
-                }
-                let class = inp.class(rec);
-                let skip = cfg.ignore_classes.contains(&class)
-                    || (!cfg.include_withheld && inp.withheld(rec));
-                if let Some(t) = tr.as_mut() {
-                    t[g] = cfg.truth_classes.contains(&class) as u8;
-                }
-                if skip {
-                    st[g] = PointState::IGNORED;
-                    ignored += 1;
-                } else {
-                    for a in 0..3 {
-                        lo[a] = lo[a].min(p[a]);
-                        hi[a] = hi[a].max(p[a]);
-                    }
-                }
-            }
-            Ok(())
-        })?;
-        base += inp.count() as usize;
-    }
+    let st = state.as_mut_slice();
+    let mut copy = xyz
+        .as_mut()
+        .map(|[x, y, z]| [x.as_mut_slice(), y.as_mut_slice(), z.as_mut_slice()]);
+    let mut tr = truth.as_mut().map(|t| t.as_mut_slice());
+    let bounds = pipeline::scan(inputs, Ignore::of(cfg), cx, |r| {
+        let g = r.id;
+        if let Some([xs, ys, zs]) = copy.as_mut() {
+            xs[g] = r.p[0];
+            ys[g] = r.p[1];
+            zs[g] = r.p[2];
+        }
+        if let Some(t) = tr.as_mut() {
+            t[g] = cfg.truth_classes.contains(&r.class) as u8;
+        }
+        if r.ignored {
+            st[g] = PointState::IGNORED;
+        }
+    })?;
     cx.progress.finish();
-    let participating = total - ignored;
+    let all = pipeline::total(&bounds);
+    let participating = all.points;
     cx.progress.log(&format!(
         "read {total} points from {} input(s), {participating} taking part",
         inputs.len()
     ));
-    if participating == 0 {
-        lo = [0.0; 3];
-        hi = [0.0; 3];
-    }
+    let (lo, hi) = all.corners();
     Ok(Ingested {
         xyz,
         state,
@@ -506,11 +330,7 @@ fn run_with_scratch(
     let truth = ing.truth;
     let ran = run_engine(
         &cfg.params,
-        &EngineRun {
-            memory: cfg.memory,
-            chunk_points: cfg.chunk_points,
-            smooth_only: cfg.output.mode == Mode::Smooth,
-        },
+        &EngineRun::of(cfg),
         Points {
             xyz: match ing.xyz {
                 Some(copy) => Coords::Copied(Box::new(copy)),
@@ -521,7 +341,11 @@ fn run_with_scratch(
             hi,
             participating: ing.participating,
         },
-        |diagonal| Source::floor_quantum(&inputs, lo, hi, diagonal),
+        |diagonal| {
+            floor::quantum(lo, hi, diagonal, |max_abs| {
+                Source::coarsest_step(&inputs, max_abs)
+            })
+        },
         &scratch,
         cx,
     )?;
@@ -551,14 +375,17 @@ fn run_with_scratch(
     let map = match &plan.map {
         Some(path) => {
             let t = Instant::now();
-            let extent = [0, 1, 2].map(|a| hi[a] - lo[a]);
-            let mut raster = crate::map::Raster::new(crate::map::Frame::new(extent), &scratch)?;
-            raster.add_store(engine.store(), engine.state(), &cx.cancel)?;
-            raster.add_ignored(total - report.participating);
-            let summary = crate::map::Summary::of(&report, &plan.inputs, cfg.params.method.name());
-            let format = crate::map::Format::of(path)
-                .ok_or_else(|| Error::Internal("--map format was not planned".into()))?;
-            let bytes = crate::map::render(&raster, &summary, format, path, &scratch)?;
+            let bytes = draw_map(
+                cfg,
+                plan,
+                &report,
+                &engine,
+                (lo, hi),
+                total,
+                path,
+                &scratch,
+                cx,
+            )?;
             report.stage("map", t);
             Some((path, bytes))
         }
@@ -579,30 +406,10 @@ fn run_with_scratch(
         smoothed: engine.smoothed(),
         origin: lo,
     };
-    let wcx = WriteCx {
-        cancel: &cx.cancel,
-        progress: cx.progress,
-        temps: &cx.temps,
-        allow_precision_loss: cfg.output.allow_precision_loss,
-        las_scale: cfg.output.las_scale,
-    };
-    let mut staged: Vec<Staged> = Vec::with_capacity(plan.outputs.len() + 2);
-    let mut base = 0usize;
-    for (inp, out) in inputs.iter().zip(&plan.outputs) {
-        let w = output::write(
-            inp,
-            base,
-            out,
-            cfg.output.mode,
-            cfg.output.class,
-            &decisions,
-            &wcx,
-        )?;
-        report.outputs.push((out.clone(), w.points));
-        report.notes.extend(w.notes);
-        staged.push(w.staged);
-        base += inp.count() as usize;
-    }
+    let w = pipeline::write_outputs(&cfg.output, &inputs, &plan.outputs, None, &decisions, cx)?;
+    report.outputs.extend(w.outputs);
+    report.notes.extend(w.notes);
+    let mut staged = w.staged;
     cx.progress.finish();
     report.stage("write", t);
     cx.progress.log(&format!(
@@ -643,8 +450,39 @@ fn run_with_scratch(
     if let Some((path, bytes)) = &map {
         staged.push(stage_bytes(path, bytes, &cx.temps)?);
     }
+    commit(staged, plan.to_stdout, cx)?;
+    Ok(report)
+}
+
+/// Draws the `--map` of a run from the store and the decisions (the rasters are charged
+/// to the budget and dropped before the outputs are written).
+#[allow(clippy::too_many_arguments)]
+fn draw_map(
+    cfg: &Config,
+    plan: &OutputPlan,
+    report: &RunReport,
+    engine: &pointsieve_engine::Engine,
+    (lo, hi): ([f64; 3], [f64; 3]),
+    total: u64,
+    path: &Path,
+    scratch: &Scratch,
+    cx: &RunContext,
+) -> Result<Vec<u8>> {
+    let frame = crate::map::Frame::new(pipeline::extent(lo, hi));
+    let mut raster = crate::map::Raster::new(frame, scratch)?;
+    raster.add_store(engine.store(), engine.state(), &cx.cancel)?;
+    raster.add_ignored(total - report.participating);
+    let summary = crate::map::Summary::of(report, &plan.inputs, cfg.params.method.name());
+    let format = crate::map::Format::of(path)
+        .ok_or_else(|| Error::Internal("--map format was not planned".into()))?;
+    crate::map::render(&raster, &summary, format, path, scratch)
+}
+
+/// Commits every staged file of a run together, only after all of them were written;
+/// with `-o -` the first (the one output) is copied to standard output instead.
+fn commit(staged: Vec<Staged>, to_stdout: bool, cx: &RunContext) -> Result<()> {
     cx.cancel.check()?;
-    if plan.to_stdout {
+    if to_stdout {
         // The one output goes to stdout; only the report, plot and map are renamed.
         let mut it = staged.into_iter();
         let out = it.next().expect("one output");
@@ -654,12 +492,10 @@ fn run_with_scratch(
         });
         copied.map_err(|e| Error::io("<stdout>", e))?;
         drop(out);
-        pointsieve_io::staged::commit_all(it.collect())?;
+        pointsieve_io::staged::commit_all(it.collect())
     } else {
-        // Every output of the run appears together, only after all of them succeeded.
-        pointsieve_io::staged::commit_all(staged)?;
+        pointsieve_io::staged::commit_all(staged)
     }
-    Ok(report)
 }
 
 /// A small file (report, plot, map, a shard step's file) staged beside its final path.

@@ -34,18 +34,20 @@
 //! a file of another run, or an unknown file, in the shared folder is an error naming it.
 
 use crate::config::{Config, Method, Mode};
+use crate::pipeline;
 use crate::plan::OutputPlan;
 use crate::run::RunContext;
 use pointsieve_core::error::ShardStop;
+use pointsieve_core::floor;
 use pointsieve_core::ids::PointState;
 use pointsieve_core::points::Region;
 use pointsieve_core::stats::Moments;
 use pointsieve_core::{Error, Result};
+use pointsieve_engine::Engine;
 use pointsieve_engine::engine::{PassEnd, PassesSummary, Reduce, ShardView};
 use pointsieve_engine::scratch::Scratch;
 use pointsieve_engine::store::Grid;
-use pointsieve_engine::{Engine, EngineOptions, Store};
-use pointsieve_io::output::{self, Decisions, WriteCx};
+use pointsieve_io::output::Decisions;
 use pointsieve_io::{Source, Temps};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
@@ -306,90 +308,45 @@ pub fn plan(
     }
     let n: u64 = inputs.iter().map(|i| i.count()).sum();
     let mut state = vec![PointState::ALIVE; n as usize];
-    // Pass 1: the bounds of the participating points (the origin), as ingest computes it.
-    let mut lo = [f64::INFINITY; 3];
-    let mut hi = [f64::NEG_INFINITY; 3];
-    let mut base = 0usize;
-    let mut participating = 0u64;
-    let mut bounds: Vec<([f64; 3], [f64; 3])> = Vec::new();
-    for inp in &inputs {
-        let rl = inp.record_len();
-        let mut ilo = [f64::INFINITY; 3];
-        let mut ihi = [f64::NEG_INFINITY; 3];
-        inp.for_each_block(|first, block| {
-            cx.cancel.check()?;
-            for (r, rec) in block.chunks_exact(rl).enumerate() {
-                let g = base + first as usize + r;
-                let p = inp.xyz(rec);
-                if p.iter().any(|v| !v.is_finite() || v.abs() > 1e150) {
-                    return Err(Error::bad(
-                        inp.path(),
-                        format!(
-                            "record {}: coordinate {:?} is not finite or beyond 1e150 (check the scale and offset)",
-                            first as usize + r,
-                            p
-                        ),
-                    ));
-                }
-                let class = inp.class(rec);
-                if cfg.ignore_classes.contains(&class)
-                    || (!cfg.include_withheld && inp.withheld(rec))
-                {
-                    state[g] = PointState::IGNORED;
-                } else {
-                    participating += 1;
-                    for a in 0..3 {
-                        ilo[a] = ilo[a].min(p[a]);
-                        ihi[a] = ihi[a].max(p[a]);
-                    }
-                }
-            }
-            Ok(())
-        })?;
-        for a in 0..3 {
-            lo[a] = lo[a].min(ilo[a]);
-            hi[a] = hi[a].max(ihi[a]);
+    // Read 1: the bounds of the participating points (the origin), as ingest finds them.
+    let ignore = pipeline::Ignore::of(cfg);
+    cx.progress.stage("reading", n);
+    let bounds = pipeline::scan(&inputs, ignore, cx, |r| {
+        if r.ignored {
+            state[r.id] = PointState::IGNORED;
         }
-        bounds.push((ilo, ihi));
-        base += inp.count() as usize;
-    }
+    })?;
+    cx.progress.finish();
+    let all = pipeline::total(&bounds);
+    let participating = all.points;
+    let (lo, hi) = all.corners();
     // About the origin, by the subtraction the steps make (rounding is monotone, so
     // every point's coordinates lie within these bounds).
-    for (id, (ilo, ihi)) in ids.iter_mut().zip(&bounds) {
-        id.lo_bits = [0, 1, 2].map(|a| (ilo[a] - lo[a]).to_bits());
-        id.hi_bits = [0, 1, 2].map(|a| (ihi[a] - lo[a]).to_bits());
+    for (id, b) in ids.iter_mut().zip(&bounds) {
+        id.lo_bits = [0, 1, 2].map(|a| (b.lo[a] - lo[a]).to_bits());
+        id.hi_bits = [0, 1, 2].map(|a| (b.hi[a] - lo[a]).to_bits());
     }
-    if participating == 0 {
-        lo = [0.0; 3];
-        hi = [0.0; 3];
-    }
-    let extent = [0, 1, 2].map(|a| hi[a] - lo[a]);
-    let diagonal = (extent[0] * extent[0] + extent[1] * extent[1] + extent[2] * extent[2]).sqrt();
-    let quantum = Source::floor_quantum(&inputs, lo, hi, diagonal);
+    let extent = pipeline::extent(lo, hi);
+    let diagonal = pipeline::diagonal(extent);
+    let quantum = floor::quantum(lo, hi, diagonal, |max_abs| {
+        Source::coarsest_step(&inputs, max_abs)
+    });
     let target = shard_points
         .unwrap_or_else(|| default_shard_points(cfg.memory))
         .max(1);
     // About 32 coarse cells a shard: enough to cut shards of about the target size.
     let cells = (participating / (target / 32).max(1)).clamp(1, 1 << 21) as usize;
     let grid = Grid::new(extent, cells);
-    // Pass 2: points per coarse cell.
+    // Read 2: participating points per coarse cell.
     let mut counts = vec![0u64; grid.cells()];
-    let mut base = 0usize;
-    for inp in &inputs {
-        let rl = inp.record_len();
-        inp.for_each_block(|first, block| {
-            cx.cancel.check()?;
-            for (r, rec) in block.chunks_exact(rl).enumerate() {
-                let g = base + first as usize + r;
-                if state[g].takes_part() {
-                    let p = inp.xyz(rec);
-                    counts[grid.cell_of([p[0] - lo[0], p[1] - lo[1], p[2] - lo[2]])] += 1;
-                }
-            }
-            Ok(())
-        })?;
-        base += inp.count() as usize;
-    }
+    cx.progress.stage("counting", n);
+    pipeline::scan(&inputs, ignore, cx, |r| {
+        if !r.ignored {
+            let p = r.p;
+            counts[grid.cell_of([p[0] - lo[0], p[1] - lo[1], p[2] - lo[2]])] += 1;
+        }
+    })?;
+    cx.progress.finish();
     let shards = cut(&grid, &counts, target);
     // The shift method's values reach steps + 2 lists away (smoothing, normals).
     let reach = match &cfg.params.method {
@@ -780,10 +737,10 @@ impl Reduce for ShardReduce<'_> {
                 self.answered += 1;
                 moments_of(&merged, &b)
             }
-            None => Err(Error::Shard(ShardStop::NeedsMerge {
+            None => Err(Error::Stopped(Box::new(NeedsMerge {
                 pass,
                 key: key.to_string(),
-            })),
+            }))),
         }
     }
 }
@@ -952,7 +909,7 @@ const RECORD: usize = 17;
 const RESULT_HEAD: usize = 26;
 
 /// `pointsieve shard SHARED --shard i --pass p`: pass p on shard i (see the module
-/// documentation). Stops with [`ShardStop::NeedsMerge`] (exit 3) until every reduction
+/// documentation). Stops with [`NeedsMerge`] (the CLI's exit 3) until every reduction
 /// of the pass is merged; then writes `pass-p/shard-i.bin`.
 pub fn step(
     cfg: &Config,
@@ -1121,31 +1078,24 @@ fn attempt(
     cx.temps.register(scratch_dir);
     let cleanup = Cleanup(scratch_dir.to_path_buf(), cx.temps.clone());
     let scratch = Scratch::for_budget(scratch_dir, cfg.memory);
-    let mut blo = [f64::INFINITY; 3];
-    let mut bhi = [f64::NEG_INFINITY; 3];
-    for p in pos {
-        for a in 0..3 {
-            blo[a] = blo[a].min(p[a]);
-            bhi[a] = bhi[a].max(p[a]);
-        }
-    }
-    if n == 0 {
-        blo = [0.0; 3];
-        bhi = [0.0; 3];
-    }
-    let grid = Grid::over(blo, bhi, (n / 32).max(1));
+    // The loaded points are binned over their own bounds, in the global frame (their
+    // coordinates are already about the global origin), by the one grid policy.
+    let (blo, bhi) = pipeline::Bounds::of(pos).corners();
     let mut state = scratch.alloc::<PointState>(n, "shard-state.bin")?;
     state.as_mut_slice().fill(PointState::ALIVE);
     // Local ids are the loaded points' indexes, in global id order.
-    let store = Store::build(grid, n, |l| pos[l], state.as_slice(), &scratch)?;
+    let store = pipeline::bin(
+        pipeline::grid(blo, bhi, n as u64),
+        &pipeline::Coords::Rows(pos),
+        [0.0; 3],
+        state.as_slice(),
+        &scratch,
+    )?;
     let own: Vec<u8> = store.ids().iter().map(|l| core[l.index()] as u8).collect();
-    let opts = EngineOptions {
-        memory: cfg.memory,
-        chunk_points: cfg.chunk_points,
-        quantum: f64::from_bits(plan.quantum_bits),
-        diagonal: f64::from_bits(plan.diagonal_bits),
-        smooth_only: cfg.output.mode == Mode::Smooth,
-    };
+    let opts = pipeline::EngineRun::of(cfg).options(
+        f64::from_bits(plan.quantum_bits),
+        f64::from_bits(plan.diagonal_bits),
+    );
     let mut engine = Engine::new(&cfg.params, store, state, opts, &scratch)?;
     engine.set_shard(ShardView { own, complete });
     // A new detector: brought to the phase the passes before this one left.
@@ -1435,25 +1385,38 @@ pub fn write(
         smoothed: None,
         origin: plan.origin(),
     };
-    let wcx = WriteCx {
-        cancel: &cx.cancel,
-        progress: cx.progress,
-        temps: &cx.temps,
-        allow_precision_loss: cfg.output.allow_precision_loss,
-        las_scale: cfg.output.las_scale,
-    };
-    let mut staged = Vec::new();
-    let mut done = Vec::new();
-    let mut base = 0usize;
-    for (j, (inp, out)) in inputs.iter().zip(&plan.outputs).enumerate() {
-        if input.is_none_or(|want| want == j) {
-            let w = output::write(inp, base, out, cfg.output.mode, cfg.output.class, &d, &wcx)?;
-            done.push((out.clone(), w.points));
-            staged.push(w.staged);
-        }
-        base += inp.count() as usize;
-    }
+    let w = pipeline::write_outputs(&cfg.output, &inputs, &plan.outputs, input, &d, cx)?;
+    let (done, staged) = (w.outputs, w.staged);
     cx.cancel.check()?;
     pointsieve_io::staged::commit_all(staged)?;
     Ok(done)
 }
+
+/// Why a shard step stopped before the end of its pass: the global value of reduction
+/// `key` of pass `pass` is not merged yet. Its partial is written; run `merge` for it,
+/// then the step again. It reaches the caller as [`Error::Stopped`] ([`NeedsMerge::of`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct NeedsMerge {
+    /// The pass.
+    pub pass: usize,
+    /// The reduction.
+    pub key: String,
+}
+
+impl NeedsMerge {
+    /// The needs-merge stop an error carries, if it is one.
+    pub fn of(e: &Error) -> Option<&NeedsMerge> {
+        match e {
+            Error::Stopped(b) => b.downcast_ref(),
+            _ => None,
+        }
+    }
+}
+
+impl std::fmt::Display for NeedsMerge {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "needs merge: pass {} key {}", self.pass, self.key)
+    }
+}
+
+impl std::error::Error for NeedsMerge {}

@@ -31,22 +31,20 @@ pub enum Error {
     /// A broken invariant inside pointsieve (a bug: please report it).
     #[error("internal error: {0}")]
     Internal(String),
-    /// A step of a sharded run cannot finish yet (never raised in a one-machine run).
+    /// Some points of a run over part of a cloud depend on points it did not load
+    /// (never raised when the whole cloud is loaded).
     #[error("{0}")]
     Shard(ShardStop),
+    /// A callback the caller gave the run (a sharded run's reduction) stopped it; the
+    /// reason is the caller's own type, which the caller recognises by downcasting.
+    #[error("{0}")]
+    Stopped(Box<dyn std::error::Error + Send + Sync>),
 }
 
-/// Why a shard step stopped before the end of its pass.
+/// Why a run over part of a cloud (the engine with a `ShardView`) stopped before the
+/// end of its pass.
 #[derive(Debug, Clone, PartialEq)]
 pub enum ShardStop {
-    /// The global value of reduction `key` of pass `pass` is not merged yet: its partial
-    /// is written; run `merge` for it, then the step again.
-    NeedsMerge {
-        /// The pass.
-        pass: usize,
-        /// The reduction.
-        key: String,
-    },
     /// Some core points depend on points beyond the loaded halo: reload wider.
     Uncertified {
         /// How many core points.
@@ -60,9 +58,6 @@ pub enum ShardStop {
 impl std::fmt::Display for ShardStop {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match self {
-            ShardStop::NeedsMerge { pass, key } => {
-                write!(f, "needs merge: pass {pass} key {key}")
-            }
             ShardStop::Uncertified { points, .. } => {
                 write!(f, "{points} core points reach beyond the halo")
             }
@@ -71,17 +66,6 @@ impl std::fmt::Display for ShardStop {
 }
 
 impl Error {
-    /// Exit code per SPEC §4: 2 for bad usage or bad input, 1 for runtime failures.
-    pub fn exit_code(&self) -> i32 {
-        match self {
-            Error::Config(_) | Error::BadInput { .. } => 2,
-            Error::Io { .. } | Error::Interrupted | Error::Internal(_) => 1,
-            // A distinct status, so a driver can tell "merge, then rerun" from a failure.
-            Error::Shard(ShardStop::NeedsMerge { .. }) => 3,
-            Error::Shard(ShardStop::Uncertified { .. }) => 1,
-        }
-    }
-
     /// Shorthand for [`Error::BadInput`].
     pub fn bad(path: impl Into<PathBuf>, msg: impl Into<String>) -> Error {
         Error::BadInput {

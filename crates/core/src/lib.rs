@@ -9,7 +9,8 @@
 //! - [`clusters`]: union-find and the rule for small detached clusters.
 //! - [`detect`]: per-point scores on a point set (k-th distance, SOR, radius).
 //! - [`smooth`], [`normal`]: λ/μ or Laplacian smoothing over neighbourhoods, PCA normals.
-//! - [`stats`]: exact, order-independent merging of ε, m and σ.
+//! - [`stats`]: exact, order-independent merging of ε, m and σ; [`floor`]: the
+//!   threshold floor's quantum.
 //! - [`params`]: each detector's parameters, validated once.
 //! - [`run`]: what a long run is given from outside: cancellation and progress.
 #![deny(missing_docs)]
@@ -17,6 +18,7 @@
 pub mod clusters;
 pub mod detect;
 pub mod error;
+pub mod floor;
 pub mod ids;
 pub mod neighbours;
 pub mod normal;

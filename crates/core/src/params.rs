@@ -1,7 +1,56 @@
 //! Detector parameters: one type per method, each validated once before any I/O.
-//! Nothing downstream re-validates.
+//! Nothing downstream re-validates. A refusal names the parameter ([`Field`]); the
+//! front ends spell it as their users write it (a CLI flag, a Python keyword).
 
-use crate::error::Error;
+/// A parameter, as a refusal names it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Field {
+    /// Neighbours per point.
+    K,
+    /// λ of the smoother.
+    Lambda,
+    /// μ of the smoother.
+    Mu,
+    /// Smoothing iterations.
+    Iterations,
+    /// The threshold coefficient c.
+    Sigma,
+    /// a of the adaptive rule's ε floor.
+    EpsFloor,
+    /// Radius R.
+    Radius,
+    /// Minimum neighbours M.
+    MinNeighbours,
+    /// Maximum passes.
+    Passes,
+}
+
+impl Field {
+    /// The parameter's name in the code and the method description (`eps_floor`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Field::K => "k",
+            Field::Lambda => "lambda",
+            Field::Mu => "mu",
+            Field::Iterations => "iterations",
+            Field::Sigma => "sigma",
+            Field::EpsFloor => "eps_floor",
+            Field::Radius => "radius",
+            Field::MinNeighbours => "min_neighbours",
+            Field::Passes => "passes",
+        }
+    }
+}
+
+/// A parameter out of its range: which one, and why (without the parameter's name).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{}: {msg}", field.name())]
+pub struct Invalid {
+    /// The parameter.
+    pub field: Field,
+    /// What is wrong with its value.
+    pub msg: String,
+}
 
 /// The low-pass smoother of the shift method.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -199,37 +248,40 @@ impl Default for Params {
     }
 }
 
-fn bad(flag: &str, msg: String) -> Result<(), Error> {
-    Err(Error::Config(format!("--{flag}: {msg}")))
+fn bad(field: Field, msg: String) -> Result<(), Invalid> {
+    Err(Invalid { field, msg })
 }
 
-fn check_k(k: usize) -> Result<(), Error> {
+fn check_k(k: usize) -> Result<(), Invalid> {
     if !(1..=1000).contains(&k) {
-        return bad("k", format!("must be in 1..=1000, got {k}"));
+        return bad(Field::K, format!("must be in 1..=1000, got {k}"));
     }
     Ok(())
 }
 
-fn check_sigma(sigma: f64) -> Result<(), Error> {
+fn check_sigma(sigma: f64) -> Result<(), Invalid> {
     if !(sigma > 0.0 && sigma.is_finite()) {
-        return bad("sigma", format!("must be a finite number > 0, got {sigma}"));
+        return bad(
+            Field::Sigma,
+            format!("must be a finite number > 0, got {sigma}"),
+        );
     }
     Ok(())
 }
 
 impl ShiftParams {
-    /// Checks every value against its allowed range; the error names the flag.
-    pub fn validate(&self) -> Result<(), Error> {
+    /// Checks every value against its allowed range; the error names the parameter.
+    pub fn validate(&self) -> Result<(), Invalid> {
         check_k(self.k)?;
         if !(self.lambda > 0.0 && self.lambda < 1.0) {
             return bad(
-                "lambda",
+                Field::Lambda,
                 format!("must satisfy 0 < λ < 1, got {}", self.lambda),
             );
         }
         if self.smoother == Smoother::Taubin && !(self.mu < -self.lambda && self.mu > -1.0) {
             return bad(
-                "mu",
+                Field::Mu,
                 format!(
                     "must satisfy -1 < μ < -λ = {}, got {}",
                     -self.lambda, self.mu
@@ -238,7 +290,7 @@ impl ShiftParams {
         }
         if self.iterations < 1 || self.iterations > 10_000 {
             return bad(
-                "iterations",
+                Field::Iterations,
                 format!("must be in 1..=10000, got {}", self.iterations),
             );
         }
@@ -247,7 +299,7 @@ impl ShiftParams {
             && !(eps_floor >= 0.0 && eps_floor.is_finite())
         {
             return bad(
-                "eps-floor",
+                Field::EpsFloor,
                 format!("must be a finite number >= 0, got {eps_floor}"),
             );
         }
@@ -274,39 +326,42 @@ impl ShiftParams {
 }
 
 impl SorParams {
-    /// Checks every value against its allowed range; the error names the flag.
-    pub fn validate(&self) -> Result<(), Error> {
+    /// Checks every value against its allowed range; the error names the parameter.
+    pub fn validate(&self) -> Result<(), Invalid> {
         check_k(self.k)?;
         check_sigma(self.sigma)
     }
 }
 
 impl RadiusParams {
-    /// Checks every value against its allowed range; the error names the flag.
-    pub fn validate(&self) -> Result<(), Error> {
+    /// Checks every value against its allowed range; the error names the parameter.
+    pub fn validate(&self) -> Result<(), Invalid> {
         if !(self.radius > 0.0 && self.radius.is_finite()) {
             return bad(
-                "radius",
+                Field::Radius,
                 format!("must be a finite number > 0, got {}", self.radius),
             );
         }
         if self.min_neighbours < 1 {
-            return bad("min-neighbours", "must be at least 1".into());
+            return bad(Field::MinNeighbours, "must be at least 1".into());
         }
         Ok(())
     }
 }
 
 impl Params {
-    /// Checks the method's parameters and the pass count; the error names the flag.
-    pub fn validate(&self) -> Result<(), Error> {
+    /// Checks the method's parameters and the pass count; the error names the parameter.
+    pub fn validate(&self) -> Result<(), Invalid> {
         match &self.method {
             Method::Shift(p) => p.validate()?,
             Method::Sor(p) => p.validate()?,
             Method::Radius(p) => p.validate()?,
         }
         if self.passes < 1 || self.passes > 100 {
-            return bad("passes", format!("must be in 1..=100, got {}", self.passes));
+            return bad(
+                Field::Passes,
+                format!("must be in 1..=100, got {}", self.passes),
+            );
         }
         Ok(())
     }
@@ -321,39 +376,39 @@ mod tests {
         let ok = ShiftParams::paper();
         assert!(ok.validate().is_ok());
         assert!(ShiftParams::default().validate().is_ok());
-        for (p, flag) in [
-            (ShiftParams { k: 0, ..ok.clone() }, "--k"),
+        for (p, field) in [
+            (ShiftParams { k: 0, ..ok.clone() }, Field::K),
             (
                 ShiftParams {
                     lambda: 1.0,
                     ..ok.clone()
                 },
-                "--lambda",
+                Field::Lambda,
             ),
             (
                 ShiftParams {
                     mu: -0.4,
                     ..ok.clone()
                 },
-                "--mu",
+                Field::Mu,
             ),
             (
                 ShiftParams {
                     sigma: 0.0,
                     ..ok.clone()
                 },
-                "--sigma",
+                Field::Sigma,
             ),
             (
                 ShiftParams {
                     iterations: 0,
                     ..ok.clone()
                 },
-                "--iterations",
+                Field::Iterations,
             ),
         ] {
-            let e = p.validate().unwrap_err().to_string();
-            assert!(e.contains(flag), "{e}");
+            let e = p.validate().unwrap_err();
+            assert_eq!(e.field, field, "{e}");
         }
         let e = Params {
             passes: 0,
@@ -361,21 +416,21 @@ mod tests {
         }
         .validate()
         .unwrap_err();
-        assert!(e.to_string().contains("--passes"), "{e}");
+        assert_eq!(e.field, Field::Passes, "{e}");
         let e = SorParams {
             k: 2000,
             sigma: 1.0,
         }
         .validate()
         .unwrap_err();
-        assert!(e.to_string().contains("--k"), "{e}");
+        assert_eq!(e.field, Field::K, "{e}");
         let e = RadiusParams {
             radius: -1.0,
             min_neighbours: 2,
         }
         .validate()
         .unwrap_err();
-        assert!(e.to_string().contains("--radius"), "{e}");
+        assert_eq!(e.field, Field::Radius, "{e}");
     }
 
     /// A radius run does not validate the shift method's values, and vice versa: each

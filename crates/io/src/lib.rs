@@ -4,6 +4,7 @@
 //!
 //! - [`las`]: LAS/LAZ reading (streamed blocks) and byte-faithful LAS/LAZ writing.
 //! - [`copc`]: COPC output (LAS 1.4 point formats 6–8, octree-ordered LAZ chunks).
+//! - [`crs`]: the coordinate reference system a LAS file declares, in words.
 //! - [`extra_bytes`]: LAS extra-bytes type codes and descriptors (the score fields).
 //! - [`ply`]: PLY (ascii, binary LE/BE) reading and writing, every vertex property kept.
 //! - [`source`]: one input of either kind, as the application sees it.
@@ -14,6 +15,7 @@
 #![deny(missing_docs)]
 
 pub mod copc;
+pub mod crs;
 pub mod extra_bytes;
 pub mod las;
 pub mod mmap;

@@ -85,7 +85,7 @@ impl Source {
     /// 4 ulps of the coarsest float type of x, y, z at `max_abs` (f32: 2⁻²¹, f64: 2⁻⁵⁰ of
     /// it), so the threshold floor of half a step is two ulps: what coordinates stored in
     /// that type can tell apart.
-    pub fn quantum(&self, max_abs: f64) -> f64 {
+    pub fn step(&self, max_abs: f64) -> f64 {
         match self {
             Source::Las(l) => l
                 .header
@@ -97,25 +97,19 @@ impl Source {
                 .coordinate_types()
                 .iter()
                 .map(|t| match t {
-                    ScalarType::F32 => float_step(max_abs, 23),
-                    ScalarType::F64 => float_step(max_abs, 52),
+                    ScalarType::F32 => pointsieve_core::floor::float_step(max_abs, 23),
+                    ScalarType::F64 => pointsieve_core::floor::float_step(max_abs, 52),
                     _ => 1.0,
                 })
                 .fold(0.0, f64::max),
         }
     }
 
-    /// The step the threshold floor of a cloud is made of (T ≥ m + step/2): the coarsest
-    /// of its inputs' steps (a PLY among LAS tiles must not switch the floor off), and at
-    /// least two units of the exact merges (2⁻³⁹ of the diagonal, rounded), so that a
-    /// pass whose σ is 0 after the merge, every score equal to its unit, removes nothing.
-    pub fn floor_quantum(inputs: &[Source], lo: [f64; 3], hi: [f64; 3], diagonal: f64) -> f64 {
-        threshold_floor(lo, hi, diagonal, |max_abs| {
-            inputs
-                .iter()
-                .map(|i| i.quantum(max_abs))
-                .fold(0.0, f64::max)
-        })
+    /// The coordinate step of a cloud of several inputs at magnitude `max_abs`: the
+    /// coarsest of theirs (a PLY among LAS tiles must not switch the threshold floor
+    /// off). `core::floor::quantum` makes the floor's quantum of it.
+    pub fn coarsest_step(inputs: &[Source], max_abs: f64) -> f64 {
+        inputs.iter().map(|i| i.step(max_abs)).fold(0.0, f64::max)
     }
 
     /// Absolute coordinates of a record.
@@ -191,39 +185,5 @@ impl Source {
                 }
             }
         }
-    }
-}
-
-/// 4 ulps of a float with `mantissa` explicit bits (f32: 23, f64: 52) at magnitude
-/// `max_abs`: the coordinate step of a PLY of that type ([`Source::quantum`]).
-pub fn float_step(max_abs: f64, mantissa: i32) -> f64 {
-    let m = max_abs.abs().max(f64::MIN_POSITIVE);
-    4.0 * 2f64.powi(m.log2().floor() as i32 - mantissa)
-}
-
-/// The threshold floor's step of a cloud with bounds `lo`..`hi` and bounding-box
-/// `diagonal` ([`Source::floor_quantum`]): `step(max |coordinate|)`, and at least two
-/// units of the exact merges.
-pub fn threshold_floor(
-    lo: [f64; 3],
-    hi: [f64; 3],
-    diagonal: f64,
-    step: impl FnOnce(f64) -> f64,
-) -> f64 {
-    let max_abs = (0..3).fold(0.0f64, |m, a| m.max(lo[a].abs()).max(hi[a].abs()));
-    let unit = pointsieve_core::stats::FixedPoint::for_extent(diagonal).unit;
-    step(max_abs).max(2.0 * unit)
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn float_step_is_four_ulps() {
-        assert_eq!(float_step(1.0, 52), 4.0 * f64::EPSILON);
-        assert_eq!(float_step(1000.0, 52), 4.0 * (512.0 * f64::EPSILON));
-        assert_eq!(float_step(1.0, 23), 4.0 * f32::EPSILON as f64);
-        assert!(float_step(0.0, 52) > 0.0);
     }
 }
