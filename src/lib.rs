@@ -14,9 +14,9 @@
 //!   arithmetic.
 //! - this crate: a whole run ([`run()`]): configuration ([`config`]), the output plan
 //!   checked before any work ([`plan`]), ingest, engine, writing, the report and plot
-//!   ([`report`]), `info` ([`info`]) and generated clouds ([`synth`], a tool beside the
-//!   library), and the same engine over coordinates in memory ([`memory`], for the
-//!   Python module). The `pointsieve` binary adds only the CLI.
+//!   ([`report`]), `info` ([`info`]), and the same engine over coordinates in memory
+//!   ([`memory`], for the Python module). The `pointsieve` binary adds the CLI and the
+//!   generated clouds of its `synth` command (a test and benchmark tool, not library).
 #![deny(missing_docs)]
 
 pub mod config;
@@ -30,7 +30,6 @@ pub mod run;
 pub mod shard;
 pub mod stale;
 pub mod stdin;
-pub mod synth;
 pub mod vpc;
 
 pub use config::Config;

@@ -1,6 +1,7 @@
 //! The `pointsieve` binary: parse, call the library, report, exit with a code.
 
 mod cli;
+mod synth;
 
 use clap::Parser;
 use cli::{Cli, Command};
@@ -144,88 +145,97 @@ fn in_pool<T: Send>(
     pool.install(f)
 }
 
+/// `pointsieve denoise`: the run, then its warnings, notes, passes and summary.
+fn denoise(
+    args: cli::DenoiseArgs,
+    cancel: pointsieve::Cancel,
+    temps: pointsieve::io::Temps,
+) -> Result<(), pointsieve::Error> {
+    let cfg = args.into_config()?;
+    let bars = Bars::new(cfg.quiet, cfg.verbose);
+    let cx = pointsieve::RunContext {
+        cancel,
+        temps,
+        progress: &bars,
+    };
+    // The report and the plot are written by the run, with its outputs.
+    let report = pointsieve::run(&cfg, &cx)?;
+    for w in &report.warnings {
+        eprintln!("pointsieve: warning: {w}");
+    }
+    let unlabelled = report
+        .truth
+        .as_ref()
+        .and_then(|t| t.nothing_labelled(&cfg.truth_classes));
+    if let Some(w) = &unlabelled {
+        eprintln!("pointsieve: warning: {w}");
+    }
+    if !cfg.quiet {
+        for n in &report.notes {
+            eprintln!("pointsieve: {n}");
+        }
+    }
+    if !cfg.quiet {
+        for p in &report.passes {
+            eprintln!(
+                "pass {} ({}): {} points, eps {:.4}, m {:.5}, sigma {:.5}, T {:.5}, removed {} ({:.2}s)",
+                p.pass,
+                p.stage,
+                p.alive,
+                p.eps,
+                p.mean,
+                p.std_dev,
+                p.threshold,
+                p.removed,
+                p.seconds
+            );
+        }
+        if let Some(t) = report.truth.as_ref().filter(|_| unlabelled.is_none()) {
+            eprintln!(
+                "truth: {} labelled; precision {:.3}, recall {:.3}, F1 {:.3}",
+                t.labelled, t.overall.precision, t.overall.recall, t.overall.f1
+            );
+        }
+        eprintln!("{}", report.summary());
+    }
+    Ok(())
+}
+
+/// `pointsieve synth`: a generated cloud as LAS 1.2.
+fn synth(a: cli::SynthArgs) -> Result<(), pointsieve::Error> {
+    let kind = synth::SynthKind::parse(&a.kind).ok_or_else(|| {
+        pointsieve::Error::Config(format!(
+            "unknown synth kind {:?}: use plane, cylinder, sphere or scene",
+            a.kind
+        ))
+    })?;
+    // It writes LAS 1.2 only: another extension would name LAS bytes wrongly.
+    let is_las = a
+        .output
+        .extension()
+        .is_some_and(|e| e.eq_ignore_ascii_case("las"));
+    if !is_las {
+        return Err(pointsieve::Error::Config(format!(
+            "{}: synth writes LAS 1.2 only: give an output ending in .las",
+            a.output.display()
+        )));
+    }
+    let n = synth::write_synth_las(kind, a.points, a.seed, &a.output, 50_000_000)?;
+    eprintln!(
+        "wrote {n} points to {} (noise has class 7)",
+        a.output.display()
+    );
+    Ok(())
+}
+
 fn run(
     cli: Cli,
     cancel: pointsieve::Cancel,
     temps: pointsieve::io::Temps,
 ) -> Result<(), pointsieve::Error> {
     match cli.command {
-        Command::Denoise(args) => {
-            let cfg = (*args).into_config()?;
-            let bars = Bars::new(cfg.quiet, cfg.verbose);
-            let cx = pointsieve::RunContext {
-                cancel,
-                temps,
-                progress: &bars,
-            };
-            // The report and the plot are written by the run, with its outputs.
-            let report = pointsieve::run(&cfg, &cx)?;
-            for w in &report.warnings {
-                eprintln!("pointsieve: warning: {w}");
-            }
-            let unlabelled = report
-                .truth
-                .as_ref()
-                .and_then(|t| t.nothing_labelled(&cfg.truth_classes));
-            if let Some(w) = &unlabelled {
-                eprintln!("pointsieve: warning: {w}");
-            }
-            if !cfg.quiet {
-                for n in &report.notes {
-                    eprintln!("pointsieve: {n}");
-                }
-            }
-            if !cfg.quiet {
-                for p in &report.passes {
-                    eprintln!(
-                        "pass {} ({}): {} points, eps {:.4}, m {:.5}, sigma {:.5}, T {:.5}, removed {} ({:.2}s)",
-                        p.pass,
-                        p.stage,
-                        p.alive,
-                        p.eps,
-                        p.mean,
-                        p.std_dev,
-                        p.threshold,
-                        p.removed,
-                        p.seconds
-                    );
-                }
-                if let Some(t) = report.truth.as_ref().filter(|_| unlabelled.is_none()) {
-                    eprintln!(
-                        "truth: {} labelled; precision {:.3}, recall {:.3}, F1 {:.3}",
-                        t.labelled, t.overall.precision, t.overall.recall, t.overall.f1
-                    );
-                }
-                eprintln!("{}", report.summary());
-            }
-            Ok(())
-        }
-        Command::Synth(a) => {
-            let kind = pointsieve::synth::SynthKind::parse(&a.kind).ok_or_else(|| {
-                pointsieve::Error::Config(format!(
-                    "unknown synth kind {:?}: use plane, cylinder, sphere or scene",
-                    a.kind
-                ))
-            })?;
-            // It writes LAS 1.2 only: another extension would name LAS bytes wrongly.
-            let is_las = a
-                .output
-                .extension()
-                .is_some_and(|e| e.eq_ignore_ascii_case("las"));
-            if !is_las {
-                return Err(pointsieve::Error::Config(format!(
-                    "{}: synth writes LAS 1.2 only: give an output ending in .las",
-                    a.output.display()
-                )));
-            }
-            let n =
-                pointsieve::synth::write_synth_las(kind, a.points, a.seed, &a.output, 50_000_000)?;
-            eprintln!(
-                "wrote {n} points to {} (noise has class 7)",
-                a.output.display()
-            );
-            Ok(())
-        }
+        Command::Denoise(args) => denoise(*args, cancel, temps),
+        Command::Synth(a) => synth(a),
         Command::Plan(a) => {
             // Recorded as given (after `plan`), re-parsed by every step.
             let args: Vec<String> = std::env::args().skip(2).collect();

@@ -422,7 +422,26 @@ fn run_with_scratch(
         .iter()
         .filter(|s| s.removed_pass().is_some())
         .count() as u64;
-    // A .vpc over the outputs of each .vpc input (with -o DIR), staged with them.
+    stage_vpcs(plan, &report, &mut staged, cx)?;
+    report.seconds = t0.elapsed().as_secs_f64();
+    report.peak_rss_bytes = crate::report::peak_rss();
+    let spool_bytes = spool
+        .and_then(|s| std::fs::metadata(s).ok())
+        .map_or(0, |m| m.len());
+    report.scratch_peak_bytes = scratch.disk.peak() + spool_bytes;
+    report.heap_arrays_bytes = scratch.heap_charged() as u64;
+    stage_report(plan, &report, map, &mut staged, cx)?;
+    commit(staged, plan.to_stdout, cx)?;
+    Ok(report)
+}
+
+/// Stages a `.vpc` over the outputs of each `.vpc` input (with `-o DIR`).
+fn stage_vpcs(
+    plan: &OutputPlan,
+    report: &RunReport,
+    staged: &mut Vec<Staged>,
+    cx: &RunContext,
+) -> Result<()> {
     for v in &plan.vpcs {
         if let Some(path) = &v.output {
             let outs = &report.outputs[v.first..v.first + v.vpc.tiles.len()];
@@ -432,26 +451,29 @@ fn run_with_scratch(
             staged.push(stage_bytes(path, text.as_bytes(), &cx.temps)?);
         }
     }
-    report.seconds = t0.elapsed().as_secs_f64();
-    report.peak_rss_bytes = crate::report::peak_rss();
-    let spool_bytes = spool
-        .and_then(|s| std::fs::metadata(s).ok())
-        .map_or(0, |m| m.len());
-    report.scratch_peak_bytes = scratch.disk.peak() + spool_bytes;
-    report.heap_arrays_bytes = scratch.heap_charged() as u64;
+    Ok(())
+}
+
+/// Stages the report, the plot and the map (drawn before), when asked for.
+fn stage_report(
+    plan: &OutputPlan,
+    report: &RunReport,
+    map: Option<(&PathBuf, Vec<u8>)>,
+    staged: &mut Vec<Staged>,
+    cx: &RunContext,
+) -> Result<()> {
     if let Some(path) = &plan.report {
-        let json = serde_json::to_string_pretty(&report).expect("report serialises");
+        let json = serde_json::to_string_pretty(report).expect("report serialises");
         staged.push(stage_bytes(path, json.as_bytes(), &cx.temps)?);
     }
     if let Some(path) = &plan.plot {
-        let svg = crate::report::plot_svg(path, &report)?;
+        let svg = crate::report::plot_svg(path, report)?;
         staged.push(stage_bytes(path, svg.as_bytes(), &cx.temps)?);
     }
     if let Some((path, bytes)) = &map {
         staged.push(stage_bytes(path, bytes, &cx.temps)?);
     }
-    commit(staged, plan.to_stdout, cx)?;
-    Ok(report)
+    Ok(())
 }
 
 /// Draws the `--map` of a run from the store and the decisions (the rasters are charged

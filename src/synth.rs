@@ -186,21 +186,10 @@ impl Truth {
         self != Truth::Surface
     }
 
+    #[cfg(test)]
     /// The class with the given `u8` value, if any.
     pub fn from_u8(v: u8) -> Option<Truth> {
         Self::ALL.get(usize::from(v)).copied()
-    }
-
-    /// A short lower-case name: `surface`, `outlier`, `cluster`, `ghost` or
-    /// `surface_noise`.
-    pub fn name(self) -> &'static str {
-        match self {
-            Truth::Surface => "surface",
-            Truth::UniformOutlier => "outlier",
-            Truth::Cluster => "cluster",
-            Truth::Ghost => "ghost",
-            Truth::SurfaceNoise => "surface_noise",
-        }
     }
 }
 
@@ -227,11 +216,7 @@ impl SynthCloud {
         self.x.len()
     }
 
-    /// True if the cloud has no points.
-    pub fn is_empty(&self) -> bool {
-        self.x.is_empty()
-    }
-
+    #[cfg(test)]
     /// Number of points of each class, indexed by `Truth as usize`.
     pub fn count_by_truth(&self) -> [usize; 5] {
         let mut c = [0usize; 5];
