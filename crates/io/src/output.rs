@@ -10,7 +10,9 @@
 use crate::copc::{self, CopcWriter, Crs};
 use crate::extra_bytes::{self, SIEVE_PASS, SIEVE_SHIFT};
 use crate::las::{self, Format, Header, LasInput, LasWriter, Vlr};
-use crate::ply::{OutElement, PlyFormat, PlyWriter, Property, ScalarType, get, layout, put};
+use crate::ply::{
+    OutElement, PlyError, PlyFormat, PlyWriter, Property, ScalarType, get, layout, put,
+};
 use crate::source::Source;
 use crate::staged::{Staged, Temps};
 use pointsieve_core::ids::PointState;
@@ -571,15 +573,15 @@ impl PlyOut {
         las::check_output(path)?;
         let (staged, file) = Staged::create(path, temps)?;
         let w = PlyWriter::create_elements(file, format, props, elements, comments, info)
-            .map_err(|m| Error::io(path, std::io::Error::other(m)))?;
+            .map_err(|m| Error::io(path, std::io::Error::other(m.to_string())))?;
         Ok(PlyOut {
             w: Some(w),
             staged: Some(staged),
             path: path.to_path_buf(),
         })
     }
-    fn err(&self, m: String) -> Error {
-        Error::io(&self.path, std::io::Error::other(m))
+    fn err(&self, m: PlyError) -> Error {
+        Error::io(&self.path, std::io::Error::other(m.to_string()))
     }
     fn vertex(&mut self, rec: &[u8]) -> Result<()> {
         let r = self
@@ -655,7 +657,7 @@ fn each_raw(
     });
     match (r, inner) {
         (_, Some(e)) => Err(e),
-        (Err(m), None) => Err(Error::bad(path, m)),
+        (Err(m), None) => Err(Error::bad(path, m.to_string())),
         (Ok(()), None) => Ok(()),
     }
 }
@@ -716,7 +718,7 @@ fn ply_to_ply(job: &Job) -> Result<Written> {
         }
         Ok(())
     })
-    .map_err(|m| Error::bad(src.path(), m))?;
+    .map_err(|m| Error::bad(src.path(), m.to_string()))?;
     if let Some(m) = &remap {
         if let Some(fe) = p.face_element() {
             kept.push((fe, keep_faces, lost_faces));
@@ -773,7 +775,7 @@ fn ply_to_ply(job: &Job) -> Result<Written> {
             each_raw(p, src.path(), e, cx, |_, rec| match remap {
                 Some(m) => {
                     if p.remap_record(e, rec, m, &mut face)
-                        .map_err(|m| Error::bad(src.path(), m))?
+                        .map_err(|m| Error::bad(src.path(), m.to_string()))?
                     {
                         w.raw(&face)?;
                     }

@@ -25,7 +25,7 @@ impl Source {
             .and_then(|mut f| f.read(&mut magic))
             .map_err(|e| Error::bad(path, format!("cannot open: {e}")))?;
         if n >= 3 && &magic[..3] == b"ply" {
-            let p = PlyInput::open(path).map_err(|m| Error::bad(path, m))?;
+            let p = PlyInput::open(path).map_err(|m| Error::bad(path, m.to_string()))?;
             // A uchar "classification"/"class" property takes part in --ignore-class and --truth-class.
             let class = p
                 .properties
@@ -180,7 +180,7 @@ impl Source {
                 });
                 match (r, inner) {
                     (_, Some(e)) => Err(e),
-                    (Err(m), None) => Err(Error::bad(path, m)),
+                    (Err(m), None) => Err(Error::bad(path, m.to_string())),
                     (Ok(()), None) => Ok(()),
                 }
             }

@@ -23,12 +23,14 @@ fn keyword_text<'a>(line: &'a str, keyword: &str) -> &'a str {
 }
 
 /// Parses the header from the first line, bounded by [`MAX_HEADER`] bytes.
-fn parse_header(lines: &mut Lines) -> Result<Header, String> {
+fn parse_header(lines: &mut Lines) -> Result<Header, PlyError> {
     if !lines.next_raw(MAX_HEADER)? {
-        return Err("not a PLY file: it is empty".into());
+        return Err(PlyError::Header("not a PLY file: it is empty".into()));
     }
     if String::from_utf8_lossy(&lines.buf).trim_end() != "ply" {
-        return Err("line 1: not a PLY file (the first line must be 'ply')".into());
+        return Err(PlyError::Header(
+            "line 1: not a PLY file (the first line must be 'ply')".into(),
+        ));
     }
     let mut format = None;
     let mut elements: Vec<Element> = Vec::new();
@@ -36,16 +38,16 @@ fn parse_header(lines: &mut Lines) -> Result<Header, String> {
     let mut obj_info = Vec::new();
     loop {
         if lines.pos > MAX_HEADER as u64 {
-            return Err(format!(
+            return Err(PlyError::Header(format!(
                 "end_header missing: no end_header in the first {} bytes",
                 MAX_HEADER
-            ));
+            )));
         }
         if !lines.next_raw(MAX_HEADER)? {
-            return Err(format!(
+            return Err(PlyError::Header(format!(
                 "end_header missing: the file ends after header line {}",
                 lines.line
-            ));
+            )));
         }
         let n = lines.line;
         let text = String::from_utf8_lossy(&lines.buf);
@@ -59,7 +61,7 @@ fn parse_header(lines: &mut Lines) -> Result<Header, String> {
             "obj_info" => obj_info.push(keyword_text(line, key).to_string()),
             "format" => {
                 if format.is_some() {
-                    return Err(format!("line {n}: second format line"));
+                    return Err(PlyError::Header(format!("line {n}: second format line")));
                 }
                 format = Some(format_line(n, &toks)?);
             }
@@ -69,7 +71,9 @@ fn parse_header(lines: &mut Lines) -> Result<Header, String> {
             }
             "property" => {
                 let Some(elem) = elements.last_mut() else {
-                    return Err(format!("line {n}: property before any element line"));
+                    return Err(PlyError::Header(format!(
+                        "line {n}: property before any element line"
+                    )));
                 };
                 property_line(n, &toks, elem)?;
             }
@@ -79,20 +83,20 @@ fn parse_header(lines: &mut Lines) -> Result<Header, String> {
                     || line
                         .contains(|c: char| (c.is_control() && c != '\t') || c == '\u{fffd}') =>
             {
-                return Err(format!(
+                return Err(PlyError::Header(format!(
                     "line {n}: end_header missing (found body data where a header line \
                      was expected)"
-                ));
+                )));
             }
             other => {
-                return Err(format!(
+                return Err(PlyError::Header(format!(
                     "line {n}: unknown header keyword '{}'",
                     clip(other)
-                ));
+                )));
             }
         }
     }
-    let format = format.ok_or("PLY has no format line")?;
+    let format = format.ok_or_else(|| PlyError::Header("PLY has no format line".into()))?;
     Ok(Header {
         format,
         elements,
@@ -104,44 +108,47 @@ fn parse_header(lines: &mut Lines) -> Result<Header, String> {
 }
 
 /// The format of a `format <type> <version>` line (line `n`, split into `toks`).
-fn format_line(n: u64, toks: &[&str]) -> Result<PlyFormat, String> {
+fn format_line(n: u64, toks: &[&str]) -> Result<PlyFormat, PlyError> {
     let (Some(name), Some(version), None) = (toks.get(1), toks.get(2), toks.get(3)) else {
-        return Err(format!(
+        return Err(PlyError::Header(format!(
             "line {n}: malformed format line (expected 'format <type> 1.0')"
-        ));
+        )));
     };
     let f = PlyFormat::from_name(name).ok_or_else(|| {
-        format!(
+        PlyError::Header(format!(
             "line {n}: unknown format '{}' (expected ascii, \
              binary_little_endian or binary_big_endian)",
             clip(name)
-        )
+        ))
     })?;
     if version.parse::<f64>().ok() != Some(1.0) {
-        return Err(format!(
+        return Err(PlyError::Header(format!(
             "line {n}: unsupported PLY version '{}' (expected 1.0)",
             clip(version)
-        ));
+        )));
     }
     Ok(f)
 }
 
 /// The element a `element <name> <count>` line declares (no properties yet); a name
 /// already in `elements` is refused.
-fn element_line(n: u64, toks: &[&str], elements: &[Element]) -> Result<Element, String> {
+fn element_line(n: u64, toks: &[&str], elements: &[Element]) -> Result<Element, PlyError> {
     let (Some(name), Some(count), None) = (toks.get(1), toks.get(2), toks.get(3)) else {
-        return Err(format!(
+        return Err(PlyError::Header(format!(
             "line {n}: malformed element line (expected 'element <name> <count>')"
-        ));
+        )));
     };
     let count: u64 = count.parse().map_err(|_| {
-        format!(
+        PlyError::Header(format!(
             "line {n}: element count '{}' is not a non-negative integer",
             clip(count)
-        )
+        ))
     })?;
     if elements.iter().any(|e| e.name == *name) {
-        return Err(format!("line {n}: duplicate element '{}'", clip(name)));
+        return Err(PlyError::Header(format!(
+            "line {n}: duplicate element '{}'",
+            clip(name)
+        )));
     }
     Ok(Element {
         name: name.to_string(),
@@ -151,42 +158,43 @@ fn element_line(n: u64, toks: &[&str], elements: &[Element]) -> Result<Element, 
 }
 
 /// Adds the property of a `property ...` line to `elem`, the element it follows.
-fn property_line(n: u64, toks: &[&str], elem: &mut Element) -> Result<(), String> {
+fn property_line(n: u64, toks: &[&str], elem: &mut Element) -> Result<(), PlyError> {
     let ty = |s: &str| {
-        ScalarType::from_name(s)
-            .ok_or_else(|| format!("line {n}: unknown property type '{}'", clip(s)))
+        ScalarType::from_name(s).ok_or_else(|| {
+            PlyError::Header(format!("line {n}: unknown property type '{}'", clip(s)))
+        })
     };
     let (kind, name) = match toks[1..] {
         ["list", ct, it, name] => {
             let (ct, it) = (ty(ct)?, ty(it)?);
             if ct.is_float() {
-                return Err(format!(
+                return Err(PlyError::Header(format!(
                     "line {n}: list count type must be an integer type, not {}",
                     ct.ply_name()
-                ));
+                )));
             }
             (Kind::List(ct, it), name)
         }
         [t, name] if t != "list" => (Kind::Scalar(ty(t)?), name),
         _ => {
-            return Err(format!(
+            return Err(PlyError::Header(format!(
                 "line {n}: malformed property line (expected 'property <type> \
                  <name>' or 'property list <count type> <item type> <name>')"
-            ));
+            )));
         }
     };
     if elem.props.iter().any(|p| p.name == name) {
-        return Err(format!(
+        return Err(PlyError::Header(format!(
             "line {n}: duplicate property '{}' in element '{}'",
             clip(name),
             clip(&elem.name)
-        ));
+        )));
     }
     if elem.name == "vertex" && matches!(kind, Kind::List(..)) {
-        return Err(format!(
+        return Err(PlyError::Header(format!(
             "line {n}: vertex property '{}' is a list: unsupported",
             clip(name)
-        ));
+        )));
     }
     if elem.name != "vertex"
         && is_vertex_ref(name, kind)
@@ -199,11 +207,11 @@ fn property_line(n: u64, toks: &[&str], elem: &mut Element) -> Result<(), String
             "property '{}' must be of an integer type"
         }
         .replace("{}", &clip(name));
-        return Err(format!(
+        return Err(PlyError::Header(format!(
             "line {n}: {} {what}, not {}",
             clip(&elem.name),
             it.ply_name()
-        ));
+        )));
     }
     elem.props.push(ElemProp {
         name: name.to_string(),
@@ -215,7 +223,7 @@ fn property_line(n: u64, toks: &[&str], elem: &mut Element) -> Result<(), String
 /// Checks that the body can hold what the header declares (binary: the fixed parts
 /// exactly, lists as empty; ascii: two bytes per value), so that no count from the
 /// header exceeds what the file can hold.
-fn check_body(h: &Header, file_len: u64) -> Result<(), String> {
+fn check_body(h: &Header, file_len: u64) -> Result<(), PlyError> {
     let body = u128::from(file_len.saturating_sub(h.len));
     let ascii = h.format == PlyFormat::Ascii;
     // A missing final newline saves one byte in ascii.
@@ -233,19 +241,19 @@ fn check_body(h: &Header, file_len: u64) -> Result<(), String> {
         if total > avail {
             if exact && fixed {
                 let fit = (avail - need) / min;
-                return Err(format!(
+                return Err(PlyError::Body(format!(
                     "{} {fit} of {}: file ends at byte {file_len}",
                     clip(&e.name),
                     e.count
-                ));
+                )));
             }
-            return Err(format!(
+            return Err(PlyError::Body(format!(
                 "body too short: element '{}' declares {} instances, which need at least \
                  {total} bytes after the header (with the elements before it), but the body \
                  has {body} bytes",
                 clip(&e.name),
                 e.count
-            ));
+            )));
         }
         need = total;
         exact &= fixed;
@@ -256,11 +264,11 @@ fn check_body(h: &Header, file_len: u64) -> Result<(), String> {
 impl PlyInput {
     /// Opens `path`, parses and validates the header, and for binary formats checks
     /// that the body is long enough for what the header declares.
-    pub fn open(path: &Path) -> Result<PlyInput, String> {
-        let file = File::open(path).map_err(|e| format!("cannot open: {e}"))?;
+    pub fn open(path: &Path) -> Result<PlyInput, PlyError> {
+        let file = File::open(path).map_err(|e| PlyError::Io(format!("cannot open: {e}")))?;
         let file_len = file
             .metadata()
-            .map_err(|e| format!("cannot read metadata: {e}"))?
+            .map_err(|e| PlyError::Io(format!("cannot read metadata: {e}")))?
             .len();
         let mut lines = Lines::new(BufReader::with_capacity(64 << 10, file), 0, 0);
         let h = parse_header(&mut lines)?;
@@ -268,16 +276,16 @@ impl PlyInput {
             .elements
             .iter()
             .position(|e| e.name == "vertex")
-            .ok_or("PLY has no vertex element")?;
+            .ok_or_else(|| PlyError::Header("PLY has no vertex element".into()))?;
         let ve = &h.elements[vertex_elem];
         let mut properties = Vec::with_capacity(ve.props.len());
         let mut offset = 0;
         for p in &ve.props {
             let Kind::Scalar(ty) = p.kind else {
-                return Err(format!(
+                return Err(PlyError::Header(format!(
                     "vertex property '{}' is a list: unsupported",
                     p.name
-                ));
+                )));
             };
             properties.push(Property {
                 name: p.name.clone(),
@@ -291,7 +299,7 @@ impl PlyInput {
             let p = properties
                 .iter()
                 .find(|p| p.name == *axis)
-                .ok_or_else(|| format!("PLY has no {axis} property"))?;
+                .ok_or_else(|| PlyError::Header(format!("PLY has no {axis} property")))?;
             xyz[k] = (p.offset, p.ty);
         }
         let face = h

@@ -15,9 +15,9 @@
 //! renumbered in place ([`PlyInput::remap_record`]) when vertices are removed.
 //!
 //! Nothing is allocated from a count in the file without first bounding it by the
-//! file size, and every malformed file gives an `Err(String)` naming what is wrong
-//! (the header line, the vertex or face index, or the byte offset). Messages do not
-//! contain the path: the caller adds it.
+//! file size, and every malformed file gives a [`PlyError`] of its kind naming what is
+//! wrong (the header line, the vertex or face index, or the byte offset). Messages do
+//! not contain the path: the caller adds it.
 //!
 //! The parts: `header` (parse and check the header against the file size:
 //! [`PlyInput::open`]), `read` (vertex blocks, raw records, faces; the ascii and
@@ -39,6 +39,42 @@ mod write;
 
 use read::*;
 pub use write::{OutElement, PlyWriter};
+
+/// What is wrong with a PLY file, or what failed while reading or writing one. The
+/// message names where (header line, element instance, byte offset), not the path.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum PlyError {
+    /// Opening, reading, seeking, writing or syncing failed (the system's error).
+    #[error("{0}")]
+    Io(String),
+    /// The header is malformed, or declares what is not supported.
+    #[error("{0}")]
+    Header(String),
+    /// The body does not hold what the header declares: it is short, a value is
+    /// malformed or out of range, a vertex index is beyond the vertices.
+    #[error("{0}")]
+    Body(String),
+    /// A writer was given what its header cannot declare, or records that do not
+    /// match the counts it declared.
+    #[error("{0}")]
+    Usage(String),
+    /// The caller's callback failed; its message is carried unchanged.
+    #[error("{0}")]
+    Caller(String),
+}
+
+impl PlyError {
+    /// The same kind of error with its message rewritten (context added).
+    pub fn map(self, f: impl FnOnce(String) -> String) -> PlyError {
+        match self {
+            PlyError::Io(m) => PlyError::Io(f(m)),
+            PlyError::Header(m) => PlyError::Header(f(m)),
+            PlyError::Body(m) => PlyError::Body(f(m)),
+            PlyError::Usage(m) => PlyError::Usage(f(m)),
+            PlyError::Caller(m) => PlyError::Caller(f(m)),
+        }
+    }
+}
 
 /// Most vertices handed to the callback of [`PlyInput::for_each_block`] at once.
 const BLOCK_RECORDS: usize = 50_000;

@@ -19,7 +19,7 @@ impl PlyInput {
     pub fn for_each_block(
         &self,
         mut f: impl FnMut(u64, &[u8]) -> Result<(), String>,
-    ) -> Result<(), String> {
+    ) -> Result<(), PlyError> {
         let n = self.vertex_count;
         if n == 0 {
             return Ok(());
@@ -34,29 +34,29 @@ impl PlyInput {
             let mut filled = 0usize;
             for i in 0..n {
                 if !l.next_nonblank()? {
-                    return Err(format!(
+                    return Err(PlyError::Body(format!(
                         "vertex {i} of {n}: file ends at byte {} (line {})",
                         l.pos, l.line
-                    ));
+                    )));
                 }
                 let r = &mut buf[filled * rec..(filled + 1) * rec];
                 parse_vertex_line(&l.buf, &self.properties, r)
-                    .map_err(|e| format!("line {} (vertex {i}): {e}", l.line))?;
+                    .map_err(|e| e.map(|e| format!("line {} (vertex {i}): {e}", l.line)))?;
                 if !self.xyz(r).iter().all(|v| v.is_finite()) {
-                    return Err(format!(
+                    return Err(PlyError::Body(format!(
                         "vertex {i}: coordinate is not finite (line {})",
                         l.line
-                    ));
+                    )));
                 }
                 filled += 1;
                 if filled == per {
-                    f(first, &buf)?;
+                    f(first, &buf).map_err(PlyError::Caller)?;
                     first += filled as u64;
                     filled = 0;
                 }
             }
             if filled > 0 {
-                f(first, &buf[..filled * rec])?;
+                f(first, &buf[..filled * rec]).map_err(PlyError::Caller)?;
             }
             return Ok(());
         }
@@ -69,13 +69,13 @@ impl PlyInput {
             let block = &mut buf[..m * rec];
             let got = b
                 .fill(block)
-                .map_err(|e| format!("vertex {first} of {n}: {e}"))?;
+                .map_err(|e| e.map(|e| format!("vertex {first} of {n}: {e}")))?;
             if got < block.len() {
-                return Err(format!(
+                return Err(PlyError::Body(format!(
                     "vertex {} of {n}: file ends at byte {}",
                     first + (got / rec) as u64,
                     b.pos
-                ));
+                )));
             }
             if big {
                 for r in block.chunks_exact_mut(rec) {
@@ -87,14 +87,14 @@ impl PlyInput {
             if check {
                 for (k, r) in block.chunks_exact(rec).enumerate() {
                     if !self.xyz(r).iter().all(|v| v.is_finite()) {
-                        return Err(format!(
+                        return Err(PlyError::Body(format!(
                             "vertex {}: coordinate is not finite",
                             first + k as u64
-                        ));
+                        )));
                     }
                 }
             }
-            f(first, block)?;
+            f(first, block).map_err(PlyError::Caller)?;
             first += m as u64;
         }
         Ok(())
@@ -220,25 +220,25 @@ impl PlyInput {
         &self,
         elem: usize,
         mut f: impl FnMut(u64, &[u8]) -> Result<(), String>,
-    ) -> Result<(), String> {
+    ) -> Result<(), PlyError> {
         let e = &self.elements[elem];
         let n = e.count;
         if self.format == PlyFormat::Ascii {
             if e.props.is_empty() {
                 for i in 0..n {
-                    f(i, &[])?;
+                    f(i, &[]).map_err(PlyError::Caller)?;
                 }
                 return Ok(());
             }
             let mut l = self.lines_at(elem)?;
             for i in 0..n {
                 if !l.next_nonblank()? {
-                    return Err(format!(
+                    return Err(PlyError::Body(format!(
                         "{} {i} of {n}: file ends at byte {} (line {})",
                         clip(&e.name),
                         l.pos,
                         l.line
-                    ));
+                    )));
                 }
                 let end = l
                     .buf
@@ -250,7 +250,7 @@ impl PlyInput {
                     .iter()
                     .position(|b| !b.is_ascii_whitespace())
                     .unwrap_or(0);
-                f(i, &l.buf[start..end])?;
+                f(i, &l.buf[start..end]).map_err(PlyError::Caller)?;
             }
             return Ok(());
         }
@@ -258,7 +258,7 @@ impl PlyInput {
         let mut rec: Vec<u8> = Vec::new();
         for i in 0..n {
             rec.clear();
-            let ctx = |m: String| format!("{} {i} of {n}: {m}", clip(&e.name));
+            let ctx = |m: PlyError| m.map(|m| format!("{} {i} of {n}: {m}", clip(&e.name)));
             for p in &e.props {
                 let (ct, it) = match p.kind {
                     Kind::Scalar(t) => (None, t),
@@ -272,21 +272,21 @@ impl PlyInput {
                         b.read(&mut rec[at..]).map_err(ctx)?;
                         let c = int_at(&rec[at..], ct, b.big);
                         if c < 0 {
-                            return Err(ctx(format!("negative list count {c}")));
+                            return Err(ctx(PlyError::Body(format!("negative list count {c}"))));
                         }
                         c as u64
                     }
                 };
                 let bytes = items * it.size() as u64;
                 if bytes > b.len.saturating_sub(b.pos) {
-                    return Err(ctx(format!("file ends at byte {}", b.len)));
+                    return Err(ctx(PlyError::Body(format!("file ends at byte {}", b.len))));
                 }
                 // Bounded by the file size just above.
                 let at = rec.len();
                 rec.resize(at + bytes as usize, 0);
                 b.read(&mut rec[at..]).map_err(ctx)?;
             }
-            f(i, &rec)?;
+            f(i, &rec).map_err(PlyError::Caller)?;
         }
         Ok(())
     }
@@ -297,7 +297,7 @@ impl PlyInput {
     pub fn for_each_face(
         &self,
         mut f: impl FnMut(&[u64]) -> Result<(), String>,
-    ) -> Result<(), String> {
+    ) -> Result<(), PlyError> {
         let Some((fe, fp)) = self.face else {
             return Ok(());
         };
@@ -309,15 +309,15 @@ impl PlyInput {
             let mut l = self.lines_at(fe)?;
             for i in 0..n {
                 if !l.next_nonblank()? {
-                    return Err(format!(
+                    return Err(PlyError::Body(format!(
                         "face {i} of {n}: file ends at byte {} (line {})",
                         l.pos, l.line
-                    ));
+                    )));
                 }
                 idx.clear();
                 parse_face_line(&l.buf, elem, fp, vc, &mut idx)
-                    .map_err(|e| format!("line {} (face {i}): {e}", l.line))?;
-                f(&idx)?;
+                    .map_err(|e| e.map(|e| format!("line {} (face {i}): {e}", l.line)))?;
+                f(&idx).map_err(PlyError::Caller)?;
             }
             return Ok(());
         }
@@ -325,7 +325,7 @@ impl PlyInput {
         let mut scratch = Vec::new();
         for i in 0..n {
             idx.clear();
-            let ctx = |e: String| format!("face {i} of {n}: {e}");
+            let ctx = |e: PlyError| e.map(|e| format!("face {i} of {n}: {e}"));
             for (pi, p) in elem.props.iter().enumerate() {
                 match p.kind {
                     Kind::Scalar(t) => b.skip(t.size() as u64).map_err(ctx)?,
@@ -337,7 +337,10 @@ impl PlyInput {
                             continue;
                         }
                         if bytes > b.len.saturating_sub(b.pos) {
-                            return Err(ctx(format!("file ends at byte {}", b.len)));
+                            return Err(ctx(PlyError::Body(format!(
+                                "file ends at byte {}",
+                                b.len
+                            ))));
                         }
                         // Bounded by the file size just above.
                         scratch.resize(bytes as usize, 0);
@@ -345,33 +348,34 @@ impl PlyInput {
                         for v in scratch.chunks_exact(it.size()) {
                             let v = int_at(v, it, b.big);
                             if v < 0 || v as u64 >= vc {
-                                return Err(format!(
+                                return Err(PlyError::Body(format!(
                                     "face {i}: vertex index {v} out of range ({vc} vertices)"
-                                ));
+                                )));
                             }
                             idx.push(v as u64);
                         }
                     }
                 }
             }
-            f(&idx)?;
+            f(&idx).map_err(PlyError::Caller)?;
         }
         Ok(())
     }
 
     /// Opens the body and positions a reader at the start of element `target`.
-    fn open_body(&self) -> Result<(BufReader<File>, u64), String> {
-        let mut file = File::open(&self.path).map_err(|e| format!("cannot reopen: {e}"))?;
+    fn open_body(&self) -> Result<(BufReader<File>, u64), PlyError> {
+        let mut file =
+            File::open(&self.path).map_err(|e| PlyError::Io(format!("cannot reopen: {e}")))?;
         let len = file
             .metadata()
-            .map_err(|e| format!("cannot read metadata: {e}"))?
+            .map_err(|e| PlyError::Io(format!("cannot read metadata: {e}")))?
             .len();
         file.seek(SeekFrom::Start(self.header_len))
-            .map_err(|e| format!("cannot seek to byte {}: {e}", self.header_len))?;
+            .map_err(|e| PlyError::Io(format!("cannot seek to byte {}: {e}", self.header_len)))?;
         Ok((BufReader::with_capacity(256 << 10, file), len))
     }
 
-    fn bin_at(&self, target: usize) -> Result<Bin, String> {
+    fn bin_at(&self, target: usize) -> Result<Bin, PlyError> {
         let (r, len) = self.open_body()?;
         let mut b = Bin {
             r,
@@ -385,7 +389,7 @@ impl PlyInput {
         Ok(b)
     }
 
-    fn lines_at(&self, target: usize) -> Result<Lines, String> {
+    fn lines_at(&self, target: usize) -> Result<Lines, PlyError> {
         let (r, _) = self.open_body()?;
         let mut l = Lines::new(r, self.header_lines, self.header_len);
         for e in &self.elements[..target] {
@@ -394,13 +398,13 @@ impl PlyInput {
             }
             for i in 0..e.count {
                 if !l.next_nonblank()? {
-                    return Err(format!(
+                    return Err(PlyError::Body(format!(
                         "{} {i} of {}: file ends at byte {} (line {})",
                         clip(&e.name),
                         e.count,
                         l.pos,
                         l.line
-                    ));
+                    )));
                 }
             }
         }
@@ -409,20 +413,20 @@ impl PlyInput {
 }
 
 /// An ascii integer: plain, or a float spelling of an integral value.
-pub(super) fn parse_int(tok: &str) -> Result<i64, String> {
+pub(super) fn parse_int(tok: &str) -> Result<i64, PlyError> {
     if let Ok(v) = tok.parse::<i64>() {
         return Ok(v);
     }
     match tok.parse::<f64>() {
         Ok(v) if v.is_finite() && v.fract() == 0.0 && v.abs() < 9.2e18 => Ok(v as i64),
-        Ok(_) => Err(format!("'{}' is not an integer", clip(tok))),
-        Err(_) => Err(format!("'{}' is not a number", clip(tok))),
+        Ok(_) => Err(PlyError::Body(format!("'{}' is not an integer", clip(tok)))),
+        Err(_) => Err(PlyError::Body(format!("'{}' is not a number", clip(tok)))),
     }
 }
 
 /// Parses one ascii value of type `ty` into `dst` (little-endian, `ty.size()` bytes).
-pub(super) fn put_ascii(tok: &str, ty: ScalarType, dst: &mut [u8]) -> Result<(), String> {
-    let bad = || format!("'{}' is not a number", clip(tok));
+pub(super) fn put_ascii(tok: &str, ty: ScalarType, dst: &mut [u8]) -> Result<(), PlyError> {
+    let bad = || PlyError::Body(format!("'{}' is not a number", clip(tok)));
     match ty {
         ScalarType::F32 => {
             dst.copy_from_slice(&tok.parse::<f32>().map_err(|_| bad())?.to_le_bytes())
@@ -434,7 +438,10 @@ pub(super) fn put_ascii(tok: &str, ty: ScalarType, dst: &mut [u8]) -> Result<(),
             let v = parse_int(tok)?;
             let (lo, hi) = ty.int_range();
             if v < lo || v > hi {
-                return Err(format!("{v} is out of range for {}", ty.ply_name()));
+                return Err(PlyError::Body(format!(
+                    "{v} is out of range for {}",
+                    ty.ply_name()
+                )));
             }
             dst.copy_from_slice(&v.to_le_bytes()[..ty.size()]);
         }
@@ -442,9 +449,13 @@ pub(super) fn put_ascii(tok: &str, ty: ScalarType, dst: &mut [u8]) -> Result<(),
     Ok(())
 }
 
-pub(super) fn as_text(line: &[u8]) -> Result<&str, String> {
-    std::str::from_utf8(line)
-        .map_err(|e| format!("not text (bad byte at column {})", e.valid_up_to() + 1))
+pub(super) fn as_text(line: &[u8]) -> Result<&str, PlyError> {
+    std::str::from_utf8(line).map_err(|e| {
+        PlyError::Body(format!(
+            "not text (bad byte at column {})",
+            e.valid_up_to() + 1
+        ))
+    })
 }
 
 /// Parses an ascii vertex line into a normalised record.
@@ -452,20 +463,20 @@ pub(super) fn parse_vertex_line(
     line: &[u8],
     props: &[Property],
     rec: &mut [u8],
-) -> Result<(), String> {
+) -> Result<(), PlyError> {
     let s = as_text(line)?;
     let mut toks = s.split_ascii_whitespace();
     let count_err = || {
-        format!(
+        PlyError::Body(format!(
             "expected {} values, found {}",
             props.len(),
             s.split_ascii_whitespace().count()
-        )
+        ))
     };
     for p in props {
         let tok = toks.next().ok_or_else(count_err)?;
         put_ascii(tok, p.ty, &mut rec[p.offset..p.offset + p.ty.size()])
-            .map_err(|e| format!("property '{}': {e}", p.name))?;
+            .map_err(|e| e.map(|e| format!("property '{}': {e}", p.name)))?;
     }
     if toks.next().is_some() {
         return Err(count_err());
@@ -480,39 +491,43 @@ pub(super) fn parse_face_line(
     fp: usize,
     vc: u64,
     idx: &mut Vec<u64>,
-) -> Result<(), String> {
+) -> Result<(), PlyError> {
     let s = as_text(line)?;
     let mut toks = s.split_ascii_whitespace();
     for (pi, p) in elem.props.iter().enumerate() {
-        let missing = || format!("too few values (property '{}' missing)", p.name);
+        let missing = || PlyError::Body(format!("too few values (property '{}' missing)", p.name));
         let tok = toks.next().ok_or_else(missing)?;
         let Kind::List(ct, _) = p.kind else {
             continue;
         };
-        let c = parse_int(tok).map_err(|e| format!("list '{}' count: {e}", p.name))?;
+        let c = parse_int(tok).map_err(|e| e.map(|e| format!("list '{}' count: {e}", p.name)))?;
         let (_, hi) = ct.int_range();
         if c < 0 || c > hi {
-            return Err(format!(
+            return Err(PlyError::Body(format!(
                 "list '{}' count {c} is out of range for {}",
                 p.name,
                 ct.ply_name()
-            ));
+            )));
         }
         for _ in 0..c {
-            let tok = toks
-                .next()
-                .ok_or_else(|| format!("list '{}' has fewer than {c} values", p.name))?;
+            let tok = toks.next().ok_or_else(|| {
+                PlyError::Body(format!("list '{}' has fewer than {c} values", p.name))
+            })?;
             if pi == fp {
-                let v = parse_int(tok).map_err(|e| format!("list '{}': {e}", p.name))?;
+                let v = parse_int(tok).map_err(|e| e.map(|e| format!("list '{}': {e}", p.name)))?;
                 if v < 0 || v as u64 >= vc {
-                    return Err(format!("vertex index {v} out of range ({vc} vertices)"));
+                    return Err(PlyError::Body(format!(
+                        "vertex index {v} out of range ({vc} vertices)"
+                    )));
                 }
                 idx.push(v as u64);
             }
         }
     }
     if toks.next().is_some() {
-        return Err("extra values after the last property".into());
+        return Err(PlyError::Body(
+            "extra values after the last property".into(),
+        ));
     }
     Ok(())
 }
@@ -538,13 +553,18 @@ impl Lines {
     }
 
     /// Reads the next line (without its `\n`) into `buf`; false at end of file.
-    pub(super) fn next_raw(&mut self, limit: usize) -> Result<bool, String> {
+    pub(super) fn next_raw(&mut self, limit: usize) -> Result<bool, PlyError> {
         self.buf.clear();
         loop {
             let avail = match self.r.fill_buf() {
                 Ok(a) => a,
                 Err(e) if e.kind() == ErrorKind::Interrupted => continue,
-                Err(e) => return Err(format!("read error at byte {}: {e}", self.pos)),
+                Err(e) => {
+                    return Err(PlyError::Io(format!(
+                        "read error at byte {}: {e}",
+                        self.pos
+                    )));
+                }
             };
             if avail.is_empty() {
                 if self.buf.is_empty() {
@@ -558,7 +578,10 @@ impl Lines {
                 None => (avail.len(), false),
             };
             if self.buf.len() + take > limit {
-                return Err(format!("line {}: longer than {limit} bytes", self.line + 1));
+                return Err(PlyError::Body(format!(
+                    "line {}: longer than {limit} bytes",
+                    self.line + 1
+                )));
             }
             self.buf.extend_from_slice(&avail[..take]);
             let used = take + usize::from(done);
@@ -572,7 +595,7 @@ impl Lines {
     }
 
     /// Reads the next line that is not blank; false at end of file.
-    pub(super) fn next_nonblank(&mut self) -> Result<bool, String> {
+    pub(super) fn next_nonblank(&mut self) -> Result<bool, PlyError> {
         loop {
             if !self.next_raw(MAX_LINE)? {
                 return Ok(false);
@@ -594,7 +617,7 @@ pub(super) struct Bin {
 
 impl Bin {
     /// Reads as much of `buf` as the file holds; returns the bytes read.
-    pub(super) fn fill(&mut self, buf: &mut [u8]) -> Result<usize, String> {
+    pub(super) fn fill(&mut self, buf: &mut [u8]) -> Result<usize, PlyError> {
         let mut got = 0;
         while got < buf.len() {
             match self.r.read(&mut buf[got..]) {
@@ -602,7 +625,10 @@ impl Bin {
                 Ok(k) => got += k,
                 Err(e) if e.kind() == ErrorKind::Interrupted => {}
                 Err(e) => {
-                    return Err(format!("read error at byte {}: {e}", self.pos + got as u64));
+                    return Err(PlyError::Io(format!(
+                        "read error at byte {}: {e}",
+                        self.pos + got as u64
+                    )));
                 }
             }
         }
@@ -610,53 +636,53 @@ impl Bin {
         Ok(got)
     }
 
-    pub(super) fn read(&mut self, buf: &mut [u8]) -> Result<(), String> {
+    pub(super) fn read(&mut self, buf: &mut [u8]) -> Result<(), PlyError> {
         if self.fill(buf)? < buf.len() {
-            return Err(format!("file ends at byte {}", self.pos));
+            return Err(PlyError::Body(format!("file ends at byte {}", self.pos)));
         }
         Ok(())
     }
 
-    pub(super) fn skip(&mut self, n: u64) -> Result<(), String> {
+    pub(super) fn skip(&mut self, n: u64) -> Result<(), PlyError> {
         if n > self.len.saturating_sub(self.pos) {
-            return Err(format!("file ends at byte {}", self.len));
+            return Err(PlyError::Body(format!("file ends at byte {}", self.len)));
         }
         // n <= len < 2^63.
         self.r
             .seek_relative(n as i64)
-            .map_err(|e| format!("cannot seek at byte {}: {e}", self.pos))?;
+            .map_err(|e| PlyError::Io(format!("cannot seek at byte {}: {e}", self.pos)))?;
         self.pos += n;
         Ok(())
     }
 
     /// Reads a list count (must be non-negative).
-    pub(super) fn read_count(&mut self, ct: ScalarType) -> Result<u64, String> {
+    pub(super) fn read_count(&mut self, ct: ScalarType) -> Result<u64, PlyError> {
         let mut b = [0u8; 8];
         let n = ct.size();
         self.read(&mut b[..n])?;
         let v = int_at(&b[..n], ct, self.big);
         if v < 0 {
-            return Err(format!(
+            return Err(PlyError::Body(format!(
                 "negative list count {v} at byte {}",
                 self.pos - n as u64
-            ));
+            )));
         }
         Ok(v as u64)
     }
 
-    pub(super) fn skip_element(&mut self, e: &Element) -> Result<(), String> {
+    pub(super) fn skip_element(&mut self, e: &Element) -> Result<(), PlyError> {
         if let Some(size) = e.fixed_size() {
             let total = u128::from(e.count) * size as u128;
             let rem = self.len.saturating_sub(self.pos);
             if total > u128::from(rem) {
                 // total > rem >= 0, so size > 0.
-                return Err(format!(
+                return Err(PlyError::Body(format!(
                     "{} {} of {}: file ends at byte {}",
                     clip(&e.name),
                     rem / size as u64,
                     e.count,
                     self.len
-                ));
+                )));
             }
             return self.skip(total as u64);
         }
@@ -668,7 +694,7 @@ impl Bin {
                         .read_count(ct)
                         .and_then(|c| self.skip(c * it.size() as u64)),
                 };
-                r.map_err(|m| format!("{} {i} of {}: {m}", clip(&e.name), e.count))?;
+                r.map_err(|m| m.map(|m| format!("{} {i} of {}: {m}", clip(&e.name), e.count)))?;
             }
         }
         Ok(())

@@ -17,7 +17,7 @@ impl PlyInput {
         rec: &[u8],
         map: &[u64],
         out: &mut Vec<u8>,
-    ) -> Result<bool, String> {
+    ) -> Result<bool, PlyError> {
         let e = &self.elements[elem];
         let none: &[usize] = &[];
         let refs = (self.refs.iter().find(|(re, _)| *re == elem)).map_or(none, |(_, ps)| ps);
@@ -48,17 +48,17 @@ struct Remap<'a> {
 
 impl Remap<'_> {
     /// Some(new index), None if the vertex is gone; -1 in a list stays -1.
-    fn renumber(&self, v: i64, pi: usize, list: bool) -> Result<Option<i64>, String> {
+    fn renumber(&self, v: i64, pi: usize, list: bool) -> Result<Option<i64>, PlyError> {
         if list && v == -1 {
             return Ok(Some(-1));
         }
         match usize::try_from(v).ok().and_then(|i| self.map.get(i)) {
             Some(&m) => Ok((m != u64::MAX).then_some(m as i64)),
-            None => Err(format!(
+            None => Err(PlyError::Body(format!(
                 "'{}' vertex index {v} out of range ({} vertices)",
                 clip(&self.e.props[pi].name),
                 self.map.len()
-            )),
+            ))),
         }
     }
 
@@ -67,10 +67,10 @@ impl Remap<'_> {
     /// one, so none leads, trails or doubles. Nothing is allocated (records stream).
     fn relist(
         &self,
-        old: &mut dyn Iterator<Item = Result<i64, String>>,
+        old: &mut dyn Iterator<Item = Result<i64, PlyError>>,
         pi: usize,
         emit: &mut dyn FnMut(i64),
-    ) -> Result<(bool, usize), String> {
+    ) -> Result<(bool, usize), PlyError> {
         let (mut lost, mut n, mut mark) = (false, 0usize, false);
         for v in old {
             let m = match self.renumber(v?, pi, true)? {
@@ -99,7 +99,7 @@ impl Remap<'_> {
 }
 
 /// [`PlyInput::remap_record`] of an ascii line.
-fn remap_ascii(r: &Remap, rec: &[u8], out: &mut Vec<u8>) -> Result<bool, String> {
+fn remap_ascii(r: &Remap, rec: &[u8], out: &mut Vec<u8>) -> Result<bool, PlyError> {
     let refs = r.refs;
     let mut lost = false;
     let s = as_text(rec)?;
@@ -107,7 +107,12 @@ fn remap_ascii(r: &Remap, rec: &[u8], out: &mut Vec<u8>) -> Result<bool, String>
     let mut words: Vec<String> = Vec::new();
     for (pi, p) in r.e.props.iter().enumerate() {
         let is_ref = refs.contains(&pi);
-        let missing = || format!("too few values (property '{}' missing)", clip(&p.name));
+        let missing = || {
+            PlyError::Body(format!(
+                "too few values (property '{}' missing)",
+                clip(&p.name)
+            ))
+        };
         match p.kind {
             Kind::Scalar(_) if is_ref => {
                 let v = parse_int(toks.next().ok_or_else(missing)?)?;
@@ -120,11 +125,11 @@ fn remap_ascii(r: &Remap, rec: &[u8], out: &mut Vec<u8>) -> Result<bool, String>
             Kind::List(ct, _) => {
                 let c = parse_int(toks.next().ok_or_else(missing)?)?;
                 if c < 0 || c > ct.int_range().1 {
-                    return Err(format!(
+                    return Err(PlyError::Body(format!(
                         "list '{}' count {c} is out of range for {}",
                         clip(&p.name),
                         ct.ply_name()
-                    ));
+                    )));
                 }
                 let slot = words.len();
                 words.push(c.to_string());
@@ -139,26 +144,33 @@ fn remap_ascii(r: &Remap, rec: &[u8], out: &mut Vec<u8>) -> Result<bool, String>
                     words.extend(old.map(str::to_string));
                 }
                 if seen < c {
-                    return Err(format!(
+                    return Err(PlyError::Body(format!(
                         "list '{}' has fewer than {c} values",
                         clip(&p.name)
-                    ));
+                    )));
                 }
             }
         }
     }
     if toks.next().is_some() {
-        return Err("extra values after the last property".into());
+        return Err(PlyError::Body(
+            "extra values after the last property".into(),
+        ));
     }
     out.extend_from_slice(words.join(" ").as_bytes());
     Ok(!lost)
 }
 
 /// [`PlyInput::remap_record`] of a binary record in the file's byte order.
-fn remap_binary(r: &Remap, rec: &[u8], big: bool, out: &mut Vec<u8>) -> Result<bool, String> {
+fn remap_binary(r: &Remap, rec: &[u8], big: bool, out: &mut Vec<u8>) -> Result<bool, PlyError> {
     let refs = r.refs;
     let mut lost = false;
-    let short = || format!("{} record shorter than its properties", clip(&r.e.name));
+    let short = || {
+        PlyError::Body(format!(
+            "{} record shorter than its properties",
+            clip(&r.e.name)
+        ))
+    };
     // `v` in type `t` and the file's byte order at `out[at..]` (v is -1 or at most an
     // index of the same property, or a count below the old one, so it fits).
     let put = |out: &mut [u8], t: ScalarType, v: i64| {
@@ -193,7 +205,7 @@ fn remap_binary(r: &Remap, rec: &[u8], big: bool, out: &mut Vec<u8>) -> Result<b
                 let cb = rec.get(at..at + ct.size()).ok_or_else(short)?;
                 let c = int_at(cb, ct, big);
                 if c < 0 {
-                    return Err(format!("negative list count {c}"));
+                    return Err(PlyError::Body(format!("negative list count {c}")));
                 }
                 let body = rec
                     .get(at + ct.size()..at + ct.size() + c as usize * it.size())

@@ -135,7 +135,7 @@ fn write_file(
 
 /// Every vertex record and face of a file, checking block invariants.
 type All = (PlyInput, Vec<u8>, Vec<Vec<u64>>);
-fn read_all(path: &Path) -> Result<All, String> {
+fn read_all(path: &Path) -> Result<All, PlyError> {
     let p = PlyInput::open(path)?;
     let mut recs = Vec::new();
     let mut next = 0u64;
@@ -157,7 +157,7 @@ fn read_all(path: &Path) -> Result<All, String> {
     Ok((p, recs, faces))
 }
 
-fn err_of(bytes: &[u8]) -> String {
+fn err_of(bytes: &[u8]) -> PlyError {
     let t = file_with(bytes);
     match read_all(&t.0) {
         Ok(_) => panic!("expected an error for {:?}", String::from_utf8_lossy(bytes)),
@@ -310,11 +310,17 @@ fn build(format: PlyFormat, elems: &[TE]) -> Vec<u8> {
 
 /// Records of `elem` after `remap_record` with `map`: Some(integers of the record)
 /// if kept, None if dropped.
-fn remapped(p: &PlyInput, elem: usize, map: &[u64]) -> Result<Vec<Option<Vec<i64>>>, String> {
+fn remapped(p: &PlyInput, elem: usize, map: &[u64]) -> Result<Vec<Option<Vec<i64>>>, PlyError> {
     let mut got = Vec::new();
     let mut out = Vec::new();
-    p.for_each_raw(elem, |_, rec| {
-        if !p.remap_record(elem, rec, map, &mut out)? {
+    // The callback's error type is the caller's: the remap error is kept aside, typed.
+    let mut failed: Option<PlyError> = None;
+    let r = p.for_each_raw(elem, |_, rec| {
+        let kept = p.remap_record(elem, rec, map, &mut out).map_err(|e| {
+            failed = Some(e);
+            String::from("stopped")
+        })?;
+        if !kept {
             got.push(None);
             return Ok(());
         }
@@ -346,8 +352,11 @@ fn remapped(p: &PlyInput, elem: usize, map: &[u64]) -> Result<Vec<Option<Vec<i64
         };
         got.push(Some(ints));
         Ok(())
-    })?;
-    Ok(got)
+    });
+    match failed {
+        Some(e) => Err(e),
+        None => r.map(|()| got),
+    }
 }
 
 #[test]
@@ -421,7 +430,10 @@ fn remap_record_renumbers_edges_strips_and_grids() {
         let f = file_with(&build(format, &elems));
         let p = PlyInput::open(&f.0).unwrap();
         let err = remapped(&p, 1, &map).unwrap_err();
-        assert_eq!(err, "'vertex2' vertex index 9 out of range (5 vertices)");
+        assert_eq!(
+            err,
+            PlyError::Body("'vertex2' vertex index 9 out of range (5 vertices)".into())
+        );
     }
 }
 
@@ -551,8 +563,24 @@ fn ascii_layouts() {
 const HEAD: &str = "ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\n\
     property float y\nproperty float z\nend_header\n";
 
-fn has(e: &str, want: &str) {
+fn has(e: &impl std::fmt::Display, want: &str) {
+    let e = e.to_string();
     assert!(e.contains(want), "error {e:?} does not contain {want:?}");
+}
+
+/// Each failure has its kind: the header, the body, the writer's use, the system.
+#[test]
+fn errors_have_kinds() {
+    assert!(matches!(err_of(b""), PlyError::Header(_)));
+    assert!(matches!(
+        err_of(b"ply\nformat ascii 2.0\n"),
+        PlyError::Header(_)
+    ));
+    let short = format!("{HEAD}1 2 3\n");
+    assert!(matches!(err_of(short.as_bytes()), PlyError::Body(_)));
+    let t = tmp("kinds");
+    let missing = t.0.with_extension("missing");
+    assert!(matches!(PlyInput::open(&missing), Err(PlyError::Io(_))));
 }
 
 #[test]

@@ -51,8 +51,8 @@ impl PlyWriter {
         vertex_count: u64,
         face_count: u64,
         comments: &[String],
-    ) -> Result<PlyWriter, String> {
-        let file = File::create(path).map_err(|e| format!("cannot create: {e}"))?;
+    ) -> Result<PlyWriter, PlyError> {
+        let file = File::create(path).map_err(|e| PlyError::Io(format!("cannot create: {e}")))?;
         PlyWriter::create_with_info(
             file,
             format,
@@ -74,7 +74,7 @@ impl PlyWriter {
         face_count: u64,
         comments: &[String],
         obj_info: &[String],
-    ) -> Result<PlyWriter, String> {
+    ) -> Result<PlyWriter, PlyError> {
         let mut elements = vec![OutElement {
             name: "vertex".into(),
             count: vertex_count,
@@ -100,37 +100,43 @@ impl PlyWriter {
         elements: &[OutElement],
         comments: &[String],
         obj_info: &[String],
-    ) -> Result<PlyWriter, String> {
+    ) -> Result<PlyWriter, PlyError> {
         let mut offset = 0;
         for (k, p) in properties.iter().enumerate() {
             if p.name.is_empty() || p.name.chars().any(|c| c.is_whitespace() || c.is_control()) {
-                return Err(format!("property {k}: invalid name '{}'", p.name));
+                return Err(PlyError::Usage(format!(
+                    "property {k}: invalid name '{}'",
+                    p.name
+                )));
             }
             if properties[..k].iter().any(|q| q.name == p.name) {
-                return Err(format!("duplicate property '{}'", p.name));
+                return Err(PlyError::Usage(format!("duplicate property '{}'", p.name)));
             }
             if p.offset != offset {
-                return Err(format!(
+                return Err(PlyError::Usage(format!(
                     "property '{}' has offset {}, expected {offset} (properties must be packed \
                      in order)",
                     p.name, p.offset
-                ));
+                )));
             }
             offset += p.ty.size();
         }
         let vertex: Vec<&OutElement> = elements.iter().filter(|e| e.decl.is_none()).collect();
         let [v] = vertex[..] else {
-            return Err(format!(
+            return Err(PlyError::Usage(format!(
                 "{} vertex elements (exactly one expected)",
                 vertex.len()
-            ));
+            )));
         };
         let vertex_count = v.count;
         let mut h = format!("ply\nformat {} 1.0\n", format.ply_name());
         for (key, lines) in [("comment", comments), ("obj_info", obj_info)] {
             for c in lines {
                 if c.contains(['\n', '\r']) {
-                    return Err(format!("{key} contains a line break: '{}'", clip(c)));
+                    return Err(PlyError::Usage(format!(
+                        "{key} contains a line break: '{}'",
+                        clip(c)
+                    )));
                 }
                 if c.is_empty() {
                     let _ = writeln!(h, "{key}");
@@ -153,7 +159,7 @@ impl PlyWriter {
         h.push_str("end_header\n");
         let mut out = BufWriter::with_capacity(1 << 20, file);
         out.write_all(h.as_bytes())
-            .map_err(|e| format!("write error: {e}"))?;
+            .map_err(|e| PlyError::Io(format!("write error: {e}")))?;
         Ok(PlyWriter {
             out,
             format,
@@ -186,14 +192,14 @@ impl PlyWriter {
 
     /// Writes one record of the current (non-vertex) element, given in the output's
     /// format: binary bytes in its byte order, or an ascii line without its line break.
-    pub fn write_raw(&mut self, rec: &[u8]) -> Result<(), String> {
+    pub fn write_raw(&mut self, rec: &[u8]) -> Result<(), PlyError> {
         match self.current() {
-            None => return Err("more element records than declared".into()),
+            None => return Err(PlyError::Usage("more element records than declared".into())),
             Some(e) if e.decl.is_none() => {
-                return Err(format!(
+                return Err(PlyError::Usage(format!(
                     "element record written before the {} vertices",
                     self.vertex_count
-                ));
+                )));
             }
             Some(_) => {}
         }
@@ -208,34 +214,34 @@ impl PlyWriter {
         } else {
             self.out.write_all(rec)
         };
-        w.map_err(|e| format!("write error: {e}"))?;
+        w.map_err(|e| PlyError::Io(format!("write error: {e}")))?;
         self.done += 1;
         Ok(())
     }
 
     /// Writes one vertex, given as a normalised record of the writer's properties.
-    pub fn write_vertex(&mut self, rec: &[u8]) -> Result<(), String> {
+    pub fn write_vertex(&mut self, rec: &[u8]) -> Result<(), PlyError> {
         if rec.len() != self.record_len {
-            return Err(format!(
+            return Err(PlyError::Usage(format!(
                 "vertex record has {} bytes, expected {}",
                 rec.len(),
                 self.record_len
-            ));
+            )));
         }
         if self.vertices >= self.vertex_count {
-            return Err(format!(
+            return Err(PlyError::Usage(format!(
                 "more vertices than the {} declared",
                 self.vertex_count
-            ));
+            )));
         }
         self.advance();
         if let Some(e) = self.elements.get(self.cur)
             && e.decl.is_some()
         {
-            return Err(format!(
+            return Err(PlyError::Usage(format!(
                 "vertex written while element '{}' is due ({} of {} written)",
                 e.name, self.done, e.count
-            ));
+            )));
         }
         let bytes: &[u8] = match self.format {
             PlyFormat::BinaryLittleEndian => rec,
@@ -263,7 +269,7 @@ impl PlyWriter {
         };
         self.out
             .write_all(bytes)
-            .map_err(|e| format!("write error: {e}"))?;
+            .map_err(|e| PlyError::Io(format!("write error: {e}")))?;
         self.vertices += 1;
         self.done += 1;
         Ok(())
@@ -271,31 +277,34 @@ impl PlyWriter {
 
     /// Writes one face (after all vertices, as `list uchar int`): at most 255 indices,
     /// each below the vertex count and within `int`.
-    pub fn write_face(&mut self, indices: &[u64]) -> Result<(), String> {
+    pub fn write_face(&mut self, indices: &[u64]) -> Result<(), PlyError> {
         if self.vertices != self.vertex_count {
-            return Err(format!(
+            return Err(PlyError::Usage(format!(
                 "face written after {} of {} vertices (faces must follow all vertices)",
                 self.vertices, self.vertex_count
-            ));
+            )));
         }
         if self.current().is_none() {
-            return Err(format!("more faces than the {} declared", self.faces));
+            return Err(PlyError::Usage(format!(
+                "more faces than the {} declared",
+                self.faces
+            )));
         }
         if indices.len() > 255 {
-            return Err(format!(
+            return Err(PlyError::Usage(format!(
                 "face {} has {} vertices (at most 255 in a uchar list)",
                 self.faces,
                 indices.len()
-            ));
+            )));
         }
         if let Some(&v) = indices
             .iter()
             .find(|&&v| v >= self.vertex_count || v > i32::MAX as u64)
         {
-            return Err(format!(
+            return Err(PlyError::Usage(format!(
                 "face {}: vertex index {v} out of range ({} vertices)",
                 self.faces, self.vertex_count
-            ));
+            )));
         }
         let mut rec = std::mem::take(&mut self.scratch);
         rec.clear();
@@ -330,25 +339,26 @@ impl PlyWriter {
 
     /// Flushes and syncs the file; fails if the numbers of vertices or other records
     /// written differ from those declared.
-    pub fn finish(mut self) -> Result<(), String> {
+    pub fn finish(mut self) -> Result<(), PlyError> {
         if self.vertices != self.vertex_count {
-            return Err(format!(
+            return Err(PlyError::Usage(format!(
                 "wrote {} vertices, {} declared",
                 self.vertices, self.vertex_count
-            ));
+            )));
         }
         self.advance();
         if let Some(e) = self.elements.get(self.cur) {
-            return Err(format!(
+            return Err(PlyError::Usage(format!(
                 "wrote {} {} records, {} declared",
                 self.done, e.name, e.count
-            ));
+            )));
         }
         let file = self
             .out
             .into_inner()
-            .map_err(|e| format!("write error: {}", e.error()))?;
-        file.sync_all().map_err(|e| format!("sync error: {e}"))
+            .map_err(|e| PlyError::Io(format!("write error: {}", e.error())))?;
+        file.sync_all()
+            .map_err(|e| PlyError::Io(format!("sync error: {e}")))
     }
 }
 
