@@ -107,7 +107,7 @@ pub enum MethodArg {
 pub enum ThresholdArg {
     /// The default: a cluster pass, then T = max(m + c·σ, a·ε) with c = 3.
     Adaptive,
-    /// SPEC §1 exactly (the paper): T = m + c·σ with c = 2, no cluster pass.
+    /// The paper's rule exactly (docs/method.md): T = m + c·σ with c = 2, no cluster pass.
     Paper,
 }
 
@@ -181,7 +181,7 @@ pub struct DenoiseArgs {
     /// Threshold coefficient c: remove scores above m + c·σ (> 0) [shift, sor; default: 3 for the adaptive shift rule, 2 for --threshold paper and sor].
     #[arg(long, allow_negative_numbers = true)]
     pub sigma: Option<f64>,
-    /// How the shift method judges its scores: adaptive (cluster pass, then T = max(m + c·σ, a·ε)) or paper (SPEC §1: T = m + c·σ) [shift; default: adaptive].
+    /// How the shift method judges its scores: adaptive (cluster pass, then T = max(m + c·σ, a·ε)) or paper (the paper's rule, docs/method.md: T = m + c·σ) [shift; default: adaptive].
     #[arg(long, value_enum)]
     pub threshold: Option<ThresholdArg>,
     /// The ε floor a of the adaptive rule: no shift below a·ε is judged noise [shift, adaptive; default: 0.8].

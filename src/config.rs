@@ -43,7 +43,7 @@ pub enum MethodName {
 pub enum Threshold {
     /// A cluster pass, then T = max(m + c·σ, a·ε) with c = 3.
     Adaptive,
-    /// SPEC §1 exactly: T = m + c·σ with c = 2, no cluster pass.
+    /// The paper's rule exactly (`docs/method.md`): T = m + c·σ with c = 2, no cluster pass.
     Paper,
 }
 

@@ -805,8 +805,8 @@ fn threads_flag_bounds_the_threads() {
     assert!(most <= 4, "{most} threads with --threads 1");
 }
 
-/// The removed set equals that of an independent implementation of SPEC §1
-/// (`benches/reference/sieve_ref.py`, numpy + scipy) on a real tile.
+/// The removed set equals that of an independent implementation of the paper's method
+/// (`docs/method.md`; `benches/reference/sieve_ref.py`, numpy + scipy) on a real tile.
 #[test]
 fn independent_reference_implementation_agrees() {
     let Ok(python) = std::env::var("POINTSIEVE_PYTHON") else {

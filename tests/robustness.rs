@@ -1,4 +1,4 @@
-//! Robustness (SPEC §5): malformed input, hostile header fields, corrupt LAZ, unwritable
+//! Robustness: malformed input, hostile header fields, corrupt LAZ, unwritable
 //! or full output, and degenerate but valid clouds.
 //!
 //! Every failing run must: exit with the documented code (2 bad input, 1 runtime failure),

@@ -73,7 +73,8 @@ pub enum ShiftKind {
 /// How the shift method judges each pass's scores.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum ShiftRule {
-    /// SPEC §1 exactly: T = m + c·σ in every pass (c defaults to 2), no cluster step.
+    /// The paper's rule exactly (`docs/method.md`): T = m + c·σ in every pass (c defaults
+    /// to 2), no cluster step.
     Paper,
     /// The default: a cluster pass first (small, detached, undense components of the
     /// mutual k-NN graph are removed whole), then shift passes with
@@ -109,7 +110,7 @@ impl ShiftRule {
 }
 
 /// The paper's method: shift after low-pass smoothing, a threshold on the shifts
-/// (SPEC §1, or the adaptive rule by default).
+/// (the paper's rule, `docs/method.md`, or the adaptive rule by default).
 #[derive(Debug, Clone, PartialEq)]
 pub struct ShiftParams {
     /// Neighbours per point.
@@ -142,7 +143,8 @@ impl Default for ShiftParams {
 }
 
 impl ShiftParams {
-    /// SPEC §1's parameters: k 10, λ 0.5, μ −0.53, N 10, c 2, the paper's threshold.
+    /// The paper's parameters (`docs/method.md`): k 10, λ 0.5, μ −0.53, N 10, c 2, the
+    /// paper's threshold.
     pub fn paper() -> ShiftParams {
         ShiftParams {
             k: 10,
