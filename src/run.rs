@@ -77,29 +77,71 @@ fn spool_path(plan: &OutputPlan, scratch: &Path) -> Option<PathBuf> {
         .then(|| scratch.join("stdin.spool"))
 }
 
-/// Scratch folder beside the first output, removed on drop.
+/// Scratch folder beside the first output, removed on drop. Its lock file
+/// ([`crate::stale::SCRATCH_LOCK`]) is held for the folder's whole life: that lock, not
+/// the PID in its name, tells other runs (in any PID namespace) that it is in use.
 pub(crate) struct ScratchDir {
     pub(crate) dir: PathBuf,
     temps: Temps,
+    _lock: std::fs::File,
 }
 
 impl ScratchDir {
     pub(crate) fn new(parent: &Path, temps: &Temps) -> Result<ScratchDir> {
         // The first run of a process has the plain name; later or concurrent ones (a
-        // library caller's) a `.N` suffix, so one run's drop cannot remove another's.
+        // library caller's) a `.N` suffix, so one run's drop cannot remove another's. A
+        // name already taken (a run of the same PID in another namespace, a leftover)
+        // moves on to the next suffix.
         static RUNS: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
-        let nth = RUNS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-        let name = match nth {
-            0 => format!(".pointsieve-scratch-{}", std::process::id()),
-            n => format!(".pointsieve-scratch-{}.{n}", std::process::id()),
-        };
-        let dir = parent.join(name);
-        std::fs::create_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
-        temps.register(&dir);
-        Ok(ScratchDir {
-            dir,
-            temps: temps.clone(),
-        })
+        std::fs::create_dir_all(parent).map_err(|e| Error::io(parent, e))?;
+        for _ in 0..1000 {
+            let nth = RUNS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            let name = match nth {
+                0 => format!(".pointsieve-scratch-{}", std::process::id()),
+                n => format!(".pointsieve-scratch-{}.{n}", std::process::id()),
+            };
+            let dir = parent.join(name);
+            match std::fs::create_dir(&dir) {
+                Ok(()) => {}
+                Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => continue,
+                Err(e) => return Err(Error::io(&dir, e)),
+            }
+            let lock_path = dir.join(crate::stale::SCRATCH_LOCK);
+            let lock = match std::fs::OpenOptions::new()
+                .read(true)
+                .write(true)
+                .create_new(true)
+                .open(&lock_path)
+            {
+                Ok(f) => f,
+                // Swept by another run between the mkdir and the lock (removed, or
+                // locked by the sweep): take another name.
+                Err(e)
+                    if matches!(
+                        e.kind(),
+                        std::io::ErrorKind::NotFound | std::io::ErrorKind::AlreadyExists
+                    ) =>
+                {
+                    continue;
+                }
+                Err(e) => return Err(Error::io(&lock_path, e)),
+            };
+            if !pointsieve_io::staged::lock_fresh(&lock, &lock_path)
+                .map_err(|e| Error::io(&lock_path, e))?
+            {
+                continue;
+            }
+            temps.register(&dir);
+            return Ok(ScratchDir {
+                dir,
+                temps: temps.clone(),
+                _lock: lock,
+            });
+        }
+        Err(Error::io(
+            parent,
+            std::io::Error::other("no free name for a scratch folder"),
+        ))
     }
 }
 

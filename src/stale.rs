@@ -1,8 +1,17 @@
 //! What killed runs leave behind: a run that gets SIGKILL (or loses power) cannot remove
 //! its scratch folder `.pointsieve-scratch-PID` or its temporary outputs
 //! `.NAME.pointsieve-PID.tmp`. At the start of a run, those in the folders it uses are
-//! removed when their process is gone, and named when it is still running.
+//! removed when no run owns them any more, and named when one still does.
+//!
+//! Ownership is a lock, not the PID: a live run holds an exclusive lock on its scratch
+//! folder's [`SCRATCH_LOCK`] and on each of its temporary outputs for their whole life
+//! ([`pointsieve_io::staged::Owner`]). A PID means nothing in another PID namespace (a
+//! container, another host on a shared folder): there a live run's PID may not exist.
+//! So a leftover is removed only if its lock can be taken; the PID is an extra guard
+//! only (a lock that is free while the PID runs here is left alone: that process may
+//! be a run that has not taken its lock yet).
 
+use pointsieve_io::staged::Owner;
 use std::path::{Path, PathBuf};
 
 /// The PID in a leftover's name, if the name is one of ours.
@@ -62,6 +71,36 @@ fn size_of(p: &Path) -> u64 {
     }
 }
 
+/// The lock file inside a scratch folder, held by its run for the folder's whole life.
+pub const SCRATCH_LOCK: &str = ".lock";
+
+/// Whether a leftover is owned by a live run: its lock is held by another process (the
+/// folder's [`SCRATCH_LOCK`], or the temporary file itself). A scratch folder without a
+/// lock file (a run between its mkdir and its lock, or a pointsieve without locks) gets
+/// one, created and locked here, so that a run creating it cannot take it meanwhile.
+fn owner(p: &Path, scratch: bool) -> Owner {
+    if !scratch {
+        return pointsieve_io::staged::owner_of(p);
+    }
+    let lock = p.join(SCRATCH_LOCK);
+    match std::fs::OpenOptions::new()
+        .read(true)
+        .write(true)
+        .create_new(true)
+        .open(&lock)
+    {
+        Ok(f) => match f.try_lock() {
+            Ok(()) => Owner::Free(f),
+            Err(std::fs::TryLockError::WouldBlock) => Owner::Held,
+            Err(std::fs::TryLockError::Error(_)) => Owner::Unknown,
+        },
+        Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {
+            pointsieve_io::staged::owner_of(&lock)
+        }
+        Err(_) => Owner::Unknown,
+    }
+}
+
 /// Removes the leftovers of dead runs in `folders` (each looked at once); returns notes
 /// naming what was removed and what belongs to a run still going.
 pub fn clean(folders: &[PathBuf]) -> Vec<String> {
@@ -94,6 +133,19 @@ pub fn clean(folders: &[PathBuf]) -> Vec<String> {
             if m.file_type().is_symlink() || scratch != m.is_dir() {
                 continue;
             }
+            // Held while the leftover is removed: no run can take it meanwhile.
+            let _lock = match owner(&p, scratch) {
+                Owner::Held => {
+                    notes.push(format!(
+                        "{} is in use by a running pointsieve (it holds its lock; process {pid} in its own namespace); left alone",
+                        p.display()
+                    ));
+                    continue;
+                }
+                Owner::Free(f) => Some(f),
+                // No lock to go by (a file system without locks): the PID alone.
+                Owner::Unknown => None,
+            };
             if alive(pid) {
                 notes.push(format!(
                     "{} belongs to process {pid}, still running (another pointsieve run?); left alone",

@@ -180,6 +180,128 @@ fn leftovers_of_killed_runs_are_removed() {
     assert!(e.contains("still running"), "{e}");
 }
 
+/// Regression: a run in another PID namespace (a container, another host on a shared
+/// folder) removed a live run's `.pointsieve-scratch-PID` because that PID did not exist
+/// in its own namespace. A live run holds the lock of its folder (and of its temporary
+/// outputs): here the test process holds them for folders named after PIDs that exist
+/// nowhere, as a run in another namespace would. Those survive and are named; the same
+/// leftovers with free locks are removed.
+#[test]
+fn leftovers_whose_lock_is_held_survive_another_namespace() {
+    let t = TempDir::new("stale-lock");
+    let input = t.join("plane.las");
+    plane(&input);
+    let locked = |p: &Path| {
+        let f = std::fs::OpenOptions::new()
+            .create(true)
+            .truncate(false)
+            .read(true)
+            .write(true)
+            .open(p)
+            .unwrap();
+        f.lock().unwrap();
+        f
+    };
+    // A PID above Linux's largest (2^22) belongs to no process here.
+    let live = t.join(".pointsieve-scratch-4999990");
+    std::fs::create_dir(&live).unwrap();
+    std::fs::write(live.join("state.bin"), vec![0u8; 1000]).unwrap();
+    let _live_lock = locked(&live.join(".lock"));
+    let live_tmp = t.join(".out.las.pointsieve-4999991.tmp");
+    std::fs::write(&live_tmp, b"being written").unwrap();
+    let _tmp_lock = locked(&live_tmp);
+    // The same, with nobody holding the lock: a dead run's.
+    let dead = t.join(".pointsieve-scratch-4999992");
+    std::fs::create_dir(&dead).unwrap();
+    drop(locked(&dead.join(".lock")));
+    std::fs::write(dead.join("state.bin"), vec![0u8; 1000]).unwrap();
+    let dead_tmp = t.join(".out.las.pointsieve-4999993.tmp");
+    drop(locked(&dead_tmp));
+    let o = denoise(&[&input], &t.join("out.las"), &[]);
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{e}");
+    assert!(live.join("state.bin").exists() && live_tmp.exists(), "{e}");
+    assert!(
+        e.contains(".pointsieve-scratch-4999990 is in use") && e.contains("holds its lock"),
+        "{e}"
+    );
+    assert!(
+        e.contains(".out.las.pointsieve-4999991.tmp is in use"),
+        "{e}"
+    );
+    assert!(!dead.exists() && !dead_tmp.exists(), "{e}");
+    assert!(
+        e.contains("removed") && e.contains(".pointsieve-scratch-4999992"),
+        "{e}"
+    );
+    // The run's own scratch folder was locked while it ran, and is gone.
+    let left: Vec<_> = std::fs::read_dir(&t.0)
+        .unwrap()
+        .flatten()
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .filter(|n| n.starts_with(".pointsieve-scratch-") && !n.ends_with("4999990"))
+        .collect();
+    assert!(left.is_empty(), "{left:?}");
+}
+
+/// A live run's scratch folder holds its lock: another process cannot take it.
+#[test]
+fn a_running_denoise_holds_its_scratch_lock() {
+    let t = TempDir::new("scratch-lock");
+    let input = t.join("in.las");
+    // Large enough to be caught while running on a debug build.
+    let o = run(&[
+        "synth",
+        "scene",
+        "-o",
+        input.to_str().unwrap(),
+        "--points",
+        "200000",
+        "--seed",
+        "3",
+    ]);
+    assert!(o.status.success());
+    let out = t.join("out.las");
+    let mut child = bin()
+        .args([
+            "denoise",
+            input.to_str().unwrap(),
+            "-o",
+            out.to_str().unwrap(),
+            "-q",
+        ])
+        .spawn()
+        .unwrap();
+    let dir = t.join(&format!(".pointsieve-scratch-{}", child.id()));
+    let lock = dir.join(".lock");
+    let t0 = std::time::Instant::now();
+    let mut seen = false;
+    while t0.elapsed().as_secs() < 60 {
+        if let Ok(f) = std::fs::OpenOptions::new()
+            .read(true)
+            .write(true)
+            .open(&lock)
+        {
+            match f.try_lock() {
+                Err(std::fs::TryLockError::WouldBlock) => {
+                    seen = true;
+                    break;
+                }
+                // Taken between the run's create and its lock, or after its end.
+                _ => drop(f),
+            }
+        }
+        if child.try_wait().unwrap().is_some() {
+            break;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    }
+    let status = child.wait().unwrap();
+    assert!(status.success());
+    assert!(seen, "the scratch lock of the run was never seen held");
+    assert!(!dir.exists());
+}
+
 /// A LAS file with a GeoTIFF key directory naming `epsg` (projected).
 fn with_epsg(src: &Path, dst: &Path, epsg: u16) {
     let b = std::fs::read(src).unwrap();

@@ -62,27 +62,120 @@ pub fn temp_path(path: &Path) -> PathBuf {
     dir.join(format!(".{name}.pointsieve-{}.tmp", std::process::id()))
 }
 
+/// Whether a run still owns a file: the owner holds an exclusive lock (`flock`) on it
+/// for as long as it lives. Unlike the PID in a leftover's name, the lock is seen by runs
+/// in other PID namespaces (containers) and, on file systems that support it, on other
+/// hosts; the kernel drops it when its process dies however it died.
+#[derive(Debug)]
+pub enum Owner {
+    /// Another process holds the lock: a live run.
+    Held,
+    /// Nobody holds it; the lock is now held through this handle (drop it to release).
+    Free(std::fs::File),
+    /// The file cannot be opened (gone, or not ours to open).
+    Unknown,
+}
+
+/// Tries to take the exclusive lock of `path` without waiting (see [`Owner`]).
+pub fn owner_of(path: &Path) -> Owner {
+    // Opened for writing (never written): NFS emulates flock with POSIX locks, whose
+    // exclusive form needs a writable descriptor.
+    let f = match std::fs::OpenOptions::new()
+        .read(true)
+        .write(true)
+        .open(path)
+    {
+        Ok(f) => f,
+        Err(_) => return Owner::Unknown,
+    };
+    match f.try_lock() {
+        Ok(()) => Owner::Free(f),
+        Err(std::fs::TryLockError::WouldBlock) => Owner::Held,
+        // A file system without locks: no evidence either way.
+        Err(std::fs::TryLockError::Error(_)) => Owner::Unknown,
+    }
+}
+
+/// Takes the exclusive lock of `file`, just created at `path`, and checks that `path`
+/// still names it. A sweep by another run may take the lock for a moment between the
+/// create and the lock (it then finds the file in use, or removes it): the lock is
+/// retried for a few seconds. `Ok(false)`: lost to such a sweep (removed), or still
+/// busy: try again under a fresh file or name.
+pub fn lock_fresh(file: &std::fs::File, path: &Path) -> std::io::Result<bool> {
+    let mut waited = 0;
+    loop {
+        match file.try_lock() {
+            Ok(()) => break,
+            Err(std::fs::TryLockError::WouldBlock) if waited < 100 => {
+                waited += 1;
+                std::thread::sleep(std::time::Duration::from_millis(50));
+            }
+            Err(std::fs::TryLockError::WouldBlock) => return Ok(false),
+            // No locks on this file system: owned by name alone, as before locks.
+            Err(std::fs::TryLockError::Error(_)) => return Ok(true),
+        }
+    }
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::MetadataExt;
+        let (a, b) = (file.metadata()?, std::fs::metadata(path));
+        Ok(b.is_ok_and(|b| a.dev() == b.dev() && a.ino() == b.ino()))
+    }
+    #[cfg(not(unix))]
+    {
+        Ok(path.exists())
+    }
+}
+
 /// An output file being written, or written and waiting for [`Staged::commit`]. Dropped
-/// without a commit, it removes its temporary file.
+/// without a commit, it removes its temporary file. It holds the lock of its temporary
+/// file (see [`Owner`]) so that no other run takes it for a dead run's leftover.
 #[derive(Debug)]
 pub struct Staged {
     tmp: PathBuf,
     path: PathBuf,
     temps: Temps,
     live: bool,
+    _lock: std::fs::File,
 }
 
 impl Staged {
     /// Creates the temporary file of output `path` (which must not exist yet under its
-    /// temporary name) and registers it.
+    /// temporary name), locks it and registers it.
     pub fn create(path: &Path, temps: &Temps) -> Result<(Staged, std::fs::File)> {
         let tmp = temp_path(path);
-        let file = std::fs::OpenOptions::new()
-            .write(true)
-            .read(true)
-            .create_new(true)
-            .open(&tmp)
-            .map_err(|e| Error::io(path, e))?;
+        let mut tries = 0;
+        let file = loop {
+            tries += 1;
+            let file = match std::fs::OpenOptions::new()
+                .write(true)
+                .read(true)
+                .create_new(true)
+                .open(&tmp)
+            {
+                Ok(f) => f,
+                // The sweep that took it has not removed it yet.
+                Err(e) if tries > 1 && e.kind() == std::io::ErrorKind::AlreadyExists => {
+                    std::thread::sleep(std::time::Duration::from_millis(50));
+                    continue;
+                }
+                Err(e) => return Err(Error::io(path, e)),
+            };
+            if lock_fresh(&file, &tmp).map_err(|e| Error::io(path, e))? {
+                break file;
+            }
+            // Swept by another run between the create and the lock: create it again.
+            if tries >= 20 {
+                return Err(Error::io(
+                    path,
+                    std::io::Error::other(format!(
+                        "{}: removed by another run while being created",
+                        tmp.display()
+                    )),
+                ));
+            }
+        };
+        let lock = file.try_clone().map_err(|e| Error::io(path, e))?;
         temps.register(&tmp);
         Ok((
             Staged {
@@ -90,6 +183,7 @@ impl Staged {
                 path: path.to_path_buf(),
                 temps: temps.clone(),
                 live: true,
+                _lock: lock,
             },
             file,
         ))
