@@ -49,6 +49,10 @@ pub struct PlanArgs {
     /// Core points per shard [default: --memory / 500 bytes, at least 10000].
     #[arg(long)]
     pub shard_points: Option<u64>,
+    /// Keep the plan already in --shared if it is this command's (same arguments, inputs
+    /// and outputs, inputs unchanged), without reading the inputs again; refuse another.
+    #[arg(long)]
+    pub resume: bool,
 }
 
 /// Re-parses the arguments a plan recorded (every step rebuilds the same configuration).

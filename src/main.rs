@@ -211,8 +211,13 @@ fn run(
             Ok(())
         }
         Command::Plan(a) => {
-            // Recorded as given (after `plan`), re-parsed by every step.
-            let args: Vec<String> = std::env::args().skip(2).collect();
+            // Recorded as given (after `plan`), re-parsed by every step; `--resume` is
+            // how this plan is made, not part of the run.
+            let resume = a.resume;
+            let args: Vec<String> = std::env::args()
+                .skip(2)
+                .filter(|x| !(resume && x == "--resume"))
+                .collect();
             let shared = a.shared.clone();
             let shard_points = a.shard_points;
             let cfg = a.denoise.into_config()?;
@@ -221,7 +226,7 @@ fn run(
                 temps,
                 progress: &pointsieve::NoProgress,
             };
-            let s = pointsieve::shard::plan(&cfg, &shared, shard_points, args, &cx)?;
+            let s = pointsieve::shard::plan(&cfg, &shared, shard_points, args, resume, &cx)?;
             // One line for drivers: the run id and the shard count.
             println!(
                 "{{\"run\": \"{}\", \"shards\": {}, \"points\": {}, \"passes\": {}, \"inputs\": {}, \"seconds\": {:.3}}}",

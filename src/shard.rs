@@ -52,11 +52,16 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 /// Version of the files in the shared folder.
-const FORMAT: u32 = 2;
+const FORMAT: u32 = 3;
 /// First bytes of every binary file of a sharded run.
 const MAGIC: &[u8; 8] = b"PSSHARD1";
 /// Bytes of the header of every binary file: magic, run id, pass, shard.
 const HEADER: usize = 32;
+/// Bytes of the trailer of every binary file: the CRC-32 of all the bytes before it, so
+/// that a damaged file (a flipped bit, a partial copy) is named instead of merged. The
+/// state files are mapped (a step reads only its records' pages), so only their header
+/// and length are checked.
+const TRAILER: usize = 4;
 
 /// One input as the plan saw it: a changed or foreign file is refused by every step.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -210,8 +215,8 @@ fn check_supported(cfg: &Config, op: &OutputPlan) -> Result<()> {
     if cfg.output.mode == Mode::Smooth {
         return no("--mode smooth is not supported");
     }
-    if cfg.report.is_some() || cfg.plot.is_some() {
-        return no("--report and --plot are not supported");
+    if cfg.report.is_some() || cfg.plot.is_some() || cfg.map.is_some() {
+        return no("--report, --plot and --map are not supported");
     }
     if !cfg.truth_classes.is_empty() {
         return no("--truth-class is not supported");
@@ -279,11 +284,17 @@ pub fn default_shard_points(memory: u64) -> u64 {
 /// before reading any point), reads the inputs twice (bounds, then cell counts and the
 /// ignored points), cuts the cloud into shards and writes `SHARED/plan.json` and
 /// `SHARED/state-0.bin`.
+///
+/// With `resume`, a folder that already holds a plan keeps it when it is the plan of
+/// this very command (the same arguments, inputs and outputs at the same absolute paths,
+/// the inputs unchanged since): nothing is read again. Any difference is refused (exit
+/// 2) with a message naming it, as is a plan of another run without `resume`.
 pub fn plan(
     cfg: &Config,
     shared: &Path,
     shard_points: Option<u64>,
     args: Vec<String>,
+    resume: bool,
     cx: &RunContext,
 ) -> Result<PlanSummary> {
     let t0 = Instant::now();
@@ -295,12 +306,35 @@ pub fn plan(
             shared.display()
         )));
     }
-    let inputs = crate::run::open_inputs(cfg, &op, None)?;
+    writable(shared)?;
     let cwd = std::env::current_dir().map_err(|e| Error::io(".", e))?;
+    let target = shard_points
+        .unwrap_or_else(|| default_shard_points(cfg.memory))
+        .max(1);
+    let abs_inputs: Vec<PathBuf> = op.inputs.iter().map(|i| cwd.join(&i.path)).collect();
+    let abs_outputs: Vec<PathBuf> = op.outputs.iter().map(|o| cwd.join(o)).collect();
+    let pj = shared.join("plan.json");
+    if resume && pj.exists() {
+        let old = read_plan_file(&pj)?;
+        if let Some(what) = differs(&old, &args, &abs_inputs, &abs_outputs, target) {
+            return Err(Error::bad(
+                &pj,
+                format!(
+                    "holds the plan of another command ({what}): give the command of that run to resume it, or use an empty --shared folder"
+                ),
+            ));
+        }
+        // The same command: its inputs must still be the files the plan read.
+        let old = load(shared)?;
+        return Ok(PlanSummary {
+            plan: old,
+            seconds: t0.elapsed().as_secs_f64(),
+        });
+    }
+    let inputs = crate::run::open_inputs(cfg, &op, None)?;
     let mut ids = Vec::new();
-    for (inp, s) in op.inputs.iter().zip(&inputs) {
-        let abs = cwd.join(&inp.path);
-        let mut id = identity(&abs)?;
+    for (abs, s) in abs_inputs.iter().zip(&inputs) {
+        let mut id = identity(abs)?;
         id.count = s.count();
         ids.push(id);
     }
@@ -366,9 +400,6 @@ pub fn plan(
     let extent = [0, 1, 2].map(|a| hi[a] - lo[a]);
     let diagonal = (extent[0] * extent[0] + extent[1] * extent[1] + extent[2] * extent[2]).sqrt();
     let quantum = Source::floor_quantum(&inputs, lo, hi, diagonal);
-    let target = shard_points
-        .unwrap_or_else(|| default_shard_points(cfg.memory))
-        .max(1);
     // About 32 coarse cells a shard: enough to cut shards of about the target size.
     let cells = (participating / (target / 32).max(1)).clamp(1, 1 << 21) as usize;
     let grid = Grid::new(extent, cells);
@@ -407,6 +438,11 @@ pub fn plan(
             i.head_hash
         );
     }
+    // The outputs as resolved here: the same relative `-o` from another folder is
+    // another run (it writes elsewhere).
+    for o in &abs_outputs {
+        id_text += &format!("{}\0", o.display());
+    }
     id_text += &format!("{target}");
     let run_id = fnv(id_text.as_bytes(), FNV0);
     let plan = ShardPlan {
@@ -415,7 +451,7 @@ pub fn plan(
         args,
         cwd: cwd.clone(),
         inputs: ids,
-        outputs: op.outputs.iter().map(|o| cwd.join(o)).collect(),
+        outputs: abs_outputs,
         points: n,
         participating,
         origin_bits: lo.map(f64::to_bits),
@@ -431,7 +467,6 @@ pub fn plan(
         passes: max_passes(cfg)?,
     };
     // A folder holding another run is refused: its files would be mixed in.
-    let pj = shared.join("plan.json");
     if pj.exists() {
         let old = read_plan_file(&pj)?;
         if old.run != plan.run {
@@ -455,6 +490,67 @@ pub fn plan(
         plan,
         seconds: t0.elapsed().as_secs_f64(),
     })
+}
+
+/// Refuses (exit 2, before any point is read) a shared folder this process cannot
+/// write in: read-only, or not its own.
+fn writable(shared: &Path) -> Result<()> {
+    let probe = shared.join(format!(".probe.pointsieve-{}.tmp", std::process::id()));
+    match std::fs::File::create(&probe) {
+        Ok(_) => {
+            let _ = std::fs::remove_file(&probe);
+            Ok(())
+        }
+        Err(e) => Err(Error::Config(format!(
+            "--shared {}: cannot write there ({e})",
+            shared.display()
+        ))),
+    }
+}
+
+/// What differs between a plan and a command (arguments, absolute input and output
+/// paths, shard size), for the message refusing to resume it; `None` if nothing does.
+fn differs(
+    old: &ShardPlan,
+    args: &[String],
+    inputs: &[PathBuf],
+    outputs: &[PathBuf],
+    target: u64,
+) -> Option<String> {
+    let list = |v: &mut dyn Iterator<Item = &Path>| {
+        v.map(|p| p.display().to_string())
+            .collect::<Vec<_>>()
+            .join(", ")
+    };
+    let old_inputs: Vec<PathBuf> = old.inputs.iter().map(|i| i.path.clone()).collect();
+    if old_inputs != inputs {
+        return Some(format!(
+            "its inputs are {}, this command's {}",
+            list(&mut old_inputs.iter().map(PathBuf::as_path)),
+            list(&mut inputs.iter().map(PathBuf::as_path))
+        ));
+    }
+    if old.outputs != outputs {
+        return Some(format!(
+            "its outputs are {}, this command's {}",
+            list(&mut old.outputs.iter().map(PathBuf::as_path)),
+            list(&mut outputs.iter().map(PathBuf::as_path))
+        ));
+    }
+    if old.args != args {
+        return Some(format!(
+            "its arguments are {:?}, this command's {:?}",
+            old.args.join(" "),
+            args.join(" ")
+        ));
+    }
+    if old.shard_points != target {
+        return Some(format!(
+            "its shards hold {} points, this command's {target}",
+            old.shard_points
+        ));
+    }
+    None
 }
 
 /// Cuts the coarse grid into boxes of at most `target` points (single cells are never
@@ -557,7 +653,21 @@ fn read_plan_file(path: &Path) -> Result<ShardPlan> {
 /// Reads `SHARED/plan.json` and checks the folder and the inputs: every file in the
 /// folder must be one of the run's, and every input must be the file the plan read.
 pub fn load(shared: &Path) -> Result<ShardPlan> {
-    let plan = read_plan_file(&shared.join("plan.json"))?;
+    // Not retried by a driver (exit 2): a wrong or unmounted folder stays so.
+    if !shared.is_dir() {
+        return Err(Error::Config(format!(
+            "{}: not a folder (the shared folder of a planned run; every worker must see it)",
+            shared.display()
+        )));
+    }
+    let pj = shared.join("plan.json");
+    if !pj.exists() {
+        return Err(Error::bad(
+            &pj,
+            "missing: not the shared folder of a planned run (run `pointsieve plan` first)",
+        ));
+    }
+    let plan = read_plan_file(&pj)?;
     check_folder(shared, &plan)?;
     for i in &plan.inputs {
         if !i.path.exists() {
@@ -671,12 +781,14 @@ fn write_bin(
     if let Some(d) = path.parent() {
         std::fs::create_dir_all(d).map_err(|e| Error::io(d, e))?;
     }
-    let mut b = Vec::with_capacity(HEADER + body.len());
+    let mut b = Vec::with_capacity(HEADER + body.len() + TRAILER);
     b.extend_from_slice(MAGIC);
     b.extend_from_slice(&plan.run_id().to_le_bytes());
     b.extend_from_slice(&(pass as u64).to_le_bytes());
     b.extend_from_slice(&(shard as u64).to_le_bytes());
     b.extend_from_slice(body);
+    let crc = crc32fast::hash(&b);
+    b.extend_from_slice(&crc.to_le_bytes());
     write_file(path, &b, temps)
 }
 
@@ -689,8 +801,16 @@ fn read_bin(path: &Path, plan: &ShardPlan, pass: usize, shard: usize) -> Result<
         Err(e) => return Err(Error::io(path, e)),
     };
     let u = |o: usize| u64::from_le_bytes(b[o..o + 8].try_into().expect("8 bytes"));
-    if b.len() < HEADER || &b[..8] != MAGIC {
+    if b.len() < HEADER + TRAILER || &b[..8] != MAGIC {
         return Err(Error::bad(path, "not a file of a sharded run"));
+    }
+    let end = b.len() - TRAILER;
+    let stored = u32::from_le_bytes(b[end..].try_into().expect("4 bytes"));
+    if crc32fast::hash(&b[..end]) != stored {
+        return Err(Error::bad(
+            path,
+            "damaged (its checksum does not match: a flipped bit, a partial copy): remove it and run the step that writes it again",
+        ));
     }
     if u(8) != plan.run_id() {
         return Err(Error::bad(
@@ -712,7 +832,7 @@ fn read_bin(path: &Path, plan: &ShardPlan, pass: usize, shard: usize) -> Result<
             ),
         ));
     }
-    Ok(Some(b[HEADER..].to_vec()))
+    Ok(Some(b[HEADER..end].to_vec()))
 }
 
 fn moments_bytes(m: &Moments) -> Vec<u8> {
@@ -853,7 +973,7 @@ fn map_states(
     let map = pointsieve_io::mmap::map_file(&path, &file)?
         .ok_or_else(|| Error::bad(&path, "empty state file"))?;
     let b = &map[..];
-    if b.len() as u64 != HEADER as u64 + plan.points || &b[..8] != MAGIC {
+    if b.len() as u64 != (HEADER + TRAILER) as u64 + plan.points || &b[..8] != MAGIC {
         return Err(Error::bad(
             &path,
             "truncated or not a state file of a sharded run",
@@ -972,7 +1092,7 @@ pub fn step(
     check_pass_runs(shared, plan, pass)?;
     check_supported(cfg, &OutputPlan::make(cfg)?)?;
     let map = map_states(shared, plan, pass - 1)?;
-    let before = &map[HEADER..];
+    let before = &map[HEADER..map.len() - TRAILER];
     let ends = ends_before(shared, plan, pass)?;
     let inputs: Vec<Source> = plan
         .inputs
@@ -1399,7 +1519,7 @@ pub fn write(
     }
     let last = last_pass(shared, plan)?;
     let map = map_states(shared, plan, last)?;
-    let state: Vec<PointState> = map[HEADER..]
+    let state: Vec<PointState> = map[HEADER..map.len() - TRAILER]
         .iter()
         .map(|&b| PointState::from_byte(b))
         .collect();

@@ -1117,6 +1117,85 @@ fn output_folder_not_writable() {
     std::fs::set_permissions(&ro, std::fs::Permissions::from_mode(0o755)).unwrap();
 }
 
+/// Regression: `shard` with a missing `--shared` folder, and `plan` into a folder it
+/// cannot write, exited 1 (so a driver retried them) instead of 2, after reading the
+/// inputs. The read-only folder: chmod 555, or as root (where chmod does not stop
+/// writes) a read-only tmpfs.
+#[test]
+#[cfg(unix)]
+fn sharded_steps_refuse_a_missing_or_read_only_shared_folder() {
+    use std::os::unix::fs::PermissionsExt;
+    let t = tmp("rob-shared");
+    let input = t.join("in.las");
+    write_las(&input, &patch(2000, 5), None, None);
+    let missing = t.join("no-such-folder");
+    for step in [
+        vec![
+            "shard",
+            missing.to_str().unwrap(),
+            "--shard",
+            "0",
+            "--pass",
+            "1",
+        ],
+        vec![
+            "merge",
+            missing.to_str().unwrap(),
+            "--pass",
+            "1",
+            "--key",
+            "end",
+        ],
+        vec!["write", t.0.to_str().unwrap()],
+    ] {
+        let r = exec(&step);
+        let desc = r.describe();
+        assert_eq!(r.code, Some(2), "{desc}");
+        assert!(
+            r.stderr.contains("no-such-folder") || r.stderr.contains("plan.json"),
+            "{desc}"
+        );
+    }
+    let ro = t.join("ro");
+    std::fs::create_dir_all(&ro).unwrap();
+    std::fs::set_permissions(&ro, std::fs::Permissions::from_mode(0o555)).unwrap();
+    let probe = ro.join("probe");
+    let writable = std::fs::write(&probe, b"x").is_ok();
+    let _ = std::fs::remove_file(&probe);
+    let rofs = if writable {
+        Tmpfs::new("rob-shared-rofs", "ro,size=1m")
+    } else {
+        None
+    };
+    let dir = match (&rofs, writable) {
+        (_, false) => ro.clone(),
+        (Some(m), true) => m.0.0.clone(),
+        (None, true) => {
+            eprintln!("read-only shared folder case skipped: root, and cannot mount");
+            return;
+        }
+    };
+    let out = t.join("o.las");
+    let r = exec(&[
+        "plan",
+        input.to_str().unwrap(),
+        "-o",
+        out.to_str().unwrap(),
+        "--method",
+        "sor",
+        "--shared",
+        dir.to_str().unwrap(),
+    ]);
+    let desc = r.describe();
+    assert_eq!(r.code, Some(2), "{desc}");
+    assert!(
+        r.stderr.contains(dir.to_str().unwrap()) && r.stderr.contains("cannot write"),
+        "{desc}"
+    );
+    assert!(!out.exists());
+    std::fs::set_permissions(&ro, std::fs::Permissions::from_mode(0o755)).unwrap();
+}
+
 /// Makes a char device like /dev/full (1, 7) at `path` (root only); false if not possible.
 fn mknod_full(path: &Path) -> bool {
     Command::new("mknod")

@@ -498,3 +498,163 @@ fn sharded_runs_refuse_stale_foreign_and_changed_files() {
         err(&o)
     );
 }
+
+/// Regression: `plan … -o out.las` with a relative `-o` from another folder, over the
+/// same shared folder, was taken as the same run and retargeted its plan; and a plan
+/// kept for a resume was another command's (its old outputs overwritten, the new one
+/// never written). A plan is the run of one command at resolved paths: anything else
+/// is refused with exit 2, naming what differs.
+#[test]
+fn plans_of_another_command_are_refused() {
+    let t = TempDir::new("shard-other-command");
+    let scene = synth(&t, "scene", 3000, 5);
+    let other = synth(&t, "plane", 3000, 6);
+    let shared = t.join("shared");
+    std::fs::create_dir_all(&shared).unwrap();
+    let (a, b) = (t.join("a"), t.join("b"));
+    std::fs::create_dir_all(&a).unwrap();
+    std::fs::create_dir_all(&b).unwrap();
+    let args = |input: &Path| {
+        vec![
+            "plan".to_string(),
+            s(input).to_string(),
+            "-o".into(),
+            "out.las".into(),
+            "--method".into(),
+            "sor".into(),
+            "--shared".into(),
+            s(&shared).to_string(),
+            "--shard-points".into(),
+            "1500".into(),
+        ]
+    };
+    let in_dir = |d: &Path, extra: &[&str], input: &Path| {
+        bin()
+            .args(args(input))
+            .args(extra)
+            .current_dir(d)
+            .output()
+            .unwrap()
+    };
+    let err = |o: &Output| String::from_utf8_lossy(&o.stderr).to_string();
+    let o = in_dir(&a, &[], &scene);
+    assert_eq!(o.status.code(), Some(0), "{}", err(&o));
+    let planned = std::fs::read(shared.join("plan.json")).unwrap();
+    // The same words from folder b write b/out.las: another run.
+    let o = in_dir(&b, &[], &scene);
+    assert_eq!(o.status.code(), Some(2), "{}", err(&o));
+    assert!(err(&o).contains("another run"), "{}", err(&o));
+    let o = in_dir(&b, &["--resume"], &scene);
+    assert_eq!(o.status.code(), Some(2), "{}", err(&o));
+    assert!(
+        err(&o).contains("another command") && err(&o).contains(s(&b.join("out.las"))),
+        "{}",
+        err(&o)
+    );
+    // Another input, and other options, are refused for a resume too.
+    let o = in_dir(&a, &["--resume"], &other);
+    assert_eq!(o.status.code(), Some(2), "{}", err(&o));
+    assert!(
+        err(&o).contains("another command") && err(&o).contains(s(&other)),
+        "{}",
+        err(&o)
+    );
+    let o = in_dir(&a, &["--resume", "--k", "7"], &scene);
+    assert_eq!(o.status.code(), Some(2), "{}", err(&o));
+    assert!(err(&o).contains("arguments"), "{}", err(&o));
+    assert_eq!(std::fs::read(shared.join("plan.json")).unwrap(), planned);
+    // The same command resumes its plan, unchanged.
+    let o = in_dir(&a, &["--resume"], &scene);
+    assert_eq!(o.status.code(), Some(0), "{}", err(&o));
+    assert_eq!(std::fs::read(shared.join("plan.json")).unwrap(), planned);
+    // Unless its input changed since.
+    let mut bytes = std::fs::read(&scene).unwrap();
+    let last = bytes.len() - 1;
+    bytes[last] ^= 1;
+    std::fs::write(&scene, &bytes).unwrap();
+    let o = in_dir(&a, &["--resume"], &scene);
+    assert_eq!(o.status.code(), Some(2), "{}", err(&o));
+    assert!(err(&o).contains("changed"), "{}", err(&o));
+    assert!(!a.join("out.las").exists() && !b.join("out.las").exists());
+}
+
+/// Regression: `--map` was accepted by `plan` (and so by `pointsieve-dask`), exit 0, no
+/// map and no message. Sharded runs do not draw maps yet: refused, exit 2.
+#[test]
+fn map_is_refused_by_plan() {
+    let t = TempDir::new("shard-map");
+    let scene = synth(&t, "scene", 2000, 8);
+    let shared = t.join("shared");
+    let out = t.join("out.las");
+    let err = |o: &Output| String::from_utf8_lossy(&o.stderr).to_string();
+    std::fs::create_dir_all(&shared).unwrap();
+    let o = run(&[
+        "plan",
+        s(&scene),
+        "-o",
+        s(&out),
+        "--method",
+        "sor",
+        "--map",
+        s(&t.join("map.png")),
+        "--shared",
+        s(&shared),
+    ]);
+    assert_eq!(o.status.code(), Some(2), "{}", err(&o));
+    assert!(err(&o).contains("--map"), "{}", err(&o));
+    assert!(std::fs::read_dir(&shared).unwrap().next().is_none());
+}
+
+/// Regression: one flipped bit in a shard's partial file was merged silently (removed 0
+/// instead of 240). Every binary file of a sharded run carries a checksum: a damaged one
+/// is named (exit 2), never merged.
+#[test]
+fn damaged_shard_files_are_named() {
+    let t = TempDir::new("shard-damaged");
+    let scene = synth(&t, "scene", 4000, 8);
+    let shared = t.join("shared");
+    let out = t.join("out.las");
+    let err = |o: &Output| String::from_utf8_lossy(&o.stderr).to_string();
+    std::fs::create_dir_all(&shared).unwrap();
+    plan(
+        &[s(&scene), "-o", s(&out), "--method", "sor"],
+        &shared,
+        1500,
+    );
+    drive(&shared, None);
+    let flip = |p: &Path, at: usize| {
+        let mut b = std::fs::read(p).unwrap();
+        b[at] ^= 0x10;
+        std::fs::write(p, b).unwrap();
+    };
+    // A partial of a reduction: its merge names it.
+    let reduce = std::fs::read_dir(shared.join("pass-1"))
+        .unwrap()
+        .flatten()
+        .map(|e| e.path())
+        .find(|p| p.is_dir())
+        .expect("a reduction folder");
+    let key = reduce.file_name().unwrap().to_str().unwrap()["reduce-".len()..].to_string();
+    let partial = reduce.join("shard-0.bin");
+    flip(&partial, 40);
+    let o = run(&["merge", s(&shared), "--pass", "1", "--key", &key]);
+    assert_eq!(o.status.code(), Some(2), "{}", err(&o));
+    assert!(
+        err(&o).contains(s(&partial)) && err(&o).contains("damaged"),
+        "{}",
+        err(&o)
+    );
+    flip(&partial, 40);
+    ok(&["merge", s(&shared), "--pass", "1", "--key", &key]);
+    // A shard's results: the end of the pass names it.
+    let result = shared.join("pass-1/shard-1.bin");
+    let len = std::fs::metadata(&result).unwrap().len() as usize;
+    flip(&result, len / 2);
+    let o = run(&["merge", s(&shared), "--pass", "1", "--key", "end"]);
+    assert_eq!(o.status.code(), Some(2), "{}", err(&o));
+    assert!(
+        err(&o).contains(s(&result)) && err(&o).contains("damaged"),
+        "{}",
+        err(&o)
+    );
+}
