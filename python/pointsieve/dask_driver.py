@@ -28,6 +28,13 @@ import tempfile
 import time
 
 EXIT_NEEDS_MERGE = 3
+# A scheduler without workers would leave every task pending for ever.
+WORKER_TIMEOUT_ENV = "POINTSIEVE_DASK_WORKER_TIMEOUT"
+DEFAULT_WORKER_TIMEOUT = 120.0
+
+
+class Refused(Exception):
+    """The command cannot run as given (exit 2, before any work)."""
 
 
 class StepFailed(Exception):
@@ -110,6 +117,9 @@ def _parse(argv):
     ap.add_argument("--resume", action="store_true",
                     help="reuse the plan already in --shared (steps are idempotent)")
     ap.add_argument("--retries", type=int, default=3, help="retries of a task [default: 3]")
+    ap.add_argument("--worker-timeout", type=float, default=None,
+                    help="seconds to wait for the scheduler's first worker before giving up "
+                         f"[default: ${WORKER_TIMEOUT_ENV} or {DEFAULT_WORKER_TIMEOUT:g}]")
     ap.add_argument("--quiet", action="store_true", help="no progress on the terminal")
     ap.add_argument("command", choices=["denoise"])
     ap.add_argument("args", nargs=argparse.REMAINDER, help="the denoise inputs and options")
@@ -125,20 +135,124 @@ def _output_of(args):
     return None
 
 
-def _client(scheduler):
+def _local_workers(scheduler):
+    """N of `local:N`, None for a scheduler address; Refused for a `local:` that can never
+    run a task (no number, or fewer than one worker)."""
+    if not scheduler.startswith("local:"):
+        if not scheduler.strip():
+            raise Refused("--scheduler: empty (give local:N or a scheduler address)")
+        return None
+    n = scheduler.split(":", 1)[1]
+    try:
+        n = int(n)
+    except ValueError:
+        raise Refused(f"--scheduler {scheduler}: N of local:N must be a whole number of workers") from None
+    if n < 1:
+        raise Refused(f"--scheduler {scheduler}: a cluster of {n} workers can never run a task "
+                      "(give local:1 or more)")
+    return n
+
+
+def _worker_timeout(opts):
+    if opts.worker_timeout is not None:
+        t, what = opts.worker_timeout, "--worker-timeout"
+    else:
+        raw = os.environ.get(WORKER_TIMEOUT_ENV)
+        if raw is None:
+            return DEFAULT_WORKER_TIMEOUT
+        what = WORKER_TIMEOUT_ENV
+        try:
+            t = float(raw)
+        except ValueError:
+            raise Refused(f"{what}={raw!r}: not a number of seconds") from None
+    if not t > 0:
+        raise Refused(f"{what} {t:g}: give a number of seconds above 0")
+    return t
+
+
+def _client(scheduler, timeout):
     from dask.distributed import Client, LocalCluster
 
-    if scheduler.startswith("local:"):
-        n = int(scheduler.split(":", 1)[1])
+    n = _local_workers(scheduler)
+    if n is not None:
         cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
                                dashboard_address=":0")
         return Client(cluster), cluster
-    return Client(scheduler), None
+    client = Client(scheduler, timeout=timeout)
+    try:
+        client.wait_for_workers(1, timeout=timeout)
+    except Exception:  # distributed raises its own TimeoutError
+        client.close()
+        raise StepFailed(
+            f"scheduler {scheduler} has no worker after {timeout:g} s (start workers, or wait "
+            f"longer with --worker-timeout or {WORKER_TIMEOUT_ENV})") from None
+    return client, None
+
+
+# The lock file in a driver's own shared folder, held for the driver's whole life. Its
+# name is one the binary's steps take for a temporary file (never read, never refused).
+OWNER_LOCK = ".driver.pointsieve-lock.tmp"
+
+
+def _own_folder(parent):
+    """A new `.pointsieve-dask-XXXX` folder in `parent` and the open file holding its lock
+    (see `_sweep_own_folders`)."""
+    import fcntl
+
+    for _ in range(100):
+        d = tempfile.mkdtemp(prefix=".pointsieve-dask-", dir=parent)
+        path = os.path.join(d, OWNER_LOCK)
+        try:
+            f = open(path, "x")
+        except (FileExistsError, FileNotFoundError):
+            continue  # taken by a sweep between the mkdtemp and the lock
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            st, now = os.fstat(f.fileno()), os.stat(path)
+        except OSError:
+            f.close()
+            continue
+        if (st.st_dev, st.st_ino) == (now.st_dev, now.st_ino):
+            return d, f
+        f.close()
+    raise StepFailed(f"{parent}: cannot make a shared folder for the run")
+
+
+def _sweep_own_folders(parent):
+    """Removes the `.pointsieve-dask-XXXX` folders in `parent` that a killed driver left
+    (SIGKILL, power): those whose lock nobody holds. A live driver holds its folder's lock
+    (seen across PID namespaces, unlike a PID); a folder without a lock file is left alone."""
+    import fcntl
+
+    try:
+        names = os.listdir(parent)
+    except OSError:
+        return
+    for name in names:
+        d = os.path.join(parent, name)
+        if not name.startswith(".pointsieve-dask-") or os.path.islink(d) or not os.path.isdir(d):
+            continue
+        try:
+            f = open(os.path.join(d, OWNER_LOCK), "r+")
+        except OSError:
+            continue
+        with f:
+            try:
+                fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError:
+                continue  # a live driver's
+            shutil.rmtree(d, ignore_errors=True)
+            sys.stderr.write(f"pointsieve-dask: removed {d}, left by a driver that is gone\n")
 
 
 def drive(opts, progress):
     """Runs the whole sharded denoise; returns (exit code, statistics)."""
     binary = _binary()
+    # Before any work: a scheduler that can never run a task, a resume of nothing.
+    _local_workers(opts.scheduler)
+    timeout = _worker_timeout(opts)
+    if opts.resume and not opts.shared:
+        raise Refused("--resume needs --shared (the folder of the run to resume)")
     args = list(opts.args)
     if "--threads" not in args:
         # Dask's workers are single-threaded: one core per step.
@@ -152,26 +266,31 @@ def drive(opts, progress):
         parent = os.path.dirname(os.path.abspath(out)) if out and out != "-" else os.getcwd()
         if out and os.path.isdir(out):
             parent = os.path.abspath(out)
-        shared = tempfile.mkdtemp(prefix=".pointsieve-dask-", dir=parent)
+        _sweep_own_folders(parent)
+        shared, lock = _own_folder(parent)
         made = True
     stats = {"steps": 0, "replays": 0, "widened": 0, "loaded": 0, "core": 0,
              "step_seconds": 0.0, "merge_seconds": 0.0, "merges": 0}
     t0 = time.time()
     try:
-        if not (opts.resume and os.path.exists(os.path.join(shared, "plan.json"))):
-            cmd = [binary, "plan", *args, "--shared", shared]
-            if opts.shard_points:
-                cmd += ["--shard-points", str(opts.shard_points)]
-            p = subprocess.run(cmd, capture_output=True, text=True)
-            if p.returncode != 0:
-                sys.stderr.write(p.stderr)
-                return p.returncode, stats
+        # With --resume, `plan --resume` keeps the folder's plan only if it is this
+        # command's (the same arguments, inputs and outputs; inputs unchanged), and
+        # refuses any other: an old plan is never replayed for a new command.
+        cmd = [binary, "plan", *args, "--shared", shared]
+        if opts.shard_points:
+            cmd += ["--shard-points", str(opts.shard_points)]
+        if opts.resume:
+            cmd += ["--resume"]
+        p = subprocess.run(cmd, capture_output=True, text=True)
+        if p.returncode != 0:
+            sys.stderr.write(p.stderr)
+            return p.returncode, stats
         with open(os.path.join(shared, "plan.json")) as f:
             plan = json.load(f)
         nshards, ninputs = len(plan["shards"]), len(plan["inputs"])
         stats["plan_seconds"] = time.time() - t0
         progress.show(f"plan: {plan['participating']} points in {nshards} shards", final=True)
-        client, cluster = _client(opts.scheduler)
+        client, cluster = _client(opts.scheduler, timeout)
         try:
             code = _passes(client, binary, shared, nshards, ninputs, opts, progress, stats)
         finally:
@@ -185,6 +304,8 @@ def drive(opts, progress):
     finally:
         if made and not opts.keep_shared:
             shutil.rmtree(shared, ignore_errors=True)
+        if made:
+            lock.close()
 
 
 def _task(client, argv, binary, retries, key):
@@ -262,18 +383,41 @@ def _passes(client, binary, shared, nshards, ninputs, opts, progress, stats):
     return 0
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised where the driver is, so that its cleanup runs."""
+
+
+def _on_sigterm(signum, frame):
+    raise Terminated()
+
+
 def main(argv=None):
     """Console entry point (`pointsieve-dask`)."""
     opts = _parse(sys.argv[1:] if argv is None else argv)
     progress = Progress(opts.quiet or "-q" in opts.args or "--quiet" in opts.args)
+    # SIGTERM unwinds like Ctrl-C, so the run's own shared folder is removed.
+    try:
+        previous = signal.signal(signal.SIGTERM, _on_sigterm)
+    except ValueError:  # main() called from another thread than the main one
+        previous = None
     try:
         code, stats = drive(opts, progress)
+    except Refused as e:
+        sys.stderr.write(f"pointsieve-dask: {e}\n")
+        return 2
+    except KeyboardInterrupt as e:
+        what = "terminated" if isinstance(e, Terminated) else "interrupted"
+        sys.stderr.write(f"\npointsieve-dask: {what}\n")
+        return 143 if isinstance(e, Terminated) else 130
     except StepFailed as e:
         sys.stderr.write(f"pointsieve-dask: {e}\n")
         return 1
     except Exception as e:  # a task lost more often than Dask allows, a scheduler gone
         sys.stderr.write(f"pointsieve-dask: {type(e).__name__}: {e}\n")
         return 1
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
     if code == 0 and not progress.quiet:
         sys.stderr.write("pointsieve-dask: " + json.dumps(stats) + "\n")
     if os.environ.get("POINTSIEVE_DASK_STATS"):

@@ -163,9 +163,128 @@ def test_input_missing_on_the_workers_is_named(tmp_path, scene):
     local.write_bytes(scene.read_bytes())
     shared, out = tmp_path / "shared", tmp_path / "o.las"
     shared.mkdir()
-    ps("plan", local, "-o", out, "--method", "sor", "--shared", shared, "--shard-points", 1500)
+    # The plan the driver makes (its arguments in its order), made by hand.
+    ps("plan", local, "-o", out, "--method", "sor", "--threads", "1", "--shared", shared,
+       "--shard-points", 1500)
     local.unlink()  # as if the workers did not see the file
-    r = dask("--shared", shared, "--resume", "denoise", local, "-o", out, "--method", "sor")
+    r = dask("--shared", shared, "--shard-points", 1500, "--resume", "denoise", local, "-o", out,
+             "--method", "sor")
     assert r.returncode == 2, r.stderr
     assert str(local) in r.stderr and "missing" in r.stderr
     assert not out.exists()
+
+
+def test_resume_of_another_command_is_refused(tmp_path, scene):
+    """Regression: `--resume --shared S denoise OTHER -o b.las` over S holding the plan of
+    a run for a.las exited 0, replayed the old plan over a.las and never wrote b.las."""
+    shared, a, b = tmp_path / "shared", tmp_path / "a.las", tmp_path / "b.las"
+    other = tmp_path / "other.las"
+    ps("synth", "plane", "-o", other, "--points", 3000, "--seed", 2)
+    r = dask("--shared", shared, "--keep-shared", "--shard-points", 1500, "denoise", scene,
+             "-o", a, "--method", "sor")
+    assert r.returncode == 0, r.stderr
+    a.write_bytes(b"the user's own file since")
+    for cmd in (["denoise", other, "-o", b, "--method", "sor"],   # another input and output
+                ["denoise", scene, "-o", b, "--method", "sor"],   # another output
+                ["denoise", scene, "-o", a, "--method", "sor", "--k", "5"]):  # other options
+        r = dask("--resume", "--shared", shared, "--shard-points", 1500, *cmd)
+        assert r.returncode == 2, r.stderr
+        assert "plan.json" in r.stderr and "another command" in r.stderr, r.stderr
+        assert not b.exists()
+        assert a.read_bytes() == b"the user's own file since"
+    # --resume without the folder to resume.
+    r = dask("--resume", "denoise", scene, "-o", b, "--method", "sor")
+    assert r.returncode == 2 and "--resume needs --shared" in r.stderr, r.stderr
+
+
+@pytest.mark.parametrize("sched,msg", [("local:0", "can never run a task"),
+                                       ("local:-2", "can never run a task"),
+                                       ("local:abc", "whole number")])
+def test_scheduler_that_can_never_run_is_refused(tmp_path, scene, sched, msg):
+    """Regression: local:0 hung after the plan; local:abc gave a raw ValueError."""
+    out = tmp_path / "o.las"
+    r = subprocess.run([str(DRIVER), "--scheduler", sched, "denoise", scene, "-o", out,
+                        "--method", "sor"], capture_output=True, text=True, env=_env(),
+                       timeout=60)
+    assert r.returncode == 2, r.stderr
+    assert msg in r.stderr and "Traceback" not in r.stderr and "ValueError" not in r.stderr
+    assert not out.exists()
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".pointsieve-dask-")]
+
+
+def test_scheduler_without_workers_times_out(tmp_path, scene):
+    """A scheduler that never gets a worker: a message after --worker-timeout, not a hang."""
+    from dask.distributed import LocalCluster
+
+    out = tmp_path / "o.las"
+    with LocalCluster(n_workers=0, processes=False, protocol="tcp://", host="127.0.0.1",
+                      dashboard_address=":0") as cluster:
+        r = subprocess.run([str(DRIVER), "--scheduler", cluster.scheduler_address,
+                            "--worker-timeout", "2", "denoise", scene, "-o", out,
+                            "--method", "sor"], capture_output=True, text=True, env=_env(),
+                           timeout=120)
+        assert r.returncode == 1, r.stderr
+        assert "no worker after 2 s" in r.stderr, r.stderr
+        # The wait from the environment, and a bad one refused before any work.
+        r = subprocess.run([str(DRIVER), "--scheduler", cluster.scheduler_address,
+                            "denoise", scene, "-o", out, "--method", "sor"],
+                           capture_output=True, text=True,
+                           env=_env(POINTSIEVE_DASK_WORKER_TIMEOUT="1"), timeout=120)
+        assert r.returncode == 1 and "no worker after 1 s" in r.stderr, r.stderr
+        r = subprocess.run([str(DRIVER), "--scheduler", cluster.scheduler_address,
+                            "denoise", scene, "-o", out, "--method", "sor"],
+                           capture_output=True, text=True,
+                           env=_env(POINTSIEVE_DASK_WORKER_TIMEOUT="soon"), timeout=120)
+        assert r.returncode == 2 and "not a number of seconds" in r.stderr, r.stderr
+    assert not out.exists()
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".pointsieve-dask-")]
+
+
+@pytest.mark.parametrize("sig,code,word", [("SIGTERM", 143, "terminated"),
+                                           ("SIGINT", 130, "interrupted")])
+def test_sigterm_removes_the_runs_shared_folder(tmp_path, scene, sig, code, word):
+    """Regression: SIGTERM left the driver's .pointsieve-dask-XXXX folder; Ctrl-C printed a
+    21-line traceback."""
+    import signal
+    import time
+
+    out = tmp_path / "o.las"
+    p = subprocess.Popen([str(DRIVER), "--scheduler", "local:1", "--shard-points", "1500",
+                          "denoise", scene, "-o", out, "--method", "sor"],
+                         stderr=subprocess.PIPE, text=True, env=_env())
+    t0 = time.time()
+    # Once its plan is in the shared folder (the work has begun).
+    while time.time() - t0 < 60 and p.poll() is None:
+        if any((d / "plan.json").exists() for d in tmp_path.glob(".pointsieve-dask-*")):
+            break
+        time.sleep(0.02)
+    assert p.poll() is None, "the run ended before it could be stopped"
+    p.send_signal(getattr(signal, sig))
+    _, err = p.communicate(timeout=120)
+    assert p.returncode == code, err
+    assert word in err and "Traceback" not in err, err
+    assert not out.exists()
+    assert not [q for q in tmp_path.iterdir() if q.name.startswith(".pointsieve-dask-")]
+
+
+def test_folders_of_killed_drivers_are_removed(tmp_path, scene):
+    """Regression: a driver killed by SIGKILL left its .pointsieve-dask-XXXX folder and no
+    later run cleaned it. A driver holds a lock in its folder; a later run beside it
+    removes those whose lock is free and keeps a live driver's (its lock held)."""
+    import fcntl
+
+    dead, live = tmp_path / ".pointsieve-dask-dead1", tmp_path / ".pointsieve-dask-live1"
+    for d in (dead, live):
+        d.mkdir()
+        (d / "plan.json").write_text("{}")
+        (d / ".driver.pointsieve-lock.tmp").write_text("")
+    with open(live / ".driver.pointsieve-lock.tmp", "r+") as held:
+        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        out = tmp_path / "o.las"
+        r = dask("--shard-points", 5000, "denoise", scene, "-o", out, "--method", "sor")
+        assert r.returncode == 0, r.stderr
+    assert not dead.exists() and f"removed {dead}" in r.stderr, r.stderr
+    assert (live / "plan.json").exists()
+    assert out.exists()
+    assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".pointsieve-dask-")) \
+        == [live.name]
