@@ -314,6 +314,16 @@ pub fn plan(
     let abs_inputs: Vec<PathBuf> = op.inputs.iter().map(|i| cwd.join(&i.path)).collect();
     let abs_outputs: Vec<PathBuf> = op.outputs.iter().map(|o| cwd.join(o)).collect();
     let pj = shared.join("plan.json");
+    if !pj.exists() {
+        // Files without their plan (another run's, its plan removed): the first step
+        // would trip over them; refused now, before the inputs are read.
+        if let Some(p) = first_entry(shared)? {
+            return Err(Error::bad(
+                p,
+                "stale or foreign (the --shared folder has no plan.json): remove it, or use an empty --shared folder",
+            ));
+        }
+    }
     if resume && pj.exists() {
         let old = read_plan_file(&pj)?;
         if let Some(what) = differs(&old, &args, &abs_inputs, &abs_outputs, target) {
@@ -490,6 +500,25 @@ pub fn plan(
         plan,
         seconds: t0.elapsed().as_secs_f64(),
     })
+}
+
+/// The first file (or empty folder) under `dir` that is not a temporary file, depth first.
+fn first_entry(dir: &Path) -> Result<Option<PathBuf>> {
+    let entries: Vec<_> = std::fs::read_dir(dir)
+        .map_err(|e| Error::io(dir, e))?
+        .flatten()
+        .filter(|e| !is_temp(&e.file_name().to_string_lossy()))
+        .collect();
+    let Some(e) = entries.into_iter().min_by_key(|e| e.file_name()) else {
+        return Ok(None);
+    };
+    let p = e.path();
+    if e.file_type().is_ok_and(|t| t.is_dir())
+        && let Some(q) = first_entry(&p)?
+    {
+        return Ok(Some(q));
+    }
+    Ok(Some(p))
 }
 
 /// Refuses (exit 2, before any point is read) a shared folder this process cannot

@@ -33,7 +33,54 @@ pub fn is_terminal() -> bool {
 /// removes it) in blocks of 1 MiB, checking `cancel` between blocks. Returns the spool
 /// file's path.
 pub fn spool(dir: &Path, temps: &Temps, cancel: &Cancel) -> Result<PathBuf> {
-    spool_from(&mut std::io::stdin().lock(), dir, temps, cancel)
+    #[cfg(unix)]
+    {
+        spool_from(&mut Polled { cancel }, dir, temps, cancel)
+    }
+    #[cfg(not(unix))]
+    {
+        spool_from(&mut std::io::stdin().lock(), dir, temps, cancel)
+    }
+}
+
+/// Standard input read only once poll(2) says it is readable (or closed), waking every
+/// 200 ms to look at `cancel`: a blocking read on an idle pipe would hold off Ctrl-C and
+/// SIGTERM until data came or the pipe closed. Reads file descriptor 0 directly (no
+/// buffer that poll could not see).
+#[cfg(unix)]
+struct Polled<'a> {
+    cancel: &'a Cancel,
+}
+
+#[cfg(unix)]
+impl Read for Polled<'_> {
+    fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
+        loop {
+            if self.cancel.is_requested() {
+                // The caller's cancel check turns this into "interrupted".
+                return Err(std::io::ErrorKind::Interrupted.into());
+            }
+            let mut p = libc::pollfd {
+                fd: 0,
+                events: libc::POLLIN,
+                revents: 0,
+            };
+            // SAFETY: one valid pollfd, for the duration of the call.
+            let r = unsafe { libc::poll(&mut p, 1, 200) };
+            if r > 0 {
+                break;
+            }
+            if r < 0 && std::io::Error::last_os_error().kind() != std::io::ErrorKind::Interrupted {
+                // poll cannot watch it (e.g. a regular file): read as before.
+                break;
+            }
+        }
+        // SAFETY: fd 0 is open for the whole process; ManuallyDrop never closes it.
+        let mut f = std::mem::ManuallyDrop::new(unsafe {
+            <std::fs::File as std::os::fd::FromRawFd>::from_raw_fd(0)
+        });
+        f.read(buf)
+    }
 }
 
 /// [`spool`] from any reader.

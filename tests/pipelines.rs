@@ -574,3 +574,47 @@ fn vpc_and_stdin_in_one_run() {
         serde_json::from_slice(&std::fs::read(via.join("three.vpc")).unwrap()).unwrap();
     assert_eq!(written["features"].as_array().unwrap().len(), 3);
 }
+
+/// Regression: SIGTERM (and Ctrl-C) while `denoise -` waited on an idle pipe was ignored
+/// until data came or the pipe closed. The run stops within a moment, exit 1,
+/// "interrupted", its scratch folder removed, no output.
+#[test]
+#[cfg(unix)]
+fn sigterm_on_an_idle_pipe_stops_the_run() {
+    let t = TempDir::new("pipe-idle-term");
+    let out = t.join("out.las");
+    let mut child = bin()
+        .args(["denoise", "-", "-o", s(&out)])
+        .stdin(Stdio::piped())
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    // Some bytes, then nothing more: the pipe stays open and idle.
+    let mut w = child.stdin.take().unwrap();
+    w.write_all(b"LASF").unwrap();
+    w.flush().unwrap();
+    std::thread::sleep(std::time::Duration::from_millis(500));
+    let kill = std::process::Command::new("kill")
+        .args(["-TERM", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(kill.success());
+    let t0 = std::time::Instant::now();
+    let status = loop {
+        if let Some(st) = child.try_wait().unwrap() {
+            break Some(st);
+        }
+        if t0.elapsed().as_secs() >= 10 {
+            break None;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    };
+    drop(w);
+    let Some(status) = status else {
+        let _ = child.kill();
+        let _ = child.wait();
+        panic!("SIGTERM ignored while standard input was idle");
+    };
+    assert_interrupted_cleanly(&mut child, status, &t.0, "idle pipe");
+}

@@ -658,3 +658,41 @@ fn damaged_shard_files_are_named() {
         err(&o)
     );
 }
+
+/// Regression: `plan` accepted a shared folder holding another run's pass files (its
+/// plan removed), and the first step failed. Refused by `plan`, exit 2, naming a file,
+/// before the inputs are read.
+#[test]
+fn plan_refuses_files_without_their_plan() {
+    let t = TempDir::new("shard-orphans");
+    let scene = synth(&t, "scene", 2000, 9);
+    let shared = t.join("shared");
+    plan(
+        &[s(&scene), "-o", s(&t.join("a.las")), "--method", "sor"],
+        &shared,
+        1500,
+    );
+    drive(&shared, None);
+    std::fs::remove_file(shared.join("plan.json")).unwrap();
+    let o = run(&[
+        "plan",
+        s(&scene),
+        "-o",
+        s(&t.join("b.las")),
+        "--method",
+        "sor",
+        "--k",
+        "5",
+        "--shared",
+        s(&shared),
+        "--shard-points",
+        "1500",
+    ]);
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{e}");
+    assert!(
+        e.contains(s(&shared)) && e.contains("stale or foreign") && e.contains("no plan.json"),
+        "{e}"
+    );
+    assert!(!shared.join("plan.json").exists());
+}
