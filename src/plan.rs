@@ -7,6 +7,7 @@ use crate::config::{Config, Mode};
 use crate::stdin;
 use crate::vpc::Vpc;
 use pointsieve_core::{Error, Result};
+use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 /// Output formats, from the extension.
@@ -81,6 +82,25 @@ pub fn same_file(a: &Path, b: &Path) -> bool {
     match (a.canonicalize(), b.canonicalize()) {
         (Ok(x), Ok(y)) => x == y,
         _ => false,
+    }
+}
+
+/// What identifies an existing file for [`same_file`]: device and inode on Unix, the
+/// canonical path elsewhere; `None` if it does not exist.
+#[cfg(unix)]
+type FileKey = (u64, u64);
+#[cfg(not(unix))]
+type FileKey = PathBuf;
+
+fn file_key(p: &Path) -> Option<FileKey> {
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::MetadataExt;
+        std::fs::metadata(p).ok().map(|m| (m.dev(), m.ino()))
+    }
+    #[cfg(not(unix))]
+    {
+        p.canonicalize().ok()
     }
 }
 
@@ -178,15 +198,18 @@ impl OutputPlan {
     pub fn make(cfg: &Config) -> Result<OutputPlan> {
         let (inputs, mut vpcs) = expand(&cfg.inputs)?;
         // The same file given twice (or a hard link to it) would double every point.
-        for (i, a) in inputs.iter().enumerate() {
-            for b in &inputs[..i] {
-                if !a.is_stdin() && !b.is_stdin() && same_file(&a.path, &b.path) {
+        // Keyed once per input: a .vpc of thousands of tiles is not compared pairwise.
+        let mut seen: HashMap<FileKey, &Path> = HashMap::new();
+        for a in inputs.iter().filter(|i| !i.is_stdin()) {
+            if let Some(k) = file_key(&a.path) {
+                if let Some(b) = seen.get(&k) {
                     return Err(refuse(format!(
                         "{} and {} are the same file: give each input once",
-                        b.path.display(),
+                        b.display(),
                         a.path.display()
                     )));
                 }
+                seen.insert(k, &a.path);
             }
         }
         let out = &cfg.output.path;
@@ -266,8 +289,9 @@ impl OutputPlan {
                     }
                 })
                 .collect();
+            let mut first: HashMap<&PathBuf, usize> = HashMap::new();
             for (i, p) in paths.iter().enumerate() {
-                if let Some(j) = paths[..i].iter().position(|q| q == p) {
+                if let Some(&j) = first.get(p) {
                     return Err(refuse(format!(
                         "{} and {} would both be written to {}: inputs in one run need distinct file names",
                         shown(&inputs[j]),
@@ -275,6 +299,7 @@ impl OutputPlan {
                         p.display()
                     )));
                 }
+                first.insert(p, i);
             }
             for v in &mut vpcs {
                 v.output = Some(out.join(v.vpc.path.file_name().unwrap_or_default()));
@@ -338,7 +363,22 @@ impl OutputPlan {
                 planned.push((r, format!("{what} {}", p.display())));
             }
         }
-        // Nothing the run writes may be an input (by inode: hard links count).
+        // Nothing the run writes may be an input (by inode: hard links count). The inputs
+        // on disk (the files and tiles, and the .vpc files themselves) are keyed and
+        // resolved once, the first of each kept (the one a message names).
+        let mut by_key: HashMap<FileKey, &Path> = HashMap::new();
+        let mut by_resolved: HashMap<PathBuf, &Path> = HashMap::new();
+        let on_disk = inputs
+            .iter()
+            .filter(|i| !i.is_stdin())
+            .map(|i| i.path.as_path())
+            .chain(vpcs.iter().map(|v| v.vpc.path.as_path()));
+        for i in on_disk {
+            if let Some(k) = file_key(i) {
+                by_key.entry(k).or_insert(i);
+            }
+            by_resolved.entry(resolved(i)).or_insert(i);
+        }
         for (p, what) in cfg
             .report
             .iter()
@@ -352,20 +392,15 @@ impl OutputPlan {
                     .map(|p| (p, "the written .vpc")),
             )
         {
-            // The inputs on disk: the files and tiles, and the .vpc files themselves.
-            let on_disk = inputs
-                .iter()
-                .filter(|i| !i.is_stdin())
-                .map(|i| &i.path)
-                .chain(vpcs.iter().map(|v| &v.vpc.path));
-            for i in on_disk {
-                if same_file(i, p) || resolved(i) == resolved(p) {
-                    return Err(refuse(format!(
-                        "{}: refusing to overwrite the input {} ({what})",
-                        p.display(),
-                        i.display()
-                    )));
-                }
+            let hit = file_key(p)
+                .and_then(|k| by_key.get(&k))
+                .or_else(|| by_resolved.get(&resolved(p)));
+            if let Some(i) = hit {
+                return Err(refuse(format!(
+                    "{}: refusing to overwrite the input {} ({what})",
+                    p.display(),
+                    i.display()
+                )));
             }
         }
         let scratch_parent = parent_of(&outputs[0]);

@@ -618,3 +618,49 @@ fn sigterm_on_an_idle_pipe_stops_the_run() {
     };
     assert_interrupted_cleanly(&mut child, status, &t.0, "idle pipe");
 }
+
+/// Regression: planning a `.vpc` compared every output (and input) with every input,
+/// each comparison a stat and a canonicalisation: 601 tiles took 12 s, 5,000 minutes,
+/// before any point was read. 3,000 tiles (empty files: the run then stops at the first,
+/// exit 2) are planned in well under a second now; the limit below leaves a wide margin
+/// for a loaded machine, where the pairwise plan took minutes.
+#[test]
+fn planning_a_vpc_of_thousands_of_tiles_is_not_quadratic() {
+    let t = TempDir::new("vpc-many");
+    let tiles = t.join("tiles");
+    let out = t.join("out");
+    std::fs::create_dir_all(&tiles).unwrap();
+    std::fs::create_dir_all(&out).unwrap();
+    let n = 3000;
+    let hrefs: Vec<String> = (0..n)
+        .map(|i| {
+            let p = tiles.join(format!("t{i:04}.las"));
+            std::fs::write(&p, b"").unwrap();
+            format!("tiles/t{i:04}.las")
+        })
+        .collect();
+    let vpc = t.join("all.vpc");
+    write_vpc(&vpc, &hrefs, &vec![1; n]);
+    let mut child = bin()
+        .args(["denoise", s(&vpc), "-o", s(&out), "-q"])
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let t0 = std::time::Instant::now();
+    let status = loop {
+        if let Some(st) = child.try_wait().unwrap() {
+            break st;
+        }
+        if t0.elapsed().as_secs() >= 20 {
+            let _ = child.kill();
+            let _ = child.wait();
+            panic!("planning {n} tiles took over 20 s");
+        }
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    };
+    let mut err = String::new();
+    std::io::Read::read_to_string(&mut child.stderr.take().unwrap(), &mut err).unwrap();
+    // The plan passed: the run stopped at the first (empty) tile.
+    assert_eq!(status.code(), Some(2), "{err}");
+    assert!(err.contains("t0000.las"), "{err}");
+}
