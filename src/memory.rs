@@ -61,6 +61,13 @@ impl PointsRun {
                 "quantum: must be a finite number >= 0, got {q}"
             )));
         }
+        // Not created: a typo would leave a chain of new folders behind.
+        if !self.scratch_parent.is_dir() {
+            return Err(Error::Config(format!(
+                "scratch: {}: not an existing folder (give one, or check TMPDIR)",
+                self.scratch_parent.display()
+            )));
+        }
         Ok(())
     }
 }

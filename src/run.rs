@@ -93,7 +93,14 @@ impl ScratchDir {
         // name already taken (a run of the same PID in another namespace, a leftover)
         // moves on to the next suffix.
         static RUNS: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
-        std::fs::create_dir_all(parent).map_err(|e| Error::io(parent, e))?;
+        // The folder is never created here (the output plan or the caller checked it):
+        // a mistyped one would leave a chain of new folders behind.
+        if !parent.is_dir() {
+            return Err(Error::Config(format!(
+                "{}: the scratch folder's parent is not an existing folder",
+                parent.display()
+            )));
+        }
         for _ in 0..1000 {
             let nth = RUNS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
             let name = match nth {

@@ -282,6 +282,15 @@ def test_unparsable_values_have_clap_wording(scene, tmp_path, flags, options):
     assert str(e.value).startswith(want), (str(e.value), want)
 
 
+def test_missing_scratch_folder_is_refused_and_not_created(tmp_path):
+    """Regression: scratch="/typo/path" created the whole folder chain and left it."""
+    typo = tmp_path / "typo" / "path"
+    with pytest.raises(ps.PointsieveError, match="not an existing folder") as e:
+        ps.denoise(np.random.default_rng(1).random((200, 3)), scratch=str(typo))
+    assert str(typo) in str(e.value)
+    assert not (tmp_path / "typo").exists()
+
+
 def test_bad_arrays():
     with pytest.raises(ps.PointsieveError, match=r"N x 3 array, got shape \(10, 2\)"):
         ps.denoise(np.zeros((10, 2)))
