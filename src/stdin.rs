@@ -33,24 +33,31 @@ pub fn is_terminal() -> bool {
 /// removes it) in blocks of 1 MiB, checking `cancel` between blocks. Returns the spool
 /// file's path.
 pub fn spool(dir: &Path, temps: &Temps, cancel: &Cancel) -> Result<PathBuf> {
-    spool_from(&mut StdinUntilCancelled { cancel }, dir, temps, cancel)
+    #[cfg(unix)]
+    {
+        spool_from(&mut Polled { cancel }, dir, temps, cancel)
+    }
+    #[cfg(not(unix))]
+    {
+        spool_from(&mut std::io::stdin().lock(), dir, temps, cancel)
+    }
 }
 
-/// How long a read of an idle pipe waits before it looks at the stop flag again.
-const POLL_MS: i32 = 100;
-
-/// Standard input read straight from descriptor 0, waiting in `poll` slices of
-/// [`POLL_MS`] so that a stop requested while the pipe is idle (SIGTERM before any data
-/// came) is seen at once instead of when data comes or the writer closes the pipe.
-struct StdinUntilCancelled<'a> {
+/// Standard input read only once poll(2) says it is readable (or closed), waking every
+/// 200 ms to look at `cancel`: a blocking read on an idle pipe would hold off Ctrl-C and
+/// SIGTERM until data came or the pipe closed. Reads file descriptor 0 directly (no
+/// buffer that poll could not see).
+#[cfg(unix)]
+struct Polled<'a> {
     cancel: &'a Cancel,
 }
 
-impl Read for StdinUntilCancelled<'_> {
+#[cfg(unix)]
+impl Read for Polled<'_> {
     fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
         loop {
             if self.cancel.is_requested() {
-                // The spool loop retries on Interrupted, and its cancel check then stops.
+                // The caller's cancel check turns this into "interrupted".
                 return Err(std::io::ErrorKind::Interrupted.into());
             }
             let mut p = libc::pollfd {
@@ -58,31 +65,21 @@ impl Read for StdinUntilCancelled<'_> {
                 events: libc::POLLIN,
                 revents: 0,
             };
-            // SAFETY: one valid, initialised pollfd and a count of 1.
-            let r = unsafe { libc::poll(&mut p, 1, POLL_MS) };
-            if r < 0 {
-                let e = std::io::Error::last_os_error();
-                if e.kind() == std::io::ErrorKind::Interrupted {
-                    continue;
-                }
-                return Err(e);
+            // SAFETY: one valid pollfd, for the duration of the call.
+            let r = unsafe { libc::poll(&mut p, 1, 200) };
+            if r > 0 {
+                break;
             }
-            if r == 0 {
-                continue;
+            if r < 0 && std::io::Error::last_os_error().kind() != std::io::ErrorKind::Interrupted {
+                // poll cannot watch it (e.g. a regular file): read as before.
+                break;
             }
-            // Readable, closed or failed: a read no longer blocks. Not through
-            // `std::io::stdin()`, whose buffer would hide data from the next poll.
-            // SAFETY: `buf` is valid for writes of `buf.len()` bytes.
-            let n = unsafe { libc::read(0, buf.as_mut_ptr().cast(), buf.len()) };
-            if n < 0 {
-                let e = std::io::Error::last_os_error();
-                if e.kind() == std::io::ErrorKind::Interrupted {
-                    continue;
-                }
-                return Err(e);
-            }
-            return Ok(n as usize);
         }
+        // SAFETY: fd 0 is open for the whole process; ManuallyDrop never closes it.
+        let mut f = std::mem::ManuallyDrop::new(unsafe {
+            <std::fs::File as std::os::fd::FromRawFd>::from_raw_fd(0)
+        });
+        f.read(buf)
     }
 }
 

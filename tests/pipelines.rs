@@ -575,41 +575,6 @@ fn vpc_and_stdin_in_one_run() {
     assert_eq!(written["features"].as_array().unwrap().len(), 3);
 }
 
-/// Regression: SIGTERM while `denoise -` waited on an idle pipe was ignored until data
-/// came or the writer closed the pipe.
-#[test]
-fn sigterm_stops_a_run_waiting_on_an_idle_pipe() {
-    let t = TempDir::new("idle-pipe");
-    let outdir = t.join("out");
-    std::fs::create_dir_all(&outdir).unwrap();
-    let out = outdir.join("o.las");
-    let mut child = bin()
-        .args(["denoise", "-", "-o", out.to_str().unwrap()])
-        .stdin(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    // The pipe stays open and empty: the writer end is held here until the end.
-    let writer = child.stdin.take().unwrap();
-    std::thread::sleep(std::time::Duration::from_millis(500));
-    let _ = std::process::Command::new("kill")
-        .args(["-TERM", &child.id().to_string()])
-        .status();
-    let start = std::time::Instant::now();
-    let status = loop {
-        if let Some(s) = child.try_wait().unwrap() {
-            break s;
-        }
-        if start.elapsed().as_secs() > 10 {
-            let _ = child.kill();
-            panic!("SIGTERM on an idle pipe was not acted on within 10 s");
-        }
-        std::thread::sleep(std::time::Duration::from_millis(50));
-    };
-    drop(writer);
-    assert_interrupted_cleanly(&mut child, status, &outdir, "SIGTERM on an idle pipe");
-}
-
 /// Regression: a piped run's report named the spool file as its input and the staging
 /// file `pointsieve-stdout-PID.las` in the temporary folder as its output.
 #[test]
@@ -655,4 +620,94 @@ fn stdout_to_a_terminal_is_refused() {
         "{s}"
     );
     assert!(!s.contains("LASF"), "LAS bytes on the terminal");
+}
+
+/// Regression: SIGTERM (and Ctrl-C) while `denoise -` waited on an idle pipe was ignored
+/// until data came or the pipe closed. The run stops within a moment, exit 1,
+/// "interrupted", its scratch folder removed, no output.
+#[test]
+#[cfg(unix)]
+fn sigterm_on_an_idle_pipe_stops_the_run() {
+    let t = TempDir::new("pipe-idle-term");
+    let out = t.join("out.las");
+    let mut child = bin()
+        .args(["denoise", "-", "-o", s(&out)])
+        .stdin(Stdio::piped())
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    // Some bytes, then nothing more: the pipe stays open and idle.
+    let mut w = child.stdin.take().unwrap();
+    w.write_all(b"LASF").unwrap();
+    w.flush().unwrap();
+    std::thread::sleep(std::time::Duration::from_millis(500));
+    let kill = std::process::Command::new("kill")
+        .args(["-TERM", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(kill.success());
+    let t0 = std::time::Instant::now();
+    let status = loop {
+        if let Some(st) = child.try_wait().unwrap() {
+            break Some(st);
+        }
+        if t0.elapsed().as_secs() >= 10 {
+            break None;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    };
+    drop(w);
+    let Some(status) = status else {
+        let _ = child.kill();
+        let _ = child.wait();
+        panic!("SIGTERM ignored while standard input was idle");
+    };
+    assert_interrupted_cleanly(&mut child, status, &t.0, "idle pipe");
+}
+
+/// Regression: planning a `.vpc` compared every output (and input) with every input,
+/// each comparison a stat and a canonicalisation: 601 tiles took 12 s, 5,000 minutes,
+/// before any point was read. 3,000 tiles (empty files: the run then stops at the first,
+/// exit 2) are planned in well under a second now; the limit below leaves a wide margin
+/// for a loaded machine, where the pairwise plan took minutes.
+#[test]
+fn planning_a_vpc_of_thousands_of_tiles_is_not_quadratic() {
+    let t = TempDir::new("vpc-many");
+    let tiles = t.join("tiles");
+    let out = t.join("out");
+    std::fs::create_dir_all(&tiles).unwrap();
+    std::fs::create_dir_all(&out).unwrap();
+    let n = 3000;
+    let hrefs: Vec<String> = (0..n)
+        .map(|i| {
+            let p = tiles.join(format!("t{i:04}.las"));
+            std::fs::write(&p, b"").unwrap();
+            format!("tiles/t{i:04}.las")
+        })
+        .collect();
+    let vpc = t.join("all.vpc");
+    write_vpc(&vpc, &hrefs, &vec![1; n]);
+    let mut child = bin()
+        .args(["denoise", s(&vpc), "-o", s(&out), "-q"])
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let t0 = std::time::Instant::now();
+    let status = loop {
+        if let Some(st) = child.try_wait().unwrap() {
+            break st;
+        }
+        if t0.elapsed().as_secs() >= 20 {
+            let _ = child.kill();
+            let _ = child.wait();
+            panic!("planning {n} tiles took over 20 s");
+        }
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    };
+    let mut err = String::new();
+    std::io::Read::read_to_string(&mut child.stderr.take().unwrap(), &mut err).unwrap();
+    // The plan passed: the run stopped at the first (empty) tile.
+    assert_eq!(status.code(), Some(2), "{err}");
+    assert!(err.contains("t0000.las"), "{err}");
 }
