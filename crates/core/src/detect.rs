@@ -51,11 +51,16 @@ pub fn kth_distance(chunk: &Points, index: &Index, k: usize) -> (Scores, Knn) {
 
 /// SOR score: mean distance to the k neighbours of every core point.
 pub fn sor_scores(chunk: &Points, index: &Index, k: usize) -> Scores {
-    let nn = knn_summary(chunk, index, k, &chunk.core);
+    sor_scores_of(chunk, index, k, &chunk.core)
+}
+
+/// [`sor_scores`] of the `select`ed points only.
+pub fn sor_scores_of(chunk: &Points, index: &Index, k: usize, select: &[bool]) -> Scores {
+    let nn = knn_summary(chunk, index, k, select);
     let n = chunk.len();
     let mut s = Scores::new(n);
     for i in 0..n {
-        if chunk.core[i] && nn.len[i] > 0 {
+        if select[i] && nn.len[i] > 0 {
             s.value[i] = nn.mean[i];
             s.valid[i] = nn.certified[i];
             s.reach[i] = nn.kth[i];

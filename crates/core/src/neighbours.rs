@@ -666,6 +666,29 @@ pub fn knn(chunk: &Points, index: &Index, k: usize, select: &[bool]) -> Knn {
     }
 }
 
+/// The k-NN list of every chunk point with `select[i]`, folded without keeping the
+/// lists: in parallel tasks, each with an accumulator made by `init`, `each(acc, i,
+/// list, certified)` gets point i's list as [`knn`] orders it ((squared distance, id,
+/// chunk index) by (distance, id)) and whether it is certified. Returns the
+/// accumulators in task order.
+pub fn knn_fold<R: Send>(
+    chunk: &Points,
+    index: &Index,
+    k: usize,
+    select: &[bool],
+    init: impl Fn() -> R + Sync,
+    each: impl Fn(&mut R, usize, &[(f64, u64, u32)], bool) + Sync,
+) -> Vec<R> {
+    for_each_list(
+        chunk,
+        index,
+        k,
+        select,
+        || (init(), Vec::with_capacity(k + 8)),
+        each,
+    )
+}
+
 /// What SOR needs of each k-NN list, without keeping the lists.
 #[derive(Debug, Clone, Default)]
 pub struct KnnSummary {

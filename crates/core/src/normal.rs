@@ -231,13 +231,21 @@ pub fn covariance(count: usize, pos: impl Fn(usize) -> [f64; 3]) -> ([f64; 3], S
 /// A scale-free score: large for a point hovering beside a surface, whatever the
 /// surface's roughness or the sampling density.
 pub fn plane_z(x: [f64; 3], count: usize, pos: impl Fn(usize) -> [f64; 3], floor: f64) -> f64 {
+    let (off, spread) = plane_parts(x, count, pos);
+    off / spread.max(floor)
+}
+
+/// The two parts of [`plane_z`] before the floor: (|(x − c)·n|, √λ₀), so that the score
+/// can be formed later, when the floor is known, as `off / spread.max(floor)`, with the
+/// same bits as [`plane_z`]. Fewer than 3 neighbours give (0, 1): a score of 0.
+pub fn plane_parts(x: [f64; 3], count: usize, pos: impl Fn(usize) -> [f64; 3]) -> (f64, f64) {
     if count < 3 {
-        return 0.0;
+        return (0.0, 1.0);
     }
     let (c, cov) = covariance(count, pos);
     let (vals, n) = smallest_eigen(&cov);
     let d = (x[0] - c[0]) * n[0] + (x[1] - c[1]) * n[1] + (x[2] - c[2]) * n[2];
-    d.abs() / vals[0].max(0.0).sqrt().max(floor)
+    (d.abs(), vals[0].max(0.0).sqrt())
 }
 
 #[cfg(test)]

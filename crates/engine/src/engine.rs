@@ -22,14 +22,24 @@ use crate::sweep::for_each_chunk;
 use pointsieve_core::detect::Scores;
 use pointsieve_core::error::ShardStop;
 use pointsieve_core::ids::{PointId, PointState};
-use pointsieve_core::neighbours::{Index, knn};
+use pointsieve_core::neighbours::{Index, knn_fold};
 use pointsieve_core::params::Params;
-use pointsieve_core::points::Region;
+use pointsieve_core::points::{Region, dist2};
 use pointsieve_core::run::{Cancel, Progress};
 use pointsieve_core::stats::{FixedPoint, Moments};
 use pointsieve_core::{Error, Result};
 use rayon::prelude::*;
 use std::time::Instant;
+
+/// A sweep over the points of a mask computes them by exact searches straight in the
+/// store (no chunk loaded) when they are at most one in this many of the alive points:
+/// they sit all over the cloud, so a sweep would load and index nearly every chunk.
+const DIRECT_FRACTION: u64 = 8;
+/// Slots per block of those exact searches (each block's picks run in parallel).
+const DIRECT_BLOCK: usize = 1 << 16;
+/// A direct search's guess of a list's new k-th distance, over its old one (removals
+/// only push it out); a guess that falls short costs a ring search, not exactness.
+pub const HINT_FACTOR: f64 = 1.25;
 
 /// How the engine runs, beyond the detector's parameters.
 #[derive(Debug, Clone)]
@@ -703,6 +713,7 @@ impl PassCx<'_> {
             halo,
             None,
             None,
+            None,
             |c, idx, _| f(c, idx),
             |store, state, gid, pos, reach| (resolve(store, state, gid, pos, reach), reach),
         )
@@ -715,15 +726,70 @@ impl PassCx<'_> {
     /// `reach_out` if given. `f` gets the chunk, its index and the mask of points to
     /// compute; `resolve` returns (score, reach). Returns the moments of every alive
     /// point's score afterwards (integer sums: the same whatever the order).
+    ///
+    /// When the picked points are few, they are computed by `resolve` alone (exact
+    /// searches in the store, no chunk loaded), with `hint(slot)` (a guess of the k-th
+    /// distance, as the one before the last removals; without a hint, `reach_out`'s
+    /// value on entry times [`HINT_FACTOR`]) as its `reach`.
     pub fn sweep_some(
         &mut self,
         halo: f64,
         pick: Option<&[u8]>,
+        hint: Option<&(dyn Fn(usize) -> f64 + Sync)>,
         mut reach_out: Option<&mut [f64]>,
         f: impl Fn(&Chunk, &Index, &[bool]) -> Scores + Sync,
         resolve: impl Fn(&Store, &[PointState], PointId, [f64; 3], f64) -> (f64, f64) + Sync,
     ) -> Result<Moments> {
         let picked = |s: usize| pick.is_none_or(|p| p[s] != 0);
+        let (store, state) = (self.store, self.state);
+        if let Some(p) = pick
+            && self.shard.is_none()
+        {
+            let ids = store.ids();
+            let wanted = |s: usize| p[s] != 0 && state[ids.get(s).index()].is_alive();
+            let n_pick = (0..p.len())
+                .into_par_iter()
+                .with_min_len(4096)
+                .filter(|&s| wanted(s))
+                .count() as u64;
+            if n_pick.saturating_mul(DIRECT_FRACTION) <= self.report.alive {
+                // Few points (they sit everywhere): exact searches straight in the
+                // store, without loading the chunks. The same values.
+                let axes = store.axes();
+                let score = self.score.as_mut_slice();
+                let mut track = self.reach.as_deref_mut();
+                for lo in (0..p.len()).step_by(DIRECT_BLOCK) {
+                    self.cancel.check()?;
+                    let hi = (lo + DIRECT_BLOCK).min(p.len());
+                    let sel: Vec<usize> = (lo..hi).filter(|&s| wanted(s)).collect();
+                    let old = reach_out.as_deref();
+                    let got: Vec<(f64, f64)> = sel
+                        .par_iter()
+                        .map(|&s| {
+                            let pos = [axes[0][s], axes[1][s], axes[2][s]];
+                            let guess = match hint {
+                                Some(h) => h(s),
+                                None => old.map_or(f64::INFINITY, |r| r[s] * HINT_FACTOR),
+                            };
+                            resolve(store, state, ids.get(s), pos, guess)
+                        })
+                        .collect();
+                    for (&s, &(v, r)) in sel.iter().zip(&got) {
+                        score[s] = v;
+                        if let Some(out) = reach_out.as_deref_mut() {
+                            out[s] = r;
+                        }
+                        if let Some(out) = track.as_deref_mut() {
+                            out[s] = r;
+                        }
+                    }
+                }
+                self.chunks = 0;
+                self.loaded = 0;
+                self.resolved += n_pick;
+                return Ok(self.score_moments_alive());
+            }
+        }
         let plan: Vec<CellBox> = self
             .plan(halo)
             .into_iter()
@@ -770,7 +836,12 @@ impl PassCx<'_> {
             },
         )?;
         self.resolved += resolved;
-        let ids = store.ids();
+        Ok(self.score_moments_alive())
+    }
+
+    /// The exact moments of the alive (and owned) slots' scores.
+    fn score_moments_alive(&self) -> Moments {
+        let (ids, state) = (self.store.ids(), self.state);
         let mut moments = Moments::default();
         let score = self.score.as_slice();
         with_ids!(ids, ids => for (s, (g, &v)) in ids.iter().zip(score).enumerate() {
@@ -778,7 +849,57 @@ impl PassCx<'_> {
                 moments.push(self.fp.quantise(v));
             }
         });
-        Ok(moments)
+        moments
+    }
+
+    /// The score array by slot, for a detector that fills some scores itself (the
+    /// alive slots' values are judged by the pass's rule).
+    pub fn scores_mut(&mut self) -> &mut [f64] {
+        self.score.as_mut_slice()
+    }
+
+    /// A bit set by slot ([`is_set`]) of the points removed in pass `since` or later,
+    /// in a scratch array from `scratch`.
+    pub fn removed_bits(&self, since: usize, scratch: &Scratch) -> Result<ScratchVec<u64>> {
+        let (ids, state) = (self.store.ids(), self.state);
+        let n = ids.len();
+        let mut bits = scratch.alloc::<u64>(n.div_ceil(64), "removed-bits.bin")?;
+        bits.as_mut_slice()
+            .par_chunks_mut(64)
+            .enumerate()
+            .for_each(|(b, words)| {
+                for (w, word) in words.iter_mut().enumerate() {
+                    let base = (b * 64 + w) * 64;
+                    let mut v = 0u64;
+                    for s in base..(base + 64).min(n) {
+                        let gone = state[ids.get(s).index()]
+                            .removed_pass()
+                            .is_some_and(|p| p as usize >= since);
+                        v |= (gone as u64) << (s - base);
+                    }
+                    *word = v;
+                }
+            });
+        Ok(bits)
+    }
+
+    /// Keeps set in `pick` (by slot) only the slots that may have lost one of their
+    /// nearest neighbours: a point of `bits` lies within `reach(slot)` of them (an upper
+    /// bound of their k-th neighbour distance before the removals). The others have the
+    /// same k nearest as before: removing points cannot change which of the remaining
+    /// ones are the k nearest unless one of them goes.
+    pub fn keep_near(&self, bits: &[u64], reach: impl Fn(usize) -> f64 + Sync, pick: &mut [u8]) {
+        let store = self.store;
+        let axes = store.axes();
+        pick.par_iter_mut()
+            .enumerate()
+            .with_min_len(4096)
+            .for_each(|(s, p)| {
+                if *p != 0 {
+                    let x = [axes[0][s], axes[1][s], axes[2][s]];
+                    *p = near_bits(store, bits, x, reach(s)) as u8;
+                }
+            });
     }
 
     /// Alive slots (1) and the others (0), by slot.
@@ -802,12 +923,31 @@ impl PassCx<'_> {
     /// the others by an exact search. Returns the moments of the k-th distances and the
     /// number of lists computed. Only for detectors that declared [`Needs::Graph`].
     pub fn update_graph(&mut self, halo: f64) -> Result<(Moments, u64)> {
+        self.update_graph_wide(halo, 0, |_, _, _| (), |_, ()| {})
+    }
+
+    /// [`PassCx::update_graph`] with lists of `wide` neighbours (if more than the
+    /// graph's k): the graph keeps the first k of each (the k nearest, as the first k
+    /// of an exact list ordered by (distance, id) are), and `summary(position, length,
+    /// neighbour)` of each whole list (`neighbour(t)`: the t-th neighbour's distance and
+    /// position) goes to `sink(slot, value)`, so that one sweep serves the tests that
+    /// need more neighbours than the graph. With `wide` 0 no summary is made.
+    pub fn update_graph_wide<T: Send>(
+        &mut self,
+        halo: f64,
+        wide: usize,
+        summary: impl Fn([f64; 3], usize, &dyn Fn(usize) -> (f64, [f64; 3])) -> T + Sync,
+        mut sink: impl FnMut(usize, T),
+    ) -> Result<(Moments, u64)> {
         let full_plan = self.plan(halo);
+        let direct = self.shard.is_none();
         let sh = self
             .graph
             .as_deref_mut()
             .expect("update_graph needs a detector that declared Needs::Graph");
         let k = sh.graph.k;
+        let kq = k.max(wide);
+        let summarise = wide > 0;
         if sh.graph.points() != self.store.len() {
             return Err(Error::Internal("the k-NN graph was released".into()));
         }
@@ -816,54 +956,134 @@ impl PassCx<'_> {
             .graph
             .mark_stale(sh.alive.as_slice(), sh.stale.as_mut_slice());
         let stale = sh.stale.as_slice();
-        let plan: Vec<CellBox> = full_plan
-            .into_iter()
-            .filter(|b| self.store.any_in_core(b, |s| is_set(stale, s)))
-            .collect();
-        self.chunks = plan.len();
         let graph = &mut sh.graph;
         let (store, state) = (self.store, self.state);
-        let mut resolved = 0u64;
-        self.loaded = for_each_chunk(
-            store,
-            state,
-            &plan,
-            halo,
-            self.pass,
-            self.cancel,
-            self.progress,
-            |c, idx| {
-                let select: Vec<bool> = (0..c.len())
-                    .map(|i| c.core[i] && is_set(stale, c.slot[i].index()))
-                    .collect();
-                let nn = knn(c, idx, k, &select);
-                let mut bad = Vec::new();
-                for i in (0..c.len()).filter(|&i| select[i]) {
-                    if nn.certified[i] {
-                        graph.set(
-                            c.slot[i].index(),
-                            nn.of(i).iter().map(|&j| c.slot[j as usize]),
-                        );
-                    } else {
-                        bad.push(i);
+        let axes = store.axes();
+        let at = |s: usize| [axes[0][s], axes[1][s], axes[2][s]];
+        let alive_n = sh.alive.as_slice().iter().map(|&a| a as u64).sum::<u64>();
+        let exact_list = |lists: crate::graph::Lists<'_>, s: usize| -> (Vec<Slot>, Option<T>) {
+            let ids = store.ids();
+            // A guess of the k-th distance: a little beyond the old list's last point.
+            let guess = match lists.of(s) {
+                l if l.len() == k && kq == k && k > 0 => {
+                    dist2(at(s), at(l[k - 1].index())).sqrt() * HINT_FACTOR
+                }
+                _ => f64::INFINITY,
+            };
+            let nn = store.knn_exact(at(s), ids.get(s), kq, state, guess);
+            let t = summarise
+                .then(|| summary(at(s), nn.len(), &|t| (nn[t].0.sqrt(), at(nn[t].2.index()))));
+            (nn.iter().take(k).map(|e| e.2).collect(), t)
+        };
+        if direct && n_stale.saturating_mul(DIRECT_FRACTION) <= alive_n {
+            // Few stale lists (a later pass): exact searches straight in the store, in
+            // parallel blocks of slots, cost less than loading and indexing every chunk
+            // that holds one (they sit everywhere). The lists are the same.
+            let n = store.len();
+            for lo in (0..n).step_by(DIRECT_BLOCK) {
+                self.cancel.check()?;
+                let hi = (lo + DIRECT_BLOCK).min(n);
+                let sel: Vec<usize> = (lo..hi).filter(|&s| is_set(stale, s)).collect();
+                let lists = graph.lists();
+                let got: Vec<(Vec<Slot>, Option<T>)> =
+                    sel.par_iter().map(|&s| exact_list(lists, s)).collect();
+                for (&s, (l, t)) in sel.iter().zip(got) {
+                    graph.set(s, l);
+                    if let Some(t) = t {
+                        sink(s, t);
                     }
                 }
-                // Resolved per chunk, in parallel, so nothing accumulates over the sweep.
-                let exact: Vec<Vec<(f64, PointId, Slot)>> = bad
-                    .par_iter()
-                    .map(|&i| {
-                        let reach = nn.kth(i).unwrap_or(f64::INFINITY);
-                        store.knn_exact(c.pos(i), c.id[i], k, state, reach)
-                    })
-                    .collect();
-                for (&i, e) in bad.iter().zip(&exact) {
-                    graph.set(c.slot[i].index(), e.iter().map(|e| e.2));
-                }
-                resolved += bad.len() as u64;
-                Ok(())
-            },
-        )?;
-        self.resolved += resolved;
+            }
+            self.chunks = 0;
+            self.loaded = 0;
+            self.resolved += n_stale;
+        } else {
+            let plan: Vec<CellBox> = full_plan
+                .into_iter()
+                .filter(|b| self.store.any_in_core(b, |s| is_set(stale, s)))
+                .collect();
+            self.chunks = plan.len();
+            let mut resolved = 0u64;
+            self.loaded = for_each_chunk(
+                store,
+                state,
+                &plan,
+                halo,
+                self.pass,
+                self.cancel,
+                self.progress,
+                |c, idx| {
+                    let select: Vec<bool> = (0..c.len())
+                        .map(|i| c.core[i] && is_set(stale, c.slot[i].index()))
+                        .collect();
+                    // Per task: (point, its first k neighbours' slots, its summary) of the
+                    // certified lists; (point, bound of its k-th distance) of the others.
+                    type Acc<T> = (Vec<(u32, Option<T>)>, Vec<Slot>, Vec<(u32, f64)>);
+                    let tasks: Vec<Acc<T>> = knn_fold(
+                        c,
+                        idx,
+                        kq,
+                        &select,
+                        || (Vec::new(), Vec::new(), Vec::new()),
+                        |(good, rows, bad): &mut Acc<T>, i, list, certified| {
+                            if !certified {
+                                let reach = if list.len() == kq {
+                                    list[kq - 1].0.sqrt()
+                                } else {
+                                    f64::INFINITY
+                                };
+                                bad.push((i as u32, reach));
+                                return;
+                            }
+                            let t = summarise.then(|| {
+                                summary(c.pos(i), list.len(), &|t| {
+                                    (list[t].0.sqrt(), c.pos(list[t].2 as usize))
+                                })
+                            });
+                            good.push((i as u32, t));
+                            let l = list.len().min(k);
+                            rows.extend(list[..l].iter().map(|e| c.slot[e.2 as usize]));
+                            rows.extend(std::iter::repeat_n(Slot::NONE, k - l));
+                        },
+                    );
+                    let mut bad = Vec::new();
+                    for (good, rows, b) in tasks {
+                        for ((i, t), row) in good.into_iter().zip(rows.chunks(k.max(1))) {
+                            let s = c.slot[i as usize].index();
+                            graph.set(s, row.iter().copied().take_while(|&j| j != Slot::NONE));
+                            if let Some(t) = t {
+                                sink(s, t);
+                            }
+                        }
+                        bad.extend(b);
+                    }
+                    // Resolved per chunk, in parallel, so nothing accumulates over the sweep.
+                    let exact: Vec<(Vec<Slot>, Option<T>)> = bad
+                        .par_iter()
+                        .map(|&(i, reach)| {
+                            let i = i as usize;
+                            let nn = store.knn_exact(c.pos(i), c.id[i], kq, state, reach);
+                            let t = summarise.then(|| {
+                                summary(c.pos(i), nn.len(), &|t| {
+                                    (nn[t].0.sqrt(), at(nn[t].2.index()))
+                                })
+                            });
+                            (nn.iter().take(k).map(|e| e.2).collect(), t)
+                        })
+                        .collect();
+                    for (&(i, _), (l, t)) in bad.iter().zip(exact) {
+                        let s = c.slot[i as usize].index();
+                        graph.set(s, l);
+                        if let Some(t) = t {
+                            sink(s, t);
+                        }
+                    }
+                    resolved += bad.len() as u64;
+                    Ok(())
+                },
+            )?;
+            self.resolved += resolved;
+        }
         let moments = match self.shard {
             None => graph.kth_moments(self.store.axes(), sh.alive.as_slice(), &self.fp),
             Some(v) => {
@@ -976,6 +1196,47 @@ impl PassCx<'_> {
             ChunkLimit::Loaded(..) => None,
         }
     }
+}
+
+/// True if a slot set in `bits` holds a point within `d` of `p` (squared distance at
+/// most d²(1 + 1e-9): `d` may be a rounded square root), or if `d` spans too many
+/// cells to look (a conservative yes).
+fn near_bits(store: &Store, bits: &[u64], p: [f64; 3], d: f64) -> bool {
+    const MAX_CELLS: usize = 512;
+    if !d.is_finite() {
+        return true;
+    }
+    let g = &store.grid;
+    let b = d * (1.0 + 1e-6) + 1e-9 * g.cell;
+    let cells = CellBox {
+        lo: [0, 1, 2].map(|a| g.coord(a, p[a] - b)),
+        hi: [0, 1, 2].map(|a| g.coord(a, p[a] + b) + 1),
+    };
+    let n: usize = (0..3).map(|a| cells.hi[a] - cells.lo[a]).product();
+    if n > MAX_CELLS {
+        return true;
+    }
+    let bound = d * d * (1.0 + 1e-9);
+    let axes = store.axes();
+    for r in store.runs(cells) {
+        let mut s = r.start;
+        while s < r.end {
+            let w = bits[s / 64] >> (s % 64);
+            if w == 0 {
+                s = (s / 64 + 1) * 64;
+                continue;
+            }
+            let t = s + w.trailing_zeros() as usize;
+            if t >= r.end {
+                break;
+            }
+            if dist2(p, [axes[0][t], axes[1][t], axes[2][t]]) <= bound {
+                return true;
+            }
+            s = t + 1;
+        }
+    }
+    false
 }
 
 /// 1 for the stored points that are alive, 0 for the others, by slot.

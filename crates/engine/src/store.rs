@@ -509,7 +509,9 @@ impl Store {
     /// `reach` is an upper bound of the k-th distance, or infinity: a chunk's list of
     /// k alive points is one, since the true k nearest can only be nearer. With a bound,
     /// only the cells within it are read; without one (or when it spans many cells), a
-    /// ring search over grid cells grows until it is certain.
+    /// ring search over grid cells grows until it is certain. A `reach` that is only a
+    /// guess also gives the exact list: when fewer than k points lie within it, the ring
+    /// search runs after all.
     pub fn knn_exact(
         &self,
         p: [f64; 3],
@@ -538,10 +540,11 @@ impl Store {
                     self.offer_slots(r, p, gid, k, state, bound2, &mut best);
                 }
                 if best.len() == k {
+                    // Every point within the bound was seen: these are the k nearest.
                     return best;
                 }
-                // Not reached: `reach` was not a bound after all; search unbounded.
-                debug_assert!(false, "knn_exact: reach {reach} is not a bound");
+                // `reach` was a guess that fell short (a direct search's hint): search
+                // unbounded.
                 best.clear();
             }
         }
@@ -932,7 +935,9 @@ mod tests {
             // Unbounded (ring search), bounded by the exact k-th distance (the tightest
             // bound: its ties must survive) and by looser bounds.
             let kth = dist2(pts[q], pts[want[11] as usize]).sqrt();
-            for reach in [f64::INFINITY, kth, kth * 1.5, kth * 40.0] {
+            // A guess below it (as a direct search's hint may be) falls back to the
+            // ring search.
+            for reach in [f64::INFINITY, kth, kth * 1.5, kth * 40.0, kth * 0.5] {
                 let got = store.knn_exact(pts[q], PointId(q as u64), 12, &state, reach);
                 assert_eq!(
                     got.iter().map(|g| g.1.0).collect::<Vec<_>>(),

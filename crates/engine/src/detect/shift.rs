@@ -7,18 +7,18 @@
 //! the normal of the smoothed neighbourhood. Nothing here depends on a chunk plan.
 
 use super::clusters;
-use super::sor::{gaussian_threshold, sor_sweep, too_few};
+use super::sor::{gaussian_threshold, sor_exact, sor_sweep, too_few};
 use super::{Detector, Needs, Rule};
 use crate::Slot;
-use crate::engine::PassCx;
+use crate::engine::{HINT_FACTOR, PassCx};
 use crate::graph::{BLOCK, Graph};
 use crate::scratch::{GrowVec, Scratch, ScratchVec};
 use crate::store::{ChunkLimit, plan_chunks};
 use pointsieve_core::Result;
 use pointsieve_core::clusters::ClusterRule;
-use pointsieve_core::detect::{hood_weights, plane_z_scores};
+use pointsieve_core::detect::{hood_weights, plane_z_scores, sor_scores_of};
 use pointsieve_core::normal::pca_normal;
-use pointsieve_core::normal::plane_z;
+use pointsieve_core::normal::{plane_parts, plane_z};
 use pointsieve_core::params::{ShiftKind, ShiftParams, ShiftRule};
 use pointsieve_core::points::dist2;
 use pointsieve_core::run::Cancel;
@@ -387,9 +387,31 @@ pub struct Shift {
     /// The plane rounds' working arrays by slot: each point's 32nd-neighbour distance
     /// from the round that last computed it, and which points to compute.
     plane: Option<(ScratchVec<f64>, ScratchVec<u8>)>,
+    /// True until the first graph sweep ran.
+    first: bool,
+    /// From the first sweep (lists of 32 over the points alive then), by slot: the
+    /// density score (mean distance to the 16 nearest) and an upper bound of the 16th
+    /// distance, for the density test of the first shift pass.
+    pre_density: Option<(ScratchVec<f64>, ScratchVec<f32>)>,
+    /// From the first sweep, by slot: the plane score's parts ([`plane_parts`]) and an
+    /// upper bound of the 32nd distance, for the first plane round.
+    pre_plane: Option<PrePlane>,
     /// Stored points, and where the arrays of each phase come from.
     slots: usize,
     scratch: Scratch,
+}
+
+/// The first sweep's plane parts by slot (see [`Shift::pre_plane`]).
+struct PrePlane {
+    off: ScratchVec<f64>,
+    spread: ScratchVec<f64>,
+    reach: ScratchVec<f32>,
+}
+
+/// `v` rounded up to an f32 (an upper bound kept in 4 bytes).
+fn up32(v: f64) -> f32 {
+    let f = v as f32;
+    if (f as f64) < v { f.next_up() } else { f }
 }
 
 /// Where an adaptive run is.
@@ -433,6 +455,9 @@ impl Shift {
             phase,
             eps: 0.0,
             plane: None,
+            first: true,
+            pre_density: None,
+            pre_plane: None,
             slots,
             scratch: scratch.clone(),
         })
@@ -451,12 +476,109 @@ impl Shift {
         }
     }
 
+    /// The first graph sweep, with lists of 32: the graph takes the first k of each,
+    /// and each list's density score and plane parts are kept ([`Shift::pre_density`],
+    /// [`Shift::pre_plane`]), so that the density test and the first plane round
+    /// compute again only the points that lost one of their nearest since.
+    fn first_sweep(&mut self, cx: &mut PassCx) -> Result<(Moments, u64)> {
+        let n = self.slots;
+        let sc = &self.scratch;
+        let mut dens = sc.alloc::<f64>(n, "density-pre.bin")?;
+        let mut dreach = sc.alloc::<f32>(n, "density-pre-reach.bin")?;
+        let mut off = sc.alloc::<f64>(n, "plane-pre-off.bin")?;
+        let mut spread = sc.alloc::<f64>(n, "plane-pre-spread.bin")?;
+        let mut preach = sc.alloc::<f32>(n, "plane-pre-reach.bin")?;
+        let halo = cx.knn_halo(PLANE_K);
+        cx.plan_for(Needs::Graph { k: PLANE_K });
+        let (d, dr, o, sp, pr) = (
+            dens.as_mut_slice(),
+            dreach.as_mut_slice(),
+            off.as_mut_slice(),
+            spread.as_mut_slice(),
+            preach.as_mut_slice(),
+        );
+        let got = cx.update_graph_wide(
+            halo,
+            PLANE_K,
+            |x, len, nb| {
+                // As `sor_scores` (and `sor_exact`) sum the 16 nearest: in list order.
+                let l16 = len.min(DENSITY_K);
+                let mut sum = 0.0;
+                for t in 0..l16 {
+                    sum += nb(t).0;
+                }
+                let mean = if l16 > 0 { sum / l16 as f64 } else { 0.0 };
+                let r16 = if len >= DENSITY_K {
+                    up32(nb(DENSITY_K - 1).0)
+                } else {
+                    f32::INFINITY
+                };
+                let (a, b) = plane_parts(x, len, |t| nb(t).1);
+                let r32 = if len == PLANE_K {
+                    up32(nb(PLANE_K - 1).0)
+                } else {
+                    f32::INFINITY
+                };
+                (mean, r16, a, b, r32)
+            },
+            |s, (mean, r16, a, b, r32)| {
+                d[s] = mean;
+                dr[s] = r16;
+                o[s] = a;
+                sp[s] = b;
+                pr[s] = r32;
+            },
+        );
+        cx.plan_for(Needs::Graph { k: self.p.k });
+        let got = got?;
+        self.pre_density = Some((dens, dreach));
+        self.pre_plane = Some(PrePlane {
+            off,
+            spread,
+            reach: preach,
+        });
+        Ok(got)
+    }
+
     /// Density outliers of the alive points: mean distance to the 16 nearest above
-    /// its mean + 4σ (one SOR sweep into the score array).
-    fn density(&self, cx: &mut PassCx) -> Result<ScratchVec<Slot>> {
+    /// its mean + 4σ (one SOR sweep into the score array, or, after the first sweep
+    /// kept the scores, a sweep of the points that lost one of their 16 nearest since).
+    fn density(&mut self, cx: &mut PassCx) -> Result<ScratchVec<Slot>> {
         // The pass's reported halo stays the graph sweep's.
         let halo = cx.report.halo;
-        let m = sor_sweep(cx, DENSITY_K)?;
+        let m = match self.pre_density.take() {
+            Some((dens, reach)) => {
+                let mut pick = self.scratch.alloc::<u8>(self.slots, "density-pick.bin")?;
+                cx.alive_slots(pick.as_mut_slice());
+                let (d, score) = (dens.as_slice(), cx.scores_mut());
+                for (s, &p) in pick.as_slice().iter().enumerate() {
+                    if p != 0 {
+                        score[s] = d[s];
+                    }
+                }
+                drop(dens);
+                let bits = cx.removed_bits(1, &self.scratch)?;
+                let r = reach.as_slice();
+                cx.keep_near(bits.as_slice(), |s| r[s] as f64, pick.as_mut_slice());
+                let again = pick.as_slice().iter().filter(|&&p| p != 0).count();
+                cx.log(&format!(
+                    "density: {again} points lost one of their 16 nearest since the first sweep"
+                ));
+                let h = cx.knn_halo(DENSITY_K);
+                let hint = |s: usize| r[s] as f64 * HINT_FACTOR;
+                cx.sweep_some(
+                    h,
+                    Some(pick.as_slice()),
+                    Some(&hint),
+                    None,
+                    |c, idx, select| sor_scores_of(c, idx, DENSITY_K, select),
+                    |store, state, gid, pos, reach| {
+                        (sor_exact(store, state, gid, pos, reach, DENSITY_K), reach)
+                    },
+                )?
+            }
+            None => sor_sweep(cx, DENSITY_K)?,
+        };
         let m = cx.reduce("density", m)?;
         cx.report.halo = halo;
         let t = gaussian_threshold(
@@ -492,31 +614,35 @@ impl Shift {
         // A shard step starts each pass anew (no reach of the round before, and its store
         // holds only the alive points): it computes every alive point, which gives the
         // same scores, as the skip is exact.
-        if round > 0 && !cx.is_shard() {
-            let gone = cx.removed_in(cx.pass() - 1, &self.scratch)?;
-            let gone = gone.as_slice();
-            let axes = cx.store().axes();
-            let at = |q: &Slot| [0, 1, 2].map(|a| axes[a][q.index()]);
+        let pre = if round == 0 {
+            self.pre_plane.take()
+        } else {
+            None
+        };
+        if let Some(pre) = pre {
+            // The first sweep's scores, of the 32 nearest then: kept where none of them
+            // was removed since (the others are computed below).
+            let (o, sp, pr) = (
+                pre.off.as_slice(),
+                pre.spread.as_slice(),
+                pre.reach.as_slice(),
+            );
+            let (r, score) = (reach.as_mut_slice(), cx.scores_mut());
+            for (s, &p) in pick.as_slice().iter().enumerate() {
+                if p != 0 {
+                    score[s] = o[s] / sp[s].max(floor);
+                    r[s] = pr[s] as f64;
+                }
+            }
+            let bits = cx.removed_bits(1, &self.scratch)?;
+            cx.keep_near(bits.as_slice(), |s| pr[s] as f64, pick.as_mut_slice());
+        } else if round > 0 && !cx.is_shard() {
+            let bits = cx.removed_bits(cx.pass() - 1, &self.scratch)?;
             let r = reach.as_slice();
-            pick.as_mut_slice()
-                .par_iter_mut()
-                .enumerate()
-                .with_min_len(4096)
-                .for_each(|(s, p)| {
-                    if *p == 0 {
-                        return;
-                    }
-                    let x = [axes[0][s], axes[1][s], axes[2][s]];
-                    let d = r[s];
-                    let bound = d * d * (1.0 + 1e-9);
-                    let from = gone.partition_point(|q| axes[0][q.index()] < x[0] - d);
-                    let hit = gone[from..]
-                        .iter()
-                        .take_while(|q| axes[0][q.index()] <= x[0] + d)
-                        .any(|q| dist2(x, at(q)) <= bound);
-                    *p = hit as u8;
-                });
+            cx.keep_near(bits.as_slice(), |s| r[s], pick.as_mut_slice());
         }
+        let again = pick.as_slice().iter().filter(|&&p| p != 0).count();
+        cx.log(&format!("plane round {round}: {again} points to compute"));
         let halo = cx.knn_halo(k);
         cx.report.halo = halo;
         // Chunks keep every core point's 32-NN list: plan them for that (planned for
@@ -525,6 +651,7 @@ impl Shift {
         let m = cx.sweep_some(
             halo,
             Some(pick.as_slice()),
+            None,
             Some(reach.as_mut_slice()),
             |c, idx, select| plane_z_scores(c, idx, k, floor, select),
             |store, state, gid, pos, reach| {
@@ -661,8 +788,15 @@ impl Detector for Shift {
         let halo = cx.knn_halo(k);
         cx.report.halo = halo;
         // Bring the graph up to date (ε from its k-th distances), then the method over
-        // the whole graph.
-        let (m1, queries) = cx.update_graph(halo)?;
+        // the whole graph. The adaptive rule's first sweep also keeps what its density
+        // test and first plane round need (a shard step's detector lives for one pass).
+        let fuse = self.first && self.adaptive() && !cx.smooth_only() && !cx.is_shard();
+        self.first = false;
+        let (m1, queries) = if fuse {
+            self.first_sweep(cx)?
+        } else {
+            cx.update_graph(halo)?
+        };
         // ε: the mean k-th distance, exact once each list is.
         let m1 = cx.reduce_graph("eps", m1, 0)?;
         cx.report.knn_queries = queries;

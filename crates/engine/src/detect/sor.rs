@@ -63,11 +63,22 @@ pub(crate) fn sor_sweep(cx: &mut PassCx, k: usize) -> Result<Moments> {
     cx.sweep(
         halo,
         |c, idx| sor_scores(c, idx, k),
-        |store, state, gid, pos, reach| {
-            let nn = store.knn_exact(pos, gid, k, state, reach);
-            nn.iter().map(|c| c.0.sqrt()).sum::<f64>() / nn.len().max(1) as f64
-        },
+        |store, state, gid, pos, reach| sor_exact(store, state, gid, pos, reach, k),
     )
+}
+
+/// The SOR score of one point by an exact search (`reach`: a bound of its k-th
+/// distance, or infinity).
+pub(crate) fn sor_exact(
+    store: &crate::Store,
+    state: &[pointsieve_core::ids::PointState],
+    gid: pointsieve_core::ids::PointId,
+    pos: [f64; 3],
+    reach: f64,
+    k: usize,
+) -> f64 {
+    let nn = store.knn_exact(pos, gid, k, state, reach);
+    nn.iter().map(|c| c.0.sqrt()).sum::<f64>() / nn.len().max(1) as f64
 }
 
 /// The warning of a pass with too few points for k-NN.
