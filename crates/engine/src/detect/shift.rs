@@ -488,8 +488,10 @@ impl Shift {
         let mut off = sc.alloc::<f64>(n, "plane-pre-off.bin")?;
         let mut spread = sc.alloc::<f64>(n, "plane-pre-spread.bin")?;
         let mut preach = sc.alloc::<f32>(n, "plane-pre-reach.bin")?;
+        // The lists are folded as they are found (the graph's first k and a summary
+        // kept, not 32 of them), so the graph's chunk plan holds; the halo is the 32
+        // nearest's, or most lists would need an exact search.
         let halo = cx.knn_halo(PLANE_K);
-        cx.plan_for(Needs::Graph { k: PLANE_K });
         let (d, dr, o, sp, pr) = (
             dens.as_mut_slice(),
             dreach.as_mut_slice(),
@@ -529,7 +531,6 @@ impl Shift {
                 pr[s] = r32;
             },
         );
-        cx.plan_for(Needs::Graph { k: self.p.k });
         let got = got?;
         self.pre_density = Some((dens, dreach));
         self.pre_plane = Some(PrePlane {
