@@ -928,15 +928,16 @@ impl PassCx<'_> {
 
     /// [`PassCx::update_graph`] with lists of `wide` neighbours (if more than the
     /// graph's k): the graph keeps the first k of each (the k nearest, as the first k
-    /// of an exact list ordered by (distance, id) are), and `summary(position, length,
-    /// neighbour)` of each whole list (`neighbour(t)`: the t-th neighbour's distance and
-    /// position) goes to `sink(slot, value)`, so that one sweep serves the tests that
-    /// need more neighbours than the graph. With `wide` 0 no summary is made.
+    /// of an exact list ordered by (distance, id) are), and `summary(position,
+    /// distances, positions)` of each whole list (its neighbours' distances and
+    /// positions, nearest first) goes to `sink(slot, value)`, so that one sweep serves
+    /// the tests that need more neighbours than the graph. With `wide` 0 no summary is
+    /// made.
     pub fn update_graph_wide<T: Send>(
         &mut self,
         halo: f64,
         wide: usize,
-        summary: impl Fn([f64; 3], usize, &dyn Fn(usize) -> (f64, [f64; 3])) -> T + Sync,
+        summary: impl Fn([f64; 3], &[f64], &[[f64; 3]]) -> T + Sync,
         mut sink: impl FnMut(usize, T),
     ) -> Result<(Moments, u64)> {
         let full_plan = self.plan(halo);
@@ -971,8 +972,11 @@ impl PassCx<'_> {
                 _ => f64::INFINITY,
             };
             let nn = store.knn_exact(at(s), ids.get(s), kq, state, guess);
-            let t = summarise
-                .then(|| summary(at(s), nn.len(), &|t| (nn[t].0.sqrt(), at(nn[t].2.index()))));
+            let t = summarise.then(|| {
+                let d: Vec<f64> = nn.iter().map(|e| e.0.sqrt()).collect();
+                let p: Vec<[f64; 3]> = nn.iter().map(|e| at(e.2.index())).collect();
+                summary(at(s), &d, &p)
+            });
             (nn.iter().take(k).map(|e| e.2).collect(), t)
         };
         if direct && n_stale.saturating_mul(DIRECT_FRACTION) <= alive_n {
@@ -1018,14 +1022,19 @@ impl PassCx<'_> {
                         .collect();
                     // Per task: (point, its first k neighbours' slots, its summary) of the
                     // certified lists; (point, bound of its k-th distance) of the others.
-                    type Acc<T> = (Vec<(u32, Option<T>)>, Vec<Slot>, Vec<(u32, f64)>);
+                    type Acc<T> = (
+                        Vec<(u32, Option<T>)>,
+                        Vec<Slot>,
+                        Vec<(u32, f64)>,
+                        (Vec<f64>, Vec<[f64; 3]>),
+                    );
                     let tasks: Vec<Acc<T>> = knn_fold(
                         c,
                         idx,
                         kq,
                         &select,
-                        || (Vec::new(), Vec::new(), Vec::new()),
-                        |(good, rows, bad): &mut Acc<T>, i, list, certified| {
+                        || (Vec::new(), Vec::new(), Vec::new(), (Vec::new(), Vec::new())),
+                        |(good, rows, bad, (d, p)): &mut Acc<T>, i, list, certified| {
                             if !certified {
                                 let reach = if list.len() == kq {
                                     list[kq - 1].0.sqrt()
@@ -1036,9 +1045,11 @@ impl PassCx<'_> {
                                 return;
                             }
                             let t = summarise.then(|| {
-                                summary(c.pos(i), list.len(), &|t| {
-                                    (list[t].0.sqrt(), c.pos(list[t].2 as usize))
-                                })
+                                d.clear();
+                                p.clear();
+                                d.extend(list.iter().map(|e| e.0.sqrt()));
+                                p.extend(list.iter().map(|e| c.pos(e.2 as usize)));
+                                summary(c.pos(i), d, p)
                             });
                             good.push((i as u32, t));
                             let l = list.len().min(k);
@@ -1047,7 +1058,7 @@ impl PassCx<'_> {
                         },
                     );
                     let mut bad = Vec::new();
-                    for (good, rows, b) in tasks {
+                    for (good, rows, b, _) in tasks {
                         for ((i, t), row) in good.into_iter().zip(rows.chunks(k.max(1))) {
                             let s = c.slot[i as usize].index();
                             graph.set(s, row.iter().copied().take_while(|&j| j != Slot::NONE));
@@ -1064,9 +1075,9 @@ impl PassCx<'_> {
                             let i = i as usize;
                             let nn = store.knn_exact(c.pos(i), c.id[i], kq, state, reach);
                             let t = summarise.then(|| {
-                                summary(c.pos(i), nn.len(), &|t| {
-                                    (nn[t].0.sqrt(), at(nn[t].2.index()))
-                                })
+                                let d: Vec<f64> = nn.iter().map(|e| e.0.sqrt()).collect();
+                                let p: Vec<[f64; 3]> = nn.iter().map(|e| at(e.2.index())).collect();
+                                summary(c.pos(i), &d, &p)
                             });
                             (nn.iter().take(k).map(|e| e.2).collect(), t)
                         })

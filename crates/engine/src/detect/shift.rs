@@ -90,6 +90,10 @@ pub struct RegionStats {
     pub regions: usize,
     /// Local points (core plus its 2N + 1 hops), summed over the regions.
     pub loaded: u64,
+    /// Seconds spent finding the closures, smoothing, and computing the shifts.
+    pub seconds: [f64; 3],
+    /// Neighbourhood entries of the smoothed points, summed over the regions.
+    pub entries: u64,
 }
 
 /// Bytes a region's buffers take per local point with lists of `k`: slot, neighbours,
@@ -147,6 +151,7 @@ impl ShiftWork {
         for runs in regions {
             // A region of millions of points takes seconds: a cancelled run stops here.
             cancel.check()?;
+            let t0 = std::time::Instant::now();
             let local = self.local.as_mut().expect("allocated above").as_mut_slice();
             let core = self.r.gather(
                 runs,
@@ -159,8 +164,18 @@ impl ShiftWork {
                 &self.scratch,
             )?;
             stats.loaded += self.r.slots.len() as u64;
+            let hooded = self.r.ends[self.r.ends.len() - 2];
+            stats.entries += self.r.size.as_slice()[..hooded]
+                .iter()
+                .map(|&m| m as u64)
+                .sum::<u64>();
+            let t1 = std::time::Instant::now();
             self.r.smooth(&factors, cancel)?;
+            let t2 = std::time::Instant::now();
             self.r.shifts(core, orig, p.shift, out, &self.scratch)?;
+            stats.seconds[0] += (t1 - t0).as_secs_f64();
+            stats.seconds[1] += (t2 - t1).as_secs_f64();
+            stats.seconds[2] += t2.elapsed().as_secs_f64();
             if let Some(sm) = self.smoothed.as_mut() {
                 let r = &self.r;
                 for a in 0..3 {
@@ -502,22 +517,23 @@ impl Shift {
         let got = cx.update_graph_wide(
             halo,
             PLANE_K,
-            |x, len, nb| {
+            |x, dist, pos| {
+                let len = dist.len();
                 // As `sor_scores` (and `sor_exact`) sum the 16 nearest: in list order.
                 let l16 = len.min(DENSITY_K);
                 let mut sum = 0.0;
-                for t in 0..l16 {
-                    sum += nb(t).0;
+                for &d in &dist[..l16] {
+                    sum += d;
                 }
                 let mean = if l16 > 0 { sum / l16 as f64 } else { 0.0 };
                 let r16 = if len >= DENSITY_K {
-                    up32(nb(DENSITY_K - 1).0)
+                    up32(dist[DENSITY_K - 1])
                 } else {
                     f32::INFINITY
                 };
-                let (a, b) = plane_parts(x, len, |t| nb(t).1);
+                let (a, b) = plane_parts(x, len, |t| pos[t]);
                 let r32 = if len == PLANE_K {
-                    up32(nb(PLANE_K - 1).0)
+                    up32(dist[PLANE_K - 1])
                 } else {
                     f32::INFINITY
                 };
@@ -856,10 +872,15 @@ impl Detector for Shift {
         cx.report.regions = stats.regions;
         cx.report.region_loaded = stats.loaded;
         cx.log(&format!(
-            "shifts of {alive} points in {} region(s), loaded/alive {:.2} ({:.1} s)",
+            "shifts of {alive} points in {} region(s), loaded/alive {:.2} ({:.1} s: closure \
+             {:.1}, smoothing {:.1}, shifts {:.1}; {:.2} neighbours a hood)",
             stats.regions,
             stats.loaded as f64 / alive.max(1) as f64,
-            tr.elapsed().as_secs_f64()
+            tr.elapsed().as_secs_f64(),
+            stats.seconds[0],
+            stats.seconds[1],
+            stats.seconds[2],
+            stats.entries as f64 / stats.loaded.max(1) as f64,
         ));
         let m2 = cx.reduce_graph("shift-scores", m2, self.p.steps() + 1)?;
         let (mean, sd) = (m2.mean(cx.fp()), m2.std_dev(cx.fp()));
