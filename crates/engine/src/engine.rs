@@ -743,16 +743,11 @@ impl PassCx<'_> {
         let picked = |s: usize| pick.is_none_or(|p| p[s] != 0);
         let (store, state) = (self.store, self.state);
         if let Some(p) = pick
-            && self.shard.is_none()
+            && let Some(n_pick) = self.direct_count(p)
         {
             let ids = store.ids();
             let wanted = |s: usize| p[s] != 0 && state[ids.get(s).index()].is_alive();
-            let n_pick = (0..p.len())
-                .into_par_iter()
-                .with_min_len(4096)
-                .filter(|&s| wanted(s))
-                .count() as u64;
-            if n_pick.saturating_mul(DIRECT_FRACTION) <= self.report.alive {
+            {
                 // Few points (they sit everywhere): exact searches straight in the
                 // store, without loading the chunks. The same values.
                 let axes = store.axes();
@@ -837,6 +832,26 @@ impl PassCx<'_> {
         )?;
         self.resolved += resolved;
         Ok(self.score_moments_alive())
+    }
+
+    /// The number of alive `pick`ed points if [`PassCx::sweep_some`] computes them by
+    /// exact searches alone (few of them, outside a shard), else `None`.
+    fn direct_count(&self, pick: &[u8]) -> Option<u64> {
+        if self.shard.is_some() {
+            return None;
+        }
+        let (ids, state) = (self.store.ids(), self.state);
+        let n_pick = (0..pick.len())
+            .into_par_iter()
+            .with_min_len(4096)
+            .filter(|&s| pick[s] != 0 && state[ids.get(s).index()].is_alive())
+            .count() as u64;
+        (n_pick.saturating_mul(DIRECT_FRACTION) <= self.report.alive).then_some(n_pick)
+    }
+
+    /// True if [`PassCx::sweep_some`] with `pick` would load no chunk (its halo unused).
+    pub fn goes_direct(&self, pick: &[u8]) -> bool {
+        self.direct_count(pick).is_some()
     }
 
     /// The exact moments of the alive (and owned) slots' scores.
@@ -1396,5 +1411,53 @@ mod tests {
             assert!(removed > 0, "{params:?}: nothing removed");
             assert!(narrow == wide, "{params:?}: narrow and wide ids differ");
         }
+    }
+
+    /// `near_bits` says whether a marked point lies within a reach, as a brute-force
+    /// scan does (a conservative yes only when the reach spans too many cells).
+    #[test]
+    fn near_bits_finds_exactly_the_marked_points_within_reach() {
+        let pts = cloud(3000);
+        let state = vec![PointState::ALIVE; pts.len()];
+        let store = Store::build(
+            crate::store::Grid::new([40.0, 40.0, 5.0], 300),
+            pts.len(),
+            |g| pts[g],
+            &state,
+            &Scratch::heap(),
+        )
+        .unwrap();
+        let n = store.len();
+        let axes = store.axes();
+        let at = |s: usize| [axes[0][s], axes[1][s], axes[2][s]];
+        let mut bits = vec![0u64; n.div_ceil(64)];
+        for s in (0..n).filter(|s| s % 37 == 5) {
+            bits[s / 64] |= 1 << (s % 64);
+        }
+        let mut r = crate::test_rng(7);
+        let (mut yes, mut no) = (0, 0);
+        for s in (0..n).step_by(7) {
+            let d = r() * 2.5;
+            let want =
+                (0..n).any(|t| is_set(&bits, t) && dist2(at(s), at(t)) <= d * d * (1.0 + 1e-9));
+            assert_eq!(
+                near_bits(&store, &bits, at(s), d),
+                want,
+                "slot {s}, reach {d}"
+            );
+            if want { yes += 1 } else { no += 1 }
+        }
+        assert!(yes > 20 && no > 20, "{yes} near, {no} not");
+        // A marked point exactly at the reach counts; an infinite reach is a yes.
+        let t = (0..n).find(|&t| is_set(&bits, t)).unwrap();
+        let s = (t + 1..n).find(|&s| !is_set(&bits, s)).unwrap();
+        let d = dist2(at(s), at(t)).sqrt();
+        assert!(near_bits(&store, &bits, at(s), d));
+        assert!(near_bits(
+            &store,
+            &vec![0; bits.len()],
+            at(s),
+            f64::INFINITY
+        ));
     }
 }

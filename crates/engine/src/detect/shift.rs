@@ -581,7 +581,11 @@ impl Shift {
                 cx.log(&format!(
                     "density: {again} points lost one of their 16 nearest since the first sweep"
                 ));
-                let h = cx.knn_halo(DENSITY_K);
+                let h = if cx.goes_direct(pick.as_slice()) {
+                    0.0
+                } else {
+                    cx.knn_halo(DENSITY_K)
+                };
                 let hint = |s: usize| r[s] as f64 * HINT_FACTOR;
                 cx.sweep_some(
                     h,
@@ -660,7 +664,12 @@ impl Shift {
         }
         let again = pick.as_slice().iter().filter(|&&p| p != 0).count();
         cx.log(&format!("plane round {round}: {again} points to compute"));
-        let halo = cx.knn_halo(k);
+        // No halo (reported as 0) when the points are computed by exact searches alone.
+        let halo = if cx.goes_direct(pick.as_slice()) {
+            0.0
+        } else {
+            cx.knn_halo(k)
+        };
         cx.report.halo = halo;
         // Chunks keep every core point's 32-NN list: plan them for that (planned for
         // the graph's k = 10, the default peaked at 88 MB of heap under 64 MiB).
