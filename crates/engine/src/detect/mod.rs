@@ -66,7 +66,7 @@ pub trait Detector {
     /// The most passes it may run (the engine's loop bound).
     fn max_passes(&self) -> usize;
     /// Told how many points its last pass removed; returns whether to run another.
-    /// By default a pass that removes nothing ends the run, as SPEC §1 says.
+    /// By default a pass that removes nothing ends the run, as the method says (`docs/method.md` §1).
     fn judged(&mut self, removed: u64) -> bool {
         removed > 0
     }
