@@ -280,18 +280,22 @@ impl OutputPlan {
             let paths: Vec<PathBuf> = inputs
                 .iter()
                 .map(|i| {
-                    let name = if i.is_stdin() {
-                        STDIN_OUTPUT.to_string()
+                    // The name as the file system has it: a non-UTF-8 name stays itself.
+                    let name: std::ffi::OsString = if i.is_stdin() {
+                        STDIN_OUTPUT.into()
                     } else {
-                        i.path
-                            .file_name()
-                            .unwrap_or_default()
-                            .to_string_lossy()
-                            .into_owned()
+                        i.path.file_name().unwrap_or_default().to_os_string()
                     };
                     match format {
                         // --format: the input's stem with the format's ending.
-                        Some(k) => out.join(format!("{}{}", Kind::stem(&name), k.suffix())),
+                        Some(k) => {
+                            let mut stem: std::ffi::OsString = match name.to_str() {
+                                Some(s) => Kind::stem(s).into(),
+                                None => Path::new(&name).file_stem().unwrap_or_default().into(),
+                            };
+                            stem.push(k.suffix());
+                            out.join(stem)
+                        }
                         None => out.join(name),
                     }
                 })
@@ -325,6 +329,17 @@ impl OutputPlan {
                     "{}: --mode withheld needs LAS/LAZ output (PLY has no withheld flag)",
                     p.display()
                 )));
+            }
+            if to_stdout {
+                // `-o -` is staged in the temporary folder: say that folder, not a file
+                // the user never gave.
+                let tmp = crate::plan::parent_of(p);
+                if !tmp.is_dir() {
+                    return Err(refuse(format!(
+                        "-o -: the temporary folder {} (TMPDIR) does not exist; standard output is staged there",
+                        tmp.display()
+                    )));
+                }
             }
             check_target(p, "output")?;
         }

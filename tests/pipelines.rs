@@ -711,3 +711,31 @@ fn planning_a_vpc_of_thousands_of_tiles_is_not_quadratic() {
     assert_eq!(status.code(), Some(2), "{err}");
     assert!(err.contains("t0000.las"), "{err}");
 }
+
+/// Regression: with a missing TMPDIR, `-o -` was refused as a missing output folder naming
+/// `pointsieve-stdout-PID.las`, a file the user never gave.
+#[test]
+fn a_missing_tmpdir_is_named_as_such() {
+    let t = TempDir::new("no-tmpdir");
+    let input = synth(&t, "plane", 1500, 8);
+    let o = bin()
+        .args([
+            "denoise",
+            input.to_str().unwrap(),
+            "-o",
+            "-",
+            "--method",
+            "sor",
+        ])
+        .env("TMPDIR", t.join("missing"))
+        .stdout(Stdio::piped())
+        .output()
+        .unwrap();
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{e}");
+    assert!(
+        e.contains("temporary folder") && e.contains("TMPDIR"),
+        "{e}"
+    );
+    assert!(!e.contains("pointsieve-stdout"), "{e}");
+}

@@ -547,3 +547,29 @@ fn bad_map_targets_are_refused() {
         &t.0,
     );
 }
+
+/// Regression: with `-o DIR` a non-UTF-8 input name was written lossily (U+FFFD for the
+/// byte), a file the user never named.
+#[test]
+fn non_utf8_input_names_are_kept_in_an_output_folder() {
+    use std::os::unix::ffi::OsStrExt;
+    let t = TempDir::new("non-utf8");
+    let a = synth(&t, "plane", 1500, 1);
+    let odd = t.0.join(std::ffi::OsStr::from_bytes(b"tile\xFF.las"));
+    std::fs::rename(&a, &odd).unwrap();
+    let b = synth(&t, "plane", 1500, 2);
+    let out = t.join("out");
+    std::fs::create_dir_all(&out).unwrap();
+    let o = bin()
+        .arg("denoise")
+        .arg(&odd)
+        .arg(&b)
+        .args(["-o", out.to_str().unwrap(), "--method", "sor", "-q"])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(
+        out.join(std::ffi::OsStr::from_bytes(b"tile\xFF.las"))
+            .exists()
+    );
+}
