@@ -3,6 +3,7 @@
 
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use pointsieve::config::{self, Config, Mode, Output, ShiftKind, Smoother};
+use pointsieve::options;
 use std::path::PathBuf;
 
 /// Removes noise and outliers from large point clouds (LAS/LAZ/PLY), with bounded memory.
@@ -151,7 +152,8 @@ pub enum ModeArg {
     Smooth,
 }
 
-/// `pointsieve denoise`.
+/// `pointsieve denoise`. The options' help lines and defaults are the option table's
+/// (`pointsieve::options`), which the Python module and docs/cli.md follow too.
 #[derive(Debug, Args)]
 pub struct DenoiseArgs {
     /// Input LAS, LAZ or PLY files, recognised by their first bytes (several tiles form one cloud); a .vpc virtual point cloud stands for its tiles; - reads LAS/LAZ from standard input (once).
@@ -160,99 +162,67 @@ pub struct DenoiseArgs {
     /// Output file (one input) or existing folder (several inputs): .las, .laz, .copc.laz (COPC) or .ply (the format follows the extension); - for LAS on stdout.
     #[arg(short, long)]
     pub output: PathBuf,
-    /// With -o DIR: write every output in this format, named after its input (tile.laz → DIR/tile.copc.laz) [default: each output keeps its input's file name and format].
-    #[arg(long, value_enum)]
+    #[arg(long, help = options::help("format"), value_enum)]
     pub format: Option<FormatArg>,
-    /// Detector: the shift score (judged by the adaptive rule unless --threshold paper), statistical (sor) or radius outlier removal.
-    #[arg(long, value_enum, default_value = "shift")]
+    #[arg(long, help = options::help("method"), value_enum, default_value = options::default("method"))]
     pub method: MethodArg,
-    /// Neighbours per point (1..=1000) [shift, sor; default: 10].
-    #[arg(long)]
+    #[arg(long, help = options::help("k"))]
     pub k: Option<usize>,
-    /// λ of the λ/μ smoother (0 < λ < 1) [shift; default: 0.5].
-    #[arg(long, allow_negative_numbers = true)]
+    #[arg(long, help = options::help("lambda"), allow_negative_numbers = true)]
     pub lambda: Option<f64>,
-    /// μ of the λ/μ smoother (-1 < μ < -λ) [shift; default: -0.53].
-    #[arg(long, allow_negative_numbers = true)]
+    #[arg(long, help = options::help("mu"), allow_negative_numbers = true)]
     pub mu: Option<f64>,
-    /// Smoothing iterations N [shift; default: 10].
-    #[arg(long)]
+    #[arg(long, help = options::help("iterations"))]
     pub iterations: Option<usize>,
-    /// Threshold coefficient c: remove scores above m + c·σ (> 0) [shift, sor; default: 3 for the adaptive shift rule, 2 for --threshold paper and sor].
-    #[arg(long, allow_negative_numbers = true)]
+    #[arg(long, help = options::help("sigma"), allow_negative_numbers = true)]
     pub sigma: Option<f64>,
-    /// How the shift method judges its scores: adaptive (cluster pass, then T = max(m + c·σ, a·ε)) or paper (the paper's rule, docs/method.md §1: T = m + c·σ) [shift; default: adaptive].
-    #[arg(long, value_enum)]
+    #[arg(long, help = options::help("threshold"), value_enum)]
     pub threshold: Option<ThresholdArg>,
-    /// The ε floor a of the adaptive rule: no shift below a·ε is judged noise [shift, adaptive; default: 0.8].
-    #[arg(long, allow_negative_numbers = true)]
+    #[arg(long, help = options::help("eps-floor"), allow_negative_numbers = true)]
     pub eps_floor: Option<f64>,
-    /// The cluster pass of the adaptive rule: small detached blobs of the mutual k-NN graph removed whole [shift, adaptive; default: on].
-    #[arg(long, value_enum)]
+    #[arg(long, help = options::help("clusters"), value_enum)]
     pub clusters: Option<OnOff>,
-    /// Maximum passes; stops early when a pass removes nothing [default: 3 for shift; 1 for sor and radius, as PCL, Open3D and PDAL run them].
-    #[arg(long)]
+    #[arg(long, help = options::help("passes"))]
     pub passes: Option<usize>,
-    /// Shift measure: along the PCA normal, or the full displacement [shift; default: normal].
-    #[arg(long, value_enum)]
+    #[arg(long, help = options::help("shift"), value_enum)]
     pub shift: Option<ShiftArg>,
-    /// Low-pass smoother [shift; default: taubin].
-    #[arg(long, value_enum)]
+    #[arg(long, help = options::help("smoother"), value_enum)]
     pub smoother: Option<SmootherArg>,
-    /// Radius R [radius; default: 1].
-    #[arg(long, allow_negative_numbers = true)]
+    #[arg(long, help = options::help("radius"), allow_negative_numbers = true)]
     pub radius: Option<f64>,
-    /// Minimum neighbours M within R [radius; default: 2].
-    #[arg(long)]
+    #[arg(long, help = options::help("min-neighbours"))]
     pub min_neighbours: Option<usize>,
-    /// Classes that take no part, e.g. 2,7,18.
-    #[arg(long, value_delimiter = ',')]
+    #[arg(long, help = options::help("ignore-class"), value_delimiter = ',')]
     pub ignore_class: Vec<u8>,
-    /// Let points flagged withheld take part.
-    #[arg(long)]
+    #[arg(long, help = options::help("include-withheld"))]
     pub include_withheld: bool,
-    /// Output mode.
-    #[arg(long, value_enum, default_value = "remove")]
+    #[arg(long, help = options::help("mode"), value_enum, default_value = options::default("mode"))]
     pub mode: ModeArg,
-    /// Class for removed points in classify mode (7 low noise; 18 high noise needs formats 6-10).
-    #[arg(long, default_value_t = 7)]
+    #[arg(long, help = options::help("class"), default_value = options::default("class"))]
     pub class: u8,
-    /// Classes that label true noise: prints precision, recall and F1 of the removed points.
-    #[arg(long, value_delimiter = ',')]
+    #[arg(long, help = options::help("truth-class"), value_delimiter = ',')]
     pub truth_class: Vec<u8>,
-    /// Worker threads (0: all cores).
-    #[arg(long, default_value_t = 0)]
+    #[arg(long, help = options::help("threads"), default_value = options::default("threads"))]
     pub threads: usize,
-    /// Memory budget for the heap, e.g. 512MiB, 2GiB [default: 64MiB; more is barely faster].
-    #[arg(long, value_parser = config::parse_size)]
+    #[arg(long, help = options::help("memory"), value_parser = config::parse_size)]
     pub memory: Option<u64>,
-    /// Core points per chunk (overrides what --memory implies).
-    #[arg(long)]
+    #[arg(long, help = options::help("chunk-points"))]
     pub chunk_points: Option<usize>,
-    /// Write a JSON report.
-    #[arg(long)]
+    #[arg(long, help = options::help("report"))]
     pub report: Option<PathBuf>,
-    /// Draw the score histogram of each pass, with the fitted Gaussian and the threshold (SVG).
-    #[arg(long)]
+    #[arg(long, help = options::help("plot"))]
     pub plot: Option<PathBuf>,
-    /// Draw a map of what was removed: plan and side view, removed points coloured by pass (.png or .svg).
-    #[arg(long)]
+    #[arg(long, help = options::help("map"))]
     pub map: Option<PathBuf>,
-    /// No progress or summary on stderr.
-    #[arg(long, short, conflicts_with = "verbose")]
+    #[arg(long, help = options::help("quiet"), short, conflicts_with = "verbose")]
     pub quiet: bool,
-    /// One line on stderr as each step ends (read, bin, each sweep, the shift regions,
-    /// each pass), with the seconds since the start: kept in logs, unlike the bars.
-    #[arg(long, short)]
+    #[arg(long, help = options::help("verbose"), short)]
     pub verbose: bool,
-    /// PLY to LAS/LAZ: write even when the LAS grid rounds coordinates by more than the input's own precision.
-    #[arg(long)]
+    #[arg(long, help = options::help("allow-precision-loss"))]
     pub allow_precision_loss: bool,
-    /// PLY to LAS/LAZ/COPC: the coordinate step (scale) of the LAS written, e.g. 0.001 for millimetres; its rounding is taken as asked (reported, not refused) [default: the finest power of ten that fits the data, refused if it rounds by more than the input's own precision]
-    #[arg(long, value_name = "STEP")]
+    #[arg(long, help = options::help("las-scale"), value_name = "STEP")]
     pub las_scale: Option<f64>,
-    /// Merge inputs whose coordinate reference systems differ (no reprojection is done).
-    #[arg(long)]
+    #[arg(long, help = options::help("allow-mixed-crs"))]
     pub allow_mixed_crs: bool,
 }
 

@@ -23,6 +23,7 @@ pub mod config;
 pub mod info;
 pub mod map;
 pub mod memory;
+pub mod options;
 mod pipeline;
 pub mod plan;
 pub mod report;

@@ -5,6 +5,7 @@
 
 use numpy::{PyArray1, PyReadonlyArray1, PyReadonlyArray2, PyUntypedArrayMethods};
 use pointsieve::config::{self, Config, MethodName, MethodOptions, Mode, ShiftKind, Smoother};
+use pointsieve::options;
 use pointsieve::memory::{PointsRun, denoise_points};
 use pointsieve::{Cancel, Error, RunContext};
 use pyo3::create_exception;
@@ -29,15 +30,6 @@ fn config_err(msg: String) -> PyErr {
     PointsieveError::new_err(keywords(&msg))
 }
 
-/// Flags that take no value: in Python they are `name=True`.
-const SWITCHES: &[&str] = &[
-    "allow-mixed-crs",
-    "allow-precision-loss",
-    "include-withheld",
-    "quiet",
-    "verbose",
-];
-
 /// A message of the shared configuration code with each CLI flag spelled as the Python
 /// keyword that sets it (`--allow-mixed-crs` → `allow_mixed_crs=True`, `--k` → `k`,
 /// `--lambda` → `lambda_`), so that a Python user is told what to type.
@@ -56,14 +48,11 @@ fn keywords(msg: &str) -> String {
             continue;
         }
         out.push_str(&rest[..i]);
-        let mut kw = name.replace('-', "_");
-        if kw == "lambda" || kw == "class" {
-            kw.push('_');
-        }
-        out.push_str(&kw);
+        let opt = options::OPTIONS.iter().find(|o| o.name == name);
+        out.push_str(&opt.map_or_else(|| name.replace('-', "_"), |o| o.keyword()));
         rest = &rest[i + 2 + name.len()..];
         // A switch named in prose ("or --allow-mixed-crs to merge") is set with =True.
-        if SWITCHES.contains(&name) && !rest.starts_with(':') {
+        if opt.is_some_and(|o| o.value.is_none()) && !rest.starts_with(':') {
             out.push_str("=True");
         }
     }
@@ -71,29 +60,79 @@ fn keywords(msg: &str) -> String {
     out
 }
 
-/// The keyword options, taken one by one; what is left at the end is refused.
-struct Options<'py> {
-    dict: Option<Bound<'py, PyDict>>,
-    used: Vec<String>,
+/// Which function's keywords: the option table's `points` or `files` front.
+#[derive(Clone, Copy)]
+enum Function {
+    /// `denoise` (coordinates in memory).
+    Denoise,
+    /// `denoise_files`.
+    DenoiseFiles,
 }
 
-impl<'py> Options<'py> {
-    fn new(dict: Option<&Bound<'py, PyDict>>) -> Options<'py> {
-        Options {
-            dict: dict.cloned(),
-            used: Vec::new(),
+impl Function {
+    fn name(self) -> &'static str {
+        match self {
+            Function::Denoise => "denoise",
+            Function::DenoiseFiles => "denoise_files",
         }
     }
 
-    /// The value of `key` (or of its alias, such as `lambda_` for `lambda`); `None` as a
-    /// value is "not given".
-    fn get(&mut self, keys: &[&str]) -> PyResult<Option<Bound<'py, PyAny>>> {
+    /// Whether the table gives this function the option.
+    fn takes(self, o: &options::Opt) -> bool {
+        match self {
+            Function::Denoise => o.fronts.points,
+            Function::DenoiseFiles => o.fronts.files,
+        }
+    }
+
+    /// The options of the table this function takes, by their keyword.
+    fn keywords(self) -> Vec<String> {
+        options::OPTIONS
+            .iter()
+            .filter(|o| self.takes(o))
+            .map(|o| o.keyword())
+            .collect()
+    }
+}
+
+/// The keyword options, taken one by one (each an option of the table that the function
+/// takes); what is left at the end is refused.
+struct Options<'py> {
+    dict: Option<Bound<'py, PyDict>>,
+    function: Function,
+    /// The keywords looked at, aliases included.
+    used: Vec<String>,
+    /// The options of the table read.
+    read: Vec<String>,
+}
+
+impl<'py> Options<'py> {
+    fn new(dict: Option<&Bound<'py, PyDict>>, function: Function) -> Options<'py> {
+        Options {
+            dict: dict.cloned(),
+            function,
+            used: Vec::new(),
+            read: Vec::new(),
+        }
+    }
+
+    /// The value of the option `name` of the table (given as its keyword, or its alias
+    /// such as `lambda` for `lambda_`); `None` as a value is "not given".
+    fn get(&mut self, name: &str) -> PyResult<Option<Bound<'py, PyAny>>> {
+        let opt = options::get(name);
+        debug_assert!(
+            self.function.takes(opt),
+            "{name} is not a keyword of {} in the option table",
+            self.function.name()
+        );
+        self.read.push(name.to_string());
+        let keys = opt.keywords();
         let Some(d) = &self.dict else {
             return Ok(None);
         };
         let mut found = None;
-        for k in keys {
-            self.used.push((*k).to_string());
+        for k in &keys {
+            self.used.push(k.clone());
             if let Some(v) = d.get_item(k)? {
                 if found.is_some() {
                     return Err(PyTypeError::new_err(format!(
@@ -108,63 +147,68 @@ impl<'py> Options<'py> {
         Ok(found.filter(|v| !v.is_none()))
     }
 
-    /// The CLI's flag for an option name.
-    fn flag(key: &str) -> String {
-        format!("--{}", key.trim_end_matches('_').replace('_', "-"))
+    /// The CLI's flag for an option of the table.
+    fn flag(name: &str) -> String {
+        options::get(name).flag()
+    }
+
+    /// clap's value name for an option of the table (`--eps-floor <EPS_FLOOR>`).
+    fn metavar(name: &str) -> String {
+        name.replace('-', "_").to_ascii_uppercase()
     }
 
     /// clap's wording for a value it cannot parse.
-    fn invalid(key: &str, v: &Bound<'py, PyAny>, why: &str) -> PyErr {
+    fn invalid(name: &str, v: &Bound<'py, PyAny>, why: &str) -> PyErr {
         let shown = v
             .str()
             .map(|s| s.to_string())
             .unwrap_or_else(|_| "?".into());
         config_err(format!(
             "invalid value '{shown}' for '{} <{}>': {why}",
-            Self::flag(key),
-            key.trim_end_matches('_').to_ascii_uppercase()
+            Self::flag(name),
+            Self::metavar(name)
         ))
     }
 
-    fn usize(&mut self, keys: &[&str]) -> PyResult<Option<usize>> {
-        let Some(v) = self.get(keys)? else {
+    fn usize(&mut self, name: &str) -> PyResult<Option<usize>> {
+        let Some(v) = self.get(name)? else {
             return Ok(None);
         };
         if v.is_instance_of::<pyo3::types::PyBool>() {
-            return Err(Self::invalid(keys[0], &v, "not an integer"));
+            return Err(Self::invalid(name, &v, "not an integer"));
         }
         match v.extract::<i128>() {
             Ok(i) => usize::try_from(i)
                 .map(Some)
-                .map_err(|_| Self::invalid(keys[0], &v, "not a non-negative integer")),
-            Err(_) => Err(Self::invalid(keys[0], &v, "not an integer")),
+                .map_err(|_| Self::invalid(name, &v, "not a non-negative integer")),
+            Err(_) => Err(Self::invalid(name, &v, "not an integer")),
         }
     }
 
-    fn f64(&mut self, keys: &[&str]) -> PyResult<Option<f64>> {
-        let Some(v) = self.get(keys)? else {
+    fn f64(&mut self, name: &str) -> PyResult<Option<f64>> {
+        let Some(v) = self.get(name)? else {
             return Ok(None);
         };
         if v.is_instance_of::<pyo3::types::PyBool>() || v.is_instance_of::<PyString>() {
-            return Err(Self::invalid(keys[0], &v, "not a number"));
+            return Err(Self::invalid(name, &v, "not a number"));
         }
         v.extract::<f64>()
             .map(Some)
-            .map_err(|_| Self::invalid(keys[0], &v, "not a number"))
+            .map_err(|_| Self::invalid(name, &v, "not a number"))
     }
 
-    fn bool(&mut self, keys: &[&str]) -> PyResult<Option<bool>> {
-        let Some(v) = self.get(keys)? else {
+    fn bool(&mut self, name: &str) -> PyResult<Option<bool>> {
+        let Some(v) = self.get(name)? else {
             return Ok(None);
         };
         v.extract::<bool>()
             .map(Some)
-            .map_err(|_| Self::invalid(keys[0], &v, "not True or False"))
+            .map_err(|_| Self::invalid(name, &v, "not True or False"))
     }
 
     /// One of the CLI's value names (`threshold="paper"`), as clap refuses others.
-    fn choice<T: Copy>(&mut self, keys: &[&str], values: &[(&str, T)]) -> PyResult<Option<T>> {
-        let Some(v) = self.get(keys)? else {
+    fn choice<T: Copy>(&mut self, name: &str, values: &[(&str, T)]) -> PyResult<Option<T>> {
+        let Some(v) = self.get(name)? else {
             return Ok(None);
         };
         let s: Option<String> = v.extract().ok();
@@ -175,29 +219,29 @@ impl<'py> Options<'py> {
                 let shown = v.str().map(|s| s.to_string()).unwrap_or_default();
                 Err(config_err(format!(
                     "invalid value '{shown}' for '{} <{}>' [possible values: {}]",
-                    Self::flag(keys[0]),
-                    keys[0].to_ascii_uppercase(),
+                    Self::flag(name),
+                    Self::metavar(name),
                     names.join(", ")
                 )))
             }
         }
     }
 
-    fn path(&mut self, keys: &[&str]) -> PyResult<Option<PathBuf>> {
-        let Some(v) = self.get(keys)? else {
+    fn path(&mut self, name: &str) -> PyResult<Option<PathBuf>> {
+        let Some(v) = self.get(name)? else {
             return Ok(None);
         };
         v.extract::<PathBuf>()
             .map(Some)
-            .map_err(|_| Self::invalid(keys[0], &v, "not a path"))
+            .map_err(|_| Self::invalid(name, &v, "not a path"))
     }
 
     /// A class list: `[2, 7]` or the CLI's `"2,7"`.
-    fn classes(&mut self, keys: &[&str]) -> PyResult<Vec<u8>> {
-        let Some(v) = self.get(keys)? else {
+    fn classes(&mut self, name: &str) -> PyResult<Vec<u8>> {
+        let Some(v) = self.get(name)? else {
             return Ok(Vec::new());
         };
-        let bad = |v: &Bound<'py, PyAny>| Self::invalid(keys[0], v, "not a list of classes 0-255");
+        let bad = |v: &Bound<'py, PyAny>| Self::invalid(name, v, "not a list of classes 0-255");
         if let Ok(s) = v.extract::<String>() {
             return s
                 .split(',')
@@ -213,7 +257,7 @@ impl<'py> Options<'py> {
 
     /// `memory`: bytes, or a size such as "512MiB".
     fn memory(&mut self) -> PyResult<Option<u64>> {
-        let Some(v) = self.get(&["memory"])? else {
+        let Some(v) = self.get("memory")? else {
             return Ok(None);
         };
         if let Ok(s) = v.extract::<String>() {
@@ -234,7 +278,7 @@ impl<'py> Options<'py> {
         Ok(MethodOptions {
             method: self
                 .choice(
-                    &["method"],
+                    "method",
                     &[
                         ("shift", MethodName::Shift),
                         ("sor", MethodName::Sor),
@@ -242,20 +286,20 @@ impl<'py> Options<'py> {
                     ],
                 )?
                 .unwrap_or_default(),
-            k: self.usize(&["k"])?,
-            lambda: self.f64(&["lambda_", "lambda"])?,
-            mu: self.f64(&["mu"])?,
-            iterations: self.usize(&["iterations"])?,
-            sigma: self.f64(&["sigma"])?,
+            k: self.usize("k")?,
+            lambda: self.f64("lambda")?,
+            mu: self.f64("mu")?,
+            iterations: self.usize("iterations")?,
+            sigma: self.f64("sigma")?,
             threshold: self.choice(
-                &["threshold"],
+                "threshold",
                 &[
                     ("adaptive", config::Threshold::Adaptive),
                     ("paper", config::Threshold::Paper),
                 ],
             )?,
-            eps_floor: self.f64(&["eps_floor"])?,
-            clusters: match self.get(&["clusters"])? {
+            eps_floor: self.f64("eps-floor")?,
+            clusters: match self.get("clusters")? {
                 None => None,
                 Some(v) if v.is_instance_of::<pyo3::types::PyBool>() => Some(v.extract()?),
                 Some(v) => match v.extract::<String>().ok().as_deref() {
@@ -269,25 +313,33 @@ impl<'py> Options<'py> {
                     }
                 },
             },
-            passes: self.usize(&["passes"])?,
+            passes: self.usize("passes")?,
             shift: self.choice(
-                &["shift"],
+                "shift",
                 &[("normal", ShiftKind::Normal), ("full", ShiftKind::Full)],
             )?,
             smoother: self.choice(
-                &["smoother"],
+                "smoother",
                 &[
                     ("taubin", Smoother::Taubin),
                     ("laplacian", Smoother::Laplacian),
                 ],
             )?,
-            radius: self.f64(&["radius"])?,
-            min_neighbours: self.usize(&["min_neighbours"])?,
+            radius: self.f64("radius")?,
+            min_neighbours: self.usize("min-neighbours")?,
         })
     }
 
     /// Refuses any keyword not taken, as Python does for an unknown keyword.
-    fn finish(self, function: &str) -> PyResult<()> {
+    fn finish(self) -> PyResult<()> {
+        let function = self.function.name();
+        debug_assert!(
+            options::OPTIONS
+                .iter()
+                .filter(|o| self.function.takes(o))
+                .all(|o| self.read.iter().any(|r| r == o.name)),
+            "{function} does not read every option the table gives it"
+        );
         let Some(d) = &self.dict else {
             return Ok(());
         };
@@ -352,14 +404,14 @@ fn denoise<'py>(
     ignore: Option<PyReadonlyArray1<'py, bool>>,
     options: Option<&Bound<'py, PyDict>>,
 ) -> PyResult<(Bound<'py, PyArray1<bool>>, Vec<String>)> {
-    let mut o = Options::new(options);
+    let mut o = Options::new(options, Function::Denoise);
     let method = o.method()?;
-    let threads = o.usize(&["threads"])?;
+    let threads = o.usize("threads")?;
     let memory = o.memory()?;
-    let chunk_points = o.usize(&["chunk_points"])?;
-    let quantum = o.f64(&["quantum"])?;
-    let scratch = o.path(&["scratch"])?;
-    o.finish("denoise")?;
+    let chunk_points = o.usize("chunk-points")?;
+    let quantum = o.f64("quantum")?;
+    let scratch = o.path("scratch")?;
+    o.finish()?;
     let mut how = PointsRun::new(method.params().map_err(err)?);
     how.threads = threads.unwrap_or(0);
     how.memory = memory.unwrap_or(config::DEFAULT_MEMORY);
@@ -409,11 +461,11 @@ fn denoise_files<'py>(
     output: PathBuf,
     options: Option<&Bound<'py, PyDict>>,
 ) -> PyResult<String> {
-    let mut o = Options::new(options);
+    let mut o = Options::new(options, Function::DenoiseFiles);
     let params = o.method()?.params().map_err(err)?;
     let mut cfg = Config::new(inputs, output, params);
     if let Some(m) = o.choice(
-        &["mode"],
+        "mode",
         &[
             ("remove", Mode::Remove),
             ("classify", Mode::Classify),
@@ -424,26 +476,26 @@ fn denoise_files<'py>(
     )? {
         cfg.output.mode = m;
     }
-    if let Some(c) = o.usize(&["class_", "class"])? {
+    if let Some(c) = o.usize("class")? {
         cfg.output.class = u8::try_from(c).map_err(|_| {
             config_err(format!(
                 "invalid value '{c}' for '--class <CLASS>': {c} is not in 0..=255"
             ))
         })?;
     }
-    cfg.output.allow_precision_loss = o.bool(&["allow_precision_loss"])?.unwrap_or(false);
-    cfg.output.las_scale = o.f64(&["las_scale"])?;
-    cfg.ignore_classes = o.classes(&["ignore_class"])?;
-    cfg.include_withheld = o.bool(&["include_withheld"])?.unwrap_or(false);
-    cfg.truth_classes = o.classes(&["truth_class"])?;
-    cfg.threads = o.usize(&["threads"])?.unwrap_or(0);
+    cfg.output.allow_precision_loss = o.bool("allow-precision-loss")?.unwrap_or(false);
+    cfg.output.las_scale = o.f64("las-scale")?;
+    cfg.ignore_classes = o.classes("ignore-class")?;
+    cfg.include_withheld = o.bool("include-withheld")?.unwrap_or(false);
+    cfg.truth_classes = o.classes("truth-class")?;
+    cfg.threads = o.usize("threads")?.unwrap_or(0);
     cfg.memory = o.memory()?.unwrap_or(config::DEFAULT_MEMORY);
-    cfg.chunk_points = o.usize(&["chunk_points"])?;
-    cfg.report = o.path(&["report"])?;
-    cfg.plot = o.path(&["plot"])?;
-    cfg.map = o.path(&["map"])?;
+    cfg.chunk_points = o.usize("chunk-points")?;
+    cfg.report = o.path("report")?;
+    cfg.plot = o.path("plot")?;
+    cfg.map = o.path("map")?;
     cfg.output.format = o.choice(
-        &["format"],
+        "format",
         &[
             ("las", config::Kind::Las),
             ("laz", config::Kind::Laz),
@@ -451,10 +503,10 @@ fn denoise_files<'py>(
             ("ply", config::Kind::Ply),
         ],
     )?;
-    cfg.quiet = o.bool(&["quiet"])?.unwrap_or(false);
-    cfg.verbose = o.bool(&["verbose"])?.unwrap_or(false);
-    cfg.allow_mixed_crs = o.bool(&["allow_mixed_crs"])?.unwrap_or(false);
-    o.finish("denoise_files")?;
+    cfg.quiet = o.bool("quiet")?.unwrap_or(false);
+    cfg.verbose = o.bool("verbose")?.unwrap_or(false);
+    cfg.allow_mixed_crs = o.bool("allow-mixed-crs")?.unwrap_or(false);
+    o.finish()?;
     cfg.validate().map_err(err)?;
 
     let log = StepLog(std::time::Instant::now());
@@ -501,6 +553,13 @@ mod tests {
 fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("PointsieveError", m.py().get_type::<PointsieveError>())?;
     m.add("DEFAULT_MEMORY", config::DEFAULT_MEMORY)?;
+    // The keywords of each function, from the option table (the tests check the
+    // functions take exactly these).
+    let keywords = PyDict::new(m.py());
+    for f in [Function::Denoise, Function::DenoiseFiles] {
+        keywords.set_item(f.name(), f.keywords())?;
+    }
+    m.add("KEYWORDS", keywords)?;
     m.add_function(wrap_pyfunction!(denoise, m)?)?;
     m.add_function(wrap_pyfunction!(denoise_files, m)?)?;
     Ok(())

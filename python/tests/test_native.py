@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 import pointsieve as ps
+from pointsieve import _native
 
 REPO = Path(__file__).resolve().parents[2]
 DATA = REPO / "tests" / "data"
@@ -451,3 +452,36 @@ def test_denoise_files_takes_map_format_verbose_and_bytes(scene, tmp_path, capfd
     assert (got / "m.png").read_bytes() == (want / "m.png").read_bytes()
     assert report["outputs"][0][0].endswith(name)
     assert "pointsieve: [" in err and "s] " in err, err
+
+
+def help_flags():
+    """The flags `pointsieve denoise --help` lists, but -o and --help."""
+    names = set()
+    for line in cli("denoise", "--help").stdout.splitlines():
+        m = re.match(r"  +(?:-\w, )?--([a-z-]+)", line)
+        if m:
+            names.add(m.group(1))
+    return names - {"output", "help"}
+
+
+def test_keywords_are_the_option_table_and_the_clis_flags(tmp_path):
+    """The keywords come from the option table (src/options.rs): denoise_files takes
+    exactly the CLI's flags, denoise the detector's and the resources' plus quantum and
+    scratch; each one listed is taken (a missing input is refused, not the keyword)."""
+    kws = _native.KEYWORDS
+    keyword = lambda f: f.replace("-", "_") + ("_" if f in ("lambda", "class") else "")
+    assert sorted(kws["denoise_files"]) == sorted(keyword(f) for f in help_flags())
+    assert set(kws["denoise"]) - {"quantum", "scratch"} <= set(kws["denoise_files"])
+    assert {"quantum", "scratch", "k", "memory"} <= set(kws["denoise"])
+    missing, out = str(tmp_path / "none.las"), str(tmp_path / "o.las")
+    for kw in kws["denoise_files"]:
+        with pytest.raises(ps.PointsieveError, match="none.las"):
+            _native.denoise_files([missing], out, **{kw: None})
+    xyz = np.random.default_rng(0).random((200, 3))
+    for kw in kws["denoise"]:
+        mask, _ = _native.denoise(xyz, None, **{kw: None})
+        assert mask.shape == (200,)
+    with pytest.raises(TypeError, match="unexpected keyword argument 'scratch'"):
+        _native.denoise_files([missing], out, scratch=None)
+    with pytest.raises(TypeError, match="unexpected keyword argument 'mode'"):
+        _native.denoise(xyz, None, mode=None)
