@@ -5,7 +5,7 @@ use pointsieve_core::Error;
 pub use pointsieve_core::params::{
     Field, Method, Params, RadiusParams, ShiftKind, ShiftParams, ShiftRule, Smoother, SorParams,
 };
-pub use pointsieve_io::output::{Kind, Mode};
+pub use pointsieve_io::output::{Kind, Mode, Setting};
 use std::path::PathBuf;
 
 /// Default memory budget for every method. SOR and radius run as fast with it as with
@@ -17,6 +17,12 @@ pub const DEFAULT_MEMORY: u64 = 64 << 20;
 /// module's refusals use the same words, so that a refusal reads alike in both.
 pub fn flag(field: Field) -> String {
     format!("--{}", field.name().replace('_', "-"))
+}
+
+/// The CLI flag of an output setting that a message of the io layer names
+/// (`Setting::LasScale`: `--las-scale`), as [`flag`] for a detector parameter.
+pub fn setting_flag(setting: Setting) -> String {
+    format!("--{}", setting.name().replace('_', "-"))
 }
 
 /// Checks the detector parameters ([`Params::validate`]); the refusal names the flag.

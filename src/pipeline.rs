@@ -11,7 +11,7 @@
 //!  write: output::write per input, staged (write_outputs)
 //! ```
 
-use crate::config::{Config, Output, Params};
+use crate::config::{self, Config, Output, Params};
 use crate::run::RunContext;
 use pointsieve_core::ids::PointState;
 use pointsieve_core::{Error, Result};
@@ -400,6 +400,7 @@ pub(crate) fn write_outputs(
         temps: &cx.temps,
         allow_precision_loss: out.allow_precision_loss,
         las_scale: out.las_scale,
+        spell: config::setting_flag,
     };
     let mut all = WrittenAll {
         outputs: Vec::with_capacity(outputs.len()),

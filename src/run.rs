@@ -8,7 +8,7 @@
 //!  commit: every output, the report, the plot and the map renamed into place together
 //! ```
 
-use crate::config::{Config, Mode};
+use crate::config::{self, Config, Mode};
 use crate::pipeline::{self, Coords, EngineRun, Ignore, Points, run_engine};
 use crate::plan::{Kind, OutputPlan};
 use crate::report::{RunReport, Truth};
@@ -143,7 +143,7 @@ pub(crate) fn open_inputs(
     }
     // Headers are known now: refuse what the outputs cannot hold before any work.
     for (i, out) in inputs.iter().zip(&plan.outputs) {
-        output::check_output(i, out, cfg.output.mode)?;
+        output::check_output(i, out, cfg.output.mode, config::setting_flag)?;
     }
     let converted = |(i, out): (&Source, &PathBuf)| {
         matches!(i, Source::Ply(..))

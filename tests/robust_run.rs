@@ -62,7 +62,9 @@ fn las_score_output_runs_again() {
             .map(|f| f.name)
             .collect();
         assert_eq!(names, ["sieve_shift", "sieve_pass"]);
-        let at = extra_bytes::score_fields(&f2).unwrap().unwrap();
+        let at = extra_bytes::score_fields(&f2, pointsieve::config::setting_flag)
+            .unwrap()
+            .unwrap();
         // The same run on the same points: the same scores, in place.
         assert_eq!(r1, r2);
         assert!(r2.iter().any(|r| r[at.pass] > 0));

@@ -6,6 +6,7 @@
 //! size in `options`); they are left there because another change owns that file.
 
 use crate::las::{self, LasInput, Vlr};
+use crate::output::{Setting, Spell};
 
 /// Type 0: `options` bytes without a documented type.
 pub const UNDOCUMENTED: u8 = 0;
@@ -141,7 +142,7 @@ pub struct ScoreAt {
 /// The score fields of an input written by an earlier `--mode score` run: `Ok(None)` if
 /// it has neither; an error message if it has one of them, or either with another type
 /// or outside the record (they cannot be updated in place).
-pub fn score_fields(input: &LasInput) -> Result<Option<ScoreAt>, String> {
+pub fn score_fields(input: &LasInput, spell: Spell) -> Result<Option<ScoreAt>, String> {
     let fs = fields(input);
     let by = |n: &str| fs.iter().find(|f| f.name == n);
     let (s, p) = (by(SIEVE_SHIFT), by(SIEVE_PASS));
@@ -159,14 +160,15 @@ pub fn score_fields(input: &LasInput) -> Result<Option<ScoreAt>, String> {
             pass: base + p.offset,
         })),
         _ => Err(format!(
-            "the extra bytes describe {} but not as an earlier --mode score wrote them \
+            "the extra bytes describe {} but not as an earlier {} score wrote them \
              ({SIEVE_SHIFT} f32 and {SIEVE_PASS} u8 inside the record): they cannot be \
              updated in place",
             fs.iter()
                 .filter(|f| f.name == SIEVE_SHIFT || f.name == SIEVE_PASS)
                 .map(|f| format!("{} ({})", f.name, type_name(f.code, f.options)))
                 .collect::<Vec<_>>()
-                .join(" and ")
+                .join(" and "),
+            spell(Setting::Mode)
         )),
     }
 }

@@ -48,6 +48,38 @@ impl Mode {
     }
 }
 
+/// A setting of the output that a message of this crate names. The crate says which
+/// setting; the front end says how its user spells it (the CLI's `--las-scale`, Python's
+/// `las_scale=`), through the [`Spell`] it passes in.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Setting {
+    /// The output [`Mode`].
+    Mode,
+    /// The class given to removed points in classify mode.
+    Class,
+    /// The LAS coordinate step asked for a PLY written as LAS ([`WriteCx::las_scale`]).
+    LasScale,
+    /// Writing a PLY as LAS even when it rounds by more than the input's own precision
+    /// ([`WriteCx::allow_precision_loss`]).
+    AllowPrecisionLoss,
+}
+
+impl Setting {
+    /// The setting's name (`las_scale`): the field of the app's output configuration.
+    pub fn name(self) -> &'static str {
+        match self {
+            Setting::Mode => "mode",
+            Setting::Class => "class",
+            Setting::LasScale => "las_scale",
+            Setting::AllowPrecisionLoss => "allow_precision_loss",
+        }
+    }
+}
+
+/// How the front end spells a [`Setting`] in a message (`Setting::LasScale` →
+/// `--las-scale`).
+pub type Spell = fn(Setting) -> String;
+
 /// What writing needs from the run: cancellation, progress, the temporary-file registry.
 pub struct WriteCx<'a> {
     /// Stops at the next block once requested.
@@ -62,6 +94,8 @@ pub struct WriteCx<'a> {
     /// PLY to LAS/LAZ/COPC: the LAS coordinate step asked for (`--las-scale`); None:
     /// the finest power of ten that fits the data.
     pub las_scale: Option<f64>,
+    /// How the messages spell a setting.
+    pub spell: Spell,
 }
 
 /// Bytes `--mode score` appends to every LAS record: sieve_shift (f32) and sieve_pass (u8).
@@ -232,11 +266,11 @@ pub fn write(
 /// COPC output of an input whose CRS is given only as GeoTIFF keys (COPC's point formats
 /// need WKT, and converting needs a CRS database), or of 2^32 points or more; a score
 /// output of a LAS whose `sieve_*` extra bytes cannot be updated in place.
-pub fn check_output(src: &Source, out: &Path, mode: Mode) -> Result<()> {
+pub fn check_output(src: &Source, out: &Path, mode: Mode, spell: Spell) -> Result<()> {
     if mode == Mode::Score
         && matches!(Kind::of(out), Some(Kind::Las | Kind::Laz | Kind::Copc))
         && let Source::Las(l) = src
-        && let Err(m) = extra_bytes::score_fields(l)
+        && let Err(m) = extra_bytes::score_fields(l, spell)
     {
         return Err(Error::bad(&l.path, m));
     }
@@ -255,13 +289,14 @@ pub fn check_output(src: &Source, out: &Path, mode: Mode) -> Result<()> {
                 path,
                 format!(
                     "its {SIEVE_SHIFT}/{SIEVE_PASS} properties ({}) are not as an earlier \
-                     --mode score wrote them ({SIEVE_SHIFT} a float, {SIEVE_PASS} an integer): \
+                     {} score wrote them ({SIEVE_SHIFT} a float, {SIEVE_PASS} an integer): \
                      they cannot hold the scores",
                     [SIEVE_SHIFT, SIEVE_PASS]
                         .iter()
                         .filter_map(|n| ty(n).map(|t| format!("{n} {}", t.ply_name())))
                         .collect::<Vec<_>>()
-                        .join(", ")
+                        .join(", "),
+                    spell(Setting::Mode)
                 ),
             ));
         }
@@ -404,11 +439,12 @@ fn each_written(
 
 /// The note when an input carries an earlier run's score fields and the mode is not
 /// `score`: they are written as 0, never left with the earlier run's values.
-fn stale_score_note(out: &Path) -> String {
+fn stale_score_note(out: &Path, spell: Spell) -> String {
     format!(
         "{}: the input has {SIEVE_SHIFT}/{SIEVE_PASS} fields from an earlier run; they are \
-         written as 0 (only --mode score fills them)",
-        out.display()
+         written as 0 (only {} score fills them)",
+        out.display(),
+        spell(Setting::Mode)
     )
 }
 
@@ -426,7 +462,7 @@ fn las_to_las(job: &Job, inp: &LasInput, kind: Kind) -> Result<Written> {
     let f = h.format;
     let rl = h.record_len as usize;
     // An earlier score run's fields are reused in place (score mode) or zeroed.
-    let earlier = match extra_bytes::score_fields(inp) {
+    let earlier = match extra_bytes::score_fields(inp, cx.spell) {
         Ok(at) => at,
         Err(m) if mode == Mode::Score => return Err(Error::bad(&inp.path, m)),
         Err(_) => None,
@@ -523,7 +559,7 @@ fn las_to_las(job: &Job, inp: &LasInput, kind: Kind) -> Result<Written> {
         None => vec![],
     };
     if earlier.is_some() && mode != Mode::Score {
-        notes.push(stale_score_note(out));
+        notes.push(stale_score_note(out, cx.spell));
     }
     Ok(Written {
         staged,
@@ -611,6 +647,7 @@ impl PlyOut {
 fn mode_props(
     mut props: Vec<(String, ScalarType)>,
     mode: Mode,
+    spell: Spell,
 ) -> Result<Vec<(String, ScalarType)>> {
     let has = |props: &[(String, ScalarType)], n: &str| props.iter().any(|p| p.0 == n);
     match mode {
@@ -626,9 +663,10 @@ fn mode_props(
             }
         }
         Mode::Withheld => {
-            return Err(Error::Config(
-                "--mode withheld needs LAS/LAZ output (PLY has no withheld flag)".into(),
-            ));
+            return Err(Error::Config(format!(
+                "{} withheld needs LAS/LAZ output (PLY has no withheld flag)",
+                spell(Setting::Mode)
+            )));
         }
         _ => {}
     }
@@ -680,7 +718,7 @@ fn ply_to_ply(job: &Job) -> Result<Written> {
         .iter()
         .map(|q| (q.name.clone(), q.ty))
         .collect();
-    let names = mode_props(names, mode)?;
+    let names = mode_props(names, mode, cx.spell)?;
     let refs: Vec<(&str, ScalarType)> = names.iter().map(|(n, t)| (n.as_str(), *t)).collect();
     let props = layout(&refs);
     let rl_in = p.record_len;
@@ -833,7 +871,7 @@ fn ply_to_ply(job: &Job) -> Result<Written> {
         ));
     }
     if earlier && mode != Mode::Score {
-        notes.push(stale_score_note(out));
+        notes.push(stale_score_note(out, cx.spell));
     }
     Ok(Written {
         staged,
@@ -873,7 +911,7 @@ fn las_to_ply(job: &Job, inp: &LasInput) -> Result<Written> {
             names.push((c.into(), ScalarType::U16));
         }
     }
-    let names = mode_props(names, mode)?;
+    let names = mode_props(names, mode, cx.spell)?;
     let refs: Vec<(&str, ScalarType)> = names.iter().map(|(n, t)| (n.as_str(), *t)).collect();
     let props = layout(&refs);
     let rl_out: usize = props.iter().map(|q| q.ty.size()).sum();
@@ -987,7 +1025,8 @@ fn ply_to_las(job: &Job, kind: Kind) -> Result<Written> {
     };
     if mode == Mode::Classify && class > 31 && kind != Kind::Copc {
         return Err(Error::Config(format!(
-            "--class {class}: PLY converts to LAS point format 0/2, classes 0-31"
+            "{} {class}: PLY converts to LAS point format 0/2, classes 0-31",
+            (cx.spell)(Setting::Class)
         )));
     }
     // Bounds of the points written (remove mode: the kept ones; smooth mode: their
@@ -1015,9 +1054,10 @@ fn ply_to_las(job: &Job, kind: Kind) -> Result<Written> {
             // (+1: the offset is floored to a step, which can add one.)
             if extent / s + 1.0 >= i32::MAX as f64 {
                 return Err(Error::Config(format!(
-                    "{}: --las-scale {s:e} is too fine for {}: its extent of {extent:.6} \
+                    "{}: {} {s:e} is too fine for {}: its extent of {extent:.6} \
                      needs more than 2^31 steps (LAS coordinates are 32-bit integers)",
                     out.display(),
+                    (cx.spell)(Setting::LasScale),
                     src.path().display()
                 )));
             }
@@ -1070,14 +1110,15 @@ fn ply_to_las(job: &Job, kind: Kind) -> Result<Written> {
         return Err(Error::Config(format!(
             "{}: converting {} to LAS at scale {scale:e} would round {} by up to {:.3e}, more \
              than the input's own precision ({:.3e}: half a step of its {} coordinates at \
-             {:.6e}); nothing written (--allow-precision-loss to write it anyway)",
+             {:.6e}); nothing written ({} to write it anyway)",
             out.display(),
             src.path().display(),
             ["x", "y", "z"][a],
             err[a],
             allowed,
             types[a].ply_name(),
-            lo[a].abs().max(hi[a].abs())
+            lo[a].abs().max(hi[a].abs()),
+            (cx.spell)(Setting::AllowPrecisionLoss)
         )));
     }
     let rgb = ["red", "green", "blue"].map(|n| find(&p.properties, &[n]).cloned());
@@ -1172,14 +1213,23 @@ fn ply_to_las(job: &Job, kind: Kind) -> Result<Written> {
         offset[1],
         offset[2],
         if cx.las_scale.is_some() {
-            "scale from --las-scale, offset picked from the data written"
+            format!(
+                "scale from {}, offset picked from the data written",
+                (cx.spell)(Setting::LasScale)
+            )
         } else {
-            "picked from the data written"
+            "picked from the data written".to_string()
         },
         match (worst.is_some(), cx.las_scale.is_some()) {
-            (true, true) => ", more than the input's own precision (--las-scale)",
-            (true, false) => ", more than the input's own precision (--allow-precision-loss)",
-            _ => "",
+            (true, true) => format!(
+                ", more than the input's own precision ({})",
+                (cx.spell)(Setting::LasScale)
+            ),
+            (true, false) => format!(
+                ", more than the input's own precision ({})",
+                (cx.spell)(Setting::AllowPrecisionLoss)
+            ),
+            _ => String::new(),
         }
     )];
     if kind == Kind::Copc {
