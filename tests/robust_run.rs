@@ -136,12 +136,17 @@ fn las_score_fields_of_another_type_are_refused_before_any_work() {
         assert_eq!(o.status.code(), Some(2), "{err}");
         assert!(err.contains("bad.las"), "{err}");
         assert!(err.contains("sieve_shift (u32)"), "{err}");
+        assert!(err.contains("an earlier --mode score wrote"), "{err}");
         assert!(
             !err.contains("] read "),
             "refused before any point is read: {err}"
         );
         assert!(!out.exists());
     }
+    // The io layer names the setting; the caller spells it.
+    let (bad_in, _) = records(&bad);
+    let msg = extra_bytes::score_fields(&bad_in, |s| format!("<{}>", s.name())).unwrap_err();
+    assert!(msg.contains("an earlier <mode> score wrote"), "{msg}");
     // A PLY output carries no extra bytes; other modes write the fields as 0.
     let ply = t.join("o.ply");
     assert!(
