@@ -288,7 +288,7 @@ impl DenoiseArgs {
     }
 
     /// Converts the flags into a validated configuration (no I/O).
-    pub fn into_config(self) -> Result<Config, pointsieve::Error> {
+    pub fn into_config(self) -> Result<config::Valid, pointsieve::Error> {
         let params = self.method_options().params()?;
         let mode = match self.mode {
             ModeArg::Remove => Mode::Remove,
@@ -326,7 +326,6 @@ impl DenoiseArgs {
             verbose: self.verbose,
             allow_mixed_crs: self.allow_mixed_crs,
         };
-        cfg.validate()?;
-        Ok(cfg)
+        cfg.validate()
     }
 }

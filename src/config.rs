@@ -278,8 +278,14 @@ impl Config {
         }
     }
 
-    /// Validates everything that can be checked without I/O.
-    pub fn validate(&self) -> Result<(), Error> {
+    /// Validates everything that can be checked without I/O: the only way to a [`Valid`]
+    /// configuration, which is what a run takes.
+    pub fn validate(self) -> Result<Valid, Error> {
+        self.check()?;
+        Ok(Valid(self))
+    }
+
+    fn check(&self) -> Result<(), Error> {
         check_params(&self.params)?;
         if self.inputs.is_empty() {
             return Err(Error::Config("no input files given".into()));
@@ -297,6 +303,25 @@ impl Config {
             return Err(Error::Config("--mode smooth needs --method shift".into()));
         }
         Ok(())
+    }
+}
+
+/// A configuration that [`Config::validate`] accepted (the only way to make one); it reads
+/// as the [`Config`] it holds.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Valid(Config);
+
+impl std::ops::Deref for Valid {
+    type Target = Config;
+    fn deref(&self) -> &Config {
+        &self.0
+    }
+}
+
+impl Valid {
+    /// The configuration, to change it (and validate it again).
+    pub fn into_inner(self) -> Config {
+        self.0
     }
 }
 

@@ -122,15 +122,15 @@ fn exit_code(e: &pointsieve::Error) -> u8 {
 /// arguments with paths made absolute.
 fn load_plan(
     shared: &std::path::Path,
-) -> Result<(pointsieve::shard::ShardPlan, pointsieve::Config), pointsieve::Error> {
+) -> Result<(pointsieve::shard::ShardPlan, pointsieve::config::Valid), pointsieve::Error> {
     let plan = pointsieve::shard::load(shared)?;
     let argv = std::iter::once("pointsieve-plan".to_string()).chain(plan.args.iter().cloned());
     let re = cli::Replan::try_parse_from(argv).map_err(|e| {
         pointsieve::Error::Config(format!("plan.json: arguments do not parse: {e}"))
     })?;
-    let mut cfg = re.plan.denoise.into_config()?;
+    let mut cfg = re.plan.denoise.into_config()?.into_inner();
     pointsieve::shard::fix_paths(&mut cfg, &plan);
-    Ok((plan, cfg))
+    Ok((plan, cfg.validate()?))
 }
 
 /// Runs `f` in a thread pool of the configuration's size (as `denoise` does).

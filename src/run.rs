@@ -8,7 +8,7 @@
 //!  commit: every output, the report, the plot and the map renamed into place together
 //! ```
 
-use crate::config::{self, Config, Mode};
+use crate::config::{self, Config, Mode, Valid};
 use crate::pipeline::{self, Coords, EngineRun, Ignore, Points, run_engine};
 use crate::plan::{Kind, OutputPlan};
 use crate::report::{RunReport, Truth};
@@ -45,8 +45,8 @@ impl RunContext<'_> {
     }
 }
 
-/// Runs a whole denoise as configured. The configuration must be validated.
-pub fn run(cfg: &Config, cx: &RunContext) -> Result<RunReport> {
+/// Runs a whole denoise as configured (and validated: [`Config::validate`]).
+pub fn run(cfg: &Valid, cx: &RunContext) -> Result<RunReport> {
     let threads = if cfg.threads == 0 {
         std::thread::available_parallelism()
             .map(|n| n.get())

@@ -507,7 +507,7 @@ fn denoise_files<'py>(
     cfg.verbose = o.bool("verbose")?.unwrap_or(false);
     cfg.allow_mixed_crs = o.bool("allow-mixed-crs")?.unwrap_or(false);
     o.finish()?;
-    cfg.validate().map_err(err)?;
+    let cfg = cfg.validate().map_err(err)?;
 
     let log = StepLog(std::time::Instant::now());
     let mut cx = RunContext::quiet();
