@@ -5,7 +5,7 @@ use pointsieve_core::Error;
 pub use pointsieve_core::params::{
     Field, Method, Params, RadiusParams, ShiftKind, ShiftParams, ShiftRule, Smoother, SorParams,
 };
-pub use pointsieve_io::output::{Kind, Mode};
+pub use pointsieve_io::output::{Kind, Mode, Setting};
 use std::path::PathBuf;
 
 /// Default memory budget for every method. SOR and radius run as fast with it as with
@@ -17,6 +17,12 @@ pub const DEFAULT_MEMORY: u64 = 64 << 20;
 /// module's refusals use the same words, so that a refusal reads alike in both.
 pub fn flag(field: Field) -> String {
     format!("--{}", field.name().replace('_', "-"))
+}
+
+/// The CLI flag of an output setting that a message of the io layer names
+/// (`Setting::LasScale`: `--las-scale`), as [`flag`] for a detector parameter.
+pub fn setting_flag(setting: Setting) -> String {
+    format!("--{}", setting.name().replace('_', "-"))
 }
 
 /// Checks the detector parameters ([`Params::validate`]); the refusal names the flag.
@@ -272,8 +278,14 @@ impl Config {
         }
     }
 
-    /// Validates everything that can be checked without I/O.
-    pub fn validate(&self) -> Result<(), Error> {
+    /// Validates everything that can be checked without I/O: the only way to a [`Valid`]
+    /// configuration, which is what a run takes.
+    pub fn validate(self) -> Result<Valid, Error> {
+        self.check()?;
+        Ok(Valid(self))
+    }
+
+    fn check(&self) -> Result<(), Error> {
         check_params(&self.params)?;
         if self.inputs.is_empty() {
             return Err(Error::Config("no input files given".into()));
@@ -291,6 +303,25 @@ impl Config {
             return Err(Error::Config("--mode smooth needs --method shift".into()));
         }
         Ok(())
+    }
+}
+
+/// A configuration that [`Config::validate`] accepted (the only way to make one); it reads
+/// as the [`Config`] it holds.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Valid(Config);
+
+impl std::ops::Deref for Valid {
+    type Target = Config;
+    fn deref(&self) -> &Config {
+        &self.0
+    }
+}
+
+impl Valid {
+    /// The configuration, to change it (and validate it again).
+    pub fn into_inner(self) -> Config {
+        self.0
     }
 }
 
