@@ -249,9 +249,12 @@ def test_sigterm_removes_the_runs_shared_folder(tmp_path, scene, sig, code, word
     import time
 
     out = tmp_path / "o.las"
+    # SIGINT restored in the child: started from a background job it inherits SIGINT
+    # ignored, and Python then installs no handler (the signal would be lost).
     p = subprocess.Popen([str(DRIVER), "--scheduler", "local:1", "--shard-points", "1500",
                           "denoise", scene, "-o", out, "--method", "sor"],
-                         stderr=subprocess.PIPE, text=True, env=_env())
+                         stderr=subprocess.PIPE, text=True, env=_env(),
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     t0 = time.time()
     # Once its plan is in the shared folder (the work has begun).
     while time.time() - t0 < 60 and p.poll() is None:
