@@ -69,24 +69,8 @@ pub fn parent_of(p: &Path) -> PathBuf {
     }
 }
 
-/// True if `a` and `b` name the same existing file (same device and inode: hard links
-/// and symbolic links included).
-pub fn same_file(a: &Path, b: &Path) -> bool {
-    #[cfg(unix)]
-    {
-        use std::os::unix::fs::MetadataExt;
-        if let (Ok(x), Ok(y)) = (std::fs::metadata(a), std::fs::metadata(b)) {
-            return x.dev() == y.dev() && x.ino() == y.ino();
-        }
-    }
-    match (a.canonicalize(), b.canonicalize()) {
-        (Ok(x), Ok(y)) => x == y,
-        _ => false,
-    }
-}
-
-/// What identifies an existing file for [`same_file`]: device and inode on Unix, the
-/// canonical path elsewhere; `None` if it does not exist.
+/// What identifies an existing file: device and inode on Unix (hard and symbolic links
+/// name the same file), the canonical path elsewhere; `None` if it does not exist.
 #[cfg(unix)]
 type FileKey = (u64, u64);
 #[cfg(not(unix))]
@@ -333,7 +317,7 @@ impl OutputPlan {
             if to_stdout {
                 // `-o -` is staged in the temporary folder: say that folder, not a file
                 // the user never gave.
-                let tmp = crate::plan::parent_of(p);
+                let tmp = parent_of(p);
                 if !tmp.is_dir() {
                     return Err(refuse(format!(
                         "-o -: the temporary folder {} (TMPDIR) does not exist; standard output is staged there",

@@ -171,11 +171,10 @@ pub struct RunReport {
     pub warnings: Vec<String>,
     /// Notes on the outputs (conversions, dropped faces).
     pub notes: Vec<String>,
-    /// The linear unit of the coordinates from the inputs' CRS ("metre", "US survey
-    /// foot"); absent without a CRS, or when the inputs disagree.
-    pub coordinate_unit: Option<String>,
-    /// The same unit, for the lines printed and the map's scale bar.
-    #[serde(skip)]
+    /// The linear unit of the coordinates from the inputs' CRS, for the lines printed
+    /// and the map's scale bar; in the JSON `coordinate_unit` ("metre", "US survey
+    /// foot"), null without a CRS or when the inputs disagree.
+    #[serde(rename = "coordinate_unit")]
     pub unit: crate::units::LinearUnit,
 }
 
@@ -210,7 +209,6 @@ impl RunReport {
         if let (Some(m), Some(c)) = (parameters.as_object_mut(), common.as_object()) {
             m.extend(c.iter().map(|(k, v)| (k.clone(), v.clone())));
         }
-        let unit = crate::units::LinearUnit::of_inputs(inputs);
         RunReport {
             schema_version: SCHEMA_VERSION,
             tool_version: env!("CARGO_PKG_VERSION").to_string(),
@@ -243,8 +241,7 @@ impl RunReport {
             truth: None,
             warnings: Vec::new(),
             notes: Vec::new(),
-            coordinate_unit: unit.report_name(),
-            unit,
+            unit: crate::units::LinearUnit::of_inputs(inputs),
         }
     }
 

@@ -330,11 +330,6 @@ fn run_in_pool(
             };
             fix(&mut report.warnings);
             fix(&mut report.notes);
-            for i in &mut report.inputs {
-                if i.path == *s {
-                    i.path = PathBuf::from(crate::stdin::NAME);
-                }
-            }
             Ok(report)
         }
         (Ok(mut report), None) => {
@@ -344,10 +339,6 @@ fn run_in_pool(
         (Err(e), Some(s)) => Err(crate::stdin::rename_in_error(e, s)),
         (Err(e), None) => Err(e),
     }
-}
-
-fn is_stdout(p: &Path) -> bool {
-    p.as_os_str() == crate::stdin::DASH
 }
 
 fn run_with_scratch(
@@ -469,17 +460,12 @@ fn run_with_scratch(
     };
     let w = pipeline::write_outputs(&cfg.output, &inputs, &plan.outputs, None, &decisions, cx)?;
     // `-o -` is staged in the temporary folder: the report names it `-`.
-    let to_stdout = is_stdout(&cfg.output.path);
-    report.outputs.extend(w.outputs.into_iter().map(|(out, n)| {
-        (
-            if to_stdout {
-                PathBuf::from(crate::stdin::DASH)
-            } else {
-                out
-            },
-            n,
-        )
-    }));
+    report
+        .outputs
+        .extend(w.outputs.into_iter().map(|(out, n)| match plan.to_stdout {
+            true => (PathBuf::from(crate::stdin::DASH), n),
+            false => (out, n),
+        }));
     report.notes.extend(w.notes);
     let mut staged = w.staged;
     cx.progress.finish();

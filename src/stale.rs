@@ -89,11 +89,7 @@ fn owner(p: &Path, scratch: bool) -> Owner {
         .create_new(true)
         .open(&lock)
     {
-        Ok(f) => match f.try_lock() {
-            Ok(()) => Owner::Free(f),
-            Err(std::fs::TryLockError::WouldBlock) => Owner::Held,
-            Err(std::fs::TryLockError::Error(_)) => Owner::Unknown,
-        },
+        Ok(f) => pointsieve_io::staged::try_own(f),
         Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {
             pointsieve_io::staged::owner_of(&lock)
         }

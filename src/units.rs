@@ -24,17 +24,11 @@ impl LinearUnit {
     /// The unit of a LAS input: its WKT's first linear unit (the horizontal CRS's), else
     /// the GeoTIFF keys' ProjLinearUnitsGeoKey.
     pub fn of_las(input: &LasInput) -> LinearUnit {
-        let proj = |id: u16| {
-            input
-                .vlrs
-                .iter()
-                .chain(&input.evlrs)
-                .find(move |v| v.user_id == "LASF_Projection" && v.record_id == id)
-        };
-        if let Some(v) = proj(2112) {
+        use pointsieve_io::crs::{GEOKEYS, WKT, projection};
+        if let Some(v) = projection(input, WKT) {
             return from_wkt(&String::from_utf8_lossy(v.payload()));
         }
-        proj(34735).map_or(LinearUnit::Unknown, |v| from_geokeys(v.payload()))
+        projection(input, GEOKEYS).map_or(LinearUnit::Unknown, |v| from_geokeys(v.payload()))
     }
 
     /// The unit of a cloud of several inputs: theirs when every input with a CRS agrees
@@ -101,6 +95,13 @@ impl LinearUnit {
             LinearUnit::UsSurveyFoot => "US survey foot".into(),
             other => other.name(),
         })
+    }
+}
+
+/// In the JSON report: [`LinearUnit::report_name`] (null when unknown).
+impl serde::Serialize for LinearUnit {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        self.report_name().serialize(s)
     }
 }
 

@@ -747,43 +747,41 @@ impl PassCx<'_> {
         {
             let ids = store.ids();
             let wanted = |s: usize| p[s] != 0 && state[ids.get(s).index()].is_alive();
-            {
-                // Few points (they sit everywhere): exact searches straight in the
-                // store, without loading the chunks. The same values.
-                let axes = store.axes();
-                let score = self.score.as_mut_slice();
-                let mut track = self.reach.as_deref_mut();
-                for lo in (0..p.len()).step_by(DIRECT_BLOCK) {
-                    self.cancel.check()?;
-                    let hi = (lo + DIRECT_BLOCK).min(p.len());
-                    let sel: Vec<usize> = (lo..hi).filter(|&s| wanted(s)).collect();
-                    let old = reach_out.as_deref();
-                    let got: Vec<(f64, f64)> = sel
-                        .par_iter()
-                        .map(|&s| {
-                            let pos = [axes[0][s], axes[1][s], axes[2][s]];
-                            let guess = match hint {
-                                Some(h) => h(s),
-                                None => old.map_or(f64::INFINITY, |r| r[s] * HINT_FACTOR),
-                            };
-                            resolve(store, state, ids.get(s), pos, guess)
-                        })
-                        .collect();
-                    for (&s, &(v, r)) in sel.iter().zip(&got) {
-                        score[s] = v;
-                        if let Some(out) = reach_out.as_deref_mut() {
-                            out[s] = r;
-                        }
-                        if let Some(out) = track.as_deref_mut() {
-                            out[s] = r;
-                        }
+            // Few points (they sit everywhere): exact searches straight in the store,
+            // without loading the chunks. The same values.
+            let axes = store.axes();
+            let score = self.score.as_mut_slice();
+            let mut track = self.reach.as_deref_mut();
+            for lo in (0..p.len()).step_by(DIRECT_BLOCK) {
+                self.cancel.check()?;
+                let hi = (lo + DIRECT_BLOCK).min(p.len());
+                let sel: Vec<usize> = (lo..hi).filter(|&s| wanted(s)).collect();
+                let old = reach_out.as_deref();
+                let got: Vec<(f64, f64)> = sel
+                    .par_iter()
+                    .map(|&s| {
+                        let pos = [axes[0][s], axes[1][s], axes[2][s]];
+                        let guess = match hint {
+                            Some(h) => h(s),
+                            None => old.map_or(f64::INFINITY, |r| r[s] * HINT_FACTOR),
+                        };
+                        resolve(store, state, ids.get(s), pos, guess)
+                    })
+                    .collect();
+                for (&s, &(v, r)) in sel.iter().zip(&got) {
+                    score[s] = v;
+                    if let Some(out) = reach_out.as_deref_mut() {
+                        out[s] = r;
+                    }
+                    if let Some(out) = track.as_deref_mut() {
+                        out[s] = r;
                     }
                 }
-                self.chunks = 0;
-                self.loaded = 0;
-                self.resolved += n_pick;
-                return Ok(self.score_moments_alive());
             }
+            self.chunks = 0;
+            self.loaded = 0;
+            self.resolved += n_pick;
+            return Ok(self.score_moments_alive());
         }
         let plan: Vec<CellBox> = self
             .plan(halo)
@@ -922,17 +920,6 @@ impl PassCx<'_> {
         fill_alive(self.store, self.state, out);
     }
 
-    /// The slots of the points removed in pass `pass`, sorted by x (a scratch array
-    /// from `scratch`: a pass may remove millions of points).
-    pub fn removed_in(&self, pass: usize, scratch: &Scratch) -> Result<ScratchVec<Slot>> {
-        let (ids, state, x) = (self.store.ids(), self.state, self.store.axes()[0]);
-        let gone = |s: &usize| state[ids.get(*s).index()].removed_pass() == Some(pass as u8);
-        let mut v = scratch.indices(ids.len(), gone, |s| Slot(s as u32), "removed-in.bin")?;
-        v.as_mut_slice()
-            .sort_unstable_by(|a, b| x[a.index()].total_cmp(&x[b.index()]));
-        Ok(v)
-    }
-
     /// Recomputes the stale k-NN lists of the graph (all of them in the first pass):
     /// one sweep over the chunks holding stale points, certified lists from the chunk,
     /// the others by an exact search. Returns the moments of the k-th distances and the
@@ -977,8 +964,18 @@ impl PassCx<'_> {
         let axes = store.axes();
         let at = |s: usize| [axes[0][s], axes[1][s], axes[2][s]];
         let alive_n = sh.alive.as_slice().iter().map(|&a| a as u64).sum::<u64>();
+        // One list by an exact search in the store (`reach`: a bound or a guess of its
+        // kq-th distance): the graph's first k, and the summary of the whole list.
+        let exact = |pos: [f64; 3], gid: PointId, reach: f64| -> (Vec<Slot>, Option<T>) {
+            let nn = store.knn_exact(pos, gid, kq, state, reach);
+            let t = summarise.then(|| {
+                let d: Vec<f64> = nn.iter().map(|e| e.0.sqrt()).collect();
+                let p: Vec<[f64; 3]> = nn.iter().map(|e| at(e.2.index())).collect();
+                summary(pos, &d, &p)
+            });
+            (nn.iter().take(k).map(|e| e.2).collect(), t)
+        };
         let exact_list = |lists: crate::graph::Lists<'_>, s: usize| -> (Vec<Slot>, Option<T>) {
-            let ids = store.ids();
             // A guess of the k-th distance: a little beyond the old list's last point.
             let guess = match lists.of(s) {
                 l if l.len() == k && kq == k && k > 0 => {
@@ -986,13 +983,7 @@ impl PassCx<'_> {
                 }
                 _ => f64::INFINITY,
             };
-            let nn = store.knn_exact(at(s), ids.get(s), kq, state, guess);
-            let t = summarise.then(|| {
-                let d: Vec<f64> = nn.iter().map(|e| e.0.sqrt()).collect();
-                let p: Vec<[f64; 3]> = nn.iter().map(|e| at(e.2.index())).collect();
-                summary(at(s), &d, &p)
-            });
-            (nn.iter().take(k).map(|e| e.2).collect(), t)
+            exact(at(s), store.ids().get(s), guess)
         };
         if direct && n_stale.saturating_mul(DIRECT_FRACTION) <= alive_n {
             // Few stale lists (a later pass): exact searches straight in the store, in
@@ -1084,20 +1075,11 @@ impl PassCx<'_> {
                         bad.extend(b);
                     }
                     // Resolved per chunk, in parallel, so nothing accumulates over the sweep.
-                    let exact: Vec<(Vec<Slot>, Option<T>)> = bad
+                    let got: Vec<(Vec<Slot>, Option<T>)> = bad
                         .par_iter()
-                        .map(|&(i, reach)| {
-                            let i = i as usize;
-                            let nn = store.knn_exact(c.pos(i), c.id[i], kq, state, reach);
-                            let t = summarise.then(|| {
-                                let d: Vec<f64> = nn.iter().map(|e| e.0.sqrt()).collect();
-                                let p: Vec<[f64; 3]> = nn.iter().map(|e| at(e.2.index())).collect();
-                                summary(c.pos(i), &d, &p)
-                            });
-                            (nn.iter().take(k).map(|e| e.2).collect(), t)
-                        })
+                        .map(|&(i, reach)| exact(c.pos(i as usize), c.id[i as usize], reach))
                         .collect();
-                    for (&(i, _), (l, t)) in bad.iter().zip(exact) {
+                    for (&(i, _), (l, t)) in bad.iter().zip(got) {
                         let s = c.slot[i as usize].index();
                         graph.set(s, l);
                         if let Some(t) = t {

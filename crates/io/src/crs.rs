@@ -5,14 +5,24 @@ use crate::Source;
 use crate::las::LasInput;
 use std::path::PathBuf;
 
-/// The CRS of a file: the WKT VLR if present, else an EPSG code from the GeoTIFF keys.
-pub fn describe(input: &LasInput) -> Option<String> {
-    if let Some(v) = input
+/// Record id of the OGC WKT CRS record (VLR or EVLR).
+pub const WKT: u16 = 2112;
+/// Record id of the GeoTIFF GeoKeyDirectoryTag record.
+pub const GEOKEYS: u16 = 34735;
+
+/// The `LASF_Projection` record `record_id` of a file ([`WKT`], [`GEOKEYS`]), among its
+/// VLRs and EVLRs.
+pub fn projection(input: &LasInput, record_id: u16) -> Option<&crate::las::Vlr> {
+    input
         .vlrs
         .iter()
         .chain(&input.evlrs)
-        .find(|v| v.user_id == "LASF_Projection" && v.record_id == 2112)
-    {
+        .find(|v| v.user_id == "LASF_Projection" && v.record_id == record_id)
+}
+
+/// The CRS of a file: the WKT VLR if present, else an EPSG code from the GeoTIFF keys.
+pub fn describe(input: &LasInput) -> Option<String> {
+    if let Some(v) = projection(input, WKT) {
         let wkt = String::from_utf8_lossy(v.payload())
             .trim_end_matches('\0')
             .to_string();

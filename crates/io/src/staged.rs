@@ -88,6 +88,11 @@ pub fn owner_of(path: &Path) -> Owner {
         Ok(f) => f,
         Err(_) => return Owner::Unknown,
     };
+    try_own(f)
+}
+
+/// Tries to take the exclusive lock of an open file without waiting (see [`Owner`]).
+pub fn try_own(f: std::fs::File) -> Owner {
     match f.try_lock() {
         Ok(()) => Owner::Free(f),
         Err(std::fs::TryLockError::WouldBlock) => Owner::Held,
@@ -147,6 +152,17 @@ impl Staged {
         let mut tries = 0;
         let file = loop {
             tries += 1;
+            // Bounded: a file that a sweep keeps busy (or never removes) is an error, not
+            // a wait without end.
+            if tries > 20 {
+                return Err(Error::io(
+                    path,
+                    std::io::Error::other(format!(
+                        "{}: taken by another run while being created",
+                        tmp.display()
+                    )),
+                ));
+            }
             let file = match std::fs::OpenOptions::new()
                 .write(true)
                 .read(true)
@@ -165,15 +181,6 @@ impl Staged {
                 break file;
             }
             // Swept by another run between the create and the lock: create it again.
-            if tries >= 20 {
-                return Err(Error::io(
-                    path,
-                    std::io::Error::other(format!(
-                        "{}: removed by another run while being created",
-                        tmp.display()
-                    )),
-                ));
-            }
         };
         let lock = file.try_clone().map_err(|e| Error::io(path, e))?;
         temps.register(&tmp);
