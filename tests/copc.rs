@@ -335,19 +335,19 @@ fn format_copc_names_each_tile_after_its_input() {
 /// every other byte random (GPS times, flags, scan angles, colour, waveform packets).
 fn every_field_file(path: &Path, minor: u8, fmt: u8, extra: u16) {
     use pointsieve::io::las::{FORMAT_SIZES, LasWriter, new_header};
-    let size: usize = match minor {
-        0..=2 => 227,
-        3 => 235,
-        _ => 375,
-    };
+    let size = raw::header_size_for(minor);
     let mut h = new_header(0, [0.001; 3], [1000.0, 2000.0, 0.0]);
     h.raw.resize(size, 0);
-    h.raw[25] = minor;
-    h.raw[94..96].copy_from_slice(&(size as u16).to_le_bytes());
-    h.raw[96..100].copy_from_slice(&(size as u32).to_le_bytes());
-    h.raw[104] = fmt;
+    h.raw[at::VERSION_MINOR] = minor;
+    put(&mut h.raw, at::HEADER_SIZE, &(size as u16).to_le_bytes());
+    put(
+        &mut h.raw,
+        at::OFFSET_TO_POINTS,
+        &(size as u32).to_le_bytes(),
+    );
+    h.raw[at::FORMAT] = fmt;
     let rl = FORMAT_SIZES[fmt as usize] + extra;
-    h.raw[105..107].copy_from_slice(&rl.to_le_bytes());
+    put(&mut h.raw, at::RECORD_LEN, &rl.to_le_bytes());
     h.version = (1, minor);
     h.format = Format(fmt);
     h.record_len = rl;

@@ -8,20 +8,16 @@ use pointsieve::io::las::{FORMAT_SIZES, Format, Header, LasInput, LasWriter, mak
 
 /// A header for LAS 1.`minor`, point format `fmt`, `extra` extra bytes per record.
 fn header(minor: u8, fmt: u8, extra: u16) -> Header {
-    let size: usize = match minor {
-        0..=2 => 227,
-        3 => 235,
-        _ => 375,
-    };
+    let size = raw::header_size_for(minor);
     let mut h = pointsieve::io::las::new_header(0, [0.001; 3], [1000.0, 2000.0, 0.0]);
     let mut raw = h.raw.clone();
     raw.resize(size, 0);
-    raw[25] = minor;
-    raw[94..96].copy_from_slice(&(size as u16).to_le_bytes());
-    raw[96..100].copy_from_slice(&(size as u32).to_le_bytes());
-    raw[104] = fmt;
+    raw[at::VERSION_MINOR] = minor;
+    put(&mut raw, at::HEADER_SIZE, &(size as u16).to_le_bytes());
+    put(&mut raw, at::OFFSET_TO_POINTS, &(size as u32).to_le_bytes());
+    raw[at::FORMAT] = fmt;
     let rl = FORMAT_SIZES[fmt as usize] + extra;
-    raw[105..107].copy_from_slice(&rl.to_le_bytes());
+    put(&mut raw, at::RECORD_LEN, &rl.to_le_bytes());
     h.raw = raw;
     h.version = (1, minor);
     h.format = Format(fmt);
@@ -44,9 +40,9 @@ fn make_file(
     let vlrs = vec![make_vlr("pointsieve-test", 7, "a test VLR", b"hello VLR")];
     let evlrs = if with_evlr {
         let mut raw = vec![0u8; 60];
-        raw[2..11].copy_from_slice(b"test-evlr");
-        raw[18..20].copy_from_slice(&9u16.to_le_bytes());
-        raw[20..28].copy_from_slice(&5u64.to_le_bytes());
+        put(&mut raw, raw::VLR_USER_ID, b"test-evlr");
+        put(&mut raw, raw::VLR_RECORD_ID, &9u16.to_le_bytes());
+        put(&mut raw, raw::VLR_LENGTH, &5u64.to_le_bytes());
         raw.extend_from_slice(b"EVLR!");
         let inp_evlr = pointsieve::io::las::Vlr {
             raw,

@@ -9,31 +9,23 @@ mod common;
 use common::*;
 use std::path::Path;
 
-fn put(b: &mut [u8], at: usize, v: &[u8]) {
-    b[at..at + v.len()].copy_from_slice(v);
-}
-fn u16_at(b: &[u8], o: usize) -> u16 {
-    u16::from_le_bytes([b[o], b[o + 1]])
-}
-fn u32_at(b: &[u8], o: usize) -> u32 {
-    u32::from_le_bytes(b[o..o + 4].try_into().unwrap())
-}
-fn u64_at(b: &[u8], o: usize) -> u64 {
-    u64::from_le_bytes(b[o..o + 8].try_into().unwrap())
-}
-fn f64_at(b: &[u8], o: usize) -> f64 {
-    f64::from_le_bytes(b[o..o + 8].try_into().unwrap())
-}
-
 /// A raw VLR (54-byte header) or EVLR (60-byte header).
 fn vlr(user: &str, id: u16, payload: &[u8], extended: bool) -> Vec<u8> {
     let mut r = vec![0u8; if extended { 60 } else { 54 }];
-    put(&mut r, 2, user.as_bytes());
-    put(&mut r, 18, &id.to_le_bytes());
+    put(&mut r, raw::VLR_USER_ID, user.as_bytes());
+    put(&mut r, raw::VLR_RECORD_ID, &id.to_le_bytes());
     if extended {
-        put(&mut r, 20, &(payload.len() as u64).to_le_bytes());
+        put(
+            &mut r,
+            raw::VLR_LENGTH,
+            &(payload.len() as u64).to_le_bytes(),
+        );
     } else {
-        put(&mut r, 20, &(payload.len() as u16).to_le_bytes());
+        put(
+            &mut r,
+            raw::VLR_LENGTH,
+            &(payload.len() as u16).to_le_bytes(),
+        );
     }
     r.extend_from_slice(payload);
     r
@@ -67,26 +59,26 @@ fn build(s: &Spec) -> Vec<u8> {
     };
     let rl = FORMAT_SIZES[s.fmt as usize];
     let mut h = vec![0u8; hs];
-    put(&mut h, 0, b"LASF");
-    h[24] = 1;
-    h[25] = s.minor;
-    put(&mut h, 94, &(hs as u16).to_le_bytes());
+    put(&mut h, at::SIGNATURE, b"LASF");
+    h[at::VERSION_MAJOR] = 1;
+    h[at::VERSION_MINOR] = s.minor;
+    put(&mut h, at::HEADER_SIZE, &(hs as u16).to_le_bytes());
     let vlr_bytes: usize = s.vlrs.iter().map(|v| v.len()).sum();
     let otp = hs + vlr_bytes + s.gap.len();
-    put(&mut h, 96, &(otp as u32).to_le_bytes());
-    put(&mut h, 100, &(s.vlrs.len() as u32).to_le_bytes());
-    h[104] = s.fmt;
-    put(&mut h, 105, &(rl as u16).to_le_bytes());
+    put(&mut h, at::OFFSET_TO_POINTS, &(otp as u32).to_le_bytes());
+    put(&mut h, at::NUM_VLRS, &(s.vlrs.len() as u32).to_le_bytes());
+    h[at::FORMAT] = s.fmt;
+    put(&mut h, at::RECORD_LEN, &(rl as u16).to_le_bytes());
     let sx = s.scale_x.unwrap_or(0.001);
     for (a, sc) in [sx, 0.001, 0.001].iter().enumerate() {
-        put(&mut h, 131 + 8 * a, &sc.to_le_bytes());
+        put(&mut h, at::SCALE + 8 * a, &sc.to_le_bytes());
     }
     let ext = s.fmt >= 6;
     if !(s.minor >= 4 && ext) {
-        put(&mut h, 107, &(s.n as u32).to_le_bytes());
+        put(&mut h, at::LEGACY_COUNT, &(s.n as u32).to_le_bytes());
     }
     if s.minor >= 4 {
-        put(&mut h, 247, &(s.n as u64).to_le_bytes());
+        put(&mut h, at::COUNT, &(s.n as u64).to_le_bytes());
     }
     let mut out = h;
     for v in &s.vlrs {
@@ -124,22 +116,26 @@ fn build(s: &Spec) -> Vec<u8> {
         out.extend_from_slice(&rec);
     }
     for a in 0..3 {
-        put(&mut out, 179 + 16 * a, &hi[a].to_le_bytes());
-        put(&mut out, 187 + 16 * a, &lo[a].to_le_bytes());
+        put(&mut out, at::BOUNDS + 16 * a, &hi[a].to_le_bytes());
+        put(&mut out, at::BOUNDS + 8 + 16 * a, &lo[a].to_le_bytes());
     }
     if let Some(w) = &s.waveform13 {
         let at = out.len() as u64;
-        put(&mut out, 227, &at.to_le_bytes());
-        put(&mut out, 6, &2u16.to_le_bytes());
+        put(&mut out, at::WAVEFORM_START, &at.to_le_bytes());
+        put(&mut out, at::GLOBAL_ENCODING, &2u16.to_le_bytes());
         out.extend_from_slice(w);
     }
     if !s.evlrs.is_empty() {
         let at = out.len() as u64;
-        put(&mut out, 235, &at.to_le_bytes());
-        put(&mut out, 243, &(s.evlrs.len() as u32).to_le_bytes());
+        put(&mut out, at::EVLR_START, &at.to_le_bytes());
+        put(
+            &mut out,
+            at::NUM_EVLRS,
+            &(s.evlrs.len() as u32).to_le_bytes(),
+        );
         if s.waveform14 {
-            put(&mut out, 227, &at.to_le_bytes());
-            put(&mut out, 6, &2u16.to_le_bytes());
+            put(&mut out, at::WAVEFORM_START, &at.to_le_bytes());
+            put(&mut out, at::GLOBAL_ENCODING, &2u16.to_le_bytes());
         }
         for e in &s.evlrs {
             out.extend_from_slice(e);
@@ -202,8 +198,8 @@ fn las14_counts_disagree_las() {
         ("both-long", 4000, 5000, None),
     ] {
         let mut b = base.clone();
-        put(&mut b, 107, &legacy.to_le_bytes());
-        put(&mut b, 247, &c64.to_le_bytes());
+        put(&mut b, at::LEGACY_COUNT, &legacy.to_le_bytes());
+        put(&mut b, at::COUNT, &c64.to_le_bytes());
         let inp = write(&d, &format!("{case}.las"), &b);
         let out = d.join(&format!("{case}-out.las"));
         match want {
@@ -232,8 +228,8 @@ fn las14_counts_disagree_las() {
     // One count (the legacy one 0, as laspy writes LAS 1.4) shorter than the records:
     // the header's count is used and the records it leaves out are named.
     let mut b = base.clone();
-    put(&mut b, 107, &0u32.to_le_bytes());
-    put(&mut b, 247, &1000u64.to_le_bytes());
+    put(&mut b, at::LEGACY_COUNT, &0u32.to_le_bytes());
+    put(&mut b, at::COUNT, &1000u64.to_le_bytes());
     let inp = write(&d, "leftover.las", &b);
     let out = d.join("leftover-out.las");
     let err = denoise(&inp, &out, "classify");
@@ -261,8 +257,8 @@ fn las14_counts_disagree_laz() {
     let laz = d.join("a.laz");
     denoise(&inp, &laz, "classify");
     let mut b = read(&laz);
-    assert_eq!(u32_at(&b, 107), 3000);
-    put(&mut b, 247, &1000u64.to_le_bytes());
+    assert_eq!(u32_at(&b, at::LEGACY_COUNT), 3000);
+    put(&mut b, at::COUNT, &1000u64.to_le_bytes());
     let bad = write(&d, "b.laz", &b);
     let out = d.join("b-out.laz");
     let err = denoise(&bad, &out, "classify");
@@ -273,7 +269,7 @@ fn las14_counts_disagree_laz() {
     );
     // A huge 64-bit count (fuzz, tests/robustness.rs) next to a legacy count the chunks
     // hold: the legacy count is used.
-    put(&mut b, 247, &(1u64 << 61).to_le_bytes());
+    put(&mut b, at::COUNT, &(1u64 << 61).to_le_bytes());
     let bad = write(&d, "c.laz", &b);
     let out = d.join("c-out.laz");
     let err = denoise(&bad, &out, "classify");
@@ -305,7 +301,7 @@ fn negative_scale_bounds() {
             denoise(&inp, &out, mode);
             let (f, recs) = records(&out);
             let b = read(&out);
-            let (min, max) = (f64_at(&b, 187), f64_at(&b, 179));
+            let (min, max) = (f64_at(&b, at::BOUNDS + 8), f64_at(&b, at::BOUNDS));
             let xs: Vec<f64> = recs
                 .iter()
                 .map(|r| i32::from_le_bytes(r[0..4].try_into().unwrap()) as f64 * -0.001)
@@ -332,14 +328,18 @@ fn waveform_record(len: usize) -> Vec<u8> {
 /// Where header byte 227 points in `out`, and that the record there is `want`.
 fn assert_waveform(out: &Path, want: &[u8], what: &str) {
     let b = read(out);
-    let at = u64_at(&b, 227) as usize;
+    let at = u64_at(&b, at::WAVEFORM_START) as usize;
     assert!(
         at > 0 && at + want.len() <= b.len(),
         "{what}: waveform offset {at}, file {}",
         b.len()
     );
     assert_eq!(&b[at..at + want.len()], want, "{what}: waveform bytes");
-    assert_eq!(u16_at(&b, 6) & 2, 2, "{what}: internal-waveform bit");
+    assert_eq!(
+        u16_at(&b, at::GLOBAL_ENCODING) & 2,
+        2,
+        "{what}: internal-waveform bit"
+    );
 }
 
 /// LAS 1.3 and 1.4 with internal waveform packets: the packet record is copied after
@@ -376,8 +376,12 @@ fn internal_waveforms_kept() {
                 assert_waveform(&out, &wf, &format!("{name} {mode} {ext}"));
                 if name == "w14.las" {
                     let b = read(&out);
-                    let e = u64_at(&b, 235) as usize;
-                    assert_eq!(e, u64_at(&b, 227) as usize, "{mode} {ext}: first EVLR");
+                    let e = u64_at(&b, at::EVLR_START) as usize;
+                    assert_eq!(
+                        e,
+                        u64_at(&b, at::WAVEFORM_START) as usize,
+                        "{mode} {ext}: first EVLR"
+                    );
                     assert_eq!(&b[b.len() - other.len()..], &other[..]);
                 }
             }
@@ -386,7 +390,7 @@ fn internal_waveforms_kept() {
     // Internal waveforms announced where no record is: refused, exit 2, file named.
     let mut b = v13.clone();
     let len = b.len() as u64;
-    put(&mut b, 227, &(len + 100).to_le_bytes());
+    put(&mut b, at::WAVEFORM_START, &(len + 100).to_le_bytes());
     let inp = write(&d, "w13-bad.las", &b);
     let o = run(&["denoise", &inp, "-o", d.join("bad.las").to_str().unwrap()]);
     let err = String::from_utf8_lossy(&o.stderr);
@@ -547,7 +551,11 @@ fn pointwise_laszip_refused() {
     let laz = d.join("a.laz");
     denoise(&inp, &laz, "classify");
     let mut b = read(&laz);
-    put(&mut b, 227 + 54, &1u16.to_le_bytes());
+    put(
+        &mut b,
+        raw::MIN_HEADER + raw::VLR_HEADER,
+        &1u16.to_le_bytes(),
+    );
     let bad = write(&d, "b.laz", &b);
     let o = run(&["info", &bad]);
     let err = String::from_utf8_lossy(&o.stderr);
@@ -574,7 +582,7 @@ fn offset_to_points_messages() {
         (b.len() as u32 + 10, "lies beyond the end of the file"),
     ] {
         let mut c = b.clone();
-        put(&mut c, 96, &v.to_le_bytes());
+        put(&mut c, at::OFFSET_TO_POINTS, &v.to_le_bytes());
         let inp = write(&d, &format!("o{v}.las"), &c);
         let o = run(&["info", &inp]);
         let err = String::from_utf8_lossy(&o.stderr);

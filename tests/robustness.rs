@@ -254,19 +254,6 @@ fn expect_ok(case: &str, input: &Path, extra: &[&str], secs: u64) -> Vec<Vec<u8>
 
 // ------------------------------------------------------------------ building files
 
-fn put(b: &mut [u8], at: usize, v: &[u8]) {
-    b[at..at + v.len()].copy_from_slice(v);
-}
-fn u16_at(b: &[u8], at: usize) -> usize {
-    u16::from_le_bytes([b[at], b[at + 1]]) as usize
-}
-fn u32_at(b: &[u8], at: usize) -> usize {
-    u32::from_le_bytes(b[at..at + 4].try_into().unwrap()) as usize
-}
-fn u64_at(b: &[u8], at: usize) -> u64 {
-    u64::from_le_bytes(b[at..at + 8].try_into().unwrap())
-}
-
 /// Random points in a 20 × 20 m patch (a valid cloud to corrupt).
 fn patch(n: usize, seed: u64) -> Vec<[f64; 3]> {
     let mut r = Lcg(seed);
@@ -295,40 +282,40 @@ fn build_las(minor: u8, offset: [f64; 3], ints: &[[i32; 3]], vlr: &[u8], evlr: &
     let otp = hs + 54 + vlr.len();
     let n = ints.len();
     let mut b = vec![0u8; hs];
-    put(&mut b, 0, b"LASF");
-    b[24] = 1;
-    b[25] = minor;
-    put(&mut b, 26, b"robustness test");
-    put(&mut b, 94, &(hs as u16).to_le_bytes());
-    put(&mut b, 96, &(otp as u32).to_le_bytes());
-    put(&mut b, 100, &1u32.to_le_bytes());
-    b[104] = fmt;
-    put(&mut b, 105, &(rl as u16).to_le_bytes());
+    put(&mut b, at::SIGNATURE, b"LASF");
+    b[at::VERSION_MAJOR] = 1;
+    b[at::VERSION_MINOR] = minor;
+    put(&mut b, at::SYSTEM_ID, b"robustness test");
+    put(&mut b, at::HEADER_SIZE, &(hs as u16).to_le_bytes());
+    put(&mut b, at::OFFSET_TO_POINTS, &(otp as u32).to_le_bytes());
+    put(&mut b, at::NUM_VLRS, &1u32.to_le_bytes());
+    b[at::FORMAT] = fmt;
+    put(&mut b, at::RECORD_LEN, &(rl as u16).to_le_bytes());
     let legacy = if fmt >= 6 { 0 } else { n as u32 };
-    put(&mut b, 107, &legacy.to_le_bytes());
-    put(&mut b, 111, &legacy.to_le_bytes());
+    put(&mut b, at::LEGACY_COUNT, &legacy.to_le_bytes());
+    put(&mut b, at::LEGACY_BY_RETURN, &legacy.to_le_bytes());
     for a in 0..3 {
-        put(&mut b, 131 + 8 * a, &0.001f64.to_le_bytes());
-        put(&mut b, 155 + 8 * a, &offset[a].to_le_bytes());
+        put(&mut b, at::SCALE + 8 * a, &0.001f64.to_le_bytes());
+        put(&mut b, at::OFFSET + 8 * a, &offset[a].to_le_bytes());
         let g = |v: i32| v as f64 * 0.001 + offset[a];
         let lo = ints.iter().map(|p| p[a]).min().unwrap_or(0);
         let hi = ints.iter().map(|p| p[a]).max().unwrap_or(0);
-        put(&mut b, 179 + 16 * a, &g(hi).to_le_bytes());
-        put(&mut b, 187 + 16 * a, &g(lo).to_le_bytes());
+        put(&mut b, at::BOUNDS + 16 * a, &g(hi).to_le_bytes());
+        put(&mut b, at::BOUNDS + 8 + 16 * a, &g(lo).to_le_bytes());
     }
     if minor >= 4 {
         let evlr_start = (otp + n * rl) as u64;
-        put(&mut b, 235, &evlr_start.to_le_bytes());
-        put(&mut b, 243, &1u32.to_le_bytes());
-        put(&mut b, 247, &(n as u64).to_le_bytes());
-        put(&mut b, 255, &(n as u64).to_le_bytes());
+        put(&mut b, at::EVLR_START, &evlr_start.to_le_bytes());
+        put(&mut b, at::NUM_EVLRS, &1u32.to_le_bytes());
+        put(&mut b, at::COUNT, &(n as u64).to_le_bytes());
+        put(&mut b, at::BY_RETURN, &(n as u64).to_le_bytes());
     }
     // The VLR.
     let mut v = vec![0u8; 54];
-    put(&mut v, 2, b"test");
-    put(&mut v, 18, &1u16.to_le_bytes());
-    put(&mut v, 20, &(vlr.len() as u16).to_le_bytes());
-    put(&mut v, 22, b"a test VLR");
+    put(&mut v, raw::VLR_USER_ID, b"test");
+    put(&mut v, raw::VLR_RECORD_ID, &1u16.to_le_bytes());
+    put(&mut v, raw::VLR_LENGTH, &(vlr.len() as u16).to_le_bytes());
+    put(&mut v, raw::VLR_DESCRIPTION, b"a test VLR");
     b.extend_from_slice(&v);
     b.extend_from_slice(vlr);
     assert_eq!(b.len(), otp);
@@ -351,10 +338,10 @@ fn build_las(minor: u8, offset: [f64; 3], ints: &[[i32; 3]], vlr: &[u8], evlr: &
     }
     if minor >= 4 {
         let mut e = vec![0u8; 60];
-        put(&mut e, 2, b"test");
-        put(&mut e, 18, &2u16.to_le_bytes());
-        put(&mut e, 20, &(evlr.len() as u64).to_le_bytes());
-        put(&mut e, 28, b"a test EVLR");
+        put(&mut e, raw::VLR_USER_ID, b"test");
+        put(&mut e, raw::VLR_RECORD_ID, &2u16.to_le_bytes());
+        put(&mut e, raw::VLR_LENGTH, &(evlr.len() as u64).to_le_bytes());
+        put(&mut e, raw::EVLR_DESCRIPTION, b"a test EVLR");
         b.extend_from_slice(&e);
         b.extend_from_slice(evlr);
     }
@@ -395,15 +382,15 @@ struct LazLayout {
 }
 
 fn laz_layout(b: &[u8]) -> LazLayout {
-    let hs = u16_at(b, 94);
-    let otp = u32_at(b, 96);
+    let hs = u16_at(b, at::HEADER_SIZE) as usize;
+    let otp = u32_at(b, at::OFFSET_TO_POINTS) as usize;
     let mut at = hs;
     let mut laszip = 0;
-    for _ in 0..u32_at(b, 100) {
+    for _ in 0..(u32_at(b, 100) as usize) {
         if &b[at + 2..at + 16] == b"laszip encoded" {
             laszip = at + 54;
         }
-        at += 54 + u16_at(b, at + 20);
+        at += 54 + (u16_at(b, at + raw::VLR_LENGTH) as usize);
     }
     assert!(laszip > 0, "no laszip VLR");
     LazLayout {
@@ -519,9 +506,9 @@ fn garbage_bytes() {
     bad_las_bytes("garbage", &g);
     // Garbage that starts like a LAS file.
     let mut g2 = g.clone();
-    put(&mut g2, 0, b"LASF");
-    g2[24] = 1;
-    g2[25] = 2;
+    put(&mut g2, at::SIGNATURE, b"LASF");
+    g2[at::VERSION_MAJOR] = 1;
+    g2[at::VERSION_MINOR] = 2;
     bad_las_bytes("garbage-lasf", &g2);
 }
 
@@ -538,7 +525,7 @@ fn truncated_point_data() {
     // Mid-record, on a record boundary, and right after the header.
     bad_las_bytes("points-mid-record", &b[..b.len() - 1000 * 28 / 2 - 5]);
     bad_las_bytes("points-boundary", &b[..b.len() - 28 * 10]);
-    let otp = u32_at(&b, 96);
+    let otp = u32_at(&b, at::OFFSET_TO_POINTS) as usize;
     bad_las_bytes("points-none", &b[..otp]);
 }
 
@@ -551,7 +538,7 @@ fn point_count_larger_than_the_file_holds() {
         ("count-2^31", 1 << 31),
     ] {
         let mut c = b.clone();
-        put(&mut c, 107, &n.to_le_bytes());
+        put(&mut c, at::LEGACY_COUNT, &n.to_le_bytes());
         bad_las_bytes(case, &c);
     }
     // LAS 1.4: the 64-bit count.
@@ -562,7 +549,7 @@ fn point_count_larger_than_the_file_holds() {
         ("count64-max", u64::MAX),
     ] {
         let mut c = b.clone();
-        put(&mut c, 247, &n.to_le_bytes());
+        put(&mut c, at::COUNT, &n.to_le_bytes());
         bad_las_bytes(case, &c);
     }
 }
@@ -570,10 +557,10 @@ fn point_count_larger_than_the_file_holds() {
 #[test]
 fn wrong_signature() {
     let mut b = valid_las(100);
-    put(&mut b, 0, b"LASX");
+    put(&mut b, at::SIGNATURE, b"LASX");
     bad_las_bytes("signature", &b);
     let mut b = valid_las(100);
-    put(&mut b, 0, b"PK\x03\x04");
+    put(&mut b, at::SIGNATURE, b"PK\x03\x04");
     bad_las_bytes("signature-zip", &b);
 }
 
@@ -586,7 +573,7 @@ fn offset_to_point_data_beyond_the_file() {
         ("otp-inside-header", 100),
     ] {
         let mut c = b.clone();
-        put(&mut c, 96, &v.to_le_bytes());
+        put(&mut c, at::OFFSET_TO_POINTS, &v.to_le_bytes());
         bad_las_bytes(case, &c);
     }
 }
@@ -596,19 +583,19 @@ fn record_length_shorter_than_the_point_format() {
     let b = valid_las(100);
     for (case, v) in [("rl-20-for-format-1", 20u16), ("rl-0", 0), ("rl-27", 27)] {
         let mut c = b.clone();
-        put(&mut c, 105, &v.to_le_bytes());
+        put(&mut c, at::RECORD_LEN, &v.to_le_bytes());
         bad_las_bytes(case, &c);
     }
     // An unknown point format.
     let mut c = b.clone();
-    c[104] = 11;
+    c[at::FORMAT] = 11;
     bad_las_bytes("format-11", &c);
 }
 
 #[test]
 fn vlr_length_running_past_the_point_data() {
     let b = las12_with_vlr(100);
-    let vlr_at = u16_at(&b, 94);
+    let vlr_at = u16_at(&b, at::HEADER_SIZE) as usize;
     for (case, v) in [
         ("vlr-len+1", b"vlr payload".len() as u16 + 1),
         ("vlr-len-max", u16::MAX),
@@ -619,7 +606,7 @@ fn vlr_length_running_past_the_point_data() {
     }
     // More VLRs than fit before the points.
     let mut c = b.clone();
-    put(&mut c, 100, &u32::MAX.to_le_bytes());
+    put(&mut c, at::NUM_VLRS, &u32::MAX.to_le_bytes());
     bad_las_bytes("vlr-count-max", &c);
 }
 
@@ -632,20 +619,24 @@ fn las14_evlr_start_beyond_the_file() {
         ("evlr-start-max-60", u64::MAX - 60),
     ] {
         let mut c = b.clone();
-        put(&mut c, 235, &v.to_le_bytes());
+        put(&mut c, at::EVLR_START, &v.to_le_bytes());
         bad_las_bytes(case, &c);
     }
     // Many EVLRs announced, one present; and an EVLR length past the end.
     let mut c = b.clone();
-    put(&mut c, 243, &u32::MAX.to_le_bytes());
+    put(&mut c, at::NUM_EVLRS, &u32::MAX.to_le_bytes());
     bad_las_bytes("evlr-count-max", &c);
     let mut c = b.clone();
-    let e = u64_at(&b, 235) as usize;
+    let e = u64_at(&b, at::EVLR_START) as usize;
     put(&mut c, e + 20, &(u64::MAX - 10).to_le_bytes());
     bad_las_bytes("evlr-len-max", &c);
     // The EVLR start inside the point data: points and EVLR overlap.
     let mut c = b.clone();
-    put(&mut c, 235, &(u32_at(&b, 96) as u64 + 30).to_le_bytes());
+    put(
+        &mut c,
+        at::EVLR_START,
+        &((u32_at(&b, at::OFFSET_TO_POINTS) as usize) as u64 + 30).to_le_bytes(),
+    );
     bad_las_bytes("evlr-start-in-points", &c);
 }
 
@@ -655,7 +646,7 @@ fn las14_evlr_start_beyond_the_file() {
 #[test]
 fn las14_evlr_start_u64_max() {
     let mut c = las14(200);
-    put(&mut c, 235, &u64::MAX.to_le_bytes());
+    put(&mut c, at::EVLR_START, &u64::MAX.to_le_bytes());
     bad_las_bytes("evlr-start-max", &c);
 }
 
@@ -683,7 +674,7 @@ fn fuzz_huge_scale_factor() {
     let las = t.join("norway.las");
     write_records(&las, &src, &recs);
     let mut b = std::fs::read(&las).unwrap();
-    put(&mut b, 131, &1e300f64.to_le_bytes());
+    put(&mut b, at::SCALE, &1e300f64.to_le_bytes());
     let p = t.join("scale.las");
     std::fs::write(&p, &b).unwrap();
     expect_bad_input("scale-1e300-las", &p);
@@ -697,7 +688,7 @@ fn fuzz_huge_scale_factor() {
 fn extreme_but_finite_scale_factors() {
     for (case, sc) in [("scale-1e-300", 1e-300f64), ("scale-1e30", 1e30)] {
         let mut b = valid_las(500);
-        put(&mut b, 131, &sc.to_le_bytes());
+        put(&mut b, at::SCALE, &sc.to_le_bytes());
         let t = tmp(&format!("rob-in-{case}"));
         let p = t.join(&format!("{case}.las"));
         std::fs::write(&p, &b).unwrap();
@@ -721,7 +712,7 @@ fn info_on_a_non_ascii_wkt() {
         wkt.as_bytes(),
         b"",
     );
-    let vlr = u16_at(&b, 94);
+    let vlr = u16_at(&b, at::HEADER_SIZE) as usize;
     let mut user = [0u8; 16];
     user[..15].copy_from_slice(b"LASF_Projection");
     put(&mut b, vlr + 2, &user);
@@ -1048,10 +1039,10 @@ fn fuzz_laz14_point_count_huge() {
         ("fuzz", 0x471c_cdce_a9d4_0a10),
     ] {
         let mut c = b.clone();
-        put(&mut c, 247, &n.to_le_bytes());
+        put(&mut c, at::COUNT, &n.to_le_bytes());
         // The huge count alone: with the legacy count intact the two disagree and the
         // legacy one, which the chunk table holds, is used (tests/las_robust.rs).
-        put(&mut c, 107, &0u32.to_le_bytes());
+        put(&mut c, at::LEGACY_COUNT, &0u32.to_le_bytes());
         let p = t.join(&format!("count-{case}.laz"));
         std::fs::write(&p, &c).unwrap();
         expect_bad_input(&format!("laz14-count-{case}"), &p);

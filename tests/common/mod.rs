@@ -1,6 +1,8 @@
 //! Helpers shared by the integration tests: run the binary, make files, read records.
 #![allow(dead_code)]
 
+#[allow(unused_imports)]
+pub use pointsieve::io::las::raw::{self, at, f64_at, put, u16_at, u32_at, u64_at};
 use pointsieve::io::las::{self, LasInput, LasWriter};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};

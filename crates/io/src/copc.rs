@@ -17,6 +17,7 @@
 //! the heap holds 16 bytes a point (Morton code and place) from
 //! [`CopcWriter::finish`] until the file is written.
 
+use crate::las::raw::{self, at};
 use crate::las::{FORMAT_SIZES, Format, Header, RecordStats, Vlr, check_output, make_vlr};
 use crate::mmap::map_file;
 use crate::staged::{Staged, Temps};
@@ -162,19 +163,17 @@ fn dropped(v: &Vlr) -> bool {
 
 /// An EVLR from its parts (60-byte header).
 fn make_evlr(user: &str, record_id: u16, description: &str, payload: &[u8]) -> Vlr {
-    let v = make_vlr(user, record_id, description, &[]);
-    let mut raw = vec![0u8; 60];
-    raw[..20].copy_from_slice(&v.raw[..20]);
-    raw[20..28].copy_from_slice(&(payload.len() as u64).to_le_bytes());
-    raw[28..60].copy_from_slice(&v.raw[22..54]);
-    raw.extend_from_slice(payload);
-    Vlr {
-        raw,
-        user_id: v.user_id,
-        record_id,
-        description: v.description,
-        payload_at: 60,
-    }
+    let mut b = vec![0u8; raw::EVLR_HEADER];
+    raw::put_text(&mut b, raw::VLR_USER_ID, 16, user);
+    raw::put(&mut b, raw::VLR_RECORD_ID, &record_id.to_le_bytes());
+    raw::put(
+        &mut b,
+        raw::VLR_LENGTH,
+        &(payload.len() as u64).to_le_bytes(),
+    );
+    raw::put_text(&mut b, raw::EVLR_DESCRIPTION, 32, description);
+    b.extend_from_slice(payload);
+    Vlr::parse(b, true)
 }
 
 /// A bijective 64-bit mix (splitmix64's finaliser): distinct places get distinct,
@@ -506,8 +505,8 @@ impl CopcWriter {
         let header = self.header(offset_to_points, vlrs.len() as u32, points_end, lo, hi);
         out.seek(SeekFrom::Start(0))?;
         out.write_all(&header)?;
-        // The info VLR's payload follows its 54-byte header, right after the header.
-        out.write_all(&vlrs[0].raw[..54])?;
+        // The info VLR's payload follows its header, right after the file's header.
+        out.write_all(&vlrs[0].raw[..raw::VLR_HEADER])?;
         out.write_all(&info)?;
         let file = out.into_inner().map_err(|e| e.into_error())?;
         file.sync_all()?;
@@ -524,36 +523,50 @@ impl CopcWriter {
         hi: [f64; 3],
     ) -> Vec<u8> {
         let t = &self.template.raw;
-        let mut r = vec![0u8; 375];
-        r[0..4].copy_from_slice(b"LASF");
+        let mut r = vec![0u8; raw::header_size_for(4)];
+        raw::put(&mut r, at::SIGNATURE, b"LASF");
         // File source id, then the global encoding: GPS time type and synthetic return
         // numbers kept, waveform bits cleared, the WKT bit set (formats 6–10 need it).
-        r[4..6].copy_from_slice(&t[4..6]);
-        let ge = u16::from_le_bytes([t[6], t[7]]) & 0b1001 | 0b1_0000;
-        r[6..8].copy_from_slice(&ge.to_le_bytes());
-        // Project GUID, system identifier, generating software, creation day and year.
-        r[8..24].copy_from_slice(&t[8..24]);
-        r[24] = 1;
-        r[25] = 4;
-        r[26..94].copy_from_slice(&t[26..94]);
-        r[94..96].copy_from_slice(&375u16.to_le_bytes());
-        r[96..100].copy_from_slice(&(offset_to_points as u32).to_le_bytes());
-        r[100..104].copy_from_slice(&num_vlrs.to_le_bytes());
-        r[104] = self.format.0 | 0x80;
-        r[105..107].copy_from_slice(&(self.record_len as u16).to_le_bytes());
+        raw::put(
+            &mut r,
+            at::FILE_SOURCE_ID,
+            &t[at::FILE_SOURCE_ID..at::GLOBAL_ENCODING],
+        );
+        let ge = raw::u16_at(t, at::GLOBAL_ENCODING) & 0b1001 | 0b1_0000;
+        raw::put(&mut r, at::GLOBAL_ENCODING, &ge.to_le_bytes());
+        // Project GUID; then system identifier, generating software, creation day and year.
+        raw::put(&mut r, at::GUID, &t[at::GUID..at::VERSION_MAJOR]);
+        r[at::VERSION_MAJOR] = 1;
+        r[at::VERSION_MINOR] = 4;
+        raw::put(&mut r, at::SYSTEM_ID, &t[at::SYSTEM_ID..at::HEADER_SIZE]);
+        let size = r.len() as u16;
+        raw::put(&mut r, at::HEADER_SIZE, &size.to_le_bytes());
+        raw::put(
+            &mut r,
+            at::OFFSET_TO_POINTS,
+            &(offset_to_points as u32).to_le_bytes(),
+        );
+        raw::put(&mut r, at::NUM_VLRS, &num_vlrs.to_le_bytes());
+        r[at::FORMAT] = self.format.0 | 0x80;
+        raw::put(
+            &mut r,
+            at::RECORD_LEN,
+            &(self.record_len as u16).to_le_bytes(),
+        );
         // Legacy point counts stay 0 (LAS 1.4 with formats 6–10).
         let h = &self.template;
-        for a in 0..3 {
-            r[131 + 8 * a..139 + 8 * a].copy_from_slice(&h.scale[a].to_le_bytes());
-            r[155 + 8 * a..163 + 8 * a].copy_from_slice(&h.offset[a].to_le_bytes());
-            r[179 + 16 * a..187 + 16 * a].copy_from_slice(&hi[a].to_le_bytes());
-            r[187 + 16 * a..195 + 16 * a].copy_from_slice(&lo[a].to_le_bytes());
-        }
-        r[235..243].copy_from_slice(&evlr_start.to_le_bytes());
-        r[243..247].copy_from_slice(&(1 + self.evlrs.len() as u32).to_le_bytes());
-        r[247..255].copy_from_slice(&self.stats.count.to_le_bytes());
-        for i in 0..15 {
-            r[255 + 8 * i..263 + 8 * i].copy_from_slice(&self.stats.by_return[i].to_le_bytes());
+        raw::put_xyz(&mut r, at::SCALE, h.scale);
+        raw::put_xyz(&mut r, at::OFFSET, h.offset);
+        raw::put_bounds(&mut r, lo, hi);
+        raw::put(&mut r, at::EVLR_START, &evlr_start.to_le_bytes());
+        raw::put(
+            &mut r,
+            at::NUM_EVLRS,
+            &(1 + self.evlrs.len() as u32).to_le_bytes(),
+        );
+        raw::put(&mut r, at::COUNT, &self.stats.count.to_le_bytes());
+        for (i, n) in self.stats.by_return.iter().enumerate() {
+            raw::put(&mut r, at::BY_RETURN + 8 * i, &n.to_le_bytes());
         }
         r
     }

@@ -1129,7 +1129,11 @@ fn ply_to_las(job: &Job, kind: Kind) -> Result<Written> {
     let mut vlrs = vec![];
     if mode == Mode::Score {
         h.record_len += SCORE_BYTES as u16;
-        h.raw[105..107].copy_from_slice(&h.record_len.to_le_bytes());
+        las::raw::put(
+            &mut h.raw,
+            las::raw::at::RECORD_LEN,
+            &h.record_len.to_le_bytes(),
+        );
         let payload: Vec<u8> = extra_bytes::score_descriptors().concat();
         vlrs.push(las::make_vlr(
             "LASF_Spec",
