@@ -48,16 +48,10 @@ struct Spec {
     waveform14: bool,
 }
 
-const FORMAT_SIZES: [usize; 11] = [20, 28, 26, 34, 57, 63, 30, 36, 38, 59, 67];
-
 /// A noisy 30 m × 30 m plane with 1 % outliers, class 1, single returns.
 fn build(s: &Spec) -> Vec<u8> {
-    let hs = match s.minor {
-        0..=2 => 227,
-        3 => 235,
-        _ => 375,
-    };
-    let rl = FORMAT_SIZES[s.fmt as usize];
+    let hs = raw::header_size_for(s.minor);
+    let rl = pointsieve::io::las::FORMAT_SIZES[s.fmt as usize] as usize;
     let mut h = vec![0u8; hs];
     put(&mut h, at::SIGNATURE, b"LASF");
     h[at::VERSION_MAJOR] = 1;
@@ -399,6 +393,45 @@ fn internal_waveforms_kept() {
         err.contains("w13-bad.las") && err.contains("internal waveform data"),
         "{err}"
     );
+}
+
+/// Regression: a LAS 1.3 waveform record whose length field is near u64::MAX made the
+/// reader's end-of-record sum overflow (a panic with overflow checks on, exit 101).
+/// Now the record does not fit: refused when the internal-waveform bit is set, else
+/// ignored with a warning.
+#[test]
+fn waveform_length_near_u64_max() {
+    let d = TempDir::new("lr-wave-max");
+    let mut b = build(&Spec {
+        minor: 3,
+        fmt: 4,
+        n: 300,
+        vlrs: vec![vlr("LASF_Spec", 100, &[0u8; 26], false)],
+        waveform13: Some(waveform_record(40)),
+        ..Default::default()
+    });
+    let start = u64_at(&b, at::WAVEFORM_START) as usize;
+    put(
+        &mut b,
+        start + raw::VLR_LENGTH,
+        &(u64::MAX - 30).to_le_bytes(),
+    );
+    let out = d.join("o.las");
+    let inp = write(&d, "w-set.las", &b);
+    let o = run(&["denoise", &inp, "-o", out.to_str().unwrap()]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("w-set.las") && err.contains("internal waveform data"),
+        "{err}"
+    );
+    put(&mut b, at::GLOBAL_ENCODING, &0u16.to_le_bytes());
+    let inp = write(&d, "w-clear.las", &b);
+    let o = run(&["denoise", &inp, "-o", out.to_str().unwrap()]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(0), "{err}");
+    assert!(err.contains("points at no waveform record"), "{err}");
+    assert!(count(&out) > 0 && count(&out) <= 300);
 }
 
 // ----------------------------------------------------------------- COPC
