@@ -34,3 +34,9 @@ done
 # PLY in, chunked, one thread.
 "$bin" denoise o-scene-shift.ply -o ply-in.ply -q --chunk-points 3000 --threads 1; echo "ply-in shift ply $(h ply-in.ply)"
 "$bin" denoise o-scene-shift.ply -o ply-in.las -q --method sor --mode score; echo "ply-in sor score las $(h ply-in.las)"
+# COPC out (the octree writer), from LAS, LAZ and PLY, each mode that changes records.
+for m in remove classify score; do
+  run x scene.las -o "copc-scene-$m.copc.laz" --mode $m --threads 2; echo "scene shift $m copc $(h "copc-scene-$m.copc.laz")"
+done
+run x "$root/tests/data/autzen_trim.laz" -o copc-autzen.copc.laz --method sor --threads 2; echo "autzen sor remove copc $(h copc-autzen.copc.laz)"
+run x o-scene-shift.ply -o copc-ply.copc.laz --method sor; echo "ply-in sor remove copc $(h copc-ply.copc.laz)"

@@ -297,28 +297,87 @@ impl CopcWriter {
 
     fn write_file(&self, file: File, recs: &[u8], cancel: &Cancel) -> std::io::Result<()> {
         let n = self.stats.count as usize;
-        let rl = self.record_len;
+        let cube = self.cube();
+        let mut keys = self.sorted_keys(recs, &cube);
+        let (lv, vlrs) = self.laz_vlrs()?;
+        let vlr_bytes: usize = vlrs.iter().map(|v| v.raw.len()).sum();
+        let header_size = raw::header_size_for(4);
+        let offset_to_points = (header_size + vlr_bytes) as u64;
+        if offset_to_points > u32::MAX as u64 {
+            return Err(std::io::Error::other("VLRs beyond 4 GiB"));
+        }
+        let mut out = BufWriter::with_capacity(1 << 20, file);
+        out.write_all(&vec![0u8; header_size])?;
+        for v in &vlrs {
+            out.write_all(&v.raw)?;
+        }
+        let mut comp =
+            laz::LasZipCompressor::new(out, lv.clone()).map_err(std::io::Error::other)?;
+        comp.reserve_offset_to_chunk_table()?;
+        let (mut entries, table) = self.write_nodes(&mut comp, &mut keys, recs, cancel)?;
+        drop(keys);
+        // The chunk table (every entry ends a chunk: the compressor's own `done` would
+        // add an empty one) and its offset at the start of the point data.
+        let mut out = comp.into_inner();
+        let table_at = out.stream_position()?;
+        table.write_to(&mut out, &lv)?;
+        let points_end = out.stream_position()?;
+        out.seek(SeekFrom::Start(offset_to_points))?;
+        out.write_all(&(table_at as i64).to_le_bytes())?;
+        out.seek(SeekFrom::Start(points_end))?;
+
+        // EVLRs: the hierarchy (one page) first, then the input's kept EVLRs.
+        if n == 0 {
+            entries.push(Entry::empty([0; 4]));
+        }
+        let page = hierarchy_page(&entries);
+        out.write_all(&make_evlr("copc", 1000, "EPT hierarchy", &page).raw)?;
+        for e in &self.evlrs {
+            out.write_all(&e.raw)?;
+        }
+        let hierarchy_at = points_end + raw::EVLR_HEADER as u64;
+        let info = cube.info(
+            hierarchy_at,
+            page.len() as u64,
+            gps_range(recs, self.record_len),
+        );
+        let (lo, hi) = self.stats.bounds(self.template.scale, self.template.offset);
+        let header = self.header(offset_to_points, vlrs.len() as u32, points_end, lo, hi);
+        out.seek(SeekFrom::Start(0))?;
+        out.write_all(&header)?;
+        // The info VLR's payload follows its header, right after the file's header.
+        out.write_all(&vlrs[0].raw[..raw::VLR_HEADER])?;
+        out.write_all(&info)?;
+        let file = out.into_inner().map_err(|e| e.into_error())?;
+        file.sync_all()?;
+        Ok(())
+    }
+
+    /// The octree's cube: from the header's minimum corner, as wide as the largest
+    /// extent. The spec places it by the info VLR's centre and half size; some readers
+    /// (copc-lib) take the header's minimum and largest extent instead: both agree.
+    fn cube(&self) -> Cube {
         let h = &self.template;
-        let scaled = |a: usize, v: i32| v as f64 * h.scale[a] + h.offset[a];
         let (lo, hi) = self.stats.bounds(h.scale, h.offset);
-        // The octree's cube: from the header's minimum corner, as wide as the largest
-        // extent. The spec places it by the info VLR's centre and half size; some readers
-        // (copc-lib) take the header's minimum and largest extent instead: both agree.
         let side = (0..3).fold(0.0f64, |m, a| m.max(hi[a] - lo[a]));
         let side = if side > 0.0 {
             side
         } else {
             h.scale.iter().fold(0.0f64, |m, s| m.max(s.abs()))
         };
-        let half = 0.5 * side;
-        let cube_lo = lo;
-        let center = lo.map(|v| v + half);
+        Cube { lo, side }
+    }
+
+    /// (Morton code of the point's cell at the deepest level, record number), sorted.
+    fn sorted_keys(&self, recs: &[u8], cube: &Cube) -> Vec<(u64, u32)> {
+        let (n, rl, h) = (self.stats.count as usize, self.record_len, &self.template);
         let cells = (1u64 << MAX_DEPTH) as f64;
         let mut keys: Vec<(u64, u32)> = (0..n)
             .map(|i| {
                 let xyz = self.format.xyz(&recs[i * rl..]);
                 let c = [0, 1, 2].map(|a| {
-                    ((scaled(a, xyz[a]) - cube_lo[a]) / side * cells)
+                    let v = xyz[a] as f64 * h.scale[a] + h.offset[a];
+                    ((v - cube.lo[a]) / cube.side * cells)
                         .floor()
                         .clamp(0.0, cells - 1.0) as u32
                 });
@@ -326,8 +385,13 @@ impl CopcWriter {
             })
             .collect();
         keys.sort_unstable();
+        keys
+    }
 
-        // Header and VLRs: the COPC info VLR first (patched at the end), then LAZ.
+    /// The laszip VLR for variable-size chunks, and the file's VLRs: the COPC info VLR
+    /// first (its payload patched at the end), the laszip VLR, the input's kept VLRs.
+    fn laz_vlrs(&self) -> std::io::Result<(laz::LazVlr, Vec<Vlr>)> {
+        let rl = self.record_len;
         let items = laz::LazItemRecordBuilder::default_for_point_format_id(
             self.format.0,
             (rl - FORMAT_SIZES[self.format.0 as usize] as usize) as u16,
@@ -343,65 +407,37 @@ impl CopcWriter {
             make_vlr("laszip encoded", 22204, "http://laszip.org", &laz_payload),
         ];
         vlrs.extend(self.vlrs.iter().cloned());
-        let vlr_bytes: usize = vlrs.iter().map(|v| v.raw.len()).sum();
-        let offset_to_points = 375 + vlr_bytes as u64;
-        if offset_to_points > u32::MAX as u64 {
-            return Err(std::io::Error::other("VLRs beyond 4 GiB"));
-        }
-        let mut out = BufWriter::with_capacity(1 << 20, file);
-        out.write_all(&[0u8; 375])?;
-        for v in &vlrs {
-            out.write_all(&v.raw)?;
-        }
+        Ok((lv, vlrs))
+    }
 
-        // Points: one chunk per node, in depth-first order, children in Morton order.
-        let mut comp =
-            laz::LasZipCompressor::new(out, lv.clone()).map_err(std::io::Error::other)?;
-        comp.reserve_offset_to_chunk_table()?;
+    /// The points, one LAZ chunk per node, in depth-first order, children in Morton
+    /// order; returns the hierarchy's entries and the chunk table.
+    fn write_nodes<W: Write + Seek + Send + Sync>(
+        &self,
+        comp: &mut laz::LasZipCompressor<'_, W>,
+        keys: &mut [(u64, u32)],
+        recs: &[u8],
+        cancel: &Cancel,
+    ) -> std::io::Result<(Vec<Entry>, laz::laszip::ChunkTable)> {
+        let rl = self.record_len;
         let mut entries: Vec<Entry> = Vec::new();
         let mut table = laz::laszip::ChunkTable::default();
         let mut chunk: Vec<u8> = Vec::with_capacity(LEAF_POINTS * rl);
         let mut sample: Vec<(u64, u32)> = Vec::new();
         let mut stack: Vec<(u32, [i32; 3], usize, usize)> = Vec::new();
-        if n > 0 {
-            stack.push((0, [0; 3], 0, n));
+        if !keys.is_empty() {
+            stack.push((0, [0; 3], 0, keys.len()));
         }
         while let Some((d, k, a, b)) = stack.pop() {
             if cancel.is_requested() {
                 return Err(std::io::Error::other("interrupted"));
             }
-            let len = b - a;
-            sample.clear();
-            // The node's points, and where its children's points are (in Morton order).
-            let rest = if len <= LEAF_POINTS || d == MAX_DEPTH {
-                sample.extend_from_slice(&keys[a..b]);
-                a..a
-            } else {
-                // Each point is sampled when its priority is below NODE_SAMPLE / len of
-                // the u64 range; the others move forward, keeping their order.
-                let t = ((NODE_SAMPLE as f64 / len as f64) * u64::MAX as f64) as u64;
-                let mut w = a;
-                for i in a..b {
-                    let e = keys[i];
-                    if priority(e.1) < t {
-                        sample.push(e);
-                    } else {
-                        keys[w] = e;
-                        w += 1;
-                    }
-                }
-                a..w
-            };
-            let take = sample.len();
-            if take == 0 {
+            let rest = take_sample(keys, a, b, d, &mut sample);
+            let key = [d as i32, k[0], k[1], k[2]];
+            if sample.is_empty() {
                 // No point was sampled (vanishingly unlikely): an empty node, listed so
                 // that readers walk on to its children.
-                entries.push(Entry {
-                    key: [d as i32, k[0], k[1], k[2]],
-                    offset: 0,
-                    bytes: 0,
-                    points: 0,
-                });
+                entries.push(Entry::empty(key));
             } else {
                 chunk.clear();
                 for e in &sample {
@@ -413,104 +449,19 @@ impl CopcWriter {
                 comp.finish_current_chunk()?;
                 let end = comp.get_mut().stream_position()?;
                 table.push(laz::laszip::ChunkTableEntry {
-                    point_count: take as u64,
+                    point_count: sample.len() as u64,
                     byte_count: end - start,
                 });
                 entries.push(Entry {
-                    key: [d as i32, k[0], k[1], k[2]],
+                    key,
                     offset: start,
                     bytes: (end - start) as i32,
-                    points: take as i32,
+                    points: sample.len() as i32,
                 });
             }
-            if !rest.is_empty() {
-                // The rest is in Morton order: each child's points are one run.
-                let shift = 3 * (MAX_DEPTH - d - 1);
-                let child = |e: &(u64, u32)| ((e.0 >> shift) & 7) as usize;
-                let mut runs = Vec::with_capacity(8);
-                let (mut s, b) = (rest.start, rest.end);
-                while s < b {
-                    let c = child(&keys[s]);
-                    let e = s + keys[s..b].partition_point(|x| child(x) <= c);
-                    runs.push((c, s, e));
-                    s = e;
-                }
-                for &(c, s, e) in runs.iter().rev() {
-                    let key = [
-                        2 * k[0] + (c & 1) as i32,
-                        2 * k[1] + ((c >> 1) & 1) as i32,
-                        2 * k[2] + (c >> 2) as i32,
-                    ];
-                    stack.push((d + 1, key, s, e));
-                }
-            }
+            push_children(keys, rest, d, k, &mut stack);
         }
-        drop(keys);
-        // The chunk table (every entry ends a chunk: the compressor's own `done` would
-        // add an empty one) and its offset at the start of the point data.
-        let mut out = comp.into_inner();
-        let table_at = out.stream_position()?;
-        table.write_to(&mut out, &lv)?;
-        let points_end = out.stream_position()?;
-        out.seek(SeekFrom::Start(offset_to_points))?;
-        out.write_all(&(table_at as i64).to_le_bytes())?;
-        out.seek(SeekFrom::Start(points_end))?;
-
-        // EVLRs: the hierarchy (one page) first, then the input's kept EVLRs.
-        if n == 0 {
-            entries.push(Entry {
-                key: [0; 4],
-                offset: 0,
-                bytes: 0,
-                points: 0,
-            });
-        }
-        let mut page = Vec::with_capacity(32 * entries.len());
-        for e in &entries {
-            for v in e.key {
-                page.extend_from_slice(&v.to_le_bytes());
-            }
-            page.extend_from_slice(&e.offset.to_le_bytes());
-            page.extend_from_slice(&e.bytes.to_le_bytes());
-            page.extend_from_slice(&e.points.to_le_bytes());
-        }
-        let hier = make_evlr("copc", 1000, "EPT hierarchy", &page);
-        out.write_all(&hier.raw)?;
-        for e in &self.evlrs {
-            out.write_all(&e.raw)?;
-        }
-
-        // GPS time range of the points (every COPC format has it at byte 22).
-        let (mut gmin, mut gmax) = (f64::INFINITY, f64::NEG_INFINITY);
-        for r in recs.chunks_exact(rl) {
-            let t = f64::from_le_bytes(r[22..30].try_into().unwrap());
-            gmin = gmin.min(t);
-            gmax = gmax.max(t);
-        }
-        if n == 0 {
-            (gmin, gmax) = (0.0, 0.0);
-        }
-        let mut info = Vec::with_capacity(160);
-        // Spacing at the root: the cube's side over 128 cells (a node's sample of 16384
-        // points covers a surface of about 128 × 128 of them).
-        let spacing = side / 128.0;
-        for v in [center[0], center[1], center[2], half, spacing] {
-            info.extend_from_slice(&v.to_le_bytes());
-        }
-        info.extend_from_slice(&(points_end + 60).to_le_bytes());
-        info.extend_from_slice(&(page.len() as u64).to_le_bytes());
-        info.extend_from_slice(&gmin.to_le_bytes());
-        info.extend_from_slice(&gmax.to_le_bytes());
-        info.resize(160, 0);
-        let header = self.header(offset_to_points, vlrs.len() as u32, points_end, lo, hi);
-        out.seek(SeekFrom::Start(0))?;
-        out.write_all(&header)?;
-        // The info VLR's payload follows its header, right after the file's header.
-        out.write_all(&vlrs[0].raw[..raw::VLR_HEADER])?;
-        out.write_all(&info)?;
-        let file = out.into_inner().map_err(|e| e.into_error())?;
-        file.sync_all()?;
-        Ok(())
+        Ok((entries, table))
     }
 
     /// The LAS 1.4 header (375 bytes).
@@ -570,6 +521,138 @@ impl CopcWriter {
         }
         r
     }
+}
+
+/// The octree's cube: its minimum corner and side.
+struct Cube {
+    lo: [f64; 3],
+    side: f64,
+}
+
+impl Cube {
+    /// The COPC info VLR's payload (160 bytes): centre, half size, root spacing, the
+    /// hierarchy's place and size, the GPS time range.
+    fn info(&self, hierarchy_at: u64, hierarchy_len: u64, gps: (f64, f64)) -> Vec<u8> {
+        let half = 0.5 * self.side;
+        let center = self.lo.map(|v| v + half);
+        let mut info = Vec::with_capacity(160);
+        // Spacing at the root: the cube's side over 128 cells (a node's sample of 16384
+        // points covers a surface of about 128 × 128 of them).
+        let spacing = self.side / 128.0;
+        for v in [center[0], center[1], center[2], half, spacing] {
+            info.extend_from_slice(&v.to_le_bytes());
+        }
+        info.extend_from_slice(&hierarchy_at.to_le_bytes());
+        info.extend_from_slice(&hierarchy_len.to_le_bytes());
+        info.extend_from_slice(&gps.0.to_le_bytes());
+        info.extend_from_slice(&gps.1.to_le_bytes());
+        info.resize(160, 0);
+        info
+    }
+}
+
+impl Entry {
+    /// A node without points.
+    fn empty(key: [i32; 4]) -> Entry {
+        Entry {
+            key,
+            offset: 0,
+            bytes: 0,
+            points: 0,
+        }
+    }
+}
+
+/// A node's own points into `sample`; returns where its children's points are (in
+/// Morton order, moved to the front of `a..b`). A leaf keeps every point. Otherwise
+/// each point is sampled when its priority is below NODE_SAMPLE / len of the u64 range;
+/// the others move forward, keeping their order.
+fn take_sample(
+    keys: &mut [(u64, u32)],
+    a: usize,
+    b: usize,
+    depth: u32,
+    sample: &mut Vec<(u64, u32)>,
+) -> std::ops::Range<usize> {
+    sample.clear();
+    let len = b - a;
+    if len <= LEAF_POINTS || depth == MAX_DEPTH {
+        sample.extend_from_slice(&keys[a..b]);
+        return a..a;
+    }
+    let t = ((NODE_SAMPLE as f64 / len as f64) * u64::MAX as f64) as u64;
+    let mut w = a;
+    for i in a..b {
+        let e = keys[i];
+        if priority(e.1) < t {
+            sample.push(e);
+        } else {
+            keys[w] = e;
+            w += 1;
+        }
+    }
+    a..w
+}
+
+/// Pushes the children of node (`depth`, `k`) whose points are `rest` (in Morton
+/// order: each child's points are one run), last child first so they pop in order.
+fn push_children(
+    keys: &[(u64, u32)],
+    rest: std::ops::Range<usize>,
+    depth: u32,
+    k: [i32; 3],
+    stack: &mut Vec<(u32, [i32; 3], usize, usize)>,
+) {
+    if rest.is_empty() {
+        return;
+    }
+    let shift = 3 * (MAX_DEPTH - depth - 1);
+    let child = |e: &(u64, u32)| ((e.0 >> shift) & 7) as usize;
+    let mut runs = Vec::with_capacity(8);
+    let (mut s, b) = (rest.start, rest.end);
+    while s < b {
+        let c = child(&keys[s]);
+        let e = s + keys[s..b].partition_point(|x| child(x) <= c);
+        runs.push((c, s, e));
+        s = e;
+    }
+    for &(c, s, e) in runs.iter().rev() {
+        let key = [
+            2 * k[0] + (c & 1) as i32,
+            2 * k[1] + ((c >> 1) & 1) as i32,
+            2 * k[2] + (c >> 2) as i32,
+        ];
+        stack.push((depth + 1, key, s, e));
+    }
+}
+
+/// The hierarchy EVLR's one page: 32 bytes an entry.
+fn hierarchy_page(entries: &[Entry]) -> Vec<u8> {
+    let mut page = Vec::with_capacity(32 * entries.len());
+    for e in entries {
+        for v in e.key {
+            page.extend_from_slice(&v.to_le_bytes());
+        }
+        page.extend_from_slice(&e.offset.to_le_bytes());
+        page.extend_from_slice(&e.bytes.to_le_bytes());
+        page.extend_from_slice(&e.points.to_le_bytes());
+    }
+    page
+}
+
+/// The GPS time range of the records (every COPC format has it at byte 22); zeros
+/// without a record.
+fn gps_range(recs: &[u8], rl: usize) -> (f64, f64) {
+    if recs.is_empty() {
+        return (0.0, 0.0);
+    }
+    let (mut gmin, mut gmax) = (f64::INFINITY, f64::NEG_INFINITY);
+    for r in recs.chunks_exact(rl) {
+        let t = f64::from_le_bytes(r[22..30].try_into().unwrap());
+        gmin = gmin.min(t);
+        gmax = gmax.max(t);
+    }
+    (gmin, gmax)
 }
 
 #[cfg(test)]
