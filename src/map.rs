@@ -651,45 +651,38 @@ fn fit(s: &str, n: usize) -> String {
     }
 }
 
+/// Labels and swatches as a layout collects them.
+#[derive(Default)]
+struct Ink {
+    labels: Vec<Label>,
+    swatches: Vec<Swatch>,
+}
+
+impl Ink {
+    fn label(&mut self, x: usize, y: usize, text: String, colour: u8) {
+        self.labels.push(Label { x, y, text, colour });
+    }
+    /// A filled box (`ramp`: the density ramp instead of one colour).
+    fn swatch(&mut self, x: usize, y: usize, w: usize, h: usize, colour: u8, ramp: bool) {
+        self.swatches.push(Swatch {
+            x,
+            y,
+            w,
+            h,
+            colour,
+            ramp,
+        });
+    }
+}
+
 fn layout(raster: &Raster, s: &Summary) -> Layout {
     let f = &raster.frame;
-    let mut labels = Vec::new();
-    let mut swatches = Vec::new();
-    let mut label =
-        |x: usize, y: usize, text: String, colour: u8| labels.push(Label { x, y, text, colour });
+    let mut ink = Ink::default();
     let views_w = f.plan[0].max(f.side[0]);
     let w = MARGIN + views_w.max(600) + 24 + LEGEND_W + MARGIN;
-    let chars = (w - 2 * MARGIN) / ADVANCE;
-    let removed: u64 = s.passes.iter().map(|p| p.removed).sum();
-    let pct = if s.points == 0 {
-        0.0
-    } else {
-        100.0 * removed as f64 / s.points as f64
-    };
-    label(
-        MARGIN,
-        MARGIN,
-        fit(&format!("pointsieve removal map: {}", s.input), chars),
-        BLACK,
-    );
-    label(
-        MARGIN,
-        MARGIN + LINE,
-        fit(
-            &format!(
-                "{} points, {} removed ({pct:.2}%) by {} in {} stage{}",
-                grouped(s.points),
-                grouped(removed),
-                s.method,
-                s.passes.len(),
-                if s.passes.len() == 1 { "" } else { "s" }
-            ),
-            chars,
-        ),
-        DIM,
-    );
+    title(&mut ink, s, (w - 2 * MARGIN) / ADVANCE);
     let y = MARGIN + 3 * LINE;
-    label(MARGIN, y, "plan view (x right, y up)".into(), BLACK);
+    ink.label(MARGIN, y, "plan view (x right, y up)".into(), BLACK);
     let plan_at = (MARGIN + 1, y + LINE);
     let side_y = plan_at.1 + f.plan[1] + 1 + LINE;
     let axis = ["x", "y"][f.side_axis];
@@ -701,7 +694,7 @@ fn layout(raster: &Raster, s: &Summary) -> Layout {
     } else {
         format!(", height x{e:.2}")
     };
-    label(
+    ink.label(
         MARGIN,
         side_y,
         format!("side view ({axis} right, z up{vert})"),
@@ -711,24 +704,85 @@ fn layout(raster: &Raster, s: &Summary) -> Layout {
 
     // The legend column, right of the views.
     let lx = MARGIN + views_w.max(600) + 24;
+    let mut ly = legend(&mut ink, raster, s, lx, y);
+    ly = scale_bar(&mut ink, f, s, lx, ly + LINE);
+    ly = corner(&mut ink, f, s, lx, ly + 2 * LINE);
+    let h = (side_at.1 + f.side[1] + 1 + MARGIN).max(ly + MARGIN);
+    Layout {
+        w,
+        h,
+        plan_at,
+        side_at,
+        labels: ink.labels,
+        swatches: ink.swatches,
+    }
+}
+
+/// The two title lines: the input, then what was removed by what.
+fn title(ink: &mut Ink, s: &Summary, chars: usize) {
+    let removed: u64 = s.passes.iter().map(|p| p.removed).sum();
+    let pct = if s.points == 0 {
+        0.0
+    } else {
+        100.0 * removed as f64 / s.points as f64
+    };
+    let head = format!("pointsieve removal map: {}", s.input);
+    ink.label(MARGIN, MARGIN, fit(&head, chars), BLACK);
+    let stages = s.passes.len();
+    let line = format!(
+        "{} points, {} removed ({pct:.2}%) by {} in {stages} stage{}",
+        grouped(s.points),
+        grouped(removed),
+        s.method,
+        if stages == 1 { "" } else { "s" }
+    );
+    ink.label(MARGIN, MARGIN + LINE, fit(&line, chars), DIM);
+}
+
+/// The legend from `(lx, ly)`: the kept points' ramp, one swatch a removing pass (the
+/// last colour shared by the passes beyond the palette), the ignored count, how each
+/// view is shaded. Returns the next free line.
+fn legend(ink: &mut Ink, raster: &Raster, s: &Summary, lx: usize, mut ly: usize) -> usize {
     let tx = lx + 34;
-    let mut ly = y;
-    label(lx, ly, "legend".into(), BLACK);
-    ly += LINE + 6;
-    swatches.push(Swatch {
-        x: lx,
-        y: ly,
-        w: 26,
-        h: 14,
-        colour: GREY0,
-        ramp: true,
-    });
-    label(tx, ly, "kept: density (log)".into(), BLACK);
-    ly += LINE + 4;
     let lines = (LEGEND_W - 34) / ADVANCE;
-    label(lx, ly, "removed, by pass:".into(), BLACK);
+    ink.label(lx, ly, "legend".into(), BLACK);
+    ly += LINE + 6;
+    ink.swatch(lx, ly, 26, 14, GREY0, true);
+    ink.label(tx, ly, "kept: density (log)".into(), BLACK);
     ly += LINE + 4;
-    let removing: Vec<&PassReport> = s.passes.iter().filter(|p| p.removed > 0).collect();
+    ink.label(lx, ly, "removed, by pass:".into(), BLACK);
+    ly += LINE + 4;
+    let entries = pass_entries(&s.passes);
+    if entries.is_empty() {
+        ink.label(tx, ly, "none".into(), DIM);
+        ly += LINE + 4;
+    }
+    for (colour, text) in entries {
+        ink.swatch(lx + 6, ly, 14, 14, colour, false);
+        ink.label(tx, ly, fit(&text, lines), BLACK);
+        ly += LINE + 4;
+    }
+    if raster.ignored > 0 {
+        let text = format!("{} ignored, not drawn", grouped(raster.ignored));
+        ink.label(tx, ly, fit(&text, lines), DIM);
+        ly += LINE + 4;
+    }
+    for (name, v) in [("plan", &raster.plan), ("side", &raster.side)] {
+        let how = if v.sparse() {
+            "lone ones drawn 3x3"
+        } else {
+            "shade = share removed"
+        };
+        ink.label(tx, ly, format!("{name}: {how}"), DIM);
+        ly += LINE;
+    }
+    ly
+}
+
+/// (colour, text) of each removing pass; past the palette, the last colour and one
+/// line stand for the rest.
+fn pass_entries(passes: &[PassReport]) -> Vec<(u8, String)> {
+    let removing: Vec<&PassReport> = passes.iter().filter(|p| p.removed > 0).collect();
     let split = removing.len().min(PASS_COLOURS - 1);
     let (own, shared) = if removing.len() > PASS_COLOURS {
         removing.split_at(split)
@@ -753,116 +807,46 @@ fn layout(raster: &Raster, s: &Summary) -> Layout {
         let text = format!("passes {}-{}: {}", a.pass, b.pass, grouped(n));
         entries.push((PASS0 + PASS_COLOURS as u8 - 1, text));
     }
-    if entries.is_empty() {
-        label(tx, ly, "none".into(), DIM);
-        ly += LINE + 4;
-    }
-    for (colour, text) in entries {
-        swatches.push(Swatch {
-            x: lx + 6,
-            y: ly,
-            w: 14,
-            h: 14,
-            colour,
-            ramp: false,
-        });
-        label(tx, ly, fit(&text, lines), BLACK);
-        ly += LINE + 4;
-    }
-    if raster.ignored > 0 {
-        label(
-            tx,
-            ly,
-            fit(
-                &format!("{} ignored, not drawn", grouped(raster.ignored)),
-                lines,
-            ),
-            DIM,
-        );
-        ly += LINE + 4;
-    }
-    for (name, v) in [("plan", &raster.plan), ("side", &raster.side)] {
-        let how = if v.sparse() {
-            "lone ones drawn 3x3"
-        } else {
-            "shade = share removed"
-        };
-        label(tx, ly, format!("{name}: {how}"), DIM);
-        ly += LINE;
-    }
-    ly += LINE;
+    entries
+}
 
-    // Scale bar: a round length between about 120 and 300 pixels.
+/// The scale bar (a round length between about 120 and 300 pixels, in the CRS's unit)
+/// and the pixel size. Returns the next free line.
+fn scale_bar(ink: &mut Ink, f: &Frame, s: &Summary, lx: usize, mut ly: usize) -> usize {
+    let lines = (LEGEND_W - 34) / ADVANCE;
     let len = nice_length(300.0 * f.mpp);
     let bar = ((len / f.mpp).round() as usize).max(1);
-    label(
-        lx,
-        ly,
-        fit(&format!("scale in {}", s.unit.name()), lines + 3),
-        BLACK,
-    );
+    let head = format!("scale in {}", s.unit.name());
+    ink.label(lx, ly, fit(&head, lines + 3), BLACK);
     ly += LINE + 4;
-    swatches.push(Swatch {
-        x: lx,
-        y: ly,
-        w: bar,
-        h: 6,
-        colour: BLACK,
-        ramp: false,
-    });
+    ink.swatch(lx, ly, bar, 6, BLACK, false);
     for tick in [lx, lx + bar - 1] {
-        swatches.push(Swatch {
-            x: tick,
-            y: ly - 4,
-            w: 1,
-            h: 14,
-            colour: BLACK,
-            ramp: false,
-        });
+        ink.swatch(tick, ly - 4, 1, 14, BLACK, false);
     }
-    label(lx + bar + 10, ly - 4, s.unit.length_label(len), BLACK);
+    ink.label(lx + bar + 10, ly - 4, s.unit.length_label(len), BLACK);
     ly += LINE + 4;
-    label(
-        lx,
-        ly,
-        fit(
-            &format!("1 pixel = {}", s.unit.length_label(f.mpp)),
-            lines + 3,
-        ),
-        DIM,
-    );
-    ly += 2 * LINE;
-    label(lx, ly, "minimum corner".into(), BLACK);
+    let pixel = format!("1 pixel = {}", s.unit.length_label(f.mpp));
+    ink.label(lx, ly, fit(&pixel, lines + 3), DIM);
+    ly
+}
+
+/// The minimum corner and the extent. Returns the next free line.
+fn corner(ink: &mut Ink, f: &Frame, s: &Summary, lx: usize, mut ly: usize) -> usize {
+    let lines = (LEGEND_W - 34) / ADVANCE;
+    ink.label(lx, ly, "minimum corner".into(), BLACK);
     ly += LINE + 2;
     for (a, name) in ["x", "y", "z"].iter().enumerate() {
-        label(lx, ly, format!("{name} {:.2}", s.origin[a]), DIM);
+        ink.label(lx, ly, format!("{name} {:.2}", s.origin[a]), DIM);
         ly += LINE;
     }
-    label(lx, ly, "extent".into(), BLACK);
+    ink.label(lx, ly, "extent".into(), BLACK);
     ly += LINE + 2;
-    label(
-        lx,
-        ly,
-        fit(
-            &format!(
-                "{:.1} x {:.1} x {:.1}",
-                f.extent[0], f.extent[1], f.extent[2]
-            ),
-            lines + 3,
-        ),
-        DIM,
+    let extent = format!(
+        "{:.1} x {:.1} x {:.1}",
+        f.extent[0], f.extent[1], f.extent[2]
     );
-    ly += LINE;
-
-    let h = (side_at.1 + f.side[1] + 1 + MARGIN).max(ly + MARGIN);
-    Layout {
-        w,
-        h,
-        plan_at,
-        side_at,
-        labels,
-        swatches,
-    }
+    ink.label(lx, ly, fit(&extent, lines + 3), DIM);
+    ly + LINE
 }
 
 /// The frame's numbers, for tools that map points onto the image (stored in a PNG
