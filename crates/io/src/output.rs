@@ -7,12 +7,12 @@
 //! COPC converts every record to point format 6–8 ([`copc::Convert`]) and reorders the
 //! records by octree node.
 
+mod from_ply;
+
 use crate::copc::{self, CopcWriter, Crs};
 use crate::extra_bytes::{self, SIEVE_PASS, SIEVE_SHIFT};
 use crate::las::{self, Format, Header, LasInput, LasWriter, Vlr};
-use crate::ply::{
-    OutElement, PlyError, PlyFormat, PlyWriter, Property, ScalarType, get, layout, put,
-};
+use crate::ply::{OutElement, PlyError, PlyFormat, PlyWriter, Property, ScalarType, layout, put};
 use crate::source::Source;
 use crate::staged::{Staged, Temps};
 use pointsieve_core::ids::PointState;
@@ -257,8 +257,8 @@ pub fn write(
     match (src, kind) {
         (Source::Las(l), Kind::Las | Kind::Laz | Kind::Copc) => las_to_las(&job, l, kind),
         (Source::Las(l), Kind::Ply) => las_to_ply(&job, l),
-        (Source::Ply(..), Kind::Ply) => ply_to_ply(&job),
-        (Source::Ply(..), Kind::Las | Kind::Laz | Kind::Copc) => ply_to_las(&job, kind),
+        (Source::Ply(..), Kind::Ply) => from_ply::ply_to_ply(&job),
+        (Source::Ply(..), Kind::Las | Kind::Laz | Kind::Copc) => from_ply::ply_to_las(&job, kind),
     }
 }
 
@@ -575,6 +575,79 @@ fn quantise(v: f64, scale: f64, offset: f64) -> i32 {
         .clamp(i32::MIN as f64, i32::MAX as f64) as i32
 }
 
+/// The LAS grid of a conversion: the bounds of the points written (remove mode: the kept
+/// ones; smooth mode: their smoothed positions), the step and the offset.
+struct LasGrid {
+    lo: [f64; 3],
+    hi: [f64; 3],
+    scale: f64,
+    offset: [f64; 3],
+}
+
+/// The grid of the points `job` writes: the step asked for (refused when the extent
+/// needs more than 2^31 of them), or the finest power of ten that keeps the extent within
+/// 2³⁰ steps (at least 1e-9); the offset is the minimum corner floored to a step.
+fn las_grid(job: &Job) -> Result<LasGrid> {
+    let Job {
+        src,
+        base,
+        out,
+        mode,
+        d,
+        cx,
+        ..
+    } = *job;
+    let mut lo = [f64::INFINITY; 3];
+    let mut hi = [f64::NEG_INFINITY; 3];
+    each_written(src, base, mode, d, cx, false, |g, _, rec| {
+        let q = d.xyz(g, src.xyz(rec));
+        for a in 0..3 {
+            lo[a] = lo[a].min(q[a]);
+            hi[a] = hi[a].max(q[a]);
+        }
+        Ok(())
+    })?;
+    if lo[0] > hi[0] {
+        lo = [0.0; 3];
+        hi = [0.0; 3];
+    }
+    let extent = (0..3).map(|a| hi[a] - lo[a]).fold(0.0f64, f64::max);
+    let scale = match cx.las_scale {
+        // Quantised from the minimum corner: 0..=extent/s must fit LAS's i32 (+1: the
+        // offset is floored to a step, which can add one).
+        Some(s) if extent / s + 1.0 >= i32::MAX as f64 => {
+            return Err(Error::Config(format!(
+                "{}: {} {s:e} is too fine for {}: its extent of {extent:.6} needs more \
+                 than 2^31 steps (LAS coordinates are 32-bit integers)",
+                out.display(),
+                (cx.spell)(Setting::LasScale),
+                src.path().display()
+            )));
+        }
+        Some(s) => s,
+        None => {
+            let mut scale = 1e-9f64;
+            while extent / scale > (1u64 << 30) as f64 {
+                scale *= 10.0;
+            }
+            scale
+        }
+    };
+    let offset = lo.map(|v| {
+        if v.is_finite() {
+            (v / scale).floor() * scale
+        } else {
+            0.0
+        }
+    });
+    Ok(LasGrid {
+        lo,
+        hi,
+        scale,
+        offset,
+    })
+}
+
 /// How many records of this input the output holds.
 fn output_count(src: &Source, base: usize, mode: Mode, d: &Decisions) -> u64 {
     let n = src.count() as usize;
@@ -700,186 +773,6 @@ fn each_raw(
     }
 }
 
-fn ply_to_ply(job: &Job) -> Result<Written> {
-    let Job {
-        src,
-        base,
-        out,
-        mode,
-        class,
-        d,
-        cx,
-    } = *job;
-    let Source::Ply(p, _, _) = src else {
-        unreachable!()
-    };
-    let names: Vec<(String, ScalarType)> = p
-        .properties
-        .iter()
-        .map(|q| (q.name.clone(), q.ty))
-        .collect();
-    let names = mode_props(names, mode, cx.spell)?;
-    let refs: Vec<(&str, ScalarType)> = names.iter().map(|(n, t)| (n.as_str(), *t)).collect();
-    let props = layout(&refs);
-    let rl_in = p.record_len;
-    let rl_out: usize = props.iter().map(|q| q.ty.size()).sum();
-    let n_out = output_count(src, base, mode, d);
-    let n_v = p.vertex_count as usize;
-    // In remove mode, records that refer to a removed vertex (faces, edges) are
-    // dropped and the others renumbered: counted here, before the header is written.
-    let remap: Option<Vec<u64>> = (mode == Mode::Remove).then(|| {
-        let mut next = 0u64;
-        (0..n_v)
-            .map(|v| {
-                if d.removed(base + v) {
-                    u64::MAX
-                } else {
-                    next += 1;
-                    next - 1
-                }
-            })
-            .collect()
-    });
-    // (element, records kept, records dropped) of each element renumbered.
-    let mut kept: Vec<(usize, u64, u64)> = Vec::new();
-    // Face indices are checked in every mode (one decoder for them) and, in remove
-    // mode, the faces that lost a vertex counted.
-    let (mut keep_faces, mut lost_faces) = (0u64, 0u64);
-    p.for_each_face(|idx| {
-        if remap
-            .as_ref()
-            .is_some_and(|m| idx.iter().any(|&v| m[v as usize] == u64::MAX))
-        {
-            lost_faces += 1;
-        } else {
-            keep_faces += 1;
-        }
-        Ok(())
-    })
-    .map_err(|m| Error::bad(src.path(), m.to_string()))?;
-    if let Some(m) = &remap {
-        if let Some(fe) = p.face_element() {
-            kept.push((fe, keep_faces, lost_faces));
-        }
-        // The other elements that refer to vertices: every index checked, and the
-        // records that will be dropped (edges that lost a vertex) counted.
-        let mut scratch = Vec::new();
-        for e in p.ref_elements().filter(|&e| p.face_element() != Some(e)) {
-            let (mut keep, mut lost) = (0u64, 0u64);
-            each_raw(p, src.path(), e, cx, |i, rec| {
-                match p.remap_record(e, rec, m, &mut scratch) {
-                    Ok(true) => keep += 1,
-                    Ok(false) => lost += 1,
-                    Err(msg) => {
-                        let name = crate::ply::clip(p.element_name(e));
-                        return Err(Error::bad(src.path(), format!("{name} {i}: {msg}")));
-                    }
-                }
-                Ok(())
-            })?;
-            kept.push((e, keep, lost));
-        }
-    }
-    // Every element of the input, in order, with its properties and types.
-    let counts: Vec<(usize, u64)> = kept.iter().map(|&(e, k, _)| (e, k)).collect();
-    let elements = p.out_elements(n_out, &counts);
-    let mut w = PlyOut::create(
-        out,
-        p.format,
-        &props,
-        &elements,
-        &p.comments,
-        &p.obj_info,
-        cx.temps,
-    )?;
-    let xyz = [
-        find(&props, &["x"]),
-        find(&props, &["y"]),
-        find(&props, &["z"]),
-    ];
-    let cls = find(&props, &["classification", "class"]).cloned();
-    let (sh, ps) = (
-        find(&props, &[SIEVE_SHIFT]).cloned(),
-        find(&props, &[SIEVE_PASS]).cloned(),
-    );
-    let earlier = [SIEVE_SHIFT, SIEVE_PASS]
-        .iter()
-        .any(|n| find(&p.properties, &[n]).is_some());
-    let mut buf = vec![0u8; rl_out];
-    let mut face = Vec::new();
-    for e in 0..p.element_len() {
-        if e != p.vertex_element() {
-            let remap = remap.as_ref().filter(|_| kept.iter().any(|k| k.0 == e));
-            each_raw(p, src.path(), e, cx, |_, rec| match remap {
-                Some(m) => {
-                    if p.remap_record(e, rec, m, &mut face)
-                        .map_err(|m| Error::bad(src.path(), m.to_string()))?
-                    {
-                        w.raw(&face)?;
-                    }
-                    Ok(())
-                }
-                None => w.raw(rec),
-            })?;
-            continue;
-        }
-        each_written(src, base, mode, d, cx, true, |g, removed, rec| {
-            buf[..rl_in].copy_from_slice(rec);
-            buf[rl_in..].fill(0);
-            if mode == Mode::Classify
-                && let Some(c) = &cls
-                && removed
-            {
-                put(&mut buf, c, class as f64);
-            }
-            if mode == Mode::Smooth {
-                let q = d.xyz(g, src.xyz(rec));
-                for a in 0..3 {
-                    put(&mut buf, xyz[a].expect("x, y, z checked on open"), q[a]);
-                }
-            }
-            // Score mode fills the fields; other modes zero an earlier run's.
-            let (s, pp) = if mode == Mode::Score {
-                (d.score32(g) as f64, d.pass(g) as f64)
-            } else {
-                (0.0, 0.0)
-            };
-            if let Some(q) = &sh {
-                put(&mut buf, q, s);
-            }
-            if let Some(q) = &ps {
-                put(&mut buf, q, pp);
-            }
-            w.vertex(&buf)
-        })?;
-    }
-    let staged = w.finish()?;
-    let mut notes = vec![];
-    for &(e, _, dropped) in &kept {
-        if dropped == 0 {
-            continue;
-        }
-        let what = if p.face_element() == Some(e) {
-            "faces".to_string()
-        } else {
-            let name = crate::ply::clip(p.element_name(e));
-            format!("'{name}' records")
-        };
-        notes.push(format!(
-            "{}: dropped {dropped} {what} that lost a vertex",
-            out.display()
-        ));
-    }
-    if earlier && mode != Mode::Score {
-        notes.push(stale_score_note(out, cx.spell));
-    }
-    Ok(Written {
-        staged,
-        points: n_out,
-        notes,
-    })
-}
-
 fn las_to_ply(job: &Job, inp: &LasInput) -> Result<Written> {
     let Job {
         src,
@@ -990,261 +883,6 @@ fn las_to_ply(job: &Job, inp: &LasInput) -> Result<Written> {
     Ok(Written {
         staged,
         points: n_out,
-        notes,
-    })
-}
-
-/// One unit in the last place of `v` (its magnitude) in a float of `mantissa` bits.
-fn ulp(v: f64, mantissa: i32) -> f64 {
-    let m = v.abs().max(f64::MIN_POSITIVE);
-    2f64.powi(m.log2().floor() as i32 - mantissa)
-}
-
-/// The precision of a PLY coordinate type at magnitude `m`: half a step of the type
-/// there (integers: 0.5; f32, f64: half an ulp).
-fn type_precision(ty: ScalarType, m: f64) -> f64 {
-    match ty {
-        ScalarType::F32 => 0.5 * ulp(m, 23),
-        ScalarType::F64 => 0.5 * ulp(m, 52),
-        _ => 0.5,
-    }
-}
-
-fn ply_to_las(job: &Job, kind: Kind) -> Result<Written> {
-    let Job {
-        src,
-        base,
-        out,
-        mode,
-        class,
-        d,
-        cx,
-    } = *job;
-    let Source::Ply(p, _, class_at) = src else {
-        unreachable!()
-    };
-    if mode == Mode::Classify && class > 31 && kind != Kind::Copc {
-        return Err(Error::Config(format!(
-            "{} {class}: PLY converts to LAS point format 0/2, classes 0-31",
-            (cx.spell)(Setting::Class)
-        )));
-    }
-    // Bounds of the points written (remove mode: the kept ones; smooth mode: their
-    // smoothed positions), to pick the scale and offset.
-    let mut lo = [f64::INFINITY; 3];
-    let mut hi = [f64::NEG_INFINITY; 3];
-    each_written(src, base, mode, d, cx, false, |g, _, rec| {
-        let q = d.xyz(g, src.xyz(rec));
-        for a in 0..3 {
-            lo[a] = lo[a].min(q[a]);
-            hi[a] = hi[a].max(q[a]);
-        }
-        Ok(())
-    })?;
-    if lo[0] > hi[0] {
-        lo = [0.0; 3];
-        hi = [0.0; 3];
-    }
-    let extent = (0..3).map(|a| hi[a] - lo[a]).fold(0.0f64, f64::max);
-    // The step asked for, or the finest power of ten that keeps the extent within 2³⁰
-    // steps (at least 1e-9).
-    let scale = match cx.las_scale {
-        Some(s) => {
-            // Quantised from the minimum corner: 0..=extent/s must fit LAS's i32.
-            // (+1: the offset is floored to a step, which can add one.)
-            if extent / s + 1.0 >= i32::MAX as f64 {
-                return Err(Error::Config(format!(
-                    "{}: {} {s:e} is too fine for {}: its extent of {extent:.6} \
-                     needs more than 2^31 steps (LAS coordinates are 32-bit integers)",
-                    out.display(),
-                    (cx.spell)(Setting::LasScale),
-                    src.path().display()
-                )));
-            }
-            s
-        }
-        None => {
-            let mut scale = 1e-9f64;
-            while extent / scale > (1u64 << 30) as f64 {
-                scale *= 10.0;
-            }
-            scale
-        }
-    };
-    let offset = lo.map(|v| {
-        if v.is_finite() {
-            (v / scale).floor() * scale
-        } else {
-            0.0
-        }
-    });
-    // The largest rounding error, before anything is written, against the input's own
-    // precision: half a step of its coordinate type at the largest magnitude written,
-    // plus a few f64 ulps for the arithmetic of the conversion itself.
-    let mut err = [0.0f64; 3];
-    each_written(src, base, mode, d, cx, false, |g, _, rec| {
-        let q = d.xyz(g, src.xyz(rec));
-        for a in 0..3 {
-            let back = quantise(q[a], scale, offset[a]) as f64 * scale + offset[a];
-            err[a] = err[a].max((back - q[a]).abs());
-        }
-        Ok(())
-    })?;
-    let types = p.coordinate_types();
-    let mut worst: Option<(usize, f64)> = None;
-    let mut ratio = 1.0;
-    for a in 0..3 {
-        let m = lo[a].abs().max(hi[a].abs());
-        let allowed = type_precision(types[a], m) + 8.0 * ulp(m, 52);
-        if err[a] / allowed > ratio {
-            ratio = err[a] / allowed;
-            worst = Some((a, allowed));
-        }
-    }
-    let max_err = err.iter().fold(0.0f64, |m, &e| m.max(e));
-    // A step the user chose is taken with its rounding (reported in the note).
-    if let Some((a, allowed)) = worst
-        && !cx.allow_precision_loss
-        && cx.las_scale.is_none()
-    {
-        return Err(Error::Config(format!(
-            "{}: converting {} to LAS at scale {scale:e} would round {} by up to {:.3e}, more \
-             than the input's own precision ({:.3e}: half a step of its {} coordinates at \
-             {:.6e}); nothing written ({} to write it anyway)",
-            out.display(),
-            src.path().display(),
-            ["x", "y", "z"][a],
-            err[a],
-            allowed,
-            types[a].ply_name(),
-            lo[a].abs().max(hi[a].abs()),
-            (cx.spell)(Setting::AllowPrecisionLoss)
-        )));
-    }
-    let rgb = ["red", "green", "blue"].map(|n| find(&p.properties, &[n]).cloned());
-    let has_rgb = rgb.iter().all(|c| c.is_some());
-    let intensity = find(&p.properties, &["intensity", "scalar_intensity"]).cloned();
-    let fmt = if has_rgb { 2 } else { 0 };
-    let mut h = las::new_header(fmt, [scale; 3], offset);
-    let mut vlrs = vec![];
-    if mode == Mode::Score {
-        h.record_len += SCORE_BYTES as u16;
-        las::raw::put(
-            &mut h.raw,
-            las::raw::at::RECORD_LEN,
-            &h.record_len.to_le_bytes(),
-        );
-        let payload: Vec<u8> = extra_bytes::score_descriptors().concat();
-        vlrs.push(las::make_vlr(
-            "LASF_Spec",
-            4,
-            "Extra Bytes Record",
-            &payload,
-        ));
-    }
-    let conv = (kind == Kind::Copc).then(|| copc::Convert::new(las::Format(fmt), h.record_len));
-    let (fo, rl_w) = conv.map_or((las::Format(fmt), h.record_len as usize), |c| {
-        (c.to(), c.out_len())
-    });
-    let mut w = LasOut::open(kind, out, &h, fo, rl_w, &vlrs, &[], cx.temps)?;
-    let mut crec = vec![0u8; rl_w];
-    let rgb_max = rgb
-        .iter()
-        .flatten()
-        .map(|c| if c.ty == ScalarType::U8 { 257.0 } else { 1.0 })
-        .next()
-        .unwrap_or(1.0);
-    let lf = las::Format(fmt);
-    let mut rec = vec![0u8; h.record_len as usize];
-    each_written(src, base, mode, d, cx, true, |g, removed, v| {
-        rec.fill(0);
-        let q = d.xyz(g, src.xyz(v));
-        lf.set_xyz(
-            &mut rec,
-            [0, 1, 2].map(|a| quantise(q[a], scale, offset[a])),
-        );
-        if let Some(i) = &intensity {
-            rec[12..14]
-                .copy_from_slice(&(get(v, i).round().clamp(0.0, 65535.0) as u16).to_le_bytes());
-        }
-        rec[14] = 1 | (1 << 3);
-        let c = class_at.map(|o| v[o]).unwrap_or(0);
-        lf.set_class(
-            &mut rec,
-            if mode == Mode::Classify && removed {
-                class
-            } else {
-                c
-            },
-        );
-        if mode == Mode::Withheld && removed {
-            lf.set_withheld(&mut rec);
-        }
-        if has_rgb {
-            for (k, c) in rgb.iter().enumerate() {
-                let val = (get(v, c.as_ref().unwrap()) * rgb_max)
-                    .round()
-                    .clamp(0.0, 65535.0) as u16;
-                rec[20 + 2 * k..22 + 2 * k].copy_from_slice(&val.to_le_bytes());
-            }
-        }
-        if mode == Mode::Score {
-            let at = h.record_len as usize - SCORE_BYTES;
-            rec[at..at + 4].copy_from_slice(&d.score32(g).to_le_bytes());
-            rec[at + 4] = d.pass(g);
-        }
-        match &conv {
-            Some(c) => {
-                c.apply(&rec, &mut crec);
-                if mode == Mode::Classify && removed {
-                    fo.set_class(&mut crec, class);
-                }
-                w.write(&crec)
-            }
-            None => w.write(&rec),
-        }
-    })?;
-    let points = w.count();
-    let staged = w.finish(cx.cancel)?;
-    let target = match conv {
-        Some(c) => format!("COPC (LAS 1.4) point format {}", c.to().0),
-        None => format!("LAS 1.2 point format {fmt}"),
-    };
-    let mut notes = vec![format!(
-        "{}: PLY converted to {target}: scale {scale:e}, offset [{:.6}, {:.6}, {:.6}] ({}); largest rounding error {max_err:.3e}{}",
-        out.display(),
-        offset[0],
-        offset[1],
-        offset[2],
-        if cx.las_scale.is_some() {
-            format!(
-                "scale from {}, offset picked from the data written",
-                (cx.spell)(Setting::LasScale)
-            )
-        } else {
-            "picked from the data written".to_string()
-        },
-        match (worst.is_some(), cx.las_scale.is_some()) {
-            (true, true) => format!(
-                ", more than the input's own precision ({})",
-                (cx.spell)(Setting::LasScale)
-            ),
-            (true, false) => format!(
-                ", more than the input's own precision ({})",
-                (cx.spell)(Setting::AllowPrecisionLoss)
-            ),
-            _ => String::new(),
-        }
-    )];
-    if kind == Kind::Copc {
-        notes.push(format!(
-            "{}: PLY has no CRS, so the COPC file has none",
-            out.display()
-        ));
-    }
-    Ok(Written {
-        staged,
-        points,
         notes,
     })
 }
