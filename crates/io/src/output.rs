@@ -7,12 +7,13 @@
 //! COPC converts every record to point format 6–8 ([`copc::Convert`]) and reorders the
 //! records by octree node.
 
+mod from_las;
 mod from_ply;
 
 use crate::copc::{self, CopcWriter, Crs};
 use crate::extra_bytes::{self, SIEVE_PASS, SIEVE_SHIFT};
-use crate::las::{self, Format, Header, LasInput, LasWriter, Vlr};
-use crate::ply::{OutElement, PlyError, PlyFormat, PlyWriter, Property, ScalarType, layout, put};
+use crate::las::{self, Format, Header, LasWriter, Vlr};
+use crate::ply::{OutElement, PlyError, PlyFormat, PlyWriter, Property, ScalarType};
 use crate::source::Source;
 use crate::staged::{Staged, Temps};
 use pointsieve_core::ids::PointState;
@@ -255,8 +256,8 @@ pub fn write(
         cx,
     };
     match (src, kind) {
-        (Source::Las(l), Kind::Las | Kind::Laz | Kind::Copc) => las_to_las(&job, l, kind),
-        (Source::Las(l), Kind::Ply) => las_to_ply(&job, l),
+        (Source::Las(l), Kind::Las | Kind::Laz | Kind::Copc) => from_las::las_to_las(&job, l, kind),
+        (Source::Las(l), Kind::Ply) => from_las::las_to_ply(&job, l),
         (Source::Ply(..), Kind::Ply) => from_ply::ply_to_ply(&job),
         (Source::Ply(..), Kind::Las | Kind::Laz | Kind::Copc) => from_ply::ply_to_las(&job, kind),
     }
@@ -448,127 +449,6 @@ fn stale_score_note(out: &Path, spell: Spell) -> String {
     )
 }
 
-fn las_to_las(job: &Job, inp: &LasInput, kind: Kind) -> Result<Written> {
-    let Job {
-        src,
-        base,
-        out,
-        mode,
-        class,
-        d,
-        cx,
-    } = *job;
-    let h = &inp.header;
-    let f = h.format;
-    let rl = h.record_len as usize;
-    // An earlier score run's fields are reused in place (score mode) or zeroed.
-    let earlier = match extra_bytes::score_fields(inp, cx.spell) {
-        Ok(at) => at,
-        Err(m) if mode == Mode::Score => return Err(Error::bad(&inp.path, m)),
-        Err(_) => None,
-    };
-    // COPC: every record converted to point format 6-8 first, then patched.
-    let conv = (kind == Kind::Copc).then(|| copc::Convert::new(f, h.record_len));
-    let fo = conv.map_or(f, |c| c.to());
-    let rl_conv = conv.map_or(rl, |c| c.out_len());
-    let (mut w, at) = match (mode, earlier) {
-        (Mode::Score, None) => {
-            let mut hs = h.clone();
-            hs.record_len += SCORE_BYTES as u16;
-            let vlrs = las::vlrs_with_extra_bytes(inp, &extra_bytes::score_descriptors());
-            let w = LasOut::open(
-                kind,
-                out,
-                &hs,
-                fo,
-                rl_conv + SCORE_BYTES,
-                &vlrs,
-                &inp.evlrs,
-                cx.temps,
-            )?;
-            (
-                w,
-                Some(extra_bytes::ScoreAt {
-                    shift: rl_conv,
-                    pass: rl_conv + 4,
-                }),
-            )
-        }
-        (_, at) => {
-            let w = LasOut::open(kind, out, h, fo, rl_conv, &inp.vlrs, &inp.evlrs, cx.temps)?;
-            let moved = |a: extra_bytes::ScoreAt| match conv {
-                Some(c) => extra_bytes::ScoreAt {
-                    shift: c.extra_at(a.shift),
-                    pass: c.extra_at(a.pass),
-                },
-                None => a,
-            };
-            (w, at.map(moved))
-        }
-    };
-    let rl_out = if mode == Mode::Score && earlier.is_none() {
-        rl_conv + SCORE_BYTES
-    } else {
-        rl_conv
-    };
-    let mut buf = vec![0u8; rl_out];
-    each_written(src, base, mode, d, cx, true, |g, removed, rec| {
-        let touched = match mode {
-            Mode::Classify | Mode::Withheld => removed,
-            Mode::Smooth => d.state[g].takes_part(),
-            Mode::Score => true,
-            Mode::Remove => false,
-        } || at.is_some();
-        if !touched && conv.is_none() {
-            return w.write(rec);
-        }
-        let b = &mut buf[..];
-        match &conv {
-            Some(c) => c.apply(rec, &mut b[..rl_conv]),
-            None => b[..rl].copy_from_slice(rec),
-        }
-        match mode {
-            Mode::Classify if removed => fo.set_class(b, class),
-            Mode::Withheld if removed => fo.set_withheld(b),
-            Mode::Smooth if d.state[g].takes_part() => {
-                let v = f.xyz(rec);
-                let orig = [0, 1, 2].map(|a| v[a] as f64 * h.scale[a] + h.offset[a]);
-                let p = d.xyz(g, orig);
-                fo.set_xyz(
-                    b,
-                    [0, 1, 2].map(|a| quantise(p[a], h.scale[a], h.offset[a])),
-                );
-            }
-            _ => {}
-        }
-        if let Some(at) = at {
-            let (s, p) = if mode == Mode::Score {
-                (d.score32(g), d.pass(g))
-            } else {
-                (0.0, 0)
-            };
-            b[at.shift..at.shift + 4].copy_from_slice(&s.to_le_bytes());
-            b[at.pass] = p;
-        }
-        w.write(b)
-    })?;
-    let points = w.count();
-    let staged = w.finish(cx.cancel)?;
-    let mut notes = match conv {
-        Some(c) => copc_notes(out, f, c.to(), copc::crs_of(&inp.vlrs, &inp.evlrs)),
-        None => vec![],
-    };
-    if earlier.is_some() && mode != Mode::Score {
-        notes.push(stale_score_note(out, cx.spell));
-    }
-    Ok(Written {
-        staged,
-        points,
-        notes,
-    })
-}
-
-#[inline]
 fn quantise(v: f64, scale: f64, offset: f64) -> i32 {
     ((v - offset) / scale)
         .round()
@@ -771,118 +651,4 @@ fn each_raw(
         (Err(m), None) => Err(Error::bad(path, m.to_string())),
         (Ok(()), None) => Ok(()),
     }
-}
-
-fn las_to_ply(job: &Job, inp: &LasInput) -> Result<Written> {
-    let Job {
-        src,
-        base,
-        out,
-        mode,
-        class,
-        d,
-        cx,
-    } = *job;
-    let h = &inp.header;
-    let f = h.format;
-    let gps = matches!(f.0, 1 | 3 | 4 | 5 | 6 | 7 | 8 | 9 | 10);
-    let rgb = matches!(f.0, 2 | 3 | 5 | 7 | 8 | 10);
-    let mut names: Vec<(String, ScalarType)> = vec![
-        ("x".into(), ScalarType::F64),
-        ("y".into(), ScalarType::F64),
-        ("z".into(), ScalarType::F64),
-        ("intensity".into(), ScalarType::U16),
-        ("return_number".into(), ScalarType::U8),
-        ("number_of_returns".into(), ScalarType::U8),
-        ("classification".into(), ScalarType::U8),
-    ];
-    if gps {
-        names.push(("gps_time".into(), ScalarType::F64));
-    }
-    if rgb {
-        for c in ["red", "green", "blue"] {
-            names.push((c.into(), ScalarType::U16));
-        }
-    }
-    let names = mode_props(names, mode, cx.spell)?;
-    let refs: Vec<(&str, ScalarType)> = names.iter().map(|(n, t)| (n.as_str(), *t)).collect();
-    let props = layout(&refs);
-    let rl_out: usize = props.iter().map(|q| q.ty.size()).sum();
-    let n_out = output_count(src, base, mode, d);
-    let mut w = PlyOut::create(
-        out,
-        PlyFormat::BinaryLittleEndian,
-        &props,
-        &[OutElement {
-            name: "vertex".into(),
-            count: n_out,
-            decl: None,
-        }],
-        &[format!("converted from {} by pointsieve", src.describe())],
-        &[],
-        cx.temps,
-    )?;
-    let gps_at = if f.extended() { 22 } else { 20 };
-    let rgb_at = match f.0 {
-        2 => 20,
-        3 | 5 => 28,
-        7 | 8 | 10 => 30,
-        _ => 0,
-    };
-    let by = |n: &str| find(&props, &[n]).cloned();
-    let (sh, ps) = (by(SIEVE_SHIFT), by(SIEVE_PASS));
-    let mut buf = vec![0u8; rl_out];
-    each_written(src, base, mode, d, cx, true, |g, removed, rec| {
-        let q = d.xyz(g, src.xyz(rec));
-        let mut o = 0;
-        for v in q {
-            buf[o..o + 8].copy_from_slice(&v.to_le_bytes());
-            o += 8;
-        }
-        buf[o..o + 2].copy_from_slice(&rec[12..14]);
-        o += 2;
-        buf[o] = f.return_number(rec);
-        buf[o + 1] = if f.extended() {
-            rec[14] >> 4
-        } else {
-            (rec[14] >> 3) & 7
-        };
-        buf[o + 2] = if mode == Mode::Classify && removed {
-            class
-        } else {
-            f.class(rec)
-        };
-        o += 3;
-        if gps {
-            buf[o..o + 8].copy_from_slice(&rec[gps_at..gps_at + 8]);
-            o += 8;
-        }
-        if rgb {
-            buf[o..o + 6].copy_from_slice(&rec[rgb_at..rgb_at + 6]);
-        }
-        if let (Some(s), Some(pp)) = (&sh, &ps) {
-            put(&mut buf, s, d.score32(g) as f64);
-            put(&mut buf, pp, d.pass(g) as f64);
-        }
-        w.vertex(&buf)
-    })?;
-    let staged = w.finish()?;
-    let mut notes = vec![format!(
-        "{}: LAS converted to PLY (x, y, z as double; intensity, returns, class{}{})",
-        out.display(),
-        if gps { ", GPS time" } else { "" },
-        if rgb { ", colour" } else { "" }
-    )];
-    // PLY has no place for a CRS: say so rather than lose it silently.
-    if crate::copc::crs_of(&inp.vlrs, &inp.evlrs) != Crs::None {
-        notes.push(format!(
-            "{}: PLY has no coordinate reference system: the input's CRS is not carried over",
-            out.display()
-        ));
-    }
-    Ok(Written {
-        staged,
-        points: n_out,
-        notes,
-    })
 }
