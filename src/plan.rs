@@ -181,21 +181,7 @@ impl OutputPlan {
     /// Resolves and checks every path of `cfg` (no point is read; only file metadata).
     pub fn make(cfg: &Config) -> Result<OutputPlan> {
         let (inputs, mut vpcs) = expand(&cfg.inputs)?;
-        // The same file given twice (or a hard link to it) would double every point.
-        // Keyed once per input: a .vpc of thousands of tiles is not compared pairwise.
-        let mut seen: HashMap<FileKey, &Path> = HashMap::new();
-        for a in inputs.iter().filter(|i| !i.is_stdin()) {
-            if let Some(k) = file_key(&a.path) {
-                if let Some(b) = seen.get(&k) {
-                    return Err(refuse(format!(
-                        "{} and {} are the same file: give each input once",
-                        b.display(),
-                        a.path.display()
-                    )));
-                }
-                seen.insert(k, &a.path);
-            }
-        }
+        refuse_repeated(&inputs)?;
         let out = &cfg.output.path;
         let to_stdout = out.as_os_str() == "-";
         if to_stdout && std::io::IsTerminal::is_terminal(&std::io::stdout()) {
@@ -205,210 +191,20 @@ impl OutputPlan {
                     .into(),
             ));
         }
-        let format = cfg.output.format;
         let single = to_stdout || (inputs.len() == 1 && !out.is_dir());
-        if let Some(k) = format
-            && single
-        {
-            let given = if to_stdout {
-                Some(Kind::Las)
-            } else {
-                Kind::of(out)
-            };
-            if given != Some(k) {
-                let what = if to_stdout {
-                    "-o - writes LAS to stdout".to_string()
-                } else {
-                    format!("{}: its extension names its format", out.display())
-                };
-                return Err(refuse(format!(
-                    "--format {} names the format of the outputs in -o DIR; {what}",
-                    k.name()
-                )));
-            }
+        if single {
+            check_format_flag(cfg.output.format, out, to_stdout)?;
         }
-        let outputs: Vec<PathBuf> = if to_stdout {
-            if inputs.len() != 1 {
-                return Err(refuse(format!(
-                    "-o - (stdout) takes exactly one input, got {}{}",
-                    inputs.len(),
-                    if vpcs.is_empty() {
-                        ""
-                    } else {
-                        " (tiles of the .vpc counted)"
-                    }
-                )));
-            }
-            // LAS to stdout: staged in a temporary file (the header is patched at the
-            // end), then copied out.
-            vec![std::env::temp_dir().join(format!("pointsieve-stdout-{}.las", std::process::id()))]
-        } else if inputs.len() == 1 && !out.is_dir() {
-            vec![out.clone()]
-        } else if inputs.len() == 1 && inputs[0].is_stdin() {
-            return Err(refuse(format!(
-                "{}: standard input (-) has no file name to write under in a folder: give -o FILE or -o -",
-                out.display()
-            )));
+        let outputs = if single || inputs.len() == 1 && inputs[0].is_stdin() {
+            single_output(out, &inputs, vpcs.is_empty(), to_stdout)?
         } else {
-            if !out.is_dir() {
-                return Err(refuse(format!(
-                    "{}: with several inputs{}, -o must be an existing folder",
-                    out.display(),
-                    if vpcs.is_empty() {
-                        ""
-                    } else {
-                        " (a .vpc's tiles)"
-                    }
-                )));
-            }
-            let paths: Vec<PathBuf> = inputs
-                .iter()
-                .map(|i| {
-                    // The name as the file system has it: a non-UTF-8 name stays itself.
-                    let name: std::ffi::OsString = if i.is_stdin() {
-                        STDIN_OUTPUT.into()
-                    } else {
-                        i.path.file_name().unwrap_or_default().to_os_string()
-                    };
-                    match format {
-                        // --format: the input's stem with the format's ending.
-                        Some(k) => {
-                            let mut stem: std::ffi::OsString = match name.to_str() {
-                                Some(s) => Kind::stem(s).into(),
-                                None => Path::new(&name).file_stem().unwrap_or_default().into(),
-                            };
-                            stem.push(k.suffix());
-                            out.join(stem)
-                        }
-                        None => out.join(name),
-                    }
-                })
-                .collect();
-            let mut first: HashMap<&PathBuf, usize> = HashMap::new();
-            for (i, p) in paths.iter().enumerate() {
-                if let Some(&j) = first.get(p) {
-                    return Err(refuse(format!(
-                        "{} and {} would both be written to {}: inputs in one run need distinct file names",
-                        shown(&inputs[j]),
-                        shown(&inputs[i]),
-                        p.display()
-                    )));
-                }
-                first.insert(p, i);
-            }
-            for v in &mut vpcs {
-                v.output = Some(out.join(v.vpc.path.file_name().unwrap_or_default()));
-            }
-            paths
+            folder_outputs(out, &inputs, &mut vpcs, cfg.output.format)?
         };
         for p in &outputs {
-            let kind = Kind::of(p).ok_or_else(|| {
-                refuse(format!(
-                    "{}: output must end in .las, .laz, .copc.laz or .ply",
-                    p.display()
-                ))
-            })?;
-            if kind == Kind::Ply && cfg.output.mode == Mode::Withheld {
-                return Err(refuse(format!(
-                    "{}: --mode withheld needs LAS/LAZ output (PLY has no withheld flag)",
-                    p.display()
-                )));
-            }
-            if to_stdout {
-                // `-o -` is staged in the temporary folder: say that folder, not a file
-                // the user never gave.
-                let tmp = parent_of(p);
-                if !tmp.is_dir() {
-                    return Err(refuse(format!(
-                        "-o -: the temporary folder {} (TMPDIR) does not exist; standard output is staged there",
-                        tmp.display()
-                    )));
-                }
-            }
-            check_target(p, "output")?;
+            check_output(p, cfg.output.mode, to_stdout)?;
         }
-        let mut planned: Vec<(PathBuf, String)> = outputs
-            .iter()
-            .map(|p| (resolved(p), format!("the output {}", p.display())))
-            .collect();
-        for v in &vpcs {
-            if let Some(p) = &v.output {
-                check_target(p, "the written .vpc")?;
-                let r = resolved(p);
-                if let Some((_, other)) = planned.iter().find(|(q, _)| *q == r) {
-                    return Err(refuse(format!(
-                        "{}: the .vpc over the outputs would overwrite {other}",
-                        p.display()
-                    )));
-                }
-                planned.push((r, format!("the written .vpc {}", p.display())));
-            }
-        }
-        if let Some(p) = &cfg.map
-            && crate::map::Format::of(p).is_none()
-        {
-            return Err(refuse(format!(
-                "{}: --map must end in .png or .svg",
-                p.display()
-            )));
-        }
-        for (p, what) in [
-            (&cfg.report, "--report"),
-            (&cfg.plot, "--plot"),
-            (&cfg.map, "--map"),
-        ] {
-            if let Some(p) = p {
-                check_target(p, what)?;
-                let r = resolved(p);
-                if let Some((_, other)) = planned.iter().find(|(q, _)| *q == r) {
-                    return Err(refuse(format!(
-                        "{}: {what} would overwrite {other}",
-                        p.display()
-                    )));
-                }
-                planned.push((r, format!("{what} {}", p.display())));
-            }
-        }
-        // Nothing the run writes may be an input (by inode: hard links count). The inputs
-        // on disk (the files and tiles, and the .vpc files themselves) are keyed and
-        // resolved once, the first of each kept (the one a message names).
-        let mut by_key: HashMap<FileKey, &Path> = HashMap::new();
-        let mut by_resolved: HashMap<PathBuf, &Path> = HashMap::new();
-        let on_disk = inputs
-            .iter()
-            .filter(|i| !i.is_stdin())
-            .map(|i| i.path.as_path())
-            .chain(vpcs.iter().map(|v| v.vpc.path.as_path()));
-        for i in on_disk {
-            if let Some(k) = file_key(i) {
-                by_key.entry(k).or_insert(i);
-            }
-            by_resolved.entry(resolved(i)).or_insert(i);
-        }
-        for (p, what) in cfg
-            .report
-            .iter()
-            .map(|p| (p, "--report"))
-            .chain(cfg.plot.iter().map(|p| (p, "--plot")))
-            .chain(cfg.map.iter().map(|p| (p, "--map")))
-            .chain(outputs.iter().map(|p| (p, "output")))
-            .chain(
-                vpcs.iter()
-                    .filter_map(|v| v.output.as_ref())
-                    .map(|p| (p, "the written .vpc")),
-            )
-        {
-            let hit = file_key(p)
-                .and_then(|k| by_key.get(&k))
-                .or_else(|| by_resolved.get(&resolved(p)));
-            if let Some(i) = hit {
-                return Err(refuse(format!(
-                    "{}: refusing to overwrite the input {} ({what})",
-                    p.display(),
-                    i.display()
-                )));
-            }
-        }
+        plan_side_files(cfg, &outputs, &vpcs)?;
+        refuse_overwriting_inputs(cfg, &inputs, &vpcs, &outputs)?;
         let scratch_parent = parent_of(&outputs[0]);
         Ok(OutputPlan {
             inputs,
@@ -421,6 +217,264 @@ impl OutputPlan {
             scratch_parent,
         })
     }
+}
+
+/// The same file given twice (or a hard link to it) would double every point. Keyed once
+/// per input: a .vpc of thousands of tiles is not compared pairwise.
+fn refuse_repeated(inputs: &[Input]) -> Result<()> {
+    let mut seen: HashMap<FileKey, &Path> = HashMap::new();
+    for a in inputs.iter().filter(|i| !i.is_stdin()) {
+        if let Some(k) = file_key(&a.path) {
+            if let Some(b) = seen.get(&k) {
+                return Err(refuse(format!(
+                    "{} and {} are the same file: give each input once",
+                    b.display(),
+                    a.path.display()
+                )));
+            }
+            seen.insert(k, &a.path);
+        }
+    }
+    Ok(())
+}
+
+/// `--format` names the format of the outputs in `-o DIR`: with one output named by
+/// `-o FILE` (or `-o -`, LAS), it must agree with that name.
+fn check_format_flag(format: Option<Kind>, out: &Path, to_stdout: bool) -> Result<()> {
+    let Some(k) = format else {
+        return Ok(());
+    };
+    let given = if to_stdout {
+        Some(Kind::Las)
+    } else {
+        Kind::of(out)
+    };
+    if given == Some(k) {
+        return Ok(());
+    }
+    let what = if to_stdout {
+        "-o - writes LAS to stdout".to_string()
+    } else {
+        format!("{}: its extension names its format", out.display())
+    };
+    Err(refuse(format!(
+        "--format {} names the format of the outputs in -o DIR; {what}",
+        k.name()
+    )))
+}
+
+/// The one output of `-o FILE` or `-o -` (staged in a temporary file: the header is
+/// patched at the end, then copied out).
+fn single_output(
+    out: &Path,
+    inputs: &[Input],
+    no_vpc: bool,
+    to_stdout: bool,
+) -> Result<Vec<PathBuf>> {
+    if to_stdout {
+        if inputs.len() != 1 {
+            return Err(refuse(format!(
+                "-o - (stdout) takes exactly one input, got {}{}",
+                inputs.len(),
+                if no_vpc {
+                    ""
+                } else {
+                    " (tiles of the .vpc counted)"
+                }
+            )));
+        }
+        let name = format!("pointsieve-stdout-{}.las", std::process::id());
+        return Ok(vec![std::env::temp_dir().join(name)]);
+    }
+    if !out.is_dir() {
+        return Ok(vec![out.to_path_buf()]);
+    }
+    Err(refuse(format!(
+        "{}: standard input (-) has no file name to write under in a folder: give -o FILE or -o -",
+        out.display()
+    )))
+}
+
+/// The outputs of `-o DIR`: each input's file name in the folder (its stem with the
+/// format's ending under `--format`), distinct; each `.vpc`'s written copy beside them.
+fn folder_outputs(
+    out: &Path,
+    inputs: &[Input],
+    vpcs: &mut [VpcPlan],
+    format: Option<Kind>,
+) -> Result<Vec<PathBuf>> {
+    if !out.is_dir() {
+        return Err(refuse(format!(
+            "{}: with several inputs{}, -o must be an existing folder",
+            out.display(),
+            if vpcs.is_empty() {
+                ""
+            } else {
+                " (a .vpc's tiles)"
+            }
+        )));
+    }
+    let paths: Vec<PathBuf> = inputs
+        .iter()
+        .map(|i| out.join(output_name(i, format)))
+        .collect();
+    let mut first: HashMap<&PathBuf, usize> = HashMap::new();
+    for (i, p) in paths.iter().enumerate() {
+        if let Some(&j) = first.get(p) {
+            return Err(refuse(format!(
+                "{} and {} would both be written to {}: inputs in one run need distinct file names",
+                shown(&inputs[j]),
+                shown(&inputs[i]),
+                p.display()
+            )));
+        }
+        first.insert(p, i);
+    }
+    for v in vpcs {
+        v.output = Some(out.join(v.vpc.path.file_name().unwrap_or_default()));
+    }
+    Ok(paths)
+}
+
+/// An input's output file name in `-o DIR`, as the file system has it (a non-UTF-8 name
+/// stays itself); with `--format`, the input's stem with the format's ending.
+fn output_name(i: &Input, format: Option<Kind>) -> std::ffi::OsString {
+    let name: std::ffi::OsString = if i.is_stdin() {
+        STDIN_OUTPUT.into()
+    } else {
+        i.path.file_name().unwrap_or_default().to_os_string()
+    };
+    let Some(k) = format else {
+        return name;
+    };
+    let mut stem: std::ffi::OsString = match name.to_str() {
+        Some(s) => Kind::stem(s).into(),
+        None => Path::new(&name).file_stem().unwrap_or_default().into(),
+    };
+    stem.push(k.suffix());
+    stem
+}
+
+/// One output: a known format that can hold the mode, in a folder that can take it.
+fn check_output(p: &Path, mode: Mode, to_stdout: bool) -> Result<()> {
+    let kind = Kind::of(p).ok_or_else(|| {
+        refuse(format!(
+            "{}: output must end in .las, .laz, .copc.laz or .ply",
+            p.display()
+        ))
+    })?;
+    if kind == Kind::Ply && mode == Mode::Withheld {
+        return Err(refuse(format!(
+            "{}: --mode withheld needs LAS/LAZ output (PLY has no withheld flag)",
+            p.display()
+        )));
+    }
+    if to_stdout {
+        // `-o -` is staged in the temporary folder: say that folder, not a file the user
+        // never gave.
+        let tmp = parent_of(p);
+        if !tmp.is_dir() {
+            return Err(refuse(format!(
+                "-o -: the temporary folder {} (TMPDIR) does not exist; standard output is staged there",
+                tmp.display()
+            )));
+        }
+    }
+    check_target(p, "output")
+}
+
+/// The written `.vpc` files, the report, the plot and the map: each writable, and none
+/// the same path as an output or another of them.
+fn plan_side_files(cfg: &Config, outputs: &[PathBuf], vpcs: &[VpcPlan]) -> Result<()> {
+    let mut planned: Vec<(PathBuf, String)> = outputs
+        .iter()
+        .map(|p| (resolved(p), format!("the output {}", p.display())))
+        .collect();
+    for p in vpcs.iter().filter_map(|v| v.output.as_ref()) {
+        check_target(p, "the written .vpc")?;
+        let r = resolved(p);
+        if let Some((_, other)) = planned.iter().find(|(q, _)| *q == r) {
+            return Err(refuse(format!(
+                "{}: the .vpc over the outputs would overwrite {other}",
+                p.display()
+            )));
+        }
+        planned.push((r, format!("the written .vpc {}", p.display())));
+    }
+    if let Some(p) = &cfg.map
+        && crate::map::Format::of(p).is_none()
+    {
+        return Err(refuse(format!(
+            "{}: --map must end in .png or .svg",
+            p.display()
+        )));
+    }
+    for (p, what) in [
+        (&cfg.report, "--report"),
+        (&cfg.plot, "--plot"),
+        (&cfg.map, "--map"),
+    ] {
+        let Some(p) = p else { continue };
+        check_target(p, what)?;
+        let r = resolved(p);
+        if let Some((_, other)) = planned.iter().find(|(q, _)| *q == r) {
+            return Err(refuse(format!(
+                "{}: {what} would overwrite {other}",
+                p.display()
+            )));
+        }
+        planned.push((r, format!("{what} {}", p.display())));
+    }
+    Ok(())
+}
+
+/// Nothing the run writes may be an input (by inode: hard links count). The inputs on
+/// disk (the files and tiles, and the .vpc files themselves) are keyed and resolved once,
+/// the first of each kept (the one a message names).
+fn refuse_overwriting_inputs(
+    cfg: &Config,
+    inputs: &[Input],
+    vpcs: &[VpcPlan],
+    outputs: &[PathBuf],
+) -> Result<()> {
+    let mut by_key: HashMap<FileKey, &Path> = HashMap::new();
+    let mut by_resolved: HashMap<PathBuf, &Path> = HashMap::new();
+    let on_disk = inputs
+        .iter()
+        .filter(|i| !i.is_stdin())
+        .map(|i| i.path.as_path())
+        .chain(vpcs.iter().map(|v| v.vpc.path.as_path()));
+    for i in on_disk {
+        if let Some(k) = file_key(i) {
+            by_key.entry(k).or_insert(i);
+        }
+        by_resolved.entry(resolved(i)).or_insert(i);
+    }
+    let written = cfg
+        .report
+        .iter()
+        .map(|p| (p, "--report"))
+        .chain(cfg.plot.iter().map(|p| (p, "--plot")))
+        .chain(cfg.map.iter().map(|p| (p, "--map")))
+        .chain(outputs.iter().map(|p| (p, "output")))
+        .chain(
+            vpcs.iter()
+                .filter_map(|v| v.output.as_ref())
+                .map(|p| (p, "the written .vpc")),
+        );
+    for (p, what) in written {
+        let hit = file_key(p)
+            .and_then(|k| by_key.get(&k))
+            .or_else(|| by_resolved.get(&resolved(p)));
+        if let Some(i) = hit {
+            return Err(refuse(format!(
+                "{}: refusing to overwrite the input {} ({what})",
+                p.display(),
+                i.display()
+            )));
+        }
+    }
+    Ok(())
 }
 
 /// The output's file name for standard input among several inputs with `-o DIR`.
