@@ -355,19 +355,7 @@ fn run_with_scratch(
         debug_assert_eq!(got, s);
     }
     let inputs = open_inputs(cfg, plan, spool)?;
-    let mut report = RunReport::new(cfg, &inputs, threads);
-    // The report names what the user gave: `<stdin>`, not its spool file.
-    for i in report
-        .inputs
-        .iter_mut()
-        .filter(|i| Some(i.path.as_path()) == spool)
-    {
-        i.path = PathBuf::from(crate::stdin::NAME);
-    }
-    for i in &inputs {
-        report.warnings.extend(i.warnings().iter().cloned());
-        report.notes.extend(i.notes().iter().cloned());
-    }
+    let mut report = start_report(cfg, &inputs, threads, spool);
     let total: u64 = inputs.iter().map(|i| i.count()).sum();
     let n = usize::try_from(total).map_err(|_| Error::Internal("too many points".into()))?;
     let scratch = Scratch::for_budget(&scratch_dir.dir, cfg.memory);
@@ -401,19 +389,7 @@ fn run_with_scratch(
         &scratch,
         cx,
     )?;
-    let engine = ran.engine;
-    let sum = ran.summary;
-    report.grid_cells = ran.grid_cells;
-    report.stage_seconds.push(("bin".into(), ran.bin_seconds));
-    report.chunk_target = sum.chunk_target;
-    report.chunks = sum.chunks;
-    report.resolved = sum.resolved;
-    report.passes = sum.passes;
-    report.warnings.extend(sum.warnings);
-    report
-        .stage_seconds
-        .push(("passes".into(), ran.pass_seconds));
-
+    let engine = record_engine(&mut report, ran);
     if let Some(tr) = &truth {
         report.truth = Some(Truth::score(
             tr.as_slice(),
@@ -444,11 +420,99 @@ fn run_with_scratch(
         None => None,
     };
 
-    // Write the outputs, streaming the inputs again, each under a temporary name.
+    let mut staged = write_all(
+        cfg,
+        plan,
+        &inputs,
+        &engine,
+        lo,
+        total,
+        &scratch,
+        &mut report,
+        cx,
+    )?;
+    report.removed = engine
+        .state()
+        .iter()
+        .filter(|s| s.removed_pass().is_some())
+        .count() as u64;
+    stage_vpcs(plan, &report, &mut staged, cx)?;
+    record_costs(&mut report, &scratch, spool, t0);
+    stage_report(plan, &report, map, &mut staged, cx)?;
+    commit(staged, plan.to_stdout, cx)?;
+    Ok(report)
+}
+
+/// The run's time, memory and scratch as the report gives them (the stdin spool counts
+/// as scratch).
+fn record_costs(report: &mut RunReport, scratch: &Scratch, spool: Option<&Path>, t0: Instant) {
+    report.seconds = t0.elapsed().as_secs_f64();
+    report.peak_rss_bytes = crate::report::peak_rss();
+    let spool_bytes = spool
+        .and_then(|s| std::fs::metadata(s).ok())
+        .map_or(0, |m| m.len());
+    report.scratch_peak_bytes = scratch.disk.peak() + spool_bytes;
+    report.heap_arrays_bytes = scratch.heap_charged() as u64;
+}
+
+/// The report as the inputs are opened: what they are, their warnings and notes. It names
+/// what the user gave: `<stdin>`, not its spool file.
+fn start_report(
+    cfg: &Config,
+    inputs: &[Source],
+    threads: usize,
+    spool: Option<&Path>,
+) -> RunReport {
+    let mut report = RunReport::new(cfg, inputs, threads);
+    for i in report
+        .inputs
+        .iter_mut()
+        .filter(|i| Some(i.path.as_path()) == spool)
+    {
+        i.path = PathBuf::from(crate::stdin::NAME);
+    }
+    for i in inputs {
+        report.warnings.extend(i.warnings().iter().cloned());
+        report.notes.extend(i.notes().iter().cloned());
+    }
+    report
+}
+
+/// What the engine's run adds to the report (the grid, chunks, passes and their seconds);
+/// gives back the engine.
+fn record_engine(report: &mut RunReport, ran: pipeline::Ran) -> pointsieve_engine::Engine {
+    let sum = ran.summary;
+    report.grid_cells = ran.grid_cells;
+    report.stage_seconds.push(("bin".into(), ran.bin_seconds));
+    report.chunk_target = sum.chunk_target;
+    report.chunks = sum.chunks;
+    report.resolved = sum.resolved;
+    report.passes = sum.passes;
+    report.warnings.extend(sum.warnings);
+    report
+        .stage_seconds
+        .push(("passes".into(), ran.pass_seconds));
+    ran.engine
+}
+
+/// Writes the outputs, streaming the inputs again, each under a temporary name; returns
+/// the staged files (renamed into place by `commit`).
+#[allow(clippy::too_many_arguments)]
+fn write_all(
+    cfg: &Config,
+    plan: &OutputPlan,
+    inputs: &[Source],
+    engine: &pointsieve_engine::Engine,
+    origin: [f64; 3],
+    total: u64,
+    scratch: &Scratch,
+    report: &mut RunReport,
+    cx: &RunContext,
+) -> Result<Vec<Staged>> {
     let t = Instant::now();
     cx.progress.stage("writing", total);
     let by_id = if cfg.output.mode == Mode::Score {
-        Some(engine.scores_by_id(&scratch)?)
+        Some(engine.scores_by_id(scratch)?)
     } else {
         None
     };
@@ -456,9 +520,9 @@ fn run_with_scratch(
         state: engine.state(),
         score: by_id.as_ref().map_or(&[][..], |v| v.as_slice()),
         smoothed: engine.smoothed(),
-        origin: lo,
+        origin,
     };
-    let w = pipeline::write_outputs(&cfg.output, &inputs, &plan.outputs, None, &decisions, cx)?;
+    let w = pipeline::write_outputs(&cfg.output, inputs, &plan.outputs, None, &decisions, cx)?;
     // `-o -` is staged in the temporary folder: the report names it `-`.
     report
         .outputs
@@ -467,30 +531,14 @@ fn run_with_scratch(
             false => (out, n),
         }));
     report.notes.extend(w.notes);
-    let mut staged = w.staged;
     cx.progress.finish();
     report.stage("write", t);
     cx.progress.log(&format!(
         "wrote {} output(s) ({:.1} s)",
-        staged.len(),
+        w.staged.len(),
         t.elapsed().as_secs_f64()
     ));
-    report.removed = engine
-        .state()
-        .iter()
-        .filter(|s| s.removed_pass().is_some())
-        .count() as u64;
-    stage_vpcs(plan, &report, &mut staged, cx)?;
-    report.seconds = t0.elapsed().as_secs_f64();
-    report.peak_rss_bytes = crate::report::peak_rss();
-    let spool_bytes = spool
-        .and_then(|s| std::fs::metadata(s).ok())
-        .map_or(0, |m| m.len());
-    report.scratch_peak_bytes = scratch.disk.peak() + spool_bytes;
-    report.heap_arrays_bytes = scratch.heap_charged() as u64;
-    stage_report(plan, &report, map, &mut staged, cx)?;
-    commit(staged, plan.to_stdout, cx)?;
-    Ok(report)
+    Ok(w.staged)
 }
 
 /// Stages a `.vpc` over the outputs of each `.vpc` input (with `-o DIR`).
