@@ -107,66 +107,8 @@ impl Index {
     /// Builds the index over all points of the chunk.
     pub fn build(chunk: &Points) -> Index {
         let n = chunk.len();
-        // Sort by Morton code, then exact position, then id: identical positions end up
-        // adjacent (and ordered by id) for deduplication.
-        let mut lo = [f64::INFINITY; 3];
-        let mut hi = [f64::NEG_INFINITY; 3];
-        for i in 0..n {
-            let p = chunk.pos(i);
-            for a in 0..3 {
-                lo[a] = lo[a].min(p[a]);
-                hi[a] = hi[a].max(p[a]);
-            }
-        }
-        let scale = [0, 1, 2].map(|a| {
-            let e = hi[a] - lo[a];
-            if e > 0.0 { 2097151.0 / e } else { 0.0 }
-        });
-        // (code, index) pairs sort as plain integers (one u128 comparison each); only
-        // runs of equal codes, rare beyond duplicates, need the full comparison.
-        let mut keyed: Vec<u128> = (0..n)
-            .map(|i| {
-                let p = chunk.pos(i);
-                let code = morton3([0, 1, 2].map(|a| ((p[a] - lo[a]) * scale[a]) as u64));
-                ((code as u128) << 32) | i as u128
-            })
-            .collect();
-        // Serial: the index is built on the chunk loader, a thread outside the run's
-        // pool, where a parallel sort would start rayon's global pool and ignore
-        // `--threads`. It overlaps the previous chunk's queries instead.
-        keyed.sort_unstable();
-        let mut order: Vec<u32> = keyed.iter().map(|&kc| kc as u32).collect();
-        let mut run = 0;
-        while run < n {
-            let code = keyed[run] >> 32;
-            let mut end = run + 1;
-            while end < n && keyed[end] >> 32 == code {
-                end += 1;
-            }
-            if end - run > 1 {
-                order[run..end].sort_unstable_by(|&a, &b| {
-                    let (a, b) = (a as usize, b as usize);
-                    chunk.x[a]
-                        .total_cmp(&chunk.x[b])
-                        .then(chunk.y[a].total_cmp(&chunk.y[b]))
-                        .then(chunk.z[a].total_cmp(&chunk.z[b]))
-                        .then(chunk.id[a].cmp(&chunk.id[b]))
-                });
-            }
-            run = end;
-        }
-        drop(keyed);
-        // Unique positions (in Morton order for now) and where their members start.
-        let mut uniq: Vec<[f64; 3]> = Vec::new();
-        let mut first: Vec<u32> = Vec::new();
-        for (at, &i) in order.iter().enumerate() {
-            let p = chunk.pos(i as usize);
-            if uniq.last() != Some(&p) {
-                uniq.push(p);
-                first.push(at as u32);
-            }
-        }
-        first.push(n as u32);
+        let order = morton_order(chunk);
+        let (uniq, first) = unique_positions(chunk, &order);
         let nu = uniq.len();
         // The tree permutes the unique positions; then everything is renumbered into
         // tree order so that leaves are contiguous.
@@ -442,6 +384,75 @@ impl Index {
             .sum::<usize>()
             - 1
     }
+}
+
+/// The chunk's points sorted by Morton code, then exact position, then id: identical
+/// positions end up adjacent (and ordered by id) for deduplication.
+fn morton_order(chunk: &Points) -> Vec<u32> {
+    let n = chunk.len();
+    let mut lo = [f64::INFINITY; 3];
+    let mut hi = [f64::NEG_INFINITY; 3];
+    for i in 0..n {
+        let p = chunk.pos(i);
+        for a in 0..3 {
+            lo[a] = lo[a].min(p[a]);
+            hi[a] = hi[a].max(p[a]);
+        }
+    }
+    let scale = [0, 1, 2].map(|a| {
+        let e = hi[a] - lo[a];
+        if e > 0.0 { 2097151.0 / e } else { 0.0 }
+    });
+    // (code, index) pairs sort as plain integers (one u128 comparison each); only runs of
+    // equal codes, rare beyond duplicates, need the full comparison.
+    let mut keyed: Vec<u128> = (0..n)
+        .map(|i| {
+            let p = chunk.pos(i);
+            let code = morton3([0, 1, 2].map(|a| ((p[a] - lo[a]) * scale[a]) as u64));
+            ((code as u128) << 32) | i as u128
+        })
+        .collect();
+    // Serial: the index is built on the chunk loader, a thread outside the run's pool,
+    // where a parallel sort would start rayon's global pool and ignore `--threads`. It
+    // overlaps the previous chunk's queries instead.
+    keyed.sort_unstable();
+    let mut order: Vec<u32> = keyed.iter().map(|&kc| kc as u32).collect();
+    let mut run = 0;
+    while run < n {
+        let code = keyed[run] >> 32;
+        let mut end = run + 1;
+        while end < n && keyed[end] >> 32 == code {
+            end += 1;
+        }
+        if end - run > 1 {
+            order[run..end].sort_unstable_by(|&a, &b| {
+                let (a, b) = (a as usize, b as usize);
+                chunk.x[a]
+                    .total_cmp(&chunk.x[b])
+                    .then(chunk.y[a].total_cmp(&chunk.y[b]))
+                    .then(chunk.z[a].total_cmp(&chunk.z[b]))
+                    .then(chunk.id[a].cmp(&chunk.id[b]))
+            });
+        }
+        run = end;
+    }
+    order
+}
+
+/// The unique positions of `order` (in its order) and where each one's members start in
+/// it (one more entry: the end).
+fn unique_positions(chunk: &Points, order: &[u32]) -> (Vec<[f64; 3]>, Vec<u32>) {
+    let mut uniq: Vec<[f64; 3]> = Vec::new();
+    let mut first: Vec<u32> = Vec::new();
+    for (at, &i) in order.iter().enumerate() {
+        let p = chunk.pos(i as usize);
+        if uniq.last() != Some(&p) {
+            uniq.push(p);
+            first.push(at as u32);
+        }
+    }
+    first.push(order.len() as u32);
+    (uniq, first)
 }
 
 /// Splits node `at` (whose range is set) recursively; computes its tight box.
