@@ -696,3 +696,47 @@ fn plan_refuses_files_without_their_plan() {
     );
     assert!(!shared.join("plan.json").exists());
 }
+
+/// laspy's test files (tests/data/peers: LAS 1.1–1.4, point formats 0–7, EVLRs, extra
+/// bytes, COPC, a file of 4 points) give the same bytes sharded as with `denoise`: SOR in
+/// score mode and the adaptive default (on files up to 5,000 points: the larger
+/// plane.laz runs SOR only, the default's many rounds there would cost a minute), each
+/// file cut into about four shards.
+#[test]
+fn peer_test_files_sharded_equal_denoise() {
+    let t = TempDir::new("shard-peers");
+    let dir = data("peers");
+    let mut names: Vec<_> = std::fs::read_dir(&dir)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().into_string().unwrap())
+        .collect();
+    names.sort();
+    assert!(names.len() >= 12, "peers/: {names:?}");
+    for name in &names {
+        let input = dir.join(name);
+        let n = records(&input).1.len();
+        let shard_points = (n / 4).max(250);
+        for (how, extra) in [
+            ("sor", &["--method", "sor", "--mode", "score"][..]),
+            ("default", &[][..]),
+        ] {
+            if how == "default" && n > 5000 {
+                continue;
+            }
+            let want = t.join(&format!("want-{how}-{name}.las"));
+            let got = t.join(&format!("got-{how}-{name}.las"));
+            let shared = t.join(&format!("shared-{how}-{name}"));
+            ok(&[&["denoise", s(&input), "-o", s(&want), "-q"], extra].concat());
+            plan(
+                &[&[s(&input), "-o", s(&got)], extra].concat(),
+                &shared,
+                shard_points,
+            );
+            drive(&shared, None);
+            assert!(
+                std::fs::read(&want).unwrap() == std::fs::read(&got).unwrap(),
+                "{name} ({how}): sharded bytes differ from denoise's"
+            );
+        }
+    }
+}
