@@ -536,9 +536,7 @@ impl Store {
             };
             let n_cells: usize = (0..3).map(|a| cells.hi[a] - cells.lo[a]).product();
             if n_cells <= BOUNDED_CELLS {
-                for r in self.runs(cells) {
-                    self.offer_slots(r, p, gid, k, state, bound2, &mut best);
-                }
+                self.offer_ball(cells, p, gid, k, state, bound2, &mut best);
                 if best.len() == k {
                     // Every point within the bound was seen: these are the k nearest.
                     return best;
@@ -592,6 +590,56 @@ impl Store {
         best
     }
 
+    /// Offers the alive points of the cells of `cells` that may lie within squared
+    /// distance `bound2` of `p` (see [`Store::offer_slots`]): a row of cells is read only
+    /// over the x-cells that its y and z gaps to `p` leave within the bound. Skipping
+    /// cells changes nothing: their points would fail the bound in `offer_slots`.
+    #[allow(clippy::too_many_arguments)]
+    fn offer_ball(
+        &self,
+        cells: CellBox,
+        p: [f64; 3],
+        gid: PointId,
+        k: usize,
+        state: &[PointState],
+        bound2: f64,
+        best: &mut Vec<(f64, PointId, Slot)>,
+    ) {
+        let g = &self.grid;
+        let start = self.start.as_slice();
+        // A lower bound of |p[a] - v| for any v binned in cell c: the gap to the cell's
+        // faces less a margin far above the rounding of the binning (edge cells are
+        // open outwards, as the binning clamps into them).
+        let margin = 1e-6 * g.cell;
+        let gap = |a: usize, c: usize| {
+            let below = if c > 0 { g.face(a, c) - p[a] } else { 0.0 };
+            let above = if c + 1 < g.dims[a] {
+                p[a] - g.face(a, c + 1)
+            } else {
+                0.0
+            };
+            (below.max(above) - margin).max(0.0)
+        };
+        for cz in cells.lo[2]..cells.hi[2] {
+            let gz = gap(2, cz);
+            for cy in cells.lo[1]..cells.hi[1] {
+                let gy = gap(1, cy);
+                let rest = bound2 - (gy * gy + gz * gz);
+                if rest < 0.0 {
+                    continue;
+                }
+                let rx = rest.sqrt() * (1.0 + 1e-6) + margin;
+                let lo = g.coord(0, p[0] - rx).max(cells.lo[0]);
+                let hi = (g.coord(0, p[0] + rx) + 1).min(cells.hi[0]);
+                if lo < hi {
+                    let slots = start[g.index([lo, cy, cz])] as usize
+                        ..start[g.index([hi - 1, cy, cz]) + 1] as usize;
+                    self.offer_slots(slots, p, gid, k, state, bound2, best);
+                }
+            }
+        }
+    }
+
     /// Offers the alive points of store `slots` (other than `gid`, within squared
     /// distance `bound2`) to the sorted list `best` of the k nearest.
     #[allow(clippy::too_many_arguments)]
@@ -606,29 +654,54 @@ impl Store {
         bound2: f64,
         best: &mut Vec<(f64, PointId, Slot)>,
     ) {
-        let (xs, ys, zs) = (self.x.as_slice(), self.y.as_slice(), self.z.as_slice());
-        with_ids!(self.ids(), ids => for s in slots {
-            // Distance first: the state lookup is a random access, needed only for
-            // the few candidates that could enter the list.
-            let d = dist2(p, [xs[s], ys[s], zs[s]]);
-            if d > bound2 {
-                continue;
-            }
-            let id = ids[s].id();
-            if best.len() == k {
-                let w = best[k - 1];
-                if (d, id) >= (w.0, w.1) {
-                    continue;
+        /// Distances computed together (a loop the compiler vectorises) before the
+        /// rare candidates are offered.
+        const BATCH: usize = 16;
+        let mut base = slots.start;
+        let xs = &self.x.as_slice()[slots.clone()];
+        let ys = &self.y.as_slice()[slots.clone()];
+        let zs = &self.z.as_slice()[slots];
+        // Nothing beyond the list's last distance can enter a full list.
+        let mut lim = if best.len() == k {
+            best[k - 1].0.min(bound2)
+        } else {
+            bound2
+        };
+        let mut d = [0f64; BATCH];
+        with_ids!(self.ids(), ids => {
+            for ((xb, yb), zb) in xs.chunks(BATCH).zip(ys.chunks(BATCH)).zip(zs.chunks(BATCH)) {
+                let m = xb.len();
+                for j in 0..m {
+                    d[j] = dist2(p, [xb[j], yb[j], zb[j]]);
                 }
+                for (j, &dj) in d[..m].iter().enumerate() {
+                    if dj > lim {
+                        continue;
+                    }
+                    let s = base + j;
+                    let id = ids[s].id();
+                    if best.len() == k {
+                        let w = best[k - 1];
+                        if (dj, id) >= (w.0, w.1) {
+                            continue;
+                        }
+                    }
+                    // The state lookup is a random access: only for the few candidates
+                    // that could enter the list.
+                    if id == gid || !state[id.index()].is_alive() {
+                        continue;
+                    }
+                    if best.len() == k {
+                        best.pop();
+                    }
+                    let at = best.partition_point(|b| (b.0, b.1) < (dj, id));
+                    best.insert(at, (dj, id, Slot(s as u32)));
+                    if best.len() == k {
+                        lim = best[k - 1].0.min(bound2);
+                    }
+                }
+                base += m;
             }
-            if id == gid || !state[id.index()].is_alive() {
-                continue;
-            }
-            if best.len() == k {
-                best.pop();
-            }
-            let at = best.partition_point(|b| (b.0, b.1) < (d, id));
-            best.insert(at, (d, id, Slot(s as u32)));
         });
     }
 }
