@@ -520,32 +520,70 @@ impl Store {
         state: &[PointState],
         reach: f64,
     ) -> Vec<(f64, PointId, Slot)> {
-        let g = &self.grid;
         let mut best: Vec<(f64, PointId, Slot)> = Vec::with_capacity(k + 1);
         if k == 0 {
             return best;
         }
-        if reach.is_finite() {
-            // Squared bound a little above the chunk's own squared distance (`reach` is
-            // its rounded square root); the box a little wider than that.
-            let bound2 = reach * reach * (1.0 + 1e-9);
-            let b = reach * (1.0 + 1e-6) + 1e-9 * g.cell;
-            let cells = CellBox {
-                lo: [0, 1, 2].map(|a| g.coord(a, p[a] - b)),
-                hi: [0, 1, 2].map(|a| g.coord(a, p[a] + b) + 1),
-            };
-            let n_cells: usize = (0..3).map(|a| cells.hi[a] - cells.lo[a]).product();
-            if n_cells <= BOUNDED_CELLS {
-                self.offer_ball(cells, p, gid, k, state, bound2, &mut best);
-                if best.len() == k {
-                    // Every point within the bound was seen: these are the k nearest.
-                    return best;
-                }
-                // `reach` was a guess that fell short (a direct search's hint): search
-                // unbounded.
-                best.clear();
-            }
+        if reach.is_finite() && self.ball_search(p, gid, k, state, reach, &mut best) == Some(true) {
+            return best;
         }
+        // No bound, one that spans many cells, or a guess that fell short (a direct
+        // search's hint): search unbounded.
+        best.clear();
+        if !self.ring_search(p, gid, k, state, true, &mut best) {
+            best.clear();
+            self.ring_search(p, gid, k, state, false, &mut best);
+        }
+        best
+    }
+
+    /// The alive points within `reach` of `p` (see [`Store::knn_exact`]) offered to
+    /// `best`, if the cells within it are at most [`BOUNDED_CELLS`] (else `None`, and
+    /// nothing offered). True when `best` then holds k points: every point within the
+    /// bound was seen, so these are the k nearest.
+    fn ball_search(
+        &self,
+        p: [f64; 3],
+        gid: PointId,
+        k: usize,
+        state: &[PointState],
+        reach: f64,
+        best: &mut Vec<(f64, PointId, Slot)>,
+    ) -> Option<bool> {
+        let g = &self.grid;
+        // Squared bound a little above the chunk's own squared distance (`reach` is
+        // its rounded square root); the box a little wider than that.
+        let bound2 = reach * reach * (1.0 + 1e-9);
+        let b = reach * (1.0 + 1e-6) + 1e-9 * g.cell;
+        let cells = CellBox {
+            lo: [0, 1, 2].map(|a| g.coord(a, p[a] - b)),
+            hi: [0, 1, 2].map(|a| g.coord(a, p[a] + b) + 1),
+        };
+        let n_cells: usize = (0..3).map(|a| cells.hi[a] - cells.lo[a]).product();
+        if n_cells > BOUNDED_CELLS {
+            return None;
+        }
+        self.offer_ball(cells, p, gid, k, state, bound2, best);
+        Some(best.len() == k)
+    }
+
+    /// The k nearest alive points of `p` into `best` (empty on entry), by rings of grid
+    /// cells about its cell until no unvisited cell can hold a nearer one. With
+    /// `shortcut`, once the rings hold k points but are not yet certain, the search
+    /// ends as a [`Store::ball_search`] within the k-th distance found (an upper bound
+    /// of the true one), which reads fewer cells than the next ring; false if that
+    /// fell short (it cannot, but then `best` is to be cleared and searched again
+    /// without it).
+    fn ring_search(
+        &self,
+        p: [f64; 3],
+        gid: PointId,
+        k: usize,
+        state: &[PointState],
+        shortcut: bool,
+        best: &mut Vec<(f64, PointId, Slot)>,
+    ) -> bool {
+        let g = &self.grid;
         let c = [g.coord(0, p[0]), g.coord(1, p[1]), g.coord(2, p[2])];
         let max_r = g.dims.iter().copied().max().unwrap_or(1);
         for r in 0..=max_r {
@@ -567,7 +605,7 @@ impl Store {
                         let ci = g.index([cx, cy, cz]);
                         let slots = self.start.as_slice()[ci] as usize
                             ..self.start.as_slice()[ci + 1] as usize;
-                        self.offer_slots(slots, p, gid, k, state, f64::INFINITY, &mut best);
+                        self.offer_slots(slots, p, gid, k, state, f64::INFINITY, best);
                     }
                 }
             }
@@ -582,12 +620,25 @@ impl Store {
                         reach = reach.min(g.face(a, c[a] + r + 1) - p[a]);
                     }
                 }
-                if reach.is_infinite() || best[k - 1].0.sqrt() < reach * (1.0 - 1e-9) {
+                let kth = best[k - 1].0.sqrt();
+                if reach.is_infinite() || kth < reach * (1.0 - 1e-9) {
                     break;
+                }
+                if shortcut {
+                    let mut ball = Vec::with_capacity(k + 1);
+                    match self.ball_search(p, gid, k, state, kth, &mut ball) {
+                        Some(true) => {
+                            *best = ball;
+                            return true;
+                        }
+                        // Short within a true bound: not possible, but never wrong.
+                        Some(false) => return false,
+                        None => {}
+                    }
                 }
             }
         }
-        best
+        true
     }
 
     /// Offers the alive points of the cells of `cells` that may lie within squared
@@ -1028,6 +1079,32 @@ mod tests {
             f64::INFINITY,
         );
         assert_eq!(got.len(), 5);
+    }
+
+    /// The ring search's shortcut (a ball within the k-th distance found) gives the
+    /// lists of the plain ring search, on a cloud with duplicates and removed points,
+    /// for k below and above a cell's count.
+    #[test]
+    fn ring_shortcut_gives_the_ring_lists() {
+        let mut pts = cloud(4000);
+        for i in 0..400 {
+            pts[3000 + i] = pts[i % 37];
+        }
+        let mut state = vec![PointState::ALIVE; pts.len()];
+        for i in (0..pts.len()).step_by(11) {
+            state[i] = PointState::removed_in(2);
+        }
+        let grid = Grid::new([100.0, 50.0, 3.0], 400);
+        let store = Store::build(grid, pts.len(), |g| pts[g], &state, &Scratch::heap()).unwrap();
+        for k in [1, 5, 32, 100] {
+            for q in (0..pts.len()).step_by(13) {
+                let got = store.knn_exact(pts[q], PointId(q as u64), k, &state, f64::INFINITY);
+                let mut plain = Vec::new();
+                store.ring_search(pts[q], PointId(q as u64), k, &state, false, &mut plain);
+                assert_eq!(got, plain, "k {k}, point {q}");
+                assert_eq!(got.len(), k);
+            }
+        }
     }
 
     /// Ids kept as u32 (what a run below 4G points gets) and as u64 (beyond): the same
