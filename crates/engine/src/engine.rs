@@ -115,6 +115,10 @@ pub struct Engine {
     store: Store,
     /// By global id.
     state: ScratchVec<PointState>,
+    /// The same states by store slot, kept in step with `state`: the passes' loops over
+    /// slots read it in order (by id, each was a random access, a cache miss at 20M
+    /// points: the late plane rounds' and stale-list passes' time went to such loops).
+    live: ScratchVec<PointState>,
     /// By store slot: a chunk's core points are runs of slots, so a sweep writes this
     /// nearly in order (by id, a 300M-point run rewrote its pages scattered over the
     /// whole file for every chunk, and the kernel wrote them back over and over).
@@ -169,7 +173,10 @@ impl Engine {
             Some(c) => ChunkLimit::Core(c as u64),
             None => ChunkLimit::Loaded(max_loaded, 0.0),
         };
+        let mut live = scratch.alloc::<PointState>(store.len(), "state-by-slot.bin")?;
+        fill_by_slot(&store, state.as_slice(), live.as_mut_slice());
         Ok(Engine {
+            live,
             score: scratch.alloc::<f64>(store.len(), "score.bin")?,
             smoothed: if opts.smooth_only {
                 Some([
@@ -297,6 +304,7 @@ impl Engine {
         let mut cx = PassCx {
             store: &self.store,
             state: self.state.as_slice(),
+            live: self.live.as_slice(),
             score: &mut self.score,
             smoothed: self.smoothed.as_mut(),
             graph: self.graph.as_mut(),
@@ -367,9 +375,9 @@ impl Engine {
         match &self.shard {
             None => self.alive(),
             Some((v, _)) => {
-                let (ids, state) = (self.store.ids(), self.state.as_slice());
-                (0..ids.len())
-                    .filter(|&s| v.own[s] != 0 && state[ids.get(s).index()].is_alive())
+                let live = self.live.as_slice();
+                (0..live.len())
+                    .filter(|&s| v.own[s] != 0 && live[s].is_alive())
                     .count() as u64
             }
         }
@@ -395,9 +403,9 @@ impl Engine {
             counts: vec![0; 80],
             overflow: 0,
         };
-        let (score, state) = (self.score.as_slice(), self.state.as_slice());
-        with_ids!(self.store.ids(), ids => for (g, &v) in ids.iter().zip(score) {
-            if state[g.id().index()].is_alive() {
+        let (score, live) = (self.score.as_slice(), self.live.as_slice());
+        for (l, &v) in live.iter().zip(score) {
+            if l.is_alive() {
                 let b = (v / hi * 80.0).floor();
                 if b >= 80.0 {
                     h.overflow += 1;
@@ -405,18 +413,20 @@ impl Engine {
                     h.counts[b.max(0.0) as usize] += 1;
                 }
             }
-        });
+        }
         h
     }
 
     /// Marks the listed alive points as removed in `pass`; returns how many.
     fn remove_listed(&mut self, pass: u8, slots: &[Slot]) -> u64 {
         let (ids, state) = (self.store.ids(), self.state.as_mut_slice());
+        let live = self.live.as_mut_slice();
         let mut n = 0;
         for s in slots {
-            let st = &mut state[ids.get(s.index()).index()];
-            if st.is_alive() {
-                *st = PointState::removed_in(pass);
+            let l = &mut live[s.index()];
+            if l.is_alive() {
+                *l = PointState::removed_in(pass);
+                state[ids.get(s.index()).index()] = *l;
                 n += 1;
             }
         }
@@ -426,14 +436,15 @@ impl Engine {
     /// Marks alive points whose score satisfies `remove` as removed in `pass`.
     fn apply(&mut self, pass: u8, remove: impl Fn(f64) -> bool) -> u64 {
         let (score, state) = (self.score.as_slice(), self.state.as_mut_slice());
+        let (ids, live) = (self.store.ids(), self.live.as_mut_slice());
         let mut n = 0;
-        with_ids!(self.store.ids(), ids => for (g, &v) in ids.iter().zip(score) {
-            let s = &mut state[g.id().index()];
-            if s.is_alive() && remove(v) {
-                *s = PointState::removed_in(pass);
+        for (s, (l, &v)) in live.iter_mut().zip(score).enumerate() {
+            if l.is_alive() && remove(v) {
+                *l = PointState::removed_in(pass);
+                state[ids.get(s).index()] = *l;
                 n += 1;
             }
-        });
+        }
         n
     }
 }
@@ -443,6 +454,8 @@ impl Engine {
 pub struct PassCx<'a> {
     store: &'a Store,
     state: &'a [PointState],
+    /// `state` by store slot.
+    live: &'a [PointState],
     score: &'a mut ScratchVec<f64>,
     smoothed: Option<&'a mut [ScratchVec<f64>; 3]>,
     graph: Option<&'a mut GraphState>,
@@ -677,12 +690,12 @@ impl PassCx<'_> {
     pub fn knn_halo(&self, k: usize) -> f64 {
         const SAMPLE: usize = 4096;
         let g = &self.store.grid;
-        let (state, ids) = (self.state, self.store.ids());
+        let (state, live, ids) = (self.state, self.live, self.store.ids());
         let axes = self.store.axes();
         let step = (ids.len() / SAMPLE).max(1);
         let mut kth: Vec<f64> = (0..ids.len())
             .step_by(step)
-            .filter(|&s| state[ids.get(s).index()].is_alive())
+            .filter(|&s| live[s].is_alive())
             .collect::<Vec<usize>>()
             .par_iter()
             .filter_map(|&s| {
@@ -745,8 +758,8 @@ impl PassCx<'_> {
         if let Some(p) = pick
             && let Some(n_pick) = self.direct_count(p)
         {
-            let ids = store.ids();
-            let wanted = |s: usize| p[s] != 0 && state[ids.get(s).index()].is_alive();
+            let (ids, live) = (store.ids(), self.live);
+            let wanted = |s: usize| p[s] != 0 && live[s].is_alive();
             // Few points (they sit everywhere): exact searches straight in the store,
             // without loading the chunks. The same values.
             let axes = store.axes();
@@ -838,11 +851,11 @@ impl PassCx<'_> {
         if self.shard.is_some() {
             return None;
         }
-        let (ids, state) = (self.store.ids(), self.state);
+        let live = self.live;
         let n_pick = (0..pick.len())
             .into_par_iter()
             .with_min_len(4096)
-            .filter(|&s| pick[s] != 0 && state[ids.get(s).index()].is_alive())
+            .filter(|&s| pick[s] != 0 && live[s].is_alive())
             .count() as u64;
         (n_pick.saturating_mul(DIRECT_FRACTION) <= self.report.alive).then_some(n_pick)
     }
@@ -854,14 +867,13 @@ impl PassCx<'_> {
 
     /// The exact moments of the alive (and owned) slots' scores.
     fn score_moments_alive(&self) -> Moments {
-        let (ids, state) = (self.store.ids(), self.state);
         let mut moments = Moments::default();
         let score = self.score.as_slice();
-        with_ids!(ids, ids => for (s, (g, &v)) in ids.iter().zip(score).enumerate() {
-            if state[g.id().index()].is_alive() && self.owns(s) {
+        for (s, (l, &v)) in self.live.iter().zip(score).enumerate() {
+            if l.is_alive() && self.owns(s) {
                 moments.push(self.fp.quantise(v));
             }
-        });
+        }
         moments
     }
 
@@ -874,8 +886,8 @@ impl PassCx<'_> {
     /// A bit set by slot ([`is_set`]) of the points removed in pass `since` or later,
     /// in a scratch array from `scratch`.
     pub fn removed_bits(&self, since: usize, scratch: &Scratch) -> Result<ScratchVec<u64>> {
-        let (ids, state) = (self.store.ids(), self.state);
-        let n = ids.len();
+        let live = self.live;
+        let n = live.len();
         let mut bits = scratch.alloc::<u64>(n.div_ceil(64), "removed-bits.bin")?;
         bits.as_mut_slice()
             .par_chunks_mut(64)
@@ -885,9 +897,7 @@ impl PassCx<'_> {
                     let base = (b * 64 + w) * 64;
                     let mut v = 0u64;
                     for s in base..(base + 64).min(n) {
-                        let gone = state[ids.get(s).index()]
-                            .removed_pass()
-                            .is_some_and(|p| p as usize >= since);
+                        let gone = live[s].removed_pass().is_some_and(|p| p as usize >= since);
                         v |= (gone as u64) << (s - base);
                     }
                     *word = v;
@@ -917,7 +927,7 @@ impl PassCx<'_> {
 
     /// Alive slots (1) and the others (0), by slot.
     pub fn alive_slots(&self, out: &mut [u8]) {
-        fill_alive(self.store, self.state, out);
+        fill_alive(self.live, out);
     }
 
     /// Recomputes the stale k-NN lists of the graph (all of them in the first pass):
@@ -954,7 +964,7 @@ impl PassCx<'_> {
         if sh.graph.points() != self.store.len() {
             return Err(Error::Internal("the k-NN graph was released".into()));
         }
-        fill_alive(self.store, self.state, sh.alive.as_mut_slice());
+        fill_alive(self.live, sh.alive.as_mut_slice());
         let n_stale = sh
             .graph
             .mark_stale(sh.alive.as_slice(), sh.stale.as_mut_slice());
@@ -1112,23 +1122,22 @@ impl PassCx<'_> {
     /// Alive points this process owns (every point outside a shard) whose score (of
     /// this pass) is above `t`: a partial, to be merged through [`PassCx::reduce`].
     pub fn count_above(&self, t: f64) -> u64 {
-        let (ids, state, score) = (self.store.ids(), self.state, self.score.as_slice());
-        with_ids!(ids, ids => score
+        let (live, score) = (self.live, self.score.as_slice());
+        score
             .iter()
-            .zip(ids)
+            .zip(live)
             .enumerate()
-            .filter(|(s, (v, g))| state[g.id().index()].is_alive() && **v > t && self.owns(*s))
-            .count() as u64)
+            .filter(|(s, (v, l))| l.is_alive() && **v > t && self.owns(*s))
+            .count() as u64
     }
 
     /// Alive slots this process owns whose score (of this pass) is above `t`, in slot
     /// order (a shard judges only its own points: the halo's scores are not certified),
     /// in a scratch array from `scratch` (they may be millions).
     pub fn slots_above(&self, t: f64, scratch: &Scratch) -> Result<ScratchVec<Slot>> {
-        let (ids, state, score) = (self.store.ids(), self.state, self.score.as_slice());
-        let above =
-            |s: &usize| state[ids.get(*s).index()].is_alive() && score[*s] > t && self.owns(*s);
-        scratch.indices(ids.len(), above, |s| Slot(s as u32), "slots-above.bin")
+        let (live, score) = (self.live, self.score.as_slice());
+        let above = |s: &usize| live[*s].is_alive() && score[*s] > t && self.owns(*s);
+        scratch.indices(live.len(), above, |s| Slot(s as u32), "slots-above.bin")
     }
 
     /// The graph and its alive flags by slot (after [`PassCx::update_graph`]).
@@ -1173,16 +1182,14 @@ impl PassCx<'_> {
 
     /// The exact moments of the alive (and owned) slots' scores.
     fn score_moments(&self) -> Moments {
-        let ids = self.store.ids();
-        let state = self.state;
         let own = self.shard.map(|v| v.own.as_slice());
         let score = self.score.as_slice();
         let mut m = Moments::default();
-        with_ids!(ids, ids => for (s, g) in ids.iter().enumerate() {
-            if state[g.id().index()].is_alive() && own.is_none_or(|o| o[s] != 0) {
+        for (s, l) in self.live.iter().enumerate() {
+            if l.is_alive() && own.is_none_or(|o| o[s] != 0) {
                 m.push(self.fp.quantise(score[s]));
             }
-        });
+        }
         m
     }
 
@@ -1247,13 +1254,22 @@ fn near_bits(store: &Store, bits: &[u64], p: [f64; 3], d: f64) -> bool {
     false
 }
 
-/// 1 for the stored points that are alive, 0 for the others, by slot.
-fn fill_alive(store: &Store, state: &[PointState], out: &mut [u8]) {
+/// 1 for the stored points that are alive, 0 for the others, by slot (`live`: the
+/// states by slot).
+fn fill_alive(live: &[PointState], out: &mut [u8]) {
+    out.par_iter_mut()
+        .zip(live.par_iter())
+        .with_min_len(4096)
+        .for_each(|(a, l)| *a = l.is_alive() as u8);
+}
+
+/// The states by id `state` of the stored points, by slot into `out`.
+fn fill_by_slot(store: &Store, state: &[PointState], out: &mut [PointState]) {
     with_ids!(store.ids(), ids => out
         .par_iter_mut()
         .zip(ids.par_iter())
         .with_min_len(4096)
-        .for_each(|(a, g)| *a = state[g.id().index()].is_alive() as u8));
+        .for_each(|(o, g)| *o = state[g.id().index()]));
 }
 
 #[cfg(test)]
