@@ -50,6 +50,10 @@ pub struct PlanArgs {
     /// Core points per shard [default: --memory / 500 bytes, at least 10000].
     #[arg(long)]
     pub shard_points: Option<u64>,
+    /// Cut the cloud into this many shards of about equal points instead (one per
+    /// worker, for steps that run with --follow).
+    #[arg(long, conflicts_with = "shard_points")]
+    pub shards: Option<u64>,
     /// Keep the plan already in --shared if it is this command's (same arguments, inputs
     /// and outputs, inputs unchanged), without reading the inputs again; refuse another.
     #[arg(long)]
@@ -76,6 +80,14 @@ pub struct ShardArgs {
     /// The pass (from 1).
     #[arg(long)]
     pub pass: usize,
+    /// Wait for each merge instead of exiting 3 (the last shard to arrive makes it), and
+    /// go on with the next passes until the run ends: no pass is computed twice, but
+    /// every shard's step must be running at once.
+    #[arg(long)]
+    pub follow: bool,
+    /// With --follow: seconds to wait for one merged value before giving up (exit 1).
+    #[arg(long, default_value_t = 3600.0, requires = "follow")]
+    pub wait_timeout: f64,
 }
 
 /// `pointsieve merge`.

@@ -237,14 +237,17 @@ fn run(
                 .filter(|x| !(resume && x == "--resume"))
                 .collect();
             let shared = a.shared.clone();
-            let shard_points = a.shard_points;
+            let size = match (a.shard_points, a.shards) {
+                (_, Some(n)) => pointsieve::shard::ShardSize::Count(n),
+                (p, None) => pointsieve::shard::ShardSize::Points(p),
+            };
             let cfg = a.denoise.into_config()?;
             let cx = pointsieve::RunContext {
                 cancel,
                 temps,
                 progress: &pointsieve::NoProgress,
             };
-            let s = pointsieve::shard::plan(&cfg, &shared, shard_points, args, resume, &cx)?;
+            let s = pointsieve::shard::plan(&cfg, &shared, size, args, resume, &cx)?;
             // One line for drivers: the run id and the shard count.
             println!(
                 "{{\"run\": \"{}\", \"shards\": {}, \"points\": {}, \"passes\": {}, \"inputs\": {}, \"seconds\": {:.3}}}",
@@ -264,13 +267,27 @@ fn run(
                 temps,
                 progress: &pointsieve::NoProgress,
             };
+            let follow = if a.follow {
+                if !(a.wait_timeout > 0.0 && a.wait_timeout.is_finite()) {
+                    return Err(pointsieve::Error::Config(format!(
+                        "--wait-timeout {}: give a number of seconds above 0",
+                        a.wait_timeout
+                    )));
+                }
+                Some(pointsieve::shard::Follow {
+                    timeout: std::time::Duration::from_secs_f64(a.wait_timeout),
+                })
+            } else {
+                None
+            };
             let s = in_pool(&cfg, || {
-                pointsieve::shard::step(&cfg, &a.shared, &plan, a.shard, a.pass, &cx)
+                pointsieve::shard::step(&cfg, &a.shared, &plan, a.shard, a.pass, follow, &cx)
             })?;
             println!(
-                "{{\"shard\": {}, \"pass\": {}, \"core\": {}, \"loaded\": {}, \"read\": {}, \"attempts\": {}, \"halo\": {}, \"removed\": {}, \"reductions\": {}, \"seconds\": {:.3}}}",
+                "{{\"shard\": {}, \"pass\": {}, \"passes\": {}, \"core\": {}, \"loaded\": {}, \"read\": {}, \"attempts\": {}, \"halo\": {}, \"removed\": {}, \"reductions\": {}, \"waited\": {:.3}, \"seconds\": {:.3}}}",
                 a.shard,
                 a.pass,
+                s.passes,
                 s.core,
                 s.loaded,
                 s.read,
@@ -278,6 +295,7 @@ fn run(
                 s.halo,
                 s.removed,
                 s.reductions,
+                s.waited,
                 s.seconds
             );
             Ok(())

@@ -42,6 +42,7 @@ use pointsieve_core::floor;
 use pointsieve_core::ids::PointState;
 use pointsieve_core::points::Region;
 use pointsieve_core::stats::Moments;
+use pointsieve_core::run::Cancel;
 use pointsieve_core::{Error, Result};
 use pointsieve_engine::Engine;
 use pointsieve_engine::engine::{PassEnd, PassesSummary, Reduce, ShardView};
@@ -52,6 +53,9 @@ use pointsieve_io::{Source, Temps};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
+
+mod wait;
+pub use wait::Follow;
 
 /// Version of the files in the shared folder.
 const FORMAT: u32 = 3;
@@ -145,6 +149,9 @@ pub struct ShardPlan {
     pub halo: f64,
     /// Target core points per shard.
     pub shard_points: u64,
+    /// The shard count asked for (`--shards`), 0 when cut by `shard_points`.
+    #[serde(default)]
+    pub shards_asked: u64,
     /// The shards.
     pub shards: Vec<PlanShard>,
     /// Most passes.
@@ -276,6 +283,16 @@ pub struct PlanSummary {
     pub seconds: f64,
 }
 
+/// How `plan` sizes the shards.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum ShardSize {
+    /// About this many core points a shard (`None`: [`default_shard_points`]).
+    Points(Option<u64>),
+    /// This many shards of about equal points (fewer only if the cloud has fewer
+    /// occupied cells of the plan's grid).
+    Count(u64),
+}
+
 /// Default core points per shard for a memory budget: a shard holds its loaded points
 /// (core and a halo about as large) in the engine, about 250 bytes a point in all.
 pub fn default_shard_points(memory: u64) -> u64 {
@@ -294,7 +311,7 @@ pub fn default_shard_points(memory: u64) -> u64 {
 pub fn plan(
     cfg: &Config,
     shared: &Path,
-    shard_points: Option<u64>,
+    size: ShardSize,
     args: Vec<String>,
     resume: bool,
     cx: &RunContext,
@@ -310,9 +327,14 @@ pub fn plan(
     }
     writable(shared)?;
     let cwd = std::env::current_dir().map_err(|e| Error::io(".", e))?;
-    let target = shard_points
-        .unwrap_or_else(|| default_shard_points(cfg.memory))
-        .max(1);
+    let (target, asked) = match size {
+        ShardSize::Points(p) => (p.unwrap_or_else(|| default_shard_points(cfg.memory)).max(1), 0),
+        ShardSize::Count(0) => {
+            return Err(Error::Config("--shards 0: give at least 1 shard".into()));
+        }
+        // The target is known only after the first read: 0 stands for "by count".
+        ShardSize::Count(n) => (0, n),
+    };
     let abs_inputs: Vec<PathBuf> = op.inputs.iter().map(|i| cwd.join(&i.path)).collect();
     let abs_outputs: Vec<PathBuf> = op.outputs.iter().map(|o| cwd.join(o)).collect();
     let pj = shared.join("plan.json");
@@ -328,7 +350,7 @@ pub fn plan(
     }
     if resume && pj.exists() {
         let old = read_plan_file(&pj)?;
-        if let Some(what) = differs(&old, &args, &abs_inputs, &abs_outputs, target) {
+        if let Some(what) = differs(&old, &args, &abs_inputs, &abs_outputs, (target, asked)) {
             return Err(Error::bad(
                 &pj,
                 format!(
@@ -375,8 +397,15 @@ pub fn plan(
     let quantum = floor::quantum(lo, hi, diagonal, |max_abs| {
         Source::coarsest_step(&inputs, max_abs)
     });
-    // About 32 coarse cells a shard: enough to cut shards of about the target size.
-    let cells = (participating / (target / 32).max(1)).clamp(1, 1 << 21) as usize;
+    // About 32 coarse cells a shard: enough to cut shards of about the target size; a
+    // given count is cut at finer cells (few large shards must come out even).
+    let (target, cells) = if asked > 0 {
+        let cells = (32 * asked).clamp(1 << 15, 1 << 21) as usize;
+        (participating.div_ceil(asked).max(1), cells)
+    } else {
+        let cells = (participating / (target / 32).max(1)).clamp(1, 1 << 21) as usize;
+        (target, cells)
+    };
     let grid = Grid::new(extent, cells);
     // Read 2: participating points per coarse cell.
     let mut counts = vec![0u64; grid.cells()];
@@ -388,7 +417,11 @@ pub fn plan(
         }
     })?;
     cx.progress.finish();
-    let shards = cut(&grid, &counts, target);
+    let shards = if asked > 0 {
+        cut_into(&grid, &counts, asked)
+    } else {
+        cut(&grid, &counts, target)
+    };
     // The shift method's values reach steps + 2 lists away (smoothing, normals).
     let reach = match &cfg.params.method {
         Method::Shift(p) => (p.steps() + 2) as f64,
@@ -411,6 +444,9 @@ pub fn plan(
         id_text += &format!("{}\0", o.display());
     }
     id_text += &format!("{target}");
+    if asked > 0 {
+        id_text += &format!("\0shards={asked}");
+    }
     let run_id = fnv(id_text.as_bytes(), FNV0);
     let plan = ShardPlan {
         format: FORMAT,
@@ -430,6 +466,7 @@ pub fn plan(
         dims: grid.dims,
         halo,
         shard_points: target,
+        shards_asked: asked,
         shards,
         passes: max_passes(cfg)?,
     };
@@ -501,7 +538,7 @@ fn differs(
     args: &[String],
     inputs: &[PathBuf],
     outputs: &[PathBuf],
-    target: u64,
+    (target, asked): (u64, u64),
 ) -> Option<String> {
     let list = |v: &mut dyn Iterator<Item = &Path>| {
         v.map(|p| p.display().to_string())
@@ -530,7 +567,14 @@ fn differs(
             args.join(" ")
         ));
     }
-    if old.shard_points != target {
+    if asked > 0 || old.shards_asked > 0 {
+        if old.shards_asked != asked {
+            return Some(format!(
+                "it has {} shards asked, this command {asked}",
+                old.shards_asked
+            ));
+        }
+    } else if old.shard_points != target {
         return Some(format!(
             "its shards hold {} points, this command's {target}",
             old.shard_points
@@ -590,6 +634,65 @@ fn cut(grid: &Grid, counts: &[u64], target: u64) -> Vec<PlanShard> {
         right_lo[axis] = at;
         stack.push((right_lo, hi));
         stack.push((lo, left_hi));
+    }
+    out
+}
+
+/// Cuts the coarse grid into `n` boxes of about equal points (fewer if it has fewer
+/// occupied cells): a split of a box of k shards along its longest axis at the cell
+/// where ⌈k/2⌉/k of its points lie on the left, in a fixed order.
+fn cut_into(grid: &Grid, counts: &[u64], n: u64) -> Vec<PlanShard> {
+    // Points per slab of one axis of a box, in one walk over its cells.
+    let slabs = |lo: [usize; 3], hi: [usize; 3], axis: usize| -> Vec<u64> {
+        let mut v = vec![0u64; hi[axis] - lo[axis]];
+        for z in lo[2]..hi[2] {
+            for y in lo[1]..hi[1] {
+                for x in lo[0]..hi[0] {
+                    let c = [x, y, z];
+                    v[c[axis] - lo[axis]] += counts[grid.index(c)];
+                }
+            }
+        }
+        v
+    };
+    let mut out = Vec::new();
+    let mut stack = vec![([0usize; 3], grid.dims, n)];
+    while let Some((lo, hi, k)) = stack.pop() {
+        let wide: Vec<usize> = (0..3).filter(|&a| hi[a] - lo[a] > 1).collect();
+        let axis = wide
+            .iter()
+            .copied()
+            .max_by_key(|&a| (hi[a] - lo[a], std::cmp::Reverse(a)))
+            .unwrap_or(0);
+        let per = slabs(lo, hi, axis);
+        let total: u64 = per.iter().sum();
+        if total == 0 {
+            continue;
+        }
+        if k <= 1 || wide.is_empty() {
+            out.push(PlanShard {
+                lo,
+                hi,
+                points: total,
+            });
+            continue;
+        }
+        let left = k.div_ceil(2);
+        // The first cut at or past the left share (u128: no overflow of points × k).
+        let mut acc = 0u64;
+        let mut at = hi[axis] - 1;
+        for (i, c) in per.iter().enumerate() {
+            acc += c;
+            if acc as u128 * k as u128 >= total as u128 * left as u128 {
+                at = (lo[axis] + i + 1).clamp(lo[axis] + 1, hi[axis] - 1);
+                break;
+            }
+        }
+        let (mut left_hi, mut right_lo) = (hi, lo);
+        left_hi[axis] = at;
+        right_lo[axis] = at;
+        stack.push((right_lo, hi, k - left));
+        stack.push((lo, left_hi, left));
     }
     out
 }
@@ -855,12 +958,12 @@ fn check_key(key: &str) -> Result<()> {
 }
 
 /// The reductions of one shard step: the partial is written, and the merged value read
-/// if `merge` wrote it.
+/// if `merge` wrote it (or, for a following step, waited for).
 struct ShardReduce<'a> {
-    shared: &'a Path,
-    plan: &'a ShardPlan,
-    shard: usize,
+    step: &'a ShardStep<'a>,
     temps: &'a Temps,
+    cancel: &'a Cancel,
+    waits: &'a mut wait::Waits,
     /// Reductions answered in this attempt (for the step's summary).
     answered: usize,
 }
@@ -868,20 +971,28 @@ struct ShardReduce<'a> {
 impl Reduce for ShardReduce<'_> {
     fn reduce(&mut self, pass: usize, key: &str, partial: Moments) -> Result<Moments> {
         check_key(key)?;
-        let dir = pass_dir(self.shared, pass);
+        let (plan, shard) = (self.step.plan, self.step.shard);
+        let dir = pass_dir(self.step.shared, pass);
         let part = dir
             .join(format!("reduce-{key}"))
-            .join(format!("shard-{}.bin", self.shard));
-        write_bin(
-            &part,
-            self.plan,
-            pass,
-            self.shard,
-            &moments_bytes(&partial),
-            self.temps,
-        )?;
+            .join(format!("shard-{shard}.bin"));
+        write_bin(&part, plan, pass, shard, &moments_bytes(&partial), self.temps)?;
         let merged = dir.join(format!("reduce-{key}.bin"));
-        match read_bin(&merged, self.plan, pass, usize::MAX)? {
+        let found = match read_bin(&merged, plan, pass, usize::MAX)? {
+            Some(b) => Some(b),
+            None if self.waits.follows() => {
+                let st = self.step;
+                Some(self.waits.reduction(
+                    (st.cfg, st.shared, plan),
+                    pass,
+                    key,
+                    self.temps,
+                    self.cancel,
+                )?)
+            }
+            None => None,
+        };
+        match found {
             Some(b) => {
                 self.answered += 1;
                 moments_of(&merged, &b)
@@ -1033,11 +1144,11 @@ fn check_pass_runs(shared: &Path, plan: &ShardPlan, pass: usize) -> Result<()> {
 /// What one shard step did.
 #[derive(Debug, Clone, Default)]
 pub struct StepSummary {
-    /// Core points of the shard (alive at the start of the pass).
+    /// Core points of the shard (alive at the start of the pass; summed over the passes).
     pub core: u64,
-    /// Points loaded in the last attempt (core and halo).
+    /// Points loaded in the last attempt of each pass (core and halo), summed.
     pub loaded: u64,
-    /// Records read in the last attempt (of the inputs that reach the loaded box).
+    /// Records read from the inputs (those that reach the loaded box), every load.
     pub read: u64,
     /// Attempts (1 + reloads with a doubled halo).
     pub attempts: u32,
@@ -1047,6 +1158,10 @@ pub struct StepSummary {
     pub removed: u64,
     /// Reductions answered from merged values.
     pub reductions: usize,
+    /// Passes run (more than one only with `--follow`).
+    pub passes: usize,
+    /// Seconds spent waiting for the other shards (`--follow`).
+    pub waited: f64,
     /// Seconds.
     pub seconds: f64,
 }
@@ -1060,12 +1175,18 @@ const RESULT_HEAD: usize = 26;
 /// `pointsieve shard SHARED --shard i --pass p`: pass p on shard i (see the module
 /// documentation). Stops with [`NeedsMerge`] (the CLI's exit 3) until every reduction
 /// of the pass is merged; then writes `pass-p/shard-i.bin`.
+///
+/// With `follow` (`--follow`) the step instead waits for each merged value, and the
+/// last shard to write its partial (or its result) makes the merge itself; it then goes
+/// on with the next passes until the run ends, keeping its loaded points in memory. No
+/// pass is computed twice, but every shard of the run must be running at once.
 pub fn step(
     cfg: &Config,
     shared: &Path,
     plan: &ShardPlan,
     shard: usize,
     pass: usize,
+    follow: Option<Follow>,
     cx: &RunContext,
 ) -> Result<StepSummary> {
     let t0 = Instant::now();
@@ -1077,46 +1198,102 @@ pub fn step(
     })?;
     check_pass_runs(shared, plan, pass)?;
     check_supported(cfg, &OutputPlan::make(cfg)?)?;
-    let map = map_states(shared, plan, pass - 1)?;
-    let before = &map[HEADER..map.len() - TRAILER];
-    let ends = ends_before(shared, plan, pass)?;
     let inputs: Vec<Source> = plan
         .inputs
         .iter()
         .map(|i| Source::open(&i.path))
         .collect::<Result<_>>()?;
-    let origin = plan.origin();
-    let grid = plan.grid();
-    let extent = plan.extent();
-    let scratch_dir = shared.join(format!(
-        ".shard-{shard}-{}.pointsieve-scratch.tmp",
-        std::process::id()
-    ));
     let mut sum = StepSummary::default();
-    // The halo the last attempt of this step ended with (replays start from it).
-    let hint = pass_dir(shared, pass).join(format!("halo-{shard}.bin"));
-    let mut halo = match read_bin(&hint, plan, pass, shard)? {
-        Some(b) if b.len() == 8 => f64::from_le_bytes(b.try_into().expect("8 bytes")),
-        _ => plan.halo,
-    };
-    let diagonal = f64::from_bits(plan.diagonal_bits);
+    let mut loaded = None;
+    let mut pass = pass;
+    let mut waits = wait::Waits::new(follow);
     loop {
-        sum.attempts += 1;
-        let lo = [0, 1, 2].map(|a| grid.face(a, sh.lo[a]) - halo);
-        let hi = [0, 1, 2].map(|a| grid.face(a, sh.hi[a]) + halo);
-        let complete = Region::new(lo, hi, [0.0; 3], extent);
-        // The alive points in the box, in global id order (ties keep their order).
-        let mut pos: Vec<[f64; 3]> = Vec::new();
-        let mut gid: Vec<u64> = Vec::new();
-        let mut core: Vec<bool> = Vec::new();
-        let mut base = 0u64;
-        sum.read = 0;
-        for (inp, planned) in inputs.iter().zip(&plan.inputs) {
+        let step = ShardStep {
+            cfg,
+            shared,
+            plan,
+            shard,
+            sh,
+            pass,
+            inputs: &inputs,
+        };
+        step.run(&mut loaded, &mut waits, &mut sum, cx)?;
+        sum.passes += 1;
+        if follow.is_none() || !waits.end_of_pass(cfg, shared, plan, pass, cx)?.next {
+            break;
+        }
+        pass += 1;
+    }
+    sum.waited = waits.seconds;
+    sum.seconds = t0.elapsed().as_secs_f64();
+    Ok(sum)
+}
+
+/// One pass of one shard: what its attempts share.
+struct ShardStep<'a> {
+    cfg: &'a Config,
+    shared: &'a Path,
+    plan: &'a ShardPlan,
+    shard: usize,
+    sh: &'a PlanShard,
+    pass: usize,
+    inputs: &'a [Source],
+}
+
+/// The alive points of a shard's loaded box (core box plus `halo`) in global id order,
+/// kept by a following step from one pass to the next (the points removed by the pass
+/// between are dropped; the box does not change unless a pass needs a wider halo).
+struct Loaded {
+    halo: f64,
+    pos: Vec<[f64; 3]>,
+    gid: Vec<u64>,
+    core: Vec<bool>,
+}
+
+impl Loaded {
+    fn retain_alive(&mut self, before: &[u8]) {
+        let mut w = 0;
+        for r in 0..self.gid.len() {
+            if PointState::from_byte(before[self.gid[r] as usize]).is_alive() {
+                self.pos[w] = self.pos[r];
+                self.gid[w] = self.gid[r];
+                self.core[w] = self.core[r];
+                w += 1;
+            }
+        }
+        self.pos.truncate(w);
+        self.gid.truncate(w);
+        self.core.truncate(w);
+    }
+}
+
+impl ShardStep<'_> {
+    /// The loaded box for a halo.
+    fn region(&self, halo: f64) -> Region {
+        let grid = self.plan.grid();
+        let lo = [0, 1, 2].map(|a| grid.face(a, self.sh.lo[a]) - halo);
+        let hi = [0, 1, 2].map(|a| grid.face(a, self.sh.hi[a]) + halo);
+        Region::new(lo, hi, [0.0; 3], self.plan.extent())
+    }
+
+    /// Reads the alive points of the box of `halo` from the inputs that reach it.
+    fn load(&self, halo: f64, before: &[u8], cx: &RunContext) -> Result<(Loaded, u64)> {
+        let complete = self.region(halo);
+        let (lo, hi) = (complete.lo, complete.hi);
+        let (origin, grid, sh) = (self.plan.origin(), self.plan.grid(), self.sh);
+        let mut l = Loaded {
+            halo,
+            pos: Vec::new(),
+            gid: Vec::new(),
+            core: Vec::new(),
+        };
+        let (mut base, mut read) = (0u64, 0u64);
+        for (inp, planned) in self.inputs.iter().zip(&self.plan.inputs) {
             if !planned.reaches(lo, hi) {
                 base += inp.count();
                 continue;
             }
-            sum.read += inp.count();
+            read += inp.count();
             let rl = inp.record_len();
             inp.for_each_block(|first, block| {
                 cx.cancel.check()?;
@@ -1129,98 +1306,142 @@ pub fn step(
                     let p = [a[0] - origin[0], a[1] - origin[1], a[2] - origin[2]];
                     if complete.contains(p) {
                         let c = [0, 1, 2].map(|ax| grid.coord(ax, p[ax]));
-                        pos.push(p);
-                        gid.push(g);
-                        core.push((0..3).all(|ax| c[ax] >= sh.lo[ax] && c[ax] < sh.hi[ax]));
+                        l.pos.push(p);
+                        l.gid.push(g);
+                        l.core
+                            .push((0..3).all(|ax| c[ax] >= sh.lo[ax] && c[ax] < sh.hi[ax]));
                     }
                 }
                 Ok(())
             })?;
             base += inp.count();
         }
-        sum.loaded = pos.len() as u64;
-        sum.core = core.iter().filter(|&&c| c).count() as u64;
-        sum.halo = halo;
-        let r = attempt(
-            cfg,
-            shared,
-            plan,
-            shard,
-            pass,
-            &pos,
-            &gid,
-            &core,
-            complete,
-            &ends,
-            &scratch_dir,
-            cx,
-        );
-        match r {
-            Ok((records, end, scored, threshold, eps, answered)) => {
-                sum.reductions = answered;
-                let mut body = Vec::with_capacity(RESULT_HEAD + records.len() * RECORD);
-                body.push(match end {
-                    PassEnd::Stop => 0,
-                    PassEnd::Removed(_) => 1,
-                });
-                body.push(scored as u8);
-                body.extend_from_slice(&threshold.to_bits().to_le_bytes());
-                body.extend_from_slice(&eps.to_bits().to_le_bytes());
-                body.extend_from_slice(&(records.len() as u64).to_le_bytes());
-                for (g, s, v) in &records {
-                    body.extend_from_slice(&g.to_le_bytes());
-                    body.push(*s);
-                    body.extend_from_slice(&v.to_bits().to_le_bytes());
-                    if PointState::from_byte(*s).removed_pass().is_some() {
-                        sum.removed += 1;
-                    }
-                }
-                let path = pass_dir(shared, pass).join(format!("shard-{shard}.bin"));
-                write_bin(&path, plan, pass, shard, &body, &cx.temps)?;
-                sum.seconds = t0.elapsed().as_secs_f64();
-                return Ok(sum);
-            }
-            Err(Error::Shard(ShardStop::Uncertified { .. })) if complete.is_everything() => {
-                return Err(Error::Internal(
-                    "a shard holding the whole cloud could not certify its points".into(),
-                ));
-            }
-            Err(Error::Shard(ShardStop::Uncertified { need, .. })) => {
-                // Wider by what the farthest-reaching core point lacked (its k-th
-                // distance among the loaded points bounds the true one), and at least
-                // doubled, so that the retries end.
-                halo = (halo + need * 1.01 + 1e-9 * diagonal).max(halo * 2.0);
-                // Past the diagonal the box holds the whole cloud: every face is open.
-                if halo > diagonal {
-                    halo = diagonal * 2.0 + 1.0;
-                }
-                write_bin(&hint, plan, pass, shard, &halo.to_le_bytes(), &cx.temps)?;
-            }
-            Err(e) => return Err(e),
+        Ok((l, read))
+    }
+
+    /// Runs the pass (reloading with a wider halo while a core point is not certified)
+    /// and writes the shard's result; adds its figures to `sum`.
+    fn run(
+        &self,
+        loaded: &mut Option<Loaded>,
+        waits: &mut wait::Waits,
+        sum: &mut StepSummary,
+        cx: &RunContext,
+    ) -> Result<()> {
+        let (plan, shared, pass, shard) = (self.plan, self.shared, self.pass, self.shard);
+        let map = map_states(shared, plan, pass - 1)?;
+        let before = &map[HEADER..map.len() - TRAILER];
+        let ends = ends_before(shared, plan, pass)?;
+        let scratch_dir = shared.join(format!(
+            ".shard-{shard}-{}.pointsieve-scratch.tmp",
+            std::process::id()
+        ));
+        // The halo the last attempt of this step ended with (replays start from it); a
+        // following step keeps the box of its pass before if that is wider.
+        let hint = pass_dir(shared, pass).join(format!("halo-{shard}.bin"));
+        let mut halo = match read_bin(&hint, plan, pass, shard)? {
+            Some(b) if b.len() == 8 => f64::from_le_bytes(b.try_into().expect("8 bytes")),
+            _ => plan.halo,
+        };
+        if let Some(l) = loaded.as_ref() {
+            halo = halo.max(l.halo);
         }
+        let diagonal = f64::from_bits(plan.diagonal_bits);
+        loop {
+            sum.attempts += 1;
+            match loaded.as_mut() {
+                Some(l) if l.halo == halo => l.retain_alive(before),
+                _ => {
+                    let (l, read) = self.load(halo, before, cx)?;
+                    sum.read += read;
+                    *loaded = Some(l);
+                }
+            }
+            let l = loaded.as_ref().expect("loaded above");
+            let complete = self.region(halo);
+            let r = attempt(self, l, complete, &ends, &scratch_dir, waits, cx);
+            match r {
+                Ok(a) => {
+                    sum.loaded += l.pos.len() as u64;
+                    sum.core += l.core.iter().filter(|&&c| c).count() as u64;
+                    sum.halo = halo;
+                    sum.reductions += a.answered;
+                    sum.removed += self.write_result(&a, &cx.temps)?;
+                    return Ok(());
+                }
+                Err(Error::Shard(ShardStop::Uncertified { .. })) if complete.is_everything() => {
+                    return Err(Error::Internal(
+                        "a shard holding the whole cloud could not certify its points".into(),
+                    ));
+                }
+                Err(Error::Shard(ShardStop::Uncertified { need, .. })) => {
+                    // Wider by what the farthest-reaching core point lacked (its k-th
+                    // distance among the loaded points bounds the true one), and at
+                    // least doubled, so that the retries end.
+                    halo = (halo + need * 1.01 + 1e-9 * diagonal).max(halo * 2.0);
+                    // Past the diagonal the box holds the whole cloud: every face is open.
+                    if halo > diagonal {
+                        halo = diagonal * 2.0 + 1.0;
+                    }
+                    write_bin(&hint, plan, pass, shard, &halo.to_le_bytes(), &cx.temps)?;
+                }
+                Err(e) => return Err(e),
+            }
+        }
+    }
+
+    /// Writes `pass-p/shard-i.bin`; returns the core points removed.
+    fn write_result(&self, a: &Attempt, temps: &Temps) -> Result<u64> {
+        let mut body = Vec::with_capacity(RESULT_HEAD + a.records.len() * RECORD);
+        body.push(match a.end {
+            PassEnd::Stop => 0,
+            PassEnd::Removed(_) => 1,
+        });
+        body.push(a.scored as u8);
+        body.extend_from_slice(&a.threshold.to_bits().to_le_bytes());
+        body.extend_from_slice(&a.eps.to_bits().to_le_bytes());
+        body.extend_from_slice(&(a.records.len() as u64).to_le_bytes());
+        let mut removed = 0;
+        for (g, s, v) in &a.records {
+            body.extend_from_slice(&g.to_le_bytes());
+            body.push(*s);
+            body.extend_from_slice(&v.to_bits().to_le_bytes());
+            if PointState::from_byte(*s).removed_pass().is_some() {
+                removed += 1;
+            }
+        }
+        let path = pass_dir(self.shared, self.pass).join(format!("shard-{}.bin", self.shard));
+        write_bin(&path, self.plan, self.pass, self.shard, &body, temps)?;
+        Ok(removed)
     }
 }
 
-/// Result records (id, state, score), how the pass ended, whether it computed
-/// scores, the threshold, ε, and the reductions answered.
-type Attempt = (Vec<(u64, u8, f64)>, PassEnd, bool, f64, f64, usize);
+/// What one attempt of a pass computed.
+struct Attempt {
+    /// Result records (id, state, score) of the core points.
+    records: Vec<(u64, u8, f64)>,
+    /// How the pass ended.
+    end: PassEnd,
+    /// Whether it computed scores.
+    scored: bool,
+    threshold: f64,
+    eps: f64,
+    /// Reductions answered.
+    answered: usize,
+}
 
 /// One attempt of a shard step on the loaded points.
-#[allow(clippy::too_many_arguments)]
 fn attempt(
-    cfg: &Config,
-    shared: &Path,
-    plan: &ShardPlan,
-    shard: usize,
-    pass: usize,
-    pos: &[[f64; 3]],
-    gid: &[u64],
-    core: &[bool],
+    st: &ShardStep,
+    l: &Loaded,
     complete: Region,
     ends: &[PassEndFile],
     scratch_dir: &Path,
+    waits: &mut wait::Waits,
     cx: &RunContext,
 ) -> Result<Attempt> {
+    let (cfg, plan, pass) = (st.cfg, st.plan, st.pass);
+    let (pos, gid, core) = (&l.pos, &l.gid, &l.core);
     let n = pos.len();
     // Scratch files (for a budget smaller than the shard) beside the shared files.
     std::fs::create_dir_all(scratch_dir).map_err(|e| Error::io(scratch_dir, e))?;
@@ -1250,10 +1471,10 @@ fn attempt(
     // A new detector: brought to the phase the passes before this one left.
     replay_to(engine.detector_mut(), ends)?;
     let mut reduce = ShardReduce {
-        shared,
-        plan,
-        shard,
+        step: st,
         temps: &cx.temps,
+        cancel: &cx.cancel,
+        waits,
         answered: 0,
     };
     let mut psum = PassesSummary::default();
@@ -1261,19 +1482,26 @@ fn attempt(
     // A pass that stopped computed no scores; one that judged did.
     let scored = end != PassEnd::Stop;
     let scores = engine.scores_by_slot();
-    let st = engine.state();
+    let state = engine.state();
     let mut records: Vec<(u64, u8, f64)> = engine
         .store()
         .ids()
         .iter()
         .enumerate()
         .filter(|(_, l)| core[l.index()])
-        .map(|(s, l)| (gid[l.index()], st[l.index()].byte(), scores[s]))
+        .map(|(s, l)| (gid[l.index()], state[l.index()].byte(), scores[s]))
         .collect();
     records.sort_unstable_by_key(|r| r.0);
     drop(engine);
     drop(cleanup);
-    Ok((records, end, scored, pr.threshold, pr.eps, reduce.answered))
+    Ok(Attempt {
+        records,
+        end,
+        scored,
+        threshold: pr.threshold,
+        eps: pr.eps,
+        answered: reduce.answered,
+    })
 }
 
 struct Cleanup(PathBuf, Temps);

@@ -1,0 +1,139 @@
+//! How a following shard step (`shard --follow`) gets its merged values: instead of
+//! stopping with exit 3 (and recomputing its pass from the start once `merge` ran), it
+//! waits in the shared folder for the merged file, keeping its engine and its loaded
+//! points. No coordinator is needed: a step that finds every shard's partial (or every
+//! shard's result, at the end of a pass) makes the merge itself. Two steps that do so at
+//! once write the same bytes (merges are exact and files are renamed into place), so the
+//! race is harmless, and a step that lost its worker and runs again changes nothing.
+
+use super::{PassEndFile, ShardPlan, merge, pass_dir, read_bin, read_end};
+use crate::config::Config;
+use crate::run::RunContext;
+use pointsieve_core::run::Cancel;
+use pointsieve_core::{Error, Result};
+use pointsieve_io::Temps;
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+/// How a following step waits.
+#[derive(Debug, Clone, Copy)]
+pub struct Follow {
+    /// The longest wait for one merged value. Every shard's step must be running for a
+    /// merge to be made; past this the step gives up (exit 1) instead of waiting for a
+    /// shard that is not.
+    pub timeout: Duration,
+}
+
+/// The waits of one step.
+pub(super) struct Waits {
+    follow: Option<Follow>,
+    /// Seconds waited in all.
+    pub(super) seconds: f64,
+}
+
+/// The run a wait belongs to.
+pub(super) type Run<'a> = (&'a Config, &'a Path, &'a ShardPlan);
+
+impl Waits {
+    pub(super) fn new(follow: Option<Follow>) -> Waits {
+        Waits {
+            follow,
+            seconds: 0.0,
+        }
+    }
+
+    pub(super) fn follows(&self) -> bool {
+        self.follow.is_some()
+    }
+
+    /// The merged value of reduction `key` of `pass` (its file's body), once every
+    /// shard's partial is there.
+    pub(super) fn reduction(
+        &mut self,
+        (cfg, shared, plan): Run,
+        pass: usize,
+        key: &str,
+        temps: &Temps,
+        cancel: &Cancel,
+    ) -> Result<Vec<u8>> {
+        let dir = pass_dir(shared, pass);
+        let merged = dir.join(format!("reduce-{key}.bin"));
+        let parts = dir.join(format!("reduce-{key}"));
+        let what = format!("reduction {key} of pass {pass}");
+        self.until(shared, cancel, &what, || {
+            if let Some(b) = read_bin(&merged, plan, pass, usize::MAX)? {
+                return Ok(Some(b));
+            }
+            if all_there(&parts, plan.shards.len()) {
+                merge(cfg, shared, plan, pass, key, temps)?;
+                return read_bin(&merged, plan, pass, usize::MAX);
+            }
+            Ok(None)
+        })
+    }
+
+    /// How pass `pass` ended, once every shard's result is there.
+    pub(super) fn end_of_pass(
+        &mut self,
+        cfg: &Config,
+        shared: &Path,
+        plan: &ShardPlan,
+        pass: usize,
+        cx: &RunContext,
+    ) -> Result<PassEndFile> {
+        let dir = pass_dir(shared, pass);
+        let what = format!("the end of pass {pass}");
+        self.until(shared, &cx.cancel, &what, || {
+            if let Some(e) = read_end(shared, plan, pass)? {
+                return Ok(Some(e));
+            }
+            if all_there(&dir, plan.shards.len()) {
+                merge(cfg, shared, plan, pass, "end", &cx.temps)?;
+                return read_end(shared, plan, pass);
+            }
+            Ok(None)
+        })
+    }
+
+    /// Polls `found` until it gives a value: every millisecond at first, then less
+    /// often, up to every 20 ms (a step waits for the slowest shard of its pass).
+    fn until<T>(
+        &mut self,
+        shared: &Path,
+        cancel: &Cancel,
+        what: &str,
+        mut found: impl FnMut() -> Result<Option<T>>,
+    ) -> Result<T> {
+        let timeout = self.follow.map_or(Duration::ZERO, |f| f.timeout);
+        let t0 = Instant::now();
+        let mut delay = Duration::from_millis(1);
+        loop {
+            if let Some(v) = found()? {
+                self.seconds += t0.elapsed().as_secs_f64();
+                return Ok(v);
+            }
+            cancel.check()?;
+            let pj = shared.join("plan.json");
+            if !pj.exists() {
+                return Err(Error::bad(
+                    pj,
+                    format!("removed while this step waited for {what} (the run was given up)"),
+                ));
+            }
+            if t0.elapsed() > timeout {
+                return Err(Error::Internal(format!(
+                    "waited {} s for {what}: a shard of the run is not running (--follow needs \
+                     every shard's step running at once)",
+                    timeout.as_secs_f64()
+                )));
+            }
+            std::thread::sleep(delay);
+            delay = (delay * 2).min(Duration::from_millis(20));
+        }
+    }
+}
+
+/// True when `dir` holds `shard-I.bin` for every shard I.
+fn all_there(dir: &Path, shards: usize) -> bool {
+    (0..shards).all(|i| dir.join(format!("shard-{i}.bin")).exists())
+}
