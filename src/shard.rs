@@ -41,8 +41,8 @@ use pointsieve_core::error::ShardStop;
 use pointsieve_core::floor;
 use pointsieve_core::ids::PointState;
 use pointsieve_core::points::Region;
-use pointsieve_core::stats::Moments;
 use pointsieve_core::run::Cancel;
+use pointsieve_core::stats::Moments;
 use pointsieve_core::{Error, Result};
 use pointsieve_engine::Engine;
 use pointsieve_engine::engine::{PassEnd, PassesSummary, Reduce, ShardView};
@@ -54,6 +54,7 @@ use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
+mod halo;
 mod wait;
 pub use wait::Follow;
 
@@ -110,6 +111,10 @@ pub struct PlanShard {
     pub hi: [usize; 3],
     /// Participating points in its core.
     pub points: u64,
+    /// Its first halo when the plan bounded it from the cell counts (0: the plan's
+    /// `halo`).
+    #[serde(default)]
+    pub halo: f64,
 }
 
 /// `SHARED/plan.json`: everything the steps need, written once by [`plan`].
@@ -328,7 +333,10 @@ pub fn plan(
     writable(shared)?;
     let cwd = std::env::current_dir().map_err(|e| Error::io(".", e))?;
     let (target, asked) = match size {
-        ShardSize::Points(p) => (p.unwrap_or_else(|| default_shard_points(cfg.memory)).max(1), 0),
+        ShardSize::Points(p) => (
+            p.unwrap_or_else(|| default_shard_points(cfg.memory)).max(1),
+            0,
+        ),
         ShardSize::Count(0) => {
             return Err(Error::Config("--shards 0: give at least 1 shard".into()));
         }
@@ -428,6 +436,16 @@ pub fn plan(
         _ => 1.0,
     };
     let halo = first_halo(&grid, &counts) * reach;
+    let mut shards = shards;
+    if asked > 0 {
+        // Few large shards of fine cells: a halo each that their points' k nearest
+        // seldom exceed (see `halo`).
+        let k = cfg.params.method.k().unwrap_or(1);
+        let halos = halo::first_halos(&grid, &counts, &shards, k, reach, halo);
+        for (sh, h) in shards.iter_mut().zip(halos) {
+            sh.halo = h;
+        }
+    }
     let mut id_text = format!("{FORMAT}\0{}\0", args.join("\0"));
     for i in &ids {
         id_text += &format!(
@@ -610,6 +628,7 @@ fn cut(grid: &Grid, counts: &[u64], target: u64) -> Vec<PlanShard> {
                 lo,
                 hi,
                 points: total,
+                halo: 0.0,
             });
             continue;
         }
@@ -674,6 +693,7 @@ fn cut_into(grid: &Grid, counts: &[u64], n: u64) -> Vec<PlanShard> {
                 lo,
                 hi,
                 points: total,
+                halo: 0.0,
             });
             continue;
         }
@@ -976,7 +996,14 @@ impl Reduce for ShardReduce<'_> {
         let part = dir
             .join(format!("reduce-{key}"))
             .join(format!("shard-{shard}.bin"));
-        write_bin(&part, plan, pass, shard, &moments_bytes(&partial), self.temps)?;
+        write_bin(
+            &part,
+            plan,
+            pass,
+            shard,
+            &moments_bytes(&partial),
+            self.temps,
+        )?;
         let merged = dir.join(format!("reduce-{key}.bin"));
         let found = match read_bin(&merged, plan, pass, usize::MAX)? {
             Some(b) => Some(b),
@@ -1341,6 +1368,7 @@ impl ShardStep<'_> {
         let hint = pass_dir(shared, pass).join(format!("halo-{shard}.bin"));
         let mut halo = match read_bin(&hint, plan, pass, shard)? {
             Some(b) if b.len() == 8 => f64::from_le_bytes(b.try_into().expect("8 bytes")),
+            _ if self.sh.halo > 0.0 => self.sh.halo,
             _ => plan.halo,
         };
         if let Some(l) = loaded.as_ref() {

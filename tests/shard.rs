@@ -696,3 +696,126 @@ fn plan_refuses_files_without_their_plan() {
     );
     assert!(!shared.join("plan.json").exists());
 }
+
+/// Plans `args` into `shared` cut into `n` shards (`plan --shards`).
+fn plan_into(args: &[&str], shared: &Path, n: usize) -> Output {
+    std::fs::create_dir_all(shared).unwrap();
+    let n = n.to_string();
+    ok(&[
+        &["plan"],
+        args,
+        &["--shared", s(shared), "--shards", &n, "-q"],
+    ]
+    .concat())
+}
+
+/// Runs `shard --follow` for each of `shards` (a shard may be listed twice: two copies
+/// of one step, as a retried task beside the step of a lost worker) at once; returns
+/// each step's output.
+fn follow_all(shared: &Path, shards: &[usize]) -> Vec<Output> {
+    let kids: Vec<_> = shards
+        .iter()
+        .map(|i| {
+            bin()
+                .args(["shard", s(shared), "--shard", &i.to_string()])
+                .args(["--pass", "1", "--follow", "--wait-timeout", "300"])
+                .stdout(std::process::Stdio::piped())
+                .stderr(std::process::Stdio::piped())
+                .spawn()
+                .expect("run pointsieve")
+        })
+        .collect();
+    kids.into_iter()
+        .map(|k| k.wait_with_output().unwrap())
+        .collect()
+}
+
+/// `shard --follow`: every shard's step at once, each through every pass without a
+/// replay (the last shard to arrive merges), gives the bytes of `denoise` for SOR (two
+/// passes, scores), the paper's rule and the adaptive default; with a second copy of one
+/// step running beside it (same bytes, whichever copy merges).
+#[test]
+fn following_steps_equal_denoise() {
+    let t = TempDir::new("shard-follow");
+    let scene = synth(&t, "scene", 30_000, 3);
+    let sor = ["--method", "sor", "--passes", "2", "--mode", "score"];
+    let paper = ["--threshold", "paper", "--passes", "2"];
+    for (name, extra, shards) in [
+        ("sor", &sor[..], vec![0, 1, 2, 3, 1]),
+        ("paper", &paper[..], vec![0, 1, 2]),
+        ("default", &["--mode", "score"][..], vec![0, 1, 2]),
+    ] {
+        let want = t.join(&format!("want-{name}.las"));
+        let got = t.join(&format!("got-{name}.las"));
+        let shared = t.join(&format!("shared-{name}"));
+        ok(&[&["denoise", s(&scene), "-o", s(&want), "-q"], extra].concat());
+        let n = *shards.iter().max().unwrap() + 1;
+        plan_into(&[&[s(&scene), "-o", s(&got)], extra].concat(), &shared, n);
+        let outs = follow_all(&shared, &shards);
+        let mut passes = 0.0;
+        for (i, o) in shards.iter().zip(&outs) {
+            assert!(
+                o.status.success(),
+                "{name}: shard {i}: {}",
+                String::from_utf8_lossy(&o.stderr)
+            );
+            assert!(field(o, "loaded") > field(o, "core"), "{name}: no halo");
+            passes = field(o, "passes");
+        }
+        assert!(passes >= 2.0, "{name}: one pass only");
+        ok(&["write", s(&shared)]);
+        assert!(
+            std::fs::read(&got).unwrap() == std::fs::read(&want).unwrap(),
+            "{name}: following steps differ from denoise"
+        );
+    }
+}
+
+/// A following step whose other shards never run gives up after `--wait-timeout` with
+/// exit 1 and says why, instead of waiting for ever; `--shards 0` and `--wait-timeout`
+/// without `--follow` are refused (exit 2).
+#[test]
+fn following_step_alone_times_out() {
+    let t = TempDir::new("shard-follow-alone");
+    let scene = synth(&t, "scene", 3000, 2);
+    let shared = t.join("shared");
+    let out = t.join("o.las");
+    let args = [s(&scene), "-o", s(&out), "--method", "sor"];
+    plan_into(&args, &shared, 2);
+    let o = run(&[
+        "shard",
+        s(&shared),
+        "--shard",
+        "0",
+        "--pass",
+        "1",
+        "--follow",
+        "--wait-timeout",
+        "1",
+    ]);
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(1), "{e}");
+    assert!(e.contains("a shard of the run is not running"), "{e}");
+    let o = run(&[
+        "shard",
+        s(&shared),
+        "--shard",
+        "0",
+        "--pass",
+        "1",
+        "--wait-timeout",
+        "1",
+    ]);
+    assert_eq!(o.status.code(), Some(2));
+    let empty = t.join("empty");
+    std::fs::create_dir_all(&empty).unwrap();
+    let o = run(&[
+        &["plan"],
+        &args[..],
+        &["--shared", s(&empty), "--shards", "0"],
+    ]
+    .concat());
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{e}");
+    assert!(e.contains("--shards 0"), "{e}");
+}

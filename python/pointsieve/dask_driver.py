@@ -8,9 +8,14 @@ only schedules its steps as Dask tasks. Every step is idempotent (it rewrites on
 own files in the shared folder), so a task lost with its worker is simply run again
 (`retries`), and the output bytes equal those of `pointsieve denoise`.
 
-A shard step that reaches a reduction whose global value is not merged yet exits with
-status 3 ("needs merge: pass P key K"): once every shard of the pass has written its
-partial, the driver runs `merge --key K` and runs those steps again (a replay).
+When every shard can run at once (no more shards than worker threads: by default the
+plan cuts one shard per thread), each shard is one task, `shard --follow`: it waits for
+each global reduction in the shared folder (the last shard to write its partial merges
+it) and goes on through every pass, so nothing is computed twice. Otherwise (more shards
+than threads, or `--replay`) a step that reaches a reduction whose global value is not
+merged yet exits with status 3 ("needs merge: pass P key K"): once every shard of the
+pass has written its partial, the driver runs `merge --key K` and runs those steps again
+(a replay).
 
 The binary is found through POINTSIEVE_BIN, else on PATH (on the client for `plan`, on
 each worker for its steps). Inputs, outputs and the shared folder must be at the same
@@ -61,28 +66,62 @@ def _maybe_kill_self(argv):
     return True
 
 
+def _die_with_parent():
+    """In the child, before exec: SIGTERM when the worker that started it dies (a step
+    left behind by a killed worker would otherwise wait for merges until its timeout)."""
+    try:
+        import ctypes
+
+        PR_SET_PDEATHSIG = 1
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+    except (OSError, AttributeError):  # not Linux: the step's own timeout ends it
+        pass
+
+
 def run_step(fallback_bin, argv):
     """One step of the binary on a worker. Returns ("ok", summary), ("needs", key) or
     ("error", message) for failures that a retry cannot fix (bad input, exit 2);
-    raises StepFailed for the others, so that Dask retries them."""
+    raises StepFailed for the others, so that Dask retries them. The summary gets the
+    step's CPU seconds ("cpu")."""
     b = _binary(fallback_bin)
+    pre = _die_with_parent if sys.platform.startswith("linux") else None
     if _maybe_kill_self(argv):
-        child = subprocess.Popen([b, *argv], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        child = subprocess.Popen([b, *argv], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                                 preexec_fn=pre)
         time.sleep(0.05)
         # The worker dies in the middle of its step (the child may finish or not).
         os.kill(os.getpid(), signal.SIGKILL)
         child.wait()
-    p = subprocess.run([b, *argv], capture_output=True, text=True)
-    err = p.stderr.strip()
+    p = subprocess.Popen([b, *argv], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         preexec_fn=pre)
+    out, err = p.communicate()
+    err = err.strip()
+    cpu = _child_cpu()
     if p.returncode == 0:
-        out = p.stdout.strip()
-        return ("ok", json.loads(out) if out.startswith("{") else {})
+        out = out.strip()
+        summary = json.loads(out) if out.startswith("{") else {}
+        summary["cpu"] = cpu
+        return ("ok", summary)
     if p.returncode == EXIT_NEEDS_MERGE:
-        return ("needs", err.rsplit(" key ", 1)[-1])
+        return ("needs", err.rsplit(" key ", 1)[-1], cpu)
     msg = f"pointsieve {' '.join(argv)}: exit {p.returncode}: {err}"
     if p.returncode == 2:
         return ("error", msg)
     raise StepFailed(msg)
+
+
+_cpu_seen = [0.0]
+
+
+def _child_cpu():
+    """CPU seconds of the children this process waited for since the last call (one
+    step at a time per worker thread: the workers are single-threaded)."""
+    import resource
+
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    total = r.ru_utime + r.ru_stime
+    d, _cpu_seen[0] = total - _cpu_seen[0], total
+    return d
 
 
 class Progress:
@@ -117,6 +156,9 @@ def _parse(argv):
     ap.add_argument("--resume", action="store_true",
                     help="reuse the plan already in --shared (steps are idempotent)")
     ap.add_argument("--retries", type=int, default=3, help="retries of a task [default: 3]")
+    ap.add_argument("--replay", action="store_true",
+                    help="run every step round by round (exit 3, merge, run again) even when "
+                         "every shard could run at once")
     ap.add_argument("--worker-timeout", type=float, default=None,
                     help="seconds to wait for the scheduler's first worker before giving up "
                          f"[default: ${WORKER_TIMEOUT_ENV} or {DEFAULT_WORKER_TIMEOUT:g}]")
@@ -270,49 +312,117 @@ def drive(opts, progress):
         shared, lock = _own_folder(parent)
         made = True
     stats = {"steps": 0, "replays": 0, "widened": 0, "loaded": 0, "core": 0,
-             "step_seconds": 0.0, "merge_seconds": 0.0, "merges": 0}
+             "step_seconds": 0.0, "step_cpu": 0.0, "merge_seconds": 0.0, "merges": 0}
     t0 = time.time()
+    client = cluster = None
     try:
+        # The threads that run steps at once: a plan of that many shards lets every
+        # shard follow the run (no replays). A scheduler's workers are counted before
+        # the plan; a LocalCluster starts after it (a refused command starts nothing).
+        slots = _local_workers(opts.scheduler)
+        if slots is None:
+            client, cluster = _client(opts.scheduler, timeout)
+            slots = sum(client.nthreads().values())
         # With --resume, `plan --resume` keeps the folder's plan only if it is this
         # command's (the same arguments, inputs and outputs; inputs unchanged), and
         # refuses any other: an old plan is never replayed for a new command.
         cmd = [binary, "plan", *args, "--shared", shared]
         if opts.shard_points:
             cmd += ["--shard-points", str(opts.shard_points)]
+        else:
+            cmd += ["--shards", str(_shards_of(shared, opts.resume) or slots)]
         if opts.resume:
             cmd += ["--resume"]
-        p = subprocess.run(cmd, capture_output=True, text=True)
+        p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        _, err = p.communicate()
+        stats["plan_cpu"] = _child_cpu()
         if p.returncode != 0:
-            sys.stderr.write(p.stderr)
+            sys.stderr.write(err)
             return p.returncode, stats
         with open(os.path.join(shared, "plan.json")) as f:
             plan = json.load(f)
         nshards, ninputs = len(plan["shards"]), len(plan["inputs"])
         stats["plan_seconds"] = time.time() - t0
+        stats["shards"] = nshards
         progress.show(f"plan: {plan['participating']} points in {nshards} shards", final=True)
-        client, cluster = _client(opts.scheduler, timeout)
-        try:
-            code = _passes(client, binary, shared, nshards, ninputs, opts, progress, stats)
-        finally:
-            client.close()
-            if cluster is not None:
-                cluster.close()
+        if client is None:
+            client, cluster = _client(opts.scheduler, timeout)
+        if nshards <= slots and not opts.replay:
+            code = _follow(client, binary, shared, nshards, opts, progress, stats)
+        else:
+            code = _passes(client, binary, shared, nshards, opts, progress, stats)
+        if code == 0:
+            code = _write(client, binary, shared, ninputs, opts, progress, stats)
         stats["seconds"] = time.time() - t0
         stats["shared_bytes"] = sum(
             os.path.getsize(os.path.join(d, f)) for d, _, fs in os.walk(shared) for f in fs)
         return code, stats
     finally:
+        if client is not None:
+            client.close()
+        if cluster is not None:
+            cluster.close()
         if made and not opts.keep_shared:
             shutil.rmtree(shared, ignore_errors=True)
         if made:
             lock.close()
 
 
+def _shards_of(shared, resume):
+    """The shard count of the plan being resumed (so that a resume on another number of
+    workers is the same command), or None."""
+    if not resume:
+        return None
+    try:
+        with open(os.path.join(shared, "plan.json")) as f:
+            return json.load(f).get("shards_asked") or None
+    except (OSError, ValueError):
+        return None
+
+
 def _task(client, argv, binary, retries, key):
     return client.submit(run_step, binary, argv, key=key, retries=retries, pure=False)
 
 
-def _passes(client, binary, shared, nshards, ninputs, opts, progress, stats):
+def _tally(stats, val):
+    stats["step_seconds"] += val.get("seconds", 0.0)
+    stats["step_cpu"] += val.get("cpu", 0.0)
+    stats["loaded"] += val.get("loaded", 0)
+    stats["core"] += val.get("core", 0)
+    stats["widened"] += val.get("attempts", 1) > val.get("passes", 1)
+
+
+def _follow(client, binary, shared, nshards, opts, progress, stats):
+    """Every shard at once, each one task through every pass (`shard --follow`)."""
+    from dask.distributed import as_completed
+
+    run_tag = os.path.basename(shared) + "-" + str(os.getpid())
+    futs = [
+        _task(client, ["shard", shared, "--shard", str(i), "--pass", "1", "--follow"], binary,
+              opts.retries, f"follow-{run_tag}-s{i}")
+        for i in range(nshards)
+    ]
+    done = 0
+    for fut in as_completed(futs):
+        r = fut.result()
+        stats["steps"] += 1
+        if r[0] == "error":
+            sys.stderr.write(r[1] + "\n")
+            return 2
+        if r[0] != "ok":
+            sys.stderr.write(f"a following shard step asked for a merge: {r[1]}\n")
+            return 1
+        _tally(stats, r[1])
+        stats["passes"] = max(stats.get("passes", 0), r[1].get("passes", 0))
+        done += 1
+        progress.show(f"{done}/{nshards} shards done")
+    progress.show(f"{stats.get('passes', 0)} passes on {nshards} shards", final=True)
+    return 0
+
+
+def _passes(client, binary, shared, nshards, opts, progress, stats):
+    """Pass after pass, round after round: steps that stop at an unmerged reduction
+    (exit 3) run again after the driver merged it."""
     from dask.distributed import as_completed
 
     run_tag = os.path.basename(shared) + "-" + str(os.getpid())
@@ -330,18 +440,17 @@ def _passes(client, binary, shared, nshards, ninputs, opts, progress, stats):
             index = {f.key: i for f, i in zip(futs, todo)}
             needs, done = {}, 0
             for fut in as_completed(futs):
-                kind, val = fut.result()
+                r = fut.result()
+                kind, val = r[0], r[1]
                 stats["steps"] += 1
                 if kind == "error":
                     sys.stderr.write(val + "\n")
                     return 2
                 if kind == "needs":
+                    stats["step_cpu"] += r[2]
                     needs.setdefault(val, []).append(index[fut.key])
                 else:
-                    stats["step_seconds"] += val.get("seconds", 0.0)
-                    stats["loaded"] += val.get("loaded", 0)
-                    stats["core"] += val.get("core", 0)
-                    stats["widened"] += val.get("attempts", 1) > 1
+                    _tally(stats, val)
                 done += 1
                 progress.show(f"pass {pass_no}: {done}/{len(todo)} shard steps (round {attempt})")
             if len(needs) > 1:
@@ -351,34 +460,43 @@ def _passes(client, binary, shared, nshards, ninputs, opts, progress, stats):
             for key, shards in needs.items():
                 stats["replays"] += len(shards)
                 t = time.time()
-                kind, val = _task(client, ["merge", shared, "--pass", str(pass_no), "--key", key],
-                                  binary, opts.retries, f"merge-{run_tag}-p{pass_no}-{key}").result()
+                r = _task(client, ["merge", shared, "--pass", str(pass_no), "--key", key],
+                          binary, opts.retries, f"merge-{run_tag}-p{pass_no}-{key}").result()
                 stats["merge_seconds"] += time.time() - t
                 stats["merges"] += 1
-                if kind != "ok":
-                    sys.stderr.write(str(val) + "\n")
+                if r[0] != "ok":
+                    sys.stderr.write(str(r[1]) + "\n")
                     return 2
+                stats["step_cpu"] += r[1].get("cpu", 0.0)
                 todo = sorted(shards)
         t = time.time()
-        kind, end = _task(client, ["merge", shared, "--pass", str(pass_no), "--key", "end"], binary,
-                          opts.retries, f"merge-{run_tag}-p{pass_no}-end").result()
+        r = _task(client, ["merge", shared, "--pass", str(pass_no), "--key", "end"], binary,
+                  opts.retries, f"merge-{run_tag}-p{pass_no}-end").result()
         stats["merge_seconds"] += time.time() - t
         stats["merges"] += 1
-        if kind != "ok":
-            sys.stderr.write(str(end) + "\n")
+        if r[0] != "ok":
+            sys.stderr.write(str(r[1]) + "\n")
             return 2
+        end = r[1]
+        stats["step_cpu"] += end.get("cpu", 0.0)
         progress.show(f"pass {pass_no}: removed {end['removed']}, {end['alive']} alive", final=True)
         stats["passes"] = pass_no
         if not end["next"]:
             break
         pass_no += 1
-    # One task per input: tiles are written in parallel, each committed when written.
+    return 0
+
+
+def _write(client, binary, shared, ninputs, opts, progress, stats):
+    """One task per input: tiles are written in parallel, each committed when written."""
+    run_tag = os.path.basename(shared) + "-" + str(os.getpid())
     futs = [_task(client, ["write", shared, "--input", str(j)], binary, opts.retries,
                   f"write-{run_tag}-{j}") for j in range(ninputs)]
-    for kind, val in client.gather(futs):
-        if kind != "ok":
-            sys.stderr.write(str(val) + "\n")
+    for r in client.gather(futs):
+        if r[0] != "ok":
+            sys.stderr.write(str(r[1]) + "\n")
             return 2
+        stats["step_cpu"] += r[1].get("cpu", 0.0)
     progress.show(f"wrote {ninputs} output(s)", final=True)
     return 0
 
