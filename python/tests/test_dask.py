@@ -23,7 +23,8 @@ ROOT = Path(__file__).resolve().parents[2]
 BIN = os.environ.get("POINTSIEVE_BIN") or str(ROOT / "target" / "debug" / "pointsieve")
 
 
-DRIVER = Path(sys.executable).parent / "pointsieve-dask"
+# POINTSIEVE_DASK: another driver command (a checkout's, run against an installed module).
+DRIVER = os.environ.get("POINTSIEVE_DASK") or Path(sys.executable).parent / "pointsieve-dask"
 
 
 def _env(**extra):
@@ -90,6 +91,19 @@ def test_one_input_equals_denoise(tmp_path, scene, method):
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".pointsieve-dask-")]
 
 
+@pytest.mark.parametrize("method", [SOR, SHIFT, DEFAULT], ids=["sor", "shift-paper", "default"])
+def test_following_shards_equal_denoise(tmp_path, scene, method):
+    """Without --shard-points the plan has one shard per worker (3), each shard one task
+    through every pass (`shard --follow`): no replays, the same bytes."""
+    want, got = tmp_path / "want.las", tmp_path / "got.las"
+    ps("denoise", scene, "-o", want, *method, "-q")
+    r = dask("denoise", scene, "-o", got, *method)
+    assert r.returncode == 0, r.stderr
+    assert "in 3 shards" in r.stderr and "passes on 3 shards" in r.stderr, r.stderr
+    assert '"replays": 0' in r.stderr and '"merges": 0' in r.stderr, r.stderr
+    assert got.read_bytes() == want.read_bytes()
+
+
 @pytest.mark.parametrize("method", [SOR, SHIFT], ids=["sor", "shift-paper"])
 def test_four_tiles_equal_denoise(tmp_path, tiles, method):
     want, got = tmp_path / "want", tmp_path / "got"
@@ -109,12 +123,13 @@ def test_radius_is_refused_clearly(tmp_path, scene):
     assert not (tmp_path / "o.las").exists()
 
 
-def test_worker_killed_mid_pass_gives_the_same_bytes(tmp_path, scene):
+@pytest.mark.parametrize("size", [["--shard-points", 1500], []], ids=["rounds", "following"])
+def test_worker_killed_mid_pass_gives_the_same_bytes(tmp_path, scene, size):
     want, got = tmp_path / "want.las", tmp_path / "got.las"
-    ps("denoise", scene, "-o", want, "--method", "sor", "-q")
+    ps("denoise", scene, "-o", want, "--method", "sor", "--passes", "2", "-q")
     flag = tmp_path / "kill-one-worker"
     flag.write_text("the first shard step to claim this kills its worker\n")
-    r = dask("--shard-points", 1500, "denoise", scene, "-o", got, "--method", "sor",
+    r = dask(*size, "denoise", scene, "-o", got, "--method", "sor", "--passes", "2",
              env=_env(POINTSIEVE_DASK_KILL_FLAG=str(flag)))
     assert r.returncode == 0, r.stderr
     assert not flag.exists() and Path(str(flag) + ".claimed").exists(), "no worker was killed"
