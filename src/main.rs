@@ -1,4 +1,6 @@
-//! The `pointsieve` binary: parse, call the library, report, exit with a code.
+//! The `pointsieve` binary: parse, call the library, report, exit with a code. The
+//! Python module compiles this file too (`pointsieve._native.run`), so that a Dask worker
+//! runs the steps of a sharded run without a separate binary.
 
 mod cli;
 mod synth;
@@ -60,6 +62,13 @@ impl pointsieve::Progress for Bars {
 }
 
 fn main() -> ExitCode {
+    ExitCode::from(main_with(std::env::args_os().collect()))
+}
+
+/// The binary on `argv` (the program name first): its exit code. Installs the panic
+/// hook and the Ctrl-C/SIGTERM handler, so it is for a process of its own (the binary,
+/// or `python -m pointsieve.cli`).
+pub fn main_with(argv: Vec<std::ffi::OsString>) -> u8 {
     // The LAZ decoder panics on some corrupt data; those panics are caught and reported
     // as "corrupt LAZ data" errors, so their default message would only add noise.
     let default_hook = std::panic::take_hook();
@@ -85,19 +94,19 @@ fn main() -> ExitCode {
             cancel.request();
         });
     }
-    let cli = match Cli::try_parse() {
+    let cli = match Cli::try_parse_from(&argv) {
         Ok(c) => c,
         Err(e) => {
             let code = if e.use_stderr() { 2 } else { 0 };
             let _ = e.print();
-            return ExitCode::from(code);
+            return code;
         }
     };
-    match run(cli, cancel, temps) {
-        Ok(()) => ExitCode::SUCCESS,
+    match run(cli, &argv, cancel, temps) {
+        Ok(()) => 0,
         Err(e) => {
             eprintln!("pointsieve: error: {e}");
-            ExitCode::from(exit_code(&e))
+            exit_code(&e)
         }
     }
 }
@@ -222,6 +231,7 @@ fn synth(a: cli::SynthArgs) -> Result<(), pointsieve::Error> {
 
 fn run(
     cli: Cli,
+    argv: &[std::ffi::OsString],
     cancel: pointsieve::Cancel,
     temps: pointsieve::io::Temps,
 ) -> Result<(), pointsieve::Error> {
@@ -232,10 +242,18 @@ fn run(
             // Recorded as given (after `plan`), re-parsed by every step; `--resume` is
             // how this plan is made, not part of the run.
             let resume = a.resume;
-            let args: Vec<String> = std::env::args()
-                .skip(2)
-                .filter(|x| !(resume && x == "--resume"))
-                .collect();
+            let mut args = Vec::new();
+            for x in argv.iter().skip(2) {
+                let x = x.to_str().ok_or_else(|| {
+                    pointsieve::Error::Config(format!(
+                        "{}: a sharded run records its arguments as text (UTF-8)",
+                        x.to_string_lossy()
+                    ))
+                })?;
+                if !(resume && x == "--resume") {
+                    args.push(x.to_string());
+                }
+            }
             let shared = a.shared.clone();
             let size = match (a.shard_points, a.shards) {
                 (_, Some(n)) => pointsieve::shard::ShardSize::Count(n),

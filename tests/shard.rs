@@ -819,3 +819,34 @@ fn following_step_alone_times_out() {
     assert_eq!(o.status.code(), Some(2), "{e}");
     assert!(e.contains("--shards 0"), "{e}");
 }
+
+/// Regression: `plan` with an argument that is not UTF-8 (a file name of Latin-1 bytes)
+/// panicked (exit 101) while recording its arguments. The plan records them as text:
+/// refused with exit 2 and a message, before anything is written.
+#[cfg(unix)]
+#[test]
+fn plan_refuses_arguments_that_are_not_text() {
+    use std::os::unix::ffi::OsStrExt;
+    let t = TempDir::new("shard-latin1");
+    let shared = t.join("shared");
+    std::fs::create_dir_all(&shared).unwrap();
+    let input = t.0.join(std::ffi::OsStr::from_bytes(b"sc\xe8ne.las"));
+    let o = bin()
+        .arg("plan")
+        .arg(&input)
+        .args([
+            "-o",
+            s(&t.join("o.las")),
+            "--method",
+            "sor",
+            "--shared",
+            s(&shared),
+        ])
+        .output()
+        .expect("run pointsieve");
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{e}");
+    assert!(e.contains("records its arguments as text"), "{e}");
+    assert!(std::fs::read_dir(&shared).unwrap().next().is_none());
+    assert!(!t.join("o.las").exists());
+}

@@ -17,9 +17,12 @@ merged yet exits with status 3 ("needs merge: pass P key K"): once every shard o
 pass has written its partial, the driver runs `merge --key K` and runs those steps again
 (a replay).
 
-The binary is found through POINTSIEVE_BIN, else on PATH (on the client for `plan`, on
-each worker for its steps). Inputs, outputs and the shared folder must be at the same
-paths on every worker. This module does not import the compiled `pointsieve` module.
+The command is found on each machine (the client for `plan`, each worker for its steps):
+POINTSIEVE_BIN, else `pointsieve` on PATH, else the package's own command line, `python
+-m pointsieve.cli` (the binary's code compiled into the native module): a worker with
+only the package installed runs the steps. Inputs, outputs and the shared folder must be
+at the same paths on every worker. This module itself does not import the native module
+(the steps run in child processes).
 """
 
 import argparse
@@ -46,11 +49,33 @@ class StepFailed(Exception):
     """A step failed in a way that may pass on a retry (I/O, a lost file)."""
 
 
+def _module_command():
+    """`python -m pointsieve.cli` with this machine's Python, when the package beside this
+    driver has its native module (which carries the binary's code); else None."""
+    import importlib.util
+
+    try:
+        found = importlib.util.find_spec("pointsieve._native") is not None
+    except (ImportError, ValueError):
+        found = False
+    return [sys.executable, "-m", "pointsieve.cli"] if found else None
+
+
 def _binary(fallback=None):
-    b = os.environ.get("POINTSIEVE_BIN") or shutil.which("pointsieve") or fallback
-    if not b:
-        raise StepFailed("pointsieve binary not found: put it on PATH or set POINTSIEVE_BIN")
-    return b
+    """The pointsieve command on this machine, as an argv prefix: POINTSIEVE_BIN, else
+    `pointsieve` on PATH, else the client's binary `fallback` when this machine has it,
+    else the package's own command line (`_module_command`)."""
+    b = os.environ.get("POINTSIEVE_BIN") or shutil.which("pointsieve")
+    if b:
+        return [b]
+    if fallback and len(fallback) == 1 and os.path.isfile(fallback[0]):
+        return list(fallback)
+    cmd = _module_command()
+    if cmd is None:
+        raise StepFailed("pointsieve command not found: install the package with its native "
+                         "module (pip install ./python), put the binary on PATH or set "
+                         "POINTSIEVE_BIN")
+    return cmd
 
 
 def _maybe_kill_self(argv):
@@ -86,13 +111,13 @@ def run_step(fallback_bin, argv):
     b = _binary(fallback_bin)
     pre = _die_with_parent if sys.platform.startswith("linux") else None
     if _maybe_kill_self(argv):
-        child = subprocess.Popen([b, *argv], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        child = subprocess.Popen([*b, *argv], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                                  preexec_fn=pre)
         time.sleep(0.05)
         # The worker dies in the middle of its step (the child may finish or not).
         os.kill(os.getpid(), signal.SIGKILL)
         child.wait()
-    p = subprocess.Popen([b, *argv], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    p = subprocess.Popen([*b, *argv], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                          preexec_fn=pre)
     out, err = p.communicate()
     err = err.strip()
@@ -326,7 +351,7 @@ def drive(opts, progress):
         # With --resume, `plan --resume` keeps the folder's plan only if it is this
         # command's (the same arguments, inputs and outputs; inputs unchanged), and
         # refuses any other: an old plan is never replayed for a new command.
-        cmd = [binary, "plan", *args, "--shared", shared]
+        cmd = [*binary, "plan", *args, "--shared", shared]
         if opts.shard_points:
             cmd += ["--shard-points", str(opts.shard_points)]
         else:

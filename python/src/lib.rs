@@ -5,8 +5,8 @@
 
 use numpy::{PyArray1, PyReadonlyArray1, PyReadonlyArray2, PyUntypedArrayMethods};
 use pointsieve::config::{self, Config, MethodName, MethodOptions, Mode, ShiftKind, Smoother};
-use pointsieve::options;
 use pointsieve::memory::{PointsRun, denoise_points};
+use pointsieve::options;
 use pointsieve::{Cancel, Error, RunContext};
 use pyo3::create_exception;
 use pyo3::exceptions::{PyTypeError, PyValueError};
@@ -14,6 +14,13 @@ use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyString};
 use std::path::PathBuf;
 use std::time::Duration;
+
+/// The `pointsieve` binary's own code (its commands and clap options), compiled into
+/// the module so that `python -m pointsieve.cli ARGS` is the binary: a Dask worker needs
+/// only the package. Its `main` is unused here.
+#[allow(dead_code)]
+#[path = "../../src/main.rs"]
+mod app;
 
 create_exception!(
     _native,
@@ -527,7 +534,10 @@ impl pointsieve::Progress for StepLog {
     fn inc(&self, _: u64) {}
     fn finish(&self) {}
     fn log(&self, line: &str) {
-        eprintln!("pointsieve: [{:9.1} s] {line}", self.0.elapsed().as_secs_f64());
+        eprintln!(
+            "pointsieve: [{:9.1} s] {line}",
+            self.0.elapsed().as_secs_f64()
+        );
     }
 }
 
@@ -541,11 +551,34 @@ mod tests {
             keywords("a.las and b.las differ: or --allow-mixed-crs to merge anyway"),
             "a.las and b.las differ: or allow_mixed_crs=True to merge anyway"
         );
-        assert_eq!(keywords("--k: must be in 1..=1000, got 0"), "k: must be in 1..=1000, got 0");
-        assert_eq!(keywords("--lambda applies to --method shift"), "lambda_ applies to method shift");
-        assert_eq!(keywords("invalid value 'x' for '--class <CLASS>'"), "invalid value 'x' for 'class_ <CLASS>'");
+        assert_eq!(
+            keywords("--k: must be in 1..=1000, got 0"),
+            "k: must be in 1..=1000, got 0"
+        );
+        assert_eq!(
+            keywords("--lambda applies to --method shift"),
+            "lambda_ applies to method shift"
+        );
+        assert_eq!(
+            keywords("invalid value 'x' for '--class <CLASS>'"),
+            "invalid value 'x' for 'class_ <CLASS>'"
+        );
         assert_eq!(keywords("a--b -- c"), "a--b -- c");
     }
+}
+
+/// Runs the `pointsieve` command line on `argv` (the program name first) in this
+/// process and returns its exit code, as the binary would exit. It installs the binary's
+/// Ctrl-C/SIGTERM handler, so it is for a process of its own (`python -m pointsieve.cli`).
+#[pyfunction]
+fn run(py: Python<'_>, argv: Vec<std::ffi::OsString>) -> u8 {
+    let code = py.detach(|| app::main_with(argv));
+    // A Rust program's stdout is flushed when its `main` returns; this library's is
+    // not (Python exits, not Rust's runtime), so a last line without a newline would
+    // be lost.
+    use std::io::Write;
+    let _ = std::io::stdout().flush();
+    code
 }
 
 /// The native part of the `pointsieve` package.
@@ -562,5 +595,6 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("KEYWORDS", keywords)?;
     m.add_function(wrap_pyfunction!(denoise, m)?)?;
     m.add_function(wrap_pyfunction!(denoise_files, m)?)?;
+    m.add_function(wrap_pyfunction!(run, m)?)?;
     Ok(())
 }

@@ -13,6 +13,7 @@ Run: python -m pytest python/tests/test_dask.py
 """
 
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -133,6 +134,32 @@ def test_worker_killed_mid_pass_gives_the_same_bytes(tmp_path, scene, size):
              env=_env(POINTSIEVE_DASK_KILL_FLAG=str(flag)))
     assert r.returncode == 0, r.stderr
     assert not flag.exists() and Path(str(flag) + ".claimed").exists(), "no worker was killed"
+    assert got.read_bytes() == want.read_bytes()
+
+
+def _package_only_env():
+    """The environment of a machine with only the package installed: no POINTSIEVE_BIN,
+    and no `pointsieve` binary on PATH (the folders that hold one are left out; this
+    Python's folder, which has the `pointsieve-dask` script, is put first)."""
+    env = {k: v for k, v in os.environ.items() if k != "POINTSIEVE_BIN"}
+    keep = [d for d in env.get("PATH", "").split(os.pathsep)
+            if d and shutil.which("pointsieve", path=d) is None]
+    env["PATH"] = os.pathsep.join([str(Path(sys.executable).parent), *keep])
+    assert shutil.which("pointsieve", path=env["PATH"]) is None, env["PATH"]
+    return env
+
+
+@pytest.mark.parametrize("size", [[], ["--shard-points", 5000]], ids=["following", "rounds"])
+def test_workers_need_only_the_package(tmp_path, scene, size):
+    """Without a binary anywhere (no POINTSIEVE_BIN, none on PATH) the driver and its
+    workers run every step through the package's own command line (`python -m
+    pointsieve.cli`), the exit-3 rounds included: the bytes of `denoise`."""
+    want, got = tmp_path / "want.las", tmp_path / "got.las"
+    ps("denoise", scene, "-o", want, *SOR, "--mode", "score", "-q")
+    r = dask(*size, "denoise", scene, "-o", got, *SOR, "--mode", "score",
+             env=_package_only_env())
+    assert r.returncode == 0, r.stderr
+    assert ('"replays": 0' in r.stderr) == (size == []), r.stderr
     assert got.read_bytes() == want.read_bytes()
 
 

@@ -494,3 +494,32 @@ def test_keywords_are_the_option_table_and_the_clis_flags(tmp_path):
         _native.denoise_files([missing], out, scratch=None)
     with pytest.raises(TypeError, match="unexpected keyword argument 'mode'"):
         _native.denoise(xyz, None, mode=None)
+
+
+def module_cli(*args):
+    """`python -m pointsieve.cli ARGS`: the binary's code as the module carries it."""
+    import sys
+
+    return subprocess.run([sys.executable, "-m", "pointsieve.cli", *map(str, args)],
+                          capture_output=True, text=True)
+
+
+def test_module_command_line_is_the_binary(scene, tmp_path):
+    """`python -m pointsieve.cli` (what a Dask worker with only the package runs) writes
+    the binary's bytes, prints its output, exits with its codes and its messages."""
+    a, b = tmp_path / "a.las", tmp_path / "b.las"
+    flags = ["--method", "sor", "--mode", "classify", "-q"]
+    cli("denoise", scene, "-o", a, *flags)
+    r = module_cli("denoise", scene, "-o", b, *flags)
+    assert r.returncode == 0, r.stderr
+    assert b.read_bytes() == a.read_bytes()
+    for args in (["--version"], ["info", scene]):
+        r, want = module_cli(*args), cli(*args)
+        assert (r.returncode, r.stdout) == (0, want.stdout), r.stderr
+    # Bad input and bad usage: exit 2, the binary's message, nothing written.
+    missing, out = tmp_path / "missing.las", tmp_path / "c.las"
+    for args in (["denoise", missing, "-o", out], ["denoise", scene, "-o", out, "--k", "zero"]):
+        r, want = module_cli(*args), cli(*args, ok=False)
+        assert (r.returncode, r.stderr) == (2, want.stderr), r.stderr
+        assert not out.exists()
+    assert str(missing) in module_cli("denoise", missing, "-o", out).stderr
