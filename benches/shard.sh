@@ -6,6 +6,9 @@
 # run (plan, shard steps, merges, write; each through /usr/bin/time) and the driver's
 # figures (steps, replays, points loaded against core points, bytes in the shared folder).
 #   benches/shard.sh [N=2000000] [WORKERS="1 2"] [method args...]
+# SHARD_COUNTS="20 200": also, for each N, `plan --shards N`, then the N steps of `shard
+# --follow` started at once without Dask (as a Slurm array runs them), then `write`: the
+# CPU of each part, the merges the steps made (the serial part) and the bytes.
 # Environment: POINTSIEVE_BIN (binary), SHARD_DRIVER (folder holding the Python package
 # pointsieve/, default this checkout's python/), SHARD_NATIVE (its _native module, default
 # the one the Python imports), SHARD_POINTS, SHARD_BENCH_DIR (reused:
@@ -47,4 +50,24 @@ for w in $workers; do
   cmp -s got.las ref.las && same=same || same=DIFFERENT
   parts=$(awk '$1 ~ /^[0-9.]+$/ {c[$4]+=$1+$2; k[$4]++} END {for (x in c) printf "%s %d %.2f; ", x, k[x], c[x]}' cpu-$w.log)
   echo "$tag dask local:$w: wall $(echo "$t1 - $t0" | bc) s, cpu $(cpu cpu-$w.log) s [$parts] bytes $same; $(cat stats-$w.json)"
+done
+for ns in ${SHARD_COUNTS:-}; do
+  rm -rf sh-$ns steps-$ns got-$ns.las cpu-n$ns.log; mkdir -p sh-$ns steps-$ns
+  export PS_CPU_LOG=$d/cpu-n$ns.log
+  t0=$(date +%s.%N)
+  ./timed-bin plan scene-$n.las -o got-$ns.las "${margs[@]}" --threads 1 --shared sh-$ns --shards "$ns" -q
+  for ((i = 0; i < ns; i++)); do
+    ./timed-bin shard sh-$ns --shard $i --pass 1 --follow >steps-$ns/$i.json &
+  done
+  wait
+  ./timed-bin write sh-$ns >/dev/null
+  t1=$(date +%s.%N)
+  unset PS_CPU_LOG
+  cmp -s got-$ns.las ref.las && same=same || same=DIFFERENT
+  parts=$(awk '$1 ~ /^[0-9.]+$/ {c[$4]+=$1+$2; k[$4]++} END {for (x in c) printf "%s %d %.2f; ", x, k[x], c[x]}' cpu-n$ns.log)
+  steps=$(cat steps-$ns/*.json | "$py" -c 'import json, sys
+v = [json.loads(l) for l in sys.stdin if l.strip()]
+s = lambda k: sum(x[k] for x in v)
+print("merged %.2f s, waited %.1f s, loaded/core %.3f, attempts %d, passes %d" % (s("merged"), s("waited"), s("loaded") / max(s("core"), 1), s("attempts"), max(x["passes"] for x in v)))')
+  echo "$tag follow --shards $ns: wall $(echo "$t1 - $t0" | bc) s, cpu $(cpu cpu-n$ns.log) s [$parts] bytes $same; $steps"
 done

@@ -302,7 +302,7 @@ fn run(
                 pointsieve::shard::step(&cfg, &a.shared, &plan, a.shard, a.pass, follow, &cx)
             })?;
             println!(
-                "{{\"shard\": {}, \"pass\": {}, \"passes\": {}, \"core\": {}, \"loaded\": {}, \"read\": {}, \"attempts\": {}, \"halo\": {}, \"removed\": {}, \"reductions\": {}, \"waited\": {:.3}, \"seconds\": {:.3}}}",
+                "{{\"shard\": {}, \"pass\": {}, \"passes\": {}, \"core\": {}, \"loaded\": {}, \"read\": {}, \"attempts\": {}, \"halo\": {}, \"removed\": {}, \"reductions\": {}, \"waited\": {:.3}, \"merged\": {:.3}, \"merges\": {}, \"seconds\": {:.3}}}",
                 a.shard,
                 a.pass,
                 s.passes,
@@ -314,6 +314,8 @@ fn run(
                 s.removed,
                 s.reductions,
                 s.waited,
+                s.merged,
+                s.merges,
                 s.seconds
             );
             Ok(())

@@ -1187,8 +1187,13 @@ pub struct StepSummary {
     pub reductions: usize,
     /// Passes run (more than one only with `--follow`).
     pub passes: usize,
-    /// Seconds spent waiting for the other shards (`--follow`).
+    /// Seconds spent waiting for the other shards (`--follow`), merges included.
     pub waited: f64,
+    /// Seconds of the merges this step made (`--follow`: the last shard to arrive
+    /// merges), the serial part of a following run.
+    pub merged: f64,
+    /// Merges this step made (`--follow`).
+    pub merges: usize,
     /// Seconds.
     pub seconds: f64,
 }
@@ -1252,6 +1257,8 @@ pub fn step(
         pass += 1;
     }
     sum.waited = waits.seconds;
+    sum.merged = waits.merged;
+    sum.merges = waits.merges;
     sum.seconds = t0.elapsed().as_secs_f64();
     Ok(sum)
 }

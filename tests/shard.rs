@@ -709,6 +709,24 @@ fn plan_into(args: &[&str], shared: &Path, n: usize) -> Output {
     .concat())
 }
 
+/// The merges a run made: every pass's `end.json` and merged reductions, but the alive
+/// counts (the end of the pass before writes those).
+fn merged_files(shared: &Path) -> usize {
+    let mut n = 0;
+    for pass in std::fs::read_dir(shared).unwrap() {
+        let pass = pass.unwrap().path();
+        if !pass.is_dir() {
+            continue;
+        }
+        for f in std::fs::read_dir(&pass).unwrap() {
+            let name = f.unwrap().file_name().to_string_lossy().into_owned();
+            let reduction = name.starts_with("reduce-") && name.ends_with(".bin");
+            n += usize::from(name == "end.json" || (reduction && name != "reduce-alive.bin"));
+        }
+    }
+    n
+}
+
 /// Runs `shard --follow` for each of `shards` (a shard may be listed twice: two copies
 /// of one step, as a retried task beside the step of a lost worker) at once; returns
 /// each step's output.
@@ -733,7 +751,8 @@ fn follow_all(shared: &Path, shards: &[usize]) -> Vec<Output> {
 /// `shard --follow`: every shard's step at once, each through every pass without a
 /// replay (the last shard to arrive merges), gives the bytes of `denoise` for SOR (two
 /// passes, scores), the paper's rule and the adaptive default; with a second copy of one
-/// step running beside it (same bytes, whichever copy merges).
+/// step running beside it (same bytes, whichever copy merges). Each merge is made by one
+/// step only.
 #[test]
 fn following_steps_equal_denoise() {
     let t = TempDir::new("shard-follow");
@@ -752,7 +771,7 @@ fn following_steps_equal_denoise() {
         let n = *shards.iter().max().unwrap() + 1;
         plan_into(&[&[s(&scene), "-o", s(&got)], extra].concat(), &shared, n);
         let outs = follow_all(&shared, &shards);
-        let mut passes = 0.0;
+        let (mut passes, mut merges) = (0.0, 0.0);
         for (i, o) in shards.iter().zip(&outs) {
             assert!(
                 o.status.success(),
@@ -761,8 +780,12 @@ fn following_steps_equal_denoise() {
             );
             assert!(field(o, "loaded") > field(o, "core"), "{name}: no halo");
             passes = field(o, "passes");
+            merges += field(o, "merges");
         }
         assert!(passes >= 2.0, "{name}: one pass only");
+        // Each reduction and each pass's end merged by one step only (the lock file).
+        let made = merged_files(&shared);
+        assert_eq!(merges, made as f64, "{name}: merges made twice or lost");
         ok(&["write", s(&shared)]);
         assert!(
             std::fs::read(&got).unwrap() == std::fs::read(&want).unwrap(),

@@ -415,6 +415,8 @@ def _tally(stats, val):
     stats["loaded"] += val.get("loaded", 0)
     stats["core"] += val.get("core", 0)
     stats["widened"] += val.get("attempts", 1) > val.get("passes", 1)
+    # Following steps make the merges themselves (the last shard to arrive).
+    stats["merge_seconds"] += val.get("merged", 0.0)
 
 
 def _follow(client, binary, shared, nshards, opts, progress, stats):

@@ -2,9 +2,11 @@
 //! stopping with exit 3 (and recomputing its pass from the start once `merge` ran), it
 //! waits in the shared folder for the merged file, keeping its engine and its loaded
 //! points. No coordinator is needed: a step that finds every shard's partial (or every
-//! shard's result, at the end of a pass) makes the merge itself. Two steps that do so at
-//! once write the same bytes (merges are exact and files are renamed into place), so the
-//! race is harmless, and a step that lost its worker and runs again changes nothing.
+//! shard's result, at the end of a pass) makes the merge itself; a lock file lets one
+//! step make each merge while the others wait (see [`merge_once`]), so the merges cost
+//! the same whatever the shard count. Were two steps to merge at once they would write
+//! the same bytes (merges are exact and files are renamed into place), and a step that
+//! lost its worker and runs again changes nothing.
 
 use super::{PassEndFile, ShardPlan, merge, pass_dir, read_bin, read_end};
 use crate::config::Config;
@@ -27,8 +29,12 @@ pub struct Follow {
 /// The waits of one step.
 pub(super) struct Waits {
     follow: Option<Follow>,
-    /// Seconds waited in all.
+    /// Seconds waited in all (the merges this step made included).
     pub(super) seconds: f64,
+    /// Seconds of the merges this step made (the serial part of a following run).
+    pub(super) merged: f64,
+    /// Merges this step made.
+    pub(super) merges: usize,
 }
 
 /// The run a wait belongs to.
@@ -39,6 +45,8 @@ impl Waits {
         Waits {
             follow,
             seconds: 0.0,
+            merged: 0.0,
+            merges: 0,
         }
     }
 
@@ -60,16 +68,26 @@ impl Waits {
         let merged = dir.join(format!("reduce-{key}.bin"));
         let parts = dir.join(format!("reduce-{key}"));
         let what = format!("reduction {key} of pass {pass}");
-        self.until(shared, cancel, &what, || {
+        let mut made = Vec::with_capacity(1);
+        let v = self.until(shared, cancel, &what, || {
             if let Some(b) = read_bin(&merged, plan, pass, usize::MAX)? {
                 return Ok(Some(b));
             }
             if all_there(&parts, plan.shards.len()) {
-                merge(cfg, shared, plan, pass, key, temps)?;
+                let t = Instant::now();
+                let done = || Ok(read_bin(&merged, plan, pass, usize::MAX)?.is_some());
+                let make = || merge(cfg, shared, plan, pass, key, temps);
+                match merge_once(&dir, key, done, make)? {
+                    Merge::Busy => return Ok(None),
+                    Merge::Found => {}
+                    Merge::Made => made.push(t.elapsed().as_secs_f64()),
+                }
                 return read_bin(&merged, plan, pass, usize::MAX);
             }
             Ok(None)
-        })
+        })?;
+        self.count(&made);
+        Ok(v)
     }
 
     /// How pass `pass` ended, once every shard's result is there.
@@ -83,16 +101,32 @@ impl Waits {
     ) -> Result<PassEndFile> {
         let dir = pass_dir(shared, pass);
         let what = format!("the end of pass {pass}");
-        self.until(shared, &cx.cancel, &what, || {
+        let mut made = Vec::with_capacity(1);
+        let v = self.until(shared, &cx.cancel, &what, || {
             if let Some(e) = read_end(shared, plan, pass)? {
                 return Ok(Some(e));
             }
             if all_there(&dir, plan.shards.len()) {
-                merge(cfg, shared, plan, pass, "end", &cx.temps)?;
+                let t = Instant::now();
+                let done = || Ok(read_end(shared, plan, pass)?.is_some());
+                let end = || merge(cfg, shared, plan, pass, "end", &cx.temps);
+                match merge_once(&dir, "end", done, end)? {
+                    Merge::Busy => return Ok(None),
+                    Merge::Found => {}
+                    Merge::Made => made.push(t.elapsed().as_secs_f64()),
+                }
                 return read_end(shared, plan, pass);
             }
             Ok(None)
-        })
+        })?;
+        self.count(&made);
+        Ok(v)
+    }
+
+    /// Counts the merges of one wait (their seconds).
+    fn count(&mut self, made: &[f64]) {
+        self.merges += made.len();
+        self.merged += made.iter().sum::<f64>();
     }
 
     /// Polls `found` until it gives a value: every millisecond at first, then less
@@ -131,6 +165,51 @@ impl Waits {
             delay = (delay * 2).min(Duration::from_millis(20));
         }
     }
+}
+
+/// What [`merge_once`] did.
+#[derive(Debug, PartialEq)]
+enum Merge {
+    /// Another step holds the merge's lock: go on waiting.
+    Busy,
+    /// The merged file was there once the lock was held (its holder made it).
+    Found,
+    /// This step made the merge.
+    Made,
+}
+
+/// Makes merge `key` of the pass folder `dir` unless another step is making it: the
+/// step that holds the merge's lock file merges, the others go on waiting, so that N
+/// steps finding every partial at once do not all make the same merge (its cost would
+/// grow with the shard count). The lock is the system's advisory lock, released when
+/// its holder dies: a step that lost its worker mid-merge leaves the merge to the next
+/// step that polls. Where the folder's file system has no such locks, every step
+/// merges, as without the lock (same bytes: merges are exact, files renamed into place).
+fn merge_once<M>(
+    dir: &Path,
+    key: &str,
+    done: impl Fn() -> Result<bool>,
+    merge: impl FnOnce() -> Result<M>,
+) -> Result<Merge> {
+    let path = dir.join(format!(".merge-{key}.pointsieve-lock.tmp"));
+    let file = std::fs::OpenOptions::new()
+        .create(true)
+        .truncate(false)
+        .write(true)
+        .open(&path)
+        .map_err(|e| Error::io(&path, e))?;
+    match file.try_lock() {
+        Ok(()) => {}
+        Err(std::fs::TryLockError::WouldBlock) => return Ok(Merge::Busy),
+        // No advisory locks here: merge (a duplicate merge writes the same bytes).
+        Err(std::fs::TryLockError::Error(_)) => {}
+    }
+    // The lock's previous holder may have finished the merge since this step looked.
+    if done()? {
+        return Ok(Merge::Found);
+    }
+    merge()?;
+    Ok(Merge::Made)
 }
 
 /// True when `dir` holds `shard-I.bin` for every shard I.
