@@ -465,7 +465,7 @@ pub struct PassCx<'a> {
     reach: Option<&'a mut [f64]>,
 }
 
-impl PassCx<'_> {
+impl<'a> PassCx<'a> {
     /// The global value of reduction `key` of this pass from this process's partial
     /// (the identity in a one-machine run). In a shard, the owned points' values must be
     /// exact first: an owned point whose k-th neighbour of this pass's sweeps lies beyond
@@ -564,6 +564,12 @@ impl PassCx<'_> {
     /// nothing of the passes before this one but the states).
     pub fn is_shard(&self) -> bool {
         self.shard.is_some()
+    }
+
+    /// In a shard, 1 for each slot the shard owns (its core points), 0 for its halo;
+    /// `None` outside a shard.
+    pub fn own_slots(&self) -> Option<&'a [u8]> {
+        self.shard.map(|v| v.own.as_slice())
     }
 
     /// The run's cancel token, for detector work outside the chunk sweeps (which check it

@@ -4,7 +4,7 @@
 use super::{Detector, Needs, Rule};
 use crate::engine::PassCx;
 use pointsieve_core::Result;
-use pointsieve_core::detect::sor_scores;
+use pointsieve_core::detect::{sor_scores, sor_scores_of};
 use pointsieve_core::params::SorParams;
 use pointsieve_core::stats::Moments;
 
@@ -41,7 +41,10 @@ impl Detector for Sor {
             cx.warn(too_few(cx.pass(), alive, k));
             return Ok(Rule::Stop);
         }
-        let m = sor_sweep(cx, k)?;
+        let m = match cx.own_slots() {
+            Some(own) => sor_sweep_own(cx, k, own)?,
+            None => sor_sweep(cx, k)?,
+        };
         let m = cx.reduce("sor-scores", m)?;
         let (mean, sd) = (m.mean(cx.fp()), m.std_dev(cx.fp()));
         cx.report.mean = mean;
@@ -72,6 +75,23 @@ pub(crate) fn sor_sweep(cx: &mut PassCx, k: usize) -> Result<Moments> {
         halo,
         |c, idx| sor_scores(c, idx, k),
         |store, state, gid, pos, reach| sor_exact(store, state, gid, pos, reach, k),
+    )
+}
+
+/// [`sor_sweep`] in a shard: the scores of the owned points only (`own` by slot). SOR
+/// judges and counts only those, and the halo's scores would not be certified anyway;
+/// computing them cost as much again as the core (a shard loads 1.5-3 times its core).
+/// The owned points' scores are the same values, bit for bit.
+fn sor_sweep_own(cx: &mut PassCx, k: usize, own: &[u8]) -> Result<Moments> {
+    let halo = cx.knn_halo(k);
+    cx.report.halo = halo;
+    cx.sweep_some(
+        halo,
+        Some(own),
+        None,
+        None,
+        |c, idx, select| sor_scores_of(c, idx, k, select),
+        |store, state, gid, pos, reach| (sor_exact(store, state, gid, pos, reach, k), reach),
     )
 }
 
