@@ -13,6 +13,7 @@ Run: python -m pytest python/tests/test_dask.py
 """
 
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -23,7 +24,8 @@ ROOT = Path(__file__).resolve().parents[2]
 BIN = os.environ.get("POINTSIEVE_BIN") or str(ROOT / "target" / "debug" / "pointsieve")
 
 
-DRIVER = Path(sys.executable).parent / "pointsieve-dask"
+# POINTSIEVE_DASK: another driver command (a checkout's, run against an installed module).
+DRIVER = os.environ.get("POINTSIEVE_DASK") or Path(sys.executable).parent / "pointsieve-dask"
 
 
 def _env(**extra):
@@ -90,6 +92,19 @@ def test_one_input_equals_denoise(tmp_path, scene, method):
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".pointsieve-dask-")]
 
 
+@pytest.mark.parametrize("method", [SOR, SHIFT, DEFAULT], ids=["sor", "shift-paper", "default"])
+def test_following_shards_equal_denoise(tmp_path, scene, method):
+    """Without --shard-points the plan has one shard per worker (3), each shard one task
+    through every pass (`shard --follow`): no replays, the same bytes."""
+    want, got = tmp_path / "want.las", tmp_path / "got.las"
+    ps("denoise", scene, "-o", want, *method, "-q")
+    r = dask("denoise", scene, "-o", got, *method)
+    assert r.returncode == 0, r.stderr
+    assert "in 3 shards" in r.stderr and "passes on 3 shards" in r.stderr, r.stderr
+    assert '"replays": 0' in r.stderr and '"merges": 0' in r.stderr, r.stderr
+    assert got.read_bytes() == want.read_bytes()
+
+
 @pytest.mark.parametrize("method", [SOR, SHIFT], ids=["sor", "shift-paper"])
 def test_four_tiles_equal_denoise(tmp_path, tiles, method):
     want, got = tmp_path / "want", tmp_path / "got"
@@ -109,15 +124,42 @@ def test_radius_is_refused_clearly(tmp_path, scene):
     assert not (tmp_path / "o.las").exists()
 
 
-def test_worker_killed_mid_pass_gives_the_same_bytes(tmp_path, scene):
+@pytest.mark.parametrize("size", [["--shard-points", 1500], []], ids=["rounds", "following"])
+def test_worker_killed_mid_pass_gives_the_same_bytes(tmp_path, scene, size):
     want, got = tmp_path / "want.las", tmp_path / "got.las"
-    ps("denoise", scene, "-o", want, "--method", "sor", "-q")
+    ps("denoise", scene, "-o", want, "--method", "sor", "--passes", "2", "-q")
     flag = tmp_path / "kill-one-worker"
     flag.write_text("the first shard step to claim this kills its worker\n")
-    r = dask("--shard-points", 1500, "denoise", scene, "-o", got, "--method", "sor",
+    r = dask(*size, "denoise", scene, "-o", got, "--method", "sor", "--passes", "2",
              env=_env(POINTSIEVE_DASK_KILL_FLAG=str(flag)))
     assert r.returncode == 0, r.stderr
     assert not flag.exists() and Path(str(flag) + ".claimed").exists(), "no worker was killed"
+    assert got.read_bytes() == want.read_bytes()
+
+
+def _package_only_env():
+    """The environment of a machine with only the package installed: no POINTSIEVE_BIN,
+    and no `pointsieve` binary on PATH (the folders that hold one are left out; this
+    Python's folder, which has the `pointsieve-dask` script, is put first)."""
+    env = {k: v for k, v in os.environ.items() if k != "POINTSIEVE_BIN"}
+    keep = [d for d in env.get("PATH", "").split(os.pathsep)
+            if d and shutil.which("pointsieve", path=d) is None]
+    env["PATH"] = os.pathsep.join([str(Path(sys.executable).parent), *keep])
+    assert shutil.which("pointsieve", path=env["PATH"]) is None, env["PATH"]
+    return env
+
+
+@pytest.mark.parametrize("size", [[], ["--shard-points", 5000]], ids=["following", "rounds"])
+def test_workers_need_only_the_package(tmp_path, scene, size):
+    """Without a binary anywhere (no POINTSIEVE_BIN, none on PATH) the driver and its
+    workers run every step through the package's own command line (`python -m
+    pointsieve.cli`), the exit-3 rounds included: the bytes of `denoise`."""
+    want, got = tmp_path / "want.las", tmp_path / "got.las"
+    ps("denoise", scene, "-o", want, *SOR, "--mode", "score", "-q")
+    r = dask(*size, "denoise", scene, "-o", got, *SOR, "--mode", "score",
+             env=_package_only_env())
+    assert r.returncode == 0, r.stderr
+    assert ('"replays": 0' in r.stderr) == (size == []), r.stderr
     assert got.read_bytes() == want.read_bytes()
 
 
