@@ -872,6 +872,7 @@ fn plan_refuses_arguments_that_are_not_text() {
     assert!(e.contains("records its arguments as text"), "{e}");
     assert!(std::fs::read_dir(&shared).unwrap().next().is_none());
     assert!(!t.join("o.las").exists());
+}
 
 /// laspy's test files (tests/data/peers: LAS 1.1–1.4, point formats 0–7, EVLRs, extra
 /// bytes, COPC, a file of 4 points) give the same bytes sharded as with `denoise`: SOR in
