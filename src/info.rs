@@ -4,6 +4,7 @@ use pointsieve_core::{Error, Result};
 use pointsieve_engine::detect::{Needs, max_loaded_points};
 use pointsieve_io::Source;
 use pointsieve_io::crs::describe as crs;
+use pointsieve_io::e57::E57Input;
 use pointsieve_io::extra_bytes;
 use pointsieve_io::las::LasInput;
 use pointsieve_io::ply::PlyInput;
@@ -95,6 +96,72 @@ fn describe_ply(src: &Source, p: &PlyInput, memory: u64, k: usize) -> Result<Str
     Ok(s)
 }
 
+/// `info` of an E57: its scans (name, points, invalid records, pose, grid, fields) and
+/// the bounds of its points in world coordinates.
+fn describe_e57(src: &Source, e: &E57Input, memory: u64, k: usize) -> Result<String> {
+    let mut s = String::new();
+    let _ = writeln!(s, "{}", src.path().display());
+    let _ = writeln!(s, "  E57, {} scan(s)", e.scans.len());
+    let _ = writeln!(s, "  points: {} (valid, every scan)", e.count);
+    for (i, c) in e.scans.iter().enumerate() {
+        let q = c.rotation;
+        let t = c.translation;
+        let _ = writeln!(
+            s,
+            "  scan {i}: {:?}: {} points of {} records ({} invalid), {}",
+            c.name,
+            c.points(),
+            c.records,
+            c.invalid,
+            if c.spherical {
+                "spherical"
+            } else {
+                "cartesian"
+            }
+        );
+        let _ = writeln!(
+            s,
+            "    pose: rotation (w, x, y, z) [{}, {}, {}, {}], translation [{}, {}, {}]",
+            q[0], q[1], q[2], q[3], t[0], t[1], t[2]
+        );
+        match c.grid {
+            Some((r, k)) => {
+                let _ = writeln!(s, "    grid: {r} rows x {k} columns");
+            }
+            None => {
+                let _ = writeln!(s, "    grid: none");
+            }
+        }
+        let _ = writeln!(s, "    fields: {}", c.fields.join(", "));
+    }
+    let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
+    src.for_each_block(|_, b| {
+        for r in b.chunks_exact(src.record_len()) {
+            let q = src.xyz(r);
+            for a in 0..3 {
+                lo[a] = lo[a].min(q[a]);
+                hi[a] = hi[a].max(q[a]);
+            }
+        }
+        Ok(())
+    })?;
+    if e.count == 0 {
+        lo = [0.0; 3];
+        hi = [0.0; 3];
+    }
+    let _ = writeln!(s, "  bounds min {lo:?} max {hi:?} (world, poses applied)");
+    match &e.coordinate_metadata {
+        Some(m) => {
+            let _ = writeln!(s, "  coordinate metadata: {m} (not carried to outputs)");
+        }
+        None => {
+            let _ = writeln!(s, "  CRS: none");
+        }
+    }
+    cost_line(&mut s, e.count, memory, k);
+    Ok(s)
+}
+
 /// A point as `[x, y, z]` with each coordinate to the decimals of its axis's scale factor,
 /// so that header bounds print as the file stores them, not as the nearest
 /// f64's shortest expansion (`848935.2000000001`).
@@ -131,6 +198,7 @@ pub fn describe(path: &Path, memory: u64, k: usize) -> Result<String> {
     let f = match &src {
         Source::Las(l) => l,
         Source::Ply(p, _, _) => return describe_ply(&src, p, memory, k),
+        Source::E57(e) => return describe_e57(&src, e, memory, k),
     };
     let h = &f.header;
     let mut s = String::new();
@@ -257,7 +325,7 @@ fn describe_vpc(path: &Path, memory: u64, k: usize) -> Result<String> {
                             hi[a] = hi[a].max(l.header.bounds.1[a]);
                         }
                     }
-                    Source::Ply(..) => ply = true,
+                    Source::Ply(..) | Source::E57(_) => ply = true,
                 }
                 opened.push(src);
             }
@@ -287,7 +355,11 @@ fn describe_vpc(path: &Path, memory: u64, k: usize) -> Result<String> {
         let _ = writeln!(
             s,
             "  bounds min {lo:?} max {hi:?} (LAS headers{})",
-            if ply { "; PLY tiles not included" } else { "" }
+            if ply {
+                "; PLY and E57 tiles not included"
+            } else {
+                ""
+            }
         );
     }
     let crs_line = match crate::pipeline::check_crs(&opened) {
@@ -295,7 +367,7 @@ fn describe_vpc(path: &Path, memory: u64, k: usize) -> Result<String> {
             .iter()
             .find_map(|o| match o {
                 Source::Las(l) => crs(l),
-                Source::Ply(..) => None,
+                Source::Ply(..) | Source::E57(_) => None,
             })
             .unwrap_or_else(|| "none".into()),
         Err(e) => format!("mixed: {e}"),

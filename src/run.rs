@@ -195,12 +195,12 @@ pub(crate) fn open_inputs(
         output::check_output(i, out, cfg.output.mode, config::setting_flag)?;
     }
     let converted = |(i, out): (&Source, &PathBuf)| {
-        matches!(i, Source::Ply(..))
+        matches!(i, Source::Ply(..) | Source::E57(_))
             && matches!(Kind::of(out), Some(Kind::Las | Kind::Laz | Kind::Copc))
     };
     if cfg.output.las_scale.is_some() && !inputs.iter().zip(&plan.outputs).any(converted) {
         return Err(Error::Config(
-            "--las-scale applies to PLY inputs written as LAS, LAZ or COPC; LAS and LAZ \
+            "--las-scale applies to PLY and E57 inputs written as LAS, LAZ or COPC; LAS and LAZ \
              inputs keep their own scale (their records are copied as they are)"
                 .into(),
         ));
@@ -209,7 +209,7 @@ pub(crate) fn open_inputs(
         for (i, out) in inputs.iter().zip(&plan.outputs) {
             let fmt = match i {
                 Source::Las(l) => l.header.format.0,
-                Source::Ply(..) => 0,
+                Source::Ply(..) | Source::E57(_) => 0,
             };
             // COPC converts to formats 6-8, which hold every class.
             let to_las = matches!(Kind::of(out), Some(Kind::Las | Kind::Laz));

@@ -6,6 +6,7 @@
 //! - [`copc`]: COPC output (LAS 1.4 point formats 6–8, octree-ordered LAZ chunks).
 //! - [`crs`]: the coordinate reference system a LAS file declares, in words.
 //! - [`extra_bytes`]: LAS extra-bytes type codes and descriptors (the score fields).
+//! - [`e57`]: E57 reading (every scan, its pose applied, invalid points skipped).
 //! - [`ply`]: PLY (ascii, binary LE/BE) reading and writing, every vertex property kept.
 //! - [`source`]: one input of either kind, as the application sees it.
 //! - [`output`]: one output per input, in the format its extension names, per mode.
@@ -16,6 +17,7 @@
 
 pub mod copc;
 pub mod crs;
+pub mod e57;
 pub mod extra_bytes;
 pub mod las;
 pub mod mmap;

@@ -7,6 +7,8 @@
 //! COPC converts every record to point format 6–8 ([`copc::Convert`]) and reorders the
 //! records by octree node.
 
+mod e57;
+
 use crate::copc::{self, CopcWriter, Crs};
 use crate::extra_bytes::{self, SIEVE_PASS, SIEVE_SHIFT};
 use crate::las::{self, Format, Header, LasInput, LasWriter, Vlr};
@@ -259,6 +261,8 @@ pub fn write(
         (Source::Las(l), Kind::Ply) => las_to_ply(&job, l),
         (Source::Ply(..), Kind::Ply) => ply_to_ply(&job),
         (Source::Ply(..), Kind::Las | Kind::Laz | Kind::Copc) => ply_to_las(&job, kind),
+        (Source::E57(e), Kind::Las | Kind::Laz | Kind::Copc) => e57::e57_to_las(&job, e, kind),
+        (Source::E57(e), Kind::Ply) => e57::e57_to_ply(&job, e),
     }
 }
 

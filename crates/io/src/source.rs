@@ -1,7 +1,8 @@
-//! One input file, LAS/LAZ or PLY, behind one interface for the engine: records stream
+//! One input file, LAS/LAZ, PLY or E57, behind one interface for the engine: records stream
 //! in blocks; each record yields its absolute coordinates and, where the format has
 //! them, its class and withheld flag.
 
+use crate::e57::{self, E57Input};
 use crate::las::LasInput;
 use crate::ply::{PlyInput, ScalarType};
 use pointsieve_core::{Error, Result};
@@ -14,13 +15,15 @@ pub enum Source {
     Las(LasInput),
     /// PLY (records are normalised little-endian vertex records).
     Ply(PlyInput, PathBuf, Option<usize>),
+    /// E57: every scan's valid points in world coordinates ([`e57::Record`]s).
+    E57(E57Input),
 }
 
 impl Source {
     /// Opens a file, choosing the reader by its first bytes (not its name).
     pub fn open(path: &Path) -> Result<Source> {
         crate::las::check_regular(path)?;
-        let mut magic = [0u8; 4];
+        let mut magic = [0u8; 8];
         let n = std::fs::File::open(path)
             .and_then(|mut f| f.read(&mut magic))
             .map_err(|e| Error::bad(path, format!("cannot open: {e}")))?;
@@ -36,6 +39,10 @@ impl Source {
                 .map(|q| q.offset);
             return Ok(Source::Ply(p, path.to_path_buf(), class));
         }
+        if n == 8 && &magic == e57::MAGIC {
+            let e = E57Input::open(path).map_err(|m| Error::bad(path, m))?;
+            return Ok(Source::E57(e));
+        }
         Ok(Source::Las(LasInput::open(path)?))
     }
 
@@ -44,6 +51,7 @@ impl Source {
         match self {
             Source::Las(l) => &l.path,
             Source::Ply(_, p, _) => p,
+            Source::E57(e) => &e.path,
         }
     }
 
@@ -52,14 +60,16 @@ impl Source {
     pub fn warnings(&self) -> &[String] {
         match self {
             Source::Las(l) => &l.warnings,
-            Source::Ply(..) => &[],
+            Source::Ply(..) | Source::E57(_) => &[],
         }
     }
 
-    /// Notes on what the file's outputs change (LAS: a COPC index dropped).
+    /// Notes on what the file's outputs change (LAS: a COPC index dropped; E57: invalid
+    /// points skipped).
     pub fn notes(&self) -> &[String] {
         match self {
             Source::Las(l) => &l.notes,
+            Source::E57(e) => &e.notes,
             Source::Ply(..) => &[],
         }
     }
@@ -69,6 +79,7 @@ impl Source {
         match self {
             Source::Las(l) => l.header.count,
             Source::Ply(p, _, _) => p.vertex_count,
+            Source::E57(e) => e.count,
         }
     }
 
@@ -77,6 +88,7 @@ impl Source {
         match self {
             Source::Las(l) => l.header.record_len as usize,
             Source::Ply(p, _, _) => p.record_len,
+            Source::E57(_) => e57::RECORD_LEN,
         }
     }
 
@@ -102,6 +114,9 @@ impl Source {
                     _ => 1.0,
                 })
                 .fold(0.0, f64::max),
+            // World coordinates are computed in f64 (a pose applied), whatever the
+            // file's own coordinate type.
+            Source::E57(_) => pointsieve_core::floor::float_step(max_abs, 52),
         }
     }
 
@@ -122,24 +137,26 @@ impl Source {
                 [0, 1, 2].map(|a| v[a] as f64 * h.scale[a] + h.offset[a])
             }
             Source::Ply(p, _, _) => p.xyz(rec),
+            Source::E57(_) => e57::Record::xyz_of(rec),
         }
     }
 
-    /// Class of a record (PLY: its uchar classification property, or 0).
+    /// Class of a record (PLY: its uchar classification property, or 0; E57: 0).
     #[inline]
     pub fn class(&self, rec: &[u8]) -> u8 {
         match self {
             Source::Las(l) => l.header.format.class(rec),
             Source::Ply(_, _, c) => c.map(|o| rec[o]).unwrap_or(0),
+            Source::E57(_) => 0,
         }
     }
 
-    /// Withheld flag (never set for PLY).
+    /// Withheld flag (never set for PLY and E57).
     #[inline]
     pub fn withheld(&self, rec: &[u8]) -> bool {
         match self {
             Source::Las(l) => l.header.format.withheld(rec),
-            Source::Ply(..) => false,
+            Source::Ply(..) | Source::E57(_) => false,
         }
     }
 
@@ -154,6 +171,7 @@ impl Source {
                 l.header.format.0
             ),
             Source::Ply(p, _, _) => format!("PLY {}", p.format.ply_name()),
+            Source::E57(e) => format!("E57, {} scan(s)", e.scans.len()),
         }
     }
 
@@ -162,7 +180,7 @@ impl Source {
     pub fn mapped_records(&self) -> Option<&[u8]> {
         match self {
             Source::Las(l) => l.mapped_records(),
-            Source::Ply(..) => None,
+            Source::Ply(..) | Source::E57(_) => None,
         }
     }
 
@@ -184,6 +202,7 @@ impl Source {
                     (Ok(()), None) => Ok(()),
                 }
             }
+            Source::E57(e) => e.for_each_block(f, |m| Error::bad(&e.path, m)),
         }
     }
 }

@@ -1,0 +1,264 @@
+//! E57 inputs written as LAS/LAZ/COPC or PLY: world coordinates, intensity, colour and
+//! the scan's index (`point_source_id` in LAS, `scan_index` in PLY).
+
+use super::{
+    Job, Kind, LasOut, Mode, SCORE_BYTES, Setting, Written, each_written, find, mode_props,
+    output_count, quantise,
+};
+use crate::copc;
+use crate::e57::{E57Input, Record};
+use crate::extra_bytes::{self, SIEVE_PASS, SIEVE_SHIFT};
+use crate::las::{self, Format};
+use crate::ply::{OutElement, PlyFormat, ScalarType, layout, put};
+use pointsieve_core::{Error, Result};
+
+/// The LAS step and offset of the points an output writes: the step asked for, or the
+/// finest power of ten that keeps the extent within 2³⁰ steps (at least 1e-9); the
+/// offset, the minimum corner floored to a step.
+fn las_grid(job: &Job) -> Result<(f64, [f64; 3])> {
+    let Job {
+        src,
+        base,
+        out,
+        mode,
+        d,
+        cx,
+        ..
+    } = *job;
+    let mut lo = [f64::INFINITY; 3];
+    let mut hi = [f64::NEG_INFINITY; 3];
+    each_written(src, base, mode, d, cx, false, |g, _, rec| {
+        let q = d.xyz(g, src.xyz(rec));
+        for a in 0..3 {
+            lo[a] = lo[a].min(q[a]);
+            hi[a] = hi[a].max(q[a]);
+        }
+        Ok(())
+    })?;
+    if lo[0] > hi[0] {
+        lo = [0.0; 3];
+        hi = [0.0; 3];
+    }
+    let extent = (0..3).map(|a| hi[a] - lo[a]).fold(0.0f64, f64::max);
+    let scale = match cx.las_scale {
+        Some(s) if extent / s + 1.0 >= i32::MAX as f64 => {
+            return Err(Error::Config(format!(
+                "{}: {} {s:e} is too fine for {}: its extent of {extent:.6} needs more \
+                 than 2^31 steps (LAS coordinates are 32-bit integers)",
+                out.display(),
+                (cx.spell)(Setting::LasScale),
+                src.path().display()
+            )));
+        }
+        Some(s) => s,
+        None => {
+            let mut scale = 1e-9f64;
+            while extent / scale > (1u64 << 30) as f64 {
+                scale *= 10.0;
+            }
+            scale
+        }
+    };
+    Ok((scale, lo.map(|v| (v / scale).floor() * scale)))
+}
+
+/// E57 to LAS/LAZ (LAS 1.2, point format 2 with colour, else 0) or COPC.
+pub(super) fn e57_to_las(job: &Job, e: &E57Input, kind: Kind) -> Result<Written> {
+    let Job {
+        src,
+        base,
+        out,
+        mode,
+        class,
+        d,
+        cx,
+    } = *job;
+    if mode == Mode::Classify && class > 31 && kind != Kind::Copc {
+        return Err(Error::Config(format!(
+            "{} {class}: E57 converts to LAS point format 0/2, classes 0-31",
+            (cx.spell)(Setting::Class)
+        )));
+    }
+    let (scale, offset) = las_grid(job)?;
+    let has_rgb = e.scans.iter().any(|s| s.color);
+    let fmt = if has_rgb { 2 } else { 0 };
+    let mut h = las::new_header(fmt, [scale; 3], offset);
+    let mut vlrs = vec![];
+    if mode == Mode::Score {
+        h.record_len += SCORE_BYTES as u16;
+        h.raw[105..107].copy_from_slice(&h.record_len.to_le_bytes());
+        let payload: Vec<u8> = extra_bytes::score_descriptors().concat();
+        vlrs.push(las::make_vlr(
+            "LASF_Spec",
+            4,
+            "Extra Bytes Record",
+            &payload,
+        ));
+    }
+    let lf = Format(fmt);
+    let conv = (kind == Kind::Copc).then(|| copc::Convert::new(lf, h.record_len));
+    let (fo, rl_w) = conv.map_or((lf, h.record_len as usize), |c| (c.to(), c.out_len()));
+    let mut w = LasOut::open(kind, out, &h, fo, rl_w, &vlrs, &[], cx.temps)?;
+    let mut crec = vec![0u8; rl_w];
+    let mut rec = vec![0u8; h.record_len as usize];
+    each_written(src, base, mode, d, cx, true, |g, removed, v| {
+        let r = Record::get(v);
+        rec.fill(0);
+        let q = d.xyz(g, r.xyz);
+        lf.set_xyz(
+            &mut rec,
+            [0, 1, 2].map(|a| quantise(q[a], scale, offset[a])),
+        );
+        rec[12..14].copy_from_slice(&r.intensity.to_le_bytes());
+        rec[14] = 1 | (1 << 3);
+        lf.set_class(
+            &mut rec,
+            if mode == Mode::Classify && removed {
+                class
+            } else {
+                0
+            },
+        );
+        if mode == Mode::Withheld && removed {
+            lf.set_withheld(&mut rec);
+        }
+        rec[18..20].copy_from_slice(&r.scan.to_le_bytes());
+        if has_rgb {
+            for k in 0..3 {
+                rec[20 + 2 * k..22 + 2 * k].copy_from_slice(&r.rgb[k].to_le_bytes());
+            }
+        }
+        if mode == Mode::Score {
+            let at = h.record_len as usize - SCORE_BYTES;
+            rec[at..at + 4].copy_from_slice(&d.score32(g).to_le_bytes());
+            rec[at + 4] = d.pass(g);
+        }
+        match &conv {
+            Some(c) => {
+                c.apply(&rec, &mut crec);
+                if mode == Mode::Classify && removed {
+                    fo.set_class(&mut crec, class);
+                }
+                w.write(&crec)
+            }
+            None => w.write(&rec),
+        }
+    })?;
+    let points = w.count();
+    let staged = w.finish(cx.cancel)?;
+    let target = match conv {
+        Some(c) => format!("COPC (LAS 1.4) point format {}", c.to().0),
+        None => format!("LAS 1.2 point format {fmt}"),
+    };
+    let notes = vec![format!(
+        "{}: E57 converted to {target}: scale {scale:e}, offset [{:.6}, {:.6}, {:.6}] ({}; \
+         coordinates rounded by at most half a step), scan index in point_source_id, no CRS",
+        out.display(),
+        offset[0],
+        offset[1],
+        offset[2],
+        if cx.las_scale.is_some() {
+            format!("scale from {}", (cx.spell)(Setting::LasScale))
+        } else {
+            "picked from the data written".to_string()
+        }
+    )];
+    Ok(Written {
+        staged,
+        points,
+        notes,
+    })
+}
+
+/// E57 to PLY (binary little-endian): x, y, z as double, intensity and colour as ushort
+/// (0..65535), the scan's index as `scan_index`.
+pub(super) fn e57_to_ply(job: &Job, e: &E57Input) -> Result<Written> {
+    let Job {
+        src,
+        base,
+        out,
+        mode,
+        class,
+        d,
+        cx,
+    } = *job;
+    let has_i = e.scans.iter().any(|s| s.intensity);
+    let has_rgb = e.scans.iter().any(|s| s.color);
+    let mut names: Vec<(String, ScalarType)> = ["x", "y", "z"]
+        .iter()
+        .map(|n| (n.to_string(), ScalarType::F64))
+        .collect();
+    if has_i {
+        names.push(("intensity".into(), ScalarType::U16));
+    }
+    if has_rgb {
+        for c in ["red", "green", "blue"] {
+            names.push((c.into(), ScalarType::U16));
+        }
+    }
+    names.push(("scan_index".into(), ScalarType::U16));
+    let names = mode_props(names, mode, cx.spell)?;
+    let refs: Vec<(&str, ScalarType)> = names.iter().map(|(n, t)| (n.as_str(), *t)).collect();
+    let props = layout(&refs);
+    let rl_out: usize = props.iter().map(|q| q.ty.size()).sum();
+    let n_out = output_count(src, base, mode, d);
+    let mut w = super::PlyOut::create(
+        out,
+        PlyFormat::BinaryLittleEndian,
+        &props,
+        &[OutElement {
+            name: "vertex".into(),
+            count: n_out,
+            decl: None,
+        }],
+        &[format!("converted from {} by pointsieve", src.describe())],
+        &[],
+        cx.temps,
+    )?;
+    let by = |n: &str| find(&props, &[n]).cloned();
+    let (xs, int, scan, cls) = (
+        ["x", "y", "z"].map(|n| by(n).expect("x, y, z laid out")),
+        by("intensity"),
+        by("scan_index").expect("scan_index laid out"),
+        by("classification"),
+    );
+    let rgb = ["red", "green", "blue"].map(by);
+    let (sh, ps) = (by(SIEVE_SHIFT), by(SIEVE_PASS));
+    let mut buf = vec![0u8; rl_out];
+    each_written(src, base, mode, d, cx, true, |g, removed, v| {
+        let r = Record::get(v);
+        let q = d.xyz(g, r.xyz);
+        for a in 0..3 {
+            put(&mut buf, &xs[a], q[a]);
+        }
+        if let Some(p) = &int {
+            put(&mut buf, p, r.intensity as f64);
+        }
+        for (k, p) in rgb.iter().enumerate() {
+            if let Some(p) = p {
+                put(&mut buf, p, r.rgb[k] as f64);
+            }
+        }
+        put(&mut buf, &scan, r.scan as f64);
+        if let Some(p) = &cls {
+            put(&mut buf, p, if removed { class as f64 } else { 0.0 });
+        }
+        if let (Some(s), Some(pp)) = (&sh, &ps) {
+            put(&mut buf, s, d.score32(g) as f64);
+            put(&mut buf, pp, d.pass(g) as f64);
+        }
+        w.vertex(&buf)
+    })?;
+    let staged = w.finish()?;
+    let notes = vec![format!(
+        "{}: E57 converted to PLY (x, y, z as double{}{}, scan_index)",
+        out.display(),
+        if has_i { "; intensity" } else { "" },
+        if has_rgb { "; colour as 0..65535" } else { "" },
+    )];
+    Ok(Written {
+        staged,
+        points: n_out,
+        notes,
+    })
+}
