@@ -145,6 +145,8 @@ pub enum FormatArg {
     Copc,
     /// PLY.
     Ply,
+    /// E57 (from E57 inputs).
+    E57,
 }
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
@@ -314,6 +316,7 @@ impl DenoiseArgs {
                     FormatArg::Laz => config::Kind::Laz,
                     FormatArg::Copc => config::Kind::Copc,
                     FormatArg::Ply => config::Kind::Ply,
+                    FormatArg::E57 => config::Kind::E57,
                 }),
             },
             params,

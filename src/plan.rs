@@ -304,7 +304,7 @@ impl OutputPlan {
         for p in &outputs {
             let kind = Kind::of(p).ok_or_else(|| {
                 refuse(format!(
-                    "{}: output must end in .las, .laz, .copc.laz or .ply",
+                    "{}: output must end in .las, .laz, .copc.laz, .ply or .e57",
                     p.display()
                 ))
             })?;
@@ -312,6 +312,14 @@ impl OutputPlan {
                 return Err(refuse(format!(
                     "{}: --mode withheld needs LAS/LAZ output (PLY has no withheld flag)",
                     p.display()
+                )));
+            }
+            if kind == Kind::E57 && !matches!(cfg.output.mode, Mode::Remove | Mode::Classify) {
+                return Err(refuse(format!(
+                    "{}: --mode {} needs LAS/LAZ/PLY output (E57 output takes remove, or \
+                     classify through the scans' invalid state)",
+                    p.display(),
+                    cfg.output.mode.name()
                 )));
             }
             if to_stdout {

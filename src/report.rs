@@ -116,6 +116,44 @@ pub struct InputReport {
     pub points: u64,
     /// "LAS 1.4 format 8" and similar.
     pub format: String,
+    /// E57 only: its scans, with the poses applied (absent for other formats).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub scans: Option<Vec<ScanReport>>,
+}
+
+/// One scan of an E57 input as reported: its index is the `point_source_id` (LAS) or
+/// `scan_index` (PLY) of its points in the outputs.
+#[derive(Debug, Clone, Serialize)]
+pub struct ScanReport {
+    /// The scan's name.
+    pub name: String,
+    /// Valid points read.
+    pub points: u64,
+    /// Records skipped: no coordinates (the invalid-state fields).
+    pub invalid: u64,
+    /// Rotation as a unit quaternion [w, x, y, z].
+    pub rotation: [f64; 4],
+    /// Translation [x, y, z].
+    pub translation: [f64; 3],
+}
+
+impl ScanReport {
+    /// The scans of an input, if it has any (E57).
+    pub fn of(src: &Source) -> Option<Vec<ScanReport>> {
+        let Source::E57(e) = src else { return None };
+        Some(
+            e.scans
+                .iter()
+                .map(|s| ScanReport {
+                    name: s.name.clone(),
+                    points: s.points(),
+                    invalid: s.invalid,
+                    rotation: s.rotation,
+                    translation: s.translation,
+                })
+                .collect(),
+        )
+    }
 }
 
 /// The whole run, as written to `--report`.
@@ -218,6 +256,7 @@ impl RunReport {
                     path: i.path().to_path_buf(),
                     points: i.count(),
                     format: i.describe(),
+                    scans: ScanReport::of(i),
                 })
                 .collect(),
             parameters,

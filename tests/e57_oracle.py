@@ -5,7 +5,8 @@ writer) and LAS files of the same world coordinates written by laspy.
                        DIR/world.las (the valid points' world coordinates, in order),
                        DIR/truth.json (counts and poses)
   compare A.las B.las  JSON: both files' points and classes, compared
-  read FILE.e57        JSON: per scan, the name, pose and valid world coordinates
+  read FILE.e57        JSON: per scan, the name, pose, records and valid points
+  same FILE.e57 K.las  JSON: FILE's valid world coordinates (pye57) against K.las's
 """
 import json
 import sys
@@ -99,6 +100,28 @@ def compare(a, b):
     }))
 
 
+def valid_world(path):
+    """Per scan: header, record count and the valid points in world coordinates."""
+    e = pye57.E57(path)
+    out = []
+    for i in range(e.scan_count):
+        h = e.get_header(i)
+        raw = e.read_scan_raw(i)
+        ok = raw.get("cartesianInvalidState", np.zeros(len(raw["cartesianX"]))) == 0
+        p = np.stack([raw["cartesianX"], raw["cartesianY"], raw["cartesianZ"]], 1)
+        out.append((h, len(ok), rotate(list(h.rotation), p[ok]) + np.array(h.translation)))
+    return out
+
+
+def same(e57, las):
+    world = np.concatenate([g for _, _, g in valid_world(e57)])
+    k = laspy.read(las)
+    p = np.stack([k.x, k.y, k.z], 1)
+    n = len(world) == len(p)
+    print(json.dumps({"e57_valid": len(world), "las": len(p),
+                      "max_diff": float(np.abs(world - p).max()) if n and len(p) else None}))
+
+
 def read(path):
     e = pye57.E57(path)
     scans = []
@@ -110,10 +133,10 @@ def read(path):
         g = rotate(list(h.rotation), p[ok]) + np.array(h.translation)
         scans.append({"name": h["name"].value(), "rotation": list(h.rotation),
                       "translation": list(h.translation), "records": len(ok),
-                      "valid": g.tolist()})
+                      "valid": int(ok.sum())})
     print(json.dumps({"scans": scans}))
 
 
 if __name__ == "__main__":
     {"make": lambda: make(sys.argv[2]), "compare": lambda: compare(sys.argv[2], sys.argv[3]),
-     "read": lambda: read(sys.argv[2])}[sys.argv[1]]()
+     "read": lambda: read(sys.argv[2]), "same": lambda: same(sys.argv[2], sys.argv[3])}[sys.argv[1]]()

@@ -8,6 +8,7 @@
 //! records by octree node.
 
 mod e57;
+mod e57_write;
 
 use crate::copc::{self, CopcWriter, Crs};
 use crate::extra_bytes::{self, SIEVE_PASS, SIEVE_SHIFT};
@@ -155,6 +156,8 @@ pub enum Kind {
     Copc,
     /// PLY (binary little-endian unless the input was a PLY, whose format is kept).
     Ply,
+    /// E57 (from E57 inputs only: their scans, poses and fields).
+    E57,
 }
 
 impl Kind {
@@ -165,6 +168,7 @@ impl Kind {
             Kind::Laz => "laz",
             Kind::Copc => "copc",
             Kind::Ply => "ply",
+            Kind::E57 => "e57",
         }
     }
 
@@ -175,6 +179,7 @@ impl Kind {
             Kind::Laz => ".laz",
             Kind::Copc => ".copc.laz",
             Kind::Ply => ".ply",
+            Kind::E57 => ".e57",
         }
     }
 
@@ -182,7 +187,7 @@ impl Kind {
     /// a name without a known ending is kept whole.
     pub fn stem(name: &str) -> &str {
         let lower = name.to_ascii_lowercase();
-        for k in [Kind::Copc, Kind::Las, Kind::Laz, Kind::Ply] {
+        for k in [Kind::Copc, Kind::Las, Kind::Laz, Kind::Ply, Kind::E57] {
             let s = k.suffix();
             if lower.ends_with(s) && name.len() > s.len() {
                 return &name[..name.len() - s.len()];
@@ -206,6 +211,7 @@ impl Kind {
             "las" => Some(Kind::Las),
             "laz" => Some(Kind::Laz),
             "ply" => Some(Kind::Ply),
+            "e57" => Some(Kind::E57),
             _ => None,
         }
     }
@@ -263,6 +269,11 @@ pub fn write(
         (Source::Ply(..), Kind::Las | Kind::Laz | Kind::Copc) => ply_to_las(&job, kind),
         (Source::E57(e), Kind::Las | Kind::Laz | Kind::Copc) => e57::e57_to_las(&job, e, kind),
         (Source::E57(e), Kind::Ply) => e57::e57_to_ply(&job, e),
+        (Source::E57(e), Kind::E57) => e57_write::e57_to_e57(&job, e),
+        (_, Kind::E57) => Err(Error::bad(
+            src.path(),
+            format!("{}: E57 output takes E57 inputs only", out.display()),
+        )),
     }
 }
 
@@ -304,6 +315,15 @@ pub fn check_output(src: &Source, out: &Path, mode: Mode, spell: Spell) -> Resul
                 ),
             ));
         }
+    }
+    if Kind::of(out) == Some(Kind::E57) && !matches!(src, Source::E57(_)) {
+        return Err(Error::bad(
+            src.path(),
+            format!(
+                "{}: E57 output takes E57 inputs only (write .las, .laz, .copc.laz or .ply)",
+                out.display()
+            ),
+        ));
     }
     if Kind::of(out) == Some(Kind::Copc) && src.count() >= u32::MAX as u64 {
         return Err(Error::bad(

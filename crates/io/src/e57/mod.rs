@@ -91,7 +91,7 @@ impl E57Input {
         let mut scans = Vec::with_capacity(clouds.len());
         for (i, pc) in clouds.iter().enumerate() {
             let mut s = describe(i, pc)?;
-            let mut it = reader(&mut r, pc).map_err(|e| msg(&s.name, e))?;
+            let mut it = reader_for(&mut r, pc).map_err(|e| msg(&s.name, e))?;
             for p in &mut it {
                 let p = p.map_err(|e| msg(&format!("scan {} ({})", i, s.name), e))?;
                 if Record::world(&p).is_none() {
@@ -135,7 +135,7 @@ impl E57Input {
         let mut buf = Vec::with_capacity(BLOCK_POINTS * RECORD_LEN);
         let mut first = 0u64;
         for (i, pc) in clouds.iter().enumerate() {
-            let it = reader(&mut r, pc).map_err(|e| bad(msg(&self.scans[i].name, e)))?;
+            let it = reader_for(&mut r, pc).map_err(|e| bad(msg(&self.scans[i].name, e)))?;
             let mut valid = 0u64;
             for p in it {
                 let p = p.map_err(|e| bad(msg(&self.scans[i].name, e)))?;
@@ -167,7 +167,8 @@ impl E57Input {
 
 /// The simple reader as the run reads it: pose applied, spherical converted, intensity and
 /// colour normalised to 0..1 by the scan's limits, intensity not copied into colour.
-fn reader<'a>(
+/// (The E57 writer walks it beside the raw reader to know which records are points.)
+pub fn reader_for<'a>(
     r: &'a mut E57Reader<std::io::BufReader<std::fs::File>>,
     pc: &PointCloud,
 ) -> e57::Result<e57::PointCloudReaderSimple<'a, std::io::BufReader<std::fs::File>>> {
