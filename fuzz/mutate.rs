@@ -39,6 +39,8 @@
 //! mutate replay SEED OPS                # apply OPS (as printed in a finding) and write stdout
 //! ```
 
+mod e57fuzz;
+
 use pointsieve::io::las::LasInput;
 use pointsieve::io::Source;
 use std::collections::BTreeMap;
@@ -99,6 +101,8 @@ pub enum Op {
     Delete(usize, usize),
     /// Replace `len` bytes at an offset by other bytes.
     Splice(usize, usize, Vec<u8>),
+    /// E57: recompute every page's checksum (so the edits before reach the parsers).
+    Crc,
 }
 
 impl std::fmt::Display for Op {
@@ -111,6 +115,7 @@ impl std::fmt::Display for Op {
             Op::Insert(a, b) => write!(f, "insert@{a}={}", hex(b)),
             Op::Delete(a, n) => write!(f, "delete@{a}={n}"),
             Op::Splice(a, n, b) => write!(f, "splice@{a}+{n}={}", hex(b)),
+            Op::Crc => write!(f, "crc"),
         }
     }
 }
@@ -123,6 +128,9 @@ impl Op {
                 .map(|i| u8::from_str_radix(&h[2 * i..2 * i + 2], 16).ok())
                 .collect()
         };
+        if s == "crc" {
+            return Some(Op::Crc);
+        }
         if let Some(n) = s.strip_prefix("truncate=") {
             return n.parse().ok().map(Op::Truncate);
         }
@@ -176,6 +184,7 @@ pub fn apply(seed: &[u8], ops: &[Op]) -> Vec<u8> {
                 let end = (at + n).min(b.len());
                 b.splice(at..end, v.iter().copied());
             }
+            Op::Crc => e57fuzz::fix_crc(&mut b),
         }
     }
     b
@@ -213,10 +222,19 @@ pub struct Layout {
     pub evlr_start: Option<usize>,
     /// A PLY file (header_size = otp = end of the text header).
     pub ply: bool,
+    /// An E57 file (mutated by `e57fuzz::mutation`).
+    pub e57: bool,
 }
 
 impl Layout {
     pub fn of(b: &[u8]) -> Layout {
+        if b.starts_with(b"ASTM-E57") {
+            return Layout {
+                len: b.len(),
+                e57: true,
+                ..Layout::default()
+            };
+        }
         if b.starts_with(b"ply") {
             // "end_header\n" or "end_header\r\n" (trimesh's metadata.ply has CRLF lines).
             let end = b
@@ -664,6 +682,9 @@ pub fn mutation(r: &mut Rng, b: &[u8], l: &Layout) -> Vec<Op> {
     if l.ply {
         return (0..n).map(|_| one_ply_op(r, b, l)).collect();
     }
+    if l.e57 {
+        return e57fuzz::mutation(r, b);
+    }
     (0..n).map(|_| one_op(r, b, l)).collect()
 }
 
@@ -881,6 +902,7 @@ pub fn make_seeds(dir: &Path, data: &Path) -> Vec<PathBuf> {
         write_ply(&p, format, n, faces, double);
         out.push(p);
     }
+    out.extend(e57fuzz::seeds(dir));
     out
 }
 
@@ -905,12 +927,13 @@ const TRIMESH_SEEDS: [&str; 9] = [
 /// `LasInput` (blocks must be whole records, numbered in order, and as many as the header
 /// says); PLY through `Source` (the same block checks) and then every face.
 fn child_one(path: &Path) -> i32 {
-    let mut magic = [0u8; 3];
-    let is_ply = std::fs::File::open(path)
-        .and_then(|mut f| f.read_exact(&mut magic))
-        .is_ok()
-        && &magic == b"ply";
-    if is_ply {
+    let mut magic = [0u8; 8];
+    let n_magic = std::fs::File::open(path)
+        .and_then(|mut f| f.read(&mut magic))
+        .unwrap_or(0);
+    let is_ply = n_magic >= 3 && &magic[..3] == b"ply";
+    let is_e57 = n_magic == 8 && &magic == b"ASTM-E57";
+    if is_ply || is_e57 {
         match Source::open(path) {
             Err(e) => println!("ERR open: {e}"),
             Ok(src) => {
@@ -938,7 +961,7 @@ fn child_one(path: &Path) -> i32 {
                         });
                         r.map(|()| (k, p.face_count(), bad_index))
                     }
-                    Source::Las(_) => Ok((0, 0, false)),
+                    Source::Las(_) | Source::E57(_) => Ok((0, 0, false)),
                 };
                 match (r, faces) {
                     (Err(e), _) => println!("ERR read: {e}"),
@@ -1364,6 +1387,9 @@ fn pick_plan(r: &mut Rng, default_pct: u64) -> Plan {
 
 /// The kind of a seed: las, laz, ply-ascii, ply-le, ply-be.
 fn kind_of(b: &[u8]) -> &'static str {
+    if b.starts_with(b"ASTM-E57") {
+        return "e57";
+    }
     if b.starts_with(b"ply") {
         let head = String::from_utf8_lossy(&b[..b.len().min(400)]).to_string();
         if head.contains("binary_little_endian") {
@@ -1494,27 +1520,27 @@ fn denoise_and_reread(
             ));
         }
     }
-    if ext != "ply" {
-        if let Some(py) = &cfg.python {
-            let lp = run_child(py, &["-c", LASPY_CHECK, &os], cfg.mem_mb.max(8192), cfg.timeout);
-            if lp.code == Some(0) && lp.stdout.starts_with("OK") {
-                tally.push(format!("{tag} laspy ok {mode}.{ext}"));
-                let n: Option<u64> = lp.stdout.split_whitespace().nth(1).and_then(|x| x.parse().ok());
-                if out_count.is_some() && n != out_count {
-                    found.push((
-                        format!("laspy-count-{tag}-{mode}.{ext}"),
-                        "laspy and info disagree".into(),
-                        format!("laspy {n:?}, info {out_count:?}\n{args:?}"),
-                    ));
-                }
-            } else {
-                let last = lp.stderr.lines().rev().find(|l| !l.trim().is_empty()).unwrap_or("");
+    // laspy reads back what is LAS-family (not PLY, not E57).
+    let laspy = cfg.python.as_ref().filter(|_| ext != "ply" && ext != "e57");
+    if let Some(py) = laspy {
+        let lp = run_child(py, &["-c", LASPY_CHECK, &os], cfg.mem_mb.max(8192), cfg.timeout);
+        if lp.code == Some(0) && lp.stdout.starts_with("OK") {
+            tally.push(format!("{tag} laspy ok {mode}.{ext}"));
+            let n: Option<u64> = lp.stdout.split_whitespace().nth(1).and_then(|x| x.parse().ok());
+            if out_count.is_some() && n != out_count {
                 found.push((
-                    format!("laspy-{tag}-{mode}.{ext}"),
-                    normalise(last),
-                    format!("{}\n{args:?}\nlaspy: {}", label(&lp), lp.stderr.trim()),
+                    format!("laspy-count-{tag}-{mode}.{ext}"),
+                    "laspy and info disagree".into(),
+                    format!("laspy {n:?}, info {out_count:?}\n{args:?}"),
                 ));
             }
+        } else {
+            let last = lp.stderr.lines().rev().find(|l| !l.trim().is_empty()).unwrap_or("");
+            found.push((
+                format!("laspy-{tag}-{mode}.{ext}"),
+                normalise(last),
+                format!("{}\n{args:?}\nlaspy: {}", label(&lp), lp.stderr.trim()),
+            ));
         }
     }
     // Keep the output for a second run (moved out of the folder that is reused).
@@ -1547,8 +1573,15 @@ fn check(
         tally.push(format!("info {}", label(&o)));
         found.extend(judge_bin(&o, fs, "info", None));
         let in_count = if o.code == Some(0) { info_count(&o.stdout) } else { None };
+        // E57 seeds: four in five remove runs write E57 (the other modes and classify's
+        // invalid states change the count info reads back).
+        let ext = if seed.layout.e57 && plan.mode == "remove" && plan.mode2 != "remove" {
+            "e57"
+        } else {
+            plan.ext
+        };
         let first = denoise_and_reread(
-            cfg, work, fs, in_count, &plan.method, plan.mode, plan.ext, "denoise", &mut found,
+            cfg, work, fs, in_count, &plan.method, plan.mode, ext, "denoise", &mut found,
             &mut tally,
         );
         if let Some((out, n)) = first {

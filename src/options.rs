@@ -140,7 +140,7 @@ pub fn default(name: &str) -> &'static str {
 pub const OPTIONS: &[Opt] = &[
     Opt {
         name: "format",
-        value: Some("las|laz|copc|ply"),
+        value: Some("las|laz|copc|ply|e57"),
         default: None,
         default_help: Some("each output keeps its input's file name and format"),
         clap_default: false,
@@ -467,7 +467,7 @@ pub const OPTIONS: &[Opt] = &[
         clap_default: false,
         range: None,
         applies: "",
-        help: "PLY to LAS/LAZ/COPC: the coordinate step (scale) of the LAS written, e.g. 0.001 for millimetres; its rounding is taken as asked (reported, not refused)",
+        help: "PLY or E57 to LAS/LAZ/COPC: the coordinate step (scale) of the LAS written, e.g. 0.001 for millimetres; its rounding is taken as asked (reported, not refused)",
         fronts: FILES,
     },
     Opt {

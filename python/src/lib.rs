@@ -501,6 +501,7 @@ fn denoise_files<'py>(
             ("laz", config::Kind::Laz),
             ("copc", config::Kind::Copc),
             ("ply", config::Kind::Ply),
+            ("e57", config::Kind::E57),
         ],
     )?;
     cfg.quiet = o.bool("quiet")?.unwrap_or(false);
