@@ -41,8 +41,8 @@
 
 mod e57fuzz;
 
-use pointsieve::io::las::LasInput;
 use pointsieve::io::Source;
+use pointsieve::io::las::LasInput;
 use std::collections::BTreeMap;
 use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
@@ -242,7 +242,12 @@ impl Layout {
                 .position(|w| w == b"end_header")
                 .map(|p| {
                     let rest = &b[p + 10..];
-                    p + 10 + if rest.starts_with(b"\r\n") { 2 } else { usize::from(rest.starts_with(b"\n")) }
+                    p + 10
+                        + if rest.starts_with(b"\r\n") {
+                            2
+                        } else {
+                            usize::from(rest.starts_with(b"\n"))
+                        }
                 })
                 .unwrap_or(0);
             return Layout {
@@ -1382,7 +1387,14 @@ fn pick_run(r: &mut Rng, default_pct: u64) -> (Vec<&'static str>, &'static str, 
 fn pick_plan(r: &mut Rng, default_pct: u64) -> Plan {
     let (method, mode, ext) = pick_run(r, default_pct);
     let (method2, mode2, ext2) = pick_run(r, default_pct);
-    Plan { method, mode, ext, method2, mode2, ext2 }
+    Plan {
+        method,
+        mode,
+        ext,
+        method2,
+        mode2,
+        ext2,
+    }
 }
 
 /// The kind of a seed: las, laz, ply-ascii, ply-le, ply-be.
@@ -1473,11 +1485,25 @@ fn denoise_and_reread(
     let out = outdir.join(&name);
     let os = out.to_str().unwrap().to_string();
     let mut args = vec![
-        "denoise", input, "-o", &os, "-q", "--threads", "1", "--passes", "2", "--mode", mode,
+        "denoise",
+        input,
+        "-o",
+        &os,
+        "-q",
+        "--threads",
+        "1",
+        "--passes",
+        "2",
+        "--mode",
+        mode,
     ];
     args.extend_from_slice(method);
     let o = run_child(&cfg.bin, &args, cfg.mem_mb, cfg.timeout);
-    let meth = if method.is_empty() { "default" } else { method[method.len() - 1] };
+    let meth = if method.is_empty() {
+        "default"
+    } else {
+        method[method.len() - 1]
+    };
     tally.push(format!("{tag} {}", label(&o)));
     tally.push(format!("{tag} {meth} {}", label(&o)));
     let what = format!("{tag}-{mode}.{ext}");
@@ -1492,7 +1518,11 @@ fn denoise_and_reread(
     let before = found.len();
     found.extend(judge_bin(&ri, &os, &format!("reinfo-{mode}.{ext}"), None));
     if found.len() == before && ri.code != Some(0) {
-        let err = ri.stderr.lines().find(|l| l.contains("error")).unwrap_or("");
+        let err = ri
+            .stderr
+            .lines()
+            .find(|l| l.contains("error"))
+            .unwrap_or("");
         found.push((
             format!("reopen-{mode}.{ext}"),
             normalise(err.trim_start_matches(&os)),
@@ -1523,10 +1553,19 @@ fn denoise_and_reread(
     // laspy reads back what is LAS-family (not PLY, not E57).
     let laspy = cfg.python.as_ref().filter(|_| ext != "ply" && ext != "e57");
     if let Some(py) = laspy {
-        let lp = run_child(py, &["-c", LASPY_CHECK, &os], cfg.mem_mb.max(8192), cfg.timeout);
+        let lp = run_child(
+            py,
+            &["-c", LASPY_CHECK, &os],
+            cfg.mem_mb.max(8192),
+            cfg.timeout,
+        );
         if lp.code == Some(0) && lp.stdout.starts_with("OK") {
             tally.push(format!("{tag} laspy ok {mode}.{ext}"));
-            let n: Option<u64> = lp.stdout.split_whitespace().nth(1).and_then(|x| x.parse().ok());
+            let n: Option<u64> = lp
+                .stdout
+                .split_whitespace()
+                .nth(1)
+                .and_then(|x| x.parse().ok());
             if out_count.is_some() && n != out_count {
                 found.push((
                     format!("laspy-count-{tag}-{mode}.{ext}"),
@@ -1535,7 +1574,12 @@ fn denoise_and_reread(
                 ));
             }
         } else {
-            let last = lp.stderr.lines().rev().find(|l| !l.trim().is_empty()).unwrap_or("");
+            let last = lp
+                .stderr
+                .lines()
+                .rev()
+                .find(|l| !l.trim().is_empty())
+                .unwrap_or("");
             found.push((
                 format!("laspy-{tag}-{mode}.{ext}"),
                 normalise(last),
@@ -1572,7 +1616,11 @@ fn check(
         let o = run_child(&cfg.bin, &["info", fs], cfg.mem_mb, cfg.timeout);
         tally.push(format!("info {}", label(&o)));
         found.extend(judge_bin(&o, fs, "info", None));
-        let in_count = if o.code == Some(0) { info_count(&o.stdout) } else { None };
+        let in_count = if o.code == Some(0) {
+            info_count(&o.stdout)
+        } else {
+            None
+        };
         // E57 seeds: four in five remove runs write E57 (the other modes and classify's
         // invalid states change the count info reads back).
         let ext = if seed.layout.e57 && plan.mode == "remove" && plan.mode2 != "remove" {
@@ -1581,15 +1629,31 @@ fn check(
             plan.ext
         };
         let first = denoise_and_reread(
-            cfg, work, fs, in_count, &plan.method, plan.mode, ext, "denoise", &mut found,
+            cfg,
+            work,
+            fs,
+            in_count,
+            &plan.method,
+            plan.mode,
+            ext,
+            "denoise",
+            &mut found,
             &mut tally,
         );
         if let Some((out, n)) = first {
             if plan.mode == "score" {
                 let os = out.to_str().unwrap().to_string();
                 let again = denoise_and_reread(
-                    cfg, work, &os, n, &plan.method2, plan.mode2, plan.ext2, "rerun",
-                    &mut found, &mut tally,
+                    cfg,
+                    work,
+                    &os,
+                    n,
+                    &plan.method2,
+                    plan.mode2,
+                    plan.ext2,
+                    "rerun",
+                    &mut found,
+                    &mut tally,
                 );
                 if let Some((o2, _)) = again {
                     let _ = std::fs::remove_file(o2);
@@ -1695,7 +1759,11 @@ fn one_iteration(
         // A share of binary-mode inputs unmutated: the seed itself under a random plan,
         // so that every output mode and format (and the re-run on score outputs) is
         // exercised on valid input too, not only on the mutants that still parse.
-        let ops = if bin_mode && rng.chance(cfg.clean_pct) { Vec::new() } else { ops };
+        let ops = if bin_mode && rng.chance(cfg.clean_pct) {
+            Vec::new()
+        } else {
+            ops
+        };
         let plan = bin_mode.then(|| pick_plan(rng, cfg.default_pct));
         let (found, lib_ok, tally) = check(cfg, work, seed, &ops, plan.as_ref());
         let kind = kind_of(&seed.bytes);
@@ -1711,10 +1779,15 @@ fn one_iteration(
             }
             *s.counts.entry(format!("{kind} inputs")).or_default() += 1;
             if ops.is_empty() {
-                *s.counts.entry(format!("{kind} inputs unmutated")).or_default() += 1;
+                *s.counts
+                    .entry(format!("{kind} inputs unmutated"))
+                    .or_default() += 1;
             }
             *s.counts
-                .entry(format!("{kind} lib {}", if lib_ok { "ok" } else { "error" }))
+                .entry(format!(
+                    "{kind} lib {}",
+                    if lib_ok { "ok" } else { "error" }
+                ))
                 .or_default() += 1;
             if plan.is_some() {
                 s.bin_runs += 1;
@@ -1726,7 +1799,10 @@ fn one_iteration(
             }
             for t in tally {
                 // Per kind: outcomes without the mode/extension; all kinds: everything.
-                let coarse = if t.contains(" wrote ") || t.contains(" reopened ") || t.contains(" laspy ok ") {
+                let coarse = if t.contains(" wrote ")
+                    || t.contains(" reopened ")
+                    || t.contains(" laspy ok ")
+                {
                     t.rsplit_once(' ').map_or(t.clone(), |(a, _)| a.to_string())
                 } else if t.split(' ').count() == 4 {
                     String::new()
@@ -1894,7 +1970,11 @@ fn fuzz(args: &[String]) -> i32 {
     });
     eprintln!(
         "laspy check: {}",
-        cfg.python.as_ref().map_or("off (POINTSIEVE_PYTHON unset)".into(), |p| p.display().to_string())
+        cfg.python
+            .as_ref()
+            .map_or("off (POINTSIEVE_PYTHON unset)".into(), |p| p
+                .display()
+                .to_string())
     );
     let seeds = Arc::new(seeds);
     let stats = Arc::new(Mutex::new(Stats::default()));
