@@ -15,6 +15,7 @@
 //! - [`run`]: what a long run is given from outside: cancellation and progress.
 #![deny(missing_docs)]
 
+pub mod beam;
 pub mod clusters;
 pub mod detect;
 pub mod error;

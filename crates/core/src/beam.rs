@@ -1,0 +1,317 @@
+//! The scanner's view of noise: mixed pixels found along each point's own beam.
+//!
+//! A terrestrial scanner's beam that straddles a foreground edge and the background
+//! returns a range in between (a "mixed pixel"); such points hang in the empty space
+//! behind every edge, a sparse curtain that SOR and the shift see as a thin line. Seen
+//! from the station they are plain: among the point's angular neighbours (the beams
+//! next to its own) some are nearer and some farther, and the point lies on neither the
+//! near surface nor the far one.
+//!
+//! The test for a point p at range r from its station (`docs/method.md`, scanner view):
+//! - its angular neighbours are the points of the same station whose directions are
+//!   within `window` (a multiple of the scan's angular step, estimated from the data);
+//! - those nearer than r − δ form the near group, those farther than r + δ the far
+//!   group, δ = `tol_abs + tol_rel · r` (the range noise one allows);
+//! - p is a mixed pixel when both groups exist and p lies more than δ off the plane of
+//!   each (a least-squares plane through the group, refitted once without its worst
+//!   quarter so that other mixed pixels among the group do not tilt it; a group of fewer
+//!   than three points is judged by its nearest range instead).
+//!
+//! A grazing surface (a floor far from the station) has nearer and farther neighbours
+//! too, but p lies on their plane, so it is kept. The arithmetic here knows no files and
+//! no engine; it works on one station's points held in memory.
+
+use crate::normal::{covariance, smallest_eigen};
+
+/// Parameters of the mixed-pixel test.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BeamParams {
+    /// The angular window, in multiples of the scan's angular step.
+    pub window_steps: f64,
+    /// The range tolerance's fixed part, in coordinate units.
+    pub tol_abs: f64,
+    /// The range tolerance's part proportional to the range.
+    pub tol_rel: f64,
+}
+
+impl Default for BeamParams {
+    fn default() -> Self {
+        BeamParams {
+            window_steps: 2.5,
+            tol_abs: 0.02,
+            tol_rel: 0.001,
+        }
+    }
+}
+
+impl BeamParams {
+    /// Refuses a window or tolerances that are not positive finite numbers.
+    pub fn validate(&self) -> Result<(), String> {
+        let ok = |v: f64| v.is_finite() && v >= 0.0;
+        if !(self.window_steps.is_finite() && self.window_steps >= 1.0) {
+            return Err(format!(
+                "window {} must be at least 1 step",
+                self.window_steps
+            ));
+        }
+        if !ok(self.tol_abs) || !ok(self.tol_rel) || self.tol_abs + self.tol_rel == 0.0 {
+            return Err("range tolerances must be non-negative and not both 0".into());
+        }
+        Ok(())
+    }
+}
+
+/// Unit directions and ranges of one station's points, with a grid over the unit
+/// sphere for angular neighbour searches.
+pub struct BeamIndex {
+    dir: Vec<[f64; 3]>,
+    range: Vec<f64>,
+    cell: f64,
+    /// (cell key, point) sorted by key.
+    keys: Vec<(i64, u32)>,
+}
+
+fn key(c: [i64; 3]) -> i64 {
+    // Cells of a unit sphere: coordinates within ±(1/cell + 1) < 2^20 for cell > 1e-6.
+    ((c[0] + (1 << 20)) << 42) | ((c[1] + (1 << 20)) << 21) | (c[2] + (1 << 20))
+}
+
+fn cell_of(d: [f64; 3], cell: f64) -> [i64; 3] {
+    d.map(|v| (v / cell).floor() as i64)
+}
+
+impl BeamIndex {
+    /// Indexes `points` (world coordinates) seen from `station`, with grid cells of
+    /// chord `cell` (the search window). Points at the station itself get range 0 and
+    /// are never judged.
+    pub fn build(station: [f64; 3], points: &[[f64; 3]], cell: f64) -> BeamIndex {
+        let mut dir = Vec::with_capacity(points.len());
+        let mut range = Vec::with_capacity(points.len());
+        for p in points {
+            let v = [p[0] - station[0], p[1] - station[1], p[2] - station[2]];
+            let r = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+            range.push(r);
+            dir.push(if r > 0.0 { v.map(|c| c / r) } else { [0.0; 3] });
+        }
+        let cell = cell.max(1e-6);
+        let mut keys: Vec<(i64, u32)> = dir
+            .iter()
+            .enumerate()
+            .map(|(i, &d)| (key(cell_of(d, cell)), i as u32))
+            .collect();
+        keys.sort_unstable();
+        BeamIndex {
+            dir,
+            range,
+            cell,
+            keys,
+        }
+    }
+
+    /// The points whose directions lie within chord `w` (≤ the cell) of point i's,
+    /// i excluded, appended to `out` in index order of the grid walk.
+    pub fn within(&self, i: usize, w: f64, out: &mut Vec<u32>) {
+        out.clear();
+        let d = self.dir[i];
+        let c = cell_of(d, self.cell);
+        for dx in -1..=1 {
+            for dy in -1..=1 {
+                for dz in -1..=1 {
+                    let k = key([c[0] + dx, c[1] + dy, c[2] + dz]);
+                    let start = self.keys.partition_point(|e| e.0 < k);
+                    for &(kk, j) in &self.keys[start..] {
+                        if kk != k {
+                            break;
+                        }
+                        if j as usize != i && chord2(d, self.dir[j as usize]) <= w * w {
+                            out.push(j);
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+fn chord2(a: [f64; 3], b: [f64; 3]) -> f64 {
+    (a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)
+}
+
+/// The scan's angular step: the median, over up to 4096 evenly spread points, of the
+/// chord to the nearest other direction (found in a coarse grid of chord `coarse`).
+/// `None` when fewer than two points have a neighbour within `coarse`.
+pub fn angular_step(station: [f64; 3], points: &[[f64; 3]], coarse: f64) -> Option<f64> {
+    let idx = BeamIndex::build(station, points, coarse);
+    let stride = (points.len() / 4096).max(1);
+    let mut near = Vec::new();
+    let mut best = Vec::new();
+    for i in (0..points.len()).step_by(stride) {
+        idx.within(i, coarse, &mut near);
+        let m = near
+            .iter()
+            .map(|&j| chord2(idx.dir[i], idx.dir[j as usize]))
+            .filter(|&c| c > 0.0)
+            .fold(f64::INFINITY, f64::min);
+        if m.is_finite() {
+            best.push(m.sqrt());
+        }
+    }
+    if best.len() < 2 {
+        return None;
+    }
+    best.sort_by(f64::total_cmp);
+    Some(best[best.len() / 2])
+}
+
+/// Distance of `x` from the plane of the points `g` (least squares, refitted once
+/// without its worst quarter); with fewer than three points (or a degenerate plane),
+/// the smallest range difference to them instead.
+fn off_group(x: [f64; 3], r: f64, g: &[u32], pts: &[[f64; 3]], ranges: &[f64]) -> f64 {
+    let by_range = || {
+        g.iter()
+            .map(|&j| (ranges[j as usize] - r).abs())
+            .fold(f64::INFINITY, f64::min)
+    };
+    if g.len() < 3 {
+        return by_range();
+    }
+    let plane = |sel: &[u32]| {
+        let (c, m) = covariance(sel.len(), |k| pts[sel[k] as usize]);
+        let (vals, n) = smallest_eigen(&m);
+        (vals[1] > 1e-12 * vals[2].max(1e-300)).then_some((c, n))
+    };
+    let dist = |c: [f64; 3], n: [f64; 3], p: [f64; 3]| {
+        ((p[0] - c[0]) * n[0] + (p[1] - c[1]) * n[1] + (p[2] - c[2]) * n[2]).abs()
+    };
+    let Some((c, n)) = plane(g) else {
+        return by_range();
+    };
+    let mut res: Vec<(f64, u32)> = g
+        .iter()
+        .map(|&j| (dist(c, n, pts[j as usize]), j))
+        .collect();
+    res.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+    let keep = g.len() - g.len() / 4;
+    let sel: Vec<u32> = res[..keep.max(3)].iter().map(|e| e.1).collect();
+    match plane(&sel) {
+        Some((c, n)) => dist(c, n, x),
+        None => dist(c, n, x),
+    }
+}
+
+/// Flags the mixed pixels among one station's points (world coordinates): `true` for
+/// a point that lies between a nearer and a farther group of its angular neighbours and
+/// off both their surfaces. `step` is the scan's angular step (chord, radians for small
+/// angles), e.g. from [`angular_step`]. The result does not depend on the order of
+/// `points` (each point is judged on its neighbours' values alone).
+pub fn mixed_pixels(
+    station: [f64; 3],
+    points: &[[f64; 3]],
+    step: f64,
+    p: &BeamParams,
+) -> Vec<bool> {
+    let w = step * p.window_steps;
+    let idx = BeamIndex::build(station, points, w);
+    let mut near = Vec::new();
+    let (mut fore, mut back) = (Vec::new(), Vec::new());
+    let mut out = vec![false; points.len()];
+    for i in 0..points.len() {
+        let r = idx.range[i];
+        if r <= 0.0 {
+            continue;
+        }
+        let tol = p.tol_abs + p.tol_rel * r;
+        idx.within(i, w, &mut near);
+        near.sort_unstable();
+        fore.clear();
+        back.clear();
+        for &j in &near {
+            let rj = idx.range[j as usize];
+            if rj < r - tol {
+                fore.push(j);
+            } else if rj > r + tol {
+                back.push(j);
+            }
+        }
+        if fore.is_empty() || back.is_empty() {
+            continue;
+        }
+        out[i] = off_group(points[i], r, &fore, points, &idx.range) > tol
+            && off_group(points[i], r, &back, points, &idx.range) > tol;
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A wall at range 5 over the left half of a fan of beams, a wall at range 10
+    /// behind, one beam at the edge returning 7.5.
+    fn fan(mixed: f64) -> Vec<[f64; 3]> {
+        let step = 0.002;
+        let mut pts = Vec::new();
+        for row in -10..=10 {
+            for col in -10..=10 {
+                let (a, e) = (col as f64 * step, row as f64 * step);
+                let d = [e.cos() * a.cos(), e.cos() * a.sin(), e.sin()];
+                let r = if col == 0 && row == 0 {
+                    mixed
+                } else if col < 0 || (col == 0 && row < 0) {
+                    5.0 / d[0]
+                } else {
+                    10.0 / d[0]
+                };
+                pts.push(d.map(|c| c * r));
+            }
+        }
+        pts
+    }
+
+    #[test]
+    fn a_point_between_two_walls_is_flagged_and_the_walls_are_not() {
+        let pts = fan(7.5);
+        let step = angular_step([0.0; 3], &pts, 0.02).unwrap();
+        assert!((step - 0.002).abs() < 1e-4, "{step}");
+        let f = mixed_pixels([0.0; 3], &pts, step, &BeamParams::default());
+        let centre = pts.len() / 2;
+        assert!(f[centre]);
+        assert_eq!(f.iter().filter(|&&b| b).count(), 1);
+    }
+
+    #[test]
+    fn a_point_on_the_wall_at_the_edge_is_kept() {
+        let pts = fan(5.0 / (0.0f64).cos());
+        let f = mixed_pixels([0.0; 3], &pts, 0.002, &BeamParams::default());
+        assert!(!f.iter().any(|&b| b));
+    }
+
+    #[test]
+    fn a_grazing_floor_is_kept() {
+        // A floor 1.5 below the station seen from 10 to 40 m away: ranges jump by
+        // decimetres from beam to beam, but every point lies on its neighbours' plane.
+        let step = 0.001;
+        let mut pts = Vec::new();
+        for row in 0..60 {
+            for col in -20..=20 {
+                let e = -0.0375 - row as f64 * step * 1.2;
+                let a = col as f64 * step;
+                let d = [e.cos() * a.cos(), e.cos() * a.sin(), e.sin()];
+                let r = -1.5 / d[2];
+                pts.push(d.map(|c| c * r));
+            }
+        }
+        let f = mixed_pixels([0.0; 3], &pts, step, &BeamParams::default());
+        assert_eq!(f.iter().filter(|&&b| b).count(), 0);
+    }
+
+    #[test]
+    fn params_are_checked() {
+        assert!(BeamParams::default().validate().is_ok());
+        let bad = BeamParams {
+            window_steps: 0.5,
+            ..BeamParams::default()
+        };
+        assert!(bad.validate().is_err());
+    }
+}
