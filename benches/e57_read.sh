@@ -15,8 +15,8 @@ for r in $(seq "$rounds"); do
   echo "round $r pointsieve $("$ex" "$d/big.e57")"
   echo "round $r pye57 $("$py" "$root/benches/e57_pye57_read.py" "$d/big.e57")"
 done
-"$bin" denoise "$d/big.e57" -o "$d/big.las" -q --method sor --mode classify
+"$bin" denoise "$d/big.e57" -o "$d/big.las" -q --method sor --memory 64MiB --mode classify
 for r in $(seq "$rounds"); do
-  echo "round $r sor-e57 $("$py" "$root/benches/peers/peakmem.py" -- "$bin" denoise "$d/big.e57" -o "$d/o1.las" -q --method sor | tr '\n' ' ')"
-  echo "round $r sor-las $("$py" "$root/benches/peers/peakmem.py" -- "$bin" denoise "$d/big.las" -o "$d/o2.las" -q --method sor | tr '\n' ' ')"
+  echo "round $r sor-e57 $("$py" "$root/benches/peers/peakmem.py" -- "$bin" denoise "$d/big.e57" -o "$d/o1.las" -q --method sor --memory 64MiB | tr '\n' ' ')"
+  echo "round $r sor-las $("$py" "$root/benches/peers/peakmem.py" -- "$bin" denoise "$d/big.las" -o "$d/o2.las" -q --method sor --memory 64MiB | tr '\n' ' ')"
 done

@@ -12,10 +12,12 @@
 //!   within `window` (a multiple of the scan's angular step, estimated from the data);
 //! - those nearer than r − δ form the near group, those farther than r + δ the far
 //!   group, δ = `tol_abs + tol_rel · r` (the range noise one allows);
-//! - p is a mixed pixel when both groups exist and p lies more than δ off the plane of
+//! - p is a mixed pixel when both groups exist, at most `max_same` neighbours lie
+//!   within δ of its range (a surface point has its own surface's beams beside it),
+//!   and p lies more than δ off the plane of
 //!   each (a least-squares plane through the group, refitted once without its worst
 //!   quarter so that other mixed pixels among the group do not tilt it; a group of fewer
-//!   than three points is judged by its nearest range instead).
+//!   than three points, or of points in a line, has no surface, and the point is kept).
 //!
 //! A grazing surface (a floor far from the station) has nearer and farther neighbours
 //! too, but p lies on their plane, so it is kept. The arithmetic here knows no files and
@@ -32,6 +34,10 @@ pub struct BeamParams {
     pub tol_abs: f64,
     /// The range tolerance's part proportional to the range.
     pub tol_rel: f64,
+    /// The most neighbours within δ of a point's range that a mixed pixel may have: a
+    /// point with more lies on a surface of its own (a wall's foot beside a floor,
+    /// where the nearer and farther groups mix two surfaces and fit neither).
+    pub max_same: usize,
 }
 
 impl Default for BeamParams {
@@ -40,6 +46,7 @@ impl Default for BeamParams {
             window_steps: 2.5,
             tol_abs: 0.02,
             tol_rel: 0.001,
+            max_same: 2,
         }
     }
 }
@@ -164,16 +171,11 @@ pub fn angular_step(station: [f64; 3], points: &[[f64; 3]], coarse: f64) -> Opti
 }
 
 /// Distance of `x` from the plane of the points `g` (least squares, refitted once
-/// without its worst quarter); with fewer than three points (or a degenerate plane),
-/// the smallest range difference to them instead.
-fn off_group(x: [f64; 3], r: f64, g: &[u32], pts: &[[f64; 3]], ranges: &[f64]) -> f64 {
-    let by_range = || {
-        g.iter()
-            .map(|&j| (ranges[j as usize] - r).abs())
-            .fold(f64::INFINITY, f64::min)
-    };
+/// without its worst quarter); `None` for fewer than three points or a degenerate
+/// (collinear) group, whose surface is unknown.
+fn off_group(x: [f64; 3], g: &[u32], pts: &[[f64; 3]]) -> Option<f64> {
     if g.len() < 3 {
-        return by_range();
+        return None;
     }
     let plane = |sel: &[u32]| {
         let (c, m) = covariance(sel.len(), |k| pts[sel[k] as usize]);
@@ -183,9 +185,7 @@ fn off_group(x: [f64; 3], r: f64, g: &[u32], pts: &[[f64; 3]], ranges: &[f64]) -
     let dist = |c: [f64; 3], n: [f64; 3], p: [f64; 3]| {
         ((p[0] - c[0]) * n[0] + (p[1] - c[1]) * n[1] + (p[2] - c[2]) * n[2]).abs()
     };
-    let Some((c, n)) = plane(g) else {
-        return by_range();
-    };
+    let (c, n) = plane(g)?;
     let mut res: Vec<(f64, u32)> = g
         .iter()
         .map(|&j| (dist(c, n, pts[j as usize]), j))
@@ -193,10 +193,96 @@ fn off_group(x: [f64; 3], r: f64, g: &[u32], pts: &[[f64; 3]], ranges: &[f64]) -
     res.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
     let keep = g.len() - g.len() / 4;
     let sel: Vec<u32> = res[..keep.max(3)].iter().map(|e| e.1).collect();
-    match plane(&sel) {
-        Some((c, n)) => dist(c, n, x),
-        None => dist(c, n, x),
+    // A trimmed group that turns degenerate keeps the first fit.
+    let (c, n) = plane(&sel).unwrap_or((c, n));
+    Some(dist(c, n, x))
+}
+
+/// What the test saw of one point: the sizes of its nearer and farther groups and its
+/// distances off their surfaces (0 where a group is empty), and its tolerance δ.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Judged {
+    /// Points in the nearer group.
+    pub fore: usize,
+    /// Points in the farther group.
+    pub back: usize,
+    /// Neighbours within δ of the point's range (its own surface, if it has one).
+    pub same: usize,
+    /// Distance off the nearer group's surface.
+    pub off_fore: f64,
+    /// Distance off the farther group's surface.
+    pub off_back: f64,
+    /// The range tolerance δ at the point's range.
+    pub tol: f64,
+    /// [`BeamParams::max_same`].
+    pub max_same: usize,
+}
+
+impl Judged {
+    /// Whether the point is a mixed pixel.
+    pub fn mixed(&self) -> bool {
+        self.fore > 0
+            && self.back > 0
+            && self.same <= self.max_same
+            && self.off_fore > self.tol
+            && self.off_back > self.tol
     }
+}
+
+/// Working lists of [`judge`], reused from point to point.
+#[derive(Default)]
+pub struct Work {
+    near: Vec<u32>,
+    fore: Vec<u32>,
+    back: Vec<u32>,
+}
+
+/// Judges point i of `idx` (built over `points` with cell ≥ the window `w`).
+pub fn judge(
+    idx: &BeamIndex,
+    points: &[[f64; 3]],
+    i: usize,
+    w: f64,
+    p: &BeamParams,
+    wk: &mut Work,
+) -> Judged {
+    let r = idx.range[i];
+    let tol = p.tol_abs + p.tol_rel * r;
+    let mut j = Judged {
+        fore: 0,
+        back: 0,
+        same: 0,
+        off_fore: 0.0,
+        off_back: 0.0,
+        tol,
+        max_same: p.max_same,
+    };
+    if r <= 0.0 {
+        return j;
+    }
+    idx.within(i, w, &mut wk.near);
+    wk.near.sort_unstable();
+    wk.fore.clear();
+    wk.back.clear();
+    for &n in &wk.near {
+        let rn = idx.range[n as usize];
+        if rn < r - tol {
+            wk.fore.push(n);
+        } else if rn > r + tol {
+            wk.back.push(n);
+        } else {
+            j.same += 1;
+        }
+    }
+    j.fore = wk.fore.len();
+    j.back = wk.back.len();
+    if j.fore > 0 && j.back > 0 {
+        // A group without a surface (fewer than three points, or in a line) cannot
+        // show that the point is off it: the point is kept.
+        j.off_fore = off_group(points[i], &wk.fore, points).unwrap_or(0.0);
+        j.off_back = off_group(points[i], &wk.back, points).unwrap_or(0.0);
+    }
+    j
 }
 
 /// Flags the mixed pixels among one station's points (world coordinates): `true` for
@@ -212,34 +298,10 @@ pub fn mixed_pixels(
 ) -> Vec<bool> {
     let w = step * p.window_steps;
     let idx = BeamIndex::build(station, points, w);
-    let mut near = Vec::new();
-    let (mut fore, mut back) = (Vec::new(), Vec::new());
-    let mut out = vec![false; points.len()];
-    for i in 0..points.len() {
-        let r = idx.range[i];
-        if r <= 0.0 {
-            continue;
-        }
-        let tol = p.tol_abs + p.tol_rel * r;
-        idx.within(i, w, &mut near);
-        near.sort_unstable();
-        fore.clear();
-        back.clear();
-        for &j in &near {
-            let rj = idx.range[j as usize];
-            if rj < r - tol {
-                fore.push(j);
-            } else if rj > r + tol {
-                back.push(j);
-            }
-        }
-        if fore.is_empty() || back.is_empty() {
-            continue;
-        }
-        out[i] = off_group(points[i], r, &fore, points, &idx.range) > tol
-            && off_group(points[i], r, &back, points, &idx.range) > tol;
-    }
-    out
+    let mut wk = Work::default();
+    (0..points.len())
+        .map(|i| judge(&idx, points, i, w, p, &mut wk).mixed())
+        .collect()
 }
 
 #[cfg(test)]
