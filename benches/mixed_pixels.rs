@@ -94,6 +94,7 @@ fn main() {
     let clean_sim = Sim { sub: 1, ..sim };
     let mut by_density = [Tally::default(); 3];
     let mut by_range = [Tally::default(); 4];
+    let mut by_off = [Tally::default(); 3];
     let mut clean = [(0u64, 0u64); 3];
     let mut steps = Vec::new();
     for &seed in &seeds {
@@ -110,12 +111,12 @@ fn main() {
             let sc = scene(&mut rng, n, &st);
             for &s in &st {
                 for (cfg, is_clean) in [(&sim, false), (&clean_sim, true)] {
-                    let (pts, truth) = scan(&sc, s, cfg, &mut rng);
+                    let (pts, truth, off) = scan(&sc, s, cfg, &mut rng);
                     let step = angular_step(s, &pts, 0.05).expect("a step");
                     steps.push(step);
                     let f = mixed_pixels(s, &pts, step, &p);
                     if std::env::var_os("BEAM_DEBUG").is_some() {
-                        debug(s, &pts, &truth, &f, step, &p, is_clean);
+                        debug(s, &pts, &truth, &off, &f, step, &p, is_clean);
                     }
                     if is_clean {
                         clean[di].0 += f.iter().filter(|&&x| x).count() as u64;
@@ -125,6 +126,8 @@ fn main() {
                     for i in 0..pts.len() {
                         by_density[di].add(truth[i], f[i]);
                         by_range[range_bin(s, pts[i])].add(truth[i], f[i]);
+                        let ob = [0.1, 0.3].iter().filter(|&&b| off[i] >= b).count();
+                        by_off[ob].add(truth[i], f[i]);
                     }
                 }
             }
@@ -149,6 +152,15 @@ fn main() {
         println!("{}", t.row(RANGES[ri]));
     }
     println!(
+        "\n| off the nearest surface | returns | mixed pixels | flagged | recall | precision | blends flagged |\n|---|---|---|---|---|---|---|"
+    );
+    for (oi, t) in by_off.iter().enumerate() {
+        println!(
+            "{}",
+            t.row(["< 0.1 m (all surface points)", "0.1–0.3 m", "≥ 0.3 m"][oi])
+        );
+    }
+    println!(
         "\n| clean scans (one-ray footprint) | returns | flagged | fraction |\n|---|---|---|---|"
     );
     for (di, &(f, n)) in clean.iter().enumerate() {
@@ -161,10 +173,12 @@ fn main() {
 }
 
 /// Prints the first false positives and misses of a scan with what the test saw.
+#[allow(clippy::too_many_arguments)]
 fn debug(
     s: [f64; 3],
     pts: &[[f64; 3]],
     truth: &[Truth],
+    off: &[f64],
     f: &[bool],
     step: f64,
     p: &BeamParams,
@@ -176,11 +190,11 @@ fn debug(
     let (mut nfp, mut nfn) = (0, 0);
     for i in 0..pts.len() {
         let fp = f[i] && truth[i] == Truth::Surface;
-        let fnn = !f[i] && truth[i] == Truth::Mixed;
+        let fnn = !f[i] && truth[i] == Truth::Mixed && off[i] > 0.3;
         if (fp && nfp < 15) || (fnn && nfn < 15 && !clean) {
             let v = [0, 1, 2].map(|a| pts[i][a] - s[a]);
             let r = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
-            let j = judge(&idx, pts, i, w, p, &mut wk);
+            let j = judge(&idx, pts, i, w, p, None, &mut wk);
             println!(
                 "{} {} r {r:.2} el {:.3} p {:?} {j:?}",
                 if fp { "FP" } else { "FN" },

@@ -202,9 +202,15 @@ fn off_surface(s: &Scene, id: u32, p: [f64; 3]) -> f64 {
     (p[a] - b.lo[a]).abs().min((p[a] - b.hi[a]).abs())
 }
 
-/// One station's scan: world positions and truth labels.
-pub fn scan(s: &Scene, station: [f64; 3], sim: &Sim, rng: &mut Rng) -> (Vec<[f64; 3]>, Vec<Truth>) {
-    let (mut pts, mut truth) = (Vec::new(), Vec::new());
+/// One station's scan: world positions, truth labels, and each return's noise-free
+/// distance off the nearest surface its sub-rays hit.
+pub fn scan(
+    s: &Scene,
+    station: [f64; 3],
+    sim: &Sim,
+    rng: &mut Rng,
+) -> (Vec<[f64; 3]>, Vec<Truth>, Vec<f64>) {
+    let (mut pts, mut truth, mut off) = (Vec::new(), Vec::new(), Vec::new());
     let cols = ((sim.az.1 - sim.az.0) / sim.step).round() as usize;
     let rows = ((sim.el.1 - sim.el.0) / sim.step).round() as usize;
     let mut hits = Vec::with_capacity(sim.sub);
@@ -246,7 +252,12 @@ pub fn scan(s: &Scene, station: [f64; 3], sim: &Sim, rng: &mut Rng) -> (Vec<[f64
             let rn = r + (sim.noise_abs + sim.noise_rel * r) * rng.normal();
             pts.push([0, 1, 2].map(|a| station[a] + d[a] * rn));
             truth.push(t);
+            off.push(
+                hits.iter()
+                    .map(|h| off_surface(s, h.1, exact))
+                    .fold(f64::INFINITY, f64::min),
+            );
         }
     }
-    (pts, truth)
+    (pts, truth, off)
 }

@@ -237,13 +237,15 @@ pub struct Work {
     back: Vec<u32>,
 }
 
-/// Judges point i of `idx` (built over `points` with cell ≥ the window `w`).
+/// Judges point i of `idx` (built over `points` with cell ≥ the window `w`), its
+/// neighbours flagged in `skip` (if given) left out.
 pub fn judge(
     idx: &BeamIndex,
     points: &[[f64; 3]],
     i: usize,
     w: f64,
     p: &BeamParams,
+    skip: Option<&[bool]>,
     wk: &mut Work,
 ) -> Judged {
     let r = idx.range[i];
@@ -265,6 +267,9 @@ pub fn judge(
     wk.fore.clear();
     wk.back.clear();
     for &n in &wk.near {
+        if skip.is_some_and(|s| s[n as usize]) {
+            continue;
+        }
         let rn = idx.range[n as usize];
         if rn < r - tol {
             wk.fore.push(n);
@@ -290,6 +295,10 @@ pub fn judge(
 /// off both their surfaces. `step` is the scan's angular step (chord, radians for small
 /// angles), e.g. from [`angular_step`]. The result does not depend on the order of
 /// `points` (each point is judged on its neighbours' values alone).
+///
+/// Two rounds: the second judges every point again without the points the first
+/// flagged, so that a curtain of mixed pixels behind an edge neither hides the surfaces
+/// of its members' neighbours nor makes the edge's own surface points look stranded.
 pub fn mixed_pixels(
     station: [f64; 3],
     points: &[[f64; 3]],
@@ -299,8 +308,11 @@ pub fn mixed_pixels(
     let w = step * p.window_steps;
     let idx = BeamIndex::build(station, points, w);
     let mut wk = Work::default();
+    let first: Vec<bool> = (0..points.len())
+        .map(|i| judge(&idx, points, i, w, p, None, &mut wk).mixed())
+        .collect();
     (0..points.len())
-        .map(|i| judge(&idx, points, i, w, p, &mut wk).mixed())
+        .map(|i| first[i] && judge(&idx, points, i, w, p, Some(&first), &mut wk).mixed())
         .collect()
 }
 
