@@ -106,7 +106,7 @@ pub fn scene(rng: &mut Rng, n: usize, keep_clear: &[[f64; 3]]) -> Scene {
     while boxes.len() < n {
         let (cx, cy) = (rng.uniform(-60.0, 60.0), rng.uniform(-60.0, 60.0));
         let (sx, sy, sz) = match rng.next() % 3 {
-            0 if rng.next() % 2 == 0 => (
+            0 if rng.next().is_multiple_of(2) => (
                 rng.uniform(4.0, 20.0),
                 rng.uniform(0.2, 0.5),
                 rng.uniform(2.0, 6.0),
