@@ -359,7 +359,7 @@ fn output_name(i: &Input, format: Option<Kind>) -> std::ffi::OsString {
 fn check_output(p: &Path, mode: Mode, to_stdout: bool) -> Result<()> {
     let kind = Kind::of(p).ok_or_else(|| {
         refuse(format!(
-            "{}: output must end in .las, .laz, .copc.laz or .ply",
+            "{}: output must end in .las, .laz, .copc.laz, .ply or .e57",
             p.display()
         ))
     })?;
@@ -367,6 +367,14 @@ fn check_output(p: &Path, mode: Mode, to_stdout: bool) -> Result<()> {
         return Err(refuse(format!(
             "{}: --mode withheld needs LAS/LAZ output (PLY has no withheld flag)",
             p.display()
+        )));
+    }
+    if kind == Kind::E57 && !matches!(mode, Mode::Remove | Mode::Classify) {
+        return Err(refuse(format!(
+            "{}: --mode {} needs LAS/LAZ/PLY output (E57 output takes remove, or \
+             classify through the scans' invalid state)",
+            p.display(),
+            mode.name()
         )));
     }
     if to_stdout {
