@@ -88,6 +88,45 @@ fn the_cluster_pass_removes_floating_blobs_and_keeps_flat_pieces() {
     );
 }
 
+/// Regression (issue 29): blobs of 65–150 points a few spacings above a surface (dust,
+/// insects, a bird flock near a crown) were never judged, since components of more than 60
+/// members counted as structure. They go now; the ground stays.
+#[test]
+fn the_cluster_pass_removes_large_blobs_near_the_surface() {
+    let t = TempDir::new("clusters-near");
+    let mut r = Lcg(29);
+    // Ground spacing about 0.3 m (nearest neighbour); blobs of radius 0.4-0.6 m with
+    // their lowest points 1.5-3 m (5-10 spacings) above it.
+    let mut pts = ground(30_000, &mut r);
+    let n_ground = pts.len();
+    let mut blobs = BTreeSet::new();
+    for (i, (m, rad, z)) in [
+        (65usize, 0.4, 2.0),
+        (90, 0.5, 2.5),
+        (120, 0.6, 3.5),
+        (150, 0.6, 3.0),
+    ]
+    .iter()
+    .enumerate()
+    {
+        let c = [15.0 + 20.0 * i as f64, 40.0, *z];
+        for p in blob(c, *m, *rad, &mut r) {
+            blobs.insert(pts.len() as u64);
+            pts.push(p);
+        }
+    }
+    let input = t.join("in.las");
+    write_las(&input, &pts, None, None);
+    let got = removed_ids(&t, &input, &[]);
+    let found = got.intersection(&blobs).count();
+    assert_eq!(found, blobs.len(), "every blob point removed");
+    let ground_lost = got.iter().filter(|&&i| (i as usize) < n_ground).count();
+    assert!(
+        ground_lost * 200 < n_ground,
+        "{ground_lost} ground points removed"
+    );
+}
+
 /// A clean rough surface loses almost nothing by default, while the paper's rule cuts
 /// its Gaussian tail (issue 14: about 12 % of a clean cylinder).
 #[test]

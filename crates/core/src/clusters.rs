@@ -66,8 +66,15 @@ impl<'a> UnionFind<'a> {
 pub struct ClusterRule {
     /// Smallest component judged (3–4-point fragments are mostly real fine structure).
     pub min_size: usize,
-    /// Largest component judged (larger ones are structures, not blobs).
+    /// Largest component judged (larger ones are structures, not blobs). Swarms and dust
+    /// near a surface reach 100 points (issue 29: 60 left them all in).
     pub max_size: usize,
+    /// Components above this size are judged only if denser than the surface nearest to
+    /// them (a small tree crown is a floating blob as sparse as the ground; a swarm or a
+    /// dust cloud of as many points is denser; issue 29).
+    pub sparse_max: usize,
+    /// "Denser": own spacing below this many times the surface's spacing.
+    pub dense_factor: f64,
     /// Removed only if its gap to the rest exceeds this many times its own spacing.
     pub gap_factor: f64,
     /// Neighbours of the "reach" test: a point outside the component that has one of
@@ -76,6 +83,8 @@ pub struct ClusterRule {
     /// "At least about as dense": that point's reach_k-th distance is at most this many
     /// times the component's largest k-th distance.
     pub reach_factor: f64,
+    /// Members among that point's reach_k nearest for it to reach the component.
+    pub reach_members: usize,
     /// Smallest isotropy of a blob: flat and linear detached pieces are structure.
     pub min_isotropy: f64,
 }
@@ -84,10 +93,13 @@ impl Default for ClusterRule {
     fn default() -> ClusterRule {
         ClusterRule {
             min_size: 5,
-            max_size: 60,
+            max_size: 160,
+            sparse_max: 60,
+            dense_factor: 0.5,
             gap_factor: 6.0,
             reach_k: 16,
             reach_factor: 2.0,
+            reach_members: 3,
             min_isotropy: 0.1,
         }
     }
@@ -105,6 +117,9 @@ pub struct Component {
     pub spacing: f64,
     /// Smallest distance from a member to a point outside the component.
     pub gap: f64,
+    /// Mean nearest-neighbour distance around the outside point nearest to the component
+    /// (the spacing of the surface it is nearest to; infinite if unknown).
+    pub surface_spacing: f64,
     /// Smallest over largest eigenvalue of the members' covariance: near 0 for flat or
     /// linear pieces (a detached patch of wall, a wire), 0.07–0.67 for blobs.
     pub isotropy: f64,
@@ -121,6 +136,7 @@ impl ClusterRule {
     /// a blob.
     pub fn detached(&self, c: &Component) -> bool {
         self.judged(c.size)
+            && (c.size <= self.sparse_max || c.spacing < self.dense_factor * c.surface_spacing)
             && c.distinct >= self.min_size
             && c.gap > self.gap_factor * c.spacing
             && c.isotropy >= self.min_isotropy
@@ -158,6 +174,7 @@ mod tests {
             distinct: 20,
             spacing: 0.1,
             gap: 1.0,
+            surface_spacing: f64::INFINITY,
             isotropy: 0.3,
         };
         assert!(
@@ -174,6 +191,6 @@ mod tests {
         );
         assert!(!r.detached(&Component { gap: 0.5, ..c }));
         assert!(!r.detached(&Component { size: 4, ..c }));
-        assert!(!r.detached(&Component { size: 61, ..c }));
+        assert!(!r.detached(&Component { size: 161, ..c }));
     }
 }

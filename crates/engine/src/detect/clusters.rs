@@ -124,6 +124,7 @@ pub fn find(
         // The gap: the nearest point outside the component, for every member (it is
         // among a member's `size` nearest, since at most size − 1 members precede it).
         let mut gap = f64::INFINITY;
+        let mut nearest = None;
         for &s in &slots {
             let nn = store.knn_exact(pos(s), ids.get(s), slots.len(), state, f64::INFINITY);
             let out = nn.iter().find(|o| labels[o.2.index()] != label);
@@ -132,11 +133,26 @@ pub fn find(
             if !cx.holds_ball(pos(s), d) {
                 return Verdict::Uncertified;
             }
+            // Ties go to the smaller global id: the same point for any store layout.
+            if let Some(o) = out
+                && (d < gap || (d == gap && nearest.is_some_and(|(_, id)| o.1 < id)))
+            {
+                nearest = Some((o.2.index(), o.1));
+            }
             gap = gap.min(d);
         }
         if !gap.is_finite() {
             return Verdict::Kept; // the whole cloud is this component
         }
+        if let Some((o, _)) = nearest
+            && bad.is_some()
+            && !(sure(o) && graph.of(o).iter().all(|j| sure(j.index())))
+        {
+            return Verdict::Uncertified; // the surface's spacing may not be the cloud's
+        }
+        let surface_spacing = nearest
+            .and_then(|(o, _)| spacing_around(graph, alive, &pos, o))
+            .unwrap_or(f64::INFINITY);
         let mut at: Vec<[u64; 3]> = slots.iter().map(|&s| pos(s).map(f64::to_bits)).collect();
         at.sort_unstable();
         at.dedup();
@@ -153,6 +169,7 @@ pub fn find(
             distinct: at.len(),
             spacing,
             gap,
+            surface_spacing,
         };
         if !rule.detached(&c) {
             return Verdict::Kept;
@@ -198,6 +215,42 @@ pub fn find(
     scratch.indices(n, gone, |s| Slot(s as u32), "cluster-removed.bin")
 }
 
+/// The mean distance to the nearest neighbour at another position over slot `o`, its
+/// list's points and their lists' points (two hops, up to (k + 1)² samples, counted
+/// with repeats): the spacing of the surface `o` lies on. One hop (k + 1 samples) put
+/// it 35 % off a uniform ground's (issue 29). `None` if `o` has no list (it takes no
+/// part in the graph).
+fn spacing_around(
+    graph: &crate::graph::Graph,
+    alive: &[u8],
+    pos: &impl Fn(usize) -> [f64; 3],
+    o: usize,
+) -> Option<f64> {
+    if alive[o] == 0 {
+        return None;
+    }
+    let first = |s: usize| {
+        let p = pos(s);
+        graph
+            .of(s)
+            .iter()
+            .map(|j| dist2(p, pos(j.index())))
+            .find(|&d| d > 0.0)
+            .map(f64::sqrt)
+    };
+    let with_list = |s: usize| std::iter::once(s).chain(graph.of(s).iter().map(|j| j.index()));
+    let (mut sum, mut n) = (0.0, 0usize);
+    for s in with_list(o) {
+        for t in with_list(s) {
+            if let Some(d) = first(t) {
+                sum += d;
+                n += 1;
+            }
+        }
+    }
+    (n > 0).then(|| sum / n as f64)
+}
+
 /// Slots between two checks of the run's cancel token in the whole-cloud loops.
 const CANCEL_EVERY: usize = 1 << 20;
 
@@ -211,8 +264,10 @@ enum Verdict {
 }
 
 /// True if a point outside the component whose `reach_k`-th neighbour lies within `r`
-/// has a member among its `reach_k` nearest (a point at least about as dense as the
-/// component reaches into it: it belongs to a structure, not a floating blob). `None`
+/// has `reach_members` members among its `reach_k` nearest (a point at least about as
+/// dense as the component reaches into it: it belongs to a structure, not a floating
+/// blob; one member grazed by a surface point a few spacings below a blob is not that,
+/// issue 29). `None`
 /// in a shard whose store may not hold every point of the box the test reaches.
 ///
 /// The candidates (alive points within `r` of a member, outside the component) get an
@@ -268,7 +323,7 @@ fn reached(
         nn.len() == k
             && k > 0
             && nn[k - 1].0.sqrt() <= r
-            && nn.iter().any(|o| labels[o.2.index()] == label)
+            && nn.iter().filter(|o| labels[o.2.index()] == label).count() >= rule.reach_members
     };
     let mut batch: Vec<u32> = Vec::with_capacity(BATCH);
     for q in store.runs(cells).flatten() {
