@@ -151,7 +151,7 @@ pub fn find(
             return Verdict::Uncertified; // the surface's spacing may not be the cloud's
         }
         let surface_spacing = nearest
-            .and_then(|(o, _)| spacing_around(graph, alive, &pos, o))
+            .and_then(|(o, _)| spacing_around(graph, alive, &pos, o, |t| labels[t] != label))
             .unwrap_or(f64::INFINITY);
         let mut at: Vec<[u64; 3]> = slots.iter().map(|&s| pos(s).map(f64::to_bits)).collect();
         at.sort_unstable();
@@ -217,14 +217,16 @@ pub fn find(
 
 /// The mean distance to the nearest neighbour at another position over slot `o`, its
 /// list's points and their lists' points (two hops, up to (k + 1)² samples, counted
-/// with repeats): the spacing of the surface `o` lies on. One hop (k + 1 samples) put
-/// it 35 % off a uniform ground's (issue 29). `None` if `o` has no list (it takes no
-/// part in the graph).
+/// with repeats), skipping the points `outside` rejects (the component's members, whose
+/// lists would pull it towards the component's own spacing): the spacing of the surface
+/// `o` lies on. One hop (k + 1 samples) put it 35 % off a uniform ground's (issue 29).
+/// `None` if `o` has no list (it takes no part in the graph).
 fn spacing_around(
     graph: &crate::graph::Graph,
     alive: &[u8],
     pos: &impl Fn(usize) -> [f64; 3],
     o: usize,
+    outside: impl Fn(usize) -> bool,
 ) -> Option<f64> {
     if alive[o] == 0 {
         return None;
@@ -240,8 +242,8 @@ fn spacing_around(
     };
     let with_list = |s: usize| std::iter::once(s).chain(graph.of(s).iter().map(|j| j.index()));
     let (mut sum, mut n) = (0.0, 0usize);
-    for s in with_list(o) {
-        for t in with_list(s) {
+    for s in with_list(o).filter(|&s| outside(s)) {
+        for t in with_list(s).filter(|&t| outside(t)) {
             if let Some(d) = first(t) {
                 sum += d;
                 n += 1;
