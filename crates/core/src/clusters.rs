@@ -73,7 +73,9 @@ pub struct ClusterRule {
     /// them (a small tree crown is a floating blob as sparse as the ground; a swarm or a
     /// dust cloud of as many points is denser; issue 29).
     pub sparse_max: usize,
-    /// "Denser": own spacing below this many times the surface's spacing.
+    /// "Denser": own spacing below this many times the surface's spacing (0.7, chosen
+    /// on eval_clusters.py's tune seeds 1-3: 0.5 left 50-100-point clusters of 1-3
+    /// spacings in).
     pub dense_factor: f64,
     /// Removed only if its gap to the rest exceeds this many times its own spacing.
     pub gap_factor: f64,
@@ -95,7 +97,7 @@ impl Default for ClusterRule {
             min_size: 5,
             max_size: 160,
             sparse_max: 60,
-            dense_factor: 0.5,
+            dense_factor: 0.7,
             gap_factor: 6.0,
             reach_k: 16,
             reach_factor: 2.0,
