@@ -144,9 +144,12 @@ pub fn find(
         if !gap.is_finite() {
             return Verdict::Kept; // the whole cloud is this component
         }
+        // The surface's spacing reads the lists of o, of its list's points and of theirs
+        // (two hops): in a shard all of them must be the cloud's.
+        let sure_around = |t: usize| sure(t) && graph.of(t).iter().all(|j| sure(j.index()));
         if let Some((o, _)) = nearest
             && bad.is_some()
-            && !(sure(o) && graph.of(o).iter().all(|j| sure(j.index())))
+            && !(sure_around(o) && graph.of(o).iter().all(|j| sure_around(j.index())))
         {
             return Verdict::Uncertified; // the surface's spacing may not be the cloud's
         }
