@@ -119,7 +119,7 @@ impl E57Input {
         })
     }
 
-    /// Streams the valid points in order as [`Record`]s, [`BLOCK_POINTS`] at a time:
+    /// Streams the valid points in order as [`Record`]s, `BLOCK_POINTS` at a time:
     /// `f(first_point, records)`. Errors of `f` come back as they are; a decoding error
     /// (the file changed since it was opened) is `bad(message)`.
     pub fn for_each_block<E>(
