@@ -55,11 +55,13 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 mod halo;
+mod report;
 mod wait;
+pub use report::PassStats;
 pub use wait::Follow;
 
 /// Version of the files in the shared folder.
-const FORMAT: u32 = 3;
+const FORMAT: u32 = 4;
 /// First bytes of every binary file of a sharded run.
 const MAGIC: &[u8; 8] = b"PSSHARD1";
 /// Bytes of the header of every binary file: magic, run id, pass, shard.
@@ -229,8 +231,8 @@ fn check_supported(cfg: &Config, op: &OutputPlan) -> Result<()> {
     if cfg.output.mode == Mode::Smooth {
         return no("--mode smooth is not supported");
     }
-    if cfg.report.is_some() || cfg.plot.is_some() || cfg.map.is_some() {
-        return no("--report, --plot and --map are not supported");
+    if cfg.map.is_some() {
+        return no("--map is not supported (--report and --plot are)");
     }
     if !cfg.truth_classes.is_empty() {
         return no("--truth-class is not supported");
@@ -803,6 +805,8 @@ pub fn load(shared: &Path) -> Result<ShardPlan> {
 pub fn fix_paths(cfg: &mut Config, plan: &ShardPlan) {
     cfg.inputs = cfg.inputs.iter().map(|p| plan.cwd.join(p)).collect();
     cfg.output.path = plan.cwd.join(&cfg.output.path);
+    cfg.report = cfg.report.as_ref().map(|p| plan.cwd.join(p));
+    cfg.plot = cfg.plot.as_ref().map(|p| plan.cwd.join(p));
 }
 
 /// True for a temporary file of a staged write (a killed step may leave one; it is
@@ -1049,6 +1053,9 @@ pub struct PassEndFile {
     pub eps: f64,
     /// Whether another pass runs.
     pub next: bool,
+    /// What the pass reports (its histogram summed over the shards), for `--report`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub stats: Option<PassStats>,
 }
 
 /// The states after pass `pass` (0: the plan's), by global id.
@@ -1445,6 +1452,7 @@ impl ShardStep<'_> {
                 removed += 1;
             }
         }
+        report::encode(&mut body, &a.stats);
         let path = pass_dir(self.shared, self.pass).join(format!("shard-{}.bin", self.shard));
         write_bin(&path, self.plan, self.pass, self.shard, &body, temps)?;
         Ok(removed)
@@ -1463,6 +1471,8 @@ struct Attempt {
     eps: f64,
     /// Reductions answered.
     answered: usize,
+    /// What the pass reports (this shard's histogram counts).
+    stats: PassStats,
 }
 
 /// One attempt of a shard step on the loaded points.
@@ -1536,6 +1546,7 @@ fn attempt(
         threshold: pr.threshold,
         eps: pr.eps,
         answered: reduce.answered,
+        stats: PassStats::of(&pr, &psum.warnings),
     })
 }
 
@@ -1605,6 +1616,7 @@ pub fn merge(
     let mut state = states_after(shared, plan, pass - 1)?;
     let mut kind: Option<(u8, u64, u64)> = None;
     let mut removed = 0u64;
+    let mut stats: Option<PassStats> = None;
     for i in 0..plan.shards.len() {
         let p = dir.join(format!("shard-{i}.bin"));
         let b = read_bin(&p, plan, pass, i)?.ok_or_else(|| {
@@ -1613,7 +1625,11 @@ pub fn merge(
                 format!("missing: shard {i} has not finished pass {pass}"),
             )
         })?;
-        let (this, records) = parse_result(&p, &b)?;
+        let (this, records, st) = parse_result(&p, &b)?;
+        match stats.as_mut() {
+            None => stats = Some(st),
+            Some(all) => all.add(&p, &st)?,
+        }
         if kind.is_some_and(|k| k != (this.0, this.2, this.3)) {
             return Err(Error::bad(
                 &p,
@@ -1666,6 +1682,7 @@ pub fn merge(
         threshold: f64::from_bits(threshold_bits),
         eps: f64::from_bits(eps_bits),
         next,
+        stats,
     };
     let mut text = serde_json::to_string_pretty(&end).expect("end serialises");
     text.push('\n');
@@ -1696,8 +1713,9 @@ fn known_alive(
     write_bin(&path, plan, pass, usize::MAX, &moments_bytes(&m), temps)
 }
 
-/// A shard's result: (end kind, scored, threshold bits, ε bits) and its records.
-type ParsedResult = ((u8, bool, u64, u64), Vec<(u64, u8, f64)>);
+/// A shard's result: (end kind, scored, threshold bits, ε bits), its records and the
+/// pass's statistics.
+type ParsedResult = ((u8, bool, u64, u64), Vec<(u64, u8, f64)>, PassStats);
 
 fn parse_result(path: &Path, b: &[u8]) -> Result<ParsedResult> {
     let bad = || Error::bad(path, "truncated shard result");
@@ -1706,16 +1724,19 @@ fn parse_result(path: &Path, b: &[u8]) -> Result<ParsedResult> {
     }
     let u = |o: usize| u64::from_le_bytes(b[o..o + 8].try_into().expect("8 bytes"));
     let n = u(18) as usize;
-    if b.len() != RESULT_HEAD + n * RECORD {
-        return Err(bad());
-    }
+    let end = n
+        .checked_mul(RECORD)
+        .and_then(|r| r.checked_add(RESULT_HEAD))
+        .filter(|&e| e <= b.len())
+        .ok_or_else(bad)?;
+    let stats = report::decode(path, &b[end..])?;
     let recs = (0..n)
         .map(|r| {
             let o = RESULT_HEAD + r * RECORD;
             (u(o), b[o + 8], f64::from_bits(u(o + 9)))
         })
         .collect();
-    Ok(((b[0], b[1] != 0, u(2), u(10)), recs))
+    Ok(((b[0], b[1] != 0, u(2), u(10)), recs, stats))
 }
 
 /// The last pass of a finished run.
@@ -1739,7 +1760,8 @@ pub type WriteSummary = Vec<(PathBuf, u64)>;
 
 /// `pointsieve write SHARED [--input j]`: writes the outputs (all of them, or input j's)
 /// from the final states through the same output code as `denoise`, staged and then
-/// committed together.
+/// committed together; without `--input`, also the report and the plot when the run
+/// asks for them (they name every output, so `--input` is refused then).
 pub fn write(
     cfg: &Config,
     shared: &Path,
@@ -1751,13 +1773,18 @@ pub fn write(
     if op.outputs.len() != plan.outputs.len() {
         return Err(Error::Internal("the outputs differ from the plan's".into()));
     }
-    if let Some(j) = input
-        && j >= plan.inputs.len()
-    {
-        return Err(Error::Config(format!(
-            "--input {j}: the plan has inputs 0 to {}",
-            plan.inputs.len() - 1
-        )));
+    if let Some(j) = input {
+        if j >= plan.inputs.len() {
+            return Err(Error::Config(format!(
+                "--input {j}: the plan has inputs 0 to {}",
+                plan.inputs.len() - 1
+            )));
+        }
+        if cfg.report.is_some() || cfg.plot.is_some() {
+            return Err(Error::Config(format!(
+                "--input {j}: the run writes a report or a plot, which name every output: run write without --input"
+            )));
+        }
     }
     let last = last_pass(shared, plan)?;
     let map = map_states(shared, plan, last)?;
@@ -1766,23 +1793,7 @@ pub fn write(
         .map(|&b| PointState::from_byte(b))
         .collect();
     let score = if cfg.output.mode == Mode::Score {
-        // The last score computed for each point, pass after pass (as the engine's
-        // score array keeps it).
-        let mut s = vec![0.0f64; plan.points as usize];
-        for p in 1..=last {
-            for i in 0..plan.shards.len() {
-                let path = pass_dir(shared, p).join(format!("shard-{i}.bin"));
-                let b = read_bin(&path, plan, p, i)?
-                    .ok_or_else(|| Error::bad(&path, "missing shard result"))?;
-                let ((_, scored, _, _), recs) = parse_result(&path, &b)?;
-                if scored {
-                    for (g, _, v) in recs {
-                        s[g as usize] = v;
-                    }
-                }
-            }
-        }
-        s
+        last_scores(shared, plan, last)?
     } else {
         Vec::new()
     };
@@ -1798,10 +1809,57 @@ pub fn write(
         origin: plan.origin(),
     };
     let w = pipeline::write_outputs(&cfg.output, &inputs, &plan.outputs, input, &d, cx)?;
-    let (done, staged) = (w.outputs, w.staged);
+    let (done, mut staged) = (w.outputs, w.staged);
+    if cfg.report.is_some() || cfg.plot.is_some() {
+        let ends = ends_before(shared, plan, last + 1)?;
+        let written = report::Written {
+            outputs: &done,
+            notes: &w.notes,
+        };
+        let r = report::run_report(cfg, plan, &inputs, &ends, &state, written)?;
+        stage_report(cfg, &r, &mut staged, cx)?;
+    }
     cx.cancel.check()?;
     pointsieve_io::staged::commit_all(staged)?;
     Ok(done)
+}
+
+/// The last score computed for each point, pass after pass (as the engine's score
+/// array keeps it).
+fn last_scores(shared: &Path, plan: &ShardPlan, last: usize) -> Result<Vec<f64>> {
+    let mut s = vec![0.0f64; plan.points as usize];
+    for p in 1..=last {
+        for i in 0..plan.shards.len() {
+            let path = pass_dir(shared, p).join(format!("shard-{i}.bin"));
+            let b = read_bin(&path, plan, p, i)?
+                .ok_or_else(|| Error::bad(&path, "missing shard result"))?;
+            let ((_, scored, _, _), recs, _) = parse_result(&path, &b)?;
+            if scored {
+                for (g, _, v) in recs {
+                    s[g as usize] = v;
+                }
+            }
+        }
+    }
+    Ok(s)
+}
+
+/// Stages the report and the plot of a finished run, as `denoise` writes them.
+fn stage_report(
+    cfg: &Config,
+    r: &crate::report::RunReport,
+    staged: &mut Vec<pointsieve_io::Staged>,
+    cx: &RunContext,
+) -> Result<()> {
+    if let Some(path) = &cfg.report {
+        let json = serde_json::to_string_pretty(r).expect("report serialises");
+        staged.push(crate::run::stage_bytes(path, json.as_bytes(), &cx.temps)?);
+    }
+    if let Some(path) = &cfg.plot {
+        let svg = crate::report::plot_svg(path, r)?;
+        staged.push(crate::run::stage_bytes(path, svg.as_bytes(), &cx.temps)?);
+    }
+    Ok(())
 }
 
 /// Why a shard step stopped before the end of its pass: the global value of reduction

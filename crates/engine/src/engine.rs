@@ -404,8 +404,10 @@ impl Engine {
             overflow: 0,
         };
         let (score, live) = (self.score.as_slice(), self.live.as_slice());
-        for (l, &v) in live.iter().zip(score) {
-            if l.is_alive() {
+        // A shard counts only the points it owns: the shards' counts sum to the cloud's.
+        let own = self.shard.as_ref().map(|(v, _)| v.own.as_slice());
+        for (s, (l, &v)) in live.iter().zip(score).enumerate() {
+            if l.is_alive() && own.is_none_or(|o| o[s] != 0) {
                 let b = (v / hi * 80.0).floor();
                 if b >= 80.0 {
                     h.overflow += 1;
