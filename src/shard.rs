@@ -163,6 +163,10 @@ pub struct ShardPlan {
     pub shards: Vec<PlanShard>,
     /// Most passes.
     pub passes: usize,
+    /// The run writes a report or a plot (`--report`, `--plot`): they name every
+    /// output, so `write` runs once, without `--input`.
+    #[serde(default)]
+    pub reports: bool,
 }
 
 impl ShardPlan {
@@ -489,6 +493,7 @@ pub fn plan(
         shards_asked: asked,
         shards,
         passes: max_passes(cfg)?,
+        reports: cfg.report.is_some() || cfg.plot.is_some(),
     };
     // A folder holding another run is refused: its files would be mixed in.
     if pj.exists() {

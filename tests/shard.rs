@@ -348,6 +348,118 @@ fn adaptive_default_sharded_equals_denoise() {
     }
 }
 
+/// A report without what a sharded run does not gather from its steps (its costs:
+/// time, memory, threads, chunks; see docs/sharded.md) and with the outputs' paths
+/// replaced by their file names (the two runs write to different files).
+fn report_without_costs(path: &Path) -> serde_json::Value {
+    let mut r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+    let costs = [
+        "threads",
+        "chunk_target",
+        "chunks",
+        "grid_cells",
+        "resolved",
+        "stage_seconds",
+        "seconds",
+        "peak_rss_bytes",
+        "scratch_peak_bytes",
+        "heap_arrays_bytes",
+    ];
+    let o = r.as_object_mut().unwrap();
+    for k in costs {
+        assert!(o.remove(k).is_some(), "no {k} in {}", path.display());
+    }
+    let pass_costs = [
+        "chunks",
+        "loaded",
+        "halo",
+        "knn_queries",
+        "regions",
+        "region_loaded",
+        "seconds",
+    ];
+    for p in o["passes"].as_array_mut().unwrap() {
+        let p = p.as_object_mut().unwrap();
+        for k in pass_costs {
+            assert!(
+                p.remove(k).is_some(),
+                "no passes[].{k} in {}",
+                path.display()
+            );
+        }
+    }
+    for out in o["outputs"].as_array_mut().unwrap() {
+        let name = Path::new(out[0].as_str().unwrap()).file_name().unwrap();
+        out[0] = name.to_str().unwrap().into();
+    }
+    r
+}
+
+/// `--report` and `--plot` in sharded runs (shards of about 2,000 points): the report
+/// equals `denoise`'s but for its costs, and the plot has the same bytes, for SOR (two
+/// passes) and the adaptive default (cluster pass, shift passes, plane rounds: histograms
+/// summed over the shards' own points), on one input and on four tiles.
+#[test]
+fn sharded_report_and_plot_equal_denoise() {
+    let t = TempDir::new("shard-report");
+    let scene = synth(&t, "scene", 30_000, 3);
+    let tiles = four_tiles(&t, &scene);
+    let one = [scene.clone()];
+    let cases: [(&str, &[std::path::PathBuf], &[&str]); 3] = [
+        ("sor", &one, &["--method", "sor", "--passes", "2"]),
+        ("adaptive", &one, &[]),
+        (
+            "sor-tiles",
+            &tiles,
+            &["--method", "sor", "--passes", "2", "--mode", "classify"],
+        ),
+    ];
+    for (name, ins, extra) in cases {
+        let ins: Vec<&str> = ins.iter().map(|p| s(p)).collect();
+        let mut reports = Vec::new();
+        let mut plots = Vec::new();
+        for who in ["want", "got"] {
+            let dir = t.join(&format!("{name}-{who}"));
+            std::fs::create_dir_all(&dir).unwrap();
+            let out = if ins.len() == 1 {
+                dir.join("out.las")
+            } else {
+                dir.clone()
+            };
+            let (r, p) = (dir.join("report.json"), dir.join("plot.svg"));
+            let args = [
+                ins.as_slice(),
+                &["-o", s(&out), "--report", s(&r), "--plot", s(&p)],
+                extra,
+            ]
+            .concat();
+            if who == "want" {
+                ok(&[&["denoise", "-q"], args.as_slice()].concat());
+            } else {
+                let shared = t.join(&format!("{name}-shared"));
+                plan(&args, &shared, 2000);
+                // A report names every output: written by one `write` of them all.
+                let o = run(&["write", s(&shared), "--input", "0"]);
+                assert_eq!(o.status.code(), Some(2));
+                let d = drive(&shared, None);
+                assert!(d.shards >= 10, "{name}: {d:?}");
+            }
+            reports.push(report_without_costs(&r));
+            plots.push(std::fs::read(&p).unwrap());
+        }
+        let passes = reports[0]["passes"].as_array().unwrap().len();
+        assert!(passes >= 2, "{name}: {passes} passes");
+        assert!(
+            reports[0] == reports[1],
+            "{name}: sharded report differs:\n{}\n{}",
+            serde_json::to_string_pretty(&reports[0]).unwrap(),
+            serde_json::to_string_pretty(&reports[1]).unwrap()
+        );
+        assert!(plots[0] == plots[1], "{name}: sharded plot differs");
+    }
+}
+
 /// Refusals: what `denoise` refuses (exit 2, before reading), methods not sharded yet,
 /// a foreign file, a file of another run, a changed input, a missing input; and a
 /// step run twice writes the same bytes.

@@ -377,7 +377,9 @@ def drive(opts, progress):
         else:
             code = _passes(client, binary, shared, nshards, opts, progress, stats)
         if code == 0:
-            code = _write(client, binary, shared, ninputs, opts, progress, stats)
+            # A report or a plot names every output: one `write` of them all.
+            inputs = None if plan.get("reports") else range(ninputs)
+            code = _write(client, binary, shared, inputs, opts, progress, stats)
         stats["seconds"] = time.time() - t0
         stats["shared_bytes"] = sum(
             os.path.getsize(os.path.join(d, f)) for d, _, fs in os.walk(shared) for f in fs)
@@ -514,17 +516,21 @@ def _passes(client, binary, shared, nshards, opts, progress, stats):
     return 0
 
 
-def _write(client, binary, shared, ninputs, opts, progress, stats):
-    """One task per input: tiles are written in parallel, each committed when written."""
+def _write(client, binary, shared, inputs, opts, progress, stats):
+    """One task per input: tiles are written in parallel, each committed when written;
+    `inputs` None: one task writes every output with the report and the plot."""
     run_tag = os.path.basename(shared) + "-" + str(os.getpid())
-    futs = [_task(client, ["write", shared, "--input", str(j)], binary, opts.retries,
-                  f"write-{run_tag}-{j}") for j in range(ninputs)]
+    if inputs is None:
+        futs = [_task(client, ["write", shared], binary, opts.retries, f"write-{run_tag}")]
+    else:
+        futs = [_task(client, ["write", shared, "--input", str(j)], binary, opts.retries,
+                      f"write-{run_tag}-{j}") for j in inputs]
     for r in client.gather(futs):
         if r[0] != "ok":
             sys.stderr.write(str(r[1]) + "\n")
             return 2
         stats["step_cpu"] += r[1].get("cpu", 0.0)
-    progress.show(f"wrote {ninputs} output(s)", final=True)
+    progress.show("wrote the outputs", final=True)
     return 0
 
 
