@@ -338,17 +338,7 @@ pub fn plan(
     }
     writable(shared)?;
     let cwd = std::env::current_dir().map_err(|e| Error::io(".", e))?;
-    let (target, asked) = match size {
-        ShardSize::Points(p) => (
-            p.unwrap_or_else(|| default_shard_points(cfg.memory)).max(1),
-            0,
-        ),
-        ShardSize::Count(0) => {
-            return Err(Error::Config("--shards 0: give at least 1 shard".into()));
-        }
-        // The target is known only after the first read: 0 stands for "by count".
-        ShardSize::Count(n) => (0, n),
-    };
+    let (target, asked) = shard_target(size, cfg.memory)?;
     let abs_inputs: Vec<PathBuf> = op.inputs.iter().map(|i| cwd.join(&i.path)).collect();
     let abs_outputs: Vec<PathBuf> = op.outputs.iter().map(|o| cwd.join(o)).collect();
     let pj = shared.join("plan.json");
@@ -373,32 +363,95 @@ pub fn plan(
             ));
         }
         // The same command: its inputs must still be the files the plan read.
-        let old = load(shared)?;
         return Ok(PlanSummary {
-            plan: old,
+            plan: load(shared)?,
             seconds: t0.elapsed().as_secs_f64(),
         });
     }
     let inputs = crate::run::open_inputs(cfg, &op, None)?;
+    let sc = scan_inputs(cfg, &inputs, &abs_inputs, cx)?;
+    let cut = cut_cloud(cfg, &inputs, &sc, (target, asked), cx)?;
+    let run_id = run_id_of(&args, &sc.ids, &abs_outputs, cut.target, asked);
+    let (lo, hi) = sc.corners;
+    let plan = ShardPlan {
+        format: FORMAT,
+        run: format!("{run_id:016x}"),
+        args,
+        cwd,
+        inputs: sc.ids,
+        outputs: abs_outputs,
+        points: sc.state.len() as u64,
+        participating: sc.participating,
+        origin_bits: lo.map(f64::to_bits),
+        hi_bits: hi.map(f64::to_bits),
+        origin: lo,
+        diagonal_bits: cut.diagonal.to_bits(),
+        quantum_bits: cut.quantum.to_bits(),
+        cell_bits: cut.grid.cell.to_bits(),
+        dims: cut.grid.dims,
+        halo: cut.halo,
+        shard_points: cut.target,
+        shards_asked: asked,
+        shards: cut.shards,
+        passes: max_passes(cfg)?,
+        reports: cfg.report.is_some() || cfg.plot.is_some(),
+    };
+    commit_plan(shared, &plan, &sc.state, &cx.temps)?;
+    Ok(PlanSummary {
+        plan,
+        seconds: t0.elapsed().as_secs_f64(),
+    })
+}
+
+/// The core points a shard aims at and the shard count asked for (0: cut by points;
+/// a target of 0: known only after the first read, by count).
+fn shard_target(size: ShardSize, memory: u64) -> Result<(u64, u64)> {
+    Ok(match size {
+        ShardSize::Points(p) => (p.unwrap_or_else(|| default_shard_points(memory)).max(1), 0),
+        ShardSize::Count(0) => {
+            return Err(Error::Config("--shards 0: give at least 1 shard".into()));
+        }
+        ShardSize::Count(n) => (0, n),
+    })
+}
+
+/// What the plan's first read found.
+struct Scanned {
+    /// The inputs' identities, with their counts and bounds about the origin.
+    ids: Vec<PlanInput>,
+    /// The state of every point before pass 1 (ignored points marked).
+    state: Vec<PointState>,
+    /// Points that take part.
+    participating: u64,
+    /// The participating points' corners (the origin is the first).
+    corners: ([f64; 3], [f64; 3]),
+}
+
+/// Read 1: the inputs' identities and the bounds of the participating points (the
+/// origin), as ingest finds them.
+fn scan_inputs(
+    cfg: &Config,
+    inputs: &[Source],
+    abs_inputs: &[PathBuf],
+    cx: &RunContext,
+) -> Result<Scanned> {
     let mut ids = Vec::new();
-    for (abs, s) in abs_inputs.iter().zip(&inputs) {
+    for (abs, s) in abs_inputs.iter().zip(inputs) {
         let mut id = identity(abs)?;
         id.count = s.count();
         ids.push(id);
     }
     let n: u64 = inputs.iter().map(|i| i.count()).sum();
     let mut state = vec![PointState::ALIVE; n as usize];
-    // Read 1: the bounds of the participating points (the origin), as ingest finds them.
     let ignore = pipeline::Ignore::of(cfg);
     cx.progress.stage("reading", n);
-    let bounds = pipeline::scan(&inputs, ignore, cx, |r| {
+    let bounds = pipeline::scan(inputs, ignore, cx, |r| {
         if r.ignored {
             state[r.id] = PointState::IGNORED;
         }
     })?;
     cx.progress.finish();
     let all = pipeline::total(&bounds);
-    let participating = all.points;
     let (lo, hi) = all.corners();
     // About the origin, by the subtraction the steps make (rounding is monotone, so
     // every point's coordinates lie within these bounds).
@@ -406,10 +459,40 @@ pub fn plan(
         id.lo_bits = [0, 1, 2].map(|a| (b.lo[a] - lo[a]).to_bits());
         id.hi_bits = [0, 1, 2].map(|a| (b.hi[a] - lo[a]).to_bits());
     }
+    Ok(Scanned {
+        ids,
+        state,
+        participating: all.points,
+        corners: (lo, hi),
+    })
+}
+
+/// How the plan cuts the cloud.
+struct Cut {
+    diagonal: f64,
+    quantum: f64,
+    grid: Grid,
+    /// Target core points a shard.
+    target: u64,
+    shards: Vec<PlanShard>,
+    /// The first halo of a shard without its own.
+    halo: f64,
+}
+
+/// Read 2: points per coarse cell, and the shards cut from them with their first halos.
+fn cut_cloud(
+    cfg: &Config,
+    inputs: &[Source],
+    sc: &Scanned,
+    (target, asked): (u64, u64),
+    cx: &RunContext,
+) -> Result<Cut> {
+    let (lo, hi) = sc.corners;
+    let participating = sc.participating;
     let extent = pipeline::extent(lo, hi);
     let diagonal = pipeline::diagonal(extent);
     let quantum = floor::quantum(lo, hi, diagonal, |max_abs| {
-        Source::coarsest_step(&inputs, max_abs)
+        Source::coarsest_step(inputs, max_abs)
     });
     // About 32 coarse cells a shard: enough to cut shards of about the target size; a
     // given count is cut at finer cells (few large shards must come out even).
@@ -421,17 +504,16 @@ pub fn plan(
         (target, cells)
     };
     let grid = Grid::new(extent, cells);
-    // Read 2: participating points per coarse cell.
     let mut counts = vec![0u64; grid.cells()];
-    cx.progress.stage("counting", n);
-    pipeline::scan(&inputs, ignore, cx, |r| {
+    cx.progress.stage("counting", sc.state.len() as u64);
+    pipeline::scan(inputs, pipeline::Ignore::of(cfg), cx, |r| {
         if !r.ignored {
             let p = r.p;
             counts[grid.cell_of([p[0] - lo[0], p[1] - lo[1], p[2] - lo[2]])] += 1;
         }
     })?;
     cx.progress.finish();
-    let shards = if asked > 0 {
+    let mut shards = if asked > 0 {
         cut_into(&grid, &counts, asked)
     } else {
         cut(&grid, &counts, target)
@@ -442,7 +524,6 @@ pub fn plan(
         _ => 1.0,
     };
     let halo = first_halo(&grid, &counts) * reach;
-    let mut shards = shards;
     if asked > 0 {
         // Few large shards of fine cells: a halo each that their points' k nearest
         // seldom exceed (see `halo`).
@@ -452,8 +533,28 @@ pub fn plan(
             sh.halo = h;
         }
     }
+    Ok(Cut {
+        diagonal,
+        quantum,
+        grid,
+        target,
+        shards,
+        halo,
+    })
+}
+
+/// The run id: a hash of the arguments, the inputs' identities, the outputs as
+/// resolved here (the same relative `-o` from another folder is another run: it writes
+/// elsewhere) and the shard size.
+fn run_id_of(
+    args: &[String],
+    ids: &[PlanInput],
+    abs_outputs: &[PathBuf],
+    target: u64,
+    asked: u64,
+) -> u64 {
     let mut id_text = format!("{FORMAT}\0{}\0", args.join("\0"));
-    for i in &ids {
+    for i in ids {
         id_text += &format!(
             "{}\0{}\0{}\0{}\0",
             i.path.display(),
@@ -462,40 +563,20 @@ pub fn plan(
             i.head_hash
         );
     }
-    // The outputs as resolved here: the same relative `-o` from another folder is
-    // another run (it writes elsewhere).
-    for o in &abs_outputs {
+    for o in abs_outputs {
         id_text += &format!("{}\0", o.display());
     }
     id_text += &format!("{target}");
     if asked > 0 {
         id_text += &format!("\0shards={asked}");
     }
-    let run_id = fnv(id_text.as_bytes(), FNV0);
-    let plan = ShardPlan {
-        format: FORMAT,
-        run: format!("{run_id:016x}"),
-        args,
-        cwd: cwd.clone(),
-        inputs: ids,
-        outputs: abs_outputs,
-        points: n,
-        participating,
-        origin_bits: lo.map(f64::to_bits),
-        hi_bits: hi.map(f64::to_bits),
-        origin: lo,
-        diagonal_bits: diagonal.to_bits(),
-        quantum_bits: quantum.to_bits(),
-        cell_bits: grid.cell.to_bits(),
-        dims: grid.dims,
-        halo,
-        shard_points: target,
-        shards_asked: asked,
-        shards,
-        passes: max_passes(cfg)?,
-        reports: cfg.report.is_some() || cfg.plot.is_some(),
-    };
-    // A folder holding another run is refused: its files would be mixed in.
+    fnv(id_text.as_bytes(), FNV0)
+}
+
+/// Writes the plan's files (the states before pass 1, pass 1's alive count, then
+/// `plan.json`), refusing a folder that holds another run: its files would be mixed in.
+fn commit_plan(shared: &Path, plan: &ShardPlan, state: &[PointState], temps: &Temps) -> Result<()> {
+    let pj = shared.join("plan.json");
     if pj.exists() {
         let old = read_plan_file(&pj)?;
         if old.run != plan.run {
@@ -508,17 +589,13 @@ pub fn plan(
             ));
         }
     }
-    check_folder(shared, &plan)?;
+    check_folder(shared, plan)?;
     let bytes: Vec<u8> = state.iter().map(|s| s.byte()).collect();
-    write_bin(&shared.join("state-0.bin"), &plan, 0, 0, &bytes, &cx.temps)?;
-    known_alive(shared, &plan, 1, participating, &cx.temps)?;
-    let mut text = serde_json::to_string_pretty(&plan).expect("plan serialises");
+    write_bin(&shared.join("state-0.bin"), plan, 0, 0, &bytes, temps)?;
+    known_alive(shared, plan, 1, plan.participating, temps)?;
+    let mut text = serde_json::to_string_pretty(plan).expect("plan serialises");
     text.push('\n');
-    write_file(&pj, text.as_bytes(), &cx.temps)?;
-    Ok(PlanSummary {
-        plan,
-        seconds: t0.elapsed().as_secs_f64(),
-    })
+    write_file(&pj, text.as_bytes(), temps)
 }
 
 /// The first file (or empty folder) under `dir` that is not a temporary file, depth first.
