@@ -34,7 +34,7 @@ pub enum Command {
     Shard(ShardArgs),
     /// Sharded run: merge a reduction of a pass (--key K), or end the pass (--key end).
     Merge(MergeArgs),
-    /// Sharded run, last step: write the outputs (all, or one input's), the report and the plot.
+    /// Sharded run, last step: write the outputs (all, or one input's), the report, the plot and the map.
     Write(WriteArgs),
 }
 
@@ -108,8 +108,8 @@ pub struct MergeArgs {
 pub struct WriteArgs {
     /// The shared folder of the run.
     pub shared: PathBuf,
-    /// Write only this input's output (0-based; refused when the run writes a report or
-    /// a plot, which `write` without it writes with every output).
+    /// Write only this input's output (0-based; refused when the run writes a report, a
+    /// plot or a map, which `write` without it writes with every output).
     #[arg(long)]
     pub input: Option<usize>,
 }

@@ -14,6 +14,7 @@
 //!  merge  --key K: sums the partials (exact integers, any order);
 //!         --key end: states after pass p (pass-p/state.bin) and whether another runs
 //!  write  the outputs through the one-machine output code, staged and committed
+//!         (without --input: also --report, --plot and --map, from the passes' end.json)
 //! ```
 //!
 //! Exactness: a shard's engine sees only its loaded points, so a core point's result is
@@ -25,7 +26,8 @@
 //! fixed-point sums, so every value equals the one-machine value bit for bit.
 //!
 //! Supported: `--method sor` and `--method shift` with either rule (radius is refused by
-//! `plan`). For the shift method a core point's score is accepted only if no point
+//! `plan`), `--report`, `--plot` and `--map` (`report`: each result carries its pass's
+//! statistics and its own points' histogram, summed by `merge --key end`). For the shift method a core point's score is accepted only if no point
 //! within steps + 1 hops along the k-NN lists has an uncertified list (its smoothing
 //! steps and its normal read those points). A detector with phases (the adaptive rule)
 //! is brought to its phase by replaying the merged ends of the passes before
@@ -163,8 +165,8 @@ pub struct ShardPlan {
     pub shards: Vec<PlanShard>,
     /// Most passes.
     pub passes: usize,
-    /// The run writes a report or a plot (`--report`, `--plot`): they name every
-    /// output, so `write` runs once, without `--input`.
+    /// The run writes a report, a plot or a map (`--report`, `--plot`, `--map`): they
+    /// cover every output, so `write` runs once, without `--input`.
     #[serde(default)]
     pub reports: bool,
 }
@@ -234,9 +236,6 @@ fn check_supported(cfg: &Config, op: &OutputPlan) -> Result<()> {
     }
     if cfg.output.mode == Mode::Smooth {
         return no("--mode smooth is not supported");
-    }
-    if cfg.map.is_some() {
-        return no("--map is not supported (--report and --plot are)");
     }
     if !cfg.truth_classes.is_empty() {
         return no("--truth-class is not supported");
@@ -394,7 +393,7 @@ pub fn plan(
         shards_asked: asked,
         shards: cut.shards,
         passes: max_passes(cfg)?,
-        reports: cfg.report.is_some() || cfg.plot.is_some(),
+        reports: reports(cfg),
     };
     commit_plan(shared, &plan, &sc.state, &cx.temps)?;
     Ok(PlanSummary {
@@ -889,6 +888,7 @@ pub fn fix_paths(cfg: &mut Config, plan: &ShardPlan) {
     cfg.output.path = plan.cwd.join(&cfg.output.path);
     cfg.report = cfg.report.as_ref().map(|p| plan.cwd.join(p));
     cfg.plot = cfg.plot.as_ref().map(|p| plan.cwd.join(p));
+    cfg.map = cfg.map.as_ref().map(|p| plan.cwd.join(p));
 }
 
 /// True for a temporary file of a staged write (a killed step may leave one; it is
@@ -1862,9 +1862,9 @@ pub fn write(
                 plan.inputs.len() - 1
             )));
         }
-        if cfg.report.is_some() || cfg.plot.is_some() {
+        if reports(cfg) {
             return Err(Error::Config(format!(
-                "--input {j}: the run writes a report or a plot, which name every output: run write without --input"
+                "--input {j}: the run writes a report, a plot or a map, which cover every output: run write without --input"
             )));
         }
     }
@@ -1892,7 +1892,7 @@ pub fn write(
     };
     let w = pipeline::write_outputs(&cfg.output, &inputs, &plan.outputs, input, &d, cx)?;
     let (done, mut staged) = (w.outputs, w.staged);
-    if cfg.report.is_some() || cfg.plot.is_some() {
+    if reports(cfg) {
         let ends = ends_before(shared, plan, last + 1)?;
         let written = report::Written {
             outputs: &done,
@@ -1900,10 +1900,20 @@ pub fn write(
         };
         let r = report::run_report(cfg, plan, &inputs, &ends, &state, written)?;
         stage_report(cfg, &r, &mut staged, cx)?;
+        if let Some(path) = &cfg.map {
+            let bytes = report::map_bytes(cfg, plan, &inputs, &state, &r, path, cx)?;
+            staged.push(crate::run::stage_bytes(path, &bytes, &cx.temps)?);
+        }
     }
     cx.cancel.check()?;
     pointsieve_io::staged::commit_all(staged)?;
     Ok(done)
+}
+
+/// True if the run writes a report, a plot or a map: `write` then runs once, without
+/// `--input` (they cover every output).
+fn reports(cfg: &Config) -> bool {
+    cfg.report.is_some() || cfg.plot.is_some() || cfg.map.is_some()
 }
 
 /// The last score computed for each point, pass after pass (as the engine's score

@@ -396,10 +396,12 @@ fn report_without_costs(path: &Path) -> serde_json::Value {
     r
 }
 
-/// `--report` and `--plot` in sharded runs (shards of about 2,000 points): the report
-/// equals `denoise`'s but for its costs, and the plot has the same bytes, for SOR (two
-/// passes) and the adaptive default (cluster pass, shift passes, plane rounds: histograms
-/// summed over the shards' own points), on one input and on four tiles.
+/// `--report`, `--plot` and `--map` in sharded runs (shards of about 2,000 points): the
+/// report equals `denoise`'s but for its costs, the plot and the map have the same
+/// bytes, for SOR (two passes) and the adaptive default (cluster pass, shift passes,
+/// plane rounds: histograms summed over the shards' own points), on one input and on
+/// four tiles. (Regression: `--map` was once accepted by `plan`, exit 0, and no map
+/// was drawn.)
 #[test]
 fn sharded_report_and_plot_equal_denoise() {
     let t = TempDir::new("shard-report");
@@ -419,6 +421,7 @@ fn sharded_report_and_plot_equal_denoise() {
         let ins: Vec<&str> = ins.iter().map(|p| s(p)).collect();
         let mut reports = Vec::new();
         let mut plots = Vec::new();
+        let mut maps = Vec::new();
         for who in ["want", "got"] {
             let dir = t.join(&format!("{name}-{who}"));
             std::fs::create_dir_all(&dir).unwrap();
@@ -427,10 +430,15 @@ fn sharded_report_and_plot_equal_denoise() {
             } else {
                 dir.clone()
             };
-            let (r, p) = (dir.join("report.json"), dir.join("plot.svg"));
+            let (r, p, m) = (
+                dir.join("report.json"),
+                dir.join("plot.svg"),
+                dir.join("map.png"),
+            );
             let args = [
                 ins.as_slice(),
                 &["-o", s(&out), "--report", s(&r), "--plot", s(&p)],
+                &["--map", s(&m)],
                 extra,
             ]
             .concat();
@@ -447,6 +455,7 @@ fn sharded_report_and_plot_equal_denoise() {
             }
             reports.push(report_without_costs(&r));
             plots.push(std::fs::read(&p).unwrap());
+            maps.push(std::fs::read(&m).unwrap());
         }
         let passes = reports[0]["passes"].as_array().unwrap().len();
         assert!(passes >= 2, "{name}: {passes} passes");
@@ -457,6 +466,7 @@ fn sharded_report_and_plot_equal_denoise() {
             serde_json::to_string_pretty(&reports[1]).unwrap()
         );
         assert!(plots[0] == plots[1], "{name}: sharded plot differs");
+        assert!(maps[0] == maps[1], "{name}: sharded map differs");
     }
 }
 
@@ -688,33 +698,6 @@ fn plans_of_another_command_are_refused() {
     assert_eq!(o.status.code(), Some(2), "{}", err(&o));
     assert!(err(&o).contains("changed"), "{}", err(&o));
     assert!(!a.join("out.las").exists() && !b.join("out.las").exists());
-}
-
-/// Regression: `--map` was accepted by `plan` (and so by `pointsieve-dask`), exit 0, no
-/// map and no message. Sharded runs do not draw maps yet: refused, exit 2.
-#[test]
-fn map_is_refused_by_plan() {
-    let t = TempDir::new("shard-map");
-    let scene = synth(&t, "scene", 2000, 8);
-    let shared = t.join("shared");
-    let out = t.join("out.las");
-    let err = |o: &Output| String::from_utf8_lossy(&o.stderr).to_string();
-    std::fs::create_dir_all(&shared).unwrap();
-    let o = run(&[
-        "plan",
-        s(&scene),
-        "-o",
-        s(&out),
-        "--method",
-        "sor",
-        "--map",
-        s(&t.join("map.png")),
-        "--shared",
-        s(&shared),
-    ]);
-    assert_eq!(o.status.code(), Some(2), "{}", err(&o));
-    assert!(err(&o).contains("--map"), "{}", err(&o));
-    assert!(std::fs::read_dir(&shared).unwrap().next().is_none());
 }
 
 /// Regression: one flipped bit in a shard's partial file was merged silently (removed 0

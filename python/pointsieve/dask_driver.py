@@ -377,7 +377,7 @@ def drive(opts, progress):
         else:
             code = _passes(client, binary, shared, nshards, opts, progress, stats)
         if code == 0:
-            # A report or a plot names every output: one `write` of them all.
+            # A report, a plot or a map covers every output: one `write` of them all.
             inputs = None if plan.get("reports") else range(ninputs)
             code = _write(client, binary, shared, inputs, opts, progress, stats)
         stats["seconds"] = time.time() - t0
@@ -518,7 +518,7 @@ def _passes(client, binary, shared, nshards, opts, progress, stats):
 
 def _write(client, binary, shared, inputs, opts, progress, stats):
     """One task per input: tiles are written in parallel, each committed when written;
-    `inputs` None: one task writes every output with the report and the plot."""
+    `inputs` None: one task writes every output with the report, plot and map."""
     run_tag = os.path.basename(shared) + "-" + str(os.getpid())
     if inputs is None:
         futs = [_task(client, ["write", shared], binary, opts.retries, f"write-{run_tag}")]

@@ -117,6 +117,51 @@ def test_four_tiles_equal_denoise(tmp_path, tiles, method):
         assert (got / t.name).read_bytes() == (want / t.name).read_bytes(), t.name
 
 
+# What a sharded run's report does not gather from its steps (docs/sharded.md).
+COSTS = ["threads", "chunk_target", "chunks", "grid_cells", "resolved", "stage_seconds",
+         "seconds", "peak_rss_bytes", "scratch_peak_bytes", "heap_arrays_bytes"]
+PASS_COSTS = ["chunks", "loaded", "halo", "knn_queries", "regions", "region_loaded", "seconds"]
+
+
+def _report_without_costs(path):
+    import json
+
+    r = json.loads(path.read_text())
+    for k in COSTS:
+        del r[k]
+    for p in r["passes"]:
+        for k in PASS_COSTS:
+            del p[k]
+    r["outputs"] = [[Path(o).name, n] for o, n in r["outputs"]]
+    return r
+
+
+@pytest.mark.parametrize("size", [["--shard-points", 1500], []], ids=["rounds", "following"])
+@pytest.mark.parametrize("method", [SOR, DEFAULT], ids=["sor", "default"])
+def test_report_and_plot_equal_denoise(tmp_path, tiles, method, size):
+    """--report, --plot and --map on four tiles: the report of denoise but for its costs,
+    the plot's and the map's bytes (the driver writes the outputs in one `write` task)."""
+    runs = {}
+    for who in ["want", "got"]:
+        d = tmp_path / who
+        d.mkdir()
+        args = [*tiles, "-o", d, "--report", d / "r.json", "--plot", d / "p.svg",
+                "--map", d / "m.png", *method]
+        if who == "want":
+            ps("denoise", *args, "-q")
+        else:
+            r = dask(*size, "denoise", *args)
+            assert r.returncode == 0, r.stderr
+        runs[who] = (_report_without_costs(d / "r.json"), (d / "p.svg").read_bytes(),
+                     (d / "m.png").read_bytes())
+    assert len(runs["want"][0]["passes"]) >= 2
+    assert runs["got"][0] == runs["want"][0]
+    assert runs["got"][1] == runs["want"][1]
+    assert runs["got"][2] == runs["want"][2]
+    for t in tiles:
+        assert (tmp_path / "got" / t.name).read_bytes() == (tmp_path / "want" / t.name).read_bytes()
+
+
 def test_radius_is_refused_clearly(tmp_path, scene):
     r = dask("denoise", scene, "-o", tmp_path / "o.las", "--method", "radius")
     assert r.returncode == 2

@@ -182,3 +182,41 @@ pub fn run_report(
     r.removed = state.iter().filter(|s| s.removed_pass().is_some()).count() as u64;
     Ok(r)
 }
+
+/// The `--map` of a finished run, drawn as `denoise` draws it: every record of the
+/// inputs (one more read) with its final state, about the plan's origin (the
+/// coordinates a one-machine store holds; the counts do not depend on the order).
+pub fn map_bytes(
+    cfg: &Config,
+    plan: &ShardPlan,
+    inputs: &[Source],
+    state: &[PointState],
+    r: &RunReport,
+    path: &Path,
+    cx: &crate::run::RunContext,
+) -> Result<Vec<u8>> {
+    let origin = plan.origin();
+    let hi = plan.hi_bits.map(f64::from_bits);
+    let scratch = pointsieve_engine::scratch::Scratch::heap();
+    let frame = crate::map::Frame::new(crate::pipeline::extent(origin, hi));
+    let mut raster = crate::map::Raster::new(frame, &scratch)?;
+    let mut base = 0u64;
+    for inp in inputs {
+        let rl = inp.record_len();
+        inp.for_each_block(|first, block| {
+            cx.cancel.check()?;
+            for (k, rec) in block.chunks_exact(rl).enumerate() {
+                let a = inp.xyz(rec);
+                let p = [a[0] - origin[0], a[1] - origin[1], a[2] - origin[2]];
+                raster.add(p, state[(base + first) as usize + k]);
+            }
+            Ok(())
+        })?;
+        base += inp.count();
+    }
+    let op = crate::plan::OutputPlan::make(cfg)?;
+    let summary = crate::map::Summary::of(r, &op.inputs, cfg.params.method.name());
+    let format = crate::map::Format::of(path)
+        .ok_or_else(|| Error::Internal("--map format was not planned".into()))?;
+    crate::map::render(&raster, &summary, format, path, &scratch)
+}
