@@ -14,6 +14,7 @@
 //!  merge  --key K: sums the partials (exact integers, any order);
 //!         --key end: states after pass p (pass-p/state.bin) and whether another runs
 //!  write  the outputs through the one-machine output code, staged and committed
+//!         (without --input: also --report, --plot and --map, from the passes' end.json)
 //! ```
 //!
 //! Exactness: a shard's engine sees only its loaded points, so a core point's result is
@@ -25,7 +26,8 @@
 //! fixed-point sums, so every value equals the one-machine value bit for bit.
 //!
 //! Supported: `--method sor` and `--method shift` with either rule (radius is refused by
-//! `plan`). For the shift method a core point's score is accepted only if no point
+//! `plan`), `--report`, `--plot` and `--map` (`report`: each result carries its pass's
+//! statistics and its own points' histogram, summed by `merge --key end`). For the shift method a core point's score is accepted only if no point
 //! within steps + 1 hops along the k-NN lists has an uncertified list (its smoothing
 //! steps and its normal read those points). A detector with phases (the adaptive rule)
 //! is brought to its phase by replaying the merged ends of the passes before
@@ -55,11 +57,13 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 mod halo;
+mod report;
 mod wait;
+pub use report::PassStats;
 pub use wait::Follow;
 
 /// Version of the files in the shared folder.
-const FORMAT: u32 = 3;
+const FORMAT: u32 = 4;
 /// First bytes of every binary file of a sharded run.
 const MAGIC: &[u8; 8] = b"PSSHARD1";
 /// Bytes of the header of every binary file: magic, run id, pass, shard.
@@ -161,6 +165,10 @@ pub struct ShardPlan {
     pub shards: Vec<PlanShard>,
     /// Most passes.
     pub passes: usize,
+    /// The run writes a report, a plot or a map (`--report`, `--plot`, `--map`): they
+    /// cover every output, so `write` runs once, without `--input`.
+    #[serde(default)]
+    pub reports: bool,
 }
 
 impl ShardPlan {
@@ -228,9 +236,6 @@ fn check_supported(cfg: &Config, op: &OutputPlan) -> Result<()> {
     }
     if cfg.output.mode == Mode::Smooth {
         return no("--mode smooth is not supported");
-    }
-    if cfg.report.is_some() || cfg.plot.is_some() || cfg.map.is_some() {
-        return no("--report, --plot and --map are not supported");
     }
     if !cfg.truth_classes.is_empty() {
         return no("--truth-class is not supported");
@@ -332,17 +337,7 @@ pub fn plan(
     }
     writable(shared)?;
     let cwd = std::env::current_dir().map_err(|e| Error::io(".", e))?;
-    let (target, asked) = match size {
-        ShardSize::Points(p) => (
-            p.unwrap_or_else(|| default_shard_points(cfg.memory)).max(1),
-            0,
-        ),
-        ShardSize::Count(0) => {
-            return Err(Error::Config("--shards 0: give at least 1 shard".into()));
-        }
-        // The target is known only after the first read: 0 stands for "by count".
-        ShardSize::Count(n) => (0, n),
-    };
+    let (target, asked) = shard_target(size, cfg.memory)?;
     let abs_inputs: Vec<PathBuf> = op.inputs.iter().map(|i| cwd.join(&i.path)).collect();
     let abs_outputs: Vec<PathBuf> = op.outputs.iter().map(|o| cwd.join(o)).collect();
     let pj = shared.join("plan.json");
@@ -367,32 +362,95 @@ pub fn plan(
             ));
         }
         // The same command: its inputs must still be the files the plan read.
-        let old = load(shared)?;
         return Ok(PlanSummary {
-            plan: old,
+            plan: load(shared)?,
             seconds: t0.elapsed().as_secs_f64(),
         });
     }
     let inputs = crate::run::open_inputs(cfg, &op, None)?;
+    let sc = scan_inputs(cfg, &inputs, &abs_inputs, cx)?;
+    let cut = cut_cloud(cfg, &inputs, &sc, (target, asked), cx)?;
+    let run_id = run_id_of(&args, &sc.ids, &abs_outputs, cut.target, asked);
+    let (lo, hi) = sc.corners;
+    let plan = ShardPlan {
+        format: FORMAT,
+        run: format!("{run_id:016x}"),
+        args,
+        cwd,
+        inputs: sc.ids,
+        outputs: abs_outputs,
+        points: sc.state.len() as u64,
+        participating: sc.participating,
+        origin_bits: lo.map(f64::to_bits),
+        hi_bits: hi.map(f64::to_bits),
+        origin: lo,
+        diagonal_bits: cut.diagonal.to_bits(),
+        quantum_bits: cut.quantum.to_bits(),
+        cell_bits: cut.grid.cell.to_bits(),
+        dims: cut.grid.dims,
+        halo: cut.halo,
+        shard_points: cut.target,
+        shards_asked: asked,
+        shards: cut.shards,
+        passes: max_passes(cfg)?,
+        reports: reports(cfg),
+    };
+    commit_plan(shared, &plan, &sc.state, &cx.temps)?;
+    Ok(PlanSummary {
+        plan,
+        seconds: t0.elapsed().as_secs_f64(),
+    })
+}
+
+/// The core points a shard aims at and the shard count asked for (0: cut by points;
+/// a target of 0: known only after the first read, by count).
+fn shard_target(size: ShardSize, memory: u64) -> Result<(u64, u64)> {
+    Ok(match size {
+        ShardSize::Points(p) => (p.unwrap_or_else(|| default_shard_points(memory)).max(1), 0),
+        ShardSize::Count(0) => {
+            return Err(Error::Config("--shards 0: give at least 1 shard".into()));
+        }
+        ShardSize::Count(n) => (0, n),
+    })
+}
+
+/// What the plan's first read found.
+struct Scanned {
+    /// The inputs' identities, with their counts and bounds about the origin.
+    ids: Vec<PlanInput>,
+    /// The state of every point before pass 1 (ignored points marked).
+    state: Vec<PointState>,
+    /// Points that take part.
+    participating: u64,
+    /// The participating points' corners (the origin is the first).
+    corners: ([f64; 3], [f64; 3]),
+}
+
+/// Read 1: the inputs' identities and the bounds of the participating points (the
+/// origin), as ingest finds them.
+fn scan_inputs(
+    cfg: &Config,
+    inputs: &[Source],
+    abs_inputs: &[PathBuf],
+    cx: &RunContext,
+) -> Result<Scanned> {
     let mut ids = Vec::new();
-    for (abs, s) in abs_inputs.iter().zip(&inputs) {
+    for (abs, s) in abs_inputs.iter().zip(inputs) {
         let mut id = identity(abs)?;
         id.count = s.count();
         ids.push(id);
     }
     let n: u64 = inputs.iter().map(|i| i.count()).sum();
     let mut state = vec![PointState::ALIVE; n as usize];
-    // Read 1: the bounds of the participating points (the origin), as ingest finds them.
     let ignore = pipeline::Ignore::of(cfg);
     cx.progress.stage("reading", n);
-    let bounds = pipeline::scan(&inputs, ignore, cx, |r| {
+    let bounds = pipeline::scan(inputs, ignore, cx, |r| {
         if r.ignored {
             state[r.id] = PointState::IGNORED;
         }
     })?;
     cx.progress.finish();
     let all = pipeline::total(&bounds);
-    let participating = all.points;
     let (lo, hi) = all.corners();
     // About the origin, by the subtraction the steps make (rounding is monotone, so
     // every point's coordinates lie within these bounds).
@@ -400,10 +458,40 @@ pub fn plan(
         id.lo_bits = [0, 1, 2].map(|a| (b.lo[a] - lo[a]).to_bits());
         id.hi_bits = [0, 1, 2].map(|a| (b.hi[a] - lo[a]).to_bits());
     }
+    Ok(Scanned {
+        ids,
+        state,
+        participating: all.points,
+        corners: (lo, hi),
+    })
+}
+
+/// How the plan cuts the cloud.
+struct Cut {
+    diagonal: f64,
+    quantum: f64,
+    grid: Grid,
+    /// Target core points a shard.
+    target: u64,
+    shards: Vec<PlanShard>,
+    /// The first halo of a shard without its own.
+    halo: f64,
+}
+
+/// Read 2: points per coarse cell, and the shards cut from them with their first halos.
+fn cut_cloud(
+    cfg: &Config,
+    inputs: &[Source],
+    sc: &Scanned,
+    (target, asked): (u64, u64),
+    cx: &RunContext,
+) -> Result<Cut> {
+    let (lo, hi) = sc.corners;
+    let participating = sc.participating;
     let extent = pipeline::extent(lo, hi);
     let diagonal = pipeline::diagonal(extent);
     let quantum = floor::quantum(lo, hi, diagonal, |max_abs| {
-        Source::coarsest_step(&inputs, max_abs)
+        Source::coarsest_step(inputs, max_abs)
     });
     // About 32 coarse cells a shard: enough to cut shards of about the target size; a
     // given count is cut at finer cells (few large shards must come out even).
@@ -415,17 +503,16 @@ pub fn plan(
         (target, cells)
     };
     let grid = Grid::new(extent, cells);
-    // Read 2: participating points per coarse cell.
     let mut counts = vec![0u64; grid.cells()];
-    cx.progress.stage("counting", n);
-    pipeline::scan(&inputs, ignore, cx, |r| {
+    cx.progress.stage("counting", sc.state.len() as u64);
+    pipeline::scan(inputs, pipeline::Ignore::of(cfg), cx, |r| {
         if !r.ignored {
             let p = r.p;
             counts[grid.cell_of([p[0] - lo[0], p[1] - lo[1], p[2] - lo[2]])] += 1;
         }
     })?;
     cx.progress.finish();
-    let shards = if asked > 0 {
+    let mut shards = if asked > 0 {
         cut_into(&grid, &counts, asked)
     } else {
         cut(&grid, &counts, target)
@@ -436,7 +523,6 @@ pub fn plan(
         _ => 1.0,
     };
     let halo = first_halo(&grid, &counts) * reach;
-    let mut shards = shards;
     if asked > 0 {
         // Few large shards of fine cells: a halo each that their points' k nearest
         // seldom exceed (see `halo`).
@@ -446,8 +532,28 @@ pub fn plan(
             sh.halo = h;
         }
     }
+    Ok(Cut {
+        diagonal,
+        quantum,
+        grid,
+        target,
+        shards,
+        halo,
+    })
+}
+
+/// The run id: a hash of the arguments, the inputs' identities, the outputs as
+/// resolved here (the same relative `-o` from another folder is another run: it writes
+/// elsewhere) and the shard size.
+fn run_id_of(
+    args: &[String],
+    ids: &[PlanInput],
+    abs_outputs: &[PathBuf],
+    target: u64,
+    asked: u64,
+) -> u64 {
     let mut id_text = format!("{FORMAT}\0{}\0", args.join("\0"));
-    for i in &ids {
+    for i in ids {
         id_text += &format!(
             "{}\0{}\0{}\0{}\0",
             i.path.display(),
@@ -456,39 +562,20 @@ pub fn plan(
             i.head_hash
         );
     }
-    // The outputs as resolved here: the same relative `-o` from another folder is
-    // another run (it writes elsewhere).
-    for o in &abs_outputs {
+    for o in abs_outputs {
         id_text += &format!("{}\0", o.display());
     }
     id_text += &format!("{target}");
     if asked > 0 {
         id_text += &format!("\0shards={asked}");
     }
-    let run_id = fnv(id_text.as_bytes(), FNV0);
-    let plan = ShardPlan {
-        format: FORMAT,
-        run: format!("{run_id:016x}"),
-        args,
-        cwd: cwd.clone(),
-        inputs: ids,
-        outputs: abs_outputs,
-        points: n,
-        participating,
-        origin_bits: lo.map(f64::to_bits),
-        hi_bits: hi.map(f64::to_bits),
-        origin: lo,
-        diagonal_bits: diagonal.to_bits(),
-        quantum_bits: quantum.to_bits(),
-        cell_bits: grid.cell.to_bits(),
-        dims: grid.dims,
-        halo,
-        shard_points: target,
-        shards_asked: asked,
-        shards,
-        passes: max_passes(cfg)?,
-    };
-    // A folder holding another run is refused: its files would be mixed in.
+    fnv(id_text.as_bytes(), FNV0)
+}
+
+/// Writes the plan's files (the states before pass 1, pass 1's alive count, then
+/// `plan.json`), refusing a folder that holds another run: its files would be mixed in.
+fn commit_plan(shared: &Path, plan: &ShardPlan, state: &[PointState], temps: &Temps) -> Result<()> {
+    let pj = shared.join("plan.json");
     if pj.exists() {
         let old = read_plan_file(&pj)?;
         if old.run != plan.run {
@@ -501,17 +588,13 @@ pub fn plan(
             ));
         }
     }
-    check_folder(shared, &plan)?;
+    check_folder(shared, plan)?;
     let bytes: Vec<u8> = state.iter().map(|s| s.byte()).collect();
-    write_bin(&shared.join("state-0.bin"), &plan, 0, 0, &bytes, &cx.temps)?;
-    known_alive(shared, &plan, 1, participating, &cx.temps)?;
-    let mut text = serde_json::to_string_pretty(&plan).expect("plan serialises");
+    write_bin(&shared.join("state-0.bin"), plan, 0, 0, &bytes, temps)?;
+    known_alive(shared, plan, 1, plan.participating, temps)?;
+    let mut text = serde_json::to_string_pretty(plan).expect("plan serialises");
     text.push('\n');
-    write_file(&pj, text.as_bytes(), &cx.temps)?;
-    Ok(PlanSummary {
-        plan,
-        seconds: t0.elapsed().as_secs_f64(),
-    })
+    write_file(&pj, text.as_bytes(), temps)
 }
 
 /// The first file (or empty folder) under `dir` that is not a temporary file, depth first.
@@ -803,6 +886,9 @@ pub fn load(shared: &Path) -> Result<ShardPlan> {
 pub fn fix_paths(cfg: &mut Config, plan: &ShardPlan) {
     cfg.inputs = cfg.inputs.iter().map(|p| plan.cwd.join(p)).collect();
     cfg.output.path = plan.cwd.join(&cfg.output.path);
+    cfg.report = cfg.report.as_ref().map(|p| plan.cwd.join(p));
+    cfg.plot = cfg.plot.as_ref().map(|p| plan.cwd.join(p));
+    cfg.map = cfg.map.as_ref().map(|p| plan.cwd.join(p));
 }
 
 /// True for a temporary file of a staged write (a killed step may leave one; it is
@@ -1049,6 +1135,9 @@ pub struct PassEndFile {
     pub eps: f64,
     /// Whether another pass runs.
     pub next: bool,
+    /// What the pass reports (its histogram summed over the shards), for `--report`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub stats: Option<PassStats>,
 }
 
 /// The states after pass `pass` (0: the plan's), by global id.
@@ -1445,6 +1534,7 @@ impl ShardStep<'_> {
                 removed += 1;
             }
         }
+        report::encode(&mut body, &a.stats);
         let path = pass_dir(self.shared, self.pass).join(format!("shard-{}.bin", self.shard));
         write_bin(&path, self.plan, self.pass, self.shard, &body, temps)?;
         Ok(removed)
@@ -1463,6 +1553,8 @@ struct Attempt {
     eps: f64,
     /// Reductions answered.
     answered: usize,
+    /// What the pass reports (this shard's histogram counts).
+    stats: PassStats,
 }
 
 /// One attempt of a shard step on the loaded points.
@@ -1536,6 +1628,7 @@ fn attempt(
         threshold: pr.threshold,
         eps: pr.eps,
         answered: reduce.answered,
+        stats: PassStats::of(&pr, &psum.warnings),
     })
 }
 
@@ -1605,6 +1698,7 @@ pub fn merge(
     let mut state = states_after(shared, plan, pass - 1)?;
     let mut kind: Option<(u8, u64, u64)> = None;
     let mut removed = 0u64;
+    let mut stats: Option<PassStats> = None;
     for i in 0..plan.shards.len() {
         let p = dir.join(format!("shard-{i}.bin"));
         let b = read_bin(&p, plan, pass, i)?.ok_or_else(|| {
@@ -1613,7 +1707,11 @@ pub fn merge(
                 format!("missing: shard {i} has not finished pass {pass}"),
             )
         })?;
-        let (this, records) = parse_result(&p, &b)?;
+        let (this, records, st) = parse_result(&p, &b)?;
+        match stats.as_mut() {
+            None => stats = Some(st),
+            Some(all) => all.add(&p, &st)?,
+        }
         if kind.is_some_and(|k| k != (this.0, this.2, this.3)) {
             return Err(Error::bad(
                 &p,
@@ -1666,6 +1764,7 @@ pub fn merge(
         threshold: f64::from_bits(threshold_bits),
         eps: f64::from_bits(eps_bits),
         next,
+        stats,
     };
     let mut text = serde_json::to_string_pretty(&end).expect("end serialises");
     text.push('\n');
@@ -1696,8 +1795,9 @@ fn known_alive(
     write_bin(&path, plan, pass, usize::MAX, &moments_bytes(&m), temps)
 }
 
-/// A shard's result: (end kind, scored, threshold bits, ε bits) and its records.
-type ParsedResult = ((u8, bool, u64, u64), Vec<(u64, u8, f64)>);
+/// A shard's result: (end kind, scored, threshold bits, ε bits), its records and the
+/// pass's statistics.
+type ParsedResult = ((u8, bool, u64, u64), Vec<(u64, u8, f64)>, PassStats);
 
 fn parse_result(path: &Path, b: &[u8]) -> Result<ParsedResult> {
     let bad = || Error::bad(path, "truncated shard result");
@@ -1706,16 +1806,19 @@ fn parse_result(path: &Path, b: &[u8]) -> Result<ParsedResult> {
     }
     let u = |o: usize| u64::from_le_bytes(b[o..o + 8].try_into().expect("8 bytes"));
     let n = u(18) as usize;
-    if b.len() != RESULT_HEAD + n * RECORD {
-        return Err(bad());
-    }
+    let end = n
+        .checked_mul(RECORD)
+        .and_then(|r| r.checked_add(RESULT_HEAD))
+        .filter(|&e| e <= b.len())
+        .ok_or_else(bad)?;
+    let stats = report::decode(path, &b[end..])?;
     let recs = (0..n)
         .map(|r| {
             let o = RESULT_HEAD + r * RECORD;
             (u(o), b[o + 8], f64::from_bits(u(o + 9)))
         })
         .collect();
-    Ok(((b[0], b[1] != 0, u(2), u(10)), recs))
+    Ok(((b[0], b[1] != 0, u(2), u(10)), recs, stats))
 }
 
 /// The last pass of a finished run.
@@ -1739,7 +1842,8 @@ pub type WriteSummary = Vec<(PathBuf, u64)>;
 
 /// `pointsieve write SHARED [--input j]`: writes the outputs (all of them, or input j's)
 /// from the final states through the same output code as `denoise`, staged and then
-/// committed together.
+/// committed together; without `--input`, also the report and the plot when the run
+/// asks for them (they name every output, so `--input` is refused then).
 pub fn write(
     cfg: &Config,
     shared: &Path,
@@ -1751,13 +1855,18 @@ pub fn write(
     if op.outputs.len() != plan.outputs.len() {
         return Err(Error::Internal("the outputs differ from the plan's".into()));
     }
-    if let Some(j) = input
-        && j >= plan.inputs.len()
-    {
-        return Err(Error::Config(format!(
-            "--input {j}: the plan has inputs 0 to {}",
-            plan.inputs.len() - 1
-        )));
+    if let Some(j) = input {
+        if j >= plan.inputs.len() {
+            return Err(Error::Config(format!(
+                "--input {j}: the plan has inputs 0 to {}",
+                plan.inputs.len() - 1
+            )));
+        }
+        if reports(cfg) {
+            return Err(Error::Config(format!(
+                "--input {j}: the run writes a report, a plot or a map, which cover every output: run write without --input"
+            )));
+        }
     }
     let last = last_pass(shared, plan)?;
     let map = map_states(shared, plan, last)?;
@@ -1766,23 +1875,7 @@ pub fn write(
         .map(|&b| PointState::from_byte(b))
         .collect();
     let score = if cfg.output.mode == Mode::Score {
-        // The last score computed for each point, pass after pass (as the engine's
-        // score array keeps it).
-        let mut s = vec![0.0f64; plan.points as usize];
-        for p in 1..=last {
-            for i in 0..plan.shards.len() {
-                let path = pass_dir(shared, p).join(format!("shard-{i}.bin"));
-                let b = read_bin(&path, plan, p, i)?
-                    .ok_or_else(|| Error::bad(&path, "missing shard result"))?;
-                let ((_, scored, _, _), recs) = parse_result(&path, &b)?;
-                if scored {
-                    for (g, _, v) in recs {
-                        s[g as usize] = v;
-                    }
-                }
-            }
-        }
-        s
+        last_scores(shared, plan, last)?
     } else {
         Vec::new()
     };
@@ -1798,10 +1891,67 @@ pub fn write(
         origin: plan.origin(),
     };
     let w = pipeline::write_outputs(&cfg.output, &inputs, &plan.outputs, input, &d, cx)?;
-    let (done, staged) = (w.outputs, w.staged);
+    let (done, mut staged) = (w.outputs, w.staged);
+    if reports(cfg) {
+        let ends = ends_before(shared, plan, last + 1)?;
+        let written = report::Written {
+            outputs: &done,
+            notes: &w.notes,
+        };
+        let r = report::run_report(cfg, plan, &inputs, &ends, &state, written)?;
+        stage_report(cfg, &r, &mut staged, cx)?;
+        if let Some(path) = &cfg.map {
+            let bytes = report::map_bytes(cfg, plan, &inputs, &state, &r, path, cx)?;
+            staged.push(crate::run::stage_bytes(path, &bytes, &cx.temps)?);
+        }
+    }
     cx.cancel.check()?;
     pointsieve_io::staged::commit_all(staged)?;
     Ok(done)
+}
+
+/// True if the run writes a report, a plot or a map: `write` then runs once, without
+/// `--input` (they cover every output).
+fn reports(cfg: &Config) -> bool {
+    cfg.report.is_some() || cfg.plot.is_some() || cfg.map.is_some()
+}
+
+/// The last score computed for each point, pass after pass (as the engine's score
+/// array keeps it).
+fn last_scores(shared: &Path, plan: &ShardPlan, last: usize) -> Result<Vec<f64>> {
+    let mut s = vec![0.0f64; plan.points as usize];
+    for p in 1..=last {
+        for i in 0..plan.shards.len() {
+            let path = pass_dir(shared, p).join(format!("shard-{i}.bin"));
+            let b = read_bin(&path, plan, p, i)?
+                .ok_or_else(|| Error::bad(&path, "missing shard result"))?;
+            let ((_, scored, _, _), recs, _) = parse_result(&path, &b)?;
+            if scored {
+                for (g, _, v) in recs {
+                    s[g as usize] = v;
+                }
+            }
+        }
+    }
+    Ok(s)
+}
+
+/// Stages the report and the plot of a finished run, as `denoise` writes them.
+fn stage_report(
+    cfg: &Config,
+    r: &crate::report::RunReport,
+    staged: &mut Vec<pointsieve_io::Staged>,
+    cx: &RunContext,
+) -> Result<()> {
+    if let Some(path) = &cfg.report {
+        let json = serde_json::to_string_pretty(r).expect("report serialises");
+        staged.push(crate::run::stage_bytes(path, json.as_bytes(), &cx.temps)?);
+    }
+    if let Some(path) = &cfg.plot {
+        let svg = crate::report::plot_svg(path, r)?;
+        staged.push(crate::run::stage_bytes(path, svg.as_bytes(), &cx.temps)?);
+    }
+    Ok(())
 }
 
 /// Why a shard step stopped before the end of its pass: the global value of reduction
