@@ -6,10 +6,12 @@
 
 use crate::Slot;
 use crate::engine::PassCx;
+use crate::graph::Graph;
 use crate::scratch::{Scratch, ScratchVec};
 use crate::store::CellBox;
 use pointsieve_core::clusters::{ClusterRule, Component, UnionFind};
 use pointsieve_core::error::ShardStop;
+use pointsieve_core::ids::PointId;
 use pointsieve_core::normal::{covariance, eigen_sym3};
 use pointsieve_core::points::dist2;
 use pointsieve_core::{Error, Result};
@@ -40,29 +42,7 @@ pub fn find(
     // Lists that may differ from the cloud's (a shard's only).
     let bad = cx.uncertified_lists()?;
     let sure = |s: usize| bad.as_ref().is_none_or(|b| b[s] == 0);
-    // Mutual k-NN edges, joined by a union-find whose partition is order-free.
-    let mut uf = UnionFind::new(labels.as_mut_slice());
-    for s in 0..n {
-        // Whole-cloud loops check for an interrupt between blocks of slots (at 300M
-        // points the union-find alone runs for minutes; regression test below).
-        if s % CANCEL_EVERY == 0 {
-            cx.cancel().check()?;
-        }
-        if alive[s] == 0 || !sure(s) {
-            continue;
-        }
-        let me = Slot(s as u32);
-        for &j in graph.of(s) {
-            if j > me
-                && alive[j.index()] != 0
-                && sure(j.index())
-                && graph.of(j.index()).contains(&me)
-            {
-                uf.union(me.0, j.0);
-            }
-        }
-    }
-    let labels = uf.flatten();
+    let labels: &[u32] = join_mutual(cx, graph, alive, sure, labels.as_mut_slice())?;
     let sz = sizes.as_mut_slice();
     sz.fill(0);
     for s in 0..n {
@@ -83,122 +63,85 @@ pub fn find(
     members
         .as_mut_slice()
         .sort_unstable_by_key(|&s| (labels[s as usize], ids.get(s as usize).0));
-    let mut groups = members
+    let groups = members
         .as_slice()
         .chunk_by(|&a, &b| labels[a as usize] == labels[b as usize])
-        .filter(|g| g.iter().any(|&s| cx.owns(s as usize)))
-        .peekable();
-    let (state, axes) = (cx.state(), store.axes());
-    let labels: &[u32] = labels;
-    let pos = |s: usize| [axes[0][s], axes[1][s], axes[2][s]];
-    let verdict = |g: &&[u32]| {
-        let label = labels[g[0] as usize];
-        let slots: Vec<usize> = g.iter().map(|&s| s as usize).collect();
-        if bad.is_some()
-            && !slots
-                .iter()
-                .all(|&s| sure(s) && graph.of(s).iter().all(|j| sure(j.index())))
-        {
-            // An edge of the cloud may leave it: its true size is not known here.
-            return Verdict::Uncertified;
-        }
-        if !rule.judged(slots.len()) {
-            return Verdict::Kept;
-        }
-        let mut spacing = 0.0;
-        let mut kth = 0.0f64;
-        for &s in &slots {
-            let l = graph.of(s);
-            // Spacing: the nearest neighbour at another position (duplicate returns
-            // would make a stack of duplicates look infinitely detached).
-            let d: Vec<f64> = l
-                .iter()
-                .map(|j| dist2(pos(s), pos(j.index())).sqrt())
-                .collect();
-            if let Some(&k) = d.last() {
-                spacing += d.iter().copied().find(|&v| v > 0.0).unwrap_or(k);
-                kth = kth.max(k);
-            }
-        }
-        spacing /= slots.len() as f64;
-        // The gap: the nearest point outside the component, for every member (it is
-        // among a member's `size` nearest, since at most size − 1 members precede it).
-        let mut gap = f64::INFINITY;
-        let mut nearest = None;
-        for &s in &slots {
-            let nn = store.knn_exact(pos(s), ids.get(s), slots.len(), state, f64::INFINITY);
-            let out = nn.iter().find(|o| labels[o.2.index()] != label);
-            // The loaded points nearer than the box's faces are all the cloud's.
-            let d = out.map_or(f64::INFINITY, |o| o.0.sqrt());
-            if !cx.holds_ball(pos(s), d) {
-                return Verdict::Uncertified;
-            }
-            // Ties go to the smaller global id: the same point for any store layout.
-            if let Some(o) = out
-                && (d < gap || (d == gap && nearest.is_some_and(|(_, id)| o.1 < id)))
-            {
-                nearest = Some((o.2.index(), o.1));
-            }
-            gap = gap.min(d);
-        }
-        if !gap.is_finite() {
-            return Verdict::Kept; // the whole cloud is this component
-        }
-        // The surface's spacing reads the lists of o, of its list's points and of theirs
-        // (two hops): in a shard all of them must be the cloud's.
-        let sure_around = |t: usize| sure(t) && graph.of(t).iter().all(|j| sure(j.index()));
-        if let Some((o, _)) = nearest
-            && bad.is_some()
-            && !(sure_around(o) && graph.of(o).iter().all(|j| sure_around(j.index())))
-        {
-            return Verdict::Uncertified; // the surface's spacing may not be the cloud's
-        }
-        let surface_spacing = nearest
-            .and_then(|(o, _)| spacing_around(graph, alive, &pos, o, |t| labels[t] != label))
-            .unwrap_or(f64::INFINITY);
-        let mut at: Vec<[u64; 3]> = slots.iter().map(|&s| pos(s).map(f64::to_bits)).collect();
-        at.sort_unstable();
-        at.dedup();
-        let (_, cov) = covariance(slots.len(), |t| pos(slots[t]));
-        let (ev, _) = eigen_sym3(&cov);
-        let isotropy = if ev[2] > 0.0 {
-            ev[0].max(0.0) / ev[2]
-        } else {
-            0.0
-        };
-        let c = Component {
-            isotropy,
-            size: slots.len(),
-            distinct: at.len(),
-            spacing,
-            gap,
-            surface_spacing,
-        };
-        if !rule.detached(&c) {
-            return Verdict::Kept;
-        }
-        match reached(cx, rule, &slots, label, labels, kth * rule.reach_factor) {
-            None => Verdict::Uncertified,
-            Some(true) => Verdict::Kept,
-            Some(false) => Verdict::Removed,
-        }
+        .filter(|g| g.iter().any(|&s| cx.owns(s as usize)));
+    let judge = Judge {
+        cx,
+        rule,
+        graph,
+        alive,
+        labels,
+        axes: store.axes(),
+        bad: bad.as_deref(),
     };
-    // Judged a batch of groups at a time (a list of every group grew with the cloud);
-    // a removed component's size is set to REMOVED.
+    judge_all(&judge, groups, sz)?;
+    // Every alive slot of a removed component, in slot order.
+    let gone = |s: &usize| alive[*s] != 0 && sz[labels[*s] as usize] == REMOVED && cx.owns(*s);
+    scratch.indices(n, gone, |s| Slot(s as u32), "cluster-removed.bin")
+}
+
+/// The components of the mutual k-NN graph over the alive slots whose lists are `sure`
+/// (certified): `labels` (one entry per slot) as the flattened union-find, each slot
+/// labelled by its component's root.
+fn join_mutual<'l>(
+    cx: &PassCx,
+    graph: &Graph,
+    alive: &[u8],
+    sure: impl Fn(usize) -> bool,
+    labels: &'l mut [u32],
+) -> Result<&'l mut [u32]> {
+    // Mutual k-NN edges, joined by a union-find whose partition is order-free.
+    let mut uf = UnionFind::new(labels);
+    for s in 0..alive.len() {
+        // Whole-cloud loops check for an interrupt between blocks of slots (at 300M
+        // points the union-find alone runs for minutes; regression test below).
+        if s % CANCEL_EVERY == 0 {
+            cx.cancel().check()?;
+        }
+        if alive[s] == 0 || !sure(s) {
+            continue;
+        }
+        let me = Slot(s as u32);
+        for &j in graph.of(s) {
+            if j > me
+                && alive[j.index()] != 0
+                && sure(j.index())
+                && graph.of(j.index()).contains(&me)
+            {
+                uf.union(me.0, j.0);
+            }
+        }
+    }
+    Ok(uf.flatten())
+}
+
+/// The size [`judge_all`] gives a removed component.
+const REMOVED: u32 = u32::MAX;
+
+/// Judges the member groups (one per component, from [`find`]), a batch at a time (a list
+/// of every group grew with the cloud), and sets a removed component's size in `sz` to
+/// [`REMOVED`]. Fails with [`ShardStop::Uncertified`] if any group was uncertified.
+fn judge_all<'g>(
+    judge: &Judge,
+    groups: impl Iterator<Item = &'g [u32]>,
+    sz: &mut [u32],
+) -> Result<()> {
     const GROUPS: usize = 4096;
-    const REMOVED: u32 = u32::MAX;
+    let mut groups = groups.peekable();
     let mut unsure = 0;
     let mut removed = Vec::new();
     let mut batch: Vec<&[u32]> = Vec::with_capacity(GROUPS);
     while groups.peek().is_some() {
-        cx.cancel().check()?;
+        judge.cx.cancel().check()?;
         batch.clear();
         batch.extend(groups.by_ref().take(GROUPS));
-        let verdicts: Vec<Verdict> = batch.par_iter().map(verdict).collect();
+        let verdicts: Vec<Verdict> = batch.par_iter().map(|g| judge.verdict(g)).collect();
         for (g, v) in batch.iter().zip(&verdicts) {
             match v {
                 Verdict::Uncertified => unsure += 1,
-                Verdict::Removed => removed.push(labels[g[0] as usize]),
+                Verdict::Removed => removed.push(judge.labels[g[0] as usize]),
                 Verdict::Kept => {}
             }
         }
@@ -213,9 +156,165 @@ pub fn find(
             need: 0.0,
         }));
     }
-    // Every alive slot of a removed component, in slot order.
-    let gone = |s: &usize| alive[*s] != 0 && sz[labels[*s] as usize] == REMOVED && cx.owns(*s);
-    scratch.indices(n, gone, |s| Slot(s as u32), "cluster-removed.bin")
+    Ok(())
+}
+
+/// What judging one component reads, shared by the parallel judges of a batch.
+struct Judge<'a, 'c> {
+    cx: &'a PassCx<'c>,
+    rule: &'a ClusterRule,
+    graph: &'a Graph,
+    alive: &'a [u8],
+    /// Component labels by slot (from [`join_mutual`]).
+    labels: &'a [u32],
+    axes: [&'a [f64]; 3],
+    /// Lists that may differ from the cloud's (a shard's only).
+    bad: Option<&'a [u8]>,
+}
+
+impl Judge<'_, '_> {
+    /// True if slot `s`'s list is certified (always, outside a shard).
+    fn sure(&self, s: usize) -> bool {
+        self.bad.is_none_or(|b| b[s] == 0)
+    }
+
+    /// True if slot `s`'s list and the lists of its list's points are certified.
+    fn sure_around(&self, t: usize) -> bool {
+        self.sure(t) && self.graph.of(t).iter().all(|j| self.sure(j.index()))
+    }
+
+    /// The position of slot `s`.
+    fn pos(&self, s: usize) -> [f64; 3] {
+        [self.axes[0][s], self.axes[1][s], self.axes[2][s]]
+    }
+
+    /// The rule's verdict on the component of the member slots `g`.
+    fn verdict(&self, g: &[u32]) -> Verdict {
+        let (rule, labels) = (self.rule, self.labels);
+        let label = labels[g[0] as usize];
+        let slots: Vec<usize> = g.iter().map(|&s| s as usize).collect();
+        if self.bad.is_some() && !slots.iter().all(|&s| self.sure_around(s)) {
+            // An edge of the cloud may leave it: its true size is not known here.
+            return Verdict::Uncertified;
+        }
+        if !rule.judged(slots.len()) {
+            return Verdict::Kept;
+        }
+        let (spacing, kth) = self.spacing(&slots);
+        let Some((gap, nearest)) = self.gap(&slots, label) else {
+            return Verdict::Uncertified;
+        };
+        if !gap.is_finite() {
+            return Verdict::Kept; // the whole cloud is this component
+        }
+        // The surface's spacing reads the lists of o, of its list's points and of theirs
+        // (two hops): in a shard all of them must be the cloud's.
+        if let Some((o, _)) = nearest
+            && self.bad.is_some()
+            && !(self.sure_around(o)
+                && self.graph.of(o).iter().all(|j| self.sure_around(j.index())))
+        {
+            return Verdict::Uncertified; // the surface's spacing may not be the cloud's
+        }
+        let pos = |s: usize| self.pos(s);
+        let surface_spacing = nearest
+            .and_then(|(o, _)| {
+                spacing_around(self.graph, self.alive, &pos, o, |t| labels[t] != label)
+            })
+            .unwrap_or(f64::INFINITY);
+        let (isotropy, distinct) = self.shape(&slots);
+        let c = Component {
+            isotropy,
+            size: slots.len(),
+            distinct,
+            spacing,
+            gap,
+            surface_spacing,
+        };
+        if !rule.detached(&c) {
+            return Verdict::Kept;
+        }
+        match reached(
+            self.cx,
+            rule,
+            &slots,
+            label,
+            labels,
+            kth * rule.reach_factor,
+        ) {
+            None => Verdict::Uncertified,
+            Some(true) => Verdict::Kept,
+            Some(false) => Verdict::Removed,
+        }
+    }
+
+    /// The members' mean spacing and their largest k-th neighbour distance.
+    fn spacing(&self, slots: &[usize]) -> (f64, f64) {
+        let mut spacing = 0.0;
+        let mut kth = 0.0f64;
+        for &s in slots {
+            let l = self.graph.of(s);
+            // Spacing: the nearest neighbour at another position (duplicate returns
+            // would make a stack of duplicates look infinitely detached).
+            let d: Vec<f64> = l
+                .iter()
+                .map(|j| dist2(self.pos(s), self.pos(j.index())).sqrt())
+                .collect();
+            if let Some(&k) = d.last() {
+                spacing += d.iter().copied().find(|&v| v > 0.0).unwrap_or(k);
+                kth = kth.max(k);
+            }
+        }
+        (spacing / slots.len() as f64, kth)
+    }
+
+    /// The component's gap and the nearest point outside it (slot, global id), or `None`
+    /// if a search reaches past the completely loaded box.
+    fn gap(&self, slots: &[usize], label: u32) -> Option<(f64, Option<(usize, PointId)>)> {
+        let (store, state) = (self.cx.store(), self.cx.state());
+        let ids = store.ids();
+        // The gap: the nearest point outside the component, for every member (it is
+        // among a member's `size` nearest, since at most size − 1 members precede it).
+        let mut gap = f64::INFINITY;
+        let mut nearest = None;
+        for &s in slots {
+            let p = self.pos(s);
+            let nn = store.knn_exact(p, ids.get(s), slots.len(), state, f64::INFINITY);
+            let out = nn.iter().find(|o| self.labels[o.2.index()] != label);
+            // The loaded points nearer than the box's faces are all the cloud's.
+            let d = out.map_or(f64::INFINITY, |o| o.0.sqrt());
+            if !self.cx.holds_ball(p, d) {
+                return None;
+            }
+            // Ties go to the smaller global id: the same point for any store layout.
+            if let Some(o) = out
+                && (d < gap || (d == gap && nearest.is_some_and(|(_, id)| o.1 < id)))
+            {
+                nearest = Some((o.2.index(), o.1));
+            }
+            gap = gap.min(d);
+        }
+        Some((gap, nearest))
+    }
+
+    /// The component's isotropy (smallest over largest covariance eigenvalue) and its
+    /// number of distinct positions.
+    fn shape(&self, slots: &[usize]) -> (f64, usize) {
+        let mut at: Vec<[u64; 3]> = slots
+            .iter()
+            .map(|&s| self.pos(s).map(f64::to_bits))
+            .collect();
+        at.sort_unstable();
+        at.dedup();
+        let (_, cov) = covariance(slots.len(), |t| self.pos(slots[t]));
+        let (ev, _) = eigen_sym3(&cov);
+        let isotropy = if ev[2] > 0.0 {
+            ev[0].max(0.0) / ev[2]
+        } else {
+            0.0
+        };
+        (isotropy, at.len())
+    }
 }
 
 /// The mean distance to the nearest neighbour at another position over slot `o`, its
@@ -225,7 +324,7 @@ pub fn find(
 /// `o` lies on. One hop (k + 1 samples) put it 35 % off a uniform ground's (issue 29).
 /// `None` if `o` has no list (it takes no part in the graph).
 fn spacing_around(
-    graph: &crate::graph::Graph,
+    graph: &Graph,
     alive: &[u8],
     pos: &impl Fn(usize) -> [f64; 3],
     o: usize,
