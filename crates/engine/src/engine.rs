@@ -965,8 +965,6 @@ impl<'a> PassCx<'a> {
             .as_deref_mut()
             .expect("update_graph needs a detector that declared Needs::Graph");
         let k = sh.graph.k;
-        let kq = k.max(wide);
-        let summarise = wide > 0;
         if sh.graph.points() != self.store.len() {
             return Err(Error::Internal("the k-NN graph was released".into()));
         }
@@ -977,49 +975,21 @@ impl<'a> PassCx<'a> {
         let stale = sh.stale.as_slice();
         let graph = &mut sh.graph;
         let (store, state) = (self.store, self.state);
-        let axes = store.axes();
-        let at = |s: usize| [axes[0][s], axes[1][s], axes[2][s]];
         let alive_n = sh.alive.as_slice().iter().map(|&a| a as u64).sum::<u64>();
-        // One list by an exact search in the store (`reach`: a bound or a guess of its
-        // kq-th distance): the graph's first k, and the summary of the whole list.
-        let exact = |pos: [f64; 3], gid: PointId, reach: f64| -> (Vec<Slot>, Option<T>) {
-            let nn = store.knn_exact(pos, gid, kq, state, reach);
-            let t = summarise.then(|| {
-                let d: Vec<f64> = nn.iter().map(|e| e.0.sqrt()).collect();
-                let p: Vec<[f64; 3]> = nn.iter().map(|e| at(e.2.index())).collect();
-                summary(pos, &d, &p)
-            });
-            (nn.iter().take(k).map(|e| e.2).collect(), t)
-        };
-        let exact_list = |lists: crate::graph::Lists<'_>, s: usize| -> (Vec<Slot>, Option<T>) {
-            // A guess of the k-th distance: a little beyond the old list's last point.
-            let guess = match lists.of(s) {
-                l if l.len() == k && kq == k && k > 0 => {
-                    dist2(at(s), at(l[k - 1].index())).sqrt() * HINT_FACTOR
-                }
-                _ => f64::INFINITY,
-            };
-            exact(at(s), store.ids().get(s), guess)
+        let lister = Lister {
+            store,
+            state,
+            axes: store.axes(),
+            k,
+            kq: k.max(wide),
+            summarise: wide > 0,
+            summary: &summary,
         };
         if direct && n_stale.saturating_mul(DIRECT_FRACTION) <= alive_n {
             // Few stale lists (a later pass): exact searches straight in the store, in
             // parallel blocks of slots, cost less than loading and indexing every chunk
             // that holds one (they sit everywhere). The lists are the same.
-            let n = store.len();
-            for lo in (0..n).step_by(DIRECT_BLOCK) {
-                self.cancel.check()?;
-                let hi = (lo + DIRECT_BLOCK).min(n);
-                let sel: Vec<usize> = (lo..hi).filter(|&s| is_set(stale, s)).collect();
-                let lists = graph.lists();
-                let got: Vec<(Vec<Slot>, Option<T>)> =
-                    sel.par_iter().map(|&s| exact_list(lists, s)).collect();
-                for (&s, (l, t)) in sel.iter().zip(got) {
-                    graph.set(s, l);
-                    if let Some(t) = t {
-                        sink(s, t);
-                    }
-                }
-            }
+            update_direct(&lister, graph, stale, self.cancel, &mut sink)?;
             self.chunks = 0;
             self.loaded = 0;
             self.resolved += n_stale;
@@ -1039,70 +1009,7 @@ impl<'a> PassCx<'a> {
                 self.cancel,
                 self.progress,
                 |c, idx| {
-                    let select: Vec<bool> = (0..c.len())
-                        .map(|i| c.core[i] && is_set(stale, c.slot[i].index()))
-                        .collect();
-                    // Per task: (point, its first k neighbours' slots, its summary) of the
-                    // certified lists; (point, bound of its k-th distance) of the others.
-                    type Acc<T> = (
-                        Vec<(u32, Option<T>)>,
-                        Vec<Slot>,
-                        Vec<(u32, f64)>,
-                        (Vec<f64>, Vec<[f64; 3]>),
-                    );
-                    let tasks: Vec<Acc<T>> = knn_fold(
-                        c,
-                        idx,
-                        kq,
-                        &select,
-                        || (Vec::new(), Vec::new(), Vec::new(), (Vec::new(), Vec::new())),
-                        |(good, rows, bad, (d, p)): &mut Acc<T>, i, list, certified| {
-                            if !certified {
-                                let reach = if list.len() == kq {
-                                    list[kq - 1].0.sqrt()
-                                } else {
-                                    f64::INFINITY
-                                };
-                                bad.push((i as u32, reach));
-                                return;
-                            }
-                            let t = summarise.then(|| {
-                                d.clear();
-                                p.clear();
-                                d.extend(list.iter().map(|e| e.0.sqrt()));
-                                p.extend(list.iter().map(|e| c.pos(e.2 as usize)));
-                                summary(c.pos(i), d, p)
-                            });
-                            good.push((i as u32, t));
-                            let l = list.len().min(k);
-                            rows.extend(list[..l].iter().map(|e| c.slot[e.2 as usize]));
-                            rows.extend(std::iter::repeat_n(Slot::NONE, k - l));
-                        },
-                    );
-                    let mut bad = Vec::new();
-                    for (good, rows, b, _) in tasks {
-                        for ((i, t), row) in good.into_iter().zip(rows.chunks(k.max(1))) {
-                            let s = c.slot[i as usize].index();
-                            graph.set(s, row.iter().copied().take_while(|&j| j != Slot::NONE));
-                            if let Some(t) = t {
-                                sink(s, t);
-                            }
-                        }
-                        bad.extend(b);
-                    }
-                    // Resolved per chunk, in parallel, so nothing accumulates over the sweep.
-                    let got: Vec<(Vec<Slot>, Option<T>)> = bad
-                        .par_iter()
-                        .map(|&(i, reach)| exact(c.pos(i as usize), c.id[i as usize], reach))
-                        .collect();
-                    for (&(i, _), (l, t)) in bad.iter().zip(got) {
-                        let s = c.slot[i as usize].index();
-                        graph.set(s, l);
-                        if let Some(t) = t {
-                            sink(s, t);
-                        }
-                    }
-                    resolved += bad.len() as u64;
+                    resolved += update_chunk(&lister, c, idx, stale, graph, &mut sink);
                     Ok(())
                 },
             )?;
@@ -1267,6 +1174,173 @@ fn fill_alive(live: &[PointState], out: &mut [u8]) {
         .zip(live.par_iter())
         .with_min_len(4096)
         .for_each(|(a, l)| *a = l.is_alive() as u8);
+}
+
+/// How [`PassCx::update_graph_wide`] makes a list by an exact search in the store.
+struct Lister<'a, F> {
+    store: &'a Store,
+    state: &'a [PointState],
+    /// The store's coordinates (read once, not per position).
+    axes: [&'a [f64]; 3],
+    /// The graph's neighbours per list.
+    k: usize,
+    /// Neighbours per whole list (at least `k`).
+    kq: usize,
+    /// Whether a summary of each whole list is made.
+    summarise: bool,
+    /// The summary (position, distances, positions) of a whole list.
+    summary: &'a F,
+}
+
+impl<F> Lister<'_, F> {
+    /// The position of slot `s`.
+    fn at(&self, s: usize) -> [f64; 3] {
+        [self.axes[0][s], self.axes[1][s], self.axes[2][s]]
+    }
+
+    /// One list by an exact search in the store (`reach`: a bound or a guess of its
+    /// kq-th distance): the graph's first k, and the summary of the whole list.
+    fn exact<T>(&self, pos: [f64; 3], gid: PointId, reach: f64) -> (Vec<Slot>, Option<T>)
+    where
+        F: Fn([f64; 3], &[f64], &[[f64; 3]]) -> T,
+    {
+        let nn = self.store.knn_exact(pos, gid, self.kq, self.state, reach);
+        let t = self.summarise.then(|| {
+            let d: Vec<f64> = nn.iter().map(|e| e.0.sqrt()).collect();
+            let p: Vec<[f64; 3]> = nn.iter().map(|e| self.at(e.2.index())).collect();
+            (self.summary)(pos, &d, &p)
+        });
+        (nn.iter().take(self.k).map(|e| e.2).collect(), t)
+    }
+
+    /// Slot `s`'s new list by [`Lister::exact`], guessing its reach from its old one.
+    fn exact_list<T>(&self, lists: crate::graph::Lists<'_>, s: usize) -> (Vec<Slot>, Option<T>)
+    where
+        F: Fn([f64; 3], &[f64], &[[f64; 3]]) -> T,
+    {
+        let (k, kq) = (self.k, self.kq);
+        // A guess of the k-th distance: a little beyond the old list's last point.
+        let guess = match lists.of(s) {
+            l if l.len() == k && kq == k && k > 0 => {
+                dist2(self.at(s), self.at(l[k - 1].index())).sqrt() * HINT_FACTOR
+            }
+            _ => f64::INFINITY,
+        };
+        self.exact(self.at(s), self.store.ids().get(s), guess)
+    }
+}
+
+/// Recomputes the `stale` lists of `graph` by exact searches straight in the store, in
+/// parallel blocks of slots, each summary going to `sink`.
+fn update_direct<F, T: Send>(
+    lister: &Lister<'_, F>,
+    graph: &mut Graph,
+    stale: &[u64],
+    cancel: &Cancel,
+    sink: &mut impl FnMut(usize, T),
+) -> Result<()>
+where
+    F: Fn([f64; 3], &[f64], &[[f64; 3]]) -> T + Sync,
+{
+    let n = lister.store.len();
+    for lo in (0..n).step_by(DIRECT_BLOCK) {
+        cancel.check()?;
+        let hi = (lo + DIRECT_BLOCK).min(n);
+        let sel: Vec<usize> = (lo..hi).filter(|&s| is_set(stale, s)).collect();
+        let lists = graph.lists();
+        let got: Vec<(Vec<Slot>, Option<T>)> = sel
+            .par_iter()
+            .map(|&s| lister.exact_list(lists, s))
+            .collect();
+        for (&s, (l, t)) in sel.iter().zip(got) {
+            graph.set(s, l);
+            if let Some(t) = t {
+                sink(s, t);
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Recomputes the `stale` lists of chunk `c`'s core points (indexed by `idx`): the
+/// certified lists from the chunk, the others by an exact search, each summary going to
+/// `sink`. Returns the number of lists searched exactly.
+fn update_chunk<F, T: Send>(
+    lister: &Lister<'_, F>,
+    c: &Chunk,
+    idx: &Index,
+    stale: &[u64],
+    graph: &mut Graph,
+    sink: &mut impl FnMut(usize, T),
+) -> u64
+where
+    F: Fn([f64; 3], &[f64], &[[f64; 3]]) -> T + Sync,
+{
+    let (k, kq) = (lister.k, lister.kq);
+    let select: Vec<bool> = (0..c.len())
+        .map(|i| c.core[i] && is_set(stale, c.slot[i].index()))
+        .collect();
+    // Per task: (point, its first k neighbours' slots, its summary) of the
+    // certified lists; (point, bound of its k-th distance) of the others.
+    type Acc<T> = (
+        Vec<(u32, Option<T>)>,
+        Vec<Slot>,
+        Vec<(u32, f64)>,
+        (Vec<f64>, Vec<[f64; 3]>),
+    );
+    let tasks: Vec<Acc<T>> = knn_fold(
+        c,
+        idx,
+        kq,
+        &select,
+        || (Vec::new(), Vec::new(), Vec::new(), (Vec::new(), Vec::new())),
+        |(good, rows, bad, (d, p)): &mut Acc<T>, i, list, certified| {
+            if !certified {
+                let reach = if list.len() == kq {
+                    list[kq - 1].0.sqrt()
+                } else {
+                    f64::INFINITY
+                };
+                bad.push((i as u32, reach));
+                return;
+            }
+            let t = lister.summarise.then(|| {
+                d.clear();
+                p.clear();
+                d.extend(list.iter().map(|e| e.0.sqrt()));
+                p.extend(list.iter().map(|e| c.pos(e.2 as usize)));
+                (lister.summary)(c.pos(i), d, p)
+            });
+            good.push((i as u32, t));
+            let l = list.len().min(k);
+            rows.extend(list[..l].iter().map(|e| c.slot[e.2 as usize]));
+            rows.extend(std::iter::repeat_n(Slot::NONE, k - l));
+        },
+    );
+    let mut bad = Vec::new();
+    for (good, rows, b, _) in tasks {
+        for ((i, t), row) in good.into_iter().zip(rows.chunks(k.max(1))) {
+            let s = c.slot[i as usize].index();
+            graph.set(s, row.iter().copied().take_while(|&j| j != Slot::NONE));
+            if let Some(t) = t {
+                sink(s, t);
+            }
+        }
+        bad.extend(b);
+    }
+    // Resolved per chunk, in parallel, so nothing accumulates over the sweep.
+    let got: Vec<(Vec<Slot>, Option<T>)> = bad
+        .par_iter()
+        .map(|&(i, reach)| lister.exact(c.pos(i as usize), c.id[i as usize], reach))
+        .collect();
+    for (&(i, _), (l, t)) in bad.iter().zip(got) {
+        let s = c.slot[i as usize].index();
+        graph.set(s, l);
+        if let Some(t) = t {
+            sink(s, t);
+        }
+    }
+    bad.len() as u64
 }
 
 /// The states by id `state` of the stored points, by slot into `out`.
