@@ -757,6 +757,130 @@ fn shift_regions(cx: &PassCx, k: usize, eps: f64, hops: usize) -> Vec<Vec<std::o
         .collect()
 }
 
+/// The steps of [`Shift::pass`] in a graph pass.
+impl Shift {
+    /// Brings the graph up to date and returns ε from its k-th distances (also kept as
+    /// `self.eps` and in the report).
+    fn graph_eps(&mut self, cx: &mut PassCx) -> Result<f64> {
+        let halo = cx.knn_halo(self.p.k);
+        cx.report.halo = halo;
+        // Bring the graph up to date (ε from its k-th distances), then the method over
+        // the whole graph. The adaptive rule's first sweep also keeps what its density
+        // test and first plane round need (a shard step's detector lives for one pass).
+        let fuse = self.first && self.adaptive() && !cx.smooth_only() && !cx.is_shard();
+        self.first = false;
+        let (m1, queries) = if fuse {
+            self.first_sweep(cx)?
+        } else {
+            cx.update_graph(halo)?
+        };
+        // ε: the mean k-th distance, exact once each list is.
+        let m1 = cx.reduce_graph("eps", m1, 0)?;
+        cx.report.knn_queries = queries;
+        let eps = m1.mean(cx.fp());
+        cx.report.eps = eps;
+        self.eps = eps;
+        cx.log(&format!(
+            "graph up to date: {queries} k-NN lists computed, ε {eps:.6}"
+        ));
+        Ok(eps)
+    }
+
+    /// The cluster pass (first, once): blobs go before they bias m and σ.
+    fn cluster_pass(&mut self, cx: &mut PassCx) -> Result<Rule> {
+        self.clusters = false;
+        let mut labels = self.scratch.alloc::<u32>(self.slots, "cluster-label.bin")?;
+        let mut sizes = self.scratch.alloc::<u32>(self.slots, "cluster-size.bin")?;
+        cx.report.stage = "clusters".into();
+        let rule = ClusterRule::default();
+        let found = clusters::find(cx, &rule, &mut labels, &mut sizes, &self.scratch)?;
+        Ok(Rule::Listed(found))
+    }
+
+    /// Fills the scores with the shifts of the `alive` points (over regions of the
+    /// graph, at radius `eps`) and returns their merged moments.
+    fn shift_scores(&mut self, cx: &mut PassCx, eps: f64, alive: u64) -> Result<Moments> {
+        let tr = std::time::Instant::now();
+        let regions = shift_regions(cx, self.p.k, eps, self.p.steps() + 1);
+        let keep = cx.smooth_only();
+        let (p, work) = (&self.p, &mut self.work);
+        let (stats, m2) = cx.fill_scores(|store, graph, out, cancel| {
+            let (graph, alive) = graph.expect("the engine keeps a graph for Needs::Graph");
+            work.run(
+                store.axes(),
+                graph,
+                alive,
+                eps,
+                p,
+                &regions,
+                out,
+                keep,
+                cancel,
+            )
+        })?;
+        if keep {
+            cx.keep_smoothed(self.work.smoothed());
+        }
+        cx.report.regions = stats.regions;
+        cx.report.region_loaded = stats.loaded;
+        cx.log(&format!(
+            "shifts of {alive} points in {} region(s), loaded/alive {:.2} ({:.1} s: closure \
+             {:.1}, smoothing {:.1}, shifts {:.1}; {:.2} neighbours a hood)",
+            stats.regions,
+            stats.loaded as f64 / alive.max(1) as f64,
+            tr.elapsed().as_secs_f64(),
+            stats.seconds[0],
+            stats.seconds[1],
+            stats.seconds[2],
+            stats.entries as f64 / stats.loaded.max(1) as f64,
+        ));
+        cx.reduce_graph("shift-scores", m2, self.p.steps() + 1)
+    }
+
+    /// The rule of a shift pass over `alive` points from the shifts' moments `m2` (and
+    /// the density test's list `dense`, in the adaptive rule's first shift pass).
+    fn shift_rule(
+        &self,
+        cx: &mut PassCx,
+        alive: u64,
+        eps: f64,
+        m2: Moments,
+        dense: Option<ScratchVec<Slot>>,
+    ) -> Result<Rule> {
+        let (mean, sd) = (m2.mean(cx.fp()), m2.std_dev(cx.fp()));
+        cx.report.mean = mean;
+        cx.report.std_dev = sd;
+        let mut t = gaussian_threshold(mean, sd, self.p.sigma, cx.quantum());
+        cx.report.gaussian_threshold = t;
+        if let ShiftRule::Adaptive { eps_floor, .. } = self.p.rule {
+            // A rough clean surface has a wide Gaussian tail of its own: no shift below
+            // a·ε (a fraction of the typical k-NN radius) is judged noise.
+            t = t.max(eps_floor * eps);
+        }
+        if cx.smooth_only() {
+            cx.report.threshold = t;
+            return Ok(Rule::Stop);
+        }
+        if let Some(dense) = dense {
+            return Ok(Rule::AboveOrListed(t, dense));
+        }
+        if self.adaptive() {
+            let own = Moments {
+                n: cx.count_above(t),
+                ..Moments::default()
+            };
+            let above = cx.reduce("tail", own)?.n;
+            if (above as f64) <= TAIL_FACTOR * GAUSS_TAIL_3 * alive as f64 {
+                // The tail is no heavier than a clean surface's: the shift phase ends.
+                cx.report.threshold = t;
+                cx.report.stage = "shift (tail within 3x the Gaussian's: not cut)".into();
+                return Ok(Rule::Skip);
+            }
+        }
+        Ok(Rule::Above(t))
+    }
+}
+
 impl Detector for Shift {
     fn name(&self) -> &'static str {
         "shift"
@@ -811,36 +935,9 @@ impl Detector for Shift {
             cx.report.stage = "plane".into();
             return self.plane(cx, self.eps, round);
         }
-        let halo = cx.knn_halo(k);
-        cx.report.halo = halo;
-        // Bring the graph up to date (ε from its k-th distances), then the method over
-        // the whole graph. The adaptive rule's first sweep also keeps what its density
-        // test and first plane round need (a shard step's detector lives for one pass).
-        let fuse = self.first && self.adaptive() && !cx.smooth_only() && !cx.is_shard();
-        self.first = false;
-        let (m1, queries) = if fuse {
-            self.first_sweep(cx)?
-        } else {
-            cx.update_graph(halo)?
-        };
-        // ε: the mean k-th distance, exact once each list is.
-        let m1 = cx.reduce_graph("eps", m1, 0)?;
-        cx.report.knn_queries = queries;
-        let eps = m1.mean(cx.fp());
-        cx.report.eps = eps;
-        self.eps = eps;
-        cx.log(&format!(
-            "graph up to date: {queries} k-NN lists computed, ε {eps:.6}"
-        ));
+        let eps = self.graph_eps(cx)?;
         if !cx.smooth_only() && self.clusters && self.phase == Phase::Clusters {
-            // The cluster pass (first, once): blobs go before they bias m and σ.
-            self.clusters = false;
-            let mut labels = self.scratch.alloc::<u32>(self.slots, "cluster-label.bin")?;
-            let mut sizes = self.scratch.alloc::<u32>(self.slots, "cluster-size.bin")?;
-            cx.report.stage = "clusters".into();
-            let rule = ClusterRule::default();
-            let found = clusters::find(cx, &rule, &mut labels, &mut sizes, &self.scratch)?;
-            return Ok(Rule::Listed(found));
+            return self.cluster_pass(cx);
         }
         if eps <= 0.0 {
             let pass = cx.pass();
@@ -857,72 +954,8 @@ impl Detector for Shift {
         } else {
             None
         };
-        let tr = std::time::Instant::now();
-        let regions = shift_regions(cx, k, eps, self.p.steps() + 1);
-        let keep = cx.smooth_only();
-        let (p, work) = (&self.p, &mut self.work);
-        let (stats, m2) = cx.fill_scores(|store, graph, out, cancel| {
-            let (graph, alive) = graph.expect("the engine keeps a graph for Needs::Graph");
-            work.run(
-                store.axes(),
-                graph,
-                alive,
-                eps,
-                p,
-                &regions,
-                out,
-                keep,
-                cancel,
-            )
-        })?;
-        if keep {
-            cx.keep_smoothed(self.work.smoothed());
-        }
-        cx.report.regions = stats.regions;
-        cx.report.region_loaded = stats.loaded;
-        cx.log(&format!(
-            "shifts of {alive} points in {} region(s), loaded/alive {:.2} ({:.1} s: closure \
-             {:.1}, smoothing {:.1}, shifts {:.1}; {:.2} neighbours a hood)",
-            stats.regions,
-            stats.loaded as f64 / alive.max(1) as f64,
-            tr.elapsed().as_secs_f64(),
-            stats.seconds[0],
-            stats.seconds[1],
-            stats.seconds[2],
-            stats.entries as f64 / stats.loaded.max(1) as f64,
-        ));
-        let m2 = cx.reduce_graph("shift-scores", m2, self.p.steps() + 1)?;
-        let (mean, sd) = (m2.mean(cx.fp()), m2.std_dev(cx.fp()));
-        cx.report.mean = mean;
-        cx.report.std_dev = sd;
-        let mut t = gaussian_threshold(mean, sd, self.p.sigma, cx.quantum());
-        cx.report.gaussian_threshold = t;
-        if let ShiftRule::Adaptive { eps_floor, .. } = self.p.rule {
-            // A rough clean surface has a wide Gaussian tail of its own: no shift below
-            // a·ε (a fraction of the typical k-NN radius) is judged noise.
-            t = t.max(eps_floor * eps);
-        }
-        if cx.smooth_only() {
-            cx.report.threshold = t;
-            return Ok(Rule::Stop);
-        }
-        if let Some(dense) = dense {
-            return Ok(Rule::AboveOrListed(t, dense));
-        }
-        if self.adaptive() {
-            let own = Moments {
-                n: cx.count_above(t),
-                ..Moments::default()
-            };
-            let above = cx.reduce("tail", own)?.n;
-            if (above as f64) <= TAIL_FACTOR * GAUSS_TAIL_3 * alive as f64 {
-                // The tail is no heavier than a clean surface's: the shift phase ends.
-                cx.report.threshold = t;
-                cx.report.stage = "shift (tail within 3x the Gaussian's: not cut)".into();
-                return Ok(Rule::Skip);
-            }
-        }
-        Ok(Rule::Above(t))
+        let m2 = self.shift_scores(cx, eps, alive)?;
+        self.shift_rule(cx, alive, eps, m2, dense)
     }
 }
 
