@@ -551,6 +551,29 @@ fn las_grid(job: &Job) -> Result<LasGrid> {
     })
 }
 
+/// The LAS 1.2 header of a conversion (a PLY or E57 input) to the grid `g`, and in score mode the extra-bytes VLR of the
+/// two score fields.
+fn las_header(mode: Mode, fmt: las::Format, g: &LasGrid) -> (Header, Vec<Vlr>) {
+    let mut h = las::new_header(fmt.0, [g.scale; 3], g.offset);
+    let mut vlrs = vec![];
+    if mode == Mode::Score {
+        h.record_len += SCORE_BYTES as u16;
+        las::raw::put(
+            &mut h.raw,
+            las::raw::at::RECORD_LEN,
+            &h.record_len.to_le_bytes(),
+        );
+        let payload: Vec<u8> = extra_bytes::score_descriptors().concat();
+        vlrs.push(las::make_vlr(
+            "LASF_Spec",
+            4,
+            "Extra Bytes Record",
+            &payload,
+        ));
+    }
+    (h, vlrs)
+}
+
 /// How many records of this input the output holds.
 fn output_count(src: &Source, base: usize, mode: Mode, d: &Decisions) -> u64 {
     let n = src.count() as usize;

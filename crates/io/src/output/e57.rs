@@ -2,65 +2,15 @@
 //! the scan's index (`point_source_id` in LAS, `scan_index` in PLY).
 
 use super::{
-    Job, Kind, LasOut, Mode, SCORE_BYTES, Setting, Written, each_written, find, mode_props,
-    output_count, quantise,
+    Job, Kind, LasGrid, LasOut, Mode, SCORE_BYTES, Setting, Written, each_written, find, las_grid,
+    las_header, mode_props, output_count, quantise,
 };
 use crate::copc;
 use crate::e57::{E57Input, Record};
-use crate::extra_bytes::{self, SIEVE_PASS, SIEVE_SHIFT};
-use crate::las::{self, Format};
+use crate::extra_bytes::{SIEVE_PASS, SIEVE_SHIFT};
+use crate::las::Format;
 use crate::ply::{OutElement, PlyFormat, ScalarType, layout, put};
 use pointsieve_core::{Error, Result};
-
-/// The LAS step and offset of the points an output writes: the step asked for, or the
-/// finest power of ten that keeps the extent within 2³⁰ steps (at least 1e-9); the
-/// offset, the minimum corner floored to a step.
-fn las_grid(job: &Job) -> Result<(f64, [f64; 3])> {
-    let Job {
-        src,
-        base,
-        out,
-        mode,
-        d,
-        cx,
-        ..
-    } = *job;
-    let mut lo = [f64::INFINITY; 3];
-    let mut hi = [f64::NEG_INFINITY; 3];
-    each_written(src, base, mode, d, cx, false, |g, _, rec| {
-        let q = d.xyz(g, src.xyz(rec));
-        for a in 0..3 {
-            lo[a] = lo[a].min(q[a]);
-            hi[a] = hi[a].max(q[a]);
-        }
-        Ok(())
-    })?;
-    if lo[0] > hi[0] {
-        lo = [0.0; 3];
-        hi = [0.0; 3];
-    }
-    let extent = (0..3).map(|a| hi[a] - lo[a]).fold(0.0f64, f64::max);
-    let scale = match cx.las_scale {
-        Some(s) if extent / s + 1.0 >= i32::MAX as f64 => {
-            return Err(Error::Config(format!(
-                "{}: {} {s:e} is too fine for {}: its extent of {extent:.6} needs more \
-                 than 2^31 steps (LAS coordinates are 32-bit integers)",
-                out.display(),
-                (cx.spell)(Setting::LasScale),
-                src.path().display()
-            )));
-        }
-        Some(s) => s,
-        None => {
-            let mut scale = 1e-9f64;
-            while extent / scale > (1u64 << 30) as f64 {
-                scale *= 10.0;
-            }
-            scale
-        }
-    };
-    Ok((scale, lo.map(|v| (v / scale).floor() * scale)))
-}
 
 /// E57 to LAS/LAZ (LAS 1.2, point format 2 with colour, else 0) or COPC.
 pub(super) fn e57_to_las(job: &Job, e: &E57Input, kind: Kind) -> Result<Written> {
@@ -79,60 +29,22 @@ pub(super) fn e57_to_las(job: &Job, e: &E57Input, kind: Kind) -> Result<Written>
             (cx.spell)(Setting::Class)
         )));
     }
-    let (scale, offset) = las_grid(job)?;
+    let g = las_grid(job)?;
     let has_rgb = e.scans.iter().any(|s| s.color);
-    let fmt = if has_rgb { 2 } else { 0 };
-    let mut h = las::new_header(fmt, [scale; 3], offset);
-    let mut vlrs = vec![];
-    if mode == Mode::Score {
-        h.record_len += SCORE_BYTES as u16;
-        h.raw[105..107].copy_from_slice(&h.record_len.to_le_bytes());
-        let payload: Vec<u8> = extra_bytes::score_descriptors().concat();
-        vlrs.push(las::make_vlr(
-            "LASF_Spec",
-            4,
-            "Extra Bytes Record",
-            &payload,
-        ));
-    }
-    let lf = Format(fmt);
+    let lf = Format(if has_rgb { 2 } else { 0 });
+    let (h, vlrs) = las_header(mode, lf, &g);
+    let fields = E57Fields {
+        lf,
+        has_rgb,
+        record_len: h.record_len as usize,
+    };
     let conv = (kind == Kind::Copc).then(|| copc::Convert::new(lf, h.record_len));
     let (fo, rl_w) = conv.map_or((lf, h.record_len as usize), |c| (c.to(), c.out_len()));
     let mut w = LasOut::open(kind, out, &h, fo, rl_w, &vlrs, &[], cx.temps)?;
     let mut crec = vec![0u8; rl_w];
     let mut rec = vec![0u8; h.record_len as usize];
-    each_written(src, base, mode, d, cx, true, |g, removed, v| {
-        let r = Record::get(v);
-        rec.fill(0);
-        let q = d.xyz(g, r.xyz);
-        lf.set_xyz(
-            &mut rec,
-            [0, 1, 2].map(|a| quantise(q[a], scale, offset[a])),
-        );
-        rec[12..14].copy_from_slice(&r.intensity.to_le_bytes());
-        rec[14] = 1 | (1 << 3);
-        lf.set_class(
-            &mut rec,
-            if mode == Mode::Classify && removed {
-                class
-            } else {
-                0
-            },
-        );
-        if mode == Mode::Withheld && removed {
-            lf.set_withheld(&mut rec);
-        }
-        rec[18..20].copy_from_slice(&r.scan.to_le_bytes());
-        if has_rgb {
-            for k in 0..3 {
-                rec[20 + 2 * k..22 + 2 * k].copy_from_slice(&r.rgb[k].to_le_bytes());
-            }
-        }
-        if mode == Mode::Score {
-            let at = h.record_len as usize - SCORE_BYTES;
-            rec[at..at + 4].copy_from_slice(&d.score32(g).to_le_bytes());
-            rec[at + 4] = d.pass(g);
-        }
+    each_written(src, base, mode, d, cx, true, |gid, removed, v| {
+        fields.record(job, &g, gid, removed, v, &mut rec);
         match &conv {
             Some(c) => {
                 c.apply(&rec, &mut crec);
@@ -148,12 +60,68 @@ pub(super) fn e57_to_las(job: &Job, e: &E57Input, kind: Kind) -> Result<Written>
     let staged = w.finish(cx.cancel)?;
     let target = match conv {
         Some(c) => format!("COPC (LAS 1.4) point format {}", c.to().0),
-        None => format!("LAS 1.2 point format {fmt}"),
+        None => format!("LAS 1.2 point format {}", lf.0),
     };
-    let notes = vec![format!(
-        "{}: E57 converted to {target}: scale {scale:e}, offset [{:.6}, {:.6}, {:.6}] ({}; \
+    Ok(Written {
+        staged,
+        points,
+        notes: vec![conversion_note(job, &g, &target)],
+    })
+}
+
+/// What a LAS record of a converted E57 holds: its point format (2 with colour, else 0)
+/// and length (with the score fields in score mode).
+struct E57Fields {
+    lf: Format,
+    has_rgb: bool,
+    record_len: usize,
+}
+
+impl E57Fields {
+    /// Fills `rec` (zeroed first) with the LAS record of the E57 record `v` of point
+    /// `gid`, quantised to the grid `g`.
+    fn record(&self, job: &Job, g: &LasGrid, gid: usize, removed: bool, v: &[u8], rec: &mut [u8]) {
+        let (mode, class, d, lf) = (job.mode, job.class, job.d, self.lf);
+        let r = Record::get(v);
+        rec.fill(0);
+        let q = d.xyz(gid, r.xyz);
+        lf.set_xyz(rec, [0, 1, 2].map(|a| quantise(q[a], g.scale, g.offset[a])));
+        rec[12..14].copy_from_slice(&r.intensity.to_le_bytes());
+        rec[14] = 1 | (1 << 3);
+        lf.set_class(
+            rec,
+            if mode == Mode::Classify && removed {
+                class
+            } else {
+                0
+            },
+        );
+        if mode == Mode::Withheld && removed {
+            lf.set_withheld(rec);
+        }
+        rec[18..20].copy_from_slice(&r.scan.to_le_bytes());
+        if self.has_rgb {
+            for k in 0..3 {
+                rec[20 + 2 * k..22 + 2 * k].copy_from_slice(&r.rgb[k].to_le_bytes());
+            }
+        }
+        if mode == Mode::Score {
+            let at = self.record_len - SCORE_BYTES;
+            rec[at..at + 4].copy_from_slice(&d.score32(gid).to_le_bytes());
+            rec[at + 4] = d.pass(gid);
+        }
+    }
+}
+
+/// The note of an E57 converted to LAS/COPC (`target`): the grid `g`, where its step came
+/// from, and what the conversion keeps.
+fn conversion_note(job: &Job, g: &LasGrid, target: &str) -> String {
+    let (out, cx, offset) = (job.out, job.cx, g.offset);
+    format!(
+        "{}: E57 converted to {target}: scale {:e}, offset [{:.6}, {:.6}, {:.6}] ({}; \
          coordinates rounded by at most half a step), scan index in point_source_id, no CRS",
         out.display(),
+        g.scale,
         offset[0],
         offset[1],
         offset[2],
@@ -162,12 +130,7 @@ pub(super) fn e57_to_las(job: &Job, e: &E57Input, kind: Kind) -> Result<Written>
         } else {
             "picked from the data written".to_string()
         }
-    )];
-    Ok(Written {
-        staged,
-        points,
-        notes,
-    })
+    )
 }
 
 /// E57 to PLY (binary little-endian): x, y, z as double, intensity and colour as ushort

@@ -4,11 +4,11 @@
 
 use super::{
     Job, Kind, LasGrid, LasOut, Mode, PlyOut, SCORE_BYTES, Setting, Written, each_raw,
-    each_written, find, las_grid, mode_props, output_count, quantise, stale_score_note,
+    each_written, find, las_grid, las_header, mode_props, output_count, quantise, stale_score_note,
 };
 use crate::copc;
-use crate::extra_bytes::{self, SIEVE_PASS, SIEVE_SHIFT};
-use crate::las::{self, Header, Vlr};
+use crate::extra_bytes::{SIEVE_PASS, SIEVE_SHIFT};
+use crate::las;
 use crate::ply::{PlyInput, Property, ScalarType, get, layout, put};
 use crate::source::Source;
 use pointsieve_core::{Error, Result};
@@ -378,29 +378,6 @@ fn check_rounding(job: &Job, p: &PlyInput, g: &LasGrid) -> Result<Rounding> {
         max_err: err.iter().fold(0.0f64, |m, &e| m.max(e)),
         worst,
     })
-}
-
-/// The LAS 1.2 header of a converted PLY, and in score mode the extra-bytes VLR of the
-/// two score fields.
-fn las_header(mode: Mode, fmt: las::Format, g: &LasGrid) -> (Header, Vec<Vlr>) {
-    let mut h = las::new_header(fmt.0, [g.scale; 3], g.offset);
-    let mut vlrs = vec![];
-    if mode == Mode::Score {
-        h.record_len += SCORE_BYTES as u16;
-        las::raw::put(
-            &mut h.raw,
-            las::raw::at::RECORD_LEN,
-            &h.record_len.to_le_bytes(),
-        );
-        let payload: Vec<u8> = extra_bytes::score_descriptors().concat();
-        vlrs.push(las::make_vlr(
-            "LASF_Spec",
-            4,
-            "Extra Bytes Record",
-            &payload,
-        ));
-    }
-    (h, vlrs)
 }
 
 /// The PLY properties a LAS record takes: colour (all three or none), intensity, class.
