@@ -238,129 +238,158 @@ fn run(
     match cli.command {
         Command::Denoise(args) => denoise(*args, cancel, temps),
         Command::Synth(a) => synth(a),
-        Command::Plan(a) => {
-            // Recorded as given (after `plan`), re-parsed by every step; `--resume` is
-            // how this plan is made, not part of the run.
-            let resume = a.resume;
-            let mut args = Vec::new();
-            for x in argv.iter().skip(2) {
-                let x = x.to_str().ok_or_else(|| {
-                    pointsieve::Error::Config(format!(
-                        "{}: a sharded run records its arguments as text (UTF-8)",
-                        x.to_string_lossy()
-                    ))
-                })?;
-                if !(resume && x == "--resume") {
-                    args.push(x.to_string());
-                }
-            }
-            let shared = a.shared.clone();
-            let size = match (a.shard_points, a.shards) {
-                (_, Some(n)) => pointsieve::shard::ShardSize::Count(n),
-                (p, None) => pointsieve::shard::ShardSize::Points(p),
-            };
-            let cfg = a.denoise.into_config()?;
-            let cx = pointsieve::RunContext {
-                cancel,
-                temps,
-                progress: &pointsieve::NoProgress,
-            };
-            let s = pointsieve::shard::plan(&cfg, &shared, size, args, resume, &cx)?;
-            // One line for drivers: the run id and the shard count.
-            println!(
-                "{{\"run\": \"{}\", \"shards\": {}, \"points\": {}, \"passes\": {}, \"inputs\": {}, \"seconds\": {:.3}}}",
-                s.plan.run,
-                s.plan.shards.len(),
-                s.plan.participating,
-                s.plan.passes,
-                s.plan.inputs.len(),
-                s.seconds
-            );
-            Ok(())
-        }
-        Command::Shard(a) => {
-            let (plan, cfg) = load_plan(&a.shared)?;
-            let cx = pointsieve::RunContext {
-                cancel,
-                temps,
-                progress: &pointsieve::NoProgress,
-            };
-            let follow = if a.follow {
-                if !(a.wait_timeout > 0.0 && a.wait_timeout.is_finite()) {
-                    return Err(pointsieve::Error::Config(format!(
-                        "--wait-timeout {}: give a number of seconds above 0",
-                        a.wait_timeout
-                    )));
-                }
-                Some(pointsieve::shard::Follow {
-                    timeout: std::time::Duration::from_secs_f64(a.wait_timeout),
-                })
-            } else {
-                None
-            };
-            let s = in_pool(&cfg, || {
-                pointsieve::shard::step(&cfg, &a.shared, &plan, a.shard, a.pass, follow, &cx)
-            })?;
-            println!(
-                "{{\"shard\": {}, \"pass\": {}, \"passes\": {}, \"core\": {}, \"loaded\": {}, \"read\": {}, \"attempts\": {}, \"halo\": {}, \"removed\": {}, \"reductions\": {}, \"waited\": {:.3}, \"merged\": {:.3}, \"merges\": {}, \"seconds\": {:.3}}}",
-                a.shard,
-                a.pass,
-                s.passes,
-                s.core,
-                s.loaded,
-                s.read,
-                s.attempts,
-                s.halo,
-                s.removed,
-                s.reductions,
-                s.waited,
-                s.merged,
-                s.merges,
-                s.seconds
-            );
-            Ok(())
-        }
-        Command::Merge(a) => {
-            let (plan, cfg) = load_plan(&a.shared)?;
-            let s = pointsieve::shard::merge(&cfg, &a.shared, &plan, a.pass, &a.key, &temps)?;
-            match &s.end {
-                Some(e) => println!(
-                    "{{\"pass\": {}, \"removed\": {}, \"alive\": {}, \"next\": {}, \"seconds\": {:.3}}}",
-                    e.pass, e.removed, e.alive, e.next, s.seconds
-                ),
-                None => println!(
-                    "{{\"pass\": {}, \"key\": \"{}\", \"n\": {}, \"seconds\": {:.3}}}",
-                    a.pass, a.key, s.n, s.seconds
-                ),
-            }
-            Ok(())
-        }
-        Command::Write(a) => {
-            let (plan, cfg) = load_plan(&a.shared)?;
-            let cx = pointsieve::RunContext {
-                cancel,
-                temps,
-                progress: &pointsieve::NoProgress,
-            };
-            let done = pointsieve::shard::write(&cfg, &a.shared, &plan, a.input, &cx)?;
-            for (p, n) in done {
-                eprintln!("wrote {n} points to {}", p.display());
-            }
-            Ok(())
-        }
-        Command::Info(a) => {
-            use std::io::Write;
-            let mut out = std::io::stdout().lock();
-            for p in &a.inputs {
-                let text = pointsieve::info::describe(p, cli::DEFAULT_MEMORY, 10)?;
-                match out.write_all(text.as_bytes()).and_then(|_| out.flush()) {
-                    Ok(()) => {}
-                    // A closed pipe (`info | head`) is not an error.
-                    Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => return Ok(()),
-                    Err(e) => return Err(pointsieve::Error::io("<stdout>", e)),
-                }
-            }
-            Ok(())
+        Command::Plan(a) => plan(*a, argv, cancel, temps),
+        Command::Shard(a) => shard(a, cancel, temps),
+        Command::Merge(a) => merge(a, temps),
+        Command::Write(a) => write(a, cancel, temps),
+        Command::Info(a) => info(a),
+    }
+}
+
+/// `plan`: checks a denoise, cuts the cloud into shards, and prints one JSON line for
+/// drivers.
+fn plan(
+    a: cli::PlanArgs,
+    argv: &[std::ffi::OsString],
+    cancel: pointsieve::Cancel,
+    temps: pointsieve::io::Temps,
+) -> Result<(), pointsieve::Error> {
+    // Recorded as given (after `plan`), re-parsed by every step; `--resume` is
+    // how this plan is made, not part of the run.
+    let resume = a.resume;
+    let mut args = Vec::new();
+    for x in argv.iter().skip(2) {
+        let x = x.to_str().ok_or_else(|| {
+            pointsieve::Error::Config(format!(
+                "{}: a sharded run records its arguments as text (UTF-8)",
+                x.to_string_lossy()
+            ))
+        })?;
+        if !(resume && x == "--resume") {
+            args.push(x.to_string());
         }
     }
+    let shared = a.shared.clone();
+    let size = match (a.shard_points, a.shards) {
+        (_, Some(n)) => pointsieve::shard::ShardSize::Count(n),
+        (p, None) => pointsieve::shard::ShardSize::Points(p),
+    };
+    let cfg = a.denoise.into_config()?;
+    let cx = pointsieve::RunContext {
+        cancel,
+        temps,
+        progress: &pointsieve::NoProgress,
+    };
+    let s = pointsieve::shard::plan(&cfg, &shared, size, args, resume, &cx)?;
+    // One line for drivers: the run id and the shard count.
+    println!(
+        "{{\"run\": \"{}\", \"shards\": {}, \"points\": {}, \"passes\": {}, \"inputs\": {}, \"seconds\": {:.3}}}",
+        s.plan.run,
+        s.plan.shards.len(),
+        s.plan.participating,
+        s.plan.passes,
+        s.plan.inputs.len(),
+        s.seconds
+    );
+    Ok(())
+}
+
+/// `shard`: one pass of one shard, and one JSON line of its counts for drivers.
+fn shard(
+    a: cli::ShardArgs,
+    cancel: pointsieve::Cancel,
+    temps: pointsieve::io::Temps,
+) -> Result<(), pointsieve::Error> {
+    let (plan, cfg) = load_plan(&a.shared)?;
+    let cx = pointsieve::RunContext {
+        cancel,
+        temps,
+        progress: &pointsieve::NoProgress,
+    };
+    let follow = if a.follow {
+        if !(a.wait_timeout > 0.0 && a.wait_timeout.is_finite()) {
+            return Err(pointsieve::Error::Config(format!(
+                "--wait-timeout {}: give a number of seconds above 0",
+                a.wait_timeout
+            )));
+        }
+        Some(pointsieve::shard::Follow {
+            timeout: std::time::Duration::from_secs_f64(a.wait_timeout),
+        })
+    } else {
+        None
+    };
+    let s = in_pool(&cfg, || {
+        pointsieve::shard::step(&cfg, &a.shared, &plan, a.shard, a.pass, follow, &cx)
+    })?;
+    println!(
+        "{{\"shard\": {}, \"pass\": {}, \"passes\": {}, \"core\": {}, \"loaded\": {}, \"read\": {}, \"attempts\": {}, \"halo\": {}, \"removed\": {}, \"reductions\": {}, \"waited\": {:.3}, \"merged\": {:.3}, \"merges\": {}, \"seconds\": {:.3}}}",
+        a.shard,
+        a.pass,
+        s.passes,
+        s.core,
+        s.loaded,
+        s.read,
+        s.attempts,
+        s.halo,
+        s.removed,
+        s.reductions,
+        s.waited,
+        s.merged,
+        s.merges,
+        s.seconds
+    );
+    Ok(())
+}
+
+/// `merge`: merges a reduction of a pass (or ends the pass), and one JSON line for drivers.
+fn merge(a: cli::MergeArgs, temps: pointsieve::io::Temps) -> Result<(), pointsieve::Error> {
+    let (plan, cfg) = load_plan(&a.shared)?;
+    let s = pointsieve::shard::merge(&cfg, &a.shared, &plan, a.pass, &a.key, &temps)?;
+    match &s.end {
+        Some(e) => println!(
+            "{{\"pass\": {}, \"removed\": {}, \"alive\": {}, \"next\": {}, \"seconds\": {:.3}}}",
+            e.pass, e.removed, e.alive, e.next, s.seconds
+        ),
+        None => println!(
+            "{{\"pass\": {}, \"key\": \"{}\", \"n\": {}, \"seconds\": {:.3}}}",
+            a.pass, a.key, s.n, s.seconds
+        ),
+    }
+    Ok(())
+}
+
+/// `write`: the outputs of a sharded run (all, or one input's).
+fn write(
+    a: cli::WriteArgs,
+    cancel: pointsieve::Cancel,
+    temps: pointsieve::io::Temps,
+) -> Result<(), pointsieve::Error> {
+    let (plan, cfg) = load_plan(&a.shared)?;
+    let cx = pointsieve::RunContext {
+        cancel,
+        temps,
+        progress: &pointsieve::NoProgress,
+    };
+    let done = pointsieve::shard::write(&cfg, &a.shared, &plan, a.input, &cx)?;
+    for (p, n) in done {
+        eprintln!("wrote {n} points to {}", p.display());
+    }
+    Ok(())
+}
+
+/// `info`: describes each input on stdout.
+fn info(a: cli::InfoArgs) -> Result<(), pointsieve::Error> {
+    use std::io::Write;
+    let mut out = std::io::stdout().lock();
+    for p in &a.inputs {
+        let text = pointsieve::info::describe(p, cli::DEFAULT_MEMORY, 10)?;
+        match out.write_all(text.as_bytes()).and_then(|_| out.flush()) {
+            Ok(()) => {}
+            // A closed pipe (`info | head`) is not an error.
+            Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => return Ok(()),
+            Err(e) => return Err(pointsieve::Error::io("<stdout>", e)),
+        }
+    }
+    Ok(())
 }
