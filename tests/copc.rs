@@ -16,34 +16,12 @@ fn denoise(input: &[&Path], out: &Path, extra: &[&str]) {
     ok(&args);
 }
 
-/// The Python with laspy, or None (then the test must not be required).
 fn python() -> Option<String> {
-    match std::env::var("POINTSIEVE_PYTHON") {
-        Ok(p) => Some(p),
-        Err(_) => {
-            assert!(
-                std::env::var("POINTSIEVE_REQUIRE_LASPY").is_err(),
-                "POINTSIEVE_REQUIRE_LASPY is set but POINTSIEVE_PYTHON is not"
-            );
-            eprintln!("skipping: set POINTSIEVE_PYTHON to a python with laspy (.ci/run does)");
-            None
-        }
-    }
+    common::python("laspy and copclib")
 }
 
 fn run_python(python: &str, args: &[&Path]) -> Value {
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/copc_check.py");
-    let o = std::process::Command::new(python)
-        .arg(&script)
-        .args(args)
-        .output()
-        .unwrap();
-    assert!(
-        o.status.success(),
-        "copc_check.py failed: {}",
-        String::from_utf8_lossy(&o.stderr)
-    );
-    serde_json::from_slice(&o.stdout).unwrap()
+    serde_json::from_slice(&run_script(python, "copc_check.py", args)).unwrap()
 }
 
 /// Denoises `input` to COPC and to LAS (remove mode) and checks the COPC file with the

@@ -8,34 +8,12 @@ use e57::{E57Writer, Quaternion, Record as Field, RecordValue, Transform, Transl
 use serde_json::Value;
 use std::path::{Path, PathBuf};
 
-/// The Python with pye57 and laspy, or None (then the test must not be required).
 fn python() -> Option<String> {
-    match std::env::var("POINTSIEVE_PYTHON") {
-        Ok(p) => Some(p),
-        Err(_) => {
-            assert!(
-                std::env::var("POINTSIEVE_REQUIRE_LASPY").is_err(),
-                "POINTSIEVE_REQUIRE_LASPY is set but POINTSIEVE_PYTHON is not"
-            );
-            eprintln!("skipping: set POINTSIEVE_PYTHON to a python with pye57 (.ci/run does)");
-            None
-        }
-    }
+    common::python("pye57 and laspy")
 }
 
 fn oracle(python: &str, args: &[&str]) -> String {
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/e57_oracle.py");
-    let o = std::process::Command::new(python)
-        .arg(&script)
-        .args(args)
-        .output()
-        .unwrap();
-    assert!(
-        o.status.success(),
-        "e57_oracle.py {args:?} failed: {}",
-        String::from_utf8_lossy(&o.stderr)
-    );
-    String::from_utf8(o.stdout).unwrap()
+    String::from_utf8(run_script(python, "e57_oracle.py", args)).unwrap()
 }
 
 fn s(p: &Path) -> &str {

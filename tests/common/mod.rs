@@ -141,3 +141,33 @@ impl Lcg {
         (self.0 >> 11) as f64 / (1u64 << 53) as f64
     }
 }
+
+/// The Python of the oracle tests (`POINTSIEVE_PYTHON`, a venv with `needs`), or None:
+/// then the test does nothing, which CI forbids (`POINTSIEVE_REQUIRE_LASPY`).
+pub fn python(needs: &str) -> Option<String> {
+    match std::env::var("POINTSIEVE_PYTHON") {
+        Ok(p) => Some(p),
+        Err(_) => {
+            assert!(
+                std::env::var("POINTSIEVE_REQUIRE_LASPY").is_err(),
+                "POINTSIEVE_REQUIRE_LASPY is set but POINTSIEVE_PYTHON is not"
+            );
+            eprintln!("skipping: set POINTSIEVE_PYTHON to a python with {needs} (.ci/run does)");
+            None
+        }
+    }
+}
+
+/// Runs `tests/SCRIPT ARGS...` with `python`; its standard output (it must succeed).
+pub fn run_script<S: AsRef<std::ffi::OsStr>>(python: &str, script: &str, args: &[S]) -> Vec<u8> {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests")
+        .join(script);
+    let o = Command::new(python).arg(&path).args(args).output().unwrap();
+    assert!(
+        o.status.success(),
+        "{script} failed: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    o.stdout
+}
