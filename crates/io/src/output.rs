@@ -615,6 +615,33 @@ impl PlyOut {
             path: path.to_path_buf(),
         })
     }
+    /// A conversion's PLY: one binary little-endian vertex element of the fields `names`
+    /// laid out in order, `count` vertices; with its layout and record length.
+    fn vertices(
+        path: &Path,
+        src: &Source,
+        names: &[(String, ScalarType)],
+        count: u64,
+        temps: &Temps,
+    ) -> Result<(Vec<Property>, usize, PlyOut)> {
+        let refs: Vec<(&str, ScalarType)> = names.iter().map(|(n, t)| (n.as_str(), *t)).collect();
+        let props = crate::ply::layout(&refs);
+        let record: usize = props.iter().map(|q| q.ty.size()).sum();
+        let w = PlyOut::create(
+            path,
+            PlyFormat::BinaryLittleEndian,
+            &props,
+            &[OutElement {
+                name: "vertex".into(),
+                count,
+                decl: None,
+            }],
+            &[format!("converted from {} by pointsieve", src.describe())],
+            &[],
+            temps,
+        )?;
+        Ok((props, record, w))
+    }
     fn err(&self, m: PlyError) -> Error {
         Error::io(&self.path, std::io::Error::other(m.to_string()))
     }

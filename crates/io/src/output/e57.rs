@@ -9,7 +9,7 @@ use crate::copc;
 use crate::e57::{E57Input, Record};
 use crate::extra_bytes::{SIEVE_PASS, SIEVE_SHIFT};
 use crate::las::Format;
-use crate::ply::{OutElement, PlyFormat, ScalarType, layout, put};
+use crate::ply::{ScalarType, put};
 use pointsieve_core::{Error, Result};
 
 /// E57 to LAS/LAZ (LAS 1.2, point format 2 with colour, else 0) or COPC.
@@ -161,23 +161,8 @@ pub(super) fn e57_to_ply(job: &Job, e: &E57Input) -> Result<Written> {
     }
     names.push(("scan_index".into(), ScalarType::U16));
     let names = mode_props(names, mode, cx.spell)?;
-    let refs: Vec<(&str, ScalarType)> = names.iter().map(|(n, t)| (n.as_str(), *t)).collect();
-    let props = layout(&refs);
-    let rl_out: usize = props.iter().map(|q| q.ty.size()).sum();
     let n_out = output_count(src, base, mode, d);
-    let mut w = super::PlyOut::create(
-        out,
-        PlyFormat::BinaryLittleEndian,
-        &props,
-        &[OutElement {
-            name: "vertex".into(),
-            count: n_out,
-            decl: None,
-        }],
-        &[format!("converted from {} by pointsieve", src.describe())],
-        &[],
-        cx.temps,
-    )?;
+    let (props, rl_out, mut w) = super::PlyOut::vertices(out, src, &names, n_out, cx.temps)?;
     let by = |n: &str| find(&props, &[n]).cloned();
     let (xs, int, scan, cls) = (
         ["x", "y", "z"].map(|n| by(n).expect("x, y, z laid out")),

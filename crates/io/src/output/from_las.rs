@@ -2,13 +2,13 @@
 //! where the mode says) or converted to PLY (the common fields as typed properties).
 
 use super::{
-    Job, Kind, LasOut, Mode, PlyOut, SCORE_BYTES, Written, copc_notes, each_written, find,
-    mode_props, output_count, quantise, stale_score_note,
+    Job, Kind, LasOut, Mode, SCORE_BYTES, Written, copc_notes, each_written, find, mode_props,
+    output_count, quantise, stale_score_note,
 };
 use crate::copc::{self, Crs};
 use crate::extra_bytes::{self, SIEVE_PASS, SIEVE_SHIFT, ScoreAt};
 use crate::las::{self, Format, Header, LasInput};
-use crate::ply::{OutElement, PlyFormat, ScalarType, layout, put};
+use crate::ply::{ScalarType, put};
 use pointsieve_core::{Error, Result};
 
 /// LAS to LAS, LAZ or COPC: records copied, patched where the mode changes them.
@@ -182,23 +182,8 @@ pub(super) fn las_to_ply(job: &Job, inp: &LasInput) -> Result<Written> {
     let (src, out, mode, d, cx) = (job.src, job.out, job.mode, job.d, job.cx);
     let fields = PlyFields::of(inp.header.format);
     let names = mode_props(fields.names(), mode, cx.spell)?;
-    let refs: Vec<(&str, ScalarType)> = names.iter().map(|(n, t)| (n.as_str(), *t)).collect();
-    let props = layout(&refs);
-    let rl_out: usize = props.iter().map(|q| q.ty.size()).sum();
     let n_out = output_count(src, job.base, mode, d);
-    let mut w = PlyOut::create(
-        out,
-        PlyFormat::BinaryLittleEndian,
-        &props,
-        &[OutElement {
-            name: "vertex".into(),
-            count: n_out,
-            decl: None,
-        }],
-        &[format!("converted from {} by pointsieve", src.describe())],
-        &[],
-        cx.temps,
-    )?;
+    let (props, rl_out, mut w) = super::PlyOut::vertices(out, src, &names, n_out, cx.temps)?;
     let by = |n: &str| find(&props, &[n]).cloned();
     let score = by(SIEVE_SHIFT).zip(by(SIEVE_PASS));
     let mut buf = vec![0u8; rl_out];
