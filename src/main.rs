@@ -275,11 +275,7 @@ fn plan(
         (p, None) => pointsieve::shard::ShardSize::Points(p),
     };
     let cfg = a.denoise.into_config()?;
-    let cx = pointsieve::RunContext {
-        cancel,
-        temps,
-        progress: &pointsieve::NoProgress,
-    };
+    let cx = silent(cancel, temps);
     let s = pointsieve::shard::plan(&cfg, &shared, size, args, resume, &cx)?;
     // One line for drivers: the run id and the shard count.
     println!(
@@ -294,6 +290,18 @@ fn plan(
     Ok(())
 }
 
+/// The context of a sharded step: no progress shown (drivers read its JSON line).
+fn silent(
+    cancel: pointsieve::Cancel,
+    temps: pointsieve::io::Temps,
+) -> pointsieve::RunContext<'static> {
+    pointsieve::RunContext {
+        cancel,
+        temps,
+        progress: &pointsieve::NoProgress,
+    }
+}
+
 /// `shard`: one pass of one shard, and one JSON line of its counts for drivers.
 fn shard(
     a: cli::ShardArgs,
@@ -301,11 +309,7 @@ fn shard(
     temps: pointsieve::io::Temps,
 ) -> Result<(), pointsieve::Error> {
     let (plan, cfg) = load_plan(&a.shared)?;
-    let cx = pointsieve::RunContext {
-        cancel,
-        temps,
-        progress: &pointsieve::NoProgress,
-    };
+    let cx = silent(cancel, temps);
     let follow = if a.follow {
         if !(a.wait_timeout > 0.0 && a.wait_timeout.is_finite()) {
             return Err(pointsieve::Error::Config(format!(
@@ -366,11 +370,7 @@ fn write(
     temps: pointsieve::io::Temps,
 ) -> Result<(), pointsieve::Error> {
     let (plan, cfg) = load_plan(&a.shared)?;
-    let cx = pointsieve::RunContext {
-        cancel,
-        temps,
-        progress: &pointsieve::NoProgress,
-    };
+    let cx = silent(cancel, temps);
     let done = pointsieve::shard::write(&cfg, &a.shared, &plan, a.input, &cx)?;
     for (p, n) in done {
         eprintln!("wrote {n} points to {}", p.display());

@@ -478,6 +478,48 @@ fn quantise(v: f64, scale: f64, offset: f64) -> i32 {
         .clamp(i32::MIN as f64, i32::MAX as f64) as i32
 }
 
+/// A conversion to LAS writes point format 0 or 2, whose class field holds 0–31 (COPC's
+/// format 6/7 holds any): refused before any work for a larger classify class. `from`
+/// names the input format in the message.
+fn check_conversion_class(job: &Job, kind: Kind, from: &str) -> Result<()> {
+    if job.mode == Mode::Classify && job.class > 31 && kind != Kind::Copc {
+        return Err(Error::Config(format!(
+            "{} {}: {from} converts to LAS point format 0/2, classes 0-31",
+            (job.cx.spell)(Setting::Class),
+            job.class
+        )));
+    }
+    Ok(())
+}
+
+/// The head every converted LAS record shares: the position `q` quantised to `g`, one
+/// return of one, the class (`job`'s for a removed point in classify mode, else `own`)
+/// and the withheld flag of a removed point in withheld mode. `rec` is zeroed first.
+#[inline]
+#[allow(clippy::too_many_arguments)]
+fn converted_head(
+    lf: Format,
+    rec: &mut [u8],
+    job: &Job,
+    g: &LasGrid,
+    q: [f64; 3],
+    removed: bool,
+    own: u8,
+) {
+    rec.fill(0);
+    lf.set_xyz(rec, [0, 1, 2].map(|a| quantise(q[a], g.scale, g.offset[a])));
+    rec[14] = 1 | (1 << 3);
+    let c = if job.mode == Mode::Classify && removed {
+        job.class
+    } else {
+        own
+    };
+    lf.set_class(rec, c);
+    if job.mode == Mode::Withheld && removed {
+        lf.set_withheld(rec);
+    }
+}
+
 /// The LAS grid of a conversion: the bounds of the points written (remove mode: the kept
 /// ones; smooth mode: their smoothed positions), the step and the offset.
 struct LasGrid {

@@ -2,15 +2,15 @@
 //! the scan's index (`point_source_id` in LAS, `scan_index` in PLY).
 
 use super::{
-    Job, Kind, LasGrid, LasOut, Mode, SCORE_BYTES, Setting, Written, each_written, find, las_grid,
-    las_header, mode_props, output_count, quantise,
+    Job, Kind, LasGrid, LasOut, Mode, SCORE_BYTES, Setting, Written, check_conversion_class,
+    converted_head, each_written, find, las_grid, las_header, mode_props, output_count,
 };
 use crate::copc;
 use crate::e57::{E57Input, Record};
 use crate::extra_bytes::{SIEVE_PASS, SIEVE_SHIFT};
 use crate::las::Format;
 use crate::ply::{ScalarType, put};
-use pointsieve_core::{Error, Result};
+use pointsieve_core::Result;
 
 /// E57 to LAS/LAZ (LAS 1.2, point format 2 with colour, else 0) or COPC.
 pub(super) fn e57_to_las(job: &Job, e: &E57Input, kind: Kind) -> Result<Written> {
@@ -23,12 +23,7 @@ pub(super) fn e57_to_las(job: &Job, e: &E57Input, kind: Kind) -> Result<Written>
         d,
         cx,
     } = *job;
-    if mode == Mode::Classify && class > 31 && kind != Kind::Copc {
-        return Err(Error::Config(format!(
-            "{} {class}: E57 converts to LAS point format 0/2, classes 0-31",
-            (cx.spell)(Setting::Class)
-        )));
-    }
+    check_conversion_class(job, kind, "E57")?;
     let g = las_grid(job)?;
     let has_rgb = e.scans.iter().any(|s| s.color);
     let lf = Format(if has_rgb { 2 } else { 0 });
@@ -81,24 +76,10 @@ impl E57Fields {
     /// Fills `rec` (zeroed first) with the LAS record of the E57 record `v` of point
     /// `gid`, quantised to the grid `g`.
     fn record(&self, job: &Job, g: &LasGrid, gid: usize, removed: bool, v: &[u8], rec: &mut [u8]) {
-        let (mode, class, d, lf) = (job.mode, job.class, job.d, self.lf);
+        let (mode, d, lf) = (job.mode, job.d, self.lf);
         let r = Record::get(v);
-        rec.fill(0);
-        let q = d.xyz(gid, r.xyz);
-        lf.set_xyz(rec, [0, 1, 2].map(|a| quantise(q[a], g.scale, g.offset[a])));
+        converted_head(lf, rec, job, g, d.xyz(gid, r.xyz), removed, 0);
         rec[12..14].copy_from_slice(&r.intensity.to_le_bytes());
-        rec[14] = 1 | (1 << 3);
-        lf.set_class(
-            rec,
-            if mode == Mode::Classify && removed {
-                class
-            } else {
-                0
-            },
-        );
-        if mode == Mode::Withheld && removed {
-            lf.set_withheld(rec);
-        }
         rec[18..20].copy_from_slice(&r.scan.to_le_bytes());
         if self.has_rgb {
             for k in 0..3 {

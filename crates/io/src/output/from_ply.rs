@@ -3,8 +3,9 @@
 //! checked against the input's own precision).
 
 use super::{
-    Job, Kind, LasGrid, LasOut, Mode, PlyOut, SCORE_BYTES, Setting, Written, each_raw,
-    each_written, find, las_grid, las_header, mode_props, output_count, quantise, stale_score_note,
+    Job, Kind, LasGrid, LasOut, Mode, PlyOut, SCORE_BYTES, Setting, Written,
+    check_conversion_class, converted_head, each_raw, each_written, find, las_grid, las_header,
+    mode_props, output_count, quantise, stale_score_note,
 };
 use crate::copc;
 use crate::extra_bytes::{SIEVE_PASS, SIEVE_SHIFT};
@@ -262,13 +263,7 @@ pub(super) fn ply_to_las(job: &Job, kind: Kind) -> Result<Written> {
     let Source::Ply(p, _, class_at) = job.src else {
         unreachable!()
     };
-    if job.mode == Mode::Classify && job.class > 31 && kind != Kind::Copc {
-        return Err(Error::Config(format!(
-            "{} {}: PLY converts to LAS point format 0/2, classes 0-31",
-            (job.cx.spell)(Setting::Class),
-            job.class
-        )));
-    }
+    check_conversion_class(job, kind, "PLY")?;
     let g = las_grid(job)?;
     let rounding = check_rounding(job, p, &g)?;
     let fields = PlyFields::of(p, *class_at);
@@ -417,27 +412,13 @@ impl PlyFields {
 
     /// Fills `rec` with the LAS record of PLY vertex `v` (global id `gid`).
     fn record(&self, job: &Job, g: &LasGrid, gid: usize, removed: bool, v: &[u8], rec: &mut [u8]) {
-        let (mode, class) = (job.mode, job.class);
-        let lf = self.format();
-        rec.fill(0);
+        let (mode, lf) = (job.mode, self.format());
         let q = job.d.xyz(gid, job.src.xyz(v));
-        lf.set_xyz(rec, [0, 1, 2].map(|a| quantise(q[a], g.scale, g.offset[a])));
+        let own = self.class_at.map(|o| v[o]).unwrap_or(0);
+        converted_head(lf, rec, job, g, q, removed, own);
         if let Some(i) = &self.intensity {
             rec[12..14]
                 .copy_from_slice(&(get(v, i).round().clamp(0.0, 65535.0) as u16).to_le_bytes());
-        }
-        rec[14] = 1 | (1 << 3);
-        let c = self.class_at.map(|o| v[o]).unwrap_or(0);
-        lf.set_class(
-            rec,
-            if mode == Mode::Classify && removed {
-                class
-            } else {
-                c
-            },
-        );
-        if mode == Mode::Withheld && removed {
-            lf.set_withheld(rec);
         }
         for (k, c) in self.rgb.iter().enumerate() {
             if let Some(c) = c {
