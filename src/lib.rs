@@ -37,7 +37,7 @@ pub mod vpc;
 pub use config::Config;
 pub use pointsieve_core as core;
 pub use pointsieve_core::run::{Cancel, NoProgress, Progress};
-pub use pointsieve_core::{Error, Result};
+pub use pointsieve_core::{Error, Fault, Result};
 pub use pointsieve_engine as engine;
 pub use pointsieve_io as io;
 pub use run::{RunContext, run};

@@ -278,16 +278,25 @@ fn plan(
     let cx = silent(cancel, temps);
     let s = pointsieve::shard::plan(&cfg, &shared, size, args, resume, &cx)?;
     // One line for drivers: the run id and the shard count.
-    println!(
-        "{{\"run\": \"{}\", \"shards\": {}, \"points\": {}, \"passes\": {}, \"inputs\": {}, \"seconds\": {:.3}}}",
-        s.plan.run,
-        s.plan.shards.len(),
-        s.plan.participating,
-        s.plan.passes,
-        s.plan.inputs.len(),
-        s.seconds
-    );
+    json_line(serde_json::json!({
+        "run": s.plan.run,
+        "shards": s.plan.shards.len(),
+        "points": s.plan.participating,
+        "passes": s.plan.passes,
+        "inputs": s.plan.inputs.len(),
+        "seconds": millis(s.seconds),
+    }));
     Ok(())
+}
+
+/// Prints one JSON object on one line of stdout: what a driver of sharded steps reads.
+fn json_line(v: serde_json::Value) {
+    println!("{v}");
+}
+
+/// Seconds to the millisecond, as the driver lines give them.
+fn millis(s: f64) -> f64 {
+    (s * 1000.0).round() / 1000.0
 }
 
 /// The context of a sharded step: no progress shown (drivers read its JSON line).
@@ -326,23 +335,22 @@ fn shard(
     let s = in_pool(&cfg, || {
         pointsieve::shard::step(&cfg, &a.shared, &plan, a.shard, a.pass, follow, &cx)
     })?;
-    println!(
-        "{{\"shard\": {}, \"pass\": {}, \"passes\": {}, \"core\": {}, \"loaded\": {}, \"read\": {}, \"attempts\": {}, \"halo\": {}, \"removed\": {}, \"reductions\": {}, \"waited\": {:.3}, \"merged\": {:.3}, \"merges\": {}, \"seconds\": {:.3}}}",
-        a.shard,
-        a.pass,
-        s.passes,
-        s.core,
-        s.loaded,
-        s.read,
-        s.attempts,
-        s.halo,
-        s.removed,
-        s.reductions,
-        s.waited,
-        s.merged,
-        s.merges,
-        s.seconds
-    );
+    json_line(serde_json::json!({
+        "shard": a.shard,
+        "pass": a.pass,
+        "passes": s.passes,
+        "core": s.core,
+        "loaded": s.loaded,
+        "read": s.read,
+        "attempts": s.attempts,
+        "halo": s.halo,
+        "removed": s.removed,
+        "reductions": s.reductions,
+        "waited": millis(s.waited),
+        "merged": millis(s.merged),
+        "merges": s.merges,
+        "seconds": millis(s.seconds),
+    }));
     Ok(())
 }
 
@@ -350,16 +358,21 @@ fn shard(
 fn merge(a: cli::MergeArgs, temps: pointsieve::io::Temps) -> Result<(), pointsieve::Error> {
     let (plan, cfg) = load_plan(&a.shared)?;
     let s = pointsieve::shard::merge(&cfg, &a.shared, &plan, a.pass, &a.key, &temps)?;
-    match &s.end {
-        Some(e) => println!(
-            "{{\"pass\": {}, \"removed\": {}, \"alive\": {}, \"next\": {}, \"seconds\": {:.3}}}",
-            e.pass, e.removed, e.alive, e.next, s.seconds
-        ),
-        None => println!(
-            "{{\"pass\": {}, \"key\": \"{}\", \"n\": {}, \"seconds\": {:.3}}}",
-            a.pass, a.key, s.n, s.seconds
-        ),
-    }
+    json_line(match &s.end {
+        Some(e) => serde_json::json!({
+            "pass": e.pass,
+            "removed": e.removed,
+            "alive": e.alive,
+            "next": e.next,
+            "seconds": millis(s.seconds),
+        }),
+        None => serde_json::json!({
+            "pass": a.pass,
+            "key": a.key,
+            "n": s.n,
+            "seconds": millis(s.seconds),
+        }),
+    });
     Ok(())
 }
 

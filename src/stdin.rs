@@ -133,12 +133,14 @@ pub fn spool_from(
 pub fn rename_in_error(e: Error, spool: &Path) -> Error {
     let fix = |s: String| rename_in_text(&s, spool);
     match e {
-        Error::BadInput { path, msg } if path == spool => Error::BadInput {
+        Error::BadInput { path, fault, msg } if path == spool => Error::BadInput {
             path: PathBuf::from(NAME),
+            fault,
             msg: fix(msg),
         },
-        Error::BadInput { path, msg } => Error::BadInput {
+        Error::BadInput { path, fault, msg } => Error::BadInput {
             path,
+            fault,
             msg: fix(msg),
         },
         Error::Io { path, source } if path == spool => Error::Io {

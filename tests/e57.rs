@@ -16,10 +16,6 @@ fn oracle(python: &str, args: &[&str]) -> String {
     String::from_utf8(run_script(python, "e57_oracle.py", args)).unwrap()
 }
 
-fn s(p: &Path) -> &str {
-    p.to_str().unwrap()
-}
-
 #[test]
 fn pye57_scans_are_removed_as_the_same_world_coordinates_in_a_las() {
     let Some(py) = python() else { return };

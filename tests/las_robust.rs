@@ -9,135 +9,6 @@ mod common;
 use common::*;
 use std::path::Path;
 
-/// A raw VLR (54-byte header) or EVLR (60-byte header).
-fn vlr(user: &str, id: u16, payload: &[u8], extended: bool) -> Vec<u8> {
-    let mut r = vec![0u8; if extended { 60 } else { 54 }];
-    put(&mut r, raw::VLR_USER_ID, user.as_bytes());
-    put(&mut r, raw::VLR_RECORD_ID, &id.to_le_bytes());
-    if extended {
-        put(
-            &mut r,
-            raw::VLR_LENGTH,
-            &(payload.len() as u64).to_le_bytes(),
-        );
-    } else {
-        put(
-            &mut r,
-            raw::VLR_LENGTH,
-            &(payload.len() as u16).to_le_bytes(),
-        );
-    }
-    r.extend_from_slice(payload);
-    r
-}
-
-/// What a crafted file holds besides its records.
-#[derive(Default)]
-struct Spec {
-    minor: u8,
-    fmt: u8,
-    n: usize,
-    scale_x: Option<f64>,
-    vlrs: Vec<Vec<u8>>,
-    /// Bytes between the last VLR and the points.
-    gap: Vec<u8>,
-    /// LAS 1.3: the waveform data packet record after the points (global encoding bit 1).
-    waveform13: Option<Vec<u8>>,
-    /// LAS 1.4 EVLRs; `waveform14` marks the first as the waveform record (bit 1).
-    evlrs: Vec<Vec<u8>>,
-    waveform14: bool,
-}
-
-/// A noisy 30 m × 30 m plane with 1 % outliers, class 1, single returns.
-fn build(s: &Spec) -> Vec<u8> {
-    let hs = raw::header_size_for(s.minor);
-    let rl = pointsieve::io::las::FORMAT_SIZES[s.fmt as usize] as usize;
-    let mut h = vec![0u8; hs];
-    put(&mut h, at::SIGNATURE, b"LASF");
-    h[at::VERSION_MAJOR] = 1;
-    h[at::VERSION_MINOR] = s.minor;
-    put(&mut h, at::HEADER_SIZE, &(hs as u16).to_le_bytes());
-    let vlr_bytes: usize = s.vlrs.iter().map(|v| v.len()).sum();
-    let otp = hs + vlr_bytes + s.gap.len();
-    put(&mut h, at::OFFSET_TO_POINTS, &(otp as u32).to_le_bytes());
-    put(&mut h, at::NUM_VLRS, &(s.vlrs.len() as u32).to_le_bytes());
-    h[at::FORMAT] = s.fmt;
-    put(&mut h, at::RECORD_LEN, &(rl as u16).to_le_bytes());
-    let sx = s.scale_x.unwrap_or(0.001);
-    for (a, sc) in [sx, 0.001, 0.001].iter().enumerate() {
-        put(&mut h, at::SCALE + 8 * a, &sc.to_le_bytes());
-    }
-    let ext = s.fmt >= 6;
-    if !(s.minor >= 4 && ext) {
-        put(&mut h, at::LEGACY_COUNT, &(s.n as u32).to_le_bytes());
-    }
-    if s.minor >= 4 {
-        put(&mut h, at::COUNT, &(s.n as u64).to_le_bytes());
-    }
-    let mut out = h;
-    for v in &s.vlrs {
-        out.extend_from_slice(v);
-    }
-    out.extend_from_slice(&s.gap);
-    let mut r = Lcg(7);
-    let (mut lo, mut hi) = ([f64::MAX; 3], [f64::MIN; 3]);
-    for i in 0..s.n {
-        let mut rec = vec![0u8; rl];
-        let p = [
-            r.next() * 30.0,
-            r.next() * 30.0,
-            if i % 100 == 7 {
-                5.0 + r.next() * 10.0
-            } else {
-                0.01 * r.next()
-            },
-        ];
-        for a in 0..3 {
-            let sc = if a == 0 { sx } else { 0.001 };
-            let raw = (p[a] / sc).round() as i32;
-            put(&mut rec, 4 * a, &raw.to_le_bytes());
-            let v = raw as f64 * sc;
-            lo[a] = lo[a].min(v);
-            hi[a] = hi[a].max(v);
-        }
-        if ext {
-            rec[14] = 1 | (1 << 4);
-            rec[16] = 1;
-        } else {
-            rec[14] = 1 | (1 << 3);
-            rec[15] = 1;
-        }
-        out.extend_from_slice(&rec);
-    }
-    for a in 0..3 {
-        put(&mut out, at::BOUNDS + 16 * a, &hi[a].to_le_bytes());
-        put(&mut out, at::BOUNDS + 8 + 16 * a, &lo[a].to_le_bytes());
-    }
-    if let Some(w) = &s.waveform13 {
-        let at = out.len() as u64;
-        put(&mut out, at::WAVEFORM_START, &at.to_le_bytes());
-        put(&mut out, at::GLOBAL_ENCODING, &2u16.to_le_bytes());
-        out.extend_from_slice(w);
-    }
-    if !s.evlrs.is_empty() {
-        let at = out.len() as u64;
-        put(&mut out, at::EVLR_START, &at.to_le_bytes());
-        put(
-            &mut out,
-            at::NUM_EVLRS,
-            &(s.evlrs.len() as u32).to_le_bytes(),
-        );
-        if s.waveform14 {
-            put(&mut out, at::WAVEFORM_START, &at.to_le_bytes());
-            put(&mut out, at::GLOBAL_ENCODING, &2u16.to_le_bytes());
-        }
-        for e in &s.evlrs {
-            out.extend_from_slice(e);
-        }
-    }
-    out
-}
-
 fn write(dir: &TempDir, name: &str, b: &[u8]) -> String {
     let p = dir.join(name);
     std::fs::write(&p, b).unwrap();
@@ -165,10 +36,6 @@ fn denoise(inp: &str, out: &Path, mode: &str) -> String {
     String::from_utf8_lossy(&o.stderr).into_owned()
 }
 
-fn count(p: &Path) -> u64 {
-    pointsieve::io::las::LasInput::open(p).unwrap().header.count
-}
-
 const MODES: [&str; 5] = ["remove", "classify", "withheld", "score", "smooth"];
 
 // ----------------------------------------------------------------- LAS 1.4 counts
@@ -179,12 +46,7 @@ const MODES: [&str; 5] = ["remove", "classify", "withheld", "score", "smooth"];
 #[test]
 fn las14_counts_disagree_las() {
     let d = TempDir::new("lr-count-las");
-    let base = build(&Spec {
-        minor: 4,
-        fmt: 1,
-        n: 3000,
-        ..Default::default()
-    });
+    let base = Crafted::new(4, 1).plane(3000).bytes();
     for (case, legacy, c64, want) in [
         ("c64-short", 3000u32, 1000u64, Some(3000u64)),
         ("legacy-short", 1000, 3000, Some(3000)),
@@ -238,16 +100,7 @@ fn las14_counts_disagree_las() {
 #[test]
 fn las14_counts_disagree_laz() {
     let d = TempDir::new("lr-count-laz");
-    let inp = write(
-        &d,
-        "a.las",
-        &build(&Spec {
-            minor: 4,
-            fmt: 1,
-            n: 3000,
-            ..Default::default()
-        }),
-    );
+    let inp = write(&d, "a.las", &Crafted::new(4, 1).plane(3000).bytes());
     let laz = d.join("a.laz");
     denoise(&inp, &laz, "classify");
     let mut b = read(&laz);
@@ -281,13 +134,12 @@ fn negative_scale_bounds() {
     let inp = write(
         &d,
         "neg.las",
-        &build(&Spec {
-            minor: 2,
-            fmt: 1,
-            n: 2000,
-            scale_x: Some(-0.001),
-            ..Default::default()
-        }),
+        &Crafted {
+            scale: [-0.001, 0.001, 0.001],
+            ..Crafted::new(2, 1)
+        }
+        .plane(2000)
+        .bytes(),
     );
     for mode in MODES {
         for ext in ["las", "laz"] {
@@ -316,7 +168,7 @@ fn negative_scale_bounds() {
 
 fn waveform_record(len: usize) -> Vec<u8> {
     let payload: Vec<u8> = (0..len).map(|i| (i * 7 % 251) as u8).collect();
-    vlr("LASF_Spec", 65535, &payload, true)
+    raw_vlr("LASF_Spec", 65535, "", &payload, true)
 }
 
 /// Where header byte 227 points in `out`, and that the record there is `want`.
@@ -343,24 +195,22 @@ fn assert_waveform(out: &Path, want: &[u8], what: &str) {
 fn internal_waveforms_kept() {
     let d = TempDir::new("lr-wave");
     let wf = waveform_record(300);
-    let other = vlr("pointsieve-test", 9, b"after the waveforms", true);
-    let v13 = build(&Spec {
-        minor: 3,
-        fmt: 4,
-        n: 1500,
-        vlrs: vec![vlr("LASF_Spec", 100, &[0u8; 26], false)],
+    let other = raw_vlr("pointsieve-test", 9, "", b"after the waveforms", true);
+    let v13 = Crafted {
+        vlrs: vec![raw_vlr("LASF_Spec", 100, "", &[0u8; 26], false)],
         waveform13: Some(wf.clone()),
-        ..Default::default()
-    });
-    let v14 = build(&Spec {
-        minor: 4,
-        fmt: 9,
-        n: 1500,
-        vlrs: vec![vlr("LASF_Spec", 100, &[0u8; 26], false)],
+        ..Crafted::new(3, 4)
+    }
+    .plane(1500)
+    .bytes();
+    let v14 = Crafted {
+        vlrs: vec![raw_vlr("LASF_Spec", 100, "", &[0u8; 26], false)],
         evlrs: vec![wf.clone(), other.clone()],
         waveform14: true,
-        ..Default::default()
-    });
+        ..Crafted::new(4, 9)
+    }
+    .plane(1500)
+    .bytes();
     for (name, bytes) in [("w13.las", &v13), ("w14.las", &v14)] {
         let inp = write(&d, name, bytes);
         for mode in MODES {
@@ -402,14 +252,13 @@ fn internal_waveforms_kept() {
 #[test]
 fn waveform_length_near_u64_max() {
     let d = TempDir::new("lr-wave-max");
-    let mut b = build(&Spec {
-        minor: 3,
-        fmt: 4,
-        n: 300,
-        vlrs: vec![vlr("LASF_Spec", 100, &[0u8; 26], false)],
+    let mut b = Crafted {
+        vlrs: vec![raw_vlr("LASF_Spec", 100, "", &[0u8; 26], false)],
         waveform13: Some(waveform_record(40)),
-        ..Default::default()
-    });
+        ..Crafted::new(3, 4)
+    }
+    .plane(300)
+    .bytes();
     let start = u64_at(&b, at::WAVEFORM_START) as usize;
     put(
         &mut b,
@@ -443,21 +292,20 @@ fn copc_index_dropped() {
     let inp = write(
         &d,
         "c.las",
-        &build(&Spec {
-            minor: 4,
-            fmt: 6,
-            n: 1000,
+        &Crafted {
             vlrs: vec![
-                vlr("copc", 1, &[1u8; 160], false),
-                vlr("copc", 10000, &[3u8; 48], false),
-                vlr("pointsieve-test", 3, b"kept", false),
+                raw_vlr("copc", 1, "", &[1u8; 160], false),
+                raw_vlr("copc", 10000, "", &[3u8; 48], false),
+                raw_vlr("pointsieve-test", 3, "", b"kept", false),
             ],
             evlrs: vec![
-                vlr("copc", 1000, &[2u8; 32], true),
-                vlr("pointsieve-test", 4, b"kept too", true),
+                raw_vlr("copc", 1000, "", &[2u8; 32], true),
+                raw_vlr("pointsieve-test", 4, "", b"kept too", true),
             ],
-            ..Default::default()
-        }),
+            ..Crafted::new(4, 6)
+        }
+        .plane(1000)
+        .bytes(),
     );
     for mode in MODES {
         for ext in ["las", "laz"] {
@@ -497,7 +345,7 @@ fn pre_point_bytes_kept() {
         (
             "pad.las",
             2u8,
-            vec![vlr("pointsieve-test", 1, b"v", false)],
+            vec![raw_vlr("pointsieve-test", 1, "", b"v", false)],
             pad,
         ),
         ("ccdd.las", 0, vec![], vec![0xDD, 0xCC]),
@@ -507,14 +355,13 @@ fn pre_point_bytes_kept() {
         let inp = write(
             &d,
             name,
-            &build(&Spec {
-                minor,
-                fmt: if minor == 4 { 7 } else { 1 },
-                n: 1000,
+            &Crafted {
                 vlrs,
                 gap: gap.clone(),
-                ..Default::default()
-            }),
+                ..Crafted::new(minor, if minor == 4 { 7 } else { 1 })
+            }
+            .plane(1000)
+            .bytes(),
         );
         for mode in MODES {
             for ext in ["las", "laz"] {
@@ -529,16 +376,7 @@ fn pre_point_bytes_kept() {
         }
     }
     // LAS 1.0 without its start signature: none is invented.
-    let inp = write(
-        &d,
-        "bare10.las",
-        &build(&Spec {
-            minor: 0,
-            fmt: 1,
-            n: 500,
-            ..Default::default()
-        }),
-    );
+    let inp = write(&d, "bare10.las", &Crafted::new(0, 1).plane(500).bytes());
     let out = d.join("bare10-out.las");
     denoise(&inp, &out, "classify");
     assert_eq!(u32_at(&read(&out), 96), 227);
@@ -571,16 +409,7 @@ fn pointwise_laszip_refused() {
     }
     // A chunked file whose laszip VLR says compressor 1: the compressor is checked first.
     let d = TempDir::new("lr-pointwise");
-    let inp = write(
-        &d,
-        "a.las",
-        &build(&Spec {
-            minor: 2,
-            fmt: 1,
-            n: 300,
-            ..Default::default()
-        }),
-    );
+    let inp = write(&d, "a.las", &Crafted::new(2, 1).plane(300).bytes());
     let laz = d.join("a.laz");
     denoise(&inp, &laz, "classify");
     let mut b = read(&laz);
@@ -601,12 +430,7 @@ fn pointwise_laszip_refused() {
 #[test]
 fn offset_to_points_messages() {
     let d = TempDir::new("lr-offset");
-    let b = build(&Spec {
-        minor: 2,
-        fmt: 1,
-        n: 200,
-        ..Default::default()
-    });
+    let b = Crafted::new(2, 1).plane(200).bytes();
     for (v, want) in [
         (
             100u32,

@@ -5,10 +5,6 @@
 mod common;
 use common::*;
 
-fn stderr(o: &std::process::Output) -> String {
-    String::from_utf8_lossy(&o.stderr).into_owned()
-}
-
 /// Regression: no run said where its outputs, report, plot and map went.
 #[test]
 fn a_run_names_every_file_it_wrote() {

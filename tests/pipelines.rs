@@ -8,10 +8,6 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::process::{Output, Stdio};
 
-fn s(p: &Path) -> &str {
-    p.to_str().unwrap()
-}
-
 /// Runs the binary with `stdin` piped in (written from another thread, so a large
 /// input cannot dead-lock against a full stdout pipe).
 fn run_piped(args: &[&str], stdin: Vec<u8>, cwd: Option<&Path>) -> Output {
@@ -42,10 +38,6 @@ fn ok_piped(args: &[&str], stdin: Vec<u8>) -> Output {
         String::from_utf8_lossy(&o.stderr)
     );
     o
-}
-
-fn stderr(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stderr).into_owned()
 }
 
 /// Entries of a folder (hidden ones included), sorted.
@@ -268,10 +260,6 @@ fn write_vpc(path: &Path, hrefs: &[String], counts: &[u64]) {
         serde_json::to_string_pretty(&vpc_json(hrefs, counts)).unwrap(),
     )
     .unwrap();
-}
-
-fn count(p: &Path) -> u64 {
-    records(p).1.len() as u64
 }
 
 /// A `.vpc` over four tiles is the four tiles: same output bytes; the `.vpc` written

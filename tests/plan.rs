@@ -127,10 +127,6 @@ fn refused(case: &str, args: &[&str], needle: &str, watch: &Path) {
     );
 }
 
-fn s(p: &Path) -> &str {
-    p.to_str().unwrap()
-}
-
 /// The control: the same input with the slow arguments and nothing wrong takes far
 /// longer than [`PROMPT`], so the refusals' time limit means "before the work".
 #[test]

@@ -15,6 +15,7 @@
 mod common;
 
 use common::*;
+use pointsieve::Fault;
 use std::io::Read;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
@@ -191,8 +192,9 @@ fn expect_bad_input(case: &str, input: &Path) {
 }
 
 /// For uncompressed files only (an abort inside a LAZ decoder would kill the test
-/// process): the library reader refuses the file and names it.
-fn expect_library_refuses(case: &str, input: &Path) {
+/// process): the library reader refuses the file with the kind of fault `want` and
+/// names it.
+fn expect_library_refuses(case: &str, input: &Path, want: Fault) {
     let r = pointsieve::io::las::LasInput::open(input)
         .and_then(|f| f.for_each_block(|_, _| Ok(())).map(|_| f));
     match r {
@@ -200,16 +202,17 @@ fn expect_library_refuses(case: &str, input: &Path) {
         Err(e) => {
             let m = e.to_string();
             assert!(m.contains(input.to_str().unwrap()), "{case}: {m}");
+            assert_eq!(e.fault(), Some(want), "{case}: {m}");
         }
     }
 }
 
 /// Both of the above, for an uncompressed file given as bytes.
-fn bad_las_bytes(case: &str, bytes: &[u8]) {
+fn bad_las_bytes(case: &str, bytes: &[u8], want: Fault) {
     let t = tmp(&format!("rob-in-{case}"));
     let p = t.join(&format!("{case}.las"));
     std::fs::write(&p, bytes).unwrap();
-    expect_library_refuses(case, &p);
+    expect_library_refuses(case, &p, want);
     expect_bad_input(case, &p);
 }
 
@@ -274,78 +277,19 @@ fn valid_las(n: usize) -> Vec<u8> {
 /// (LAS 1.4), scale 0.001, the given offset, one VLR (user "test") and, for 1.4, one
 /// EVLR after the points. Returns the bytes.
 fn build_las(minor: u8, offset: [f64; 3], ints: &[[i32; 3]], vlr: &[u8], evlr: &[u8]) -> Vec<u8> {
-    let (hs, fmt, rl) = if minor >= 4 {
-        (375usize, 6u8, 30usize)
-    } else {
-        (227, 1, 28)
-    };
-    let otp = hs + 54 + vlr.len();
-    let n = ints.len();
-    let mut b = vec![0u8; hs];
-    put(&mut b, at::SIGNATURE, b"LASF");
-    b[at::VERSION_MAJOR] = 1;
-    b[at::VERSION_MINOR] = minor;
-    put(&mut b, at::SYSTEM_ID, b"robustness test");
-    put(&mut b, at::HEADER_SIZE, &(hs as u16).to_le_bytes());
-    put(&mut b, at::OFFSET_TO_POINTS, &(otp as u32).to_le_bytes());
-    put(&mut b, at::NUM_VLRS, &1u32.to_le_bytes());
-    b[at::FORMAT] = fmt;
-    put(&mut b, at::RECORD_LEN, &(rl as u16).to_le_bytes());
-    let legacy = if fmt >= 6 { 0 } else { n as u32 };
-    put(&mut b, at::LEGACY_COUNT, &legacy.to_le_bytes());
-    put(&mut b, at::LEGACY_BY_RETURN, &legacy.to_le_bytes());
-    for a in 0..3 {
-        put(&mut b, at::SCALE + 8 * a, &0.001f64.to_le_bytes());
-        put(&mut b, at::OFFSET + 8 * a, &offset[a].to_le_bytes());
-        let g = |v: i32| v as f64 * 0.001 + offset[a];
-        let lo = ints.iter().map(|p| p[a]).min().unwrap_or(0);
-        let hi = ints.iter().map(|p| p[a]).max().unwrap_or(0);
-        put(&mut b, at::BOUNDS + 16 * a, &g(hi).to_le_bytes());
-        put(&mut b, at::BOUNDS + 8 + 16 * a, &g(lo).to_le_bytes());
-    }
-    if minor >= 4 {
-        let evlr_start = (otp + n * rl) as u64;
-        put(&mut b, at::EVLR_START, &evlr_start.to_le_bytes());
-        put(&mut b, at::NUM_EVLRS, &1u32.to_le_bytes());
-        put(&mut b, at::COUNT, &(n as u64).to_le_bytes());
-        put(&mut b, at::BY_RETURN, &(n as u64).to_le_bytes());
-    }
-    // The VLR.
-    let mut v = vec![0u8; 54];
-    put(&mut v, raw::VLR_USER_ID, b"test");
-    put(&mut v, raw::VLR_RECORD_ID, &1u16.to_le_bytes());
-    put(&mut v, raw::VLR_LENGTH, &(vlr.len() as u16).to_le_bytes());
-    put(&mut v, raw::VLR_DESCRIPTION, b"a test VLR");
-    b.extend_from_slice(&v);
-    b.extend_from_slice(vlr);
-    assert_eq!(b.len(), otp);
-    // The points: return 1 of 1, class 1, GPS time = index.
-    for (i, p) in ints.iter().enumerate() {
-        let mut r = vec![0u8; rl];
-        for (a, v) in p.iter().enumerate() {
-            put(&mut r, 4 * a, &v.to_le_bytes());
-        }
-        if fmt >= 6 {
-            r[14] = 0x11;
-            r[16] = 1;
-            put(&mut r, 22, &(i as f64).to_le_bytes());
+    let las14 = minor >= 4;
+    Crafted {
+        offset,
+        points: ints.to_vec(),
+        vlrs: vec![raw_vlr("test", 1, "a test VLR", vlr, false)],
+        evlrs: if las14 {
+            vec![raw_vlr("test", 2, "a test EVLR", evlr, true)]
         } else {
-            r[14] = 1 | (1 << 3);
-            r[15] = 1;
-            put(&mut r, 20, &(i as f64).to_le_bytes());
-        }
-        b.extend_from_slice(&r);
+            vec![]
+        },
+        ..Crafted::new(minor, if las14 { 6 } else { 1 })
     }
-    if minor >= 4 {
-        let mut e = vec![0u8; 60];
-        put(&mut e, raw::VLR_USER_ID, b"test");
-        put(&mut e, raw::VLR_RECORD_ID, &2u16.to_le_bytes());
-        put(&mut e, raw::VLR_LENGTH, &(evlr.len() as u64).to_le_bytes());
-        put(&mut e, raw::EVLR_DESCRIPTION, b"a test EVLR");
-        b.extend_from_slice(&e);
-        b.extend_from_slice(evlr);
-    }
-    b
+    .bytes()
 }
 
 fn ints_of(pts: &[[f64; 3]], offset: [f64; 3]) -> Vec<[i32; 3]> {
@@ -496,37 +440,42 @@ fn control_hand_built_files_are_accepted() {
 
 #[test]
 fn empty_file() {
-    bad_las_bytes("empty", b"");
+    bad_las_bytes("empty", b"", Fault::NotFormat);
 }
 
 #[test]
 fn garbage_bytes() {
     let mut r = Lcg(3);
     let g: Vec<u8> = (0..4096).map(|_| (r.next() * 256.0) as u8).collect();
-    bad_las_bytes("garbage", &g);
+    bad_las_bytes("garbage", &g, Fault::NotFormat);
     // Garbage that starts like a LAS file.
     let mut g2 = g.clone();
     put(&mut g2, at::SIGNATURE, b"LASF");
     g2[at::VERSION_MAJOR] = 1;
     g2[at::VERSION_MINOR] = 2;
-    bad_las_bytes("garbage-lasf", &g2);
+    // Its random header size is larger than the file: read as a cut-off header.
+    bad_las_bytes("garbage-lasf", &g2, Fault::Truncated);
 }
 
 #[test]
 fn truncated_header() {
-    bad_las_bytes("header100", &valid_las(100)[..100]);
-    bad_las_bytes("header226", &valid_las(100)[..226]);
-    bad_las_bytes("header14-300", &las14(100)[..300]);
+    bad_las_bytes("header100", &valid_las(100)[..100], Fault::Truncated);
+    bad_las_bytes("header226", &valid_las(100)[..226], Fault::Truncated);
+    bad_las_bytes("header14-300", &las14(100)[..300], Fault::Truncated);
 }
 
 #[test]
 fn truncated_point_data() {
     let b = valid_las(1000);
     // Mid-record, on a record boundary, and right after the header.
-    bad_las_bytes("points-mid-record", &b[..b.len() - 1000 * 28 / 2 - 5]);
-    bad_las_bytes("points-boundary", &b[..b.len() - 28 * 10]);
+    bad_las_bytes(
+        "points-mid-record",
+        &b[..b.len() - 1000 * 28 / 2 - 5],
+        Fault::Truncated,
+    );
+    bad_las_bytes("points-boundary", &b[..b.len() - 28 * 10], Fault::Truncated);
     let otp = u32_at(&b, at::OFFSET_TO_POINTS) as usize;
-    bad_las_bytes("points-none", &b[..otp]);
+    bad_las_bytes("points-none", &b[..otp], Fault::Truncated);
 }
 
 #[test]
@@ -539,7 +488,7 @@ fn point_count_larger_than_the_file_holds() {
     ] {
         let mut c = b.clone();
         put(&mut c, at::LEGACY_COUNT, &n.to_le_bytes());
-        bad_las_bytes(case, &c);
+        bad_las_bytes(case, &c, Fault::Truncated);
     }
     // LAS 1.4: the 64-bit count.
     let b = las14(1000);
@@ -550,7 +499,7 @@ fn point_count_larger_than_the_file_holds() {
     ] {
         let mut c = b.clone();
         put(&mut c, at::COUNT, &n.to_le_bytes());
-        bad_las_bytes(case, &c);
+        bad_las_bytes(case, &c, Fault::Truncated);
     }
 }
 
@@ -558,23 +507,23 @@ fn point_count_larger_than_the_file_holds() {
 fn wrong_signature() {
     let mut b = valid_las(100);
     put(&mut b, at::SIGNATURE, b"LASX");
-    bad_las_bytes("signature", &b);
+    bad_las_bytes("signature", &b, Fault::NotFormat);
     let mut b = valid_las(100);
     put(&mut b, at::SIGNATURE, b"PK\x03\x04");
-    bad_las_bytes("signature-zip", &b);
+    bad_las_bytes("signature-zip", &b, Fault::NotFormat);
 }
 
 #[test]
 fn offset_to_point_data_beyond_the_file() {
     let b = valid_las(100);
-    for (case, v) in [
-        ("otp-len+1", b.len() as u32 + 1),
-        ("otp-max", u32::MAX),
-        ("otp-inside-header", 100),
+    for (case, v, fault) in [
+        ("otp-len+1", b.len() as u32 + 1, Fault::Truncated),
+        ("otp-max", u32::MAX, Fault::Truncated),
+        ("otp-inside-header", 100, Fault::Malformed),
     ] {
         let mut c = b.clone();
         put(&mut c, at::OFFSET_TO_POINTS, &v.to_le_bytes());
-        bad_las_bytes(case, &c);
+        bad_las_bytes(case, &c, fault);
     }
 }
 
@@ -584,12 +533,12 @@ fn record_length_shorter_than_the_point_format() {
     for (case, v) in [("rl-20-for-format-1", 20u16), ("rl-0", 0), ("rl-27", 27)] {
         let mut c = b.clone();
         put(&mut c, at::RECORD_LEN, &v.to_le_bytes());
-        bad_las_bytes(case, &c);
+        bad_las_bytes(case, &c, Fault::Malformed);
     }
     // An unknown point format.
     let mut c = b.clone();
     c[at::FORMAT] = 11;
-    bad_las_bytes("format-11", &c);
+    bad_las_bytes("format-11", &c, Fault::Unsupported);
 }
 
 #[test]
@@ -602,12 +551,12 @@ fn vlr_length_running_past_the_point_data() {
     ] {
         let mut c = b.clone();
         put(&mut c, vlr_at + 20, &v.to_le_bytes());
-        bad_las_bytes(case, &c);
+        bad_las_bytes(case, &c, Fault::Malformed);
     }
     // More VLRs than fit before the points.
     let mut c = b.clone();
     put(&mut c, at::NUM_VLRS, &u32::MAX.to_le_bytes());
-    bad_las_bytes("vlr-count-max", &c);
+    bad_las_bytes("vlr-count-max", &c, Fault::Malformed);
 }
 
 #[test]
@@ -620,34 +569,35 @@ fn las14_evlr_start_beyond_the_file() {
     ] {
         let mut c = b.clone();
         put(&mut c, at::EVLR_START, &v.to_le_bytes());
-        bad_las_bytes(case, &c);
+        bad_las_bytes(case, &c, Fault::Truncated);
     }
     // Many EVLRs announced, one present; and an EVLR length past the end.
     let mut c = b.clone();
     put(&mut c, at::NUM_EVLRS, &u32::MAX.to_le_bytes());
-    bad_las_bytes("evlr-count-max", &c);
+    bad_las_bytes("evlr-count-max", &c, Fault::Truncated);
     let mut c = b.clone();
     let e = u64_at(&b, at::EVLR_START) as usize;
     put(&mut c, e + 20, &(u64::MAX - 10).to_le_bytes());
-    bad_las_bytes("evlr-len-max", &c);
-    // The EVLR start inside the point data: points and EVLR overlap.
+    bad_las_bytes("evlr-len-max", &c, Fault::Truncated);
+    // The EVLR start inside the point data: points and EVLR overlap (found as an EVLR
+    // whose length, read from point bytes, runs past the end of the file).
     let mut c = b.clone();
     put(
         &mut c,
         at::EVLR_START,
         &((u32_at(&b, at::OFFSET_TO_POINTS) as usize) as u64 + 30).to_le_bytes(),
     );
-    bad_las_bytes("evlr-start-in-points", &c);
+    bad_las_bytes("evlr-start-in-points", &c, Fault::Truncated);
 }
 
-/// EVLR start u64::MAX: `at + 60` in `LasInput::open` overflows (src/io/las.rs, the
-/// EVLR loop). Release builds wrap and happen to reject the file; builds with overflow
+/// EVLR start u64::MAX: `at + 60` in `LasInput::open` overflows (its EVLR loop,
+/// crates/io/src/las/open.rs). Release builds wrap and happen to reject the file; builds with overflow
 /// checks (`cargo test` without --release) panic "attempt to add with overflow".
 #[test]
 fn las14_evlr_start_u64_max() {
     let mut c = las14(200);
     put(&mut c, at::EVLR_START, &u64::MAX.to_le_bytes());
-    bad_las_bytes("evlr-start-max", &c);
+    bad_las_bytes("evlr-start-max", &c, Fault::Truncated);
 }
 
 /// fuzz (overflow-checks build): a laszip item size of 0xFFFF (norway_class7.laz

@@ -8,10 +8,6 @@ use common::*;
 use std::path::Path;
 use std::process::Output;
 
-fn s(p: &Path) -> &str {
-    p.to_str().unwrap()
-}
-
 /// What a driven run did.
 #[derive(Default, Debug)]
 struct Driven {

@@ -7,6 +7,25 @@ use pointsieve::io::las::{self, LasInput, LasWriter};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
+mod crafted;
+#[allow(unused_imports)]
+pub use crafted::{Crafted, raw_vlr};
+
+/// A path as the text of a command-line argument (test paths are UTF-8).
+pub fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+/// A finished command's stderr as text.
+pub fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+/// How many point records a LAS/LAZ file holds (read through, not the header's count).
+pub fn count(p: &Path) -> u64 {
+    records(p).1.len() as u64
+}
+
 /// A fresh temporary folder, removed on drop.
 pub struct TempDir(pub PathBuf);
 

@@ -9,11 +9,14 @@ pub enum Error {
     /// A parameter is out of range (caught before any I/O).
     #[error("{0}")]
     Config(String),
-    /// The input file is malformed or unsupported.
+    /// The input file cannot be read as a point cloud: what kind of fault, and where.
     #[error("{}: {msg}", path.display())]
     BadInput {
         /// The file.
         path: PathBuf,
+        /// The kind of fault, for callers that act on it (skip an unsupported tile,
+        /// fetch a truncated one again).
+        fault: Fault,
         /// What is wrong, with the record or offset where it applies.
         msg: String,
     },
@@ -41,6 +44,26 @@ pub enum Error {
     Stopped(Box<dyn std::error::Error + Send + Sync>),
 }
 
+/// The kind of fault in an input file, whatever its format. The message says the rest.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[non_exhaustive]
+pub enum Fault {
+    /// It cannot be opened or read: missing, no permission, a folder, a pipe or device
+    /// where a file is needed.
+    Unreadable,
+    /// It is not a file of the format its name or signature claims (empty, wrong
+    /// signature, unknown extension).
+    NotFormat,
+    /// It ends before what its own header declares (a cut-off copy or download).
+    Truncated,
+    /// It is valid but uses what pointsieve does not read: a format version, a point
+    /// format, a compressor, a property type.
+    Unsupported,
+    /// It contradicts its format or itself: offsets, counts, sizes, scales or values
+    /// that cannot hold.
+    Malformed,
+}
+
 /// Why a run over part of a cloud (the engine with a `ShardView`) stopped before the
 /// end of its pass.
 #[derive(Debug, Clone, PartialEq)]
@@ -66,11 +89,25 @@ impl std::fmt::Display for ShardStop {
 }
 
 impl Error {
-    /// Shorthand for [`Error::BadInput`].
+    /// Shorthand for [`Error::BadInput`] of a malformed file.
     pub fn bad(path: impl Into<PathBuf>, msg: impl Into<String>) -> Error {
+        Error::bad_as(path, Fault::Malformed, msg)
+    }
+
+    /// Shorthand for [`Error::BadInput`] with its kind of fault.
+    pub fn bad_as(path: impl Into<PathBuf>, fault: Fault, msg: impl Into<String>) -> Error {
         Error::BadInput {
             path: path.into(),
+            fault,
             msg: msg.into(),
+        }
+    }
+
+    /// The kind of fault when the error is a bad input file.
+    pub fn fault(&self) -> Option<Fault> {
+        match self {
+            Error::BadInput { fault, .. } => Some(*fault),
+            _ => None,
         }
     }
 

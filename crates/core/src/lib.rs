@@ -29,4 +29,4 @@ pub mod run;
 pub mod smooth;
 pub mod stats;
 
-pub use error::{Error, Result};
+pub use error::{Error, Fault, Result};

@@ -5,7 +5,7 @@
 use crate::e57::{self, E57Input};
 use crate::las::LasInput;
 use crate::ply::{PlyInput, ScalarType};
-use pointsieve_core::{Error, Result};
+use pointsieve_core::{Error, Fault, Result};
 use std::io::Read;
 use std::path::{Path, PathBuf};
 
@@ -26,9 +26,10 @@ impl Source {
         let mut magic = [0u8; 8];
         let n = std::fs::File::open(path)
             .and_then(|mut f| f.read(&mut magic))
-            .map_err(|e| Error::bad(path, format!("cannot open: {e}")))?;
+            .map_err(|e| Error::bad_as(path, Fault::Unreadable, format!("cannot open: {e}")))?;
         if n >= 3 && &magic[..3] == b"ply" {
-            let p = PlyInput::open(path).map_err(|m| Error::bad(path, m.to_string()))?;
+            let p =
+                PlyInput::open(path).map_err(|m| Error::bad_as(path, m.fault(), m.to_string()))?;
             // A uchar "classification"/"class" property takes part in --ignore-class and --truth-class.
             let class = p
                 .properties
@@ -40,8 +41,7 @@ impl Source {
             return Ok(Source::Ply(p, path.to_path_buf(), class));
         }
         if n == 8 && &magic == e57::MAGIC {
-            let e = E57Input::open(path).map_err(|m| Error::bad(path, m))?;
-            return Ok(Source::E57(e));
+            return Ok(Source::E57(E57Input::open(path)?));
         }
         Ok(Source::Las(LasInput::open(path)?))
     }
@@ -198,7 +198,7 @@ impl Source {
                 });
                 match (r, inner) {
                     (_, Some(e)) => Err(e),
-                    (Err(m), None) => Err(Error::bad(path, m.to_string())),
+                    (Err(m), None) => Err(Error::bad_as(path, m.fault(), m.to_string())),
                     (Ok(()), None) => Ok(()),
                 }
             }

@@ -12,6 +12,7 @@ mod record;
 pub use record::{RECORD_LEN, Record};
 
 use e57::{E57Reader, PointCloud, RecordName};
+use pointsieve_core::{Error, Fault};
 use std::path::{Path, PathBuf};
 
 /// Points handed on per block.
@@ -71,17 +72,31 @@ fn msg(what: &str, e: e57::Error) -> String {
     format!("not a readable E57 file: {what}: {e}")
 }
 
+/// The kind of fault of a decoding error: what the crate does not implement is
+/// unsupported, the rest (bad XML, failed page checksums, short pages) malformed.
+fn fault_of(e: &e57::Error) -> Fault {
+    match e {
+        e57::Error::NotImplemented { .. } => Fault::Unsupported,
+        _ => Fault::Malformed,
+    }
+}
+
 impl E57Input {
     /// Opens `path` and reads every record once: counts valid and invalid points per scan,
     /// so that a truncated or corrupt file is refused here, before any work. The error
-    /// names no file (the caller's [`crate::Source`] does).
-    pub fn open(path: &Path) -> Result<E57Input, String> {
-        let mut r = E57Reader::from_file(path).map_err(|e| msg("header or XML", e))?;
+    /// names the file and its kind of fault.
+    pub fn open(path: &Path) -> pointsieve_core::Result<E57Input> {
+        let decode = |what: &str, e: e57::Error| Error::bad_as(path, fault_of(&e), msg(what, e));
+        let mut r = E57Reader::from_file(path).map_err(|e| decode("header or XML", e))?;
         let clouds = r.pointclouds();
         if clouds.len() > u16::MAX as usize + 1 {
-            return Err(format!(
-                "{} scans: at most 65536 fit a LAS point_source_id",
-                clouds.len()
+            return Err(Error::bad_as(
+                path,
+                Fault::Unsupported,
+                format!(
+                    "{} scans: at most 65536 fit a LAS point_source_id",
+                    clouds.len()
+                ),
             ));
         }
         let coordinate_metadata = r
@@ -90,10 +105,10 @@ impl E57Input {
             .filter(|s| !s.trim().is_empty());
         let mut scans = Vec::with_capacity(clouds.len());
         for (i, pc) in clouds.iter().enumerate() {
-            let mut s = describe(i, pc)?;
-            let mut it = reader_for(&mut r, pc).map_err(|e| msg(&s.name, e))?;
+            let mut s = describe(i, pc).map_err(|(fault, m)| Error::bad_as(path, fault, m))?;
+            let mut it = reader_for(&mut r, pc).map_err(|e| decode(&s.name, e))?;
             for p in &mut it {
-                let p = p.map_err(|e| msg(&format!("scan {} ({})", i, s.name), e))?;
+                let p = p.map_err(|e| decode(&format!("scan {} ({})", i, s.name), e))?;
                 if Record::world(&p).is_none() {
                     s.invalid += 1;
                 }
@@ -181,16 +196,18 @@ pub fn reader_for<'a>(
     Ok(it)
 }
 
-/// A scan's description from its XML section (its invalid points are counted later).
-fn describe(i: usize, pc: &PointCloud) -> Result<Scan, String> {
+/// A scan's description from its XML section (its invalid points are counted later),
+/// or why it cannot be read.
+fn describe(i: usize, pc: &PointCloud) -> std::result::Result<Scan, (Fault, String)> {
     let name = pc
         .name
         .clone()
         .or_else(|| pc.guid.clone())
         .unwrap_or_else(|| format!("scan {i}"));
     if !pc.has_cartesian() && !pc.has_spherical() {
-        return Err(format!(
-            "scan {i} ({name}) has neither cartesian nor spherical coordinates"
+        return Err((
+            Fault::Unsupported,
+            format!("scan {i} ({name}) has neither cartesian nor spherical coordinates"),
         ));
     }
     let (rotation, translation) = match &pc.transform {
@@ -199,8 +216,11 @@ fn describe(i: usize, pc: &PointCloud) -> Result<Scan, String> {
             let n = (q.w * q.w + q.x * q.x + q.y * q.y + q.z * q.z).sqrt();
             // The reader's rotation matrix assumes a unit quaternion: refuse others.
             if !n.is_finite() || (n - 1.0).abs() > 1e-6 {
-                return Err(format!(
-                    "scan {i} ({name}): its pose's rotation quaternion has norm {n}, not 1"
+                return Err((
+                    Fault::Malformed,
+                    format!(
+                        "scan {i} ({name}): its pose's rotation quaternion has norm {n}, not 1"
+                    ),
                 ));
             }
             let v = &t.translation;

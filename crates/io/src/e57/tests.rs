@@ -5,6 +5,7 @@ use super::{BLOCK_POINTS, E57Input, RECORD_LEN, Record};
 use e57::{
     E57Writer, IndexBounds, Quaternion, Record as Field, RecordValue, Transform, Translation,
 };
+use pointsieve_core::Fault;
 use std::path::{Path, PathBuf};
 
 fn tmp(name: &str) -> PathBuf {
@@ -176,10 +177,15 @@ fn truncated_and_corrupt_files_are_refused_on_opening() {
     let whole = std::fs::read(&p).unwrap();
     for cut in [whole.len() / 2, 100, whole.len() - 1] {
         std::fs::write(&p, &whole[..cut]).unwrap();
-        let m = E57Input::open(&p)
+        let e = E57Input::open(&p)
             .err()
             .unwrap_or_else(|| panic!("cut at {cut} opened"));
-        assert!(m.contains("not a readable E57 file"), "{m}");
+        assert_eq!(e.fault(), Some(Fault::Malformed), "{e}");
+        let m = e.to_string();
+        assert!(
+            m.contains("not a readable E57 file") && m.contains("broken"),
+            "{m}"
+        );
     }
     // A flipped byte in the point data: the page checksum fails.
     let mut bad = whole.clone();

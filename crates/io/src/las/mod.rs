@@ -13,7 +13,7 @@ pub(crate) use write::RecordStats;
 pub use write::{LasWriter, new_header};
 
 use memmap2::Mmap;
-use pointsieve_core::{Error, Result};
+use pointsieve_core::{Error, Fault, Result};
 use raw::u16_at;
 use std::fs::File;
 use std::io::{BufReader, Seek, SeekFrom};
@@ -291,12 +291,13 @@ pub fn check_output(path: &Path) -> Result<()> {
 
 /// Refuses folders, FIFOs and devices before opening them (opening a FIFO blocks).
 pub fn check_regular(path: &Path) -> Result<()> {
-    let m = std::fs::metadata(path).map_err(|e| Error::bad(path, format!("cannot open: {e}")))?;
+    let unreadable = |m: String| Error::bad_as(path, Fault::Unreadable, m);
+    let m = std::fs::metadata(path).map_err(|e| unreadable(format!("cannot open: {e}")))?;
     if m.is_dir() {
-        return Err(Error::bad(path, "is a folder, not a point cloud file"));
+        return Err(unreadable("is a folder, not a point cloud file".into()));
     }
     if !m.is_file() {
-        return Err(Error::bad(path, "is not a regular file (pipe or device)"));
+        return Err(unreadable("is not a regular file (pipe or device)".into()));
     }
     Ok(())
 }

@@ -6,7 +6,7 @@
 use super::raw::{self, at, u16_at, u32_at, u64_at};
 use super::{FORMAT_SIZES, Format, Header, LasInput, Vlr, check_regular, guard};
 use crate::mmap::map_file;
-use pointsieve_core::{Error, Result};
+use pointsieve_core::{Error, Fault, Result};
 use std::fs::File;
 use std::path::Path;
 
@@ -46,7 +46,8 @@ impl LasInput {
     /// file length before anything is allocated from it.
     pub fn open(path: &Path) -> Result<LasInput> {
         check_regular(path)?;
-        let file = File::open(path).map_err(|e| Error::bad(path, format!("cannot open: {e}")))?;
+        let file = File::open(path)
+            .map_err(|e| Error::bad_as(path, Fault::Unreadable, format!("cannot open: {e}")))?;
         let map = map_file(path, &file)?;
         let bytes: &[u8] = map.as_deref().unwrap_or(&[]);
         let file_len = bytes.len() as u64;
@@ -105,36 +106,51 @@ impl LasInput {
 
 /// The signature, the version and the header block's size, checked against the file.
 fn read_version(path: &Path, bytes: &[u8]) -> Result<((u8, u8), usize)> {
-    let bad = |m: String| Error::bad(path, m);
+    let bad = |fault: Fault, m: String| Error::bad_as(path, fault, m);
     if bytes.len() < 4 || &bytes[at::SIGNATURE..4] != b"LASF" {
-        return Err(bad(if bytes.is_empty() {
-            "empty file, not a LAS file".into()
-        } else {
-            "not a LAS/LAZ file (signature is not LASF)".into()
-        }));
+        return Err(bad(
+            Fault::NotFormat,
+            if bytes.is_empty() {
+                "empty file, not a LAS file".into()
+            } else {
+                "not a LAS/LAZ file (signature is not LASF)".into()
+            },
+        ));
     }
     if bytes.len() < raw::MIN_HEADER {
-        return Err(bad(format!(
-            "truncated header: file has {} bytes, a LAS header needs at least {}",
-            bytes.len(),
-            raw::MIN_HEADER
-        )));
+        return Err(bad(
+            Fault::Truncated,
+            format!(
+                "truncated header: file has {} bytes, a LAS header needs at least {}",
+                bytes.len(),
+                raw::MIN_HEADER
+            ),
+        ));
     }
     let version = (bytes[at::VERSION_MAJOR], bytes[at::VERSION_MINOR]);
     if version.0 != 1 || version.1 > 4 {
-        return Err(bad(format!(
-            "unsupported LAS version {}.{}",
-            version.0, version.1
-        )));
+        return Err(bad(
+            Fault::Unsupported,
+            format!("unsupported LAS version {}.{}", version.0, version.1),
+        ));
     }
     let header_size = u16_at(bytes, at::HEADER_SIZE) as usize;
     if header_size < raw::header_size_for(version.1) || header_size > bytes.len() {
-        return Err(bad(format!(
-            "header size {header_size} is invalid for LAS {}.{} (file has {} bytes)",
-            version.0,
-            version.1,
-            bytes.len()
-        )));
+        // Too small is a bad header; larger than the file, a cut-off one.
+        let fault = if header_size > bytes.len() && header_size >= raw::header_size_for(version.1) {
+            Fault::Truncated
+        } else {
+            Fault::Malformed
+        };
+        return Err(bad(
+            fault,
+            format!(
+                "header size {header_size} is invalid for LAS {}.{} (file has {} bytes)",
+                version.0,
+                version.1,
+                bytes.len()
+            ),
+        ));
     }
     Ok((version, header_size))
 }
@@ -147,7 +163,11 @@ fn read_fields(path: &Path, bytes: &[u8]) -> Result<Fields> {
     let fmt_byte = bytes[at::FORMAT];
     let format = fmt_byte & 0x3F;
     if format > 10 {
-        return Err(bad(format!("unsupported point format {format}")));
+        return Err(Error::bad_as(
+            path,
+            Fault::Unsupported,
+            format!("unsupported point format {format}"),
+        ));
     }
     let record_len = u16_at(bytes, at::RECORD_LEN);
     if record_len < FORMAT_SIZES[format as usize] {
@@ -190,10 +210,14 @@ fn read_fields(path: &Path, bytes: &[u8]) -> Result<Fields> {
         )));
     }
     if offset_to_points as u64 > bytes.len() as u64 {
-        return Err(bad(format!(
-            "offset to point data {offset_to_points} lies beyond the end of the file ({} bytes)",
-            bytes.len()
-        )));
+        return Err(Error::bad_as(
+            path,
+            Fault::Truncated,
+            format!(
+                "offset to point data {offset_to_points} lies beyond the end of the file ({} bytes)",
+                bytes.len()
+            ),
+        ));
     }
     Ok(Fields {
         version,
@@ -277,8 +301,9 @@ fn read_evlrs(path: &Path, bytes: &[u8], f: &Fields) -> Result<(Vec<Vlr>, Vec<u6
             .checked_add(raw::EVLR_HEADER as u64)
             .is_none_or(|e| e > file_len)
         {
-            return Err(Error::bad(
+            return Err(Error::bad_as(
                 path,
+                Fault::Truncated,
                 format!(
                     "EVLR {v} of {num_evlrs} at byte {at} lies beyond the end of the file ({file_len})"
                 ),
@@ -295,8 +320,9 @@ fn read_evlrs(path: &Path, bytes: &[u8], f: &Fields) -> Result<(Vec<Vlr>, Vec<u6
                 at = e;
             }
             _ => {
-                return Err(Error::bad(
+                return Err(Error::bad_as(
                     path,
+                    Fault::Truncated,
                     format!(
                         "EVLR {v} at byte {at} ({len} bytes) runs past the end of the file ({file_len})"
                     ),
@@ -402,8 +428,9 @@ fn check_las_points(
     }
     let need = count.saturating_mul(record_len as u64);
     if need > have {
-        return Err(Error::bad(
+        return Err(Error::bad_as(
             path,
+            Fault::Truncated,
             format!(
                 "header says {count} points of {record_len} bytes ({need} bytes) but the file holds {have} bytes of point data ({records} complete records): truncated or wrong header"
             ),
@@ -519,12 +546,15 @@ fn validate_laz(
     vlr: &Vlr,
 ) -> Result<bool> {
     let bad = |m: String| Error::bad(path, m);
+    let cut = |m: String| Error::bad_as(path, Fault::Truncated, m);
     // The compressor first: point-wise LASzip (before 2.0) has no chunk table, so
     // nothing after this could be read as one.
     let compressor = vlr.payload().get(0..2).map(|b| u16_at(b, 0));
     if compressor == Some(1) {
-        return Err(bad(
-            "point-wise LASzip (compressor 1) is not supported; re-compress with laszip or pdal translate".into(),
+        return Err(Error::bad_as(
+            path,
+            Fault::Unsupported,
+            "point-wise LASzip (compressor 1) is not supported; re-compress with laszip or pdal translate",
         ));
     }
     let lv = laz::LazVlr::read_from(vlr.payload())
@@ -549,7 +579,7 @@ fn validate_laz(
     let file_len = bytes.len() as u64;
     let at = offset_to_points as usize;
     if at + 8 > bytes.len() {
-        return Err(bad(format!(
+        return Err(cut(format!(
             "LAZ data missing: file ends at byte {file_len}"
         )));
     }
@@ -593,12 +623,12 @@ fn validate_laz(
         }
     }
     if bytes_total > file_len {
-        return Err(bad(format!(
+        return Err(cut(format!(
             "LAZ chunks claim {bytes_total} bytes but the file has {file_len}: truncated or corrupt"
         )));
     }
     if points_total < h_count {
-        return Err(bad(format!(
+        return Err(cut(format!(
             "header says {h_count} points but the LAZ chunks hold at most {points_total}: truncated or wrong header"
         )));
     }

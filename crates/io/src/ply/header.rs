@@ -44,7 +44,7 @@ fn parse_header(lines: &mut Lines) -> Result<Header, PlyError> {
             )));
         }
         if !lines.next_raw(MAX_HEADER)? {
-            return Err(PlyError::Header(format!(
+            return Err(PlyError::Truncated(format!(
                 "end_header missing: the file ends after header line {}",
                 lines.line
             )));
@@ -122,7 +122,7 @@ fn format_line(n: u64, toks: &[&str]) -> Result<PlyFormat, PlyError> {
         ))
     })?;
     if version.parse::<f64>().ok() != Some(1.0) {
-        return Err(PlyError::Header(format!(
+        return Err(PlyError::Unsupported(format!(
             "line {n}: unsupported PLY version '{}' (expected 1.0)",
             clip(version)
         )));
@@ -191,7 +191,7 @@ fn property_line(n: u64, toks: &[&str], elem: &mut Element) -> Result<(), PlyErr
         )));
     }
     if elem.name == "vertex" && matches!(kind, Kind::List(..)) {
-        return Err(PlyError::Header(format!(
+        return Err(PlyError::Unsupported(format!(
             "line {n}: vertex property '{}' is a list: unsupported",
             clip(name)
         )));
@@ -241,13 +241,13 @@ fn check_body(h: &Header, file_len: u64) -> Result<(), PlyError> {
         if total > avail {
             if exact && fixed {
                 let fit = (avail - need) / min;
-                return Err(PlyError::Body(format!(
+                return Err(PlyError::Truncated(format!(
                     "{} {fit} of {}: file ends at byte {file_len}",
                     clip(&e.name),
                     e.count
                 )));
             }
-            return Err(PlyError::Body(format!(
+            return Err(PlyError::Truncated(format!(
                 "body too short: element '{}' declares {} instances, which need at least \
                  {total} bytes after the header (with the elements before it), but the body \
                  has {body} bytes",
@@ -282,7 +282,7 @@ impl PlyInput {
         let mut offset = 0;
         for p in &ve.props {
             let Kind::Scalar(ty) = p.kind else {
-                return Err(PlyError::Header(format!(
+                return Err(PlyError::Unsupported(format!(
                     "vertex property '{}' is a list: unsupported",
                     p.name
                 )));

@@ -28,6 +28,7 @@
 //! are skipped), values separated by any ASCII whitespace; integer properties accept
 //! integral float spellings (`3.0`), float properties accept integers.
 
+use pointsieve_core::Fault;
 use std::path::PathBuf;
 
 mod header;
@@ -50,8 +51,15 @@ pub enum PlyError {
     /// The header is malformed, or declares what is not supported.
     #[error("{0}")]
     Header(String),
-    /// The body does not hold what the header declares: it is short, a value is
-    /// malformed or out of range, a vertex index is beyond the vertices.
+    /// The header declares what is not supported (a version, a list of vertex
+    /// coordinates).
+    #[error("{0}")]
+    Unsupported(String),
+    /// The file ends before the records its header declares.
+    #[error("{0}")]
+    Truncated(String),
+    /// The body does not hold what the header declares: a value is malformed or out
+    /// of range, a vertex index is beyond the vertices.
     #[error("{0}")]
     Body(String),
     /// A writer was given what its header cannot declare, or records that do not
@@ -69,9 +77,25 @@ impl PlyError {
         match self {
             PlyError::Io(m) => PlyError::Io(f(m)),
             PlyError::Header(m) => PlyError::Header(f(m)),
+            PlyError::Unsupported(m) => PlyError::Unsupported(f(m)),
+            PlyError::Truncated(m) => PlyError::Truncated(f(m)),
             PlyError::Body(m) => PlyError::Body(f(m)),
             PlyError::Usage(m) => PlyError::Usage(f(m)),
             PlyError::Caller(m) => PlyError::Caller(f(m)),
+        }
+    }
+}
+
+impl PlyError {
+    /// The kind of fault of the file this error is about, as every reader reports it.
+    pub fn fault(&self) -> Fault {
+        match self {
+            PlyError::Io(_) => Fault::Unreadable,
+            PlyError::Unsupported(_) => Fault::Unsupported,
+            PlyError::Truncated(_) => Fault::Truncated,
+            PlyError::Header(_) | PlyError::Body(_) | PlyError::Usage(_) | PlyError::Caller(_) => {
+                Fault::Malformed
+            }
         }
     }
 }

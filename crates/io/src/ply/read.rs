@@ -34,7 +34,7 @@ impl PlyInput {
             let mut filled = 0usize;
             for i in 0..n {
                 if !l.next_nonblank()? {
-                    return Err(PlyError::Body(format!(
+                    return Err(PlyError::Truncated(format!(
                         "vertex {i} of {n}: file ends at byte {} (line {})",
                         l.pos, l.line
                     )));
@@ -71,7 +71,7 @@ impl PlyInput {
                 .fill(block)
                 .map_err(|e| e.map(|e| format!("vertex {first} of {n}: {e}")))?;
             if got < block.len() {
-                return Err(PlyError::Body(format!(
+                return Err(PlyError::Truncated(format!(
                     "vertex {} of {n}: file ends at byte {}",
                     first + (got / rec) as u64,
                     b.pos
@@ -233,7 +233,7 @@ impl PlyInput {
             let mut l = self.lines_at(elem)?;
             for i in 0..n {
                 if !l.next_nonblank()? {
-                    return Err(PlyError::Body(format!(
+                    return Err(PlyError::Truncated(format!(
                         "{} {i} of {n}: file ends at byte {} (line {})",
                         clip(&e.name),
                         l.pos,
@@ -279,7 +279,10 @@ impl PlyInput {
                 };
                 let bytes = items * it.size() as u64;
                 if bytes > b.len.saturating_sub(b.pos) {
-                    return Err(ctx(PlyError::Body(format!("file ends at byte {}", b.len))));
+                    return Err(ctx(PlyError::Truncated(format!(
+                        "file ends at byte {}",
+                        b.len
+                    ))));
                 }
                 // Bounded by the file size just above.
                 let at = rec.len();
@@ -309,7 +312,7 @@ impl PlyInput {
             let mut l = self.lines_at(fe)?;
             for i in 0..n {
                 if !l.next_nonblank()? {
-                    return Err(PlyError::Body(format!(
+                    return Err(PlyError::Truncated(format!(
                         "face {i} of {n}: file ends at byte {} (line {})",
                         l.pos, l.line
                     )));
@@ -337,7 +340,7 @@ impl PlyInput {
                             continue;
                         }
                         if bytes > b.len.saturating_sub(b.pos) {
-                            return Err(ctx(PlyError::Body(format!(
+                            return Err(ctx(PlyError::Truncated(format!(
                                 "file ends at byte {}",
                                 b.len
                             ))));
@@ -398,7 +401,7 @@ impl PlyInput {
             }
             for i in 0..e.count {
                 if !l.next_nonblank()? {
-                    return Err(PlyError::Body(format!(
+                    return Err(PlyError::Truncated(format!(
                         "{} {i} of {}: file ends at byte {} (line {})",
                         clip(&e.name),
                         e.count,
@@ -638,14 +641,20 @@ impl Bin {
 
     pub(super) fn read(&mut self, buf: &mut [u8]) -> Result<(), PlyError> {
         if self.fill(buf)? < buf.len() {
-            return Err(PlyError::Body(format!("file ends at byte {}", self.pos)));
+            return Err(PlyError::Truncated(format!(
+                "file ends at byte {}",
+                self.pos
+            )));
         }
         Ok(())
     }
 
     pub(super) fn skip(&mut self, n: u64) -> Result<(), PlyError> {
         if n > self.len.saturating_sub(self.pos) {
-            return Err(PlyError::Body(format!("file ends at byte {}", self.len)));
+            return Err(PlyError::Truncated(format!(
+                "file ends at byte {}",
+                self.len
+            )));
         }
         // n <= len < 2^63.
         self.r
@@ -676,7 +685,7 @@ impl Bin {
             let rem = self.len.saturating_sub(self.pos);
             if total > u128::from(rem) {
                 // total > rem >= 0, so size > 0.
-                return Err(PlyError::Body(format!(
+                return Err(PlyError::Truncated(format!(
                     "{} {} of {}: file ends at byte {}",
                     clip(&e.name),
                     rem / size as u64,

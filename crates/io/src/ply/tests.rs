@@ -568,19 +568,45 @@ fn has(e: &impl std::fmt::Display, want: &str) {
     assert!(e.contains(want), "error {e:?} does not contain {want:?}");
 }
 
-/// Each failure has its kind: the header, the body, the writer's use, the system.
+/// Each failure has its kind (the header, an unsupported feature, a cut-off body, a
+/// bad value, the system), and each kind its fault.
 #[test]
 fn errors_have_kinds() {
-    assert!(matches!(err_of(b""), PlyError::Header(_)));
-    assert!(matches!(
-        err_of(b"ply\nformat ascii 2.0\n"),
-        PlyError::Header(_)
-    ));
+    let bad_value = format!("{HEAD}1 2 3\n1 2 x\n");
     let short = format!("{HEAD}1 2 3\n");
-    assert!(matches!(err_of(short.as_bytes()), PlyError::Body(_)));
+    let cases: [(&[u8], fn(&PlyError) -> bool, Fault); 5] = [
+        (b"", |e| matches!(e, PlyError::Header(_)), Fault::Malformed),
+        (
+            b"ply\nformat ascii 2.0\n",
+            |e| matches!(e, PlyError::Unsupported(_)),
+            Fault::Unsupported,
+        ),
+        (
+            b"ply\nformat ascii 1.0\nelement vertex 1\n",
+            |e| matches!(e, PlyError::Truncated(_)),
+            Fault::Truncated,
+        ),
+        (
+            short.as_bytes(),
+            |e| matches!(e, PlyError::Truncated(_)),
+            Fault::Truncated,
+        ),
+        (
+            bad_value.as_bytes(),
+            |e| matches!(e, PlyError::Body(_)),
+            Fault::Malformed,
+        ),
+    ];
+    for (bytes, kind, fault) in cases {
+        let e = err_of(bytes);
+        assert!(kind(&e), "{e:?} for {:?}", String::from_utf8_lossy(bytes));
+        assert_eq!(e.fault(), fault, "{e:?}");
+    }
     let t = tmp("kinds");
     let missing = t.0.with_extension("missing");
-    assert!(matches!(PlyInput::open(&missing), Err(PlyError::Io(_))));
+    let e = PlyInput::open(&missing).unwrap_err();
+    assert!(matches!(e, PlyError::Io(_)));
+    assert_eq!(e.fault(), Fault::Unreadable);
 }
 
 #[test]
