@@ -537,10 +537,7 @@ fn bad_usage_exits_2_and_names_the_problem() {
             "does not exist",
         ),
     ] {
-        let r = run(&args);
-        let err = String::from_utf8_lossy(&r.stderr);
-        assert_eq!(r.status.code(), Some(2), "{args:?}: {err}");
-        assert!(err.contains(needle), "{args:?}: {err}");
+        refused(&run(&args), &[needle]);
         assert!(!out.exists(), "{args:?} left an output");
     }
     // Input untouched after the refused overwrite.

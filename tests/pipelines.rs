@@ -184,9 +184,7 @@ fn stdin_refusals_and_errors_name_stdin() {
     ];
     for (args, input, want) in cases {
         let o = run_piped(&args, input, None);
-        let e = stderr(&o);
-        assert_eq!(o.status.code(), Some(2), "{args:?}: {e}");
-        assert!(e.contains(want), "{args:?}: {e}");
+        let e = refused(&o, &[want]);
         assert!(!e.contains("spool"), "{args:?} names the spool file: {e}");
         assert!(
             listing(&out).is_empty() && !o_file.exists(),
@@ -468,9 +466,7 @@ fn vpc_missing_tile_and_bad_files_are_refused_before_any_work() {
     for (text, want) in cases {
         std::fs::write(&bad, &text).unwrap();
         let o = run(&["denoise", s(&bad), "-o", s(&out), "-q"]);
-        let e = stderr(&o);
-        assert_eq!(o.status.code(), Some(2), "{want}: {e}");
-        assert!(e.contains(want), "wanted {want:?}: {e}");
+        refused(&o, &[want]);
         assert!(
             listing(&out).is_empty(),
             "{want}: wrote {:?}",

@@ -100,7 +100,7 @@ fn leftovers(dir: &Path) -> Vec<String> {
 /// Runs `denoise ARGS --iterations 10000` and asserts a prompt refusal: exit 2, the
 /// message contains `needle`, it comes within [`PROMPT`], and `watch` is byte-identical
 /// afterwards.
-fn refused(case: &str, args: &[&str], needle: &str, watch: &Path) {
+fn refused_promptly(case: &str, args: &[&str], needle: &str, watch: &Path) {
     let before = snapshot(watch);
     let mut all = vec!["denoise"];
     all.extend_from_slice(args);
@@ -108,10 +108,8 @@ fn refused(case: &str, args: &[&str], needle: &str, watch: &Path) {
     let t = Instant::now();
     let o = run(&all);
     let secs = t.elapsed();
-    let err = String::from_utf8_lossy(&o.stderr);
-    assert_eq!(o.status.code(), Some(2), "{case}: {all:?}: {err}");
-    assert!(err.contains(needle), "{case}: wants {needle:?} in: {err}");
-    assert!(!err.contains("panicked"), "{case}: {err}");
+    eprintln!("{case}: {all:?}");
+    refused(&o, &[needle]);
     assert!(secs < PROMPT, "{case}: refused only after {secs:?}");
     assert_eq!(
         leftovers(watch),
@@ -161,7 +159,7 @@ fn report_naming_an_input_is_refused() {
         ("respelled", respelled),
         ("hard link", link),
     ] {
-        refused(
+        refused_promptly(
             case,
             &[s(&a), "-o", s(&out), "--report", s(&report)],
             "refusing to overwrite the input",
@@ -185,7 +183,7 @@ fn plot_naming_an_input_is_refused() {
         ("second input", &b),
         ("hard link", &link),
     ] {
-        refused(
+        refused_promptly(
             case,
             &[s(&a), s(&b), "-o", s(&out), "--plot", s(plot)],
             "refusing to overwrite the input",
@@ -204,19 +202,19 @@ fn report_plot_and_output_on_one_path_are_refused() {
     let out = t.join("o.las");
     let r = t.join("d/r.json");
     let r2 = t.join("d/./r.json");
-    refused(
+    refused_promptly(
         "report == plot",
         &[s(&a), "-o", s(&out), "--report", s(&r), "--plot", s(&r)],
         "would overwrite",
         &t.0,
     );
-    refused(
+    refused_promptly(
         "report == plot, respelled",
         &[s(&a), "-o", s(&out), "--report", s(&r), "--plot", s(&r2)],
         "would overwrite",
         &t.0,
     );
-    refused(
+    refused_promptly(
         "report == output",
         &[s(&a), "-o", s(&out), "--report", s(&out)],
         "would overwrite the output",
@@ -231,7 +229,7 @@ fn output_that_is_a_hard_link_to_an_input_is_refused() {
     let a = las(&t.join("a.las"), 1);
     let out = t.join("o.las");
     std::fs::hard_link(&a, &out).unwrap();
-    refused(
+    refused_promptly(
         "hard link",
         &[s(&a), "-o", s(&out)],
         "refusing to overwrite the input",
@@ -241,7 +239,7 @@ fn output_that_is_a_hard_link_to_an_input_is_refused() {
     let d = t.join("d");
     std::fs::create_dir_all(&d).unwrap();
     let b = las(&d.join("b.las"), 2);
-    refused(
+    refused_promptly(
         "-o the folder of an input",
         &[s(&a), s(&b), "-o", s(&d)],
         "refusing to overwrite the input",
@@ -260,7 +258,7 @@ fn two_inputs_with_one_file_name_are_refused() {
     let a = las(&t.join("d1/tile.las"), 1);
     let b = las(&t.join("d2/tile.las"), 2);
     let out = t.join("out");
-    refused(
+    refused_promptly(
         "same name",
         &[s(&a), s(&b), "-o", s(&out)],
         "distinct file names",
@@ -287,7 +285,7 @@ fn the_same_input_twice_is_refused() {
         ("symbolic link", &soft),
         ("respelled", &respelled),
     ] {
-        refused(
+        refused_promptly(
             case,
             &[s(&a), s(second), "-o", s(&out)],
             "are the same file",
@@ -303,7 +301,7 @@ fn withheld_mode_with_ply_output_is_refused() {
     let t = TempDir::new("plan-withheld-ply");
     let a = las(&t.join("a.las"), 1);
     let out = t.join("o.ply");
-    refused(
+    refused_promptly(
         "withheld to ply",
         &[s(&a), "-o", s(&out), "--mode", "withheld"],
         "--mode withheld needs LAS/LAZ output",
@@ -320,10 +318,10 @@ fn output_that_is_a_symbolic_link_is_refused() {
     let target = las(&t.join("other.las"), 2);
     let link = t.join("o.las");
     std::os::unix::fs::symlink(&target, &link).unwrap();
-    refused("link", &[s(&a), "-o", s(&link)], "is a symbolic link", &t.0);
+    refused_promptly("link", &[s(&a), "-o", s(&link)], "is a symbolic link", &t.0);
     let dangling = t.join("dangling.las");
     std::os::unix::fs::symlink(t.join("nowhere.las"), &dangling).unwrap();
-    refused(
+    refused_promptly(
         "dangling link",
         &[s(&a), "-o", s(&dangling)],
         "is a symbolic link",
@@ -339,7 +337,7 @@ fn output_with_a_trailing_slash_is_refused() {
     let t = TempDir::new("plan-out-slash");
     let a = las(&t.join("a.las"), 1);
     let out = format!("{}/", t.join("missing.las").display());
-    refused(
+    refused_promptly(
         "trailing slash",
         &[s(&a), "-o", &out],
         "names a folder, not a file",
@@ -361,7 +359,7 @@ fn missing_folder_for_report_or_plot_is_refused() {
             ("missing", t.join("nodir/r.out")),
             ("parent is a file", file.join("r.out")),
         ] {
-            refused(
+            refused_promptly(
                 &format!("{flag} {case}"),
                 &[s(&a), "-o", s(&out), flag, s(&p)],
                 "does not exist",
@@ -401,7 +399,7 @@ fn unwritable_folder_for_report_or_plot_is_refused() {
     for d in &dirs {
         for flag in ["--report", "--plot"] {
             let p = d.join(format!("pointsieve-plan-test-{}.out", std::process::id()));
-            refused(
+            refused_promptly(
                 &format!("{flag} in {}", d.display()),
                 &[s(&a), "-o", s(&out), flag, s(&p)],
                 "is not writable",
@@ -520,14 +518,14 @@ fn bad_map_targets_are_refused() {
         ("missing folder", t.join("nowhere/m.png"), "does not exist"),
         ("a folder", t.join("d/"), "--map"),
     ] {
-        refused(
+        refused_promptly(
             case,
             &[s(&a), "-o", s(&out), "--map", s(&map)],
             needle,
             &t.0,
         );
     }
-    refused(
+    refused_promptly(
         "map == plot",
         &[s(&a), "-o", s(&out), "--plot", s(&svg), "--map", s(&svg)],
         "would overwrite",
@@ -536,7 +534,7 @@ fn bad_map_targets_are_refused() {
     // An input whose name ends in .png is still an input.
     let png_input = t.join("d/in.png");
     std::fs::copy(&a, &png_input).unwrap();
-    refused(
+    refused_promptly(
         "an input named .png",
         &[s(&png_input), "-o", s(&out), "--map", s(&png_input)],
         "refusing to overwrite the input",

@@ -660,26 +660,14 @@ fn plans_of_another_command_are_refused() {
     let planned = std::fs::read(shared.join("plan.json")).unwrap();
     // The same words from folder b write b/out.las: another run.
     let o = in_dir(&b, &[], &scene);
-    assert_eq!(o.status.code(), Some(2), "{}", err(&o));
-    assert!(err(&o).contains("another run"), "{}", err(&o));
+    refused(&o, &["another run"]);
     let o = in_dir(&b, &["--resume"], &scene);
-    assert_eq!(o.status.code(), Some(2), "{}", err(&o));
-    assert!(
-        err(&o).contains("another command") && err(&o).contains(s(&b.join("out.las"))),
-        "{}",
-        err(&o)
-    );
+    refused(&o, &["another command", s(&b.join("out.las"))]);
     // Another input, and other options, are refused for a resume too.
     let o = in_dir(&a, &["--resume"], &other);
-    assert_eq!(o.status.code(), Some(2), "{}", err(&o));
-    assert!(
-        err(&o).contains("another command") && err(&o).contains(s(&other)),
-        "{}",
-        err(&o)
-    );
+    refused(&o, &["another command", s(&other)]);
     let o = in_dir(&a, &["--resume", "--k", "7"], &scene);
-    assert_eq!(o.status.code(), Some(2), "{}", err(&o));
-    assert!(err(&o).contains("arguments"), "{}", err(&o));
+    refused(&o, &["arguments"]);
     assert_eq!(std::fs::read(shared.join("plan.json")).unwrap(), planned);
     // The same command resumes its plan, unchanged.
     let o = in_dir(&a, &["--resume"], &scene);
@@ -691,8 +679,7 @@ fn plans_of_another_command_are_refused() {
     bytes[last] ^= 1;
     std::fs::write(&scene, &bytes).unwrap();
     let o = in_dir(&a, &["--resume"], &scene);
-    assert_eq!(o.status.code(), Some(2), "{}", err(&o));
-    assert!(err(&o).contains("changed"), "{}", err(&o));
+    refused(&o, &["changed"]);
     assert!(!a.join("out.las").exists() && !b.join("out.las").exists());
 }
 
@@ -705,7 +692,6 @@ fn damaged_shard_files_are_named() {
     let scene = synth(&t, "scene", 4000, 8);
     let shared = t.join("shared");
     let out = t.join("out.las");
-    let err = |o: &Output| String::from_utf8_lossy(&o.stderr).to_string();
     std::fs::create_dir_all(&shared).unwrap();
     plan(
         &[s(&scene), "-o", s(&out), "--method", "sor"],
@@ -729,12 +715,7 @@ fn damaged_shard_files_are_named() {
     let partial = reduce.join("shard-0.bin");
     flip(&partial, 40);
     let o = run(&["merge", s(&shared), "--pass", "1", "--key", &key]);
-    assert_eq!(o.status.code(), Some(2), "{}", err(&o));
-    assert!(
-        err(&o).contains(s(&partial)) && err(&o).contains("damaged"),
-        "{}",
-        err(&o)
-    );
+    refused(&o, &[s(&partial), "damaged"]);
     flip(&partial, 40);
     ok(&["merge", s(&shared), "--pass", "1", "--key", &key]);
     // A shard's results: the end of the pass names it.
@@ -742,12 +723,7 @@ fn damaged_shard_files_are_named() {
     let len = std::fs::metadata(&result).unwrap().len() as usize;
     flip(&result, len / 2);
     let o = run(&["merge", s(&shared), "--pass", "1", "--key", "end"]);
-    assert_eq!(o.status.code(), Some(2), "{}", err(&o));
-    assert!(
-        err(&o).contains(s(&result)) && err(&o).contains("damaged"),
-        "{}",
-        err(&o)
-    );
+    refused(&o, &[s(&result), "damaged"]);
 }
 
 /// Regression: `plan` accepted a shared folder holding another run's pass files (its
@@ -929,9 +905,7 @@ fn following_step_alone_times_out() {
         &["--shared", s(&empty), "--shards", "0"],
     ]
     .concat());
-    let e = String::from_utf8_lossy(&o.stderr);
-    assert_eq!(o.status.code(), Some(2), "{e}");
-    assert!(e.contains("--shards 0"), "{e}");
+    refused(&o, &["--shards 0"]);
 }
 
 /// Regression: `plan` with an argument that is not UTF-8 (a file name of Latin-1 bytes)
@@ -958,9 +932,7 @@ fn plan_refuses_arguments_that_are_not_text() {
         ])
         .output()
         .expect("run pointsieve");
-    let e = String::from_utf8_lossy(&o.stderr);
-    assert_eq!(o.status.code(), Some(2), "{e}");
-    assert!(e.contains("records its arguments as text"), "{e}");
+    refused(&o, &["records its arguments as text"]);
     assert!(std::fs::read_dir(&shared).unwrap().next().is_none());
     assert!(!t.join("o.las").exists());
 }

@@ -26,6 +26,18 @@ pub fn count(p: &Path) -> u64 {
     records(p).1.len() as u64
 }
 
+/// Asserts a refusal: exit 2 (bad input or usage), no panic, and every one of `wants`
+/// in the message. Returns the message.
+pub fn refused(o: &Output, wants: &[&str]) -> String {
+    let e = stderr(o);
+    assert_eq!(o.status.code(), Some(2), "wanted exit 2: {e}");
+    assert!(!e.contains("panicked"), "{e}");
+    for w in wants {
+        assert!(e.contains(w), "wanted {w:?} in: {e}");
+    }
+    e
+}
+
 /// A fresh temporary folder, removed on drop.
 pub struct TempDir(pub PathBuf);
 
