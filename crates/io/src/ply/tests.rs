@@ -574,32 +574,30 @@ fn has(e: &impl std::fmt::Display, want: &str) {
 fn errors_have_kinds() {
     let bad_value = format!("{HEAD}1 2 3\n1 2 x\n");
     let short = format!("{HEAD}1 2 3\n");
-    let cases: [(&[u8], fn(&PlyError) -> bool, Fault); 5] = [
-        (b"", |e| matches!(e, PlyError::Header(_)), Fault::Malformed),
+    let kind = |k: fn(String) -> PlyError| std::mem::discriminant(&k(String::new()));
+    let cases: [(&[u8], _, Fault); 5] = [
+        (b"", kind(PlyError::Header), Fault::Malformed),
         (
             b"ply\nformat ascii 2.0\n",
-            |e| matches!(e, PlyError::Unsupported(_)),
+            kind(PlyError::Unsupported),
             Fault::Unsupported,
         ),
         (
             b"ply\nformat ascii 1.0\nelement vertex 1\n",
-            |e| matches!(e, PlyError::Truncated(_)),
+            kind(PlyError::Truncated),
             Fault::Truncated,
         ),
         (
             short.as_bytes(),
-            |e| matches!(e, PlyError::Truncated(_)),
+            kind(PlyError::Truncated),
             Fault::Truncated,
         ),
-        (
-            bad_value.as_bytes(),
-            |e| matches!(e, PlyError::Body(_)),
-            Fault::Malformed,
-        ),
+        (bad_value.as_bytes(), kind(PlyError::Body), Fault::Malformed),
     ];
-    for (bytes, kind, fault) in cases {
+    for (bytes, want, fault) in cases {
         let e = err_of(bytes);
-        assert!(kind(&e), "{e:?} for {:?}", String::from_utf8_lossy(bytes));
+        let what = String::from_utf8_lossy(bytes);
+        assert_eq!(std::mem::discriminant(&e), want, "{e:?} for {what:?}");
         assert_eq!(e.fault(), fault, "{e:?}");
     }
     let t = tmp("kinds");
