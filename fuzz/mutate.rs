@@ -953,7 +953,7 @@ fn child_one(path: &Path) -> i32 {
                     Ok(())
                 });
                 let faces = match &src {
-                    Source::Ply(p, _, _) => {
+                    Source::Ply { ply: p, .. } => {
                         let mut k = 0u64;
                         let vc = p.vertex_count;
                         let mut bad_index = false;

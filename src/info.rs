@@ -89,7 +89,10 @@ fn describe_ply(src: &Source, p: &PlyInput, memory: u64, k: usize) -> Result<Str
     }
     let _ = writeln!(s, "  bounds min {lo:?} max {hi:?}");
     let _ = writeln!(s, "  CRS: none (PLY has none)");
-    if let Source::Ply(_, _, Some(_)) = src {
+    if let Source::Ply {
+        class_at: Some(_), ..
+    } = src
+    {
         classes_line(&mut s, &classes);
     }
     cost_line(&mut s, p.vertex_count, memory, k);
@@ -197,7 +200,7 @@ pub fn describe(path: &Path, memory: u64, k: usize) -> Result<String> {
     let src = Source::open(path)?;
     let f = match &src {
         Source::Las(l) => l,
-        Source::Ply(p, _, _) => return describe_ply(&src, p, memory, k),
+        Source::Ply { ply: p, .. } => return describe_ply(&src, p, memory, k),
         Source::E57(e) => return describe_e57(&src, e, memory, k),
     };
     let h = &f.header;
@@ -325,7 +328,7 @@ fn describe_vpc(path: &Path, memory: u64, k: usize) -> Result<String> {
                             hi[a] = hi[a].max(l.header.bounds.1[a]);
                         }
                     }
-                    Source::Ply(..) | Source::E57(_) => ply = true,
+                    Source::Ply { .. } | Source::E57(_) => ply = true,
                 }
                 opened.push(src);
             }
@@ -367,7 +370,7 @@ fn describe_vpc(path: &Path, memory: u64, k: usize) -> Result<String> {
             .iter()
             .find_map(|o| match o {
                 Source::Las(l) => crs(l),
-                Source::Ply(..) | Source::E57(_) => None,
+                Source::Ply { .. } | Source::E57(_) => None,
             })
             .unwrap_or_else(|| "none".into()),
         Err(e) => format!("mixed: {e}"),

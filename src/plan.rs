@@ -161,7 +161,7 @@ fn writable(dir: &Path) -> bool {
     if unsafe { libc::access(c.as_ptr(), libc::W_OK | libc::X_OK) } != 0 {
         return false;
     }
-    let probe = dir.join(format!(".pointsieve-probe-{}.tmp", std::process::id()));
+    let probe = dir.join(pointsieve_io::names::temp_name("probe"));
     match std::fs::OpenOptions::new()
         .write(true)
         .create_new(true)

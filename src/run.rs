@@ -103,11 +103,7 @@ impl ScratchDir {
         }
         for _ in 0..1000 {
             let nth = RUNS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-            let name = match nth {
-                0 => format!(".pointsieve-scratch-{}", std::process::id()),
-                n => format!(".pointsieve-scratch-{}.{n}", std::process::id()),
-            };
-            let dir = parent.join(name);
+            let dir = parent.join(pointsieve_io::names::scratch_name(nth));
             match std::fs::create_dir(&dir) {
                 Ok(()) => {}
                 Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => continue,
@@ -195,7 +191,7 @@ pub(crate) fn open_inputs(
         output::check_output(i, out, cfg.output.mode, config::setting_flag)?;
     }
     let converted = |(i, out): (&Source, &PathBuf)| {
-        matches!(i, Source::Ply(..) | Source::E57(_))
+        matches!(i, Source::Ply { .. } | Source::E57(_))
             && matches!(Kind::of(out), Some(Kind::Las | Kind::Laz | Kind::Copc))
     };
     if cfg.output.las_scale.is_some() && !inputs.iter().zip(&plan.outputs).any(converted) {
@@ -209,7 +205,7 @@ pub(crate) fn open_inputs(
         for (i, out) in inputs.iter().zip(&plan.outputs) {
             let fmt = match i {
                 Source::Las(l) => l.header.format.0,
-                Source::Ply(..) | Source::E57(_) => 0,
+                Source::Ply { .. } | Source::E57(_) => 0,
             };
             // COPC converts to formats 6-8, which hold every class.
             let to_las = matches!(Kind::of(out), Some(Kind::Las | Kind::Laz));

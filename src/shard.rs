@@ -352,10 +352,11 @@ pub fn fix_paths(cfg: &mut Config, plan: &ShardPlan) {
     cfg.map = cfg.map.as_ref().map(|p| plan.cwd.join(p));
 }
 
-/// True for a temporary file of a staged write (a killed step may leave one; it is
-/// never read, and the next write of that file does not depend on it).
+/// True for a temporary file of a staged write, a lock or a step's scratch (a killed
+/// step may leave one; it is never read, and the next write of that file does not
+/// depend on it).
 fn is_temp(name: &str) -> bool {
-    name.starts_with('.') && name.ends_with(".tmp") && name.contains(".pointsieve-")
+    pointsieve_io::names::is_temp(name)
 }
 
 /// Every entry of the shared folder must be a file of this run's layout.
@@ -916,10 +917,9 @@ impl ShardStep<'_> {
         let map = map_states(shared, plan, pass - 1)?;
         let before = &map[HEADER..map.len() - TRAILER];
         let ends = ends_before(shared, plan, pass)?;
-        let scratch_dir = shared.join(format!(
-            ".shard-{shard}-{}.pointsieve-scratch.tmp",
-            std::process::id()
-        ));
+        let scratch_dir = shared.join(pointsieve_io::names::temp_name(&format!(
+            "shard-{shard}-scratch"
+        )));
         // The halo the last attempt of this step ended with (replays start from it); a
         // following step keeps the box of its pass before if that is wider.
         let hint = pass_dir(shared, pass).join(format!("halo-{shard}.bin"));
@@ -1206,7 +1206,7 @@ pub fn merge(
         let scratch = Scratch::heap();
         let mut d = pointsieve_engine::detect::build(&cfg.params, 0, &scratch)?;
         replay_to(d.as_mut(), &ends_before(shared, plan, pass)?)?;
-        d.judged(removed)
+        d.another_pass(removed)
     };
     write_bin(&dir.join("state.bin"), plan, pass, 0, &state, temps)?;
     let alive = state

@@ -11,28 +11,9 @@
 //! only (a lock that is free while the PID runs here is left alone: that process may
 //! be a run that has not taken its lock yet).
 
+use pointsieve_io::names::{is_scratch, pid_of};
 use pointsieve_io::staged::Owner;
 use std::path::{Path, PathBuf};
-
-/// The PID in a leftover's name, if the name is one of ours.
-fn pid_of(name: &str) -> Option<u32> {
-    let digits = if let Some(p) = name.strip_prefix(".pointsieve-scratch-") {
-        // A later run of the same process (a library caller's) adds `.N`.
-        match p.split_once('.') {
-            Some((pid, n)) if !n.is_empty() && n.bytes().all(|b| b.is_ascii_digit()) => pid,
-            Some(_) => return None,
-            None => p,
-        }
-    } else {
-        let rest = name.strip_prefix('.')?.strip_suffix(".tmp")?;
-        let at = rest.rfind(".pointsieve-")?;
-        &rest[at + ".pointsieve-".len()..]
-    };
-    if digits.is_empty() || !digits.bytes().all(|b| b.is_ascii_digit()) {
-        return None;
-    }
-    digits.parse().ok()
-}
 
 /// Whether process `pid` exists (on Linux: /proc/PID; elsewhere kill(pid, 0)).
 fn alive(pid: u32) -> bool {
@@ -124,7 +105,7 @@ pub fn clean(folders: &[PathBuf]) -> Vec<String> {
             let Ok(m) = std::fs::symlink_metadata(&p) else {
                 continue;
             };
-            let scratch = name.starts_with(".pointsieve-scratch-");
+            let scratch = is_scratch(&name);
             // Only what we create: scratch folders and temporary files, no links.
             if m.file_type().is_symlink() || scratch != m.is_dir() {
                 continue;
@@ -169,22 +150,4 @@ pub fn clean(folders: &[PathBuf]) -> Vec<String> {
         }
     }
     notes
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn names() {
-        assert_eq!(pid_of(".pointsieve-scratch-123"), Some(123));
-        assert_eq!(pid_of(".out.las.pointsieve-45.tmp"), Some(45));
-        assert_eq!(pid_of(".a.pointsieve-1.b.pointsieve-7.tmp"), Some(7));
-        assert_eq!(pid_of(".pointsieve-scratch-"), None);
-        assert_eq!(pid_of(".pointsieve-scratch-123.4"), Some(123));
-        assert_eq!(pid_of(".pointsieve-scratch-123.x"), None);
-        assert_eq!(pid_of(".pointsieve-scratch-123."), None);
-        assert_eq!(pid_of("out.las"), None);
-        assert_eq!(pid_of(".out.las.pointsieve-x.tmp"), None);
-    }
 }

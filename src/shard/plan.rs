@@ -344,7 +344,7 @@ pub(super) fn first_entry(dir: &Path) -> Result<Option<PathBuf>> {
 /// Refuses (exit 2, before any point is read) a shared folder this process cannot
 /// write in: read-only, or not its own.
 pub(super) fn writable(shared: &Path) -> Result<()> {
-    let probe = shared.join(format!(".probe.pointsieve-{}.tmp", std::process::id()));
+    let probe = shared.join(pointsieve_io::names::temp_name("probe"));
     match std::fs::File::create(&probe) {
         Ok(_) => {
             let _ = std::fs::remove_file(&probe);

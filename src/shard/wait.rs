@@ -191,7 +191,7 @@ fn merge_once<M>(
     done: impl Fn() -> Result<bool>,
     merge: impl FnOnce() -> Result<M>,
 ) -> Result<Merge> {
-    let path = dir.join(format!(".merge-{key}.pointsieve-lock.tmp"));
+    let path = dir.join(pointsieve_io::names::lock_name(&format!("merge-{key}")));
     let file = std::fs::OpenOptions::new()
         .create(true)
         .truncate(false)

@@ -263,7 +263,7 @@ impl Engine {
             sum.passes.push(pr);
             let stop = match end {
                 PassEnd::Stop => true,
-                PassEnd::Removed(n) => !self.detector.judged(n),
+                PassEnd::Removed(n) => !self.detector.another_pass(n),
             };
             if stop {
                 break;

@@ -21,6 +21,7 @@ pub mod e57;
 pub mod extra_bytes;
 pub mod las;
 pub mod mmap;
+pub mod names;
 pub mod output;
 pub mod ply;
 pub mod source;

@@ -265,8 +265,10 @@ pub fn write(
     match (src, kind) {
         (Source::Las(l), Kind::Las | Kind::Laz | Kind::Copc) => from_las::las_to_las(&job, l, kind),
         (Source::Las(l), Kind::Ply) => from_las::las_to_ply(&job, l),
-        (Source::Ply(..), Kind::Ply) => from_ply::ply_to_ply(&job),
-        (Source::Ply(..), Kind::Las | Kind::Laz | Kind::Copc) => from_ply::ply_to_las(&job, kind),
+        (Source::Ply { .. }, Kind::Ply) => from_ply::ply_to_ply(&job),
+        (Source::Ply { .. }, Kind::Las | Kind::Laz | Kind::Copc) => {
+            from_ply::ply_to_las(&job, kind)
+        }
         (Source::E57(e), Kind::Las | Kind::Laz | Kind::Copc) => e57::e57_to_las(&job, e, kind),
         (Source::E57(e), Kind::Ply) => e57::e57_to_ply(&job, e),
         (Source::E57(e), Kind::E57) => e57_write::e57_to_e57(&job, e),
@@ -292,7 +294,7 @@ pub fn check_output(src: &Source, out: &Path, mode: Mode, spell: Spell) -> Resul
     // A PLY's earlier score fields are rewritten in place, in their own types.
     if mode == Mode::Score
         && Kind::of(out) == Some(Kind::Ply)
-        && let Source::Ply(p, path, _) = src
+        && let Source::Ply { ply: p, .. } = src
     {
         let ty = |n: &str| p.properties.iter().find(|q| q.name == n).map(|q| q.ty);
         let shift_ok =
@@ -301,7 +303,7 @@ pub fn check_output(src: &Source, out: &Path, mode: Mode, spell: Spell) -> Resul
             ty(SIEVE_PASS).is_none_or(|t| !matches!(t, ScalarType::F32 | ScalarType::F64));
         if !shift_ok || !pass_ok {
             return Err(Error::bad(
-                path,
+                p.path(),
                 format!(
                     "its {SIEVE_SHIFT}/{SIEVE_PASS} properties ({}) are not as an earlier \
                      {} score wrote them ({SIEVE_SHIFT} a float, {SIEVE_PASS} an integer): \

@@ -7,14 +7,19 @@ use crate::las::LasInput;
 use crate::ply::{PlyInput, ScalarType};
 use pointsieve_core::{Error, Fault, Result};
 use std::io::Read;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 /// An opened input file.
 pub enum Source {
     /// LAS or LAZ.
     Las(LasInput),
     /// PLY (records are normalised little-endian vertex records).
-    Ply(PlyInput, PathBuf, Option<usize>),
+    Ply {
+        /// The opened file.
+        ply: PlyInput,
+        /// Where a vertex record holds a uchar `classification` (or `class`) property.
+        class_at: Option<usize>,
+    },
     /// E57: every scan's valid points in world coordinates ([`e57::Record`]s).
     E57(E57Input),
 }
@@ -38,7 +43,10 @@ impl Source {
                     (q.name == "classification" || q.name == "class") && q.ty == ScalarType::U8
                 })
                 .map(|q| q.offset);
-            return Ok(Source::Ply(p, path.to_path_buf(), class));
+            return Ok(Source::Ply {
+                ply: p,
+                class_at: class,
+            });
         }
         if n == 8 && &magic == e57::MAGIC {
             return Ok(Source::E57(E57Input::open(path)?));
@@ -50,7 +58,7 @@ impl Source {
     pub fn path(&self) -> &Path {
         match self {
             Source::Las(l) => &l.path,
-            Source::Ply(_, p, _) => p,
+            Source::Ply { ply, .. } => ply.path(),
             Source::E57(e) => &e.path,
         }
     }
@@ -60,7 +68,7 @@ impl Source {
     pub fn warnings(&self) -> &[String] {
         match self {
             Source::Las(l) => &l.warnings,
-            Source::Ply(..) | Source::E57(_) => &[],
+            Source::Ply { .. } | Source::E57(_) => &[],
         }
     }
 
@@ -70,7 +78,7 @@ impl Source {
         match self {
             Source::Las(l) => &l.notes,
             Source::E57(e) => &e.notes,
-            Source::Ply(..) => &[],
+            Source::Ply { .. } => &[],
         }
     }
 
@@ -78,7 +86,7 @@ impl Source {
     pub fn count(&self) -> u64 {
         match self {
             Source::Las(l) => l.header.count,
-            Source::Ply(p, _, _) => p.vertex_count,
+            Source::Ply { ply: p, .. } => p.vertex_count,
             Source::E57(e) => e.count,
         }
     }
@@ -87,7 +95,7 @@ impl Source {
     pub fn record_len(&self) -> usize {
         match self {
             Source::Las(l) => l.header.record_len as usize,
-            Source::Ply(p, _, _) => p.record_len,
+            Source::Ply { ply: p, .. } => p.record_len,
             Source::E57(_) => e57::RECORD_LEN,
         }
     }
@@ -105,7 +113,7 @@ impl Source {
                 .iter()
                 .map(|s| s.abs())
                 .fold(f64::INFINITY, f64::min),
-            Source::Ply(p, _, _) => p
+            Source::Ply { ply: p, .. } => p
                 .coordinate_types()
                 .iter()
                 .map(|t| match t {
@@ -136,7 +144,7 @@ impl Source {
                 let v = h.format.xyz(rec);
                 [0, 1, 2].map(|a| v[a] as f64 * h.scale[a] + h.offset[a])
             }
-            Source::Ply(p, _, _) => p.xyz(rec),
+            Source::Ply { ply: p, .. } => p.xyz(rec),
             Source::E57(_) => e57::Record::xyz_of(rec),
         }
     }
@@ -146,7 +154,7 @@ impl Source {
     pub fn class(&self, rec: &[u8]) -> u8 {
         match self {
             Source::Las(l) => l.header.format.class(rec),
-            Source::Ply(_, _, c) => c.map(|o| rec[o]).unwrap_or(0),
+            Source::Ply { class_at: c, .. } => c.map(|o| rec[o]).unwrap_or(0),
             Source::E57(_) => 0,
         }
     }
@@ -156,7 +164,7 @@ impl Source {
     pub fn withheld(&self, rec: &[u8]) -> bool {
         match self {
             Source::Las(l) => l.header.format.withheld(rec),
-            Source::Ply(..) | Source::E57(_) => false,
+            Source::Ply { .. } | Source::E57(_) => false,
         }
     }
 
@@ -170,7 +178,7 @@ impl Source {
                 l.header.version.1,
                 l.header.format.0
             ),
-            Source::Ply(p, _, _) => format!("PLY {}", p.format.ply_name()),
+            Source::Ply { ply: p, .. } => format!("PLY {}", p.format.ply_name()),
             Source::E57(e) => format!("E57, {} scan(s)", e.scans.len()),
         }
     }
@@ -180,7 +188,7 @@ impl Source {
     pub fn mapped_records(&self) -> Option<&[u8]> {
         match self {
             Source::Las(l) => l.mapped_records(),
-            Source::Ply(..) | Source::E57(_) => None,
+            Source::Ply { .. } | Source::E57(_) => None,
         }
     }
 
@@ -188,7 +196,7 @@ impl Source {
     pub fn for_each_block(&self, mut f: impl FnMut(u64, &[u8]) -> Result<()>) -> Result<()> {
         match self {
             Source::Las(l) => l.for_each_block(f),
-            Source::Ply(p, path, _) => {
+            Source::Ply { ply: p, .. } => {
                 let mut inner: Option<Error> = None;
                 let r = p.for_each_block(|first, b| {
                     f(first, b).map_err(|e| {
@@ -198,7 +206,7 @@ impl Source {
                 });
                 match (r, inner) {
                     (_, Some(e)) => Err(e),
-                    (Err(m), None) => Err(Error::bad_as(path, m.fault(), m.to_string())),
+                    (Err(m), None) => Err(Error::bad_as(p.path(), m.fault(), m.to_string())),
                     (Ok(()), None) => Ok(()),
                 }
             }

@@ -59,7 +59,7 @@ pub fn temp_path(path: &Path) -> PathBuf {
         Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
         _ => PathBuf::from("."),
     };
-    dir.join(format!(".{name}.pointsieve-{}.tmp", std::process::id()))
+    dir.join(crate::names::temp_name(&name))
 }
 
 /// Whether a run still owns a file: the owner holds an exclusive lock (`flock`) on it

@@ -67,17 +67,17 @@ pub trait Detector {
     fn max_passes(&self) -> usize;
     /// Told how many points its last pass removed; returns whether to run another.
     /// By default a pass that removes nothing ends the run, as the method says (`docs/method.md` §1).
-    fn judged(&mut self, removed: u64) -> bool {
+    fn another_pass(&mut self, removed: u64) -> bool {
         removed > 0
     }
     /// Brings a new detector to where a run is after an earlier pass (a shard step of a
     /// sharded run builds a new detector for every pass, and replays the passes before
     /// it in order): told that pass's global removed count and its reported ε (0 if it
-    /// computed none). Returns what [`Detector::judged`] returns; by default it is
-    /// `judged(removed)`.
+    /// computed none). Returns what [`Detector::another_pass`] returns; by default it is
+    /// `another_pass(removed)`.
     fn replay(&mut self, removed: u64, eps: f64) -> bool {
         let _ = eps;
-        self.judged(removed)
+        self.another_pass(removed)
     }
     /// Computes the score of every alive point into the engine's score array (by slot)
     /// and returns the rule that judges them. Statistics go into `cx.report`.
@@ -105,15 +105,6 @@ pub fn chunk_bytes_per_point(needs: Needs) -> usize {
         Needs::Graph { k } => 120 + 12 * k,
         Needs::Knn { .. } => 170,
         Needs::Radius { .. } => 120,
-    }
-}
-
-/// The neighbourhood of `method` without building it (for planning and `info`).
-pub fn needs_of(method: &Method) -> Needs {
-    match method {
-        Method::Shift(p) => Needs::Graph { k: p.k },
-        Method::Sor(p) => Needs::Knn { k: p.k },
-        Method::Radius(p) => Needs::Radius { r: p.radius },
     }
 }
 

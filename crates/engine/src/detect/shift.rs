@@ -898,7 +898,7 @@ impl Detector for Shift {
         }
     }
 
-    fn judged(&mut self, removed: u64) -> bool {
+    fn another_pass(&mut self, removed: u64) -> bool {
         self.phase = match self.phase {
             Phase::Clusters => Phase::Shift(0),
             Phase::Shift(i) if removed == 0 || i + 1 >= self.passes => self.after_shift(),
@@ -915,7 +915,7 @@ impl Detector for Shift {
         if matches!(self.phase, Phase::Clusters | Phase::Shift(_)) {
             self.eps = eps;
         }
-        self.judged(removed)
+        self.another_pass(removed)
     }
 
     fn pass(&mut self, cx: &mut PassCx) -> Result<Rule> {

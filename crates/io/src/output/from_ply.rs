@@ -23,7 +23,7 @@ struct Renumbered {
 
 /// PLY to PLY: the input's format, elements and comments; the mode's properties added.
 pub(super) fn ply_to_ply(job: &Job) -> Result<Written> {
-    let Source::Ply(p, _, _) = job.src else {
+    let Source::Ply { ply: p, .. } = job.src else {
         unreachable!()
     };
     let names: Vec<(String, ScalarType)> = p
@@ -260,7 +260,7 @@ struct Rounding {
 
 /// PLY to LAS 1.2 (point format 2 with colour, else 0) or COPC.
 pub(super) fn ply_to_las(job: &Job, kind: Kind) -> Result<Written> {
-    let Source::Ply(p, _, class_at) = job.src else {
+    let Source::Ply { ply: p, class_at } = job.src else {
         unreachable!()
     };
     check_conversion_class(job, kind, "PLY")?;

@@ -322,6 +322,13 @@ pub struct PlyInput {
     header_lines: u64,
 }
 
+impl PlyInput {
+    /// The file's path.
+    pub fn path(&self) -> &std::path::Path {
+        &self.path
+    }
+}
+
 /// The value of property `p` in a normalised record, as f64 (NaN if the record is too
 /// short): the one scalar decoder of the crate.
 #[inline]
