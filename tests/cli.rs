@@ -127,12 +127,7 @@ fn real_autzen_output_is_faithful() {
 }
 
 fn denoise_bytes(input: &[&Path], out: &Path, extra: &[&str]) -> Vec<u8> {
-    let mut args = vec!["denoise".to_string()];
-    args.extend(input.iter().map(|p| p.to_str().unwrap().to_string()));
-    args.extend(["-o".into(), out.to_str().unwrap().into(), "-q".into()]);
-    args.extend(extra.iter().map(|s| s.to_string()));
-    let a: Vec<&str> = args.iter().map(|s| s.as_str()).collect();
-    ok(&a);
+    denoised(input, out, &[&["-q"], extra].concat());
     std::fs::read(out).unwrap()
 }
 

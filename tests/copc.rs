@@ -8,12 +8,9 @@ use pointsieve::io::las::Format;
 use serde_json::Value;
 use std::path::{Path, PathBuf};
 
-fn denoise(input: &[&Path], out: &Path, extra: &[&str]) {
-    let mut args: Vec<&str> = vec!["denoise"];
-    args.extend(input.iter().map(|p| p.to_str().unwrap()));
-    args.extend(["-o", out.to_str().unwrap(), "-q", "--method", "sor"]);
-    args.extend(extra);
-    ok(&args);
+/// A SOR run (fast), asserting success.
+fn sor(input: &[&Path], out: &Path, extra: &[&str]) {
+    denoised(input, out, &[&["-q", "--method", "sor"], extra].concat());
 }
 
 fn python() -> Option<String> {
@@ -29,8 +26,8 @@ fn run_python(python: &str, args: &[&Path]) -> Value {
 fn check_against_las(t: &TempDir, python: &str, input: &Path, name: &str) -> Value {
     let copc = t.join(&format!("{name}.copc.laz"));
     let las = t.join(&format!("{name}.las"));
-    denoise(&[input], &copc, &[]);
-    denoise(&[input], &las, &[]);
+    sor(&[input], &copc, &[]);
+    sor(&[input], &las, &[]);
     let (_, recs) = records(&las);
     let v = run_python(python, &[&copc, &las]);
     let n = recs.len() as u64;
@@ -106,7 +103,7 @@ fn copc_bytes_do_not_depend_on_runs_threads_or_chunks() {
         &["--threads", "2", "--chunk-points", "5000"][..],
         &["--threads", "1"][..],
     ] {
-        denoise(&[&scene], &out, extra);
+        sor(&[&scene], &out, extra);
         let b = std::fs::read(&out).unwrap();
         match &seen {
             None => seen = Some(b),
@@ -115,7 +112,7 @@ fn copc_bytes_do_not_depend_on_runs_threads_or_chunks() {
     }
     // The same points as the LAS output, read by pointsieve's own LAZ reader.
     let las = t.join("a.las");
-    denoise(&[&scene], &las, &[]);
+    sor(&[&scene], &las, &[]);
     let key = |f: Format, r: &[u8], gps_at: usize| {
         (
             f.xyz(r),
@@ -144,12 +141,12 @@ fn modes_write_their_fields_into_copc() {
     let t = TempDir::new("copc-modes");
     let scene = synth(&t, "scene", 20_000, 2);
     let las = t.join("kept.las");
-    denoise(&[&scene], &las, &[]);
+    sor(&[&scene], &las, &[]);
     let removed = 20_000 - records(&las).1.len();
     assert!(removed > 0);
     // --class 200 fits COPC's point formats even from a format 1 input.
     let classify = t.join("classify.copc.laz");
-    denoise(
+    sor(
         &[&scene],
         &classify,
         &["--mode", "classify", "--class", "200"],
@@ -161,14 +158,14 @@ fn modes_write_their_fields_into_copc() {
         removed
     );
     let withheld = t.join("withheld.copc.laz");
-    denoise(&[&scene], &withheld, &["--mode", "withheld"]);
+    sor(&[&scene], &withheld, &["--mode", "withheld"]);
     let (_, recs) = records(&withheld);
     assert_eq!(
         recs.iter().filter(|r| Format(6).withheld(r)).count(),
         removed
     );
     let score = t.join("score.copc.laz");
-    denoise(&[&scene], &score, &["--mode", "score"]);
+    sor(&[&scene], &score, &["--mode", "score"]);
     let (si, recs) = records(&score);
     assert_eq!(si.header.record_len, 30 + 5);
     assert_eq!(recs.iter().filter(|r| r[34] > 0).count(), removed);
@@ -194,8 +191,8 @@ fn copc_suffix_is_case_insensitive_and_copc_tiles_stay_copc() {
     let a = synth(&t, "scene", 8_000, 1);
     let b = synth(&t, "scene", 8_000, 2);
     let (ca, cb) = (t.join("a.copc.laz"), t.join("B.COPC.LAZ"));
-    denoise(&[&a], &ca, &[]);
-    denoise(&[&b], &cb, &[]);
+    sor(&[&a], &ca, &[]);
+    sor(&[&b], &cb, &[]);
     let is_copc = |p: &Path| {
         let bytes = std::fs::read(p).unwrap();
         bytes[24..26] == [1, 4] && &bytes[377..381] == b"copc"
@@ -204,7 +201,7 @@ fn copc_suffix_is_case_insensitive_and_copc_tiles_stay_copc() {
     // Several COPC inputs with -o DIR: each output keeps its input's name and format.
     let dir = t.join("out");
     std::fs::create_dir(&dir).unwrap();
-    denoise(&[&ca, &cb], &dir, &[]);
+    sor(&[&ca, &cb], &dir, &[]);
     assert!(is_copc(&dir.join("a.copc.laz")) && is_copc(&dir.join("B.COPC.LAZ")));
 }
 
@@ -262,7 +259,7 @@ fn geotiff_only_crs_is_refused_before_any_work() {
         .collect();
     assert!(left.is_empty(), "{left:?}");
     // The same input to LAZ keeps its GeoTIFF keys and works.
-    denoise(&[&geo], &t.join("geo.laz"), &[]);
+    sor(&[&geo], &t.join("geo.laz"), &[]);
 }
 
 #[test]
@@ -271,13 +268,13 @@ fn format_copc_names_each_tile_after_its_input() {
     let a = synth(&t, "scene", 6_000, 1);
     let b_las = synth(&t, "scene", 6_000, 2);
     let b = t.join("b.laz");
-    denoise(&[&b_las], &b, &["--passes", "1", "--sigma", "100"]);
+    sor(&[&b_las], &b, &["--passes", "1", "--sigma", "100"]);
     let plain = t.join("plain");
     let copc = t.join("copc");
     std::fs::create_dir(&plain).unwrap();
     std::fs::create_dir(&copc).unwrap();
-    denoise(&[&a, &b], &plain, &[]);
-    denoise(&[&a, &b], &copc, &["--format", "copc"]);
+    sor(&[&a, &b], &plain, &[]);
+    sor(&[&a, &b], &copc, &["--format", "copc"]);
     let a_name = a.file_stem().unwrap().to_str().unwrap();
     for (las, cp) in [
         (
@@ -371,8 +368,8 @@ fn every_point_format_converts_to_copc() {
         every_field_file(&input, minor, fmt, extra);
         let las = t.join(&format!("f{fmt}-out.las"));
         let copc = t.join(&format!("f{fmt}-out.copc.laz"));
-        denoise(&[&input], &las, &[]);
-        denoise(&[&input], &copc, &[]);
+        sor(&[&input], &las, &[]);
+        sor(&[&input], &copc, &[]);
         let (ci, crecs) = records(&copc);
         let (_, lrecs) = records(&las);
         let want = match fmt {

@@ -19,21 +19,12 @@ fn read(p: &Path) -> Vec<u8> {
     std::fs::read(p).unwrap()
 }
 
-/// The output of `denoise IN --mode MODE -o OUT` (asserts exit 0) and its stderr.
-fn denoise(inp: &str, out: &Path, mode: &str) -> String {
+/// `denoise IN -o OUT --mode MODE` (asserts exit 0); returns its stderr.
+fn in_mode(inp: &str, out: &Path, mode: &str) -> String {
     // Smooth needs the shift method; the others run SOR (faster).
     let method = if mode == "smooth" { "shift" } else { "sor" };
-    let o = ok(&[
-        "denoise",
-        inp,
-        "--mode",
-        mode,
-        "--method",
-        method,
-        "-o",
-        out.to_str().unwrap(),
-    ]);
-    String::from_utf8_lossy(&o.stderr).into_owned()
+    let extra = ["--mode", mode, "--method", method];
+    stderr(&denoised(&[Path::new(inp)], out, &extra))
 }
 
 const MODES: [&str; 5] = ["remove", "classify", "withheld", "score", "smooth"];
@@ -60,7 +51,7 @@ fn las14_counts_disagree_las() {
         let out = d.join(&format!("{case}-out.las"));
         match want {
             Some(n) => {
-                let err = denoise(&inp, &out, "classify");
+                let err = in_mode(&inp, &out, "classify");
                 assert_eq!(count(&out), n, "{case}: {err}");
                 assert!(
                     err.contains("warning")
@@ -88,7 +79,7 @@ fn las14_counts_disagree_las() {
     put(&mut b, at::COUNT, &1000u64.to_le_bytes());
     let inp = write(&d, "leftover.las", &b);
     let out = d.join("leftover-out.las");
-    let err = denoise(&inp, &out, "classify");
+    let err = in_mode(&inp, &out, "classify");
     assert_eq!(count(&out), 1000);
     assert!(
         err.contains("holds 3000 complete records but the header counts 1000"),
@@ -102,13 +93,13 @@ fn las14_counts_disagree_laz() {
     let d = TempDir::new("lr-count-laz");
     let inp = write(&d, "a.las", &Crafted::new(4, 1).plane(3000).bytes());
     let laz = d.join("a.laz");
-    denoise(&inp, &laz, "classify");
+    in_mode(&inp, &laz, "classify");
     let mut b = read(&laz);
     assert_eq!(u32_at(&b, at::LEGACY_COUNT), 3000);
     put(&mut b, at::COUNT, &1000u64.to_le_bytes());
     let bad = write(&d, "b.laz", &b);
     let out = d.join("b-out.laz");
-    let err = denoise(&bad, &out, "classify");
+    let err = in_mode(&bad, &out, "classify");
     assert_eq!(count(&out), 3000, "{err}");
     assert!(
         err.contains("using 3000") && err.contains("LAZ chunk table"),
@@ -119,7 +110,7 @@ fn las14_counts_disagree_laz() {
     put(&mut b, at::COUNT, &(1u64 << 61).to_le_bytes());
     let bad = write(&d, "c.laz", &b);
     let out = d.join("c-out.laz");
-    let err = denoise(&bad, &out, "classify");
+    let err = in_mode(&bad, &out, "classify");
     assert_eq!(count(&out), 3000, "{err}");
     assert!(err.contains("using 3000"), "{err}");
 }
@@ -144,7 +135,7 @@ fn negative_scale_bounds() {
     for mode in MODES {
         for ext in ["las", "laz"] {
             let out = d.join(&format!("o-{mode}.{ext}"));
-            denoise(&inp, &out, mode);
+            in_mode(&inp, &out, mode);
             let (f, recs) = records(&out);
             let b = read(&out);
             let (min, max) = (f64_at(&b, at::BOUNDS + 8), f64_at(&b, at::BOUNDS));
@@ -216,7 +207,7 @@ fn internal_waveforms_kept() {
         for mode in MODES {
             for ext in ["las", "laz"] {
                 let out = d.join(&format!("{name}-{mode}.{ext}"));
-                denoise(&inp, &out, mode);
+                in_mode(&inp, &out, mode);
                 assert_waveform(&out, &wf, &format!("{name} {mode} {ext}"));
                 if name == "w14.las" {
                     let b = read(&out);
@@ -310,7 +301,7 @@ fn copc_index_dropped() {
     for mode in MODES {
         for ext in ["las", "laz"] {
             let out = d.join(&format!("o-{mode}.{ext}"));
-            let err = denoise(&inp, &out, mode);
+            let err = in_mode(&inp, &out, mode);
             assert!(err.contains("is COPC") && err.contains("drop"), "{err}");
             let f = pointsieve::io::las::LasInput::open(&out).unwrap();
             let ids: Vec<(String, u16)> = f
@@ -366,7 +357,7 @@ fn pre_point_bytes_kept() {
         for mode in MODES {
             for ext in ["las", "laz"] {
                 let out = d.join(&format!("{name}-{mode}.{ext}"));
-                denoise(&inp, &out, mode);
+                in_mode(&inp, &out, mode);
                 let f = pointsieve::io::las::LasInput::open(&out).unwrap();
                 let b = read(&out);
                 let otp = f.header.offset_to_points as usize;
@@ -378,7 +369,7 @@ fn pre_point_bytes_kept() {
     // LAS 1.0 without its start signature: none is invented.
     let inp = write(&d, "bare10.las", &Crafted::new(0, 1).plane(500).bytes());
     let out = d.join("bare10-out.las");
-    denoise(&inp, &out, "classify");
+    in_mode(&inp, &out, "classify");
     assert_eq!(u32_at(&read(&out), 96), 227);
 }
 
@@ -411,7 +402,7 @@ fn pointwise_laszip_refused() {
     let d = TempDir::new("lr-pointwise");
     let inp = write(&d, "a.las", &Crafted::new(2, 1).plane(300).bytes());
     let laz = d.join("a.laz");
-    denoise(&inp, &laz, "classify");
+    in_mode(&inp, &laz, "classify");
     let mut b = read(&laz);
     put(
         &mut b,

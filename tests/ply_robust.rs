@@ -145,23 +145,11 @@ fn inputs(t: &TempDir) -> Vec<(std::path::PathBuf, PlyFormat)> {
     ]
 }
 
-fn denoise(input: &Path, out: &Path, mode: &str) -> std::process::Output {
-    run(&[
-        "denoise",
-        input.to_str().unwrap(),
-        "-o",
-        out.to_str().unwrap(),
-        "--k",
-        "4",
-        "--passes",
-        "1",
-        // The paper's rule: these tests are about what the writer keeps, on tiny clouds
-        // whose one outlier that rule removes in one pass.
-        "--threshold",
-        "paper",
-        "--mode",
-        mode,
-    ])
+fn denoise_ply(input: &Path, out: &Path, mode: &str) -> std::process::Output {
+    // The paper's rule: these tests are about what the writer keeps, on tiny clouds
+    // whose one outlier that rule removes in one pass.
+    let rule = ["--k", "4", "--passes", "1", "--threshold", "paper"];
+    denoise(&[input], out, &[&rule[..], &["--mode", mode]].concat())
 }
 
 /// Regression: face texcoords, colours, face_type, point_list, the empty edge element
@@ -176,7 +164,7 @@ fn every_element_and_property_is_kept() {
         let hin = header_of(&input);
         for mode in ["classify", "score", "remove"] {
             let out = t.join(&format!("out-{mode}.ply"));
-            let o = denoise(&input, &out, mode);
+            let o = denoise_ply(&input, &out, mode);
             assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
             let hout = header_of(&out);
             let want = other_elements(&hin);
@@ -229,13 +217,13 @@ fn score_output_runs_again_in_every_mode() {
     let t = TempDir::new("ply-rescore");
     for (input, _) in inputs(&t) {
         let s = t.join("s.ply");
-        assert!(denoise(&input, &s, "score").status.success());
+        assert!(denoise_ply(&input, &s, "score").status.success());
         let first = PlyInput::open(&s).unwrap();
         let names: Vec<&str> = first.properties.iter().map(|p| p.name.as_str()).collect();
         assert_eq!(names, ["x", "y", "z", "sieve_shift", "sieve_pass"]);
         for mode in ["remove", "classify", "smooth", "score"] {
             let out = t.join(&format!("r-{mode}.ply"));
-            let o = denoise(&s, &out, mode);
+            let o = denoise_ply(&s, &out, mode);
             assert_eq!(
                 o.status.code(),
                 Some(0),
@@ -534,14 +522,14 @@ fn ply_score_fields_of_another_type_are_refused_before_any_work() {
     )
     .unwrap();
     let out = t.join("o.ply");
-    let o = denoise(&input, &out, "score");
+    let o = denoise_ply(&input, &out, "score");
     let err = String::from_utf8_lossy(&o.stderr);
     assert_eq!(o.status.code(), Some(2), "{err}");
     assert!(err.contains("bad.ply"), "{err}");
     assert!(err.contains("sieve_shift uchar"), "{err}");
     assert!(!out.exists());
     // Other modes zero them, as for any earlier score output.
-    let o = denoise(&input, &out, "remove");
+    let o = denoise_ply(&input, &out, "remove");
     assert_eq!(
         o.status.code(),
         Some(0),

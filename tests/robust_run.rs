@@ -23,16 +23,6 @@ fn plane(path: &Path) {
     write_las(path, &pts, None, None);
 }
 
-fn denoise(args: &[&Path], out: &Path, extra: &[&str]) -> std::process::Output {
-    let mut a: Vec<String> = vec!["denoise".into()];
-    a.extend(args.iter().map(|p| p.to_string_lossy().into_owned()));
-    a.push("-o".into());
-    a.push(out.to_string_lossy().into_owned());
-    a.extend(extra.iter().map(|s| s.to_string()));
-    let refs: Vec<&str> = a.iter().map(|s| s.as_str()).collect();
-    run(&refs)
-}
-
 /// Regression: `--mode score` on a score output appended sieve_shift/sieve_pass a
 /// second time (laspy: "field occurs more than once"); other modes kept the earlier
 /// run's values.

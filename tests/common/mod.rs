@@ -89,7 +89,6 @@ pub fn run(args: &[&str]) -> Output {
     bin().args(args).output().expect("run pointsieve")
 }
 
-/// Runs and asserts success.
 /// `pointsieve synth KIND` of `n` points with `seed` into `t` (`KIND-N-SEED.las`).
 pub fn synth(t: &TempDir, kind: &str, n: usize, seed: u64) -> PathBuf {
     let p = t.join(&format!("{kind}-{n}-{seed}.las"));
@@ -106,6 +105,7 @@ pub fn synth(t: &TempDir, kind: &str, n: usize, seed: u64) -> PathBuf {
     p
 }
 
+/// Runs and asserts success.
 pub fn ok(args: &[&str]) -> Output {
     let o = run(args);
     assert!(
@@ -116,6 +116,27 @@ pub fn ok(args: &[&str]) -> Output {
     o
 }
 
+/// `pointsieve denoise INPUTS -o OUT EXTRA…`; returns the output, whatever its exit.
+pub fn denoise(inputs: &[&Path], out: &Path, extra: &[&str]) -> Output {
+    let mut args = vec!["denoise"];
+    args.extend(inputs.iter().map(|p| s(p)));
+    args.extend(["-o", s(out)]);
+    args.extend(extra);
+    run(&args)
+}
+
+/// [`denoise`], asserting success.
+pub fn denoised(inputs: &[&Path], out: &Path, extra: &[&str]) -> Output {
+    let o = denoise(inputs, out, extra);
+    assert!(
+        o.status.success(),
+        "denoise {inputs:?} -o {out:?} {extra:?} failed: {}",
+        stderr(&o)
+    );
+    o
+}
+
+/// A file of `tests/data`.
 pub fn data(name: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("tests/data")
