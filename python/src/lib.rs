@@ -7,7 +7,7 @@ use numpy::{PyArray1, PyReadonlyArray1, PyReadonlyArray2, PyUntypedArrayMethods}
 use pointsieve::config::{self, Config, MethodName, MethodOptions, Mode, ShiftKind, Smoother};
 use pointsieve::memory::{PointsRun, denoise_points};
 use pointsieve::options;
-use pointsieve::{Cancel, Error, RunContext};
+use pointsieve::{Cancel, Error, Fault, RunContext};
 use pyo3::create_exception;
 use pyo3::exceptions::{PyTypeError, PyValueError};
 use pyo3::prelude::*;
@@ -26,11 +26,32 @@ create_exception!(
     _native,
     PointsieveError,
     PyValueError,
-    "A pointsieve error: bad options or input, or a failed run; the message is the CLI's."
+    "A pointsieve error: bad options or input, or a failed run; the message is the CLI's. \
+     Its `fault` is the kind of fault of a bad input file ('unreadable', 'not_format', \
+     'truncated', 'unsupported', 'malformed'), None for other errors."
 );
 
 fn err(e: Error) -> PyErr {
-    config_err(e.to_string())
+    let fault = e.fault().map(fault_name);
+    let pe = config_err(e.to_string());
+    if let Some(f) = fault {
+        Python::attach(|py| {
+            // A fresh exception object: setting an attribute on it cannot fail.
+            let _ = pe.value(py).setattr("fault", f);
+        });
+    }
+    pe
+}
+
+/// The Python spelling of a kind of fault.
+fn fault_name(f: Fault) -> &'static str {
+    match f {
+        Fault::Unreadable => "unreadable",
+        Fault::NotFormat => "not_format",
+        Fault::Truncated => "truncated",
+        Fault::Unsupported => "unsupported",
+        _ => "malformed",
+    }
 }
 
 fn config_err(msg: String) -> PyErr {
@@ -585,7 +606,10 @@ fn run(py: Python<'_>, argv: Vec<std::ffi::OsString>) -> u8 {
 /// The native part of the `pointsieve` package.
 #[pymodule]
 fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
-    m.add("PointsieveError", m.py().get_type::<PointsieveError>())?;
+    let error = m.py().get_type::<PointsieveError>();
+    // Errors that are not about an input file have no kind of fault.
+    error.setattr("fault", m.py().None())?;
+    m.add("PointsieveError", error)?;
     m.add("DEFAULT_MEMORY", config::DEFAULT_MEMORY)?;
     // The keywords of each function, from the option table (the tests check the
     // functions take exactly these).

@@ -298,6 +298,28 @@ def test_unparsable_values_have_clap_wording(scene, tmp_path, flags, options):
     assert str(e.value).startswith(as_keywords(want)), (str(e.value), want)
 
 
+def test_bad_input_files_say_their_kind_of_fault(scene, tmp_path):
+    """A batch caller can tell a cut-off file (fetch it again) from an unsupported one
+    (convert it) without parsing the message."""
+    whole = Path(scene).read_bytes()
+    cut = tmp_path / "cut.las"
+    cut.write_bytes(whole[: len(whole) // 2])
+    newer = tmp_path / "v15.las"
+    newer.write_bytes(whole[:25] + bytes([5]) + whole[26:])  # LAS 1.5: not yet a version
+    empty = tmp_path / "empty.las"
+    empty.write_bytes(b"")
+    for path, fault in [(cut, "truncated"), (newer, "unsupported"), (empty, "not_format"),
+                        (tmp_path / "missing.las", "unreadable")]:
+        with pytest.raises(ps.PointsieveError) as e:
+            ps.denoise_files([str(path)], str(tmp_path / "out.las"))
+        assert e.value.fault == fault, (path, str(e.value))
+        assert str(path) in str(e.value)
+    # Errors about options have no kind of fault.
+    with pytest.raises(ps.PointsieveError) as e:
+        ps.denoise(np.zeros((10, 3)), k=0)
+    assert e.value.fault is None
+
+
 def test_missing_scratch_folder_is_refused_and_not_created(tmp_path):
     """Regression: scratch="/typo/path" created the whole folder chain and left it."""
     typo = tmp_path / "typo" / "path"
