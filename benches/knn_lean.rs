@@ -46,16 +46,18 @@ fn main() {
         let all = vec![true; n];
         println!("# {path}: {n} points");
         let mut t: BTreeMap<String, Vec<f64>> = BTreeMap::new();
-        let mut rec = |name: String, s: f64| {
-            println!("n {n} {name} {s:.4}s (load {})", loadavg());
-            t.entry(name).or_default().push(s);
+        let mut tc: BTreeMap<String, Vec<f64>> = BTreeMap::new();
+        let mut rec = |name: String, (s, c): (f64, f64)| {
+            println!("n {n} {name} {s:.4}s cpu {c:.4}s (load {})", loadavg());
+            t.entry(name.clone()).or_default().push(s);
+            tc.entry(name).or_default().push(c);
         };
+        // Wall and process CPU seconds: on a shared machine the CPU time is the steadier.
         macro_rules! time {
             ($e:expr) => {{
-                let t0 = Instant::now();
+                let (t0, c0) = (Instant::now(), cpu_seconds());
                 let r = $e;
-                let s = t0.elapsed().as_secs_f64();
-                (r, s)
+                (r, (t0.elapsed().as_secs_f64(), cpu_seconds() - c0))
             }};
         }
         for rep in 0..reps {
@@ -128,20 +130,37 @@ fn main() {
         };
         println!("# medians, n {n} ({reps} reps); ratio = variant / own (> 1: own faster)");
         for (name, v) in &t {
-            let own = if name.starts_with("build/") {
-                med(&t["build/own"])
-            } else {
-                let q = name.split('/').next().unwrap();
-                med(&t[&format!("{q}/own_knn")])
+            let base = |t: &BTreeMap<String, Vec<f64>>| {
+                if name.starts_with("build/") {
+                    med(&t["build/own"])
+                } else {
+                    let q = name.split('/').next().unwrap();
+                    med(&t[&format!("{q}/own_knn")])
+                }
             };
+            let c = &tc[name];
             println!(
-                "median n {n} {name:<32} {:>9.4}s  min {:>9.4}s  ratio {:.2}",
+                "median n {n} {name:<32} {:>9.4}s  min {:>9.4}s  ratio {:.2}  cpu {:>9.4}s  ratio {:.2}",
                 med(v),
                 v.iter().copied().fold(f64::INFINITY, f64::min),
-                med(v) / own
+                med(v) / base(&t),
+                med(c),
+                med(c) / base(&tc)
             );
         }
     }
+}
+
+/// CPU seconds (user and system, every thread) of this process so far.
+fn cpu_seconds() -> f64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: `ts` is a valid, writable timespec; the clock id is a constant the
+    // kernel knows.
+    unsafe { libc::clock_gettime(libc::CLOCK_PROCESS_CPUTIME_ID, &mut ts) };
+    ts.tv_sec as f64 + ts.tv_nsec as f64 * 1e-9
 }
 
 fn loadavg() -> String {
