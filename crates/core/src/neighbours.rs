@@ -91,9 +91,11 @@ fn box_box_dist2(a: &Node, b: &Node) -> f64 {
     gx * gx + gy * gy + gz * gz
 }
 
-/// The search state of one unique position: the nearest other unique positions found
-/// so far, by (squared distance, position), holding `need` points counted with
-/// multiplicity plus every tie at the cut-off.
+/// The search state of one unique position: candidates found so far, unordered, that
+/// hold every other unique position nearer than the cut-off (and some beyond it since
+/// the last [`Query::cut_back`]); once cut back, `need` points counted with multiplicity
+/// plus every tie at the cut-off. Appending and cutting back now and then costs less
+/// than keeping a sorted list: most candidates that pass the cut-off are dropped later.
 struct Query {
     /// (squared distance, unique position, its multiplicity).
     best: Vec<(f64, u32, u32)>,
@@ -101,6 +103,82 @@ struct Query {
     total: usize,
     cut: f64,
     need: usize,
+}
+
+/// Candidates a list may hold beyond `need` before it is cut back (checked after each
+/// leaf scan, so a list holds at most this plus a leaf). A cut-back costs a selection
+/// over the list; more slack means fewer of them but a looser cut-off for the pruning.
+fn slack(need: usize) -> usize {
+    // 2 × need was as fast as or a little faster than 1 × and ½ × at k = 32 on a
+    // generated 200k-point scene (benches/knn_lean; BENCHMARKS §7, branch speed3).
+    (2 * need).max(8)
+}
+
+/// A squared distance's sort key: for the non-negative floats that squared distances
+/// are, the order of the bits is the order of the values (and a cheaper comparison).
+#[inline]
+fn key(e: &(f64, u32, u32)) -> u64 {
+    e.0.to_bits()
+}
+
+impl Query {
+    /// Keeps the candidates with distance at most D, the least distance at which they
+    /// hold `need` points counted with multiplicity (every tie at D stays), and makes D
+    /// the cut-off. Needs `total >= need > 0`. Which candidates stay depends only on
+    /// the set offered, not on its order.
+    fn cut_back(&mut self) {
+        let (need, best) = (self.need, &mut self.best);
+        if self.total == best.len() {
+            // Every multiplicity 1 (the usual case): a selection, then the ties of the
+            // need-th distance from the rest.
+            let (_, &mut (dk, _, _), _) = best.select_nth_unstable_by_key(need - 1, key);
+            let mut w = need;
+            for r in need..best.len() {
+                if best[r].0 == dk {
+                    best.swap(w, r);
+                    w += 1;
+                }
+            }
+            best.truncate(w);
+            self.total = w;
+            self.cut = dk;
+            return;
+        }
+        best.sort_unstable_by_key(key);
+        let (mut j, mut held) = (0, 0);
+        while held < need {
+            held += best[j].2 as usize;
+            j += 1;
+        }
+        let dk = best[j - 1].0;
+        while j < best.len() && best[j].0 == dk {
+            held += best[j].2 as usize;
+            j += 1;
+        }
+        best.truncate(j);
+        self.total = held;
+        self.cut = dk;
+    }
+
+    /// Cuts back if the list holds `need` points and either has no cut-off yet or more
+    /// than [`slack`] candidates beyond `need`.
+    #[inline]
+    fn maybe_cut_back(&mut self) {
+        if self.total >= self.need
+            && (self.cut == f64::INFINITY || self.best.len() >= self.need + slack(self.need))
+        {
+            self.cut_back();
+        }
+    }
+
+    /// The finished list: cut back, then ordered by distance (equal distances in any
+    /// order: only the distances matter to the users of `best`).
+    fn finish(&mut self) {
+        if self.total >= self.need {
+            self.cut_back();
+        }
+        self.best.sort_unstable_by_key(key);
+    }
 }
 
 impl Index {
@@ -194,55 +272,12 @@ impl Index {
         }
         for (j, &dj) in d[..xs.len()].iter().enumerate() {
             if dj <= q.cut && b + j != t {
-                self.offer(q, dj, (b + j) as u32);
+                let m = self.mult(b + j) as u32;
+                q.best.push((dj, (b + j) as u32, m));
+                q.total += m as usize;
             }
         }
-    }
-
-    /// Inserts a candidate with `d <= q.cut`, then drops the farthest group of equal
-    /// distances while the nearer ones still hold `need` points; the cut-off is then
-    /// the farthest distance kept, once the list holds `need` points (ties stay).
-    #[inline]
-    fn offer(&self, q: &mut Query, d: f64, s: u32) {
-        let m = self.mult(s as usize) as u32;
-        if q.total < q.need {
-            // Still filling (the cut-off is infinite): append, and sort once, when the
-            // list first holds `need` points ([`Index::search_leaf`] sorts the lists
-            // that never do). Equal distances may come in any order: only the
-            // distances matter here.
-            q.best.push((d, s, m));
-            q.total += m as usize;
-            if q.total < q.need {
-                return;
-            }
-            q.best.sort_unstable_by(|a, b| a.0.total_cmp(&b.0));
-        } else {
-            // The place after every distance <= d, counted without branches: the exit
-            // of a search loop mispredicted at every offer, most of the search time.
-            let best = &mut q.best;
-            let len = best.len();
-            let at = best.iter().map(|e| (e.0 <= d) as usize).sum::<usize>();
-            best.push((d, s, m));
-            best.copy_within(at..len, at + 1);
-            best[at] = (d, s, m);
-            q.total += m as usize;
-        }
-        loop {
-            let last = q.best[q.best.len() - 1].0;
-            let mut g = q.best.len() - 1;
-            let mut group = q.best[g].2 as usize;
-            while g > 0 && q.best[g - 1].0 == last {
-                g -= 1;
-                group += q.best[g].2 as usize;
-            }
-            if q.total - group >= q.need {
-                q.best.truncate(g);
-                q.total -= group;
-            } else {
-                q.cut = last;
-                return;
-            }
-        }
+        q.maybe_cut_back();
     }
 
     /// Runs the searches of the unique positions of leaf `leaf` together.
@@ -312,10 +347,9 @@ impl Index {
                 stack.push(near);
             }
         }
-        // Lists that never filled were not sorted (tiny chunks).
         for q in qs.iter_mut() {
-            if q.total < q.need {
-                q.best.sort_unstable_by(|a, b| a.0.total_cmp(&b.0));
+            if q.need > 0 {
+                q.finish();
             }
         }
     }
@@ -552,7 +586,7 @@ fn for_each_search<R: Send>(
         .map(|leaves| {
             let mut qs: Vec<Query> = (0..LEAF)
                 .map(|_| Query {
-                    best: Vec::with_capacity(k + 8),
+                    best: Vec::with_capacity(k + slack(k) + LEAF),
                     total: 0,
                     cut: f64::INFINITY,
                     need: 0,
