@@ -109,7 +109,8 @@ pub struct WriteArgs {
     /// The shared folder of the run.
     pub shared: PathBuf,
     /// Write only this input's output (0-based; refused when the run writes a report, a
-    /// plot or a map, which `write` without it writes with every output).
+    /// plot, a map, truth scores or a .vpc over the outputs, which `write` without it
+    /// writes with every output).
     #[arg(long)]
     pub input: Option<usize>,
 }

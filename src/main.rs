@@ -372,8 +372,19 @@ fn write(
     let (plan, cfg) = load_plan(&a.shared)?;
     let cx = silent(cancel, temps);
     let done = pointsieve::shard::write(&cfg, &a.shared, &plan, a.input, &cx)?;
-    for (p, n) in done {
+    for (p, n) in &done.outputs {
         eprintln!("wrote {n} points to {}", p.display());
+    }
+    // The truth line (or the warning of nothing labelled) as `denoise` prints it.
+    if let Some(t) = &done.truth {
+        match t.nothing_labelled(&cfg.truth_classes) {
+            Some(w) => eprintln!("pointsieve: warning: {w}"),
+            None if !cfg.quiet => eprintln!(
+                "truth: {} labelled; precision {:.3}, recall {:.3}, F1 {:.3}",
+                t.labelled, t.overall.precision, t.overall.recall, t.overall.f1
+            ),
+            None => {}
+        }
     }
     Ok(())
 }

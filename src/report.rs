@@ -70,23 +70,59 @@ pub struct Truth {
 impl Truth {
     /// Scores a state array (pass number per removed point) against labels.
     pub fn score(truth: &[u8], state: &[PointState], passes: usize) -> Truth {
-        let labelled = truth.iter().filter(|&&t| t != 0).count() as u64;
-        let mut after_pass = Vec::new();
-        for p in 1..=passes.max(1) {
-            let (mut tp, mut fp) = (0, 0);
-            for (t, s) in truth.iter().zip(state) {
-                if s.removed_pass().is_some_and(|r| r as usize <= p) {
-                    if *t != 0 {
-                        tp += 1;
-                    } else {
-                        fp += 1;
-                    }
-                }
-            }
-            after_pass.push(Score::from_counts(tp, fp, labelled - tp));
+        let mut c = TruthCounts::new(passes);
+        for (t, s) in truth.iter().zip(state) {
+            c.add(*t != 0, *s);
         }
+        c.truth()
+    }
+}
+
+/// The counts truth scores are made of, gathered one point at a time (a sharded run's
+/// `write` streams the labels from the inputs instead of holding them).
+#[derive(Debug, Clone)]
+pub struct TruthCounts {
+    labelled: u64,
+    /// Labelled and unlabelled points removed in pass p + 1.
+    removed: Vec<(u64, u64)>,
+}
+
+impl TruthCounts {
+    /// No point yet, for a run of `passes` passes.
+    pub fn new(passes: usize) -> TruthCounts {
+        TruthCounts {
+            labelled: 0,
+            removed: vec![(0, 0); passes.max(1)],
+        }
+    }
+
+    /// Adds a point: whether it is labelled noise, and its final state.
+    pub fn add(&mut self, labelled: bool, s: PointState) {
+        self.labelled += labelled as u64;
+        let pass = s.removed_pass().map_or(0, |r| r as usize);
+        if let Some(c) = pass.checked_sub(1).and_then(|p| self.removed.get_mut(p)) {
+            if labelled {
+                c.0 += 1;
+            } else {
+                c.1 += 1;
+            }
+        }
+    }
+
+    /// The scores: overall and cumulative after each pass.
+    pub fn truth(&self) -> Truth {
+        let (mut tp, mut fp) = (0, 0);
+        let after_pass: Vec<Score> = self
+            .removed
+            .iter()
+            .map(|&(t, f)| {
+                tp += t;
+                fp += f;
+                Score::from_counts(tp, fp, self.labelled - tp)
+            })
+            .collect();
         Truth {
-            labelled,
+            labelled: self.labelled,
             overall: after_pass.last().cloned().unwrap_or_default(),
             after_pass,
         }

@@ -436,7 +436,7 @@ fn run_with_scratch(
         .iter()
         .filter(|s| s.removed_pass().is_some())
         .count() as u64;
-    stage_vpcs(plan, &report, &mut staged, cx)?;
+    stage_vpcs(plan, &report.outputs, &mut staged, cx)?;
     record_costs(&mut report, &scratch, spool, t0);
     stage_report(plan, &report, map, &mut staged, cx)?;
     commit(staged, plan.to_stdout, cx)?;
@@ -541,16 +541,17 @@ fn write_all(
     Ok(w.staged)
 }
 
-/// Stages a `.vpc` over the outputs of each `.vpc` input (with `-o DIR`).
-fn stage_vpcs(
+/// Stages a `.vpc` over the outputs of each `.vpc` input (with `-o DIR`), from every
+/// output and its points written (a sharded run's `write` calls it too).
+pub(crate) fn stage_vpcs(
     plan: &OutputPlan,
-    report: &RunReport,
+    outputs: &[(PathBuf, u64)],
     staged: &mut Vec<Staged>,
     cx: &RunContext,
 ) -> Result<()> {
     for v in &plan.vpcs {
         if let Some(path) = &v.output {
-            let outs = &report.outputs[v.first..v.first + v.vpc.tiles.len()];
+            let outs = &outputs[v.first..v.first + v.vpc.tiles.len()];
             let json = v.vpc.over_outputs(outs)?;
             let mut text = serde_json::to_string_pretty(&json).expect("vpc serialises");
             text.push('\n');

@@ -25,9 +25,10 @@
 //! id (the loaded points keep their id order), and the reductions are the engine's
 //! fixed-point sums, so every value equals the one-machine value bit for bit.
 //!
-//! Supported: `--method sor` and `--method shift` with either rule (radius is refused by
-//! `plan`), `--report`, `--plot` and `--map` (`report`: each result carries its pass's
-//! statistics and its own points' histogram, summed by `merge --key end`). For the shift method a core point's score is accepted only if no point
+//! Supported: every method (radius: the plan's halo is the radius, and the counts are
+//! certified against it), `--report`, `--plot`, `--map`, `--truth-class` and a `.vpc`
+//! with `-o DIR` (`write`; `report`: each result carries its pass's statistics and its
+//! own points' histogram, summed by `merge --key end`); `--mode smooth` is refused. For the shift method a core point's score is accepted only if no point
 //! within steps + 1 hops along the k-NN lists has an uncertified list (its smoothing
 //! steps and its normal read those points). A detector with phases (the adaptive rule)
 //! is brought to its phase by replaying the merged ends of the passes before
@@ -60,10 +61,12 @@ mod halo;
 mod plan;
 mod report;
 mod wait;
+mod write;
 
 pub use plan::{PlanSummary, ShardSize, default_shard_points, plan};
 pub use report::PassStats;
 pub use wait::Follow;
+pub use write::{WriteSummary, write};
 
 /// Version of the files in the shared folder.
 const FORMAT: u32 = 4;
@@ -231,23 +234,11 @@ fn identity(path: &Path) -> Result<PlanInput> {
 /// The configuration of a sharded run: what `plan` refuses beyond `denoise`'s checks.
 fn check_supported(cfg: &Config, op: &OutputPlan) -> Result<()> {
     let no = |what: &str| Err(Error::Config(format!("sharded runs: {what}")));
-    match &cfg.params.method {
-        Method::Sor(_) | Method::Shift(_) => {}
-        Method::Radius(_) => {
-            return no("--method radius is not supported (use shift or sor)");
-        }
-    }
     if cfg.output.mode == Mode::Smooth {
         return no("--mode smooth is not supported");
     }
-    if !cfg.truth_classes.is_empty() {
-        return no("--truth-class is not supported");
-    }
     if op.to_stdout || op.inputs.iter().any(|i| i.is_stdin()) {
         return no("standard input and -o - are not supported (every worker reads the files)");
-    }
-    if op.vpcs.iter().any(|v| v.output.is_some()) {
-        return no("a .vpc written over the outputs is not supported (give the tiles)");
     }
     Ok(())
 }
@@ -1280,139 +1271,6 @@ fn parse_result(path: &Path, b: &[u8]) -> Result<ParsedResult> {
         })
         .collect();
     Ok(((b[0], b[1] != 0, u(2), u(10)), recs, stats))
-}
-
-/// The last pass of a finished run.
-fn last_pass(shared: &Path, plan: &ShardPlan) -> Result<usize> {
-    let mut p = 1;
-    loop {
-        match read_end(shared, plan, p)? {
-            Some(e) if e.next => p += 1,
-            Some(_) => return Ok(p),
-            None => {
-                return Err(Error::Config(format!(
-                    "the run has not finished: pass {p} has not ended (merge --pass {p} --key end)"
-                )));
-            }
-        }
-    }
-}
-
-/// What `write` wrote: each output and its points.
-pub type WriteSummary = Vec<(PathBuf, u64)>;
-
-/// `pointsieve write SHARED [--input j]`: writes the outputs (all of them, or input j's)
-/// from the final states through the same output code as `denoise`, staged and then
-/// committed together; without `--input`, also the report and the plot when the run
-/// asks for them (they name every output, so `--input` is refused then).
-pub fn write(
-    cfg: &Config,
-    shared: &Path,
-    plan: &ShardPlan,
-    input: Option<usize>,
-    cx: &RunContext,
-) -> Result<WriteSummary> {
-    let op = OutputPlan::make(cfg)?;
-    if op.outputs.len() != plan.outputs.len() {
-        return Err(Error::Internal("the outputs differ from the plan's".into()));
-    }
-    if let Some(j) = input {
-        if j >= plan.inputs.len() {
-            return Err(Error::Config(format!(
-                "--input {j}: the plan has inputs 0 to {}",
-                plan.inputs.len() - 1
-            )));
-        }
-        if reports(cfg) {
-            return Err(Error::Config(format!(
-                "--input {j}: the run writes a report, a plot or a map, which cover every output: run write without --input"
-            )));
-        }
-    }
-    let last = last_pass(shared, plan)?;
-    let map = map_states(shared, plan, last)?;
-    let state: Vec<PointState> = map[HEADER..map.len() - TRAILER]
-        .iter()
-        .map(|&b| PointState::from_byte(b))
-        .collect();
-    let score = if cfg.output.mode == Mode::Score {
-        last_scores(shared, plan, last)?
-    } else {
-        Vec::new()
-    };
-    let inputs: Vec<Source> = plan
-        .inputs
-        .iter()
-        .map(|i| Source::open(&i.path))
-        .collect::<Result<_>>()?;
-    let d = Decisions {
-        state: &state,
-        score: &score,
-        smoothed: None,
-        origin: plan.origin(),
-    };
-    let w = pipeline::write_outputs(&cfg.output, &inputs, &plan.outputs, input, &d, cx)?;
-    let (done, mut staged) = (w.outputs, w.staged);
-    if reports(cfg) {
-        let ends = ends_before(shared, plan, last + 1)?;
-        let written = report::Written {
-            outputs: &done,
-            notes: &w.notes,
-        };
-        let r = report::run_report(cfg, plan, &inputs, &ends, &state, written)?;
-        stage_report(cfg, &r, &mut staged, cx)?;
-        if let Some(path) = &cfg.map {
-            let bytes = report::map_bytes(cfg, plan, &inputs, &state, &r, path, cx)?;
-            staged.push(crate::run::stage_bytes(path, &bytes, &cx.temps)?);
-        }
-    }
-    cx.cancel.check()?;
-    pointsieve_io::staged::commit_all(staged)?;
-    Ok(done)
-}
-
-/// True if the run writes a report, a plot or a map: `write` then runs once, without
-/// `--input` (they cover every output).
-fn reports(cfg: &Config) -> bool {
-    cfg.report.is_some() || cfg.plot.is_some() || cfg.map.is_some()
-}
-
-/// The last score computed for each point, pass after pass (as the engine's score
-/// array keeps it).
-fn last_scores(shared: &Path, plan: &ShardPlan, last: usize) -> Result<Vec<f64>> {
-    let mut s = vec![0.0f64; plan.points as usize];
-    for p in 1..=last {
-        for i in 0..plan.shards.len() {
-            let path = pass_dir(shared, p).join(format!("shard-{i}.bin"));
-            let b = read_bin(&path, plan, p, i)?
-                .ok_or_else(|| Error::bad(&path, "missing shard result"))?;
-            let ((_, scored, _, _), recs, _) = parse_result(&path, &b)?;
-            if scored {
-                for (g, _, v) in recs {
-                    s[g as usize] = v;
-                }
-            }
-        }
-    }
-    Ok(s)
-}
-
-/// Stages the report and the plot of a finished run, as `denoise` writes them.
-fn stage_report(
-    cfg: &Config,
-    r: &crate::report::RunReport,
-    staged: &mut Vec<pointsieve_io::Staged>,
-    cx: &RunContext,
-) -> Result<()> {
-    if let Some(path) = &cfg.report {
-        let json = serde_json::to_string_pretty(r).expect("report serialises");
-        staged.push(crate::run::stage_bytes(path, json.as_bytes(), &cx.temps)?);
-    }
-    if let Some(path) = &cfg.plot {
-        let svg = crate::report::plot_svg(path, r)?;
-        staged.push(crate::run::stage_bytes(path, svg.as_bytes(), &cx.temps)?);
-    }
-    Ok(())
 }
 
 /// Why a shard step stopped before the end of its pass: the global value of reduction

@@ -495,20 +495,20 @@ fn sharded_runs_refuse_stale_foreign_and_changed_files() {
     ]);
     assert_eq!(code(&o), Some(2), "{}", err(&o));
     assert!(std::fs::read_dir(&shared).unwrap().next().is_none());
-    // Not sharded: the radius method.
+    // Not sharded: the smoothed coordinates.
     let o = run(&[
         "plan",
         s(&scene),
         "-o",
         s(&out),
-        "--method",
-        "radius",
+        "--mode",
+        "smooth",
         "--shared",
         s(&shared),
     ]);
     assert_eq!(code(&o), Some(2));
     assert!(
-        err(&o).contains("--method radius is not supported"),
+        err(&o).contains("--mode smooth is not supported"),
         "{}",
         err(&o)
     );
@@ -793,6 +793,139 @@ fn plan_refuses_files_without_their_plan() {
 }
 
 /// Plans `args` into `shared` cut into `n` shards (`plan --shards`).
+/// `--method radius` sharded (refused before): two passes in shards of about 2,000
+/// points, replayed and following, give the bytes of `denoise`; the plan's halo (the
+/// radius) certifies every count at once, so no step reloads wider.
+#[test]
+fn radius_sharded_equals_denoise() {
+    let t = TempDir::new("shard-radius");
+    let scene = synth(&t, "scene", 30_000, 4);
+    let m = ["--method", "radius", "--passes", "2", "--mode", "classify"];
+    let want = t.join("want.las");
+    ok(&[&["denoise", s(&scene), "-o", s(&want), "-q"], &m[..]].concat());
+    let got = t.join("got.las");
+    let shared = t.join("shared");
+    plan(
+        &[&[s(&scene), "-o", s(&got)], &m[..]].concat(),
+        &shared,
+        2000,
+    );
+    let d = drive(&shared, None);
+    assert!(d.shards >= 10 && d.with_halo >= d.shards, "{d:?}");
+    assert_eq!(d.widened, 0, "the radius is the halo: {d:?}");
+    assert_eq!(d.passes, 2, "{d:?}");
+    assert!(
+        std::fs::read(&got).unwrap() == std::fs::read(&want).unwrap(),
+        "radius: sharded output differs from denoise ({d:?})"
+    );
+    let (got2, shared2) = (t.join("got2.las"), t.join("shared2"));
+    plan_into(
+        &[&[s(&scene), "-o", s(&got2)], &m[..]].concat(),
+        &shared2,
+        3,
+    );
+    for o in follow_all(&shared2, &[0, 1, 2]) {
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        assert_eq!(field(&o, "attempts"), 2.0, "one attempt a pass");
+    }
+    ok(&["write", s(&shared2)]);
+    assert!(std::fs::read(&got2).unwrap() == std::fs::read(&want).unwrap());
+}
+
+/// The truth line a run prints on standard error.
+fn truth_line(o: &Output) -> String {
+    let err = String::from_utf8_lossy(&o.stderr);
+    let line = err.lines().find(|l| l.starts_with("truth: "));
+    line.unwrap_or_else(|| panic!("no truth line in {err}"))
+        .to_string()
+}
+
+/// `--truth-class` sharded (refused before): the report's truth scores (overall and
+/// after each pass) and the printed truth line equal `denoise`'s; as they cover every
+/// output, `write --input` is refused for such a run.
+#[test]
+fn truth_class_sharded_equals_denoise() {
+    let t = TempDir::new("shard-truth");
+    let scene = synth(&t, "scene", 30_000, 6);
+    let m = ["--method", "sor", "--passes", "2", "--truth-class", "7"];
+    let (want, got) = (t.join("want"), t.join("got"));
+    let mut reports = Vec::new();
+    let mut lines = Vec::new();
+    for dir in [&want, &got] {
+        std::fs::create_dir_all(dir).unwrap();
+        let (out, rep) = (dir.join("out.las"), dir.join("report.json"));
+        let args = [&[s(&scene), "-o", s(&out), "--report", s(&rep)], &m[..]].concat();
+        if dir == &want {
+            lines.push(truth_line(&ok(&[&["denoise"], args.as_slice()].concat())));
+        } else {
+            // Planned without -q: `write` prints the truth line as denoise does.
+            let shared = t.join("shared");
+            std::fs::create_dir_all(&shared).unwrap();
+            let pl = [&["plan"], args.as_slice(), &["--shared", s(&shared)]].concat();
+            ok(&[pl.as_slice(), &["--shard-points", "2000"]].concat());
+            drive(&shared, None);
+            // Once more for the line (drive's output is not kept): the same bytes.
+            lines.push(truth_line(&ok(&["write", s(&shared)])));
+        }
+        reports.push(report_without_costs(&rep));
+    }
+    assert_eq!(lines[0], lines[1]);
+    assert!(!lines[0].starts_with("truth: 0 labelled"), "{}", lines[0]);
+    assert!(reports[0]["truth"]["after_pass"].as_array().unwrap().len() == 2);
+    assert_eq!(reports[0], reports[1], "sharded report differs");
+    // Without a report, the truth scores still cover every output.
+    let shared = t.join("shared-noreport");
+    plan(
+        &[&[s(&scene), "-o", s(&t.join("o3.las"))], &m[..]].concat(),
+        &shared,
+        4000,
+    );
+    let o = run(&["write", s(&shared), "--input", "0"]);
+    assert_eq!(
+        o.status.code(),
+        Some(2),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+}
+
+/// A `.vpc` input with `-o DIR` sharded (refused before): every tile's output and the
+/// `.vpc` written over the outputs have the bytes of `denoise`'s.
+#[test]
+fn vpc_into_a_folder_sharded_equals_denoise() {
+    let t = TempDir::new("shard-vpc");
+    let scene = synth(&t, "scene", 30_000, 5);
+    let tiles = four_tiles(&t, &scene);
+    let hrefs: Vec<String> = (0..4).map(|i| format!("./tile{i}.las")).collect();
+    let counts: Vec<u64> = tiles.iter().map(|p| records(p).1.len() as u64).collect();
+    let vpc = t.join("tiles/all.vpc");
+    write_vpc(&vpc, &hrefs, &counts);
+    let m = ["--method", "sor", "--mode", "classify"];
+    let (want, got) = (t.join("want"), t.join("got"));
+    std::fs::create_dir_all(&want).unwrap();
+    std::fs::create_dir_all(&got).unwrap();
+    ok(&[&["denoise", s(&vpc), "-o", s(&want), "-q"], &m[..]].concat());
+    let shared = t.join("shared");
+    plan(&[&[s(&vpc), "-o", s(&got)], &m[..]].concat(), &shared, 2000);
+    let d = drive(&shared, None);
+    assert!(d.shards >= 10, "{d:?}");
+    let names = [
+        "all.vpc",
+        "tile0.las",
+        "tile1.las",
+        "tile2.las",
+        "tile3.las",
+    ];
+    for name in names {
+        assert!(
+            std::fs::read(got.join(name)).unwrap() == std::fs::read(want.join(name)).unwrap(),
+            "{name} differs ({d:?})"
+        );
+    }
+    let o = run(&["write", s(&shared), "--input", "1"]);
+    assert_eq!(o.status.code(), Some(2), "the .vpc covers every output");
+}
+
 fn plan_into(args: &[&str], shared: &Path, n: usize) -> Output {
     std::fs::create_dir_all(shared).unwrap();
     let n = n.to_string();

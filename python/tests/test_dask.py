@@ -1,6 +1,7 @@
 """pointsieve-dask on a LocalCluster of 3 workers: the output bytes equal `pointsieve
 denoise` (SOR, the shift method at its adaptive default and with the paper's rule; one
-input and four tiles; shards much smaller than the cloud; radius is refused), also
+input and four tiles; shards much smaller than the cloud; radius, --truth-class and a
+.vpc with -o DIR; --mode smooth is refused), also
 when a worker process is killed in the middle of a pass; stale/foreign files, an input
 missing on the workers and a rerun over the same shared folder give a clear error or
 the same bytes.
@@ -162,11 +163,48 @@ def test_report_and_plot_equal_denoise(tmp_path, tiles, method, size):
         assert (tmp_path / "got" / t.name).read_bytes() == (tmp_path / "want" / t.name).read_bytes()
 
 
-def test_radius_is_refused_clearly(tmp_path, scene):
-    r = dask("denoise", scene, "-o", tmp_path / "o.las", "--method", "radius")
+def test_smooth_is_refused_clearly(tmp_path, scene):
+    r = dask("denoise", scene, "-o", tmp_path / "o.las", "--mode", "smooth")
     assert r.returncode == 2
-    assert "--method radius is not supported" in r.stderr
+    assert "--mode smooth is not supported" in r.stderr
     assert not (tmp_path / "o.las").exists()
+
+
+def _vpc(tiles, path):
+    """A .vpc over the tiles (the fields pointsieve reads: hrefs and counts)."""
+    import json
+
+    import laspy
+
+    feats = [{"type": "Feature", "stac_version": "1.0.0", "id": t.stem,
+              "properties": {"pc:count": laspy.read(t).header.point_count},
+              "assets": {"data": {"href": f"./{t.name}", "roles": ["data"]}}}
+             for t in tiles]
+    path.write_text(json.dumps({"type": "FeatureCollection", "features": feats}))
+    return path
+
+
+@pytest.mark.parametrize("size", [["--shard-points", 1500], []], ids=["rounds", "following"])
+def test_radius_truth_and_vpc_equal_denoise(tmp_path, tiles, size):
+    """Refused once: radius, --truth-class and a .vpc with -o DIR through the driver give
+    denoise's tiles, .vpc over the outputs and report (truth scores) but for its costs."""
+    vpc = _vpc(tiles, tiles[0].parent / "all.vpc")
+    runs = {}
+    for who in ["want", "got"]:
+        d = tmp_path / who
+        d.mkdir()
+        args = [vpc, "-o", d, "--method", "radius", "--passes", "2", "--truth-class", "7",
+                "--report", tmp_path / f"{who}.json"]
+        if who == "want":
+            ps("denoise", *args, "-q")
+        else:
+            r = dask(*size, "denoise", *args)
+            assert r.returncode == 0, r.stderr
+        runs[who] = _report_without_costs(tmp_path / f"{who}.json")
+    assert runs["got"] == runs["want"]
+    assert runs["want"]["truth"]["labelled"] > 0
+    for name in ["all.vpc", *[t.name for t in tiles]]:
+        assert (tmp_path / "got" / name).read_bytes() == (tmp_path / "want" / name).read_bytes(), name
 
 
 @pytest.mark.parametrize("size", [["--shard-points", 1500], []], ids=["rounds", "following"])

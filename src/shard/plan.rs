@@ -113,7 +113,7 @@ pub fn plan(
         shards_asked: asked,
         shards: cut.shards,
         passes: max_passes(cfg)?,
-        reports: reports(cfg),
+        reports: super::write::reports(cfg, &op),
     };
     commit_plan(shared, &plan, &sc.state, &cx.temps)?;
     Ok(PlanSummary {
@@ -242,6 +242,18 @@ pub(super) fn cut_cloud(
         Method::Shift(p) => (p.steps() + 2) as f64,
         _ => 1.0,
     };
+    // A radius count reads exactly the points within r: that is the whole halo (a
+    // little more, as the certificate is strict), whatever the shard's density.
+    if let Method::Radius(p) = &cfg.params.method {
+        return Ok(Cut {
+            diagonal,
+            quantum,
+            grid,
+            target,
+            shards,
+            halo: p.radius * 1.01 + 1e-9 * diagonal,
+        });
+    }
     let halo = first_halo(&grid, &counts) * reach;
     if asked > 0 {
         // Few large shards of fine cells: a halo each that their points' k nearest

@@ -220,3 +220,20 @@ pub fn map_bytes(
         .ok_or_else(|| Error::Internal("--map format was not planned".into()))?;
     crate::map::render(&raster, &summary, format, path, &scratch)
 }
+
+/// The truth scores of a finished run of `passes` passes (`--truth-class`), as
+/// `denoise` makes them: every record's class streamed from the inputs once more
+/// against its final state (no label array is held).
+pub fn truth(
+    cfg: &Config,
+    inputs: &[Source],
+    state: &[PointState],
+    passes: usize,
+    cx: &crate::run::RunContext,
+) -> Result<crate::report::Truth> {
+    let mut c = crate::report::TruthCounts::new(passes);
+    crate::pipeline::scan(inputs, crate::pipeline::Ignore::of(cfg), cx, |r| {
+        c.add(cfg.truth_classes.contains(&r.class), state[r.id]);
+    })?;
+    Ok(c.truth())
+}

@@ -171,3 +171,41 @@ pub fn run_script<S: AsRef<std::ffi::OsStr>>(python: &str, script: &str, args: &
     );
     o.stdout
 }
+
+/// A `.vpc` as `pdal_wrench build_vpc` writes it: one STAC item per tile.
+pub fn vpc_json(hrefs: &[String], counts: &[u64]) -> serde_json::Value {
+    let features: Vec<serde_json::Value> = hrefs
+        .iter()
+        .zip(counts)
+        .enumerate()
+        .map(|(i, (h, c))| {
+            serde_json::json!({
+                "type": "Feature",
+                "stac_version": "1.0.0",
+                "stac_extensions": [
+                    "https://stac-extensions.github.io/pointcloud/v1.0.0/schema.json",
+                    "https://stac-extensions.github.io/projection/v1.1.0/schema.json"
+                ],
+                "id": format!("tile{i}"),
+                "geometry": {"type": "Polygon", "coordinates": [[[0,0],[1,0],[1,1],[0,1],[0,0]]]},
+                "bbox": [0, 0, 0, 1, 1, 1],
+                "properties": {
+                    "datetime": "2023-01-01T00:00:00Z",
+                    "pc:count": c, "pc:type": "lidar", "pc:encoding": "?", "pc:schemas": [],
+                    "proj:wkt2": "", "proj:bbox": [0, 0, 0, 1, 1, 1]
+                },
+                "links": [],
+                "assets": {"data": {"href": h, "roles": ["data"], "file:size": 1234}}
+            })
+        })
+        .collect();
+    serde_json::json!({"type": "FeatureCollection", "features": features})
+}
+
+pub fn write_vpc(path: &Path, hrefs: &[String], counts: &[u64]) {
+    std::fs::write(
+        path,
+        serde_json::to_string_pretty(&vpc_json(hrefs, counts)).unwrap(),
+    )
+    .unwrap();
+}

@@ -78,6 +78,8 @@ pub fn radius_scores(chunk: &Points, index: &Index, r: f64) -> Scores {
         if chunk.core[i] {
             s.value[i] = index.count_within(i, r, &mut tmp) as f64;
             s.valid[i] = chunk.region.is_everything() || chunk.region.clearance(chunk.pos(i)) > r;
+            // The count reads every point within r: a sharded run certifies it by r.
+            s.reach[i] = r;
         }
     }
     s

@@ -501,6 +501,15 @@ impl<'a> PassCx<'a> {
         self.reducer.reduce(self.pass, key, partial)
     }
 
+    /// In a shard, fails with [`ShardStop::Uncertified`] if an owned point's value of
+    /// this pass's sweeps reads points beyond the complete box (its reach not strictly
+    /// inside it); nothing outside a shard. For a detector that judges without a
+    /// reduction after its sweep (radius): the other detectors certify in
+    /// [`PassCx::reduce`].
+    pub fn certify(&self) -> Result<()> {
+        self.certify_reach()
+    }
+
     fn certify_reach(&self) -> Result<()> {
         if let (Some(sh), Some(reach)) = (self.shard, self.reach.as_deref()) {
             let axes = self.store.axes();

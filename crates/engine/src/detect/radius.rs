@@ -53,6 +53,9 @@ impl Detector for Radius {
                 s.value[i]
             },
         )?;
+        // No reduction follows the sweep: a shard certifies its owned counts here,
+        // before its result is written (a no-op in a one-machine run).
+        cx.certify()?;
         Ok(Rule::Below(self.p.min_neighbours as f64))
     }
 }
