@@ -327,12 +327,14 @@ fn shard(
         pointsieve::shard::step(&cfg, &a.shared, &plan, a.shard, a.pass, follow, &cx)
     })?;
     println!(
-        "{{\"shard\": {}, \"pass\": {}, \"passes\": {}, \"core\": {}, \"loaded\": {}, \"read\": {}, \"attempts\": {}, \"halo\": {}, \"removed\": {}, \"reductions\": {}, \"waited\": {:.3}, \"merged\": {:.3}, \"merges\": {}, \"seconds\": {:.3}}}",
+        "{{\"shard\": {}, \"pass\": {}, \"passes\": {}, \"core\": {}, \"loaded\": {}, \"held\": {}, \"balls\": {}, \"read\": {}, \"attempts\": {}, \"halo\": {}, \"removed\": {}, \"reductions\": {}, \"waited\": {:.3}, \"merged\": {:.3}, \"merges\": {}, \"seconds\": {:.3}}}",
         a.shard,
         a.pass,
         s.passes,
         s.core,
         s.loaded,
+        s.held,
+        s.balls,
         s.read,
         s.attempts,
         s.halo,

@@ -57,6 +57,7 @@ use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
+mod balls;
 mod halo;
 mod plan;
 mod report;
@@ -714,7 +715,13 @@ fn check_pass_runs(shared: &Path, plan: &ShardPlan, pass: usize) -> Result<()> {
 pub struct StepSummary {
     /// Core points of the shard (alive at the start of the pass; summed over the passes).
     pub core: u64,
-    /// Points loaded in the last attempt of each pass (core and halo), summed.
+    /// Points held in the last attempt of each pass (the plan's box), summed.
+    pub held: u64,
+    /// Balls (core points whose k nearest reach beyond the near box, SOR) in the last
+    /// attempt of each pass, summed.
+    pub balls: u64,
+    /// Points the engine computed in the last attempt of each pass (core and halo:
+    /// the whole held box, or for SOR the near box and the balls), summed.
     pub loaded: u64,
     /// Records read from the inputs (those that reach the loaded box), every load.
     pub read: u64,
@@ -738,6 +745,10 @@ pub struct StepSummary {
     /// Seconds.
     pub seconds: f64,
 }
+
+/// Held points per core point above which a SOR step hands the engine its near box
+/// and balls rather than the held box (see `balls`).
+const BALL_RATIO: usize = 8;
 
 /// One record of a shard's result: global id, state after the pass, score.
 const RECORD: usize = 17;
@@ -823,6 +834,9 @@ struct Loaded {
     pos: Vec<[f64; 3]>,
     gid: Vec<u64>,
     core: Vec<bool>,
+    /// The balls of the core points that reached beyond the near box (SOR; kept from
+    /// pass to pass while their centre lives).
+    balls: balls::Balls,
 }
 
 impl Loaded {
@@ -839,6 +853,8 @@ impl Loaded {
         self.pos.truncate(w);
         self.gid.truncate(w);
         self.core.truncate(w);
+        self.balls
+            .retain(|&g, _| PointState::from_byte(before[g as usize]).is_alive());
     }
 }
 
@@ -861,6 +877,7 @@ impl ShardStep<'_> {
             pos: Vec::new(),
             gid: Vec::new(),
             core: Vec::new(),
+            balls: balls::Balls::new(),
         };
         let (mut base, mut read) = (0u64, 0u64);
         for (inp, planned) in self.inputs.iter().zip(&self.plan.inputs) {
@@ -923,32 +940,90 @@ impl ShardStep<'_> {
             halo = halo.max(l.halo);
         }
         let diagonal = f64::from_bits(plan.diagonal_bits);
+        let near = self.near_halo();
         loop {
             sum.attempts += 1;
             match loaded.as_mut() {
                 Some(l) if l.halo == halo => l.retain_alive(before),
                 _ => {
-                    let (l, read) = self.load(halo, before, cx)?;
+                    let kept = loaded.take().map(|l| l.balls).unwrap_or_default();
+                    let (mut l, read) = self.load(halo, before, cx)?;
+                    l.balls = kept;
+                    l.balls
+                        .retain(|&g, _| PointState::from_byte(before[g as usize]).is_alive());
                     sum.read += read;
                     *loaded = Some(l);
                 }
             }
-            let l = loaded.as_ref().expect("loaded above");
-            let complete = self.region(halo);
-            let r = attempt(self, l, complete, &ends, &scratch_dir, waits, cx);
+            let l = loaded.as_mut().expect("loaded above");
+            // Balls pay only when the held box is much larger than the core: the first
+            // attempt finds them, so a pass is computed twice (measured on the 2M scene,
+            // BENCHMARKS.md §6: 200 shards of a 17.5 times larger box, -11 % CPU; 20
+            // shards of 4.5 times, +32 %).
+            let cores = l.core.iter().filter(|&&c| c).count();
+            let near = near
+                .filter(|_| l.pos.len() > BALL_RATIO * cores)
+                .map(|h| h.min(halo));
+            let complete = self.region(near.unwrap_or(halo));
+            let sub = near.map(|_| balls::select(l, &complete, &l.balls));
+            let view = match &sub {
+                Some(s) => View {
+                    pos: &s.pos,
+                    gid: &s.gid,
+                    core: &s.core,
+                    ball: &s.ball,
+                },
+                None => View {
+                    pos: &l.pos,
+                    gid: &l.gid,
+                    core: &l.core,
+                    ball: &[],
+                },
+            };
+            let r = attempt(self, &view, complete, &ends, &scratch_dir, waits, cx);
             match r {
                 Ok(a) => {
-                    sum.loaded += l.pos.len() as u64;
-                    sum.core += l.core.iter().filter(|&&c| c).count() as u64;
+                    sum.held += l.pos.len() as u64;
+                    sum.loaded += view.pos.len() as u64;
+                    sum.core += view.core.iter().filter(|&&c| c).count() as u64;
                     sum.halo = halo;
+                    sum.balls += l.balls.len() as u64;
                     sum.reductions += a.answered;
                     sum.removed += self.write_result(&a, &cx.temps)?;
                     return Ok(());
                 }
-                Err(Error::Shard(ShardStop::Uncertified { .. })) if complete.is_everything() => {
+                Err(Error::Shard(ShardStop::Uncertified { .. }))
+                    if complete.is_everything() && view.pos.len() == l.pos.len() =>
+                {
                     return Err(Error::Internal(
                         "a shard holding the whole cloud could not certify its points".into(),
                     ));
+                }
+                Err(Error::Shard(ShardStop::Uncertified { reach, .. }))
+                    if near.is_some() && !reach.is_empty() =>
+                {
+                    // A ball for each: every point within its k-th distance (an upper
+                    // bound of the true one; a little more, as the certificate is
+                    // strict), from the held points; a ball leaving the held box widens it.
+                    let far = self.region(halo);
+                    let mut want = halo;
+                    for (i, r) in reach {
+                        let (p, g) = (view.pos[i as usize], view.gid[i as usize]);
+                        let r = r * 1.001 + 1e-9 * diagonal;
+                        let lack = r - far.clearance(p);
+                        if !lack.is_finite() {
+                            want = f64::INFINITY;
+                        } else if lack >= 0.0 {
+                            want = want.max(halo + lack * 1.01 + 1e-9 * diagonal);
+                        }
+                        l.balls.insert(g, r);
+                    }
+                    if want > halo {
+                        halo = want.max(halo * 2.0);
+                    }
+                    if halo > diagonal {
+                        halo = diagonal * 2.0 + 1.0;
+                    }
                 }
                 Err(Error::Shard(ShardStop::Uncertified { need, .. })) => {
                     // Wider by what the farthest-reaching core point lacked (its k-th
@@ -963,6 +1038,17 @@ impl ShardStep<'_> {
                 }
                 Err(e) => return Err(e),
             }
+        }
+    }
+
+    /// The near halo of a shard whose uncertified core points get balls (SOR, see
+    /// `balls`): twice the k-th neighbour distance of a surface at the plan's median
+    /// spacing (√k spacings), so that only sparse points need a ball. `None` for the
+    /// other methods (their values read other points' lists: a wider box).
+    fn near_halo(&self) -> Option<f64> {
+        match &self.cfg.params.method {
+            Method::Sor(p) => Some(2.0 * (p.k as f64).sqrt() * self.plan.halo),
+            _ => None,
         }
     }
 
@@ -1010,9 +1096,18 @@ struct Attempt {
 }
 
 /// One attempt of a shard step on the loaded points.
+/// The points an attempt hands the engine, in global id order, with their balls
+/// (empty: none).
+struct View<'a> {
+    pos: &'a [[f64; 3]],
+    gid: &'a [u64],
+    core: &'a [bool],
+    ball: &'a [f64],
+}
+
 fn attempt(
     st: &ShardStep,
-    l: &Loaded,
+    l: &View,
     complete: Region,
     ends: &[PassEndFile],
     scratch_dir: &Path,
@@ -1020,7 +1115,7 @@ fn attempt(
     cx: &RunContext,
 ) -> Result<Attempt> {
     let (cfg, plan, pass) = (st.cfg, st.plan, st.pass);
-    let (pos, gid, core) = (&l.pos, &l.gid, &l.core);
+    let (pos, gid, core) = (l.pos, l.gid, l.core);
     let n = pos.len();
     // Scratch files (for a budget smaller than the shard) beside the shared files.
     std::fs::create_dir_all(scratch_dir).map_err(|e| Error::io(scratch_dir, e))?;
@@ -1046,7 +1141,15 @@ fn attempt(
         f64::from_bits(plan.diagonal_bits),
     );
     let mut engine = Engine::new(&cfg.params, store, state, opts, &scratch)?;
-    engine.set_shard(ShardView { own, complete });
+    let ball = match l.ball.is_empty() {
+        true => Vec::new(),
+        false => store_order(&engine, l.ball),
+    };
+    engine.set_shard(ShardView {
+        own,
+        complete,
+        ball,
+    });
     // A new detector: brought to the phase the passes before this one left.
     replay_to(engine.detector_mut(), ends)?;
     let mut reduce = ShardReduce {
@@ -1082,6 +1185,12 @@ fn attempt(
         answered: reduce.answered,
         stats: PassStats::of(&pr, &psum.warnings),
     })
+}
+
+/// `by_local` (indexed by the loaded points' order) in the engine store's slot order.
+fn store_order(engine: &Engine, by_local: &[f64]) -> Vec<f64> {
+    let ids = engine.store().ids();
+    ids.iter().map(|l| by_local[l.index()]).collect()
 }
 
 struct Cleanup(PathBuf, Temps);

@@ -832,6 +832,34 @@ fn radius_sharded_equals_denoise() {
     assert!(std::fs::read(&got2).unwrap() == std::fs::read(&want).unwrap());
 }
 
+/// Small SOR shards whose planned box is many times their core hand the engine their
+/// near box and a ball about each core point whose k nearest reach beyond it (src/shard/
+/// balls.rs): two passes with scores give the bytes of `denoise`, and the engine gets
+/// far fewer points than the step holds.
+#[test]
+fn sor_balls_equal_denoise() {
+    let t = TempDir::new("shard-balls");
+    let scene = synth(&t, "scene", 30_000, 8);
+    let m = ["--method", "sor", "--passes", "2", "--mode", "score"];
+    let (want, got, shared) = (t.join("want.las"), t.join("got.las"), t.join("shared"));
+    ok(&[&["denoise", s(&scene), "-o", s(&want), "-q"], &m[..]].concat());
+    plan_into(&[&[s(&scene), "-o", s(&got)], &m[..]].concat(), &shared, 40);
+    let (mut balls, mut loaded, mut held) = (0.0, 0.0, 0.0);
+    for o in follow_all(&shared, &(0..40).collect::<Vec<_>>()) {
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        balls += field(&o, "balls");
+        loaded += field(&o, "loaded");
+        held += field(&o, "held");
+    }
+    assert!(balls > 0.0, "no balls: the test does not test them");
+    assert!(loaded * 2.0 < held, "loaded {loaded}, held {held}");
+    ok(&["write", s(&shared)]);
+    assert!(
+        std::fs::read(&got).unwrap() == std::fs::read(&want).unwrap(),
+        "SOR with balls differs from denoise"
+    );
+}
+
 /// The truth line a run prints on standard error.
 fn truth_line(o: &Output) -> String {
     let err = String::from_utf8_lossy(&o.stderr);

@@ -69,11 +69,11 @@ impl Waits {
         let parts = dir.join(format!("reduce-{key}"));
         let what = format!("reduction {key} of pass {pass}");
         let mut made = Vec::with_capacity(1);
-        let v = self.until(shared, cancel, &what, || {
+        let v = self.until(shared, cancel, &what, |look| {
             if let Some(b) = read_bin(&merged, plan, pass, usize::MAX)? {
                 return Ok(Some(b));
             }
-            if all_there(&parts, plan.shards.len()) {
+            if look && all_there(&parts, plan.shards.len()) {
                 let t = Instant::now();
                 let done = || Ok(read_bin(&merged, plan, pass, usize::MAX)?.is_some());
                 let make = || merge(cfg, shared, plan, pass, key, temps);
@@ -102,11 +102,11 @@ impl Waits {
         let dir = pass_dir(shared, pass);
         let what = format!("the end of pass {pass}");
         let mut made = Vec::with_capacity(1);
-        let v = self.until(shared, &cx.cancel, &what, || {
+        let v = self.until(shared, &cx.cancel, &what, |look| {
             if let Some(e) = read_end(shared, plan, pass)? {
                 return Ok(Some(e));
             }
-            if all_there(&dir, plan.shards.len()) {
+            if look && all_there(&dir, plan.shards.len()) {
                 let t = Instant::now();
                 let done = || Ok(read_end(shared, plan, pass)?.is_some());
                 let end = || merge(cfg, shared, plan, pass, "end", &cx.temps);
@@ -131,18 +131,28 @@ impl Waits {
 
     /// Polls `found` until it gives a value: every millisecond at first, then less
     /// often, up to every 20 ms (a step waits for the slowest shard of its pass).
+    /// `found(look)` should look for every shard's file (N file tests) only when `look`
+    /// is true: on the first poll (the step that writes the last partial merges at
+    /// once) and then about once a second (a merger that died is replaced). The other
+    /// polls test the merged file alone: N steps testing N files every 20 ms cost
+    /// N² tests, most of a 200-shard run's CPU.
     fn until<T>(
         &mut self,
         shared: &Path,
         cancel: &Cancel,
         what: &str,
-        mut found: impl FnMut() -> Result<Option<T>>,
+        mut found: impl FnMut(bool) -> Result<Option<T>>,
     ) -> Result<T> {
         let timeout = self.follow.map_or(Duration::ZERO, |f| f.timeout);
         let t0 = Instant::now();
         let mut delay = Duration::from_millis(1);
+        let mut looked = Instant::now();
+        let mut look = true;
         loop {
-            if let Some(v) = found()? {
+            if look {
+                looked = Instant::now();
+            }
+            if let Some(v) = found(look)? {
                 self.seconds += t0.elapsed().as_secs_f64();
                 return Ok(v);
             }
@@ -163,6 +173,7 @@ impl Waits {
             }
             std::thread::sleep(delay);
             delay = (delay * 2).min(Duration::from_millis(20));
+            look = looked.elapsed() >= Duration::from_secs(1);
         }
     }
 }

@@ -52,6 +52,10 @@ pub enum ShardStop {
         /// How much wider the loaded box must be for all of them: their k-th distance
         /// in the loaded points (an upper bound of the true one) beyond their clearance.
         need: f64,
+        /// Each such point's local id (its index among the loaded points) and that
+        /// k-th distance, when the values are per point (SOR): loading every point
+        /// within it of that point certifies it. Empty for values over the graph.
+        reach: Vec<(u32, f64)>,
     },
 }
 

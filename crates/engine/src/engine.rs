@@ -98,6 +98,10 @@ pub struct ShardView {
     pub own: Vec<u8>,
     /// The completely loaded box.
     pub complete: Region,
+    /// By slot, a radius within which the store also holds every point of the cloud
+    /// about that slot's point (0 for none; empty: none anywhere): a shard loads the
+    /// ball of a point whose k nearest reach beyond the box rather than a wider box.
+    pub ball: Vec<f64>,
 }
 
 /// The global k-NN graph and its flags by slot, for detectors that need one.
@@ -514,16 +518,24 @@ impl<'a> PassCx<'a> {
         if let (Some(sh), Some(reach)) = (self.shard, self.reach.as_deref()) {
             let axes = self.store.axes();
             let (mut bad, mut need) = (0u64, 0.0f64);
+            let ids = self.store.ids();
+            let mut list = Vec::new();
             for s in (0..reach.len()).filter(|&s| sh.own[s] != 0 && !reach[s].is_nan()) {
                 let c = sh.complete.clearance([axes[0][s], axes[1][s], axes[2][s]]);
+                let c = sh.ball.get(s).map_or(c, |&b| c.max(b));
                 // Certified only if strictly nearer (a NaN clearance never certifies).
                 if reach[s].partial_cmp(&c) != Some(std::cmp::Ordering::Less) {
                     bad += 1;
                     need = need.max(reach[s] - c);
+                    list.push((ids.get(s).index() as u32, reach[s]));
                 }
             }
             if bad > 0 {
-                return Err(Error::Shard(ShardStop::Uncertified { points: bad, need }));
+                return Err(Error::Shard(ShardStop::Uncertified {
+                    points: bad,
+                    need,
+                    reach: list,
+                }));
             }
         }
         Ok(())
@@ -625,6 +637,7 @@ impl<'a> PassCx<'a> {
             return Err(Error::Shard(ShardStop::Uncertified {
                 points: n,
                 need: 0.0,
+                reach: Vec::new(),
             }));
         }
         Ok(())

@@ -154,6 +154,7 @@ fn judge_all<'g>(
         return Err(Error::Shard(ShardStop::Uncertified {
             points: unsure as u64,
             need: 0.0,
+            reach: Vec::new(),
         }));
     }
     Ok(())

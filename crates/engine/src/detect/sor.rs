@@ -91,8 +91,28 @@ fn sor_sweep_own(cx: &mut PassCx, k: usize, own: &[u8]) -> Result<Moments> {
         None,
         None,
         |c, idx, select| sor_scores_of(c, idx, k, select),
-        |store, state, gid, pos, reach| (sor_exact(store, state, gid, pos, reach, k), reach),
+        |store, state, gid, pos, reach| sor_exact_reach(store, state, gid, pos, reach, k),
     )
+}
+
+/// [`sor_exact`] and the k-th distance it found (the shard's certificate: the chunk's
+/// bound it started from may lie far beyond it, and would ask for a wider load).
+fn sor_exact_reach(
+    store: &crate::Store,
+    state: &[pointsieve_core::ids::PointState],
+    gid: pointsieve_core::ids::PointId,
+    pos: [f64; 3],
+    reach: f64,
+    k: usize,
+) -> (f64, f64) {
+    let nn = store.knn_exact(pos, gid, k, state, reach);
+    let score = nn.iter().map(|c| c.0.sqrt()).sum::<f64>() / nn.len().max(1) as f64;
+    // Fewer than k found: no bound (never certified).
+    let kth = match nn.len() == k {
+        true => nn.iter().map(|c| c.0).fold(0.0, f64::max).sqrt(),
+        false => f64::INFINITY,
+    };
+    (score, kth)
 }
 
 /// The SOR score of one point by an exact search (`reach`: a bound of its k-th
