@@ -160,7 +160,7 @@ mod tests {
         for (c, r) in [
             ([5.0, 3.0, 1.0], 1.5),
             ([0.0, 0.0, 0.0], 4.0),
-            ([9.9, 6.9, 2.9], 0.2),
+            (pos[1234], 0.2), // about a point: never empty
         ] {
             let mut got = Vec::new();
             ix.within(c, r, |j| {
