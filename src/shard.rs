@@ -25,9 +25,10 @@
 //! id (the loaded points keep their id order), and the reductions are the engine's
 //! fixed-point sums, so every value equals the one-machine value bit for bit.
 //!
-//! Supported: `--method sor` and `--method shift` with either rule (radius is refused by
-//! `plan`), `--report`, `--plot` and `--map` (`report`: each result carries its pass's
-//! statistics and its own points' histogram, summed by `merge --key end`). For the shift method a core point's score is accepted only if no point
+//! Supported: every method (radius: the plan's halo is the radius, and the counts are
+//! certified against it), `--report`, `--plot`, `--map`, `--truth-class` and a `.vpc`
+//! with `-o DIR` (`write`; `report`: each result carries its pass's statistics and its
+//! own points' histogram, summed by `merge --key end`); `--mode smooth` is refused. For the shift method a core point's score is accepted only if no point
 //! within steps + 1 hops along the k-NN lists has an uncertified list (its smoothing
 //! steps and its normal read those points). A detector with phases (the adaptive rule)
 //! is brought to its phase by replaying the merged ends of the passes before
@@ -56,14 +57,17 @@ use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
+mod balls;
 mod halo;
 mod plan;
 mod report;
 mod wait;
+mod write;
 
 pub use plan::{PlanSummary, ShardSize, default_shard_points, plan};
 pub use report::PassStats;
 pub use wait::Follow;
+pub use write::{WriteSummary, write};
 
 /// Version of the files in the shared folder.
 const FORMAT: u32 = 4;
@@ -231,23 +235,11 @@ fn identity(path: &Path) -> Result<PlanInput> {
 /// The configuration of a sharded run: what `plan` refuses beyond `denoise`'s checks.
 fn check_supported(cfg: &Config, op: &OutputPlan) -> Result<()> {
     let no = |what: &str| Err(Error::Config(format!("sharded runs: {what}")));
-    match &cfg.params.method {
-        Method::Sor(_) | Method::Shift(_) => {}
-        Method::Radius(_) => {
-            return no("--method radius is not supported (use shift or sor)");
-        }
-    }
     if cfg.output.mode == Mode::Smooth {
         return no("--mode smooth is not supported");
     }
-    if !cfg.truth_classes.is_empty() {
-        return no("--truth-class is not supported");
-    }
     if op.to_stdout || op.inputs.iter().any(|i| i.is_stdin()) {
         return no("standard input and -o - are not supported (every worker reads the files)");
-    }
-    if op.vpcs.iter().any(|v| v.output.is_some()) {
-        return no("a .vpc written over the outputs is not supported (give the tiles)");
     }
     Ok(())
 }
@@ -724,7 +716,13 @@ fn check_pass_runs(shared: &Path, plan: &ShardPlan, pass: usize) -> Result<()> {
 pub struct StepSummary {
     /// Core points of the shard (alive at the start of the pass; summed over the passes).
     pub core: u64,
-    /// Points loaded in the last attempt of each pass (core and halo), summed.
+    /// Points held in the last attempt of each pass (the plan's box), summed.
+    pub held: u64,
+    /// Balls (core points whose k nearest reach beyond the near box, SOR) in the last
+    /// attempt of each pass, summed.
+    pub balls: u64,
+    /// Points the engine computed in the last attempt of each pass (core and halo:
+    /// the whole held box, or for SOR the near box and the balls), summed.
     pub loaded: u64,
     /// Records read from the inputs (those that reach the loaded box), every load.
     pub read: u64,
@@ -748,6 +746,10 @@ pub struct StepSummary {
     /// Seconds.
     pub seconds: f64,
 }
+
+/// Held points per core point above which a SOR step hands the engine its near box
+/// and balls rather than the held box (see `balls`).
+const BALL_RATIO: usize = 8;
 
 /// One record of a shard's result: global id, state after the pass, score.
 const RECORD: usize = 17;
@@ -833,6 +835,9 @@ struct Loaded {
     pos: Vec<[f64; 3]>,
     gid: Vec<u64>,
     core: Vec<bool>,
+    /// The balls of the core points that reached beyond the near box (SOR; kept from
+    /// pass to pass while their centre lives).
+    balls: balls::Balls,
 }
 
 impl Loaded {
@@ -849,6 +854,8 @@ impl Loaded {
         self.pos.truncate(w);
         self.gid.truncate(w);
         self.core.truncate(w);
+        self.balls
+            .retain(|&g, _| PointState::from_byte(before[g as usize]).is_alive());
     }
 }
 
@@ -871,6 +878,7 @@ impl ShardStep<'_> {
             pos: Vec::new(),
             gid: Vec::new(),
             core: Vec::new(),
+            balls: balls::Balls::new(),
         };
         let (mut base, mut read) = (0u64, 0u64);
         for (inp, planned) in self.inputs.iter().zip(&self.plan.inputs) {
@@ -932,32 +940,90 @@ impl ShardStep<'_> {
             halo = halo.max(l.halo);
         }
         let diagonal = f64::from_bits(plan.diagonal_bits);
+        let near = self.near_halo();
         loop {
             sum.attempts += 1;
             match loaded.as_mut() {
                 Some(l) if l.halo == halo => l.retain_alive(before),
                 _ => {
-                    let (l, read) = self.load(halo, before, cx)?;
+                    let kept = loaded.take().map(|l| l.balls).unwrap_or_default();
+                    let (mut l, read) = self.load(halo, before, cx)?;
+                    l.balls = kept;
+                    l.balls
+                        .retain(|&g, _| PointState::from_byte(before[g as usize]).is_alive());
                     sum.read += read;
                     *loaded = Some(l);
                 }
             }
-            let l = loaded.as_ref().expect("loaded above");
-            let complete = self.region(halo);
-            let r = attempt(self, l, complete, &ends, &scratch_dir, waits, cx);
+            let l = loaded.as_mut().expect("loaded above");
+            // Balls pay only when the held box is much larger than the core: the first
+            // attempt finds them, so a pass is computed twice (measured on the 2M scene,
+            // BENCHMARKS.md §6: 200 shards of a 17.5 times larger box, -11 % CPU; 20
+            // shards of 4.5 times, +32 %).
+            let cores = l.core.iter().filter(|&&c| c).count();
+            let near = near
+                .filter(|_| l.pos.len() > BALL_RATIO * cores)
+                .map(|h| h.min(halo));
+            let complete = self.region(near.unwrap_or(halo));
+            let sub = near.map(|_| balls::select(l, &complete, &l.balls));
+            let view = match &sub {
+                Some(s) => View {
+                    pos: &s.pos,
+                    gid: &s.gid,
+                    core: &s.core,
+                    ball: &s.ball,
+                },
+                None => View {
+                    pos: &l.pos,
+                    gid: &l.gid,
+                    core: &l.core,
+                    ball: &[],
+                },
+            };
+            let r = attempt(self, &view, complete, &ends, &scratch_dir, waits, cx);
             match r {
                 Ok(a) => {
-                    sum.loaded += l.pos.len() as u64;
-                    sum.core += l.core.iter().filter(|&&c| c).count() as u64;
+                    sum.held += l.pos.len() as u64;
+                    sum.loaded += view.pos.len() as u64;
+                    sum.core += view.core.iter().filter(|&&c| c).count() as u64;
                     sum.halo = halo;
+                    sum.balls += l.balls.len() as u64;
                     sum.reductions += a.answered;
                     sum.removed += self.write_result(&a, &cx.temps)?;
                     return Ok(());
                 }
-                Err(Error::Shard(ShardStop::Uncertified { .. })) if complete.is_everything() => {
+                Err(Error::Shard(ShardStop::Uncertified { .. }))
+                    if complete.is_everything() && view.pos.len() == l.pos.len() =>
+                {
                     return Err(Error::Internal(
                         "a shard holding the whole cloud could not certify its points".into(),
                     ));
+                }
+                Err(Error::Shard(ShardStop::Uncertified { reach, .. }))
+                    if near.is_some() && !reach.is_empty() =>
+                {
+                    // A ball for each: every point within its k-th distance (an upper
+                    // bound of the true one; a little more, as the certificate is
+                    // strict), from the held points; a ball leaving the held box widens it.
+                    let far = self.region(halo);
+                    let mut want = halo;
+                    for (i, r) in reach {
+                        let (p, g) = (view.pos[i as usize], view.gid[i as usize]);
+                        let r = r * 1.001 + 1e-9 * diagonal;
+                        let lack = r - far.clearance(p);
+                        if !lack.is_finite() {
+                            want = f64::INFINITY;
+                        } else if lack >= 0.0 {
+                            want = want.max(halo + lack * 1.01 + 1e-9 * diagonal);
+                        }
+                        l.balls.insert(g, r);
+                    }
+                    if want > halo {
+                        halo = want.max(halo * 2.0);
+                    }
+                    if halo > diagonal {
+                        halo = diagonal * 2.0 + 1.0;
+                    }
                 }
                 Err(Error::Shard(ShardStop::Uncertified { need, .. })) => {
                     // Wider by what the farthest-reaching core point lacked (its k-th
@@ -972,6 +1038,17 @@ impl ShardStep<'_> {
                 }
                 Err(e) => return Err(e),
             }
+        }
+    }
+
+    /// The near halo of a shard whose uncertified core points get balls (SOR, see
+    /// `balls`): twice the k-th neighbour distance of a surface at the plan's median
+    /// spacing (√k spacings), so that only sparse points need a ball. `None` for the
+    /// other methods (their values read other points' lists: a wider box).
+    fn near_halo(&self) -> Option<f64> {
+        match &self.cfg.params.method {
+            Method::Sor(p) => Some(2.0 * (p.k as f64).sqrt() * self.plan.halo),
+            _ => None,
         }
     }
 
@@ -1019,9 +1096,18 @@ struct Attempt {
 }
 
 /// One attempt of a shard step on the loaded points.
+/// The points an attempt hands the engine, in global id order, with their balls
+/// (empty: none).
+struct View<'a> {
+    pos: &'a [[f64; 3]],
+    gid: &'a [u64],
+    core: &'a [bool],
+    ball: &'a [f64],
+}
+
 fn attempt(
     st: &ShardStep,
-    l: &Loaded,
+    l: &View,
     complete: Region,
     ends: &[PassEndFile],
     scratch_dir: &Path,
@@ -1029,7 +1115,7 @@ fn attempt(
     cx: &RunContext,
 ) -> Result<Attempt> {
     let (cfg, plan, pass) = (st.cfg, st.plan, st.pass);
-    let (pos, gid, core) = (&l.pos, &l.gid, &l.core);
+    let (pos, gid, core) = (l.pos, l.gid, l.core);
     let n = pos.len();
     // Scratch files (for a budget smaller than the shard) beside the shared files.
     std::fs::create_dir_all(scratch_dir).map_err(|e| Error::io(scratch_dir, e))?;
@@ -1055,7 +1141,15 @@ fn attempt(
         f64::from_bits(plan.diagonal_bits),
     );
     let mut engine = Engine::new(&cfg.params, store, state, opts, &scratch)?;
-    engine.set_shard(ShardView { own, complete });
+    let ball = match l.ball.is_empty() {
+        true => Vec::new(),
+        false => store_order(&engine, l.ball),
+    };
+    engine.set_shard(ShardView {
+        own,
+        complete,
+        ball,
+    });
     // A new detector: brought to the phase the passes before this one left.
     replay_to(engine.detector_mut(), ends)?;
     let mut reduce = ShardReduce {
@@ -1091,6 +1185,12 @@ fn attempt(
         answered: reduce.answered,
         stats: PassStats::of(&pr, &psum.warnings),
     })
+}
+
+/// `by_local` (indexed by the loaded points' order) in the engine store's slot order.
+fn store_order(engine: &Engine, by_local: &[f64]) -> Vec<f64> {
+    let ids = engine.store().ids();
+    ids.iter().map(|l| by_local[l.index()]).collect()
 }
 
 struct Cleanup(PathBuf, Temps);
@@ -1280,139 +1380,6 @@ fn parse_result(path: &Path, b: &[u8]) -> Result<ParsedResult> {
         })
         .collect();
     Ok(((b[0], b[1] != 0, u(2), u(10)), recs, stats))
-}
-
-/// The last pass of a finished run.
-fn last_pass(shared: &Path, plan: &ShardPlan) -> Result<usize> {
-    let mut p = 1;
-    loop {
-        match read_end(shared, plan, p)? {
-            Some(e) if e.next => p += 1,
-            Some(_) => return Ok(p),
-            None => {
-                return Err(Error::Config(format!(
-                    "the run has not finished: pass {p} has not ended (merge --pass {p} --key end)"
-                )));
-            }
-        }
-    }
-}
-
-/// What `write` wrote: each output and its points.
-pub type WriteSummary = Vec<(PathBuf, u64)>;
-
-/// `pointsieve write SHARED [--input j]`: writes the outputs (all of them, or input j's)
-/// from the final states through the same output code as `denoise`, staged and then
-/// committed together; without `--input`, also the report and the plot when the run
-/// asks for them (they name every output, so `--input` is refused then).
-pub fn write(
-    cfg: &Config,
-    shared: &Path,
-    plan: &ShardPlan,
-    input: Option<usize>,
-    cx: &RunContext,
-) -> Result<WriteSummary> {
-    let op = OutputPlan::make(cfg)?;
-    if op.outputs.len() != plan.outputs.len() {
-        return Err(Error::Internal("the outputs differ from the plan's".into()));
-    }
-    if let Some(j) = input {
-        if j >= plan.inputs.len() {
-            return Err(Error::Config(format!(
-                "--input {j}: the plan has inputs 0 to {}",
-                plan.inputs.len() - 1
-            )));
-        }
-        if reports(cfg) {
-            return Err(Error::Config(format!(
-                "--input {j}: the run writes a report, a plot or a map, which cover every output: run write without --input"
-            )));
-        }
-    }
-    let last = last_pass(shared, plan)?;
-    let map = map_states(shared, plan, last)?;
-    let state: Vec<PointState> = map[HEADER..map.len() - TRAILER]
-        .iter()
-        .map(|&b| PointState::from_byte(b))
-        .collect();
-    let score = if cfg.output.mode == Mode::Score {
-        last_scores(shared, plan, last)?
-    } else {
-        Vec::new()
-    };
-    let inputs: Vec<Source> = plan
-        .inputs
-        .iter()
-        .map(|i| Source::open(&i.path))
-        .collect::<Result<_>>()?;
-    let d = Decisions {
-        state: &state,
-        score: &score,
-        smoothed: None,
-        origin: plan.origin(),
-    };
-    let w = pipeline::write_outputs(&cfg.output, &inputs, &plan.outputs, input, &d, cx)?;
-    let (done, mut staged) = (w.outputs, w.staged);
-    if reports(cfg) {
-        let ends = ends_before(shared, plan, last + 1)?;
-        let written = report::Written {
-            outputs: &done,
-            notes: &w.notes,
-        };
-        let r = report::run_report(cfg, plan, &inputs, &ends, &state, written)?;
-        stage_report(cfg, &r, &mut staged, cx)?;
-        if let Some(path) = &cfg.map {
-            let bytes = report::map_bytes(cfg, plan, &inputs, &state, &r, path, cx)?;
-            staged.push(crate::run::stage_bytes(path, &bytes, &cx.temps)?);
-        }
-    }
-    cx.cancel.check()?;
-    pointsieve_io::staged::commit_all(staged)?;
-    Ok(done)
-}
-
-/// True if the run writes a report, a plot or a map: `write` then runs once, without
-/// `--input` (they cover every output).
-fn reports(cfg: &Config) -> bool {
-    cfg.report.is_some() || cfg.plot.is_some() || cfg.map.is_some()
-}
-
-/// The last score computed for each point, pass after pass (as the engine's score
-/// array keeps it).
-fn last_scores(shared: &Path, plan: &ShardPlan, last: usize) -> Result<Vec<f64>> {
-    let mut s = vec![0.0f64; plan.points as usize];
-    for p in 1..=last {
-        for i in 0..plan.shards.len() {
-            let path = pass_dir(shared, p).join(format!("shard-{i}.bin"));
-            let b = read_bin(&path, plan, p, i)?
-                .ok_or_else(|| Error::bad(&path, "missing shard result"))?;
-            let ((_, scored, _, _), recs, _) = parse_result(&path, &b)?;
-            if scored {
-                for (g, _, v) in recs {
-                    s[g as usize] = v;
-                }
-            }
-        }
-    }
-    Ok(s)
-}
-
-/// Stages the report and the plot of a finished run, as `denoise` writes them.
-fn stage_report(
-    cfg: &Config,
-    r: &crate::report::RunReport,
-    staged: &mut Vec<pointsieve_io::Staged>,
-    cx: &RunContext,
-) -> Result<()> {
-    if let Some(path) = &cfg.report {
-        let json = serde_json::to_string_pretty(r).expect("report serialises");
-        staged.push(crate::run::stage_bytes(path, json.as_bytes(), &cx.temps)?);
-    }
-    if let Some(path) = &cfg.plot {
-        let svg = crate::report::plot_svg(path, r)?;
-        staged.push(crate::run::stage_bytes(path, svg.as_bytes(), &cx.temps)?);
-    }
-    Ok(())
 }
 
 /// Why a shard step stopped before the end of its pass: the global value of reduction
