@@ -4,7 +4,7 @@
 //! the same scenes scanned with a one-ray footprint (no mixed pixels) for the fraction
 //! a clean scan loses. Prints markdown tables by edge density and by range.
 //!
-//!     cargo run --release --example mixed_pixels -- SEEDS [WINDOW TOL_ABS TOL_REL [MAX_SAME]]
+//!     cargo run --release --example mixed_pixels -- SEEDS [WINDOW TOL_ABS TOL_REL [MAX_SAME [ROUNDS]]]
 //!
 //! SEEDS is a range `a..b`; tune on some seeds, report on others (BENCHMARKS.md).
 
@@ -87,6 +87,7 @@ fn main() {
             tol_abs: args[2].parse().unwrap(),
             tol_rel: args[3].parse().unwrap(),
             max_same: args.get(4).map_or(2, |v| v.parse().unwrap()),
+            rounds: args.get(5).map_or(4, |v| v.parse().unwrap()),
         };
     }
     p.validate().unwrap();

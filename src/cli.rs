@@ -213,6 +213,8 @@ pub struct DenoiseArgs {
     pub min_neighbours: Option<usize>,
     #[arg(long, help = options::help("ignore-class"), value_delimiter = ',')]
     pub ignore_class: Vec<u8>,
+    #[arg(long, help = options::help("scanner"), value_parser = config::parse_scanner, allow_hyphen_values = true)]
+    pub scanner: Option<config::Scanner>,
     #[arg(long, help = options::help("include-withheld"))]
     pub include_withheld: bool,
     #[arg(long, help = options::help("mode"), value_enum, default_value = options::default("mode"))]
@@ -334,6 +336,7 @@ impl DenoiseArgs {
             },
             params,
             ignore_classes: self.ignore_class,
+            scanner: self.scanner.unwrap_or_default(),
             include_withheld: self.include_withheld,
             truth_classes: self.truth_class,
             threads: self.threads,

@@ -245,6 +245,45 @@ pub struct Config {
     pub verbose: bool,
     /// Merge inputs whose coordinate reference systems differ.
     pub allow_mixed_crs: bool,
+    /// Where the scan positions come from, for the mixed-pixel test (`docs/method.md` §6).
+    pub scanner: Scanner,
+}
+
+/// The scan position of each point, for the mixed-pixel test (`--scanner`).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub enum Scanner {
+    /// E57 inputs: each scan's pose translation; other inputs have none.
+    #[default]
+    Poses,
+    /// One station for LAS, LAZ and PLY inputs (E57 inputs keep their poses).
+    At([f64; 3]),
+    /// No scan positions: the test does not run, E57 or not.
+    Off,
+}
+
+/// Parses `--scanner`: `X,Y,Z` (three finite numbers, the inputs' coordinates) or `off`.
+pub fn parse_scanner(s: &str) -> Result<Scanner, String> {
+    if s.trim().eq_ignore_ascii_case("off") {
+        return Ok(Scanner::Off);
+    }
+    let v: Vec<&str> = s.split(',').map(str::trim).collect();
+    let bad = || {
+        format!(
+            "'{s}' is not a scanner position: give X,Y,Z (three numbers in the \
+             inputs' coordinates, e.g. 12.5,-3,1.6) or off"
+        )
+    };
+    if v.len() != 3 {
+        return Err(bad());
+    }
+    let mut p = [0.0; 3];
+    for (a, t) in v.iter().enumerate() {
+        p[a] = t.parse::<f64>().map_err(|_| bad())?;
+        if !p[a].is_finite() || p[a].abs() > 1e150 {
+            return Err(bad());
+        }
+    }
+    Ok(Scanner::At(p))
 }
 
 impl Config {
@@ -275,6 +314,7 @@ impl Config {
             quiet: false,
             verbose: false,
             allow_mixed_crs: false,
+            scanner: Scanner::Poses,
         }
     }
 

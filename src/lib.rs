@@ -28,6 +28,7 @@ mod pipeline;
 pub mod plan;
 pub mod report;
 pub mod run;
+mod scanner;
 pub mod shard;
 pub mod stale;
 pub mod stdin;

@@ -28,6 +28,12 @@ const FILES: Fronts = Fronts {
     points: false,
     files: true,
 };
+/// The CLI only.
+const CLI: Fronts = Fronts {
+    cli: true,
+    points: false,
+    files: false,
+};
 /// Python's in-memory `denoise` only.
 const POINTS: Fronts = Fronts {
     cli: false,
@@ -313,6 +319,17 @@ pub const OPTIONS: &[Opt] = &[
         applies: "",
         help: "Classes that take no part, e.g. 2,7,18",
         fronts: FILES,
+    },
+    Opt {
+        name: "scanner",
+        value: Some("X,Y,Z|off"),
+        default: None,
+        default_help: Some("E57 scan poses"),
+        clap_default: false,
+        range: None,
+        applies: "",
+        help: "Scan position of LAS/LAZ/PLY inputs: removes mixed pixels first (docs/method.md §6); off: not even for E57",
+        fronts: CLI,
     },
     Opt {
         name: "include-withheld",

@@ -147,6 +147,8 @@ pub(crate) struct Record {
     pub(crate) class: u8,
     /// Takes no part ([`Ignore`]).
     pub(crate) ignored: bool,
+    /// The E57 scan it belongs to (its index in its file).
+    pub(crate) scan: Option<u16>,
 }
 
 /// Streams every record of `inputs` in global id order: refuses unusable coordinates
@@ -186,6 +188,7 @@ pub(crate) fn scan(
                     p,
                     class,
                     ignored,
+                    scan: inp.scan_index(rec),
                 });
             }
             Ok(())

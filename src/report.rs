@@ -107,6 +107,19 @@ impl Truth {
     }
 }
 
+/// What the mixed-pixel test did (`docs/method.md` §6).
+#[derive(Debug, Clone, Serialize)]
+pub struct MixedPixels {
+    /// Scan positions (stations) the points were judged from.
+    pub stations: Vec<[f64; 3]>,
+    /// Each station's estimated angular step in radians (null: too few points).
+    pub steps: Vec<Option<f64>>,
+    /// Points judged.
+    pub judged: u64,
+    /// Mixed pixels removed (before the first pass; counted in `removed`).
+    pub removed: u64,
+}
+
 /// One input file as reported.
 #[derive(Debug, Clone, Serialize)]
 pub struct InputReport {
@@ -205,6 +218,9 @@ pub struct RunReport {
     pub outputs: Vec<(PathBuf, u64)>,
     /// Truth scores when `--truth-class` was given.
     pub truth: Option<Truth>,
+    /// The mixed-pixel test, when some point had a scan position (`docs/method.md` §6).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub mixed_pixels: Option<MixedPixels>,
     /// Warnings (degenerate input and the like).
     pub warnings: Vec<String>,
     /// Notes on the outputs (conversions, dropped faces).
@@ -278,6 +294,7 @@ impl RunReport {
             heap_arrays_bytes: 0,
             outputs: Vec::new(),
             truth: None,
+            mixed_pixels: None,
             warnings: Vec::new(),
             notes: Vec::new(),
             unit: crate::units::LinearUnit::of_inputs(inputs),

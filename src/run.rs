@@ -166,6 +166,8 @@ struct Ingested {
     xyz: Option<[ScratchVec<f64>; 3]>,
     state: ScratchVec<PointState>,
     truth: Option<ScratchVec<u8>>,
+    /// Each point's station ([`crate::scanner`]), when some input has one.
+    station_of: Option<(ScratchVec<u16>, crate::scanner::Stations)>,
     lo: [f64; 3],
     hi: [f64; 3],
     participating: u64,
@@ -252,6 +254,12 @@ fn ingest(
     } else {
         Some(scratch.alloc::<u8>(n, "truth.bin")?)
     };
+    let stations = crate::scanner::Stations::of(cfg, inputs)?;
+    let mut station_of = match &stations {
+        Some(_) => Some(scratch.alloc::<u16>(n, "station.bin")?),
+        None => None,
+    };
+    let mut so = station_of.as_mut().map(|s| s.as_mut_slice());
     cx.progress.stage("reading", total);
     let st = state.as_mut_slice();
     let mut copy = xyz
@@ -271,6 +279,9 @@ fn ingest(
         if r.ignored {
             st[g] = PointState::IGNORED;
         }
+        if let (Some(so), Some(s)) = (so.as_mut(), &stations) {
+            so[g] = s.station(g, r.scan);
+        }
     })?;
     cx.progress.finish();
     let all = pipeline::total(&bounds);
@@ -284,6 +295,7 @@ fn ingest(
         xyz,
         state,
         truth,
+        station_of: station_of.map(|s| (s, stations.expect("stations"))),
         lo,
         hi,
         participating,
@@ -368,15 +380,37 @@ fn run_with_scratch(
     report.origin = lo;
 
     let truth = ing.truth;
+    let xyz = match ing.xyz {
+        Some(copy) => Coords::Copied(Box::new(copy)),
+        None => Coords::Mapped(&inputs),
+    };
+    let mut state = ing.state;
+    if let Some((station_of, stations)) = ing.station_of {
+        let t = Instant::now();
+        let mp = crate::scanner::run(
+            &stations,
+            &station_of,
+            &mut state,
+            &xyz,
+            &inputs,
+            cfg.memory,
+            &scratch,
+        )?;
+        cx.progress.log(&format!(
+            "mixed pixels: {} of {} judged from {} station(s) removed",
+            mp.removed,
+            mp.judged,
+            mp.stations.len()
+        ));
+        report.mixed_pixels = Some(mp);
+        report.stage("mixed-pixels", t);
+    }
     let ran = run_engine(
         &cfg.params,
         &EngineRun::of(cfg),
         Points {
-            xyz: match ing.xyz {
-                Some(copy) => Coords::Copied(Box::new(copy)),
-                None => Coords::Mapped(&inputs),
-            },
-            state: ing.state,
+            xyz,
+            state,
             lo,
             hi,
             participating: ing.participating,

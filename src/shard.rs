@@ -243,6 +243,11 @@ fn check_supported(cfg: &Config, op: &OutputPlan) -> Result<()> {
     if !cfg.truth_classes.is_empty() {
         return no("--truth-class is not supported");
     }
+    // The mixed-pixel test judges cones from a station, which cross every spatial
+    // shard: it runs on one machine only (E57 inputs are sharded without it).
+    if matches!(cfg.scanner, crate::config::Scanner::At(_)) {
+        return no("--scanner is not supported (the mixed-pixel test runs on one machine)");
+    }
     if op.to_stdout || op.inputs.iter().any(|i| i.is_stdin()) {
         return no("standard input and -o - are not supported (every worker reads the files)");
     }

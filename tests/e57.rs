@@ -29,7 +29,16 @@ fn pye57_scans_are_removed_as_the_same_world_coordinates_in_a_las() {
     let (a, b, rep) = (t.join("a.las"), t.join("b.las"), t.join("a.json"));
     let classify = ["--mode", "classify", "-q"];
     ok(&[
-        &["denoise", s(&e57), "-o", s(&a), "--report", s(&rep)][..],
+        &[
+            "denoise",
+            s(&e57),
+            "-o",
+            s(&a),
+            "--report",
+            s(&rep),
+            "--scanner",
+            "off",
+        ][..],
         &classify,
     ]
     .concat());

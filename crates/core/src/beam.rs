@@ -38,6 +38,10 @@ pub struct BeamParams {
     /// point with more lies on a surface of its own (a wall's foot beside a floor,
     /// where the nearer and farther groups mix two surfaces and fit neither).
     pub max_same: usize,
+    /// Rounds of judging again without the points the round before flagged (at least
+    /// 1): a curtain of mixed pixels behind an edge hides its members' surfaces from
+    /// each other, and each round clears some of it.
+    pub rounds: usize,
 }
 
 impl Default for BeamParams {
@@ -47,6 +51,7 @@ impl Default for BeamParams {
             tol_abs: 0.02,
             tol_rel: 0.001,
             max_same: 2,
+            rounds: 4,
         }
     }
 }
@@ -63,6 +68,9 @@ impl BeamParams {
         }
         if !ok(self.tol_abs) || !ok(self.tol_rel) || self.tol_abs + self.tol_rel == 0.0 {
             return Err("range tolerances must be non-negative and not both 0".into());
+        }
+        if !(1..=16).contains(&self.rounds) {
+            return Err(format!("rounds {} must be within 1..=16", self.rounds));
         }
         Ok(())
     }
@@ -172,29 +180,26 @@ pub fn angular_step(station: [f64; 3], points: &[[f64; 3]], coarse: f64) -> Opti
 
 /// Distance of `x` from the plane of the points `g` (least squares, refitted once
 /// without its worst quarter); `None` for fewer than three points or a degenerate
-/// (collinear) group, whose surface is unknown.
-fn off_group(x: [f64; 3], g: &[u32], pts: &[[f64; 3]]) -> Option<f64> {
+/// (collinear) group, whose surface is unknown. `res` is a working list.
+fn off_group(x: [f64; 3], g: &[u32], pts: &[[f64; 3]], res: &mut Vec<(f64, u32)>) -> Option<f64> {
     if g.len() < 3 {
         return None;
     }
-    let plane = |sel: &[u32]| {
-        let (c, m) = covariance(sel.len(), |k| pts[sel[k] as usize]);
-        let (vals, n) = smallest_eigen(&m);
-        (vals[1] > 1e-12 * vals[2].max(1e-300)).then_some((c, n))
+    let plane = |n: usize, at: &dyn Fn(usize) -> u32| {
+        let (c, m) = covariance(n, |k| pts[at(k) as usize]);
+        let (vals, nrm) = smallest_eigen(&m);
+        (vals[1] > 1e-12 * vals[2].max(1e-300)).then_some((c, nrm))
     };
     let dist = |c: [f64; 3], n: [f64; 3], p: [f64; 3]| {
         ((p[0] - c[0]) * n[0] + (p[1] - c[1]) * n[1] + (p[2] - c[2]) * n[2]).abs()
     };
-    let (c, n) = plane(g)?;
-    let mut res: Vec<(f64, u32)> = g
-        .iter()
-        .map(|&j| (dist(c, n, pts[j as usize]), j))
-        .collect();
+    let (c, n) = plane(g.len(), &|k| g[k])?;
+    res.clear();
+    res.extend(g.iter().map(|&j| (dist(c, n, pts[j as usize]), j)));
     res.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-    let keep = g.len() - g.len() / 4;
-    let sel: Vec<u32> = res[..keep.max(3)].iter().map(|e| e.1).collect();
+    let keep = (g.len() - g.len() / 4).max(3);
     // A trimmed group that turns degenerate keeps the first fit.
-    let (c, n) = plane(&sel).unwrap_or((c, n));
+    let (c, n) = plane(keep, &|k| res[k].1).unwrap_or((c, n));
     Some(dist(c, n, x))
 }
 
@@ -235,6 +240,7 @@ pub struct Work {
     near: Vec<u32>,
     fore: Vec<u32>,
     back: Vec<u32>,
+    res: Vec<(f64, u32)>,
 }
 
 /// Judges point i of `idx` (built over `points` with cell ≥ the window `w`), its
@@ -284,8 +290,8 @@ pub fn judge(
     if j.fore > 0 && j.back > 0 {
         // A group without a surface (fewer than three points, or in a line) cannot
         // show that the point is off it: the point is kept.
-        j.off_fore = off_group(points[i], &wk.fore, points).unwrap_or(0.0);
-        j.off_back = off_group(points[i], &wk.back, points).unwrap_or(0.0);
+        j.off_fore = off_group(points[i], &wk.fore, points, &mut wk.res).unwrap_or(0.0);
+        j.off_back = off_group(points[i], &wk.back, points, &mut wk.res).unwrap_or(0.0);
     }
     j
 }
@@ -296,9 +302,12 @@ pub fn judge(
 /// angles), e.g. from [`angular_step`]. The result does not depend on the order of
 /// `points` (each point is judged on its neighbours' values alone).
 ///
-/// Two rounds: the second judges every point again without the points the first
-/// flagged, so that a curtain of mixed pixels behind an edge neither hides the surfaces
-/// of its members' neighbours nor makes the edge's own surface points look stranded.
+/// In rounds ([`BeamParams::rounds`]): each judges every point again without the
+/// points the round before flagged as neighbours, so that a curtain of mixed pixels
+/// behind an edge neither hides the surfaces of its members' neighbours nor makes the
+/// edge's own surface points look stranded; the last round's flags are the answer. A
+/// point's flags depend only on the points within `rounds` windows of its direction
+/// (what a caller working in angular tiles must load around a tile).
 pub fn mixed_pixels(
     station: [f64; 3],
     points: &[[f64; 3]],
@@ -308,12 +317,17 @@ pub fn mixed_pixels(
     let w = step * p.window_steps;
     let idx = BeamIndex::build(station, points, w);
     let mut wk = Work::default();
-    let first: Vec<bool> = (0..points.len())
+    let mut flags: Vec<bool> = (0..points.len())
         .map(|i| judge(&idx, points, i, w, p, None, &mut wk).mixed())
         .collect();
-    (0..points.len())
-        .map(|i| first[i] && judge(&idx, points, i, w, p, Some(&first), &mut wk).mixed())
-        .collect()
+    let mut next = vec![false; points.len()];
+    for _ in 1..p.rounds.max(1) {
+        for (i, f) in next.iter_mut().enumerate() {
+            *f = judge(&idx, points, i, w, p, Some(&flags), &mut wk).mixed();
+        }
+        std::mem::swap(&mut flags, &mut next);
+    }
+    flags
 }
 
 #[cfg(test)]

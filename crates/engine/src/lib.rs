@@ -19,6 +19,7 @@
 //! in-core result (one chunk holding the whole cloud).
 #![deny(missing_docs)]
 
+pub mod beam;
 pub mod chunk;
 pub mod detect;
 pub mod engine;

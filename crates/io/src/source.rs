@@ -151,6 +151,23 @@ impl Source {
         }
     }
 
+    /// The scan a record belongs to, for E57 (its index in the file); `None` for LAS and PLY.
+    #[inline]
+    pub fn scan_index(&self, rec: &[u8]) -> Option<u16> {
+        match self {
+            Source::E57(_) => Some(u16::from_le_bytes([rec[32], rec[33]])),
+            _ => None,
+        }
+    }
+
+    /// Each scan's position (its pose's translation) for E57; empty for LAS and PLY.
+    pub fn scan_positions(&self) -> Vec<[f64; 3]> {
+        match self {
+            Source::E57(e) => e.scans.iter().map(|s| s.translation).collect(),
+            _ => Vec::new(),
+        }
+    }
+
     /// Withheld flag (never set for PLY and E57).
     #[inline]
     pub fn withheld(&self, rec: &[u8]) -> bool {

@@ -1,0 +1,139 @@
+//! The scanner's view in a file run: which station each point was scanned from
+//! (`--scanner` for LAS/LAZ/PLY, each scan's pose for E57), and the mixed-pixel test
+//! (`pointsieve_engine::beam`, `docs/method.md` §6) run before the detector's passes.
+//! Without any station nothing here runs and the run's bytes are those of a run
+//! without it.
+
+use crate::config::{Config, Scanner};
+use crate::pipeline::Coords;
+use crate::report::MixedPixels;
+use pointsieve_core::beam::BeamParams;
+use pointsieve_core::ids::PointState;
+use pointsieve_core::{Error, Result};
+use pointsieve_engine::beam::{NO_STATION, remove_mixed_pixels};
+use pointsieve_engine::scratch::{Scratch, ScratchVec};
+use pointsieve_io::Source;
+
+/// The stations of a run and where each input's points find theirs.
+pub(crate) struct Stations {
+    /// Every station, in input order (an E57 file's scans in file order).
+    pub(crate) list: Vec<[f64; 3]>,
+    /// Per input: its first point id and its first station (`None`: no station).
+    first: Vec<(usize, Option<u16>)>,
+    /// Per input: an E57 file (its points take the station of their scan).
+    e57: Vec<bool>,
+}
+
+impl Stations {
+    /// The stations of `inputs` under `cfg.scanner`; `None` when no point has one.
+    pub(crate) fn of(cfg: &Config, inputs: &[Source]) -> Result<Option<Stations>> {
+        let mut s = Stations {
+            list: Vec::new(),
+            first: Vec::with_capacity(inputs.len()),
+            e57: Vec::with_capacity(inputs.len()),
+        };
+        let mut base = 0usize;
+        let mut at_index = None;
+        for inp in inputs {
+            let scans = inp.scan_positions();
+            let is_e57 = matches!(inp, Source::E57(_));
+            let first = match (cfg.scanner, is_e57) {
+                (Scanner::Off, _) => None,
+                (_, true) if !scans.is_empty() => {
+                    let f = s.list.len();
+                    s.list.extend(scans);
+                    Some(f)
+                }
+                (Scanner::At(p), false) => Some(*at_index.get_or_insert_with(|| {
+                    s.list.push(p);
+                    s.list.len() - 1
+                })),
+                _ => None,
+            };
+            if s.list.len() >= NO_STATION as usize {
+                return Err(Error::Config(format!(
+                    "the scanner's view takes at most {} scans",
+                    NO_STATION - 1
+                )));
+            }
+            s.first.push((base, first.map(|f| f as u16)));
+            s.e57.push(is_e57);
+            base += inp.count() as usize;
+        }
+        Ok((!s.list.is_empty()).then_some(s))
+    }
+
+    /// The station of point `id`, of scan `scan` (E57) of its input.
+    #[inline]
+    pub(crate) fn station(&self, id: usize, scan: Option<u16>) -> u16 {
+        let j = self.first.partition_point(|f| f.0 <= id) - 1;
+        match (self.first[j].1, self.e57[j]) {
+            (None, _) => NO_STATION,
+            (Some(f), true) => f + scan.unwrap_or(0),
+            (Some(f), false) => f,
+        }
+    }
+}
+
+/// Runs the mixed-pixel test over the points of `station_of` (coordinates from `xyz`,
+/// absolute), setting the flagged ones removed in pass 1; what it did, for the report.
+pub(crate) fn run(
+    stations: &Stations,
+    station_of: &ScratchVec<u16>,
+    state: &mut ScratchVec<PointState>,
+    xyz: &Coords,
+    inputs: &[Source],
+    memory: u64,
+    scratch: &Scratch,
+) -> Result<MixedPixels> {
+    let at = absolute(xyz, inputs)?;
+    let sum = remove_mixed_pixels(
+        &stations.list,
+        station_of.as_slice(),
+        state.as_mut_slice(),
+        &*at,
+        &BeamParams::default(),
+        memory,
+        scratch,
+    )?;
+    Ok(MixedPixels {
+        stations: stations.list.clone(),
+        steps: sum.steps,
+        judged: sum.judged,
+        removed: sum.flagged,
+    })
+}
+
+/// Point g's absolute coordinates, from the ingest's copy or the mapped inputs.
+fn absolute<'a>(
+    xyz: &'a Coords,
+    inputs: &'a [Source],
+) -> Result<Box<dyn Fn(usize) -> [f64; 3] + 'a>> {
+    Ok(match xyz {
+        Coords::Copied(c) => {
+            let [x, y, z] = &**c;
+            let (x, y, z) = (x.as_slice(), y.as_slice(), z.as_slice());
+            Box::new(move |g| [x[g], y[g], z[g]])
+        }
+        Coords::Rows(r) => Box::new(move |g| r[g]),
+        Coords::Mapped(_) => {
+            let mut base = 0usize;
+            let files: Vec<(usize, &[u8], usize, &Source)> = inputs
+                .iter()
+                .map(|i| {
+                    let recs = i
+                        .mapped_records()
+                        .ok_or_else(|| Error::Internal("input records are not mapped".into()));
+                    let f = recs.map(|r| (base, r, i.record_len(), i));
+                    base += i.count() as usize;
+                    f
+                })
+                .collect::<Result<_>>()?;
+            Box::new(move |g| {
+                let (first, recs, rl, inp) = files[files.partition_point(|f| f.0 <= g) - 1];
+                let r = (g - first) * rl;
+                inp.xyz(&recs[r..r + rl])
+            })
+        }
+    })
+}
