@@ -48,8 +48,8 @@ impl Default for BeamParams {
     fn default() -> Self {
         BeamParams {
             window_steps: 2.5,
-            tol_abs: 0.02,
-            tol_rel: 0.001,
+            tol_abs: 0.03,
+            tol_rel: 0.003,
             max_same: 2,
             rounds: 4,
         }
@@ -193,13 +193,26 @@ fn off_group(x: [f64; 3], g: &[u32], pts: &[[f64; 3]], res: &mut Vec<(f64, u32)>
     let dist = |c: [f64; 3], n: [f64; 3], p: [f64; 3]| {
         ((p[0] - c[0]) * n[0] + (p[1] - c[1]) * n[1] + (p[2] - c[2]) * n[2]).abs()
     };
-    let (c, n) = plane(g.len(), &|k| g[k])?;
-    res.clear();
-    res.extend(g.iter().map(|&j| (dist(c, n, pts[j as usize]), j)));
-    res.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-    let keep = (g.len() - g.len() / 4).max(3);
-    // A trimmed group that turns degenerate keeps the first fit.
-    let (c, n) = plane(keep, &|k| res[k].1).unwrap_or((c, n));
+    let (mut c, mut n) = plane(g.len(), &|k| g[k])?;
+    // Refits without the points far off the last fit (other mixed pixels of the same
+    // edge among the group tilt a least-squares plane; a few refits find the surface
+    // most of the group lies on). The first refit drops at least the worst quarter.
+    for round in 0..3 {
+        res.clear();
+        res.extend(g.iter().map(|&j| (dist(c, n, pts[j as usize]), j)));
+        res.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+        let cut = 3.0 * res[res.len() / 2].0;
+        let mut keep = res.partition_point(|e| e.0 <= cut);
+        if round == 0 {
+            keep = keep.min(g.len() - g.len() / 4);
+        }
+        let keep = keep.max(3);
+        // A trimmed group that turns degenerate keeps the last fit.
+        match plane(keep, &|k| res[k].1) {
+            Some(f) => (c, n) = f,
+            None => break,
+        }
+    }
     Some(dist(c, n, x))
 }
 
@@ -288,12 +301,26 @@ pub fn judge(
     j.fore = wk.fore.len();
     j.back = wk.back.len();
     if j.fore > 0 && j.back > 0 {
+        extreme_half(&mut wk.fore, &idx.range, false);
+        extreme_half(&mut wk.back, &idx.range, true);
         // A group without a surface (fewer than three points, or in a line) cannot
         // show that the point is off it: the point is kept.
         j.off_fore = off_group(points[i], &wk.fore, points, &mut wk.res).unwrap_or(0.0);
         j.off_back = off_group(points[i], &wk.back, points, &mut wk.res).unwrap_or(0.0);
     }
     j
+}
+
+/// Keeps the half of group `g` (at least three) farthest from the point's range: the
+/// nearest of the nearer group, the farthest of the farther one. Other mixed pixels of
+/// the same edge have ranges between the two surfaces, so they are the half dropped.
+fn extreme_half(g: &mut Vec<u32>, range: &[f64], far: bool) {
+    let key = |j: &u32| range[*j as usize];
+    g.sort_by(|a, b| {
+        let o = key(a).total_cmp(&key(b)).then(a.cmp(b));
+        if far { o.reverse() } else { o }
+    });
+    g.truncate(g.len().div_ceil(2).max(3).min(g.len()));
 }
 
 /// Flags the mixed pixels among one station's points (world coordinates): `true` for

@@ -86,12 +86,10 @@ pub fn remove_mixed_pixels(
     let m = (0..n).filter(|&g| judged(g)).count();
     let mut keys = scratch.alloc::<u64>(m, "beam-keys.bin")?;
     let ks = keys.as_mut_slice();
-    let mut at = 0;
-    for g in (0..n).filter(|&g| judged(g)) {
+    for (at, g) in (0..n).filter(|&g| judged(g)).enumerate() {
         let s = station_of[g];
         let bin = azimuth_bin(sub(xyz(g), stations[s as usize]));
         ks[at] = ((s as u64) << 48) | (bin << 32) | g as u64;
-        at += 1;
     }
     ks.sort_unstable();
     let limit = ((memory as usize / 5) / BYTES_PER_POINT).max(20_000);
@@ -227,5 +225,89 @@ impl Station<'_> {
             take(from, BINS);
             take(0, to);
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A ring of walls around a station at the origin: walls at range 5 over some
+    /// azimuth spans, 10 behind elsewhere, one beam at each edge of a span returning a
+    /// blend between 6 and 9 (mixed, a different one on each row); and the ids of those
+    /// mixed beams.
+    fn ring() -> (Vec<[f64; 3]>, Vec<usize>) {
+        let step = 0.003;
+        let cols = (2.0 * PI / step) as usize;
+        let (mut pts, mut mixed) = (Vec::new(), Vec::new());
+        for row in 0..24 {
+            let e = (row as f64 - 12.0) * step;
+            for col in 0..cols {
+                let a = col as f64 * step;
+                let span = (col / 150) % 2 == 0;
+                let edge = col % 150 == 0 && col > 0;
+                let r = if edge {
+                    mixed.push(pts.len());
+                    6.0 + 3.0 * ((row * 3) % 8) as f64 / 8.0
+                } else if span {
+                    5.0
+                } else {
+                    10.0
+                };
+                pts.push([r * e.cos() * a.cos(), r * e.cos() * a.sin(), r * e.sin()]);
+            }
+        }
+        (pts, mixed)
+    }
+
+    fn flags(pts: &[[f64; 3]], memory: u64) -> (Vec<bool>, BeamSummary) {
+        let mut state = vec![PointState::ALIVE; pts.len()];
+        let of = vec![0u16; pts.len()];
+        let sum = remove_mixed_pixels(
+            &[[0.0; 3]],
+            &of,
+            &mut state,
+            &|g| pts[g],
+            &BeamParams::default(),
+            memory,
+            &Scratch::heap(),
+        )
+        .unwrap();
+        (state.iter().map(|s| !s.is_alive()).collect(), sum)
+    }
+
+    #[test]
+    fn sectors_give_the_flags_of_the_whole_scan() {
+        let (pts, mixed) = ring();
+        let (whole, one) = flags(&pts, 1 << 30);
+        assert_eq!(one.sectors, 1);
+        // 20 000 points a sector: the ring's 50 000 in three, around the turn.
+        let (parts, many) = flags(&pts, 1);
+        assert!(many.sectors >= 3, "{many:?}");
+        assert_eq!(whole, parts);
+        let found = mixed.iter().filter(|&&i| whole[i]).count();
+        // Measured 202 of 312 (the test misses some on the ring's top and bottom rows,
+        // whose groups are a row short): a floor against regressions.
+        assert!(found * 10 >= mixed.len() * 6, "{found} of {}", mixed.len());
+        let wrong = whole.iter().filter(|&&f| f).count() - found;
+        assert!(wrong * 100 <= pts.len(), "{wrong} surface points flagged");
+    }
+
+    #[test]
+    fn points_without_a_station_are_not_judged() {
+        let (pts, _) = ring();
+        let mut state = vec![PointState::ALIVE; pts.len()];
+        let sum = remove_mixed_pixels(
+            &[[0.0; 3]],
+            &vec![NO_STATION; pts.len()],
+            &mut state,
+            &|g| pts[g],
+            &BeamParams::default(),
+            1 << 30,
+            &Scratch::heap(),
+        )
+        .unwrap();
+        assert_eq!(sum.judged, 0);
+        assert!(state.iter().all(|s| s.is_alive()));
     }
 }
