@@ -1,7 +1,7 @@
 //! The mixed-pixel test (`core::beam`) on one small simulated scan (`benches/scan_sim.rs`):
-//! a clean scan (one-ray footprint) loses at most 1 % (the goal, measured at ≤ 0.04 % in
+//! a clean scan (one-ray footprint) loses at most 1 % (the goal, measured at ≤ 0.03 % in
 //! BENCHMARKS.md §9), and on the same scene with mixed pixels it finds some with a
-//! precision above 0.5 (measured 0.79 over seeds 11..13; a floor against regressions,
+//! precision above 0.5 (measured 0.887 over seeds 11..13; a floor against regressions,
 //! not the goal of 0.9, which is missed).
 
 #[allow(dead_code)]

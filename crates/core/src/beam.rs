@@ -178,8 +178,8 @@ pub fn angular_step(station: [f64; 3], points: &[[f64; 3]], coarse: f64) -> Opti
     Some(best[best.len() / 2])
 }
 
-/// Distance of `x` from the plane of the points `g` (least squares, refitted once
-/// without its worst quarter); `None` for fewer than three points or a degenerate
+/// Distance of `x` from the plane of the points `g` (least squares, refitted up to three
+/// times without the points far off the last fit); `None` for fewer than three points or a degenerate
 /// (collinear) group, whose surface is unknown. `res` is a working list.
 fn off_group(x: [f64; 3], g: &[u32], pts: &[[f64; 3]], res: &mut Vec<(f64, u32)>) -> Option<f64> {
     if g.len() < 3 {
