@@ -66,7 +66,7 @@ fn pye57_scans_are_removed_as_the_same_world_coordinates_in_a_las() {
     }
     // PLY out: the kept points.
     let ply = t.join("a.ply");
-    ok(&["denoise", s(&e57), "-o", s(&ply), "-q"]);
+    ok(&["denoise", s(&e57), "-o", s(&ply), "-q", "--scanner", "off"]);
     let kept = c["a"].as_u64().unwrap() - c["a_removed"].as_u64().unwrap();
     let head = std::fs::read(&ply).unwrap();
     let head = String::from_utf8_lossy(&head[..400]);
