@@ -238,6 +238,14 @@ fn check_supported(cfg: &Config, op: &OutputPlan) -> Result<()> {
     if cfg.output.mode == Mode::Smooth {
         return no("--mode smooth is not supported");
     }
+    // The mixed-pixel test judges cones from a station, which cross every spatial
+    // shard: it runs on one machine only.
+    if crate::scanner::applies(cfg, op) {
+        return no(
+            "the mixed-pixel test (--scanner, or an E57 input's scan poses) is not \
+             supported (it runs on one machine); give --scanner off to shard without it",
+        );
+    }
     if op.to_stdout || op.inputs.iter().any(|i| i.is_stdin()) {
         return no("standard input and -o - are not supported (every worker reads the files)");
     }
