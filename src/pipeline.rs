@@ -248,36 +248,50 @@ pub(crate) fn bin(
         }
         Coords::Rows(rows) => Store::build(grid, n, |g| rel(rows[g]), state, scratch),
         Coords::Mapped(inputs) => {
-            // Each input's first id, its records and record length.
-            let mut base = 0usize;
-            let files: Vec<(usize, &[u8], usize, &Source)> = inputs
-                .iter()
-                .map(|i| {
-                    let recs = i
-                        .mapped_records()
-                        .ok_or_else(|| Error::Internal("input records are not mapped".into()));
-                    let f = recs.map(|r| (base, r, i.record_len(), i));
-                    base += i.count() as usize;
-                    f
-                })
-                .collect::<Result<_>>()?;
-            if base != n {
+            let files = MappedFiles::of(inputs)?;
+            if files.points() != n {
                 return Err(Error::Internal(
                     "mapped inputs do not hold every point".into(),
                 ));
             }
-            Store::build(
-                grid,
-                n,
-                |g| {
-                    let (first, recs, rl, inp) = files[files.partition_point(|f| f.0 <= g) - 1];
-                    let r = (g - first) * rl;
-                    rel(inp.xyz(&recs[r..r + rl]))
-                },
-                state,
-                scratch,
-            )
+            Store::build(grid, n, |g| rel(files.xyz(g)), state, scratch)
         }
+    }
+}
+
+/// The records of mapped inputs by point id: each input's first id, its records, its
+/// record length.
+pub(crate) struct MappedFiles<'a>(Vec<(usize, &'a [u8], usize, &'a Source)>);
+
+impl<'a> MappedFiles<'a> {
+    /// The mapped records of `inputs` (an internal error if one is not mapped).
+    pub(crate) fn of(inputs: &'a [Source]) -> Result<MappedFiles<'a>> {
+        let mut base = 0usize;
+        let files = inputs
+            .iter()
+            .map(|i| {
+                let recs = i
+                    .mapped_records()
+                    .ok_or_else(|| Error::Internal("input records are not mapped".into()));
+                let f = recs.map(|r| (base, r, i.record_len(), i));
+                base += i.count() as usize;
+                f
+            })
+            .collect::<Result<_>>()?;
+        Ok(MappedFiles(files))
+    }
+
+    /// How many points the inputs hold.
+    pub(crate) fn points(&self) -> usize {
+        self.0.last().map_or(0, |f| f.0 + f.3.count() as usize)
+    }
+
+    /// Point `g`'s absolute coordinates.
+    #[inline]
+    pub(crate) fn xyz(&self, g: usize) -> [f64; 3] {
+        let (first, recs, rl, inp) = self.0[self.0.partition_point(|f| f.0 <= g) - 1];
+        let r = (g - first) * rl;
+        inp.xyz(&recs[r..r + rl])
     }
 }
 

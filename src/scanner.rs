@@ -151,23 +151,8 @@ fn absolute<'a>(
         }
         Coords::Rows(r) => Box::new(move |g| r[g]),
         Coords::Mapped(_) => {
-            let mut base = 0usize;
-            let files: Vec<(usize, &[u8], usize, &Source)> = inputs
-                .iter()
-                .map(|i| {
-                    let recs = i
-                        .mapped_records()
-                        .ok_or_else(|| Error::Internal("input records are not mapped".into()));
-                    let f = recs.map(|r| (base, r, i.record_len(), i));
-                    base += i.count() as usize;
-                    f
-                })
-                .collect::<Result<_>>()?;
-            Box::new(move |g| {
-                let (first, recs, rl, inp) = files[files.partition_point(|f| f.0 <= g) - 1];
-                let r = (g - first) * rl;
-                inp.xyz(&recs[r..r + rl])
-            })
+            let files = crate::pipeline::MappedFiles::of(inputs)?;
+            Box::new(move |g| files.xyz(g))
         }
     })
 }

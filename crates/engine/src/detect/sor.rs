@@ -125,8 +125,7 @@ pub(crate) fn sor_exact(
     reach: f64,
     k: usize,
 ) -> f64 {
-    let nn = store.knn_exact(pos, gid, k, state, reach);
-    nn.iter().map(|c| c.0.sqrt()).sum::<f64>() / nn.len().max(1) as f64
+    sor_exact_reach(store, state, gid, pos, reach, k).0
 }
 
 /// The warning of a pass with too few points for k-NN.
