@@ -1072,11 +1072,11 @@ impl ShardStep<'_> {
         body.extend_from_slice(&a.eps.to_bits().to_le_bytes());
         body.extend_from_slice(&(a.records.len() as u64).to_le_bytes());
         let mut removed = 0;
-        for (g, s, v) in &a.records {
-            body.extend_from_slice(&g.to_le_bytes());
-            body.push(*s);
-            body.extend_from_slice(&v.to_bits().to_le_bytes());
-            if PointState::from_byte(*s).removed_pass().is_some() {
+        for r in &a.records {
+            body.extend_from_slice(&r.id.to_le_bytes());
+            body.push(r.state);
+            body.extend_from_slice(&r.score.to_bits().to_le_bytes());
+            if PointState::from_byte(r.state).removed_pass().is_some() {
                 removed += 1;
             }
         }
@@ -1089,8 +1089,8 @@ impl ShardStep<'_> {
 
 /// What one attempt of a pass computed.
 struct Attempt {
-    /// Result records (id, state, score) of the core points.
-    records: Vec<(u64, u8, f64)>,
+    /// Result records of the core points, by id.
+    records: Vec<ResultRecord>,
     /// How the pass ended.
     end: PassEnd,
     /// Whether it computed scores.
@@ -1173,15 +1173,19 @@ fn attempt(
     let scored = end != PassEnd::Stop;
     let scores = engine.scores_by_slot();
     let state = engine.state();
-    let mut records: Vec<(u64, u8, f64)> = engine
+    let mut records: Vec<ResultRecord> = engine
         .store()
         .ids()
         .iter()
         .enumerate()
         .filter(|(_, l)| core[l.index()])
-        .map(|(s, l)| (gid[l.index()], state[l.index()].byte(), scores[s]))
+        .map(|(s, l)| ResultRecord {
+            id: gid[l.index()],
+            state: state[l.index()].byte(),
+            score: scores[s],
+        })
         .collect();
-    records.sort_unstable_by_key(|r| r.0);
+    records.sort_unstable_by_key(|r| r.id);
     drop(engine);
     drop(cleanup);
     Ok(Attempt {
@@ -1265,7 +1269,7 @@ pub fn merge(
         });
     }
     let mut state = states_after(shared, plan, pass - 1)?;
-    let mut kind: Option<(u8, u64, u64)> = None;
+    let mut kind: Option<ResultHead> = None;
     let mut removed = 0u64;
     let mut stats: Option<PassStats> = None;
     for i in 0..plan.shards.len() {
@@ -1281,14 +1285,23 @@ pub fn merge(
             None => stats = Some(st),
             Some(all) => all.add(&p, &st)?,
         }
-        if kind.is_some_and(|k| k != (this.0, this.2, this.3)) {
+        // Every shard must end the pass alike: the end, threshold and ε (not the
+        // scored flag).
+        let this = ResultHead {
+            scored: false,
+            ..this
+        };
+        if kind.is_some_and(|k| k != this) {
             return Err(Error::bad(
                 &p,
                 "ends the pass otherwise than shard 0 (a foreign or stale file)",
             ));
         }
-        kind = Some((this.0, this.2, this.3));
-        for (g, s, _) in records {
+        kind = Some(this);
+        for ResultRecord {
+            id: g, state: s, ..
+        } in records
+        {
             let at = state
                 .get_mut(g as usize)
                 .filter(|v| PointState::from_byte(**v).is_alive());
@@ -1304,7 +1317,12 @@ pub fn merge(
             }
         }
     }
-    let (end_kind, threshold_bits, eps_bits) = kind.unwrap_or((0, 0, 0));
+    let ResultHead {
+        end: end_kind,
+        threshold_bits,
+        eps_bits,
+        ..
+    } = kind.unwrap_or_default();
     let stopped = end_kind == 0;
     let next = if stopped || pass >= plan.passes {
         false
@@ -1364,9 +1382,32 @@ fn known_alive(
     write_bin(&path, plan, pass, usize::MAX, &moments_bytes(&m), temps)
 }
 
-/// A shard's result: (end kind, scored, threshold bits, ε bits), its records and the
-/// pass's statistics.
-type ParsedResult = ((u8, bool, u64, u64), Vec<(u64, u8, f64)>, PassStats);
+/// The head of a shard's result.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub(crate) struct ResultHead {
+    /// How the pass ended: 0 stopped, 1 removed points.
+    pub(crate) end: u8,
+    /// Whether the shard computed scores.
+    pub(crate) scored: bool,
+    /// The pass's threshold, as bits.
+    pub(crate) threshold_bits: u64,
+    /// The pass's ε, as bits.
+    pub(crate) eps_bits: u64,
+}
+
+/// One core point of a shard's result.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct ResultRecord {
+    /// Its global id.
+    pub(crate) id: u64,
+    /// Its state after the pass ([`PointState::byte`]).
+    pub(crate) state: u8,
+    /// Its score in the pass.
+    pub(crate) score: f64,
+}
+
+/// A shard's result: its head, its records and the pass's statistics.
+type ParsedResult = (ResultHead, Vec<ResultRecord>, PassStats);
 
 fn parse_result(path: &Path, b: &[u8]) -> Result<ParsedResult> {
     let bad = || Error::bad(path, "truncated shard result");
@@ -1384,10 +1425,20 @@ fn parse_result(path: &Path, b: &[u8]) -> Result<ParsedResult> {
     let recs = (0..n)
         .map(|r| {
             let o = RESULT_HEAD + r * RECORD;
-            (u(o), b[o + 8], f64::from_bits(u(o + 9)))
+            ResultRecord {
+                id: u(o),
+                state: b[o + 8],
+                score: f64::from_bits(u(o + 9)),
+            }
         })
         .collect();
-    Ok(((b[0], b[1] != 0, u(2), u(10)), recs, stats))
+    let head = ResultHead {
+        end: b[0],
+        scored: b[1] != 0,
+        threshold_bits: u(2),
+        eps_bits: u(10),
+    };
+    Ok((head, recs, stats))
 }
 
 /// Why a shard step stopped before the end of its pass: the global value of reduction

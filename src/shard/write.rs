@@ -162,10 +162,10 @@ fn last_scores(shared: &Path, plan: &ShardPlan, last: usize) -> Result<Vec<f64>>
             let path = pass_dir(shared, p).join(format!("shard-{i}.bin"));
             let b = read_bin(&path, plan, p, i)?
                 .ok_or_else(|| Error::bad(&path, "missing shard result"))?;
-            let ((_, scored, _, _), recs, _) = parse_result(&path, &b)?;
-            if scored {
-                for (g, _, v) in recs {
-                    s[g as usize] = v;
+            let (head, recs, _) = parse_result(&path, &b)?;
+            if head.scored {
+                for r in recs {
+                    s[r.id as usize] = r.score;
                 }
             }
         }
