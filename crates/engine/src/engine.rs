@@ -146,7 +146,7 @@ pub enum PassEnd {
     /// The detector stopped the run (no rule applied).
     Stop,
     /// A rule was applied (or the pass was skipped, counting 0): the points removed in
-    /// this store, for the detector's [`Detector::judged`].
+    /// this store, for the detector's [`Detector::another_pass`].
     Removed(u64),
 }
 
