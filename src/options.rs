@@ -28,12 +28,6 @@ const FILES: Fronts = Fronts {
     points: false,
     files: true,
 };
-/// The CLI only.
-const CLI: Fronts = Fronts {
-    cli: true,
-    points: false,
-    files: false,
-};
 /// Python's in-memory `denoise` only.
 const POINTS: Fronts = Fronts {
     cli: false,
@@ -329,7 +323,7 @@ pub const OPTIONS: &[Opt] = &[
         range: None,
         applies: "",
         help: "Scan position of LAS/LAZ/PLY inputs: removes mixed pixels first (docs/method.md §6); poses: E57 poses with any method; off: not even for E57",
-        fronts: CLI,
+        fronts: FILES,
     },
     Opt {
         name: "include-withheld",

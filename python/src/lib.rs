@@ -264,6 +264,23 @@ impl<'py> Options<'py> {
             .map_err(|_| Self::invalid(name, &v, "not a path"))
     }
 
+    /// A scan position: the CLI's `"X,Y,Z"`, `"poses"` or `"off"`, or three numbers.
+    fn scanner(&mut self, name: &str) -> PyResult<Option<config::Scanner>> {
+        let Some(v) = self.get(name)? else {
+            return Ok(None);
+        };
+        let text = match v.extract::<String>() {
+            Ok(s) => s,
+            Err(_) => match v.extract::<[f64; 3]>() {
+                Ok([x, y, z]) => format!("{x},{y},{z}"),
+                Err(_) => return Err(Self::invalid(name, &v, "not X,Y,Z, poses or off")),
+            },
+        };
+        config::parse_scanner(&text)
+            .map(Some)
+            .map_err(|why| Self::invalid(name, &v, &why))
+    }
+
     /// A class list: `[2, 7]` or the CLI's `"2,7"`.
     fn classes(&mut self, name: &str) -> PyResult<Vec<u8>> {
         let Some(v) = self.get(name)? else {
@@ -516,6 +533,9 @@ fn denoise_files<'py>(
     cfg.ignore_classes = o.classes("ignore-class")?;
     cfg.include_withheld = o.bool("include-withheld")?.unwrap_or(false);
     cfg.truth_classes = o.classes("truth-class")?;
+    if let Some(s) = o.scanner("scanner")? {
+        cfg.scanner = s;
+    }
     cfg.threads = o.usize("threads")?.unwrap_or(0);
     cfg.memory = o.memory()?.unwrap_or(config::DEFAULT_MEMORY);
     cfg.chunk_points = o.usize("chunk-points")?;

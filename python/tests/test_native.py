@@ -320,6 +320,18 @@ def test_bad_input_files_say_their_kind_of_fault(scene, tmp_path):
     assert e.value.fault is None
 
 
+def test_scanner_keyword_is_the_clis_flag(scene, tmp_path):
+    """`scanner=` takes what `--scanner` takes (and three numbers), with its refusal."""
+    cli_out, py_out = tmp_path / "cli.las", tmp_path / "py.las"
+    cli("denoise", scene, "-o", cli_out, "-q", "--scanner", "10,20,1.5")
+    ps.denoise_files([str(scene)], str(py_out), scanner=(10, 20, 1.5), quiet=True)
+    assert cli_out.read_bytes() == py_out.read_bytes()
+    want = cli_error("denoise", scene, "-o", tmp_path / "o.las", "--scanner", "1,2")
+    with pytest.raises(ps.PointsieveError) as e:
+        ps.denoise_files([str(scene)], str(tmp_path / "o.las"), scanner="1,2")
+    assert str(e.value).startswith(as_keywords(want)), (str(e.value), want)
+
+
 def test_missing_scratch_folder_is_refused_and_not_created(tmp_path):
     """Regression: scratch="/typo/path" created the whole folder chain and left it."""
     typo = tmp_path / "typo" / "path"
