@@ -34,12 +34,15 @@ const MAX_CELLS: usize = 1 << 20;
 pub(super) fn select(l: &Loaded, near: &Region, balls: &Balls) -> Subset {
     let n = l.pos.len();
     let mut take: Vec<bool> = l.pos.iter().map(|&p| near.contains(p)).collect();
-    let centres: Vec<(usize, f64)> = (0..n)
-        .filter_map(|i| balls.get(&l.gid[i]).map(|&r| (i, r)))
-        .collect();
-    if !centres.is_empty() {
+    // Each held point's ball radius, looked up once.
+    let radius: Vec<Option<f64>> = l.gid.iter().map(|g| balls.get(g).copied()).collect();
+    if radius.iter().any(Option::is_some) {
         let index = CellIndex::new(&l.pos);
-        for &(i, r) in &centres {
+        for (i, r) in radius
+            .iter()
+            .enumerate()
+            .filter_map(|(i, r)| r.map(|r| (i, r)))
+        {
             let c = l.pos[i];
             index.within(c, r, |j| {
                 if dist2(c, l.pos[j]) <= r * r {
@@ -58,7 +61,7 @@ pub(super) fn select(l: &Loaded, near: &Region, balls: &Balls) -> Subset {
         s.pos.push(l.pos[i]);
         s.gid.push(l.gid[i]);
         s.core.push(l.core[i]);
-        s.ball.push(balls.get(&l.gid[i]).copied().unwrap_or(0.0));
+        s.ball.push(radius[i].unwrap_or(0.0));
     }
     s
 }
