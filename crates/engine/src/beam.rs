@@ -154,7 +154,7 @@ impl Station<'_> {
         let w = step * self.params.window_steps;
         let halo_angle = (self.params.rounds + 1) as f64 * w / MAX_ELEVATION.cos();
         let halo = ((halo_angle / (2.0 * PI) * BINS as f64).ceil() as u64).min(BINS / 2);
-        let (mut pts, mut ids) = (Vec::new(), Vec::new());
+        let (mut pts, mut loaded) = (Vec::new(), Vec::new());
         let mut a = 0;
         while a < self.keys.len() {
             // The sector: whole bins, up to `limit` points (at least one bin).
@@ -170,13 +170,14 @@ impl Station<'_> {
             }
             let (lo, hi) = (bin_of(self.keys[a]), bin_of(self.keys[b - 1]));
             pts.clear();
-            ids.clear();
-            self.load(lo, hi, halo, &mut pts, &mut ids);
+            loaded.clear();
+            self.load(lo, hi, halo, &mut pts, &mut loaded);
             let f = mixed_pixels(self.at, &pts, step, self.params);
-            for (k, &g) in ids.iter().enumerate() {
-                let core = self.keys[a..b].binary_search(&self.key_of(g)).is_ok();
-                if f[k] && core && self.steep_enough(pts[k]) {
-                    flagged.push(g as u32);
+            // The sector is whole bins, so its own points are those of bins lo..=hi.
+            for (i, &k) in loaded.iter().enumerate() {
+                let core = (lo..=hi).contains(&bin_of(k));
+                if f[i] && core && self.steep_enough(pts[i]) {
+                    flagged.push(id_of(k) as u32);
                 }
             }
             sum.judged += self.keys[a..b]
@@ -189,11 +190,6 @@ impl Station<'_> {
         Ok(Some(step))
     }
 
-    fn key_of(&self, g: usize) -> u64 {
-        let s = self.keys[0] >> 48;
-        (s << 48) | (azimuth_bin(sub((self.xyz)(g), self.at)) << 32) | g as u64
-    }
-
     /// Not steeper than [`MAX_ELEVATION`] from the station.
     fn steep_enough(&self, p: [f64; 3]) -> bool {
         let v = sub(p, self.at);
@@ -201,15 +197,16 @@ impl Station<'_> {
         v[2].atan2(h).abs() <= MAX_ELEVATION
     }
 
-    /// Loads the points of bins `lo - halo ..= hi + halo` (around the turn).
-    fn load(&self, lo: u64, hi: u64, halo: u64, pts: &mut Vec<[f64; 3]>, ids: &mut Vec<usize>) {
+    /// Loads the points (and their keys) of bins `lo - halo ..= hi + halo` (around the
+    /// turn).
+    fn load(&self, lo: u64, hi: u64, halo: u64, pts: &mut Vec<[f64; 3]>, keys: &mut Vec<u64>) {
         let span = hi - lo + 1 + 2 * halo;
         let mut take = |from: u64, to: u64| {
             // Bins from..to (exclusive), within one turn.
             let i = self.keys.partition_point(|&k| bin_of(k) < from);
             let j = self.keys.partition_point(|&k| bin_of(k) < to);
             for &k in &self.keys[i..j] {
-                ids.push(id_of(k));
+                keys.push(k);
                 pts.push((self.xyz)(id_of(k)));
             }
         };
