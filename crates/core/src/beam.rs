@@ -84,6 +84,9 @@ pub struct BeamIndex {
     cell: f64,
     /// (cell key, point) sorted by key.
     keys: Vec<(i64, u32)>,
+    /// Each occupied cell once: (cell key, its first entry in `keys`), sorted by key,
+    /// with a sentinel (`i64::MAX`, `keys.len()`) at the end.
+    cells: Vec<(i64, u32)>,
 }
 
 fn key(c: [i64; 3]) -> i64 {
@@ -115,37 +118,74 @@ impl BeamIndex {
             .map(|(i, &d)| (key(cell_of(d, cell)), i as u32))
             .collect();
         keys.sort_unstable();
+        let mut cells: Vec<(i64, u32)> = Vec::new();
+        for (at, &(k, _)) in keys.iter().enumerate() {
+            if cells.last().is_none_or(|c| c.0 != k) {
+                cells.push((k, at as u32));
+            }
+        }
+        cells.push((i64::MAX, keys.len() as u32));
         BeamIndex {
             dir,
             range,
             cell,
             keys,
+            cells,
         }
     }
 
     /// The points whose directions lie within chord `w` (≤ the cell) of point i's,
-    /// i excluded, appended to `out` in index order of the grid walk.
+    /// i excluded, appended to `out` in the order of the grid walk. The relation is
+    /// symmetric: j is in i's list exactly when i is in j's.
     pub fn within(&self, i: usize, w: f64, out: &mut Vec<u32>) {
+        self.within_around(i, w, out, &mut Around::default());
+    }
+
+    /// [`BeamIndex::within`], the grid search kept in `memo` for the next point of the
+    /// same cell (points asked for in cell order search the grid once a cell).
+    pub fn within_around(&self, i: usize, w: f64, out: &mut Vec<u32>, memo: &mut Around) {
         out.clear();
         let d = self.dir[i];
         let c = cell_of(d, self.cell);
-        for dx in -1..=1 {
-            for dy in -1..=1 {
-                for dz in -1..=1 {
-                    let k = key([c[0] + dx, c[1] + dy, c[2] + dz]);
-                    let start = self.keys.partition_point(|e| e.0 < k);
-                    for &(kk, j) in &self.keys[start..] {
-                        if kk != k {
-                            break;
-                        }
-                        if j as usize != i && chord2(d, self.dir[j as usize]) <= w * w {
-                            out.push(j);
-                        }
-                    }
+        if memo.cell != Some(c) {
+            memo.cell = Some(c);
+            memo.spans = self.spans(c);
+        }
+        for &(a, b) in &memo.spans {
+            for &(_, j) in &self.keys[a as usize..b as usize] {
+                if j as usize != i && chord2(d, self.dir[j as usize]) <= w * w {
+                    out.push(j);
                 }
             }
         }
     }
+
+    /// The entries of `keys` in each of the 3 × 3 columns of cells around cell `c`
+    /// (dz = -1, 0, 1: consecutive keys, so one search finds a column's first cell).
+    fn spans(&self, c: [i64; 3]) -> [(u32, u32); 9] {
+        let mut out = [(0, 0); 9];
+        for (n, o) in out.iter_mut().enumerate() {
+            let (dx, dy) = (n as i64 / 3 - 1, n as i64 % 3 - 1);
+            let lo = key([c[0] + dx, c[1] + dy, c[2] - 1]);
+            let hi = key([c[0] + dx, c[1] + dy, c[2] + 1]);
+            let first = self.cells.partition_point(|e| e.0 < lo);
+            let last = first + self.cells[first..].partition_point(|e| e.0 <= hi);
+            *o = (self.cells[first].1, self.cells[last].1);
+        }
+        out
+    }
+
+    /// The points in grid order (by cell), the order in which [`Around`] pays off.
+    pub fn in_cell_order(&self) -> impl Iterator<Item = usize> + '_ {
+        self.keys.iter().map(|&(_, j)| j as usize)
+    }
+}
+
+/// The grid search of the last cell [`BeamIndex::within_around`] was asked about.
+#[derive(Debug, Clone, Default)]
+pub struct Around {
+    cell: Option<[i64; 3]>,
+    spans: [(u32, u32); 9],
 }
 
 fn chord2(a: [f64; 3], b: [f64; 3]) -> f64 {
@@ -156,17 +196,27 @@ fn chord2(a: [f64; 3], b: [f64; 3]) -> f64 {
 /// chord to the nearest other direction (found in a coarse grid of chord `coarse`).
 /// `None` when fewer than two points have a neighbour within `coarse`.
 pub fn angular_step(station: [f64; 3], points: &[[f64; 3]], coarse: f64) -> Option<f64> {
-    let idx = BeamIndex::build(station, points, coarse);
+    // A nearest direction found within a fine cell is the nearest within the coarse
+    // one too (every direction that near is in the fine search), so the coarse grid,
+    // whose cells hold thousands of points of a dense scan, is searched only for the
+    // points without one.
+    let fine = BeamIndex::build(station, points, coarse / 16.0);
+    let mut idx = None;
     let stride = (points.len() / 4096).max(1);
-    let mut near = Vec::new();
-    let mut best = Vec::new();
-    for i in (0..points.len()).step_by(stride) {
-        idx.within(i, coarse, &mut near);
-        let m = near
-            .iter()
+    let (mut near, mut best) = (Vec::new(), Vec::new());
+    let nearest = |idx: &BeamIndex, i: usize, w: f64, near: &mut Vec<u32>| {
+        idx.within(i, w, near);
+        near.iter()
             .map(|&j| chord2(idx.dir[i], idx.dir[j as usize]))
             .filter(|&c| c > 0.0)
-            .fold(f64::INFINITY, f64::min);
+            .fold(f64::INFINITY, f64::min)
+    };
+    for i in (0..points.len()).step_by(stride) {
+        let mut m = nearest(&fine, i, fine.cell, &mut near);
+        if !m.is_finite() {
+            let coarse_idx = idx.get_or_insert_with(|| BeamIndex::build(station, points, coarse));
+            m = nearest(coarse_idx, i, coarse, &mut near);
+        }
         if m.is_finite() {
             best.push(m.sqrt());
         }
@@ -254,6 +304,7 @@ pub struct Work {
     fore: Vec<u32>,
     back: Vec<u32>,
     res: Vec<(f64, u32)>,
+    around: Around,
 }
 
 /// Judges point i of `idx` (built over `points` with cell ≥ the window `w`), its
@@ -281,7 +332,7 @@ pub fn judge(
     if r <= 0.0 {
         return j;
     }
-    idx.within(i, w, &mut wk.near);
+    idx.within_around(i, w, &mut wk.near, &mut wk.around);
     wk.near.sort_unstable();
     wk.fore.clear();
     wk.back.clear();
@@ -344,15 +395,47 @@ pub fn mixed_pixels(
     let w = step * p.window_steps;
     let idx = BeamIndex::build(station, points, w);
     let mut wk = Work::default();
-    let mut flags: Vec<bool> = (0..points.len())
-        .map(|i| judge(&idx, points, i, w, p, None, &mut wk).mixed())
+    let mut flags = vec![false; points.len()];
+    for i in idx.in_cell_order() {
+        flags[i] = judge(&idx, points, i, w, p, None, &mut wk).mixed();
+    }
+    // A round judges a point on its neighbours' flags of the round before, so a point
+    // none of whose neighbours changed flag since then gets the same answer again: only
+    // the neighbours of changed points are judged anew (the neighbour relation is
+    // symmetric). Round 1 judged on no flags at all.
+    let mut changed: Vec<u32> = (0..points.len() as u32)
+        .filter(|&i| flags[i as usize])
         .collect();
-    let mut next = vec![false; points.len()];
+    let mut dirty = vec![false; points.len()];
+    let mut todo: Vec<u32> = Vec::new();
+    let mut next: Vec<(u32, bool)> = Vec::new();
+    let (mut near, mut around) = (Vec::new(), Around::default());
     for _ in 1..p.rounds.max(1) {
-        for (i, f) in next.iter_mut().enumerate() {
-            *f = judge(&idx, points, i, w, p, Some(&flags), &mut wk).mixed();
+        todo.clear();
+        for &c in &changed {
+            idx.within_around(c as usize, w, &mut near, &mut around);
+            for &j in &near {
+                if !std::mem::replace(&mut dirty[j as usize], true) {
+                    todo.push(j);
+                }
+            }
         }
-        std::mem::swap(&mut flags, &mut next);
+        next.clear();
+        for &i in &todo {
+            dirty[i as usize] = false;
+            let f = judge(&idx, points, i as usize, w, p, Some(&flags), &mut wk).mixed();
+            next.push((i, f));
+        }
+        changed.clear();
+        for &(i, f) in &next {
+            if flags[i as usize] != f {
+                flags[i as usize] = f;
+                changed.push(i);
+            }
+        }
+        if changed.is_empty() {
+            break;
+        }
     }
     flags
 }
@@ -418,6 +501,135 @@ mod tests {
         }
         let f = mixed_pixels([0.0; 3], &pts, step, &BeamParams::default());
         assert_eq!(f.iter().filter(|&&b| b).count(), 0);
+    }
+
+    /// The rounds as first written: every point judged again each round.
+    fn mixed_pixels_plain(
+        station: [f64; 3],
+        points: &[[f64; 3]],
+        step: f64,
+        p: &BeamParams,
+    ) -> Vec<bool> {
+        let w = step * p.window_steps;
+        let idx = BeamIndex::build(station, points, w);
+        let mut wk = Work::default();
+        let mut flags: Vec<bool> = (0..points.len())
+            .map(|i| judge(&idx, points, i, w, p, None, &mut wk).mixed())
+            .collect();
+        for _ in 1..p.rounds.max(1) {
+            let next: Vec<bool> = (0..points.len())
+                .map(|i| judge(&idx, points, i, w, p, Some(&flags), &mut wk).mixed())
+                .collect();
+            flags = next;
+        }
+        flags
+    }
+
+    /// A fan of beams over a random staircase of walls, with random mixed ranges at
+    /// some edges and random range noise.
+    fn random_scan(seed: u64) -> Vec<[f64; 3]> {
+        let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+        let mut rnd = move || {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            (s >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let step = 0.002;
+        let walls: Vec<f64> = (0..6).map(|_| 4.0 + 8.0 * rnd()).collect();
+        let mut pts = Vec::new();
+        for row in -15..=15 {
+            for col in -40..=40 {
+                let (a, e) = (col as f64 * step, row as f64 * step);
+                let d = [e.cos() * a.cos(), e.cos() * a.sin(), e.sin()];
+                let band = ((col + 40) / 14) as usize;
+                let mut r = walls[band] / d[0] + 0.005 * (rnd() - 0.5);
+                if (col + 40) % 14 == 0 && band > 0 && rnd() < 0.6 {
+                    let t = rnd();
+                    r = (walls[band - 1] * t + walls[band] * (1.0 - t)) / d[0];
+                }
+                pts.push(d.map(|c| c * r));
+            }
+        }
+        pts
+    }
+
+    #[test]
+    fn rounds_on_changed_neighbours_give_the_flags_of_full_rounds() {
+        let (mut some, mut differs) = (0, 0);
+        for seed in 1..=12 {
+            let pts = random_scan(seed);
+            let once = mixed_pixels_plain([0.0; 3], &pts, 0.002, &BeamParams::default());
+            for rounds in [1, 2, 4, 6] {
+                let p = BeamParams {
+                    rounds,
+                    ..BeamParams::default()
+                };
+                let a = mixed_pixels([0.0; 3], &pts, 0.002, &p);
+                let b = mixed_pixels_plain([0.0; 3], &pts, 0.002, &p);
+                assert_eq!(a, b, "seed {seed} rounds {rounds}");
+                some += a.iter().filter(|&&f| f).count();
+                differs += (rounds == 1 && a != once) as usize;
+            }
+        }
+        // The scans have mixed pixels, and later rounds change flags of the first.
+        assert!(some > 0 && differs > 0, "{some} flagged, {differs} differ");
+    }
+
+    #[test]
+    fn within_is_the_brute_force_set() {
+        let pts = random_scan(3);
+        let w = 0.005;
+        let idx = BeamIndex::build([0.0; 3], &pts, w);
+        let mut got = Vec::new();
+        for i in (0..pts.len()).step_by(7) {
+            idx.within(i, w, &mut got);
+            got.sort_unstable();
+            let want: Vec<u32> = (0..pts.len())
+                .filter(|&j| j != i && chord2(idx.dir[i], idx.dir[j]) <= w * w)
+                .map(|j| j as u32)
+                .collect();
+            assert_eq!(got, want, "point {i}");
+        }
+    }
+
+    /// The step as first written: every nearest direction in the coarse grid.
+    fn angular_step_coarse(station: [f64; 3], points: &[[f64; 3]], coarse: f64) -> Option<f64> {
+        let idx = BeamIndex::build(station, points, coarse);
+        let stride = (points.len() / 4096).max(1);
+        let (mut near, mut best) = (Vec::new(), Vec::new());
+        for i in (0..points.len()).step_by(stride) {
+            idx.within(i, coarse, &mut near);
+            let m = near
+                .iter()
+                .map(|&j| chord2(idx.dir[i], idx.dir[j as usize]))
+                .filter(|&c| c > 0.0)
+                .fold(f64::INFINITY, f64::min);
+            if m.is_finite() {
+                best.push(m.sqrt());
+            }
+        }
+        (best.len() >= 2).then(|| {
+            best.sort_by(f64::total_cmp);
+            best[best.len() / 2]
+        })
+    }
+
+    #[test]
+    fn the_fine_grid_gives_the_coarse_step() {
+        for seed in 1..=4 {
+            let pts = random_scan(seed);
+            // Steps below and above the fine cell (coarse / 16), and none at all.
+            for coarse in [0.05, 0.02, 0.004, 0.0015] {
+                let a = angular_step([0.0; 3], &pts, coarse);
+                assert_eq!(
+                    a,
+                    angular_step_coarse([0.0; 3], &pts, coarse),
+                    "{seed} {coarse}"
+                );
+            }
+        }
+        assert_eq!(angular_step([0.0; 3], &random_scan(1), 0.0015), None);
     }
 
     #[test]
