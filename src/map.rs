@@ -219,17 +219,25 @@ impl Raster {
             }
         };
         self.points += 1;
-        let (c, r) = self.frame.plan_pixel(p);
-        self.plan.add(c, r, removed);
-        let (c, r) = self.frame.side_pixel(p);
-        self.side.add(c, r, removed);
+        match removed {
+            Some(pass) => self.add_removed(p, pass),
+            None => {
+                let (c, r) = self.frame.plan_pixel(p);
+                self.plan.add(c, r, None);
+                let (c, r) = self.frame.side_pixel(p);
+                self.side.add(c, r, None);
+            }
+        }
     }
 
-    /// Adds every point of the store (one pass in slot order), with its state by id.
+    /// Adds every point of the store (one pass in slot order), with its state by id;
+    /// the points of `mixed` (ascending ids: the scanner's mixed pixels, removed before
+    /// the passes) drawn in their own colour.
     pub fn add_store(
         &mut self,
         store: &Store,
         state: &[PointState],
+        mixed: &[u32],
         cancel: &Cancel,
     ) -> Result<()> {
         let [x, y, z] = store.axes();
@@ -237,9 +245,24 @@ impl Raster {
             if s % (1 << 20) == 0 {
                 cancel.check()?;
             }
-            self.add([x[s], y[s], z[s]], state[id.0 as usize]);
+            let g = id.0 as usize;
+            let p = [x[s], y[s], z[s]];
+            let st = state[g];
+            if !mixed.is_empty() && !st.is_alive() && mixed.binary_search(&(g as u32)).is_ok() {
+                self.points += 1;
+                self.add_removed(p, MIXED_PASS);
+            } else {
+                self.add(p, st);
+            }
         }
         Ok(())
+    }
+
+    fn add_removed(&mut self, p: [f64; 3], pass: u8) {
+        let (c, r) = self.frame.plan_pixel(p);
+        self.plan.add(c, r, Some(pass));
+        let (c, r) = self.frame.side_pixel(p);
+        self.side.add(c, r, Some(pass));
     }
 
     /// Records points that take no part (they are not in the store): the legend says
@@ -313,8 +336,16 @@ const FRAME: u8 = 2;
 const DIM: u8 = 3;
 /// First pass colour; PASS_COLOURS entries follow.
 const PASS0: u8 = 4;
+/// The mixed pixels' colour (after the pass colours, before the ramp).
+const MIXED_COLOUR: u8 = PASS0 + PASS_COLOURS as u8;
 /// First (lightest) grey of the density ramp; the ramp runs to index 255.
 const GREY0: u8 = 16;
+/// The pass value a view records for a mixed pixel: above every pass's (passes end at
+/// 254), so where a pass removed points beside it the pass's colour wins.
+const MIXED_PASS: u8 = 255;
+/// The mixed pixels' colour: black, apart from the pass colours and the grey ramp
+/// (whose darkest is a dark grey).
+const MIXED_RGB: [u8; 3] = [0, 0, 0];
 
 /// Pass colours (colour-blind-aware, distinct from grey): red, blue, orange, green,
 /// purple, magenta, cyan, brown, olive.
@@ -340,6 +371,7 @@ fn palette() -> Vec<[u8; 3]> {
     for (i, c) in PASS_RGB.iter().enumerate() {
         p[PASS0 as usize + i] = *c;
     }
+    p[MIXED_COLOUR as usize] = MIXED_RGB;
     let n = 256 - GREY0 as usize;
     for i in 0..n {
         // From a light grey (sparse) to near black (densest).
@@ -358,6 +390,7 @@ fn pass_colours(passes: &[PassReport]) -> [u8; 256] {
     for (rank, p) in removing.enumerate() {
         c[p.pass] = PASS0 + rank.min(PASS_COLOURS - 1) as u8;
     }
+    c[MIXED_PASS as usize] = MIXED_COLOUR;
     c
 }
 
@@ -491,7 +524,7 @@ impl Canvas {
         };
         // Highest colour first, so where grown pixels meet the lowest pass wins (as
         // within a pixel).
-        for colour in (PASS0..PASS0 + PASS_COLOURS as u8).rev() {
+        for colour in (PASS0..=MIXED_COLOUR).rev() {
             let rgb = self.palette[colour as usize];
             for r in 0..v.h as isize {
                 for c in 0..v.w as isize {
@@ -598,6 +631,8 @@ pub struct Summary {
     pub method: String,
     /// Per-pass statistics (stage names and removed counts).
     pub passes: Vec<PassReport>,
+    /// Mixed pixels the scanner's view removed before the passes.
+    pub mixed: u64,
     /// The minimum corner the views are drawn about.
     pub origin: [f64; 3],
     /// The coordinates' unit (from the inputs' CRS) the scale bar is labelled in.
@@ -625,6 +660,7 @@ impl Summary {
             points: report.points,
             method: method.to_string(),
             passes: report.passes.clone(),
+            mixed: report.mixed_pixels.as_ref().map_or(0, |m| m.removed),
             origin: report.origin,
             unit: report.unit.clone(),
         }
@@ -720,7 +756,7 @@ fn layout(raster: &Raster, s: &Summary) -> Layout {
 
 /// The two title lines: the input, then what was removed by what.
 fn title(ink: &mut Ink, s: &Summary, chars: usize) {
-    let removed: u64 = s.passes.iter().map(|p| p.removed).sum();
+    let removed: u64 = s.mixed + s.passes.iter().map(|p| p.removed).sum::<u64>();
     let pct = if s.points == 0 {
         0.0
     } else {
@@ -752,7 +788,11 @@ fn legend(ink: &mut Ink, raster: &Raster, s: &Summary, lx: usize, mut ly: usize)
     ly += LINE + 4;
     ink.label(lx, ly, "removed, by pass:".into(), BLACK);
     ly += LINE + 4;
-    let entries = pass_entries(&s.passes);
+    let mut entries = pass_entries(&s.passes);
+    if s.mixed > 0 {
+        let text = format!("mixed pixels (scanner): {}", grouped(s.mixed));
+        entries.insert(0, (MIXED_COLOUR, text));
+    }
     if entries.is_empty() {
         ink.label(tx, ly, "none".into(), DIM);
         ly += LINE + 4;

@@ -16,6 +16,7 @@ use pointsieve_core::floor;
 use pointsieve_core::ids::PointState;
 use pointsieve_core::run::{Cancel, Progress};
 use pointsieve_core::{Error, Result};
+use pointsieve_engine::beam::Mixed;
 use pointsieve_engine::scratch::{Scratch, ScratchVec};
 use pointsieve_io::output::{self, Decisions};
 use pointsieve_io::{Source, Staged, Temps};
@@ -381,9 +382,10 @@ fn run_with_scratch(
         None => Coords::Mapped(&inputs),
     };
     let mut state = ing.state;
+    let mut mixed = None;
     if let Some((station_of, stations)) = ing.station_of {
         let t = Instant::now();
-        let mp = crate::scanner::run(
+        let (mp, ids) = crate::scanner::run(
             &stations,
             &station_of,
             &mut state,
@@ -399,6 +401,7 @@ fn run_with_scratch(
             mp.stations.len()
         ));
         report.mixed_pixels = Some(mp);
+        mixed = Some(ids);
         report.stage("mixed-pixels", t);
     }
     let ran = run_engine(
@@ -437,7 +440,7 @@ fn run_with_scratch(
                 cfg,
                 plan,
                 &report,
-                &engine,
+                (&engine, mixed.as_ref()),
                 (lo, hi),
                 total,
                 path,
@@ -620,7 +623,7 @@ fn draw_map(
     cfg: &Config,
     plan: &OutputPlan,
     report: &RunReport,
-    engine: &pointsieve_engine::Engine,
+    (engine, mixed): (&pointsieve_engine::Engine, Option<&Mixed>),
     (lo, hi): ([f64; 3], [f64; 3]),
     total: u64,
     path: &Path,
@@ -629,7 +632,8 @@ fn draw_map(
 ) -> Result<Vec<u8>> {
     let frame = crate::map::Frame::new(pipeline::extent(lo, hi));
     let mut raster = crate::map::Raster::new(frame, scratch)?;
-    raster.add_store(engine.store(), engine.state(), &cx.cancel)?;
+    let mixed_ids = mixed.map_or(&[][..], |m| m.ids());
+    raster.add_store(engine.store(), engine.state(), mixed_ids, &cx.cancel)?;
     raster.add_ignored(total - report.participating);
     let summary = crate::map::Summary::of(report, &plan.inputs, cfg.params.method.name());
     let format = crate::map::Format::of(path)

@@ -12,7 +12,7 @@ use pointsieve_core::beam::BeamParams;
 use pointsieve_core::ids::PointState;
 use pointsieve_core::params::{Method, ShiftRule};
 use pointsieve_core::{Error, Result};
-use pointsieve_engine::beam::{NO_STATION, remove_mixed_pixels};
+use pointsieve_engine::beam::{Mixed, NO_STATION, remove_mixed_pixels};
 use pointsieve_engine::scratch::{Scratch, ScratchVec};
 use pointsieve_io::Source;
 
@@ -110,7 +110,8 @@ impl Stations {
 }
 
 /// Runs the mixed-pixel test over the points of `station_of` (coordinates from `xyz`,
-/// absolute), setting the flagged ones removed in pass 1; what it did, for the report.
+/// absolute), setting the flagged ones removed in pass 1; what it did, for the report,
+/// and the flagged ids (the map draws them apart from pass 1's own).
 pub(crate) fn run(
     stations: &Stations,
     station_of: &ScratchVec<u16>,
@@ -119,9 +120,9 @@ pub(crate) fn run(
     inputs: &[Source],
     memory: u64,
     scratch: &Scratch,
-) -> Result<MixedPixels> {
+) -> Result<(MixedPixels, Mixed)> {
     let at = absolute(xyz, inputs)?;
-    let sum = remove_mixed_pixels(
+    let mixed = remove_mixed_pixels(
         &stations.list,
         station_of.as_slice(),
         state.as_mut_slice(),
@@ -130,12 +131,14 @@ pub(crate) fn run(
         memory,
         scratch,
     )?;
-    Ok(MixedPixels {
+    let sum = &mixed.summary;
+    let report = MixedPixels {
         stations: stations.list.clone(),
-        steps: sum.steps,
+        steps: sum.steps.clone(),
         judged: sum.judged,
         removed: sum.flagged,
-    })
+    };
+    Ok((report, mixed))
 }
 
 /// Point g's absolute coordinates, from the ingest's copy or the mapped inputs.

@@ -250,3 +250,64 @@ fn sharded_runs_refuse_the_scanner_view() {
     // Without a station the plan is made.
     assert!(plan(&[]).status.success());
 }
+
+/// The map and the title count the mixed pixels as their own entry (they were drawn
+/// and counted as pass 1's, the cluster test's): regression test.
+#[test]
+fn the_map_shows_the_mixed_pixels_apart() {
+    let t = TempDir::new("scanner-map");
+    let mut rng = Rng::new(11);
+    let st = [1.0, 2.0, 1.5];
+    let sc = scene(&mut rng, 60, &[st]);
+    let (pts, _, _) = scan(&sc, st, &sim(), &mut rng);
+    let (inp, out, map, rep) = (
+        t.join("scan.las"),
+        t.join("out.las"),
+        t.join("m.svg"),
+        t.join("r.json"),
+    );
+    write_las(&inp, &pts, None, None);
+    let at = format!("{},{},{}", st[0], st[1], st[2]);
+    ok(&[
+        "denoise",
+        s(&inp),
+        "-o",
+        s(&out),
+        "--scanner",
+        &at,
+        "--map",
+        s(&map),
+        "--report",
+        s(&rep),
+        "-q",
+    ]);
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&rep).unwrap()).unwrap();
+    let mixed = r["mixed_pixels"]["removed"].as_u64().unwrap();
+    let removed = r["removed"].as_u64().unwrap();
+    assert!(mixed > 100, "{mixed} mixed pixels");
+    let grouped = |n: u64| {
+        let s = n.to_string();
+        let mut out = String::new();
+        for (i, ch) in s.chars().enumerate() {
+            if i > 0 && (s.len() - i).is_multiple_of(3) {
+                out.push(',');
+            }
+            out.push(ch);
+        }
+        out
+    };
+    let svg = std::fs::read_to_string(&map).unwrap();
+    let entry = format!("mixed pixels (scanner): {}", grouped(mixed));
+    assert!(svg.contains(&entry), "the legend lacks {entry:?}");
+    let title = format!("{} removed", grouped(removed));
+    assert!(svg.contains(&title), "the title lacks {title:?}");
+    // Pass 1's entry counts the pass's own removals only.
+    let pass1 = r["passes"][0]["removed"].as_u64().unwrap();
+    if pass1 > 0 {
+        let stage = r["passes"][0]["stage"].as_str().unwrap();
+        let stage = stage.split(' ').next().unwrap();
+        let own = format!("pass 1 {stage}: {}", grouped(pass1));
+        assert!(svg.contains(&own), "the legend lacks {own:?}");
+    }
+}

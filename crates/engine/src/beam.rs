@@ -13,7 +13,7 @@
 //! the halo is sized for the steepest judged elevation ([`MAX_ELEVATION`]), and points
 //! steeper than that are not judged (kept).
 
-use crate::scratch::Scratch;
+use crate::scratch::{GrowVec, Scratch};
 use pointsieve_core::beam::{BeamParams, angular_step, mixed_pixels};
 use pointsieve_core::ids::PointState;
 use pointsieve_core::{Error, Result};
@@ -36,6 +36,26 @@ const STEP_SAMPLE: usize = 100_000;
 /// Heap bytes a loaded point costs the test (its coordinates, direction, range, grid key,
 /// flags and the caller's copy).
 const BYTES_PER_POINT: usize = 120;
+
+/// The mixed pixels a pass flagged: their ids, sorted, in a scratch array (charged to
+/// the budget like every per-point array), and what the pass counted.
+pub struct Mixed {
+    /// What the pass counted.
+    pub summary: BeamSummary,
+    ids: GrowVec<u32>,
+}
+
+impl Mixed {
+    /// The flagged point ids, ascending.
+    pub fn ids(&self) -> &[u32] {
+        self.ids.as_slice()
+    }
+
+    /// Whether point g was flagged.
+    pub fn contains(&self, g: usize) -> bool {
+        u32::try_from(g).is_ok_and(|g| self.ids().binary_search(&g).is_ok())
+    }
+}
 
 /// What the pass found.
 #[derive(Debug, Clone, Default, PartialEq)]
@@ -71,7 +91,7 @@ pub fn remove_mixed_pixels(
     params: &BeamParams,
     memory: u64,
     scratch: &Scratch,
-) -> Result<BeamSummary> {
+) -> Result<Mixed> {
     params.validate().map_err(Error::Config)?;
     let n = station_of.len();
     if n > u32::MAX as usize {
@@ -97,7 +117,7 @@ pub fn remove_mixed_pixels(
         steps: vec![None; stations.len()],
         ..BeamSummary::default()
     };
-    let mut flagged = Vec::new();
+    let mut flagged = GrowVec::new("beam-flagged");
     let mut start = 0;
     while start < ks.len() {
         let s = (ks[start] >> 48) as usize;
@@ -108,14 +128,19 @@ pub fn remove_mixed_pixels(
             xyz,
             params,
         };
-        sum.steps[s] = one.run(limit, &mut flagged, &mut sum)?;
+        sum.steps[s] = one.run(limit, &mut flagged, &mut sum, scratch)?;
         start = end;
     }
-    for &g in &flagged {
+    drop(keys);
+    flagged.as_mut_slice().sort_unstable();
+    for &g in flagged.as_slice() {
         state[g as usize] = PointState::removed_in(1);
     }
     sum.flagged = flagged.len() as u64;
-    Ok(sum)
+    Ok(Mixed {
+        summary: sum,
+        ids: flagged,
+    })
 }
 
 /// One station's points, sorted by azimuth bin.
@@ -139,8 +164,9 @@ impl Station<'_> {
     fn run(
         &self,
         limit: usize,
-        flagged: &mut Vec<u32>,
+        flagged: &mut GrowVec<u32>,
         sum: &mut BeamSummary,
+        scratch: &Scratch,
     ) -> Result<Option<f64>> {
         let sample: Vec<[f64; 3]> = self.keys[..self.keys.len().min(STEP_SAMPLE)]
             .iter()
@@ -177,7 +203,7 @@ impl Station<'_> {
             for (i, &k) in loaded.iter().enumerate() {
                 let core = (lo..=hi).contains(&bin_of(k));
                 if f[i] && core && self.steep_enough(pts[i]) {
-                    flagged.push(id_of(k) as u32);
+                    flagged.push(id_of(k) as u32, scratch)?;
                 }
             }
             sum.judged += self.keys[a..b]
@@ -270,7 +296,11 @@ mod tests {
             &Scratch::heap(),
         )
         .unwrap();
-        (state.iter().map(|s| !s.is_alive()).collect(), sum)
+        let flags: Vec<bool> = state.iter().map(|s| !s.is_alive()).collect();
+        // The ids the pass returns are the points it removed.
+        assert!((0..pts.len()).all(|g| sum.contains(g) == flags[g]));
+        assert_eq!(sum.ids().len(), flags.iter().filter(|&&f| f).count());
+        (flags, sum.summary)
     }
 
     #[test]
@@ -303,7 +333,8 @@ mod tests {
             1 << 30,
             &Scratch::heap(),
         )
-        .unwrap();
+        .unwrap()
+        .summary;
         assert_eq!(sum.judged, 0);
         assert!(state.iter().all(|s| s.is_alive()));
     }
