@@ -9,7 +9,9 @@
 //! queried in that order; that sort is timed separately (`kiddo_morton_sort`), while the
 //! own build includes its own sort.
 //!
-//! Usage: `cargo run --release --example knn_lean -- REPS K[,K...] SCENE.las...`
+//! Usage: `cargo run --release --example knn_lean -- REPS K[,K...] SCENE.las...`; with
+//! `KNN_LEAN_OWN=1` in the environment only the own tree is timed (for A/B runs of two
+//! builds of the own tree, where kiddo's times would only add load).
 
 #[macro_use]
 #[path = "knn_scene_common.rs"]
@@ -39,6 +41,7 @@ fn main() {
         "# knn_lean: reps {reps}, k {ks:?}, rayon threads {}",
         rayon::current_num_threads()
     );
+    let own_only = std::env::var_os("KNN_LEAN_OWN").is_some_and(|v| v == "1");
     for path in &args[3..] {
         let c = read_las(path);
         let n = c.len();
@@ -63,6 +66,17 @@ fn main() {
         for rep in 0..reps {
             let (index, s) = time!(Index::build(&c));
             rec("build/own".into(), s);
+            if own_only {
+                for &k in &ks {
+                    let (r, s) = time!(knn(&c, &index, k, &all));
+                    black_box(r);
+                    rec(format!("query_k{k}/own_knn"), s);
+                    let (r, s) = time!(knn_summary(&c, &index, k, &all));
+                    black_box(r);
+                    rec(format!("query_k{k}/own_summary"), s);
+                }
+                continue;
+            }
             let (r, s) = time!(morton_sorted(&c));
             black_box(r);
             rec("build/kiddo_morton_sort".into(), s);
