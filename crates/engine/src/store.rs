@@ -641,10 +641,13 @@ impl Store {
         true
     }
 
-    /// Offers the alive points of the cells of `cells` that may lie within squared
-    /// distance `bound2` of `p` (see [`Store::offer_slots`]): a row of cells is read only
-    /// over the x-cells that its y and z gaps to `p` leave within the bound. Skipping
-    /// cells changes nothing: their points would fail the bound in `offer_slots`.
+    /// Offers the alive points of the cells of `cells` (at most [`BOUNDED_CELLS`]) that
+    /// may lie within squared distance `bound2` of `p` (see [`Store::offer_slots`]): a
+    /// row of cells is read only over the x-cells that its y and z gaps to `p` leave
+    /// within the bound. The rows are read nearest first, and once `best` is full its
+    /// last distance is the bound: the list fills with near points, and the far rows
+    /// are trimmed to it or skipped. Skipping cells changes nothing: their points would
+    /// fail the bound in `offer_slots`.
     #[allow(clippy::too_many_arguments)]
     fn offer_ball(
         &self,
@@ -671,22 +674,42 @@ impl Store {
             };
             (below.max(above) - margin).max(0.0)
         };
+        // The rows within the bound, by their squared y-z gap (a row is a cell's y and
+        // z; at most BOUNDED_CELLS of them, on the stack).
+        let mut rows = [(0f64, 0u32, 0u32); BOUNDED_CELLS];
+        let mut n = 0;
         for cz in cells.lo[2]..cells.hi[2] {
             let gz = gap(2, cz);
             for cy in cells.lo[1]..cells.hi[1] {
                 let gy = gap(1, cy);
-                let rest = bound2 - (gy * gy + gz * gz);
-                if rest < 0.0 {
-                    continue;
+                let g2 = gy * gy + gz * gz;
+                if g2 <= bound2 {
+                    rows[n] = (g2, cy as u32, cz as u32);
+                    n += 1;
                 }
-                let rx = rest.sqrt() * (1.0 + 1e-6) + margin;
-                let lo = g.coord(0, p[0] - rx).max(cells.lo[0]);
-                let hi = (g.coord(0, p[0] + rx) + 1).min(cells.hi[0]);
-                if lo < hi {
-                    let slots = start[g.index([lo, cy, cz])] as usize
-                        ..start[g.index([hi - 1, cy, cz]) + 1] as usize;
-                    self.offer_slots(slots, p, gid, k, state, bound2, best);
-                }
+            }
+        }
+        let rows = &mut rows[..n];
+        rows.sort_unstable_by(|a, b| a.0.total_cmp(&b.0));
+        for &(g2, cy, cz) in rows.iter() {
+            let lim = if best.len() == k {
+                best[k - 1].0.min(bound2)
+            } else {
+                bound2
+            };
+            let rest = lim - g2;
+            if rest < 0.0 {
+                // The rows after it are farther still.
+                break;
+            }
+            let (cy, cz) = (cy as usize, cz as usize);
+            let rx = rest.sqrt() * (1.0 + 1e-6) + margin;
+            let lo = g.coord(0, p[0] - rx).max(cells.lo[0]);
+            let hi = (g.coord(0, p[0] + rx) + 1).min(cells.hi[0]);
+            if lo < hi {
+                let slots = start[g.index([lo, cy, cz])] as usize
+                    ..start[g.index([hi - 1, cy, cz]) + 1] as usize;
+                self.offer_slots(slots, p, gid, k, state, bound2, best);
             }
         }
     }
@@ -1079,6 +1102,47 @@ mod tests {
             f64::INFINITY,
         );
         assert_eq!(got.len(), 5);
+    }
+
+    /// Bounded searches (the ball read nearest row first, trimmed to the list's last
+    /// distance once full) against brute force by (distance, id), on a coarse lattice:
+    /// many duplicates and many ties at the k-th distance, removed points, bounds at
+    /// the exact k-th distance (its ties must survive) and above it.
+    #[test]
+    fn ball_search_keeps_ties_on_a_lattice() {
+        let mut r = crate::test_rng(777);
+        let pts: Vec<[f64; 3]> = (0..6000)
+            .map(|_| {
+                [
+                    (r() * 40.0).floor() * 0.5,
+                    (r() * 20.0).floor() * 0.5,
+                    (r() * 4.0).floor() * 0.5,
+                ]
+            })
+            .collect();
+        let mut state = vec![PointState::ALIVE; pts.len()];
+        for i in (0..pts.len()).step_by(7) {
+            state[i] = PointState::removed_in(2);
+        }
+        let grid = Grid::new([20.0, 10.0, 2.0], 40);
+        let store = Store::build(grid, pts.len(), |g| pts[g], &state, &Scratch::heap()).unwrap();
+        for k in [1, 5, 16, 32] {
+            for q in (0..pts.len()).step_by(29) {
+                let mut want: Vec<(f64, u64)> = (0..pts.len())
+                    .filter(|&j| j != q && state[j].is_alive())
+                    .map(|j| (dist2(pts[q], pts[j]), j as u64))
+                    .collect();
+                want.sort_by(|a, b| a.partial_cmp(b).unwrap());
+                want.truncate(k);
+                let kth = want[k - 1].0.sqrt();
+                let want: Vec<u64> = want.iter().map(|w| w.1).collect();
+                for reach in [kth, kth * 1.25, kth * 3.0] {
+                    let got = store.knn_exact(pts[q], PointId(q as u64), k, &state, reach);
+                    let got: Vec<u64> = got.iter().map(|g| g.1.0).collect();
+                    assert_eq!(got, want, "k {k}, point {q}, reach {reach}");
+                }
+            }
+        }
     }
 
     /// The ring search's shortcut (a ball within the k-th distance found) gives the
