@@ -919,7 +919,11 @@ impl<P: Fn(usize) -> [f64; 3] + Sync> PlaceCx<'_, P> {
 }
 
 /// Cells a bounded exact search may read before it becomes a ring search instead.
-const BOUNDED_CELLS: usize = 64;
+/// Rows are read nearest first and trimmed to the list once it is full, so a wide box
+/// costs little more than the ball within the true k-th distance, while a ring search
+/// first reads every ring up to it: 512 was faster than 64 on the 2M-point scene (the
+/// paper's rule -3 % CPU, BENCHMARKS §7, branch speed4).
+const BOUNDED_CELLS: usize = 512;
 
 /// How big a chunk may be.
 #[derive(Debug, Clone, Copy, PartialEq)]
