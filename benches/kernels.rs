@@ -16,7 +16,7 @@ use pointsieve::core::points::Points;
 use pointsieve::core::smooth::{Hoods, factors, smooth};
 use pointsieve::core::stats::{FixedPoint, Moments};
 use pointsieve::engine::Slot;
-use pointsieve::engine::detect::shift::ShiftWork;
+use pointsieve::engine::detect::shift::{Region, ShiftWork};
 use pointsieve::engine::graph::Graph;
 use pointsieve::engine::scratch::Scratch;
 use std::hint::black_box;
@@ -164,7 +164,7 @@ fn bench_shift(cr: &mut Criterion) {
     let alive = vec![1u8; n];
     let mut work = ShiftWork::new(&Scratch::heap());
     let mut out = vec![0.0; n];
-    let whole = [std::iter::once(0..n).collect::<Vec<_>>()];
+    let whole = [Region::of_runs(std::iter::once(0..n))];
     let mut g = cr.benchmark_group("shift");
     g.throughput(Throughput::Elements(n as u64));
     g.sample_size(10);
@@ -177,6 +177,7 @@ fn bench_shift(cr: &mut Criterion) {
                 0.5,
                 &p,
                 &whole,
+                None,
                 &mut out,
                 false,
                 &pointsieve::core::run::Cancel::new(),

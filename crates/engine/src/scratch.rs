@@ -41,6 +41,24 @@ impl DiskGauge {
     }
 }
 
+/// Reserves the blocks of `len` bytes of `f` from `offset`: writing into a sparse map on
+/// a full disk is a SIGBUS, whereas a failed reservation is an ordinary error (ENOSPC)
+/// that a run can report. File systems without the call are let through.
+fn reserve_blocks(f: &std::fs::File, offset: u64, len: u64) -> std::io::Result<()> {
+    use std::os::unix::io::AsRawFd;
+    if len == 0 {
+        return Ok(());
+    }
+    // SAFETY: posix_fallocate only reads its integer arguments; the descriptor belongs to
+    // `f`, which is open for writing for the whole call.
+    let rc =
+        unsafe { libc::posix_fallocate(f.as_raw_fd(), offset as libc::off_t, len as libc::off_t) };
+    if rc != 0 && rc != libc::EOPNOTSUPP && rc != libc::EINVAL {
+        return Err(std::io::Error::from_raw_os_error(rc));
+    }
+    Ok(())
+}
+
 /// Element types that a scratch array may hold, read straight from mapped bytes.
 ///
 /// # Safety
@@ -108,18 +126,10 @@ impl<T: Pod> ScratchVec<T> {
             .open(&path)
             .map_err(|e| Error::io(&path, e))?;
         f.set_len(bytes as u64).map_err(|e| Error::io(&path, e))?;
-        // Reserve the blocks now: writing into a sparse map on a full disk is a SIGBUS,
-        // whereas a failed reservation is an ordinary error (ENOSPC) we can report.
-        {
-            use std::os::unix::io::AsRawFd;
-            // SAFETY: posix_fallocate only reads its integer arguments; the descriptor
-            // belongs to `f`, which is open for writing for the whole call.
-            let rc = unsafe { libc::posix_fallocate(f.as_raw_fd(), 0, bytes as libc::off_t) };
-            if rc != 0 && rc != libc::EOPNOTSUPP && rc != libc::EINVAL {
-                drop(f);
-                let _ = std::fs::remove_file(&path);
-                return Err(Error::io(&path, std::io::Error::from_raw_os_error(rc)));
-            }
+        if let Err(e) = reserve_blocks(&f, 0, bytes as u64) {
+            drop(f);
+            let _ = std::fs::remove_file(&path);
+            return Err(Error::io(&path, e));
         }
         // SAFETY: the file was created just now with create_new, so no other mapping or
         // handle of ours aliases it; it has exactly `bytes` bytes (set_len), and it is
@@ -131,6 +141,57 @@ impl<T: Pod> ScratchVec<T> {
             len,
             gauge: None,
         })
+    }
+
+    /// Lengthens a file-backed array to `len` elements in place: the file is extended
+    /// (its new blocks reserved as in [`ScratchVec::file`]) and mapped again, so the
+    /// elements stay where they are and no second file exists meanwhile (a copy into a
+    /// new file needs both at once: 2.5 times the old size on disk for a growth by
+    /// half). New elements are zero. Returns false, changing nothing, for a heap array.
+    fn extend_file(&mut self, len: usize) -> Result<bool> {
+        let Some((map, path)) = self.map.take() else {
+            return Ok(false);
+        };
+        debug_assert!(len >= self.len);
+        let size = std::mem::size_of::<T>();
+        let old = (self.len * size) as u64;
+        let bytes = len
+            .checked_mul(size)
+            .ok_or_else(|| Error::Internal("scratch size overflow".into()))?;
+        // The old map goes first: nothing may read it once the file changes size.
+        drop(map);
+        let grown = (|| {
+            let f = std::fs::OpenOptions::new()
+                .read(true)
+                .write(true)
+                .open(&path)?;
+            f.set_len(bytes as u64)?;
+            reserve_blocks(&f, old, bytes as u64 - old)?;
+            // SAFETY: the file is ours alone (created with create_new by
+            // `ScratchVec::file`, its old map dropped above, no other handle maps it);
+            // it now has exactly `bytes` bytes, and a page-aligned map satisfies T's
+            // alignment.
+            unsafe { MmapMut::map_mut(&f) }
+        })();
+        match grown {
+            Ok(m) => {
+                if let Some(g) = &self.gauge {
+                    g.add(bytes as u64 - old);
+                }
+                self.map = Some((m, path));
+                self.len = len;
+                Ok(true)
+            }
+            Err(e) => {
+                // The array is lost (its map is gone): remove its file and count it out.
+                let _ = std::fs::remove_file(&path);
+                if let Some(g) = self.gauge.take() {
+                    g.sub(old);
+                }
+                self.len = 0;
+                Err(Error::io(&path, e))
+            }
+        }
     }
 
     /// As [`ScratchVec::file`], with the file's bytes counted in `gauge` while it exists.
@@ -213,9 +274,9 @@ impl<T: Pod> Drop for ScratchVec<T> {
 }
 
 /// A scratch array whose length varies, for working buffers reused unit after unit (a
-/// region of the shift method): it grows by half again when too short, through its
-/// [`Scratch`] (so on the heap while small and the budget lasts, else in a file), and
-/// never shrinks. Elements beyond the old length are unspecified after a resize.
+/// region of the shift method): it grows when too short, through its [`Scratch`] (so on
+/// the heap while small and the budget lasts, else in a file, which then grows in
+/// place), and never shrinks. Elements beyond the old length are unspecified after a resize.
 pub struct GrowVec<T: Pod> {
     buf: ScratchVec<T>,
     len: usize,
@@ -250,10 +311,23 @@ impl<T: Pod> GrowVec<T> {
         Ok(())
     }
 
-    /// Room for `n` elements, growing by half again at least (the first `len` kept).
+    /// Room for `n` elements (the first `len` kept). A file-backed buffer grows in place
+    /// by an eighth again at least (no copy, so small steps cost little and leave little
+    /// unused room on disk); a heap buffer by half again, into a new array (heap or
+    /// file, as the budget decides).
     fn reserve(&mut self, n: usize, scratch: &Scratch) -> Result<()> {
         if n > self.buf.len() {
-            let cap = n.max(self.buf.len() + self.buf.len() / 2);
+            let have = self.buf.len();
+            match self.buf.extend_file(n.max(have + have / 8)) {
+                Ok(true) => return Ok(()),
+                Ok(false) => {}
+                Err(e) => {
+                    // The buffer was lost with its map: empty, not pointing past it.
+                    self.len = 0;
+                    return Err(e);
+                }
+            }
+            let cap = n.max(have + have / 2);
             self.grown += 1;
             let mut next = scratch.alloc::<T>(cap, &format!("{}-{}.bin", self.name, self.grown))?;
             next.as_mut_slice()[..self.len].copy_from_slice(&self.buf.as_slice()[..self.len]);
@@ -440,6 +514,21 @@ mod tests {
         }
         assert_eq!(v.as_slice(), (0..100).collect::<Vec<u32>>().as_slice());
         assert!(s.disk.now() >= 400, "the grown buffer is a file");
+        // It grew in place: one file, and never two at once (a copy into a new file
+        // would have had both on disk, so a peak above what exists now).
+        let files = std::fs::read_dir(&dir).unwrap().count();
+        assert_eq!(files, 1, "one file for the buffer");
+        assert_eq!(s.disk.peak(), s.disk.now(), "no second file meanwhile");
+        // What it holds stays across further growth in place, and new room is zero.
+        v.resize(5000, &s).unwrap();
+        assert_eq!(
+            &v.as_slice()[..100],
+            (0..100).collect::<Vec<u32>>().as_slice()
+        );
+        assert!(v.as_slice()[100..].iter().all(|&x| x == 0));
+        assert_eq!(std::fs::read_dir(&dir).unwrap().count(), 1);
+        assert_eq!(s.disk.now(), 5000 * 4);
+        v.resize(100, &s).unwrap();
         v.resize(10, &s).unwrap();
         assert_eq!(v.as_slice(), (0..10).collect::<Vec<u32>>().as_slice());
         v.clear();

@@ -13,7 +13,7 @@ use crate::Slot;
 use crate::engine::{HINT_FACTOR, PassCx};
 use crate::graph::{BLOCK, Graph};
 use crate::scratch::{GrowVec, Scratch, ScratchVec};
-use crate::store::{ChunkLimit, plan_chunks};
+use crate::store::{CellBox, ChunkLimit, Store, plan_chunks};
 use pointsieve_core::Result;
 use pointsieve_core::clusters::ClusterRule;
 use pointsieve_core::detect::{hood_weights, plane_z_scores, sor_scores_of};
@@ -40,6 +40,9 @@ use rayon::prelude::*;
 /// the result is the same bit for bit whatever the regions.
 pub struct ShiftWork {
     scratch: Scratch,
+    /// Local points a region's closure may hold before the region is halved (None: no
+    /// bound), see [`ShiftWork::bound_closures`].
+    cap: Option<usize>,
     /// By slot: 1 + the slot's index in the region being computed, 0 outside it.
     local: Option<ScratchVec<u32>>,
     /// Smoothed positions by slot, kept only for a smoothing-only run.
@@ -83,11 +86,93 @@ impl Default for RegionBufs {
     }
 }
 
+/// A region to compute: the store slots of its core as runs, and, when it is a block of
+/// the store's cells, that block (so that it can be halved in space when its closure is
+/// too large).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Region {
+    /// Slot runs of the core (alive slots in them are the core points).
+    pub runs: Vec<std::ops::Range<usize>>,
+    /// The block of cells the runs are, if they are one.
+    pub cells: Option<CellBox>,
+}
+
+impl Region {
+    /// A region of slot runs that is no block of cells (halved by slot count).
+    pub fn of_runs(runs: impl IntoIterator<Item = std::ops::Range<usize>>) -> Region {
+        Region {
+            runs: runs.into_iter().filter(|r| !r.is_empty()).collect(),
+            cells: None,
+        }
+    }
+
+    /// The store's slots of the cells of `b`.
+    pub fn of_cells(store: &Store, b: CellBox) -> Region {
+        Region {
+            runs: store.runs(b).filter(|r| !r.is_empty()).collect(),
+            cells: Some(b),
+        }
+    }
+
+    /// Two regions that together are this one: a block of cells is cut across its
+    /// longest axis at the median of its points (as the chunk planner cuts), other runs
+    /// at half their slots. None for a single slot or a single cell.
+    fn halve(&self, store: Option<&Store>) -> Option<(Region, Region)> {
+        if let (Some(b), Some(store)) = (self.cells, store) {
+            let axis = (0..3).max_by_key(|&a| (b.hi[a] - b.lo[a], std::cmp::Reverse(a)))?;
+            if b.hi[axis] - b.lo[axis] >= 2 {
+                let count = |v: usize| {
+                    let mut slab = b;
+                    (slab.lo[axis], slab.hi[axis]) = (v, v + 1);
+                    store.runs(slab).map(|r| r.len()).sum::<usize>()
+                };
+                let slabs: Vec<usize> = (b.lo[axis]..b.hi[axis]).map(count).collect();
+                let total: usize = slabs.iter().sum();
+                let mut acc = 0;
+                let mut cut = b.hi[axis] - 1;
+                for (i, &n) in slabs.iter().enumerate() {
+                    acc += n;
+                    if acc * 2 >= total {
+                        cut = (b.lo[axis] + i + 1).clamp(b.lo[axis] + 1, b.hi[axis] - 1);
+                        break;
+                    }
+                }
+                let (mut l, mut r) = (b, b);
+                l.hi[axis] = cut;
+                r.lo[axis] = cut;
+                return Some((Region::of_cells(store, l), Region::of_cells(store, r)));
+            }
+        }
+        let total: usize = self.runs.iter().map(|r| r.len()).sum();
+        if total < 2 {
+            return None;
+        }
+        let (mut left, mut right) = (Vec::new(), Vec::new());
+        let mut acc = 0;
+        for r in &self.runs {
+            let cut = (total / 2).saturating_sub(acc).min(r.len());
+            left.push(r.start..r.start + cut);
+            right.push(r.start + cut..r.end);
+            acc += r.len();
+        }
+        Some((Region::of_runs(left), Region::of_runs(right)))
+    }
+}
+
+/// A region is halved when its closure would exceed the bound only if its core holds at
+/// least this fraction of the bound: a smaller core's closure is mostly its hops, which
+/// halving the core shrinks little (and the halves' closures overlap).
+const MIN_SPLIT_CORE: usize = 8;
+
 /// What a run of the regions did, for the report.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct RegionStats {
     /// Regions computed.
     pub regions: usize,
+    /// Regions halved because their closure exceeded the bound.
+    pub halved: usize,
+    /// The most local points one region held.
+    pub largest: usize,
     /// Local points (core plus its 2N + 1 hops), summed over the regions.
     pub loaded: u64,
     /// Seconds spent finding the closures, smoothing, and computing the shifts.
@@ -107,17 +192,27 @@ impl ShiftWork {
     pub fn new(scratch: &Scratch) -> ShiftWork {
         ShiftWork {
             scratch: scratch.clone(),
+            cap: None,
             local: None,
             smoothed: None,
             r: RegionBufs::default(),
         }
     }
 
-    /// Computes the shift of every alive slot of `regions` (each a list of slot runs;
-    /// together they must cover every slot once) into `out` (by slot; other slots are
-    /// left as they are), from the original positions `orig` (by slot), the graph and
-    /// the pass's ε. With `keep`, also keeps the smoothed positions
-    /// ([`ShiftWork::smoothed`]).
+    /// Bounds the local points of a region's closure: a region whose closure grows past
+    /// `cap` points (while its core holds at least a [`MIN_SPLIT_CORE`]th of that) is
+    /// given up and computed as two halves instead, so that the region buffers stay
+    /// within about `cap` times [`region_bytes_per_point`] however far the hops reach.
+    /// The shifts do not depend on the regions.
+    pub fn bound_closures(&mut self, cap: Option<usize>) {
+        self.cap = cap;
+    }
+
+    /// Computes the shift of every alive slot of `regions` (together they must cover
+    /// every slot once) into `out` (by slot; other slots are left as they are), from the
+    /// original positions `orig` (by slot), the graph and the pass's ε. `store`, if
+    /// given, is the one the regions' cells are of (to halve a region in space). With
+    /// `keep`, also keeps the smoothed positions ([`ShiftWork::smoothed`]).
     #[allow(clippy::too_many_arguments)]
     pub fn run(
         &mut self,
@@ -126,15 +221,13 @@ impl ShiftWork {
         alive: &[u8],
         eps: f64,
         p: &ShiftParams,
-        regions: &[Vec<std::ops::Range<usize>>],
+        regions: &[Region],
+        store: Option<&Store>,
         out: &mut [f64],
         keep: bool,
         cancel: &Cancel,
     ) -> Result<RegionStats> {
         let n = alive.len();
-        if self.local.is_none() {
-            self.local = Some(self.scratch.alloc::<u32>(n, "region-local.bin")?);
-        }
         if keep && self.smoothed.is_none() {
             let f = |name: &str| self.scratch.alloc::<f64>(n, name);
             self.smoothed = Some([
@@ -144,25 +237,53 @@ impl ShiftWork {
             ]);
         }
         let factors = p.factors();
-        let mut stats = RegionStats {
-            regions: regions.len(),
-            ..RegionStats::default()
-        };
-        for runs in regions {
+        let covered: usize = regions.iter().flat_map(|r| &r.runs).map(|r| r.len()).sum();
+        if regions.len() == 1 && covered == n {
+            return self.run_whole(orig, graph, alive, eps, &factors, p.shift, out, cancel);
+        }
+        if self.local.is_none() {
+            self.local = Some(self.scratch.alloc::<u32>(n, "region-local.bin")?);
+        }
+        let mut stats = RegionStats::default();
+        // Regions still to compute, the next last (a halved region's halves go back on).
+        let mut todo: Vec<Region> = regions.iter().rev().cloned().collect();
+        while let Some(region) = todo.pop() {
             // A region of millions of points takes seconds: a cancelled run stops here.
             cancel.check()?;
             let t0 = std::time::Instant::now();
             let local = self.local.as_mut().expect("allocated above").as_mut_slice();
-            let core = self.r.gather(
-                runs,
+            let bound = self.cap.map(|cap| (cap, region.halve(store)));
+            let gathered = self.r.gather(
+                &region.runs,
                 graph,
                 alive,
                 orig,
                 eps,
                 factors.len() + 1,
                 local,
+                bound.as_ref().and_then(|(cap, h)| h.as_ref().map(|_| *cap)),
                 &self.scratch,
-            )?;
+            );
+            let core = match gathered {
+                Ok(Some(core)) => core,
+                Ok(None) => {
+                    // Past the bound: the marks go, and the halves are computed instead.
+                    for &s in self.r.slots.as_slice() {
+                        local[s as usize] = 0;
+                    }
+                    let (a, b) = bound
+                        .and_then(|(_, h)| h)
+                        .expect("only a halvable region stops");
+                    todo.push(b);
+                    todo.push(a);
+                    stats.halved += 1;
+                    stats.seconds[0] += t0.elapsed().as_secs_f64();
+                    continue;
+                }
+                Err(e) => return Err(e),
+            };
+            stats.regions += 1;
+            stats.largest = stats.largest.max(self.r.slots.len());
             stats.loaded += self.r.slots.len() as u64;
             let hooded = self.r.ends[self.r.ends.len() - 2];
             stats.entries += self.r.size.as_slice()[..hooded]
@@ -193,6 +314,99 @@ impl ShiftWork {
         Ok(stats)
     }
 
+    /// [`ShiftWork::run`] for one region that is every slot: its closure is itself, so
+    /// its local index is the slot. The buffers are then by slot, the neighbourhoods are
+    /// the graph's own rows (no local copy of them, no map from slot to local index, no
+    /// list of slots), and the shifts go straight into `out`. Removed slots have no
+    /// neighbourhood (they keep their position and are read by no alive point). The
+    /// same operations in the same order as a region's: the same bits.
+    #[allow(clippy::too_many_arguments)]
+    fn run_whole(
+        &mut self,
+        orig: [&[f64]; 3],
+        graph: &Graph,
+        alive: &[u8],
+        eps: f64,
+        factors: &[f64],
+        shift: ShiftKind,
+        out: &mut [f64],
+        cancel: &Cancel,
+    ) -> Result<RegionStats> {
+        cancel.check()?;
+        let t0 = std::time::Instant::now();
+        let (n, k, sc) = (alive.len(), graph.k, &self.scratch);
+        let r = &mut self.r;
+        r.k = k;
+        r.w.resize(n * k, sc)?;
+        r.size.resize(n, sc)?;
+        r.cur.resize(n, sc)?;
+        r.next.resize(n, sc)?;
+        hoods_of(
+            graph,
+            alive,
+            orig,
+            eps,
+            0,
+            r.w.as_mut_slice(),
+            r.size.as_mut_slice(),
+            None,
+        );
+        let [ox, oy, oz] = orig;
+        r.cur
+            .as_mut_slice()
+            .par_iter_mut()
+            .enumerate()
+            .with_min_len(4096)
+            .for_each(|(s, c)| *c = [ox[s], oy[s], oz[s]]);
+        let t1 = std::time::Instant::now();
+        let rows = graph.lists().rows();
+        for &f in factors {
+            cancel.check()?;
+            let hoods = Hoods {
+                stride: k,
+                size: r.size.as_slice(),
+                idx: rows,
+                w: r.w.as_slice(),
+            };
+            step(r.cur.as_slice(), r.next.as_mut_slice(), &hoods, f);
+            std::mem::swap(&mut r.cur, &mut r.next);
+        }
+        let t2 = std::time::Instant::now();
+        let (pos, size) = (r.cur.as_slice(), r.size.as_slice());
+        out.par_chunks_mut(BLOCK).enumerate().for_each(|(b, out)| {
+            for (t, o) in out.iter_mut().enumerate() {
+                let s = b * BLOCK + t;
+                if alive[s] != 0 {
+                    let nb = &rows[s * k..s * k + size[s] as usize];
+                    let o0 = [ox[s], oy[s], oz[s]];
+                    *o = shift_of(s, o0, nb.len(), |t| nb[t].index(), pos, shift);
+                }
+            }
+        });
+        if let Some(sm) = self.smoothed.as_mut() {
+            for (a, o) in sm.iter_mut().enumerate() {
+                for (s, (o, p)) in o.as_mut_slice().iter_mut().zip(pos).enumerate() {
+                    if alive[s] != 0 {
+                        *o = p[a];
+                    }
+                }
+            }
+        }
+        let alive_n = alive.iter().filter(|&&a| a != 0).count();
+        Ok(RegionStats {
+            regions: 1,
+            halved: 0,
+            largest: alive_n,
+            loaded: alive_n as u64,
+            seconds: [
+                (t1 - t0).as_secs_f64(),
+                (t2 - t1).as_secs_f64(),
+                t2.elapsed().as_secs_f64(),
+            ],
+            entries: size.iter().map(|&m| m as u64).sum(),
+        })
+    }
+
     /// Smoothed positions by slot, of the last run with `keep`.
     pub fn smoothed(&self) -> Option<[&[f64]; 3]> {
         self.smoothed
@@ -212,7 +426,9 @@ impl RegionBufs {
     /// Collects the alive slots of `runs` (the core) and the points within `hops` hops
     /// of them along the ε–k neighbourhoods, with the neighbourhoods and weights of all
     /// but the outermost hop, and copies their original positions into `cur`. `local`
-    /// (by slot) is all 0 on entry and marks the collected slots. Returns the core size.
+    /// (by slot) is all 0 on entry and marks the collected slots. Returns the core size,
+    /// or None, with the slots collected so far marked, once more than `cap` points are
+    /// collected while the core holds at least a [`MIN_SPLIT_CORE`]th of `cap`.
     #[allow(clippy::too_many_arguments)]
     fn gather(
         &mut self,
@@ -223,11 +439,11 @@ impl RegionBufs {
         eps: f64,
         hops: usize,
         local: &mut [u32],
+        cap: Option<usize>,
         scratch: &Scratch,
-    ) -> Result<usize> {
+    ) -> Result<Option<usize>> {
         let k = graph.k;
         self.k = k;
-        let lists = graph.lists();
         let [ox, oy, oz] = orig;
         self.slots.clear();
         self.ends.clear();
@@ -239,6 +455,7 @@ impl RegionBufs {
         }
         let core = self.slots.len();
         self.ends.push(core);
+        let cap = cap.filter(|&c| core.saturating_mul(MIN_SPLIT_CORE) >= c);
         let mut from = 0;
         for _ in 0..hops {
             let to = self.slots.len();
@@ -247,29 +464,19 @@ impl RegionBufs {
             self.nbr.resize(to * k, scratch)?;
             self.w.resize(to * k, scratch)?;
             self.size.resize(to, scratch)?;
-            self.nbr.as_mut_slice()[from * k..to * k]
-                .par_chunks_mut(BLOCK * k)
-                .zip(self.w.as_mut_slice()[from * k..to * k].par_chunks_mut(BLOCK * k))
-                .zip(self.size.as_mut_slice()[from..to].par_chunks_mut(BLOCK))
-                .zip(self.slots.as_slice()[from..to].par_chunks(BLOCK))
-                .for_each(|(((nbr, w), size), slots)| {
-                    let mut d = vec![0.0; k];
-                    for (t, &s) in slots.iter().enumerate() {
-                        let s = s as usize;
-                        let list = lists.of(s);
-                        let l = list.len();
-                        let ps = [ox[s], oy[s], oz[s]];
-                        for (dj, &j) in d.iter_mut().zip(list) {
-                            let j = j.index();
-                            *dj = dist2(ps, [ox[j], oy[j], oz[j]]).sqrt();
-                        }
-                        let m = hood_weights(&d[..l], eps, &mut w[t * k..t * k + k]);
-                        size[t] = m as u16;
-                        for (o, j) in nbr[t * k..t * k + m].iter_mut().zip(list) {
-                            *o = j.0;
-                        }
-                    }
-                });
+            hoods_of(
+                graph,
+                alive,
+                orig,
+                eps,
+                from,
+                &mut self.w.as_mut_slice()[from * k..to * k],
+                &mut self.size.as_mut_slice()[from..to],
+                Some((
+                    &self.slots.as_slice()[from..to],
+                    &mut self.nbr.as_mut_slice()[from * k..to * k],
+                )),
+            );
             for t in from..to {
                 let m = self.size.as_slice()[t] as usize;
                 for e in t * k..t * k + m {
@@ -284,11 +491,17 @@ impl RegionBufs {
             }
             self.ends.push(self.slots.len());
             from = to;
+            if cap.is_some_and(|c| self.slots.len() > c) {
+                return Ok(None);
+            }
         }
         let m = self.slots.len();
         let slots = self.slots.as_slice();
         self.cur.resize(m, scratch)?;
-        self.next.resize(m, scratch)?;
+        // The first step computes the points within hops − 1 of the core, the later ones
+        // fewer: the outermost hop is read from `cur` only, so `next` needs no room for it
+        // (the buffers swap at each step; both hold whatever the next step reads).
+        self.next.resize(self.ends[self.ends.len() - 2], scratch)?;
         self.cur
             .as_mut_slice()
             .par_iter_mut()
@@ -298,7 +511,7 @@ impl RegionBufs {
                 let s = s as usize;
                 *c = [ox[s], oy[s], oz[s]];
             });
-        Ok(core)
+        Ok(Some(core))
     }
 
     /// The smoothing steps: step s computes the points within hops − s of the core.
@@ -350,28 +563,105 @@ impl RegionBufs {
             .with_min_len(4096)
             .for_each(|(l, o)| {
                 let s = slots[l] as usize;
-                let p = pos[l];
-                let disp = [p[0] - ox[s], p[1] - oy[s], p[2] - oz[s]];
-                let full = (disp[0] * disp[0] + disp[1] * disp[1] + disp[2] * disp[2]).sqrt();
-                let normal = match shift {
-                    ShiftKind::Full => None,
-                    ShiftKind::Normal => {
-                        let nb = &nbr[l * k..l * k + size[l] as usize];
-                        pca_normal(nb.len() + 1, |t| {
-                            let j = if t == 0 { l } else { nb[t - 1] as usize };
-                            pos[j]
-                        })
-                    }
-                };
-                *o = match normal {
-                    Some(nv) => (disp[0] * nv[0] + disp[1] * nv[1] + disp[2] * nv[2]).abs(),
-                    None => full,
-                };
+                let nb = &nbr[l * k..l * k + size[l] as usize];
+                *o = shift_of(
+                    l,
+                    [ox[s], oy[s], oz[s]],
+                    nb.len(),
+                    |t| nb[t] as usize,
+                    pos,
+                    shift,
+                );
             });
         for (&s, &v) in slots[..core].iter().zip(self.vals.as_slice()) {
             out[s as usize] = v;
         }
         Ok(())
+    }
+}
+
+/// The ε–k neighbourhoods and their weights (stride k) and sizes of the points `from..`:
+/// the alive slots `from..` themselves, or, with `local`, the slots it lists, whose
+/// neighbour slots it also fills in (stride k). A removed slot gets size 0.
+#[allow(clippy::too_many_arguments)]
+fn hoods_of(
+    graph: &Graph,
+    alive: &[u8],
+    orig: [&[f64]; 3],
+    eps: f64,
+    from: usize,
+    w: &mut [f64],
+    size: &mut [u16],
+    local: Option<(&[u32], &mut [u32])>,
+) {
+    let (k, lists) = (graph.k, graph.lists());
+    let [ox, oy, oz] = orig;
+    // Neighbourhood t (0-based from `from`): its slot, and where its neighbour slots go.
+    let one = |s: usize, d: &mut [f64], w: &mut [f64], nbr: Option<&mut [u32]>| -> u16 {
+        if alive[s] == 0 {
+            return 0;
+        }
+        let list = lists.of(s);
+        let l = list.len();
+        let ps = [ox[s], oy[s], oz[s]];
+        for (dj, &j) in d.iter_mut().zip(list) {
+            let j = j.index();
+            *dj = dist2(ps, [ox[j], oy[j], oz[j]]).sqrt();
+        }
+        let m = hood_weights(&d[..l], eps, w);
+        if let Some(nbr) = nbr {
+            for (o, j) in nbr[..m].iter_mut().zip(list) {
+                *o = j.0;
+            }
+        }
+        m as u16
+    };
+    let blocks = w.par_chunks_mut(BLOCK * k).zip(size.par_chunks_mut(BLOCK));
+    match local {
+        Some((slots, nbr)) => blocks
+            .zip(slots.par_chunks(BLOCK))
+            .zip(nbr.par_chunks_mut(BLOCK * k))
+            .for_each(|(((w, size), slots), nbr)| {
+                let mut d = vec![0.0; k];
+                for (t, &s) in slots.iter().enumerate() {
+                    let row = t * k..t * k + k;
+                    size[t] = one(s as usize, &mut d, &mut w[row.clone()], Some(&mut nbr[row]));
+                }
+            }),
+        None => blocks.enumerate().for_each(|(b, (w, size))| {
+            let mut d = vec![0.0; k];
+            for (t, m) in size.iter_mut().enumerate() {
+                *m = one(from + b * BLOCK + t, &mut d, &mut w[t * k..t * k + k], None);
+            }
+        }),
+    }
+}
+
+/// The shift of local point `l` from its original position `o`: the displacement of
+/// its smoothed position `pos[l]`, along the normal of the smoothed neighbourhood (`l`
+/// and its `m` neighbours `nb(0..m)`) with [`ShiftKind::Normal`], whole with
+/// [`ShiftKind::Full`] or when the neighbourhood has no normal.
+fn shift_of(
+    l: usize,
+    o: Pos,
+    m: usize,
+    nb: impl Fn(usize) -> usize,
+    pos: &[Pos],
+    shift: ShiftKind,
+) -> f64 {
+    let p = pos[l];
+    let disp = [p[0] - o[0], p[1] - o[1], p[2] - o[2]];
+    let full = (disp[0] * disp[0] + disp[1] * disp[1] + disp[2] * disp[2]).sqrt();
+    let normal = match shift {
+        ShiftKind::Full => None,
+        ShiftKind::Normal => pca_normal(m + 1, |t| {
+            let j = if t == 0 { l } else { nb(t - 1) };
+            pos[j]
+        }),
+    };
+    match normal {
+        Some(nv) => (disp[0] * nv[0] + disp[1] * nv[1] + disp[2] * nv[2]).abs(),
+        None => full,
     }
 }
 
@@ -739,7 +1029,7 @@ fn region_budget(alive: u64) -> usize {
 /// `hops`-hop closure (about `hops` ε-neighbourhood radii around the block, an estimate:
 /// the closure is found exactly) hold about [`region_budget`] of buffers, or at most the
 /// core points of a chunk when a run fixes them (so that tests can make regions small).
-fn shift_regions(cx: &PassCx, k: usize, eps: f64, hops: usize) -> Vec<Vec<std::ops::Range<usize>>> {
+fn shift_regions(cx: &PassCx, k: usize, eps: f64, hops: usize) -> Vec<Region> {
     /// The planned reach of a hop, as a fraction of ε (most ε–k neighbours lie inside ε;
     /// the fallback lists of isolated points reach much further, so loads exceed it).
     const HOP_REACH: f64 = 0.6;
@@ -753,8 +1043,23 @@ fn shift_regions(cx: &PassCx, k: usize, eps: f64, hops: usize) -> Vec<Vec<std::o
     };
     plan_chunks(store, limit)
         .into_iter()
-        .map(|b| store.runs(b).filter(|r| !r.is_empty()).collect())
+        .map(|b| Region::of_cells(store, b))
         .collect()
+}
+
+/// How far past its plan a region's closure may grow before the region is halved
+/// ([`ShiftWork::bound_closures`]): the plan's hop reach is an estimate, short where noise
+/// points fall back to their whole k-NN list (closures of 1.5–2.2 times the plan at 20M
+/// points), and halving costs the halves' overlapping hops, so only the regions far past
+/// the plan are halved.
+const CLOSURE_SLACK: usize = 2;
+
+/// The bound of a region's closure in local points for `alive` points with lists of `k`
+/// (None when a run fixes the regions' core points).
+fn closure_cap(cx: &PassCx, k: usize) -> Option<usize> {
+    cx.fixed_chunk_points().is_none().then(|| {
+        (region_budget(cx.report.alive) / region_bytes_per_point(k)).saturating_mul(CLOSURE_SLACK)
+    })
 }
 
 /// The steps of [`Shift::pass`] in a graph pass.
@@ -803,6 +1108,7 @@ impl Shift {
         let tr = std::time::Instant::now();
         let regions = shift_regions(cx, self.p.k, eps, self.p.steps() + 1);
         let keep = cx.smooth_only();
+        self.work.bound_closures(closure_cap(cx, self.p.k));
         let (p, work) = (&self.p, &mut self.work);
         let (stats, m2) = cx.fill_scores(|store, graph, out, cancel| {
             let (graph, alive) = graph.expect("the engine keeps a graph for Needs::Graph");
@@ -813,6 +1119,7 @@ impl Shift {
                 eps,
                 p,
                 &regions,
+                Some(store),
                 out,
                 keep,
                 cancel,
@@ -824,10 +1131,13 @@ impl Shift {
         cx.report.regions = stats.regions;
         cx.report.region_loaded = stats.loaded;
         cx.log(&format!(
-            "shifts of {alive} points in {} region(s), loaded/alive {:.2} ({:.1} s: closure \
-             {:.1}, smoothing {:.1}, shifts {:.1}; {:.2} neighbours a hood)",
+            "shifts of {alive} points in {} region(s) ({} halved), loaded/alive {:.2}, \
+             largest {} points ({:.1} s: closure {:.1}, smoothing {:.1}, shifts {:.1}; \
+             {:.2} neighbours a hood)",
             stats.regions,
+            stats.halved,
             stats.loaded as f64 / alive.max(1) as f64,
+            stats.largest,
             tr.elapsed().as_secs_f64(),
             stats.seconds[0],
             stats.seconds[1],
@@ -961,7 +1271,7 @@ impl Detector for Shift {
 
 #[cfg(test)]
 mod direct_tests {
-    use super::ShiftWork;
+    use super::{Region, ShiftWork};
     use crate::graph::Graph;
     use crate::scratch::Scratch;
     use pointsieve_core::detect::kth_distance;
@@ -1067,15 +1377,15 @@ mod direct_tests {
         let graph = graph_of(&c, k);
         let alive = vec![1u8; n];
         let mut work = ShiftWork::new(&Scratch::heap());
-        let regions: Vec<Vec<std::ops::Range<usize>>> = (0..n)
-            .map(|a| std::iter::once(a..a + 1).collect())
+        let regions: Vec<Region> = (0..n)
+            .map(|a| Region::of_runs(std::iter::once(a..a + 1)))
             .collect();
         let cancel = pointsieve_core::run::Cancel::new();
         cancel.request();
         let mut out = vec![-1.0; n];
         let pos = [&c.x[..], &c.y[..], &c.z[..]];
         let got = work.run(
-            pos, &graph, &alive, 0.5, &p, &regions, &mut out, false, &cancel,
+            pos, &graph, &alive, 0.5, &p, &regions, None, &mut out, false, &cancel,
         );
         assert!(
             matches!(got, Err(pointsieve_core::Error::Interrupted)),
@@ -1179,7 +1489,7 @@ mod direct_tests {
         let alive = vec![1u8; n];
         let mut work = ShiftWork::new(&Scratch::heap());
         let mut got = vec![0.0; n];
-        let whole = [std::iter::once(0..n).collect::<Vec<_>>()];
+        let whole = [Region::of_runs(std::iter::once(0..n))];
         let pos = [&c.x[..], &c.y[..], &c.z[..]];
         work.run(
             pos,
@@ -1188,6 +1498,7 @@ mod direct_tests {
             eps_engine,
             &p,
             &whole,
+            None,
             &mut got,
             false,
             &pointsieve_core::run::Cancel::new(),
@@ -1196,13 +1507,13 @@ mod direct_tests {
         // Regions of any size, in any order (here: runs of `len` slots, and a region of
         // two runs far apart), give the same bits: each region's closure is exact.
         for len in [1, 2, 5, 13] {
-            let mut regions: Vec<Vec<std::ops::Range<usize>>> = (0..n)
+            let mut regions: Vec<Region> = (0..n)
                 .step_by(len)
-                .map(|a| std::iter::once(a..(a + len).min(n)).collect())
+                .map(|a| Region::of_runs(std::iter::once(a..(a + len).min(n))))
                 .collect();
             regions.reverse();
             let (a, b) = (regions.remove(0), regions.pop().unwrap());
-            regions.push(a.into_iter().chain(b).collect());
+            regions.push(Region::of_runs(a.runs.into_iter().chain(b.runs)));
             let mut split = vec![-1.0; n];
             work.run(
                 pos,
@@ -1211,6 +1522,7 @@ mod direct_tests {
                 eps_engine,
                 &p,
                 &regions,
+                None,
                 &mut split,
                 false,
                 &pointsieve_core::run::Cancel::new(),
@@ -1222,6 +1534,46 @@ mod direct_tests {
                 "regions of {len} slots"
             );
         }
+        // A bound on the closures halves the regions until each closure fits (or its core
+        // is too small to halve): the same bits. (Two regions: one region of every slot
+        // is computed by slot, where no closure is gathered.)
+        let two = [
+            Region::of_runs(std::iter::once(0..n - 1)),
+            Region::of_runs(std::iter::once(n - 1..n)),
+        ];
+        for cap in [n / 2, 20, 6] {
+            work.bound_closures(Some(cap));
+            let mut bounded = vec![-1.0; n];
+            let stats = work
+                .run(
+                    pos,
+                    &graph,
+                    &alive,
+                    eps_engine,
+                    &p,
+                    &two,
+                    None,
+                    &mut bounded,
+                    false,
+                    &pointsieve_core::run::Cancel::new(),
+                )
+                .unwrap();
+            assert!(
+                stats.halved > 0 && stats.regions > 1,
+                "cap {cap}: {stats:?}"
+            );
+            assert_eq!(
+                stats.regions,
+                stats.halved + 2,
+                "each halving adds one region"
+            );
+            assert_eq!(
+                bounded.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+                got.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+                "closures bounded at {cap}"
+            );
+        }
+        work.bound_closures(None);
         for i in 0..n {
             assert!(
                 (got[i] - shifts[i]).abs() < 1e-9,
