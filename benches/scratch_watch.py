@@ -10,7 +10,8 @@ on disk, which is what a full disk refuses) every `--du-every` seconds. Prints, 
 key=value a line: wall_s, exit_code, cpu_s (user + system of the child, from
 os.wait4), peak_rssanon_kb and the second it was seen, peak_du_bytes and its second,
 and a timeline of the du samples (`du t=SECONDS bytes=N`) so a peak can be matched to
-the run's `-v` log (whose lines carry the seconds since the start). Sampling can miss
+the run's `-v` log (whose lines carry the seconds since the start), then the scratch
+folder's files at the du peak (`file NAME bytes=N`, blocks on disk). Sampling can miss
 short peaks: both peaks are lower bounds.
 """
 import os
@@ -40,6 +41,19 @@ def du_bytes(path):
         return 0
 
 
+def listing(path):
+    out = []
+    try:
+        for e in os.scandir(path):
+            try:
+                out.append((e.name, e.stat().st_blocks * 512))
+            except FileNotFoundError:
+                pass
+    except FileNotFoundError:
+        pass
+    return sorted(out, key=lambda x: -x[1])
+
+
 def main():
     args = sys.argv[1:]
     interval, du_every, out_dir = 0.05, 1.0, None
@@ -59,6 +73,7 @@ def main():
     scratch = os.path.join(out_dir, f".pointsieve-scratch-{p.pid}")
     peak_anon = (0, 0.0)
     peak_du = (0, 0.0)
+    peak_files = []
     timeline = []
     next_du = 0.0
     status = None
@@ -76,6 +91,7 @@ def main():
             timeline.append((t, d))
             if d > peak_du[0]:
                 peak_du = (d, t)
+                peak_files = listing(scratch)
             next_du = t + du_every
         time.sleep(interval)
     wall = time.perf_counter() - t0
@@ -84,10 +100,13 @@ def main():
     print(f"wall_s={wall:.3f}")
     print(f"exit_code={rc}")
     print(f"cpu_s={ru.ru_utime + ru.ru_stime:.2f}")
+    print(f"user_s={ru.ru_utime:.2f} sys_s={ru.ru_stime:.2f}")
     print(f"peak_rssanon_kb={peak_anon[0]} at_s={peak_anon[1]:.1f}")
     print(f"peak_du_bytes={peak_du[0]} at_s={peak_du[1]:.1f}")
     for t, d in timeline:
         print(f"du t={t:.1f} bytes={d}")
+    for name, b in peak_files:
+        print(f"file {name} bytes={b}")
     sys.exit(0 if rc == 0 else 1)
 
 

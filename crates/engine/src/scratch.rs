@@ -59,6 +59,30 @@ fn reserve_blocks(f: &std::fs::File, offset: u64, len: u64) -> std::io::Result<(
     Ok(())
 }
 
+/// `map` made `bytes` long over the file `f` it maps, which has that length now. On
+/// Linux by `mremap`, which keeps the page tables of the pages already touched (a new map
+/// would fault each of them in again: a region buffer of 500 MB grows about twenty times).
+fn remap(map: MmapMut, f: &std::fs::File, bytes: usize) -> std::io::Result<MmapMut> {
+    #[cfg(target_os = "linux")]
+    {
+        let (_, mut map) = (f, map);
+        // SAFETY: the file has exactly `bytes` bytes now, so the longer map lies within
+        // it; it may move, and no reference into the old one exists (`map` was taken out
+        // of the array, whose slices all borrow it); page aligned as before.
+        unsafe { map.remap(bytes, memmap2::RemapOptions::new().may_move(true))? };
+        Ok(map)
+    }
+    #[cfg(not(target_os = "linux"))]
+    {
+        let _ = bytes;
+        drop(map);
+        // SAFETY: the file is ours alone (created with create_new by `ScratchVec::file`,
+        // its old map dropped here, no other handle maps it); a page-aligned map
+        // satisfies T's alignment.
+        unsafe { MmapMut::map_mut(f) }
+    }
+}
+
 /// Element types that a scratch array may hold, read straight from mapped bytes.
 ///
 /// # Safety
@@ -158,8 +182,6 @@ impl<T: Pod> ScratchVec<T> {
         let bytes = len
             .checked_mul(size)
             .ok_or_else(|| Error::Internal("scratch size overflow".into()))?;
-        // The old map goes first: nothing may read it once the file changes size.
-        drop(map);
         let grown = (|| {
             let f = std::fs::OpenOptions::new()
                 .read(true)
@@ -167,11 +189,7 @@ impl<T: Pod> ScratchVec<T> {
                 .open(&path)?;
             f.set_len(bytes as u64)?;
             reserve_blocks(&f, old, bytes as u64 - old)?;
-            // SAFETY: the file is ours alone (created with create_new by
-            // `ScratchVec::file`, its old map dropped above, no other handle maps it);
-            // it now has exactly `bytes` bytes, and a page-aligned map satisfies T's
-            // alignment.
-            unsafe { MmapMut::map_mut(&f) }
+            remap(map, &f, bytes)
         })();
         match grown {
             Ok(m) => {
