@@ -489,13 +489,13 @@ impl Shift {
         cx.report.regions = stats.regions;
         cx.report.region_loaded = stats.loaded;
         cx.log(&format!(
-            "shifts of {alive} points in {} region(s) ({} halved), loaded/alive {:.2}, \
-             largest {} points ({:.1} s: closure {:.1}, smoothing {:.1}, shifts {:.1}; \
+            "shifts of {alive} points in {} region(s) ({} halved, largest {} points), \
+             loaded/alive {:.2} ({:.1} s: closure {:.1}, smoothing {:.1}, shifts {:.1}; \
              {:.2} neighbours a hood)",
             stats.regions,
             stats.halved,
-            stats.loaded as f64 / alive.max(1) as f64,
             stats.largest,
+            stats.loaded as f64 / alive.max(1) as f64,
             tr.elapsed().as_secs_f64(),
             stats.seconds[0],
             stats.seconds[1],
