@@ -11,7 +11,7 @@
 //! centre is certified only if its k-th distance among the points the engine got is
 //! strictly inside its ball (`ShardView::ball`), and the box's points as before.
 
-use super::Loaded;
+use super::step::Loaded;
 use pointsieve_core::points::{Region, dist2};
 use std::collections::HashMap;
 
