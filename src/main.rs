@@ -345,6 +345,7 @@ fn shard(
         "balls": s.balls,
         "read": s.read,
         "attempts": s.attempts,
+        "kept": s.kept,
         "halo": s.halo,
         "removed": s.removed,
         "reductions": s.reductions,

@@ -683,6 +683,9 @@ pub struct StepSummary {
     pub read: u64,
     /// Attempts (1 + reloads with a doubled halo).
     pub attempts: u32,
+    /// Passes run on the engine kept from the pass before (`--follow`; see the
+    /// module `step`): their k-NN lists were only updated, not recomputed.
+    pub kept: usize,
     /// The halo of the last attempt.
     pub halo: f64,
     /// Core points removed.

@@ -999,7 +999,7 @@ fn following_steps_equal_denoise() {
         let n = *shards.iter().max().unwrap() + 1;
         plan_into(&[&[s(&scene), "-o", s(&got)], extra].concat(), &shared, n);
         let outs = follow_all(&shared, &shards);
-        let (mut passes, mut merges) = (0.0, 0.0);
+        let (mut passes, mut merges, mut kept) = (0.0, 0.0, 0.0);
         for (i, o) in shards.iter().zip(&outs) {
             assert!(
                 o.status.success(),
@@ -1009,8 +1009,12 @@ fn following_steps_equal_denoise() {
             assert!(field(o, "loaded") > field(o, "core"), "{name}: no halo");
             passes = field(o, "passes");
             merges += field(o, "merges");
+            kept += field(o, "kept");
         }
         assert!(passes >= 2.0, "{name}: one pass only");
+        // The passes after the first ran on the engine of the pass before (SOR's
+        // 7.5k-point shards hold under 8 times their core: no balls, so kept too).
+        assert!(kept >= 1.0, "{name}: no pass ran on a kept engine");
         // Each reduction and each pass's end merged by one step only (the lock file).
         let made = merged_files(&shared);
         assert_eq!(merges, made as f64, "{name}: merges made twice or lost");

@@ -85,9 +85,55 @@ pub(super) struct Loaded {
     /// The balls of the core points that reached beyond the near box (SOR; kept from
     /// pass to pass while their centre lives).
     balls: balls::Balls,
+    /// The engine of the pass before, over exactly these points (then the points
+    /// removed since are still here, flagged, as in a one-machine run's store).
+    kept: Option<Kept>,
+}
+
+/// A following step's engine after a pass it completed, with its scratch folder: the
+/// next pass runs on it, as a one-machine run's next pass runs on its engine. A new
+/// engine for every pass recomputed every k-NN list and the shift method's phases of
+/// each pass from scratch (the default rule's seven passes were 5.8 times `denoise`'s
+/// CPU); kept, only the lists that lost a neighbour are recomputed. Dropped when a pass
+/// needs a wider halo (the box changes) or hands the engine a subset (SOR's balls).
+struct Kept {
+    engine: Engine,
+    /// The pass it ran last.
+    pass: usize,
+    _scratch: Cleanup,
+}
+
+/// A halo wider by what the farthest-reaching core point lacked (its k-th distance among
+/// the loaded points bounds the true one), and at least doubled, so that the retries
+/// end; past the diagonal the box holds the whole cloud (every face is open).
+fn widen(halo: f64, need: f64, diagonal: f64) -> f64 {
+    let h = (halo + need * 1.01 + 1e-9 * diagonal).max(halo * 2.0);
+    if h > diagonal {
+        diagonal * 2.0 + 1.0
+    } else {
+        h
+    }
 }
 
 impl Loaded {
+    /// Whether pass `pass` runs on the kept engine: it ran the pass before, on this box.
+    fn reuses(&self, halo: f64, pass: usize) -> bool {
+        self.halo == halo && self.kept.as_ref().is_some_and(|k| k.pass + 1 == pass)
+    }
+
+    /// Held points alive before the pass, and those of them in the core.
+    fn alive_before(&self, before: &[u8]) -> (u64, u64) {
+        let alive = |&g: &u64| PointState::from_byte(before[g as usize]).is_alive();
+        let held = self.gid.iter().filter(|g| alive(g)).count() as u64;
+        let core = self
+            .gid
+            .iter()
+            .zip(&self.core)
+            .filter(|(g, c)| **c && alive(g))
+            .count() as u64;
+        (held, core)
+    }
+
     fn retain_alive(&mut self, before: &[u8]) {
         let mut w = 0;
         for r in 0..self.gid.len() {
@@ -126,6 +172,7 @@ impl ShardStep<'_> {
             gid: Vec::new(),
             core: Vec::new(),
             balls: balls::Balls::new(),
+            kept: None,
         };
         let (mut base, mut read) = (0u64, 0u64);
         for (inp, planned) in self.inputs.iter().zip(&self.plan.inputs) {
@@ -190,8 +237,32 @@ impl ShardStep<'_> {
         let near = self.near_halo();
         loop {
             sum.attempts += 1;
+            if let Some(l) = loaded.as_mut().filter(|l| l.reuses(halo, pass)) {
+                match self.run_kept(l, before, &ends, waits, cx) {
+                    Ok(a) => {
+                        let alive = l.alive_before(before);
+                        sum.held += alive.0;
+                        sum.loaded += alive.0;
+                        sum.core += alive.1;
+                        sum.kept += 1;
+                        return self.finish(&a, halo, 0, sum, cx);
+                    }
+                    Err(Error::Shard(ShardStop::Uncertified { need, .. })) => {
+                        // The box is too small for this pass: a new engine on a wider
+                        // one (as below).
+                        l.kept = None;
+                        halo = widen(halo, need, diagonal);
+                        write_bin(&hint, plan, pass, shard, &halo.to_le_bytes(), &cx.temps)?;
+                        sum.attempts += 1;
+                    }
+                    Err(e) => return Err(e),
+                }
+            }
             match loaded.as_mut() {
-                Some(l) if l.halo == halo => l.retain_alive(before),
+                Some(l) if l.halo == halo => {
+                    l.kept = None;
+                    l.retain_alive(before)
+                }
                 _ => {
                     let kept = loaded.take().map(|l| l.balls).unwrap_or_default();
                     let (mut l, read) = self.load(halo, before, cx)?;
@@ -229,15 +300,15 @@ impl ShardStep<'_> {
             };
             let r = attempt(self, &view, complete, &ends, &scratch_dir, waits, cx);
             match r {
-                Ok(a) => {
+                Ok((a, engine)) => {
                     sum.held += l.pos.len() as u64;
                     sum.loaded += view.pos.len() as u64;
                     sum.core += view.core.iter().filter(|&&c| c).count() as u64;
-                    sum.halo = halo;
-                    sum.balls += l.balls.len() as u64;
-                    sum.reductions += a.answered;
-                    sum.removed += self.write_result(&a, &cx.temps)?;
-                    return Ok(());
+                    // Only a following step has a next pass to keep it for.
+                    if sub.is_none() && waits.follows() {
+                        l.kept = Some(Kept { pass, ..engine });
+                    }
+                    return self.finish(&a, halo, l.balls.len() as u64, sum, cx);
                 }
                 Err(Error::Shard(ShardStop::Uncertified { .. }))
                     if complete.is_everything() && view.pos.len() == l.pos.len() =>
@@ -273,19 +344,50 @@ impl ShardStep<'_> {
                     }
                 }
                 Err(Error::Shard(ShardStop::Uncertified { need, .. })) => {
-                    // Wider by what the farthest-reaching core point lacked (its k-th
-                    // distance among the loaded points bounds the true one), and at
-                    // least doubled, so that the retries end.
-                    halo = (halo + need * 1.01 + 1e-9 * diagonal).max(halo * 2.0);
-                    // Past the diagonal the box holds the whole cloud: every face is open.
-                    if halo > diagonal {
-                        halo = diagonal * 2.0 + 1.0;
-                    }
+                    halo = widen(halo, need, diagonal);
                     write_bin(&hint, plan, pass, shard, &halo.to_le_bytes(), &cx.temps)?;
                 }
                 Err(e) => return Err(e),
             }
         }
+    }
+
+    /// Adds a completed pass's figures to `sum` and writes its result.
+    fn finish(
+        &self,
+        a: &Attempt,
+        halo: f64,
+        balls: u64,
+        sum: &mut StepSummary,
+        cx: &RunContext,
+    ) -> Result<()> {
+        sum.halo = halo;
+        sum.balls += balls;
+        sum.reductions += a.answered;
+        sum.removed += self.write_result(a, &cx.temps)?;
+        Ok(())
+    }
+
+    /// The pass on the engine kept from the pass before: the merged states after it
+    /// replace the engine's own (see [`Engine::set_states`]), and its detector, which
+    /// ran that pass, is told how it ended (as the one-machine pass loop tells it).
+    fn run_kept(
+        &self,
+        l: &mut Loaded,
+        before: &[u8],
+        ends: &[PassEndFile],
+        waits: &mut wait::Waits,
+        cx: &RunContext,
+    ) -> Result<Attempt> {
+        let kept = l.kept.as_mut().expect("reuses() checked it");
+        let gid = &l.gid;
+        kept.engine
+            .set_states(|i| PointState::from_byte(before[gid[i] as usize]));
+        let last = ends.last().expect("a kept engine ran the pass before");
+        replay_to(kept.engine.detector_mut(), std::slice::from_ref(last))?;
+        let a = run_engine(self, &mut kept.engine, gid, &l.core, before, waits, cx)?;
+        kept.pass = self.pass;
+        Ok(a)
     }
 
     /// The near halo of a shard whose uncertified core points get balls (SOR, see
@@ -352,6 +454,7 @@ struct View<'a> {
     ball: &'a [f64],
 }
 
+/// One attempt on a new engine over `l`; returns the engine too (to keep, see [`Kept`]).
 fn attempt(
     st: &ShardStep,
     l: &View,
@@ -360,9 +463,25 @@ fn attempt(
     scratch_dir: &Path,
     waits: &mut wait::Waits,
     cx: &RunContext,
-) -> Result<Attempt> {
-    let (cfg, plan, pass) = (st.cfg, st.plan, st.pass);
-    let (pos, gid, core) = (l.pos, l.gid, l.core);
+) -> Result<(Attempt, Kept)> {
+    let mut kept = new_engine(st, l, complete, ends, scratch_dir, cx)?;
+    // Every point of a new engine is alive before the pass.
+    let a = run_engine(st, &mut kept.engine, l.gid, l.core, &[], waits, cx)?;
+    Ok((a, kept))
+}
+
+/// An engine over the points of `l`, a shard of the cloud, its detector brought to the
+/// phase the passes before left.
+fn new_engine(
+    st: &ShardStep,
+    l: &View,
+    complete: Region,
+    ends: &[PassEndFile],
+    scratch_dir: &Path,
+    cx: &RunContext,
+) -> Result<Kept> {
+    let (cfg, plan) = (st.cfg, st.plan);
+    let (pos, core) = (l.pos, l.core);
     let n = pos.len();
     // Scratch files (for a budget smaller than the shard) beside the shared files.
     std::fs::create_dir_all(scratch_dir).map_err(|e| Error::io(scratch_dir, e))?;
@@ -399,6 +518,25 @@ fn attempt(
     });
     // A new detector: brought to the phase the passes before this one left.
     replay_to(engine.detector_mut(), ends)?;
+    Ok(Kept {
+        engine,
+        pass: 0,
+        _scratch: cleanup,
+    })
+}
+
+/// Pass `st.pass` on `engine` (local ids index `gid` and `core`); the records of the
+/// core points alive before it (`before`, by global id; empty: every point is).
+fn run_engine(
+    st: &ShardStep,
+    engine: &mut Engine,
+    gid: &[u64],
+    core: &[bool],
+    before: &[u8],
+    waits: &mut wait::Waits,
+    cx: &RunContext,
+) -> Result<Attempt> {
+    let pass = st.pass;
     let mut reduce = ShardReduce {
         step: st,
         temps: &cx.temps,
@@ -417,7 +555,11 @@ fn attempt(
         .ids()
         .iter()
         .enumerate()
-        .filter(|(_, l)| core[l.index()])
+        .filter(|(_, l)| {
+            let i = l.index();
+            core[i]
+                && (before.is_empty() || PointState::from_byte(before[gid[i] as usize]).is_alive())
+        })
         .map(|(s, l)| ResultRecord {
             id: gid[l.index()],
             state: state[l.index()].byte(),
@@ -425,8 +567,6 @@ fn attempt(
         })
         .collect();
     records.sort_unstable_by_key(|r| r.id);
-    drop(engine);
-    drop(cleanup);
     Ok(Attempt {
         records,
         end,

@@ -211,6 +211,22 @@ impl Engine {
         self.shard = Some((view, vec![f64::NAN; n]));
     }
 
+    /// Sets the state of every stored point (by id) to `of(id)`, the by-slot copy kept
+    /// in step. A following shard step that keeps its engine from one pass to the next
+    /// takes the merged states after each pass this way: its halo's points are judged
+    /// by the shards that own them, not by this store's rule (their scores here are not
+    /// certified), and the k-NN lists that lost a neighbour are then stale as in a
+    /// one-machine run's next pass.
+    pub fn set_states(&mut self, of: impl Fn(usize) -> PointState + Sync) {
+        self.state
+            .as_mut_slice()
+            .par_iter_mut()
+            .enumerate()
+            .with_min_len(4096)
+            .for_each(|(i, s)| *s = of(i));
+        fill_by_slot(&self.store, self.state.as_slice(), self.live.as_mut_slice());
+    }
+
     /// The score of every stored point by slot (the last one computed).
     pub fn scores_by_slot(&self) -> &[f64] {
         self.score.as_slice()
@@ -876,18 +892,21 @@ impl<'a> PassCx<'a> {
     }
 
     /// The number of alive `pick`ed points if [`PassCx::sweep_some`] computes them by
-    /// exact searches alone (few of them, outside a shard), else `None`.
+    /// exact searches alone (few of them against the store's alive points), else `None`.
     fn direct_count(&self, pick: &[u8]) -> Option<u64> {
-        if self.shard.is_some() {
-            return None;
-        }
         let live = self.live;
         let n_pick = (0..pick.len())
             .into_par_iter()
             .with_min_len(4096)
             .filter(|&s| pick[s] != 0 && live[s].is_alive())
             .count() as u64;
-        (n_pick.saturating_mul(DIRECT_FRACTION) <= self.report.alive).then_some(n_pick)
+        // A shard compares with its own store's alive points (the report's count is
+        // the cloud's).
+        let alive = match self.shard {
+            None => self.report.alive,
+            Some(_) => live.par_iter().filter(|l| l.is_alive()).count() as u64,
+        };
+        (n_pick.saturating_mul(DIRECT_FRACTION) <= alive).then_some(n_pick)
     }
 
     /// True if [`PassCx::sweep_some`] with `pick` would load no chunk (its halo unused).
@@ -983,7 +1002,9 @@ impl<'a> PassCx<'a> {
         mut sink: impl FnMut(usize, T),
     ) -> Result<(Moments, u64)> {
         let full_plan = self.plan(halo);
-        let direct = self.shard.is_none();
+        // A shard's store holds only its loaded points; exact searches in it give the
+        // same lists as its chunks (a following step keeps its engine, so its later
+        // passes have few stale lists too).
         let sh = self
             .graph
             .as_deref_mut()
@@ -1009,7 +1030,7 @@ impl<'a> PassCx<'a> {
             summarise: wide > 0,
             summary: &summary,
         };
-        if direct && n_stale.saturating_mul(DIRECT_FRACTION) <= alive_n {
+        if n_stale.saturating_mul(DIRECT_FRACTION) <= alive_n {
             // Few stale lists (a later pass): exact searches straight in the store, in
             // parallel blocks of slots, cost less than loading and indexing every chunk
             // that holds one (they sit everywhere). The lists are the same.

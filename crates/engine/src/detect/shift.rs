@@ -402,6 +402,11 @@ pub struct Shift {
     /// The plane rounds' working arrays by slot: each point's 32nd-neighbour distance
     /// from the round that last computed it, and which points to compute.
     plane: Option<(ScratchVec<f64>, ScratchVec<u8>)>,
+    /// The plane round whose 32nd-neighbour distances `plane` holds: a round computes
+    /// only the points that may have lost a neighbour since the round before if this
+    /// detector ran that round (a shard step's new detector did not: it computes every
+    /// point; a following step's kept engine did).
+    plane_done: Option<usize>,
     /// True until the first graph sweep ran.
     first: bool,
     /// From the first sweep (lists of 32 over the points alive then), by slot: the
@@ -470,6 +475,7 @@ impl Shift {
             phase,
             eps: 0.0,
             plane: None,
+            plane_done: None,
             first: true,
             pre_density: None,
             pre_plane: None,
@@ -632,9 +638,9 @@ impl Shift {
         }
         let (reach, pick) = self.plane.as_mut().expect("allocated above");
         cx.alive_slots(pick.as_mut_slice());
-        // A shard step starts each pass anew (no reach of the round before, and its store
-        // holds only the alive points): it computes every alive point, which gives the
-        // same scores, as the skip is exact.
+        // A new detector (a shard step's, after a pass on another engine) has no reach
+        // of the round before: it computes every alive point, which gives the same
+        // scores, as the skip is exact.
         let pre = if round == 0 {
             self.pre_plane.take()
         } else {
@@ -657,7 +663,7 @@ impl Shift {
             }
             let bits = cx.removed_bits(1, &self.scratch)?;
             cx.keep_near(bits.as_slice(), |s| pr[s] as f64, pick.as_mut_slice());
-        } else if round > 0 && !cx.is_shard() {
+        } else if round > 0 && self.plane_done == Some(round - 1) {
             let bits = cx.removed_bits(cx.pass() - 1, &self.scratch)?;
             let r = reach.as_slice();
             cx.keep_near(bits.as_slice(), |s| r[s], pick.as_mut_slice());
@@ -703,6 +709,7 @@ impl Shift {
         // Merged (and, in a shard, every owned point's 32 nearest certified) before the
         // rule judges the scores.
         let m = cx.reduce("plane", m)?;
+        self.plane_done = Some(round);
         cx.report.mean = m.mean(cx.fp());
         cx.report.std_dev = m.std_dev(cx.fp());
         cx.report.gaussian_threshold = PLANE_Z;

@@ -180,3 +180,108 @@ fn near_bits_finds_exactly_the_marked_points_within_reach() {
         f64::INFINITY
     ));
 }
+
+/// An engine over `pts` whose points start in `init` (empty: every point alive).
+fn engine_on(params: &Params, pts: &[[f64; 3]], init: &[PointState]) -> Engine {
+    let scratch = Scratch::heap();
+    let mut state = scratch.alloc::<PointState>(pts.len(), "state").unwrap();
+    if !init.is_empty() {
+        state.as_mut_slice().copy_from_slice(init);
+    }
+    let grid = crate::store::Grid::new([40.0, 40.0, 5.0], pts.len() / 16);
+    let store = Store::build_with(
+        grid,
+        pts.len(),
+        |g| pts[g],
+        state.as_slice(),
+        &scratch,
+        false,
+        700,
+    )
+    .unwrap();
+    let opts = EngineOptions {
+        memory: 64 << 20,
+        chunk_points: Some(400),
+        quantum: 1e-3,
+        diagonal: 60.0,
+        smooth_only: false,
+    };
+    Engine::new(params, store, state, opts, &scratch).unwrap()
+}
+
+/// A following shard step keeps its engine and takes the merged states after a pass
+/// (`set_states`: its halo's points are judged by their owners, so a point its own rule
+/// removed may live and one it kept may be gone). Its next pass must equal a new
+/// engine's on those states (the step's fallback, and what the one-machine run
+/// computes): the same states and the same scores, bit for bit, for both rules of the
+/// shift method (stale lists, the plane rounds' skip and the first sweep's summaries
+/// are only reused where no neighbour changed).
+#[test]
+fn a_pass_after_set_states_equals_a_new_engine_on_those_states() {
+    let pts = cloud(3000);
+    let (cancel, mut sum) = (Cancel::new(), PassesSummary::default());
+    for method in [
+        Method::Shift(ShiftParams::paper()),
+        Method::Shift(ShiftParams::default()),
+    ] {
+        let params = Params { method, passes: 3 };
+        let mut kept = engine_on(&params, &pts, &[]);
+        let mut ends = Vec::new();
+        let (mut pr, _) = kept
+            .run_pass(1, &mut Local, &cancel, &NoProgress, &mut sum)
+            .unwrap();
+        let mut compared = 0;
+        for pass in 1..=6 {
+            // The owners' decisions: the first point removed here lives, and one
+            // that lived goes.
+            let mut s = kept.state().to_vec();
+            if let Some(i) = s.iter().position(|x| x.removed_pass() == Some(pass as u8)) {
+                s[i] = PointState::ALIVE;
+            }
+            let j = (0..s.len())
+                .find(|&i| s[i].is_alive() && i % 11 == pass)
+                .unwrap();
+            s[j] = PointState::removed_in(pass as u8);
+            kept.set_states(|i| s[i]);
+            assert!(kept.state() == &s[..], "set_states did not set the states");
+            let removed = s
+                .iter()
+                .filter(|x| x.removed_pass() == Some(pass as u8))
+                .count() as u64;
+            ends.push((removed, pr.eps));
+            if !kept.detector_mut().replay(removed, pr.eps) {
+                break;
+            }
+            let mut fresh = engine_on(&params, &pts, &s);
+            for &(r, e) in &ends {
+                assert!(fresh.detector_mut().replay(r, e));
+            }
+            let next = pass + 1;
+            let a = kept
+                .run_pass(next, &mut Local, &cancel, &NoProgress, &mut sum)
+                .unwrap();
+            let b = fresh
+                .run_pass(next, &mut Local, &cancel, &NoProgress, &mut sum)
+                .unwrap();
+            assert_eq!(a.1, b.1, "{params:?} pass {next}: ends differ");
+            assert!(
+                kept.state() == fresh.state(),
+                "{params:?} pass {next}: states differ"
+            );
+            let alive = |e: &Engine| -> Vec<u64> {
+                let sc = e.scores_by_slot();
+                (0..sc.len())
+                    .filter(|&i| s[e.store.ids().get(i).index()].is_alive())
+                    .map(|i| sc[i].to_bits())
+                    .collect()
+            };
+            assert!(
+                alive(&kept) == alive(&fresh),
+                "{params:?} pass {next}: scores differ"
+            );
+            compared += 1;
+            pr = a.0;
+        }
+        assert!(compared >= 2, "{params:?}: only {compared} passes compared");
+    }
+}
