@@ -32,7 +32,9 @@
 //! within steps + 1 hops along the k-NN lists has an uncertified list (its smoothing
 //! steps and its normal read those points). A detector with phases (the adaptive rule)
 //! is brought to its phase by replaying the merged ends of the passes before
-//! (`Detector::replay`: removed counts and ε).
+//! (`Detector::replay`: removed counts and ε), unless a following step keeps its engine
+//! from the pass before (`step`: the merged states replace the engine's own, and only the
+//! stale k-NN lists are recomputed).
 //! Every file carries the run id (a hash of the arguments and the inputs' identities);
 //! a file of another run, or an unknown file, in the shared folder is an error naming it.
 

@@ -71,9 +71,10 @@ pub trait Detector {
         removed > 0
     }
     /// Brings a new detector to where a run is after an earlier pass (a shard step of a
-    /// sharded run builds a new detector for every pass, and replays the passes before
-    /// it in order): told that pass's global removed count and its reported ε (0 if it
-    /// computed none). Returns what [`Detector::another_pass`] returns; by default it is
+    /// sharded run that starts at a later pass builds a new detector and replays the
+    /// passes before it in order; a step that keeps its engine tells its detector how
+    /// each pass ended this way): told that pass's global removed count and its reported
+    /// ε (0 if it computed none). Returns what [`Detector::another_pass`] returns; by default it is
     /// `another_pass(removed)`.
     fn replay(&mut self, removed: u64, eps: f64) -> bool {
         let _ = eps;
