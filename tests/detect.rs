@@ -127,6 +127,50 @@ fn the_cluster_pass_removes_large_blobs_near_the_surface() {
     );
 }
 
+/// Regression (issue 29, round 3): small, wide blobs (15–24 points, radius 1.5–2
+/// ground spacings) 3–5 spacings above the ground are only 3–5 of their own spacings
+/// away, and the ground points below have some of their members among their 16 nearest:
+/// the gap and reach tests kept them. They are denser than the ground, so they go now.
+/// The ground keeps its edges: its boundary points are sparser than the rest of the
+/// ground, but no sparser than the boundary around them (7f9a87e removed 39 of them).
+#[test]
+fn blobs_denser_than_the_ground_just_above_it_are_removed_and_its_edges_kept() {
+    let t = TempDir::new("clusters-dense-near");
+    let mut r = Lcg(29);
+    // Ground spacing about 0.29 m (nearest neighbour).
+    let mut pts = ground(30_000, &mut r);
+    let n_ground = pts.len();
+    let mut blobs = Vec::new();
+    for (i, (m, rad, z)) in [
+        (15usize, 0.45, 1.4),
+        (18, 0.5, 1.5),
+        (20, 0.55, 1.7),
+        (24, 0.6, 1.8),
+    ]
+    .iter()
+    .enumerate()
+    {
+        let c = [15.0 + 20.0 * i as f64, 40.0, *z];
+        let ids: BTreeSet<u64> = blob(c, *m, *rad, &mut r)
+            .into_iter()
+            .map(|p| {
+                pts.push(p);
+                pts.len() as u64 - 1
+            })
+            .collect();
+        blobs.push(ids);
+    }
+    let input = t.join("in.las");
+    write_las(&input, &pts, None, None);
+    let got = removed_ids(&t, &input, &[]);
+    // The smallest and sparsest (15 points in 0.45 m) is as dense as the ground: kept.
+    for b in &blobs[1..] {
+        assert!(b.is_subset(&got), "a blob of {} points kept", b.len());
+    }
+    let ground_lost = got.iter().filter(|&&i| (i as usize) < n_ground).count();
+    assert!(ground_lost < 15, "{ground_lost} ground points removed");
+}
+
 /// A clean rough surface loses almost nothing by default, while the paper's rule cuts
 /// its Gaussian tail (issue 14: about 12 % of a clean cylinder).
 #[test]

@@ -89,6 +89,15 @@ pub struct ClusterRule {
     pub reach_members: usize,
     /// Smallest isotropy of a blob: flat and linear detached pieces are structure.
     pub min_isotropy: f64,
+    /// A component denser than the surface it is nearest to (own spacing below
+    /// `dense_factor` times the surface's) is also removed, without the reach test, if
+    /// its gap exceeds this many times the surface's spacing (see
+    /// [`ClusterRule::floats_dense`]).
+    pub near_gap: f64,
+    /// ... and this many times its own spacing.
+    pub near_own_gap: f64,
+    /// ... and its isotropy is at least this (flat pieces of wall are still kept).
+    pub near_isotropy: f64,
 }
 
 impl Default for ClusterRule {
@@ -103,6 +112,9 @@ impl Default for ClusterRule {
             reach_factor: 2.0,
             reach_members: 3,
             min_isotropy: 0.1,
+            near_gap: 2.0,
+            near_own_gap: 3.0,
+            near_isotropy: 0.05,
         }
     }
 }
@@ -142,6 +154,24 @@ impl ClusterRule {
             && c.distinct >= self.min_size
             && c.gap > self.gap_factor * c.spacing
             && c.isotropy >= self.min_isotropy
+    }
+
+    /// True if the component is a blob denser than the surface it is nearest to and
+    /// apart from it by more than a couple of that surface's spacings: removed without
+    /// the reach test. A small, wide cluster 2–5 surface spacings off the ground has a gap
+    /// of only 3–5 of its own spacings, and the surface points below it have some of its
+    /// members among their 16 nearest, so [`ClusterRule::detached`] and the reach test
+    /// keep it (issue 29: recall 0.00–0.27 in that cell); fine structure that breaks off
+    /// a surface as its own component is rarely denser than that surface. Chosen on
+    /// `benches/eval_clusters.py`'s tune seeds 1–3: over 5 clouds it added 32 noise
+    /// components (1,110 points) and 3 real ones (65 points).
+    pub fn floats_dense(&self, c: &Component) -> bool {
+        self.judged(c.size)
+            && c.distinct >= self.min_size
+            && c.spacing < self.dense_factor * c.surface_spacing
+            && c.gap > self.near_gap * c.surface_spacing
+            && c.gap > self.near_own_gap * c.spacing
+            && c.isotropy >= self.near_isotropy
     }
 }
 
@@ -194,5 +224,43 @@ mod tests {
         assert!(!r.detached(&Component { gap: 0.5, ..c }));
         assert!(!r.detached(&Component { size: 4, ..c }));
         assert!(!r.detached(&Component { size: 161, ..c }));
+    }
+
+    #[test]
+    fn a_blob_denser_than_the_surface_a_few_of_its_spacings_off_is_removed() {
+        let r = ClusterRule::default();
+        // 3 surface spacings off the ground, but only 5 of its own: not detached.
+        let c = Component {
+            size: 18,
+            distinct: 18,
+            spacing: 0.6,
+            gap: 3.0,
+            surface_spacing: 1.0,
+            isotropy: 0.07,
+        };
+        assert!(!r.detached(&c));
+        assert!(r.floats_dense(&c));
+        let sparse = Component { spacing: 0.75, ..c };
+        assert!(!r.floats_dense(&sparse), "not denser than the surface");
+        let near = Component { gap: 1.9, ..c };
+        assert!(!r.floats_dense(&near), "within two surface spacings");
+        let own = Component {
+            gap: 2.65,
+            spacing: 0.9,
+            surface_spacing: 1.3,
+            ..c
+        };
+        assert!(!r.floats_dense(&own), "within three of its own spacings");
+        let flat = Component {
+            isotropy: 0.04,
+            ..c
+        };
+        assert!(!r.floats_dense(&flat), "a flat piece");
+        let unknown = Component {
+            surface_spacing: f64::INFINITY,
+            ..c
+        };
+        assert!(!r.floats_dense(&unknown), "no surface known");
+        assert!(!r.floats_dense(&Component { size: 161, ..c }));
     }
 }

@@ -49,6 +49,27 @@ pub fn kth_distance(chunk: &Points, index: &Index, k: usize) -> (Scores, Knn) {
     (s, knn)
 }
 
+/// The density test's local check (the adaptive rule's first shift pass). A point whose
+/// density score (mean distance to its 16 nearest) lies above the cloud's threshold `t`
+/// is a density outlier only if it is also sparse against its own neighbours: its score
+/// above [`DENSITY_LOCAL`] times their mean score `around`, or above [`DENSITY_FAR`]
+/// times `t` (outliers far out in the air have other outliers as neighbours, as sparse
+/// as themselves). The sparse fringe of a tree crown is above the cloud's threshold when
+/// the crown is sparser than the ground, but no sparser than the crown around it
+/// (issue 29: 93–100 % of what the default removed from clean generated scenes).
+pub fn density_outlier(score: f64, t: f64, around: f64) -> bool {
+    score > t && (score > DENSITY_FAR * t || score > DENSITY_LOCAL * around)
+}
+
+/// [`density_outlier`]'s factor over the neighbours' mean score (chosen on
+/// `benches/eval_clusters.py`'s tune seeds 1–3: 1.2 kept 13–20 % of the clean removals,
+/// 2.0 lost 4–14 outliers a real tile).
+pub const DENSITY_LOCAL: f64 = 1.5;
+
+/// [`density_outlier`]'s factor over the cloud's threshold beyond which no local check
+/// is made.
+pub const DENSITY_FAR: f64 = 2.0;
+
 /// SOR score: mean distance to the k neighbours of every core point.
 pub fn sor_scores(chunk: &Points, index: &Index, k: usize) -> Scores {
     sor_scores_of(chunk, index, k, &chunk.core)
@@ -128,4 +149,25 @@ pub fn plane_z_scores(
         }
     }
     s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_density_outlier_is_sparse_against_its_own_neighbours_too() {
+        let t = 1.0;
+        assert!(!density_outlier(0.9, t, 0.1), "below the cloud's threshold");
+        assert!(density_outlier(1.2, t, 0.7), "sparser than its neighbours");
+        assert!(!density_outlier(1.2, t, 1.0), "as sparse as its neighbours");
+        assert!(
+            density_outlier(2.1, t, 2.0),
+            "far beyond the cloud's threshold"
+        );
+        assert!(
+            !density_outlier(1.5, t, f64::INFINITY),
+            "no neighbours: only the far test"
+        );
+    }
 }

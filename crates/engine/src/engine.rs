@@ -907,6 +907,11 @@ impl<'a> PassCx<'a> {
         moments
     }
 
+    /// The score array by slot (the alive slots' values of this pass's sweeps).
+    pub fn scores(&self) -> &[f64] {
+        self.score.as_slice()
+    }
+
     /// The score array by slot, for a detector that fills some scores itself (the
     /// alive slots' values are judged by the pass's rule).
     pub fn scores_mut(&mut self) -> &mut [f64] {

@@ -232,6 +232,9 @@ impl Judge<'_, '_> {
             gap,
             surface_spacing,
         };
+        if rule.floats_dense(&c) {
+            return Verdict::Removed;
+        }
         if !rule.detached(&c) {
             return Verdict::Kept;
         }

@@ -8,6 +8,7 @@
 //! [`build`].
 
 pub mod clusters;
+mod density;
 pub mod radius;
 pub mod shift;
 pub mod sor;

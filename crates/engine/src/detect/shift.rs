@@ -6,9 +6,9 @@
 //! nearby slots, so memory access stays local), and each shift is the displacement along
 //! the normal of the smoothed neighbourhood. Nothing here depends on a chunk plan.
 
-use super::clusters;
 use super::sor::{gaussian_threshold, sor_exact, sor_sweep, too_few};
 use super::{Detector, Needs, Rule};
+use super::{clusters, density};
 use crate::Slot;
 use crate::engine::{HINT_FACTOR, PassCx};
 use crate::graph::{BLOCK, Graph};
@@ -608,7 +608,7 @@ impl Shift {
             DENSITY_SIGMA,
             cx.quantum(),
         );
-        cx.slots_above(t, &self.scratch)
+        density::outliers(cx, t, DENSITY_K, &self.scratch)
     }
 
     /// One round of the plane test. The first round computes every alive point; later

@@ -97,7 +97,7 @@ fn sor_sweep_own(cx: &mut PassCx, k: usize, own: &[u8]) -> Result<Moments> {
 
 /// [`sor_exact`] and the k-th distance it found (the shard's certificate: the chunk's
 /// bound it started from may lie far beyond it, and would ask for a wider load).
-fn sor_exact_reach(
+pub(crate) fn sor_exact_reach(
     store: &crate::Store,
     state: &[pointsieve_core::ids::PointState],
     gid: pointsieve_core::ids::PointId,
