@@ -19,6 +19,7 @@ use pointsieve_core::ids::{Fate, PointState};
 use pointsieve_core::run::Cancel;
 use pointsieve_core::{Error, Result};
 use pointsieve_engine::Store;
+use pointsieve_engine::beam::Mixed;
 use pointsieve_engine::scratch::{Scratch, ScratchVec};
 use std::path::Path;
 
@@ -231,13 +232,13 @@ impl Raster {
     }
 
     /// Adds every point of the store (one pass in slot order), with its state by id;
-    /// the points of `mixed` (ascending ids: the scanner's mixed pixels, removed before
-    /// the passes) drawn in their own colour.
+    /// the points of `mixed` (the scanner's mixed pixels, removed before the passes)
+    /// drawn in their own colour.
     pub fn add_store(
         &mut self,
         store: &Store,
         state: &[PointState],
-        mixed: &[u32],
+        mixed: Option<&Mixed>,
         cancel: &Cancel,
     ) -> Result<()> {
         let [x, y, z] = store.axes();
@@ -248,7 +249,7 @@ impl Raster {
             let g = id.0 as usize;
             let p = [x[s], y[s], z[s]];
             let st = state[g];
-            if !mixed.is_empty() && !st.is_alive() && mixed.binary_search(&(g as u32)).is_ok() {
+            if !st.is_alive() && mixed.is_some_and(|m| m.contains(g)) {
                 self.points += 1;
                 self.add_removed(p, MIXED_PASS);
             } else {

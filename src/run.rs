@@ -632,8 +632,7 @@ fn draw_map(
 ) -> Result<Vec<u8>> {
     let frame = crate::map::Frame::new(pipeline::extent(lo, hi));
     let mut raster = crate::map::Raster::new(frame, scratch)?;
-    let mixed_ids = mixed.map_or(&[][..], |m| m.ids());
-    raster.add_store(engine.store(), engine.state(), mixed_ids, &cx.cancel)?;
+    raster.add_store(engine.store(), engine.state(), mixed, &cx.cancel)?;
     raster.add_ignored(total - report.participating);
     let summary = crate::map::Summary::of(report, &plan.inputs, cfg.params.method.name());
     let format = crate::map::Format::of(path)
